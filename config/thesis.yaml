@@ -1,0 +1,89 @@
+# vispos configuration: the seed rig of the 2020 NTNU thesis (two FLIR Blackfly S,
+# 1280x1024, 3.5 mm lenses, ~0.62 m baseline, two 0.2628 m DICT_4X4_50 markers
+# 0.8 m apart on a quay wall). Every key is shown with its default where it has one.
+# Units are in the key names; frames: dock = local NED at the datum, body = FRD,
+# camera = OpenCV (x right, y down, z forward).
+
+cameras:
+  left:
+    size_px: [1280, 1024]          # image width, height (px)
+    K: [[729.0, 0.0, 640.5],       # intrinsic matrix (px): fx, cx / fy, cy
+        [0.0, 729.0, 511.5],
+        [0.0, 0.0, 1.0]]
+    D: [-0.021, 0.006, 0.0002, -0.0003, 0.0]   # OpenCV distortion k1 k2 p1 p2 [k3 [k4 k5 k6]]
+  right:                           # omit for a mono rig (then omit `stereo` too)
+    size_px: [1280, 1024]
+    K: [[731.0, 0.0, 636.0],
+        [0.0, 731.0, 514.0],
+        [0.0, 0.0, 1.0]]
+    D: [-0.019, 0.005, -0.0002, 0.0002, 0.0]
+
+stereo:
+  # Right camera w.r.t. left, x_right = R x_left + T, exactly as cv2.stereoCalibrate returns.
+  R: [[0.99999, 0.0010, -0.0040],
+      [-0.0010, 0.999999, 0.0008],
+      [0.0040, -0.0008, 0.99999]]
+  T_m: [-0.62, 0.0, 0.0]           # metres (left camera frame)
+  max_skew_s: 0.005                # default 0.005; a pair whose capture times differ more gives mono fixes only
+
+mount:
+  left_cam_in_body_m: [0.2, -0.31, -0.6]   # left camera centre in body FRD (m)
+  # Rotation taking left-camera axes to body axes (camera looking forward, level).
+  # Default: [[0,0,1],[1,0,0],[0,1,0]].
+  R_body_from_left_cam: [[0.0, 0.0, 1.0],
+                         [1.0, 0.0, 0.0],
+                         [0.0, 1.0, 0.0]]
+
+aruco:
+  dictionary: DICT_4X4_50          # OpenCV predefined dictionary name (DICT_4X4_50 ... DICT_APRILTAG_36h11)
+  # Corner refinement, chosen by measurement (bench/corners.py):
+  #   apriltag_roi (default): detect without refinement, then re-run the AprilTag
+  #                 refinement on a crop around each mapped marker, minus AprilTag's
+  #                 +0.5 px pixel-centre offset; unbiased, ~1-2 ms per marker.
+  #   subpix:       cv2.cornerSubPix with a window scaled to the marker size.
+  #   none:         raw contour corners (biased inward ~0.5 px: ranges come out long).
+  corner_refinement: apriltag_roi
+  corner_sigma_px: 0.3             # default 0.3; 1-sigma corner noise (px) propagated into every fix covariance
+  max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
+  min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)
+
+markers:                           # the surveyed marker map
+  - id: 1                          # ArUco id in `aruco.dictionary`
+    size_m: 0.2628                 # side of the black square (m)
+    center_ned_m: [0.0, -0.4, -1.0]  # marker centre in the dock frame (m)
+    facing_deg: 180.0              # azimuth of the outward normal (towards a viewer), clockwise from north
+  - id: 2
+    size_m: 0.2628
+    center_ned_m: [0.0, 0.4, -1.0]
+    facing_deg: 180.0
+
+datum:                             # geodetic position of the dock-frame origin
+  lat_deg: 63.4305
+  lon_deg: 10.3951
+  alt_m: 0.0
+
+filter:
+  # Process noise (1-sigma spectral densities of white noise driving the motion model).
+  accel_noise_mps2: 0.15           # default 0.15; horizontal acceleration
+  vert_accel_noise_mps2: 0.3       # default 0.3; heave acceleration
+  yaw_accel_noise_radps2: 0.05     # default 0.05; yaw acceleration (used when no gyro input)
+  tilt_rate_noise_radps: 0.03      # default 0.03; roll/pitch random walk (wave motion) when no attitude input
+  gyro_noise_radps: 0.003          # default 0.003; autopilot yaw-rate noise (attitude.csv / ATTITUDE)
+  gyro_bias_noise_radps2: 0.0001   # default 1e-4; yaw-rate bias random walk
+  attitude_tilt_sigma_rad: 0.006   # default 0.006; autopilot roll/pitch 1-sigma
+  use_attitude: true               # default true; fuse autopilot roll/pitch and yaw rate when present
+  use_compass_yaw: false           # default false; the compass yaw near steel quays can be off by degrees
+  compass_sigma_rad: 0.1           # default 0.1; its 1-sigma when use_compass_yaw is true
+  gate_probability: 0.9999         # default 0.9999; chi-square gate: fixes with NIS above its quantile are rejected
+  fix_noise_scale: 1.0             # default 1.0; multiplies every fix covariance (tuning knob)
+  init_max_pos_sigma_m: 0.5        # default 0.5; only initialise from a fix whose position sigma is below this
+  init_wait_for_multi_s: 2.0       # default 2.0; prefer a multi-marker fix for initialisation for this long
+  coast_after_s: 0.5               # default 0.5; no accepted fix for this long -> status "coasting"
+  lost_after_s: 3.0                # default 3.0; no accepted fix for this long -> "lost": output stops
+
+outputs:
+  mavlink:
+    enabled: true                  # default true
+    url: udp:127.0.0.1:14550       # default udp:127.0.0.1:14550 (UDP send to host:port)
+    system_id: 1                   # default 1; MAVLink system id of the vehicle
+    component_id: 197              # default 197 (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)

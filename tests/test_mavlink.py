@@ -1,0 +1,467 @@
+"""MAVLink bridge and transports, checked against an independent decoder.
+
+The bytes pymavlink produces are decoded by npm's node-mavlink
+(tests/decoders/decode_mavlink.mjs), so a mistake in how we drive pymavlink
+(wrong field order, MAVLink 1, covariance layout) cannot agree with itself.
+Expected values are computed here, independently of vispos.bridges.mavlink.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from vispos.bridges.mavlink import (
+    MavlinkBridge,
+    pose_covariance_from_upper_triangle,
+    pose_covariance_upper_triangle,
+)
+from vispos.bridges.transports import MemoryTransport, UdpTransport, open_transport
+from vispos.records import NavEstimate
+
+DECODER_DIR = Path(__file__).parent / "decoders"
+DECODER = DECODER_DIR / "decode_mavlink.mjs"
+SETUP_HINT = "run the test setup: npm ci --prefix tests/decoders"
+
+# A southern/eastern datum so sign errors show; altitude with millimetres.
+DATUM = dict(datum_lat_deg=-41.2923814, datum_lon_deg=174.7787463, datum_alt_m=12.345)
+
+# MAVLink enum values, from the MAVLink XML (not from pymavlink).
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_BOOT, MAV_STATE_ACTIVE = 1, 4
+MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY = 197
+
+
+def distinctive_cov() -> np.ndarray:
+    """Every element different and the matrix asymmetric, so any mix-up of
+    order, triangle or transpose changes the decoded values."""
+    i, j = np.meshgrid(np.arange(6), np.arange(6), indexing="ij")
+    upper = 0.01 * (i + 1) + 0.001 * (j + 1)
+    return np.where(i <= j, upper, -upper - 0.5)
+
+
+def estimate(**overrides) -> NavEstimate:
+    values = dict(
+        t_s=1234.567891,
+        p_ned_m=np.array([12.3456, -7.891, 0.4321]),
+        v_ned_mps=np.array([0.5, -0.25, 0.0]),
+        roll_rad=0.0123,
+        pitch_rad=-0.0456,
+        yaw_rad=2.3456,
+        cov_ned_m2=np.eye(3) * 0.01,
+        yaw_var_rad2=0.001,
+        cov_pose=distinctive_cov(),
+        status="ok",
+        reset_counter=3,
+    )
+    values.update(overrides)
+    return NavEstimate(**values)
+
+
+# -- the independent decoder -------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def node_decoder():
+    """Command prefix for the node decoder; FAILS (not skips) if it is missing."""
+    node = shutil.which("node")
+    if node is None:
+        pytest.fail(f"node (Node.js >= 18) is not on PATH: install it, then {SETUP_HINT}")
+    if not (DECODER_DIR / "node_modules" / "node-mavlink").is_dir():
+        pytest.fail(f"node-mavlink is not installed in {DECODER_DIR}: {SETUP_HINT}")
+    return [node, str(DECODER)]
+
+
+def decode(node_decoder, data: bytes, tmp_path: Path) -> tuple[int, list[dict]]:
+    path = tmp_path / "packets.bin"
+    path.write_bytes(data)
+    proc = subprocess.run([*node_decoder, str(path)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode in (0, 1), f"decoder failed ({proc.returncode}): {proc.stderr}"
+    return proc.returncode, [json.loads(line) for line in proc.stdout.splitlines()]
+
+
+def decode_ok(node_decoder, data: bytes, tmp_path: Path) -> list[dict]:
+    rc, messages = decode(node_decoder, data, tmp_path)
+    errors = [m for m in messages if "error" in m]
+    assert rc == 0 and not errors, errors
+    return messages
+
+
+def f32(x) -> np.ndarray:
+    return np.asarray(x, dtype=np.float32)
+
+
+# -- what the autopilot would receive ----------------------------------------
+
+
+def drive(bridge: MavlinkBridge) -> list[NavEstimate]:
+    """A fixed session: heartbeat+origin, estimates with reset counters 3, 257
+    and 256 (-> 0, whose zero byte MAVLink 2 trims from the payload)."""
+    sent = [
+        estimate(),
+        estimate(t_s=1235.0, reset_counter=257, p_ned_m=np.array([-1e3, 2e3, -3.5])),
+        estimate(t_s=1235.0000006, reset_counter=256, yaw_rad=-3.14159),
+    ]
+    bridge.tick(1234.5)
+    assert bridge.send_estimate(sent[0])
+    bridge.tick(1234.9)  # nothing due
+    assert bridge.send_estimate(sent[1])
+    bridge.tick(1235.5)
+    assert bridge.send_estimate(sent[2])
+    return sent
+
+
+def check_session(messages: list[dict], sent: list[NavEstimate]) -> None:
+    names = [m["name"] for m in messages]
+    assert names == [
+        "HEARTBEAT",
+        "SET_GPS_GLOBAL_ORIGIN",
+        "VISION_POSITION_ESTIMATE",
+        "VISION_POSITION_ESTIMATE",
+        "HEARTBEAT",
+        "SET_GPS_GLOBAL_ORIGIN",
+        "VISION_POSITION_ESTIMATE",
+    ]
+    for seq, m in enumerate(messages):
+        assert m["protocol"] == "v2"
+        assert m["header"]["seq"] == seq
+        assert m["header"]["sysid"] == 1
+        assert m["header"]["compid"] == MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+        assert m["header"]["incompat_flags"] == 0  # unsigned
+
+    heartbeats = [m["fields"] for m in messages if m["name"] == "HEARTBEAT"]
+    for hb, status in zip(heartbeats, (MAV_STATE_BOOT, MAV_STATE_ACTIVE), strict=True):
+        assert hb == dict(
+            custom_mode=0,
+            type=MAV_TYPE_ONBOARD_CONTROLLER,
+            autopilot=MAV_AUTOPILOT_INVALID,
+            base_mode=0,
+            system_status=status,
+            mavlink_version=3,
+        )
+
+    origins = [m["fields"] for m in messages if m["name"] == "SET_GPS_GLOBAL_ORIGIN"]
+    for origin, t_s in zip(origins, (1234.5, 1235.5), strict=True):
+        assert origin == dict(
+            latitude=-412923814,
+            longitude=1747787463,
+            altitude=12345,
+            target_system=1,
+            time_usec=round(t_s * 1e6),
+        )
+
+    vpes = [m["fields"] for m in messages if m["name"] == "VISION_POSITION_ESTIMATE"]
+    rows, cols = np.triu_indices(6)
+    for got, est in zip(vpes, sent, strict=True):
+        assert got["usec"] == round(est.t_s * 1e6)
+        assert got["reset_counter"] == est.reset_counter % 256
+        # Decoded floats are exact float32 values, and float32 rounding is
+        # deterministic, so equality after rounding is the float32 tolerance.
+        np.testing.assert_array_equal(f32([got["x"], got["y"], got["z"]]), f32(est.p_ned_m))
+        np.testing.assert_array_equal(
+            f32([got["roll"], got["pitch"], got["yaw"]]),
+            f32([est.roll_rad, est.pitch_rad, est.yaw_rad]),
+        )
+        assert len(got["covariance"]) == 21
+        np.testing.assert_array_equal(f32(got["covariance"]), f32(est.cov_pose[rows, cols]))
+    assert vpes[2]["usec"] == 1235000001  # rounded, not truncated
+    assert vpes[2]["reset_counter"] == 0
+
+
+def test_session_decodes_independently(node_decoder, tmp_path):
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM)
+    sent = drive(bridge)
+    check_session(decode_ok(node_decoder, transport.data, tmp_path), sent)
+    assert (bridge.sent, bridge.heartbeats_sent, bridge.origins_sent) == (3, 2, 2)
+    assert transport.errors == 0
+
+
+def test_session_over_real_udp(node_decoder, tmp_path):
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    receiver.settimeout(2.0)
+    port = receiver.getsockname()[1]
+    transport = open_transport(f"udp:127.0.0.1:{port}")
+    try:
+        sent = drive(MavlinkBridge(transport, **DATUM))
+        datagrams = [receiver.recv(65535) for _ in range(7)]
+    finally:
+        transport.close()
+        receiver.close()
+    assert transport.errors == 0, transport.last_error
+    check_session(decode_ok(node_decoder, b"".join(datagrams), tmp_path), sent)
+
+    # Same inputs through memory: identical bytes, one packet per datagram.
+    memory = MemoryTransport()
+    drive(MavlinkBridge(memory, **DATUM))
+    assert datagrams == memory.written
+
+
+def test_decoder_reports_bad_crc(node_decoder, tmp_path):
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM)
+    bridge.send_estimate(estimate())
+    bridge.send_estimate(estimate(reset_counter=4))
+    first, second = transport.written
+    corrupted = bytearray(second)
+    corrupted[20] ^= 0x01  # one bit of the payload
+    rc, messages = decode(node_decoder, first + bytes(corrupted), tmp_path)
+    assert rc == 1
+    assert any(m.get("error") == "bad_crc" for m in messages)
+    # The packet before it still decodes. (What follows a bad packet may be
+    # lost while the splitter resyncs on STX bytes inside it; that is reported
+    # as errors too, never silently.)
+    good = [m for m in messages if "name" in m]
+    assert [m["fields"]["reset_counter"] for m in good] == [3]
+
+
+def test_decoder_reports_truncated_packet(node_decoder, tmp_path):
+    transport = MemoryTransport()
+    MavlinkBridge(transport, **DATUM).send_estimate(estimate())
+    rc, messages = decode(node_decoder, transport.data[:-5], tmp_path)
+    assert rc == 1
+    assert any(m.get("error") == "truncated" for m in messages)
+
+
+# -- what must not be sent ---------------------------------------------------
+
+
+@pytest.mark.parametrize("status", ["init", "coasting", "lost"])
+def test_unhealthy_status_sends_nothing(status):
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM)
+    assert bridge.send_estimate(estimate(status=status)) is False
+    assert transport.written == []
+    assert (bridge.sent, bridge.suppressed) == (0, 1)
+    assert bridge.last_suppressed_reason == f"status {status}"
+
+
+def _with_nan_cov():
+    cov = distinctive_cov()
+    cov[2, 5] = np.nan
+    return cov
+
+
+@pytest.mark.parametrize(
+    "override",
+    [
+        dict(p_ned_m=np.array([1.0, np.nan, 0.0])),
+        dict(yaw_rad=float("inf")),
+        dict(roll_rad=float("nan")),
+        dict(cov_pose=_with_nan_cov()),
+        dict(p_ned_m=np.array([1e39, 0.0, 0.0])),  # finite in float64, inf in float32
+        dict(t_s=float("nan")),
+        dict(t_s=-0.5),
+    ],
+    ids=["nan_p", "inf_yaw", "nan_roll", "nan_cov", "float32_overflow", "nan_t", "negative_t"],
+)
+def test_non_finite_sends_nothing(override):
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM)
+    assert bridge.send_estimate(estimate(**override)) is False
+    assert transport.written == []
+    assert bridge.suppressed == 1 and bridge.sent == 0
+    assert bridge.send_estimate(estimate()) is True  # and the next good one goes out
+    assert len(transport.written) == 1
+
+
+# -- timing -------------------------------------------------------------------
+
+HEARTBEAT_MSGID = 0
+SET_GPS_GLOBAL_ORIGIN_MSGID = 48
+
+
+def msgid(packet: bytes) -> int:
+    assert packet[0] == 0xFD, "not a MAVLink 2 packet"
+    return int.from_bytes(packet[7:10], "little")
+
+
+def test_heartbeat_once_per_second_with_jittery_ticks():
+    rng = np.random.default_rng(7)
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM)
+    ticks = np.cumsum(rng.uniform(0.01, 0.12, size=2000))
+    ticks = ticks[ticks < 20.0]
+    sent_at = {HEARTBEAT_MSGID: [], SET_GPS_GLOBAL_ORIGIN_MSGID: []}
+    for now_s in ticks:
+        before = len(transport.written)
+        bridge.tick(float(now_s))
+        for packet in transport.written[before:]:
+            sent_at[msgid(packet)].append(float(now_s))
+    start = ticks[0]
+    heartbeat_seconds = np.floor(np.asarray(sent_at[HEARTBEAT_MSGID]) - start)
+    # Exactly one per second of now_s: no drift, no doubles, no gaps.
+    assert heartbeat_seconds.tolist() == list(range(len(heartbeat_seconds)))
+    assert len(heartbeat_seconds) == int(np.floor(ticks[-1] - start)) + 1
+    # The origin: once per second for the first few seconds only.
+    origin_seconds = np.floor(np.asarray(sent_at[SET_GPS_GLOBAL_ORIGIN_MSGID]) - start)
+    assert origin_seconds.tolist() == [0, 1, 2, 3, 4]
+
+
+def test_heartbeat_resumes_after_clock_goes_back():
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM, origin_send_count=0)
+    for now_s in (100.0, 100.5, 101.0, 5.0, 5.5, 6.0):
+        bridge.tick(now_s)
+    assert bridge.heartbeats_sent == 4  # 100, 101, 5, 6
+    assert all(msgid(p) == HEARTBEAT_MSGID for p in transport.written)
+
+
+def test_confirmed_origin_is_not_resent():
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM)
+    bridge.tick(0.0)
+    bridge.confirm_origin()
+    bridge.tick(1.0)
+    bridge.tick(2.0)
+    assert bridge.origins_sent == 1
+    assert [msgid(p) for p in transport.written].count(SET_GPS_GLOBAL_ORIGIN_MSGID) == 1
+
+
+# -- covariance layout --------------------------------------------------------
+
+
+def test_upper_triangle_order():
+    values = pose_covariance_upper_triangle(distinctive_cov())
+    assert len(values) == 21
+    rows, cols = np.triu_indices(6)
+    np.testing.assert_array_equal(values, distinctive_cov()[rows, cols])
+    # ArduPilot reads var(north), var(east), var(down) at 0, 6, 11; yaw at 20.
+    diag = np.diag(distinctive_cov())
+    np.testing.assert_array_equal(np.asarray(values)[[0, 6, 11, 15, 18, 20]], diag)
+
+
+@given(arrays(np.float64, (6, 6), elements=st.floats(-1e6, 1e6)))
+def test_upper_triangle_round_trip(a):
+    cov = a + a.T
+    back = pose_covariance_from_upper_triangle(pose_covariance_upper_triangle(cov))
+    np.testing.assert_array_equal(back, cov)
+
+
+def test_covariance_shape_errors():
+    with pytest.raises(ValueError, match="6x6"):
+        pose_covariance_upper_triangle(np.eye(3))
+    with pytest.raises(ValueError, match="21"):
+        pose_covariance_from_upper_triangle([0.0] * 20)
+
+
+def test_bad_datum_names_the_range():
+    with pytest.raises(ValueError, match="-90 <= lat <= 90"):
+        MavlinkBridge(MemoryTransport(), 91.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="-180 <= lon <= 180"):
+        MavlinkBridge(MemoryTransport(), 0.0, 181.0, 0.0)
+
+
+# -- transports ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "url",
+    [
+        "",
+        "udp",
+        "udp:127.0.0.1",
+        "udp:127.0.0.1:",
+        "udp::14550",
+        "tcp:127.0.0.1:5760",
+        "udp:127.0.0.1:abc",
+        "udp:127.0.0.1:0",
+        "udp:127.0.0.1:70000",
+        "udp:::1:14550",
+        "/dev/ttyUSB0",
+    ],
+)
+def test_bad_url_raises_value_error_naming_it(url):
+    with pytest.raises(ValueError) as info:
+        open_transport(url)
+    assert repr(url) in str(info.value)
+    assert "udp:HOST:PORT" in str(info.value)
+
+
+def _closed_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_send_to_closed_port_does_not_raise():
+    transport = open_transport(f"udp:127.0.0.1:{_closed_port()}")
+    bridge = MavlinkBridge(transport, **DATUM)
+    for k in range(20):
+        bridge.tick(float(k))
+        bridge.send_estimate(estimate(t_s=float(k)))
+        time.sleep(0.001)  # let ICMP port-unreachable come back
+        assert transport.read() == b""
+    transport.close()
+    assert bridge.sent == 20
+    # Linux reports the refusals on a connected socket; they are counted, not raised.
+    if transport.errors:
+        assert "Connection refused" in transport.last_error
+
+
+def test_send_to_default_autopilot_port_is_silent():
+    transport = open_transport("udp:127.0.0.1:14550")
+    bridge = MavlinkBridge(transport, **DATUM)
+    bridge.tick(0.0)
+    bridge.send_estimate(estimate())
+    bridge.tick(1.0)
+    transport.close()
+
+
+def test_unreachable_destination_is_counted():
+    # A socket bound on loopback cannot send off the machine (EINVAL on Linux).
+    transport = UdpTransport("192.0.2.1", 9, bind_host="127.0.0.1")
+    transport.write(b"x")
+    transport.write(b"y")
+    transport.close()
+    transport.write(b"z")  # after close: counted too
+    assert transport.errors == 3
+    assert "192.0.2.1:9" in transport.last_error
+
+
+def test_udp_read_is_non_blocking_and_returns_replies():
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", 0))
+    transport = UdpTransport("127.0.0.1", peer.getsockname()[1])
+    try:
+        t0 = time.monotonic()
+        assert transport.read() == b""
+        assert time.monotonic() - t0 < 0.1
+        transport.write(b"hello")
+        _, address = peer.recvfrom(100)
+        assert address == transport.local_address
+        peer.sendto(b"reply", address)
+        deadline = time.monotonic() + 2.0
+        got = b""
+        while not got and time.monotonic() < deadline:
+            got = transport.read()
+            time.sleep(0.001)
+        assert got == b"reply"
+    finally:
+        transport.close()
+        peer.close()
+
+
+def test_memory_transport_read_and_feed():
+    transport = MemoryTransport()
+    assert transport.read() == b""
+    transport.feed(b"abcdef")
+    assert transport.read(4) == b"abcd"
+    assert transport.read() == b"ef"
+    transport.write(b"1")
+    transport.write(b"23")
+    assert transport.written == [b"1", b"23"] and transport.data == b"123"

@@ -1,0 +1,216 @@
+"""The ``vispos`` command.
+
+    vispos run [--config FILE] [--recording DIR | --scenario NAME|FILE] [--out DIR]
+    vispos simulate [--scenario NAME|FILE] OUT_DIR
+
+Errors the user can fix (bad config, bad recording, bad scenario) are printed
+as one line ``vispos: error: ...`` with exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from vispos import __version__
+from vispos.errors import VisposError
+
+DEFAULT_SCENARIO = "thesis"
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="vispos", description=(
+        "Vision-based positioning for unmanned surface vessels: ArUco markers on a quay -> "
+        "raw fixes -> gated EKF -> MAVLink."))
+    p.add_argument("--version", action="version", version=f"vispos {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    r = sub.add_parser("run", help="run the whole pipeline on a recording or a simulated scenario",
+                       description=(
+                           "Run frames -> fixes -> EKF -> MAVLink. With no arguments: simulate the "
+                           "thesis docking experiment and process it. Writes fixes.jsonl and "
+                           "filtered.jsonl to --out and prints the error table when truth is known."))
+    r.add_argument("--config", metavar="FILE",
+                   help="YAML config (default: the recording's rig.json, or the scenario's config)")
+    src = r.add_mutually_exclusive_group()
+    src.add_argument("--recording", metavar="DIR", help="a FORMATS.md recording directory")
+    src.add_argument("--scenario", metavar="NAME|FILE",
+                     help=f"simulate this scenario (built-in name or YAML file; default {DEFAULT_SCENARIO})")
+    r.add_argument("--out", metavar="DIR", help="output directory (default: ./vispos_out/<name>)")
+    r.add_argument("--mavlink", metavar="URL",
+                   help="MAVLink output URL (default: the config's outputs.mavlink.url)")
+    r.add_argument("--no-mavlink", action="store_true", help="do not send MAVLink")
+    r.add_argument("--workers", type=int, default=None,
+                   help="simulator render processes (default: all cores)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    s = sub.add_parser("simulate", help="write a simulated recording (frames, truth, attitude, rig)",
+                       description="Render a scenario into a FORMATS.md recording that `vispos run` reads.")
+    s.add_argument("out_dir", metavar="OUT_DIR")
+    s.add_argument("--scenario", metavar="NAME|FILE", default=DEFAULT_SCENARIO,
+                   help=f"built-in scenario name or YAML file (default {DEFAULT_SCENARIO})")
+    s.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            return _cmd_run(args)
+        if args.command == "simulate":
+            return _cmd_simulate(args)
+    except VisposError as exc:
+        print(f"vispos: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vispos: interrupted", file=sys.stderr)
+        return 130
+    return 1
+
+
+class _Progress:
+    """A rich progress bar on stderr (or nothing with --quiet)."""
+
+    def __init__(self, description: str, total: int | None, quiet: bool):
+        self._p = None
+        if not quiet:
+            from rich.console import Console
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self._p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                               TimeElapsedColumn(), TimeRemainingColumn(),
+                               console=Console(stderr=True), transient=False)
+            self._task = self._p.add_task(description, total=total)
+
+    def __enter__(self):
+        if self._p is not None:
+            self._p.start()
+        return self
+
+    def advance(self, n: int = 1) -> None:
+        if self._p is not None:
+            self._p.advance(self._task, n)
+
+    def __exit__(self, *exc):
+        if self._p is not None:
+            self._p.stop()
+
+
+def _make_mavlink(cfg, args):
+    if args.no_mavlink or (not cfg.outputs.mavlink.enabled and not args.mavlink):
+        return None
+    from vispos.bridges.mavlink import MavlinkBridge
+    from vispos.bridges.transports import open_transport
+
+    url = args.mavlink or cfg.outputs.mavlink.url
+    try:
+        transport = open_transport(url)
+    except ValueError as exc:
+        raise VisposError(f"outputs.mavlink.url: {exc}") from None
+    return MavlinkBridge(transport, cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m,
+                         system_id=cfg.outputs.mavlink.system_id,
+                         component_id=cfg.outputs.mavlink.component_id), url
+
+
+def _cmd_run(args) -> int:
+    from vispos.config import load_config
+
+    t_start = time.perf_counter()
+    truth_rows = None
+    attitude = []
+    if args.recording:
+        from vispos.sources import RecordingSource, read_truth
+
+        source = RecordingSource(args.recording)
+        rec_dir = Path(args.recording)
+        if args.config:
+            cfg = load_config(args.config)
+        elif (rec_dir / "rig.json").is_file():
+            cfg = load_config(rec_dir / "rig.json")
+        else:
+            raise VisposError(f"{rec_dir} has no rig.json: give --config FILE")
+        attitude = source.attitude()
+        tp = source.truth_path()
+        truth_rows = read_truth(tp) if tp is not None else None
+        frames, total, name = source, len(source), rec_dir.resolve().name
+    else:
+        from vispos.simulator import load_scenario, simulated_frames
+
+        scenario = load_scenario(args.scenario or DEFAULT_SCENARIO)
+        cfg = load_config(args.config) if args.config else scenario.load_rig_config()
+        sim = simulated_frames(scenario, workers=args.workers)
+        frames, total, name = sim, scenario.n_frames, Path(str(args.scenario or DEFAULT_SCENARIO)).stem
+        truth_rows = sim.truth_rows()
+        attitude = sim.attitude_samples()
+
+    out_dir = Path(args.out) if args.out else Path("vispos_out") / name
+    mav = _make_mavlink(cfg, args)
+    bridge, url = mav if mav else (None, None)
+
+    from vispos.pipeline import Pipeline
+
+    pipeline = Pipeline(cfg, out_dir, mavlink=bridge)
+    with _Progress(f"vispos run {name}", total, args.quiet) as prog:
+        result = pipeline.run(frames, attitude, progress=prog.advance)
+    if truth_rows is not None and args.recording is None:
+        _write_truth(out_dir / "truth.csv", truth_rows)
+
+    elapsed = time.perf_counter() - t_start
+    ok = sum(1 for e in result.estimates if e.status == "ok")
+    print(f"vispos run: {result.frames} frames ({result.bad_frames} skipped), "
+          f"{len(result.fixes)} fixes, {sum(g.accepted for g in result.gates)} fused, "
+          f"{ok} outputs ok, in {elapsed:.1f} s")
+    for reason, n in sorted(result.bad_frame_reasons.items()):
+        print(f"  skipped frames: {n} x {reason}")
+    for ev in result.events[:20]:
+        print(f"  {ev}")
+    if bridge is not None:
+        print(f"MAVLink to {url}: {result.mavlink_sent} VISION_POSITION_ESTIMATE sent, "
+              f"{result.mavlink_suppressed} withheld (status not ok)")
+    print(f"logs: {out_dir / 'fixes.jsonl'}, {out_dir / 'filtered.jsonl'}")
+    if truth_rows is not None:
+        from vispos.metrics import Truth, evaluate, format_report
+
+        report = evaluate(pipeline.rig, Truth(truth_rows), result.fixes, result.estimates)
+        print()
+        print(format_report(report))
+    return 0
+
+
+def _write_truth(path: Path, rows) -> None:
+    from vispos.sources import TRUTH_COLUMNS
+
+    with path.open("w") as fh:
+        fh.write(",".join(TRUTH_COLUMNS) + "\n")
+        for r in rows:
+            fh.write(",".join(f"{v:.9f}" for v in r) + "\n")
+
+
+def _cmd_simulate(args) -> int:
+    from vispos.simulator import load_scenario, write_recording
+
+    scenario = load_scenario(args.scenario)
+    out = Path(args.out_dir)
+    t0 = time.perf_counter()
+    with _Progress(f"vispos simulate {Path(str(args.scenario)).stem}", scenario.n_frames,
+                   args.quiet) as prog:
+        write_recording(scenario, out, progress=lambda done, total: prog.advance(1),
+                        workers=args.workers)
+    print(f"vispos simulate: {scenario.n_frames} frame pairs -> {out} "
+          f"in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,292 @@
+"""The one typed, validated configuration (STYLE.md principle 7).
+
+A YAML file is loaded into :class:`Config`; any wrong key, type or value
+fails at load with a :class:`~vispos.errors.ConfigError` that names the key's
+path and what is allowed. Every option is documented in ``config/thesis.yaml``.
+
+A ``rig.json`` as written by ``vispos simulate`` (and as shipped with
+``shared/data/vispos_sample_quay``) can be turned into a Config with
+:func:`config_from_rig_json`.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import cached_property
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from vispos.errors import ConfigError
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Mat3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
+
+ARUCO_DICTIONARIES = (
+    "DICT_4X4_50", "DICT_4X4_100", "DICT_4X4_250", "DICT_4X4_1000",
+    "DICT_5X5_50", "DICT_5X5_100", "DICT_5X5_250", "DICT_5X5_1000",
+    "DICT_6X6_50", "DICT_6X6_100", "DICT_6X6_250", "DICT_6X6_1000",
+    "DICT_7X7_50", "DICT_7X7_100", "DICT_7X7_250", "DICT_7X7_1000",
+    "DICT_ARUCO_ORIGINAL", "DICT_APRILTAG_16h5", "DICT_APRILTAG_25h9",
+    "DICT_APRILTAG_36h10", "DICT_APRILTAG_36h11",
+)
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _check_rotation(R: list[list[float]], name: str) -> list[list[float]]:
+    m = np.asarray(R, dtype=float)
+    err = np.abs(m @ m.T - np.eye(3)).max()
+    if err > 1e-3 or np.linalg.det(m) < 0:
+        raise ValueError(f"{name} must be a proper rotation matrix (R R^T = I within 1e-3, det +1)")
+    return R
+
+
+class CameraConfig(_Model):
+    """Pinhole camera with OpenCV distortion (k1, k2, p1, p2[, k3[, k4, k5, k6]])."""
+
+    size_px: Annotated[list[int], Field(min_length=2, max_length=2)]
+    K: Mat3
+    D: Annotated[list[float], Field(min_length=4, max_length=8)] = [0.0, 0.0, 0.0, 0.0, 0.0]
+
+    @field_validator("size_px")
+    @classmethod
+    def _size_positive(cls, v: list[int]) -> list[int]:
+        if min(v) <= 0:
+            raise ValueError("width and height must be > 0 px")
+        return v
+
+    @field_validator("K")
+    @classmethod
+    def _k_shape(cls, v: list[list[float]]) -> list[list[float]]:
+        k = np.asarray(v)
+        if k[0, 0] <= 0 or k[1, 1] <= 0 or abs(k[2, 2] - 1) > 1e-9 or np.any(k[2, :2] != 0):
+            raise ValueError("K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
+        return v
+
+    @cached_property
+    def K_np(self) -> np.ndarray:
+        return np.asarray(self.K, dtype=np.float64)
+
+    @cached_property
+    def D_np(self) -> np.ndarray:
+        return np.asarray(self.D, dtype=np.float64)
+
+
+class CamerasConfig(_Model):
+    left: CameraConfig
+    right: CameraConfig | None = None
+
+
+class StereoConfig(_Model):
+    """Right camera w.r.t. left: x_right = R x_left + T, as cv2.stereoCalibrate gives."""
+
+    R: Mat3
+    T_m: Vec3
+    max_skew_s: float = Field(0.005, ge=0.0, le=1.0)
+
+    @field_validator("R")
+    @classmethod
+    def _rot(cls, v: list[list[float]]) -> list[list[float]]:
+        return _check_rotation(v, "R")
+
+
+class MountConfig(_Model):
+    """Left camera pose in the body frame (FRD)."""
+
+    left_cam_in_body_m: Vec3
+    R_body_from_left_cam: Mat3 = [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+
+    @field_validator("R_body_from_left_cam")
+    @classmethod
+    def _rot(cls, v: list[list[float]]) -> list[list[float]]:
+        return _check_rotation(v, "R_body_from_left_cam")
+
+
+class ArucoConfig(_Model):
+    dictionary: Literal[ARUCO_DICTIONARIES] = "DICT_4X4_50"  # type: ignore[valid-type]
+    corner_refinement: Literal["apriltag_roi", "subpix", "none"] = "apriltag_roi"
+    corner_sigma_px: float = Field(0.3, gt=0.0, le=10.0)
+    max_reproj_px: float = Field(2.0, gt=0.0)
+    min_marker_px: float = Field(12.0, ge=4.0)
+
+
+class MarkerConfig(_Model):
+    id: int = Field(ge=0)
+    size_m: float = Field(gt=0.0, le=10.0)
+    center_ned_m: Vec3
+    facing_deg: float = Field(ge=-360.0, le=360.0)
+
+
+class DatumConfig(_Model):
+    lat_deg: float = Field(ge=-90.0, le=90.0)
+    lon_deg: float = Field(ge=-180.0, le=180.0)
+    alt_m: float = 0.0
+
+
+class FilterConfig(_Model):
+    """EKF noises (1-sigma densities) and gates; see filters/ekf.py."""
+
+    accel_noise_mps2: float = Field(0.15, gt=0.0)
+    vert_accel_noise_mps2: float = Field(0.3, gt=0.0)
+    yaw_accel_noise_radps2: float = Field(0.05, gt=0.0)
+    tilt_rate_noise_radps: float = Field(0.03, gt=0.0)
+    gyro_noise_radps: float = Field(0.003, gt=0.0)
+    gyro_bias_noise_radps2: float = Field(1e-4, gt=0.0)
+    attitude_tilt_sigma_rad: float = Field(0.006, gt=0.0)
+    use_attitude: bool = True
+    use_compass_yaw: bool = False
+    compass_sigma_rad: float = Field(0.1, gt=0.0)
+    gate_probability: float = Field(0.9999, gt=0.5, lt=1.0)
+    fix_noise_scale: float = Field(1.0, gt=0.0)
+    init_max_pos_sigma_m: float = Field(0.5, gt=0.0)
+    init_wait_for_multi_s: float = Field(2.0, ge=0.0)
+    coast_after_s: float = Field(0.5, gt=0.0)
+    lost_after_s: float = Field(3.0, gt=0.0)
+
+    @model_validator(mode="after")
+    def _timeouts(self) -> FilterConfig:
+        if self.lost_after_s <= self.coast_after_s:
+            raise ValueError("filter.lost_after_s must be > filter.coast_after_s")
+        return self
+
+
+class MavlinkOutput(_Model):
+    enabled: bool = True
+    url: str = "udp:127.0.0.1:14550"
+    system_id: int = Field(1, ge=1, le=255)
+    component_id: int = Field(197, ge=1, le=255)
+
+
+class OutputsConfig(_Model):
+    mavlink: MavlinkOutput = MavlinkOutput()
+
+
+class Config(_Model):
+    cameras: CamerasConfig
+    stereo: StereoConfig | None = None
+    mount: MountConfig
+    aruco: ArucoConfig = ArucoConfig()
+    markers: Annotated[list[MarkerConfig], Field(min_length=1)]
+    datum: DatumConfig
+    filter: FilterConfig = FilterConfig()
+    outputs: OutputsConfig = OutputsConfig()
+
+    @model_validator(mode="after")
+    def _consistency(self) -> Config:
+        ids = [m.id for m in self.markers]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"markers: ids must be unique, got {ids}")
+        if self.cameras.right is not None and self.stereo is None:
+            raise ValueError("stereo: required when cameras.right is given")
+        return self
+
+    @property
+    def is_stereo(self) -> bool:
+        return self.cameras.right is not None
+
+
+def _format_error(err: ValidationError, source: str) -> str:
+    lines = []
+    for e in err.errors():
+        path = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key"
+        elif e["type"] == "literal_error":
+            msg = f"{msg} (got {e.get('input')!r})"
+        lines.append(f"{path}: {msg}")
+    return f"invalid config {source}: " + "; ".join(lines)
+
+
+def config_from_dict(data: object, source: str = "<dict>") -> Config:
+    """Validate a plain mapping into a Config, raising ConfigError."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"invalid config {source}: expected a mapping at the top level")
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_error(exc, source)) from None
+
+
+def load_config(path: str | Path) -> Config:
+    """Load a YAML config, or a ``rig.json`` recording description."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {p}: {exc.strerror}") from None
+    if p.suffix == ".json":
+        try:
+            return config_from_rig_json(json.loads(text), source=str(p))
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"invalid JSON in {p}: {exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"invalid YAML in {p}: {exc}".replace("\n", " ")) from None
+    return config_from_dict(data, source=str(p))
+
+
+def builtin_config_path(name: str) -> Path:
+    """Path of a packaged example config (``thesis``, ``sample_quay``)."""
+    ref = resources.files("vispos.config_examples") / f"{name}.yaml"
+    if not ref.is_file():
+        raise ConfigError(f"no built-in config named {name!r}")
+    return Path(str(ref))
+
+
+def rig_json_from_config(cfg: Config) -> dict:
+    """The recording's ``rig.json`` description (sample-quay layout) of a Config."""
+    def cam(c: CameraConfig) -> dict:
+        return {"size": list(c.size_px), "K": c.K, "D": list(c.D)}
+
+    out = {
+        "camera_left": cam(cfg.cameras.left),
+        "dictionary": cfg.aruco.dictionary,
+        "markers_map": [m.model_dump() for m in cfg.markers],
+        "left_cam_in_body_m": cfg.mount.left_cam_in_body_m,
+        "R_body_from_left_cam": cfg.mount.R_body_from_left_cam,
+        "datum": cfg.datum.model_dump(),
+    }
+    if cfg.cameras.right is not None and cfg.stereo is not None:
+        out["camera_right"] = cam(cfg.cameras.right)
+        out["stereo_R"] = cfg.stereo.R
+        out["stereo_T"] = cfg.stereo.T_m
+    return out
+
+
+def config_from_rig_json(rig: dict, source: str = "rig.json", base: dict | None = None) -> Config:
+    """Build a Config from a ``rig.json`` (FORMATS recording rig description).
+
+    Settings the rig does not describe (filter, detection, outputs) come from
+    ``base`` (a config mapping) or the defaults.
+    """
+    try:
+        data: dict = dict(base or {})
+        data["cameras"] = {"left": {"size_px": rig["camera_left"]["size"],
+                                    "K": rig["camera_left"]["K"], "D": rig["camera_left"]["D"]}}
+        if "camera_right" in rig:
+            data["cameras"]["right"] = {"size_px": rig["camera_right"]["size"],
+                                        "K": rig["camera_right"]["K"],
+                                        "D": rig["camera_right"]["D"]}
+            stereo = dict(data.get("stereo") or {})
+            stereo.update({"R": rig["stereo_R"], "T_m": rig["stereo_T"]})
+            data["stereo"] = stereo
+        data["mount"] = {"left_cam_in_body_m": rig["left_cam_in_body_m"],
+                         "R_body_from_left_cam": rig["R_body_from_left_cam"]}
+        aruco = dict(data.get("aruco") or {})
+        aruco["dictionary"] = rig["dictionary"]
+        data["aruco"] = aruco
+        data["markers"] = [{k: m[k] for k in ("id", "size_m", "center_ned_m", "facing_deg")}
+                           for m in rig["markers_map"]]
+        data["datum"] = rig["datum"]
+    except (KeyError, TypeError) as exc:
+        raise ConfigError(f"invalid rig description {source}: missing or malformed key {exc}") from None
+    return config_from_dict(data, source=source)

@@ -1,0 +1,369 @@
+"""Raw fixes: MarkerObservations of one frame -> mono, stereo and multi Fixes.
+
+Every fix carries a covariance propagated from the corner noise
+(``corner_sigma_px``, 1-sigma per pixel coordinate) through the solve, so near
+and far, stereo and mono are weighed correctly:
+
+* ``mono_left`` / ``mono_right``: IPPE (``SOLVEPNP_IPPE_SQUARE``, both
+  solutions kept) per camera per marker. The measurement is the marker centre
+  in the body frame, with the Gauss-Newton covariance of the PnP translation
+  (long along the line of sight). The PnP rotation is poor at range (BRIEF), so
+  it only gives an informational yaw with a large variance.
+* ``stereo``: undistorted corners triangulated (left and right paired by
+  capture time, skew limited), the known square fitted rigidly to the four 3-D
+  corners; centre and orientation out. Covariance from the triangulation
+  Jacobian of every corner.
+* ``multi``: all mapped markers of the frame, in every camera of the pair, in
+  one maximum-likelihood pose solve (Levenberg-Marquardt on the reprojection
+  error over the map's 3-D corners). Full body pose in the dock frame with the
+  6x6 covariance sigma^2 (J^T J)^-1; needs two or more distinct markers.
+
+``p_ned_m`` (body origin in the dock frame implied by a per-marker fix, for
+people and plots) uses the attitude of the frame's multi fix when there is one,
+otherwise the fix's own marker orientation; its covariance includes the
+heading term.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vispos.geometry import (
+    CameraGeometry,
+    Rig,
+    marker_corners_local,
+    ned_from_body_rpy,
+    rigid_fit,
+    rpy_from_ned_from_body,
+    triangulate_normalized,
+    undistort_normalized,
+    wrap_angle,
+)
+from vispos.records import Fix, MarkerObservation
+
+
+@dataclass(frozen=True, slots=True)
+class FixSettings:
+    corner_sigma_px: float = 0.3
+    max_reproj_px: float = 2.0
+    max_skew_s: float = 0.005
+
+
+@dataclass
+class FixStats:
+    dropped_reproj: int = 0
+    dropped_degenerate: int = 0
+    skewed_pairs: int = 0
+
+
+class FixMaker:
+    """Turns one frame's observations into Fixes (pure maths, keeps counters only)."""
+
+    def __init__(self, rig: Rig, settings: FixSettings):
+        self.rig = rig
+        self.s = settings
+        self.stats = FixStats()
+
+    # -- public -----------------------------------------------------------------
+    def frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
+                    t_left_s: float, t_right_s: float | None,
+                    frame_index: int | None = None) -> list[Fix]:
+        """All fixes of one frame: multi (if >= 2 markers), stereo, mono, in that order."""
+        skew = None if t_right_s is None else float(t_right_s - t_left_s)
+        paired = skew is not None and abs(skew) <= self.s.max_skew_s
+        if skew is not None and not paired and obs_right:
+            self.stats.skewed_pairs += 1
+
+        monos: list[Fix] = []
+        for cam, obs in ((self.rig.left, obs_left), (self.rig.right, obs_right)):
+            if cam is None:
+                continue
+            for o in obs:
+                f = self.mono_fix(cam, o, frame_index)
+                if f is not None:
+                    monos.append(f)
+
+        stereos: list[Fix] = []
+        if paired and self.rig.right is not None:
+            right_by_id = {o.marker_id: o for o in obs_right}
+            for o in obs_left:
+                r = right_by_id.get(o.marker_id)
+                if r is not None:
+                    f = self.stereo_fix(o, r, skew, frame_index)
+                    if f is not None:
+                        stereos.append(f)
+
+        multis: list[Fix] = []
+        groups = [(obs_left + obs_right, t_left_s)] if paired else \
+            [(obs_left, t_left_s), (obs_right, t_right_s)]
+        for obs, t in groups:
+            if len({o.marker_id for o in obs}) >= 2:
+                f = self.multi_fix(obs, t, frame_index, skew if paired else None)
+                if f is not None:
+                    multis.append(f)
+
+        # Per-marker p_ned_m uses the multi attitude when there is one.
+        if multis:
+            R_nb = ned_from_body_rpy(*multis[0].rpy_rad)
+            yaw_var = float(multis[0].cov_pose[5, 5])
+            monos = [self._with_ned(f, R_nb, yaw_var) for f in monos]
+            stereos = [self._with_ned(f, R_nb, yaw_var) for f in stereos]
+        return multis + stereos + monos
+
+    # -- mono -------------------------------------------------------------------
+    def mono_fix(self, cam: CameraGeometry, o: MarkerObservation,
+                 frame_index: int | None) -> Fix | None:
+        m = self.rig.markers[o.marker_id]
+        obj = marker_corners_local(m.size_m)
+        img = o.corners_px.reshape(-1, 1, 2).astype(np.float64)
+        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
+            obj, img, cam.K, cam.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        if n == 0:
+            self.stats.dropped_degenerate += 1
+            return None
+        rvec, tvec = rvecs[0].ravel(), tvecs[0].ravel()
+        reproj = float(np.asarray(errs).ravel()[0])
+        if not np.isfinite(reproj) or reproj > self.s.max_reproj_px or tvec[2] <= 0:
+            self.stats.dropped_reproj += 1
+            return None
+        _, J = cv2.projectPoints(obj, rvec, tvec, cam.K, cam.D)
+        cov6 = _gn_covariance(J[:, :6], self.s.corner_sigma_px)
+        if cov6 is None:
+            self.stats.dropped_degenerate += 1
+            return None
+        p_body = cam.body_from_cam(tvec)
+        cov_body = cam.R_body_from_cam @ cov6[3:, 3:] @ cam.R_body_from_cam.T
+
+        def body_att(rv):
+            R_cam_marker = cv2.Rodrigues(rv)[0]
+            return m.R_ned_from_marker @ R_cam_marker.T @ cam.R_body_from_cam.T
+
+        R_nb = body_att(rvec)
+        yaw = float(rpy_from_ned_from_body(R_nb)[2])
+        # yaw variance: numeric Jacobian of the implied yaw w.r.t. the rotation vector
+        jy = np.zeros(3)
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = 1e-6
+            jy[k] = wrap_angle(rpy_from_ned_from_body(body_att(rvec + d))[2] - yaw) / 1e-6
+        yaw_var = float(jy @ cov6[:3, :3] @ jy)
+        extra = {"camera": cam.name, "corners_px": o.corners_px.round(3).tolist()}
+        if n > 1:
+            extra["ippe_alt_yaw_rad"] = float(rpy_from_ned_from_body(body_att(rvecs[1].ravel()))[2])
+            extra["ippe_alt_reproj_px"] = float(np.asarray(errs).ravel()[1])
+        f = Fix(t_s=o.t_s, marker_id=o.marker_id, method=f"mono_{cam.name}",
+                p_marker_body_m=p_body, cov_body_m2=cov_body, p_ned_m=None, cov_ned_m2=None,
+                yaw_rad=yaw, yaw_var_rad2=yaw_var, range_m=float(np.linalg.norm(tvec)),
+                reproj_px=reproj, frame_index=frame_index, extra=extra)
+        return self._with_ned(f, R_nb, yaw_var)
+
+    # -- stereo -----------------------------------------------------------------
+    def stereo_fix(self, ol: MarkerObservation, orr: MarkerObservation, skew_s: float,
+                   frame_index: int | None) -> Fix | None:
+        rig = self.rig
+        L, R = rig.left, rig.right
+        m = rig.markers[ol.marker_id]
+        X = self._triangulate(ol.corners_px, orr.corners_px)
+        if not np.all(np.isfinite(X)) or np.any(X[:, 2] <= 0):
+            self.stats.dropped_degenerate += 1
+            return None
+        obj = marker_corners_local(m.size_m)
+        R_lm, t_lm, _ = rigid_fit(obj, X)
+        model = obj @ R_lm.T + t_lm  # fitted corners, left camera frame
+        pl = _project(model, L.K, L.D)
+        pr = _project(model @ rig.R_right_from_left.T + rig.T_right_from_left_m, R.K, R.D)
+        reproj = float(np.sqrt(np.mean(np.concatenate([
+            np.sum((pl - ol.corners_px) ** 2, axis=1), np.sum((pr - orr.corners_px) ** 2, axis=1)]))))
+        if reproj > self.s.max_reproj_px:
+            self.stats.dropped_reproj += 1
+            return None
+        # Corner covariances from the triangulation Jacobian (d X_i / d [ul vl ur vr]_i).
+        Jc = self._triangulation_jacobian(ol.corners_px, orr.corners_px, X)
+        s2 = self.s.corner_sigma_px ** 2
+        cov_corners = s2 * np.einsum("nij,nkj->nik", Jc, Jc)
+        centre = X.mean(axis=0)
+        cov_centre = cov_corners.sum(axis=0) / len(X) ** 2
+        p_body = L.body_from_cam(centre)
+        cov_body = L.R_body_from_cam @ cov_centre @ L.R_body_from_cam.T
+        R_nb = m.R_ned_from_marker @ R_lm.T @ L.R_body_from_cam.T
+        yaw = float(rpy_from_ned_from_body(R_nb)[2])
+        # yaw information from the square's depth profile: horizontal edge length vs
+        # the depth noise of its ends (informational, not fused)
+        edge = np.linalg.norm(X[1] - X[0])
+        yaw_var = float(2.0 * np.trace(cov_corners.mean(axis=0)) / max(edge, 1e-6) ** 2)
+        extra = {"corners_left_px": ol.corners_px.round(3).tolist(),
+                 "corners_right_px": orr.corners_px.round(3).tolist()}
+        f = Fix(t_s=ol.t_s, marker_id=ol.marker_id, method="stereo", p_marker_body_m=p_body,
+                cov_body_m2=cov_body, p_ned_m=None, cov_ned_m2=None, yaw_rad=yaw,
+                yaw_var_rad2=yaw_var, range_m=float(np.linalg.norm(centre)), reproj_px=reproj,
+                frame_index=frame_index, skew_s=skew_s, extra=extra)
+        return self._with_ned(f, R_nb, yaw_var)
+
+    def _triangulate(self, pl: np.ndarray, pr: np.ndarray) -> np.ndarray:
+        L, R = self.rig.left, self.rig.right
+        xl = undistort_normalized(pl, L.K, L.D)
+        xr = undistort_normalized(pr, R.K, R.D)
+        return triangulate_normalized(xl, xr, self.rig.R_right_from_left, self.rig.T_right_from_left_m)
+
+    def _triangulation_jacobian(self, pl, pr, X0, h: float = 1e-3) -> np.ndarray:
+        J = np.zeros((len(pl), 3, 4))
+        for k in range(4):
+            dl = np.zeros_like(pl)
+            dr = np.zeros_like(pr)
+            if k < 2:
+                dl[:, k] = h
+            else:
+                dr[:, k - 2] = h
+            J[:, :, k] = (self._triangulate(pl + dl, pr + dr) -
+                          self._triangulate(pl - dl, pr - dr)) / (2 * h)
+        return J
+
+    # -- multi ------------------------------------------------------------------
+    def multi_fix(self, obs: list[MarkerObservation], t_s: float, frame_index: int | None,
+                  skew_s: float | None) -> Fix | None:
+        rig = self.rig
+        cams = {"left": rig.left, "right": rig.right}
+        groups: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for name in ("left", "right"):
+            sel = [o for o in obs if o.camera == name]
+            if sel:
+                groups[name] = (np.concatenate([rig.markers[o.marker_id].corners_ned_m for o in sel]),
+                                np.concatenate([o.corners_px for o in sel]))
+        x0 = self._multi_init(obs, cams)
+        if x0 is None:
+            self.stats.dropped_degenerate += 1
+            return None
+
+        def residual(x: np.ndarray) -> np.ndarray:
+            R_nb = ned_from_body_rpy(x[3], x[4], x[5])
+            out = []
+            for name, (Xn, px) in groups.items():
+                cam = cams[name]
+                pb = (Xn - x[:3]) @ R_nb
+                out.append((cam.project_body(pb) - px).ravel())
+            return np.concatenate(out)
+
+        x, J, r = _levenberg_marquardt(residual, x0)
+        if x is None:
+            self.stats.dropped_degenerate += 1
+            return None
+        reproj = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2 @ np.ones(2))))
+        if reproj > self.s.max_reproj_px:
+            self.stats.dropped_reproj += 1
+            return None
+        cov = _gn_covariance(J, self.s.corner_sigma_px)
+        if cov is None:
+            self.stats.dropped_degenerate += 1
+            return None
+        ids = tuple(sorted({o.marker_id for o in obs}))
+        rng = min(np.linalg.norm(rig.markers[i].center_ned_m - x[:3]) for i in ids)
+        x[5] = float(wrap_angle(x[5]))
+        return Fix(t_s=t_s, marker_id=ids, method="multi", p_marker_body_m=None, cov_body_m2=None,
+                   p_ned_m=x[:3].copy(), cov_ned_m2=cov[:3, :3].copy(), yaw_rad=float(x[5]),
+                   yaw_var_rad2=float(cov[5, 5]), range_m=float(rng), reproj_px=reproj,
+                   frame_index=frame_index, rpy_rad=x[3:].copy(), cov_pose=cov, skew_s=skew_s,
+                   extra={"cameras": sorted(groups)})
+
+    def _multi_init(self, obs, cams) -> np.ndarray | None:
+        """Initial body pose for the multi solve: PnP in the camera seeing most markers."""
+        by_cam: dict[str, list[MarkerObservation]] = {}
+        for o in obs:
+            by_cam.setdefault(o.camera, []).append(o)
+        name, sel = max(by_cam.items(), key=lambda kv: len(kv[1]))
+        cam = cams[name]
+        if len(sel) >= 2:
+            Xn = np.concatenate([self.rig.markers[o.marker_id].corners_ned_m for o in sel])
+            px = np.concatenate([o.corners_px for o in sel])
+            ok, rvec, tvec = cv2.solvePnP(Xn, px, cam.K, cam.D, flags=cv2.SOLVEPNP_SQPNP)
+            if not ok:
+                return None
+            R_cam_ned = cv2.Rodrigues(rvec)[0]
+            t_cam_ned = tvec.ravel()
+        else:
+            o = sel[0]
+            m = self.rig.markers[o.marker_id]
+            ok, rvec, tvec = cv2.solvePnP(marker_corners_local(m.size_m), o.corners_px, cam.K,
+                                          cam.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            if not ok:
+                return None
+            R_cam_marker = cv2.Rodrigues(rvec)[0]
+            R_cam_ned = R_cam_marker @ m.R_ned_from_marker.T
+            t_cam_ned = tvec.ravel() - R_cam_ned @ m.center_ned_m
+        # camera pose in NED -> body pose in NED
+        R_ned_cam = R_cam_ned.T
+        c_ned = -R_ned_cam @ t_cam_ned
+        R_nb = R_ned_cam @ cam.R_body_from_cam.T
+        p_ned = c_ned - R_nb @ cam.t_body_cam_m
+        return np.concatenate([p_ned, rpy_from_ned_from_body(R_nb)])
+
+    # -- helpers ----------------------------------------------------------------
+    def _with_ned(self, f: Fix, R_nb: np.ndarray, yaw_var: float) -> Fix:
+        """Fill p_ned_m / cov_ned_m2 of a per-marker fix through attitude R_nb."""
+        c = self.rig.markers[f.marker_id].center_ned_m
+        m_ned = R_nb @ f.p_marker_body_m
+        p_ned = c - m_ned
+        # heading term: d p / d yaw = -dRz/dyaw m = -[-m_e, m_n, 0]
+        j = np.array([m_ned[1], -m_ned[0], 0.0])
+        cov = R_nb @ f.cov_body_m2 @ R_nb.T + yaw_var * np.outer(j, j)
+        return Fix(f.t_s, f.marker_id, f.method, f.p_marker_body_m, f.cov_body_m2, p_ned, cov,
+                   f.yaw_rad, f.yaw_var_rad2, f.range_m, f.reproj_px, f.frame_index, f.rpy_rad,
+                   f.cov_pose, f.skew_s, f.extra)
+
+
+def _project(p_cam: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    img, _ = cv2.projectPoints(np.ascontiguousarray(p_cam.reshape(-1, 1, 3)), np.zeros(3),
+                               np.zeros(3), K, D)
+    return img.reshape(-1, 2)
+
+
+def _gn_covariance(J: np.ndarray, sigma_px: float) -> np.ndarray | None:
+    """sigma^2 (J^T J)^-1, or None if the geometry is degenerate."""
+    JtJ = J.T @ J
+    if not np.all(np.isfinite(JtJ)) or np.linalg.cond(JtJ) > 1e12:
+        return None
+    return sigma_px ** 2 * np.linalg.inv(JtJ)
+
+
+def _levenberg_marquardt(residual, x0: np.ndarray, iters: int = 20):
+    """Small dense LM with a numeric Jacobian; returns (x, J, r) or (None, None, None)."""
+    x = x0.astype(float).copy()
+    lam = 1e-3
+    r = residual(x)
+    cost = r @ r
+    steps = np.array([1e-6] * 3 + [1e-7] * 3)
+
+    def jac(x):
+        cols = []
+        for k in range(len(x)):
+            d = np.zeros_like(x)
+            d[k] = steps[k]
+            cols.append((residual(x + d) - residual(x - d)) / (2 * steps[k]))
+        return np.column_stack(cols)
+
+    J = jac(x)
+    for _ in range(iters):
+        A = J.T @ J
+        g = J.T @ r
+        try:
+            dx = -np.linalg.solve(A + lam * np.diag(np.diag(A)), g)
+        except np.linalg.LinAlgError:
+            return None, None, None
+        xn = x + dx
+        rn = residual(xn)
+        cn = rn @ rn
+        if cn < cost:
+            x, r, cost = xn, rn, cn
+            lam = max(lam / 10, 1e-9)
+            J = jac(x)
+            if np.abs(dx).max() < 1e-9:
+                break
+        else:
+            lam *= 10
+            if lam > 1e6:
+                break
+    if not np.all(np.isfinite(x)):
+        return None, None, None
+    return x, J, r

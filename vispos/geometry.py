@@ -1,0 +1,217 @@
+"""Pure geometry: rotations, the rig, the marker map, triangulation, rigid fits.
+
+No clocks, sockets or logging here (STYLE.md principle 3). Conventions:
+
+* ``R_a_from_b`` takes vectors expressed in frame b to frame a:
+  ``x_a = R_a_from_b @ x_b``.
+* dock = NED, body = FRD, camera = OpenCV (x right, y down, z forward).
+* Body attitude = Z-Y-X Euler angles: ``R_ned_from_body = Rz(yaw) Ry(pitch) Rx(roll)``.
+* Marker frame (OpenCV ArUco): origin at the centre of the black square, x to
+  the right of a viewer facing the marker, y up, z out of the marker towards
+  the viewer. Corners in detector order TL, TR, BR, BL.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vispos.config import CameraConfig, Config, MarkerConfig
+
+
+def rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def ned_from_body_rpy(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """``R_ned_from_body`` for Z-Y-X Euler angles (radians)."""
+    return rot_z(yaw_rad) @ rot_y(pitch_rad) @ rot_x(roll_rad)
+
+
+def rpy_from_ned_from_body(R: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`ned_from_body_rpy`: (roll, pitch, yaw) in radians, yaw in (-pi, pi]."""
+    pitch = -np.arcsin(np.clip(R[2, 0], -1.0, 1.0))
+    roll = np.arctan2(R[2, 1], R[2, 2])
+    yaw = np.arctan2(R[1, 0], R[0, 0])
+    return np.array([roll, pitch, yaw])
+
+
+def wrap_angle(a):
+    """Wrap radians into [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def orthonormalize(R: np.ndarray) -> np.ndarray:
+    """Nearest proper rotation (SVD); calibration files carry rounded matrices."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=float))
+    Rn = U @ Vt
+    if np.linalg.det(Rn) < 0:
+        U[:, -1] *= -1
+        Rn = U @ Vt
+    return Rn
+
+
+def ned_from_marker(facing_deg: float) -> np.ndarray:
+    """``R_ned_from_marker`` for a vertical marker whose outward normal has azimuth ``facing_deg``."""
+    f = np.deg2rad(facing_deg)
+    z = np.array([np.cos(f), np.sin(f), 0.0])            # outward normal, towards the viewer
+    x = np.array([np.cos(f - np.pi / 2), np.sin(f - np.pi / 2), 0.0])  # viewer's right
+    y = np.array([0.0, 0.0, -1.0])                       # up
+    return np.column_stack([x, y, z])
+
+
+def marker_corners_local(size_m: float) -> np.ndarray:
+    """4x3 corners of a square marker in its own frame (TL, TR, BR, BL), metres."""
+    h = size_m / 2.0
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+@dataclass(frozen=True, slots=True)
+class MarkerGeometry:
+    """A mapped marker: id, size and pose in the dock frame."""
+
+    marker_id: int
+    size_m: float
+    center_ned_m: np.ndarray
+    R_ned_from_marker: np.ndarray
+
+    @property
+    def corners_ned_m(self) -> np.ndarray:
+        """4x3 corners in dock NED (TL, TR, BR, BL)."""
+        return self.center_ned_m + marker_corners_local(self.size_m) @ self.R_ned_from_marker.T
+
+    @classmethod
+    def from_config(cls, m: MarkerConfig) -> MarkerGeometry:
+        return cls(m.id, m.size_m, np.asarray(m.center_ned_m, float), ned_from_marker(m.facing_deg))
+
+
+@dataclass(frozen=True, slots=True)
+class CameraGeometry:
+    """One camera: intrinsics and its pose in the body frame."""
+
+    name: str
+    size_px: tuple[int, int]
+    K: np.ndarray
+    D: np.ndarray
+    R_body_from_cam: np.ndarray
+    t_body_cam_m: np.ndarray  # camera centre in body FRD
+
+    def project_body(self, p_body_m: np.ndarray) -> np.ndarray:
+        """Project Nx3 body-frame points to Nx2 distorted pixels (no visibility check)."""
+        p_cam = (np.asarray(p_body_m) - self.t_body_cam_m) @ self.R_body_from_cam
+        return project_cam(p_cam, self.K, self.D)
+
+    def cam_from_body(self, p_body_m: np.ndarray) -> np.ndarray:
+        return (np.asarray(p_body_m) - self.t_body_cam_m) @ self.R_body_from_cam
+
+    def body_from_cam(self, p_cam_m: np.ndarray) -> np.ndarray:
+        return np.asarray(p_cam_m) @ self.R_body_from_cam.T + self.t_body_cam_m
+
+
+def project_cam(p_cam_m: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Project Nx3 camera-frame points to Nx2 distorted pixels."""
+    pts = np.ascontiguousarray(np.asarray(p_cam_m, dtype=np.float64).reshape(-1, 1, 3))
+    img, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, D)
+    return img.reshape(-1, 2)
+
+
+def undistort_normalized(px: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Distorted pixels (Nx2) -> undistorted normalised image coordinates (Nx2)."""
+    pts = np.ascontiguousarray(np.asarray(px, dtype=np.float64).reshape(-1, 1, 2))
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+    return cv2.undistortPoints(pts, K, D, None, None, None, crit).reshape(-1, 2)
+
+
+@dataclass(frozen=True, slots=True)
+class Rig:
+    """The cameras and the marker map of a Config, as arrays."""
+
+    left: CameraGeometry
+    right: CameraGeometry | None
+    markers: dict[int, MarkerGeometry]
+    R_right_from_left: np.ndarray | None
+    T_right_from_left_m: np.ndarray | None
+
+    @property
+    def cameras(self) -> tuple[CameraGeometry, ...]:
+        return (self.left,) if self.right is None else (self.left, self.right)
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> Rig:
+        def cam(name: str, c: CameraConfig, R_bc: np.ndarray, t_bc: np.ndarray) -> CameraGeometry:
+            return CameraGeometry(name, (c.size_px[0], c.size_px[1]), c.K_np.copy(),
+                                  c.D_np.copy(), R_bc, t_bc)
+
+        R_bl = orthonormalize(np.asarray(cfg.mount.R_body_from_left_cam, float))
+        t_bl = np.asarray(cfg.mount.left_cam_in_body_m, float)
+        left = cam("left", cfg.cameras.left, R_bl, t_bl)
+        right = None
+        R_rl = T_rl = None
+        if cfg.cameras.right is not None and cfg.stereo is not None:
+            R_rl = orthonormalize(np.asarray(cfg.stereo.R, float))
+            T_rl = np.asarray(cfg.stereo.T_m, float)
+            # x_r = R x_l + T  ->  right centre in left frame = -R^T T; R_left_from_right = R^T
+            c_right_in_left = -R_rl.T @ T_rl
+            R_br = R_bl @ R_rl.T
+            t_br = R_bl @ c_right_in_left + t_bl
+            right = cam("right", cfg.cameras.right, R_br, t_br)
+        markers = {m.id: MarkerGeometry.from_config(m) for m in cfg.markers}
+        return cls(left, right, markers, R_rl, T_rl)
+
+
+def triangulate_normalized(xl: np.ndarray, xr: np.ndarray, R_rl: np.ndarray,
+                           T_rl: np.ndarray) -> np.ndarray:
+    """Triangulate Nx2 normalised coordinates (left, right) into Nx3 left-camera points.
+
+    Linear least squares (DLT) with P_left = [I|0], P_right = [R|T]; exact for
+    noise-free input. Vectorised over N.
+    """
+    xl = np.asarray(xl, float)
+    xr = np.asarray(xr, float)
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([R_rl, T_rl.reshape(3, 1)])
+    A = np.stack([
+        xl[:, 0:1] * P1[2] - P1[0],
+        xl[:, 1:2] * P1[2] - P1[1],
+        xr[:, 0:1] * P2[2] - P2[0],
+        xr[:, 1:2] * P2[2] - P2[1],
+    ], axis=1)  # N x 4 x 4
+    # Solve A [X;1] = 0 in the least-squares sense with the last coordinate fixed to 1.
+    M = A[:, :, :3]
+    b = -A[:, :, 3]
+    MtM = np.einsum("nij,nik->njk", M, M)
+    Mtb = np.einsum("nij,ni->nj", M, b)
+    return np.linalg.solve(MtM, Mtb[..., None])[..., 0]
+
+
+def rigid_fit(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None):
+    """Least-squares rigid transform dst ~ R @ src + t (Kabsch, no scale).
+
+    Returns (R, t, rms_m). ``src``/``dst`` are Nx3 with N >= 3 non-collinear.
+    """
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    cs = w @ src
+    cd = w @ dst
+    H = (src - cs).T @ ((dst - cd) * w[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    t = cd - R @ cs
+    res = dst - (src @ R.T + t)
+    return R, t, float(np.sqrt(np.mean(np.sum(res**2, axis=1))))

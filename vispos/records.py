@@ -1,0 +1,140 @@
+"""Immutable records passed between the pipeline stages.
+
+Data flow (STYLE.md principle 2)::
+
+    StereoFrame -> MarkerObservation -> Fix -> (filter) -> GateRecord, NavEstimate
+
+Frames and units are in every field name. Dock frame = local NED at the datum,
+body frame = FRD, camera frame = OpenCV (x right, y down, z forward). All times
+are seconds on the capture clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+METHODS = ("stereo", "mono_left", "mono_right", "multi")
+STATUSES = ("init", "ok", "coasting", "lost")
+
+
+@dataclass(frozen=True, slots=True)
+class StereoFrame:
+    """One capture: a left image and, for a stereo rig, a right image.
+
+    ``left``/``right`` are 8-bit grayscale images (H x W), or None when the
+    image could not be read (the reason is in ``error``).
+    """
+
+    index: int
+    t_left_s: float
+    left: np.ndarray | None
+    t_right_s: float | None = None
+    right: np.ndarray | None = None
+    error: str | None = None
+
+    @property
+    def t_s(self) -> float:
+        """Capture time of the frame: the left (master) camera's timestamp."""
+        return self.t_left_s
+
+
+@dataclass(frozen=True, slots=True)
+class MarkerObservation:
+    """One mapped marker found in one camera image.
+
+    ``corners_px`` is 4x2 (TL, TR, BR, BL as OpenCV's ArUco detector returns
+    them) in *distorted* pixel coordinates, OpenCV pixel-centre convention.
+    """
+
+    t_s: float
+    camera: str  # "left" | "right"
+    marker_id: int
+    corners_px: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """A rigid pose ``dst_from_src``: x_dst = R @ x_src + t (metres)."""
+
+    R: np.ndarray
+    t: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Fix:
+    """One raw fix (FORMATS.md section 2).
+
+    For per-marker methods the measurement the filter fuses is
+    ``p_marker_body_m`` (marker centre in body FRD, metres) with
+    ``cov_body_m2``. For ``multi`` fixes the measurement is the full body pose
+    in the dock frame: ``p_ned_m``, ``rpy_rad`` (roll, pitch, yaw, Z-Y-X Euler of
+    body in NED) with the 6x6 ``cov_pose`` (order north, east, down, roll,
+    pitch, yaw).
+    """
+
+    t_s: float
+    marker_id: int | tuple[int, ...]
+    method: str
+    p_marker_body_m: np.ndarray | None
+    cov_body_m2: np.ndarray | None
+    p_ned_m: np.ndarray | None
+    cov_ned_m2: np.ndarray | None
+    yaw_rad: float | None
+    yaw_var_rad2: float | None
+    range_m: float
+    reproj_px: float
+    frame_index: int | None = None
+    rpy_rad: np.ndarray | None = None
+    cov_pose: np.ndarray | None = None
+    skew_s: float | None = None
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeSample:
+    """Autopilot ATTITUDE on the capture clock (FORMATS.md ``attitude.csv``)."""
+
+    t_s: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    rollspeed_radps: float
+    pitchspeed_radps: float
+    yawspeed_radps: float
+
+
+@dataclass(frozen=True, slots=True)
+class GateRecord:
+    """The filter's verdict on one fix (FORMATS.md section 3)."""
+
+    t_s: float
+    marker_id: int | tuple[int, ...]
+    method: str
+    accepted: bool
+    nis: float | None
+    threshold: float | None
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class NavEstimate:
+    """One filter output (FORMATS.md section 3).
+
+    ``cov_pose`` is the 6x6 covariance of (north, east, down, roll, pitch, yaw)
+    in m^2, m*rad, rad^2: what VISION_POSITION_ESTIMATE's 21-value upper
+    triangle carries.
+    """
+
+    t_s: float
+    p_ned_m: np.ndarray
+    v_ned_mps: np.ndarray
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    cov_ned_m2: np.ndarray
+    yaw_var_rad2: float
+    cov_pose: np.ndarray
+    status: str
+    reset_counter: int

@@ -1,0 +1,165 @@
+"""Truth motion of the body origin: deterministic from the scenario.
+
+Horizontal path and heading: monotone piecewise-cubic Hermite interpolation
+(Fritsch-Carlson, as scipy's PCHIP) through the waypoints, per axis. It never
+overshoots, so a repeated waypoint is a clean pause, and the speed is
+continuous. Before the first / after the last waypoint the vessel holds still.
+
+Waves add sums of sinusoids to roll, pitch, yaw and heave (down); their
+phases are drawn from ``np.random.default_rng([seed, 1])``.
+
+Angles are Z-Y-X Euler angles of the body in NED (``R_ned_from_body =
+Rz(yaw) Ry(pitch) Rx(roll)``, vispos.geometry); yaw is unwrapped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vispos.geometry import ned_from_body_rpy
+from vispos.simulator.scenario import Scenario, Sinusoid
+
+
+def _pchip_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Fritsch-Carlson slopes at the knots (shape-preserving)."""
+    n = len(x)
+    if n == 1:
+        return np.zeros(1)
+    h = np.diff(x)
+    delta = np.diff(y) / h
+    if n == 2:
+        return np.array([delta[0], delta[0]])
+    m = np.zeros(n)
+    for k in range(1, n - 1):
+        if delta[k - 1] * delta[k] > 0:
+            w1 = 2 * h[k] + h[k - 1]
+            w2 = h[k] + 2 * h[k - 1]
+            m[k] = (w1 + w2) / (w1 / delta[k - 1] + w2 / delta[k])
+    # one-sided three-point ends, kept shape-preserving
+    for k, (h0, h1, d0, d1) in ((0, (h[0], h[1], delta[0], delta[1])),
+                                (n - 1, (h[-1], h[-2], delta[-1], delta[-2]))):
+        e = ((2 * h0 + h1) * d0 - h0 * d1) / (h0 + h1)
+        if np.sign(e) != np.sign(d0):
+            e = 0.0
+        elif np.sign(d0) != np.sign(d1) and abs(e) > abs(3 * d0):
+            e = 3 * d0
+        m[k] = e
+    return m
+
+
+@dataclass(frozen=True)
+class Pchip:
+    """Monotone cubic Hermite interpolant; constant outside the knots."""
+
+    x: np.ndarray
+    y: np.ndarray
+    m: np.ndarray
+
+    @classmethod
+    def fit(cls, x, y) -> Pchip:
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        return cls(x, y, _pchip_slopes(x, y))
+
+    def __call__(self, t, derivative: int = 0) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, float))
+        if len(self.x) == 1:
+            return np.full_like(t, self.y[0] if derivative == 0 else 0.0)
+        tc = np.clip(t, self.x[0], self.x[-1])
+        k = np.clip(np.searchsorted(self.x, tc, side="right") - 1, 0, len(self.x) - 2)
+        h = self.x[k + 1] - self.x[k]
+        s = (tc - self.x[k]) / h
+        y0, y1, m0, m1 = self.y[k], self.y[k + 1], self.m[k] * h, self.m[k + 1] * h
+        if derivative == 0:
+            h00 = 2 * s**3 - 3 * s**2 + 1
+            h10 = s**3 - 2 * s**2 + s
+            h01 = -2 * s**3 + 3 * s**2
+            h11 = s**3 - s**2
+            return h00 * y0 + h10 * m0 + h01 * y1 + h11 * m1
+        d00 = 6 * s**2 - 6 * s
+        d10 = 3 * s**2 - 4 * s + 1
+        d01 = -6 * s**2 + 6 * s
+        d11 = 3 * s**2 - 2 * s
+        out = (d00 * y0 + d10 * m0 + d01 * y1 + d11 * m1) / h
+        return np.where((t < self.x[0]) | (t > self.x[-1]), 0.0, out)
+
+
+@dataclass(frozen=True)
+class _Waves:
+    amp: np.ndarray  # unit of the axis (rad or m)
+    omega: np.ndarray  # rad/s
+    phase: np.ndarray
+
+    @classmethod
+    def make(cls, comps: list[Sinusoid], scale: float, rng: np.random.Generator) -> _Waves:
+        amp = np.array([c.amplitude * scale for c in comps], float)
+        omega = np.array([2 * np.pi / c.period_s for c in comps], float)
+        phase = rng.uniform(0.0, 2 * np.pi, size=len(comps))
+        return cls(amp, omega, phase)
+
+    def value(self, t: np.ndarray) -> np.ndarray:
+        return np.sin(np.multiply.outer(t, self.omega) + self.phase) @ self.amp
+
+    def rate(self, t: np.ndarray) -> np.ndarray:
+        return np.cos(np.multiply.outer(t, self.omega) + self.phase) @ (self.amp * self.omega)
+
+
+@dataclass(frozen=True)
+class TruthSamples:
+    """Truth at times ``t_s`` (capture clock): arrays of equal length.
+
+    Positions of the body origin in dock NED (m); roll/pitch/yaw Z-Y-X Euler
+    angles (rad, yaw unwrapped); p, q, r body angular rates (rad/s).
+    """
+
+    t_s: np.ndarray
+    p_ned_m: np.ndarray  # N x 3
+    rpy_rad: np.ndarray  # N x 3
+    pqr_radps: np.ndarray  # N x 3
+
+
+class Trajectory:
+    """The truth pose of the body origin at any capture time."""
+
+    def __init__(self, scenario: Scenario):
+        self.t0_s = scenario.t0_s
+        wps = scenario.trajectory.waypoints
+        tk = [w.t_s for w in wps]
+        self._north = Pchip.fit(tk, [w.north_m for w in wps])
+        self._east = Pchip.fit(tk, [w.east_m for w in wps])
+        self._yaw = Pchip.fit(tk, np.deg2rad([w.yaw_deg for w in wps]))
+        self._down_m = scenario.trajectory.down_m
+        rng = np.random.default_rng([scenario.seed, 1])
+        d2r = np.pi / 180.0
+        w = scenario.waves
+        self._roll = _Waves.make(w.roll_deg, d2r, rng)
+        self._pitch = _Waves.make(w.pitch_deg, d2r, rng)
+        self._yaw_w = _Waves.make(w.yaw_deg, d2r, rng)
+        self._heave = _Waves.make(w.heave_m, 1.0, rng)
+
+    def sample(self, t_s) -> TruthSamples:
+        """Truth at capture times ``t_s`` (scalar or array, seconds)."""
+        t_abs = np.atleast_1d(np.asarray(t_s, float))
+        t = t_abs - self.t0_s
+        p = np.column_stack([self._north(t), self._east(t), self._down_m + self._heave.value(t)])
+        roll = self._roll.value(t)
+        pitch = self._pitch.value(t)
+        yaw = self._yaw(t) + self._yaw_w.value(t)
+        droll = self._roll.rate(t)
+        dpitch = self._pitch.rate(t)
+        dyaw = self._yaw(t, derivative=1) + self._yaw_w.rate(t)
+        # Euler-angle rates -> body rates (Z-Y-X)
+        sr, cr = np.sin(roll), np.cos(roll)
+        sp, cp = np.sin(pitch), np.cos(pitch)
+        pr = droll - dyaw * sp
+        qr = dpitch * cr + dyaw * cp * sr
+        rr = -dpitch * sr + dyaw * cp * cr
+        return TruthSamples(t_abs, p, np.column_stack([roll, pitch, yaw]),
+                            np.column_stack([pr, qr, rr]))
+
+    def pose(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(p_ned_m (3,), R_ned_from_body (3x3)) of the body at capture time ``t_s``."""
+        s = self.sample(t_s)
+        return s.p_ned_m[0], ned_from_body_rpy(*s.rpy_rad[0])
