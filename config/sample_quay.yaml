@@ -24,7 +24,7 @@ mount:
 
 aruco:
   dictionary: DICT_4X4_50
-  corner_refinement: apriltag_roi
+  corner_refinement: edge_fit
 
 markers:
   - {id: 3, size_m: 0.2628, center_ned_m: [0.0, -1.2, -0.85], facing_deg: 180.0}

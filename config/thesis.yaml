@@ -36,14 +36,16 @@ mount:
 
 aruco:
   dictionary: DICT_4X4_50          # OpenCV predefined dictionary name (DICT_4X4_50 ... DICT_APRILTAG_36h11)
-  # Corner refinement, chosen by measurement (bench/corners.py):
-  #   apriltag_roi (default): detect without refinement, then re-run the AprilTag
-  #                 refinement on a crop around each mapped marker, minus AprilTag's
-  #                 +0.5 px pixel-centre offset; unbiased, ~1-2 ms per marker.
-  #   subpix:       cv2.cornerSubPix with a window scaled to the marker size.
-  #   none:         raw contour corners (biased inward ~0.5 px: ranges come out long).
-  corner_refinement: apriltag_roi
-  corner_sigma_px: 0.3             # default 0.3; 1-sigma corner noise (px) propagated into every fix covariance
+  # Corner refinement, chosen by measurement (bench/corners.py, on the independent sample
+  # recording: median corner error vs exact projection, px):
+  #   edge_fit (default): straight lines fitted to sub-pixel edge points of the four sides
+  #                 (undistorted), corners at their intersections; unbiased, 0.17 px.
+  #   apriltag_roi: AprilTag refinement on a crop around each marker, minus AprilTag's
+  #                 +0.5 px pixel-centre offset; unbiased, 0.37 px, ~2 ms per marker.
+  #   subpix:       cv2.cornerSubPix with a window scaled to the marker cell; 0.8 px.
+  #   none:         raw contour corners, ~0.6 px inward (ranges come out long); 0.7 px.
+  corner_refinement: edge_fit
+  corner_sigma_px: 0.15            # default 0.15; 1-sigma corner noise (px) propagated into every fix covariance
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)
 

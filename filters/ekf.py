@@ -47,6 +47,7 @@ DIM = 11
 POSE_IDX = [N, E, D, ROLL, PITCH, YAW]
 ANGLE_IDX = (YAW, ROLL, PITCH)
 INIT_MIN_FIXES = 3
+TIME_EPS_S = 1e-9  # times closer than this are the same instant (float rounding of sums)
 
 
 def _coverage(f: Fix) -> set[tuple[str, int]]:
@@ -89,7 +90,7 @@ class NavFilter:
         if not self.cfg.use_attitude:
             return
         self.last_attitude = a
-        if not self.initialised or (self.t_s is not None and a.t_s < self.t_s):
+        if not self.initialised or (self.t_s is not None and a.t_s < self.t_s - TIME_EPS_S):
             return
         self._predict(a.t_s)
         thr = self.cfg.gate_probability
@@ -116,7 +117,7 @@ class NavFilter:
         """
         gates: list[GateRecord] = []
         order = sorted(range(len(fixes)), key=lambda i: (_PRIORITY.get(fixes[i].method, 3), i))
-        if self.t_s is not None and t_s < self.t_s:
+        if self.t_s is not None and t_s < self.t_s - TIME_EPS_S:
             for f in fixes:
                 gates.append(self._record(f, False, None, None,
                                           f"out_of_order: t {f.t_s:.3f} < filter time {self.t_s:.3f}"))
@@ -147,7 +148,7 @@ class NavFilter:
         used: set[tuple[str, int]] = set()
         for i in order:
             f = fixes[i]
-            if f.t_s < self.t_s - 1e-9:
+            if f.t_s < self.t_s - TIME_EPS_S:
                 gates.append(self._record(f, False, None, None,
                                           f"out_of_order: t {f.t_s:.3f} < filter time {self.t_s:.3f}"))
                 continue

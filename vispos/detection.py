@@ -4,7 +4,14 @@ Markers are identified by their decoded id only; ids not in the map are
 counted, never used. Corner refinement is a measured choice (BRIEF, library
 facts; ``bench/corners.py``):
 
-* ``apriltag_roi`` (default): full-frame detection without refinement (fast),
+* ``edge_fit`` (default): each of the four sides is located to sub-pixel
+  precision along its normal (centroid of the intensity gradient across the
+  black-to-white edge, at many points along the side), the points are
+  undistorted, a straight line is fitted to each side and the corners are the
+  intersections, distorted back. Unbiased, and on the independent sample
+  recording about twice as precise as ``apriltag_roi`` (median corner error
+  0.17 px vs 0.37 px, ``bench/corners.py``); ~0.1 ms per marker.
+* ``apriltag_roi``: full-frame detection without refinement (fast),
   then OpenCV's AprilTag refinement re-run on a crop around each mapped marker.
   AprilTag's corners come back shifted by +0.5 px in x and y (its pixel-centre
   convention differs from OpenCV's, AprilRobotics/apriltag issue 121); we
@@ -24,6 +31,7 @@ import numpy as np
 from vispos.records import MarkerObservation
 
 APRILTAG_OFFSET_PX = 0.5
+REFINEMENTS = ("edge_fit", "apriltag_roi", "subpix", "none")
 
 
 def make_dictionary(name: str):
@@ -51,13 +59,18 @@ class MarkerDetector:
     """Finds mapped markers in 8-bit gray images.
 
     ``mapped_ids``: the ids in the marker map (others are counted and dropped).
-    ``refinement``: ``apriltag_roi`` | ``subpix`` | ``none``.
+    ``refinement``: one of REFINEMENTS.
+    ``intrinsics``: camera name -> (K, D), used by ``edge_fit`` to fit the
+    sides as straight lines in undistorted coordinates (without it, in pixels).
     """
 
-    def __init__(self, dictionary: str, mapped_ids, refinement: str = "apriltag_roi",
-                 min_marker_px: float = 12.0, params: cv2.aruco.DetectorParameters | None = None):
-        if refinement not in ("apriltag_roi", "subpix", "none"):
-            raise ValueError(f"corner refinement must be apriltag_roi, subpix or none, got {refinement!r}")
+    def __init__(self, dictionary: str, mapped_ids, refinement: str = "edge_fit",
+                 min_marker_px: float = 12.0, params: cv2.aruco.DetectorParameters | None = None,
+                 intrinsics: dict[str, tuple[np.ndarray, np.ndarray]] | None = None):
+        if refinement not in REFINEMENTS:
+            raise ValueError(f"corner refinement must be one of {', '.join(REFINEMENTS)}, "
+                             f"got {refinement!r}")
+        self.intrinsics = dict(intrinsics or {})
         self.dictionary = make_dictionary(dictionary)
         self.bits = self.dictionary.markerSize
         self.mapped_ids = frozenset(int(i) for i in mapped_ids)
@@ -99,14 +112,21 @@ class MarkerDetector:
                 out = [o for o in out if o.marker_id != mid]
                 continue
             seen.add(mid)
-            refined = self._refine(image, c, mid, side)
+            refined = self._refine(image, c, mid, side, camera)
             self.stats.mapped += 1
             out.append(MarkerObservation(t_s, camera, mid, refined))
         return out
 
-    def _refine(self, image: np.ndarray, c: np.ndarray, mid: int, side_px: float) -> np.ndarray:
+    def _refine(self, image: np.ndarray, c: np.ndarray, mid: int, side_px: float,
+                camera: str) -> np.ndarray:
         if self.refinement == "none":
             return c
+        if self.refinement == "edge_fit":
+            K, D = self.intrinsics.get(camera, (None, None))
+            r = refine_edge_fit(image, c, side_px / (self.bits + 2), K, D)
+            if r is not None and np.abs(r - c).max() < max(2.0, 0.2 * side_px):
+                return r
+            self.stats.refine_fallbacks += 1
         if self.refinement == "apriltag_roi":
             r = self._refine_apriltag(image, c, mid, side_px)
             if r is not None:
@@ -148,3 +168,60 @@ class MarkerDetector:
 
 def _min_side_px(c: np.ndarray) -> float:
     return float(np.min(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+
+
+def refine_edge_fit(image: np.ndarray, corners_px: np.ndarray, cell_px: float,
+                    K: np.ndarray | None = None, D: np.ndarray | None = None) -> np.ndarray | None:
+    """Corners from straight lines fitted to sub-pixel edge points of the 4 sides.
+
+    ``corners_px``: 4x2 rough corners (TL, TR, BR, BL), ``cell_px``: the
+    marker's cell size in px (sets the edge search window, so the window never
+    reaches the neighbouring bit edges). With ``K``/``D`` the edge points are
+    undistorted before the line fit, so lens distortion does not bend the
+    sides. Returns 4x2 refined corners, or None when an edge is not found.
+    """
+    c = np.asarray(corners_px, dtype=np.float64)
+    half = float(np.clip(0.7 * cell_px, 1.5, 6.0))
+    offs = np.arange(-half, half + 1e-9, 0.25)
+    mids = 0.5 * (offs[:-1] + offs[1:])
+    centre = c.mean(axis=0)
+    lines = []
+    for i in range(4):
+        a, b = c[i], c[(i + 1) % 4]
+        d = b - a
+        length = float(np.linalg.norm(d))
+        if length < 1e-6:
+            return None
+        t = d / length
+        n = np.array([-t[1], t[0]])
+        if np.dot(centre - a, n) > 0:
+            n = -n  # outward: from the black border to the white quiet zone
+        s = np.linspace(0.12, 0.88, int(np.clip(length / 1.5, 6, 60)))
+        base = a + s[:, None] * d
+        P = base[:, None, :] + offs[None, :, None] * n[None, None, :]
+        prof = cv2.remap(image, P[..., 0].astype(np.float32), P[..., 1].astype(np.float32),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+        g = np.clip(np.diff(prof, axis=1), 0.0, None)  # dark -> bright along the normal
+        w = np.clip(g - 0.25 * g.max(axis=1, keepdims=True), 0.0, None)
+        ws = w.sum(axis=1)
+        ok = ws > 1e-6
+        if ok.sum() < 3:
+            return None
+        e = base[ok] + ((w[ok] @ mids) / ws[ok])[:, None] * n
+        if K is not None:
+            e = cv2.undistortPoints(e.reshape(-1, 1, 2), K, D).reshape(-1, 2)
+        m0 = e.mean(axis=0)
+        _, _, Vt = np.linalg.svd(e - m0)
+        nn = np.array([-Vt[0, 1], Vt[0, 0]])
+        lines.append((nn, float(nn @ m0)))
+    out = np.empty((4, 2))
+    for i in range(4):
+        (n1, d1), (n2, d2) = lines[(i - 1) % 4], lines[i]
+        A = np.array([n1, n2])
+        if abs(np.linalg.det(A)) < 1e-9:
+            return None
+        out[i] = np.linalg.solve(A, [d1, d2])
+    if K is not None:
+        pts = np.hstack([out, np.ones((4, 1))]).reshape(-1, 1, 3)
+        out = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, D)[0].reshape(-1, 2)
+    return out

@@ -47,7 +47,7 @@ from vispos.records import Fix, MarkerObservation
 
 @dataclass(frozen=True, slots=True)
 class FixSettings:
-    corner_sigma_px: float = 0.3
+    corner_sigma_px: float = 0.15
     max_reproj_px: float = 2.0
     max_skew_s: float = 0.005
 

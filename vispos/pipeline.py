@@ -48,7 +48,8 @@ class Pipeline:
         self.cfg = cfg
         self.rig = Rig.from_config(cfg)
         self.detector = MarkerDetector(cfg.aruco.dictionary, self.rig.markers.keys(),
-                                       cfg.aruco.corner_refinement, cfg.aruco.min_marker_px)
+                                       cfg.aruco.corner_refinement, cfg.aruco.min_marker_px,
+                                       intrinsics={c.name: (c.K, c.D) for c in self.rig.cameras})
         self.fixmaker = FixMaker(self.rig, FixSettings(
             corner_sigma_px=cfg.aruco.corner_sigma_px, max_reproj_px=cfg.aruco.max_reproj_px,
             max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0))

@@ -163,3 +163,26 @@ class Trajectory:
         """(p_ned_m (3,), R_ned_from_body (3x3)) of the body at capture time ``t_s``."""
         s = self.sample(t_s)
         return s.p_ned_m[0], ned_from_body_rpy(*s.rpy_rad[0])
+
+
+TRUTH_COLUMNS = ("t_s", "north_m", "east_m", "down_m", "roll_rad", "pitch_rad", "yaw_rad")
+
+
+def truth_times_s(scenario: Scenario, rate_hz: float = 50.0) -> np.ndarray:
+    """Every frame capture time (left and right) and a ``rate_hz`` grid, sorted, unique."""
+    n = scenario.n_frames
+    t_frames = scenario.t0_s + np.arange(n) / scenario.fps
+    ts = [t_frames, t_frames + scenario.stereo.right_time_offset_s]
+    t_end = t_frames[-1] if n else scenario.t0_s
+    ts.append(scenario.t0_s + np.arange(int(np.floor((t_end - scenario.t0_s) * rate_hz + 1e-9)) + 1) / rate_hz)
+    t = np.concatenate(ts)
+    t = np.unique(np.round(t, 9))
+    return t
+
+
+def truth_rows(scenario: Scenario, trajectory: Trajectory | None = None) -> np.ndarray:
+    """N x 7 truth table in :data:`TRUTH_COLUMNS` order (yaw unwrapped)."""
+    traj = trajectory or Trajectory(scenario)
+    t = truth_times_s(scenario)
+    s = traj.sample(t)
+    return np.column_stack([t, s.p_ned_m, s.rpy_rad])

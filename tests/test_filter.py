@@ -1,0 +1,167 @@
+"""The EKF on synthetic fixes drawn from their own covariance (seeded): accuracy,
+consistency, gating records, status timeouts, reset_counter, out-of-order input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vispos.config import FilterConfig
+from vispos.filters.ekf import NavFilter
+from vispos.filters.gating import chi2_threshold, gate
+from vispos.geometry import ned_from_body_rpy
+from vispos.records import AttitudeSample, Fix
+
+MARKERS = {1: np.array([0.0, -0.4, -1.0]), 2: np.array([0.0, 0.4, -1.0])}
+
+
+def truth(t):
+    p = np.array([-10.0 + 0.5 * t, 0.2, 0.0])
+    rpy = np.array([0.03 * np.sin(1.3 * t), 0.02 * np.sin(0.9 * t), 0.05])
+    return p, rpy
+
+
+def multi_fix(t, rng, sigma_pos=0.05, sigma_ang=0.01, offset=np.zeros(3)):
+    p, rpy = truth(t)
+    sig = np.array([sigma_pos] * 3 + [sigma_ang] * 3)
+    C = np.diag(sig ** 2)
+    z = np.concatenate([p + offset, rpy]) + rng.normal(0, sig)
+    return Fix(t, (1, 2), "multi", None, None, z[:3], C[:3, :3], float(z[5]), float(C[5, 5]),
+               8.0, 0.2, rpy_rad=z[3:], cov_pose=C, extra={"cameras": ["left", "right"]})
+
+
+def marker_fix(t, mid, rng, method="stereo", sigma=0.02):
+    p, rpy = truth(t)
+    m = ned_from_body_rpy(*rpy).T @ (MARKERS[mid] - p)
+    C = np.diag([sigma ** 2, (sigma / 4) ** 2, (sigma / 4) ** 2])
+    z = m + rng.multivariate_normal(np.zeros(3), C)
+    R = ned_from_body_rpy(*rpy)
+    return Fix(t, mid, method, z, C, MARKERS[mid] - R @ z, R @ C @ R.T, None, None,
+               float(np.linalg.norm(m)), 0.2)
+
+
+def run(filt, times, make):
+    out = []
+    for t in times:
+        gates, est = filt.process_frame(t, make(t))
+        out.append((t, gates, est))
+    return out
+
+
+def test_converges_and_is_consistent():
+    rng = np.random.default_rng(7)
+    f = NavFilter(MARKERS, FilterConfig())
+    res = run(f, np.arange(0, 20, 0.2), lambda t: [multi_fix(t, rng), marker_fix(t, 1, rng),
+                                                   marker_fix(t, 2, rng)])
+    errs, nees = [], []
+    for t, gates, est in res:
+        assert len(gates) == 3  # every fix has a record
+        if est is None or est.status != "ok":
+            continue
+        e = est.p_ned_m[:2] - truth(t)[0][:2]
+        errs.append(np.linalg.norm(e))
+        nees.append(e @ np.linalg.solve(est.cov_ned_m2[:2, :2], e))
+    assert len(errs) > 90
+    # better than one fix alone (Rayleigh median of a 5 cm per-axis fix: 5.9 cm)
+    assert np.median(errs) < 0.8 * 1.177 * 0.05
+    assert 1.0 < np.mean(nees) < 3.5
+    # in a frame with a multi fix, the per-marker fixes are redundant, not fused twice
+    reasons = [g.reason for _, gates, _ in res[5:] for g in gates if g.method == "stereo"]
+    assert all(r.startswith("redundant") for r in reasons)
+
+
+def test_outlier_is_gated_with_a_record_and_nis():
+    rng = np.random.default_rng(1)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 5, 0.2), lambda t: [multi_fix(t, rng)])
+    gates, est = f.process_frame(5.0, [multi_fix(5.0, rng, offset=np.array([3.0, 0, 0]))])
+    (g,) = gates
+    assert not g.accepted and g.nis > g.threshold
+    assert g.threshold == pytest.approx(chi2_threshold(6, FilterConfig().gate_probability))
+    assert "NIS" in g.reason
+    assert abs(est.p_ned_m[0] - truth(5.0)[0][0]) < 0.2  # the outlier did not move it
+
+
+def test_per_marker_fixes_alone_give_heading_and_position():
+    rng = np.random.default_rng(3)
+    f = NavFilter(MARKERS, FilterConfig(init_wait_for_multi_s=0.5, init_max_pos_sigma_m=2.0))
+    res = run(f, np.arange(0, 20, 0.2), lambda t: [
+        _with_yaw(marker_fix(t, 1, rng)), _with_yaw(marker_fix(t, 2, rng))])
+    ests = [(t, e) for t, _, e in res if e is not None and e.status == "ok"]
+    assert len(ests) > 80
+    t, e = ests[-1]
+    assert np.linalg.norm(e.p_ned_m[:2] - truth(t)[0][:2]) < 0.1
+    assert abs(e.yaw_rad - 0.05) < 0.02
+
+
+def _with_yaw(f: Fix) -> Fix:
+    # per-marker fixes carry the (poor) PnP yaw used only for initialisation
+    return Fix(f.t_s, f.marker_id, f.method, f.p_marker_body_m, f.cov_body_m2, f.p_ned_m,
+               f.cov_ned_m2 + np.diag([0.05, 0.05, 0]), 0.1, 0.05 ** 2, f.range_m, f.reproj_px)
+
+
+def test_status_coasting_lost_and_reset_counter():
+    rng = np.random.default_rng(2)
+    cfg = FilterConfig(coast_after_s=0.5, lost_after_s=2.0)
+    f = NavFilter(MARKERS, cfg)
+    res = run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng)])
+    assert [e.status for _, _, e in res][:2] == ["init", "init"]
+    assert res[-1][2].status == "ok" and res[-1][2].reset_counter == 0
+    # no fixes: ok -> coasting -> one "lost" record -> nothing
+    statuses = [f.process_frame(t, [])[1] for t in np.arange(3.0, 6.0, 0.2)]
+    names = [None if e is None else e.status for e in statuses]
+    assert "coasting" in names and names.count("lost") == 1
+    assert names[names.index("lost") + 1:] == [None] * (len(names) - names.index("lost") - 1)
+    assert all(n in ("ok", "coasting") for n in names[:names.index("lost")])
+    # fixes again: re-initialised with the next reset_counter
+    gates, est = f.process_frame(6.0, [multi_fix(6.0, rng)])
+    assert est.status == "init" and est.reset_counter == 1
+    assert gates[0].accepted
+
+
+def test_out_of_order_frame_is_rejected_with_records():
+    rng = np.random.default_rng(4)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 2, 0.2), lambda t: [multi_fix(t, rng)])
+    before = f._ekf.x.copy()
+    gates, est = f.process_frame(1.0, [multi_fix(1.0, rng), marker_fix(1.0, 1, rng)])
+    assert est is None
+    assert len(gates) == 2 and all(not g.accepted and g.reason.startswith("out_of_order")
+                                   for g in gates)
+    np.testing.assert_array_equal(f._ekf.x, before)
+
+
+def test_not_initialised_fixes_get_records():
+    f = NavFilter(MARKERS, FilterConfig())
+    rng = np.random.default_rng(5)
+    gates, est = f.process_frame(0.0, [marker_fix(0.0, 1, rng)])
+    assert est is None and gates[0].reason == "waiting for initialisation"
+
+
+def test_attitude_input_levels_roll_and_pitch():
+    rng = np.random.default_rng(6)
+    f = NavFilter(MARKERS, FilterConfig())
+    errs = []
+    for t in np.arange(0, 10, 0.2):
+        for ta in (round(t - 0.15, 9), round(t - 0.1, 9), round(t - 0.05, 9)):
+            if ta <= 0:
+                continue
+            p, rpy = truth(ta)
+            f.process_attitude(AttitudeSample(ta, rpy[0] + rng.normal(0, 0.003),
+                                              rpy[1] + rng.normal(0, 0.003), 0.0, 0.0, 0.0, 0.0))
+        fixes = [marker_fix(t, 1, rng), marker_fix(t, 2, rng)]
+        if t == 0:
+            fixes.insert(0, multi_fix(t, rng))
+        _, est = f.process_frame(t, fixes)
+        if t > 3:
+            errs.append(abs(est.roll_rad - truth(t)[1][0]))
+    assert np.median(errs) < 0.006
+
+
+def test_gate_function():
+    g = gate(np.array([3.0]), np.eye(1), 0.999)  # chi2(1) 99.9 % = 10.83
+    assert g.accepted and g.nis == pytest.approx(9.0)
+    g = gate(np.array([3.0]), np.eye(1), 0.9)
+    assert not g.accepted and g.threshold == pytest.approx(2.705543, rel=1e-5)
+    with pytest.raises(ValueError):
+        chi2_threshold(0, 0.9)

@@ -1,0 +1,83 @@
+"""Geometry round trips and oracles (project -> solve -> compare)."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vispos.config import builtin_config_path, load_config
+from vispos.geometry import (
+    Rig,
+    ned_from_body_rpy,
+    ned_from_marker,
+    project_cam,
+    rigid_fit,
+    rpy_from_ned_from_body,
+    triangulate_normalized,
+    undistort_normalized,
+)
+
+angles = st.floats(-0.6, 0.6)
+
+
+@given(angles, angles, st.floats(-3.1, 3.1))
+def test_rpy_round_trip(r, p, y):
+    rpy = rpy_from_ned_from_body(ned_from_body_rpy(r, p, y))
+    np.testing.assert_allclose(rpy, [r, p, y], atol=1e-12)
+
+
+def test_euler_convention_matches_formats():
+    # yaw 90 deg: body x (forward) points east
+    np.testing.assert_allclose(ned_from_body_rpy(0, 0, np.pi / 2) @ [1, 0, 0], [0, 1, 0], atol=1e-15)
+    # roll +: body y (right) goes down
+    assert (ned_from_body_rpy(0.1, 0, 0) @ [0, 1, 0])[2] > 0
+
+
+def test_marker_frame_facing_south():
+    R = ned_from_marker(180.0)
+    np.testing.assert_allclose(R[:, 0], [0, 1, 0], atol=1e-15)   # x: viewer's right = east
+    np.testing.assert_allclose(R[:, 1], [0, 0, -1], atol=1e-15)  # y: up
+    np.testing.assert_allclose(R[:, 2], [-1, 0, 0], atol=1e-15)  # z: towards the viewer (south)
+    assert np.isclose(np.linalg.det(R), 1.0)
+
+
+def test_right_camera_pose_from_stereo_extrinsics():
+    cfg = load_config(builtin_config_path("sample_quay"))
+    rig = Rig.from_config(cfg)
+    # a point in the left camera frame seen from the right camera: x_r = R x_l + T
+    x_l = np.array([0.3, -0.2, 5.0])
+    x_r = rig.R_right_from_left @ x_l + rig.T_right_from_left_m
+    p_body = rig.left.body_from_cam(x_l)
+    np.testing.assert_allclose(rig.right.cam_from_body(p_body), x_r, atol=1e-12)
+    # baseline ~0.62 m along body y (right camera is to the right)
+    d = rig.right.t_body_cam_m - rig.left.t_body_cam_m
+    assert 0.6 < d[1] < 0.64
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-2, 2), st.floats(-1, 1), st.floats(1.0, 20.0))
+def test_undistort_inverts_projection(x, y, z):
+    cfg = load_config(builtin_config_path("thesis"))
+    cam = cfg.cameras.left
+    p = np.array([[x, y, z]])
+    px = project_cam(p, cam.K_np, cam.D_np)
+    xn = undistort_normalized(px, cam.K_np, cam.D_np)
+    np.testing.assert_allclose(xn[0], [x / z, y / z], atol=1e-9)
+
+
+def test_triangulation_exact_and_rigid_fit_recovers_pose():
+    rng = np.random.default_rng(1)
+    R_rl = ned_from_body_rpy(0.01, -0.02, 0.005)
+    T = np.array([-0.62, 0.01, 0.002])
+    X = rng.uniform([-2, -1, 2], [2, 1, 15], size=(20, 3))
+    xl = X[:, :2] / X[:, 2:]
+    Xr = X @ R_rl.T + T
+    xr = Xr[:, :2] / Xr[:, 2:]
+    np.testing.assert_allclose(triangulate_normalized(xl, xr, R_rl, T), X, rtol=1e-9, atol=1e-9)
+    R_true = ned_from_body_rpy(0.3, -0.2, 1.0)
+    t_true = np.array([1.0, -2.0, 3.0])
+    R, t, rms = rigid_fit(X, X @ R_true.T + t_true)
+    np.testing.assert_allclose(R, R_true, atol=1e-12)
+    np.testing.assert_allclose(t, t_true, atol=1e-12)
+    assert rms < 1e-12

@@ -1,0 +1,88 @@
+"""The independent renderer's recording (shared/data/vispos_sample_quay): the whole pipeline.
+
+Issue targets: raw fix median <= 5 cm (marker relative to the vessel), filtered
+median <= 4 cm (dock frame). Scored by vispos.metrics, whose conventions are
+checked here against a direct computation too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vispos.config import builtin_config_path, load_config
+from vispos.geometry import Rig, ned_from_body_rpy
+from vispos.logs import read_jsonl
+from vispos.metrics import Truth, evaluate
+from vispos.pipeline import Pipeline
+from vispos.sources import RecordingSource, read_truth
+
+
+@pytest.fixture(scope="module")
+def run(sample_quay, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sample")
+    cfg = load_config(builtin_config_path("sample_quay"))
+    src = RecordingSource(sample_quay)
+    p = Pipeline(cfg, out)
+    result = p.run(src, src.attitude())
+    return p, result, Truth(read_truth(sample_quay / "truth.csv")), out
+
+
+def test_raw_and_filtered_accuracy(run):
+    p, result, truth, _ = run
+    assert result.frames == 24 and result.bad_frames == 0
+    rel_errs = []
+    for f in result.fixes:
+        if f.method == "multi":
+            continue
+        pos, rpy = truth.at(f.t_s)
+        R = ned_from_body_rpy(*rpy)
+        m_true = R.T @ (p.rig.markers[f.marker_id].center_ned_m - pos)
+        rel_errs.append(np.linalg.norm((R @ (f.p_marker_body_m - m_true))[:2]))
+    assert len(rel_errs) > 150
+    assert np.median(rel_errs) <= 0.05
+    ok = [e for e in result.estimates if e.status == "ok"]
+    assert len(ok) >= 20
+    filt = [np.linalg.norm(e.p_ned_m[:2] - truth.at(e.t_s)[0][:2]) for e in ok]
+    assert np.median(filt) <= 0.04
+    rep = evaluate(p.rig, truth, result.fixes, result.estimates)
+    assert rep.filtered_count == len(ok)
+    assert rep.filtered_outliers_unexplained == 0
+    assert 0.3 < rep.mean_nees_filtered < 6.0
+
+
+def test_logs_follow_formats(run):
+    _, result, _, out = run
+    fixes = read_jsonl(out / "fixes.jsonl")
+    required = {"t_s", "marker_id", "method", "p_marker_body_m", "cov_body_m2", "p_ned_m",
+                "cov_ned_m2", "yaw_rad", "yaw_var_rad2", "range_m", "reproj_px"}
+    assert len(fixes) == len(result.fixes)
+    for d in fixes:
+        assert required <= d.keys()
+        assert d["method"] in ("stereo", "mono_left", "mono_right", "multi")
+        if d["method"] == "multi":
+            assert isinstance(d["marker_id"], list) and len(d["cov_pose"]) == 6
+        else:
+            assert np.asarray(d["cov_body_m2"]).shape == (3, 3)
+    lines = read_jsonl(out / "filtered.jsonl")
+    gates = [d["gate"] for d in lines if "gate" in d]
+    navs = [d for d in lines if "gate" not in d]
+    # nothing dropped silently: one gate record per raw fix
+    assert len(gates) == len(fixes)
+    for g in gates:
+        assert {"t_s", "marker_id", "method", "accepted", "nis", "threshold", "reason"} <= g.keys()
+    for n in navs:
+        assert {"t_s", "p_ned_m", "v_ned_mps", "yaw_rad", "cov_ned_m2", "yaw_var_rad2",
+                "status", "reset_counter"} <= n.keys()
+        assert n["status"] in ("init", "ok", "coasting", "lost")
+    assert [n["t_s"] for n in navs] == sorted(n["t_s"] for n in navs)
+
+
+def test_metrics_bins_use_true_range(run):
+    p, result, truth, _ = run
+    rep = evaluate(p.rig, truth, result.fixes, result.estimates)
+    # the approach covers 9 m -> 3 m: all three bins have filtered outputs
+    for b in ("< 4 m", "4-7 m", "7-12 m"):
+        assert rep.row("filtered", b).count > 0
+    assert sum(rep.row("filtered", b).count for b in ("< 4 m", "4-7 m", "7-12 m")) == \
+        rep.filtered_count

@@ -1,0 +1,125 @@
+"""Frame pairs of a scenario, rendered in this process or in a process pool, in order.
+
+Every image depends only on (scenario, frame index, camera index), so the pool
+gives bit-identical frames to a single process. Workers are started with
+``spawn`` (no inherited OpenCV thread pools or locks) and each builds its own
+renderer once; OpenCV is limited to one thread per worker.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vispos.simulator.render import SceneRenderer
+from vispos.simulator.scenario import Scenario
+from vispos.simulator.trajectory import Trajectory
+
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+
+
+@dataclass(frozen=True)
+class RenderedPair:
+    index: int
+    t_left_s: float
+    left: np.ndarray
+    t_right_s: float | None
+    right: np.ndarray | None
+
+
+class FrameMaker:
+    """Renderer + trajectory of one scenario: ``pair(i)`` renders frame i."""
+
+    def __init__(self, scenario: Scenario):
+        self.scenario = scenario
+        self.renderer = SceneRenderer(scenario)
+        self.trajectory = Trajectory(scenario)
+        self.stereo = len(self.renderer.cameras) > 1
+
+    def times(self, index: int) -> tuple[float, float | None]:
+        t_l = self.scenario.frame_time_s(index)
+        t_r = t_l + self.scenario.stereo.right_time_offset_s if self.stereo else None
+        return t_l, t_r
+
+    def pair(self, index: int) -> RenderedPair:
+        t_l, t_r = self.times(index)
+        p, R = self.trajectory.pose(t_l)
+        left = self.renderer.render(0, p, R, t_l, index)
+        right = None
+        if t_r is not None:
+            if t_r != t_l:
+                p, R = self.trajectory.pose(t_r)
+            right = self.renderer.render(1, p, R, t_r, index)
+        return RenderedPair(index, t_l, left, t_r, right)
+
+
+def frame_names(index: int) -> tuple[str, str]:
+    return f"left/{index:06d}.png", f"right/{index:06d}.png"
+
+
+def write_pair(pair: RenderedPair, out_dir: Path) -> None:
+    ln, rn = frame_names(pair.index)
+    if not cv2.imwrite(str(out_dir / ln), pair.left, PNG_PARAMS):
+        raise OSError(f"cannot write {out_dir / ln}")
+    if pair.right is not None and not cv2.imwrite(str(out_dir / rn), pair.right, PNG_PARAMS):
+        raise OSError(f"cannot write {out_dir / rn}")
+
+
+# ------------------------------------------------------------------ the pool
+_MAKER: FrameMaker | None = None
+
+
+def _init_worker(scenario: Scenario) -> None:
+    global _MAKER
+    cv2.setNumThreads(1)
+    _MAKER = FrameMaker(scenario)
+
+
+def _render_task(index: int) -> RenderedPair:
+    assert _MAKER is not None
+    return _MAKER.pair(index)
+
+
+def _write_task(args: tuple[int, str]) -> int:
+    assert _MAKER is not None
+    index, out_dir = args
+    write_pair(_MAKER.pair(index), Path(out_dir))
+    return index
+
+
+def default_workers(workers: int | None) -> int:
+    return max(1, os.cpu_count() or 1) if workers is None else max(1, int(workers))
+
+
+def ordered_map(scenario: Scenario, task: Callable, items: list, workers: int | None,
+                lookahead: int | None = None, local: Callable | None = None) -> Iterator:
+    """Results of ``task(item)`` in order; ``workers`` processes (1 = this process, through
+    ``local(maker, item)``); at most ``lookahead`` tasks in flight (memory bound)."""
+    n_workers = default_workers(workers)
+    if n_workers <= 1 or len(items) <= 1:
+        maker = FrameMaker(scenario)
+        for it in items:
+            yield local(maker, it)
+        return
+    ahead = lookahead or 2 * n_workers
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(n_workers, initializer=_init_worker, initargs=(scenario,)) as pool:
+        pending: deque = deque()
+        it = iter(items)
+        for item in it:
+            pending.append(pool.apply_async(task, (item,)))
+            if len(pending) >= ahead:
+                break
+        while pending:
+            res = pending.popleft().get()
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append(pool.apply_async(task, (nxt,)))
+            yield res

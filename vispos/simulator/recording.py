@@ -1,0 +1,89 @@
+"""Write a scenario as a FORMATS.md section 1 stereo recording.
+
+Layout::
+
+    frames.csv      index,t_left_s,t_right_s,left,right (times with 6 decimals)
+    left/000000.png right/000000.png   (8-bit gray, fast PNG compression)
+    truth.csv       t_s,north_m,east_m,down_m,roll_rad,pitch_rad,yaw_rad
+                    (every frame time and a 50 Hz grid, yaw unwrapped)
+    attitude.csv    FORMATS columns (when the scenario's attitude is enabled)
+    rig.json        the rig (vispos.config.rig_json_from_config, sample-quay layout)
+    scenario.yaml   the scenario (config made absolute where it is a path)
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from vispos.config import rig_json_from_config
+from vispos.simulator.autopilot import ATTITUDE_COLUMNS, attitude_rows
+from vispos.simulator.frames import FrameMaker, _write_task, frame_names, ordered_map, write_pair
+from vispos.simulator.scenario import Scenario
+from vispos.simulator.trajectory import TRUTH_COLUMNS, Trajectory, truth_rows
+
+
+def _write_table(path: Path, columns, rows: np.ndarray, decimals: int = 9) -> None:
+    fmt = f"{{:.{decimals}f}}"
+    with path.open("w") as fh:
+        fh.write(",".join(columns) + "\n")
+        for r in rows:
+            fh.write(",".join(fmt.format(v) for v in r) + "\n")
+
+
+def _local_write(out_dir: Path) -> Callable[[FrameMaker, int], int]:
+    def run(maker: FrameMaker, index: int) -> int:
+        write_pair(maker.pair(index), out_dir)
+        return index
+    return run
+
+
+def write_recording(scenario: Scenario, out_dir: str | Path,
+                    progress: Callable[[int, int], None] | None = None,
+                    workers: int | None = None) -> Path:
+    """Render ``scenario`` into the recording directory ``out_dir`` (created; stale
+    frame images there are removed). Frames are rendered and encoded by ``workers``
+    processes (default: all cores; 1 = this process), written in order.
+    ``progress(done, total)`` is called after each frame pair. Returns ``out_dir``."""
+    out = Path(out_dir)
+    cfg = scenario.load_rig_config()
+    stereo = cfg.cameras.right is not None
+    for sub in ("left", "right") if stereo else ("left",):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+        for old in (out / sub).glob("*.png"):
+            old.unlink()
+
+    traj = Trajectory(scenario)
+    (out / "rig.json").write_text(json.dumps(rig_json_from_config(cfg), indent=1) + "\n")
+    (out / "scenario.yaml").write_text(yaml.safe_dump(scenario.portable_dump(), sort_keys=False))
+    _write_table(out / "truth.csv", TRUTH_COLUMNS, truth_rows(scenario, traj))
+    if scenario.attitude.enabled:
+        _write_table(out / "attitude.csv", ATTITUDE_COLUMNS, attitude_rows(scenario, traj))
+    else:
+        (out / "attitude.csv").unlink(missing_ok=True)
+
+    n = scenario.n_frames
+    offset = scenario.stereo.right_time_offset_s
+    tmp = out / "frames.csv.part"
+    with tmp.open("w") as fh:
+        fh.write("index,t_left_s,t_right_s,left,right\n")
+        items = [(i, str(out)) for i in range(n)]
+        done = 0
+        for res in ordered_map(scenario, _write_task, items, workers,
+                               local=lambda maker, it: _local_write(out)(maker, it[0])):
+            i = int(res)
+            t_l = scenario.frame_time_s(i)
+            ln, rn = frame_names(i)
+            if stereo:
+                fh.write(f"{i},{t_l:.6f},{t_l + offset:.6f},{ln},{rn}\n")
+            else:
+                fh.write(f"{i},{t_l:.6f},,{ln},\n")
+            done += 1
+            if progress is not None:
+                progress(done, n)
+    tmp.replace(out / "frames.csv")
+    return out

@@ -1,0 +1,80 @@
+# vispos simulator scenario: the thesis experiment (2020 NTNU thesis, chapter 8) on the seed rig.
+# The vessel starts with the left camera ~12 m from the two markers, approaches the quay wall at
+# ~0.7 m/s to ~2 m, pauses, and reverses back out to ~12 m, bow towards the wall throughout, with
+# waves turning the hull by about +-2 deg. Every key is shown with its default where it has one.
+# Units are in the key names; frames: dock = local NED (the quay wall is the plane north = 0,
+# facing south; the water surface is down = 0), body = FRD.
+
+config: thesis                   # built-in config name, or a config path relative to this file
+seed: 2020                       # default 0; every random draw (wave phases, textures, noise) derives from it
+fps: 5.0                         # default 5; frame rate of the stereo pairs
+t0_s: 1000.0                     # default 1000; capture-clock time of frame 0
+duration_s: 35.0                 # required; frames at t0_s + i / fps while i / fps < duration_s
+
+trajectory:
+  # Body-origin waypoints; t_s is seconds after t0_s. Interpolated per axis by a monotone cubic
+  # (no overshoot, continuous speed); a repeated position is a pause; before the first and after
+  # the last waypoint the vessel holds still. yaw_deg: heading clockwise from north, unwrapped.
+  waypoints:
+    - {t_s: 0.0,  north_m: -12.2, east_m: 0.10, yaw_deg: 0.0}
+    - {t_s: 1.0,  north_m: -11.9, east_m: 0.10, yaw_deg: 0.0}
+    - {t_s: 8.0,  north_m: -7.0,  east_m: 0.20, yaw_deg: 1.0}
+    - {t_s: 14.5, north_m: -2.5,  east_m: 0.15, yaw_deg: 0.5}
+    - {t_s: 15.5, north_m: -2.2,  east_m: 0.15, yaw_deg: 0.5}
+    - {t_s: 18.0, north_m: -2.2,  east_m: 0.15, yaw_deg: 0.5}
+    - {t_s: 19.0, north_m: -2.5,  east_m: 0.15, yaw_deg: 0.5}
+    - {t_s: 26.0, north_m: -7.4,  east_m: 0.00, yaw_deg: -1.0}
+    - {t_s: 32.5, north_m: -11.9, east_m: 0.05, yaw_deg: 0.0}
+    - {t_s: 33.5, north_m: -12.2, east_m: 0.05, yaw_deg: 0.0}
+  down_m: 0.0                    # default 0; mean down of the body origin (0 = water line)
+
+waves:
+  # Sums of sinusoids amplitude * sin(2 pi t / period_s + phase), phases drawn from the seed.
+  # Defaults: none (a flat calm).
+  roll_deg:  [{amplitude: 1.4, period_s: 4.3}, {amplitude: 0.6, period_s: 5.7}]
+  pitch_deg: [{amplitude: 1.2, period_s: 3.6}, {amplitude: 0.7, period_s: 5.1}]
+  yaw_deg:   [{amplitude: 1.3, period_s: 5.3}, {amplitude: 0.6, period_s: 3.3}]
+  heave_m:   [{amplitude: 0.025, period_s: 3.9}, {amplitude: 0.01, period_s: 5.9}]
+
+scene:
+  wall_height_m: 2.5             # default 2.5; the wall top is at down = -wall_height_m
+  wall_east_m: [-30.0, 30.0]     # default [-30, 30]; extent of the wall (beyond it: sky)
+  texel_m: 0.004                 # default 0.004; finest concrete-texture resolution (mip levels below it)
+  quiet_zone_cells: 1.0          # default 1.0 (>= 1); white paper margin around each marker, in marker cells
+  marker_supersample: 4          # default 4; n x n sub-pixel rays per pixel on the markers (N-rooks pattern)
+
+photometric:
+  # Linear sensor: DN = gain(t) * camera gain * vignetting * albedo * white_dn, blurred, plus noise.
+  white_dn: 215.0                # default 215; DN of an albedo-1 surface at gain 1
+  gain_variation:                # default none; relative global gain changes over time (0.1 = +-10 %)
+    - {amplitude: 0.08, period_s: 13.0}
+    - {amplitude: 0.03, period_s: 4.7}
+  right_gain: 0.96               # default 0.96; right camera exposure relative to the left
+  noise_sigma_dn: 2.0            # default 2.0; Gaussian sensor noise, 1 sigma (DN)
+  vignetting: 0.25               # default 0.25; relative fall-off at the image corners
+  blur_sigma_px: 0.5             # default 0.5; Gaussian optical blur (px)
+  sky_albedo: 1.05               # default 1.05
+  wall_albedo: 0.42              # default 0.42; mean of the concrete texture
+  water_albedo: 0.10             # default 0.10
+  paper_albedo: 0.85             # default 0.85; marker white and quiet zone
+  ink_albedo: 0.05               # default 0.05; marker black
+
+reflections:
+  enabled: true                  # default true; mirror images of wall, sky and markers in the water
+  reflectance: 0.35              # default 0.35; fraction of the mirrored radiance
+  ripple_rad: 0.01               # default 0.01; rms slope of the water surface (distorts the mirror image)
+  ripple_scale_m: 0.4            # default 0.4; ripple wavelength
+  ripple_speed_mps: 0.3          # default 0.3; drift of the ripple pattern
+
+stereo:
+  right_time_offset_s: 0.0       # default 0; capture time of the right image minus the left (stereo skew)
+
+attitude:
+  # The autopilot's ATTITUDE stream written as attitude.csv (FORMATS.md), with its own errors.
+  enabled: true                  # default true
+  rate_hz: 20.0                  # default 20
+  tilt_noise_deg: 0.2            # default 0.2; roll/pitch white noise, 1 sigma
+  rate_noise_degps: 0.05         # default 0.05; gyro white noise, 1 sigma
+  gyro_bias_degps: [0.03, -0.02, 0.05]   # default [0.03, -0.02, 0.05]; constant p, q, r bias
+  compass_offset_deg: 3.0        # default 3.0; constant compass yaw error (steel quay)
+  compass_noise_deg: 0.3         # default 0.3
