@@ -21,8 +21,9 @@ def truth(t):
     return p, rpy
 
 
-def multi_fix(t, rng, sigma_pos=0.05, sigma_ang=0.01, offset=np.zeros(3)):
+def multi_fix(t, rng, sigma_pos=0.05, sigma_ang=0.01, offset=(0.0, 0.0, 0.0)):
     p, rpy = truth(t)
+    offset = np.asarray(offset, float)
     sig = np.array([sigma_pos] * 3 + [sigma_ang] * 3)
     C = np.diag(sig ** 2)
     z = np.concatenate([p + offset, rpy]) + rng.normal(0, sig)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from vispos.config import builtin_config_path, load_config
-from vispos.geometry import Rig, ned_from_body_rpy
+from vispos.geometry import ned_from_body_rpy
 from vispos.logs import read_jsonl
 from vispos.metrics import Truth, evaluate
 from vispos.pipeline import Pipeline
