@@ -66,16 +66,25 @@ datum:                             # geodetic position of the dock-frame origin
 
 filter:
   # Process noise (1-sigma spectral densities of white noise driving the motion model).
-  accel_noise_mps2: 0.15           # default 0.15; horizontal acceleration
-  vert_accel_noise_mps2: 0.3       # default 0.3; heave acceleration
-  yaw_accel_noise_radps2: 0.05     # default 0.05; yaw acceleration (used when no gyro input)
-  tilt_rate_noise_radps: 0.03      # default 0.03; roll/pitch random walk (wave motion) when no attitude input
+  accel_noise_mps2: 0.4            # default 0.4; horizontal acceleration (a docking stop is ~0.5 m/s^2)
+  yaw_accel_noise_radps2: 0.05     # default 0.05; yaw acceleration (waves turn the hull)
+  # Heave, roll and pitch revert to the waterline and level trim (Ornstein-Uhlenbeck):
+  down_mean_m: 0.0                 # default 0; mean down of the body origin (0 = at the waterline)
+  heave_sigma_m: 0.05              # default 0.05; 1-sigma heave amplitude
+  heave_time_s: 2.0                # default 2; heave correlation time
+  tilt_sigma_rad: 0.05             # default 0.05 (~3 deg); 1-sigma roll/pitch amplitude from waves
+  tilt_time_s: 1.5                 # default 1.5; roll/pitch correlation time
   gyro_noise_radps: 0.003          # default 0.003; autopilot yaw-rate noise (attitude.csv / ATTITUDE)
   gyro_bias_noise_radps2: 0.0001   # default 1e-4; yaw-rate bias random walk
   attitude_tilt_sigma_rad: 0.006   # default 0.006; autopilot roll/pitch 1-sigma
   use_attitude: true               # default true; fuse autopilot roll/pitch and yaw rate when present
   use_compass_yaw: false           # default false; the compass yaw near steel quays can be off by degrees
   compass_sigma_rad: 0.1           # default 0.1; its 1-sigma when use_compass_yaw is true
+  # Which fixes the filter fuses when several come from the same corners:
+  #   per_marker (default): each marker's stereo fix (mono where there is no stereo), all of one
+  #               capture time in one iterated update; the multi fix only initialises.
+  #   multi:      the frame's multi-marker pose (needs two or more markers in view).
+  fuse: per_marker
   gate_probability: 0.9999         # default 0.9999; chi-square gate: fixes with NIS above its quantile are rejected
   fix_noise_scale: 1.0             # default 1.0; multiplies every fix covariance (tuning knob)
   init_max_pos_sigma_m: 0.5        # default 0.5; only initialise from a fix whose position sigma is below this

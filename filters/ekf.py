@@ -8,9 +8,12 @@ State (dock NED, body FRD)::
     8 roll_rad  9 pitch_rad
     10 gyro_bias_radps   (bias of the autopilot's Euler yaw rate)
 
-Motion model: constant velocity in north/east/down (white acceleration
-noise), constant yaw rate (white yaw acceleration), roll and pitch random walks
-(wave motion), a random-walk gyro bias.
+Motion model: constant velocity in north/east (white acceleration noise),
+constant yaw rate (white yaw acceleration), heave, roll and pitch
+mean-reverting around the waterline (``down_mean_m``) and level trim with the
+configured wave amplitudes and time constants (a floating hull does not drift
+in height or tilt), a random-walk gyro bias. The vertical velocity state is
+kept for the log format and is always 0.
 
 Measurements:
 
@@ -26,10 +29,22 @@ Measurements:
   ``yaw_rate + gyro_bias``. The compass yaw is off by degrees near steel
   quays and is only fused when ``use_compass_yaw`` is set.
 
-Per frame, fixes that share corner measurements are not fused twice: a
-``multi`` fix covers every per-marker fix from the same camera images, a
-``stereo`` fix covers both monos of its marker. The covered fixes get a gate
-record with ``reason = "redundant: ..."``.
+Per capture time, fixes that share corner measurements are not fused twice
+(that would make the covariance lie). With ``fuse: per_marker`` (default) the
+stereo fix of each marker is fused, and a mono fix where its marker has no
+stereo fix; the multi fix (same corners) is then redundant and serves
+initialisation and the logs. With ``fuse: multi`` the multi fix is fused and
+covers every per-marker fix of its images. Covered fixes get a gate record
+with ``reason = "redundant: ..."`` and their NIS against the prior. All fixes
+of one capture time are gated one by one against the prior, then fused in
+one iterated-EKF update (relinearised around the updated state: at range the
+prior's heading uncertainty times the range dwarfs the measurement noise).
+
+Why per-marker by default: two markers side by side leave pitch and height
+nearly degenerate in a single-frame pose, and at 10 m the multi pose's error
+is far from Gaussian (NEES ~12 for 3 dof in tests/test_fixes.py), while the
+per-marker body vectors stay Gaussian and the filter brings its own attitude
+(autopilot roll/pitch, heading history) to the joint solve.
 """
 
 from __future__ import annotations
@@ -38,7 +53,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from vispos.config import FilterConfig
-from vispos.filters.gating import chi2_threshold, gate, nis
+from vispos.filters.gating import GateResult, chi2_threshold, gate, nis
 from vispos.geometry import ned_from_body_rpy, wrap_angle
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate
 
@@ -46,7 +61,7 @@ N, E, D, VN, VE, VD, YAW, YAWRATE, ROLL, PITCH, BIAS = range(11)
 DIM = 11
 POSE_IDX = [N, E, D, ROLL, PITCH, YAW]
 ANGLE_IDX = (YAW, ROLL, PITCH)
-INIT_MIN_FIXES = 3
+INIT_MIN_FIXES = 3  # fused capture times after (re)initialisation before status "ok"
 TIME_EPS_S = 1e-9  # times closer than this are the same instant (float rounding of sums)
 
 
@@ -58,7 +73,24 @@ def _coverage(f: Fix) -> set[tuple[str, int]]:
     return {(f.method.removeprefix("mono_"), f.marker_id)}
 
 
-_PRIORITY = {"multi": 0, "stereo": 1, "mono_left": 2, "mono_right": 2}
+# Which fix of a frame is fused when several share corners (lower first).
+PRIORITY = {
+    "per_marker": {"stereo": 0, "mono_left": 1, "mono_right": 1, "multi": 2},
+    "multi": {"multi": 0, "stereo": 1, "mono_left": 2, "mono_right": 2},
+}
+_POSE_H = np.zeros((6, DIM))
+for _r, _c in enumerate(POSE_IDX):
+    _POSE_H[_r, _c] = 1.0
+
+
+def _block_diag(blocks: list[np.ndarray]) -> np.ndarray:
+    n = sum(len(b) for b in blocks)
+    out = np.zeros((n, n))
+    k = 0
+    for b in blocks:
+        out[k:k + len(b), k:k + len(b)] = b
+        k += len(b)
+    return out
 
 
 class NavFilter:
@@ -70,6 +102,7 @@ class NavFilter:
     def __init__(self, markers_ned_m: dict[int, np.ndarray], settings: FilterConfig):
         self.markers = {int(k): np.asarray(v, float) for k, v in markers_ned_m.items()}
         self.cfg = settings
+        self._priority = PRIORITY[settings.fuse]
         self._ekf = ExtendedKalmanFilter(dim_x=DIM, dim_z=3)
         self.initialised = False
         self.t_s: float | None = None
@@ -104,7 +137,7 @@ class NavFilter:
         H[0, YAWRATE] = 1.0
         H[0, BIAS] = 1.0
         self._update(np.array([psi_dot]), H, lambda x: H @ x,
-                     np.array([[self.cfg.gyro_noise_radps ** 2]]), thr, count_attitude=True)
+                     np.array([[self.cfg.gyro_noise_radps ** 2]]), thr)
         if self.cfg.use_compass_yaw:
             self._update_linear(np.array([a.yaw_rad]), [YAW],
                                 np.array([[self.cfg.compass_sigma_rad ** 2]]), thr)
@@ -116,7 +149,7 @@ class NavFilter:
         the one ``lost`` record that ends a track).
         """
         gates: list[GateRecord] = []
-        order = sorted(range(len(fixes)), key=lambda i: (_PRIORITY.get(fixes[i].method, 3), i))
+        order = sorted(range(len(fixes)), key=lambda i: (self._priority.get(fixes[i].method, 9), i))
         if self.t_s is not None and t_s < self.t_s - TIME_EPS_S:
             for f in fixes:
                 gates.append(self._record(f, False, None, None,
@@ -143,31 +176,48 @@ class NavFilter:
             init_fix = [fixes[i] for i in order][init_idx]
             self._initialise(t_s, init_fix)
 
-        prior_x = self._ekf.x.copy()
-        prior_P = self._ekf.P.copy()
         used: set[tuple[str, int]] = set()
-        for i in order:
-            f = fixes[i]
-            if f.t_s < self.t_s - TIME_EPS_S:
-                gates.append(self._record(f, False, None, None,
-                                          f"out_of_order: t {f.t_s:.3f} < filter time {self.t_s:.3f}"))
+        # fixes of one capture time are fused together; a skewed right image is a later group
+        groups: dict[float, list[int]] = {}
+        for i in sorted(order, key=lambda i: fixes[i].t_s):
+            groups.setdefault(fixes[i].t_s, []).append(i)
+        for t_g, idxs in groups.items():
+            if t_g < self.t_s - TIME_EPS_S:
+                for i in idxs:
+                    gates.append(self._record(fixes[i], False, None, None,
+                                              f"out_of_order: t {t_g:.3f} < filter time {self.t_s:.3f}"))
                 continue
-            cov = _coverage(f)
-            if cov & used:
-                d2, thr = self._nis_at(f, prior_x, prior_P)
-                gates.append(self._record(f, False, d2, thr,
-                                          "redundant: its corners are in a fused fix of this frame"))
-                continue
-            if f.method not in _PRIORITY:
-                gates.append(self._record(f, False, None, None, f"unknown method {f.method!r}"))
-                continue
-            self._predict(f.t_s)
-            g = self._update_fix(f)
-            gates.append(self._record(f, g.accepted, g.nis, g.threshold, g.reason))
-            if g.accepted:
+            self._predict(t_g)
+            x0, P0 = self._ekf.x.copy(), self._ekf.P.copy()
+            batch: list[tuple[Fix, GateResult]] = []
+            for i in idxs:
+                f = fixes[i]
+                if f.method not in self._priority:
+                    gates.append(self._record(f, False, None, None, f"unknown method {f.method!r}"))
+                    continue
+                if f.method != "multi" and f.marker_id not in self.markers:
+                    gates.append(self._record(f, False, None, None, "marker not in map"))
+                    continue
+                cov = _coverage(f)
+                z, H, hx, R = self._fix_model(f, x0)
+                y = _residual(z, hx(x0), f.method)
+                if cov & used:
+                    gates.append(self._record(
+                        f, False, nis(y, H @ P0 @ H.T + R), chi2_threshold(len(z), self.cfg.gate_probability),
+                        "redundant: its corners are in a fused fix of this frame"))
+                    continue
+                g = gate(y, H @ P0 @ H.T + R, self.cfg.gate_probability)
+                if not g.accepted:
+                    gates.append(self._record(f, False, g.nis, g.threshold, g.reason))
+                    continue
                 used |= cov
-                self.t_last_accept = f.t_s
-                self.accepted_since_init += 1
+                batch.append((f, g))
+            if batch:
+                self._batch_update([f for f, _ in batch])
+                self.t_last_accept = t_g
+                self.accepted_since_init += 1  # fused capture times, not fixes
+                for f, g in batch:
+                    gates.append(self._record(f, True, g.nis, g.threshold, g.reason))
         self._predict(t_s)
         return gates, self._estimate(t_s, self._status(t_s))
 
@@ -204,7 +254,7 @@ class NavFilter:
                 x[ROLL], x[PITCH] = a.roll_rad, a.pitch_rad
                 P[ROLL, ROLL] = P[PITCH, PITCH] = self.cfg.attitude_tilt_sigma_rad ** 2
         P[VN, VN] = P[VE, VE] = 1.0 ** 2
-        P[VD, VD] = 0.3 ** 2
+        P[VD, VD] = 0.0
         P[YAWRATE, YAWRATE] = np.deg2rad(10.0) ** 2
         P[BIAS, BIAS] = np.deg2rad(1.0) ** 2
         x[YAW] = wrap_angle(x[YAW])
@@ -225,67 +275,85 @@ class NavFilter:
         dt = t_s - self.t_s
         if dt <= 0.0:
             return
+        cfg = self.cfg
         F = np.eye(DIM)
-        F[N, VN] = F[E, VE] = F[D, VD] = dt
+        F[N, VN] = F[E, VE] = dt
         F[YAW, YAWRATE] = dt
         Q = np.zeros((DIM, DIM))
-        for p, v, q in ((N, VN, self.cfg.accel_noise_mps2), (E, VE, self.cfg.accel_noise_mps2),
-                        (D, VD, self.cfg.vert_accel_noise_mps2),
-                        (YAW, YAWRATE, self.cfg.yaw_accel_noise_radps2)):
+        for p, v, q in ((N, VN, cfg.accel_noise_mps2), (E, VE, cfg.accel_noise_mps2),
+                        (YAW, YAWRATE, cfg.yaw_accel_noise_radps2)):
             q2 = q * q
             Q[p, p] = q2 * dt ** 3 / 3.0
             Q[p, v] = Q[v, p] = q2 * dt ** 2 / 2.0
             Q[v, v] = q2 * dt
-        Q[ROLL, ROLL] = Q[PITCH, PITCH] = self.cfg.tilt_rate_noise_radps ** 2 * dt
-        Q[BIAS, BIAS] = self.cfg.gyro_bias_noise_radps2 ** 2 * dt
+        # A floating hull does not drift in height, roll or pitch: heave and tilt are
+        # mean-reverting (Ornstein-Uhlenbeck) around the waterline and level trim. Without
+        # this, two markers at one height leave height and pitch degenerate.
+        a_d = np.exp(-dt / cfg.heave_time_s)
+        a_t = np.exp(-dt / cfg.tilt_time_s)
+        F[D, D] = a_d
+        F[VD, VD] = 0.0  # vertical velocity is not modelled (reported as 0)
+        F[ROLL, ROLL] = F[PITCH, PITCH] = a_t
+        Q[D, D] = cfg.heave_sigma_m ** 2 * (1.0 - a_d * a_d)
+        Q[ROLL, ROLL] = Q[PITCH, PITCH] = cfg.tilt_sigma_rad ** 2 * (1.0 - a_t * a_t)
+        Q[BIAS, BIAS] = cfg.gyro_bias_noise_radps2 ** 2 * dt
         self._ekf.F = F
         self._ekf.Q = Q
         self._ekf.predict()
+        self._ekf.x[D] += (1.0 - a_d) * cfg.down_mean_m
         self._ekf.x[YAW] = wrap_angle(self._ekf.x[YAW])
         self.t_s = t_s
 
     # -- updates --------------------------------------------------------------------
-    def _fix_model(self, f: Fix):
-        """(z, H, hx, R) of a fix, linearised at the current state."""
+    def _fix_model(self, f: Fix, x: np.ndarray):
+        """(z, H, hx, R) of a fix, H linearised at state ``x``."""
         scale = self.cfg.fix_noise_scale
         if f.method == "multi":
             z = np.concatenate([f.p_ned_m, f.rpy_rad])
-            H = np.zeros((6, DIM))
-            for r, c in enumerate(POSE_IDX):
-                H[r, c] = 1.0
-            return z, H, (lambda x: x[POSE_IDX]), f.cov_pose * scale
+            return z, _POSE_H, (lambda xx: xx[POSE_IDX]), f.cov_pose * scale
         c = self.markers[f.marker_id]
-        hx = _marker_body_fn(c)
-        H = _marker_body_jacobian(self._ekf.x, c)
-        return f.p_marker_body_m, H, hx, f.cov_body_m2 * scale
+        return f.p_marker_body_m, _marker_body_jacobian(x, c), _marker_body_fn(c), \
+            f.cov_body_m2 * scale
 
-    def _nis_at(self, f: Fix, x: np.ndarray, P: np.ndarray) -> tuple[float, float]:
-        keep_x, keep_P = self._ekf.x, self._ekf.P
-        self._ekf.x, self._ekf.P = x, P
-        try:
-            z, H, hx, R = self._fix_model(f)
-            y = _residual(z, hx(x), f.method)
-            d2 = nis(y, H @ P @ H.T + R)
-        finally:
-            self._ekf.x, self._ekf.P = keep_x, keep_P
-        return d2, chi2_threshold(len(z), self.cfg.gate_probability)
+    def _batch_update(self, fixes: list[Fix], max_iter: int = 5) -> None:
+        """One iterated-EKF update with all accepted fixes of a capture time.
 
-    def _update_fix(self, f: Fix):
-        if f.method != "multi" and f.marker_id not in self.markers:
-            return gate(np.zeros(1), np.eye(1), 0.5).__class__(False, float("nan"), float("nan"),
-                                                               "marker not in map")
-        z, H, hx, R = self._fix_model(f)
-        return self._update(z, H, hx, R, self.cfg.gate_probability,
-                            method=f.method)
+        Relinearising around the updated state matters at range, where the
+        prior's heading uncertainty times the range is much larger than the
+        measurement noise (a single linearisation would be biased).
+        """
+        x0, P0 = self._ekf.x.copy(), self._ekf.P.copy()
+        R = _block_diag([self._fix_model(f, x0)[3] for f in fixes])
+        xi = x0
+        for _ in range(max_iter):
+            Hs, ys = [], []
+            for f in fixes:
+                z, H, hx, _ = self._fix_model(f, xi)
+                ys.append(_residual(z, hx(xi), f.method) - H @ (x0 - xi))
+                Hs.append(H)
+            H = np.vstack(Hs)
+            y = np.concatenate(ys)
+            S = H @ P0 @ H.T + R
+            K = np.linalg.solve(S, H @ P0).T
+            x_new = x0 + K @ y
+            x_new[YAW] = wrap_angle(x_new[YAW])
+            done = np.abs(x_new - xi).max() < 1e-10
+            xi = x_new
+            if done:
+                break
+        I_KH = np.eye(DIM) - K @ H
+        P = I_KH @ P0 @ I_KH.T + K @ R @ K.T
+        self._ekf.x = xi
+        self._ekf.P = 0.5 * (P + P.T)
 
-    def _update(self, z, H, hx, R, probability, method: str = "", count_attitude=False):
+    def _update(self, z, H, hx, R, probability, method: str = ""):
+        """A gated filterpy update for autopilot inputs (not fixes: they have no gate record)."""
         x = self._ekf.x
         y = _residual(z, hx(x), method)
         S = H @ self._ekf.P @ H.T + R
         g = gate(y, S, probability)
         if not g.accepted:
-            if count_attitude:
-                self.attitude_rejected += 1
+            self.attitude_rejected += 1
             return g
         self._ekf.update(z, HJacobian=lambda _x: H, Hx=hx, R=R,
                          residual=lambda a, b: _residual(a, b, method))
@@ -297,8 +365,7 @@ class NavFilter:
         H = np.zeros((len(idx), DIM))
         for r, c in enumerate(idx):
             H[r, c] = 1.0
-        return self._update(z, H, lambda x: H @ x, R, probability, method="angles",
-                            count_attitude=True)
+        return self._update(z, H, lambda x: H @ x, R, probability, method="angles")
 
     # -- outputs --------------------------------------------------------------------
     def _status(self, t_s: float) -> str:

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vispos.detection import APRILTAG_OFFSET_PX, MarkerDetector, make_dictionary
+from vispos.detection import MarkerDetector, make_dictionary
 
 
 def _expected(path):
@@ -31,7 +31,7 @@ CASES = ["singlemarkersoriginal", "choriginal", "chocclusion_original"]
 
 
 @pytest.mark.parametrize("case", CASES)
-@pytest.mark.parametrize("refinement", ["none", "apriltag_roi", "subpix"])
+@pytest.mark.parametrize("refinement", ["none", "edge_fit"])
 def test_opencv_tutorial_photos_ids_and_corners(shared_data, case, refinement):
     base = shared_data / "opencv_aruco"
     exp = _expected(base / "EXPECTED_opencv_tests.txt")[case]
@@ -41,8 +41,12 @@ def test_opencv_tutorial_photos_ids_and_corners(shared_data, case, refinement):
     obs = det.detect(img, 0.0, "left")
     got = {o.marker_id: o.corners_px for o in obs}
     assert sorted(got) == sorted(exp["ids"])
+    # OpenCV asserts its contour corners (no refinement) within 1 px. Those are biased
+    # ~0.5 px inward; edge_fit removes the bias, so on these small, JPEG-compressed
+    # markers (cells of ~3 px) it may differ from the gold by up to ~1.5 px.
+    tol = 1.0 if refinement == "none" else 1.5
     for mid, corners in exp["ids"].items():
-        assert np.abs(got[mid] - corners).max() <= 1.0, (mid, got[mid], corners)
+        assert np.abs(got[mid] - corners).max() <= tol, (mid, got[mid], corners)
 
 
 def test_unmapped_ids_are_counted_not_returned(shared_data):
@@ -74,19 +78,55 @@ def _render_marker(shift_px=(0.0, 0.0), scale=8):
     return small, exp
 
 
-def test_apriltag_roi_refinement_is_unbiased_after_half_pixel_correction():
-    """The +0.5 px AprilTag offset is removed; without the correction corners would be off."""
-    errs = []
-    for sx, sy in [(0.0, 0.0), (0.25, 0.5), (0.625, 0.125)]:
-        img, exp = _render_marker((sx, sy))
-        det = MarkerDetector("DICT_4X4_50", [7], "apriltag_roi")
-        (o,) = det.detect(img, 0.0, "left")
-        assert det.stats.refine_fallbacks == 0
-        errs.append(o.corners_px - exp)
-    e = np.concatenate(errs)
-    assert np.abs(e.mean(axis=0)).max() < 0.1
-    assert np.abs(e).max() < 0.2
-    assert APRILTAG_OFFSET_PX == 0.5
+@pytest.mark.parametrize("shift", [(0.0, 0.0), (0.25, 0.5), (0.625, 0.125), (0.375, 0.875)])
+def test_edge_fit_corners_match_exact_subpixel_positions(shift):
+    img, exp = _render_marker(shift)
+    img = cv2.GaussianBlur(img, (0, 0), 0.7)  # optics: a sharp step is not a real edge
+    det = MarkerDetector("DICT_4X4_50", [7], "edge_fit")
+    (o,) = det.detect(img, 0.0, "left")
+    assert det.stats.refine_fallbacks == 0
+    assert np.abs(o.corners_px - exp).max() < 0.05
+    raw = MarkerDetector("DICT_4X4_50", [7], "none").detect(img, 0.0, "left")[0]
+    assert np.abs(raw.corners_px - exp).max() > 0.2  # the refinement is what makes it exact
+
+
+def _exact_and_detected(sample_quay, refinement):
+    from vispos.config import load_config
+    from vispos.geometry import Rig, ned_from_body_rpy
+    from vispos.metrics import Truth
+    from vispos.sources import RecordingSource, read_truth
+
+    rig = Rig.from_config(load_config(sample_quay / "rig.json"))
+    truth = Truth(read_truth(sample_quay / "truth.csv"))
+    det = MarkerDetector("DICT_4X4_50", rig.markers.keys(), refinement,
+                         intrinsics={c.name: (c.K, c.D) for c in rig.cameras})
+    errs, radial = [], []
+    for k, fr in enumerate(RecordingSource(sample_quay)):
+        if k % 3:
+            continue
+        p, rpy = truth.at(fr.t_s)
+        R = ned_from_body_rpy(*rpy)
+        for cam, img in ((rig.left, fr.left), (rig.right, fr.right)):
+            for o in det.detect(img, fr.t_s, cam.name):
+                exact = cam.project_body((rig.markers[o.marker_id].corners_ned_m - p) @ R)
+                e = o.corners_px - exact
+                u = exact - exact.mean(axis=0)
+                u /= np.linalg.norm(u, axis=1)[:, None]
+                errs.append(e)
+                radial.append(np.sum(e * u, axis=1))
+    return np.concatenate(errs), np.concatenate(radial)
+
+
+def test_refinements_on_independent_renders(sample_quay):
+    """AprilTag's +0.5 px is removed (no mean shift); edge_fit beats it; none is biased inward."""
+    e_a, r_a = _exact_and_detected(sample_quay, "apriltag_roi")
+    assert np.abs(e_a.mean(axis=0)).max() < 0.1 and abs(r_a.mean()) < 0.05
+    e_e, r_e = _exact_and_detected(sample_quay, "edge_fit")
+    assert abs(r_e.mean()) < 0.03
+    assert np.median(np.linalg.norm(e_e, axis=1)) < 0.7 * np.median(np.linalg.norm(e_a, axis=1))
+    assert np.median(np.linalg.norm(e_e, axis=1)) < 0.25
+    _, r_n = _exact_and_detected(sample_quay, "none")
+    assert r_n.mean() < -0.4
 
 
 def test_two_copies_of_one_id_in_an_image_are_not_trusted():
@@ -99,7 +139,7 @@ def test_two_copies_of_one_id_in_an_image_are_not_trusted():
 
 
 def test_bad_refinement_name_is_a_clear_error():
-    with pytest.raises(ValueError, match="apriltag_roi, subpix or none"):
+    with pytest.raises(ValueError, match="edge_fit, apriltag_roi, subpix, none"):
         MarkerDetector("DICT_4X4_50", [1], "fancy")
     with pytest.raises(ValueError, match="unknown ArUco dictionary"):
         MarkerDetector("DICT_9X9_1", [1])

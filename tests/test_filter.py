@@ -49,9 +49,10 @@ def run(filt, times, make):
     return out
 
 
-def test_converges_and_is_consistent():
+@pytest.mark.parametrize("fuse", ["multi", "per_marker"])
+def test_converges_and_is_consistent(fuse):
     rng = np.random.default_rng(7)
-    f = NavFilter(MARKERS, FilterConfig())
+    f = NavFilter(MARKERS, FilterConfig(fuse=fuse))
     res = run(f, np.arange(0, 20, 0.2), lambda t: [multi_fix(t, rng), marker_fix(t, 1, rng),
                                                    marker_fix(t, 2, rng)])
     errs, nees = [], []
@@ -63,12 +64,18 @@ def test_converges_and_is_consistent():
         errs.append(np.linalg.norm(e))
         nees.append(e @ np.linalg.solve(est.cov_ned_m2[:2, :2], e))
     assert len(errs) > 90
-    # better than one fix alone (Rayleigh median of a 5 cm per-axis fix: 5.9 cm)
-    assert np.median(errs) < 0.8 * 1.177 * 0.05
     assert 1.0 < np.mean(nees) < 3.5
-    # in a frame with a multi fix, the per-marker fixes are redundant, not fused twice
-    reasons = [g.reason for _, gates, _ in res[5:] for g in gates if g.method == "stereo"]
-    assert all(r.startswith("redundant") for r in reasons)
+    # fixes sharing corners are not fused twice
+    redundant = "stereo" if fuse == "multi" else "multi"
+    reasons = [g.reason for _, gates, _ in res[5:] for g in gates if g.method == redundant]
+    assert reasons and all(r.startswith("redundant") for r in reasons)
+    if fuse == "multi":
+        # better than one fix alone (Rayleigh median of a 5 cm per-axis fix: 5.9 cm)
+        assert np.median(errs) < 0.8 * 1.177 * 0.05
+    else:
+        # 2 cm range noise on markers 0.8 m apart at ~8 m: heading (and so the lateral
+        # position) is only as good as the averaged depth difference
+        assert np.median(errs) < 0.12
 
 
 def test_outlier_is_gated_with_a_record_and_nis():

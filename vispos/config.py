@@ -133,16 +133,20 @@ class DatumConfig(_Model):
 class FilterConfig(_Model):
     """EKF noises (1-sigma densities) and gates; see filters/ekf.py."""
 
-    accel_noise_mps2: float = Field(0.15, gt=0.0)
-    vert_accel_noise_mps2: float = Field(0.3, gt=0.0)
+    accel_noise_mps2: float = Field(0.4, gt=0.0)
     yaw_accel_noise_radps2: float = Field(0.05, gt=0.0)
-    tilt_rate_noise_radps: float = Field(0.03, gt=0.0)
+    down_mean_m: float = Field(0.0, ge=-10.0, le=10.0)
+    heave_sigma_m: float = Field(0.05, gt=0.0)
+    heave_time_s: float = Field(2.0, gt=0.0)
+    tilt_sigma_rad: float = Field(0.05, gt=0.0)
+    tilt_time_s: float = Field(1.5, gt=0.0)
     gyro_noise_radps: float = Field(0.003, gt=0.0)
     gyro_bias_noise_radps2: float = Field(1e-4, gt=0.0)
     attitude_tilt_sigma_rad: float = Field(0.006, gt=0.0)
     use_attitude: bool = True
     use_compass_yaw: bool = False
     compass_sigma_rad: float = Field(0.1, gt=0.0)
+    fuse: Literal["per_marker", "multi"] = "per_marker"
     gate_probability: float = Field(0.9999, gt=0.5, lt=1.0)
     fix_noise_scale: float = Field(1.0, gt=0.0)
     init_max_pos_sigma_m: float = Field(0.5, gt=0.0)

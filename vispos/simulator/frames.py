@@ -1,9 +1,10 @@
 """Frame pairs of a scenario, rendered in this process or in a process pool, in order.
 
 Every image depends only on (scenario, frame index, camera index), so the pool
-gives bit-identical frames to a single process. Workers are started with
-``spawn`` (no inherited OpenCV thread pools or locks) and each builds its own
-renderer once; OpenCV is limited to one thread per worker.
+gives bit-identical frames to a single process. Workers are forked where the
+platform can (no re-import of the caller's ``__main__``, so scripts without a
+``__main__`` guard work), else spawned; each builds its own renderer once and
+limits OpenCV to one thread.
 """
 
 from __future__ import annotations
@@ -109,7 +110,7 @@ def ordered_map(scenario: Scenario, task: Callable, items: list, workers: int | 
             yield local(maker, it)
         return
     ahead = lookahead or 2 * n_workers
-    ctx = mp.get_context("spawn")
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
     with ctx.Pool(n_workers, initializer=_init_worker, initargs=(scenario,)) as pool:
         pending: deque = deque()
         it = iter(items)
