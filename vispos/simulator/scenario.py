@@ -109,7 +109,7 @@ class ReflectionsConfig(_Model):
 
     enabled: bool = True
     reflectance: float = Field(0.35, ge=0.0, le=1.0)  # fraction of the mirrored radiance
-    ripple_rad: float = Field(0.01, ge=0.0, le=0.2)  # rms slope of the water surface
+    ripple_rad: float = Field(0.006, ge=0.0, le=0.2)  # rms slope of the water surface
     ripple_scale_m: float = Field(0.4, gt=0.0, le=50.0)  # ripple wavelength
     ripple_speed_mps: float = Field(0.3, ge=0.0, le=10.0)  # drift of the ripple pattern
 

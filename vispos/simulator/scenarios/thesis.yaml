@@ -62,7 +62,7 @@ photometric:
 reflections:
   enabled: true                  # default true; mirror images of wall, sky and markers in the water
   reflectance: 0.35              # default 0.35; fraction of the mirrored radiance
-  ripple_rad: 0.01               # default 0.01; rms slope of the water surface (distorts the mirror image)
+  ripple_rad: 0.006              # default 0.006; rms slope of the water surface (distorts the mirror image)
   ripple_scale_m: 0.4            # default 0.4; ripple wavelength
   ripple_speed_mps: 0.3          # default 0.3; drift of the ripple pattern
 
