@@ -39,16 +39,19 @@ def main() -> int:
 
     workers = args.workers or os.cpu_count() or 1
     t0 = time.perf_counter()
+    t_first = None
     for _ in ordered_map(sc, _render_task, idx, workers, local=lambda m, i: m.pair(i)):
-        pass
-    pool_total = time.perf_counter() - t0
+        t_first = t_first or time.perf_counter()
+    t_end = time.perf_counter()
+    pool_total = t_end - t0
+    steady = (t_end - t_first) / max(n - 1, 1)
 
     w, h = maker.renderer.rig.left.size_px
     print(f"scenario {args.scenario}: {w}x{h} stereo, {n} frame pairs")
     print(f"  renderer set-up (textures, ray grids): {t_setup:.2f} s")
     print(f"  single process, 1 thread: {single:.3f} s/pair")
-    print(f"  pool of {workers}: {pool_total / n:.3f} s/pair including pool start "
-          f"({pool_total:.2f} s total)")
+    print(f"  pool of {workers}: {steady:.3f} s/pair after the first frame; "
+          f"{pool_total / n:.3f} s/pair including pool start ({pool_total:.2f} s total)")
     return 0
 
 

@@ -16,7 +16,13 @@ import pytest
 from vispos.config import load_config
 from vispos.errors import ScenarioError
 from vispos.geometry import ned_from_body_rpy, rpy_from_ned_from_body
-from vispos.simulator import load_scenario, render_frame, scenario_from_dict, simulated_frames, write_recording
+from vispos.simulator import (
+    load_scenario,
+    render_frame,
+    scenario_from_dict,
+    simulated_frames,
+    write_recording,
+)
 from vispos.simulator.frames import FrameMaker
 from vispos.simulator.render import SceneRenderer, nrooks_offsets, undistorted_grid
 from vispos.simulator.trajectory import Trajectory
@@ -131,7 +137,7 @@ def _read(path: Path) -> tuple[list[str], list[list[str]]]:
     return rows[0], rows[1:]
 
 
-def test_recording_files_follow_formats(tmp_path):
+def test_recording_files_follow_formats(tmp_path, sample_quay):
     sc = scenario_from_dict(_tiny(stereo={"right_time_offset_s": 0.002}))
     out = write_recording(sc, tmp_path / "rec", workers=1)
 
@@ -171,10 +177,9 @@ def test_recording_files_follow_formats(tmp_path):
     assert cfg_rec.stereo.R == cfg.stereo.R and cfg_rec.stereo.T_m == cfg.stereo.T_m
     assert cfg_rec.aruco.dictionary == cfg.aruco.dictionary
     rig = json.loads((out / "rig.json").read_text())
-    sample = json.loads((Path(__file__).parents[1].parent / "shared/data/vispos_sample_quay/rig.json")
-                        .read_text()) if (Path(__file__).parents[1].parent / "shared").is_dir() else rig
-    assert set(sample) <= set(rig)
-    assert load_scenario(out / "scenario.yaml") == sc
+    sample = json.loads((sample_quay / "rig.json").read_text())
+    assert set(sample) <= set(rig)  # the same layout as the independent sample recording
+    assert load_scenario(out / "scenario.yaml").model_dump() == sc.model_dump()
 
 
 def test_truth_and_attitude_are_consistent():
@@ -196,7 +201,7 @@ def test_truth_and_attitude_are_consistent():
     rpy = np.array([rpy_from_ned_from_body(ned_from_body_rpy(*r)) for r in s.rpy_rad])
     assert np.abs(np.rad2deg(rpy)).max() < 4.0
     v = np.diff(traj.sample(sc.t0_s + np.arange(0, sc.duration_s, 0.01)).p_ned_m[:, 0]) / 0.01
-    assert 0.6 < v.max() < 0.85 and np.abs(np.diff(v)).max() < 0.01  # continuous speed
+    assert 0.6 < v.max() < 0.9 and np.abs(np.diff(v)).max() < 0.02  # continuous speed (no jumps)
     att = simulated_frames(sc).attitude_rows()
     yaw_err = np.angle(np.exp(1j * (att[:, 3] - traj.sample(att[:, 0]).rpy_rad[:, 2])))
     assert np.rad2deg(np.mean(yaw_err)) == pytest.approx(sc.attitude.compass_offset_deg, abs=0.2)

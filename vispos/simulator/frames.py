@@ -75,23 +75,33 @@ def write_pair(pair: RenderedPair, out_dir: Path) -> None:
 
 # ------------------------------------------------------------------ the pool
 _MAKER: FrameMaker | None = None
+_INIT_ERROR: BaseException | None = None
 
 
-def _init_worker(scenario: Scenario) -> None:
+def _init_worker(scenario: Scenario, forked: bool) -> None:
     global _MAKER
-    cv2.setNumThreads(1)
-    _MAKER = FrameMaker(scenario)
+    if not forked:
+        cv2.setNumThreads(1)  # (a forked child already has 1: calling it there can deadlock)
+    try:
+        _MAKER = FrameMaker(scenario)
+    except Exception as exc:  # noqa: BLE001 - re-raised by every task (a raising initializer
+        global _INIT_ERROR    # makes multiprocessing restart workers forever)
+        _INIT_ERROR = exc
+
+
+def _maker() -> FrameMaker:
+    if _MAKER is None:
+        raise RuntimeError(f"simulator worker set-up failed: {_INIT_ERROR!r}")
+    return _MAKER
 
 
 def _render_task(index: int) -> RenderedPair:
-    assert _MAKER is not None
-    return _MAKER.pair(index)
+    return _maker().pair(index)
 
 
 def _write_task(args: tuple[int, str]) -> int:
-    assert _MAKER is not None
     index, out_dir = args
-    write_pair(_MAKER.pair(index), Path(out_dir))
+    write_pair(_maker().pair(index), Path(out_dir))
     return index
 
 
@@ -110,8 +120,20 @@ def ordered_map(scenario: Scenario, task: Callable, items: list, workers: int | 
             yield local(maker, it)
         return
     ahead = lookahead or 2 * n_workers
-    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    with ctx.Pool(n_workers, initializer=_init_worker, initargs=(scenario,)) as pool:
+    scenario.load_rig_config()  # fail here, in the caller, on a bad config
+    forked = "fork" in mp.get_all_start_methods()
+    ctx = mp.get_context("fork" if forked else "spawn")
+    # OpenCV's thread pool does not survive fork(): a child that touches it deadlocks.
+    # Shrink it to one thread (threads joined) while forking, then restore it here.
+    prev_threads = cv2.getNumThreads()
+    if forked:
+        cv2.setNumThreads(1)
+    try:
+        pool = ctx.Pool(n_workers, initializer=_init_worker, initargs=(scenario, forked))
+    finally:
+        if forked:
+            cv2.setNumThreads(prev_threads)
+    with pool:
         pending: deque = deque()
         it = iter(items)
         for item in it:

@@ -20,11 +20,15 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from vispos.config import rig_json_from_config
+from vispos.config import Config, rig_json_from_config
+from vispos.geometry import rpy_from_ned_from_body
 from vispos.simulator.autopilot import ATTITUDE_COLUMNS, attitude_rows
 from vispos.simulator.frames import FrameMaker, _write_task, frame_names, ordered_map, write_pair
 from vispos.simulator.scenario import Scenario
 from vispos.simulator.trajectory import TRUTH_COLUMNS, Trajectory, truth_rows
+
+# camera x right, y down, z forward -> body FRD, for a camera looking straight ahead
+_R_BODY_FROM_FORWARD_CAM = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
 def _write_table(path: Path, columns, rows: np.ndarray, decimals: int = 9) -> None:
@@ -33,6 +37,18 @@ def _write_table(path: Path, columns, rows: np.ndarray, decimals: int = 9) -> No
         fh.write(",".join(columns) + "\n")
         for r in rows:
             fh.write(",".join(fmt.format(v) for v in r) + "\n")
+
+
+def rig_json(cfg: Config) -> dict:
+    """``rig.json`` in the sample-quay layout: :func:`vispos.config.rig_json_from_config` plus
+    ``left_cam_rpy_in_body_deg`` (the mount's extra roll/pitch/yaw relative to a camera
+    looking straight forward, Z-Y-X), which the sample recording also carries."""
+    rig = rig_json_from_config(cfg)
+    if "left_cam_rpy_in_body_deg" not in rig:
+        R_bc = np.asarray(cfg.mount.R_body_from_left_cam, float)
+        rpy = np.rad2deg(rpy_from_ned_from_body(R_bc @ _R_BODY_FROM_FORWARD_CAM.T))
+        rig["left_cam_rpy_in_body_deg"] = [round(float(a), 9) + 0.0 for a in rpy]
+    return rig
 
 
 def _local_write(out_dir: Path) -> Callable[[FrameMaker, int], int]:
@@ -58,7 +74,7 @@ def write_recording(scenario: Scenario, out_dir: str | Path,
             old.unlink()
 
     traj = Trajectory(scenario)
-    (out / "rig.json").write_text(json.dumps(rig_json_from_config(cfg), indent=1) + "\n")
+    (out / "rig.json").write_text(json.dumps(rig_json(cfg), indent=1) + "\n")
     (out / "scenario.yaml").write_text(yaml.safe_dump(scenario.portable_dump(), sort_keys=False))
     _write_table(out / "truth.csv", TRUTH_COLUMNS, truth_rows(scenario, traj))
     if scenario.attitude.enabled:

@@ -1,9 +1,10 @@
 """Truth motion of the body origin: deterministic from the scenario.
 
 Horizontal path and heading: monotone piecewise-cubic Hermite interpolation
-(Fritsch-Carlson, as scipy's PCHIP) through the waypoints, per axis. It never
-overshoots, so a repeated waypoint is a clean pause, and the speed is
-continuous. Before the first / after the last waypoint the vessel holds still.
+(Fritsch-Carlson, as scipy's PCHIP, with zero end slopes) through the
+waypoints, per axis. It never overshoots, so a repeated waypoint is a clean
+pause, and the speed is continuous. The vessel starts from rest at the first
+waypoint, stops at the last, and holds still outside them.
 
 Waves add sums of sinusoids to roll, pitch, yaw and heave (down); their
 phases are drawn from ``np.random.default_rng([seed, 1])``.
@@ -30,22 +31,15 @@ def _pchip_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     h = np.diff(x)
     delta = np.diff(y) / h
     if n == 2:
-        return np.array([delta[0], delta[0]])
+        return np.zeros(2)
     m = np.zeros(n)
     for k in range(1, n - 1):
         if delta[k - 1] * delta[k] > 0:
             w1 = 2 * h[k] + h[k - 1]
             w2 = h[k] + 2 * h[k - 1]
             m[k] = (w1 + w2) / (w1 / delta[k - 1] + w2 / delta[k])
-    # one-sided three-point ends, kept shape-preserving
-    for k, (h0, h1, d0, d1) in ((0, (h[0], h[1], delta[0], delta[1])),
-                                (n - 1, (h[-1], h[-2], delta[-1], delta[-2]))):
-        e = ((2 * h0 + h1) * d0 - h0 * d1) / (h0 + h1)
-        if np.sign(e) != np.sign(d0):
-            e = 0.0
-        elif np.sign(d0) != np.sign(d1) and abs(e) > abs(3 * d0):
-            e = 3 * d0
-        m[k] = e
+    # the vessel holds still outside the waypoints: zero slope at both ends keeps the
+    # speed continuous there too
     return m
 
 
