@@ -196,17 +196,20 @@ class Config(_Model):
         return self.cameras.right is not None
 
 
-def _format_error(err: ValidationError, source: str) -> str:
+def format_validation_error(err: ValidationError, what: str, source: str) -> str:
+    """One line naming each bad key's path and what is allowed (configs, scenarios)."""
     lines = []
     for e in err.errors():
         path = ".".join(str(p) for p in e["loc"]) or "(top level)"
         msg = e["msg"]
         if e["type"] == "extra_forbidden":
             msg = "unknown key"
+        elif e["type"] == "missing":
+            msg = "required key missing"
         elif e["type"] == "literal_error":
             msg = f"{msg} (got {e.get('input')!r})"
         lines.append(f"{path}: {msg}")
-    return f"invalid config {source}: " + "; ".join(lines)
+    return f"invalid {what} {source}: " + "; ".join(lines)
 
 
 def config_from_dict(data: object, source: str = "<dict>") -> Config:
@@ -216,7 +219,7 @@ def config_from_dict(data: object, source: str = "<dict>") -> Config:
     try:
         return Config.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_format_error(exc, source)) from None
+        raise ConfigError(format_validation_error(exc, "config", source)) from None
 
 
 def load_config(path: str | Path) -> Config:

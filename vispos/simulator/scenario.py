@@ -21,7 +21,7 @@ from typing import Annotated
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
-from vispos.config import Config, builtin_config_path, load_config
+from vispos.config import Config, builtin_config_path, format_validation_error, load_config
 from vispos.errors import ConfigError, ScenarioError
 
 
@@ -190,19 +190,6 @@ def _is_builtin_name(s: str) -> bool:
     return not any(c in s for c in "/\\.")
 
 
-def _format_error(err: ValidationError, source: str) -> str:
-    lines = []
-    for e in err.errors():
-        path = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key"
-        elif e["type"] == "missing":
-            msg = "required key missing"
-        lines.append(f"{path}: {msg}")
-    return f"invalid scenario {source}: " + "; ".join(lines)
-
-
 def scenario_from_dict(data: object, source: str = "<dict>", base_dir: Path | None = None) -> Scenario:
     """Validate a plain mapping into a Scenario, raising ScenarioError."""
     if not isinstance(data, dict):
@@ -210,7 +197,7 @@ def scenario_from_dict(data: object, source: str = "<dict>", base_dir: Path | No
     try:
         sc = Scenario.model_validate(data)
     except ValidationError as exc:
-        raise ScenarioError(_format_error(exc, source)) from None
+        raise ScenarioError(format_validation_error(exc, "scenario", source)) from None
     sc._base_dir = base_dir
     sc._source = source
     return sc
