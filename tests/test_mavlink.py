@@ -465,3 +465,34 @@ def test_memory_transport_read_and_feed():
     transport.write(b"1")
     transport.write(b"23")
     assert transport.written == [b"1", b"23"] and transport.data == b"123"
+
+
+# -- the whole pipeline's output --------------------------------------------------
+
+
+def test_pipeline_sends_exactly_its_ok_estimates(node_decoder, tmp_path, sample_quay):
+    """Run the real pipeline on the sample recording; the decoded VISION_POSITION_ESTIMATEs
+    are the filter's `ok` outputs of filtered.jsonl: time, position, attitude, covariance."""
+    from vispos.config import builtin_config_path, load_config
+    from vispos.logs import read_jsonl
+    from vispos.pipeline import Pipeline
+    from vispos.sources import RecordingSource
+
+    cfg = load_config(builtin_config_path("sample_quay"))
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m)
+    Pipeline(cfg, tmp_path, mavlink=bridge).run(RecordingSource(sample_quay))
+    ok = [d for d in read_jsonl(tmp_path / "filtered.jsonl")
+          if "gate" not in d and d["status"] == "ok"]
+    msgs = decode_ok(node_decoder, transport.data, tmp_path)
+    vpes = [m["fields"] for m in msgs if m["name"] == "VISION_POSITION_ESTIMATE"]
+    assert len(vpes) == len(ok) > 10
+    iu = np.triu_indices(6)
+    for v, d in zip(vpes, ok, strict=True):
+        assert int(v["usec"]) == round(d["t_s"] * 1e6)
+        np.testing.assert_allclose([v["x"], v["y"], v["z"]], f32(d["p_ned_m"]), rtol=1e-6)
+        np.testing.assert_allclose([v["roll"], v["pitch"], v["yaw"]],
+                                   f32([d["roll_rad"], d["pitch_rad"], d["yaw_rad"]]), rtol=1e-6)
+        np.testing.assert_allclose(v["covariance"], f32(np.asarray(d["cov_pose"])[iu]), rtol=1e-6)
+        assert v["reset_counter"] == d["reset_counter"]
+    assert sum(m["name"] == "HEARTBEAT" for m in msgs) >= 10  # 1 Hz over the 12 s recording

@@ -86,3 +86,21 @@ def test_metrics_bins_use_true_range(run):
         assert rep.row("filtered", b).count > 0
     assert sum(rep.row("filtered", b).count for b in ("< 4 m", "4-7 m", "7-12 m")) == \
         rep.filtered_count
+
+
+def test_mono_rig_runs_on_the_left_camera_alone(sample_quay, tmp_path):
+    """A config without a right camera reads only the left images and still navigates."""
+    import yaml
+
+    from vispos.config import config_from_dict
+
+    d = yaml.safe_load(builtin_config_path("sample_quay").read_text())
+    del d["cameras"]["right"], d["stereo"]
+    cfg = config_from_dict(d)
+    result = Pipeline(cfg, tmp_path).run(RecordingSource(sample_quay))
+    assert {f.method for f in result.fixes} == {"mono_left", "multi"}
+    truth = Truth(read_truth(sample_quay / "truth.csv"))
+    ok = [e for e in result.estimates if e.status == "ok"]
+    assert len(ok) >= 20
+    errs = [np.linalg.norm(e.p_ned_m[:2] - truth.at(e.t_s)[0][:2]) for e in ok]
+    assert np.median(errs) <= 0.05

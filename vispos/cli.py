@@ -164,7 +164,10 @@ def _cmd_run(args) -> int:
     with _Progress(f"vispos run {name}", total, args.quiet) as prog:
         result = pipeline.run(frames, attitude, progress=prog.advance)
     if truth_rows is not None and args.recording is None:
-        _write_truth(out_dir / "truth.csv", truth_rows)
+        from vispos.simulator.recording import write_csv_table
+        from vispos.sources import TRUTH_COLUMNS
+
+        write_csv_table(out_dir / "truth.csv", TRUTH_COLUMNS, truth_rows)
 
     elapsed = time.perf_counter() - t_start
     ok = sum(1 for e in result.estimates if e.status == "ok")
@@ -186,15 +189,6 @@ def _cmd_run(args) -> int:
         print()
         print(format_report(report))
     return 0
-
-
-def _write_truth(path: Path, rows) -> None:
-    from vispos.sources import TRUTH_COLUMNS
-
-    with path.open("w") as fh:
-        fh.write(",".join(TRUTH_COLUMNS) + "\n")
-        for r in rows:
-            fh.write(",".join(f"{v:.9f}" for v in r) + "\n")
 
 
 def _cmd_simulate(args) -> int:

@@ -14,9 +14,6 @@ from vispos.geometry import wrap_angle
 from vispos.simulator.scenario import Scenario
 from vispos.simulator.trajectory import Trajectory
 
-ATTITUDE_COLUMNS = ("t_s", "roll_rad", "pitch_rad", "yaw_rad",
-                    "rollspeed_radps", "pitchspeed_radps", "yawspeed_radps")
-
 
 def attitude_times_s(scenario: Scenario) -> np.ndarray:
     a = scenario.attitude

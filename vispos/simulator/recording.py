@@ -22,21 +22,34 @@ import yaml
 
 from vispos.config import Config, rig_json_from_config
 from vispos.geometry import rpy_from_ned_from_body
-from vispos.simulator.autopilot import ATTITUDE_COLUMNS, attitude_rows
+from vispos.simulator.autopilot import attitude_rows
 from vispos.simulator.frames import FrameMaker, _write_task, frame_names, ordered_map, write_pair
 from vispos.simulator.scenario import Scenario
-from vispos.simulator.trajectory import TRUTH_COLUMNS, Trajectory, truth_rows
+from vispos.simulator.trajectory import Trajectory, truth_rows
+from vispos.sources import ATTITUDE_COLUMNS, TRUTH_COLUMNS
 
 # camera x right, y down, z forward -> body FRD, for a camera looking straight ahead
 _R_BODY_FROM_FORWARD_CAM = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
-def _write_table(path: Path, columns, rows: np.ndarray, decimals: int = 9) -> None:
+CSV_DECIMALS = 9
+
+
+def write_csv_table(path: Path, columns, rows: np.ndarray, decimals: int = CSV_DECIMALS) -> None:
+    """A FORMATS CSV (truth.csv, attitude.csv) with fixed decimals."""
     fmt = f"{{:.{decimals}f}}"
-    with path.open("w") as fh:
+    with Path(path).open("w") as fh:
         fh.write(",".join(columns) + "\n")
         for r in rows:
             fh.write(",".join(fmt.format(v) for v in r) + "\n")
+
+
+def as_written(rows: np.ndarray, decimals: int = CSV_DECIMALS) -> np.ndarray:
+    """Rows exactly as reading back :func:`write_csv_table`'s file gives them, so the
+    in-memory source and its recording feed the filter bit-identical numbers."""
+    fmt = f"{{:.{decimals}f}}"
+    return np.array([[float(fmt.format(v)) for v in r] for r in rows], dtype=float).reshape(
+        np.shape(rows))
 
 
 def rig_json(cfg: Config) -> dict:
@@ -76,9 +89,9 @@ def write_recording(scenario: Scenario, out_dir: str | Path,
     traj = Trajectory(scenario)
     (out / "rig.json").write_text(json.dumps(rig_json(cfg), indent=1) + "\n")
     (out / "scenario.yaml").write_text(yaml.safe_dump(scenario.portable_dump(), sort_keys=False))
-    _write_table(out / "truth.csv", TRUTH_COLUMNS, truth_rows(scenario, traj))
+    write_csv_table(out / "truth.csv", TRUTH_COLUMNS, truth_rows(scenario, traj))
     if scenario.attitude.enabled:
-        _write_table(out / "attitude.csv", ATTITUDE_COLUMNS, attitude_rows(scenario, traj))
+        write_csv_table(out / "attitude.csv", ATTITUDE_COLUMNS, attitude_rows(scenario, traj))
     else:
         (out / "attitude.csv").unlink(missing_ok=True)
 

@@ -12,6 +12,7 @@ import numpy as np
 from vispos.records import AttitudeSample, StereoFrame
 from vispos.simulator.autopilot import attitude_rows
 from vispos.simulator.frames import FrameMaker, RenderedPair, _render_task, ordered_map
+from vispos.simulator.recording import as_written
 from vispos.simulator.scenario import Scenario
 from vispos.simulator.trajectory import Trajectory, truth_rows
 
@@ -46,11 +47,11 @@ class SimulatedFrames:
 
     def truth_rows(self) -> np.ndarray:
         """N x 7 (t_s, north_m, east_m, down_m, roll_rad, pitch_rad, yaw_rad), as truth.csv."""
-        return truth_rows(self.scenario)
+        return as_written(truth_rows(self.scenario))
 
     def attitude_rows(self) -> np.ndarray:
-        """N x 7 in attitude.csv column order (0 rows when disabled)."""
-        return attitude_rows(self.scenario)
+        """N x 7 in attitude.csv column order (0 rows when disabled), as attitude.csv."""
+        return as_written(attitude_rows(self.scenario))
 
     def attitude_samples(self) -> list[AttitudeSample]:
         return [AttitudeSample(*map(float, r)) for r in self.attitude_rows()]

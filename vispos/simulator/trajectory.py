@@ -159,7 +159,6 @@ class Trajectory:
         return s.p_ned_m[0], ned_from_body_rpy(*s.rpy_rad[0])
 
 
-TRUTH_COLUMNS = ("t_s", "north_m", "east_m", "down_m", "roll_rad", "pitch_rad", "yaw_rad")
 
 
 def truth_times_s(scenario: Scenario, rate_hz: float = 50.0) -> np.ndarray:

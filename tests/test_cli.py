@@ -1,0 +1,52 @@
+"""The `vispos` command end to end: simulate -> recording -> run reads it back."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+
+
+def _vispos(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "vispos.cli", *args], capture_output=True,
+                          text=True, cwd=cwd, timeout=300)
+
+
+def test_simulate_then_run_the_recording(tmp_path):
+    rec = tmp_path / "rec"
+    r = _vispos("simulate", "--scenario", "short", str(rec), "--quiet")
+    assert r.returncode == 0, r.stderr
+    for name in ("frames.csv", "truth.csv", "attitude.csv", "rig.json"):
+        assert (rec / name).is_file(), name
+    n_frames = len((rec / "frames.csv").read_text().splitlines()) - 1
+    out = tmp_path / "out"
+    r = _vispos("run", "--recording", str(rec), "--out", str(out), "--no-mavlink", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert f"vispos run: {n_frames} frames (0 skipped)" in r.stdout
+    assert "filtered" in r.stdout and "NEES" in r.stdout  # truth.csv present -> table
+    assert (out / "fixes.jsonl").stat().st_size > 0 and (out / "filtered.jsonl").stat().st_size > 0
+
+
+def test_run_in_memory_equals_run_from_the_written_recording(tmp_path):
+    """The simulator as a source and its recording on disk give the same filtered log."""
+    rec = tmp_path / "rec"
+    assert _vispos("simulate", "--scenario", "short", str(rec), "--quiet").returncode == 0
+    a, b = tmp_path / "a", tmp_path / "b"
+    ra = _vispos("run", "--scenario", "short", "--out", str(a), "--no-mavlink", "--quiet")
+    rb = _vispos("run", "--recording", str(rec), "--config", str(rec / "rig.json"),
+                 "--out", str(b), "--no-mavlink", "--quiet")
+    assert ra.returncode == 0 and rb.returncode == 0, (ra.stderr, rb.stderr)
+    assert (a / "filtered.jsonl").read_bytes() == (b / "filtered.jsonl").read_bytes()
+    assert (a / "fixes.jsonl").read_bytes() == (b / "fixes.jsonl").read_bytes()
+    ta = np.loadtxt(a / "truth.csv", delimiter=",", skiprows=1)
+    tb = np.loadtxt(rec / "truth.csv", delimiter=",", skiprows=1)
+    np.testing.assert_allclose(ta, tb, atol=1e-6)
+
+
+def test_help_lists_the_commands():
+    r = _vispos("--help")
+    assert r.returncode == 0 and "run" in r.stdout and "simulate" in r.stdout
+    r = _vispos("run", "--help")
+    for opt in ("--config", "--recording", "--scenario", "--out", "--mavlink", "--no-mavlink"):
+        assert opt in r.stdout
