@@ -419,9 +419,12 @@ class SceneRenderer:
         img *= k
         if self.ph.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.ph.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
-        if self.ph.noise_sigma_dn > 0:
+        if self.ph.noise_sigma_dn > 0 or self.ph.shot_noise_dn > 0:
             rng = np.random.default_rng([self.scenario.seed, frame_index, camera_index])
-            img += np.float32(self.ph.noise_sigma_dn) * rng.standard_normal(img.shape, dtype=np.float32)
+            # read noise plus photon shot noise: variance grows with the signal
+            var = np.float32(self.ph.shot_noise_dn) * np.maximum(img, 0.0)
+            var += np.float32(self.ph.noise_sigma_dn ** 2)
+            img += np.sqrt(var) * rng.standard_normal(img.shape, dtype=np.float32)
         img += np.float32(0.5)
         np.clip(img, 0.0, 255.0, out=img)
         return img.astype(np.uint8)

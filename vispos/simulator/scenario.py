@@ -94,7 +94,9 @@ class PhotometricConfig(_Model):
     white_dn: float = Field(215.0, gt=0.0, le=255.0)  # DN of an albedo-1 surface at gain 1
     gain_variation: list[Sinusoid] = []  # relative gain changes over time (amplitude 0.1 = +-10 %)
     right_gain: float = Field(0.96, gt=0.0, le=2.0)  # right camera exposure relative to left
-    noise_sigma_dn: float = Field(2.0, ge=0.0, le=50.0)  # Gaussian sensor noise, 1 sigma
+    noise_sigma_dn: float = Field(2.0, ge=0.0, le=50.0)  # Gaussian read noise, 1 sigma
+    # photon shot noise: variance (DN^2) per DN of signal = 1 / (electrons per DN)
+    shot_noise_dn: float = Field(0.0, ge=0.0, le=5.0)
     vignetting: float = Field(0.25, ge=0.0, le=0.9)  # relative fall-off at the image corner
     blur_sigma_px: float = Field(0.5, ge=0.0, le=3.0)  # optical blur (Gaussian)
     sky_albedo: float = Field(1.05, ge=0.0, le=2.0)

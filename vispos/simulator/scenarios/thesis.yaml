@@ -50,7 +50,9 @@ photometric:
     - {amplitude: 0.08, period_s: 13.0}
     - {amplitude: 0.03, period_s: 4.7}
   right_gain: 0.96               # default 0.96; right camera exposure relative to the left
-  noise_sigma_dn: 2.0            # default 2.0; Gaussian sensor noise, 1 sigma (DN)
+  noise_sigma_dn: 2.0            # default 2.0; Gaussian read noise, 1 sigma (DN)
+  shot_noise_dn: 0.025           # default 0; shot-noise variance (DN^2) per DN of signal: 1 / (electrons
+                                 # per DN); 0.025 ~ a 10 ke- sensor at 8 bit, ~3 DN on white
   vignetting: 0.25               # default 0.25; relative fall-off at the image corners
   blur_sigma_px: 0.5             # default 0.5; Gaussian optical blur (px)
   sky_albedo: 1.05               # default 1.05
