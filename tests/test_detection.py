@@ -143,3 +143,28 @@ def test_bad_refinement_name_is_a_clear_error():
         MarkerDetector("DICT_4X4_50", [1], "fancy")
     with pytest.raises(ValueError, match="unknown ArUco dictionary"):
         MarkerDetector("DICT_9X9_1", [1])
+
+
+def test_edge_noise_estimate_follows_image_noise():
+    """The adaptive corner sigma (edge_noise_scale x the edge-fit estimate) tracks the real
+    corner error as the image gets noisier: it is not a constant."""
+    rng = np.random.default_rng(11)
+    est, err = {}, {}
+    for noise_dn in (1.0, 4.0, 12.0):
+        e_list, s_list = [], []
+        for k in range(12):
+            img, exp = _render_marker((0.1 * k, 0.07 * k))
+            img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+            img = np.clip(img + rng.normal(0, noise_dn, img.shape), 0, 255).astype(np.uint8)
+            (o,) = MarkerDetector("DICT_4X4_50", [7], "edge_fit").detect(img, 0.0, "left")
+            e_list.append(o.corners_px - exp)
+            s_list.append(o.edge_noise_px)
+        est[noise_dn] = 5.0 * float(np.median(s_list))
+        err[noise_dn] = float(np.sqrt(np.mean(np.concatenate(e_list) ** 2)))
+    assert est[1.0] < est[4.0] < est[12.0]
+    assert err[1.0] < err[12.0]
+    # With pure white noise the unscaled estimate is the error itself, so the scaled sigma
+    # (x5, measured on rendered quays where blur and texture add to the noise) is
+    # conservative here, but never optimistic and not absurdly large.
+    for n in (1.0, 4.0, 12.0):
+        assert 1.0 < est[n] / err[n] < 7.0, (n, est[n], err[n])

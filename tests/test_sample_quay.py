@@ -48,7 +48,7 @@ def test_raw_and_filtered_accuracy(run):
     rep = evaluate(p.rig, truth, result.fixes, result.estimates)
     assert rep.filtered_count == len(ok)
     assert rep.filtered_outliers_unexplained == 0
-    assert 0.3 < rep.mean_nees_filtered < 6.0
+    assert 0.5 < rep.mean_nees_filtered < 4.0  # 2 dof
 
 
 def test_logs_follow_formats(run):

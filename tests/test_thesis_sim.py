@@ -51,6 +51,7 @@ def test_filtered_accuracy_by_range(default_run):
     bins = {"<4": [], "4-7": [], "7-12": []}
     bad = 0
     n_ok = 0
+    nees = []
     for d in lines:
         if "gate" in d or d["status"] != "ok":
             continue
@@ -58,6 +59,7 @@ def test_filtered_accuracy_by_range(default_run):
         x = _truth_at(truth, d["t_s"])
         e = (np.array(d["p_ned_m"]) - x[:3])[:2]
         C = np.array(d["cov_ned_m2"])[:2, :2]
+        nees.append(e @ np.linalg.solve(C, e))
         if np.linalg.norm(e) > 0.5 and e @ np.linalg.solve(C, e) <= CHI2_2_999:
             pass  # its own covariance allows for it
         elif np.linalg.norm(e) > 0.5:
@@ -69,6 +71,8 @@ def test_filtered_accuracy_by_range(default_run):
             bins[key].append(np.linalg.norm(e))
     assert n_ok > 150
     assert bad == 0
+    # honest covariance: mean horizontal NEES near its 2 degrees of freedom
+    assert 0.5 < np.mean(nees) < 4.0, np.mean(nees)
     for key, limit in (("<4", 0.03), ("4-7", 0.08), ("7-12", 0.25)):
         assert len(bins[key]) > 20, key
         assert np.median(bins[key]) <= limit, (key, np.median(bins[key]))

@@ -112,7 +112,10 @@ class MountConfig(_Model):
 class ArucoConfig(_Model):
     dictionary: Literal[ARUCO_DICTIONARIES] = "DICT_4X4_50"  # type: ignore[valid-type]
     corner_refinement: Literal["edge_fit", "apriltag_roi", "subpix", "none"] = "edge_fit"
+    corner_noise: Literal["adaptive", "fixed"] = "adaptive"
     corner_sigma_px: float = Field(0.15, gt=0.0, le=10.0)
+    edge_noise_scale: float = Field(5.0, gt=0.0, le=100.0)
+    corner_sigma_min_px: float = Field(0.03, gt=0.0, le=10.0)
     max_reproj_px: float = Field(2.0, gt=0.0)
     min_marker_px: float = Field(12.0, ge=4.0)
 

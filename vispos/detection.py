@@ -112,27 +112,28 @@ class MarkerDetector:
                 out = [o for o in out if o.marker_id != mid]
                 continue
             seen.add(mid)
-            refined = self._refine(image, c, mid, side, camera)
+            refined, edge_noise = self._refine(image, c, mid, side, camera)
             self.stats.mapped += 1
-            out.append(MarkerObservation(t_s, camera, mid, refined))
+            out.append(MarkerObservation(t_s, camera, mid, refined, edge_noise))
         return out
 
     def _refine(self, image: np.ndarray, c: np.ndarray, mid: int, side_px: float,
-                camera: str) -> np.ndarray:
+                camera: str) -> tuple[np.ndarray, float | None]:
+        """Refined corners and, for edge_fit, the line-fit noise estimate (px)."""
         if self.refinement == "none":
-            return c
+            return c, None
         if self.refinement == "edge_fit":
             K, D = self.intrinsics.get(camera, (None, None))
-            r = refine_edge_fit(image, c, side_px / (self.bits + 2), K, D)
-            if r is not None and np.abs(r - c).max() < max(2.0, 0.2 * side_px):
-                return r
+            fit = refine_edge_fit(image, c, side_px / (self.bits + 2), K, D)
+            if fit is not None and np.abs(fit[0] - c).max() < max(2.0, 0.2 * side_px):
+                return fit
             self.stats.refine_fallbacks += 1
         if self.refinement == "apriltag_roi":
             r = self._refine_apriltag(image, c, mid, side_px)
             if r is not None:
-                return r
+                return r, None
             self.stats.refine_fallbacks += 1
-        return self._refine_subpix(image, c, side_px)
+        return self._refine_subpix(image, c, side_px), None
 
     def _refine_apriltag(self, image, c, mid, side_px):
         h, w = image.shape[:2]
@@ -171,14 +172,20 @@ def _min_side_px(c: np.ndarray) -> float:
 
 
 def refine_edge_fit(image: np.ndarray, corners_px: np.ndarray, cell_px: float,
-                    K: np.ndarray | None = None, D: np.ndarray | None = None) -> np.ndarray | None:
+                    K: np.ndarray | None = None, D: np.ndarray | None = None,
+                    ) -> tuple[np.ndarray, float] | None:
     """Corners from straight lines fitted to sub-pixel edge points of the 4 sides.
 
     ``corners_px``: 4x2 rough corners (TL, TR, BR, BL), ``cell_px``: the
     marker's cell size in px (sets the edge search window, so the window never
     reaches the neighbouring bit edges). With ``K``/``D`` the edge points are
     undistorted before the line fit, so lens distortion does not bend the
-    sides. Returns 4x2 refined corners, or None when an edge is not found.
+    sides. Returns (4x2 refined corners, edge noise px), or None when an edge
+    is not found. The edge noise is the white-noise corner sigma implied by the
+    scatter of the edge points about their lines (sqrt of the mean over sides of
+    4 r^2 / n, the variance of a fitted line's end point); real corner errors
+    are a stable multiple of it (measured ~5x on two renderers, see
+    ``aruco.edge_noise_scale``), so it tells a sharp image from a noisy one.
     """
     c = np.asarray(corners_px, dtype=np.float64)
     half = float(np.clip(0.7 * cell_px, 1.5, 6.0))
@@ -186,6 +193,7 @@ def refine_edge_fit(image: np.ndarray, corners_px: np.ndarray, cell_px: float,
     mids = 0.5 * (offs[:-1] + offs[1:])
     centre = c.mean(axis=0)
     lines = []
+    end_var = []
     for i in range(4):
         a, b = c[i], c[(i + 1) % 4]
         d = b - a
@@ -207,7 +215,12 @@ def refine_edge_fit(image: np.ndarray, corners_px: np.ndarray, cell_px: float,
         ok = ws > 1e-6
         if ok.sum() < 3:
             return None
-        e = base[ok] + ((w[ok] @ mids) / ws[ok])[:, None] * n
+        off = (w[ok] @ mids) / ws[ok]
+        e = base[ok] + off[:, None] * n
+        # scatter of the edge offsets about a straight line along the side (px)
+        A = np.column_stack([s[ok], np.ones(len(off))])
+        r = off - A @ np.linalg.lstsq(A, off, rcond=None)[0]
+        end_var.append(4.0 * float(r @ r) / max(len(r) - 2, 1) / len(r))
         if K is not None:
             e = cv2.undistortPoints(e.reshape(-1, 1, 2), K, D).reshape(-1, 2)
         m0 = e.mean(axis=0)
@@ -224,4 +237,4 @@ def refine_edge_fit(image: np.ndarray, corners_px: np.ndarray, cell_px: float,
     if K is not None:
         pts = np.hstack([out, np.ones((4, 1))]).reshape(-1, 1, 3)
         out = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, D)[0].reshape(-1, 2)
-    return out
+    return out, float(np.sqrt(np.mean(end_var)))

@@ -1,8 +1,12 @@
 """Raw fixes: MarkerObservations of one frame -> mono, stereo and multi Fixes.
 
-Every fix carries a covariance propagated from the corner noise
-(``corner_sigma_px``, 1-sigma per pixel coordinate) through the solve, so near
-and far, stereo and mono are weighed correctly:
+Every fix carries a covariance propagated from the corner noise (1-sigma per
+pixel coordinate) through the solve, so near and far, stereo and mono are
+weighed correctly. The corner noise of each observation is, with
+``corner_noise = "adaptive"`` (default, needs ``edge_fit`` corners),
+``edge_noise_scale`` times the edge-fit's own noise estimate, floored at
+``corner_sigma_min_px``: it follows image quality (sensor noise, blur, JPEG).
+Otherwise it is the configured ``corner_sigma_px``.
 
 * ``mono_left`` / ``mono_right``: IPPE (``SOLVEPNP_IPPE_SQUARE``, both
   solutions kept) per camera per marker. The measurement is the marker centre
@@ -50,6 +54,15 @@ class FixSettings:
     corner_sigma_px: float = 0.15
     max_reproj_px: float = 2.0
     max_skew_s: float = 0.005
+    corner_noise: str = "adaptive"  # "adaptive" | "fixed"
+    edge_noise_scale: float = 5.0
+    corner_sigma_min_px: float = 0.03
+
+    def sigma_px(self, o: MarkerObservation) -> float:
+        """1-sigma corner noise (px) of one observation."""
+        if self.corner_noise == "adaptive" and o.edge_noise_px is not None:
+            return max(self.corner_sigma_min_px, self.edge_noise_scale * o.edge_noise_px)
+        return self.corner_sigma_px
 
 
 @dataclass
@@ -130,7 +143,8 @@ class FixMaker:
             self.stats.dropped_reproj += 1
             return None
         _, J = cv2.projectPoints(obj, rvec, tvec, cam.K, cam.D)
-        cov6 = _gn_covariance(J[:, :6], self.s.corner_sigma_px)
+        sigma = self.s.sigma_px(o)
+        cov6 = _gn_covariance(J[:, :6], sigma)
         if cov6 is None:
             self.stats.dropped_degenerate += 1
             return None
@@ -150,7 +164,8 @@ class FixMaker:
             d[k] = 1e-6
             jy[k] = wrap_angle(rpy_from_ned_from_body(body_att(rvec + d))[2] - yaw) / 1e-6
         yaw_var = float(jy @ cov6[:3, :3] @ jy)
-        extra = {"camera": cam.name, "corners_px": o.corners_px.round(3).tolist()}
+        extra = {"camera": cam.name, "corners_px": o.corners_px.round(3).tolist(),
+                 "corner_sigma_px": sigma}
         if n > 1:
             extra["ippe_alt_yaw_rad"] = float(rpy_from_ned_from_body(body_att(rvecs[1].ravel()))[2])
             extra["ippe_alt_reproj_px"] = float(np.asarray(errs).ravel()[1])
@@ -182,8 +197,10 @@ class FixMaker:
             return None
         # Corner covariances from the triangulation Jacobian (d X_i / d [ul vl ur vr]_i).
         Jc = self._triangulation_jacobian(ol.corners_px, orr.corners_px, X)
-        s2 = self.s.corner_sigma_px ** 2
-        cov_corners = s2 * np.einsum("nij,nkj->nik", Jc, Jc)
+        sig_l, sig_r = self.s.sigma_px(ol), self.s.sigma_px(orr)
+        Jc[:, :, :2] *= sig_l
+        Jc[:, :, 2:] *= sig_r
+        cov_corners = np.einsum("nij,nkj->nik", Jc, Jc)
         centre = X.mean(axis=0)
         cov_centre = cov_corners.sum(axis=0) / len(X) ** 2
         p_body = L.body_from_cam(centre)
@@ -195,7 +212,8 @@ class FixMaker:
         edge = np.linalg.norm(X[1] - X[0])
         yaw_var = float(2.0 * np.trace(cov_corners.mean(axis=0)) / max(edge, 1e-6) ** 2)
         extra = {"corners_left_px": ol.corners_px.round(3).tolist(),
-                 "corners_right_px": orr.corners_px.round(3).tolist()}
+                 "corners_right_px": orr.corners_px.round(3).tolist(),
+                 "corner_sigma_px": [sig_l, sig_r]}
         f = Fix(t_s=ol.t_s, marker_id=ol.marker_id, method="stereo", p_marker_body_m=p_body,
                 cov_body_m2=cov_body, p_ned_m=None, cov_ned_m2=None, yaw_rad=yaw,
                 yaw_var_rad2=yaw_var, range_m=float(np.linalg.norm(centre)), reproj_px=reproj,
@@ -226,35 +244,39 @@ class FixMaker:
                   skew_s: float | None) -> Fix | None:
         rig = self.rig
         cams = {"left": rig.left, "right": rig.right}
-        groups: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        groups: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         for name in ("left", "right"):
             sel = [o for o in obs if o.camera == name]
             if sel:
                 groups[name] = (np.concatenate([rig.markers[o.marker_id].corners_ned_m for o in sel]),
-                                np.concatenate([o.corners_px for o in sel]))
+                                np.concatenate([o.corners_px for o in sel]),
+                                np.repeat([self.s.sigma_px(o) for o in sel], 8))
         x0 = self._multi_init(obs, cams)
         if x0 is None:
             self.stats.dropped_degenerate += 1
             return None
 
+        sigmas = np.concatenate([g[2] for g in groups.values()])
+
         def residual(x: np.ndarray) -> np.ndarray:
+            """Reprojection residuals whitened by each observation's corner sigma."""
             R_nb = ned_from_body_rpy(x[3], x[4], x[5])
             out = []
-            for name, (Xn, px) in groups.items():
+            for name, (Xn, px, _) in groups.items():
                 cam = cams[name]
                 pb = (Xn - x[:3]) @ R_nb
                 out.append((cam.project_body(pb) - px).ravel())
-            return np.concatenate(out)
+            return np.concatenate(out) / sigmas
 
         x, J, r = _levenberg_marquardt(residual, x0)
         if x is None:
             self.stats.dropped_degenerate += 1
             return None
-        reproj = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2 @ np.ones(2))))
+        reproj = float(np.sqrt(np.mean((r * sigmas).reshape(-1, 2) ** 2 @ np.ones(2))))
         if reproj > self.s.max_reproj_px:
             self.stats.dropped_reproj += 1
             return None
-        cov = _gn_covariance(J, self.s.corner_sigma_px)
+        cov = _gn_covariance(J, 1.0)
         if cov is None:
             self.stats.dropped_degenerate += 1
             return None
@@ -265,7 +287,8 @@ class FixMaker:
                    p_ned_m=x[:3].copy(), cov_ned_m2=cov[:3, :3].copy(), yaw_rad=float(x[5]),
                    yaw_var_rad2=float(cov[5, 5]), range_m=float(rng), reproj_px=reproj,
                    frame_index=frame_index, rpy_rad=x[3:].copy(), cov_pose=cov, skew_s=skew_s,
-                   extra={"cameras": sorted(groups)})
+                   extra={"cameras": sorted(groups),
+                          "corner_sigma_px": float(np.sqrt(np.mean(sigmas ** 2)))})
 
     def _multi_init(self, obs, cams) -> np.ndarray | None:
         """Initial body pose for the multi solve: PnP in the camera seeing most markers."""

@@ -52,6 +52,8 @@ class Pipeline:
                                        intrinsics={c.name: (c.K, c.D) for c in self.rig.cameras})
         self.fixmaker = FixMaker(self.rig, FixSettings(
             corner_sigma_px=cfg.aruco.corner_sigma_px, max_reproj_px=cfg.aruco.max_reproj_px,
+            corner_noise=cfg.aruco.corner_noise, edge_noise_scale=cfg.aruco.edge_noise_scale,
+            corner_sigma_min_px=cfg.aruco.corner_sigma_min_px,
             max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0))
         self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()}, cfg.filter)
         self.mavlink = mavlink

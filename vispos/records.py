@@ -46,12 +46,15 @@ class MarkerObservation:
 
     ``corners_px`` is 4x2 (TL, TR, BR, BL as OpenCV's ArUco detector returns
     them) in *distorted* pixel coordinates, OpenCV pixel-centre convention.
+    ``edge_noise_px``: the edge-fit refinement's white-noise corner sigma
+    estimate (px), or None for other refinements.
     """
 
     t_s: float
     camera: str  # "left" | "right"
     marker_id: int
     corners_px: np.ndarray
+    edge_noise_px: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
