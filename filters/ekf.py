@@ -61,6 +61,8 @@ N, E, D, VN, VE, VD, YAW, YAWRATE, ROLL, PITCH, BIAS = range(11)
 DIM = 11
 POSE_IDX = [N, E, D, ROLL, PITCH, YAW]
 ANGLE_IDX = (YAW, ROLL, PITCH)
+LOCKOUT_AGREE_M = 0.5  # consecutive lock-out candidates agree within this ...
+LOCKOUT_MAX_SPEED_MPS = 3.0  # ... plus this speed times their time apart
 INIT_MIN_FIXES = 3  # fused capture times after (re)initialisation before status "ok"
 TIME_EPS_S = 1e-9  # times closer than this are the same instant (float rounding of sums)
 
@@ -111,6 +113,8 @@ class NavFilter:
         self.accepted_since_init = 0
         self.t_first_fix: float | None = None
         self.last_attitude: AttitudeSample | None = None
+        self._lockout: list[Fix] = []
+        self.events: list[str] = []  # human-readable filter events; the caller drains it
         self.attitude_rejected = 0
 
     # -- public -----------------------------------------------------------------
@@ -218,15 +222,55 @@ class NavFilter:
                 self.accepted_since_init += 1  # fused capture times, not fixes
                 for f, g in batch:
                     gates.append(self._record(f, True, g.nis, g.threshold, g.reason))
+        self._check_lockout(t_s, fixes, gates)
         self._predict(t_s)
         return gates, self._estimate(t_s, self._status(t_s))
+
+    def _check_lockout(self, t_s: float, fixes: list[Fix], gates: list[GateRecord]) -> None:
+        """Re-initialise when every fix is gated away frame after frame while the fixes
+        agree with one another: the filter, not the fixes, is wrong (a bad start, a
+        teleport after a stall). Increments reset_counter and says so in the events."""
+        accepted = any(g.accepted for g in gates)
+        gated = [g for g in gates if not g.accepted and g.reason.startswith("NIS")]
+        if accepted or not gated:
+            self._lockout = []
+            return
+        cand = self._init_candidate(fixes)
+        if cand is None:
+            return
+        prev = self._lockout[-1] if self._lockout else None
+        if prev is not None:
+            dt = cand.t_s - prev.t_s
+            jump = np.linalg.norm(cand.p_ned_m[:2] - prev.p_ned_m[:2])
+            if jump > LOCKOUT_AGREE_M + LOCKOUT_MAX_SPEED_MPS * dt:
+                self._lockout = []  # the fixes disagree among themselves: not a lock-out
+        self._lockout.append(cand)
+        if len(self._lockout) < self.cfg.lockout_frames:
+            return
+        n = len(self._lockout)
+        self._initialise(t_s, cand)
+        self.accepted_since_init = INIT_MIN_FIXES  # confirmed by n agreeing frames
+        self._lockout = []
+        self.events.append(f"t={t_s:.2f} s: re-initialised (reset_counter {self.reset_counter}): "
+                           f"{n} frames of consistent fixes all rejected")
+        for k, g in enumerate(gates):
+            if g.t_s == cand.t_s and g.method == cand.method and g.marker_id == cand.marker_id:
+                gates[k] = self._record(cand, True, g.nis, g.threshold,
+                                        f"re-initialised: lock-out after {n} rejected frames")
+
+    def _init_candidate(self, fixes: list[Fix]) -> Fix | None:
+        limit2 = self.cfg.init_max_pos_sigma_m ** 2
+        for f in fixes:
+            if f.method == "multi" and np.linalg.eigvalsh(f.cov_ned_m2[:2, :2]).max() < limit2:
+                return f
+        return None
 
     # -- initialisation -----------------------------------------------------------
     def _choose_init(self, t_s: float, fixes: list[Fix]) -> int | None:
         limit2 = self.cfg.init_max_pos_sigma_m ** 2
-        for k, f in enumerate(fixes):
-            if f.method == "multi" and np.linalg.eigvalsh(f.cov_ned_m2[:2, :2]).max() < limit2:
-                return k
+        cand = self._init_candidate(fixes)
+        if cand is not None:
+            return next(k for k, f in enumerate(fixes) if f is cand)
         if self.t_first_fix is None or t_s - self.t_first_fix < self.cfg.init_wait_for_multi_s:
             return None
         for k, f in enumerate(fixes):

@@ -173,3 +173,36 @@ def test_gate_function():
     assert not g.accepted and g.threshold == pytest.approx(2.705543, rel=1e-5)
     with pytest.raises(ValueError):
         chi2_threshold(0, 0.9)
+
+
+def test_lockout_reinitialises_after_a_teleport():
+    """The vessel re-localises 4 m away (e.g. after a stall): every fix is gated away, but
+    they agree with each other, so the filter re-initialises with reset_counter + 1 and is
+    back to `ok` within 1 s."""
+    rng = np.random.default_rng(8)
+    cfg = FilterConfig(lockout_frames=3, coast_after_s=2.0, lost_after_s=10.0)
+    f = NavFilter(MARKERS, cfg)
+    run(f, np.arange(0, 4, 0.2), lambda t: [multi_fix(t, rng)])
+    assert f.reset_counter == 0
+    jump = np.array([0.0, 4.0, 0.0])
+    back_ok = None
+    for t in np.arange(4.0, 6.0, 0.2):
+        gates, est = f.process_frame(t, [multi_fix(t, rng, offset=jump)])
+        if est.reset_counter == 1 and est.status == "ok" and back_ok is None:
+            back_ok = t
+            assert gates[0].accepted and gates[0].reason.startswith("re-initialised")
+            assert np.linalg.norm(est.p_ned_m - truth(t)[0] - jump) < 0.2
+    assert back_ok is not None and back_ok - 4.0 < 1.0
+    assert any("re-initialised" in e for e in f.events)
+
+
+def test_no_lockout_when_the_rejected_fixes_disagree():
+    """Wild outliers that jump around are rejected one by one; they never re-initialise."""
+    rng = np.random.default_rng(9)
+    f = NavFilter(MARKERS, FilterConfig(lockout_frames=3))
+    run(f, np.arange(0, 4, 0.2), lambda t: [multi_fix(t, rng)])
+    for k, t in enumerate(np.arange(4.0, 5.0, 0.2)):
+        off = np.array([0.0, 3.0 if k % 2 else -3.0, 0.0])
+        gates, est = f.process_frame(t, [multi_fix(t, rng, offset=off)])
+        assert not gates[0].accepted and gates[0].reason.startswith("NIS")
+    assert f.reset_counter == 0 and not f.events

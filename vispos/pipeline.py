@@ -108,6 +108,8 @@ class Pipeline:
             obs_r = self.detector.detect(frame.right, t_right, "right")
         fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
         gates, est = self.filter.process_frame(frame.t_s, fixes)
+        r.events.extend(self.filter.events)
+        self.filter.events.clear()
         r.fixes.extend(fixes)
         r.gates.extend(gates)
         if self._fix_log is not None:
