@@ -5,8 +5,8 @@
 #   ./dev.sh test [ARGS...]   set up (Python venv + the independent decoders), then lint and the test suite
 #   ./dev.sh setup            set up only
 #
-# Needs Python 3.11+ (python3.11 or python3) and, for the tests, Node.js >= 18 with npm
-# (installed with the OS package manager when missing and we are root).
+# Needs Python 3.11+ (python3.11 or python3) and, for the tests, Node.js >= 18 with npm and
+# gpsd (installed with the OS package manager when missing and we are root).
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -51,6 +51,11 @@ setup_python() {
 }
 
 setup_decoders() {
+    # gpsd: the independent NMEA decoder (the tests run their own instances on their
+    # own ports). Not fatal here: without it the gpsd tests fail and say why.
+    if ! command -v gpsd >/dev/null 2>&1 && [ ! -x /usr/sbin/gpsd ]; then
+        apt_install gpsd || echo "dev.sh: gpsd missing: the NMEA gpsd tests will fail" >&2
+    fi
     # node-mavlink: the independent MAVLink decoder the tests check our bytes with
     if ! command -v npm >/dev/null 2>&1 || ! command -v node >/dev/null 2>&1; then
         apt_install nodejs npm
