@@ -96,6 +96,8 @@ class MavlinkBridge:
     ``last_suppressed_reason``, ``heartbeats_sent``, ``origins_sent``.
     """
 
+    name = "mavlink"  # how the pipeline counts this output
+
     def __init__(
         self,
         transport: Transport,

@@ -292,6 +292,8 @@ class NmeaBridge:
     policy), ``sentences_sent``.
     """
 
+    name = "nmea"  # how the pipeline counts this output
+
     def __init__(self, transport: Transport, datum: Datum,
                  settings: NmeaSettings = NmeaSettings(), rate_hz: float | None = None) -> None:
         if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0.0):

@@ -108,3 +108,16 @@ outputs:
     url: udp:127.0.0.1:14550       # default udp:127.0.0.1:14550 (UDP send to host:port)
     system_id: 1                   # default 1; MAVLink system id of the vehicle
     component_id: 197              # default 197 (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
+  nmea:                            # NMEA 0183 GPS sentences (ArduPilot GPS_TYPE=5, gpsd, chart plotters)
+    enabled: false                 # default false
+    url: udp:127.0.0.1:10110       # default udp:127.0.0.1:10110; also udp-broadcast:ADDR:PORT,
+                                   # tcp-server:HOST:PORT (many readers), tcp:HOST:PORT,
+                                   # serial:DEVICE:BAUD (e.g. serial:/dev/ttyUSB0:38400)
+    talker: GP                     # default GP; two-character talker id (GP, GN, II, ...)
+    sentences: [GGA, RMC, VTG, HDT, GST]  # default these five, sent in this order; ZDA also allowed
+    max_rate_hz: 10.0              # default 10; at most this many sentence sets per second of
+                                   # capture time (skipped estimates are dropped, never sent late)
+    lost_policy: silent            # default silent; while init/lost: silent = send nothing,
+                                   # invalid = GGA/RMC/VTG with the time, no position, "no fix"
+    utc_offset_s: 0.0              # default 0 (the capture clock is UNIX time); UTC minus capture
+                                   # clock in s, e.g. for a recording whose clock starts at 0

@@ -464,3 +464,74 @@ def test_gpsd_sees_dead_reckoning_then_no_fix(pty_and_udp_gpsd):
     lost = [tpvs[_iso(T0_S + 0.2 * k)] for k in (7, 8)]
     assert all(r["mode"] == 3 and r["status"] == 5 for r in coasting)  # 5: STATUS_DR
     assert all(r["mode"] == 1 and "lat" not in r for r in lost)
+
+
+# -- wired into the pipeline and the CLI -------------------------------------------------
+
+
+def test_pipeline_sends_nmea_for_exactly_its_tracked_estimates(tmp_path, sample_quay):
+    """The real pipeline on the sample recording, MAVLink and NMEA side by side: one
+    GGA per ok/coasting estimate at its position, none for init/lost."""
+    from vispos.bridges.mavlink import MavlinkBridge
+    from vispos.config import builtin_config_path, load_config
+    from vispos.pipeline import Pipeline
+    from vispos.sources import RecordingSource
+
+    cfg = load_config(builtin_config_path("sample_quay"))
+    datum = Datum(cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m)
+    nmea_out, mav_out = MemoryTransport(), MemoryTransport()
+    nmea = NmeaBridge(nmea_out, datum, ALL)
+    mav = MavlinkBridge(mav_out, datum.lat_deg, datum.lon_deg, datum.alt_m)
+    result = Pipeline(cfg, None, mavlink=mav, outputs=[nmea]).run(RecordingSource(sample_quay))
+    tracked = [e for e in result.estimates if e.status in ("ok", "coasting")]
+    ggas = [pynmea2.parse(w.decode().strip(), check=True) for w in nmea_out.written
+            if w[3:6] == b"GGA"]
+    assert len(ggas) == len(tracked) > 10
+    assert len(nmea_out.written) == len(SENTENCE_TYPES) * len(tracked)
+    for gga, est in zip(ggas, tracked, strict=True):
+        lat, lon, _ = oracle_lat_lon(est.p_ned_m, datum)
+        assert abs(gga.latitude - lat) < 1e-8 and abs(gga.longitude - lon) < 1e-8
+        assert gga.gps_qual == (1 if est.status == "ok" else 6)
+    assert result.sent_by_output["nmea"] == len(tracked)
+    assert result.withheld_by_output.get("nmea", 0) == len(result.estimates) - len(tracked)
+    ok = sum(e.status == "ok" for e in result.estimates)
+    assert result.mavlink_sent == ok == result.sent_by_output["mavlink"]
+
+
+def test_cli_run_sends_nmea_over_udp(tmp_path, sample_quay):
+    import sys
+
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    receiver.settimeout(5.0)
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "vispos.cli", "run", "--recording", str(sample_quay),
+             "--no-mavlink", "--nmea", f"udp:127.0.0.1:{receiver.getsockname()[1]}",
+             "--quiet", "--out", str(tmp_path / "o")],
+            capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        line = next(x for x in r.stdout.splitlines() if x.startswith("NMEA to udp:127.0.0.1"))
+        sent = int(line.split(": ")[1].split()[0])
+        assert sent > 10
+        datagrams = []
+        receiver.settimeout(0.5)
+        with contextlib.suppress(TimeoutError):
+            while True:
+                datagrams.append(receiver.recv(200))
+    finally:
+        receiver.close()
+    msgs = [pynmea2.parse(d.decode().strip(), check=True) for d in datagrams]
+    assert sum(m.sentence_type == "GGA" for m in msgs) == sent
+    assert "MAVLink to" not in r.stdout
+
+
+@pytest.mark.parametrize("url", ["nmea-over-pigeon:1", "tcp-server:127.0.0.1:99999"])
+def test_cli_bad_nmea_url_is_a_one_line_error(tmp_path, sample_quay, url):
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "vispos.cli", "run", "--recording",
+                        str(sample_quay), "--nmea", url, "--quiet", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "outputs.nmea.url" in r.stderr and repr(url) in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1

@@ -23,7 +23,7 @@ DEFAULT_SCENARIO = "thesis"
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vispos", description=(
         "Vision-based positioning for unmanned surface vessels: ArUco markers on a quay -> "
-        "raw fixes -> gated EKF -> MAVLink."))
+        "raw fixes -> gated EKF -> MAVLink / NMEA."))
     p.add_argument("--version", action="version", version=f"vispos {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -42,6 +42,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--mavlink", metavar="URL",
                    help="MAVLink output URL (default: the config's outputs.mavlink.url)")
     r.add_argument("--no-mavlink", action="store_true", help="do not send MAVLink")
+    r.add_argument("--nmea", metavar="URL",
+                   help="send NMEA 0183 to URL (enables outputs.nmea; e.g. tcp-server:127.0.0.1:10110, "
+                        "serial:/dev/ttyUSB0:38400)")
+    r.add_argument("--no-nmea", action="store_true", help="do not send NMEA")
     r.add_argument("--workers", type=int, default=None,
                    help="simulator render processes (default: all cores)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -116,11 +120,29 @@ def _make_mavlink(cfg, args):
     url = args.mavlink or cfg.outputs.mavlink.url
     try:
         transport = open_transport(url)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:
         raise VisposError(f"outputs.mavlink.url: {exc}") from None
     return MavlinkBridge(transport, cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m,
                          system_id=cfg.outputs.mavlink.system_id,
                          component_id=cfg.outputs.mavlink.component_id), url
+
+
+def _make_nmea(cfg, args):
+    nmea = cfg.outputs.nmea
+    if args.no_nmea or (not nmea.enabled and not args.nmea):
+        return None
+    from vispos.bridges.nmea import Datum, NmeaBridge, NmeaSettings
+    from vispos.bridges.transports import open_transport
+
+    url = args.nmea or nmea.url
+    try:
+        transport = open_transport(url)
+    except (ValueError, OSError) as exc:
+        raise VisposError(f"outputs.nmea.url: {exc}") from None
+    settings = NmeaSettings(talker=nmea.talker, sentences=tuple(nmea.sentences),
+                            lost_policy=nmea.lost_policy, utc_offset_s=nmea.utc_offset_s)
+    datum = Datum(cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m)
+    return NmeaBridge(transport, datum, settings, rate_hz=nmea.max_rate_hz), url
 
 
 def _cmd_run(args) -> int:
@@ -160,7 +182,10 @@ def _cmd_run(args) -> int:
 
     from vispos.pipeline import Pipeline
 
-    pipeline = Pipeline(cfg, out_dir, mavlink=bridge)
+    nmea = _make_nmea(cfg, args)
+    nmea_bridge, nmea_url = nmea if nmea else (None, None)
+    pipeline = Pipeline(cfg, out_dir, mavlink=bridge,
+                        outputs=[nmea_bridge] if nmea_bridge is not None else [])
     with _Progress(f"vispos run {name}", total, args.quiet) as prog:
         result = pipeline.run(frames, attitude, progress=prog.advance)
     if truth_rows is not None and args.recording is None:
@@ -181,6 +206,11 @@ def _cmd_run(args) -> int:
     if bridge is not None:
         print(f"MAVLink to {url}: {result.mavlink_sent} VISION_POSITION_ESTIMATE sent, "
               f"{result.mavlink_suppressed} withheld (status not ok)")
+    if nmea_bridge is not None:
+        print(f"NMEA to {nmea_url}: {nmea_bridge.sent} positions sent "
+              f"({nmea_bridge.sentences_sent} sentences), "
+              f"{nmea_bridge.sent_invalid} no-fix sets, {nmea_bridge.suppressed} not sent "
+              f"(rate limit or no fix)")
     print(f"logs: {out_dir / 'fixes.jsonl'}, {out_dir / 'filtered.jsonl'}")
     if truth_rows is not None:
         from vispos.metrics import Truth, evaluate, format_report

@@ -172,8 +172,25 @@ class MavlinkOutput(_Model):
     component_id: int = Field(197, ge=1, le=255)
 
 
+NmeaSentence = Literal["GGA", "RMC", "VTG", "HDT", "GST", "ZDA"]
+
+
+class NmeaOutput(_Model):
+    """NMEA 0183 as a GPS would send it; see bridges/nmea.py for the conventions."""
+
+    enabled: bool = False
+    url: str = "udp:127.0.0.1:10110"
+    talker: str = Field("GP", pattern=r"^[A-Z0-9]{2}$")
+    sentences: Annotated[list[NmeaSentence], Field(min_length=1)] = [
+        "GGA", "RMC", "VTG", "HDT", "GST"]
+    max_rate_hz: float = Field(10.0, gt=0.0, le=100.0)
+    lost_policy: Literal["silent", "invalid"] = "silent"
+    utc_offset_s: float = 0.0
+
+
 class OutputsConfig(_Model):
     mavlink: MavlinkOutput = MavlinkOutput()
+    nmea: NmeaOutput = NmeaOutput()
 
 
 class Config(_Model):

@@ -1,4 +1,4 @@
-"""The whole path for one run: frames -> detections -> fixes -> EKF -> logs and MAVLink.
+"""The whole path for one run: frames -> detections -> fixes -> EKF -> logs and outputs.
 
 A thin shell (STYLE.md principle 3): the stages are pure and live in their
 own modules; this class wires them, counts what it skips and writes the logs.
@@ -28,20 +28,33 @@ class RunResult:
     frames: int = 0
     bad_frames: int = 0
     bad_frame_reasons: dict[str, int] = field(default_factory=dict)
-    mavlink_sent: int = 0
-    mavlink_suppressed: int = 0
+    # per output name ("mavlink", "nmea"): estimates sent / withheld
+    sent_by_output: dict[str, int] = field(default_factory=dict)
+    withheld_by_output: dict[str, int] = field(default_factory=dict)
     events: list[str] = field(default_factory=list)
+
+    @property
+    def mavlink_sent(self) -> int:
+        return self.sent_by_output.get("mavlink", 0)
+
+    @property
+    def mavlink_suppressed(self) -> int:
+        return self.withheld_by_output.get("mavlink", 0)
 
 
 class Pipeline:
     """Runs frames through the vision pipeline and the filter.
 
     ``out_dir``: where ``fixes.jsonl`` and ``filtered.jsonl`` go (None: no logs).
-    ``mavlink``: a MavlinkBridge-like object with ``tick(now_s)`` and
-    ``send_estimate(est)``, or None.
+    ``outputs``: bridges (MavlinkBridge, NmeaBridge, ...), each with
+    ``tick(now_s)``, called every frame, and ``send_estimate(est) -> bool``,
+    called for every estimate; results are counted under the output's
+    ``name`` attribute (default: its class name). ``mavlink`` is one more
+    output, counted as ``"mavlink"``.
     """
 
-    def __init__(self, cfg: Config, out_dir: Path | None = None, mavlink=None):
+    def __init__(self, cfg: Config, out_dir: Path | None = None, mavlink=None,
+                 outputs: Iterable = ()):
         # filterpy's import is slow (scipy.stats): keep it off the CLI's start-up path
         from vispos.filters.ekf import NavFilter
 
@@ -57,6 +70,8 @@ class Pipeline:
             max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0))
         self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()}, cfg.filter)
         self.mavlink = mavlink
+        self.outputs = [(o, "mavlink" if o is mavlink else getattr(o, "name", type(o).__name__))
+                        for o in (mavlink, *outputs) if o is not None]
         self.out_dir = out_dir
         self._fix_log = self._nav_log = None
         if out_dir is not None:
@@ -126,13 +141,11 @@ class Pipeline:
                 r.events.append(f"t={est.t_s:.2f} s: status {est.status} "
                                 f"(reset_counter {est.reset_counter})")
                 self._last_status = est.status
-        if self.mavlink is not None:
-            self.mavlink.tick(frame.t_s)
+        for output, name in self.outputs:
+            output.tick(frame.t_s)
             if est is not None:
-                if self.mavlink.send_estimate(est):
-                    r.mavlink_sent += 1
-                else:
-                    r.mavlink_suppressed += 1
+                counts = r.sent_by_output if output.send_estimate(est) else r.withheld_by_output
+                counts[name] = counts.get(name, 0) + 1
         return est
 
     def close(self) -> None:
