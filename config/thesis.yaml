@@ -99,6 +99,8 @@ filter:
   init_wait_for_multi_s: 2.0       # default 2.0; prefer a multi-marker fix for initialisation for this long
   lockout_frames: 3                # default 3; this many frames of mutually consistent multi-marker fixes,
                                    # all rejected by the gate, re-initialise the filter (reset_counter + 1)
+  history_s: 1.0                   # default 1.0; late inputs up to this much older than the newest are fused
+                                   # in time order (rewind and replay); older ones get a too_late record
   coast_after_s: 0.5               # default 0.5; no accepted fix for this long -> status "coasting"
   lost_after_s: 3.0                # default 3.0; no accepted fix for this long -> "lost": output stops
 

@@ -40,6 +40,11 @@ of one capture time are gated one by one against the prior, then fused in
 one iterated-EKF update (relinearised around the updated state: at range the
 prior's heading uncertainty times the range dwarfs the measurement noise).
 
+Inputs may arrive late: the filter keeps ``history_s`` of inputs with the state
+before each, rewinds and replays (bit-identical to sorted processing). A
+lock-out detector re-initialises when consistent multi-marker fixes are all
+gated away for ``lockout_frames`` frames.
+
 Why per-marker by default: two markers side by side leave pitch and height
 nearly degenerate in a single-frame pose, and at 10 m the multi pose's error
 is far from Gaussian (NEES ~12 for 3 dof in tests/test_fixes.py), while the
@@ -48,6 +53,8 @@ per-marker body vectors stay Gaussian and the filter brings its own attitude
 """
 
 from __future__ import annotations
+
+import bisect
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -61,6 +68,7 @@ N, E, D, VN, VE, VD, YAW, YAWRATE, ROLL, PITCH, BIAS = range(11)
 DIM = 11
 POSE_IDX = [N, E, D, ROLL, PITCH, YAW]
 ANGLE_IDX = (YAW, ROLL, PITCH)
+_RANK = {"attitude": 0, "frame": 1}
 LOCKOUT_AGREE_M = 0.5  # consecutive lock-out candidates agree within this ...
 LOCKOUT_MAX_SPEED_MPS = 3.0  # ... plus this speed times their time apart
 INIT_MIN_FIXES = 3  # fused capture times after (re)initialisation before status "ok"
@@ -116,6 +124,10 @@ class NavFilter:
         self._lockout: list[Fix] = []
         self.events: list[str] = []  # human-readable filter events; the caller drains it
         self.attitude_rejected = 0
+        self.attitude_too_late = 0
+        self.replays = 0
+        # ((t_s, rank), ("frame", fixes) | ("attitude", sample), state before it), in order
+        self._history: list = []
 
     # -- public -----------------------------------------------------------------
     @property
@@ -123,7 +135,89 @@ class NavFilter:
         return max(self.n_inits - 1, 0)
 
     def process_attitude(self, a: AttitudeSample) -> None:
-        """Fuse one autopilot attitude sample (roll/pitch, yaw rate, optional compass)."""
+        """Fuse one autopilot attitude sample (roll/pitch, yaw rate, optional compass).
+
+        A sample older than the newest input (but within ``history_s``) is fused in
+        time order by rewinding and replaying; an older one is dropped (counted)."""
+        self._input(a.t_s, ("attitude", a))
+
+    def process_frame(self, t_s: float, fixes: list[Fix]) -> tuple[list[GateRecord], NavEstimate | None]:
+        """Fuse the fixes of one frame captured at ``t_s``; return gate records and the estimate.
+
+        The estimate is None while the filter is not initialised (and after
+        the one ``lost`` record that ends a track). A frame older than the
+        newest input but within ``filter.history_s`` is fused in time order:
+        the filter rewinds to its saved state before that time and replays the
+        buffered inputs after it, so the result is bit-identical to processing
+        everything sorted; the estimate returned is then the newest one. Older
+        frames are rejected with ``too_late`` records.
+        """
+        return self._input(t_s, ("frame", fixes))
+
+    # -- history: rewind and replay -------------------------------------------------
+    def _input(self, t_s: float, item):
+        # canonical order: by time, autopilot samples before a frame of the same time (as
+        # the pipeline feeds them), then arrival order
+        key = (t_s, _RANK[item[0]])
+        hist = self._history
+        if not hist or key >= hist[-1][0]:
+            out = self._apply_logged(key, item)
+            self._trim_history()
+            return out
+        newest = hist[-1][0][0]
+        if t_s < newest - self.cfg.history_s or key < hist[0][0]:
+            if item[0] == "attitude":
+                self.attitude_too_late += 1
+                return None
+            return [self._record(f, False, None, None,
+                                 f"too_late: t {f.t_s:.3f} older than the {self.cfg.history_s:g} s "
+                                 f"history (newest input {newest:.3f})") for f in item[1]], None
+        # late but within the history: rewind to the state before the first later input
+        i = bisect.bisect_right([h[0] for h in hist], key)
+        later = hist[i:]
+        del hist[i:]
+        self._restore(later[0][2])
+        out = self._apply_logged(key, item)
+        last_frame_out = out
+        for k_h, it, _ in later:
+            o = self._apply_logged(k_h, it)
+            if it[0] == "frame":
+                last_frame_out = o
+        self.replays += 1
+        if item[0] == "frame":
+            return out[0], last_frame_out[1]
+        return None
+
+    def _apply_logged(self, key: tuple[float, int], item):
+        snap = self._snapshot()
+        out = self._process_frame(key[0], item[1]) if item[0] == "frame" else \
+            self._process_attitude(item[1])
+        self._history.append((key, item, snap))
+        return out
+
+    def _trim_history(self) -> None:
+        hist = self._history
+        cut = hist[-1][0][0] - self.cfg.history_s
+        k = 0
+        while k < len(hist) - 1 and hist[k][0][0] < cut:
+            k += 1
+        if k:
+            del hist[:k]
+
+    def _snapshot(self):
+        return (self._ekf.x.copy(), self._ekf.P.copy(), self.t_s, self.initialised, self.n_inits,
+                self.t_last_accept, self.accepted_since_init, self.t_first_fix,
+                self.last_attitude, list(self._lockout), self.attitude_rejected)
+
+    def _restore(self, snap) -> None:
+        (x, P, self.t_s, self.initialised, self.n_inits, self.t_last_accept,
+         self.accepted_since_init, self.t_first_fix, self.last_attitude, lockout,
+         self.attitude_rejected) = snap
+        self._ekf.x, self._ekf.P = x.copy(), P.copy()
+        self._lockout = list(lockout)
+
+    # -- one input, in time order -----------------------------------------------------
+    def _process_attitude(self, a: AttitudeSample) -> None:
         if not self.cfg.use_attitude:
             return
         self.last_attitude = a
@@ -146,12 +240,7 @@ class NavFilter:
             self._update_linear(np.array([a.yaw_rad]), [YAW],
                                 np.array([[self.cfg.compass_sigma_rad ** 2]]), thr)
 
-    def process_frame(self, t_s: float, fixes: list[Fix]) -> tuple[list[GateRecord], NavEstimate | None]:
-        """Fuse the fixes of one frame captured at ``t_s``; return gate records and the estimate.
-
-        The estimate is None while the filter is not initialised (and after
-        the one ``lost`` record that ends a track).
-        """
+    def _process_frame(self, t_s: float, fixes: list[Fix]) -> tuple[list[GateRecord], NavEstimate | None]:
         gates: list[GateRecord] = []
         order = sorted(range(len(fixes)), key=lambda i: (self._priority.get(fixes[i].method, 9), i))
         if self.t_s is not None and t_s < self.t_s - TIME_EPS_S:

@@ -127,16 +127,76 @@ def test_status_coasting_lost_and_reset_counter():
     assert gates[0].accepted
 
 
-def test_out_of_order_frame_is_rejected_with_records():
+def test_frame_older_than_the_history_is_rejected_with_records():
     rng = np.random.default_rng(4)
-    f = NavFilter(MARKERS, FilterConfig())
+    f = NavFilter(MARKERS, FilterConfig(history_s=0.5))
     run(f, np.arange(0, 2, 0.2), lambda t: [multi_fix(t, rng)])
     before = f._ekf.x.copy()
     gates, est = f.process_frame(1.0, [multi_fix(1.0, rng), marker_fix(1.0, 1, rng)])
     assert est is None
-    assert len(gates) == 2 and all(not g.accepted and g.reason.startswith("out_of_order")
+    assert len(gates) == 2 and all(not g.accepted and g.reason.startswith("too_late")
                                    for g in gates)
     np.testing.assert_array_equal(f._ekf.x, before)
+
+
+def _inputs(seed=12):
+    """Attitude at 20 Hz and frames at 5 Hz, each a ("attitude"|"frame", t, payload)."""
+    rng = np.random.default_rng(seed)
+    items = []
+    for k in range(1, 80):
+        ta = round(0.05 * k, 9)
+        p, rpy = truth(ta)
+        items.append(("attitude", ta, AttitudeSample(ta, rpy[0] + rng.normal(0, 0.003),
+                                                      rpy[1] + rng.normal(0, 0.003), 0.05,
+                                                      0.0, 0.0, rng.normal(0, 0.002))))
+        if k % 4 == 0:
+            items.append(("frame", ta, [multi_fix(ta, rng), marker_fix(ta, 1, rng),
+                                        marker_fix(ta, 2, rng)]))
+    items.insert(0, ("frame", 0.0, [multi_fix(0.0, rng)]))
+    return items
+
+
+def _feed(f, items):
+    last = None
+    for kind, t, payload in items:
+        if kind == "attitude":
+            f.process_attitude(payload)
+        else:
+            last = f.process_frame(t, payload)
+    return last
+
+
+def test_late_inputs_replay_bit_identical_to_sorted():
+    """Frames and attitude samples arriving up to 0.6 s late give, to the last bit, the
+    state and estimates of processing the same inputs sorted by time."""
+    items = _inputs()
+    ref = NavFilter(MARKERS, FilterConfig(history_s=1.0))
+    _feed(ref, items)
+    # deliver a quarter of the inputs (after the first frame) 0.05-0.6 s late
+    rng = np.random.default_rng(3)
+    arrival = [t + (rng.uniform(0.05, 0.6) if n > 0 and rng.random() < 0.25 else 0.0)
+               for n, (_, t, _) in enumerate(items)]
+    order = sorted(range(len(items)), key=lambda n: (arrival[n], n))
+    f = NavFilter(MARKERS, FilterConfig(history_s=1.0))
+    _feed(f, [items[n] for n in order])
+    assert f.replays > 15 and f.attitude_too_late == 0
+    np.testing.assert_array_equal(f._ekf.x, ref._ekf.x)
+    np.testing.assert_array_equal(f._ekf.P, ref._ekf.P)
+    # and from here on both produce the same outputs
+    rng1, rng2 = np.random.default_rng(5), np.random.default_rng(5)
+    g1, e1 = ref.process_frame(4.2, [multi_fix(4.2, rng1)])
+    g2, e2 = f.process_frame(4.2, [multi_fix(4.2, rng2)])
+    assert g1 == g2
+    np.testing.assert_array_equal(e1.p_ned_m, e2.p_ned_m)
+    np.testing.assert_array_equal(e1.cov_pose, e2.cov_pose)
+
+
+def test_late_frame_estimate_is_the_newest():
+    rng = np.random.default_rng(13)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 2.01, 0.2), lambda t: [multi_fix(t, rng)])
+    gates, est = f.process_frame(1.9, [multi_fix(1.9, rng)])
+    assert gates[0].accepted and est.t_s == pytest.approx(2.0)
 
 
 def test_not_initialised_fixes_get_records():
