@@ -107,9 +107,13 @@ filter:
 outputs:
   mavlink:
     enabled: true                  # default true
-    url: udp:127.0.0.1:14550       # default udp:127.0.0.1:14550 (UDP send to host:port)
+    url: udp:127.0.0.1:14550       # default udp:127.0.0.1:14550; any transport URL (see nmea.url)
     system_id: 1                   # default 1; MAVLink system id of the vehicle
     component_id: 197              # default 197 (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
+    target_system: 1               # default 1; the autopilot's system id (origin, and whose
+                                   # HEARTBEAT/ATTITUDE/GPS_GLOBAL_ORIGIN are read)
+    profile: ardupilot             # default ardupilot (VISION_POSITION_ESTIMATE + VISION_SPEED_ESTIMATE);
+                                   # px4 = ODOMETRY (LOCAL_FRD/BODY_FRD, w-x-y-z quaternion)
   nmea:                            # NMEA 0183 GPS sentences (ArduPilot GPS_TYPE=5, gpsd, chart plotters)
     enabled: false                 # default false
     url: udp:127.0.0.1:10110       # default udp:127.0.0.1:10110; also udp-broadcast:ADDR:PORT,

@@ -41,6 +41,10 @@ MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_BOOT, MAV_STATE_ACTIVE = 1, 4
 MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY = 197
+MAV_SEVERITY_CRITICAL, MAV_SEVERITY_WARNING, MAV_SEVERITY_NOTICE, MAV_SEVERITY_INFO = 2, 4, 5, 6
+MAV_FRAME_BODY_FRD, MAV_FRAME_LOCAL_FRD = 12, 20
+MAV_ESTIMATOR_TYPE_VISION = 2
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 
 
 def distinctive_cov() -> np.ndarray:
@@ -124,15 +128,30 @@ def drive(bridge: MavlinkBridge) -> list[NavEstimate]:
 
 def check_session(messages: list[dict], sent: list[NavEstimate]) -> None:
     names = [m["name"] for m in messages]
+    per_estimate = ["STATUSTEXT", "VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE"]
     assert names == [
         "HEARTBEAT",
         "SET_GPS_GLOBAL_ORIGIN",
-        "VISION_POSITION_ESTIMATE",
-        "VISION_POSITION_ESTIMATE",
+        *per_estimate,
+        *per_estimate,
         "HEARTBEAT",
         "SET_GPS_GLOBAL_ORIGIN",
-        "VISION_POSITION_ESTIMATE",
+        *per_estimate,
     ]
+    texts = [(m["fields"]["severity"], m["fields"]["text"]) for m in messages
+             if m["name"] == "STATUSTEXT"]
+    assert texts == [
+        (MAV_SEVERITY_INFO, "vispos: tracking, sending vision position"),
+        (MAV_SEVERITY_NOTICE, "vispos: re-initialised, reset_counter 257"),
+        (MAV_SEVERITY_NOTICE, "vispos: re-initialised, reset_counter 256"),
+    ]
+    speeds = [m["fields"] for m in messages if m["name"] == "VISION_SPEED_ESTIMATE"]
+    for got, est in zip(speeds, sent, strict=True):
+        assert got["usec"] == round(est.t_s * 1e6)
+        np.testing.assert_array_equal(f32([got["x"], got["y"], got["z"]]), f32(est.v_ned_mps))
+        # no velocity covariance in the estimate: "unknown" is NaN first (JSON null)
+        assert got["covariance"][0] is None and got["covariance"][1:] == [0.0] * 8
+        assert got["reset_counter"] == est.reset_counter % 256
     for seq, m in enumerate(messages):
         assert m["protocol"] == "v2"
         assert m["header"]["seq"] == seq
@@ -185,6 +204,7 @@ def test_session_decodes_independently(node_decoder, tmp_path):
     sent = drive(bridge)
     check_session(decode_ok(node_decoder, transport.data, tmp_path), sent)
     assert (bridge.sent, bridge.heartbeats_sent, bridge.origins_sent) == (3, 2, 2)
+    assert bridge.status_texts_sent == 3
     assert transport.errors == 0
 
 
@@ -196,7 +216,7 @@ def test_session_over_real_udp(node_decoder, tmp_path):
     transport = open_transport(f"udp:127.0.0.1:{port}")
     try:
         sent = drive(MavlinkBridge(transport, **DATUM))
-        datagrams = [receiver.recv(65535) for _ in range(7)]
+        datagrams = [receiver.recv(65535) for _ in range(13)]
     finally:
         transport.close()
         receiver.close()
@@ -214,7 +234,7 @@ def test_decoder_reports_bad_crc(node_decoder, tmp_path):
     bridge = MavlinkBridge(transport, **DATUM)
     bridge.send_estimate(estimate())
     bridge.send_estimate(estimate(reset_counter=4))
-    first, second = transport.written
+    first, second = [p for p in transport.written if msgid(p) == VISION_POSITION_ESTIMATE_MSGID]
     corrupted = bytearray(second)
     corrupted[20] ^= 0x01  # one bit of the payload
     rc, messages = decode(node_decoder, first + bytes(corrupted), tmp_path)
@@ -243,7 +263,7 @@ def test_unhealthy_status_sends_nothing(status):
     transport = MemoryTransport()
     bridge = MavlinkBridge(transport, **DATUM)
     assert bridge.send_estimate(estimate(status=status)) is False
-    assert transport.written == []
+    assert [msgid(p) for p in transport.written] == [STATUSTEXT_MSGID]  # the status, no pose
     assert (bridge.sent, bridge.suppressed) == (0, 1)
     assert bridge.last_suppressed_reason == f"status {status}"
 
@@ -271,16 +291,19 @@ def test_non_finite_sends_nothing(override):
     transport = MemoryTransport()
     bridge = MavlinkBridge(transport, **DATUM)
     assert bridge.send_estimate(estimate(**override)) is False
-    assert transport.written == []
+    assert STATUSTEXT_MSGID in [msgid(p) for p in transport.written]
+    assert VISION_POSITION_ESTIMATE_MSGID not in [msgid(p) for p in transport.written]
     assert bridge.suppressed == 1 and bridge.sent == 0
     assert bridge.send_estimate(estimate()) is True  # and the next good one goes out
-    assert len(transport.written) == 1
+    assert [msgid(p) for p in transport.written].count(VISION_POSITION_ESTIMATE_MSGID) == 1
 
 
 # -- timing -------------------------------------------------------------------
 
 HEARTBEAT_MSGID = 0
 SET_GPS_GLOBAL_ORIGIN_MSGID = 48
+VISION_POSITION_ESTIMATE_MSGID = 102
+STATUSTEXT_MSGID = 253
 
 
 def msgid(packet: bytes) -> int:
@@ -305,9 +328,17 @@ def test_heartbeat_once_per_second_with_jittery_ticks():
     # Exactly one per second of now_s: no drift, no doubles, no gaps.
     assert heartbeat_seconds.tolist() == list(range(len(heartbeat_seconds)))
     assert len(heartbeat_seconds) == int(np.floor(ticks[-1] - start)) + 1
-    # The origin: once per second for the first few seconds only.
+    # The origin: once per second, as long as no autopilot confirms it.
     origin_seconds = np.floor(np.asarray(sent_at[SET_GPS_GLOBAL_ORIGIN_MSGID]) - start)
-    assert origin_seconds.tolist() == [0, 1, 2, 3, 4]
+    assert origin_seconds.tolist() == heartbeat_seconds.tolist()
+
+
+def test_origin_send_count_limits_unconfirmed_resends():
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM, origin_send_count=3)
+    for k in range(10):
+        bridge.tick(float(k))
+    assert bridge.origins_sent == 3
 
 
 def test_heartbeat_resumes_after_clock_goes_back():
@@ -495,3 +526,165 @@ def test_pipeline_sends_exactly_its_ok_estimates(node_decoder, tmp_path, sample_
         np.testing.assert_allclose(v["covariance"], f32(np.asarray(d["cov_pose"])[iu]), rtol=1e-6)
         assert v["reset_counter"] == d["reset_counter"]
     assert sum(m["name"] == "HEARTBEAT" for m in msgs) >= 10  # 1 Hz over the 12 s recording
+
+
+# -- profiles, status texts and the autopilot's side of the link -------------------------
+
+
+def test_px4_profile_sends_odometry_decoded_independently(node_decoder, tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM, profile="px4")
+    est = estimate(roll_rad=0.1, pitch_rad=-0.2, yaw_rad=2.5,
+                   v_ned_mps=np.array([0.7, -0.3, 0.05]))
+    assert bridge.send_estimate(est)
+    msgs = decode_ok(node_decoder, transport.data, tmp_path)
+    assert [m["name"] for m in msgs] == ["STATUSTEXT", "ODOMETRY"]
+    odo = msgs[1]["fields"]
+    assert odo["time_usec"] == round(est.t_s * 1e6)
+    assert (odo["frame_id"], odo["child_frame_id"]) == (MAV_FRAME_LOCAL_FRD, MAV_FRAME_BODY_FRD)
+    assert odo["estimator_type"] == MAV_ESTIMATOR_TYPE_VISION
+    assert odo["reset_counter"] == 3
+    np.testing.assert_array_equal(f32([odo["x"], odo["y"], odo["z"]]), f32(est.p_ned_m))
+    # scipy's intrinsic Z-Y-X: body -> NED; scalar-last, so reorder to w-x-y-z
+    rot = Rotation.from_euler("ZYX", [2.5, -0.2, 0.1])
+    x, y, z, w = rot.as_quat()
+    q = np.asarray(odo["q"])
+    q = q if q[0] >= 0 else -q
+    expected_q = np.array([w, x, y, z]) * (1 if w >= 0 else -1)
+    np.testing.assert_allclose(q, expected_q, atol=1e-7)
+    v_body = rot.inv().apply(est.v_ned_mps)
+    np.testing.assert_allclose([odo["vx"], odo["vy"], odo["vz"]], v_body, atol=1e-6)
+    assert [odo["rollspeed"], odo["pitchspeed"], odo["yawspeed"]] == [None] * 3  # NaN: unknown
+    rows, cols = np.triu_indices(6)
+    np.testing.assert_array_equal(f32(odo["pose_covariance"]), f32(est.cov_pose[rows, cols]))
+    assert odo["velocity_covariance"][0] is None
+
+
+def test_unknown_profile_is_rejected():
+    with pytest.raises(ValueError, match="ardupilot"):
+        MavlinkBridge(MemoryTransport(), **DATUM, profile="inav")
+
+
+def test_status_changes_are_announced(node_decoder, tmp_path):
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM)
+    sequence = [("init", 0), ("init", 0), ("ok", 0), ("ok", 0), ("coasting", 0), ("lost", 0),
+                ("init", 1), ("ok", 1)]
+    for k, (status, reset) in enumerate(sequence):
+        bridge.send_estimate(estimate(t_s=100.0 + k, status=status, reset_counter=reset))
+    texts = [(m["fields"]["severity"], m["fields"]["text"])
+             for m in decode_ok(node_decoder, transport.data, tmp_path) if m["name"] == "STATUSTEXT"]
+    assert texts == [
+        (MAV_SEVERITY_NOTICE, "vispos: initialising, output withheld"),
+        (MAV_SEVERITY_INFO, "vispos: tracking, sending vision position"),
+        (MAV_SEVERITY_WARNING, "vispos: coasting, no marker fix, withheld"),
+        (MAV_SEVERITY_CRITICAL, "vispos: lost, output stopped"),
+        (MAV_SEVERITY_NOTICE, "vispos: re-initialised, reset_counter 1"),
+        (MAV_SEVERITY_INFO, "vispos: tracking, sending vision position"),
+    ]
+    assert all(len(t) <= 50 for _, t in texts)
+
+
+def _autopilot():
+    """pymavlink as the autopilot (system 1, component 1)."""
+    from pymavlink.dialects.v20 import common as mav2
+
+    return mav2, mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+
+
+def test_fake_autopilot_over_udp_confirms_origin_and_feeds_attitude(caplog):
+    """The autopilot end is a UDP socket driven by pymavlink: it decodes what we
+    send, answers with HEARTBEAT, ATTITUDE, garbage and GPS_GLOBAL_ORIGIN; the
+    origin stops, the attitude arrives, garbage is counted; nothing goes out while lost."""
+    import logging
+
+    mav2, ap = _autopilot()
+    ap_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ap_sock.bind(("127.0.0.1", 0))
+    ap_sock.settimeout(0.01)
+    transport = open_transport(f"udp:127.0.0.1:{ap_sock.getsockname()[1]}")
+    bridge = MavlinkBridge(transport, **DATUM)
+    rx = mav2.MAVLink(None)
+    received: list = []
+    peer = None
+
+    def pump():
+        nonlocal peer
+        while True:
+            try:
+                data, peer = ap_sock.recvfrom(65535)
+            except TimeoutError:
+                return
+            received.extend(rx.parse_buffer(data) or [])
+
+    def names():
+        return [m.get_type() for m in received]
+
+    caplog.set_level(logging.WARNING, logger="vispos.bridges.mavlink")
+    try:
+        t = 0.0
+        for _ in range(40):  # 4 s of 10 Hz frames, no answer yet
+            bridge.tick(t)
+            bridge.send_estimate(estimate(t_s=1000.0 + t))
+            t += 0.1
+        deadline = time.monotonic() + 5.0
+        while names().count("VISION_POSITION_ESTIMATE") < 40 and time.monotonic() < deadline:
+            pump()
+        assert names().count("SET_GPS_GLOBAL_ORIGIN") == 4  # resent each second
+        assert names().count("HEARTBEAT") == 4
+        origin = next(m for m in received if m.get_type() == "SET_GPS_GLOBAL_ORIGIN")
+        answers = [
+            ap.heartbeat_encode(mav2.MAV_TYPE_SURFACE_BOAT, mav2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                0, 0, mav2.MAV_STATE_ACTIVE).pack(ap),
+            ap.attitude_encode(123456, 0.01, -0.02, 1.5, 0.001, 0.002, 0.03).pack(ap),
+            bytes(np.random.default_rng(5).integers(0, 256, 300, dtype=np.uint8)),
+            ap.gps_global_origin_encode(origin.latitude, origin.longitude, origin.altitude,
+                                        origin.time_usec).pack(ap),
+        ]
+        for a in answers:
+            ap_sock.sendto(a, peer)
+        deadline = time.monotonic() + 5.0
+        while not bridge.origin_confirmed and time.monotonic() < deadline:
+            bridge.tick(t)
+            time.sleep(0.001)
+        assert bridge.origin_confirmed
+        assert bridge.autopilot_type == MAV_AUTOPILOT_ARDUPILOTMEGA
+        assert bridge.autopilot_heartbeat_s == pytest.approx(t)
+        att = bridge.attitude
+        assert (att.time_boot_ms, att.yaw_rad) == (123456, pytest.approx(1.5))
+        assert bridge.attitude_age_s(t + 0.25) == pytest.approx(0.25)
+        assert bridge.bad_packets >= 1
+        assert sum("undecodable" in r.getMessage() for r in caplog.records) == 1
+        assert not [r for r in caplog.records if "differs from our datum" in r.getMessage()]
+        origins = bridge.origins_sent
+        received.clear()
+        for _ in range(30):  # 3 s more, then lost: no origin, no pose
+            t += 0.1
+            bridge.tick(t)
+            bridge.send_estimate(estimate(t_s=1000.0 + t, status="lost"))
+        deadline = time.monotonic() + 2.0
+        while names().count("HEARTBEAT") < 3 and time.monotonic() < deadline:
+            pump()
+        assert bridge.origins_sent == origins
+        assert set(names()) == {"HEARTBEAT", "STATUSTEXT"}
+        assert names().count("STATUSTEXT") == 1
+    finally:
+        transport.close()
+        ap_sock.close()
+
+
+def test_garbage_and_other_systems_on_the_input_are_ignored():
+    mav2, ap = _autopilot()
+    other = mav2.MAVLink(None, srcSystem=7, srcComponent=1)
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM)
+    origin = ap.gps_global_origin_encode(1, 2, 3).pack(ap)
+    transport.feed(other.gps_global_origin_encode(1, 2, 3).pack(other))  # not our autopilot
+    transport.feed(b"\xfd\x09garbage" * 20)
+    transport.feed(origin[:10])  # split across reads
+    transport.feed(origin[10:])
+    bridge.tick(0.0)
+    assert bridge.bad_packets >= 1
+    assert bridge.origin_confirmed and bridge.autopilot_origin == (1, 2, 3)

@@ -124,7 +124,9 @@ def _make_mavlink(cfg, args):
         raise VisposError(f"outputs.mavlink.url: {exc}") from None
     return MavlinkBridge(transport, cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m,
                          system_id=cfg.outputs.mavlink.system_id,
-                         component_id=cfg.outputs.mavlink.component_id), url
+                         component_id=cfg.outputs.mavlink.component_id,
+                         target_system=cfg.outputs.mavlink.target_system,
+                         profile=cfg.outputs.mavlink.profile), url
 
 
 def _make_nmea(cfg, args):
@@ -204,8 +206,9 @@ def _cmd_run(args) -> int:
     for ev in result.events[:20]:
         print(f"  {ev}")
     if bridge is not None:
-        print(f"MAVLink to {url}: {result.mavlink_sent} VISION_POSITION_ESTIMATE sent, "
-              f"{result.mavlink_suppressed} withheld (status not ok)")
+        also = f" with {', '.join(bridge.messages[1:])}" if len(bridge.messages) > 1 else ""
+        print(f"MAVLink to {url}: {result.mavlink_sent} {bridge.messages[0]} sent{also}, "
+              f"{result.mavlink_suppressed} withheld (status not ok); profile {bridge.profile}")
     if nmea_bridge is not None:
         print(f"NMEA to {nmea_url}: {nmea_bridge.sent} positions sent "
               f"({nmea_bridge.sentences_sent} sentences), "

@@ -171,6 +171,8 @@ class MavlinkOutput(_Model):
     url: str = "udp:127.0.0.1:14550"
     system_id: int = Field(1, ge=1, le=255)
     component_id: int = Field(197, ge=1, le=255)
+    target_system: int = Field(1, ge=1, le=255)
+    profile: Literal["ardupilot", "px4"] = "ardupilot"
 
 
 NmeaSentence = Literal["GGA", "RMC", "VTG", "HDT", "GST", "ZDA"]
