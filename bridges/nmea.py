@@ -117,24 +117,25 @@ def frame_sentence(body: str) -> str:
 # -- field formatting -------------------------------------------------------------
 
 
+def _format_dm(value_deg: float, deg_digits: int, hemispheres: str) -> tuple[str, str]:
+    """|degrees| -> (``D..DMM.mmmmmmm``, hemisphere letter) with 1e-7 minute resolution."""
+    deg, minutes_e7 = divmod(round(abs(value_deg) * _MIN_E7_PER_DEG), _MIN_E7_PER_DEG)
+    text = f"{deg:0{deg_digits}d}{minutes_e7 // 10**7:02d}.{minutes_e7 % 10**7:07d}"
+    return text, hemispheres[0] if value_deg >= 0 else hemispheres[1]
+
+
 def format_lat(lat_deg: float) -> tuple[str, str]:
     """Latitude degrees -> (``DDMM.mmmmmmm``, ``N``/``S``)."""
     if not -90.0 <= lat_deg <= 90.0:
         raise ValueError(f"latitude {lat_deg} outside -90 <= lat <= 90 deg")
-    deg, minutes_e7 = divmod(round(abs(lat_deg) * _MIN_E7_PER_DEG), _MIN_E7_PER_DEG)
-    return f"{deg:02d}{minutes_e7 // 10**7:02d}.{minutes_e7 % 10**7:07d}", (
-        "N" if lat_deg >= 0 else "S"
-    )
+    return _format_dm(lat_deg, 2, "NS")
 
 
 def format_lon(lon_deg: float) -> tuple[str, str]:
     """Longitude degrees -> (``DDDMM.mmmmmmm``, ``E``/``W``)."""
     if not -180.0 <= lon_deg <= 180.0:
         raise ValueError(f"longitude {lon_deg} outside -180 <= lon <= 180 deg")
-    deg, minutes_e7 = divmod(round(abs(lon_deg) * _MIN_E7_PER_DEG), _MIN_E7_PER_DEG)
-    return f"{deg:03d}{minutes_e7 // 10**7:02d}.{minutes_e7 % 10**7:07d}", (
-        "E" if lon_deg >= 0 else "W"
-    )
+    return _format_dm(lon_deg, 3, "EW")
 
 
 def utc_from_capture(t_s: float, utc_offset_s: float = 0.0) -> datetime:
