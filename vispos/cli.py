@@ -16,6 +16,7 @@ from pathlib import Path
 
 from vispos import __version__
 from vispos.errors import VisposError
+from vispos.progress import Progress as _Progress
 
 DEFAULT_SCENARIO = "thesis"
 
@@ -57,7 +58,23 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"built-in scenario name or YAML file (default {DEFAULT_SCENARIO})")
     s.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    for mod in _command_modules():
+        mod.add_parser(sub)
     return p
+
+
+# Commands that live in modules of their own. Each module has
+# ``add_parser(subparsers)``, which calls ``set_defaults(handler=...)`` with a
+# function ``handler(args) -> int`` (exit status). Keep one name per line.
+_COMMAND_MODULES: tuple[str, ...] = (
+)
+
+
+def _command_modules():
+    import importlib
+
+    return [importlib.import_module(name) for name in _COMMAND_MODULES]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_run(args)
         if args.command == "simulate":
             return _cmd_simulate(args)
+        if getattr(args, "handler", None) is not None:
+            return args.handler(args)
     except VisposError as exc:
         print(f"vispos: error: {exc}", file=sys.stderr)
         return 2
@@ -74,41 +93,6 @@ def main(argv: list[str] | None = None) -> int:
         print("vispos: interrupted", file=sys.stderr)
         return 130
     return 1
-
-
-class _Progress:
-    """A rich progress bar on stderr (or nothing with --quiet)."""
-
-    def __init__(self, description: str, total: int | None, quiet: bool):
-        self._p = None
-        if not quiet:
-            from rich.console import Console
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            self._p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                               TimeElapsedColumn(), TimeRemainingColumn(),
-                               console=Console(stderr=True), transient=False)
-            self._task = self._p.add_task(description, total=total)
-
-    def __enter__(self):
-        if self._p is not None:
-            self._p.start()
-        return self
-
-    def advance(self, n: int = 1) -> None:
-        if self._p is not None:
-            self._p.advance(self._task, n)
-
-    def __exit__(self, *exc):
-        if self._p is not None:
-            self._p.stop()
 
 
 def _make_mavlink(cfg, args):
