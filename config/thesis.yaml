@@ -57,6 +57,24 @@ aruco:
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)
 
+# Consistency checks on each frame's raw fixes before the filter (vispos/consistency.py). A fix
+# that fails one is logged and kept out of the filter with a gate record "check <name>: ...".
+#   finite:    every value finite, covariances positive definite
+#   reproj:    RMS reprojection error <= aruco.max_reproj_px
+#   size:      the stereo-triangulated square's side matches the marker's mapped size_m (a decoy
+#              printed at another size, a reflection); fails every fix of that marker in the frame
+#   agree:     mono left, mono right and stereo of one marker agree within their covariances
+#   map:       distances between the markers in view match the map (a phantom copy of an id)
+#   ippe:      the mono pose's two-fold ambiguity is resolved with the multi pose, the stereo
+#              pose or the other camera; when none can, the fix is marked ambiguous (its heading
+#              is then never used to initialise the filter)
+checks:
+  enabled: true                    # default true
+  probability: 0.9999              # default 0.9999; chi-square quantile of the agreement tests
+  size_min_rel_error: 0.05         # default 0.05; size mismatches below this fraction always pass
+  agree_min_error_m: 0.02          # default 0.02 (m); per-marker disagreements below this always pass
+  map_min_error_m: 0.05            # default 0.05 (m); marker-distance errors below this always pass
+
 markers:                           # the surveyed marker map
   - id: 1                          # ArUco id in `aruco.dictionary`
     size_m: 0.2628                 # side of the black square (m)
@@ -94,6 +112,10 @@ filter:
   #   multi:      the frame's multi-marker pose (needs two or more markers in view).
   fuse: per_marker
   gate_probability: 0.9999         # default 0.9999; chi-square gate: fixes with NIS above its quantile are rejected
+  # Per-method gates (default: none, every method uses gate_probability). Keys: stereo, mono
+  # (both cameras), multi; values as gate_probability, e.g. a tighter gate on mono fixes, whose
+  # range comes from the marker's printed size alone:
+  gate_probability_by_method: {}   # e.g. {mono: 0.999, stereo: 0.9999}
   fix_noise_scale: 1.0             # default 1.0; multiplies every fix covariance (tuning knob)
   init_max_pos_sigma_m: 0.5        # default 0.5; only initialise from a fix whose position sigma is below this
   init_wait_for_multi_s: 2.0       # default 2.0; prefer a multi-marker fix for initialisation for this long

@@ -60,6 +60,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from vispos.config import FilterConfig
+from vispos.consistency import check_finite
 from vispos.filters.gating import GateResult, chi2_threshold, gate, nis
 from vispos.geometry import ned_from_body_rpy, wrap_angle
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate
@@ -248,6 +249,18 @@ class NavFilter:
                 gates.append(self._record(f, False, None, None,
                                           f"out_of_order: t {f.t_s:.3f} < filter time {self.t_s:.3f}"))
             return gates, None
+        # consistency checks (vispos/consistency.py) were run by the FixMaker; a fix from a
+        # log is checked for non-finite values again here (hostile input never reaches the EKF)
+        usable = []
+        for f in fixes:
+            why = f.extra.get("check_failed") or check_finite(f)
+            if why:
+                gates.append(self._record(f, False, None, None, f"check {why}"))
+            else:
+                usable.append(f)
+        if len(usable) < len(fixes):
+            fixes = usable
+            order = sorted(range(len(fixes)), key=lambda i: (self._priority.get(fixes[i].method, 9), i))
         if fixes and self.t_first_fix is None:
             self.t_first_fix = t_s
 
@@ -294,12 +307,13 @@ class NavFilter:
                 cov = _coverage(f)
                 z, H, hx, R = self._fix_model(f, x0)
                 y = _residual(z, hx(x0), f.method)
+                p_gate = self._gate_probability(f.method)
                 if cov & used:
                     gates.append(self._record(
-                        f, False, nis(y, H @ P0 @ H.T + R), chi2_threshold(len(z), self.cfg.gate_probability),
+                        f, False, nis(y, H @ P0 @ H.T + R), chi2_threshold(len(z), p_gate),
                         "redundant: its corners are in a fused fix of this frame"))
                     continue
-                g = gate(y, H @ P0 @ H.T + R, self.cfg.gate_probability)
+                g = gate(y, H @ P0 @ H.T + R, p_gate)
                 if not g.accepted:
                     gates.append(self._record(f, False, g.nis, g.threshold, g.reason))
                     continue
@@ -314,6 +328,10 @@ class NavFilter:
         self._check_lockout(t_s, fixes, gates)
         self._predict(t_s)
         return gates, self._estimate(t_s, self._status(t_s))
+
+    def _gate_probability(self, method: str) -> float:
+        by = self.cfg.gate_probability_by_method
+        return by.get("mono" if method.startswith("mono") else method, self.cfg.gate_probability)
 
     def _check_lockout(self, t_s: float, fixes: list[Fix], gates: list[GateRecord]) -> None:
         """Re-initialise when every fix is gated away frame after frame while the fixes
@@ -363,6 +381,10 @@ class NavFilter:
         if self.t_first_fix is None or t_s - self.t_first_fix < self.cfg.init_wait_for_multi_s:
             return None
         for k, f in enumerate(fixes):
+            # a mono heading the checks could not disambiguate (IPPE), or a marker whose
+            # distance to another disagrees with the map, never starts a track
+            if f.extra.get("ippe") == "ambiguous" or f.extra.get("map_conflict"):
+                continue
             if (f.method != "multi" and f.p_ned_m is not None and f.yaw_rad is not None
                     and np.linalg.eigvalsh(f.cov_ned_m2[:2, :2]).max() < limit2):
                 return k

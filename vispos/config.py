@@ -120,6 +120,16 @@ class ArucoConfig(_Model):
     min_marker_px: float = Field(12.0, ge=4.0)
 
 
+class ChecksConfig(_Model):
+    """Consistency checks on the raw fixes of each frame, before the filter (vispos/consistency.py)."""
+
+    enabled: bool = True
+    probability: float = Field(0.9999, gt=0.5, lt=1.0)
+    size_min_rel_error: float = Field(0.05, ge=0.0, le=1.0)
+    agree_min_error_m: float = Field(0.02, ge=0.0)
+    map_min_error_m: float = Field(0.05, ge=0.0)
+
+
 class MarkerConfig(_Model):
     id: int = Field(ge=0)
     size_m: float = Field(gt=0.0, le=10.0)
@@ -151,6 +161,9 @@ class FilterConfig(_Model):
     compass_sigma_rad: float = Field(0.1, gt=0.0)
     fuse: Literal["per_marker", "multi"] = "per_marker"
     gate_probability: float = Field(0.9999, gt=0.5, lt=1.0)
+    # per-method overrides of gate_probability ("mono" covers mono_left and mono_right)
+    gate_probability_by_method: dict[Literal["stereo", "mono", "multi"],
+                                     Annotated[float, Field(gt=0.5, lt=1.0)]] = {}
     fix_noise_scale: float = Field(1.0, gt=0.0)
     init_max_pos_sigma_m: float = Field(0.5, gt=0.0)
     init_wait_for_multi_s: float = Field(2.0, ge=0.0)
@@ -201,6 +214,7 @@ class Config(_Model):
     stereo: StereoConfig | None = None
     mount: MountConfig
     aruco: ArucoConfig = ArucoConfig()
+    checks: ChecksConfig = ChecksConfig()
     markers: Annotated[list[MarkerConfig], Field(min_length=1)]
     datum: DatumConfig
     filter: FilterConfig = FilterConfig()
@@ -211,6 +225,11 @@ class Config(_Model):
         ids = [m.id for m in self.markers]
         if len(set(ids)) != len(ids):
             raise ValueError(f"markers: ids must be unique, got {ids}")
+        n_dict = _dictionary_size(self.aruco.dictionary)
+        outside = [i for i in ids if not 0 <= i < n_dict]
+        if outside:
+            raise ValueError(f"markers: ids {outside} are outside aruco.dictionary "
+                             f"{self.aruco.dictionary} (allowed 0..{n_dict - 1})")
         if self.cameras.right is not None and self.stereo is None:
             raise ValueError("stereo: required when cameras.right is given")
         return self
@@ -218,6 +237,14 @@ class Config(_Model):
     @property
     def is_stereo(self) -> bool:
         return self.cameras.right is not None
+
+
+def _dictionary_size(name: str) -> int:
+    """Number of ids in an OpenCV predefined ArUco dictionary."""
+    import cv2
+
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
+    return int(d.bytesList.shape[0])
 
 
 def format_validation_error(err: ValidationError, what: str, source: str) -> str:

@@ -35,6 +35,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vispos.consistency import (
+    CheckSettings,
+    check_agreement,
+    check_finite,
+    check_map,
+    check_reproj,
+    check_size,
+    square_side,
+)
 from vispos.geometry import (
     CameraGeometry,
     Rig,
@@ -75,21 +84,34 @@ class FixStats:
 class FixMaker:
     """Turns one frame's observations into Fixes (pure maths, keeps counters only)."""
 
-    def __init__(self, rig: Rig, settings: FixSettings):
+    def __init__(self, rig: Rig, settings: FixSettings, checks: CheckSettings | None = None):
         self.rig = rig
         self.s = settings
+        self.checks = checks if checks is not None else CheckSettings(
+            max_reproj_px=settings.max_reproj_px)
         self.stats = FixStats()
+        self._ippe: dict[int, tuple] = {}
+        self._stereo_R: dict[int, np.ndarray] = {}
 
     # -- public -----------------------------------------------------------------
     def frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
                     t_left_s: float, t_right_s: float | None,
                     frame_index: int | None = None) -> list[Fix]:
-        """All fixes of one frame: multi (if >= 2 markers), stereo, mono, in that order."""
+        """All fixes of one frame: multi (if >= 2 markers), stereo, mono, in that order.
+
+        Fixes that fail a consistency check (vispos/consistency.py) are returned too,
+        with the reason in ``extra["check_failed"]``: they are logged, never fused.
+        """
+        c = self.checks
         skew = None if t_right_s is None else float(t_right_s - t_left_s)
         paired = skew is not None and abs(skew) <= self.s.max_skew_s
+        unpaired_reason = None
         if skew is not None and not paired and obs_right:
             self.stats.skewed_pairs += 1
+            unpaired_reason = (f"stereo skew {abs(skew) * 1e3:.1f} ms > "
+                               f"{self.s.max_skew_s * 1e3:.1f} ms: pair not triangulated")
 
+        self._ippe: dict[int, tuple] = {}
         monos: list[Fix] = []
         for cam, obs in ((self.rig.left, obs_left), (self.rig.right, obs_right)):
             if cam is None:
@@ -97,9 +119,12 @@ class FixMaker:
             for o in obs:
                 f = self.mono_fix(cam, o, frame_index)
                 if f is not None:
+                    if unpaired_reason is not None:
+                        f.extra["unpaired"] = unpaired_reason
                     monos.append(f)
 
         stereos: list[Fix] = []
+        self._stereo_R: dict[int, np.ndarray] = {}
         if paired and self.rig.right is not None:
             right_by_id = {o.marker_id: o for o in obs_right}
             for o in obs_left:
@@ -109,26 +134,163 @@ class FixMaker:
                     if f is not None:
                         stereos.append(f)
 
+        per_marker = stereos + monos
+        failed: dict[int, str] = {}  # index into per_marker -> reason
+        conflict: set[tuple[float, int]] = set()  # (t_s, marker id) in a map conflict
+        if c.enabled:
+            failed = self._check_per_marker(per_marker)
+            conflict = self._check_map(per_marker, failed)
+        # observations the multi solve may use: not in a failed fix's corners
+        bad_obs = set()
+        for i, why in failed.items():
+            f = per_marker[i]
+            cams = ("left", "right") if f.method == "stereo" or why.startswith(("size", "map")) \
+                else (f.method.removeprefix("mono_"),)
+            bad_obs |= {(cam, f.marker_id) for cam in cams}
+        bad_obs |= {(cam, mid) for _, mid in conflict for cam in ("left", "right")}
+
         multis: list[Fix] = []
         groups = [(obs_left + obs_right, t_left_s)] if paired else \
             [(obs_left, t_left_s), (obs_right, t_right_s)]
         for obs, t in groups:
+            obs = [o for o in obs if (o.camera, o.marker_id) not in bad_obs]
             if len({o.marker_id for o in obs}) >= 2:
                 f = self.multi_fix(obs, t, frame_index, skew if paired else None)
                 if f is not None:
                     multis.append(f)
+        multi_failed: dict[int, str] = {}
+        if c.enabled:
+            for k, f in enumerate(multis):
+                why = check_finite(f) or check_reproj(f, c.max_reproj_px)
+                if why is not None:
+                    multi_failed[k] = why
 
         # Per-marker p_ned_m uses the multi attitude when there is one.
+        good_multi = [f for k, f in enumerate(multis) if k not in multi_failed]
+        if good_multi:
+            R_nb = ned_from_body_rpy(*good_multi[0].rpy_rad)
+            yaw_var = float(good_multi[0].cov_pose[5, 5])
+            per_marker = [self._with_ned(f, R_nb, yaw_var) for f in per_marker]
+        n_st = len(stereos)
+        monos = [self._disambiguate(f, good_multi, per_marker[:n_st], monos_all=per_marker[n_st:])
+                 for f in per_marker[n_st:]]
+        per_marker = per_marker[:n_st] + monos
+        for i, f in enumerate(per_marker):
+            if (f.t_s, f.marker_id) in conflict:
+                f.extra["map_conflict"] = True
+            if i in failed:
+                f.extra["check_failed"] = failed[i]
+        for k, why in multi_failed.items():
+            multis[k].extra["check_failed"] = why
+        return multis + per_marker
+
+    # -- consistency checks ---------------------------------------------------------
+    def _check_per_marker(self, fixes: list[Fix]) -> dict[int, str]:
+        c = self.checks
+        failed: dict[int, str] = {}
+        for i, f in enumerate(fixes):
+            why = check_finite(f) or check_reproj(f, c.max_reproj_px)
+            if why is not None:
+                failed[i] = why
+        # size: a stereo square of the wrong size fails every fix of its marker and time
+        for i, f in enumerate(fixes):
+            if f.method != "stereo" or i in failed:
+                continue
+            why = check_size(f.extra["side_m"], f.extra["side_sigma_m"],
+                             self.rig.markers[f.marker_id].size_m, c)
+            if why is not None:
+                for j, g in enumerate(fixes):
+                    if g.marker_id == f.marker_id and abs(g.t_s - f.t_s) < 1e-9:
+                        failed.setdefault(j, why)
+        # agreement of the fixes of one marker at one capture time
+        by_key: dict[tuple[float, int], list[int]] = {}
+        for i, f in enumerate(fixes):
+            if i not in failed:
+                by_key.setdefault((f.t_s, f.marker_id), []).append(i)
+        for idx in by_key.values():
+            if len(idx) >= 2:
+                for i, why in check_agreement(fixes, idx, c).items():
+                    failed.setdefault(i, why)
+        return failed
+
+    def _check_map(self, fixes: list[Fix], failed: dict[int, str]) -> set[tuple[float, int]]:
+        """Marker-to-marker distances against the map, per capture time; marks failures in
+        ``failed`` and returns the (t_s, id) in conflict."""
+        conflict: set[tuple[float, int]] = set()
+        by_t: dict[float, dict[int, Fix]] = {}
+        for i, f in enumerate(fixes):
+            if i in failed:
+                continue
+            cur = by_t.setdefault(f.t_s, {}).get(f.marker_id)
+            # the best fix of the marker represents it: stereo, else the tighter mono
+            if cur is None or np.trace(f.cov_body_m2) < np.trace(cur.cov_body_m2):
+                by_t[f.t_s][f.marker_id] = f
+        centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
+        for t, reps in by_t.items():
+            bad, conf = check_map({i: (f.p_marker_body_m, f.cov_body_m2) for i, f in reps.items()},
+                                  centres, self.checks)
+            conflict |= {(t, i) for i in conf}
+            for j, g in enumerate(fixes):
+                if abs(g.t_s - t) < 1e-9 and g.marker_id in bad:
+                    failed.setdefault(j, bad[g.marker_id])
+        return conflict
+
+    # -- IPPE ambiguity -------------------------------------------------------------
+    def _disambiguate(self, f: Fix, multis: list[Fix], stereos: list[Fix],
+                      monos_all: list[Fix]) -> Fix:
+        """Pick the IPPE solution that agrees with the multi pose, the stereo pose or the
+        other camera; never by the lower reprojection error alone (BRIEF: heading flips)."""
+        sols = self._ippe.get(_key(f))
+        if sols is None:
+            return f
+        cam, o, R_sols = sols
+        if len(R_sols) < 2:
+            f.extra["ippe"] = "unique"
+            return f
+        ref, how = None, None
+        same_t = [m for m in multis if abs(m.t_s - f.t_s) < 1e-9]
+        if same_t:
+            ref, how = ned_from_body_rpy(*same_t[0].rpy_rad), "multi"
+        else:
+            st = [s_ for s_ in stereos if s_.marker_id == f.marker_id and _key(s_) in self._stereo_R
+                  and abs(s_.t_s - f.t_s) < 1e-9]
+            if st:
+                ref, how = self._stereo_R[_key(st[0])], "stereo"
+        if ref is None:
+            other = [g for g in monos_all if g is not f and g.marker_id == f.marker_id
+                     and abs(g.t_s - f.t_s) < 1e-9 and _key(g) in self._ippe]
+            if other:
+                R_other = self._ippe[_key(other[0])][2]
+                # the solution pair that agrees best picks this camera's solution
+                angs = [[_angle(Ra, Rb) for Rb in R_other] for Ra in R_sols]
+                k = int(np.argmin([min(a) for a in angs]))
+                best, second = sorted(min(a) for a in angs)[:2]
+                if second > 2.0 * best + np.deg2rad(2.0):
+                    how, ref = "other_camera", R_sols[k]
+        if ref is None:
+            spread = _angle(R_sols[0], R_sols[1])
+            f.extra["ippe"] = "ambiguous" if spread > np.deg2rad(5.0) else "unique"
+            return f
+        k = int(np.argmin([_angle(R, ref) for R in R_sols]))
+        if k == 0:
+            f.extra["ippe"] = how
+            return f
+        g = self.mono_fix(cam, o, f.frame_index, solution=1)
+        if g is None:
+            f.extra["ippe"] = "ambiguous"
+            return f
+        g.extra.update({k_: v for k_, v in f.extra.items() if k_ not in g.extra})
+        g.extra["ippe"] = how
+        g.extra["ippe_flipped"] = True
         if multis:
-            R_nb = ned_from_body_rpy(*multis[0].rpy_rad)
-            yaw_var = float(multis[0].cov_pose[5, 5])
-            monos = [self._with_ned(f, R_nb, yaw_var) for f in monos]
-            stereos = [self._with_ned(f, R_nb, yaw_var) for f in stereos]
-        return multis + stereos + monos
+            g = self._with_ned(g, ned_from_body_rpy(*multis[0].rpy_rad), float(multis[0].cov_pose[5, 5]))
+        return g
 
     # -- mono -------------------------------------------------------------------
     def mono_fix(self, cam: CameraGeometry, o: MarkerObservation,
-                 frame_index: int | None) -> Fix | None:
+                 frame_index: int | None, solution: int = 0) -> Fix | None:
+        """IPPE fix of one observation; ``solution`` picks which of the two poses (0: the
+        lower reprojection error). A large reprojection error is left to the checks."""
         m = self.rig.markers[o.marker_id]
         obj = marker_corners_local(m.size_m)
         img = o.corners_px.reshape(-1, 1, 2).astype(np.float64)
@@ -137,11 +299,14 @@ class FixMaker:
         if n == 0:
             self.stats.dropped_degenerate += 1
             return None
-        rvec, tvec = rvecs[0].ravel(), tvecs[0].ravel()
-        reproj = float(np.asarray(errs).ravel()[0])
-        if not np.isfinite(reproj) or reproj > self.s.max_reproj_px or tvec[2] <= 0:
-            self.stats.dropped_reproj += 1
+        solution = min(solution, n - 1)
+        rvec, tvec = rvecs[solution].ravel(), tvecs[solution].ravel()
+        reproj = float(np.asarray(errs).ravel()[solution])
+        if not np.isfinite(reproj) or tvec[2] <= 0:
+            self.stats.dropped_degenerate += 1
             return None
+        if reproj > self.s.max_reproj_px:
+            self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
         _, J = cv2.projectPoints(obj, rvec, tvec, cam.K, cam.D)
         sigma = self.s.sigma_px(o)
         cov6 = _gn_covariance(J[:, :6], sigma)
@@ -167,13 +332,16 @@ class FixMaker:
         extra = {"camera": cam.name, "corners_px": o.corners_px.round(3).tolist(),
                  "corner_sigma_px": sigma}
         if n > 1:
-            extra["ippe_alt_yaw_rad"] = float(rpy_from_ned_from_body(body_att(rvecs[1].ravel()))[2])
-            extra["ippe_alt_reproj_px"] = float(np.asarray(errs).ravel()[1])
+            alt = 1 - solution
+            extra["ippe_alt_yaw_rad"] = float(rpy_from_ned_from_body(body_att(rvecs[alt].ravel()))[2])
+            extra["ippe_alt_reproj_px"] = float(np.asarray(errs).ravel()[alt])
         f = Fix(t_s=o.t_s, marker_id=o.marker_id, method=f"mono_{cam.name}",
                 p_marker_body_m=p_body, cov_body_m2=cov_body, p_ned_m=None, cov_ned_m2=None,
                 yaw_rad=yaw, yaw_var_rad2=yaw_var, range_m=float(np.linalg.norm(tvec)),
                 reproj_px=reproj, frame_index=frame_index, extra=extra)
-        return self._with_ned(f, R_nb, yaw_var)
+        f = self._with_ned(f, R_nb, yaw_var)
+        self._ippe[_key(f)] = (cam, o, [body_att(rv.ravel()) for rv in rvecs[:n]])
+        return f
 
     # -- stereo -----------------------------------------------------------------
     def stereo_fix(self, ol: MarkerObservation, orr: MarkerObservation, skew_s: float,
@@ -193,8 +361,7 @@ class FixMaker:
         reproj = float(np.sqrt(np.mean(np.concatenate([
             np.sum((pl - ol.corners_px) ** 2, axis=1), np.sum((pr - orr.corners_px) ** 2, axis=1)]))))
         if reproj > self.s.max_reproj_px:
-            self.stats.dropped_reproj += 1
-            return None
+            self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
         # Corner covariances from the triangulation Jacobian (d X_i / d [ul vl ur vr]_i).
         Jc = self._triangulation_jacobian(ol.corners_px, orr.corners_px, X)
         sig_l, sig_r = self.s.sigma_px(ol), self.s.sigma_px(orr)
@@ -211,14 +378,17 @@ class FixMaker:
         # the depth noise of its ends (informational, not fused)
         edge = np.linalg.norm(X[1] - X[0])
         yaw_var = float(2.0 * np.trace(cov_corners.mean(axis=0)) / max(edge, 1e-6) ** 2)
+        side_m, side_sigma_m = square_side(X, cov_corners)
         extra = {"corners_left_px": ol.corners_px.round(3).tolist(),
                  "corners_right_px": orr.corners_px.round(3).tolist(),
-                 "corner_sigma_px": [sig_l, sig_r]}
+                 "corner_sigma_px": [sig_l, sig_r], "side_m": side_m, "side_sigma_m": side_sigma_m}
         f = Fix(t_s=ol.t_s, marker_id=ol.marker_id, method="stereo", p_marker_body_m=p_body,
                 cov_body_m2=cov_body, p_ned_m=None, cov_ned_m2=None, yaw_rad=yaw,
                 yaw_var_rad2=yaw_var, range_m=float(np.linalg.norm(centre)), reproj_px=reproj,
                 frame_index=frame_index, skew_s=skew_s, extra=extra)
-        return self._with_ned(f, R_nb, yaw_var)
+        f = self._with_ned(f, R_nb, yaw_var)
+        self._stereo_R[_key(f)] = R_nb
+        return f
 
     def _triangulate(self, pl: np.ndarray, pr: np.ndarray) -> np.ndarray:
         L, R = self.rig.left, self.rig.right
@@ -274,8 +444,7 @@ class FixMaker:
             return None
         reproj = float(np.sqrt(np.mean((r * sigmas).reshape(-1, 2) ** 2 @ np.ones(2))))
         if reproj > self.s.max_reproj_px:
-            self.stats.dropped_reproj += 1
-            return None
+            self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
         cov = _gn_covariance(J, 1.0)
         if cov is None:
             self.stats.dropped_degenerate += 1
@@ -334,6 +503,16 @@ class FixMaker:
         return Fix(f.t_s, f.marker_id, f.method, f.p_marker_body_m, f.cov_body_m2, p_ned, cov,
                    f.yaw_rad, f.yaw_var_rad2, f.range_m, f.reproj_px, f.frame_index, f.rpy_rad,
                    f.cov_pose, f.skew_s, f.extra)
+
+
+def _key(f: Fix) -> tuple:
+    return (f.method, f.marker_id, f.t_s)
+
+
+def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Angle (rad) of the rotation between two rotation matrices."""
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 def _project(p_cam: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:

@@ -10,7 +10,10 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from vispos.config import Config
+from vispos.consistency import CheckSettings
 from vispos.detection import MarkerDetector
 from vispos.fixes import FixMaker, FixSettings
 from vispos.geometry import Rig
@@ -67,7 +70,10 @@ class Pipeline:
             corner_sigma_px=cfg.aruco.corner_sigma_px, max_reproj_px=cfg.aruco.max_reproj_px,
             corner_noise=cfg.aruco.corner_noise, edge_noise_scale=cfg.aruco.edge_noise_scale,
             corner_sigma_min_px=cfg.aruco.corner_sigma_min_px,
-            max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0))
+            max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0), CheckSettings(
+            enabled=cfg.checks.enabled, probability=cfg.checks.probability,
+            max_reproj_px=cfg.aruco.max_reproj_px, size_min_rel_error=cfg.checks.size_min_rel_error,
+            agree_min_error_m=cfg.checks.agree_min_error_m, map_min_error_m=cfg.checks.map_min_error_m))
         self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()}, cfg.filter)
         self.mavlink = mavlink
         self.outputs = [(o, "mavlink" if o is mavlink else getattr(o, "name", type(o).__name__))
@@ -80,6 +86,7 @@ class Pipeline:
             self._nav_log = JsonlWriter(out_dir / "filtered.jsonl")
         self.result = RunResult()
         self._last_status: str | None = None
+        self._skewed = False  # in a run of skewed pairs (one event per run, not per frame)
 
     def run(self, frames: Iterable[StereoFrame], attitude: list[AttitudeSample] | None = None,
             progress: Callable[[int], None] | None = None) -> RunResult:
@@ -109,11 +116,12 @@ class Pipeline:
         """Process one frame; returns the estimate written for it (or None)."""
         r = self.result
         r.frames += 1
-        if frame.error is not None or frame.left is None:
+        error = frame.error or self._frame_problem(frame)
+        if error is not None:
             r.bad_frames += 1
-            reason = (frame.error or "no left image").split(":")[0]
+            reason = error.split(":")[0]
             r.bad_frame_reasons[reason] = r.bad_frame_reasons.get(reason, 0) + 1
-            r.events.append(f"frame {frame.index} skipped: {frame.error or 'no left image'}")
+            r.events.append(f"frame {frame.index} skipped: {error}")
             return None
         obs_l = self.detector.detect(frame.left, frame.t_left_s, "left")
         obs_r = []
@@ -122,6 +130,10 @@ class Pipeline:
             t_right = frame.t_right_s
             obs_r = self.detector.detect(frame.right, t_right, "right")
         fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
+        unpaired = next((f.extra["unpaired"] for f in fixes if "unpaired" in f.extra), None)
+        if unpaired is not None and not self._skewed:
+            r.events.append(f"frame {frame.index}: {unpaired} (mono fixes only)")
+        self._skewed = unpaired is not None
         gates, est = self.filter.process_frame(frame.t_s, fixes)
         r.events.extend(self.filter.events)
         self.filter.events.clear()
@@ -147,6 +159,28 @@ class Pipeline:
                 counts = r.sent_by_output if output.send_estimate(est) else r.withheld_by_output
                 counts[name] = counts.get(name, 0) + 1
         return est
+
+    def _frame_problem(self, frame: StereoFrame) -> str | None:
+        """Why a frame's images cannot be used (wrong size, type or layout), or None."""
+        if not np.isfinite(frame.t_left_s):
+            return "bad timestamp: non-finite left capture time"
+        for name, img, cam in (("left", frame.left, self.rig.left), ("right", frame.right, self.rig.right)):
+            if img is None:
+                if name == "left":
+                    return "no left image"
+                continue
+            if cam is None:
+                continue
+            if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 2:
+                what = (f"{img.dtype} {img.ndim}-D" if isinstance(img, np.ndarray) else type(img).__name__)
+                return f"bad image type: {name} is {what}, expected 8-bit grayscale (H x W uint8)"
+            w, h = cam.size_px
+            if img.shape != (h, w):
+                return (f"bad image size: {name} is {img.shape[1]}x{img.shape[0]}, "
+                        f"calibrated {w}x{h}")
+        if frame.t_right_s is not None and not np.isfinite(frame.t_right_s):
+            return "bad timestamp: non-finite right capture time"
+        return None
 
     def close(self) -> None:
         for log in (self._fix_log, self._nav_log):

@@ -1,0 +1,189 @@
+"""Consistency checks on one frame's raw fixes, before the filter sees them.
+
+Pure maths on arrays and Fix records (no clocks, no logging). Each check
+returns reasons, keyed by the index of the fix in the frame's list; the
+FixMaker writes a failing fix's reason into ``fix.extra["check_failed"]``, the
+filter keeps such a fix out and logs a gate record ``"check <reason>"``.
+
+The checks, in the order they run (names as they appear in the records):
+
+``finite``  every number of the fix finite, covariances symmetric positive
+            definite (a hostile or corrupt fix never reaches the filter).
+``reproj``  RMS reprojection error at most ``max_reproj_px``.
+``size``    the stereo-triangulated square's mean side against the marker's
+            mapped ``size_m``, within its propagated sigma (chi-square 1 dof at
+            ``probability``) or within ``size_min_rel_error``. A decoy printed
+            at another size, or a reflection, fails; the failure applies to
+            every fix of that marker in the frame (the mono fixes assume the
+            mapped size, so they are wrong too).
+``agree``   mono left, mono right and stereo of one marker at one capture time
+            agree in the body frame (chi-square 3 dof on the difference with
+            the sum of the covariances, which overstates it: the fixes share
+            corners, so this errs towards passing). A fix that disagrees with
+            the others while they agree fails; two that disagree both fail.
+``map``     distances between the markers in view against the map (rotation
+            free, so no attitude is needed). The markers in every largest
+            mutually consistent set pass; markers in none fail; markers in some
+            but not all (two markers that disagree, nothing else to ask) are
+            marked ``map_conflict``: not failed, but never used to initialise.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from vispos.filters.gating import chi2_threshold
+from vispos.records import Fix
+
+
+@dataclass(frozen=True, slots=True)
+class CheckSettings:
+    enabled: bool = True
+    probability: float = 0.9999
+    max_reproj_px: float = 2.0
+    size_min_rel_error: float = 0.05
+    agree_min_error_m: float = 0.02
+    map_min_error_m: float = 0.05
+
+
+def check_finite(f: Fix) -> str | None:
+    """Reason the fix holds a non-finite number or a non-PD covariance, else None."""
+    for name in ("p_marker_body_m", "cov_body_m2", "p_ned_m", "cov_ned_m2", "rpy_rad", "cov_pose"):
+        v = getattr(f, name)
+        if v is not None and not np.all(np.isfinite(np.asarray(v, float))):
+            return f"finite: non-finite {name}"
+    for name in ("t_s", "range_m", "reproj_px", "yaw_rad", "yaw_var_rad2"):
+        v = getattr(f, name)
+        if v is not None and not np.isfinite(v):
+            return f"finite: non-finite {name}"
+    for name in ("cov_body_m2", "cov_ned_m2", "cov_pose"):
+        c = getattr(f, name)
+        if c is None:
+            continue
+        c = np.asarray(c, float)
+        if c.ndim != 2 or c.shape[0] != c.shape[1] or not np.allclose(c, c.T, rtol=1e-6, atol=1e-15):
+            return f"finite: {name} not a symmetric matrix"
+        if np.linalg.eigvalsh(c).min() <= 0.0:
+            return f"finite: {name} not positive definite"
+    if f.yaw_var_rad2 is not None and f.yaw_var_rad2 < 0:
+        return "finite: negative yaw_var_rad2"
+    return None
+
+
+def check_reproj(f: Fix, max_reproj_px: float) -> str | None:
+    if f.reproj_px > max_reproj_px:
+        return f"reproj: {f.reproj_px:.2f} px > {max_reproj_px:.2f} px"
+    return None
+
+
+def square_side(corners_m: np.ndarray, cov_corners_m2: np.ndarray) -> tuple[float, float]:
+    """Mean side (m) of a triangulated square (4x3 corners, any frame) and its 1-sigma (m).
+
+    ``cov_corners_m2``: (4, 3, 3), the corners' covariances (independent corners).
+    """
+    X = np.asarray(corners_m, float)
+    nxt = np.roll(X, -1, axis=0)
+    d = nxt - X
+    lengths = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(lengths, 1e-12)[:, None]
+    # d mean / d X_j = (u_{j-1} - u_j) / 4
+    g = (np.roll(u, 1, axis=0) - u) / 4.0
+    var = float(np.einsum("ni,nij,nj->", g, cov_corners_m2, g))
+    return float(lengths.mean()), float(np.sqrt(max(var, 0.0)))
+
+
+def check_size(side_m: float, sigma_m: float, size_m: float, s: CheckSettings) -> str | None:
+    err = side_m - size_m
+    if abs(err) <= s.size_min_rel_error * size_m:
+        return None
+    z2 = err * err / max(sigma_m * sigma_m, 1e-18)
+    if z2 > chi2_threshold(1, s.probability):
+        return (f"size: marker measures {side_m:.3f} m, map {size_m:.3f} m "
+                f"({np.sqrt(z2):.1f} sigma)")
+    return None
+
+
+def _disagreement(a: Fix, b: Fix, thr: float, min_err_m: float) -> float | None:
+    """Mahalanobis d2 of two per-marker fixes' body vectors if they disagree, else None."""
+    d = a.p_marker_body_m - b.p_marker_body_m
+    if np.linalg.norm(d) <= min_err_m:
+        return None
+    S = a.cov_body_m2 + b.cov_body_m2
+    d2 = float(d @ np.linalg.solve(S, d))
+    return d2 if d2 > thr else None
+
+
+def check_agreement(fixes: list[Fix], idx: list[int], s: CheckSettings) -> dict[int, str]:
+    """Reasons for the per-marker fixes ``fixes[i] for i in idx`` (one marker, one time) that
+    disagree with the others."""
+    thr = chi2_threshold(3, s.probability)
+    bad: dict[int, list[tuple[int, float]]] = {i: [] for i in idx}
+    for i, j in itertools.combinations(idx, 2):
+        d2 = _disagreement(fixes[i], fixes[j], thr, s.agree_min_error_m)
+        if d2 is not None:
+            bad[i].append((j, d2))
+            bad[j].append((i, d2))
+    out: dict[int, str] = {}
+    for i in idx:
+        others = [j for j in idx if j != i]
+        if not bad[i]:
+            continue
+        against = {j for j, _ in bad[i]}
+        # fails when it disagrees with every other, or when the others agree with each other
+        rest_agree = all(not any(k == j2 for k, _ in bad[j1])
+                         for j1, j2 in itertools.combinations(others, 2))
+        if against == set(others) or rest_agree:
+            j, d2 = max(bad[i], key=lambda t: t[1])
+            dist = float(np.linalg.norm(fixes[i].p_marker_body_m - fixes[j].p_marker_body_m))
+            out[i] = (f"agree: {fixes[i].method} differs from {fixes[j].method} of marker "
+                      f"{fixes[i].marker_id} by {dist:.3f} m (d2 {d2:.1f} > {thr:.1f})")
+    return out
+
+
+def check_map(positions: dict[int, tuple[np.ndarray, np.ndarray]],
+              centres_ned_m: dict[int, np.ndarray], s: CheckSettings
+              ) -> tuple[dict[int, str], set[int]]:
+    """Map-geometry check of one capture time.
+
+    ``positions``: marker id -> (centre in body frame (m), its 3x3 covariance).
+    Returns (marker id -> reason for markers that fail, ids in conflict).
+    """
+    ids = sorted(positions)
+    if len(ids) < 2:
+        return {}, set()
+    thr = chi2_threshold(1, s.probability)
+    ok_pair: dict[tuple[int, int], bool] = {}
+    detail: dict[tuple[int, int], str] = {}
+    for a, b in itertools.combinations(ids, 2):
+        pa, ca = positions[a]
+        pb, cb = positions[b]
+        d = pa - pb
+        dist = float(np.linalg.norm(d))
+        u = d / max(dist, 1e-12)
+        var = float(u @ (ca + cb) @ u)
+        ref = float(np.linalg.norm(centres_ned_m[a] - centres_ned_m[b]))
+        err = dist - ref
+        good = abs(err) <= s.map_min_error_m or err * err / max(var, 1e-18) <= thr
+        ok_pair[(a, b)] = ok_pair[(b, a)] = good
+        detail[(a, b)] = detail[(b, a)] = (f"{dist:.2f} m from marker {{other}}, map "
+                                           f"{ref:.2f} m ({abs(err) / np.sqrt(max(var, 1e-18)):.1f} sigma)")
+    if all(ok_pair.values()):
+        return {}, set()
+    best: list[tuple[int, ...]] = []
+    for k in range(len(ids), 0, -1):
+        best = [c for c in itertools.combinations(ids, k)
+                if all(ok_pair[(a, b)] for a, b in itertools.combinations(c, 2))]
+        if best:
+            break
+    in_all = set(best[0]).intersection(*best[1:]) if best else set()
+    in_some = set().union(*best) if best else set()
+    failed: dict[int, str] = {}
+    for i in ids:
+        if i in in_some:
+            continue
+        other = next(j for j in best[0] if not ok_pair[(i, j)])
+        failed[i] = f"map: marker {i} is " + detail[(i, other)].format(other=other)
+    return failed, in_some - in_all
