@@ -73,6 +73,7 @@ _RANK = {"attitude": 0, "frame": 1}
 LOCKOUT_AGREE_M = 0.5  # consecutive lock-out candidates agree within this ...
 LOCKOUT_MAX_SPEED_MPS = 3.0  # ... plus this speed times their time apart
 INIT_MIN_FIXES = 3  # fused capture times after (re)initialisation before status "ok"
+MULTI_DECIDE_D2 = 9.0  # attitude decides an ambiguous multi fix when it favours one by this much
 TIME_EPS_S = 1e-9  # times closer than this are the same instant (float rounding of sums)
 
 
@@ -274,12 +275,11 @@ class NavFilter:
                 return gates, est
 
         if not self.initialised:
-            init_idx = self._choose_init(t_s, [fixes[i] for i in order])
-            if init_idx is None:
+            init_fix = self._choose_init(t_s, [fixes[i] for i in order])
+            if init_fix is None:
                 for f in fixes:
                     gates.append(self._record(f, False, None, None, "waiting for initialisation"))
                 return gates, None
-            init_fix = [fixes[i] for i in order][init_idx]
             self._initialise(t_s, init_fix)
 
         used: set[tuple[str, int]] = set()
@@ -304,6 +304,8 @@ class NavFilter:
                 if f.method != "multi" and f.marker_id not in self.markers:
                     gates.append(self._record(f, False, None, None, "marker not in map"))
                     continue
+                if f.method == "multi":
+                    f = self._resolve_by_prediction(f, x0, P0)
                 cov = _coverage(f)
                 z, H, hx, R = self._fix_model(f, x0)
                 y = _residual(z, hx(x0), f.method)
@@ -369,25 +371,61 @@ class NavFilter:
         limit2 = self.cfg.init_max_pos_sigma_m ** 2
         for f in fixes:
             if f.method == "multi" and np.linalg.eigvalsh(f.cov_ned_m2[:2, :2]).max() < limit2:
-                return f
+                f = self._resolve_by_attitude(f)
+                if f is not None:
+                    return f
         return None
 
+    def _resolve_by_attitude(self, f: Fix) -> Fix | None:
+        """An unambiguous multi fix as it is; an ambiguous one (two pose minima, the planar
+        flip) resolved by the autopilot's roll and pitch, with the compass yaw as a weak
+        vote (sigma ``compass_sigma_rad`` plus 5 degrees); None when no attitude decides."""
+        if not f.extra.get("ambiguous"):
+            return f
+        a = self.last_attitude
+        if a is None or not self.cfg.use_attitude:
+            return None
+        alt = _alternative(f)
+        s_tilt2 = self.cfg.attitude_tilt_sigma_rad ** 2 + f.cov_pose[3, 3] + f.cov_pose[4, 4]
+        s_yaw2 = (self.cfg.compass_sigma_rad + np.deg2rad(5.0)) ** 2 + f.cov_pose[5, 5]
+
+        def d2(g: Fix) -> float:
+            e = wrap_angle(np.asarray(g.rpy_rad) - np.array([a.roll_rad, a.pitch_rad, a.yaw_rad]))
+            return float((e[0] ** 2 + e[1] ** 2) / s_tilt2 + e[2] ** 2 / s_yaw2)
+
+        d_main, d_alt = d2(f), d2(alt)
+        if abs(d_main - d_alt) < MULTI_DECIDE_D2:
+            return None
+        return f if d_main < d_alt else alt
+
+    def _resolve_by_prediction(self, f: Fix, x: np.ndarray, P: np.ndarray) -> Fix:
+        """An ambiguous multi fix: the pose minimum that fits the filter's prediction."""
+        if not f.extra.get("ambiguous"):
+            return f
+        alt = _alternative(f)
+
+        def d2(g: Fix) -> float:
+            z, H, hx, R = self._fix_model(g, x)
+            return nis(_residual(z, hx(x), g.method), H @ P @ H.T + R)
+
+        return f if d2(f) <= d2(alt) else alt
+
     # -- initialisation -----------------------------------------------------------
-    def _choose_init(self, t_s: float, fixes: list[Fix]) -> int | None:
+    def _choose_init(self, t_s: float, fixes: list[Fix]) -> Fix | None:
         limit2 = self.cfg.init_max_pos_sigma_m ** 2
         cand = self._init_candidate(fixes)
         if cand is not None:
-            return next(k for k, f in enumerate(fixes) if f is cand)
+            return cand
         if self.t_first_fix is None or t_s - self.t_first_fix < self.cfg.init_wait_for_multi_s:
             return None
-        for k, f in enumerate(fixes):
+        for f in fixes:
             # a mono heading the checks could not disambiguate (IPPE), or a marker whose
             # distance to another disagrees with the map, never starts a track
             if f.extra.get("ippe") == "ambiguous" or f.extra.get("map_conflict"):
                 continue
             if (f.method != "multi" and f.p_ned_m is not None and f.yaw_rad is not None
                     and np.linalg.eigvalsh(f.cov_ned_m2[:2, :2]).max() < limit2):
-                return k
+                return f
         return None
 
     def _initialise(self, t_s: float, f: Fix) -> None:
@@ -549,6 +587,16 @@ class NavFilter:
     def _record(f: Fix, accepted: bool, d2, thr, reason: str) -> GateRecord:
         return GateRecord(f.t_s, f.marker_id, f.method, accepted,
                           None if d2 is None else float(d2), None if thr is None else float(thr), reason)
+
+
+def _alternative(f: Fix) -> Fix:
+    """The other pose minimum of an ambiguous multi fix (same covariance), as a Fix."""
+    p = np.asarray(f.extra["alt_p_ned_m"], float)
+    rpy = np.asarray(f.extra["alt_rpy_rad"], float)
+    extra = {k: v for k, v in f.extra.items() if k not in ("alt_p_ned_m", "alt_rpy_rad")}
+    extra.update(alt_p_ned_m=f.p_ned_m.tolist(), alt_rpy_rad=f.rpy_rad.tolist(), flipped=True)
+    return Fix(f.t_s, f.marker_id, f.method, None, None, p, f.cov_ned_m2, float(rpy[2]),
+               f.yaw_var_rad2, f.range_m, f.reproj_px, f.frame_index, rpy, f.cov_pose, f.skew_s, extra)
 
 
 def _residual(z: np.ndarray, hz: np.ndarray, method: str) -> np.ndarray:

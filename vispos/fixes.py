@@ -57,6 +57,10 @@ from vispos.geometry import (
 )
 from vispos.records import Fix, MarkerObservation
 
+# Two minima of the multi pose whose costs (chi-square, whitened) differ by less than this
+# are ambiguous: a likelihood ratio of e^(16/2) ~ 3000 decides a flip.
+MULTI_AMBIGUITY_DELTA = 16.0
+
 
 @dataclass(frozen=True, slots=True)
 class FixSettings:
@@ -166,7 +170,8 @@ class FixMaker:
                     multi_failed[k] = why
 
         # Per-marker p_ned_m uses the multi attitude when there is one.
-        good_multi = [f for k, f in enumerate(multis) if k not in multi_failed]
+        good_multi = [f for k, f in enumerate(multis)
+                      if k not in multi_failed and not f.extra.get("ambiguous")]
         if good_multi:
             R_nb = ned_from_body_rpy(*good_multi[0].rpy_rad)
             yaw_var = float(good_multi[0].cov_pose[5, 5])
@@ -189,10 +194,11 @@ class FixMaker:
         c = self.checks
         failed: dict[int, str] = {}
         for i, f in enumerate(fixes):
-            why = check_finite(f) or check_reproj(f, c.max_reproj_px)
+            why = check_finite(f)
             if why is not None:
                 failed[i] = why
-        # size: a stereo square of the wrong size fails every fix of its marker and time
+        # size first: a stereo square of the wrong size fails every fix of its marker and
+        # time (the mono fixes assume the mapped size, so they fit their corners and are wrong)
         for i, f in enumerate(fixes):
             if f.method != "stereo" or i in failed:
                 continue
@@ -202,6 +208,11 @@ class FixMaker:
                 for j, g in enumerate(fixes):
                     if g.marker_id == f.marker_id and abs(g.t_s - f.t_s) < 1e-9:
                         failed.setdefault(j, why)
+        for i, f in enumerate(fixes):
+            if i not in failed:
+                why = check_reproj(f, c.max_reproj_px)
+                if why is not None:
+                    failed[i] = why
         # agreement of the fixes of one marker at one capture time
         by_key: dict[tuple[float, int], list[int]] = {}
         for i, f in enumerate(fixes):
@@ -248,14 +259,18 @@ class FixMaker:
             f.extra["ippe"] = "unique"
             return f
         ref, how = None, None
-        same_t = [m for m in multis if abs(m.t_s - f.t_s) < 1e-9]
-        if same_t:
-            ref, how = ned_from_body_rpy(*same_t[0].rpy_rad), "multi"
-        else:
-            st = [s_ for s_ in stereos if s_.marker_id == f.marker_id and _key(s_) in self._stereo_R
-                  and abs(s_.t_s - f.t_s) < 1e-9]
-            if st:
-                ref, how = self._stereo_R[_key(st[0])], "stereo"
+        # a reference decides only where it tells the two solutions apart well beyond its own
+        # uncertainty (a stereo orientation at 10 m is too poor to pick a flip)
+        refs = [(ned_from_body_rpy(*m.rpy_rad), float(np.sqrt(np.linalg.eigvalsh(m.cov_pose[3:, 3:]).max())),
+                 "multi") for m in multis if abs(m.t_s - f.t_s) < 1e-9]
+        refs += [(self._stereo_R[_key(s_)], float(np.sqrt(s_.yaw_var_rad2)), "stereo") for s_ in stereos
+                 if s_.marker_id == f.marker_id and _key(s_) in self._stereo_R
+                 and abs(s_.t_s - f.t_s) < 1e-9]
+        for R_ref, sigma_ref, name in refs:
+            a0, a1 = _angle(R_sols[0], R_ref), _angle(R_sols[1], R_ref)
+            if abs(a0 - a1) > 3.0 * sigma_ref + np.deg2rad(1.0):
+                ref, how = R_ref, name
+                break
         if ref is None:
             other = [g for g in monos_all if g is not f and g.marker_id == f.marker_id
                      and abs(g.t_s - f.t_s) < 1e-9 and _key(g) in self._ippe]
@@ -421,8 +436,8 @@ class FixMaker:
                 groups[name] = (np.concatenate([rig.markers[o.marker_id].corners_ned_m for o in sel]),
                                 np.concatenate([o.corners_px for o in sel]),
                                 np.repeat([self.s.sigma_px(o) for o in sel], 8))
-        x0 = self._multi_init(obs, cams)
-        if x0 is None:
+        starts = self._multi_init(obs, cams)
+        if not starts:
             self.stats.dropped_degenerate += 1
             return None
 
@@ -438,10 +453,20 @@ class FixMaker:
                 out.append((cam.project_body(pb) - px).ravel())
             return np.concatenate(out) / sigmas
 
-        x, J, r = _levenberg_marquardt(residual, x0)
-        if x is None:
+        sols = []
+        for x0 in starts:
+            x, J, r = _levenberg_marquardt(residual, x0)
+            if x is not None:
+                sols.append((float(r @ r), x, J, r))
+        if not sols:
             self.stats.dropped_degenerate += 1
             return None
+        sols.sort(key=lambda t: t[0])
+        cost, x, J, r = sols[0]
+        # a second, distinct minimum that fits nearly as well: the flip is not decided by
+        # these corners (the filter decides with its prediction or the autopilot attitude)
+        alt = next((t for t in sols[1:] if np.abs(wrap_angle(t[1][3:] - x[3:])).max() > np.deg2rad(2.0)),
+                   None)
         reproj = float(np.sqrt(np.mean((r * sigmas).reshape(-1, 2) ** 2 @ np.ones(2))))
         if reproj > self.s.max_reproj_px:
             self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
@@ -456,40 +481,60 @@ class FixMaker:
                    p_ned_m=x[:3].copy(), cov_ned_m2=cov[:3, :3].copy(), yaw_rad=float(x[5]),
                    yaw_var_rad2=float(cov[5, 5]), range_m=float(rng), reproj_px=reproj,
                    frame_index=frame_index, rpy_rad=x[3:].copy(), cov_pose=cov, skew_s=skew_s,
-                   extra={"cameras": sorted(groups),
-                          "corner_sigma_px": float(np.sqrt(np.mean(sigmas ** 2)))})
+                   extra=self._multi_extra(groups, sigmas, cost, alt))
 
-    def _multi_init(self, obs, cams) -> np.ndarray | None:
-        """Initial body pose for the multi solve: PnP in the camera seeing most markers."""
+    @staticmethod
+    def _multi_extra(groups, sigmas, cost: float, alt) -> dict:
+        extra = {"cameras": sorted(groups), "corner_sigma_px": float(np.sqrt(np.mean(sigmas ** 2)))}
+        if alt is not None:
+            delta = alt[0] - cost
+            extra["alt_cost_delta"] = float(delta)
+            if delta < MULTI_AMBIGUITY_DELTA:
+                extra["ambiguous"] = True
+                extra["alt_p_ned_m"] = alt[1][:3].tolist()
+                extra["alt_rpy_rad"] = [float(v) for v in wrap_angle(alt[1][3:])]
+        return extra
+
+    def _multi_init(self, obs, cams) -> list[np.ndarray]:
+        """Initial body poses for the multi solve: PnP in the camera seeing most markers.
+
+        Markers on one wall are coplanar, so the pose has the planar two-fold ambiguity
+        (BRIEF: heading flips at range): both planar PnP solutions are returned and the
+        solve starts from each."""
         by_cam: dict[str, list[MarkerObservation]] = {}
         for o in obs:
             by_cam.setdefault(o.camera, []).append(o)
         name, sel = max(by_cam.items(), key=lambda kv: len(kv[1]))
         cam = cams[name]
+        starts: list[tuple[np.ndarray, np.ndarray]] = []  # (R_cam_ned, t_cam_ned)
         if len(sel) >= 2:
             Xn = np.concatenate([self.rig.markers[o.marker_id].corners_ned_m for o in sel])
             px = np.concatenate([o.corners_px for o in sel])
             ok, rvec, tvec = cv2.solvePnP(Xn, px, cam.K, cam.D, flags=cv2.SOLVEPNP_SQPNP)
-            if not ok:
-                return None
-            R_cam_ned = cv2.Rodrigues(rvec)[0]
-            t_cam_ned = tvec.ravel()
+            if ok:
+                starts.append((cv2.Rodrigues(rvec)[0], tvec.ravel()))
+            centred = Xn - Xn.mean(axis=0)
+            if np.linalg.svd(centred, compute_uv=False)[-1] < 1e-6 * max(np.abs(centred).max(), 1e-9):
+                n, rvecs, tvecs, _ = cv2.solvePnPGeneric(Xn, px, cam.K, cam.D, flags=cv2.SOLVEPNP_IPPE)
+                starts += [(cv2.Rodrigues(rvecs[k])[0], tvecs[k].ravel()) for k in range(n)]
         else:
             o = sel[0]
             m = self.rig.markers[o.marker_id]
-            ok, rvec, tvec = cv2.solvePnP(marker_corners_local(m.size_m), o.corners_px, cam.K,
-                                          cam.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
-            if not ok:
-                return None
-            R_cam_marker = cv2.Rodrigues(rvec)[0]
-            R_cam_ned = R_cam_marker @ m.R_ned_from_marker.T
-            t_cam_ned = tvec.ravel() - R_cam_ned @ m.center_ned_m
-        # camera pose in NED -> body pose in NED
-        R_ned_cam = R_cam_ned.T
-        c_ned = -R_ned_cam @ t_cam_ned
-        R_nb = R_ned_cam @ cam.R_body_from_cam.T
-        p_ned = c_ned - R_nb @ cam.t_body_cam_m
-        return np.concatenate([p_ned, rpy_from_ned_from_body(R_nb)])
+            n, rvecs, tvecs, _ = cv2.solvePnPGeneric(marker_corners_local(m.size_m), o.corners_px,
+                                                     cam.K, cam.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            for k in range(n):
+                R_cam_marker = cv2.Rodrigues(rvecs[k])[0]
+                R_cam_ned = R_cam_marker @ m.R_ned_from_marker.T
+                starts.append((R_cam_ned, tvecs[k].ravel() - R_cam_ned @ m.center_ned_m))
+        out = []
+        for R_cam_ned, t_cam_ned in starts:
+            # camera pose in NED -> body pose in NED
+            R_ned_cam = R_cam_ned.T
+            c_ned = -R_ned_cam @ t_cam_ned
+            R_nb = R_ned_cam @ cam.R_body_from_cam.T
+            p_ned = c_ned - R_nb @ cam.t_body_cam_m
+            out.append(np.concatenate([p_ned, rpy_from_ned_from_body(R_nb)]))
+        return out
 
     # -- helpers ----------------------------------------------------------------
     def _with_ned(self, f: Fix, R_nb: np.ndarray, yaw_var: float) -> Fix:

@@ -1,0 +1,268 @@
+"""Consistency checks before the filter: each fault kind is kept out with a record naming
+its check, the good fixes of the same frame pass, and the IPPE flip is resolved by
+another view, not by the lower reprojection error."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import yaml
+
+from vispos.config import FilterConfig, builtin_config_path, config_from_dict
+from vispos.consistency import CheckSettings, check_agreement, check_map, square_side
+from vispos.errors import ConfigError
+from vispos.filters.ekf import NavFilter
+from vispos.filters.gating import chi2_threshold
+from vispos.fixes import FixMaker, FixSettings
+from vispos.geometry import Rig, marker_corners_local, ned_from_body_rpy, wrap_angle
+from vispos.records import Fix, MarkerObservation, StereoFrame
+
+
+@pytest.fixture(scope="module")
+def thesis_dict():
+    return yaml.safe_load(builtin_config_path("thesis").read_text())
+
+
+def _rig(d, extra_markers=()):
+    d = copy.deepcopy(d)
+    d["markers"] += list(extra_markers)
+    return Rig.from_config(config_from_dict(d, "test"))
+
+
+def _observe(rig, p, rpy, rng, sigma=0.1, corners_of=None):
+    """Observations of every mapped marker; ``corners_of[mid]`` replaces its NED corners
+    (a decoy of another size, a phantom copy elsewhere)."""
+    R_nb = ned_from_body_rpy(*rpy)
+    out = {"left": [], "right": []}
+    for cam in rig.cameras:
+        for mid, m in rig.markers.items():
+            X = (corners_of or {}).get(mid, m.corners_ned_m)
+            px = cam.project_body((X - p) @ R_nb)
+            out[cam.name].append(MarkerObservation(0.0, cam.name, mid, px + rng.normal(0, sigma, px.shape),
+                                                   edge_noise_px=sigma / 5))
+    return out
+
+
+def _by(fixes, method, mid):
+    return [f for f in fixes if f.method == method and f.marker_id == mid]
+
+
+def test_decoy_of_the_wrong_size_fails_every_fix_of_its_marker(thesis_dict):
+    rig = _rig(thesis_dict)
+    fm = FixMaker(rig, FixSettings())
+    m1 = rig.markers[1]
+    small = m1.center_ned_m + 0.8 * (m1.corners_ned_m - m1.center_ned_m)  # printed at 80 %
+    obs = _observe(rig, np.array([-4.0, 0.1, 0.0]), np.zeros(3), np.random.default_rng(1),
+                   corners_of={1: small})
+    fixes = fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0)
+    for method in ("stereo", "mono_left", "mono_right"):
+        (f1,) = _by(fixes, method, 1)
+        assert f1.extra["check_failed"].startswith("size:"), (method, f1.extra.get("check_failed"))
+        (f2,) = _by(fixes, method, 2)
+        assert "check_failed" not in f2.extra
+    # the multi solve leaves marker 1 out: one marker left, no multi
+    assert not [f for f in fixes if f.method == "multi"]
+    # the measured side is the printed one
+    (st,) = _by(fixes, "stereo", 1)
+    assert st.extra["side_m"] == pytest.approx(0.8 * m1.size_m, rel=0.02)
+
+
+def test_square_side_sigma_matches_monte_carlo():
+    rng = np.random.default_rng(5)
+    X = marker_corners_local(0.3) + np.array([0.0, 0.0, 5.0])
+    C = np.stack([np.diag([1e-6, 2e-6, 3e-5])] * 4)
+    _, sigma = square_side(X, C)
+    sides = [square_side(X + rng.multivariate_normal(np.zeros(3), C[0], size=4), C)[0]
+             for _ in range(3000)]
+    assert np.std(sides) == pytest.approx(sigma, rel=0.1)
+
+
+def test_phantom_copy_fails_the_map_check_and_the_others_pass(thesis_dict):
+    rig = _rig(thesis_dict, [{"id": 3, "size_m": 0.2628, "center_ned_m": [0.0, 1.2, -1.0],
+                              "facing_deg": 180.0}])
+    fm = FixMaker(rig, FixSettings())
+    m3 = rig.markers[3]
+    phantom = m3.corners_ned_m + np.array([0.0, -2.6, 0.0])  # a copy of id 3 left of marker 1
+    obs = _observe(rig, np.array([-6.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.1]),
+                   np.random.default_rng(2), corners_of={3: phantom})
+    fixes = fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0)
+    for f in fixes:
+        if f.method == "multi":
+            assert f.marker_id == (1, 2) and "check_failed" not in f.extra
+        elif f.marker_id == 3:
+            assert f.extra["check_failed"].startswith("map: marker 3"), f.extra.get("check_failed")
+        else:
+            assert "check_failed" not in f.extra
+    assert any(f.method == "multi" for f in fixes)
+
+
+def test_two_markers_that_disagree_are_in_conflict_and_never_start_the_filter(thesis_dict):
+    rig = _rig(thesis_dict)
+    fm = FixMaker(rig, FixSettings())
+    m2 = rig.markers[2]
+    obs = _observe(rig, np.array([-5.0, 0.0, 0.0]), np.zeros(3), np.random.default_rng(3),
+                   corners_of={2: m2.corners_ned_m + np.array([0.0, 1.0, 0.0])})
+    fixes = fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0)
+    assert not [f for f in fixes if f.method == "multi"]
+    assert all(f.extra.get("map_conflict") and "check_failed" not in f.extra for f in fixes)
+    filt = NavFilter({i: m.center_ned_m for i, m in rig.markers.items()},
+                     FilterConfig(init_wait_for_multi_s=0.0))
+    for k in range(5):
+        t = 0.2 * k
+        gates, est = filt.process_frame(t, [Fix(**{**{s: getattr(f, s) for s in f.__slots__}, "t_s": t})
+                                            for f in fixes])
+        assert est is None and all(g.reason == "waiting for initialisation" for g in gates)
+
+
+def _body_fix(method, p, sigma):
+    C = np.diag([sigma ** 2] * 3)
+    return Fix(0.0, 1, method, np.asarray(p, float), C, None, None, None, None, 5.0, 0.1)
+
+
+def test_agreement_names_the_odd_one_out():
+    s = CheckSettings()
+    fixes = [_body_fix("stereo", [5.0, 0.0, 0.0], 0.01), _body_fix("mono_left", [5.01, 0, 0], 0.02),
+             _body_fix("mono_right", [5.5, 0.0, 0.0], 0.02)]
+    out = check_agreement(fixes, [0, 1, 2], s)
+    assert list(out) == [2] and "mono_right differs" in out[2]
+    # two that disagree, nothing else to ask: both fail
+    out = check_agreement(fixes, [0, 2], s)
+    assert sorted(out) == [0, 2]
+    # within the noise: nobody fails
+    assert check_agreement(fixes, [0, 1], s) == {}
+
+
+def test_map_check_picks_the_largest_consistent_set():
+    s = CheckSettings()
+    C = np.eye(3) * 1e-4
+    centres = {1: np.array([0.0, -1.0, 0.0]), 2: np.array([0.0, 0.0, 0.0]),
+               3: np.array([0.0, 1.0, 0.0]), 4: np.array([0.0, 2.0, 0.0])}
+    body = {i: (np.array([6.0, c[1], 1.0]), C) for i, c in centres.items()}
+    assert check_map(body, centres, s) == ({}, set())
+    body[4] = (np.array([6.0, 3.0, 1.0]), C)
+    failed, conflict = check_map(body, centres, s)
+    assert list(failed) == [4] and not conflict and "map: marker 4" in failed[4]
+    failed, conflict = check_map({i: body[i] for i in (3, 4)}, centres, s)
+    assert failed == {} and conflict == {3, 4}
+
+
+def test_ippe_flip_resolved_by_the_multi_pose_not_the_reprojection_error(thesis_dict):
+    """At 11 m with 0.3 px corner noise the lower-reprojection IPPE solution is often the
+    flipped one; the chosen solution must agree with the frame's multi (or stereo) pose."""
+    rig = _rig(thesis_dict)
+    fm = FixMaker(rig, FixSettings(corner_noise="fixed", corner_sigma_px=0.3))
+    rng = np.random.default_rng(11)
+    rpy = np.array([0.0, 0.0, 0.35])
+    p = np.array([-11.0, -3.0, 0.0])
+    flipped = ambiguous = n_mono = 0
+    for _ in range(60):
+        obs = _observe(rig, p, rpy, rng, sigma=0.3)
+        for f in fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0):
+            if not f.method.startswith("mono") or "check_failed" in f.extra:
+                continue
+            n_mono += 1
+            assert f.extra["ippe"] in ("multi", "stereo", "other_camera", "unique", "ambiguous")
+            if f.extra["ippe"] == "ambiguous":
+                ambiguous += 1
+                continue
+            flipped += bool(f.extra.get("ippe_flipped"))
+            # the heading implied by the chosen solution is the true one, not the mirror
+            err = abs(wrap_angle(f.yaw_rad - rpy[2]))
+            assert err < abs(wrap_angle(f.extra["ippe_alt_yaw_rad"] - rpy[2])) or err < np.deg2rad(3)
+    # undecided ones are marked (never start the filter), not guessed
+    assert n_mono > 150 and ambiguous < 0.4 * n_mono
+    assert flipped > 0, "the scene must contain IPPE flips for this test to mean anything"
+
+
+def test_filter_keeps_failed_and_non_finite_fixes_out_with_records():
+    markers = {1: np.array([0.0, -0.4, -1.0])}
+    filt = NavFilter(markers, FilterConfig())
+    bad = _body_fix("stereo", [5.0, 0.4, 1.0], 0.01)
+    bad.extra["check_failed"] = "size: marker measures 0.200 m, map 0.263 m (9.0 sigma)"
+    nan = _body_fix("stereo", [np.nan, 0.4, 1.0], 0.01)
+    inf_cov = Fix(0.0, 1, "mono_left", np.array([5.0, 0.4, 1.0]), np.full((3, 3), np.inf),
+                  None, None, None, None, 5.0, 0.1)
+    gates, est = filt.process_frame(0.0, [bad, nan, inf_cov])
+    assert est is None
+    reasons = [g.reason for g in gates]
+    assert reasons[0] == "check size: marker measures 0.200 m, map 0.263 m (9.0 sigma)"
+    assert reasons[1] == "check finite: non-finite p_marker_body_m"
+    assert reasons[2] == "check finite: non-finite cov_body_m2"
+    assert not any(g.accepted for g in gates)
+
+
+def test_per_method_gate_thresholds():
+    rng = np.random.default_rng(4)
+    markers = {1: np.array([0.0, -0.4, -1.0]), 2: np.array([0.0, 0.4, -1.0])}
+    cfg = FilterConfig(gate_probability_by_method={"mono": 0.99})
+    filt = NavFilter(markers, cfg)
+    C = np.diag([0.02 ** 2] * 6)
+    for k in range(5):
+        t = 0.2 * k
+        z = np.array([-5.0, 0.0, 0.0, 0.0, 0.0, 0.0]) + rng.normal(0, 0.02, 6)
+        multi = Fix(t, (1, 2), "multi", None, None, z[:3], C[:3, :3], float(z[5]), float(C[5, 5]),
+                    5.0, 0.2, rpy_rad=z[3:], cov_pose=C, extra={"cameras": ["left"]})
+        mono = Fix(t, 1, "mono_right", np.array([5.0, -0.4, -1.0]), np.eye(3) * 1e-4,
+                   None, None, None, None, 5.0, 0.2)
+        st = Fix(t, 2, "stereo", np.array([5.0, 0.4, -1.0]), np.eye(3) * 1e-4,
+                 None, None, None, None, 5.0, 0.2)
+        gates, _ = filt.process_frame(t, [multi, mono, st])
+    by = {g.method: g for g in gates}
+    assert by["mono_right"].threshold == pytest.approx(chi2_threshold(3, 0.99))
+    assert by["stereo"].threshold == pytest.approx(chi2_threshold(3, cfg.gate_probability))
+
+
+def test_frames_of_the_wrong_size_or_type_are_counted_and_skipped(tmp_path):
+    from vispos.config import load_config
+    from vispos.pipeline import Pipeline
+
+    cfg = load_config(builtin_config_path("thesis"))
+    w, h = cfg.cameras.left.size_px
+    pipe = Pipeline(cfg, tmp_path)
+    good = np.zeros((h, w), np.uint8)
+    frames = [StereoFrame(0, 0.0, np.zeros((480, 640), np.uint8), 0.0, good),
+              StereoFrame(1, 0.2, np.zeros((h, w, 3), np.uint8), 0.2, good),
+              StereoFrame(2, 0.4, good.astype(np.float32), 0.4, good),
+              StereoFrame(3, float("nan"), good, 0.6, good),
+              StereoFrame(4, 0.8, good, 0.8, good)]
+    res = pipe.run(frames)
+    assert res.frames == 5 and res.bad_frames == 4
+    assert res.bad_frame_reasons == {"bad image size": 1, "bad image type": 2, "bad timestamp": 1}
+    assert any(f"left is 640x480, calibrated {w}x{h}" in e for e in res.events)
+
+
+def test_marker_id_outside_the_dictionary_is_a_config_error(thesis_dict):
+    d = copy.deepcopy(thesis_dict)
+    d["markers"][1]["id"] = 50  # DICT_4X4_50 holds ids 0..49
+    with pytest.raises(ConfigError, match=r"markers: ids \[50\] are outside aruco.dictionary "
+                                          r"DICT_4X4_50 \(allowed 0..49\)"):
+        config_from_dict(d, "test")
+
+
+def _ambiguous_multi(t, true_rpy, flip_rpy, main_is_true: bool):
+    C = np.diag([0.02 ** 2] * 3 + [0.005 ** 2] * 3)
+    p = np.array([-11.0, 0.0, 0.0])
+    a, b = (true_rpy, flip_rpy) if main_is_true else (flip_rpy, true_rpy)
+    return Fix(t, (1, 2), "multi", None, None, p, C[:3, :3], float(a[2]), float(C[5, 5]), 11.0, 0.2,
+               rpy_rad=np.array(a, float), cov_pose=C,
+               extra={"cameras": ["left", "right"], "ambiguous": True, "alt_cost_delta": 2.0,
+                      "alt_p_ned_m": p.tolist(), "alt_rpy_rad": list(b)})
+
+
+def test_ambiguous_multi_pose_is_resolved_by_attitude_or_not_used():
+    from vispos.records import AttitudeSample
+
+    markers = {1: np.array([0.0, -0.4, -1.0]), 2: np.array([0.0, 0.4, -1.0])}
+    true_rpy, flip_rpy = [0.01, -0.02, 0.35], [0.01, 0.12, -0.15]
+    # without attitude: never initialises from it
+    filt = NavFilter(markers, FilterConfig())
+    for k in range(3):
+        gates, est = filt.process_frame(0.2 * k, [_ambiguous_multi(0.2 * k, true_rpy, flip_rpy, False)])
+        assert est is None and gates[0].reason == "waiting for initialisation"
+    # with the autopilot's roll/pitch (and a compass 4 degrees off): the true minimum
+    filt = NavFilter(markers, FilterConfig())
+    filt.process_attitude(AttitudeSample(0.0, 0.012, -0.018, 0.35 + np.deg2rad(4), 0.0, 0.0, 0.0))
+    gates, est = filt.process_frame(0.05, [_ambiguous_multi(0.05, true_rpy, flip_rpy, False)])
+    assert est is not None and abs(est.yaw_rad - 0.35) < 0.02
