@@ -21,6 +21,7 @@ import numpy as np
 
 from vispos.simulator.render import SceneRenderer
 from vispos.simulator.scenario import Scenario
+from vispos.simulator.timing import FrameSpec, frame_schedule
 from vispos.simulator.trajectory import Trajectory
 
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
@@ -36,29 +37,52 @@ class RenderedPair:
 
 
 class FrameMaker:
-    """Renderer + trajectory of one scenario: ``pair(i)`` renders frame i."""
+    """Renderer + trajectory of one scenario: ``pair(i)`` renders frame i,
+    ``render_spec(schedule[k])`` the k-th delivered frame (:mod:`vispos.simulator.timing`)."""
 
     def __init__(self, scenario: Scenario):
         self.scenario = scenario
         self.renderer = SceneRenderer(scenario)
         self.trajectory = Trajectory(scenario)
         self.stereo = len(self.renderer.cameras) > 1
+        self.schedule = frame_schedule(scenario, self.stereo)
+        self._by_index = {s.index: s for s in self.schedule}
 
-    def times(self, index: int) -> tuple[float, float | None]:
+    def spec(self, index: int) -> FrameSpec:
+        """The delivered frame with this index (a dropped one: as it would have been)."""
+        s = self._by_index.get(index)
+        if s is not None:
+            return s
         t_l = self.scenario.frame_time_s(index)
         t_r = t_l + self.scenario.stereo.right_time_offset_s if self.stereo else None
-        return t_l, t_r
+        return FrameSpec(index, t_l, t_r, t_l, t_r)
+
+    def times(self, index: int) -> tuple[float, float | None]:
+        s = self.spec(index)
+        return s.t_left_s, s.t_right_s
+
+    def _image(self, camera_index: int, t_true_s: float, index: int) -> np.ndarray:
+        ph = self.scenario.photometric
+        p, R = self.trajectory.pose(t_true_s)
+        poses = None
+        if ph.exposure_s > 0:
+            ts = t_true_s + ph.exposure_s * (np.linspace(0.0, 1.0, ph.exposure_samples) - 0.5)
+            poses = [(*self.trajectory.pose(float(t)), float(t)) for t in ts]
+        return self.renderer.render(camera_index, p, R, t_true_s, index, exposure_poses=poses)
+
+    def render_spec(self, spec: FrameSpec) -> RenderedPair:
+        left = self._image(0, spec.t_left_true_s, spec.index)
+        right = None
+        if spec.t_right_true_s is not None:
+            right = self._image(1, spec.t_right_true_s, spec.index)
+        return RenderedPair(spec.index, spec.t_left_s, left, spec.t_right_s, right)
 
     def pair(self, index: int) -> RenderedPair:
-        t_l, t_r = self.times(index)
-        p, R = self.trajectory.pose(t_l)
-        left = self.renderer.render(0, p, R, t_l, index)
-        right = None
-        if t_r is not None:
-            if t_r != t_l:
-                p, R = self.trajectory.pose(t_r)
-            right = self.renderer.render(1, p, R, t_r, index)
-        return RenderedPair(index, t_l, left, t_r, right)
+        return self.render_spec(self.spec(index))
+
+    def delivered(self, k: int) -> RenderedPair:
+        """The k-th delivered frame."""
+        return self.render_spec(self.schedule[k])
 
 
 def frame_names(index: int) -> tuple[str, str]:
@@ -95,8 +119,9 @@ def _maker() -> FrameMaker:
     return _MAKER
 
 
-def _render_task(index: int) -> RenderedPair:
-    return _maker().pair(index)
+def _render_task(k: int) -> RenderedPair:
+    """The k-th delivered frame."""
+    return _maker().delivered(k)
 
 
 def _write_task(args: tuple[int, str]) -> int:

@@ -25,6 +25,7 @@ from vispos.geometry import rpy_from_ned_from_body
 from vispos.simulator.autopilot import attitude_rows
 from vispos.simulator.frames import FrameMaker, _write_task, frame_names, ordered_map, write_pair
 from vispos.simulator.scenario import Scenario
+from vispos.simulator.timing import frame_schedule
 from vispos.simulator.trajectory import Trajectory, truth_rows
 from vispos.sources import ATTITUDE_COLUMNS, TRUTH_COLUMNS
 
@@ -95,24 +96,25 @@ def write_recording(scenario: Scenario, out_dir: str | Path,
     else:
         (out / "attitude.csv").unlink(missing_ok=True)
 
-    n = scenario.n_frames
-    offset = scenario.stereo.right_time_offset_s
+    schedule = frame_schedule(scenario, stereo)
+    # each image once (a duplicated frame is one file, two rows), rows in delivery order
+    indices = sorted({s.index for s in schedule})
+    n = len(indices)
     tmp = out / "frames.csv.part"
+    items = [(i, str(out)) for i in indices]
+    done = 0
+    for _ in ordered_map(scenario, _write_task, items, workers,
+                         local=lambda maker, it: _local_write(out)(maker, it[0])):
+        done += 1
+        if progress is not None:
+            progress(done, n)
     with tmp.open("w") as fh:
         fh.write("index,t_left_s,t_right_s,left,right\n")
-        items = [(i, str(out)) for i in range(n)]
-        done = 0
-        for res in ordered_map(scenario, _write_task, items, workers,
-                               local=lambda maker, it: _local_write(out)(maker, it[0])):
-            i = int(res)
-            t_l = scenario.frame_time_s(i)
-            ln, rn = frame_names(i)
-            if stereo:
-                fh.write(f"{i},{t_l:.6f},{t_l + offset:.6f},{ln},{rn}\n")
+        for s in schedule:
+            ln, rn = frame_names(s.index)
+            if s.t_right_s is not None:
+                fh.write(f"{s.index},{s.t_left_s:.6f},{s.t_right_s:.6f},{ln},{rn}\n")
             else:
-                fh.write(f"{i},{t_l:.6f},,{ln},\n")
-            done += 1
-            if progress is not None:
-                progress(done, n)
+                fh.write(f"{s.index},{s.t_left_s:.6f},,{ln},\n")
     tmp.replace(out / "frames.csv")
     return out

@@ -27,6 +27,12 @@ How (see ``docs`` of the simulator for the why):
 * Photometry is linear (no gamma, which would shift edges): gain over time,
   vignetting, Gaussian optical blur, Gaussian sensor noise from
   ``np.random.default_rng([seed, frame_index, camera_index])``.
+* Faults (``faults`` in the scenario): extra printed markers (phantoms,
+  decoys) are sheets like the mapped ones; occluders are uniform panels in
+  front of the wall, drawn last with the same supersampling; motion blur
+  averages the radiance over the exposure; glare is added before the noise.
+* ``scene.background_scale`` < 1 renders wall, sky and water on a coarser
+  pixel grid (upsampled bilinearly); markers and occluders stay exact.
 """
 
 from __future__ import annotations
@@ -37,7 +43,8 @@ import cv2
 import numpy as np
 
 from vispos.config import Config
-from vispos.geometry import CameraGeometry, MarkerGeometry, Rig, project_cam
+from vispos.errors import ScenarioError
+from vispos.geometry import CameraGeometry, MarkerGeometry, Rig, ned_from_marker, project_cam
 from vispos.simulator.scenario import Scenario
 
 _REFL_LEVEL = 2  # reflections sample the texture at 4x the finest texel (ripple blurs them anyway)
@@ -101,6 +108,10 @@ class _Sheet:
     cell_m: float
     half_sheet_m: float
 
+    @property
+    def half_extent_m(self) -> tuple[float, float]:
+        return self.half_sheet_m, self.half_sheet_m
+
     def albedo(self, xl: np.ndarray, yl: np.ndarray, paper: float) -> tuple[np.ndarray, np.ndarray]:
         """(on_sheet mask, albedo) at marker-frame points (x right, y up, metres)."""
         hs = self.half_sheet_m
@@ -115,6 +126,27 @@ class _Sheet:
         return on, alb
 
 
+@dataclass(frozen=True)
+class _Panel:
+    """An occluder: a uniform rectangle (the marker-frame conventions of _Sheet) that is
+    there only during its window (scenario seconds)."""
+
+    marker: MarkerGeometry  # centre and orientation (size unused)
+    half_w_m: float
+    half_h_m: float
+    value: float
+    t_s: float
+    until_s: float
+
+    @property
+    def half_extent_m(self) -> tuple[float, float]:
+        return self.half_w_m, self.half_h_m
+
+    def albedo(self, xl: np.ndarray, yl: np.ndarray, paper: float) -> tuple[np.ndarray, np.ndarray]:
+        on = (np.abs(xl) <= self.half_w_m) & (np.abs(yl) <= self.half_h_m)
+        return on, np.full(xl.shape, self.value)
+
+
 @dataclass
 class _CameraData:
     geom: CameraGeometry
@@ -123,6 +155,9 @@ class _CameraData:
     grid64: np.ndarray  # H x W x 2 float64
     vignette: np.ndarray  # H x W float32
     gain: float
+    xn_bg: np.ndarray | None = None  # coarse grid for the background (background_scale < 1)
+    yn_bg: np.ndarray | None = None
+    bg_scale: float = 1.0  # coarse pixels per image pixel (x)
 
 
 class SceneRenderer:
@@ -149,13 +184,32 @@ class SceneRenderer:
         name = self.cfg.aruco.dictionary
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
         nb = dictionary.markerSize
+        n_ids = int(dictionary.bytesList.shape[0])
         self._sheets: list[_Sheet] = []
-        for mid in sorted(self.rig.markers):
-            m = self.rig.markers[mid]
-            img = cv2.aruco.generateImageMarker(dictionary, mid, nb + 2, borderBits=1)
+        placed = [self.rig.markers[mid] for mid in sorted(self.rig.markers)]
+        src = self.scenario.source
+        for k, x in enumerate(self.scenario.faults.extra_markers):
+            where = f"faults.extra_markers.{k}"
+            if x.id >= n_ids:
+                raise ScenarioError(f"invalid scenario {src}: {where}.id: {x.id} is not in {name} "
+                                    f"(ids 0..{n_ids - 1})")
+            size = x.size_m
+            if size is None:
+                if x.id not in self.rig.markers:
+                    raise ScenarioError(f"invalid scenario {src}: {where}.size_m: required for id "
+                                        f"{x.id}, which the map does not have")
+                size = self.rig.markers[x.id].size_m
+            placed.append(MarkerGeometry(x.id, size * x.size_scale, np.asarray(x.center_ned_m, float),
+                                         ned_from_marker(x.facing_deg)))
+        for m in placed:
+            img = cv2.aruco.generateImageMarker(dictionary, m.marker_id, nb + 2, borderBits=1)
             cells = np.where(img > 127, self.ph.paper_albedo, self.ph.ink_albedo).astype(np.float64)
             cell_m = m.size_m / (nb + 2)
             self._sheets.append(_Sheet(m, cells, cell_m, 0.5 * m.size_m + self.sc.quiet_zone_cells * cell_m))
+        self._panels = [
+            _Panel(MarkerGeometry(-1, 0.0, np.asarray(o.center_ned_m, float), ned_from_marker(180.0)),
+                   0.5 * o.width_m, 0.5 * o.height_m, o.albedo, o.t_s, o.until_s)
+            for o in self.scenario.faults.occluders]
 
     def _build_textures(self) -> None:
         rng = np.random.default_rng([self.scenario.seed, 3])
@@ -247,8 +301,19 @@ class SceneRenderer:
         r2c = max((cx) ** 2, (w - 1 - cx) ** 2) + max(cy ** 2, (h - 1 - cy) ** 2)
         vig = (1.0 - self.ph.vignetting * r2 / r2c).astype(np.float32)
         gain = 1.0 if index == 0 else self.ph.right_gain
-        return _CameraData(g, np.ascontiguousarray(grid[..., 0], np.float32),
-                           np.ascontiguousarray(grid[..., 1], np.float32), grid, vig, gain)
+        cam = _CameraData(g, np.ascontiguousarray(grid[..., 0], np.float32),
+                          np.ascontiguousarray(grid[..., 1], np.float32), grid, vig, gain)
+        sc = self.sc.background_scale
+        if sc < 1.0:
+            wl, hl = max(2, int(round(w * sc))), max(2, int(round(h * sc)))
+            # centres of the coarse pixels in image pixels (cv2.resize's half-pixel convention)
+            uu = (np.arange(wl, dtype=np.float32) + 0.5) * np.float32(w / wl) - 0.5
+            vv = (np.arange(hl, dtype=np.float32) + 0.5) * np.float32(h / hl) - 0.5
+            mu, mv = np.meshgrid(uu, vv)
+            cam.xn_bg = cv2.remap(cam.xn, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            cam.yn_bg = cv2.remap(cam.yn, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            cam.bg_scale = wl / w
+        return cam
 
     # ------------------------------------------------------------- rendering
     def global_gain(self, t_s: float) -> float:
@@ -270,7 +335,7 @@ class SceneRenderer:
             raise ValueError(f"camera at north {c[0]:.3f} m >= 0: must be in front of (south of) the wall")
         if c[2] >= 0.0:
             raise ValueError(f"camera at down {c[2]:.3f} m >= 0: must be above the water")
-        x, y = cam.xn, cam.yn
+        x, y = (cam.xn, cam.yn) if cam.xn_bg is None else (cam.xn_bg, cam.yn_bg)
         R32 = R.astype(np.float32)
         dn = R32[0, 0] * x + R32[0, 1] * y + R32[0, 2]
         de = R32[1, 0] * x + R32[1, 1] * y + R32[1, 2]
@@ -284,7 +349,7 @@ class SceneRenderer:
         # mip level from the footprint of a pixel on the wall at the image centre
         centre = (h0 // 2, w0 // 2)
         rng_centre = float(tw[centre]) * float(np.sqrt(dn[centre] ** 2 + de[centre] ** 2 + dd[centre] ** 2))
-        foot = rng_centre / g.K[0, 0]
+        foot = rng_centre / (g.K[0, 0] * cam.bg_scale)
         lvl = int(np.clip(np.floor(np.log2(max(foot, 1e-9) / self.sc.texel_m)), 0, len(self._levels) - 1))
         tex = self._levels[lvl]
         inv = np.float32(1.0 / (self.sc.texel_m * 2**lvl))
@@ -302,8 +367,15 @@ class SceneRenderer:
             r0, r1 = rows[0], rows[-1] + 1
             self._water(L[r0:r1], water[r0:r1], dn[r0:r1], de[r0:r1], dd[r0:r1], tw[r0:r1],
                         ew[r0:r1], dw[r0:r1], c, t_s)
+        if cam.xn_bg is not None:
+            w, h = g.size_px
+            L = cv2.resize(L, (w, h), interpolation=cv2.INTER_LINEAR)
         for s in self._sheets:
             self._render_sheet(L, cam, s, R, c)
+        t_rel = t_s - self.scenario.t0_s
+        for pnl in self._panels:
+            if pnl.t_s <= t_rel < pnl.until_s:
+                self._render_sheet(L, cam, pnl, R, c)
         return L
 
     def _water(self, L, water, dn, de, dd, tw, ew, dw, c, t_s) -> None:
@@ -350,10 +422,11 @@ class SceneRenderer:
                    c_ned: np.ndarray, margin_px: int = 3) -> tuple[int, int, int, int] | None:
         """Pixel box (u0, v0, u1, v1), inclusive, holding the whole projected sheet, or None."""
         m = s.marker
-        hs = s.half_sheet_m
-        t = np.linspace(-hs, hs, 9)
-        edge = np.concatenate([np.column_stack([t, np.full(9, hs)]), np.column_stack([t, np.full(9, -hs)]),
-                               np.column_stack([np.full(9, hs), t]), np.column_stack([np.full(9, -hs), t])])
+        hx, hy = s.half_extent_m
+        tx = np.linspace(-hx, hx, 9)
+        ty = np.linspace(-hy, hy, 9)
+        edge = np.concatenate([np.column_stack([tx, np.full(9, hy)]), np.column_stack([tx, np.full(9, -hy)]),
+                               np.column_stack([np.full(9, hx), ty]), np.column_stack([np.full(9, -hx), ty])])
         p_ned = m.center_ned_m + edge[:, :1] * m.R_ned_from_marker[:, 0] + edge[:, 1:] * m.R_ned_from_marker[:, 1]
         p_cam = (p_ned - c_ned) @ R_ned_from_cam
         if np.any(p_cam[:, 2] < 0.05):
@@ -409,16 +482,49 @@ class SceneRenderer:
         patch = L[v0:v1 + 1, u0:u1 + 1]
         L[v0:v1 + 1, u0:u1 + 1] = ((acc + (n - cnt) * patch) / n).astype(np.float32)
 
-    def render(self, camera_index: int, p_ned_m: np.ndarray, R_ned_from_body: np.ndarray,
-               t_s: float, frame_index: int) -> np.ndarray:
-        """One 8-bit gray image (H x W, exactly the configured size) with photometry and noise."""
+    def glare_dn(self, camera_index: int, t_s: float) -> np.ndarray | None:
+        """The additive glare (DN, H x W float32) of one camera at capture time t_s, or None."""
         cam = self.cameras[camera_index]
-        L = self.radiance(camera_index, p_ned_m, R_ned_from_body, t_s)
+        w, h = cam.geom.size_px
+        t_rel = t_s - self.scenario.t0_s
+        name = "left" if camera_index == 0 else "right"
+        out = None
+        for gl in self.scenario.faults.glare:
+            if gl.camera not in ("both", name) or not gl.active(t_rel):
+                continue
+            dt = t_rel - gl.t_s
+            u0 = (gl.u_frac + gl.drift_frac_per_s[0] * dt) * w
+            v0 = (gl.v_frac + gl.drift_frac_per_s[1] * dt) * h
+            r = gl.radius_frac * w
+            gu = np.exp(-0.5 * ((np.arange(w, dtype=np.float32) - u0) / r) ** 2)
+            gv = np.exp(-0.5 * ((np.arange(h, dtype=np.float32) - v0) / r) ** 2)
+            blob = np.float32(gl.peak_dn) * np.outer(gv, gu).astype(np.float32)
+            out = blob if out is None else out + blob
+        return out
+
+    def render(self, camera_index: int, p_ned_m: np.ndarray, R_ned_from_body: np.ndarray,
+               t_s: float, frame_index: int,
+               exposure_poses: list[tuple[np.ndarray, np.ndarray, float]] | None = None) -> np.ndarray:
+        """One 8-bit gray image (H x W, exactly the configured size) with photometry and noise.
+
+        ``exposure_poses``: (p_ned_m, R_ned_from_body, t_s) at instants across the exposure; the
+        image integrates the radiance over them (motion blur). None: the one pose given."""
+        cam = self.cameras[camera_index]
+        if exposure_poses:
+            L = self.radiance(camera_index, *exposure_poses[0])
+            for pose in exposure_poses[1:]:
+                L += self.radiance(camera_index, *pose)
+            L *= np.float32(1.0 / len(exposure_poses))
+        else:
+            L = self.radiance(camera_index, p_ned_m, R_ned_from_body, t_s)
         k = np.float32(self.ph.white_dn * self.global_gain(t_s) * cam.gain)
         img = L * cam.vignette
         img *= k
         if self.ph.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.ph.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
+        glare = self.glare_dn(camera_index, t_s)
+        if glare is not None:
+            img += glare
         if self.ph.noise_sigma_dn > 0 or self.ph.shot_noise_dn > 0:
             rng = np.random.default_rng([self.scenario.seed, frame_index, camera_index])
             # read noise plus photon shot noise: variance grows with the signal

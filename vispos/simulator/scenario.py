@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
@@ -36,6 +36,9 @@ class Waypoint(_Model):
     north_m: float
     east_m: float
     yaw_deg: float  # heading, clockwise from north; not wrapped (give 370, not 10, to keep turning)
+    # true: the vessel jumps here at t_s (a "teleport": it is somewhere else after a stall);
+    # before t_s it holds still at the previous waypoint
+    teleport: bool = False
 
 
 class TrajectoryConfig(_Model):
@@ -44,12 +47,18 @@ class TrajectoryConfig(_Model):
 
     waypoints: Annotated[list[Waypoint], Field(min_length=1)]
     down_m: float = Field(0.0, ge=-5.0, le=5.0)  # mean down of the body origin (0 = at the water line)
+    # what waypoint yaw_deg is the heading of: "body" (the body x axis) or "left_camera" (the left
+    # camera's optical axis, levelled): with left_camera one scene aims the cameras the same way on
+    # any rig, whatever the mount's yaw in the body
+    heading_of: Literal["body", "left_camera"] = "body"
 
     @model_validator(mode="after")
     def _increasing(self) -> TrajectoryConfig:
         ts = [w.t_s for w in self.waypoints]
         if any(b <= a for a, b in zip(ts, ts[1:], strict=False)):
             raise ValueError(f"trajectory.waypoints: t_s must be strictly increasing, got {ts}")
+        if self.waypoints[0].teleport:
+            raise ValueError("trajectory.waypoints: the first waypoint cannot be a teleport")
         return self
 
 
@@ -77,6 +86,9 @@ class SceneConfig(_Model):
     texel_m: float = Field(0.004, ge=0.001, le=0.05)  # finest wall-texture resolution
     quiet_zone_cells: float = Field(1.0, ge=1.0, le=5.0)  # white margin around each marker, in marker cells
     marker_supersample: int = Field(4, ge=2, le=8)  # n x n sub-pixel rays per marker pixel (N-rooks pattern)
+    # wall, sky and water are rendered at this fraction of the image resolution and upsampled
+    # (markers, occluders: always at full resolution); 0.5 renders ~3x faster (short test scenes)
+    background_scale: float = Field(1.0, ge=0.25, le=1.0)
 
     @model_validator(mode="after")
     def _extent(self) -> SceneConfig:
@@ -104,6 +116,39 @@ class PhotometricConfig(_Model):
     water_albedo: float = Field(0.10, ge=0.0, le=1.0)
     paper_albedo: float = Field(0.85, ge=0.0, le=1.0)  # marker white and quiet zone
     ink_albedo: float = Field(0.05, ge=0.0, le=1.0)  # marker black
+    # motion blur: each image integrates the scene over this exposure, centred on its capture time,
+    # sampled at exposure_samples instants (0 = an instantaneous shutter)
+    exposure_s: float = Field(0.0, ge=0.0, le=0.2)
+    exposure_samples: int = Field(5, ge=2, le=16)
+
+
+class Window(_Model):
+    """A time window [t_s, until_s) in seconds after the start of the scenario."""
+
+    t_s: float = Field(0.0, ge=0.0)
+    until_s: float = Field(1.0e9, gt=0.0)
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if not self.until_s > self.t_s:
+            raise ValueError(f"until_s ({self.until_s}) must be greater than t_s ({self.t_s})")
+        return self
+
+    def active(self, t_rel_s: float) -> bool:
+        return self.t_s <= t_rel_s < self.until_s
+
+
+class GlareConfig(Window):
+    """Veiling glare (sun in the lens, glint off the water): an additive bright blob of
+    ``peak_dn`` at image position (u_frac, v_frac) x (width, height), Gaussian of 1-sigma radius
+    ``radius_frac`` x width, drifting by ``drift_frac_per_s`` (u, v) per second; saturates at 255."""
+
+    camera: Literal["both", "left", "right"] = "both"
+    u_frac: float = Field(0.5, ge=-1.0, le=2.0)
+    v_frac: float = Field(0.5, ge=-1.0, le=2.0)
+    radius_frac: float = Field(0.15, gt=0.0, le=2.0)
+    peak_dn: float = Field(150.0, ge=0.0, le=1000.0)
+    drift_frac_per_s: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 0.0]
 
 
 class ReflectionsConfig(_Model):
@@ -118,6 +163,73 @@ class ReflectionsConfig(_Model):
 
 class StereoTimingConfig(_Model):
     right_time_offset_s: float = Field(0.0, ge=-1.0, le=1.0)  # t_right - t_left (stereo skew)
+
+
+class ExtraMarker(_Model):
+    """A printed marker on the quay that is not the surveyed one: a *phantom* (a second
+    physical copy of a mapped id, same size, somewhere else) or a *decoy* (an id the map does
+    not have, or a mapped id printed at the wrong size)."""
+
+    id: int = Field(ge=0)  # ArUco id in the rig's dictionary
+    center_ned_m: Annotated[list[float], Field(min_length=3, max_length=3)]
+    facing_deg: float = 180.0  # azimuth of its outward normal, clockwise from north
+    size_m: float | None = Field(None, gt=0.0, le=5.0)  # default: the mapped size of this id
+    size_scale: float = Field(1.0, gt=0.0, le=10.0)  # multiplies the size (a decoy of the wrong size)
+
+
+class Occluder(Window):
+    """A flat panel parallel to the wall, in front of it (a fender, a person, a moored boat's
+    hull), hiding what is behind it during its time window. ``center_ned_m`` north must be < 0."""
+
+    center_ned_m: Annotated[list[float], Field(min_length=3, max_length=3)]
+    width_m: float = Field(gt=0.0, le=50.0)
+    height_m: float = Field(gt=0.0, le=50.0)
+    albedo: float = Field(0.2, ge=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _in_front(self):
+        if not self.center_ned_m[0] < 0.0:
+            raise ValueError("center_ned_m: north must be < 0 (in front of the wall)")
+        return self
+
+
+TIMING_KINDS = ("drop", "drop_right", "skew", "duplicate", "swap", "stamp_jump")
+
+
+class TimingEvent(Window):
+    """A fault of the capture/delivery timing, applied to the frames whose nominal capture time
+    lies in [t_s, until_s) (every ``every``-th of them, counting from the first):
+
+    * ``drop``: the frames never arrive (index gaps in frames.csv); a long drop is a stall.
+    * ``drop_right``: the right image is missing (a mono frame).
+    * ``skew``: the right image is captured ``offset_s`` after the left (a free-running or
+      dropped trigger); its timestamp says so (frames.csv holds true capture times).
+    * ``duplicate``: the frame is delivered twice (same images, same timestamps).
+    * ``swap``: the frame is delivered after the next one (non-monotonic timestamps).
+    * ``stamp_jump``: both timestamps are off by ``offset_s`` (a clock glitch); the images are
+      of the true capture time.
+    """
+
+    kind: Literal["drop", "drop_right", "skew", "duplicate", "swap", "stamp_jump"]
+    every: int = Field(1, ge=1, le=1000)
+    offset_s: float = Field(0.0, ge=-100.0, le=100.0)
+
+    @model_validator(mode="after")
+    def _offset(self):
+        if self.kind in ("skew", "stamp_jump") and self.offset_s == 0.0:
+            raise ValueError(f"offset_s: a {self.kind} needs a non-zero offset_s")
+        if self.kind == "skew" and abs(self.offset_s) > 1.0:
+            raise ValueError("offset_s: a skew must be within +-1 s")
+        return self
+
+
+class FaultsConfig(_Model):
+    """Faults injected into the scene and the frame stream (issue 3). Default: none."""
+
+    extra_markers: list[ExtraMarker] = []
+    occluders: list[Occluder] = []
+    glare: list[GlareConfig] = []
+    timing: list[TimingEvent] = []
 
 
 class AttitudeConfig(_Model):
@@ -147,6 +259,7 @@ class Scenario(_Model):
     reflections: ReflectionsConfig = ReflectionsConfig()
     stereo: StereoTimingConfig = StereoTimingConfig()
     attitude: AttitudeConfig = AttitudeConfig()
+    faults: FaultsConfig = FaultsConfig()
 
     _base_dir: Path | None = PrivateAttr(default=None)
     _source: str = PrivateAttr(default="<dict>")
@@ -206,7 +319,7 @@ def scenario_from_dict(data: object, source: str = "<dict>", base_dir: Path | No
 
 
 def builtin_scenario_path(name: str) -> Path:
-    """Path of a packaged scenario (``thesis``, ``short``)."""
+    """Path of a packaged scenario (``thesis``, ``short``, the ``fault_*`` scenes)."""
     ref = resources.files("vispos.simulator.scenarios") / f"{name}.yaml"
     if not ref.is_file():
         raise ScenarioError(f"no built-in scenario named {name!r} (have: {', '.join(builtin_scenarios())})")
@@ -218,13 +331,29 @@ def builtin_scenarios() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """Load a built-in scenario by name (``thesis``, ``short``) or a scenario YAML file."""
+def _scenario_path(name_or_path: str | Path, base_dir: Path | None = None) -> Path:
     s = str(name_or_path)
     if isinstance(name_or_path, Path) or s.endswith((".yaml", ".yml")) or "/" in s:
         p = Path(s).expanduser()
-    else:
-        p = builtin_scenario_path(s)
+        if not p.is_absolute() and base_dir is not None:
+            p = base_dir / p
+        return p
+    return builtin_scenario_path(s)
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    """``over`` laid onto ``base``: mappings merge key by key, anything else (lists too) replaces."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _raw_scenario(p: Path, depth: int = 0) -> dict:
+    """The mapping of a scenario file with its ``extends`` chain resolved. A scenario may say
+    ``extends: NAME|FILE`` (a built-in name or a path relative to it): it is that scenario with
+    this file's keys laid over it (mappings merged, lists replaced). ``config`` paths stay
+    relative to the file that gives them."""
     try:
         text = p.read_text()
     except OSError as exc:
@@ -233,4 +362,23 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ScenarioError(f"invalid YAML in {p}: {exc}".replace("\n", " ")) from None
-    return scenario_from_dict(data, source=str(p), base_dir=p.parent)
+    if not isinstance(data, dict):
+        raise ScenarioError(f"invalid scenario {p}: expected a mapping at the top level")
+    if "config" in data and isinstance(data["config"], str) and not _is_builtin_name(data["config"]):
+        cp = Path(data["config"]).expanduser()
+        data["config"] = str(cp if cp.is_absolute() else (p.parent / cp).resolve())
+    if "extends" not in data:
+        return data
+    base = data.pop("extends")
+    if not isinstance(base, str):
+        raise ScenarioError(f"invalid scenario {p}: extends: expected a scenario name or path")
+    if depth >= 8:
+        raise ScenarioError(f"invalid scenario {p}: extends: chain longer than 8 (a loop?)")
+    return deep_merge(_raw_scenario(_scenario_path(base, p.parent), depth + 1), data)
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a built-in scenario by name (``thesis``, ``short``, ``fault_phantom``, ...) or a
+    scenario YAML file (which may ``extends:`` another)."""
+    p = _scenario_path(name_or_path)
+    return scenario_from_dict(_raw_scenario(p), source=str(p), base_dir=p.parent)

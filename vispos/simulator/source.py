@@ -14,6 +14,7 @@ from vispos.simulator.autopilot import attitude_rows
 from vispos.simulator.frames import FrameMaker, RenderedPair, _render_task, ordered_map
 from vispos.simulator.recording import as_written
 from vispos.simulator.scenario import Scenario
+from vispos.simulator.timing import FrameSpec, frame_schedule
 from vispos.simulator.trajectory import Trajectory, truth_rows
 
 
@@ -34,15 +35,23 @@ class SimulatedFrames:
         self.scenario = scenario
         self.workers = workers
         self.lookahead = lookahead
+        self._schedule: list[FrameSpec] | None = None
 
     def __len__(self) -> int:
-        return self.scenario.n_frames
+        return len(self.schedule())
+
+    def schedule(self) -> list[FrameSpec]:
+        """The delivered frames in delivery order (:mod:`vispos.simulator.timing`)."""
+        if self._schedule is None:
+            stereo = self.scenario.load_rig_config().cameras.right is not None
+            self._schedule = frame_schedule(self.scenario, stereo)
+        return self._schedule
 
     def __iter__(self) -> Iterator[StereoFrame]:
-        items = list(range(self.scenario.n_frames))
+        items = list(range(len(self.schedule())))
         for pair in ordered_map(self.scenario, _render_task, items, self.workers,
                                 lookahead=self.lookahead,
-                                local=lambda maker, i: maker.pair(i)):
+                                local=lambda maker, k: maker.delivered(k)):
             yield _to_frame(pair)
 
     def truth_rows(self) -> np.ndarray:

@@ -4,7 +4,13 @@ Horizontal path and heading: monotone piecewise-cubic Hermite interpolation
 (Fritsch-Carlson, as scipy's PCHIP, with zero end slopes) through the
 waypoints, per axis. It never overshoots, so a repeated waypoint is a clean
 pause, and the speed is continuous. The vessel starts from rest at the first
-waypoint, stops at the last, and holds still outside them.
+waypoint, stops at the last, and holds still outside them. A waypoint marked
+``teleport`` starts a new path segment: the vessel holds still at the previous
+waypoint until the teleport's time and is then at the new waypoint (a jump).
+
+With ``trajectory.heading_of: left_camera`` waypoint yaws are headings of the
+left camera's levelled optical axis: the body yaw is the waypoint yaw minus
+the camera's yaw in the body (the same scene aims any rig's cameras alike).
 
 Waves add sums of sinusoids to roll, pitch, yaw and heave (down); their
 phases are drawn from ``np.random.default_rng([seed, 1])``.
@@ -114,16 +120,44 @@ class TruthSamples:
     pqr_radps: np.ndarray  # N x 3
 
 
+def camera_yaw_in_body_rad(R_body_from_cam: np.ndarray) -> float:
+    """Azimuth of a camera's optical axis (its z) in the body's x-y plane (rad, clockwise
+    seen from above: FRD's y is to the right)."""
+    z = np.asarray(R_body_from_cam, float)[:, 2]
+    return float(np.arctan2(z[1], z[0]))
+
+
+@dataclass(frozen=True)
+class _Segment:
+    t_start_s: float  # scenario time this segment starts (-inf for the first)
+    north: Pchip
+    east: Pchip
+    yaw: Pchip
+
+
 class Trajectory:
     """The truth pose of the body origin at any capture time."""
 
     def __init__(self, scenario: Scenario):
         self.t0_s = scenario.t0_s
         wps = scenario.trajectory.waypoints
-        tk = [w.t_s for w in wps]
-        self._north = Pchip.fit(tk, [w.north_m for w in wps])
-        self._east = Pchip.fit(tk, [w.east_m for w in wps])
-        self._yaw = Pchip.fit(tk, np.deg2rad([w.yaw_deg for w in wps]))
+        yaw_off = 0.0
+        if scenario.trajectory.heading_of == "left_camera":
+            cfg = scenario.load_rig_config()
+            yaw_off = camera_yaw_in_body_rad(np.asarray(cfg.mount.R_body_from_left_cam, float))
+        groups: list[list] = []
+        for w in wps:
+            if w.teleport or not groups:
+                groups.append([])
+            groups[-1].append(w)
+        self._segments = []
+        for k, g in enumerate(groups):
+            tk = [w.t_s for w in g]
+            self._segments.append(_Segment(
+                -np.inf if k == 0 else g[0].t_s,
+                Pchip.fit(tk, [w.north_m for w in g]), Pchip.fit(tk, [w.east_m for w in g]),
+                Pchip.fit(tk, np.deg2rad([w.yaw_deg for w in g]) - yaw_off)))
+        self.teleport_times_s = [scenario.t0_s + s.t_start_s for s in self._segments[1:]]
         self._down_m = scenario.trajectory.down_m
         rng = np.random.default_rng([scenario.seed, 1])
         d2r = np.pi / 180.0
@@ -137,13 +171,25 @@ class Trajectory:
         """Truth at capture times ``t_s`` (scalar or array, seconds)."""
         t_abs = np.atleast_1d(np.asarray(t_s, float))
         t = t_abs - self.t0_s
-        p = np.column_stack([self._north(t), self._east(t), self._down_m + self._heave.value(t)])
+        north = np.empty_like(t)
+        east = np.empty_like(t)
+        yaw_path = np.empty_like(t)
+        dyaw_path = np.empty_like(t)
+        ends = [s.t_start_s for s in self._segments[1:]] + [np.inf]
+        for seg, t_end in zip(self._segments, ends, strict=True):
+            m = (t >= seg.t_start_s) & (t < t_end)
+            if m.any():
+                north[m] = seg.north(t[m])
+                east[m] = seg.east(t[m])
+                yaw_path[m] = seg.yaw(t[m])
+                dyaw_path[m] = seg.yaw(t[m], derivative=1)
+        p = np.column_stack([north, east, self._down_m + self._heave.value(t)])
         roll = self._roll.value(t)
         pitch = self._pitch.value(t)
-        yaw = self._yaw(t) + self._yaw_w.value(t)
+        yaw = yaw_path + self._yaw_w.value(t)
         droll = self._roll.rate(t)
         dpitch = self._pitch.rate(t)
-        dyaw = self._yaw(t, derivative=1) + self._yaw_w.rate(t)
+        dyaw = dyaw_path + self._yaw_w.rate(t)
         # Euler-angle rates -> body rates (Z-Y-X)
         sr, cr = np.sin(roll), np.cos(roll)
         sp, cp = np.sin(pitch), np.cos(pitch)
@@ -162,12 +208,20 @@ class Trajectory:
 
 
 def truth_times_s(scenario: Scenario, rate_hz: float = 50.0) -> np.ndarray:
-    """Every frame capture time (left and right) and a ``rate_hz`` grid, sorted, unique."""
+    """Every true capture time of a delivered image (left and right), a ``rate_hz`` grid, and
+    both sides of every teleport (1 us apart: linear interpolation keeps the jump sharp);
+    sorted, unique."""
+    from vispos.simulator.timing import true_capture_times_s
+
     n = scenario.n_frames
     t_frames = scenario.t0_s + np.arange(n) / scenario.fps
-    ts = [t_frames, t_frames + scenario.stereo.right_time_offset_s]
+    ts = [t_frames, t_frames + scenario.stereo.right_time_offset_s,
+          np.asarray(true_capture_times_s(scenario), float)]
     t_end = t_frames[-1] if n else scenario.t0_s
     ts.append(scenario.t0_s + np.arange(int(np.floor((t_end - scenario.t0_s) * rate_hz + 1e-9)) + 1) / rate_hz)
+    for w in scenario.trajectory.waypoints:
+        if w.teleport:
+            ts.append(np.array([scenario.t0_s + w.t_s - 1e-6, scenario.t0_s + w.t_s]))
     t = np.concatenate(ts)
     t = np.unique(np.round(t, 9))
     return t

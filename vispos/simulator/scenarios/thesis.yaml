@@ -26,7 +26,12 @@ trajectory:
     - {t_s: 26.0, north_m: -7.4,  east_m: 0.00, yaw_deg: -1.0}
     - {t_s: 32.5, north_m: -11.9, east_m: 0.05, yaw_deg: 0.0}
     - {t_s: 33.5, north_m: -12.2, east_m: 0.05, yaw_deg: 0.0}
+  # A waypoint may add `teleport: true` (default false): the vessel jumps there at its t_s (it
+  # holds still at the previous waypoint until then): a re-localisation after a stall.
   down_m: 0.0                    # default 0; mean down of the body origin (0 = water line)
+  heading_of: body               # default body; what yaw_deg is the heading of: body (x axis) or
+                                 # left_camera (the left camera's levelled optical axis: the same
+                                 # scene then aims the cameras alike on any rig)
 
 waves:
   # Sums of sinusoids amplitude * sin(2 pi t / period_s + phase), phases drawn from the seed.
@@ -42,6 +47,8 @@ scene:
   texel_m: 0.004                 # default 0.004; finest concrete-texture resolution (mip levels below it)
   quiet_zone_cells: 1.0          # default 1.0 (>= 1); white paper margin around each marker, in marker cells
   marker_supersample: 4          # default 4; n x n sub-pixel rays per pixel on the markers (N-rooks pattern)
+  background_scale: 1.0          # default 1; wall, sky and water rendered at this fraction of the
+                                 # resolution and upsampled (markers stay exact); 0.5 ~3x faster
 
 photometric:
   # Linear sensor: DN = gain(t) * camera gain * vignetting * albedo * white_dn, blurred, plus noise.
@@ -60,6 +67,9 @@ photometric:
   water_albedo: 0.10             # default 0.10
   paper_albedo: 0.85             # default 0.85; marker white and quiet zone
   ink_albedo: 0.05               # default 0.05; marker black
+  exposure_s: 0.0                # default 0; motion blur: each image averages the scene over this
+                                 # exposure centred on its capture time (0 = instantaneous)
+  exposure_samples: 5            # default 5; instants sampled across the exposure
 
 reflections:
   enabled: true                  # default true; mirror images of wall, sky and markers in the water
@@ -80,3 +90,29 @@ attitude:
   gyro_bias_degps: [0.03, -0.02, 0.05]   # default [0.03, -0.02, 0.05]; constant p, q, r bias
   compass_offset_deg: 3.0        # default 3.0; constant compass yaw error (steel quay)
   compass_noise_deg: 0.3         # default 0.3
+
+faults:
+  # Faults injected into the scene and the frame stream (issue 3; the fault_* scenarios use them).
+  # Time windows [t_s, until_s) are seconds after t0_s; until_s defaults to "for ever".
+  extra_markers: []              # default none; printed markers that are not the surveyed ones:
+    # - {id: 1, center_ned_m: [0.0, 2.6, -1.0]}  # a phantom: a second copy of mapped id 1
+    # - {id: 7, size_m: 0.26, center_ned_m: [0.0, 1.4, -1.0]}  # a decoy: an unmapped id
+    # - {id: 2, size_scale: 0.7, center_ned_m: [0.0, -1.6, -0.9], facing_deg: 180.0}
+    #   keys: id (in the rig's dictionary), center_ned_m, facing_deg (default 180), size_m (default:
+    #   the mapped size of that id; required for an unmapped id), size_scale (default 1)
+  occluders: []                  # default none; flat panels in front of the wall (north < 0):
+    # - {center_ned_m: [-0.15, 0.4, -1.0], width_m: 0.45, height_m: 0.5, albedo: 0.15,
+    #    t_s: 3.0, until_s: 6.5}    (albedo default 0.2)
+  glare: []                      # default none; additive veiling glare, saturating at 255:
+    # - {camera: both, u_frac: 0.5, v_frac: 0.5, radius_frac: 0.15, peak_dn: 150,
+    #    drift_frac_per_s: [0.0, 0.0], t_s: 0.0, until_s: 5.0}
+    #   (these are the defaults; position and 1-sigma radius as fractions of the image width/height)
+  timing: []                     # default none; capture/delivery faults of the frames whose nominal
+    # capture time lies in the window (every `every`-th, default 1):
+    # - {kind: drop, t_s: 2.4, until_s: 5.4}             # frames never arrive (a stall)
+    # - {kind: drop_right, t_s: 6.0, until_s: 7.0}       # right image missing
+    # - {kind: skew, t_s: 0, until_s: 14, every: 3, offset_s: 0.06}  # right captured 60 ms late;
+    #                                                    # frames.csv has the true capture times
+    # - {kind: duplicate, t_s: 1.0, until_s: 2.0}        # delivered twice
+    # - {kind: swap, t_s: 3.0, until_s: 3.2}             # delivered after the next frame
+    # - {kind: stamp_jump, t_s: 4.0, until_s: 4.2, offset_s: 0.5}  # timestamps off (clock glitch)

@@ -1,0 +1,133 @@
+"""The fault table (issue 3): every fault scene through the pipeline, aided and unaided.
+
+    python bench/faults.py [--short] [--rig thesis|rig2|FILE] [--scenes a,b] [--workers N]
+
+Each scene is rendered once (``--short``: its ``_short`` variant, the one the tests
+run) and processed twice: *aided* (the simulated autopilot's attitude.csv
+stream is given to the filter) and *unaided* (no attitude). One row per scene,
+aided | unaided side by side:
+
+    bad      raw fixes injected bad (error > 5 sigma of their own covariance and > 10 cm;
+             see vispos/simulator/faults.py)
+    rej/pass of those, rejected (gate record accepted=false) / passed into the filter
+    goodrej  good fixes rejected (not counting "redundant" and "waiting for initialisation")
+    norec    raw fixes with no gate record (must be 0)
+    >50cm    ok outputs more than 50 cm off (horizontal), and (in brackets) how many of
+             those lay outside their own 99.9 % ellipse (chi2 2 dof 13.82; must be 0)
+    avail    share of frames with a mapped marker in view that have an ok output
+             (>= 0.90 except on the stall and teleport scenes)
+    recov    teleport: first frame seeing two markers -> first ok output with a new
+             reset_counter (s; target <= 1)
+    NEESf    mean horizontal NEES of ok outputs (2 = consistent; target [1, 4])
+    NEESr    mean horizontal NEES of the raw fixes the filter accepted
+    ms/f     pipeline milliseconds per frame
+
+Absolute numbers and the time per frame are printed; nothing is asserted here
+(tests/test_faults.py asserts the acceptance figures on the short scenes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _f(v: float | None, fmt: str) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float) and math.isnan(v):
+        return "nan"
+    if isinstance(v, float) and math.isinf(v):
+        return "never"
+    return format(v, fmt)
+
+
+def _cells(s, ms_per_frame: float) -> list[str]:
+    return [f"{s.bad}", f"{s.bad_rejected}/{s.bad_passed}", f"{s.good_rejected}", f"{s.unrecorded}",
+            f"{s.off_50cm}({s.off_50cm_outside_ellipse})", _f(s.availability, ".3f"),
+            _f(s.recovery_s, ".2f"), _f(s.nees_filtered, ".2f"), _f(s.nees_raw, ".2f"),
+            f"{ms_per_frame:.0f}"]
+
+
+HEAD = ["bad", "rej/pass", "goodrej", "norec", ">50cm", "avail", "recov", "NEESf", "NEESr", "ms/f"]
+WIDTH = [5, 9, 8, 6, 7, 6, 6, 8, 7, 5]
+
+
+def _row(name: str, fixes: str, left: list[str], right: list[str]) -> str:
+    a = "".join(c.rjust(w) for c, w in zip(left, WIDTH, strict=True))
+    b = "".join(c.rjust(w) for c, w in zip(right, WIDTH, strict=True))
+    return f"{name:<22}{fixes:>6} |{a} |{b}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--short", action="store_true", help="the short variants (as the tests)")
+    ap.add_argument("--rig", default=None,
+                    help="run every scene on this rig (built-in config name or file; default: "
+                         "each scene's own, the seed rig)")
+    ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
+    ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
+    args = ap.parse_args(argv)
+
+    from vispos.simulator.faults import (
+        AVAILABILITY_EXEMPT,
+        available_scenes,
+        render_scene,
+        run_pipeline,
+        score,
+    )
+
+    names = args.scenes.split(",") if args.scenes else available_scenes()
+    rig = args.rig or "scene's own (seed rig)"
+    print(f"fault scenes ({'short' if args.short else 'full'}) on rig: {rig}")
+    head = _row("scene", "fixes", HEAD, HEAD)
+    print(" " * 28 + "|" + "aided (attitude.csv)".center(sum(WIDTH)) + " |"
+          + "unaided (no attitude)".center(sum(WIDTH)))
+    print(head)
+    print("-" * len(head))
+    problems = []
+    t_all = time.perf_counter()
+    for base in names:
+        name = f"{base}_short" if args.short else base
+        run = render_scene(name, workers=args.workers, config=args.rig)
+        cells = []
+        scores = []
+        for aided in (True, False):
+            t0 = time.perf_counter()
+            out = run_pipeline(run, aided)
+            ms = 1000 * (time.perf_counter() - t0) / max(len(run.frames), 1)
+            s = score(run, out)
+            scores.append(s)
+            cells.append(_cells(s, ms))
+        print(_row(base, str(scores[0].fixes), cells[0], cells[1]), flush=True)
+        for label, s in zip(("aided", "unaided"), scores, strict=True):
+            why = []
+            if s.off_50cm_outside_ellipse:
+                why.append(f"{s.off_50cm_outside_ellipse} outputs > 50 cm off outside their ellipse")
+            if base not in AVAILABILITY_EXEMPT and not s.availability >= 0.90:
+                why.append(f"availability {s.availability:.3f} < 0.90")
+            if s.unrecorded:
+                why.append(f"{s.unrecorded} fixes without a gate record")
+            if s.recovery_s is not None and not s.recovery_s <= 1.0:
+                why.append(f"teleport recovery {_f(s.recovery_s, '.2f')} s > 1 s")
+            if why:
+                problems.append(f"{base} {label}: " + "; ".join(why))
+    print("-" * len(head))
+    print(f"{len(names)} scenes in {time.perf_counter() - t_all:.0f} s")
+    if problems:
+        print("not meeting the issue's targets:")
+        for p in problems:
+            print(f"  {p}")
+    else:
+        print("all scenes meet the issue's targets (no unexplained > 50 cm output, availability, "
+              "gate records, recovery)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
