@@ -55,7 +55,7 @@ def _cells(s, ms_per_frame: float) -> list[str]:
 
 
 HEAD = ["bad", "rej/pass", "goodrej", "norec", ">50cm", "avail", "recov", "NEESf", "NEESr", "ms/f"]
-WIDTH = [5, 9, 8, 6, 7, 6, 6, 8, 7, 5]
+WIDTH = [5, 9, 8, 6, 7, 6, 6, 9, 9, 5]
 
 
 def _row(name: str, fixes: str, left: list[str], right: list[str]) -> str:

@@ -327,10 +327,34 @@ class SceneRenderer:
     def radiance(self, camera_index: int, p_ned_m: np.ndarray, R_ned_from_body: np.ndarray,
                  t_s: float) -> np.ndarray:
         """Noise-free scene radiance (albedo units, H x W float32) seen by one camera."""
-        cam = self.cameras[camera_index]
+        L = self.background(camera_index, p_ned_m, R_ned_from_body, t_s)
+        self.foreground(L, camera_index, p_ned_m, R_ned_from_body, t_s)
+        return L
+
+    def _camera_pose(self, cam: _CameraData, p_ned_m, R_ned_from_body) -> tuple[np.ndarray, np.ndarray]:
         g = cam.geom
         R = R_ned_from_body @ g.R_body_from_cam  # ned_from_cam
         c = np.asarray(p_ned_m, float) + R_ned_from_body @ g.t_body_cam_m
+        return R, c
+
+    def foreground(self, L: np.ndarray, camera_index: int, p_ned_m: np.ndarray,
+                   R_ned_from_body: np.ndarray, t_s: float) -> None:
+        """Draw the marker sheets and the occluders (exact, supersampled) into ``L``."""
+        cam = self.cameras[camera_index]
+        R, c = self._camera_pose(cam, p_ned_m, R_ned_from_body)
+        for s in self._sheets:
+            self._render_sheet(L, cam, s, R, c)
+        t_rel = t_s - self.scenario.t0_s
+        for pnl in self._panels:
+            if pnl.t_s <= t_rel < pnl.until_s:
+                self._render_sheet(L, cam, pnl, R, c)
+
+    def background(self, camera_index: int, p_ned_m: np.ndarray, R_ned_from_body: np.ndarray,
+                   t_s: float) -> np.ndarray:
+        """Wall, sky and water (with the mirror images) seen by one camera, full size."""
+        cam = self.cameras[camera_index]
+        g = cam.geom
+        R, c = self._camera_pose(cam, p_ned_m, R_ned_from_body)
         if c[0] >= 0.0:
             raise ValueError(f"camera at north {c[0]:.3f} m >= 0: must be in front of (south of) the wall")
         if c[2] >= 0.0:
@@ -370,12 +394,6 @@ class SceneRenderer:
         if cam.xn_bg is not None:
             w, h = g.size_px
             L = cv2.resize(L, (w, h), interpolation=cv2.INTER_LINEAR)
-        for s in self._sheets:
-            self._render_sheet(L, cam, s, R, c)
-        t_rel = t_s - self.scenario.t0_s
-        for pnl in self._panels:
-            if pnl.t_s <= t_rel < pnl.until_s:
-                self._render_sheet(L, cam, pnl, R, c)
         return L
 
     def _water(self, L, water, dn, de, dd, tw, ew, dw, c, t_s) -> None:
@@ -508,12 +526,16 @@ class SceneRenderer:
         """One 8-bit gray image (H x W, exactly the configured size) with photometry and noise.
 
         ``exposure_poses``: (p_ned_m, R_ned_from_body, t_s) at instants across the exposure; the
-        image integrates the radiance over them (motion blur). None: the one pose given."""
+        markers and occluders are integrated over them (motion blur), the background (smooth,
+        out of focus of the fault) is the one at the given pose. None: the one pose given."""
         cam = self.cameras[camera_index]
         if exposure_poses:
-            L = self.radiance(camera_index, *exposure_poses[0])
-            for pose in exposure_poses[1:]:
-                L += self.radiance(camera_index, *pose)
+            bg = self.background(camera_index, p_ned_m, R_ned_from_body, t_s)
+            L = np.zeros_like(bg)
+            for pose in exposure_poses:
+                Lj = bg.copy()
+                self.foreground(Lj, camera_index, *pose)
+                L += Lj
             L *= np.float32(1.0 / len(exposure_poses))
         else:
             L = self.radiance(camera_index, p_ned_m, R_ned_from_body, t_s)
