@@ -329,7 +329,12 @@ class NavFilter:
                     gates.append(self._record(f, True, g.nis, g.threshold, g.reason))
         self._check_lockout(t_s, fixes, gates)
         self._predict(t_s)
-        return gates, self._estimate(t_s, self._status(t_s))
+        status = self._status(t_s)
+        if status == "ok" and self._lockout:
+            # this frame's consistent fixes all disagree with the estimate (a teleport, a
+            # bad start): do not vouch for it until the lock-out detector has decided
+            status = "coasting"
+        return gates, self._estimate(t_s, status)
 
     def _gate_probability(self, method: str) -> float:
         by = self.cfg.gate_probability_by_method
@@ -437,15 +442,33 @@ class NavFilter:
             idx = [N, E, D, ROLL, PITCH, YAW]
             P[np.ix_(idx, idx)] = f.cov_pose * self.cfg.fix_noise_scale
         else:
-            x[[N, E, D]] = f.p_ned_m
+            # one marker: p = c - R_nb(roll, pitch, yaw) m_body. The position error is tied
+            # to the heading error (range x yaw): keep that correlation, or the next fix of
+            # the same marker looks like an outlier.
             x[YAW] = f.yaw_rad
-            P[np.ix_([N, E, D], [N, E, D])] = f.cov_ned_m2
-            P[YAW, YAW] = f.yaw_var_rad2
-            P[ROLL, ROLL] = P[PITCH, PITCH] = np.deg2rad(3.0) ** 2
+            tilt_var = np.deg2rad(3.0) ** 2
             a = self.last_attitude
             if a is not None and self.cfg.use_attitude:
                 x[ROLL], x[PITCH] = a.roll_rad, a.pitch_rad
-                P[ROLL, ROLL] = P[PITCH, PITCH] = self.cfg.attitude_tilt_sigma_rad ** 2
+                tilt_var = self.cfg.attitude_tilt_sigma_rad ** 2
+            c = self.markers[f.marker_id]
+            R_nb = ned_from_body_rpy(x[ROLL], x[PITCH], x[YAW])
+            x[[N, E, D]] = c - R_nb @ f.p_marker_body_m
+            # d p / d [m_body, roll, pitch, yaw]
+            J = np.zeros((3, 6))
+            J[:, :3] = -R_nb
+            for k, idx in enumerate((ROLL, PITCH, YAW)):
+                xp, xm = x.copy(), x.copy()
+                xp[idx] += 1e-6
+                xm[idx] -= 1e-6
+                J[:, 3 + k] = -(ned_from_body_rpy(xp[ROLL], xp[PITCH], xp[YAW]) -
+                                ned_from_body_rpy(xm[ROLL], xm[PITCH], xm[YAW])) @ f.p_marker_body_m / 2e-6
+            C_in = _block_diag([f.cov_body_m2, np.diag([tilt_var, tilt_var, f.yaw_var_rad2])])
+            idx = [N, E, D, ROLL, PITCH, YAW]
+            Jfull = np.zeros((6, 6))
+            Jfull[:3] = J
+            Jfull[3:, 3:] = np.eye(3)
+            P[np.ix_(idx, idx)] = Jfull @ C_in @ Jfull.T
         P[VN, VN] = P[VE, VE] = 1.0 ** 2
         P[VD, VD] = 0.0
         P[YAWRATE, YAWRATE] = np.deg2rad(10.0) ** 2

@@ -226,10 +226,12 @@ def test_frames_of_the_wrong_size_or_type_are_counted_and_skipped(tmp_path):
               StereoFrame(1, 0.2, np.zeros((h, w, 3), np.uint8), 0.2, good),
               StereoFrame(2, 0.4, good.astype(np.float32), 0.4, good),
               StereoFrame(3, float("nan"), good, 0.6, good),
-              StereoFrame(4, 0.8, good, 0.8, good)]
+              StereoFrame(4, 0.8, good, 0.8, good),
+              StereoFrame(5, 0.8, good, 0.8, good)]
     res = pipe.run(frames)
-    assert res.frames == 5 and res.bad_frames == 4
-    assert res.bad_frame_reasons == {"bad image size": 1, "bad image type": 2, "bad timestamp": 1}
+    assert res.frames == 6 and res.bad_frames == 5
+    assert res.bad_frame_reasons == {"bad image size": 1, "bad image type": 2, "bad timestamp": 1,
+                                     "duplicate timestamp": 1}
     assert any(f"left is 640x480, calibrated {w}x{h}" in e for e in res.events)
 
 
@@ -266,3 +268,28 @@ def test_ambiguous_multi_pose_is_resolved_by_attitude_or_not_used():
     filt.process_attitude(AttitudeSample(0.0, 0.012, -0.018, 0.35 + np.deg2rad(4), 0.0, 0.0, 0.0))
     gates, est = filt.process_frame(0.05, [_ambiguous_multi(0.05, true_rpy, flip_rpy, False)])
     assert est is not None and abs(est.yaw_rad - 0.35) < 0.02
+
+
+def test_phantom_copy_in_the_same_image_is_resolved_by_the_map(thesis_dict):
+    """Two copies of id 1 in view (the real one and a phantom 2 m to the east): the copy
+    that fits marker 2's distance is kept, the multi pose is the true one."""
+    rig = _rig(thesis_dict)
+    fm = FixMaker(rig, FixSettings())
+    p, rpy = np.array([-7.0, 0.3, 0.0]), np.array([0.0, 0.0, 0.05])
+    rng = np.random.default_rng(8)
+    obs = _observe(rig, p, rpy, rng)
+    phantom = _observe(rig, p, rpy, rng, corners_of={1: rig.markers[1].corners_ned_m + [0.0, 2.0, 0.0]})
+    for cam in ("left", "right"):
+        ph = next(o for o in phantom[cam] if o.marker_id == 1)
+        obs[cam] = [MarkerObservation(o.t_s, o.camera, o.marker_id, o.corners_px, o.edge_noise_px,
+                                      duplicate=o.marker_id == 1) for o in obs[cam]]
+        obs[cam].append(MarkerObservation(ph.t_s, cam, 1, ph.corners_px, ph.edge_noise_px, duplicate=True))
+    fixes = fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0)
+    (multi,) = [f for f in fixes if f.method == "multi"]
+    assert np.linalg.norm(multi.p_ned_m[:2] - p[:2]) < 0.1
+    assert fm.stats.duplicates_resolved == 2 and fm.stats.duplicates_dropped == 2
+    assert len([f for f in fixes if f.marker_id == 1]) == 3  # stereo + two monos of the real copy
+    # with no other marker in view, neither copy is trusted
+    fm2 = FixMaker(rig, FixSettings())
+    only1 = {cam: [o for o in obs[cam] if o.marker_id == 1] for cam in obs}
+    assert fm2.frame_fixes(only1["left"], only1["right"], 0.0, 0.0) == []

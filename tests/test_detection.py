@@ -129,13 +129,14 @@ def test_refinements_on_independent_renders(sample_quay):
     assert r_n.mean() < -0.4
 
 
-def test_two_copies_of_one_id_in_an_image_are_not_trusted():
+def test_two_copies_of_one_id_in_an_image_are_flagged_duplicate():
     img, _ = _render_marker()
-    twin = img.copy()
-    twin[:, 260:] = img[:, 0:140]  # second copy of the marker to the right
     det = MarkerDetector("DICT_4X4_50", [7], "none")
-    both = np.hstack([img, img])
-    assert det.detect(both, 0.0, "left") == []
+    obs = det.detect(np.hstack([img, img]), 0.0, "left")
+    assert len(obs) == 2 and all(o.duplicate for o in obs)
+    assert det.stats.duplicates == 1
+    (single,) = det.detect(img, 0.0, "left")
+    assert not single.duplicate
 
 
 def test_bad_refinement_name_is_a_clear_error():

@@ -23,7 +23,7 @@ facts; ``bench/corners.py``):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -52,6 +52,7 @@ class DetectionStats:
     unmapped: int = 0
     too_small: int = 0
     refine_fallbacks: int = 0
+    duplicates: int = 0  # extra copies of an id in one image
     unmapped_ids: dict[int, int] = field(default_factory=dict)
 
 
@@ -107,15 +108,15 @@ class MarkerDetector:
                 self.stats.too_small += 1
                 continue
             if mid in seen:
-                # Two copies of one id in one image: we cannot tell which is real.
-                # Keep neither (issue: phantom defences go further).
-                out = [o for o in out if o.marker_id != mid]
-                continue
+                self.stats.duplicates += 1
             seen.add(mid)
             refined, edge_noise = self._refine(image, c, mid, side, camera)
             self.stats.mapped += 1
             out.append(MarkerObservation(t_s, camera, mid, refined, edge_noise))
-        return out
+        # Two copies of one id in one image (a phantom copy, a decoy): both are kept and
+        # flagged; the FixMaker keeps the one that fits the map, or neither.
+        counts = {mid: sum(o.marker_id == mid for o in out) for mid in seen}
+        return [replace(o, duplicate=True) if counts[o.marker_id] > 1 else o for o in out]
 
     def _refine(self, image: np.ndarray, c: np.ndarray, mid: int, side_px: float,
                 camera: str) -> tuple[np.ndarray, float | None]:

@@ -30,7 +30,7 @@ heading term.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -83,6 +83,8 @@ class FixStats:
     dropped_reproj: int = 0
     dropped_degenerate: int = 0
     skewed_pairs: int = 0
+    duplicates_resolved: int = 0  # ids seen more than once in an image, one copy kept
+    duplicates_dropped: int = 0  # copies dropped (phantoms, decoys, undecidable)
 
 
 class FixMaker:
@@ -107,6 +109,10 @@ class FixMaker:
         with the reason in ``extra["check_failed"]``: they are logged, never fused.
         """
         c = self.checks
+        if self.rig.left is not None:
+            obs_left = self._resolve_duplicates(self.rig.left, obs_left)
+        if self.rig.right is not None:
+            obs_right = self._resolve_duplicates(self.rig.right, obs_right)
         skew = None if t_right_s is None else float(t_right_s - t_left_s)
         paired = skew is not None and abs(skew) <= self.s.max_skew_s
         unpaired_reason = None
@@ -188,6 +194,41 @@ class FixMaker:
         for k, why in multi_failed.items():
             multis[k].extra["check_failed"] = why
         return multis + per_marker
+
+    # -- duplicate ids: phantoms and decoys -------------------------------------------
+    def _resolve_duplicates(self, cam: CameraGeometry, obs: list[MarkerObservation]
+                            ) -> list[MarkerObservation]:
+        """Of several copies of one id in an image keep the one whose position fits the map
+        with the other markers in view (the ``map`` check); keep none when no copy or more
+        than one fits, or when no other marker is in view to tell them apart."""
+        dup = [o for o in obs if o.duplicate]
+        if not dup:
+            return obs
+        keep = [o for o in obs if not o.duplicate]
+        ref = {}
+        for o in keep:
+            f = self.mono_fix(cam, o, None)
+            if f is not None and f.reproj_px <= self.checks.max_reproj_px:
+                ref[o.marker_id] = (f.p_marker_body_m, f.cov_body_m2)
+        centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
+        for mid in sorted({o.marker_id for o in dup}):
+            copies = [o for o in dup if o.marker_id == mid]
+            fits = []
+            for o in copies:
+                f = self.mono_fix(cam, o, None)
+                if f is None or f.reproj_px > self.checks.max_reproj_px or not ref:
+                    continue
+                failed, conflict = check_map({**ref, mid: (f.p_marker_body_m, f.cov_body_m2)},
+                                             centres, self.checks)
+                if mid not in failed and mid not in conflict:
+                    fits.append(o)
+            if len(fits) == 1:
+                keep.append(replace(fits[0], duplicate=False))
+                self.stats.duplicates_resolved += 1
+                self.stats.duplicates_dropped += len(copies) - 1
+            else:
+                self.stats.duplicates_dropped += len(copies)
+        return keep
 
     # -- consistency checks ---------------------------------------------------------
     def _check_per_marker(self, fixes: list[Fix]) -> dict[int, str]:

@@ -6,6 +6,7 @@ own modules; this class wires them, counts what it skips and writes the logs.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -87,6 +88,7 @@ class Pipeline:
         self.result = RunResult()
         self._last_status: str | None = None
         self._skewed = False  # in a run of skewed pairs (one event per run, not per frame)
+        self._recent_t: deque[float] = deque(maxlen=64)  # capture times of recent frames
 
     def run(self, frames: Iterable[StereoFrame], attitude: list[AttitudeSample] | None = None,
             progress: Callable[[int], None] | None = None) -> RunResult:
@@ -117,12 +119,17 @@ class Pipeline:
         r = self.result
         r.frames += 1
         error = frame.error or self._frame_problem(frame)
+        if error is None and frame.t_left_s in self._recent_t:
+            # the same capture twice (a driver or recorder duplicating a frame): fusing it
+            # again would count the same measurement twice
+            error = f"duplicate timestamp: t {frame.t_left_s:.6f} s already processed"
         if error is not None:
             r.bad_frames += 1
             reason = error.split(":")[0]
             r.bad_frame_reasons[reason] = r.bad_frame_reasons.get(reason, 0) + 1
             r.events.append(f"frame {frame.index} skipped: {error}")
             return None
+        self._recent_t.append(frame.t_left_s)
         obs_l = self.detector.detect(frame.left, frame.t_left_s, "left")
         obs_r = []
         t_right = None

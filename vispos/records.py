@@ -55,6 +55,9 @@ class MarkerObservation:
     marker_id: int
     corners_px: np.ndarray
     edge_noise_px: float | None = None
+    # more than one copy of this id in the image (a phantom or a decoy): the FixMaker keeps
+    # the copy that fits the map with the other markers in view, or none
+    duplicate: bool = False
 
 
 @dataclass(frozen=True, slots=True)
