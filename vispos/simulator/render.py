@@ -51,8 +51,25 @@ _REFL_LEVEL = 2  # reflections sample the texture at 4x the finest texel (ripple
 _REFL_BELOW_M = 0.3  # the mirror texture extends this far below the wall foot (ripple reaches there)
 
 
+_GRID_CACHE: dict[tuple, np.ndarray] = {}
+_GRID_CACHE_SIZE = 4  # cameras (~20 MB each at 1280x1024); scenes on one rig share them
+
+
 def undistorted_grid(K: np.ndarray, D: np.ndarray, size_px: tuple[int, int]) -> np.ndarray:
-    """H x W x 2 undistorted normalised coordinates (float64) of every pixel centre."""
+    """H x W x 2 undistorted normalised coordinates (float64) of every pixel centre
+    (read-only; cached per camera model, the slowest part of a renderer's set-up)."""
+    key = (np.asarray(K, float).tobytes(), np.asarray(D, float).tobytes(), tuple(size_px))
+    grid = _GRID_CACHE.get(key)
+    if grid is None:
+        grid = _undistorted_grid(K, D, size_px)
+        grid.setflags(write=False)
+        if len(_GRID_CACHE) >= _GRID_CACHE_SIZE:
+            _GRID_CACHE.pop(next(iter(_GRID_CACHE)))
+        _GRID_CACHE[key] = grid
+    return grid
+
+
+def _undistorted_grid(K: np.ndarray, D: np.ndarray, size_px: tuple[int, int]) -> np.ndarray:
     w, h = size_px
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     pts = np.stack([u, v], axis=-1).reshape(-1, 1, 2)

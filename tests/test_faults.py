@@ -1,0 +1,410 @@
+"""Fault scenes (issue 3): each fault is really in the rendered data, and the pipeline meets the
+issue's acceptance figures on the short variant of every scene.
+
+Presence checks use first principles or an independent path (OpenCV's own ArUco detector,
+vispos.geometry projections, the scene file's numbers), never the simulator's bookkeeping
+alone. Acceptance (aided: the simulated autopilot's attitude is given to the filter):
+
+* no ``ok`` output more than 50 cm off outside its own 99.9 % ellipse (chi2 2 dof 13.82);
+* availability >= 0.90 (share of frames with a mapped marker in view that have an ``ok``
+  output), except on the stall and teleport scenes; the teleport recovers within 1 s of the
+  first frame that sees two markers, with a new reset_counter;
+* every raw fix either updated the filter or has a gate record with a reason;
+* mean horizontal NEES of ok outputs and of fused raw fixes within [0.5, 2] x 2.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from vispos.config import builtin_config_path, load_config
+from vispos.errors import ScenarioError
+from vispos.geometry import Rig, ned_from_body_rpy
+from vispos.metrics import CHI2_2DOF_999, Truth
+from vispos.simulator import load_scenario, scenario_from_dict
+from vispos.simulator.faults import (
+    AVAILABILITY_EXEMPT,
+    FAULT_SCENES,
+    match_gates,
+    render_scene,
+    run_pipeline,
+    score,
+    with_rig,
+)
+from vispos.simulator.frames import FrameMaker
+from vispos.simulator.render import SceneRenderer
+from vispos.simulator.timing import frame_schedule
+from vispos.simulator.trajectory import Trajectory
+
+_RUNS: dict = {}
+_OUTCOMES: dict = {}
+
+
+def _run(name: str):
+    """The short scene rendered once per test session (its frames are shared by the tests)."""
+    if name not in _RUNS:
+        _RUNS[name] = render_scene(f"{name}_short", workers=1)
+    return _RUNS[name]
+
+
+def _outcome(name: str, aided: bool = True):
+    key = (name, aided)
+    if key not in _OUTCOMES:
+        _OUTCOMES[key] = run_pipeline(_run(name), aided)
+    return _OUTCOMES[key]
+
+
+def _aruco(dictionary: str = "DICT_4X4_50"):
+    p = cv2.aruco.DetectorParameters()
+    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), p)
+
+
+def _detect(img, dictionary: str = "DICT_4X4_50") -> list[tuple[int, np.ndarray]]:
+    corners, ids, _ = _aruco(dictionary).detectMarkers(img)
+    if ids is None:
+        return []
+    return [(int(i), c.reshape(4, 2)) for i, c in zip(ids.ravel(), corners, strict=True)]
+
+
+def _project_ned(rig: Rig, cam_index: int, p_body_ned: np.ndarray, R_nb: np.ndarray,
+                 pts_ned: np.ndarray) -> np.ndarray:
+    cam = rig.cameras[cam_index]
+    return cam.project_body((np.atleast_2d(pts_ned) - p_body_ned) @ R_nb)
+
+
+def _seed_rig() -> Rig:
+    return Rig.from_config(load_config(builtin_config_path("thesis")))
+
+
+# ------------------------------------------------------------------ the scene files
+@pytest.mark.parametrize("name", FAULT_SCENES)
+def test_every_fault_scene_and_its_short_variant_load(name):
+    full = load_scenario(name)
+    short = load_scenario(f"{name}_short")
+    assert short.faults == full.faults and short.trajectory == full.trajectory
+    assert 15 <= len(frame_schedule(short)) <= 45, "short variants stay a few tens of frames"
+    assert short.duration_s < full.duration_s
+
+
+@pytest.mark.parametrize("bad, needle", [
+    ({"faults": {"timing": [{"kind": "freeze", "t_s": 1.0, "until_s": 2.0}]}},
+     "faults.timing.0.kind"),
+    ({"faults": {"timing": [{"kind": "skew", "t_s": 1.0, "until_s": 2.0}]}}, "non-zero offset_s"),
+    ({"faults": {"timing": [{"kind": "drop", "t_s": 2.0, "until_s": 1.0}]}}, "until_s"),
+    ({"faults": {"occluders": [{"center_ned_m": [0.5, 0, -1], "width_m": 1, "height_m": 1}]}},
+     "faults.occluders.0"),
+    ({"faults": {"extra_markers": [{"id": 1}]}}, "faults.extra_markers.0.center_ned_m"),
+    ({"faults": {"glare": [{"camera": "middle"}]}}, "faults.glare.0.camera"),
+    ({"faults": {"flood": []}}, "faults.flood: unknown key"),
+])
+def test_bad_fault_keys_are_named(bad, needle):
+    d = {"duration_s": 1.0, "trajectory": {"waypoints": [
+        {"t_s": 0.0, "north_m": -5.0, "east_m": 0.0, "yaw_deg": 0.0}]}}
+    d.update(bad)
+    with pytest.raises(ScenarioError, match="invalid scenario") as exc:
+        scenario_from_dict(d, source="x.yaml")
+    assert needle in str(exc.value)
+
+
+def test_first_waypoint_cannot_teleport_and_extra_marker_ids_are_checked():
+    wp = {"t_s": 0.0, "north_m": -5.0, "east_m": 0.0, "yaw_deg": 0.0}
+    with pytest.raises(ScenarioError, match="first waypoint cannot be a teleport"):
+        scenario_from_dict({"duration_s": 1.0, "trajectory": {"waypoints": [dict(wp, teleport=True)]}})
+    base = {"duration_s": 0.2, "trajectory": {"waypoints": [wp]}}
+    with pytest.raises(ScenarioError, match=r"extra_markers\.0\.id: 50 is not in DICT_4X4_50"):
+        SceneRenderer(scenario_from_dict(dict(base, faults={"extra_markers": [
+            {"id": 50, "size_m": 0.2, "center_ned_m": [0, 2, -1]}]})))
+    with pytest.raises(ScenarioError, match=r"extra_markers\.0\.size_m: required for id 9"):
+        SceneRenderer(scenario_from_dict(dict(base, faults={"extra_markers": [
+            {"id": 9, "center_ned_m": [0, 2, -1]}]})))
+
+
+def test_timing_events_make_the_documented_stream():
+    d = {"fps": 5.0, "t0_s": 100.0, "duration_s": 4.0,
+         "trajectory": {"waypoints": [{"t_s": 0.0, "north_m": -5.0, "east_m": 0.0, "yaw_deg": 0.0}]},
+         "faults": {"timing": [
+             {"kind": "drop", "t_s": 0.3, "until_s": 0.9},            # frames 2, 3, 4
+             {"kind": "skew", "t_s": 1.0, "until_s": 2.0, "every": 2, "offset_s": 0.06},  # 5, 7, 9
+             {"kind": "duplicate", "t_s": 2.0, "until_s": 2.1},       # 10
+             {"kind": "swap", "t_s": 2.4, "until_s": 2.5},            # 12 after 13
+             {"kind": "stamp_jump", "t_s": 3.0, "until_s": 3.1, "offset_s": 0.5},  # 15
+             {"kind": "drop_right", "t_s": 3.4, "until_s": 3.5},      # 17
+         ]}}
+    s = frame_schedule(scenario_from_dict(d))
+    idx = [f.index for f in s]
+    assert idx == [0, 1, 5, 6, 7, 8, 9, 10, 10, 11, 13, 12, 14, 15, 16, 17, 18, 19]
+    by = {f.index: f for f in s}
+    for i in (5, 7, 9):
+        assert by[i].t_right_s - by[i].t_left_s == pytest.approx(0.06)
+        assert by[i].t_right_true_s == by[i].t_right_s  # frames.csv holds true capture times
+    assert by[6].t_right_s == by[6].t_left_s
+    assert by[15].t_left_s == pytest.approx(100.0 + 3.0 + 0.5) and by[15].t_left_true_s == pytest.approx(103.0)
+    assert by[17].t_right_s is None and by[17].t_right_true_s is None
+    t = [f.t_left_s for f in s]
+    assert any(b < a for a, b in zip(t, t[1:], strict=False))   # non-monotonic
+    assert any(b == a for a, b in zip(t, t[1:], strict=False))  # duplicated
+
+
+def test_teleport_jumps_and_heading_of_left_camera_aims_any_rig():
+    sc = load_scenario("fault_teleport")
+    traj = Trajectory(sc)
+    jump = sc.t0_s + 3.0
+    assert traj.teleport_times_s == [pytest.approx(jump)]
+    a, _ = traj.pose(jump - 1e-3)
+    b, _ = traj.pose(jump)
+    assert np.hypot(*(b - a)[:2]) > 2.0
+    # on rig2 (camera yawed 20 deg in the body) the left camera looks where the waypoint says
+    sc2 = with_rig(load_scenario("fault_unknown_heading"), "rig2")
+    cfg2 = sc2.load_rig_config()
+    R_bc = np.asarray(cfg2.mount.R_body_from_left_cam, float)
+    tr = Trajectory(sc2).sample(sc2.t0_s + 12.0)
+    R_nb = ned_from_body_rpy(*tr.rpy_rad[0])
+    z = R_nb @ R_bc[:, 2]
+    waves = 3.0  # the scene's wave yaw amplitude is 1 deg; allow for it
+    assert abs(math.degrees(math.atan2(z[1], z[0])) - 0.0) < waves
+    assert abs(math.degrees(tr.rpy_rad[0][2]) + 20.0) < waves  # the body turned the other way
+
+
+def test_skewed_recording_frames_csv_has_true_capture_times(tmp_path):
+    from vispos.simulator import write_recording
+    from vispos.sources import RecordingSource
+
+    d = {"seed": 5, "fps": 5.0, "duration_s": 0.6,
+         "trajectory": {"waypoints": [{"t_s": 0.0, "north_m": -5.0, "east_m": 0.0, "yaw_deg": 0.0}]},
+         "scene": {"background_scale": 0.5, "wall_east_m": [-6.0, 6.0]},
+         "faults": {"timing": [{"kind": "skew", "t_s": 0.1, "until_s": 0.3, "offset_s": 0.06},
+                               {"kind": "duplicate", "t_s": 0.3, "until_s": 0.5}]}}
+    write_recording(scenario_from_dict(d), tmp_path, workers=1)
+    rows = (tmp_path / "frames.csv").read_text().splitlines()
+    assert rows[0] == "index,t_left_s,t_right_s,left,right"
+    cols = [r.split(",") for r in rows[1:]]
+    assert [c[0] for c in cols] == ["0", "1", "2", "2"]
+    assert float(cols[1][2]) - float(cols[1][1]) == pytest.approx(0.06, abs=1e-6)
+    assert cols[2] == cols[3]
+    frames = list(RecordingSource(tmp_path))
+    assert len(frames) == 4 and np.array_equal(frames[2].left, frames[3].left)
+
+
+# ------------------------------------------------------------ faults really present
+def test_phantom_id_is_seen_at_two_places():
+    run = _run("fault_phantom")
+    rig = _seed_rig()
+    traj = Trajectory(run.scenario)
+    phantom = np.array(run.scenario.faults.extra_markers[0].center_ned_m)
+    fr = run.frames[len(run.frames) // 2]
+    p, R = traj.pose(fr.t_left_s)
+    found = [c.mean(axis=0) for i, c in _detect(fr.left) if i == 1]
+    assert len(found) == 2
+    want = _project_ned(rig, 0, p, R, np.array([rig.markers[1].center_ned_m, phantom]))
+    d = np.linalg.norm(np.array(found)[:, None, :] - want[None, :, :], axis=2)
+    assert sorted(d.argmin(axis=1)) == [0, 1] and d.min(axis=1).max() < 2.0
+
+
+def test_decoys_unmapped_ids_and_a_wrong_size_copy():
+    run = _run("fault_decoy")
+    fr = run.frames[5]  # t = 1 s, before the real marker 2 is hidden
+    det = _detect(fr.left)
+    ids = sorted(i for i, _ in det)
+    assert {7, 12} <= set(ids) and ids.count(2) == 2
+    sides = sorted(np.linalg.norm(np.diff(np.vstack([c, c[:1]]), axis=0), axis=1).mean()
+                   for i, c in det if i == 2)
+    assert sides[0] / sides[1] == pytest.approx(0.7, abs=0.08)
+    hidden = next(f for f in run.frames if 4.0 <= f.t_left_s - run.scenario.t0_s < 4.5)
+    assert [i for i, _ in _detect(hidden.left)].count(2) == 1  # only the wrong-size copy
+
+
+def test_reflections_mirror_the_markers():
+    run = _run("fault_reflections")
+    fr = run.frames[len(run.frames) // 2]
+    h = fr.left.shape[0]
+    water = fr.left[h // 2:]
+    # the mirror image, flipped back upside down, is a readable marker again (first principles)
+    ids = {i for i, _ in _detect(np.ascontiguousarray(water[::-1]))}
+    assert {1, 2} <= ids
+    assert not ({i for i, _ in _detect(water)} & {1, 2})  # mirrored, it does not read
+
+
+def test_skewed_right_images_show_their_own_capture_time():
+    run = _run("fault_skew")
+    rig = _seed_rig()
+    traj = Trajectory(run.scenario)
+    skewed = [f for f in run.frames if f.t_right_s is not None and f.t_right_s - f.t_left_s > 0.05]
+    assert len(skewed) >= len(run.frames) // 3 - 1
+    for f in skewed[:3]:
+        assert f.t_right_s - f.t_left_s == pytest.approx(0.06, abs=1e-9)
+        det = dict(_detect(f.right))
+        errs = {}
+        for label, t in (("true", f.t_right_s), ("left", f.t_left_s)):
+            p, R = traj.pose(t)
+            errs[label] = np.mean([np.abs(_project_ned(rig, 1, p, R, rig.markers[i].corners_ned_m)
+                                          - c).mean() for i, c in det.items() if i in rig.markers])
+        assert errs["true"] < 0.4 and errs["left"] > 3 * errs["true"], errs
+
+
+def test_stall_is_a_gap_in_the_timestamps():
+    run = _run("fault_stall")
+    t = np.array([f.t_left_s for f in run.frames]) - run.scenario.t0_s
+    gaps = np.diff(t)
+    assert gaps.max() >= 3.0 - 1e-9 and np.all(gaps > 0)
+    assert not np.any((t > 2.4 + 1e-6) & (t < 5.4 - 1e-6))
+    assert np.sum(gaps > 0.3) >= 2  # isolated drops too
+    assert any(f.right is None for f in run.frames if 6.0 <= f.t_left_s - run.scenario.t0_s < 7.0)
+
+
+def test_timestamps_duplicated_non_monotonic_and_jumping():
+    run = _run("fault_timestamps")
+    t = np.array([f.t_left_s for f in run.frames]) - run.scenario.t0_s
+    d = np.diff(t)
+    assert np.any(d == 0) and np.any(d < 0)
+    dup = int(np.flatnonzero(d == 0)[0])
+    assert np.array_equal(run.frames[dup].left, run.frames[dup + 1].left)
+    nominal = {f.index: f.index / run.scenario.fps for f in run.frames}
+    jumps = sorted({round(f.t_left_s - run.scenario.t0_s - nominal[f.index], 6) for f in run.frames})
+    assert jumps == [-0.3, 0.0, 0.4]
+
+
+def test_occluded_marker_disappears_for_a_while():
+    run = _run("fault_occlusion")
+    t0 = run.scenario.t0_s
+    before = [f for f in run.frames if f.t_left_s - t0 < 1.4]
+    during = [f for f in run.frames if 1.6 <= f.t_left_s - t0 < 4.4]
+    assert all(2 in dict(_detect(f.left)) for f in before)
+    assert all(2 not in dict(_detect(f.left)) and 1 in dict(_detect(f.left)) for f in during)
+
+
+def test_glare_saturates_and_contrast_is_low():
+    run = _run("fault_glare")
+    t0 = run.scenario.t0_s
+    calm = next(f for f in run.frames if f.t_left_s - t0 < 0.5)
+    glare = next(f for f in run.frames if 2.0 <= f.t_left_s - t0)
+    assert np.mean(glare.left == 255) > 0.01 > np.mean(calm.left == 255)
+    # low contrast: the marker's black and white differ by less than 70 DN (seed scenes: ~170)
+    rig = _seed_rig()
+    p, R = Trajectory(run.scenario).pose(calm.t_left_s)
+    c = _project_ned(rig, 0, p, R, rig.markers[1].corners_ned_m)
+    u0, v0 = np.floor(c.min(axis=0)).astype(int)
+    u1, v1 = np.ceil(c.max(axis=0)).astype(int)
+    patch = calm.left[v0:v1, u0:u1].astype(float)
+    assert np.percentile(patch, 95) - np.percentile(patch, 5) < 70
+
+
+def test_motion_blur_softens_the_marker_edges():
+    sc = load_scenario("fault_blur_short")
+    sharp = sc.model_copy(update={"photometric": sc.photometric.model_copy(update={"exposure_s": 0.0})})
+    k = 7
+    a = FrameMaker(sc).pair(k).left.astype(float)
+    b = FrameMaker(sharp).pair(k).left.astype(float)
+    rig = _seed_rig()
+    p, R = Trajectory(sc).pose(sc.frame_time_s(k))
+    c = _project_ned(rig, 0, p, R, np.vstack([m.corners_ned_m for m in rig.markers.values()]))
+    u0, v0 = np.floor(c.min(axis=0)).astype(int) - 5
+    u1, v1 = np.ceil(c.max(axis=0)).astype(int) + 5
+    grad = lambda im: np.abs(np.diff(im[v0:v1, u0:u1], axis=1)).max(axis=1).mean()  # noqa: E731
+    assert grad(a) < 0.8 * grad(b)
+
+
+def test_hard_turn_turns_fast_with_markers_in_view():
+    run = _run("fault_hard_turn")
+    s = Trajectory(run.scenario).sample(np.array([f.spec.t_left_true_s for f in run.frame_truth]))
+    rate = np.degrees(np.abs(s.pqr_radps[:, 2]))
+    fast_in_view = [r for r, ft in zip(rate, run.frame_truth, strict=True) if ft.any_marker and r > 30]
+    assert len(fast_in_view) >= 3
+    speed = np.hypot(*np.diff(s.p_ned_m[:, :2], axis=0).T) * run.scenario.fps
+    assert speed.max() > 1.2
+
+
+def test_teleport_scene_jumps_across_a_stall():
+    run = _run("fault_teleport")
+    t = np.array([f.t_left_s for f in run.frames])
+    k = int(np.argmax(np.diff(t)))
+    assert np.diff(t)[k] >= 2.0 - 1e-9
+    traj = Trajectory(run.scenario)
+    a, _ = traj.pose(t[k])
+    b, _ = traj.pose(t[k + 1])
+    assert np.hypot(*(b - a)[:2]) > 2.0
+    assert run.frame_truth[k + 1].two_markers
+
+
+def test_unknown_heading_starts_far_off_the_nominal_heading():
+    run = _run("fault_unknown_heading")
+    s = Trajectory(run.scenario).sample(run.frames[0].t_left_s)
+    assert abs(math.degrees(s.rpy_rad[0][2])) > 30.0
+    assert {1, 2} <= {i for i, _ in _detect(run.frames[0].left)}
+
+
+# ------------------------------------------------------------------- acceptance
+def _independent_outliers(run, out) -> tuple[int, int]:
+    """(outputs > 50 cm off, of those outside their own 99.9 % ellipse), scored here."""
+    truth = Truth(run.truth_rows)
+    off = unexplained = 0
+    for e in out.estimates:
+        if e.status != "ok":
+            continue
+        x = truth.at(e.t_s)
+        if x is None:
+            continue
+        d = (e.p_ned_m - x[0])[:2]
+        if np.linalg.norm(d) > 0.5:
+            off += 1
+            unexplained += float(d @ np.linalg.solve(e.cov_ned_m2[:2, :2], d)) > CHI2_2DOF_999
+    return off, unexplained
+
+
+@pytest.mark.parametrize("name", FAULT_SCENES)
+def test_no_unexplained_output_more_than_50cm_off(name):
+    run, out = _run(name), _outcome(name)
+    off, unexplained = _independent_outliers(run, out)
+    assert unexplained == 0, f"{name}: {off} outputs > 50 cm off, {unexplained} outside their ellipse"
+
+
+@pytest.mark.parametrize("name", [n for n in FAULT_SCENES if n not in AVAILABILITY_EXEMPT])
+def test_availability(name):
+    s = score(_run(name), _outcome(name))
+    assert s.frames_in_view >= 10
+    assert s.availability >= 0.90, f"{name}: availability {s.availability:.3f}"
+
+
+def test_teleport_recovers_within_one_second():
+    s = score(_run("fault_teleport"), _outcome("fault_teleport"))
+    assert s.recovery_s is not None and s.recovery_s <= 1.0, s.recovery_s
+
+
+@pytest.mark.parametrize("name", FAULT_SCENES)
+def test_every_raw_fix_updated_the_filter_or_has_a_gate_record(name):
+    out = _outcome(name)
+    gates = match_gates(out.fixes, out.gates)
+    assert len(out.fixes) > 0
+    missing = [f for f, g in zip(out.fixes, gates, strict=True) if g is None]
+    assert missing == []
+    assert all(g.reason for g in gates)
+    assert len(out.gates) == len(out.fixes)
+
+
+@pytest.mark.parametrize("name", FAULT_SCENES)
+def test_covariance_honesty_nees(name):
+    s = score(_run(name), _outcome(name))
+    assert 1.0 <= s.nees_filtered <= 4.0, f"{name}: filtered NEES {s.nees_filtered:.2f}"
+    assert 1.0 <= s.nees_raw <= 4.0, f"{name}: raw NEES {s.nees_raw:.2f}"
+
+
+def test_unaided_unknown_heading_also_meets_the_targets():
+    name = "fault_unknown_heading"
+    run, out = _run(name), _outcome(name, aided=False)
+    assert _independent_outliers(run, out)[1] == 0
+    assert score(run, out).availability >= 0.90
+
+
+def test_scenes_run_on_the_second_rig():
+    """The same scene on rig2 (another dictionary, camera yawed 20 deg, three markers)."""
+    sc = with_rig(load_scenario("fault_phantom_short"), str(builtin_config_path("rig2")))
+    sc = sc.model_copy(update={"duration_s": 0.4})
+    fr = FrameMaker(sc).pair(1)
+    det = _detect(fr.left, "DICT_5X5_100")
+    ids = sorted(i for i, _ in det)
+    assert ids.count(1) == 2 and 2 in ids  # the phantom copy of id 1 is there on this rig too
+    assert fr.left.shape == (768, 1024)
