@@ -65,6 +65,7 @@ aruco:
 #              printed at another size, a reflection); fails every fix of that marker in the frame
 #   agree:     mono left, mono right and stereo of one marker agree within their covariances
 #   map:       distances between the markers in view match the map (a phantom copy of an id)
+#   (frames)   a duplicated timestamp or a clock jump skips the whole frame, counted
 #   ippe:      the mono pose's two-fold ambiguity is resolved with the multi pose, the stereo
 #              pose or the other camera; when none can, the fix is marked ambiguous (its heading
 #              is then never used to initialise the filter)
@@ -74,6 +75,10 @@ checks:
   size_min_rel_error: 0.05         # default 0.05; size mismatches below this fraction always pass
   agree_min_error_m: 0.02          # default 0.02 (m); per-marker disagreements below this always pass
   map_min_error_m: 0.05            # default 0.05 (m); marker-distance errors below this always pass
+  # Frame timestamps against the frame counter (FORMATS `index`): a frame stamped more than this
+  # many frame periods from where the counter puts it is a clock glitch and is skipped (counted,
+  # "timestamp jump"). Dropped frames, late or swapped delivery pass. 0 turns the check off.
+  stamp_tolerance_periods: 0.5     # default 0.5
 
 markers:                           # the surveyed marker map
   - id: 1                          # ArUco id in `aruco.dictionary`

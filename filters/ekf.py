@@ -322,6 +322,10 @@ class NavFilter:
                 used |= cov
                 batch.append((f, g))
             if batch:
+                if self.t_last_accept is not None and t_g - self.t_last_accept > 2.0 * self.cfg.coast_after_s:
+                    # re-acquired after a long coast: the prior is stale (a stall, a teleport), so
+                    # confirm again over INIT_MIN_FIXES capture times before vouching "ok"
+                    self.accepted_since_init = 0
                 self._batch_update([f for f, _ in batch])
                 self.t_last_accept = t_g
                 self.accepted_since_init += 1  # fused capture times, not fixes

@@ -293,3 +293,18 @@ def test_phantom_copy_in_the_same_image_is_resolved_by_the_map(thesis_dict):
     fm2 = FixMaker(rig, FixSettings())
     only1 = {cam: [o for o in obs[cam] if o.marker_id == 1] for cam in obs}
     assert fm2.frame_fixes(only1["left"], only1["right"], 0.0, 0.0) == []
+
+
+def test_frame_clock_flags_jumps_not_drops_or_swaps():
+    from vispos.consistency import FrameClock
+
+    clock = FrameClock(0.5)
+    period = 0.2
+    ok = [clock.check(i, 100.0 + i * period + 0.001 * (-1) ** i) for i in range(6)]
+    assert ok == [None] * 6
+    assert clock.check(9, 100.0 + 9 * period) is None  # frames 6-8 dropped: same clock
+    assert clock.check(8, 100.0 + 8 * period) is None  # delivered late (swapped)
+    why = clock.check(10, 100.0 + 10 * period + 0.4)  # a clock glitch of +0.4 s
+    assert why is not None and why.startswith("timestamp jump: t 102.400 s is +400 ms from frame 10")
+    assert clock.check(11, 100.0 + 11 * period) is None  # back on the clock
+    assert FrameClock(0.0).check(3, 1e9) is None  # check off

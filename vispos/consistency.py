@@ -187,3 +187,42 @@ def check_map(positions: dict[int, tuple[np.ndarray, np.ndarray]],
         other = next(j for j in best[0] if not ok_pair[(i, j)])
         failed[i] = f"map: marker {i} is " + detail[(i, other)].format(other=other)
     return failed, in_some - in_all
+
+
+class FrameClock:
+    """Timestamp check of whole frames against the camera's frame counter.
+
+    A camera counts frames (``StereoFrame.index``, FORMATS ``index``) and stamps
+    them; a clock glitch moves the stamp but not the count. With the frame
+    period and the offset ``t - index x period`` taken as medians over the last
+    ``window`` accepted frames, a frame whose stamp is more than ``tolerance``
+    periods from its predicted time is a timestamp jump. Dropped frames (gaps in
+    the count), late delivery and swapped order keep the offset and pass.
+    """
+
+    def __init__(self, tolerance_periods: float = 0.5, window: int = 15):
+        self.tolerance = tolerance_periods
+        self._hist: list[tuple[int, float]] = []
+        self._window = window
+
+    def check(self, index: int, t_s: float) -> str | None:
+        """Reason the frame's stamp is a jump, else None (and the frame joins the model)."""
+        if self.tolerance <= 0:
+            return None
+        h = self._hist
+        if len(h) >= 4:
+            srt = sorted(h)
+            rates = [(t2 - t1) / (i2 - i1) for (i1, t1), (i2, t2) in zip(srt, srt[1:], strict=False)
+                     if i2 > i1]
+            if rates:
+                period = float(np.median(rates))
+                if period > 0:
+                    offset = float(np.median([t - i * period for i, t in h]))
+                    err = t_s - (offset + index * period)
+                    if abs(err) > self.tolerance * period:
+                        return (f"timestamp jump: t {t_s:.3f} s is {err * 1e3:+.0f} ms from frame "
+                                f"{index}'s expected time (period {period * 1e3:.1f} ms)")
+        h.append((index, t_s))
+        if len(h) > self._window:
+            del h[0]
+        return None

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from vispos.config import Config
-from vispos.consistency import CheckSettings
+from vispos.consistency import CheckSettings, FrameClock
 from vispos.detection import MarkerDetector
 from vispos.fixes import FixMaker, FixSettings
 from vispos.geometry import Rig
@@ -89,6 +89,7 @@ class Pipeline:
         self._last_status: str | None = None
         self._skewed = False  # in a run of skewed pairs (one event per run, not per frame)
         self._recent_t: deque[float] = deque(maxlen=64)  # capture times of recent frames
+        self._clock = FrameClock(cfg.checks.stamp_tolerance_periods if cfg.checks.enabled else 0.0)
 
     def run(self, frames: Iterable[StereoFrame], attitude: list[AttitudeSample] | None = None,
             progress: Callable[[int], None] | None = None) -> RunResult:
@@ -119,6 +120,8 @@ class Pipeline:
         r = self.result
         r.frames += 1
         error = frame.error or self._frame_problem(frame)
+        if error is None:
+            error = self._clock.check(frame.index, frame.t_left_s)
         if error is None and frame.t_left_s in self._recent_t:
             # the same capture twice (a driver or recorder duplicating a frame): fusing it
             # again would count the same measurement twice
