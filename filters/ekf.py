@@ -332,6 +332,10 @@ class NavFilter:
                 for f, g in batch:
                     gates.append(self._record(f, True, g.nis, g.threshold, g.reason))
         self._check_lockout(t_s, fixes, gates)
+        # A skewed right image is fused at its own, later capture time: the estimate is the
+        # state at the newest time fused, stamped with that time (never a later state
+        # labelled with the earlier frame time).
+        t_s = max(t_s, self.t_s)
         self._predict(t_s)
         status = self._status(t_s)
         if status == "ok" and self._lockout:

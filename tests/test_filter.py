@@ -266,3 +266,15 @@ def test_no_lockout_when_the_rejected_fixes_disagree():
         gates, est = f.process_frame(t, [multi_fix(t, rng, offset=off)])
         assert not gates[0].accepted and gates[0].reason.startswith("NIS")
     assert f.reset_counter == 0 and not f.events
+
+
+def test_estimate_is_stamped_with_the_newest_fused_time():
+    """A skewed right image is fused at its own later time; the frame's estimate is that
+    state, stamped with that time (not the later state under the left image's time)."""
+    rng = np.random.default_rng(3)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng)])
+    t = 3.0
+    gates, est = f.process_frame(t, [multi_fix(t, rng), marker_fix(t + 0.06, 1, rng, "mono_right")])
+    assert est.t_s == pytest.approx(t + 0.06)
+    assert [g.accepted for g in gates] == [True, True]
