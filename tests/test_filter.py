@@ -275,6 +275,8 @@ def test_estimate_is_stamped_with_the_newest_fused_time():
     f = NavFilter(MARKERS, FilterConfig())
     run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng)])
     t = 3.0
-    gates, est = f.process_frame(t, [multi_fix(t, rng), marker_fix(t + 0.06, 1, rng, "mono_right")])
+    left = multi_fix(t, rng)
+    left.extra["cameras"] = ["left"]  # a skewed pair: the multi solve is the left camera's
+    gates, est = f.process_frame(t, [left, marker_fix(t + 0.06, 1, rng, "mono_right")])
     assert est.t_s == pytest.approx(t + 0.06)
     assert [g.accepted for g in gates] == [True, True]
