@@ -25,6 +25,7 @@ from vispos.config import builtin_config_path, load_config
 from vispos.errors import ScenarioError
 from vispos.geometry import Rig, ned_from_body_rpy
 from vispos.metrics import CHI2_2DOF_999, Truth
+from vispos.records import StereoFrame
 from vispos.simulator import load_scenario, scenario_from_dict
 from vispos.simulator.faults import (
     AVAILABILITY_EXEMPT,
@@ -42,20 +43,52 @@ from vispos.simulator.trajectory import Trajectory
 
 _RUNS: dict = {}
 _OUTCOMES: dict = {}
+# scenes whose images a presence test below looks at (others drop them once processed)
+_LOOKED_AT = {"fault_phantom", "fault_decoy", "fault_reflections", "fault_skew", "fault_stall",
+              "fault_timestamps", "fault_occlusion", "fault_glare", "fault_unknown_heading"}
 
 
 def _run(name: str):
-    """The short scene rendered once per test session (its frames are shared by the tests)."""
+    """The short scene rendered and processed once per test session (aided, and unaided for the
+    unknown-heading start). Its images are kept only until its presence test has looked at
+    them (:func:`_done`): ~80 MB a scene."""
     if name not in _RUNS:
-        _RUNS[name] = render_scene(f"{name}_short", workers=1)
+        run = render_scene(f"{name}_short")
+        _RUNS[name] = run
+        _OUTCOMES[(name, True)] = run_pipeline(run, aided=True)
+        if name == "fault_unknown_heading":
+            _OUTCOMES[(name, False)] = run_pipeline(run, aided=False)
+        if name not in _LOOKED_AT:
+            _done(name)
     return _RUNS[name]
 
 
+def _done(name: str) -> None:
+    """Drop a scene's images (timestamps stay)."""
+    run = _RUNS[name]
+    run.frames = [StereoFrame(f.index, f.t_left_s, None, f.t_right_s, None) for f in run.frames]
+
+
+@pytest.fixture
+def scene(request):
+    """``scene(name)`` -> the short scene's run; its images are dropped after the test."""
+    used = []
+
+    def get(name):
+        used.append(name)
+        run = _run(name)
+        if run.frames and run.frames[0].left is None:  # looked at before: render it again
+            run.frames = render_scene(f"{name}_short").frames
+        return run
+
+    yield get
+    for n in used:
+        _done(n)
+
+
 def _outcome(name: str, aided: bool = True):
-    key = (name, aided)
-    if key not in _OUTCOMES:
-        _OUTCOMES[key] = run_pipeline(_run(name), aided)
-    return _OUTCOMES[key]
+    _run(name)
+    return _OUTCOMES[(name, aided)]
 
 
 def _aruco(dictionary: str = "DICT_4X4_50"):
@@ -191,8 +224,8 @@ def test_skewed_recording_frames_csv_has_true_capture_times(tmp_path):
 
 
 # ------------------------------------------------------------ faults really present
-def test_phantom_id_is_seen_at_two_places():
-    run = _run("fault_phantom")
+def test_phantom_id_is_seen_at_two_places(scene):
+    run = scene("fault_phantom")
     rig = _seed_rig()
     traj = Trajectory(run.scenario)
     phantom = np.array(run.scenario.faults.extra_markers[0].center_ned_m)
@@ -205,8 +238,8 @@ def test_phantom_id_is_seen_at_two_places():
     assert sorted(d.argmin(axis=1)) == [0, 1] and d.min(axis=1).max() < 2.0
 
 
-def test_decoys_unmapped_ids_and_a_wrong_size_copy():
-    run = _run("fault_decoy")
+def test_decoys_unmapped_ids_and_a_wrong_size_copy(scene):
+    run = scene("fault_decoy")
     fr = run.frames[5]  # t = 1 s, before the real marker 2 is hidden
     det = _detect(fr.left)
     ids = sorted(i for i, _ in det)
@@ -218,8 +251,8 @@ def test_decoys_unmapped_ids_and_a_wrong_size_copy():
     assert [i for i, _ in _detect(hidden.left)].count(2) == 1  # only the wrong-size copy
 
 
-def test_reflections_mirror_the_markers():
-    run = _run("fault_reflections")
+def test_reflections_mirror_the_markers(scene):
+    run = scene("fault_reflections")
     fr = run.frames[len(run.frames) // 2]
     h = fr.left.shape[0]
     water = fr.left[h // 2:]
@@ -229,35 +262,44 @@ def test_reflections_mirror_the_markers():
     assert not ({i for i, _ in _detect(water)} & {1, 2})  # mirrored, it does not read
 
 
-def test_skewed_right_images_show_their_own_capture_time():
-    run = _run("fault_skew")
+def test_skewed_right_images_show_their_own_capture_time(scene):
+    run = scene("fault_skew")
     rig = _seed_rig()
     traj = Trajectory(run.scenario)
     skewed = [f for f in run.frames if f.t_right_s is not None and f.t_right_s - f.t_left_s > 0.05]
     assert len(skewed) >= len(run.frames) // 3 - 1
-    for f in skewed[:3]:
-        assert f.t_right_s - f.t_left_s == pytest.approx(0.06, abs=1e-9)
-        det = dict(_detect(f.right))
-        errs = {}
-        for label, t in (("true", f.t_right_s), ("left", f.t_left_s)):
-            p, R = traj.pose(t)
-            errs[label] = np.mean([np.abs(_project_ned(rig, 1, p, R, rig.markers[i].corners_ned_m)
-                                          - c).mean() for i, c in det.items() if i in rig.markers])
-        assert errs["true"] < 0.4 and errs["left"] > 3 * errs["true"], errs
+    assert all(f.t_right_s - f.t_left_s == pytest.approx(0.06, abs=1e-9) for f in skewed)
+
+    def corners(t):
+        p, R = traj.pose(t)
+        return {i: _project_ned(rig, 1, p, R, m.corners_ned_m) for i, m in rig.markers.items()}
+
+    # the skewed pair where the vessel moved most in those 60 ms (in the right image)
+    def moved(f):
+        a, b = corners(f.t_left_s), corners(f.t_right_s)
+        return np.mean([np.abs(a[i] - b[i]).mean() for i in a])
+
+    f = max(skewed, key=moved)
+    assert moved(f) > 1.5
+    det = {i: c for i, c in _detect(f.right) if i in rig.markers}
+    assert det
+    errs = {label: np.mean([np.abs(corners(t)[i] - c).mean() for i, c in det.items()])
+            for label, t in (("true", f.t_right_s), ("left", f.t_left_s))}
+    assert errs["true"] < 0.4 and errs["left"] > 3 * errs["true"], errs
 
 
-def test_stall_is_a_gap_in_the_timestamps():
-    run = _run("fault_stall")
+def test_stall_is_a_gap_in_the_timestamps(scene):
+    run = scene("fault_stall")
     t = np.array([f.t_left_s for f in run.frames]) - run.scenario.t0_s
     gaps = np.diff(t)
     assert gaps.max() >= 3.0 - 1e-9 and np.all(gaps > 0)
     assert not np.any((t > 2.4 + 1e-6) & (t < 5.4 - 1e-6))
     assert np.sum(gaps > 0.3) >= 2  # isolated drops too
-    assert any(f.right is None for f in run.frames if 6.0 <= f.t_left_s - run.scenario.t0_s < 7.0)
+    assert any(f.t_right_s is None for f in run.frames if 6.0 <= f.t_left_s - run.scenario.t0_s < 7.0)
 
 
-def test_timestamps_duplicated_non_monotonic_and_jumping():
-    run = _run("fault_timestamps")
+def test_timestamps_duplicated_non_monotonic_and_jumping(scene):
+    run = scene("fault_timestamps")
     t = np.array([f.t_left_s for f in run.frames]) - run.scenario.t0_s
     d = np.diff(t)
     assert np.any(d == 0) and np.any(d < 0)
@@ -268,8 +310,8 @@ def test_timestamps_duplicated_non_monotonic_and_jumping():
     assert jumps == [-0.3, 0.0, 0.4]
 
 
-def test_occluded_marker_disappears_for_a_while():
-    run = _run("fault_occlusion")
+def test_occluded_marker_disappears_for_a_while(scene):
+    run = scene("fault_occlusion")
     t0 = run.scenario.t0_s
     before = [f for f in run.frames if f.t_left_s - t0 < 1.4]
     during = [f for f in run.frames if 1.6 <= f.t_left_s - t0 < 4.4]
@@ -277,8 +319,8 @@ def test_occluded_marker_disappears_for_a_while():
     assert all(2 not in dict(_detect(f.left)) and 1 in dict(_detect(f.left)) for f in during)
 
 
-def test_glare_saturates_and_contrast_is_low():
-    run = _run("fault_glare")
+def test_glare_saturates_and_contrast_is_low(scene):
+    run = scene("fault_glare")
     t0 = run.scenario.t0_s
     calm = next(f for f in run.frames if f.t_left_s - t0 < 0.5)
     glare = next(f for f in run.frames if 2.0 <= f.t_left_s - t0)
@@ -308,8 +350,8 @@ def test_motion_blur_softens_the_marker_edges():
     assert grad(a) < 0.8 * grad(b)
 
 
-def test_hard_turn_turns_fast_with_markers_in_view():
-    run = _run("fault_hard_turn")
+def test_hard_turn_turns_fast_with_markers_in_view(scene):
+    run = scene("fault_hard_turn")
     s = Trajectory(run.scenario).sample(np.array([f.spec.t_left_true_s for f in run.frame_truth]))
     rate = np.degrees(np.abs(s.pqr_radps[:, 2]))
     fast_in_view = [r for r, ft in zip(rate, run.frame_truth, strict=True) if ft.any_marker and r > 30]
@@ -318,8 +360,8 @@ def test_hard_turn_turns_fast_with_markers_in_view():
     assert speed.max() > 1.2
 
 
-def test_teleport_scene_jumps_across_a_stall():
-    run = _run("fault_teleport")
+def test_teleport_scene_jumps_across_a_stall(scene):
+    run = scene("fault_teleport")
     t = np.array([f.t_left_s for f in run.frames])
     k = int(np.argmax(np.diff(t)))
     assert np.diff(t)[k] >= 2.0 - 1e-9
@@ -330,8 +372,8 @@ def test_teleport_scene_jumps_across_a_stall():
     assert run.frame_truth[k + 1].two_markers
 
 
-def test_unknown_heading_starts_far_off_the_nominal_heading():
-    run = _run("fault_unknown_heading")
+def test_unknown_heading_starts_far_off_the_nominal_heading(scene):
+    run = scene("fault_unknown_heading")
     s = Trajectory(run.scenario).sample(run.frames[0].t_left_s)
     assert abs(math.degrees(s.rpy_rad[0][2])) > 30.0
     assert {1, 2} <= {i for i, _ in _detect(run.frames[0].left)}

@@ -248,3 +248,49 @@ def test_markers_are_mirrored_in_the_water():
     # above the water line the images agree exactly (reflections change only water pixels)
     v_marker = int(cam.project_body((m.corners_ned_m - p) @ R)[:, 1].max()) + 2
     assert np.array_equal(on[:v_marker], off[:v_marker])
+
+
+# ------------------------------------------------------------ (f) fault-scene features
+def test_coarse_background_keeps_markers_exact():
+    """background_scale 0.5 (the short fault scenes): wall and water on a coarser grid, the
+    markers still where vispos.geometry projects them."""
+    sc = scenario_from_dict(_tiny(scene={"background_scale": 0.5, "wall_east_m": [-8.0, 8.0]}))
+    r = SceneRenderer(sc)
+    p, R = _pose(5.0)
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    img = r.render(0, p, R, 1000.0, 0)
+    corners, ids, _ = det.detectMarkers(img)
+    assert ids is not None and sorted(ids.ravel().tolist()) == [1, 2]
+    errs = [np.abs(c.reshape(4, 2) - r.rig.left.project_body((r.rig.markers[int(i)].corners_ned_m - p) @ R))
+            for c, i in zip(corners, ids.ravel(), strict=True)]
+    assert np.median(np.concatenate(errs)) < 0.8  # contour corners, unrefined (~0.5 px inward)
+
+
+def test_occluder_hides_what_is_behind_it_only_in_its_window():
+    occ = {"center_ned_m": [-0.2, 0.4, -1.0], "width_m": 0.6, "height_m": 0.6, "albedo": 0.3,
+           "t_s": 0.1, "until_s": 0.3}
+    r = SceneRenderer(scenario_from_dict(_tiny(faults={"occluders": [occ]})))
+    p, R = _pose(5.0)
+    cam = r.rig.left
+    c = cam.project_body((r.rig.markers[2].corners_ned_m - p) @ R)
+    u0, v0 = np.floor(c.min(axis=0)).astype(int)
+    u1, v1 = np.ceil(c.max(axis=0)).astype(int)
+    during = r.radiance(0, p, R, 1000.2)[v0:v1, u0:u1]
+    before = r.radiance(0, p, R, 1000.0)[v0:v1, u0:u1]
+    assert np.allclose(during, 0.3)  # the panel's albedo everywhere over the marker
+    assert before.std() > 0.2         # the marker's ink and paper
+
+
+def test_extra_marker_is_rendered_where_the_scene_puts_it():
+    r = SceneRenderer(scenario_from_dict(_tiny(faults={"extra_markers": [
+        {"id": 7, "size_m": 0.3, "center_ned_m": [0.0, -1.5, -1.2]}]})))
+    p, R = _pose(5.0)
+    img = r.render(0, p, R, 1000.0, 0)
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    corners, ids, _ = det.detectMarkers(img)
+    found = {int(i): c.reshape(4, 2) for c, i in zip(corners, ids.ravel(), strict=True)}
+    assert set(found) == {1, 2, 7}
+    from vispos.geometry import marker_corners_local, ned_from_marker
+
+    want = np.array([0.0, -1.5, -1.2]) + marker_corners_local(0.3) @ ned_from_marker(180.0).T
+    assert np.abs(found[7] - r.rig.left.project_body((want - p) @ R)).max() < 1.5

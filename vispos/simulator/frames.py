@@ -145,8 +145,14 @@ def ordered_map(scenario: Scenario, task: Callable, items: list, workers: int | 
             yield local(maker, it)
         return
     ahead = lookahead or 2 * n_workers
-    scenario.load_rig_config()  # fail here, in the caller, on a bad config
+    cfg = scenario.load_rig_config()  # fail here, in the caller, on a bad config
     forked = "fork" in mp.get_all_start_methods()
+    if forked:  # the ray grids, computed once here, are inherited by every worker
+        from vispos.geometry import Rig
+        from vispos.simulator.render import undistorted_grid
+
+        for g in Rig.from_config(cfg).cameras:
+            undistorted_grid(g.K, g.D, g.size_px)
     ctx = mp.get_context("fork" if forked else "spawn")
     # OpenCV's thread pool does not survive fork(): a child that touches it deadlocks.
     # Shrink it to one thread (threads joined) while forking, then restore it here.

@@ -1,4 +1,4 @@
-# Short variant of fault_timestamps for the tests: its first 6 s, background at half resolution.
+# Short variant of fault_timestamps for the tests: its first 5 s, background at half resolution.
 extends: fault_timestamps
-duration_s: 6.0
+duration_s: 5.0
 scene: {background_scale: 0.5, wall_east_m: [-12.0, 12.0]}
