@@ -99,6 +99,9 @@ filter:
   # Process noise (1-sigma spectral densities of white noise driving the motion model).
   accel_noise_mps2: 0.4            # default 0.4; horizontal acceleration (a docking stop is ~0.5 m/s^2)
   yaw_accel_noise_radps2: 0.05     # default 0.05; yaw acceleration (waves turn the hull)
+  yaw_accel_noise_aided_radps2: 0.3  # default 0.3; the same while the autopilot's gyro is fused (an
+                                   # attitude sample in the last 0.5 s): the gyro measures the rate, so a
+                                   # hard turn may change it quickly without its samples being gated away
   # Heave, roll and pitch revert to the waterline and level trim (Ornstein-Uhlenbeck):
   down_mean_m: 0.0                 # default 0; mean down of the body origin (0 = at the waterline)
   heave_sigma_m: 0.05              # default 0.05; 1-sigma heave amplitude

@@ -74,6 +74,7 @@ LOCKOUT_AGREE_M = 0.5  # consecutive lock-out candidates agree within this ...
 LOCKOUT_MAX_SPEED_MPS = 3.0  # ... plus this speed times their time apart
 INIT_MIN_FIXES = 3  # fused capture times after (re)initialisation before status "ok"
 MULTI_DECIDE_D2 = 9.0  # attitude decides an ambiguous multi fix when it favours one by this much
+ATTITUDE_FRESH_S = 0.5  # an autopilot sample younger than this counts as "aided"
 TIME_EPS_S = 1e-9  # times closer than this are the same instant (float rounding of sums)
 
 
@@ -504,8 +505,14 @@ class NavFilter:
         F[N, VN] = F[E, VE] = dt
         F[YAW, YAWRATE] = dt
         Q = np.zeros((DIM, DIM))
+        # With the autopilot's gyro fused, the yaw rate is measured, not assumed smooth: a
+        # hard turn may change it quickly without being gated away.
+        a = self.last_attitude
+        aided = (cfg.use_attitude and a is not None and self.t_s is not None
+                 and self.t_s - a.t_s < ATTITUDE_FRESH_S)
+        q_yaw = cfg.yaw_accel_noise_aided_radps2 if aided else cfg.yaw_accel_noise_radps2
         for p, v, q in ((N, VN, cfg.accel_noise_mps2), (E, VE, cfg.accel_noise_mps2),
-                        (YAW, YAWRATE, cfg.yaw_accel_noise_radps2)):
+                        (YAW, YAWRATE, q_yaw)):
             q2 = q * q
             Q[p, p] = q2 * dt ** 3 / 3.0
             Q[p, v] = Q[v, p] = q2 * dt ** 2 / 2.0

@@ -149,6 +149,7 @@ class FilterConfig(_Model):
 
     accel_noise_mps2: float = Field(0.4, gt=0.0)
     yaw_accel_noise_radps2: float = Field(0.05, gt=0.0)
+    yaw_accel_noise_aided_radps2: float = Field(0.3, gt=0.0)
     down_mean_m: float = Field(0.0, ge=-10.0, le=10.0)
     heave_sigma_m: float = Field(0.05, gt=0.0)
     heave_time_s: float = Field(2.0, gt=0.0)
