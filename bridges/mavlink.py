@@ -11,20 +11,37 @@ status changes, and for every healthy estimate the profile's messages:
 
 Positions are NED metres from the dock datum, attitude is Z-Y-X Euler of body
 FRD in NED (yaw clockwise from north), times are capture-clock seconds
-converted to microseconds. The estimate carries no velocity covariance, so the
-velocity covariances are sent as "unknown" (NaN first element, as MAVLink
-defines it). From the autopilot it reads HEARTBEAT, ATTITUDE and
-GPS_GLOBAL_ORIGIN; garbage on the link is counted and logged once per burst.
+converted to microseconds; with ``timesync`` on, ``usec`` is mapped to the
+autopilot's clock (TIMESYNC round trips, SYSTEM_TIME as a fallback; see
+:mod:`vispos.bridges.timesync`). The velocity covariance is sent when the
+estimate carries one (``cov_v_ned_m2ps2``), otherwise as "unknown" (NaN first
+element, as MAVLink defines it). From the autopilot it reads HEARTBEAT,
+ATTITUDE (:meth:`MavlinkBridge.attitude_samples` hands them to the filter),
+SYSTEM_TIME, TIMESYNC (and answers its requests) and GPS_GLOBAL_ORIGIN;
+garbage on the link is counted and logged once per burst.
+
+Rates: at most ``rate_hz`` estimates per second of capture time are sent
+(:data:`PROFILE_RATE_HZ`); the rest are withheld as ``rate limit``.
+Latency (capture -> send, per estimate) is kept in :attr:`MavlinkBridge.latency`;
+:meth:`MavlinkBridge.delay_advice` says what to set the autopilot's delay
+parameter to. MAVLink 2 signing (:func:`load_signing_key`) signs every packet
+and can refuse unsigned input.
 
 MAVLink 2 only: MAVLink 1 has no ``covariance`` or ``reset_counter``.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import os
+import secrets
+import time
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -34,8 +51,10 @@ os.environ["MAVLINK20"] = "1"
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from vispos.records import NavEstimate  # noqa: E402
+from vispos.errors import VisposError  # noqa: E402
+from vispos.records import AttitudeSample, NavEstimate  # noqa: E402
 
+from .timesync import ClockSync, LatencyStats  # noqa: E402
 from .transports import Transport  # noqa: E402
 
 if mavlink2.WIRE_PROTOCOL_VERSION != "2.0":  # an assert would vanish under python -O
@@ -48,12 +67,21 @@ log = logging.getLogger(__name__)
 
 HEARTBEAT_PERIOD_S = 1.0
 ORIGIN_PERIOD_S = 1.0
+TIMESYNC_PERIOD_S = 1.0
 
 # What each autopilot's external-navigation input takes, sent per healthy estimate.
 PROFILES = {
     "ardupilot": ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE"),
     "px4": ("ODOMETRY",),
 }
+# Per profile: default maximum send rate (Hz) and the least rate the autopilot
+# needs to fuse it. ArduPilot's EKF3 wants external navigation at >= 4 Hz;
+# PX4's EKF2 is tuned for about 30 Hz vision input.
+PROFILE_RATE_HZ = {"ardupilot": 20.0, "px4": 30.0}
+PROFILE_MIN_RATE_HZ = {"ardupilot": 4.0, "px4": 15.0}
+# The autopilot parameter that compensates the capture -> arrival delay.
+DELAY_PARAMETER = {"ardupilot": "VISO_DELAY_MS", "px4": "EKF2_EV_DELAY"}
+
 UNKNOWN_COVARIANCE_9 = [float("nan")] + [0.0] * 8
 UNKNOWN_COVARIANCE_21 = [float("nan")] + [0.0] * 20
 
@@ -146,6 +174,68 @@ class LinkAttitude:
     yawspeed_radps: float
 
 
+# -- MAVLink 2 signing ------------------------------------------------------------
+
+SIGNING_KEY_BYTES = 32
+_SIGNING_EPOCH_UNIX_S = 1420070400.0  # 2015-01-01T00:00:00Z; timestamps count 10 us from it
+
+
+def signing_timestamp(unix_s: float) -> int:
+    """MAVLink 2 signature timestamp: units of 10 us since 2015-01-01 UTC."""
+    return max(0, int((unix_s - _SIGNING_EPOCH_UNIX_S) * 1e5))
+
+
+def key_from_passphrase(passphrase: str) -> bytes:
+    """The 32-byte key MAVProxy (``signing setup PASS``) and Mission Planner make
+    from a passphrase: SHA-256 of its UTF-8 bytes."""
+    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+
+
+def new_signing_key() -> bytes:
+    """32 random bytes from the OS's cryptographic generator."""
+    return secrets.token_bytes(SIGNING_KEY_BYTES)
+
+
+def write_signing_key(path: Path, key: bytes) -> None:
+    """Write ``key`` as 64 hex digits and a newline, readable by the owner only."""
+    if len(key) != SIGNING_KEY_BYTES:
+        raise ValueError(f"signing key must be {SIGNING_KEY_BYTES} bytes, got {len(key)}")
+    path = Path(path)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key.hex() + "\n")
+    os.chmod(path, 0o600)  # also when the file existed with wider permissions
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """Read a key file: 64 hex digits (what :func:`write_signing_key` and
+    ``vispos mavlink-key`` write), surrounding whitespace ignored.
+
+    Raises :class:`~vispos.errors.VisposError` naming the file when it is
+    missing or not a 32-byte hex key.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="ascii").strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise VisposError(f"outputs.mavlink.signing_key_file {path}: cannot read: {exc}") from None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != SIGNING_KEY_BYTES:
+        raise VisposError(f"outputs.mavlink.signing_key_file {path}: need {2 * SIGNING_KEY_BYTES} "
+                          f"hex digits (a 32-byte key; make one with `vispos mavlink-key --out "
+                          f"FILE`)")
+    return key
+
+
+def signature_valid(packet: bytes, key: bytes) -> bool:
+    """Whether a signed MAVLink 2 packet's 6-byte signature is SHA-256(key +
+    packet up to the signature)[:6], as the MAVLink 2 signing spec defines."""
+    return len(packet) > 13 and hashlib.sha256(key + packet[:-6]).digest()[:6] == packet[-6:]
+
+
 class _TransportFile:
     """The file-like pymavlink writes packets to."""
 
@@ -168,13 +258,31 @@ class MavlinkBridge:
     ``profile`` (:data:`PROFILES`) picks the messages sent per estimate.
     ``origin_send_count``: give up on the origin after this many sends (None:
     resend until the autopilot reports GPS_GLOBAL_ORIGIN).
+    ``rate_hz``: at most this many estimates per second of capture time
+    (None: the profile's :data:`PROFILE_RATE_HZ`).
+
+    ``clock``: the capture clock's "now" (seconds, same clock as
+    ``NavEstimate.t_s``), used for latency, TIMESYNC and receive times; None:
+    the ``now_s`` of the last :meth:`tick` (deterministic, for tests and replays).
+    ``timesync``: send a TIMESYNC request every second and map ``usec`` to the
+    autopilot's clock once an offset is known (TIMESYNC, else SYSTEM_TIME);
+    requests from the autopilot are always answered, on the same clock as ``usec``.
+
+    ``signing_key`` (32 bytes): sign every packet (MAVLink 2 signing, link
+    ``signing_link_id``, timestamps from ``wall_clock``, UNIX seconds). Incoming
+    signed packets must then verify (else counted in ``rejected_packets``);
+    unsigned ones are accepted unless ``accept_unsigned`` is False.
 
     Counters for health: ``sent``, ``suppressed``, ``suppressed_by_reason``,
     ``last_suppressed_reason``, ``heartbeats_sent``, ``origins_sent``,
     ``status_texts_sent``, ``bad_packets``. From the autopilot:
     ``autopilot_heartbeat_s`` (capture-clock time of the tick that last read
     one), ``autopilot_type`` (MAV_AUTOPILOT), ``attitude``
-    (:class:`LinkAttitude`), ``autopilot_origin`` (lat degE7, lon degE7, alt mm).
+    (:class:`LinkAttitude`), ``autopilot_origin`` (lat degE7, lon degE7, alt mm),
+    ``clock_sync`` (:class:`~vispos.bridges.timesync.ClockSync`),
+    ``timesync_requests_answered``, ``rejected_packets``.
+    Latency: ``latency`` (:class:`~vispos.bridges.timesync.LatencyStats`),
+    ``latency_median_s``, ``latency_p99_s``, :meth:`delay_advice`.
     """
 
     name = "mavlink"  # how the pipeline counts this output
@@ -190,6 +298,13 @@ class MavlinkBridge:
         target_system: int = 1,
         origin_send_count: int | None = None,
         profile: str = "ardupilot",
+        rate_hz: float | None = None,
+        clock: Callable[[], float] | None = None,
+        timesync: bool = False,
+        signing_key: bytes | None = None,
+        accept_unsigned: bool = True,
+        signing_link_id: int = 0,
+        wall_clock: Callable[[], float] = time.time,
     ) -> None:
         if profile not in PROFILES:
             raise ValueError(f"MAVLink profile {profile!r}: one of {sorted(PROFILES)}")
@@ -199,10 +314,16 @@ class MavlinkBridge:
             raise ValueError(f"datum longitude {datum_lon_deg} outside -180 <= lon <= 180 deg")
         if not math.isfinite(datum_alt_m) or abs(datum_alt_m) > 2e6:  # int32 mm
             raise ValueError(f"datum altitude {datum_alt_m} outside -2e6 <= alt <= 2e6 m")
+        if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0.0):
+            raise ValueError(f"MAVLink rate_hz {rate_hz} must be > 0")
+        if signing_key is not None and len(signing_key) != SIGNING_KEY_BYTES:
+            raise ValueError(f"signing key must be {SIGNING_KEY_BYTES} bytes, got "
+                             f"{len(signing_key)}")
         for name, value in (
             ("system_id", system_id),
             ("component_id", component_id),
             ("target_system", target_system),
+            ("signing_link_id", signing_link_id),
         ):
             if not 0 <= value <= 255:
                 raise ValueError(f"{name} {value} outside 0 <= {name} <= 255")
@@ -214,10 +335,26 @@ class MavlinkBridge:
         self.origin_send_count = origin_send_count
         self.profile = profile
         self.messages = PROFILES[profile]
+        self.rate_hz = PROFILE_RATE_HZ[profile] if rate_hz is None else float(rate_hz)
+        self.min_rate_hz = PROFILE_MIN_RATE_HZ[profile]
+        self.delay_parameter = DELAY_PARAMETER[profile]
         self._mav = mavlink2.MAVLink(_TransportFile(transport), system_id, component_id)
-        self._mav.robust_parsing = True  # garbage in -> BAD_DATA messages, not exceptions
+        # A parser of our own: it never verifies signatures (we do, see _accept),
+        # and its state is not the sender's.
         self.system_id = system_id
         self.component_id = component_id
+        self._rx = self._new_parser()
+        self._epoch = _link_epoch(transport)
+        self.clock = clock
+        self.timesync_enabled = timesync
+        self.signing_key = signing_key
+        self.accept_unsigned = accept_unsigned
+        self._wall_clock = wall_clock
+        if signing_key is not None:
+            self._mav.signing.secret_key = bytes(signing_key)
+            self._mav.signing.sign_outgoing = True
+            self._mav.signing.link_id = signing_link_id
+            self._mav.signing.timestamp = signing_timestamp(wall_clock())
 
         self.sent = 0
         self.suppressed = 0
@@ -237,6 +374,49 @@ class MavlinkBridge:
         self._in_garbage = False
         self._next_heartbeat_s: float | None = None
         self._next_origin_s: float | None = None
+        self._next_timesync_s: float | None = None
+        self._next_send_s: float | None = None
+        self._tick_now_s: float | None = None
+        self._last_sent_reset: int | None = None
+
+        self.clock_sync = ClockSync()
+        self._timesync_pending: dict[int, float] = {}  # ts1 (ns) -> our send time (s)
+        self.timesync_requests_sent = 0
+        self.timesync_requests_answered = 0
+        self.system_times_read = 0
+        self.latency = LatencyStats()
+        self._sent_times_s: deque[float] = deque(maxlen=100)
+        self._attitude_queue: deque[AttitudeSample] = deque(maxlen=1000)
+        self.rejected_packets = 0
+        self.rejected_by_reason: dict[str, int] = {}
+        self._rejecting: str | None = None
+        self._stream_timestamps: dict[tuple[int, int, int], int] = {}
+
+    def _new_parser(self):
+        rx = mavlink2.MAVLink(None, self.system_id, self.component_id)
+        rx.robust_parsing = True  # garbage in -> BAD_DATA messages, not exceptions
+        return rx
+
+    # -- clocks ----------------------------------------------------------------
+
+    def _now(self) -> float:
+        """Capture-clock now (s): ``clock()``, else the last tick's ``now_s``."""
+        if self.clock is not None:
+            return float(self.clock())
+        return 0.0 if self._tick_now_s is None else self._tick_now_s
+
+    def link_time_s(self, capture_s: float) -> float:
+        """What a capture-clock time is sent as: the autopilot's clock once the
+        offset is known and ``timesync`` is on, else unchanged (seconds)."""
+        if not self.timesync_enabled:
+            return capture_s
+        return self.clock_sync.to_autopilot_s(capture_s)
+
+    def _refresh_signing(self) -> None:
+        """Signature timestamps: never below wall-clock time, always increasing."""
+        if self.signing_key is not None:
+            signing = self._mav.signing
+            signing.timestamp = max(signing.timestamp, signing_timestamp(self._wall_clock()))
 
     # -- periodic messages -------------------------------------------------
 
@@ -247,7 +427,9 @@ class MavlinkBridge:
         per second; SET_GPS_GLOBAL_ORIGIN once per second while
         :meth:`origin_wanted`. Call it at least a few times a second.
         """
+        self._tick_now_s = now_s
         self.poll(now_s)
+        self._refresh_signing()
         if _due(now_s, self._next_heartbeat_s, HEARTBEAT_PERIOD_S):
             self._mav.heartbeat_send(
                 mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
@@ -268,6 +450,15 @@ class MavlinkBridge:
             )
             self.origins_sent += 1
             self._next_origin_s = _next_due(now_s, self._next_origin_s, ORIGIN_PERIOD_S)
+        if self.timesync_enabled and _due(now_s, self._next_timesync_s, TIMESYNC_PERIOD_S):
+            sent_s = self._now()
+            ts1 = round(sent_s * 1e9)
+            if len(self._timesync_pending) >= 8:  # unanswered: forget the oldest
+                self._timesync_pending.pop(next(iter(self._timesync_pending)))
+            self._timesync_pending[ts1] = sent_s
+            self._mav.timesync_send(0, ts1)
+            self.timesync_requests_sent += 1
+            self._next_timesync_s = _next_due(now_s, self._next_timesync_s, TIMESYNC_PERIOD_S)
 
     def origin_wanted(self) -> bool:
         """Whether the origin still needs sending: until the autopilot reports
@@ -287,20 +478,53 @@ class MavlinkBridge:
 
         Non-blocking (the transport's ``read``). Only messages from
         ``target_system`` count. Undecodable bytes are counted in
-        ``bad_packets`` and logged once per burst.
+        ``bad_packets`` and logged once per burst; with signing on, packets
+        that fail it are counted in ``rejected_packets`` (by reason), logged
+        once per burst.
         """
         handled = 0
+        epoch = _link_epoch(self.transport)
         for _ in range(max_reads):
             data = self.transport.read()
+            if epoch != self._epoch:  # reconnected: a packet cut by the drop is not continued
+                self._rx = self._new_parser()
+                self._epoch = epoch
             if not data:
                 break
+            recv_s = self._now() if self.clock is not None else now_s
             try:
-                msgs = self._mav.parse_buffer(data) or []
-            except mavlink2.MAVError as exc:  # robust_parsing catches most; never crash
-                msgs = [mavlink2.MAVLink_bad_data(data, str(exc))]
+                msgs = self._rx.parse_buffer(data) or []
+            except Exception as exc:  # noqa: BLE001 - robust_parsing catches most; never crash
+                msgs = [mavlink2.MAVLink_bad_data(bytearray(data), str(exc))]
             for msg in msgs:
-                handled += self._handle(msg, now_s)
+                handled += self._handle(msg, recv_s)
         return handled
+
+    def _reject(self, msg, reason: str) -> None:
+        """Signing said no: count it, log once per burst of the same reason."""
+        self.rejected_packets += 1
+        self.rejected_by_reason[reason] = self.rejected_by_reason.get(reason, 0) + 1
+        if self._rejecting != reason:
+            log.warning("MAVLink input: refused %s from system %d (%s); counted, not logged "
+                        "again until an accepted packet arrives", msg.get_type(),
+                        msg.get_srcSystem(), reason)
+            self._rejecting = reason
+
+    def _signing_verdict(self, msg) -> str | None:
+        """None if ``msg`` passes signing, else why not (signing off: always None)."""
+        if self.signing_key is None:
+            return None
+        packet = bytes(msg.get_msgbuf())
+        if not msg.get_header().incompat_flags & mavlink2.MAVLINK_IFLAG_SIGNED:
+            return None if self.accept_unsigned else "unsigned"
+        if not signature_valid(packet, self.signing_key):
+            return "bad signature"
+        stream = (packet[-13], msg.get_srcSystem(), msg.get_srcComponent())
+        stamp = int.from_bytes(packet[-12:-6], "little")
+        if stamp <= self._stream_timestamps.get(stream, -1):
+            return "replayed signature timestamp"
+        self._stream_timestamps[stream] = stamp
+        return None
 
     def _handle(self, msg, now_s: float) -> int:
         kind = msg.get_type()
@@ -312,6 +536,11 @@ class MavlinkBridge:
                 self._in_garbage = True
             return 0
         self._in_garbage = False
+        verdict = self._signing_verdict(msg)
+        if verdict is not None:
+            self._reject(msg, verdict)
+            return 0
+        self._rejecting = None
         if msg.get_srcSystem() != self.target_system:
             return 0
         if kind == "HEARTBEAT" and msg.get_srcComponent() != self.component_id:
@@ -322,6 +551,25 @@ class MavlinkBridge:
         elif kind == "ATTITUDE":
             self.attitude = LinkAttitude(now_s, msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw,
                                          msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+            # its time on the capture clock: from its boot time when the clocks are
+            # mapped, else when we read it
+            t_s = self.clock_sync.to_capture_s(msg.time_boot_ms / 1000.0)
+            self._attitude_queue.append(AttitudeSample(
+                now_s if t_s is None else min(t_s, now_s), msg.roll, msg.pitch, msg.yaw,
+                msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+        elif kind == "TIMESYNC":
+            if msg.tc1 == 0:  # the autopilot asks for our time: answer on the usec clock
+                self._mav.timesync_send(round(self.link_time_s(self._now()) * 1e9), msg.ts1)
+                self.timesync_requests_answered += 1
+            else:
+                sent_s = self._timesync_pending.pop(msg.ts1, None)
+                if sent_s is None:
+                    return 0  # an answer to someone else (a GCS on the same link)
+                self.clock_sync.add_timesync(sent_s, msg.tc1 / 1e9, now_s)
+        elif kind == "SYSTEM_TIME":
+            self.system_times_read += 1
+            if msg.time_boot_ms > 0:
+                self.clock_sync.add_system_time(msg.time_boot_ms, now_s)
         elif kind == "GPS_GLOBAL_ORIGIN":
             self.autopilot_origin = (msg.latitude, msg.longitude, msg.altitude)
             ours = (self.datum_lat_degE7, self.datum_lon_degE7, self.datum_alt_mm)
@@ -338,6 +586,76 @@ class MavlinkBridge:
         """Seconds (capture clock) since the last ATTITUDE was read, or None."""
         return None if self.attitude is None else now_s - self.attitude.received_s
 
+    def attitude_samples(self, up_to_s: float | None = None) -> list[AttitudeSample]:
+        """The ATTITUDE messages read since the last call, as filter input.
+
+        Each is an :class:`~vispos.records.AttitudeSample` on the capture clock:
+        the autopilot's ``time_boot_ms`` mapped through :attr:`clock_sync` when an
+        offset is known (never later than when it was read), else the time it was
+        read (so its age is at least the link latency). Only samples with
+        ``t_s <= up_to_s`` are returned (None: all); later ones stay queued.
+        At most the last 1000 are kept between calls.
+        """
+        out = []
+        while self._attitude_queue and (up_to_s is None
+                                        or self._attitude_queue[0].t_s <= up_to_s):
+            out.append(self._attitude_queue.popleft())
+        return out
+
+    # -- latency and rate ------------------------------------------------------------
+
+    def _send_due(self, t_s: float) -> bool:
+        """Rate limit: a send slot every 1/rate_hz s of capture time. A frame up to a
+        quarter period early takes its slot (camera jitter must not drop frames at
+        rate_hz); the clock going back (replay restart) opens one."""
+        period = 1.0 / self.rate_hz
+        next_s = self._next_send_s
+        return next_s is None or t_s >= next_s - 0.25 * period or t_s < next_s - 2.0 * period
+
+    def _next_send_after(self, t_s: float) -> float:
+        period = 1.0 / self.rate_hz
+        next_s = self._next_send_s
+        if next_s is None or t_s - next_s >= period or t_s < next_s - 2.0 * period:
+            return t_s + period  # first send, after a gap, or after a clock jump
+        return next_s + period  # keep the cadence: the long-run rate stays <= rate_hz
+
+    @property
+    def latency_median_s(self) -> float | None:
+        """Median capture -> send latency of the sent estimates (s), or None."""
+        return self.latency.median_s
+
+    @property
+    def latency_p99_s(self) -> float | None:
+        """99th percentile capture -> send latency (s), or None."""
+        return self.latency.p99_s
+
+    def delay_advice(self) -> tuple[str, int] | None:
+        """(parameter, milliseconds) to set on the autopilot, or None before any send.
+
+        ArduPilot re-times every vision message to its own clock by its jitter
+        correction, which follows the fastest arrivals: the delay left to
+        compensate is the least capture -> send latency (link transfer time is
+        estimated by ArduPilot itself), so ``VISO_DELAY_MS`` = min latency.
+        PX4 uses ``usec`` itself once *it* has synchronised with us by TIMESYNC
+        (it asks, we answer): then ``EKF2_EV_DELAY`` = 0; until then it stamps
+        messages on arrival and the delay is the median latency.
+        """
+        if self.latency.count == 0:
+            return None
+        if self.profile == "px4":
+            seconds = 0.0 if self.timesync_requests_answered >= 5 else self.latency.median_s
+        else:
+            seconds = self.latency.min_s
+        return self.delay_parameter, max(0, round(seconds * 1000.0))
+
+    @property
+    def achieved_rate_hz(self) -> float | None:
+        """Estimates sent per second of capture time over the last 100 sends, or None."""
+        if len(self._sent_times_s) < 2:
+            return None
+        span = self._sent_times_s[-1] - self._sent_times_s[0]
+        return (len(self._sent_times_s) - 1) / span if span > 0 else None
+
     # -- status ------------------------------------------------------------------
 
     def _announce(self, est: NavEstimate) -> None:
@@ -353,6 +671,7 @@ class MavlinkBridge:
             severity, text = STATUS_TEXT[est.status]
         else:
             return
+        self._refresh_signing()
         self._mav.statustext_send(severity, text.encode("ascii")[:50])
         self.status_texts_sent += 1
 
@@ -363,19 +682,33 @@ class MavlinkBridge:
 
         Nothing is sent (False, counted under a reason) unless
         ``est.status == "ok"`` and every value is finite as float32: the
-        autopilot must see the output stop, not a stale or invalid pose.
-        ``usec`` is the capture time ``round(t_s * 1e6)``; ``reset_counter`` is
-        sent modulo 256. A status change is announced with STATUSTEXT first.
+        autopilot must see the output stop, not a stale or invalid pose. Past
+        ``rate_hz`` the estimate is withheld as ``rate limit`` (unless its
+        ``reset_counter`` changed).
+        ``usec`` is ``round(link_time_s(t_s) * 1e6)`` (the capture time, on
+        the autopilot's clock when mapped); ``reset_counter`` is sent modulo
+        256. A status change is announced with STATUSTEXT first. The capture ->
+        send latency (``clock`` now minus ``t_s``) is added to :attr:`latency`.
         """
         self._announce(est)
         self.last_status = est.status
         reason = _suppress_reason(est)
+        if (reason is None and est.reset_counter == self._last_sent_reset
+                and not self._send_due(est.t_s)):
+            reason = "rate limit"  # a reset is never held back: the autopilot must see it
+        usec = None
+        if reason is None:
+            usec = round(self.link_time_s(est.t_s) * 1e6)
+            if usec < 0:
+                reason = "time before the autopilot's clock starts"
         if reason is not None:
             self.suppressed += 1
             self.suppressed_by_reason[reason] = self.suppressed_by_reason.get(reason, 0) + 1
             self.last_suppressed_reason = reason
             return False
-        usec = round(est.t_s * 1e6)
+        self._next_send_s = self._next_send_after(est.t_s)
+        self._last_sent_reset = est.reset_counter
+        self._refresh_signing()
         x, y, z = (float(v) for v in est.p_ned_m)
         roll, pitch, yaw = float(est.roll_rad), float(est.pitch_rad), float(est.yaw_rad)
         covariance = pose_covariance_upper_triangle(est.cov_pose)
@@ -383,24 +716,62 @@ class MavlinkBridge:
         if "VISION_POSITION_ESTIMATE" in self.messages:
             self._mav.vision_position_estimate_send(
                 usec, x, y, z, roll, pitch, yaw, covariance=covariance, reset_counter=reset)
+        cov_v = _velocity_covariance(est)
         if "VISION_SPEED_ESTIMATE" in self.messages:
             vn, ve, vd = (float(v) for v in est.v_ned_mps)
             self._mav.vision_speed_estimate_send(
-                usec, vn, ve, vd, covariance=UNKNOWN_COVARIANCE_9, reset_counter=reset)
+                usec, vn, ve, vd, reset_counter=reset,
+                covariance=(UNKNOWN_COVARIANCE_9 if cov_v is None
+                            else [float(c) for c in cov_v.ravel()]))
         if "ODOMETRY" in self.messages:
-            v_body = body_from_ned(roll, pitch, yaw) @ np.asarray(est.v_ned_mps, dtype=float)
+            c_body_from_ned = body_from_ned(roll, pitch, yaw)
+            v_body = c_body_from_ned @ np.asarray(est.v_ned_mps, dtype=float)
             nan = float("nan")
             self._mav.odometry_send(
                 usec, mavlink2.MAV_FRAME_LOCAL_FRD, mavlink2.MAV_FRAME_BODY_FRD, x, y, z,
                 quaternion_wxyz_from_euler(roll, pitch, yaw),
                 *(float(v) for v in v_body),
                 nan, nan, nan,  # body rates: not estimated
-                covariance, UNKNOWN_COVARIANCE_21,
+                covariance,
+                UNKNOWN_COVARIANCE_21 if cov_v is None
+                else odometry_velocity_covariance(c_body_from_ned @ cov_v @ c_body_from_ned.T),
                 reset_counter=reset, estimator_type=mavlink2.MAV_ESTIMATOR_TYPE_VISION,
                 quality=0,  # unknown: the covariance says how good it is
             )
         self.sent += 1
+        self._sent_times_s.append(est.t_s)
+        self.latency.add(self._now() - est.t_s)
         return True
+
+
+def odometry_velocity_covariance(cov_v_body: np.ndarray) -> list[float]:
+    """ODOMETRY ``velocity_covariance``: 21-value upper triangle over (vx, vy, vz,
+    rollspeed, pitchspeed, yawspeed) in the child (body FRD) frame, from the 3x3
+    body-frame velocity covariance ((m/s)^2). The body rates are not estimated:
+    their variances are NaN and their cross terms 0."""
+    cov6 = np.zeros((6, 6))
+    cov6[:3, :3] = cov_v_body
+    cov6[3, 3] = cov6[4, 4] = cov6[5, 5] = float("nan")
+    return pose_covariance_upper_triangle(cov6)
+
+
+def _velocity_covariance(est: NavEstimate) -> np.ndarray | None:
+    """The estimate's 3x3 NED velocity covariance ((m/s)^2) if it carries a finite
+    one (``cov_v_ned_m2ps2``), else None (sent as "unknown")."""
+    cov = getattr(est, "cov_v_ned_m2ps2", None)
+    if cov is None:
+        return None
+    cov = np.asarray(cov, dtype=float)
+    with np.errstate(over="ignore", invalid="ignore"):
+        finite32 = np.all(np.isfinite(cov.astype(np.float32)))
+    if cov.shape != (3, 3) or not finite32:
+        return None
+    return cov
+
+
+def _link_epoch(transport) -> int:
+    """Changes when a stream transport (re)connects or reopens (TCP client, serial)."""
+    return getattr(transport, "connects", 0) + getattr(transport, "opens", 0)
 
 
 def _suppress_reason(est: NavEstimate) -> str | None:

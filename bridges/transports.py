@@ -18,6 +18,10 @@ URLs (:func:`open_transport`), one grammar for every bridge:
   loopback address, otherwise from all interfaces, an ephemeral port);
 * ``udp-broadcast:ADDR:PORT``: datagrams to a broadcast address (from all
   interfaces: a loopback socket cannot broadcast);
+* ``udpin:HOST:PORT``: listen on HOST:PORT and answer whoever sent the last
+  datagram (what MAVProxy's ``udpin`` and an autopilot's UDP client mode
+  expect); use 127.0.0.1 unless other machines must reach it, 0.0.0.0 for all
+  interfaces. Nothing is sent until a peer has spoken;
 * ``tcp-server:HOST:PORT``: listen on HOST:PORT (use 127.0.0.1 unless other
   machines must connect) and send to every connected client;
 * ``tcp:HOST:PORT``: connect to a TCP server, reconnecting with backoff;
@@ -41,6 +45,7 @@ log = logging.getLogger(__name__)
 
 URL_FORMS = (
     "udp:HOST:PORT (e.g. udp:127.0.0.1:14550), udp-broadcast:ADDR:PORT, "
+    "udpin:HOST:PORT (e.g. udpin:127.0.0.1:14550, udpin:0.0.0.0:14550), "
     "tcp-server:HOST:PORT (e.g. tcp-server:127.0.0.1:10110), tcp:HOST:PORT, "
     "serial:DEVICE:BAUD (e.g. serial:/dev/ttyUSB0:38400)"
 )
@@ -125,7 +130,7 @@ class UdpTransport:
         self.errors = 0
         self.last_error: str | None = None
         self._connected = False
-        self._logged_error: str | None = None
+        self._logged_error: int | str | None = None
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.setblocking(False)
@@ -153,12 +158,16 @@ class UdpTransport:
     def read(self, max_bytes: int = 65535) -> bytes:
         """One datagram (truncated to ``max_bytes``), or ``b""`` if none is waiting."""
         try:
-            return self._sock.recv(max_bytes)
+            data = self._sock.recv(max_bytes)
         except BlockingIOError:
             return b""
         except OSError as exc:  # e.g. a pending ICMP "connection refused"
             self._record(f"receive from {self.host}:{self.port}", exc)
             return b""
+        if self._logged_error is not None:  # the peer is back: a new outage is a new event
+            log.info("UDP %s:%s: receiving again", self.host, self.port)
+            self._logged_error = None
+        return data
 
     def close(self) -> None:
         self._sock.close()
@@ -167,10 +176,92 @@ class UdpTransport:
         self.errors += 1
         self.last_error = f"{what}: {exc}"
         # UDP never says when a peer is back (a refused send is followed by a
-        # successful one), so log each distinct error once, not per datagram
-        if self.last_error != self._logged_error:
+        # successful one), so log each distinct error once, not per datagram;
+        # a refusal reported on send or on receive is the same event
+        kind = exc.errno if exc.errno is not None else str(exc)
+        if kind != self._logged_error:
             log.warning("UDP %s (repeats are counted, not logged)", self.last_error)
-            self._logged_error = self.last_error
+            self._logged_error = kind
+
+
+class UdpListenTransport:
+    """Listens on ``host:port`` and sends to whoever sent the last datagram.
+
+    MAVProxy's ``udpin`` and ArduPilot/PX4 UDP clients work this way: the
+    autopilot (or a router) sends first, and replies go to its address. Until a
+    datagram has arrived, writes are dropped and counted in ``dropped_writes``
+    (logged once). When the sender's address changes (a router restarted on a
+    new port) the new peer is logged and used. ``port=0`` takes an ephemeral
+    port (see :attr:`local_address`). ``host`` defaults to loopback: pass
+    ``0.0.0.0`` to accept peers on other machines.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 14550) -> None:
+        if not 0 <= port <= 65535:
+            raise ValueError(f"UDP port {port} outside 0 <= port <= 65535")
+        self.host = host
+        self.errors = 0
+        self.last_error: str | None = None
+        self.dropped_writes = 0
+        self.peer: tuple[str, int] | None = None
+        self.peer_changes = 0
+        self._logged_error: int | str | None = None
+        self._no_peer_logged = False
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.setblocking(False)
+            self._sock.bind((host, port))
+        except OSError:
+            self._sock.close()
+            raise
+        self.port = self._sock.getsockname()[1]
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """(host, port) this socket listens on."""
+        return self._sock.getsockname()
+
+    def write(self, data: bytes) -> None:
+        if self.peer is None:
+            self.dropped_writes += 1
+            if not self._no_peer_logged:
+                log.info("UDP %s:%s: no peer has sent anything yet; output dropped until one "
+                         "does", self.host, self.port)
+                self._no_peer_logged = True
+            return
+        try:
+            self._sock.sendto(data, self.peer)
+        except OSError as exc:  # refused, unreachable, buffer full, closed
+            self._record(f"send to {self.peer[0]}:{self.peer[1]}", exc)
+
+    def read(self, max_bytes: int = 65535) -> bytes:
+        """One datagram from anyone (its sender becomes the peer), or ``b""``."""
+        try:
+            data, address = self._sock.recvfrom(max_bytes)
+        except BlockingIOError:
+            return b""
+        except OSError as exc:  # a pending ICMP error from an earlier send
+            self._record(f"receive on {self.host}:{self.port}", exc)
+            return b""
+        address = (address[0], address[1])
+        if address != self.peer:
+            if self.peer is not None:
+                self.peer_changes += 1
+            log.info("UDP %s:%s: peer is now %s:%s", self.host, self.port, *address)
+            self.peer = address
+            self._logged_error = None
+        return data
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def _record(self, what: str, exc: OSError) -> None:
+        self.errors += 1
+        self.last_error = f"{what}: {exc}"
+        kind = exc.errno if exc.errno is not None else str(exc)
+        if kind != self._logged_error:
+            log.warning("UDP %s (repeats are counted, not logged)", self.last_error)
+            self._logged_error = kind
 
 
 class _Backoff:
@@ -532,7 +623,7 @@ class SerialTransport:
     def read(self, max_bytes: int = 65535) -> bytes:
         import serial
 
-        if self._port is None:
+        if self._port is None and not self._open():
             return b""
         try:
             return self._port.read(max_bytes)
@@ -580,7 +671,7 @@ def parse_url(url: str) -> tuple[str, str, int]:
         raise _bad_url(url)
     if scheme in ("udp", "udp-broadcast", "tcp"):
         return (scheme, *_host_port(url, rest))
-    if scheme == "tcp-server":
+    if scheme in ("tcp-server", "udpin"):
         return (scheme, *_host_port(url, rest, min_port=0))
     if scheme == "serial":
         device, sep2, baud_text = rest.rpartition(":")
@@ -606,6 +697,8 @@ def open_transport(url: str, clock: Callable[[], float] = time.monotonic) -> Tra
         return UdpTransport(where, number, bind_host=bind_host)
     if scheme == "udp-broadcast":
         return UdpTransport(where, number, bind_host="0.0.0.0", broadcast=True)
+    if scheme == "udpin":
+        return UdpListenTransport(where, number)
     if scheme == "tcp-server":
         return TcpServerTransport(where, number)
     if scheme == "tcp":

@@ -107,13 +107,26 @@ filter:
 outputs:
   mavlink:
     enabled: true                  # default true
-    url: udp:127.0.0.1:14550       # default udp:127.0.0.1:14550; any transport URL (see nmea.url)
+    url: udp:127.0.0.1:14550       # default udp:127.0.0.1:14550; any transport URL (see nmea.url),
+                                   # also udpin:HOST:PORT = listen, answer whoever sent last (MAVProxy
+                                   # style; 127.0.0.1 unless other machines must reach it)
     system_id: 1                   # default 1; MAVLink system id of the vehicle
     component_id: 197              # default 197 (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
     target_system: 1               # default 1; the autopilot's system id (origin, and whose
                                    # HEARTBEAT/ATTITUDE/GPS_GLOBAL_ORIGIN are read)
     profile: ardupilot             # default ardupilot (VISION_POSITION_ESTIMATE + VISION_SPEED_ESTIMATE);
                                    # px4 = ODOMETRY (LOCAL_FRD/BODY_FRD, w-x-y-z quaternion)
+    rate_hz: null                  # default null = the profile's: ardupilot 20, px4 30; at most this
+                                   # many estimates per second of capture time (ArduPilot needs >= 4,
+                                   # PX4 is tuned for ~30; the camera's frame rate is the ceiling);
+                                   # an estimate with a new reset_counter is never held back
+    timesync: true                 # default true; TIMESYNC every second (SYSTEM_TIME as fallback) to
+                                   # send usec on the autopilot's clock; false = capture clock
+    signing_key_file: null         # default null (unsigned); MAVLink 2 signing key file, 64 hex digits
+                                   # (make one: vispos mavlink-key --out FILE); signs every packet
+    accept_unsigned: true          # default true; with signing on, false refuses unsigned packets
+                                   # from the link (badly signed ones are always refused)
+    signing_link_id: 0             # default 0; link id in our signatures (0..255)
   nmea:                            # NMEA 0183 GPS sentences (ArduPilot GPS_TYPE=5, gpsd, chart plotters)
     enabled: false                 # default false
     url: udp:127.0.0.1:10110       # default udp:127.0.0.1:10110; also udp-broadcast:ADDR:PORT,

@@ -87,10 +87,14 @@ def node_decoder():
     return [node, str(DECODER)]
 
 
-def decode(node_decoder, data: bytes, tmp_path: Path) -> tuple[int, list[dict]]:
+def decode(node_decoder, data: bytes, tmp_path: Path,
+           key: bytes | None = None) -> tuple[int, list[dict]]:
+    """Decode with node-mavlink; with ``key``, it also checks every signature."""
     path = tmp_path / "packets.bin"
     path.write_bytes(data)
-    proc = subprocess.run([*node_decoder, str(path)], capture_output=True, text=True, timeout=60)
+    extra = [key.hex()] if key is not None else []
+    proc = subprocess.run([*node_decoder, str(path), *extra], capture_output=True, text=True,
+                          timeout=60)
     assert proc.returncode in (0, 1), f"decoder failed ({proc.returncode}): {proc.stderr}"
     return proc.returncode, [json.loads(line) for line in proc.stdout.splitlines()]
 

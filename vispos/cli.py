@@ -68,6 +68,7 @@ def _parser() -> argparse.ArgumentParser:
 # ``add_parser(subparsers)``, which calls ``set_defaults(handler=...)`` with a
 # function ``handler(args) -> int`` (exit status). Keep one name per line.
 _COMMAND_MODULES: tuple[str, ...] = (
+    "vispos.bridges.mavlink_key",
 )
 
 
@@ -95,22 +96,25 @@ def main(argv: list[str] | None = None) -> int:
     return 1
 
 
-def _make_mavlink(cfg, args):
+def _make_mavlink(cfg, args, clock=None):
     if args.no_mavlink or (not cfg.outputs.mavlink.enabled and not args.mavlink):
         return None
-    from vispos.bridges.mavlink import MavlinkBridge
+    from vispos.bridges.mavlink import MavlinkBridge, load_signing_key
     from vispos.bridges.transports import open_transport
 
-    url = args.mavlink or cfg.outputs.mavlink.url
+    m = cfg.outputs.mavlink
+    key = load_signing_key(m.signing_key_file) if m.signing_key_file else None
+    url = args.mavlink or m.url
     try:
         transport = open_transport(url)
     except (ValueError, OSError) as exc:
         raise VisposError(f"outputs.mavlink.url: {exc}") from None
     return MavlinkBridge(transport, cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m,
-                         system_id=cfg.outputs.mavlink.system_id,
-                         component_id=cfg.outputs.mavlink.component_id,
-                         target_system=cfg.outputs.mavlink.target_system,
-                         profile=cfg.outputs.mavlink.profile), url
+                         system_id=m.system_id, component_id=m.component_id,
+                         target_system=m.target_system, profile=m.profile, rate_hz=m.rate_hz,
+                         clock=clock, timesync=m.timesync, signing_key=key,
+                         accept_unsigned=m.accept_unsigned,
+                         signing_link_id=m.signing_link_id), url
 
 
 def _make_nmea(cfg, args):
@@ -129,6 +133,28 @@ def _make_nmea(cfg, args):
                             lost_policy=nmea.lost_policy, utc_offset_s=nmea.utc_offset_s)
     datum = Datum(cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m)
     return NmeaBridge(transport, datum, settings, rate_hz=nmea.max_rate_hz), url
+
+
+def _mavlink_report(bridge) -> list[str]:
+    """Rate, latency and the delay parameter to set, from a MavlinkBridge's counters."""
+    lines = []
+    rate = bridge.achieved_rate_hz
+    if rate is not None:
+        low = f" (below the {bridge.min_rate_hz:g} Hz the autopilot needs)" \
+            if rate < bridge.min_rate_hz else ""
+        lines.append(f"rate while sending: {rate:.1f} Hz{low}")
+    if bridge.latency.count:
+        lines.append(f"capture -> send latency: median {bridge.latency_median_s * 1e3:.1f} ms, "
+                     f"p99 {bridge.latency_p99_s * 1e3:.1f} ms over {bridge.latency.count} "
+                     f"estimates")
+        name, ms = bridge.delay_advice()
+        lines.append(f"set {name} = {ms} ms on the autopilot")
+    sync = bridge.clock_sync
+    if bridge.timesync_enabled:
+        lines.append(f"clock sync: {sync.source}" + (
+            f", offset {sync.offset_s:.6f} s" if sync.offset_s is not None else
+            " (no TIMESYNC/SYSTEM_TIME answer: usec on the capture clock)"))
+    return lines
 
 
 def _cmd_run(args) -> int:
@@ -163,7 +189,11 @@ def _cmd_run(args) -> int:
         attitude = sim.attitude_samples()
 
     out_dir = Path(args.out) if args.out else Path("vispos_out") / name
-    mav = _make_mavlink(cfg, args)
+    from vispos.bridges.timesync import ReplayClock
+
+    clock = ReplayClock()  # replayed frames: latency = processing time, delivery -> send
+    frames = clock.frames(frames)
+    mav = _make_mavlink(cfg, args, clock)
     bridge, url = mav if mav else (None, None)
 
     from vispos.pipeline import Pipeline
@@ -192,7 +222,13 @@ def _cmd_run(args) -> int:
     if bridge is not None:
         also = f" with {', '.join(bridge.messages[1:])}" if len(bridge.messages) > 1 else ""
         print(f"MAVLink to {url}: {result.mavlink_sent} {bridge.messages[0]} sent{also}, "
-              f"{result.mavlink_suppressed} withheld (status not ok); profile {bridge.profile}")
+              f"{result.mavlink_suppressed} withheld; profile {bridge.profile}, "
+              f"at most {bridge.rate_hz:g} Hz"
+              + (", signed" if bridge.signing_key is not None else ""))
+        for reason, n in sorted(bridge.suppressed_by_reason.items()):
+            print(f"  withheld: {n} x {reason}")
+        for line in _mavlink_report(bridge):
+            print(f"  {line}")
     if nmea_bridge is not None:
         print(f"NMEA to {nmea_url}: {nmea_bridge.sent} positions sent "
               f"({nmea_bridge.sentences_sent} sentences), "

@@ -173,6 +173,11 @@ class MavlinkOutput(_Model):
     component_id: int = Field(197, ge=1, le=255)
     target_system: int = Field(1, ge=1, le=255)
     profile: Literal["ardupilot", "px4"] = "ardupilot"
+    rate_hz: float | None = Field(None, gt=0.0, le=200.0)
+    timesync: bool = True
+    signing_key_file: str | None = None
+    accept_unsigned: bool = True
+    signing_link_id: int = Field(0, ge=0, le=255)
 
 
 NmeaSentence = Literal["GGA", "RMC", "VTG", "HDT", "GST", "ZDA"]

@@ -51,10 +51,13 @@ class Pipeline:
     called for every estimate; results are counted under the output's
     ``name`` attribute (default: its class name). ``mavlink`` is one more
     output, counted as ``"mavlink"``.
+    ``attitude_source(up_to_s)``: called each frame for live autopilot attitude
+    (e.g. ``MavlinkBridge.attitude_samples``), fused before the frame's fixes.
     """
 
     def __init__(self, cfg: Config, out_dir: Path | None = None, mavlink=None,
-                 outputs: Iterable = ()):
+                 outputs: Iterable = (),
+                 attitude_source: Callable[[float], Iterable[AttitudeSample]] | None = None):
         # filterpy's import is slow (scipy.stats): keep it off the CLI's start-up path
         from vispos.filters.ekf import NavFilter
 
@@ -70,6 +73,7 @@ class Pipeline:
             max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0))
         self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()}, cfg.filter)
         self.mavlink = mavlink
+        self.attitude_source = attitude_source
         self.outputs = [(o, "mavlink" if o is mavlink else getattr(o, "name", type(o).__name__))
                         for o in (mavlink, *outputs) if o is not None]
         self.out_dir = out_dir
@@ -109,6 +113,9 @@ class Pipeline:
         """Process one frame; returns the estimate written for it (or None)."""
         r = self.result
         r.frames += 1
+        if self.attitude_source is not None:
+            for a in self.attitude_source(frame.t_s):
+                self._attitude(a)
         if frame.error is not None or frame.left is None:
             r.bad_frames += 1
             reason = (frame.error or "no left image").split(":")[0]

@@ -2,7 +2,7 @@
 // Independent MAVLink decoder for the vispos tests: node-mavlink, not pymavlink,
 // so an encoding bug in pymavlink (or in how we drive it) cannot hide itself.
 //
-// Usage: node decode_mavlink.mjs FILE
+// Usage: node decode_mavlink.mjs FILE [KEY_HEX]
 //
 // FILE holds concatenated raw MAVLink packets (no tlog timestamps). Prints one
 // JSON object per line on stdout:
@@ -12,8 +12,12 @@
 //    "fields": {<MAVLink XML field name>: value, ...}}
 // uint64 fields are printed as exact JSON integers; float fields as the exact
 // float32 value (shortest double repr); arrays as lists.
+// "signature" is null for unsigned packets, else {"link_id", "timestamp",
+// "valid"}: valid is node-mavlink's own check against KEY_HEX (32-byte key as
+// 64 hex digits; null when no key is given).
 // Problems are lines {"error": KIND, "detail": ...} with KIND one of
-// bad_crc, unknown_msgid, unaccounted_bytes, truncated; any error -> exit 1.
+// bad_crc, unknown_msgid, unaccounted_bytes, truncated, bad_signature (only
+// with KEY_HEX); any error -> exit 1.
 // Exit 2: usage or I/O error.
 
 import { readFileSync } from 'node:fs'
@@ -36,8 +40,13 @@ function hex(buf) {
 }
 
 function main() {
-  if (process.argv.length !== 3) {
-    process.stderr.write('usage: decode_mavlink.mjs FILE\n')
+  if (process.argv.length !== 3 && process.argv.length !== 4) {
+    process.stderr.write('usage: decode_mavlink.mjs FILE [KEY_HEX]\n')
+    process.exit(2)
+  }
+  const key = process.argv.length === 4 ? Buffer.from(process.argv[3], 'hex') : null
+  if (key !== null && key.length !== 32) {
+    process.stderr.write('KEY_HEX must be 64 hex digits\n')
     process.exit(2)
   }
   let data
@@ -75,6 +84,12 @@ function main() {
     const decoded = packet.protocol.data(packet.payload, clazz)
     const fields = {}
     for (const f of clazz.FIELDS) fields[f.source] = decoded[f.name]
+    let signature = null
+    if (packet.signature) {
+      const s = packet.signature
+      signature = { link_id: s.linkId, timestamp: s.timestamp, valid: key ? s.matches(key) : null }
+      if (key && !signature.valid) error('bad_signature', { msgid: h.msgid, seq: h.seq })
+    }
     lines.push(toJson({
       name: clazz.MSG_NAME,
       protocol: packet.protocol instanceof MavLinkProtocolV2 ? 'v2' : 'v1',
@@ -87,6 +102,7 @@ function main() {
         incompat_flags: h.incompatibilityFlags ?? null,
         compat_flags: h.compatibilityFlags ?? null,
       },
+      signature,
       fields,
     }))
   })
