@@ -267,6 +267,8 @@ class MavlinkBridge:
     ``timesync``: send a TIMESYNC request every second and map ``usec`` to the
     autopilot's clock once an offset is known (TIMESYNC, else SYSTEM_TIME);
     requests from the autopilot are always answered, on the same clock as ``usec``.
+    ``timesync_wait_s``: after each request, read for at most this long (wall
+    time, only with ``clock``) so that a fast answer is timed when it arrives.
 
     ``signing_key`` (32 bytes): sign every packet (MAVLink 2 signing, link
     ``signing_link_id``, timestamps from ``wall_clock``, UNIX seconds). Incoming
@@ -305,6 +307,7 @@ class MavlinkBridge:
         accept_unsigned: bool = True,
         signing_link_id: int = 0,
         wall_clock: Callable[[], float] = time.time,
+        timesync_wait_s: float = 0.01,
     ) -> None:
         if profile not in PROFILES:
             raise ValueError(f"MAVLink profile {profile!r}: one of {sorted(PROFILES)}")
@@ -347,6 +350,7 @@ class MavlinkBridge:
         self._epoch = _link_epoch(transport)
         self.clock = clock
         self.timesync_enabled = timesync
+        self.timesync_wait_s = timesync_wait_s
         self.signing_key = signing_key
         self.accept_unsigned = accept_unsigned
         self._wall_clock = wall_clock
@@ -459,6 +463,23 @@ class MavlinkBridge:
             self._mav.timesync_send(0, ts1)
             self.timesync_requests_sent += 1
             self._next_timesync_s = _next_due(now_s, self._next_timesync_s, TIMESYNC_PERIOD_S)
+            self._await_timesync(ts1, now_s)
+
+    def _await_timesync(self, ts1: int, now_s: float) -> None:
+        """Read for at most ``timesync_wait_s`` (wall time) for the answer to ``ts1``.
+
+        The answer's receive time is when it is *read*: read at the next tick, a
+        frame later, its round trip is a frame period and the offset is off by
+        up to half of it. A short bounded wait once per second catches fast
+        answers (a local link answers in well under a millisecond); slow ones
+        are read later and left out by the fastest-third filter.
+        """
+        if self.clock is None or self.timesync_wait_s <= 0.0:
+            return  # test/replay time does not move while we wait
+        deadline = time.monotonic() + self.timesync_wait_s
+        while ts1 in self._timesync_pending and time.monotonic() < deadline:
+            if not self.poll(now_s, max_reads=8):
+                time.sleep(0.0002)
 
     def origin_wanted(self) -> bool:
         """Whether the origin still needs sending: until the autopilot reports
@@ -655,6 +676,32 @@ class MavlinkBridge:
             return None
         span = self._sent_times_s[-1] - self._sent_times_s[0]
         return (len(self._sent_times_s) - 1) / span if span > 0 else None
+
+    def health(self) -> dict:
+        """What a daemon reports about this link: counters, rate, latency (s), the
+        delay parameter to set, clock sync and the transport's errors; JSON-ready."""
+        advice = self.delay_advice()
+        sync = self.clock_sync
+        return {
+            "profile": self.profile,
+            "sent": self.sent,
+            "withheld_by_reason": dict(self.suppressed_by_reason),
+            "rate_hz": self.achieved_rate_hz,
+            "max_rate_hz": self.rate_hz,
+            "latency_median_s": self.latency_median_s,
+            "latency_p99_s": self.latency_p99_s,
+            "delay_parameter": None if advice is None else {advice[0]: advice[1]},
+            "heartbeats_sent": self.heartbeats_sent,
+            "origin_confirmed": self.origin_confirmed,
+            "autopilot_heartbeat_s": self.autopilot_heartbeat_s,
+            "clock_sync": {"source": sync.source, "offset_s": sync.offset_s,
+                           "rtt_s": sync.rtt_s, "jumps": sync.jumps},
+            "signed": self.signing_key is not None,
+            "bad_packets": self.bad_packets,
+            "rejected_by_reason": dict(self.rejected_by_reason),
+            "transport_errors": self.transport.errors,
+            "transport_last_error": self.transport.last_error,
+        }
 
     # -- status ------------------------------------------------------------------
 

@@ -828,3 +828,95 @@ def test_decoder_usage_errors(node_decoder, tmp_path):
     proc = subprocess.run([*node_decoder, str(path), "abcd"], capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 2 and "64 hex digits" in proc.stderr
+
+
+class InstantAutopilot(MemoryTransport):
+    """A link whose far end answers TIMESYNC requests at once (its clock = ours +
+    ``offset_s``); each read takes 0.5 ms of the fake clock."""
+
+    def __init__(self, clock: FakeClock, offset_s: float) -> None:
+        super().__init__()
+        mav2 = _mav2()
+        self.clock, self.offset_s = clock, offset_s
+        self.ap = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.rx = mav2.MAVLink(None)
+
+    def write(self, data: bytes) -> None:
+        super().write(data)
+        for msg in self.rx.parse_buffer(data) or []:
+            if msg.get_type() == "TIMESYNC" and msg.tc1 == 0:
+                # it answers half-way through the read that delivers it: symmetric
+                tc1 = round((self.clock() + 0.00025 + self.offset_s) * 1e9)
+                self.feed(self.ap.timesync_encode(tc1, msg.ts1).pack(self.ap))
+
+    def read(self, max_bytes: int = 65535) -> bytes:
+        self.clock.now_s += 0.0005
+        return super().read(max_bytes)
+
+
+@pytest.mark.parametrize("wait_s", [0.01, 0.0])
+def test_timesync_answer_is_timed_when_it_arrives_not_a_frame_later(wait_s):
+    """With the short wait after each request the answer is read on arrival (a
+    0.5 ms round trip, offset exact); without it, it is read at the next 10 Hz
+    tick and the offset is biased by half the frame period."""
+    clock = FakeClock(100.0)
+    link = InstantAutopilot(clock, offset_s=-42.0)
+    bridge = MavlinkBridge(link, **DATUM, clock=clock, timesync=True, timesync_wait_s=wait_s)
+    for k in range(30):
+        clock.now_s = 100.0 + 0.1 * k
+        bridge.tick(clock.now_s)
+    sync = bridge.clock_sync
+    if wait_s:
+        assert sync.rtt_s == pytest.approx(0.0005)
+        assert sync.offset_s == pytest.approx(-42.0, abs=1e-6)
+    else:
+        assert sync.rtt_s == pytest.approx(0.1, abs=2e-3)
+        assert sync.offset_s == pytest.approx(-42.0 - 0.05, abs=2e-3)
+
+
+def test_health_is_json_ready_and_says_what_happened():
+    clock = FakeClock()
+    bridge = MavlinkBridge(MemoryTransport(), **DATUM, clock=clock, rate_hz=10.0)
+    for k in range(20):
+        t = 0.05 * k
+        clock.now_s = t + 0.03
+        bridge.tick(t)
+        bridge.send_estimate(estimate(t_s=t, status="ok" if k < 16 else "lost"))
+    h = json.loads(json.dumps(bridge.health()))
+    assert h["sent"] == 8 and h["withheld_by_reason"] == {"rate limit": 8, "status lost": 4}
+    assert h["latency_median_s"] == pytest.approx(0.03)
+    assert h["delay_parameter"] == {"VISO_DELAY_MS": 30}
+    assert h["rate_hz"] == pytest.approx(10.0)
+    assert h["clock_sync"]["source"] == "none" and h["transport_errors"] == 0
+
+
+def test_vispos_run_prints_latency_and_the_delay_to_set(sample_quay, tmp_path, capsys):
+    """The CLI over the sample recording to a UDP listener: the MAVLink summary
+    names the median/p99 latency and the VISO_DELAY_MS value; TIMESYNC (on by
+    default) is requested on the link."""
+    from vispos import cli
+
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    sink.setblocking(False)
+    try:
+        rc = cli.main(["run", "--recording", str(sample_quay), "--quiet", "--out",
+                       str(tmp_path / "out"), "--mavlink",
+                       f"udp:127.0.0.1:{sink.getsockname()[1]}"])
+        out = capsys.readouterr().out
+        kinds = set()
+        rx = _mav2().MAVLink(None)
+        while True:
+            try:
+                kinds |= {m.get_type() for m in rx.parse_buffer(sink.recv(65535)) or []}
+            except BlockingIOError:
+                break
+    finally:
+        sink.close()
+    assert rc == 0
+    assert "capture -> send latency: median " in out and " ms, p99 " in out
+    line = next(x for x in out.splitlines() if "set VISO_DELAY_MS = " in x)
+    assert int(line.split("= ")[1].split()[0]) >= 0
+    assert "withheld: 2 x status init" in out
+    assert {"TIMESYNC", "VISION_POSITION_ESTIMATE", "HEARTBEAT"} <= kinds
