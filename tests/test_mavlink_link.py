@@ -451,13 +451,15 @@ def test_udp_autopilot_unreachable_then_listening(caplog):
         ap.bind(("127.0.0.1", port))
         ap.settimeout(2.0)
         try:
-            bridge.tick(3.0)
-            bridge.send_estimate(estimate(t_s=3.0))
+            for k in range(30, 41):  # one more second: a heartbeat at 3.0 and at 4.0
+                bridge.tick(0.1 * k)
+                bridge.send_estimate(estimate(t_s=0.1 * k))
             rx = _mav2().MAVLink(None)
             kinds = []
-            while "VISION_SPEED_ESTIMATE" not in kinds:
+            while kinds.count("VISION_SPEED_ESTIMATE") < 10:  # (a first send may meet
+                # the last refusal still pending on the socket)
                 kinds += [m.get_type() for m in rx.parse_buffer(ap.recv(65535)) or []]
-            assert kinds[0] == "HEARTBEAT" and "VISION_POSITION_ESTIMATE" in kinds
+            assert "HEARTBEAT" in kinds and kinds.count("VISION_POSITION_ESTIMATE") >= 10
         finally:
             ap.close()
     finally:
