@@ -342,10 +342,10 @@ class MavlinkBridge:
         self.min_rate_hz = PROFILE_MIN_RATE_HZ[profile]
         self.delay_parameter = DELAY_PARAMETER[profile]
         self._mav = mavlink2.MAVLink(_TransportFile(transport), system_id, component_id)
-        # A parser of our own: it never verifies signatures (we do, see _accept),
-        # and its state is not the sender's.
         self.system_id = system_id
         self.component_id = component_id
+        # A parser of its own: it never verifies signatures (we do, see
+        # _signing_verdict), and its state is not the sender's.
         self._rx = self._new_parser()
         self._epoch = _link_epoch(transport)
         self.clock = clock
@@ -580,7 +580,9 @@ class MavlinkBridge:
                 msg.rollspeed, msg.pitchspeed, msg.yawspeed))
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:  # the autopilot asks for our time: answer on the usec clock
-                self._mav.timesync_send(round(self.link_time_s(self._now()) * 1e9), msg.ts1)
+                # (tc1 = 0 would read as a request: never send it as an answer)
+                tc1 = max(1, round(self.link_time_s(self._now()) * 1e9))
+                self._mav.timesync_send(tc1, msg.ts1)
                 self.timesync_requests_answered += 1
             else:
                 sent_s = self._timesync_pending.pop(msg.ts1, None)

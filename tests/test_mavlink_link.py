@@ -239,12 +239,15 @@ def _pty_link(clock, tmp_path):
 
 
 @pytest.mark.parametrize("kind", ["udpin", "tcp", "pty"])
-def test_fake_autopilot_session(kind, tmp_path, node_decoder):
+def test_fake_autopilot_session(kind, tmp_path, caplog):
     """Over each transport: origin resent each second until the autopilot answers,
     heartbeat at 1 Hz, every 10 Hz estimate sent with usec on the autopilot's
     clock once TIMESYNC has answered, the autopilot's attitude handed to the
     filter on the capture clock; while lost only heartbeats, TIMESYNC and one
-    STATUSTEXT go out."""
+    STATUSTEXT go out. Line noise on the input is counted and logged once."""
+    caplog.set_level(logging.WARNING, logger=MAVLINK_LOG)
+    noise = np.random.default_rng(9).integers(0, 256, 200, dtype=np.uint8).tobytes()
+    noise = noise.replace(b"\xfd", b"").replace(b"\xfe", b"")  # no start bytes: nothing lost
     clock = FakeClock()
     make = {"udpin": _udp_link, "tcp": _tcp_link,
             "pty": lambda c: _pty_link(c, tmp_path)}[kind]
@@ -262,6 +265,9 @@ def test_fake_autopilot_session(kind, tmp_path, node_decoder):
             ap.send(ap.mav.attitude_encode(ap.boot_ms(t - 0.01), 0.01, -0.02, 1.5 + k * 1e-3,
                                            0.0, 0.0, 0.01))
             attitudes.append(t - 0.01)
+            if k in (15, 16):  # two bursts of noise, between good packets
+                send(noise)
+                ap.bytes_sent += len(noise)
             assert step(bridge, link, ap, clock, t)
         assert bridge.origin_confirmed and ap.count("SET_GPS_GLOBAL_ORIGIN") == 3
         np.testing.assert_allclose(ap.times("SET_GPS_GLOBAL_ORIGIN"), [0.002, 1.002, 2.002])
@@ -289,6 +295,8 @@ def test_fake_autopilot_session(kind, tmp_path, node_decoder):
         assert kinds == {"HEARTBEAT", "TIMESYNC", "STATUSTEXT"}
         assert ap.count("STATUSTEXT") == 1 and ap.count("HEARTBEAT") == 2
         assert link.errors == 0, link.last_error
+        assert bridge.bad_packets >= 2  # (a burst split across reads counts per piece)
+        assert sum("undecodable" in r.getMessage() for r in caplog.records) == 2  # per burst
     finally:
         link.close()
         close()

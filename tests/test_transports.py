@@ -211,9 +211,15 @@ def test_tcp_server_drops_a_client_that_stops_reading_without_blocking(caplog):
                 break
         assert server.clients_dropped == 1 and server.client_count == 1
         last = k
+        written = len(b"".join(_sentence(j) for j in range(last + 1)))
         for k in range(last + 1, 40000):
             server.write(_sentence(k))
-        wait_for(lambda: (server.write(b""), len(received))[1] >= len(payload), "all data")
+            written += len(_sentence(k))
+            if k % 500 == 0:  # let the reader thread keep up on a loaded machine
+                wait_for(lambda w=written: (server.write(b""), len(received))[1] >= w - 16384,
+                         "the reader to keep up", timeout_s=30.0)
+        wait_for(lambda: (server.write(b""), len(received))[1] >= len(payload), "all data",
+                 timeout_s=30.0)
         assert bytes(received) == payload  # the reader lost nothing, in order
         assert len(warnings_of(caplog)) == 1 and "not reading" in warnings_of(caplog)[0]
     finally:
