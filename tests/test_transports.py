@@ -60,6 +60,8 @@ def warnings_of(caplog) -> list[str]:
     ("tcp-server:127.0.0.1:10110", ("tcp-server", "127.0.0.1", 10110)),
     ("tcp-server:0.0.0.0:0", ("tcp-server", "0.0.0.0", 0)),
     ("tcp:localhost:5760", ("tcp", "localhost", 5760)),
+    ("udpin:127.0.0.1:14550", ("udpin", "127.0.0.1", 14550)),
+    ("udpin:0.0.0.0:0", ("udpin", "0.0.0.0", 0)),
     ("serial:/dev/ttyUSB0:38400", ("serial", "/dev/ttyUSB0", 38400)),
     ("serial:/dev/serial/by-id/usb-FTDI:1-if00:115200",
      ("serial", "/dev/serial/by-id/usb-FTDI:1-if00", 115200)),
@@ -72,14 +74,15 @@ def test_url_grammar(url, parsed):
     "", "udp", "udp:127.0.0.1", "udp::14550", "udp:127.0.0.1:abc", "udp:127.0.0.1:0",
     "tcp:127.0.0.1:70000", "tcp-server:127.0.0.1", "serial:/dev/ttyUSB0",
     "serial:/dev/ttyUSB0:fast", "serial::38400", "carrier-pigeon:1", "/dev/ttyUSB0",
+    "udpin:14550", "udpin:127.0.0.1:65536",
 ])
 def test_bad_url_names_it_and_every_accepted_form(url):
     with pytest.raises(ValueError) as info:
         open_transport(url)
     msg = str(info.value)
     assert repr(url) in msg
-    for form in ("udp:HOST:PORT", "udp-broadcast:", "tcp-server:HOST:PORT", "tcp:HOST:PORT",
-                 "serial:DEVICE:BAUD"):
+    for form in ("udp:HOST:PORT", "udp-broadcast:", "udpin:HOST:PORT", "tcp-server:HOST:PORT",
+                 "tcp:HOST:PORT", "serial:DEVICE:BAUD"):
         assert form in msg
 
 
