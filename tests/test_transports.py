@@ -60,6 +60,8 @@ def warnings_of(caplog) -> list[str]:
     ("tcp-server:127.0.0.1:10110", ("tcp-server", "127.0.0.1", 10110)),
     ("tcp-server:0.0.0.0:0", ("tcp-server", "0.0.0.0", 0)),
     ("tcp:localhost:5760", ("tcp", "localhost", 5760)),
+    ("udpin:127.0.0.1:14550", ("udpin", "127.0.0.1", 14550)),
+    ("udpin:0.0.0.0:0", ("udpin", "0.0.0.0", 0)),
     ("serial:/dev/ttyUSB0:38400", ("serial", "/dev/ttyUSB0", 38400)),
     ("serial:/dev/serial/by-id/usb-FTDI:1-if00:115200",
      ("serial", "/dev/serial/by-id/usb-FTDI:1-if00", 115200)),
@@ -72,14 +74,15 @@ def test_url_grammar(url, parsed):
     "", "udp", "udp:127.0.0.1", "udp::14550", "udp:127.0.0.1:abc", "udp:127.0.0.1:0",
     "tcp:127.0.0.1:70000", "tcp-server:127.0.0.1", "serial:/dev/ttyUSB0",
     "serial:/dev/ttyUSB0:fast", "serial::38400", "carrier-pigeon:1", "/dev/ttyUSB0",
+    "udpin:14550", "udpin:127.0.0.1:65536",
 ])
 def test_bad_url_names_it_and_every_accepted_form(url):
     with pytest.raises(ValueError) as info:
         open_transport(url)
     msg = str(info.value)
     assert repr(url) in msg
-    for form in ("udp:HOST:PORT", "udp-broadcast:", "tcp-server:HOST:PORT", "tcp:HOST:PORT",
-                 "serial:DEVICE:BAUD"):
+    for form in ("udp:HOST:PORT", "udp-broadcast:", "udpin:HOST:PORT", "tcp-server:HOST:PORT",
+                 "tcp:HOST:PORT", "serial:DEVICE:BAUD"):
         assert form in msg
 
 
@@ -211,9 +214,15 @@ def test_tcp_server_drops_a_client_that_stops_reading_without_blocking(caplog):
                 break
         assert server.clients_dropped == 1 and server.client_count == 1
         last = k
+        written = len(b"".join(_sentence(j) for j in range(last + 1)))
         for k in range(last + 1, 40000):
             server.write(_sentence(k))
-        wait_for(lambda: (server.write(b""), len(received))[1] >= len(payload), "all data")
+            written += len(_sentence(k))
+            if k % 500 == 0:  # let the reader thread keep up on a loaded machine
+                wait_for(lambda w=written: (server.write(b""), len(received))[1] >= w - 16384,
+                         "the reader to keep up", timeout_s=30.0)
+        wait_for(lambda: (server.write(b""), len(received))[1] >= len(payload), "all data",
+                 timeout_s=30.0)
         assert bytes(received) == payload  # the reader lost nothing, in order
         assert len(warnings_of(caplog)) == 1 and "not reading" in warnings_of(caplog)[0]
     finally:

@@ -55,10 +55,13 @@ class Pipeline:
     called for every estimate; results are counted under the output's
     ``name`` attribute (default: its class name). ``mavlink`` is one more
     output, counted as ``"mavlink"``.
+    ``attitude_source(up_to_s)``: called each frame for live autopilot attitude
+    (e.g. ``MavlinkBridge.attitude_samples``), fused before the frame's fixes.
     """
 
     def __init__(self, cfg: Config, out_dir: Path | None = None, mavlink=None,
-                 outputs: Iterable = ()):
+                 outputs: Iterable = (),
+                 attitude_source: Callable[[float], Iterable[AttitudeSample]] | None = None):
         # filterpy's import is slow (scipy.stats): keep it off the CLI's start-up path
         from vispos.filters.ekf import NavFilter
 
@@ -77,6 +80,7 @@ class Pipeline:
             agree_min_error_m=cfg.checks.agree_min_error_m, map_min_error_m=cfg.checks.map_min_error_m))
         self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()}, cfg.filter)
         self.mavlink = mavlink
+        self.attitude_source = attitude_source
         self.outputs = [(o, "mavlink" if o is mavlink else getattr(o, "name", type(o).__name__))
                         for o in (mavlink, *outputs) if o is not None]
         self.out_dir = out_dir
@@ -119,6 +123,9 @@ class Pipeline:
         """Process one frame; returns the estimate written for it (or None)."""
         r = self.result
         r.frames += 1
+        if self.attitude_source is not None:
+            for a in self.attitude_source(frame.t_s):
+                self._attitude(a)
         error = frame.error or self._frame_problem(frame)
         if error is None:
             error = self._clock.check(frame.index, frame.t_left_s)
