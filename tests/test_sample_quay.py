@@ -53,7 +53,7 @@ def test_raw_and_filtered_accuracy(run):
 
 def test_logs_follow_formats(run):
     _, result, _, out = run
-    fixes = read_jsonl(out / "fixes.jsonl")
+    fixes = [d for d in read_jsonl(out / "fixes.jsonl") if "frame" not in d]
     required = {"t_s", "marker_id", "method", "p_marker_body_m", "cov_body_m2", "p_ned_m",
                 "cov_ned_m2", "yaw_rad", "yaw_var_rad2", "range_m", "reproj_px"}
     assert len(fixes) == len(result.fixes)

@@ -98,7 +98,7 @@ def test_raw_mono_below_4m(default_run):
 def test_every_fix_has_a_gate_record(default_run):
     _, _, lines, fixes = default_run
     gates = [d["gate"] for d in lines if "gate" in d]
-    real = [d for d in fixes if "attitude" not in d]
+    real = [d for d in fixes if "attitude" not in d and "frame" not in d]
     assert len(gates) == len(real)
     assert any("attitude" in d for d in fixes)  # the filter's other input travels in the log
     key = lambda d: (d["t_s"], str(d["marker_id"]), d["method"])  # noqa: E731

@@ -83,6 +83,22 @@ def attitude_to_dict(a: AttitudeSample) -> dict:
                          "yawspeed_radps": a.yawspeed_radps}}
 
 
+def frame_to_dict(t_s: float, index: int, n_fixes: int) -> dict:
+    """The tagged line that closes one processed frame in the raw fixes log.
+
+    The filter is stepped once per good frame, also when it gave no fix (that
+    step predicts and may turn the status to ``coasting``/``lost``), so the
+    frame's capture time travels in the log: ``t_s`` (s, capture clock),
+    ``index`` (frames.csv index), ``fixes`` (how many fix lines precede it
+    for this frame). Bad (skipped) frames do not step the filter and get none.
+    """
+    return {"frame": {"t_s": float(t_s), "index": int(index), "fixes": int(n_fixes)}}
+
+
+# Tagged (non-fix) lines of the raw fixes log; readers of fixes skip them.
+TAGGED_KEYS = ("attitude", "frame")
+
+
 def gate_to_dict(g: GateRecord) -> dict:
     mid = list(g.marker_id) if isinstance(g.marker_id, tuple) else int(g.marker_id)
     return {"gate": {"t_s": float(g.t_s), "marker_id": mid, "method": g.method,

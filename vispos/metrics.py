@@ -94,6 +94,37 @@ def _horizontal_nees(e: np.ndarray, C: np.ndarray) -> float:
         return float("inf")
 
 
+@dataclass(frozen=True, slots=True)
+class ScoredEstimate:
+    """One filter output against truth: error (dock NED, m), range bin key, horizontal NEES."""
+
+    t_s: float
+    range_m: float           # left camera to the nearest mapped marker (true pose)
+    error_ned_m: np.ndarray  # estimate minus truth
+    horizontal_m: float
+    vertical_m: float        # |down error|
+    nees_horizontal: float   # 2 dof
+
+
+def score_estimates(rig: Rig, truth: Truth, estimates: list[NavEstimate],
+                    statuses: tuple[str, ...] = ("ok",)) -> list[ScoredEstimate]:
+    """Score the outputs with a status in ``statuses`` inside the truth's time span."""
+    out = []
+    for est in estimates:
+        if est.status not in statuses:
+            continue
+        tr = truth.at(est.t_s)
+        if tr is None:
+            continue
+        p, rpy = tr
+        e = est.p_ned_m - p
+        cam_ned = p + ned_from_body_rpy(*rpy) @ rig.left.t_body_cam_m
+        rng = min(np.linalg.norm(m.center_ned_m - cam_ned) for m in rig.markers.values())
+        out.append(ScoredEstimate(float(est.t_s), float(rng), e, float(np.linalg.norm(e[:2])),
+                                  float(abs(e[2])), _horizontal_nees(e, est.cov_ned_m2)))
+    return out
+
+
 def evaluate(rig: Rig, truth: Truth, fixes: list[Fix], estimates: list[NavEstimate]) -> Report:
     samples: dict[tuple[str, str], list[tuple[float, float]]] = {}
 
@@ -130,25 +161,14 @@ def evaluate(rig: Rig, truth: Truth, fixes: list[Fix], estimates: list[NavEstima
 
     out50 = unexplained = n_filt = 0
     all_nees = []
-    for est in estimates:
-        if est.status != "ok":
-            continue
-        tr = truth.at(est.t_s)
-        if tr is None:
-            continue
-        p, rpy = tr
+    for s in score_estimates(rig, truth, estimates):
         n_filt += 1
-        e = est.p_ned_m - p
-        err = float(np.linalg.norm(e[:2]))
-        nees = _horizontal_nees(e, est.cov_ned_m2)
-        all_nees.append(nees)
-        if err > 0.5:
+        all_nees.append(s.nees_horizontal)
+        if s.horizontal_m > 0.5:
             out50 += 1
-            if nees > CHI2_2DOF_999:
+            if s.nees_horizontal > CHI2_2DOF_999:
                 unexplained += 1
-        cam_ned = p + ned_from_body_rpy(*rpy) @ rig.left.t_body_cam_m
-        rng = min(np.linalg.norm(m.center_ned_m - cam_ned) for m in rig.markers.values())
-        add("filtered", float(rng), err, nees)
+        add("filtered", s.range_m, s.horizontal_m, s.nees_horizontal)
 
     rows = []
     for group in ("mono", "stereo", "multi", "filtered"):

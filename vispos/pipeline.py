@@ -14,7 +14,14 @@ from vispos.config import Config
 from vispos.detection import MarkerDetector
 from vispos.fixes import FixMaker, FixSettings
 from vispos.geometry import Rig
-from vispos.logs import JsonlWriter, attitude_to_dict, estimate_to_dict, fix_to_dict, gate_to_dict
+from vispos.logs import (
+    JsonlWriter,
+    attitude_to_dict,
+    estimate_to_dict,
+    fix_to_dict,
+    frame_to_dict,
+    gate_to_dict,
+)
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate, StereoFrame
 
 
@@ -51,10 +58,12 @@ class Pipeline:
     called for every estimate; results are counted under the output's
     ``name`` attribute (default: its class name). ``mavlink`` is one more
     output, counted as ``"mavlink"``.
+    ``fuse=False``: vision only (``vispos process``): no filter, no
+    ``filtered.jsonl``; ``fixes.jsonl`` is byte-identical to a fused run's.
     """
 
     def __init__(self, cfg: Config, out_dir: Path | None = None, mavlink=None,
-                 outputs: Iterable = ()):
+                 outputs: Iterable = (), fuse: bool = True):
         # filterpy's import is slow (scipy.stats): keep it off the CLI's start-up path
         from vispos.filters.ekf import NavFilter
 
@@ -68,7 +77,8 @@ class Pipeline:
             corner_noise=cfg.aruco.corner_noise, edge_noise_scale=cfg.aruco.edge_noise_scale,
             corner_sigma_min_px=cfg.aruco.corner_sigma_min_px,
             max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0))
-        self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()}, cfg.filter)
+        self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()},
+                                cfg.filter) if fuse else None
         self.mavlink = mavlink
         self.outputs = [(o, "mavlink" if o is mavlink else getattr(o, "name", type(o).__name__))
                         for o in (mavlink, *outputs) if o is not None]
@@ -77,7 +87,8 @@ class Pipeline:
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
             self._fix_log = JsonlWriter(out_dir / "fixes.jsonl")
-            self._nav_log = JsonlWriter(out_dir / "filtered.jsonl")
+            if fuse:
+                self._nav_log = JsonlWriter(out_dir / "filtered.jsonl")
         self.result = RunResult()
         self._last_status: str | None = None
 
@@ -103,7 +114,8 @@ class Pipeline:
     def _attitude(self, a: AttitudeSample) -> None:
         if self._fix_log is not None:
             self._fix_log.write(attitude_to_dict(a))
-        self.filter.process_attitude(a)
+        if self.filter is not None:
+            self.filter.process_attitude(a)
 
     def step(self, frame: StereoFrame) -> NavEstimate | None:
         """Process one frame; returns the estimate written for it (or None)."""
@@ -122,14 +134,18 @@ class Pipeline:
             t_right = frame.t_right_s
             obs_r = self.detector.detect(frame.right, t_right, "right")
         fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
-        gates, est = self.filter.process_frame(frame.t_s, fixes)
-        r.events.extend(self.filter.events)
-        self.filter.events.clear()
+        gates, est = [], None
+        if self.filter is not None:
+            gates, est = self.filter.process_frame(frame.t_s, fixes)
+            r.events.extend(self.filter.events)
+            self.filter.events.clear()
         r.fixes.extend(fixes)
         r.gates.extend(gates)
         if self._fix_log is not None:
             for f in fixes:
                 self._fix_log.write(fix_to_dict(f))
+            # the filter's input: one frame time, with or without fixes (replay needs it)
+            self._fix_log.write(frame_to_dict(frame.t_s, frame.index, len(fixes)))
         if self._nav_log is not None:
             for g in gates:
                 self._nav_log.write(gate_to_dict(g))

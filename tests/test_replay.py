@@ -1,0 +1,168 @@
+"""vispos process + vispos replay: byte-for-byte reproduction of `vispos run`, bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import pytest
+
+from vispos.cli import main
+from vispos.config import builtin_config_path
+from vispos.replay import LogError, read_fix_log
+
+SAMPLE_FRAMES = 10  # frames of the sample quay recording used (speed)
+
+
+@pytest.fixture(scope="session")
+def short_rec(tmp_path_factory):
+    """The simulator's `short` scenario written as a recording (frames, attitude, truth, rig)."""
+    rec = tmp_path_factory.mktemp("short") / "short"
+    assert main(["simulate", "--scenario", "short", str(rec), "--quiet", "--workers", "1"]) == 0
+    assert (rec / "attitude.csv").is_file()
+    return rec
+
+
+@pytest.fixture(scope="session")
+def quay_subset(sample_quay, tmp_path_factory):
+    """The first SAMPLE_FRAMES frames of the shared sample recording (images not copied)."""
+    rec = tmp_path_factory.mktemp("quay") / "quay"
+    rec.mkdir()
+    with (sample_quay / "frames.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))[:SAMPLE_FRAMES]
+    with (rec / "frames.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))
+        w.writeheader()
+        for r in rows:
+            r["left"] = str(sample_quay / r["left"])
+            r["right"] = str(sample_quay / r["right"])
+            w.writerow(r)
+    for name in ("rig.json", "truth.csv"):
+        shutil.copyfile(sample_quay / name, rec / name)
+    return rec
+
+
+def _run_process_replay(rec, tmp_path, config=None):
+    cfg = ["--config", str(config)] if config else []
+    assert main(["run", "--recording", str(rec), "--out", str(tmp_path / "run"), "--no-mavlink",
+                 "--quiet", *cfg]) == 0
+    assert main(["process", "--recording", str(rec), "--out", str(tmp_path / "proc"), "--quiet",
+                 "--jobs", "1", *cfg]) == 0
+    fixes = tmp_path / "proc" / rec.name / "fixes.jsonl"
+    assert main(["replay", str(fixes), "--config", str(config or rec / "rig.json"),
+                 "--out", str(tmp_path / "replayed.jsonl"), "--quiet"]) == 0
+    return tmp_path / "run", fixes, tmp_path / "replayed.jsonl"
+
+
+@pytest.fixture(scope="session")
+def short_logs(short_rec, tmp_path_factory):
+    """(run dir, processed fixes.jsonl, replayed filtered log) of the short scene."""
+    return _run_process_replay(short_rec, tmp_path_factory.mktemp("short_logs"))
+
+
+def test_short_scene_replays_byte_for_byte(short_rec, short_logs):
+    run, fixes, replayed = short_logs
+    # process writes exactly the run's raw fixes log (same code path, filter off)
+    assert fixes.read_bytes() == (run / "fixes.jsonl").read_bytes()
+    lines = [json.loads(x) for x in fixes.read_text().splitlines()]
+    assert any("attitude" in d for d in lines) and any("frame" in d for d in lines)
+    # frames without fixes step the filter too: they are in the log
+    n_frames = sum(1 for _ in (short_rec / "frames.csv").open()) - 1
+    assert sum("frame" in d for d in lines) == n_frames
+    filtered = (run / "filtered.jsonl").read_bytes()
+    assert len(filtered) > 1000
+    assert replayed.read_bytes() == filtered
+    assert (fixes.parent / "truth.csv").is_file()
+
+
+def test_sample_quay_replays_byte_for_byte(quay_subset, tmp_path):
+    run, fixes, replayed = _run_process_replay(quay_subset, tmp_path)
+    assert fixes.read_bytes() == (run / "fixes.jsonl").read_bytes()
+    filtered = (run / "filtered.jsonl").read_bytes()
+    assert filtered.count(b'"status":"ok"') >= 3
+    assert replayed.read_bytes() == filtered
+
+
+def test_replay_with_other_settings_differs(short_rec, short_logs, tmp_path):
+    """Replay really runs the filter: other noise settings change the output."""
+    run, fixes, _ = short_logs
+    import yaml
+
+    from vispos.config import load_config
+
+    cfg = load_config(short_rec / "rig.json").model_dump(mode="json")
+    cfg["filter"]["fix_noise_scale"] = 3.0
+    p = tmp_path / "other.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    assert main(["replay", str(fixes), "--config", str(p), "--out", str(tmp_path / "o.jsonl"),
+                 "--quiet"]) == 0
+    assert (tmp_path / "o.jsonl").read_bytes() != (run / "filtered.jsonl").read_bytes()
+
+
+def test_process_many_recordings_in_parallel(short_rec, quay_subset, tmp_path, capsys):
+    out = tmp_path / "many"
+    assert main(["process", "--recording", str(short_rec), str(quay_subset), "--out", str(out),
+                 "--jobs", "2", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "2 of 2 recordings processed" in printed
+    assert "short" in printed and "quay" in printed
+    for name in ("short", "quay"):
+        log = read_fix_log(out / name / "fixes.jsonl")
+        assert log.fixes and log.frames
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporaries left
+
+
+def test_process_reports_a_broken_recording_and_goes_on(short_rec, tmp_path, capsys):
+    bad = tmp_path / "empty_rec"
+    bad.mkdir()
+    assert main(["process", "--recording", str(short_rec), str(bad), "--out",
+                 str(tmp_path / "o"), "--jobs", "1", "--quiet"]) == 2
+    cap = capsys.readouterr()
+    assert "1 of 2 recordings processed" in cap.out
+    assert "no frames.csv" in cap.err
+    assert (tmp_path / "o" / "short" / "fixes.jsonl").is_file()
+    assert not (tmp_path / "o" / "empty_rec").exists()
+
+
+def _good_lines(short_logs):
+    return short_logs[1].read_text().splitlines(keepends=True)
+
+
+@pytest.mark.parametrize("damage, needle", [
+    (lambda ls: ls[:-1] + [ls[-1][: len(ls[-1]) // 2]], "truncated last line"),
+    (lambda ls: ls[:3] + ["this is not json\n"] + ls[3:], "not JSON"),
+    (lambda ls: ls[:3] + ['{"t_s": 1.0, "method": "stereo"}\n'] + ls[3:], "missing key(s) marker_id"),
+    (lambda ls: [ls[0]] + [x.replace('"method":"stereo"', '"method":"laser"') for x in ls[1:]],
+     "unknown method 'laser' (allowed: stereo, mono_left"),
+])
+def test_bad_lines_name_file_and_line_and_can_be_skipped(short_rec, short_logs, tmp_path, capsys,
+                                                         damage, needle):
+    lines = _good_lines(short_logs)
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text("".join(damage(lines)))
+    out = tmp_path / "f.jsonl"
+    assert main(["replay", str(bad), "--config", str(short_rec / "rig.json"), "--out", str(out),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("vispos: error: ") and needle in err and f"{bad}:" in err
+    assert not out.exists()  # nothing half-written
+    with pytest.raises(LogError):
+        read_fix_log(bad)
+    skipped = read_fix_log(bad, skip_bad=True)
+    assert skipped.bad_lines >= 1
+    assert main(["replay", str(bad), "--config", str(short_rec / "rig.json"), "--out", str(out),
+                 "--quiet", "--skip-bad-lines"]) == 0
+    assert "skipped" in capsys.readouterr().out and out.stat().st_size > 0
+
+
+def test_old_logs_without_frame_lines_still_replay(short_logs, tmp_path):
+    lines = [x for x in _good_lines(short_logs) if '"frame":' not in x[:10]]
+    old = tmp_path / "old.jsonl"
+    old.write_text("".join(lines))
+    from vispos.config import load_config
+    from vispos.replay import replay
+
+    res = replay(load_config(builtin_config_path("thesis")), read_fix_log(old))
+    assert res.warnings and "approximate" in res.warnings[0]
+    assert len(res.gates) == len(read_fix_log(old).fixes)
