@@ -70,6 +70,7 @@ def _parser() -> argparse.ArgumentParser:
 _COMMAND_MODULES: tuple[str, ...] = (
     "vispos.cmd_process",
     "vispos.cmd_replay",
+    "vispos.cmd_metrics",
 )
 
 
