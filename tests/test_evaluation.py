@@ -135,3 +135,45 @@ def test_bad_filtered_line_names_file_and_line(logs, capsys):
     assert f"{logs / 'filtered.jsonl'}:2: unknown status 'great'" in err
     assert main(_metrics(logs, extra=["--skip-bad-lines"])) == 0
     assert "bad lines skipped: 1 in the filtered log" in capsys.readouterr().out
+
+
+def test_report_writes_plots_that_show_the_data(logs, capsys):
+    import matplotlib.image as mpimg
+
+    from vispos.evaluation import read_filtered_log
+    from vispos.geometry import Rig
+    from vispos.report import PLOTS, make_report
+
+    out = logs / "report"
+    assert main(["report", str(logs / "filtered.jsonl"), "--truth", str(logs / "truth.csv"),
+                 "--config", str(THESIS), "--fixes", str(logs / "fixes.jsonl"),
+                 "--out", str(out)]) == 0
+    assert "report.md" in capsys.readouterr().out
+    md = (out / "report.md").read_text()
+    for name in PLOTS:
+        png = out / f"{name}.png"
+        assert f"({name}.png)" in md
+        img = mpimg.imread(png)[..., :3]
+        assert img.shape[0] > 300 and img.shape[1] > 500
+        ink = (img.min(axis=2) < 0.9).mean()  # not blank: more than axes and text
+        assert ink > 0.01, name
+    assert "outliers > 50 cm: 1" in md
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    # the data drawn is the log's data
+    filt = read_filtered_log(logs / "filtered.jsonl")
+    drawn = make_report(Rig.from_config(load_config(THESIS)), read_truth_track(logs / "truth.csv"),
+                        filt.estimates, filt.gates, logs / "r2")
+    tr = drawn["trajectory"]
+    np.testing.assert_allclose(tr["ok_north_m"], [P0[0] + dn for _, dn, _, s in CASES if s == "ok"])
+    np.testing.assert_allclose(drawn["error_time"]["horizontal_m"], [0.1, 0.2, 0.6], atol=1e-9)
+    g = drawn["gates"]
+    assert list(g["methods"]) == ["stereo", "multi"]
+    assert list(g["accepted"]) == [4, 0] and list(g["rejected"]) == [1, 0]
+    assert list(g["redundant"]) == [0, 1]
+    np.testing.assert_allclose(drawn["nis"]["stereo_nis_over_gate"][-1], 40.0 / 21.1)
+    assert drawn["ellipses"]["count"][0] == 3
+    np.testing.assert_allclose(drawn["ellipses"]["max_sigma_m"], 0.1)
+    # the trajectory PNG shows the red filtered track: red pixels exist
+    img = mpimg.imread(out / "trajectory.png")[..., :3]
+    red = (img[..., 0] > 0.8) & (img[..., 1] < 0.3) & (img[..., 2] < 0.3)
+    assert red.sum() > 20

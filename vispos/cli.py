@@ -71,6 +71,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "vispos.cmd_process",
     "vispos.cmd_replay",
     "vispos.cmd_metrics",
+    "vispos.cmd_report",
 )
 
 
