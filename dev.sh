@@ -6,7 +6,7 @@
 #   ./dev.sh setup            set up only
 #
 # Needs Python 3.11+ (python3.11 or python3) and, for the tests, Node.js >= 18 with npm and
-# gpsd (installed with the OS package manager when missing and we are root).
+# gpsd and PostgreSQL (installed with the OS package manager when missing and we are root).
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -67,6 +67,15 @@ setup_decoders() {
     fi
 }
 
+setup_postgres() {
+    # PostgreSQL: the `vispos tune --storage postgresql://` scale-out test starts its own
+    # throw-away server (initdb + pg_ctl on a free port). Not fatal here: without it that
+    # test fails and says why.
+    if ! command -v initdb >/dev/null 2>&1 && ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then
+        apt_install postgresql || echo "dev.sh: postgresql missing: the tune scale-out test will fail" >&2
+    fi
+}
+
 cmd=${1:-}
 [ $# -gt 0 ] && shift
 case "$cmd" in
@@ -77,12 +86,14 @@ case "$cmd" in
     test)
         setup_python
         setup_decoders
+        setup_postgres
         "$VENV/bin/ruff" check vispos filters bridges tests bench
         exec "$VENV/bin/python" -m pytest "$@"
         ;;
     setup)
         setup_python
         setup_decoders
+        setup_postgres
         ;;
     *)
         sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'

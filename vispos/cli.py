@@ -72,6 +72,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "vispos.cmd_replay",
     "vispos.cmd_metrics",
     "vispos.cmd_report",
+    "vispos.cmd_tune",
 )
 
 
