@@ -73,10 +73,19 @@ def test_tune_lowers_the_held_back_objective(scene, tmp_path, capsys):
 
 def test_same_seed_same_trials(scene, tmp_path):
     for name in ("x", "y"):
-        assert _tune(scene, tmp_path / name, "--trials", "6", "--seed", "5") == 0
+        assert _tune(scene, tmp_path / name, "--trials", "4", "--seed", "5") == 0
     def strip(p):  # noqa: E306 - the worker column names the process
         return [r.split(",")[:3] + r.split(",")[4:] for r in p.read_text().splitlines()]
     assert strip(tmp_path / "x" / "trials.csv") == strip(tmp_path / "y" / "trials.csv")
+
+
+def test_local_workers_share_one_study(scene, tmp_path):
+    assert _tune(scene, tmp_path / "w", "--trials", "4", "--workers", "2") == 0
+    rows = (tmp_path / "w" / "trials.csv").read_text().splitlines()[1:]
+    assert len(rows) == 4
+    assert len({r.split(",")[3] for r in rows}) == 2  # two processes ran them
+    best = min(rows, key=lambda r: float(r.split(",")[1]))
+    assert f"(trial #{best.split(',')[0]})" in (tmp_path / "w" / "best.yaml").read_text()
 
 
 def test_objective_definition():

@@ -279,6 +279,8 @@ def tune(problem: Problem, n_trials: int, workers: int = 1, storage: str | None 
                         done_seen = n
                 for f in futs:
                     f.result()
+                n = len(study.get_trials(deepcopy=False, states=_finished())) - base
+                prog.advance(max(n - done_seen, 0))
     complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     if not complete:
         raise VisposError(f"study {study_name!r}: no trial completed")
