@@ -319,6 +319,10 @@ def format_result(r: TuneResult) -> str:
     s, b = r.start["holdout"]["J"], r.best["holdout"]["J"]
     if s > 0:
         lines.append(f"held-back objective {s:.4f} -> {b:.4f} m ({100 * (b - s) / s:+.1f} %)")
+    if b > s:
+        lines.append("warning: the best trial is worse than the starting config on the held-back "
+                     "part: it is fitted to the tuning part (too short or unlike the rest); keep "
+                     "the starting config or tune on a longer log")
     lines.append(f"{r.n_trials} trials complete in the study, from {len(r.workers)} worker(s)")
     lines.append("best filter settings: " + ", ".join(
         f"{k} {v:.6g}" for k, v in params_to_filter(r.best_params).items()))
