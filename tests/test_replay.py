@@ -166,3 +166,30 @@ def test_old_logs_without_frame_lines_still_replay(short_logs, tmp_path):
     res = replay(load_config(builtin_config_path("thesis")), read_fix_log(old))
     assert res.warnings and "approximate" in res.warnings[0]
     assert len(res.gates) == len(read_fix_log(old).fixes)
+
+
+def test_metrics_of_a_run_agree_with_the_table_run_prints(short_rec, short_logs, capsys):
+    """`vispos metrics` on a run's logs (read back from disk, through the CLI) gives the
+    numbers vispos.metrics.evaluate, the table `vispos run` prints, computes."""
+    from vispos.geometry import Rig
+    from vispos.metrics import Truth, evaluate
+    from vispos.sources import read_truth
+
+    run, fixes, _ = short_logs
+    assert main(["metrics", str(run / "filtered.jsonl"), "--truth", str(short_rec / "truth.csv"),
+                 "--config", str(short_rec / "rig.json"), "--fixes", str(fixes), "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    from vispos.config import load_config
+    from vispos.evaluation import read_filtered_log
+
+    filt = read_filtered_log(run / "filtered.jsonl")
+    rep = evaluate(Rig.from_config(load_config(short_rec / "rig.json")),
+                   Truth(read_truth(short_rec / "truth.csv")), read_fix_log(fixes).fixes,
+                   filt.estimates)
+    assert m["scored_outputs"] == rep.filtered_count > 5
+    assert m["nees_horizontal"]["mean"] == pytest.approx(rep.mean_nees_filtered, rel=1e-12)
+    row = rep.row("filtered", "4-7 m")
+    assert m["filtered_by_range"]["4-7 m"]["horizontal_m"]["median"] == pytest.approx(row.median_m)
+    raw = {(r["group"], r["bin"]): r for r in m["raw_fixes_by_range"]}
+    assert raw[("stereo", "4-7 m")]["count"] == rep.row("stereo", "4-7 m").count > 0
+    assert m["availability"]["frames"] == 15
