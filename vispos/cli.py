@@ -69,6 +69,11 @@ def _parser() -> argparse.ArgumentParser:
 # function ``handler(args) -> int`` (exit status). Keep one name per line.
 _COMMAND_MODULES: tuple[str, ...] = (
     "vispos.bridges.mavlink_key",
+    "vispos.cmd_process",
+    "vispos.cmd_replay",
+    "vispos.cmd_metrics",
+    "vispos.cmd_report",
+    "vispos.cmd_tune",
 )
 
 

@@ -18,7 +18,14 @@ from vispos.consistency import CheckSettings, FrameClock
 from vispos.detection import MarkerDetector
 from vispos.fixes import FixMaker, FixSettings
 from vispos.geometry import Rig
-from vispos.logs import JsonlWriter, attitude_to_dict, estimate_to_dict, fix_to_dict, gate_to_dict
+from vispos.logs import (
+    JsonlWriter,
+    attitude_to_dict,
+    estimate_to_dict,
+    fix_to_dict,
+    frame_to_dict,
+    gate_to_dict,
+)
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate, StereoFrame
 
 
@@ -57,11 +64,14 @@ class Pipeline:
     output, counted as ``"mavlink"``.
     ``attitude_source(up_to_s)``: called each frame for live autopilot attitude
     (e.g. ``MavlinkBridge.attitude_samples``), fused before the frame's fixes.
+    ``fuse=False``: vision only (``vispos process``): no filter, no
+    ``filtered.jsonl``; ``fixes.jsonl`` is byte-identical to a fused run's.
     """
 
     def __init__(self, cfg: Config, out_dir: Path | None = None, mavlink=None,
                  outputs: Iterable = (),
-                 attitude_source: Callable[[float], Iterable[AttitudeSample]] | None = None):
+                 attitude_source: Callable[[float], Iterable[AttitudeSample]] | None = None,
+                 fuse: bool = True):
         # filterpy's import is slow (scipy.stats): keep it off the CLI's start-up path
         from vispos.filters.ekf import NavFilter
 
@@ -78,7 +88,8 @@ class Pipeline:
             enabled=cfg.checks.enabled, probability=cfg.checks.probability,
             max_reproj_px=cfg.aruco.max_reproj_px, size_min_rel_error=cfg.checks.size_min_rel_error,
             agree_min_error_m=cfg.checks.agree_min_error_m, map_min_error_m=cfg.checks.map_min_error_m))
-        self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()}, cfg.filter)
+        self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()},
+                                cfg.filter) if fuse else None
         self.mavlink = mavlink
         self.attitude_source = attitude_source
         self.outputs = [(o, "mavlink" if o is mavlink else getattr(o, "name", type(o).__name__))
@@ -88,7 +99,8 @@ class Pipeline:
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
             self._fix_log = JsonlWriter(out_dir / "fixes.jsonl")
-            self._nav_log = JsonlWriter(out_dir / "filtered.jsonl")
+            if fuse:
+                self._nav_log = JsonlWriter(out_dir / "filtered.jsonl")
         self.result = RunResult()
         self._last_status: str | None = None
         self._skewed = False  # in a run of skewed pairs (one event per run, not per frame)
@@ -117,7 +129,8 @@ class Pipeline:
     def _attitude(self, a: AttitudeSample) -> None:
         if self._fix_log is not None:
             self._fix_log.write(attitude_to_dict(a))
-        self.filter.process_attitude(a)
+        if self.filter is not None:
+            self.filter.process_attitude(a)
 
     def step(self, frame: StereoFrame) -> NavEstimate | None:
         """Process one frame; returns the estimate written for it (or None)."""
@@ -151,14 +164,18 @@ class Pipeline:
         if unpaired is not None and not self._skewed:
             r.events.append(f"frame {frame.index}: {unpaired} (mono fixes only)")
         self._skewed = unpaired is not None
-        gates, est = self.filter.process_frame(frame.t_s, fixes)
-        r.events.extend(self.filter.events)
-        self.filter.events.clear()
+        gates, est = [], None
+        if self.filter is not None:
+            gates, est = self.filter.process_frame(frame.t_s, fixes)
+            r.events.extend(self.filter.events)
+            self.filter.events.clear()
         r.fixes.extend(fixes)
         r.gates.extend(gates)
         if self._fix_log is not None:
             for f in fixes:
                 self._fix_log.write(fix_to_dict(f))
+            # the filter's input: one frame time, with or without fixes (replay needs it)
+            self._fix_log.write(frame_to_dict(frame.t_s, frame.index, len(fixes)))
         if self._nav_log is not None:
             for g in gates:
                 self._nav_log.write(gate_to_dict(g))
