@@ -65,7 +65,9 @@ def _run(name: str):
 
 def _done(name: str) -> None:
     """Drop a scene's images (timestamps stay)."""
-    run = _RUNS[name]
+    run = _RUNS.get(name)
+    if run is None:
+        return
     run.frames = [StereoFrame(f.index, f.t_left_s, None, f.t_right_s, None) for f in run.frames]
 
 

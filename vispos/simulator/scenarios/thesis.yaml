@@ -5,6 +5,10 @@
 # Units are in the key names; frames: dock = local NED (the quay wall is the plane north = 0,
 # facing south; the water surface is down = 0), body = FRD.
 
+# extends: NAME|FILE            # optional: this scenario is that one (built-in name or path relative
+                                 # to this file) with the keys below laid over it (mappings merged key
+                                 # by key, lists replaced); e.g. `extends: fault_phantom` + `config: rig2`
+                                 # runs the phantom scene on the second rig
 config: thesis                   # built-in config name, or a config path relative to this file
 seed: 2020                       # default 0; every random draw (wave phases, textures, noise) derives from it
 fps: 5.0                         # default 5; frame rate of the stereo pairs
