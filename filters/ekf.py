@@ -619,7 +619,16 @@ class NavFilter:
         return NavEstimate(t_s=t_s, p_ned_m=x[[N, E, D]].copy(), v_ned_mps=x[[VN, VE, VD]].copy(),
                            roll_rad=float(x[ROLL]), pitch_rad=float(x[PITCH]), yaw_rad=float(x[YAW]),
                            cov_ned_m2=P[:3, :3].copy(), yaw_var_rad2=float(P[YAW, YAW]),
-                           cov_pose=cov_pose, status=status, reset_counter=self.reset_counter)
+                           cov_pose=cov_pose, status=status, reset_counter=self.reset_counter,
+                           cov_v_ned_m2ps2=self._velocity_cov(P))
+
+    def _velocity_cov(self, P: np.ndarray) -> np.ndarray:
+        """3x3 NED velocity covariance; the vertical velocity is not a state (reported 0), so
+        its variance is the heave process's: 2 (heave_sigma_m / heave_time_s)^2."""
+        C = P[np.ix_([VN, VE, VD], [VN, VE, VD])].copy()
+        C[2, :] = C[:, 2] = 0.0
+        C[2, 2] = 2.0 * (self.cfg.heave_sigma_m / self.cfg.heave_time_s) ** 2
+        return C
 
     @staticmethod
     def _record(f: Fix, accepted: bool, d2, thr, reason: str) -> GateRecord:

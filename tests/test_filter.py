@@ -55,7 +55,7 @@ def test_converges_and_is_consistent(fuse):
     f = NavFilter(MARKERS, FilterConfig(fuse=fuse))
     res = run(f, np.arange(0, 20, 0.2), lambda t: [multi_fix(t, rng), marker_fix(t, 1, rng),
                                                    marker_fix(t, 2, rng)])
-    errs, nees = [], []
+    errs, nees, nees_v = [], [], []
     for t, gates, est in res:
         assert len(gates) == 3  # every fix has a record
         if est is None or est.status != "ok":
@@ -63,8 +63,13 @@ def test_converges_and_is_consistent(fuse):
         e = est.p_ned_m[:2] - truth(t)[0][:2]
         errs.append(np.linalg.norm(e))
         nees.append(e @ np.linalg.solve(est.cov_ned_m2[:2, :2], e))
+        ev = est.v_ned_mps[:2] - np.array([0.5, 0.0])  # truth: 0.5 m/s north
+        nees_v.append(ev @ np.linalg.solve(est.cov_v_ned_m2ps2[:2, :2], ev))
     assert len(errs) > 90
     assert 1.0 < np.mean(nees) < 3.5
+    # the velocity covariance the bridges send (VISION_SPEED_ESTIMATE, ODOMETRY) is not
+    # overconfident (the white-acceleration model is conservative on this steady track)
+    assert 0.2 < np.mean(nees_v[20:]) < 4.0
     # fixes sharing corners are not fused twice
     redundant = "stereo" if fuse == "multi" else "multi"
     reasons = [g.reason for _, gates, _ in res[5:] for g in gates if g.method == redundant]

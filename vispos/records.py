@@ -144,3 +144,5 @@ class NavEstimate:
     cov_pose: np.ndarray
     status: str
     reset_counter: int
+    # 3x3 covariance of v_ned_mps ((m/s)^2), None where the producer has none
+    cov_v_ned_m2ps2: np.ndarray | None = None
