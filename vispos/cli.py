@@ -68,6 +68,7 @@ def _parser() -> argparse.ArgumentParser:
 # ``add_parser(subparsers)``, which calls ``set_defaults(handler=...)`` with a
 # function ``handler(args) -> int`` (exit status). Keep one name per line.
 _COMMAND_MODULES: tuple[str, ...] = (
+    "vispos.calibrate_cmd",
 )
 
 
