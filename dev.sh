@@ -56,6 +56,11 @@ setup_decoders() {
     if ! command -v gpsd >/dev/null 2>&1 && [ ! -x /usr/sbin/gpsd ]; then
         apt_install gpsd || echo "dev.sh: gpsd missing: the NMEA gpsd tests will fail" >&2
     fi
+    # poppler (pdftoppm) and librsvg (rsvg-convert): independent rasterisers the marker-sheet
+    # tests render `vispos markers` PDF/SVG output with
+    if ! command -v pdftoppm >/dev/null 2>&1 || ! command -v rsvg-convert >/dev/null 2>&1; then
+        apt_install poppler-utils librsvg2-bin || echo "dev.sh: pdftoppm/rsvg-convert missing: the marker sheet tests will fail" >&2
+    fi
     # node-mavlink: the independent MAVLink decoder the tests check our bytes with
     if ! command -v npm >/dev/null 2>&1 || ! command -v node >/dev/null 2>&1; then
         apt_install nodejs npm

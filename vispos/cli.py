@@ -69,6 +69,7 @@ def _parser() -> argparse.ArgumentParser:
 # function ``handler(args) -> int`` (exit status). Keep one name per line.
 _COMMAND_MODULES: tuple[str, ...] = (
     "vispos.calibrate_cmd",
+    "vispos.markers_cmd",
 )
 
 
