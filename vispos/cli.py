@@ -70,6 +70,7 @@ def _parser() -> argparse.ArgumentParser:
 _COMMAND_MODULES: tuple[str, ...] = (
     "vispos.calibrate_cmd",
     "vispos.markers_cmd",
+    "vispos.check_cmd",
 )
 
 

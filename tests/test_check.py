@@ -1,0 +1,203 @@
+"""vispos check: the sample recording passes with a (fake) autopilot on the link; a
+deliberately broken recording, broken configs and a dead link each give the precise
+PROBLEM line and a nonzero exit status."""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import socket
+import threading
+from pathlib import Path
+
+import pytest
+import yaml
+
+from vispos.cli import main
+from vispos.config import builtin_config_path
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+N_FRAMES = 6
+
+
+class FakeAutopilot:
+    """UDP 'autopilot': answers every datagram with HEARTBEAT (ArduPilot) and ATTITUDE."""
+
+    def __init__(self):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.1)
+        self.port = self.sock.getsockname()[1]
+        self.got = 0
+        self._stop = False
+        self._mav = mavlink2.MAVLink(None, 1, 1)
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self):
+        while not self._stop:
+            try:
+                _, peer = self.sock.recvfrom(2048)
+            except OSError:
+                continue
+            self.got += 1
+            hb = self._mav.heartbeat_encode(mavlink2.MAV_TYPE_SURFACE_BOAT,
+                                            mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4)
+            att = self._mav.attitude_encode(1000, 0.01, 0.02, 0.5, 0.0, 0.0, 0.0)
+            for m in (hb, att):
+                self.sock.sendto(m.pack(self._mav), peer)
+
+    def close(self):
+        self._stop = True
+        self._thread.join(1)
+        self.sock.close()
+
+
+def _config(tmp_path: Path, name: str = "cfg.yaml", **edit) -> Path:
+    data = yaml.safe_load(builtin_config_path("sample_quay").read_text())
+    for key, value in edit.items():
+        node = data
+        *path, last = key.split("__")
+        for p in path:
+            node = node[int(p)] if p.isdigit() else node.setdefault(p, {})
+        node[last] = value
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(data, sort_keys=False))
+    return p
+
+
+def _copy_recording(src: Path, dst: Path, n: int, edit_rows=None) -> Path:
+    (dst / "left").mkdir(parents=True)
+    (dst / "right").mkdir()
+    with (src / "frames.csv").open() as f:
+        rows = list(csv.DictReader(f))[:n]
+    for r in rows:
+        for side in ("left", "right"):
+            shutil.copy(src / r[side], dst / r[side])
+    if edit_rows is not None:
+        rows = edit_rows(rows)
+    with (dst / "frames.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["index", "t_left_s", "t_right_s", "left", "right"])
+        w.writeheader()
+        w.writerows(rows)
+    return dst
+
+
+def _run(capsys, args) -> tuple[int, str]:
+    rc = main(["check", "--quiet", *args])
+    return rc, capsys.readouterr().out
+
+
+def _line(out: str, status: str, item: str) -> str:
+    lines = [ln for ln in out.splitlines() if ln.split()[:2] == [status, item]]
+    assert lines, f"no {status} {item} line in:\n{out}"
+    return lines[0]
+
+
+def test_sample_recording_passes_with_autopilot(sample_quay, tmp_path, capsys):
+    ap = FakeAutopilot()
+    try:
+        cfg = _config(tmp_path, outputs__mavlink__url=f"udp:127.0.0.1:{ap.port}")
+        rc, out = _run(capsys, ["--config", str(cfg), "--recording", str(sample_quay),
+                                "--frames", str(N_FRAMES), "--fps", "2", "--link-timeout-s", "3"])
+    finally:
+        ap.close()
+    assert rc == 0, out
+    assert "PROBLEM" not in out
+    for item in ("config", "frames", "images", "rate", "skew", "markers", "reprojection",
+                 "stereo/mono", "mavlink"):
+        _line(out, "OK", item)
+    assert "id 3: 6/6, id 4: 6/6, id 5: 6/6" in out
+    assert "autopilot HEARTBEAT from system 1" in out
+    _line(out, "WARN", "attitude")  # the sample has no attitude.csv
+    assert out.strip().endswith("vispos check: WARN")
+    assert ap.got >= 1  # we announced ourselves
+
+
+def test_broken_recording(sample_quay, tmp_path, capsys):
+    def edit(rows):
+        for r in rows:  # the right camera lags 61 ms behind
+            r["t_right_s"] = f"{float(r['t_left_s']) + 0.061:.6f}"
+        rows[2]["left"] = "left/missing.jpg"  # an image that is not there
+        del rows[4]  # a dropped frame
+        return rows
+
+    rec = _copy_recording(sample_quay, tmp_path / "rec", N_FRAMES + 1, edit)
+    rc, out = _run(capsys, ["--config", str(_config(tmp_path)), "--recording", str(rec),
+                            "--fps", "5", "--no-link"])
+    assert rc == 1
+    assert "stereo skew 61.0 ms > 5.0 ms (stereo.max_skew_s) in 5 of 5 pairs" in _line(out, "PROBLEM", "skew")
+    assert "1 of 6 frames unreadable (first: frame 2: missing image left/missing.jpg)" in \
+        _line(out, "PROBLEM", "frames")
+    rate = _line(out, "PROBLEM", "rate")
+    assert "frame rate 2.00 Hz, expected 5 Hz" in rate and "about 1 frames dropped" in rate
+    assert "no stereo fix" in _line(out, "PROBLEM", "stereo/mono")
+    assert "mavlink" not in out
+
+
+def test_config_disagreeing_with_the_recording(sample_quay, tmp_path, capsys):
+    # markers printed at another size than the map says; cameras configured at another size
+    cfg = _config(tmp_path, markers__0__size_m=0.30, markers__1__size_m=0.30, markers__2__size_m=0.30,
+                  cameras__left__size_px=[1280, 960])
+    rc, out = _run(capsys, ["--config", str(cfg), "--recording", str(sample_quay), "--frames", "3",
+                            "--no-link"])
+    assert rc == 1
+    assert "left images are 1280x1024, cameras.left.size_px is 1280x960" in _line(out, "PROBLEM", "images")
+    dis = _line(out, "PROBLEM", "stereo/mono")
+    assert "stereo and mono fixes disagree by" in dis and "markers[].size_m" in dis
+    pct = float(dis.split("disagree by ")[1].split(" %")[0])
+    assert 10 < pct < 18  # 0.30 / 0.2628 = +14 % range for mono
+
+
+def test_invalid_config_and_dead_link(tmp_path, capsys):
+    data = yaml.safe_load(builtin_config_path("sample_quay").read_text())
+    del data["cameras"]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    rc, out = _run(capsys, ["--config", str(bad)])
+    assert rc == 1
+    assert "cameras: required key missing" in _line(out, "PROBLEM", "config")
+    # nothing listens on this port
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    cfg = _config(tmp_path, outputs__mavlink__url=f"udp:127.0.0.1:{port}")
+    rc, out = _run(capsys, ["--config", str(cfg), "--link-timeout-s", "0.3"])
+    assert rc == 1
+    assert f"no autopilot HEARTBEAT from system 1 on udp:127.0.0.1:{port} within 0.3 s" in \
+        _line(out, "PROBLEM", "mavlink")
+
+
+def test_nmea_link(tmp_path, capsys):
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2)
+    try:
+        cfg = _config(tmp_path, outputs__mavlink__enabled=False, outputs__nmea__enabled=True,
+                      outputs__nmea__url=f"udp:127.0.0.1:{rx.getsockname()[1]}")
+        rc, out = _run(capsys, ["--config", str(cfg)])
+        data = rx.recv(1024)
+    finally:
+        rx.close()
+    assert rc == 0, out
+    _line(out, "OK", "nmea")
+    assert data.startswith(b"$GPTXT,01,01,02,vispos check*") and data.endswith(b"\r\n")
+
+
+def test_live_camera_that_cannot_open(tmp_path, capsys):
+    cfg = _config(tmp_path)
+    rc, out = _run(capsys, ["--config", str(cfg), "--live", "--left-camera", str(tmp_path / "nocam"),
+                            "--no-link"])
+    assert rc == 1
+    assert "cannot open left camera" in _line(out, "PROBLEM", "cameras")
+
+
+@pytest.mark.parametrize("bad", [["--recording", "/nonexistent/rec"]])
+def test_missing_recording(tmp_path, capsys, bad):
+    rc, out = _run(capsys, ["--config", str(_config(tmp_path)), *bad, "--no-link"])
+    assert rc == 1
+    assert "does not exist" in _line(out, "PROBLEM", "recording")

@@ -1,0 +1,350 @@
+"""Pre-departure check: does the whole chain agree, before the first docking?
+
+Each check gives :class:`CheckLine` records, ``OK``, ``WARN`` (worth a look, not a
+reason to stay in port) or ``PROBLEM`` (fix it first), each with a message an operator
+can act on, e.g. ``stereo skew 61.0 ms > 5.0 ms (stereo.max_skew_s) in 15 of 15 pairs``.
+
+The checks on frames (:func:`frame_checks`) take any iterable of
+:class:`~vispos.records.StereoFrame` (a recording or live cameras) and run the product's
+own detector and fix maker on them; the link checks (:func:`mavlink_check`,
+:func:`nmea_check`) open the configured transports. ``vispos check`` is the shell
+(:mod:`vispos.check_cmd`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vispos.config import Config
+from vispos.records import Fix, StereoFrame
+
+OK, WARN, PROBLEM = "OK", "WARN", "PROBLEM"
+
+
+@dataclass(frozen=True, slots=True)
+class CheckLine:
+    status: str   # OK | WARN | PROBLEM
+    item: str     # what was checked: config, images, rate, skew, markers, ...
+    message: str
+
+    def format(self) -> str:
+        return f"{self.status:<8} {self.item:<13} {self.message}"
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """Thresholds of the checks (the CLI's options)."""
+
+    expected_fps: float | None = None      # None: only gaps are checked
+    fps_tolerance: float = 0.10            # relative
+    max_disagree_frac: float = 0.03        # stereo vs mono marker position, fraction of range
+    max_reproj_px: float = 1.0             # median RMS reprojection error of per-marker fixes
+    max_bad_frame_frac: float = 0.05
+    max_skewed_frac: float = 0.05
+    min_marker_frame_frac: float = 0.5     # frames with at least one mapped marker
+
+
+@dataclass
+class FrameStats:
+    """What the frames showed (gathered by :func:`gather`)."""
+
+    frames: int = 0
+    bad: list[str] = field(default_factory=list)
+    sizes: dict[str, set] = field(default_factory=lambda: {"left": set(), "right": set()})
+    t_left_s: list[float] = field(default_factory=list)
+    skews_s: list[float] = field(default_factory=list)
+    right_missing: int = 0
+    seen: dict[str, dict[int, int]] = field(default_factory=lambda: {"left": {}, "right": {}})
+    frames_with_marker: int = 0
+    unmapped_ids: dict[int, int] = field(default_factory=dict)
+    fixes: list[Fix] = field(default_factory=list)
+    dropped_reproj: int = 0
+
+
+def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = None,
+           progress: Callable[[int], None] | None = None) -> FrameStats:
+    """Run detection and the fix maker (no filter) over the frames, collecting statistics."""
+    from vispos.detection import MarkerDetector
+    from vispos.fixes import FixMaker, FixSettings
+    from vispos.geometry import Rig
+
+    rig = Rig.from_config(cfg)
+    det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(), cfg.aruco.corner_refinement,
+                         cfg.aruco.min_marker_px, intrinsics={c.name: (c.K, c.D) for c in rig.cameras})
+    fm = FixMaker(rig, FixSettings(
+        corner_sigma_px=cfg.aruco.corner_sigma_px, max_reproj_px=cfg.aruco.max_reproj_px,
+        corner_noise=cfg.aruco.corner_noise, edge_noise_scale=cfg.aruco.edge_noise_scale,
+        corner_sigma_min_px=cfg.aruco.corner_sigma_min_px,
+        max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0))
+    st = FrameStats()
+    for frame in frames:
+        if max_frames is not None and st.frames >= max_frames:
+            break
+        st.frames += 1
+        if progress is not None:
+            progress(1)
+        if np.isfinite(frame.t_left_s):  # an unreadable image still has its capture time
+            st.t_left_s.append(frame.t_left_s)
+        if frame.error is not None or frame.left is None:
+            st.bad.append(f"frame {frame.index}: {frame.error or 'no left image'}")
+            continue
+        st.sizes["left"].add((frame.left.shape[1], frame.left.shape[0]))
+        obs_l = det.detect(frame.left, frame.t_left_s, "left")
+        obs_r = []
+        t_right = None
+        if frame.right is not None and frame.t_right_s is not None:
+            st.sizes["right"].add((frame.right.shape[1], frame.right.shape[0]))
+            st.skews_s.append(frame.t_right_s - frame.t_left_s)
+            if rig.right is not None:
+                t_right = frame.t_right_s
+                obs_r = det.detect(frame.right, t_right, "right")
+        elif rig.right is not None:
+            st.right_missing += 1
+        for side, obs in (("left", obs_l), ("right", obs_r)):
+            for o in obs:
+                st.seen[side][o.marker_id] = st.seen[side].get(o.marker_id, 0) + 1
+        if obs_l or obs_r:
+            st.frames_with_marker += 1
+        st.fixes.extend(fm.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index))
+    st.unmapped_ids = dict(det.stats.unmapped_ids)
+    st.dropped_reproj = fm.stats.dropped_reproj
+    return st
+
+
+def _ms(s: float) -> str:
+    return f"{s * 1000:.1f} ms"
+
+
+def frame_checks(cfg: Config, st: FrameStats, limits: Limits, has_attitude: bool | None) -> list[CheckLine]:
+    """Every check that needs only the config and the gathered frame statistics."""
+    out: list[CheckLine] = []
+    good = st.frames - len(st.bad)
+    # -- frames read
+    if good == 0:
+        first = st.bad[0] if st.bad else "no frames"
+        return [CheckLine(PROBLEM, "frames", f"no readable frame in {st.frames} ({first})")]
+    if st.bad:
+        status = PROBLEM if len(st.bad) > limits.max_bad_frame_frac * st.frames else WARN
+        out.append(CheckLine(status, "frames", f"{len(st.bad)} of {st.frames} frames unreadable "
+                                               f"(first: {st.bad[0]})"))
+    else:
+        out.append(CheckLine(OK, "frames", f"{st.frames} frames read"))
+    # -- image sizes
+    for side in ("left", "right"):
+        cam = getattr(cfg.cameras, side)
+        sizes = st.sizes[side]
+        if cam is None:
+            if sizes and side == "right":
+                out.append(CheckLine(WARN, "images", "right images present but the config is mono "
+                                                     "(no cameras.right): they are ignored"))
+            continue
+        want = tuple(cam.size_px)
+        if not sizes:
+            out.append(CheckLine(PROBLEM, "images", f"no {side} images (config has cameras.{side})"))
+        elif sizes != {want}:
+            got = ", ".join(f"{w}x{h}" for w, h in sorted(sizes))
+            out.append(CheckLine(PROBLEM, "images", f"{side} images are {got}, cameras.{side}.size_px "
+                                                    f"is {want[0]}x{want[1]}"))
+        else:
+            out.append(CheckLine(OK, "images", f"{side} images {want[0]}x{want[1]} as configured"))
+    if cfg.cameras.right is not None and st.right_missing:
+        status = PROBLEM if st.right_missing > limits.max_bad_frame_frac * good else WARN
+        out.append(CheckLine(status, "images", f"{st.right_missing} of {good} frames have no right image"))
+    # -- rate and timestamps
+    t = np.asarray(st.t_left_s)
+    if len(t) >= 3:
+        dt = np.diff(t)
+        if np.any(dt <= 0):
+            k = int(np.argmax(dt <= 0))
+            out.append(CheckLine(PROBLEM, "rate", f"timestamps do not increase (t_left_s {t[k + 1]:.3f} s "
+                                                  f"after {t[k]:.3f} s)"))
+        else:
+            period = float(np.median(dt))
+            fps = 1.0 / period
+            gaps = dt > 1.5 * period
+            msg = f"{fps:.2f} frames/s"
+            status = OK
+            if limits.expected_fps is not None and abs(fps / limits.expected_fps - 1) > limits.fps_tolerance:
+                status = PROBLEM
+                msg = f"frame rate {fps:.2f} Hz, expected {limits.expected_fps:g} Hz " \
+                      f"(+-{limits.fps_tolerance:.0%})"
+            elif limits.expected_fps is not None:
+                msg += f" (expected {limits.expected_fps:g} Hz)"
+            if gaps.any():
+                lost = int(np.sum(np.round(dt[gaps] / period) - 1))
+                gstatus = PROBLEM if lost > limits.max_bad_frame_frac * len(t) else WARN
+                status = PROBLEM if PROBLEM in (status, gstatus) else gstatus
+                msg += f"; {int(gaps.sum())} gaps (about {lost} frames dropped), longest {dt.max():.2f} s"
+            out.append(CheckLine(status, "rate", msg))
+    # -- stereo timing skew
+    if cfg.stereo is not None and st.skews_s:
+        sk = np.abs(np.asarray(st.skews_s))
+        lim = cfg.stereo.max_skew_s
+        over = int(np.sum(sk > lim))
+        if over > limits.max_skewed_frac * len(sk):
+            out.append(CheckLine(PROBLEM, "skew", f"stereo skew {_ms(float(np.median(sk[sk > lim])))} > "
+                                                  f"{_ms(lim)} (stereo.max_skew_s) in {over} of {len(sk)} "
+                                                  "pairs: those give mono fixes only (check the trigger)"))
+        else:
+            status = WARN if over else OK
+            out.append(CheckLine(status, "skew", f"stereo skew max {_ms(float(sk.max()))}"
+                                                 f"{' > ' if over else ' <= '}{_ms(lim)}"
+                                                 f"{f' in {over} pairs' if over else ''}"))
+    # -- markers visible
+    mapped = sorted(m.id for m in cfg.markers)
+    if st.frames_with_marker == 0:
+        hint = ""
+        if st.unmapped_ids:
+            hint = (f"; unmapped ids seen: {', '.join(map(str, sorted(st.unmapped_ids)))} "
+                    f"(wrong markers map or aruco.dictionary {cfg.aruco.dictionary}?)")
+        out.append(CheckLine(PROBLEM, "markers", f"no mapped marker (ids {', '.join(map(str, mapped))}) "
+                                                 f"seen in {good} frames{hint}"))
+    else:
+        frac = st.frames_with_marker / good
+        parts = []
+        for mid in mapped:
+            counts = "/".join(str(st.seen[s].get(mid, 0)) for s in ("left", "right")
+                              if getattr(cfg.cameras, s) is not None)
+            parts.append(f"id {mid}: {counts}")
+        never = [m for m in mapped if not any(st.seen[s].get(m) for s in ("left", "right"))]
+        status = PROBLEM if frac < limits.min_marker_frame_frac else (WARN if never else OK)
+        msg = f"mapped markers in {st.frames_with_marker} of {good} frames (frames per camera: {', '.join(parts)})"
+        if never:
+            msg += f"; never seen: {', '.join(map(str, never))}"
+        out.append(CheckLine(status, "markers", msg))
+        if st.unmapped_ids:
+            out.append(CheckLine(WARN, "markers", "ids seen that are not in the map: "
+                                                  f"{', '.join(map(str, sorted(st.unmapped_ids)))}"))
+    # -- reprojection
+    per_marker = [f for f in st.fixes if f.method != "multi"]
+    if per_marker or st.dropped_reproj:
+        n = len(per_marker) + st.dropped_reproj
+        med = float(np.median([f.reproj_px for f in per_marker])) if per_marker else float("inf")
+        if med > limits.max_reproj_px or st.dropped_reproj > 0.1 * n:
+            out.append(CheckLine(PROBLEM, "reprojection",
+                                 f"median {med:.2f} px > {limits.max_reproj_px:g} px or "
+                                 f"{st.dropped_reproj} of {n} fixes over aruco.max_reproj_px: "
+                                 "intrinsics (cameras.*.K, D) or image size wrong?"))
+        else:
+            out.append(CheckLine(OK, "reprojection", f"median {med:.2f} px over {len(per_marker)} fixes "
+                                                     f"({st.dropped_reproj} dropped)"))
+    # -- stereo vs mono
+    if cfg.stereo is not None and st.frames_with_marker:
+        stereo = {(f.frame_index, f.marker_id): f for f in st.fixes if f.method == "stereo"}
+        mono = {(f.frame_index, f.marker_id): f for f in st.fixes if f.method == "mono_left"}
+        both = [k for k in stereo if k in mono]
+        if not stereo:
+            out.append(CheckLine(PROBLEM, "stereo/mono", "no stereo fix (markers never in both images "
+                                                         "of a pair within stereo.max_skew_s)"))
+        elif both:
+            rel = np.array([np.linalg.norm(stereo[k].p_marker_body_m - mono[k].p_marker_body_m)
+                            / max(mono[k].range_m, 1e-6) for k in both])
+            med = float(np.median(rel))
+            rng = float(np.median([mono[k].range_m for k in both]))
+            if med > limits.max_disagree_frac:
+                out.append(CheckLine(PROBLEM, "stereo/mono",
+                                     f"stereo and mono fixes disagree by {100 * med:.1f} % of range "
+                                     f"(median of {len(both)}, at ~{rng:.1f} m) > "
+                                     f"{100 * limits.max_disagree_frac:g} %: check stereo.R/T_m "
+                                     "(calibration) and markers[].size_m"))
+            else:
+                out.append(CheckLine(OK, "stereo/mono", f"agree within {100 * med:.2f} % of range "
+                                                        f"(median of {len(both)}, at ~{rng:.1f} m)"))
+    # -- autopilot attitude stream
+    if has_attitude is False and cfg.filter.use_attitude:
+        out.append(CheckLine(WARN, "attitude", "no autopilot attitude (attitude.csv / ATTITUDE): the "
+                                               "filter runs without roll/pitch/yaw rate"))
+    elif has_attitude:
+        out.append(CheckLine(OK, "attitude", "autopilot attitude present"))
+    return out
+
+
+def mavlink_check(cfg: Config, url: str | None = None, timeout_s: float = 3.0,
+                  clock: Callable[[], float] = time.monotonic) -> list[CheckLine]:
+    """Open the MAVLink link and wait for the autopilot's HEARTBEAT (and ATTITUDE).
+
+    Sends our HEARTBEAT once a second meanwhile (so a UDP autopilot learns where we
+    are); never sends an origin or a position.
+    """
+    from vispos.bridges.mavlink import MavlinkBridge
+    from vispos.bridges.transports import open_transport
+
+    m = cfg.outputs.mavlink
+    url = url or m.url
+    try:
+        transport = open_transport(url)
+    except (ValueError, OSError) as exc:
+        return [CheckLine(PROBLEM, "mavlink", f"cannot open outputs.mavlink.url {url}: {exc}")]
+    try:
+        bridge = MavlinkBridge(transport, cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m,
+                               system_id=m.system_id, component_id=m.component_id,
+                               target_system=m.target_system, origin_send_count=0, profile=m.profile)
+        t0 = clock()
+        while clock() - t0 < timeout_s:
+            bridge.tick(clock() - t0)
+            if bridge.autopilot_heartbeat_s is not None and bridge.attitude is not None:
+                break
+            time.sleep(0.05)
+        waited = clock() - t0
+        if bridge.autopilot_heartbeat_s is None:
+            why = f" (link error: {transport.last_error})" if transport.last_error else ""
+            return [CheckLine(PROBLEM, "mavlink", f"no autopilot HEARTBEAT from system {m.target_system} "
+                                                  f"on {url} within {timeout_s:g} s{why}")]
+        lines = [CheckLine(OK, "mavlink", f"autopilot HEARTBEAT from system {m.target_system} on {url} "
+                                          f"after {bridge.autopilot_heartbeat_s:.1f} s")]
+        if bridge.attitude is None:
+            lines.append(CheckLine(WARN, "mavlink", f"no ATTITUDE within {waited:.1f} s (request the "
+                                                    "stream: SRx_EXTRA1 / MAV_x_RATE)"))
+        return lines
+    finally:
+        transport.close()
+
+
+def nmea_check(cfg: Config, url: str | None = None, timeout_s: float = 3.0,
+               clock: Callable[[], float] = time.monotonic) -> list[CheckLine]:
+    """Open the NMEA output and see that it can deliver (a harmless $--TXT sentence)."""
+    from vispos.bridges.nmea import frame_sentence
+    from vispos.bridges.transports import TcpServerTransport, open_transport, parse_url
+
+    n = cfg.outputs.nmea
+    url = url or n.url
+    try:
+        scheme = parse_url(url)[0]
+        transport = open_transport(url)
+    except (ValueError, OSError) as exc:
+        return [CheckLine(PROBLEM, "nmea", f"cannot open outputs.nmea.url {url}: {exc}")]
+    try:
+        txt = frame_sentence(f"{n.talker}TXT,01,01,02,vispos check").encode("ascii")
+        t0 = clock()
+        sent = 0
+        while clock() - t0 < timeout_s:
+            transport.write(txt)
+            sent += 1
+            if isinstance(transport, TcpServerTransport) and transport.client_count:
+                break
+            if scheme in ("udp", "udp-broadcast", "serial") and sent >= 3:
+                break
+            if scheme == "tcp" and getattr(transport, "connected", False):
+                break
+            time.sleep(0.1)
+        if transport.errors:
+            return [CheckLine(PROBLEM, "nmea", f"cannot send to {url}: {transport.last_error}")]
+        if isinstance(transport, TcpServerTransport) and not transport.client_count:
+            return [CheckLine(WARN, "nmea", f"no client connected to {url} within {timeout_s:g} s")]
+        if scheme == "tcp" and not getattr(transport, "connected", False):
+            return [CheckLine(PROBLEM, "nmea", f"cannot connect to {url} within {timeout_s:g} s")]
+        if scheme == "serial" and not getattr(transport, "is_open", True):
+            return [CheckLine(PROBLEM, "nmea", f"serial device of {url} cannot be opened")]
+        return [CheckLine(OK, "nmea", f"{url} open, sentences delivered")]
+    finally:
+        transport.close()
+
+
+def worst(lines: list[CheckLine]) -> str:
+    if any(line.status == PROBLEM for line in lines):
+        return PROBLEM
+    return WARN if any(line.status == WARN for line in lines) else OK
