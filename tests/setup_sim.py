@@ -149,7 +149,7 @@ _CACHE: dict = {}
 
 def quay_config_dict() -> dict:
     base = yaml.safe_load(builtin_config_path("thesis").read_text())
-    base["markers"] = [{"id": i, "size_m": 0.2628, "center_ned_m": c, "facing_deg": f}
+    base["markers"] = [{"id": i, "size_m": 0.2628, "center_ned_m": list(c), "facing_deg": f}
                        for i, c, f in QUAY_MARKERS]
     base["outputs"]["mavlink"]["enabled"] = False
     return base

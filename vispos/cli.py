@@ -71,6 +71,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "vispos.calibrate_cmd",
     "vispos.markers_cmd",
     "vispos.check_cmd",
+    "vispos.survey_cmd",
 )
 
 
