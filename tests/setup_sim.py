@@ -100,8 +100,8 @@ def calibration_poses(cfg, cols, rows, square_m, n: int, seed: int):
     base = -T_rl[0] / 2  # between the cameras
     out = []
     while len(out) < n:
-        z = rng.uniform(1.8, 3.4)
-        centre = np.array([base + rng.uniform(-0.9, 0.9) * z / 3, rng.uniform(-0.7, 0.7) * z / 3, z])
+        z = rng.uniform(1.4, 3.0)
+        centre = np.array([base + rng.uniform(-1.3, 1.3) * z / 3, rng.uniform(-1.0, 1.0) * z / 3, z])
         R = _rot(np.pi + rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3))
         mid = np.array([(cols - 1) * square_m / 2, (rows - 1) * square_m / 2, 0.0])
         t = centre - R @ mid
@@ -170,6 +170,6 @@ def quay_recording(tmp_path_factory) -> Path:
             "waves": {"roll_deg": [{"amplitude": 1.0, "period_s": 4.0}],
                       "heave_m": [{"amplitude": 0.02, "period_s": 3.0}]},
         }, base_dir=root)
-        write_recording(scen, root / "rec", workers=2)
+        write_recording(scen, root / "rec", workers=1)
         _CACHE["quay"] = root / "rec"
     return _CACHE["quay"]

@@ -30,7 +30,7 @@ from vispos.calibrate import (
     parse_board,
 )
 from vispos.cli import main
-from vispos.config import config_from_dict, load_config
+from vispos.config import builtin_config_path, config_from_dict, load_config
 
 
 def _expected(stereo_dir: Path) -> dict:
@@ -263,6 +263,12 @@ def test_bad_inputs_write_nothing(stereo_dir, tmp_path, capsys):
     err = _run_err(base + ["--board", "chessboard:9x6:0.025"], capsys)
     assert "left05.jpg (no right partner)" in err
     (d / "L" / "left05.jpg").unlink()
+    # --config base with a section missing: the merged config would not load
+    base_cfg = yaml.safe_load(open(builtin_config_path("thesis")).read())
+    del base_cfg["markers"]
+    (d / "base.yaml").write_text(yaml.safe_dump(base_cfg))
+    err = _run_err(base + ["--board", "chessboard:9x6:0.025", "--config", str(d / "base.yaml")], capsys)
+    assert "markers: required key missing" in err
     # images of different sizes
     img = cv2.imread(str(d / "R" / "right04.jpg"))
     cv2.imwrite(str(d / "R" / "right04.jpg"), cv2.resize(img, (320, 240)))
