@@ -63,7 +63,9 @@ def test_survey_from_origin_marker(rec, tmp_path, capsys):
 def test_survey_aligned_on_surveyed_points(rec, tmp_path):
     out = tmp_path / "map.yaml"
     # origin 2 given a wrong pose (30 cm, 5 deg off): the surveyed points put the map right
-    assert main(["survey", "--config", str(_cfg(tmp_path)), "--recording", str(rec), "--origin", "2",
+    # two recordings (here the same one twice: frames of both are fitted together)
+    assert main(["survey", "--config", str(_cfg(tmp_path)), "--recording", str(rec), "--recording",
+                 str(rec), "--origin", "2",
                  "--origin-pose", "0.3,0.2,-1.4,175", "--surveyed", "1:0,-0.9,-1.0",
                  "--surveyed", "4:0.05,1.5,-1.3", "--out", str(out), "--quiet"]) == 0
     rep = json.loads(out.with_suffix(".json").read_text())
@@ -71,6 +73,7 @@ def test_survey_aligned_on_surveyed_points(rec, tmp_path):
     for m in rep["markers"]:
         assert np.linalg.norm(np.array(m["center_ned_m"]) - truth[m["id"]][0]) < 0.01, m
     assert all(v < 0.01 for v in rep["surveyed_residuals_m"].values())
+    assert rep["frames_used"] == 12
 
 
 def test_check_flags_the_wrong_marker(rec, tmp_path, capsys):

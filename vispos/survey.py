@@ -60,7 +60,7 @@ class SurveyResult:
 
 @dataclass(frozen=True, slots=True)
 class _Obs:
-    frame: int          # index into the used frames
+    frame: int          # index of the frame in its recording's list of useful frames
     cam: int            # 0 left, 1 right
     marker_id: int
     corners_px: np.ndarray
@@ -237,7 +237,10 @@ def fit_map(cfg: Config, frames_obs: list[list[_Obs]], sizes_m: dict[int, float]
     fidx = {f: i for i, f in enumerate(used)}
     free = sorted(m for m in centers if m != origin_id)
     midx = {m: i for i, m in enumerate(free)}
-    obs = [o for f in used for o in frames_obs[f]]
+    # (frame, observation): a frame's position in frames_obs, not _Obs.frame, which restarts
+    # at 0 for every recording
+    pairs = [(f, o) for f in used for o in frames_obs[f]]
+    obs = [o for _, o in pairs]
     nF, nM = len(used), len(free)
     x0 = np.zeros(6 * nF + 4 * nM)
     for f in used:
@@ -247,7 +250,7 @@ def fit_map(cfg: Config, frames_obs: list[list[_Obs]], sizes_m: dict[int, float]
     for m in free:
         x0[6 * nF + 4 * midx[m]:6 * nF + 4 * midx[m] + 3] = centers[m]
         x0[6 * nF + 4 * midx[m] + 3] = np.radians(facings[m])
-    obs_f = np.array([fidx[o.frame] for o in obs])
+    obs_f = np.array([fidx[f] for f, _ in pairs])
     obs_c = np.array([o.cam for o in obs])
     obs_px = np.stack([o.corners_px for o in obs])          # N x 4 x 2
     obs_m = [o.marker_id for o in obs]
@@ -282,9 +285,9 @@ def fit_map(cfg: Config, frames_obs: list[list[_Obs]], sizes_m: dict[int, float]
         return res.ravel()
 
     sparsity = lil_matrix((8 * len(obs), len(x0)), dtype=int)  # which params move which residuals
-    for i, o in enumerate(obs):
+    for i, (fr, o) in enumerate(pairs):
         rows = slice(8 * i, 8 * i + 8)
-        f = fidx[o.frame]
+        f = fidx[fr]
         sparsity[rows, 6 * f:6 * f + 6] = 1
         if o.marker_id != origin_id:
             k = 6 * nF + 4 * midx[o.marker_id]
