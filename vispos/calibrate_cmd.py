@@ -14,24 +14,15 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-import yaml
-
-from vispos.calibrate import (
-    CalibrationError,
-    StereoCalibration,
-    calibrate_stereo,
-    config_sections,
-    coverage_fraction,
-    coverage_image,
-    detect_pairs,
-    list_images,
-    mount_rotation,
-    pair_images,
-    parse_board,
-)
 from vispos.errors import VisposError
+
+if TYPE_CHECKING:
+    from vispos.calibrate import StereoCalibration
+
+# numpy, cv2, yaml and vispos.calibrate are imported where used: this module is loaded
+# for every `vispos` command line (the parser), and must stay cheap to import.
 
 
 def add_parser(sub) -> None:
@@ -75,6 +66,10 @@ def _triple(text: str, what: str) -> list[float]:
 
 
 def _mount(args) -> dict | None:
+    import numpy as np
+
+    from vispos.calibrate import mount_rotation
+
     if args.mount_xyz_m is None and args.mount_rpy_deg is None:
         return None
     if args.mount_xyz_m is None:
@@ -97,6 +92,8 @@ def _row(r) -> str:
 def format_sections(cal: StereoCalibration, mount: dict | None,
                     max_skew_s: float | None = None) -> str:
     """The sections as commented YAML (the RMS errors beside the values they describe)."""
+    from vispos.calibrate import coverage_fraction
+
     used = len(cal.used)
     lines = [
         f"# vispos calibrate: {cal.board.describe()}, {used} of {len(cal.pairs)} pairs used",
@@ -139,6 +136,9 @@ def format_sections(cal: StereoCalibration, mount: dict | None,
 
 def merged_config_text(base_path: str, cal: StereoCalibration, mount: dict | None) -> str:
     """The base config with the calibrated sections replaced, validated before writing."""
+    import yaml
+
+    from vispos.calibrate import config_sections
     from vispos.config import config_from_dict
 
     try:
@@ -176,6 +176,8 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 
 def report_dict(cal: StereoCalibration) -> dict:
+    from vispos.calibrate import coverage_fraction
+
     def cam(c):
         return {"rms_px": c.rms_px, "n_images": c.n_images, "K": c.K.tolist(), "D": c.D.tolist()}
 
@@ -195,7 +197,19 @@ def report_dict(cal: StereoCalibration) -> dict:
 
 def run(args) -> int:
     import cv2
+    import numpy as np
+    import yaml
 
+    from vispos.calibrate import (
+        CalibrationError,
+        calibrate_stereo,
+        coverage_fraction,
+        coverage_image,
+        detect_pairs,
+        list_images,
+        pair_images,
+        parse_board,
+    )
     from vispos.progress import Progress
 
     spec = parse_board(args.board)

@@ -11,20 +11,14 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from vispos.check import (
-    OK,
-    PROBLEM,
-    CheckLine,
-    Limits,
-    frame_checks,
-    gather,
-    mavlink_check,
-    nmea_check,
-    worst,
-)
 from vispos.errors import VisposError
-from vispos.records import StereoFrame
+
+if TYPE_CHECKING:
+    from vispos.check import CheckLine
+    from vispos.records import StereoFrame
+# the checks (numpy, cv2, pydantic) are imported when the command runs, not with the parser
 
 
 def add_parser(sub) -> None:
@@ -72,6 +66,8 @@ def live_frames(left: str, right: str | None, n: int) -> Iterator[StereoFrame]:
     """
     import cv2
 
+    from vispos.records import StereoFrame
+
     caps = []
     try:
         for name, dev in (("left", left), ("right", right)):
@@ -104,6 +100,16 @@ def live_frames(left: str, right: str | None, n: int) -> Iterator[StereoFrame]:
 
 
 def run_checks(args) -> list[CheckLine]:
+    from vispos.check import (
+        OK,
+        PROBLEM,
+        CheckLine,
+        Limits,
+        frame_checks,
+        gather,
+        mavlink_check,
+        nmea_check,
+    )
     from vispos.config import load_config
     from vispos.errors import ConfigError
     from vispos.progress import Progress
@@ -150,6 +156,8 @@ def run_checks(args) -> list[CheckLine]:
 
 
 def run(args) -> int:
+    from vispos.check import PROBLEM, worst
+
     lines = run_checks(args)
     for line in lines:
         print(line.format())

@@ -13,14 +13,13 @@ import sys
 from pathlib import Path
 
 from vispos.errors import VisposError
-from vispos.markers import layout, marker_cells, parse_ids, pdf_document, svg_sheet
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "markers", help="print-ready ArUco marker sheets (PDF/SVG) at exact size",
         description=("Write ArUco markers as vector PDF or SVG sheets whose black square prints at "
-                     "exactly --size-m (print at 100 %%), with a white quiet zone, the id and "
+                     "exactly --size-m (print at 100 %), with a white quiet zone, the id and "
                      "dictionary in small print and a 100 mm scale bar to check the printer."))
     p.add_argument("--dict", dest="dictionary", default="DICT_4X4_50", metavar="DICT",
                    help="OpenCV predefined dictionary (default DICT_4X4_50)")
@@ -44,6 +43,8 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 
 def run(args) -> int:
+    from vispos.markers import layout, marker_cells, parse_ids, pdf_document, svg_sheet
+
     out = Path(args.out)
     kind = out.suffix.lower()
     if kind not in (".pdf", ".svg"):

@@ -14,12 +14,13 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-
-import numpy as np
-import yaml
+from typing import TYPE_CHECKING
 
 from vispos.errors import VisposError
-from vispos.survey import SurveyResult, apply_surveyed_points, check_map, collect, fit_map
+
+if TYPE_CHECKING:
+    from vispos.survey import SurveyResult
+# numpy, yaml, scipy and vispos.survey are imported when the command runs, not with the parser
 
 
 def add_parser(sub) -> None:
@@ -87,10 +88,14 @@ def format_markers(res: SurveyResult) -> str:
 
 
 def run(args) -> int:
+    import numpy as np
+    import yaml
+
     from vispos.config import config_from_dict, load_config
     from vispos.markers import parse_ids
     from vispos.progress import Progress
     from vispos.sources import RecordingSource
+    from vispos.survey import apply_surveyed_points, check_map, collect, fit_map
 
     cfg = load_config(args.config)
     sizes = {m.id: m.size_m for m in cfg.markers}
