@@ -156,17 +156,17 @@ def quay_config_dict() -> dict:
 
 
 def quay_recording(tmp_path_factory) -> Path:
-    """A 6-frame stereo recording moving across the quay with all four markers in view."""
+    """A 4-frame stereo recording moving across the quay with all four markers in view."""
     if "quay" not in _CACHE:
         from vispos.simulator import scenario_from_dict, write_recording
 
         root = tmp_path_factory.mktemp("quay")
         (root / "quay.yaml").write_text(yaml.safe_dump(quay_config_dict(), sort_keys=False))
         scen = scenario_from_dict({
-            "config": str(root / "quay.yaml"), "seed": 11, "fps": 2.0, "duration_s": 3.0,
+            "config": str(root / "quay.yaml"), "seed": 11, "fps": 2.0, "duration_s": 2.0,
             "trajectory": {"waypoints": [
                 {"t_s": 0.0, "north_m": -4.6, "east_m": -0.4, "yaw_deg": 4.0},
-                {"t_s": 3.0, "north_m": -3.6, "east_m": 0.9, "yaw_deg": -4.0}]},
+                {"t_s": 2.0, "north_m": -3.6, "east_m": 0.9, "yaw_deg": -4.0}]},
             "waves": {"roll_deg": [{"amplitude": 1.0, "period_s": 4.0}],
                       "heave_m": [{"amplitude": 0.02, "period_s": 3.0}]},
         }, base_dir=root)

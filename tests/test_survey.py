@@ -73,7 +73,8 @@ def test_survey_aligned_on_surveyed_points(rec, tmp_path):
     for m in rep["markers"]:
         assert np.linalg.norm(np.array(m["center_ned_m"]) - truth[m["id"]][0]) < 0.01, m
     assert all(v < 0.01 for v in rep["surveyed_residuals_m"].values())
-    assert rep["frames_used"] == 12
+    n_frames = len((rec / "frames.csv").read_text().splitlines()) - 1
+    assert rep["frames_used"] == 2 * n_frames  # every frame of both shows several markers
 
 
 def test_check_flags_the_wrong_marker(rec, tmp_path, capsys):
