@@ -40,8 +40,10 @@ def _svg_image(svg: Path, dpi: int = DPI) -> np.ndarray:
 
 
 def _detect(img: np.ndarray) -> dict[int, float]:
-    """id -> mean side of the detected black square in mm."""
-    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    """id -> mean side of the detected black square in mm (sub-pixel corners)."""
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), params)
     corners, ids, _ = det.detectMarkers(img)
     assert ids is not None
     out = {}
@@ -78,7 +80,7 @@ def test_pdf_sheets(tmp_path, capsys):
         assert abs(img.shape[1] - 210 / 25.4 * DPI) <= 1 and abs(img.shape[0] - 297 / 25.4 * DPI) <= 1
         found = _detect(img)
         assert list(found) == [want]
-        assert abs(found[want] - 100.0) < 0.6  # 100 mm within a pixel's rounding (0.25 mm/px)
+        assert abs(found[want] - 100.0) < 0.5  # 100 mm within two pixels' rounding (0.25 mm/px)
         assert abs(_scale_bar_mm(img) - 100.0) < 0.6
     text = subprocess.run([_need("pdftotext"), str(pdf), "-"], capture_output=True, text=True,
                           check=True).stdout
@@ -93,7 +95,7 @@ def test_svg_sheets(tmp_path):
     for i in (7, 8):
         img = _svg_image(tmp_path / f"m_id{i}.svg")
         found = _detect(img)
-        assert list(found) == [i] and abs(found[i] - 120.0) < 0.6
+        assert list(found) == [i] and abs(found[i] - 120.0) < 0.5
         assert abs(_scale_bar_mm(img) - 100.0) < 0.6
         assert abs(img.shape[1] - 297 / 25.4 * DPI) <= 1
         assert f"DICT_4X4_50 id {i}" in (tmp_path / f"m_id{i}.svg").read_text()
