@@ -122,7 +122,9 @@ def sim_cal(tmp_path_factory):
     d = tmp_path_factory.mktemp("simcal")
     write_calibration_set(true_cfg, d, cols=9, rows=6, square_m=0.1, n=10, seed=1)
     base = d / "base.yaml"
-    base.write_text(yaml.safe_dump(quay_config_dict(), sort_keys=False))
+    base_cfg = quay_config_dict()
+    base_cfg["stereo"]["max_skew_s"] = 0.004  # a setting of the base that must survive
+    base.write_text(yaml.safe_dump(base_cfg, sort_keys=False))
     out = d / "calibrated.yaml"
     rc = main(["calibrate", "--left", str(d / "left"), "--right", str(d / "right"),
                "--board", "chessboard:9x6:0.1", "--out", str(out), "--config", str(base),
@@ -148,6 +150,7 @@ def test_simulated_sequence_recovers_the_rig(sim_cal):
     assert rep["rms_stereo_px"] < 0.3
     assert cal.mount.R_body_from_left_cam == [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
     assert cal.markers == true_cfg.markers  # the rest of --config carried over
+    assert cal.stereo.max_skew_s == 0.004
 
 
 def test_recording_with_calibrated_config_is_as_accurate(sim_cal, tmp_path_factory):

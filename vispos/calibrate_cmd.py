@@ -90,7 +90,7 @@ def _row(r) -> str:
 
 
 def format_sections(cal: StereoCalibration, mount: dict | None,
-                    max_skew_s: float | None = None) -> str:
+                    stereo_extra: dict | None = None) -> str:
     """The sections as commented YAML (the RMS errors beside the values they describe)."""
     from vispos.calibrate import coverage_fraction
 
@@ -120,8 +120,8 @@ def format_sections(cal: StereoCalibration, mount: dict | None,
         f"      {_row(cal.R[2])}]",
         f"  T_m: {_row(cal.T_m)}   # |T| = baseline {cal.baseline_m:.4f} m",
     ]
-    if max_skew_s is not None:
-        lines.append(f"  max_skew_s: {_fmt(max_skew_s)}")
+    for key, value in (stereo_extra or {}).items():  # other stereo settings of a base config
+        lines.append(f"  {key}: {json.dumps(value)}")
     if mount is not None:
         Rb = mount["R_body_from_left_cam"]
         lines += [
@@ -152,15 +152,14 @@ def merged_config_text(base_path: str, cal: StereoCalibration, mount: dict | Non
     sections = config_sections(cal, mount)
     merged = dict(base)
     merged["cameras"] = sections["cameras"]
-    stereo = dict(sections["stereo"])
-    if isinstance(base.get("stereo"), dict) and "max_skew_s" in base["stereo"]:
-        stereo["max_skew_s"] = base["stereo"]["max_skew_s"]
-    merged["stereo"] = stereo
+    base_stereo = base.get("stereo") if isinstance(base.get("stereo"), dict) else {}
+    stereo_extra = {k: v for k, v in base_stereo.items() if k not in ("R", "T_m")}
+    merged["stereo"] = {**sections["stereo"], **stereo_extra}
     if "mount" in sections:
         merged["mount"] = sections["mount"]
     config_from_dict(merged, source=f"{base_path} + calibration")
     rest = {k: v for k, v in merged.items() if k not in ("cameras", "stereo", "mount")}
-    text = format_sections(cal, mount, stereo.get("max_skew_s"))
+    text = format_sections(cal, mount, stereo_extra)
     if "mount" not in sections and "mount" in base:
         text += yaml.safe_dump({"mount": base["mount"]}, sort_keys=False, default_flow_style=None)
     text += f"# everything below from {base_path}\n"
@@ -222,10 +221,14 @@ def run(args) -> int:
         text = merged_config_text(args.config, cal, mount)
     else:
         text = format_sections(cal, mount)
-    # the output must read back as the same numbers
+    # the output must read back as the same numbers (and, with --config, as a valid config)
     back = yaml.safe_load(text)
     if not np.allclose(np.asarray(back["cameras"]["left"]["K"]), cal.left.K, rtol=1e-8):
         raise CalibrationError("internal error: YAML round trip changed K")
+    if args.config:
+        from vispos.config import config_from_dict
+
+        config_from_dict(back, source=f"{args.out} (as written)")
 
     out = Path(args.out)
     stem = out.with_suffix("")
