@@ -220,6 +220,12 @@ def test_charuco_board(tmp_path):
 def test_pair_keys_and_mount_rotation():
     assert pair_key(Path("left07.png")) == pair_key(Path("right07.png")) == "07"
     assert pair_key(Path("img_3_left.png")) == pair_key(Path("img_3_right.png"))
+    pairs = pair_images([Path("frameL001.png"), Path("frameL002.png")],
+                        [Path("frameR002.png"), Path("frameR001.png")])
+    assert [(a.name, b.name) for _, a, b in pairs] == [("frameL001.png", "frameR001.png"),
+                                                       ("frameL002.png", "frameR002.png")]
+    with pytest.raises(CalibrationError, match="left03.png \\(no right partner\\)"):
+        pair_images([Path("left03.png"), Path("left04.png")], [Path("right04.png")])
     assert np.allclose(mount_rotation(0, 0, 0), [[0, 0, 1], [1, 0, 0], [0, 1, 0]])
     # camera turned 90 deg to starboard looks along body +y; tilted 10 deg down: axis has +down
     assert np.allclose(mount_rotation(0, 0, 90)[:, 2], [0, 1, 0])

@@ -194,9 +194,21 @@ def list_images(where: str) -> list[Path]:
 
 
 def pair_images(left: list[Path], right: list[Path]) -> list[tuple[str, Path, Path]]:
-    """Match left and right files by :func:`pair_key`; any file without a partner is an error."""
+    """Match left and right files by :func:`pair_key`; any file without a partner is an error.
+
+    When no key matches at all (``frameL001`` / ``frameR001``), the last number in the
+    names is the key instead.
+    """
     lk = {pair_key(f): f for f in left}
     rk = {pair_key(f): f for f in right}
+    if not set(lk) & set(rk):
+        def number(f: Path) -> str:
+            digits = re.findall(r"\d+", f.stem)
+            return digits[-1].lstrip("0") or "0" if digits else f.stem
+
+        ln, rn = {number(f): f for f in left}, {number(f): f for f in right}
+        if len(ln) == len(left) and len(rn) == len(right) and set(ln) & set(rn):
+            lk, rk = ln, rn
     if len(lk) != len(left) or len(rk) != len(right):
         raise CalibrationError("two images of one side have the same pair key "
                                "(pairs are matched by file name without left/right)")
