@@ -138,7 +138,12 @@ def run_checks(args) -> list[CheckLine]:
             has_attitude = (Path(args.recording) / "attitude.csv").is_file()
     elif args.live:
         n = args.frames or 30
-        frames, total = live_frames(args.left_camera, args.right_camera if cfg.is_stereo else None, n), n
+        # grab everything first, so that detection time does not slow the measured frame rate
+        try:
+            frames, total = list(live_frames(args.left_camera,
+                                             args.right_camera if cfg.is_stereo else None, n)), n
+        except VisposError as exc:
+            lines.append(CheckLine(PROBLEM, "cameras", str(exc)))
     if frames is not None:
         try:
             with Progress("vispos check: frames", total, args.quiet) as prog:
