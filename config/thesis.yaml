@@ -26,7 +26,9 @@ stereo:
   T_m: [-0.62, 0.0, 0.0]           # metres (left camera frame)
   max_skew_s: 0.005                # default 0.005; a pair whose capture times differ more gives mono fixes only
 
-mount:
+mount:                             # measured on the vessel; `vispos calibrate --mount-xyz-m X,Y,Z
+                                   # --mount-rpy-deg ROLL,PITCH,YAW` writes both keys from the
+                                   # measured offsets and mount angles (README, vispos calibrate)
   left_cam_in_body_m: [0.2, -0.31, -0.6]   # left camera centre in body FRD (m)
   # Rotation taking left-camera axes to body axes (camera looking forward, level).
   # Default: [[0,0,1],[1,0,0],[0,1,0]].
