@@ -74,6 +74,10 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "vispos.cmd_metrics",
     "vispos.cmd_report",
     "vispos.cmd_tune",
+    "vispos.calibrate_cmd",
+    "vispos.markers_cmd",
+    "vispos.check_cmd",
+    "vispos.survey_cmd",
 )
 
 
