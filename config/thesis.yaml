@@ -78,9 +78,12 @@ checks:
   agree_min_error_m: 0.02          # default 0.02 (m); per-marker disagreements below this always pass
   map_min_error_m: 0.05            # default 0.05 (m); marker-distance errors below this always pass
   # Frame timestamps against the frame counter (FORMATS `index`): a frame stamped more than this
-  # many frame periods from where the counter puts it is a clock glitch and is skipped (counted,
-  # "timestamp jump"). Dropped frames, late or swapped delivery pass. 0 turns the check off.
+  # many frame periods from where the counter puts it is a clock glitch ("timestamp jump").
+  # Dropped frames, late or swapped delivery pass; 3 frames agreeing on a new offset are a new
+  # clock (a counter reset), not a glitch. 0 turns the check off.
   stamp_tolerance_periods: 0.5     # default 0.5
+  stamp_repair: true               # default true; re-stamp a glitched frame from the counter (logged as an
+                                   # event); false: skip it (counted as a bad frame)
 
 markers:                           # the surveyed marker map
   - id: 1                          # ArUco id in `aruco.dictionary`

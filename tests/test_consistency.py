@@ -308,3 +308,37 @@ def test_frame_clock_flags_jumps_not_drops_or_swaps():
     assert why is not None and why.startswith("timestamp jump: t 102.400 s is +400 ms from frame 10")
     assert clock.check(11, 100.0 + 11 * period) is None  # back on the clock
     assert FrameClock(0.0).check(3, 1e9) is None  # check off
+
+
+def test_frame_clock_learns_a_new_clock_after_consistent_frames():
+    from vispos.consistency import FrameClock
+
+    clock = FrameClock(0.5, settle=3)
+    for i in range(6):
+        assert clock.check(i, 10.0 + 0.1 * i) is None
+    assert clock.expected_s(7) == pytest.approx(10.7)
+    # the counter restarts at 0 after a reconnect: two frames look like jumps, the third
+    # agreeing with them is a new clock
+    assert clock.check(0, 20.0) is not None
+    assert clock.check(1, 20.1) is not None
+    assert clock.check(2, 20.2) is None
+    assert clock.expected_s(3) == pytest.approx(20.3)
+
+
+def test_pipeline_restamps_a_clock_glitch_from_the_frame_counter(tmp_path):
+    from vispos.config import load_config
+    from vispos.pipeline import Pipeline
+
+    cfg = load_config(builtin_config_path("thesis"))
+    w, h = cfg.cameras.left.size_px
+    img = np.zeros((h, w), np.uint8)
+    frames = [StereoFrame(i, 100.0 + 0.2 * i, img, 100.0 + 0.2 * i, img) for i in range(6)]
+    frames.append(StereoFrame(6, 100.0 + 1.2 + 0.4, img, 100.0 + 1.2 + 0.4, img))  # +0.4 s glitch
+    frames.append(StereoFrame(7, 100.0 + 1.4, img, 100.0 + 1.4, img))
+    res = Pipeline(cfg, tmp_path).run(frames)
+    assert res.bad_frames == 0 and res.restamped == 1
+    assert any("frame 6: timestamp jump: t 101.600 s is +400 ms" in e and "re-stamped 101.200 s" in e
+               for e in res.events)
+    cfg_skip = cfg.model_copy(update={"checks": cfg.checks.model_copy(update={"stamp_repair": False})})
+    res = Pipeline(cfg_skip, tmp_path / "skip").run(frames)
+    assert res.bad_frames == 1 and res.bad_frame_reasons == {"timestamp jump": 1}

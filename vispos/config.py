@@ -129,6 +129,7 @@ class ChecksConfig(_Model):
     agree_min_error_m: float = Field(0.02, ge=0.0)
     map_min_error_m: float = Field(0.05, ge=0.0)
     stamp_tolerance_periods: float = Field(0.5, ge=0.0, le=100.0)
+    stamp_repair: bool = True
 
 
 class MarkerConfig(_Model):

@@ -198,31 +198,62 @@ class FrameClock:
     ``window`` accepted frames, a frame whose stamp is more than ``tolerance``
     periods from its predicted time is a timestamp jump. Dropped frames (gaps in
     the count), late delivery and swapped order keep the offset and pass.
+    ``settle`` consecutive frames that agree on a new offset are a new clock (a
+    counter reset after a reconnect), not a glitch: the model restarts on them.
     """
 
-    def __init__(self, tolerance_periods: float = 0.5, window: int = 15):
+    def __init__(self, tolerance_periods: float = 0.5, window: int = 15, settle: int = 3):
         self.tolerance = tolerance_periods
         self._hist: list[tuple[int, float]] = []
         self._window = window
+        self._settle = settle
+        self._pending: list[tuple[int, float]] = []
+        self._period: float | None = None
+        self._offset: float | None = None
+
+    def expected_s(self, index: int) -> float | None:
+        """The capture time the model predicts for frame ``index`` (None while learning)."""
+        if self._period is None or self._offset is None:
+            return None
+        return self._offset + index * self._period
 
     def check(self, index: int, t_s: float) -> str | None:
         """Reason the frame's stamp is a jump, else None (and the frame joins the model)."""
         if self.tolerance <= 0:
             return None
-        h = self._hist
-        if len(h) >= 4:
-            srt = sorted(h)
-            rates = [(t2 - t1) / (i2 - i1) for (i1, t1), (i2, t2) in zip(srt, srt[1:], strict=False)
-                     if i2 > i1]
-            if rates:
-                period = float(np.median(rates))
-                if period > 0:
-                    offset = float(np.median([t - i * period for i, t in h]))
-                    err = t_s - (offset + index * period)
-                    if abs(err) > self.tolerance * period:
-                        return (f"timestamp jump: t {t_s:.3f} s is {err * 1e3:+.0f} ms from frame "
-                                f"{index}'s expected time (period {period * 1e3:.1f} ms)")
-        h.append((index, t_s))
-        if len(h) > self._window:
-            del h[0]
+        self._fit()
+        t_exp = self.expected_s(index)
+        if t_exp is not None:
+            err = t_s - t_exp
+            if abs(err) > self.tolerance * self._period:
+                self._pending.append((index, t_s))
+                if self._new_clock():
+                    self._hist = list(self._pending)
+                    self._pending = []
+                    self._offset = float(np.median([t - i * self._period for i, t in self._hist]))
+                    return None
+                return (f"timestamp jump: t {t_s:.3f} s is {err * 1e3:+.0f} ms from frame "
+                        f"{index}'s expected time (period {self._period * 1e3:.1f} ms)")
+        self._pending = []
+        self._hist.append((index, t_s))
+        if len(self._hist) > self._window:
+            del self._hist[0]
         return None
+
+    def _fit(self) -> None:
+        h = self._hist
+        if len(h) < 4:
+            return
+        srt = sorted(h)
+        rates = [(t2 - t1) / (i2 - i1) for (i1, t1), (i2, t2) in zip(srt, srt[1:], strict=False)
+                 if i2 > i1]
+        if rates and float(np.median(rates)) > 0:
+            self._period = float(np.median(rates))
+            self._offset = float(np.median([t - i * self._period for i, t in h]))
+
+    def _new_clock(self) -> bool:
+        p = self._pending
+        if len(p) < self._settle or self._period is None:
+            return False
+        offs = [t - i * self._period for i, t in p[-self._settle:]]
+        return max(offs) - min(offs) <= self.tolerance * self._period

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +43,7 @@ class RunResult:
     sent_by_output: dict[str, int] = field(default_factory=dict)
     withheld_by_output: dict[str, int] = field(default_factory=dict)
     events: list[str] = field(default_factory=list)
+    restamped: int = 0  # frames whose clock jump was repaired from the frame counter
 
     @property
     def mavlink_sent(self) -> int:
@@ -141,7 +142,18 @@ class Pipeline:
                 self._attitude(a)
         error = frame.error or self._frame_problem(frame)
         if error is None:
-            error = self._clock.check(frame.index, frame.t_left_s)
+            jump = self._clock.check(frame.index, frame.t_left_s)
+            t_fix = self._clock.expected_s(frame.index) if jump is not None else None
+            if jump is not None and self.cfg.checks.stamp_repair and t_fix is not None:
+                # a clock glitch: the frame counter says when it was captured
+                dt = t_fix - frame.t_left_s
+                frame = replace(frame, t_left_s=t_fix,
+                                t_right_s=None if frame.t_right_s is None else frame.t_right_s + dt)
+                r.restamped += 1
+                r.events.append(f"frame {frame.index}: {jump}: re-stamped {t_fix:.3f} s "
+                                f"from the frame counter")
+            elif jump is not None:
+                error = jump
         if error is None and frame.t_left_s in self._recent_t:
             # the same capture twice (a driver or recorder duplicating a frame): fusing it
             # again would count the same measurement twice
