@@ -235,6 +235,7 @@ class SceneRun:
     attitude: list
     frame_truth: list[FrameTruth]
     teleport_times_s: list[float]
+    cfg: object = None  # the rig Config the scene was rendered with (loaded once)
 
 
 @dataclass
@@ -282,14 +283,15 @@ def render_scene(name_or_scenario: str | Scenario, workers: int | None = None,
     sim = simulated_frames(sc, workers=workers)
     frames = list(sim)
     return SceneRun(name, sc, frames, sim.truth_rows(), sim.attitude_samples(),
-                    frame_truths(sc, rig, cfg.aruco.min_marker_px), Trajectory(sc).teleport_times_s)
+                    frame_truths(sc, rig, cfg.aruco.min_marker_px), Trajectory(sc).teleport_times_s,
+                    cfg)
 
 
 def run_pipeline(run: SceneRun, aided: bool, cfg=None) -> PipelineOutcome:
     """The pipeline over the scene's frames, with the autopilot's attitude (aided) or without."""
     from vispos.pipeline import Pipeline
 
-    cfg = cfg if cfg is not None else run.scenario.load_rig_config()
+    cfg = cfg if cfg is not None else run.cfg or run.scenario.load_rig_config()
     pipe = Pipeline(cfg)
     per_frame: list[NavEstimate | None] = []
 
@@ -305,7 +307,7 @@ def run_pipeline(run: SceneRun, aided: bool, cfg=None) -> PipelineOutcome:
 
 
 def score(run: SceneRun, out: PipelineOutcome, cfg=None) -> SceneScore:
-    cfg = cfg if cfg is not None else run.scenario.load_rig_config()
+    cfg = cfg if cfg is not None else run.cfg or run.scenario.load_rig_config()
     rig = Rig.from_config(cfg)
     truth = Truth(run.truth_rows)
     gates = match_gates(out.fixes, out.gates)
