@@ -136,6 +136,11 @@ filter:
                                    # all rejected by the gate, re-initialise the filter (reset_counter + 1)
   history_s: 1.0                   # default 1.0; late inputs up to this much older than the newest are fused
                                    # in time order (rewind and replay); older ones get a too_late record
+  # Adaptive process noise (covariance matching): when the fused fixes' NIS per degree of freedom
+  # stays above 1 (the motion model is smoother than the sea: waves turning the hull), all process
+  # noises are scaled up until it does not; never below the values above.
+  adaptive_noise: true             # default true
+  adaptive_noise_max: 30.0         # default 30; largest scale of the process noise
   coast_after_s: 0.5               # default 0.5; no accepted fix for this long -> status "coasting"
   lost_after_s: 3.0                # default 3.0; no accepted fix for this long -> "lost": output stops
 

@@ -74,6 +74,7 @@ LOCKOUT_AGREE_M = 0.5  # consecutive lock-out candidates agree within this ...
 LOCKOUT_MAX_SPEED_MPS = 3.0  # ... plus this speed times their time apart
 INIT_MIN_FIXES = 3  # fused capture times after (re)initialisation before status "ok"
 MULTI_DECIDE_D2 = 9.0  # attitude decides an ambiguous multi fix when it favours one by this much
+ADAPT_ALPHA = 0.1  # weight of the newest frame in the running NIS for adaptive noise
 ATTITUDE_FRESH_S = 0.5  # an autopilot sample younger than this counts as "aided"
 TIME_EPS_S = 1e-9  # times closer than this are the same instant (float rounding of sums)
 
@@ -129,6 +130,10 @@ class NavFilter:
         self.attitude_rejected = 0
         self.attitude_too_late = 0
         self.replays = 0
+        # adaptive process noise (covariance matching): Q is scaled by q_scale >= 1, which
+        # follows the running NIS per degree of freedom of the fused fixes
+        self.q_scale = 1.0
+        self._nis_ewma = 1.0
         # ((t_s, rank), ("frame", fixes) | ("attitude", sample), state before it), in order
         self._history: list = []
 
@@ -210,12 +215,13 @@ class NavFilter:
     def _snapshot(self):
         return (self._ekf.x.copy(), self._ekf.P.copy(), self.t_s, self.initialised, self.n_inits,
                 self.t_last_accept, self.accepted_since_init, self.t_first_fix,
-                self.last_attitude, list(self._lockout), self.attitude_rejected)
+                self.last_attitude, list(self._lockout), self.attitude_rejected, self.q_scale,
+                self._nis_ewma)
 
     def _restore(self, snap) -> None:
         (x, P, self.t_s, self.initialised, self.n_inits, self.t_last_accept,
          self.accepted_since_init, self.t_first_fix, self.last_attitude, lockout,
-         self.attitude_rejected) = snap
+         self.attitude_rejected, self.q_scale, self._nis_ewma) = snap
         self._ekf.x, self._ekf.P = x.copy(), P.copy()
         self._lockout = list(lockout)
 
@@ -327,6 +333,7 @@ class NavFilter:
                     # re-acquired after a long coast: the prior is stale (a stall, a teleport), so
                     # confirm again over INIT_MIN_FIXES capture times before vouching "ok"
                     self.accepted_since_init = 0
+                self._adapt_noise(batch)
                 self._batch_update([f for f, _ in batch])
                 self.t_last_accept = t_g
                 self.accepted_since_init += 1  # fused capture times, not fixes
@@ -344,6 +351,20 @@ class NavFilter:
             # bad start): do not vouch for it until the lock-out detector has decided
             status = "coasting"
         return gates, self._estimate(t_s, status)
+
+    def _adapt_noise(self, batch: list[tuple[Fix, GateResult]]) -> None:
+        """Covariance matching: a motion model too smooth for the sea state (waves turning
+        the hull faster than ``yaw_accel_noise_radps2`` allows) shows as fused fixes whose
+        NIS per degree of freedom stays above 1. The process noise is then scaled up until
+        it does not, never below the configured noise nor above ``adaptive_noise_max``."""
+        if not self.cfg.adaptive_noise:
+            return
+        r = float(np.mean([g.nis / (6.0 if f.method == "multi" else 3.0) for f, g in batch]))
+        self._nis_ewma = (1.0 - ADAPT_ALPHA) * self._nis_ewma + ADAPT_ALPHA * r
+        # a dead band (0.5 .. 1) keeps the scale from cycling once the model fits
+        e = self._nis_ewma
+        step = np.sqrt(e) if e > 1.0 else (np.sqrt(e / 0.5) if e < 0.5 else 1.0)
+        self.q_scale = float(np.clip(self.q_scale * step, 1.0, self.cfg.adaptive_noise_max))
 
     def _gate_probability(self, method: str) -> float:
         by = self.cfg.gate_probability_by_method
@@ -529,7 +550,7 @@ class NavFilter:
         Q[ROLL, ROLL] = Q[PITCH, PITCH] = cfg.tilt_sigma_rad ** 2 * (1.0 - a_t * a_t)
         Q[BIAS, BIAS] = cfg.gyro_bias_noise_radps2 ** 2 * dt
         self._ekf.F = F
-        self._ekf.Q = Q
+        self._ekf.Q = Q * self.q_scale
         self._ekf.predict()
         self._ekf.x[D] += (1.0 - a_d) * cfg.down_mean_m
         self._ekf.x[YAW] = wrap_angle(self._ekf.x[YAW])

@@ -285,3 +285,24 @@ def test_estimate_is_stamped_with_the_newest_fused_time():
     gates, est = f.process_frame(t, [left, marker_fix(t + 0.06, 1, rng, "mono_right")])
     assert est.t_s == pytest.approx(t + 0.06)
     assert [g.accepted for g in gates] == [True, True]
+
+
+def test_adaptive_noise_scales_up_only_when_the_fused_fixes_say_so():
+    """Fixes whose scatter is 3x what the model expects (a sea rougher than the motion model)
+    keep the NIS per dof above 1: the process noise scale rises. Honest fixes leave it at 1,
+    and with adaptive_noise off it never moves."""
+    def scale_after(noise_factor, adaptive=True):
+        rng = np.random.default_rng(5)
+        f = NavFilter(MARKERS, FilterConfig(adaptive_noise=adaptive))
+        for t in np.arange(0.0, 20.0, 0.2):
+            p, rpy = truth(t)
+            z = np.concatenate([p, rpy]) + rng.normal(0, 1, 6) * np.array([0.02] * 3 + [0.005] * 3) * noise_factor
+            C = np.diag([0.02 ** 2] * 3 + [0.005 ** 2] * 3)
+            f.process_frame(t, [Fix(t, (1, 2), "multi", None, None, z[:3], C[:3, :3], float(z[5]),
+                                    float(C[5, 5]), 8.0, 0.2, rpy_rad=z[3:], cov_pose=C,
+                                    extra={"cameras": ["left", "right"]})])
+        return f.q_scale
+
+    assert scale_after(1.0) < 1.5
+    assert scale_after(3.0) > 3.0
+    assert scale_after(3.0, adaptive=False) == 1.0

@@ -172,6 +172,8 @@ class FilterConfig(_Model):
     init_wait_for_multi_s: float = Field(2.0, ge=0.0)
     lockout_frames: int = Field(3, ge=2, le=100)
     history_s: float = Field(1.0, ge=0.0, le=30.0)
+    adaptive_noise: bool = True
+    adaptive_noise_max: float = Field(30.0, ge=1.0, le=1000.0)
     coast_after_s: float = Field(0.5, gt=0.0)
     lost_after_s: float = Field(3.0, gt=0.0)
 
