@@ -57,6 +57,18 @@ aruco:
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)
 
+tracking:                          # ROI tracking (vispos/tracking.py, bench/tracking.py): find each marker
+                                   # in a region predicted from its last detections instead of the full image
+  enabled: false                   # default false; true = ROI tracking with full-frame search as fallback
+  roi_scale: 2.0                   # default 2.0 (1.2-10); ROI size / predicted marker box, scaled about its centre
+  roi_margin_px: 16.0              # default 16 (>= 12); added on every side of the ROI (px)
+  motion_margin: 0.5               # default 0.5; extra margin, as a fraction of the predicted image motion
+  full_search_every_frames: 15     # default 15; background full-frame search, every this many images per camera
+                                   # (also when a tracked marker is lost, and while nothing is tracked)
+  predict_entries: true            # default true; also search where untracked mapped markers should appear
+                                   # (pose of a tracked marker + the marker map), so entering markers are found
+  max_track_age_s: 1.0             # default 1.0; a track not updated for this long is dropped
+
 markers:                           # the surveyed marker map
   - id: 1                          # ArUco id in `aruco.dictionary`
     size_m: 0.2628                 # side of the black square (m)

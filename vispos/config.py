@@ -120,6 +120,18 @@ class ArucoConfig(_Model):
     min_marker_px: float = Field(12.0, ge=4.0)
 
 
+class TrackingConfig(_Model):
+    """ROI tracking (vispos/tracking.py): detect in predicted regions, full frame as fallback."""
+
+    enabled: bool = False
+    roi_scale: float = Field(2.0, ge=1.2, le=10.0)
+    roi_margin_px: float = Field(16.0, ge=12.0, le=400.0)
+    motion_margin: float = Field(0.5, ge=0.0, le=5.0)
+    full_search_every_frames: int = Field(15, ge=1, le=10000)
+    predict_entries: bool = True
+    max_track_age_s: float = Field(1.0, gt=0.0, le=60.0)
+
+
 class MarkerConfig(_Model):
     id: int = Field(ge=0)
     size_m: float = Field(gt=0.0, le=10.0)
@@ -201,6 +213,7 @@ class Config(_Model):
     stereo: StereoConfig | None = None
     mount: MountConfig
     aruco: ArucoConfig = ArucoConfig()
+    tracking: TrackingConfig = TrackingConfig()
     markers: Annotated[list[MarkerConfig], Field(min_length=1)]
     datum: DatumConfig
     filter: FilterConfig = FilterConfig()

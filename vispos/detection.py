@@ -95,6 +95,13 @@ class MarkerDetector:
         """Mapped markers in ``image`` with refined corners (distorted px)."""
         self.stats.images += 1
         corners, ids = self.detect_raw(image)
+        return self.observations(image, corners, ids, t_s, camera)
+
+    def observations(self, image: np.ndarray, corners: list[np.ndarray], ids: list[int],
+                     t_s: float, camera: str) -> list[MarkerObservation]:
+        """Mapped, large enough, unique markers among raw detections (full-image px),
+        with corners refined on ``image``. Shared by full-frame and ROI detection
+        (vispos/tracking.py), so both apply exactly the same rules."""
         out: list[MarkerObservation] = []
         seen: set[int] = set()
         for c, mid in zip(corners, ids, strict=True):

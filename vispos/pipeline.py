@@ -16,6 +16,7 @@ from vispos.fixes import FixMaker, FixSettings
 from vispos.geometry import Rig
 from vispos.logs import JsonlWriter, attitude_to_dict, estimate_to_dict, fix_to_dict, gate_to_dict
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate, StereoFrame
+from vispos.tracking import marker_finder
 
 
 @dataclass
@@ -63,6 +64,8 @@ class Pipeline:
         self.detector = MarkerDetector(cfg.aruco.dictionary, self.rig.markers.keys(),
                                        cfg.aruco.corner_refinement, cfg.aruco.min_marker_px,
                                        intrinsics={c.name: (c.K, c.D) for c in self.rig.cameras})
+        # the detector itself, or ROI tracking around it (config `tracking`)
+        self.finder = marker_finder(self.detector, self.rig, cfg)
         self.fixmaker = FixMaker(self.rig, FixSettings(
             corner_sigma_px=cfg.aruco.corner_sigma_px, max_reproj_px=cfg.aruco.max_reproj_px,
             corner_noise=cfg.aruco.corner_noise, edge_noise_scale=cfg.aruco.edge_noise_scale,
@@ -115,12 +118,12 @@ class Pipeline:
             r.bad_frame_reasons[reason] = r.bad_frame_reasons.get(reason, 0) + 1
             r.events.append(f"frame {frame.index} skipped: {frame.error or 'no left image'}")
             return None
-        obs_l = self.detector.detect(frame.left, frame.t_left_s, "left")
+        obs_l = self.finder.detect(frame.left, frame.t_left_s, "left")
         obs_r = []
         t_right = None
         if frame.right is not None and self.rig.right is not None and frame.t_right_s is not None:
             t_right = frame.t_right_s
-            obs_r = self.detector.detect(frame.right, t_right, "right")
+            obs_r = self.finder.detect(frame.right, t_right, "right")
         fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
         gates, est = self.filter.process_frame(frame.t_s, fixes)
         r.events.extend(self.filter.events)
