@@ -69,6 +69,20 @@ tracking:                          # ROI tracking (vispos/tracking.py, bench/tra
                                    # (pose of a tracked marker + the marker map), so entering markers are found
   max_track_age_s: 1.0             # default 1.0; a track not updated for this long is dropped
 
+learned_detector:                  # learned proposals + ArUco decoding (vispos/learned.py, bench/learned.py):
+                                   # a small CNN says where markers may be; each place is upscaled and
+                                   # must decode as a mapped id (the CNN cannot invent markers)
+  enabled: false                   # default false; true = run it where plain detection misses markers
+  model: ""                        # default "" = the packaged model; else an ONNX file made by
+                                   # tools/train_detector.py (missing/unloadable: a warning, plain detection)
+  every_frames: 5                  # default 5; run on every 5th image per camera (0 = only on a loss)
+  recent_s: 2.0                    # default 2.0; also run when a marker seen this recently is missing
+  threshold: 0.3                   # default 0.3; proposal score threshold (0-1)
+  max_proposals: 8                 # default 8; at most this many proposals decoded per image
+  min_marker_px: 8.0               # default 8; shortest side (px) a decoded marker may have
+  sigma_scale: 1.5                 # default 1.5; its corner noise = this x the edge-fit noise on the
+                                   # upscaled crop, in image px (lower resolution, larger covariance)
+
 markers:                           # the surveyed marker map
   - id: 1                          # ArUco id in `aruco.dictionary`
     size_m: 0.2628                 # side of the black square (m)

@@ -132,6 +132,19 @@ class TrackingConfig(_Model):
     max_track_age_s: float = Field(1.0, gt=0.0, le=60.0)
 
 
+class LearnedDetectorConfig(_Model):
+    """Learned marker proposals decoded by ArUco (vispos/learned.py), for range and dusk."""
+
+    enabled: bool = False
+    model: str = ""  # ONNX file; empty = the packaged vispos/models/marker_heatmap.onnx
+    every_frames: int = Field(5, ge=0, le=10000)
+    recent_s: float = Field(2.0, ge=0.0, le=60.0)
+    threshold: float = Field(0.3, gt=0.0, lt=1.0)
+    max_proposals: int = Field(8, ge=1, le=100)
+    min_marker_px: float = Field(8.0, ge=4.0)
+    sigma_scale: float = Field(1.5, ge=1.0, le=10.0)
+
+
 class MarkerConfig(_Model):
     id: int = Field(ge=0)
     size_m: float = Field(gt=0.0, le=10.0)
@@ -214,6 +227,7 @@ class Config(_Model):
     mount: MountConfig
     aruco: ArucoConfig = ArucoConfig()
     tracking: TrackingConfig = TrackingConfig()
+    learned_detector: LearnedDetectorConfig = LearnedDetectorConfig()
     markers: Annotated[list[MarkerConfig], Field(min_length=1)]
     datum: DatumConfig
     filter: FilterConfig = FilterConfig()

@@ -301,12 +301,22 @@ class RoiTracker:
 
 
 def marker_finder(detector: MarkerDetector, rig: Rig, cfg):
-    """What the pipeline calls ``detect(image, t_s, camera)`` on: ``detector`` itself, or
-    a :class:`RoiTracker` around it when ``cfg.tracking.enabled``."""
+    """What the pipeline calls ``detect(image, t_s, camera)`` on: ``detector`` itself, a
+    :class:`RoiTracker` around it when ``cfg.tracking.enabled``, and that wrapped in a
+    :class:`~vispos.learned.LearnedAssist` when ``cfg.learned_detector.enabled`` (and its
+    model loads; otherwise a warning and no learned detection)."""
     t = cfg.tracking
-    if not t.enabled:
-        return detector
-    return RoiTracker(detector, rig, roi_scale=t.roi_scale, roi_margin_px=t.roi_margin_px,
-                      motion_margin=t.motion_margin,
-                      full_search_every_frames=t.full_search_every_frames,
-                      predict_entries=t.predict_entries, max_track_age_s=t.max_track_age_s)
+    finder = detector
+    if t.enabled:
+        finder = RoiTracker(detector, rig, roi_scale=t.roi_scale, roi_margin_px=t.roi_margin_px,
+                            motion_margin=t.motion_margin,
+                            full_search_every_frames=t.full_search_every_frames,
+                            predict_entries=t.predict_entries, max_track_age_s=t.max_track_age_s)
+    if cfg.learned_detector.enabled:
+        from vispos.learned import LearnedAssist, load_learned
+
+        learned = load_learned(detector, cfg)
+        if learned is not None:
+            finder = LearnedAssist(finder, learned, cfg.learned_detector.every_frames,
+                                   cfg.learned_detector.recent_s)
+    return finder

@@ -1,0 +1,168 @@
+"""Learned detector: cost per 1280x1024 frame and detection range gain over plain ArUco.
+
+    python bench/learned.py [--frames N] [--model FILE] [--seed S]
+
+Renders (this process, one core) far approaches of the seed rig's camera to a quay
+wall with four markers (0.15, 0.2628, 0.2628, 0.40 m), from 20 m to 4 m, under
+three conditions: day (default photometry), dusk + glare (dark exposure, more
+noise and blur, veiling glare) and motion blur; a seed the model was not trained
+on. Per frame and marker it counts a *fix* when the marker's mono pose (IPPE on
+its corners) is within 0.5 m of the truth relative to the camera, and a *false
+fix* for a decoded wrong id (one not in view) or a pose more than 0.5 m off.
+Plain = MarkerDetector (edge_fit) on the full frame; learned = plain plus the
+learned detector run on every frame (LearnedDetector.detect). Prints, per
+condition, marker size and range bin, the share of frames with a fix, and the
+cost of one learned call (network + decoding) per 1280x1024 frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import cv2
+import numpy as np
+
+BINS_M = [(4, 6), (6, 8), (8, 10), (10, 12), (12, 13.5), (13.5, 15), (15, 17.5), (17.5, 20)]
+CONDITIONS = ("day", "dusk+glare", "motion blur")
+
+
+def bench_rig():
+    from vispos.config import builtin_config_path, config_from_dict, load_config
+
+    data = load_config(builtin_config_path("thesis")).model_dump()
+    data["markers"] = [
+        {"id": 1, "size_m": 0.2628, "center_ned_m": [0.0, -0.4, -1.0], "facing_deg": 180.0},
+        {"id": 2, "size_m": 0.2628, "center_ned_m": [0.0, 0.4, -1.0], "facing_deg": 180.0},
+        {"id": 3, "size_m": 0.40, "center_ned_m": [0.0, 1.5, -1.2], "facing_deg": 180.0},
+        {"id": 4, "size_m": 0.15, "center_ned_m": [0.0, -1.3, -0.9], "facing_deg": 180.0},
+    ]
+    return config_from_dict(data)
+
+
+def make_frames(cfg, n: int, seed: int, condition: str):
+    """n (image, p_ned, R_ned_from_body, range_m) of an approach 20 m -> 4 m."""
+    from vispos.geometry import ned_from_body_rpy
+    from vispos.simulator import scenario_from_dict
+    from vispos.simulator.effects import motion_blur, veiling_glare
+    from vispos.simulator.render import SceneRenderer
+    from vispos.simulator.scenario import PhotometricConfig
+
+    sc = scenario_from_dict({"config": "thesis", "seed": seed, "duration_s": 1.0,
+                             "trajectory": {"waypoints": [
+                                 {"t_s": 0.0, "north_m": -5.0, "east_m": 0.0, "yaw_deg": 0.0}]}})
+    r = SceneRenderer(sc, cfg)
+    rng = np.random.default_rng([seed, CONDITIONS.index(condition)])
+    if condition == "dusk+glare":
+        r.ph = PhotometricConfig(white_dn=55.0, noise_sigma_dn=3.0, shot_noise_dn=0.5,
+                                 blur_sigma_px=0.9)
+    out = []
+    for k, rng_m in enumerate(np.linspace(20.0, 4.0, n)):
+        p = np.array([-rng_m - 0.2, rng.uniform(-0.5, 0.5), rng.uniform(-0.1, 0.1)])
+        R = ned_from_body_rpy(rng.normal(0, 0.02), rng.normal(0, 0.02), rng.normal(0, 0.05))
+        img = r.render(0, p, R, 1000.0 + k, k)
+        if condition == "dusk+glare":
+            img = veiling_glare(img, rng, float(rng.uniform(50, 90)))
+        elif condition == "motion blur":
+            img = motion_blur(img, float(rng.uniform(2.0, 4.0)), float(rng.uniform(0, np.pi)))
+        out.append((img, p, R, float(rng_m)))
+    return out, r
+
+
+def score(obs, rig, p, R):
+    """{marker id: True (fix) / False (false fix)} for one image's observations."""
+    from vispos.geometry import marker_corners_local
+
+    cam = rig.left
+    res = {}
+    for o in obs:
+        m = rig.markers.get(o.marker_id)
+        if m is None:
+            res[o.marker_id] = False
+            continue
+        ok, rvec, tvec = cv2.solvePnP(marker_corners_local(m.size_m), o.corners_px, cam.K, cam.D,
+                                      flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        true_cam = cam.cam_from_body((m.center_ned_m - p) @ R)
+        res[o.marker_id] = bool(ok) and float(np.linalg.norm(tvec.ravel() - true_cam)) <= 0.5
+    return res
+
+
+def visible(rig, p, R):
+    cam = rig.left
+    w, h = cam.size_px
+    out = set()
+    for mid, m in rig.markers.items():
+        px = cam.project_body((m.corners_ned_m - p) @ R)
+        if px[:, 0].min() >= 0 and px[:, 1].min() >= 0 and px[:, 0].max() <= w - 1 and px[:, 1].max() <= h - 1:
+            out.add(mid)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=48, help="frames per condition (default 48)")
+    ap.add_argument("--model", help="ONNX model (default: the packaged one)")
+    ap.add_argument("--seed", type=int, default=424242, help="render seed (default 424242)")
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    from vispos.detection import MarkerDetector
+    from vispos.geometry import Rig
+    from vispos.learned import LearnedDetector, network_input
+
+    cfg = bench_rig()
+    rig = Rig.from_config(cfg)
+    det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(),
+                         intrinsics={c.name: (c.K, c.D) for c in rig.cameras})
+    learned = LearnedDetector(det, args.model)
+    sizes = {mid: m.size_m for mid, m in rig.markers.items()}
+    t_net, t_call, t_plain, n_props = [], [], [], []
+    print("one core (cv2 and onnxruntime threads 1); share of frames with a fix "
+          "(plain ArUco -> with the learned detector)")
+    for cond in CONDITIONS:
+        frames, _ = make_frames(cfg, args.frames, args.seed, cond)
+        table: dict = {}
+        false = {"plain": 0, "learned": 0}
+        for img, p, R, rng_m in frames:
+            t0 = time.perf_counter()
+            plain = det.detect(img, 0.0, "left")
+            t1 = time.perf_counter()
+            network_input(img)
+            learned.session.run(None, {learned._input: network_input(img)})
+            t2 = time.perf_counter()
+            extra = learned.detect(img, 0.0, "left", plain)
+            t3 = time.perf_counter()
+            t_plain.append(t1 - t0)
+            t_net.append((t2 - t1) / 2)
+            t_call.append(t3 - t2)
+            n_props.append(learned.proposals)
+            vis = visible(rig, p, R)
+            sp, sl = score(plain, rig, p, R), score(plain + extra, rig, p, R)
+            false["plain"] += sum(not v or k not in vis for k, v in sp.items())
+            false["learned"] += sum(not v or k not in vis for k, v in sl.items())
+            b = next((i for i, (lo, hi) in enumerate(BINS_M) if lo <= rng_m < hi + 1e-9), None)
+            if b is None:
+                continue
+            for mid in vis:
+                cell = table.setdefault((sizes[mid], b), [0, 0, 0])
+                cell[0] += 1
+                cell[1] += bool(sp.get(mid))
+                cell[2] += bool(sl.get(mid))
+        print(f"\n{cond}: {len(frames)} frames; false fixes plain {false['plain']}, "
+              f"with learned {false['learned']}")
+        print(f"  {'marker m':>9}" + "".join(f"{f'{lo:g}-{hi:g} m':>14}" for lo, hi in BINS_M))
+        for size in sorted(set(sizes.values())):
+            row = f"  {size:>9.4g}"
+            for b in range(len(BINS_M)):
+                n, a, c = table.get((size, b), [0, 0, 0])
+                row += f"{'':>14}" if n == 0 else f"{f'{100 * a / n:.0f}->{100 * c / n:.0f}%':>14}"
+            print(row)
+    props = np.diff([0] + n_props)
+    print(f"\ncost per 1280x1024 frame, one core (medians): plain detection "
+          f"{1000 * statistics.median(t_plain):.1f} ms; learned network (input + inference) "
+          f"{1000 * statistics.median(t_net):.1f} ms; learned call (network + decoding "
+          f"{props.mean():.1f} proposals) {1000 * statistics.median(t_call):.1f} ms")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,242 @@
+"""Learned marker proposals (a small CNN, ONNX, CPU) decoded by ArUco: range beyond plain ArUco.
+
+Plain ArUco stops finding the seed rig's 0.26 m markers at ~14 m in daylight
+(sides below ~13 px) and earlier at dusk, in glare or with blur: its contour
+stage needs clean edges of several pixels. Here a small fully convolutional
+network (``tools/train_detector.py``, trained on the project's own simulator
+renders) looks at the image at half resolution and outputs, on a grid of
+8 x 8 full-resolution pixels, the probability that a marker's centre is in each
+cell and the marker's log side length. Every proposal is then *decoded*:
+
+1. a crop around it (2.4 x the proposed side, at least 48 px) is upscaled
+   2-4x (cubic) so each marker cell spans several pixels;
+2. ArUco detects and decodes the marker in the crop (two threshold settings);
+   **the id must decode and be in the marker map**, so the network can only
+   say where to look, never invent a marker;
+3. the corners are refined with ``edge_fit`` on the upscaled crop and mapped
+   back to full-image pixels (OpenCV pixel-centre convention: a crop pixel
+   ``u`` of an ``s``-times upscaled crop at ``x0`` is full-image
+   ``x0 + (u + 0.5) / s - 0.5``);
+4. the observation's ``edge_noise_px`` is the fit's noise in full-image pixels
+   times ``sigma_scale``, so the fix covariance reflects the lower resolution
+   (with ``aruco.corner_noise: adaptive``).
+
+:class:`LearnedAssist` wraps the pipeline's marker finder and calls the
+network only where it pays: when a marker seen recently in this camera is
+missing, and every ``every_frames`` images per camera (to pick up markers
+beyond plain range). A missing or unloadable model gives one warning and plain
+detection. Costs: ``python bench/learned.py``.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vispos.detection import MarkerDetector, refine_edge_fit
+from vispos.records import MarkerObservation
+
+CELL_PX = 8  # full-resolution pixels per output cell
+INPUT_SCALE = 0.5  # the network sees the image at half resolution
+MODEL_NAME = "marker_heatmap.onnx"
+
+
+def builtin_model_path() -> Path:
+    """The packaged model (vispos/models/marker_heatmap.onnx)."""
+    return Path(str(resources.files("vispos.models") / MODEL_NAME))
+
+
+def network_input(image: np.ndarray) -> np.ndarray:
+    """1 x 1 x H/2 x W/2 float32 network input: the image at half resolution (area
+    average), scaled so that its 99th percentile is 1 (exposure-independent)."""
+    small = cv2.resize(image, None, fx=INPUT_SCALE, fy=INPUT_SCALE, interpolation=cv2.INTER_AREA)
+    hist = cv2.calcHist([small], [0], None, [256], [0, 256]).ravel()
+    cdf = np.cumsum(hist)
+    p99 = float(np.searchsorted(cdf, 0.99 * cdf[-1]))
+    x = small.astype(np.float32) * np.float32(1.0 / max(p99, 16.0))
+    return x[None, None]
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """A network proposal: marker centre (full-image px), side (px) and score (0-1)."""
+
+    x_px: float
+    y_px: float
+    side_px: float
+    score: float
+
+
+def proposals_from_maps(heat_logit: np.ndarray, log_side: np.ndarray, threshold: float,
+                        max_proposals: int) -> list[Proposal]:
+    """Local maxima (3x3) of the sigmoid heat map above ``threshold``, best first."""
+    p = 1.0 / (1.0 + np.exp(-heat_logit.astype(np.float64)))
+    peak = cv2.dilate(p.astype(np.float32), np.ones((3, 3), np.uint8))
+    ys, xs = np.nonzero((p >= threshold) & (p >= peak - 1e-7))
+    order = np.argsort(-p[ys, xs])[:max_proposals]
+    out = []
+    for k in order:
+        y, x = int(ys[k]), int(xs[k])
+        side = float(np.clip(np.exp(log_side[y, x]) * CELL_PX, 4.0, 400.0))
+        # output cell j is centred on half-resolution pixel 4 j, full-resolution 8 j + 0.5
+        out.append(Proposal(CELL_PX * x + 0.5, CELL_PX * y + 0.5, side, float(p[y, x])))
+    return out
+
+
+class LearnedDetector:
+    """Proposes marker boxes with the ONNX network and decodes them with ArUco.
+
+    ``detector``: the pipeline's MarkerDetector (dictionary, mapped ids).
+    ``model_path``: the ONNX file (default: the packaged model). Raises
+    ``OSError``/``RuntimeError`` when it cannot be loaded (see :func:`load_learned`).
+    """
+
+    def __init__(self, detector: MarkerDetector, model_path: Path | None = None,
+                 threshold: float = 0.3, max_proposals: int = 8, min_marker_px: float = 8.0,
+                 sigma_scale: float = 1.5):
+        import onnxruntime as ort
+
+        path = Path(model_path) if model_path else builtin_model_path()
+        if not path.is_file():
+            raise OSError(f"learned detector model not found: {path}")
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = 1
+        so.inter_op_num_threads = 1
+        so.log_severity_level = 3
+        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        self._input = self.session.get_inputs()[0].name
+        self.detector = detector
+        self.threshold = float(threshold)
+        self.max_proposals = int(max_proposals)
+        self.min_marker_px = float(min_marker_px)
+        self.sigma_scale = float(sigma_scale)
+        self._decoders = []
+        for const in (3.0, 7.0):
+            p = cv2.aruco.DetectorParameters()
+            p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+            p.perspectiveRemovePixelPerCell = 8
+            p.adaptiveThreshConstant = const
+            p.minMarkerPerimeterRate = 0.1
+            self._decoders.append(cv2.aruco.ArucoDetector(detector.dictionary, p))
+        self.calls = 0
+        self.proposals = 0
+        self.decoded = 0
+
+    def propose(self, image: np.ndarray) -> list[Proposal]:
+        """Network proposals for a gray image (full resolution)."""
+        out = self.session.run(None, {self._input: network_input(image)})[0]
+        self.calls += 1
+        props = proposals_from_maps(out[0, 0], out[0, 1], self.threshold, self.max_proposals)
+        self.proposals += len(props)
+        return props
+
+    def decode(self, image: np.ndarray, prop: Proposal, t_s: float, camera: str,
+               ) -> MarkerObservation | None:
+        """The mapped marker at a proposal, decoded by ArUco on an upscaled crop, or None."""
+        h, w = image.shape[:2]
+        half = max(24.0, 1.2 * prop.side_px)
+        x0 = int(max(0, np.floor(prop.x_px - half)))
+        y0 = int(max(0, np.floor(prop.y_px - half)))
+        x1 = int(min(w, np.ceil(prop.x_px + half) + 1))
+        y1 = int(min(h, np.ceil(prop.y_px + half) + 1))
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return None
+        s = int(np.clip(round(48.0 / max(prop.side_px, 1.0)), 2, 4))
+        big = cv2.resize(np.ascontiguousarray(image[y0:y1, x0:x1]), None, fx=s, fy=s,
+                         interpolation=cv2.INTER_CUBIC)
+        for dec in self._decoders:
+            corners, ids, _ = dec.detectMarkers(big)
+            if ids is None:
+                continue
+            for c, mid in zip(corners, ids.ravel(), strict=True):
+                mid = int(mid)
+                if mid not in self.detector.mapped_ids:
+                    continue
+                c = c.reshape(4, 2).astype(np.float64)
+                side_big = float(np.min(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+                if side_big / s < self.min_marker_px:
+                    continue
+                fit = refine_edge_fit(big, c, side_big / (self.detector.bits + 2))
+                noise = None
+                if fit is not None and np.abs(fit[0] - c).max() < max(2.0, 0.2 * side_big):
+                    c, noise = fit
+                full = (c + 0.5) / s - 0.5 + [x0, y0]
+                self.decoded += 1
+                edge = None if noise is None else self.sigma_scale * noise / s
+                return MarkerObservation(t_s, camera, mid, full, edge)
+        return None
+
+    def detect(self, image: np.ndarray, t_s: float, camera: str,
+               known: list[MarkerObservation] = ()) -> list[MarkerObservation]:
+        """Markers the network proposes and ArUco decodes, other than ``known`` ids."""
+        have = {o.marker_id for o in known}
+        found: dict[int, MarkerObservation] = {}
+        dup: set[int] = set()
+        for prop in self.propose(image):
+            if any(_inside(prop, o.corners_px) for o in known):
+                continue  # already found by plain detection
+            o = self.decode(image, prop, t_s, camera)
+            if o is None or o.marker_id in have:
+                continue
+            prev = found.get(o.marker_id)
+            if prev is not None and np.abs(prev.corners_px - o.corners_px).max() > 3.0:
+                dup.add(o.marker_id)  # two places for one id: trust neither
+            found.setdefault(o.marker_id, o)
+        return [o for mid, o in found.items() if mid not in dup]
+
+
+def _inside(prop: Proposal, corners_px: np.ndarray) -> bool:
+    lo, hi = corners_px.min(axis=0), corners_px.max(axis=0)
+    return bool(lo[0] - 4 <= prop.x_px <= hi[0] + 4 and lo[1] - 4 <= prop.y_px <= hi[1] + 4)
+
+
+class LearnedAssist:
+    """Marker finder (``detect(image, t_s, camera)``) that adds the learned detector's
+    markers to a base finder's (MarkerDetector or RoiTracker), where it pays: when a
+    marker seen in this camera within ``recent_s`` is missing, and every
+    ``every_frames`` images per camera (0: never on a schedule)."""
+
+    def __init__(self, base, learned: LearnedDetector, every_frames: int = 5,
+                 recent_s: float = 2.0):
+        self.base = base
+        self.learned = learned
+        self.every = int(every_frames)
+        self.recent_s = float(recent_s)
+        self._count: dict[str, int] = {}
+        self._last_seen: dict[str, dict[int, float]] = {}
+        self.runs = 0
+        self.added = 0
+
+    def detect(self, image: np.ndarray, t_s: float, camera: str) -> list[MarkerObservation]:
+        obs = self.base.detect(image, t_s, camera)
+        seen = self._last_seen.setdefault(camera, {})
+        k = self._count[camera] = self._count.get(camera, -1) + 1
+        have = {o.marker_id for o in obs}
+        missing = any(m not in have and abs(t_s - ts) <= self.recent_s for m, ts in seen.items())
+        if missing or (self.every > 0 and k % self.every == 0):
+            self.runs += 1
+            extra = self.learned.detect(image, t_s, camera, obs)
+            self.added += len(extra)
+            obs = obs + extra
+        for o in obs:
+            seen[o.marker_id] = t_s
+        return obs
+
+
+def load_learned(detector: MarkerDetector, cfg) -> LearnedDetector | None:
+    """The configured LearnedDetector, or None (with a warning) when its model cannot be
+    loaded: the pipeline then runs with plain detection."""
+    c = cfg.learned_detector
+    try:
+        return LearnedDetector(detector, Path(c.model) if c.model else None,
+                               threshold=c.threshold, max_proposals=c.max_proposals,
+                               min_marker_px=c.min_marker_px, sigma_scale=c.sigma_scale)
+    except Exception as exc:  # noqa: BLE001 - any load failure: warn, plain detection
+        warnings.warn(f"vispos: learned detector disabled, plain detection only: {exc}",
+                      RuntimeWarning, stacklevel=2)
+        return None
