@@ -189,3 +189,25 @@ def test_pipeline_with_learned_on_off_and_without_its_model(sample_quay, tmp_pat
         warnings.simplefilter("error")
         r_missing = p2.run(frames)
     assert [f.marker_id for f in r_missing.fixes] == [f.marker_id for f in r_off.fixes]
+
+
+def test_decode_quad_orders_corners_like_aruco_and_rejects_texture():
+    """The cell-model decoder: any start corner gives the marker's top-left first; random
+    quads on texture (no black border, no white ring, no exact code) decode nothing."""
+    from vispos.learned import decode_quad
+
+    d = make_dictionary("DICT_4X4_50")
+    for mid in (1, 2, 7):
+        img, exp = _small_marker(mid=mid, cell=4.0)
+        for k in range(4):
+            got = decode_quad(img, np.roll(exp, k, axis=0), d, 4)
+            assert got is not None and got[0] == mid
+            assert np.abs(got[1] - exp).max() < 1e-9
+    rng = np.random.default_rng(3)
+    tex = cv2.GaussianBlur(rng.normal(120, 40, (400, 600)).astype(np.float32), (0, 0), 1.5)
+    tex = np.clip(tex, 0, 255).astype(np.uint8)
+    for _ in range(300):
+        cx, cy, sd = rng.uniform(40, 560), rng.uniform(40, 360), rng.uniform(6, 30)
+        q = np.array([[cx - sd, cy - sd], [cx + sd, cy - sd], [cx + sd, cy + sd],
+                      [cx - sd, cy + sd]]) + rng.normal(0, 1.5, (4, 2))
+        assert decode_quad(tex, q, d, 4) is None

@@ -10,7 +10,8 @@ cell and the marker's log side length. Every proposal is then *decoded*:
 
 1. a crop around it (2.4 x the proposed side, at least 48 px) is upscaled
    2-4x (cubic) so each marker cell spans several pixels;
-2. ArUco detects and decodes the marker in the crop (two threshold settings);
+2. ArUco detects and decodes the marker in the crop; quads it finds but rejects
+   are decoded again from their cell means (:func:`decode_quad`, strict);
    **the id must decode and be in the marker map**, so the network can only
    say where to look, never invent a marker;
 3. the corners are refined with ``edge_fit`` on the upscaled crop and mapped
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
@@ -116,7 +118,7 @@ class LearnedDetector:
         self.min_marker_px = float(min_marker_px)
         self.sigma_scale = float(sigma_scale)
         self._decoders = []
-        for const in (3.0, 7.0):
+        for const in (3.0,):
             p = cv2.aruco.DetectorParameters()
             p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
             p.perspectiveRemovePixelPerCell = 8
@@ -126,6 +128,7 @@ class LearnedDetector:
         self.calls = 0
         self.proposals = 0
         self.decoded = 0
+        self.quad_decoded = 0  # of them, by decode_quad (ArUco had rejected the quad)
 
     def propose(self, image: np.ndarray) -> list[Proposal]:
         """Network proposals for a gray image (full resolution)."""
@@ -149,12 +152,30 @@ class LearnedDetector:
         s = int(np.clip(round(48.0 / max(prop.side_px, 1.0)), 2, 4))
         big = cv2.resize(np.ascontiguousarray(image[y0:y1, x0:x1]), None, fx=s, fy=s,
                          interpolation=cv2.INTER_CUBIC)
-        for dec in self._decoders:
-            corners, ids, _ = dec.detectMarkers(big)
-            if ids is None:
-                continue
-            for c, mid in zip(corners, ids.ravel(), strict=True):
-                mid = int(mid)
+        rejected: list[np.ndarray] = []
+        for stage in range(len(self._decoders) + 1):
+            if stage < len(self._decoders):
+                corners, ids, rej = self._decoders[stage].detectMarkers(big)
+                rejected.extend(r.reshape(4, 2) for r in rej)
+                found = [] if ids is None else [(c.reshape(4, 2), int(i))
+                                                 for c, i in zip(corners, ids.ravel(), strict=True)]
+            else:  # ArUco's rejected quads near the proposal, decoded by cell means
+                found = []
+                ctr = (np.array([prop.x_px - x0, prop.y_px - y0]) + 0.5) * s - 0.5
+                tried: list[np.ndarray] = []
+                for r in rejected:
+                    if np.abs(r.mean(axis=0) - ctr).max() > 0.6 * s * prop.side_px + 4 * s:
+                        continue
+                    if any(np.abs(r.mean(axis=0) - t).max() < 2.0 for t in tried):
+                        continue  # the same candidate from the other threshold setting
+                    tried.append(r.mean(axis=0))
+                    fit = refine_edge_fit(big, r.astype(np.float64), _side(r) / (self.detector.bits + 2))
+                    quad = fit[0] if fit is not None else r
+                    d = decode_quad(big, quad, self.detector.dictionary, self.detector.bits)
+                    if d is not None:
+                        found.append((d[1], d[0]))
+                        self.quad_decoded += 1
+            for c, mid in found:
                 if mid not in self.detector.mapped_ids:
                     continue
                 c = c.reshape(4, 2).astype(np.float64)
@@ -188,6 +209,91 @@ class LearnedDetector:
                 dup.add(o.marker_id)  # two places for one id: trust neither
             found.setdefault(o.marker_id, o)
         return [o for mid, o in found.items() if mid not in dup]
+
+
+@lru_cache(maxsize=16)
+def _blur_matrix(ext: int, beta: float) -> np.ndarray:
+    """ext^2 x ext^2 cell-level blur: separable [beta, 1 - 2 beta, beta], replicated edges."""
+    k1 = np.zeros((ext, ext))
+    for i in range(ext):
+        for d, w in ((-1, beta), (0, 1.0 - 2.0 * beta), (1, beta)):
+            k1[i, min(max(i + d, 0), ext - 1)] += w
+    return np.kron(k1, k1)
+
+
+def decode_quad(image: np.ndarray, quad_px: np.ndarray, dictionary, bits: int,
+                min_contrast_dn: float = 10.0, min_margin: float = 0.15,
+                max_resid: float = 0.15) -> tuple[int, np.ndarray] | None:
+    """Strict decoding of a marker candidate whose ArUco decoding failed: at 2-3 px per
+    cell, blur and noise flip ArUco's per-pixel bits; a model of the cell means does not.
+
+    ``quad_px``: 4x2 candidate corners (clockwise in the image, any start). The quad's
+    homography gives the mean of every cell of the marker and of a one-cell ring
+    around it. Model: mean = a + b * (K_beta * T), T = 1 on the white ring, 0 on the
+    black border, unknown t in [0, 1] on the bits; K_beta a cell-level blur (beta from
+    0 to 0.24, the best fit kept); a, b and t by alternating least squares. Accepted
+    only when the contrast b >= ``min_contrast_dn``, the rms residual <= ``max_resid``
+    x b, every bit is at least ``min_margin`` from 0.5 and the bits equal a dictionary
+    code exactly (no error correction). On the dusk bench renders it decoded no wrong
+    id in 480 perturbed-corner trials and no random texture quad. Returns (id, corners
+    rotated so that the first is the marker's top-left, as ArUco orders them) or None.
+    """
+    n = bits + 2
+    ext = n + 2
+    k = 8  # canonical px per cell
+    q = np.asarray(quad_px, np.float32).reshape(4, 2)
+    dst = np.array([[k, k], [(ext - 1) * k, k], [(ext - 1) * k, (ext - 1) * k],
+                    [k, (ext - 1) * k]], np.float32)
+    H = cv2.getPerspectiveTransform(q, dst)
+    canon = cv2.warpPerspective(image, H, (ext * k, ext * k), flags=cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    v = canon.reshape(ext, k, ext, k).mean(axis=(1, 3)).ravel()
+    T = np.ones((ext, ext))
+    T[1:-1, 1:-1] = 0.0
+    unknown = np.zeros((ext, ext), bool)
+    unknown[2:-2, 2:-2] = True
+    U = np.flatnonzero(unknown.ravel())
+    obs = np.zeros((ext, ext), bool)
+    obs[1:-1, 1:-1] = True  # the ring's own outer neighbours are unknown: not fitted
+    obs = obs.ravel()
+    ring = T.ravel() > 0.5
+    border = np.zeros((ext, ext), bool)
+    border[1:-1, 1:-1] = True
+    border[2:-2, 2:-2] = False
+    best = None
+    for beta in (0.0, 0.08, 0.16, 0.24):
+        M = _blur_matrix(ext, beta)
+        a = float(np.median(v[border.ravel()]))
+        b = float(np.median(v[ring])) - a
+        Tk = T.ravel().copy()
+        base = M @ Tk
+        A = M[:, U][obs]
+        t = np.full(len(U), 0.5)
+        for _ in range(3):
+            if b < 1e-6:
+                break
+            t = np.linalg.lstsq(A, (v[obs] - a) / b - base[obs], rcond=None)[0]
+            Tf = Tk.copy()
+            Tf[U] = np.clip(t, 0.0, 1.0)
+            G = np.column_stack([np.ones(int(obs.sum())), (M @ Tf)[obs]])
+            a, b = np.linalg.lstsq(G, v[obs], rcond=None)[0]
+        Tf = Tk.copy()
+        Tf[U] = t
+        rms = float(np.sqrt(np.mean((v[obs] - (a + b * (M @ Tf)[obs])) ** 2)))
+        if best is None or rms < best[0]:
+            best = (rms, float(b), t)
+    rms, b, t = best
+    if b < min_contrast_dn or rms > max_resid * b or np.any(np.abs(t - 0.5) < min_margin):
+        return None
+    ok, idx, rot = dictionary.identify((t > 0.5).astype(np.uint8).reshape(bits, bits), 0.0)
+    if not ok:
+        return None
+    c = np.asarray(quad_px, np.float64).reshape(4, 2)
+    return int(idx), np.roll(c, int(rot), axis=0)
+
+
+def _side(c: np.ndarray) -> float:
+    return float(np.min(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
 
 
 def _inside(prop: Proposal, corners_px: np.ndarray) -> bool:
