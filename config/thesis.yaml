@@ -67,7 +67,7 @@ aruco:
 #              printed at another size, a reflection); fails every fix of that marker in the frame
 #   agree:     mono left, mono right and stereo of one marker agree within their covariances
 #   map:       distances between the markers in view match the map (a phantom copy of an id)
-#   (frames)   a duplicated timestamp or a clock jump skips the whole frame, counted
+#   (frames)   a duplicated timestamp skips the whole frame (counted); a clock jump is re-stamped
 #   ippe:      the mono pose's two-fold ambiguity is resolved with the multi pose, the stereo
 #              pose or the other camera; when none can, the fix is marked ambiguous (its heading
 #              is then never used to initialise the filter)
@@ -84,6 +84,32 @@ checks:
   stamp_tolerance_periods: 0.5     # default 0.5
   stamp_repair: true               # default true; re-stamp a glitched frame from the counter (logged as an
                                    # event); false: skip it (counted as a bad frame)
+
+tracking:                          # ROI tracking (vispos/tracking.py, bench/tracking.py): find each marker
+                                   # in a region predicted from its last detections instead of the full image
+  enabled: false                   # default false; true = ROI tracking with full-frame search as fallback
+  roi_scale: 2.0                   # default 2.0 (1.2-10); ROI size / predicted marker box, scaled about its centre
+  roi_margin_px: 16.0              # default 16 (>= 12); added on every side of the ROI (px)
+  motion_margin: 0.5               # default 0.5; extra margin, as a fraction of the predicted image motion
+  full_search_every_frames: 15     # default 15; background full-frame search, every this many images per camera
+                                   # (also when a tracked marker is lost, and while nothing is tracked)
+  predict_entries: true            # default true; also search where untracked mapped markers should appear
+                                   # (pose of a tracked marker + the marker map), so entering markers are found
+  max_track_age_s: 1.0             # default 1.0; a track not updated for this long is dropped
+
+learned_detector:                  # learned proposals + ArUco decoding (vispos/learned.py, bench/learned.py):
+                                   # a small CNN says where markers may be; each place is upscaled and
+                                   # must decode as a mapped id (the CNN cannot invent markers)
+  enabled: false                   # default false; true = run it where plain detection misses markers
+  model: ""                        # default "" = the packaged model; else an ONNX file made by
+                                   # tools/train_detector.py (missing/unloadable: a warning, plain detection)
+  every_frames: 5                  # default 5; run on every 5th image per camera (0 = only on a loss)
+  recent_s: 2.0                    # default 2.0; also run when a marker seen this recently is missing
+  threshold: 0.3                   # default 0.3; proposal score threshold (0-1)
+  max_proposals: 8                 # default 8; at most this many proposals decoded per image
+  min_marker_px: 8.0               # default 8; shortest side (px) a decoded marker may have
+  sigma_scale: 1.5                 # default 1.5; its corner noise = this x the edge-fit noise on the
+                                   # upscaled crop, in image px (lower resolution, larger covariance)
 
 markers:                           # the surveyed marker map
   - id: 1                          # ArUco id in `aruco.dictionary`

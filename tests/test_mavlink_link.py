@@ -638,10 +638,11 @@ def test_bad_rate_is_rejected():
 # -- velocity covariance -------------------------------------------------------------------
 
 
-def _with_velocity_cov(est: NavEstimate, cov_v: np.ndarray) -> SimpleNamespace:
-    """An estimate carrying ``cov_v_ned_m2ps2`` (the field the filter is asked to add)."""
-    fields = {name: getattr(est, name) for name in NavEstimate.__dataclass_fields__}
-    return SimpleNamespace(**fields, cov_v_ned_m2ps2=cov_v)
+def _with_velocity_cov(est: NavEstimate, cov_v: np.ndarray) -> NavEstimate:
+    """The estimate with ``cov_v_ned_m2ps2`` (the filter's velocity covariance) set."""
+    from dataclasses import replace
+
+    return replace(est, cov_v_ned_m2ps2=cov_v)
 
 
 def test_velocity_covariance_is_sent_when_the_estimate_has_one(node_decoder, tmp_path):

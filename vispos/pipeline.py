@@ -27,6 +27,7 @@ from vispos.logs import (
     gate_to_dict,
 )
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate, StereoFrame
+from vispos.tracking import marker_finder
 
 
 @dataclass
@@ -81,6 +82,8 @@ class Pipeline:
         self.detector = MarkerDetector(cfg.aruco.dictionary, self.rig.markers.keys(),
                                        cfg.aruco.corner_refinement, cfg.aruco.min_marker_px,
                                        intrinsics={c.name: (c.K, c.D) for c in self.rig.cameras})
+        # the detector itself, or ROI tracking around it (config `tracking`)
+        self.finder = marker_finder(self.detector, self.rig, cfg)
         self.fixmaker = FixMaker(self.rig, FixSettings(
             corner_sigma_px=cfg.aruco.corner_sigma_px, max_reproj_px=cfg.aruco.max_reproj_px,
             corner_noise=cfg.aruco.corner_noise, edge_noise_scale=cfg.aruco.edge_noise_scale,
@@ -165,12 +168,12 @@ class Pipeline:
             r.events.append(f"frame {frame.index} skipped: {error}")
             return None
         self._recent_t.append(frame.t_left_s)
-        obs_l = self.detector.detect(frame.left, frame.t_left_s, "left")
+        obs_l = self.finder.detect(frame.left, frame.t_left_s, "left")
         obs_r = []
         t_right = None
         if frame.right is not None and self.rig.right is not None and frame.t_right_s is not None:
             t_right = frame.t_right_s
-            obs_r = self.detector.detect(frame.right, t_right, "right")
+            obs_r = self.finder.detect(frame.right, t_right, "right")
         fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
         unpaired = next((f.extra["unpaired"] for f in fixes if "unpaired" in f.extra), None)
         if unpaired is not None and not self._skewed:
