@@ -127,3 +127,51 @@ outputs:
                                    # invalid = GGA/RMC/VTG with the time, no position, "no fix"
     utc_offset_s: 0.0              # default 0 (the capture clock is UNIX time); UTC minus capture
                                    # clock in s, e.g. for a recording whose clock starts at 0
+
+daemon:                            # `vispos daemon` only (the vessel service; `vispos run` ignores it).
+                                   # Relative paths are relative to this file's directory.
+  sources:                         # where each camera's frames come from; left required, right for stereo
+    left:
+      kind: device                 # device | gstreamer | url | file | recording:
+                                   #   device:    V4L2 camera; location = index (0) or path (/dev/video0)
+                                   #   gstreamer: location = pipeline string ending in appsink (needs an
+                                   #              OpenCV built with GStreamer; the pip wheel has none)
+                                   #   url:       location = rtsp://, rtsps://, http:// or https:// stream
+                                   #   file:      location = video file, played in real time at its frame rate
+                                   #   recording: location = FORMATS recording directory (frames.csv; this
+                                   #              camera plays its column), at its own timestamps
+      location: 0
+      loop: false                  # default false; file/recording: start again at the end (else the
+                                   # camera ends; when every camera has ended the daemon exits 0)
+      fps: null                    # default null; device: frame rate to request; file: override the file's
+      fourcc: null                 # default null; device: pixel format to request, e.g. GREY, Y800, MJPG
+      timestamps: driver           # default driver: capture time from the driver (V4L2 buffer time,
+                                   # stream timestamps), falling back to arrival when unusable (counted);
+                                   # arrival: the time the frame reached us. Files/recordings: their schedule
+      queue_frames: 4              # default 4; frames waiting for pairing; when full the oldest is dropped
+    right:                         # omit for a mono rig; same keys as left
+      kind: device
+      location: 1
+  vision_threads: 2                # default 2; frames detected in parallel (OpenCV releases the GIL)
+  pair_wait_s: 0.1                 # default 0.1; how long an image waits for its stereo partner before it
+                                   # goes on alone (mono); pairs match within stereo.max_skew_s
+  stall_timeout_s: 1.0             # default 1.0; no frame from any camera for this long -> "stalled" (no
+                                   # output until frames return; logged and in the status)
+  max_output_latency_s: 0.5        # default 0.5; an estimate older than this (capture -> send) is withheld
+  reconnect_first_s: 0.5           # default 0.5; first retry delay of a failed camera, doubling up to
+  reconnect_max_s: 8.0             # default 8.0
+  status_file: /run/vispos/status.json   # default /run/vispos/status.json; read by `vispos status`
+  status_period_s: 1.0             # default 1.0; how often the status file is rewritten
+  hung_thread_s: 10.0              # default 10; a thread silent this long stops the systemd watchdog pings
+                                   # (systemd then restarts the service)
+  logs:
+    dir: /var/log/vispos           # default /var/log/vispos: fixes.jsonl, filtered.jsonl, events.log
+    max_file_mb: 64.0              # default 64; rotate a log at this size ...
+    max_file_age_s: 86400.0        # default 86400 (a day); ... or this age (fixes.<UTC start>.jsonl)
+    keep_files: 30                 # default 30; rotated files kept per log (oldest deleted)
+  record:                          # optional frame recording in the FORMATS layout (replay with vispos run)
+    enabled: false                 # default false
+    dir: /var/lib/vispos/recordings  # default /var/lib/vispos/recordings; one <UTC start>/ directory per run
+    every_n_frames: 1              # default 1; record every n-th frame
+    min_free_mb: 1024.0            # default 1024; below this much free disk recording stops (the daemon goes on)
+    queue_frames: 8                # default 8; frames waiting to be written; when full the oldest is dropped

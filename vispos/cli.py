@@ -68,6 +68,8 @@ def _parser() -> argparse.ArgumentParser:
 # ``add_parser(subparsers)``, which calls ``set_defaults(handler=...)`` with a
 # function ``handler(args) -> int`` (exit status). Keep one name per line.
 _COMMAND_MODULES: tuple[str, ...] = (
+    "vispos.daemon_cmd",
+    "vispos.status_cmd",
 )
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from vispos.daemon_config import DaemonConfig
 from vispos.errors import ConfigError
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -205,6 +206,7 @@ class Config(_Model):
     datum: DatumConfig
     filter: FilterConfig = FilterConfig()
     outputs: OutputsConfig = OutputsConfig()
+    daemon: DaemonConfig | None = None  # only `vispos daemon` reads it (daemon_config.py)
 
     @model_validator(mode="after")
     def _consistency(self) -> Config:

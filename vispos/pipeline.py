@@ -107,21 +107,33 @@ class Pipeline:
 
     def step(self, frame: StereoFrame) -> NavEstimate | None:
         """Process one frame; returns the estimate written for it (or None)."""
+        fixes = self.vision(frame)
+        return None if fixes is None else self.fuse(frame, fixes)
+
+    def vision(self, frame: StereoFrame) -> list[Fix] | None:
+        """Detection and fixes of one frame (no filter state: a daemon runs it in
+        threads of its own); None for a bad frame (counted). A frame with only a
+        right image (left camera down) gives mono_right fixes."""
         r = self.result
         r.frames += 1
-        if frame.error is not None or frame.left is None:
+        if frame.error is not None or (frame.left is None and frame.right is None):
             r.bad_frames += 1
             reason = (frame.error or "no left image").split(":")[0]
             r.bad_frame_reasons[reason] = r.bad_frame_reasons.get(reason, 0) + 1
             r.events.append(f"frame {frame.index} skipped: {frame.error or 'no left image'}")
             return None
-        obs_l = self.detector.detect(frame.left, frame.t_left_s, "left")
+        obs_l = [] if frame.left is None else self.detector.detect(frame.left, frame.t_left_s,
+                                                                   "left")
         obs_r = []
         t_right = None
         if frame.right is not None and self.rig.right is not None and frame.t_right_s is not None:
             t_right = frame.t_right_s
             obs_r = self.detector.detect(frame.right, t_right, "right")
-        fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
+        return self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
+
+    def fuse(self, frame: StereoFrame, fixes: list[Fix]) -> NavEstimate | None:
+        """Filter, logs and outputs for the fixes :meth:`vision` made of ``frame``."""
+        r = self.result
         gates, est = self.filter.process_frame(frame.t_s, fixes)
         r.events.extend(self.filter.events)
         self.filter.events.clear()
