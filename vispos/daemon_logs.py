@@ -188,7 +188,7 @@ class FrameRecorder(threading.Thread):
         self._q: collections.deque[StereoFrame] = collections.deque()
         self._maxlen = queue_frames
         self._cond = threading.Condition()
-        self._stop = False
+        self._stopping = False
         self._csv = None
         self._writer = None
 
@@ -205,7 +205,7 @@ class FrameRecorder(threading.Thread):
 
     def stop(self) -> None:
         with self._cond:
-            self._stop = True
+            self._stopping = True
             self._cond.notify()
 
     def _halt(self, why: str) -> None:
@@ -227,10 +227,10 @@ class FrameRecorder(threading.Thread):
             self._halt(f"cannot write {self.dir}: {exc.strerror}")
         while True:
             with self._cond:
-                while not self._q and not self._stop:
+                while not self._q and not self._stopping:
                     self.beat_s = time.monotonic()
                     self._cond.wait(0.5)
-                if self._stop:
+                if self._stopping:
                     break
                 frame = self._q.popleft()
             self.beat_s = time.monotonic()
