@@ -1,0 +1,261 @@
+"""The daemon's parts on their own: pairing, schedules, rotation, notify, recorder guard,
+config validation, the systemd unit. No subprocess, no real time waits."""
+
+from __future__ import annotations
+
+import configparser
+import copy
+import json
+import shlex
+import socket
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from vispos.capture import Backoff, CapturedImage, FrameQueue, PlaybackClock, _Schedule
+from vispos.config import builtin_config_path, config_from_dict
+from vispos.daemon_config import check_daemon_config
+from vispos.daemon_logs import FrameRecorder, RotatingJsonl
+from vispos.errors import ConfigError
+from vispos.health import Rolling, format_status
+from vispos.pairing import pair_ready
+from vispos.records import StereoFrame
+from vispos.sdnotify import Notifier, watchdog_period_s
+
+ROOT = Path(__file__).resolve().parents[1]
+IMG = np.zeros((4, 4), np.uint8)
+
+
+def _img(cam, t, arrival=None, bad=False):
+    return CapturedImage(cam, 0, t, t if arrival is None else arrival, None if bad else IMG,
+                         "corrupt frame: x" if bad else None)
+
+
+def _queues(maxlen=8):
+    cond = threading.Condition()
+    return FrameQueue(maxlen, cond), FrameQueue(maxlen, cond)
+
+
+def test_pairing_by_timestamp_with_skew_limit():
+    left, right = _queues()
+    for t in (10.0, 10.2, 10.4):
+        left.put(_img("left", t))
+    for t in (10.003, 10.3, 10.401):  # 3 ms: pair; 10.2 has no partner; 10.3 none either
+        right.put(_img("right", t))
+    pairs = pair_ready(left, right, now_s=10.41, max_skew_s=0.005, wait_s=0.1)
+    assert [p.kind for p in pairs] == ["stereo", "mono_left", "mono_right", "stereo"]
+    assert [round(p.t_capture_s, 3) for p in pairs] == [10.0, 10.2, 10.3, 10.4]
+    f = pairs[0].frame(7)
+    assert f.index == 7 and f.t_left_s == 10.0 and f.t_right_s == 10.003
+    r = pairs[2].frame(8)  # right-only: its time is the frame's time
+    assert r.left is None and r.t_s == r.t_right_s == 10.3
+
+
+def test_pairing_waits_for_a_streaming_partner_only():
+    left, right = _queues()
+    left.put(_img("left", 5.0, arrival=5.0))
+    assert pair_ready(left, right, 5.05, 0.005, wait_s=0.1) == []  # partner may still come
+    assert [p.kind for p in pair_ready(left, right, 5.11, 0.005, wait_s=0.1)] == ["mono_left"]
+    left.put(_img("left", 6.0, arrival=6.0))
+    pairs = pair_ready(left, right, 6.0, 0.005, 0.1, right_live=False)  # right is down: no wait
+    assert [p.kind for p in pairs] == ["mono_left"]
+    right.put(_img("right", 7.0, arrival=7.0))
+    assert [p.kind for p in pair_ready(left, right, 7.0, 0.005, 0.1, left_live=False)] == \
+        ["mono_right"]
+
+
+def test_corrupt_images_are_skipped_and_queue_drops_oldest():
+    left, right = _queues(maxlen=2)
+    left.put(_img("left", 1.0, bad=True))
+    right.put(_img("right", 1.0))
+    pairs = pair_ready(left, right, 1.2, 0.005, 0.1)
+    assert [p.kind for p in pairs] == ["mono_right"]
+    for t in (2.0, 2.2, 2.4):
+        left.put(_img("left", t))
+    assert left.dropped == 1 and left.peek().t_capture_s == 2.2
+
+
+def test_schedule_joins_live_position_and_skips_when_late():
+    now = [100.0]
+    clock = PlaybackClock(epoch_s=100.0, clock=lambda: now[0])
+    s = _Schedule([0.0, 0.2, 0.4, 0.6, 0.8], clock)
+    assert s.duration_s == pytest.approx(1.0)
+    now[0] = 102.45  # pass 2, between frames 2 and 3
+    s.join()
+    assert (s.pass_n, s.k) == (2, 3) and s.due_s() == pytest.approx(102.6)
+    now[0] = 102.95  # late: frame 3 (102.6) and 4 (102.8) are due; read the newest
+    assert s.wait_and_skip(threading.Event()) == 1
+    now[0] = 102.99
+    s.join()
+    assert (s.pass_n, s.k) == (3, 0)
+
+
+def test_backoff_doubles_to_its_limit_and_resets():
+    b = Backoff(0.5, 3.0)
+    assert [b.failed() for _ in range(5)] == [0.5, 1.0, 2.0, 3.0, 3.0]
+    b.reset()
+    assert b.failed() == 0.5
+
+
+def test_rotating_jsonl_by_size_and_age_keeps_n(tmp_path):
+    now = [1_800_000_000.0]
+    w = RotatingJsonl(tmp_path / "fixes.jsonl", max_bytes=210, max_age_s=60.0, keep_files=2,
+                      clock=lambda: now[0])
+    for i in range(12):  # ~50 bytes each: rotates every 4 lines
+        w.write_many([{"t_s": float(i), "pad": "x" * 30}])
+        now[0] += 1.0
+    assert w.rotations == 2
+    now[0] += 100.0  # age limit
+    w.write_many([{"t_s": 99.0}])
+    assert w.rotations == 3
+    w.close()
+    rotated = w.rotated_files()
+    assert len(rotated) == 2  # the oldest was deleted
+    lines = [json.loads(x) for p in [*rotated, w.path] for x in p.read_text().splitlines()]
+    assert [d["t_s"] for d in lines] == [4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 99.0]
+    assert rotated[0].name.startswith("fixes.2027") and rotated[0].suffix == ".jsonl"
+
+
+def test_rotating_jsonl_reopen_after_external_rename(tmp_path):
+    w = RotatingJsonl(tmp_path / "f.jsonl", 10**6, 1e9, 3)
+    w.write_many([{"a": 1}])
+    (tmp_path / "f.jsonl").rename(tmp_path / "f.old")
+    w.reopen()
+    w.write_many([{"a": 2}])
+    w.close()
+    assert (tmp_path / "f.old").read_text() == '{"a":1}\n'
+    assert (tmp_path / "f.jsonl").read_text() == '{"a":2}\n'
+
+
+@pytest.mark.parametrize("abstract", [False, True])
+def test_notifier_sends_datagrams(tmp_path, abstract):
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    if abstract:
+        name = f"vispos-test-{id(s)}"
+        s.bind("\0" + name)
+        env = {"NOTIFY_SOCKET": "@" + name, "WATCHDOG_USEC": "4000000"}
+    else:
+        s.bind(str(tmp_path / "n.sock"))
+        env = {"NOTIFY_SOCKET": str(tmp_path / "n.sock"), "WATCHDOG_USEC": "4000000"}
+    s.settimeout(2.0)
+    n = Notifier(env)
+    assert n.enabled and n.watchdog_s == 4.0
+    assert n.notify("READY=1") and n.notify("WATCHDOG=1")
+    assert [s.recv(100), s.recv(100)] == [b"READY=1", b"WATCHDOG=1"]
+    s.close()
+    n.close()
+
+
+def test_notifier_without_systemd_is_a_no_op():
+    n = Notifier({})
+    assert not n.enabled and n.notify("READY=1") is False and n.watchdog_s is None
+    assert Notifier({"NOTIFY_SOCKET": "/nonexistent/sock"}).notify("READY=1") is False
+    assert watchdog_period_s({"WATCHDOG_USEC": "1000000", "WATCHDOG_PID": "1"}) is None
+
+
+def test_recorder_disk_guard_stops_recording_not_the_caller(tmp_path):
+    free = [5e9]
+    events = []
+    r = FrameRecorder(tmp_path, {"rig": 1}, min_free_mb=1000.0, every_n=1, queue_frames=4,
+                      on_event=events.append, free_bytes=lambda p: free[0])
+    r.start()
+    img = np.full((8, 8), 200, np.uint8)
+    r.put(StereoFrame(0, 1.0, img, 1.001, img))
+    _until(lambda: r.frames == 1)
+    free[0] = 0.5e9
+    r.put(StereoFrame(1, 1.2, img, 1.2, img))
+    _until(lambda: r.state == "stopped")
+    r.put(StereoFrame(2, 1.4, img, 1.4, img))  # ignored, no error
+    r.stop()
+    r.join(2)
+    assert r.frames == 1 and "500 MB free" in r.stopped_reason and "< 1000 MB" in r.stopped_reason
+    assert any("recording stopped" in e for e in events)
+    rows = (r.dir / "frames.csv").read_text().splitlines()
+    assert rows == ["index,t_left_s,t_right_s,left,right",
+                    "0,1.000000,1.001000,left/000000.png,right/000000.png"]
+
+
+def _until(pred, n=200):
+    import time
+
+    for _ in range(n):
+        if pred():
+            return
+        time.sleep(0.01)
+    raise AssertionError("condition not reached")
+
+
+@pytest.fixture(scope="module")
+def thesis_dict():
+    return yaml.safe_load(builtin_config_path("thesis").read_text())
+
+
+def _err(d) -> str:
+    with pytest.raises(ConfigError) as exc:
+        config_from_dict(d, "t.yaml")
+    return str(exc.value)
+
+
+def test_daemon_config_documented_example_and_errors(thesis_dict):
+    cfg = config_from_dict(thesis_dict)
+    assert cfg.daemon.sources.left.kind == "device" and cfg.daemon.logs.keep_files == 30
+    d = copy.deepcopy(thesis_dict)
+    d["daemon"]["sources"]["left"] = {"kind": "device", "location": "video0"}
+    assert "daemon.sources.left" in _err(d) and "/dev/" in _err(d)
+    d["daemon"]["sources"]["left"] = {"kind": "url", "location": "ftp://cam"}
+    assert "rtsp://" in _err(d)
+    d["daemon"]["sources"]["left"] = {"kind": "device", "location": 0, "loop": True}
+    assert "loop: only for kind file or recording" in _err(d)
+    d["daemon"]["sources"]["left"] = {"kind": "gstreamer", "location": "v4l2src ! fakesink"}
+    assert "appsink" in _err(d)
+    d["daemon"]["sources"]["left"] = {"kind": "file", "location": "a.avi", "fps": -1}
+    assert "daemon.sources.left.fps" in _err(d)
+    d = copy.deepcopy(thesis_dict)
+    d["daemon"]["logs"]["max_size_mb"] = 3
+    assert "daemon.logs.max_size_mb: unknown key" in _err(d)
+    d = copy.deepcopy(thesis_dict)
+    del d["cameras"]["right"], d["stereo"]
+    mono = config_from_dict(d)
+    with pytest.raises(ConfigError, match="daemon.sources.right: given, but the rig is mono"):
+        check_daemon_config(mono)
+
+
+def test_unit_file_is_a_notify_service_for_an_unprivileged_user():
+    from vispos.cli import _parser
+
+    ini = configparser.ConfigParser(strict=False, interpolation=None)
+    ini.optionxform = str
+    ini.read(ROOT / "systemd" / "vispos.service")
+    svc = ini["Service"]
+    assert svc["Type"] == "notify" and svc["Restart"] == "on-failure"
+    assert float(svc["WatchdogSec"]) > 0 and svc["User"] not in ("root", "0")
+    argv = shlex.split(svc["ExecStart"])
+    assert argv[0].endswith("/vispos")
+    args = _parser().parse_args(argv[1:])
+    assert args.command == "daemon" and args.config
+    # the defaults of the daemon section are the directories systemd makes for the service
+    from vispos.daemon_config import DaemonConfig, DaemonLogsConfig
+
+    assert DaemonConfig.model_fields["status_file"].default.startswith(
+        "/run/" + svc["RuntimeDirectory"] + "/")
+    assert DaemonLogsConfig.model_fields["dir"].default == "/var/log/" + svc["LogsDirectory"]
+
+
+def test_rolling_stats_and_status_text():
+    r = Rolling(100)
+    for v in range(1, 101):
+        r.add(v / 1000.0)
+    s = r.summary()
+    assert s["n"] == 100 and s["median"] == pytest.approx(0.0505) and s["p99"] > 0.099
+    text = format_status({"pid": 1, "state": "running", "health": "degraded",
+                          "updated_unix_s": 10.0, "uptime_s": 5.0,
+                          "cameras": {"right": {"state": "reconnecting", "fps": 0.0, "frames": 3,
+                                                "dropped": 0, "skipped_late": 0, "corrupt": 0,
+                                                "reconnects": 0, "last_error": "gone",
+                                                "source": "file x"}},
+                          "problems": ["camera right down: gone (attempt 2)"]}, now_s=11.0)
+    assert "camera right reconnecting" in text.replace("  ", " ").replace("  ", " ")
+    assert "! camera right down: gone (attempt 2)" in text
