@@ -1,0 +1,67 @@
+"""Highest sustained 1280x1024 stereo rate of `vispos daemon` on this machine.
+
+    python bench/throughput.py [--rates 5,8,10,12,15,20] [--seconds 20] [--vision-threads 2]
+
+For each camera rate (ascending) the simulated recording is re-timed to it and played
+live, looping; a rate is *sustained* when at most 1 % of the frame pairs are lost
+(queue, late, vision overload) and no estimate is withheld as stale
+(daemon.max_output_latency_s). Stops at the first rate that is not. Prints per rate:
+processed fps, losses, latency median/p99, and the highest sustained rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from daemon_run import DaemonRun, counts, retimed, simulated_recording, workdir
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rates", default="5,8,10,12,15,20", help="camera rates to try (fps)")
+    ap.add_argument("--seconds", type=float, default=20.0, help="measured seconds per rate")
+    ap.add_argument("--warmup-s", type=float, default=5.0)
+    ap.add_argument("--vision-threads", type=int, default=2)
+    ap.add_argument("--scenario", default="short")
+    args = ap.parse_args()
+    work = workdir()
+    rec = simulated_recording(work, args.scenario)
+    print(f"throughput: 1280x1024 stereo, {os.cpu_count()} cores (load average "
+          f"{os.getloadavg()[0]:.1f}), vision threads {args.vision_threads}, "
+          f"{args.seconds:g} s per rate")
+    print(f"{'camera fps':>10}{'processed':>11}{'lost %':>8}{'stale':>7}"
+          f"{'lat med ms':>11}{'lat p99 ms':>11}{'vision ms':>10}  sustained")
+    best = None
+    for rate in (float(r) for r in args.rates.split(",")):
+        wd = work / f"r{rate:g}"
+        wd.mkdir()
+        run = DaemonRun(retimed(rec, rate, work), wd, args.vision_threads)
+        run.wait_ready()
+        run.sleep(args.warmup_s)
+        s0 = run.status()
+        run.sleep(args.seconds)
+        s1 = run.status()
+        run.stop()
+        c0, c1 = counts(s0), counts(s1)
+        d = {k: c1[k] - c0[k] for k in c0}
+        pairs_offered = d["camera_frames"] / 2
+        lost = d["queue_dropped"] + d["late_skipped"] + d["overload_dropped"]
+        lost_pct = 100.0 * lost / max(1.0, pairs_offered + lost / 2)
+        span = s1["updated_unix_s"] - s0["updated_unix_s"]
+        lat = s1["latency_s"]["capture_to_message"]
+        ok = lost_pct <= 1.0 and d["stale"] == 0
+        print(f"{rate:>10g}{d['pairs'] / span:>11.2f}{lost_pct:>8.2f}{d['stale']:>7}"
+              f"{1000 * (lat['median'] or 0):>11.0f}{1000 * (lat['p99'] or 0):>11.0f}"
+              f"{1000 * (s1['stages_s']['vision']['median'] or 0):>10.0f}  {'yes' if ok else 'no'}",
+              flush=True)
+        if not ok:
+            break
+        best = rate
+    print(f"highest sustained stereo rate: {best if best is not None else 'none'} fps "
+          f"(seed camera acquires 8-9 fps)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
