@@ -28,8 +28,39 @@ def simulated_recording(work: Path, scenario: str = "short") -> Path:
     return out
 
 
+def raw_images(rec: Path, work: Path) -> Path:
+    """``rec`` with its images as uncompressed PGM: a camera delivers raw Mono8 frames,
+    so the bench should not charge the daemon for PNG decoding (~40 ms a frame here)."""
+    import cv2
+
+    out = work / f"{rec.name}_pgm"
+    if (out / "frames.csv").is_file():
+        return out
+    out.mkdir(parents=True)
+    (out / "rig.json").write_text((rec / "rig.json").read_text())
+    with (rec / "frames.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        for side in ("left", "right"):
+            if r[side]:
+                rel = str(Path(r[side]).with_suffix(".pgm"))
+                (out / rel).parent.mkdir(exist_ok=True)
+                cv2.imwrite(str(out / rel), cv2.imread(str(rec / r[side]), cv2.IMREAD_GRAYSCALE))
+                r[side] = rel
+    _write_rows(out / "frames.csv", rows)
+    return out
+
+
+def _write_rows(path: Path, rows: list[dict]) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
 def retimed(rec: Path, fps: float, work: Path) -> Path:
-    """A copy of ``rec`` (images linked, not copied) with frames ``1/fps`` s apart."""
+    """``rec`` as raw images (linked, not copied) with frames ``1/fps`` s apart."""
+    rec = raw_images(rec, work)
     out = work / f"{rec.name}_{fps:g}fps"
     out.mkdir(parents=True, exist_ok=True)
     for side in ("left", "right"):
@@ -42,10 +73,7 @@ def retimed(rec: Path, fps: float, work: Path) -> Path:
     for i, r in enumerate(rows):
         r["t_left_s"] = f"{i / fps:.6f}"
         r["t_right_s"] = f"{i / fps:.6f}" if r["t_right_s"] else ""
-    with (out / "frames.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    _write_rows(out / "frames.csv", rows)
     return out
 
 
@@ -124,14 +152,16 @@ class DaemonRun:
 
 
 def counts(s: dict) -> dict:
-    """Frames offered by the cameras and every way one was lost, from a status."""
-    cams = s["cameras"].values()
-    return {"camera_frames": sum(c["frames"] for c in cams),
-            "queue_dropped": sum(c["dropped"] for c in cams),
-            "late_skipped": sum(c["skipped_late"] for c in cams),
+    """Frames read and every way one was lost, from a status (camera counts are per
+    camera: the mean of the two)."""
+    cams = list(s["cameras"].values())
+    return {"camera_frames": sum(c["frames"] for c in cams) / len(cams),
+            "queue_dropped": sum(c["dropped"] for c in cams) / len(cams),
+            "late_skipped": sum(c["skipped_late"] for c in cams) / len(cams),
             "overload_dropped": s["frames"]["dropped_overload"],
             "pairs": s["frames"]["stereo"] + s["frames"]["mono_left"] + s["frames"]["mono_right"],
             "stereo": s["frames"]["stereo"],
+            "mono": s["frames"]["mono_left"] + s["frames"]["mono_right"],
             "estimates": s["filter"]["estimates"],
             "sent": sum(o["sent"] for o in s["outputs"].values()),
             "stale": sum(o["withheld_reasons"].get("stale", 0) for o in s["outputs"].values())}

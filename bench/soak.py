@@ -46,14 +46,15 @@ def main() -> int:
     _row("end", s1, rss1)
     d = {k: c1[k] - c0[k] for k in c0}
     span = t1 - t0
-    lost = d["queue_dropped"] + d["late_skipped"] + d["overload_dropped"]
-    print(f"over {span:.0f} s: {d['camera_frames'] / 2 / span:.2f} camera fps (per camera), "
-          f"{d['pairs'] / span:.2f} processed fps ({d['stereo']} stereo of {d['pairs']}), "
-          f"{lost} frames lost ({d['queue_dropped']} queue, {d['late_skipped']} late, "
-          f"{d['overload_dropped']} vision overload) = "
-          f"{100.0 * lost / max(1, d['camera_frames'] / 2):.2f} % of pairs, "
-          f"{d['sent']} estimates sent, {d['stale']} withheld as stale; "
-          f"{run.messages} MAVLink datagrams received")
+    offered = span * args.fps
+    print(f"over {span:.0f} s at {args.fps:g} fps: {offered:.0f} stereo captures offered; per camera "
+          f"{d['camera_frames']:.0f} read, {d['late_skipped']:.0f} skipped late (reader behind), "
+          f"{d['queue_dropped']:.0f} dropped (queue full); {d['stereo']} stereo + {d['mono']} mono "
+          f"frames processed ({d['stereo'] / span:.2f} stereo fps), {d['overload_dropped']} "
+          f"dropped (vision overloaded); {d['estimates']} estimates, {d['sent']} sent, "
+          f"{d['stale']} withheld as stale; {run.messages} MAVLink datagrams received")
+    print(f"lost: {100.0 * (1.0 - d['stereo'] / offered):.1f} % of the stereo captures were not "
+          f"processed as stereo pairs")
     print(f"RSS {rss0:.1f} MB -> {rss1:.1f} MB: {100.0 * (rss1 - rss0) / rss0:+.2f} % "
           f"(goal < 5 %)")
     rc, stop_s = run.stop()

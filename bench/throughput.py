@@ -3,8 +3,9 @@
     python bench/throughput.py [--rates 5,8,10,12,15,20] [--seconds 20] [--vision-threads 2]
 
 For each camera rate (ascending) the simulated recording is re-timed to it and played
-live, looping; a rate is *sustained* when at most 1 % of the frame pairs are lost
-(queue, late, vision overload) and no estimate is withheld as stale
+live, looping; a rate is *sustained* when at most 2 % of the stereo captures are lost
+(not processed as stereo pairs: skipped late, queue or vision overload, unpaired)
+and no estimate is withheld as stale
 (daemon.max_output_latency_s). Stops at the first rate that is not. Prints per rate:
 processed fps, losses, latency median/p99, and the highest sustained rate.
 """
@@ -45,13 +46,12 @@ def main() -> int:
         run.stop()
         c0, c1 = counts(s0), counts(s1)
         d = {k: c1[k] - c0[k] for k in c0}
-        pairs_offered = d["camera_frames"] / 2
-        lost = d["queue_dropped"] + d["late_skipped"] + d["overload_dropped"]
-        lost_pct = 100.0 * lost / max(1.0, pairs_offered + lost / 2)
         span = s1["updated_unix_s"] - s0["updated_unix_s"]
+        offered = span * rate
+        lost_pct = max(0.0, 100.0 * (1.0 - d["stereo"] / offered))
         lat = s1["latency_s"]["capture_to_message"]
-        ok = lost_pct <= 1.0 and d["stale"] == 0
-        print(f"{rate:>10g}{d['pairs'] / span:>11.2f}{lost_pct:>8.2f}{d['stale']:>7}"
+        ok = lost_pct <= 2.0 and d["stale"] == 0
+        print(f"{rate:>10g}{d['stereo'] / span:>11.2f}{lost_pct:>8.2f}{d['stale']:>7}"
               f"{1000 * (lat['median'] or 0):>11.0f}{1000 * (lat['p99'] or 0):>11.0f}"
               f"{1000 * (s1['stages_s']['vision']['median'] or 0):>10.0f}  {'yes' if ok else 'no'}",
               flush=True)

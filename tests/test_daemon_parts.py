@@ -259,3 +259,32 @@ def test_rolling_stats_and_status_text():
                           "problems": ["camera right down: gone (attempt 2)"]}, now_s=11.0)
     assert "camera right reconnecting" in text.replace("  ", " ").replace("  ", " ")
     assert "! camera right down: gone (attempt 2)" in text
+
+
+class _FakeCap:
+    def __init__(self, ms):
+        self.ms = list(ms)
+
+    def get(self, prop):
+        return self.ms.pop(0)
+
+
+def test_stream_timestamps_anchor_on_the_smallest_delay_and_fall_back():
+    from vispos.capture import VideoSource
+    from vispos.daemon_config import SourceConfig
+
+    src = VideoSource("left", SourceConfig(kind="url", location="rtsp://cam/x"), PlaybackClock())
+    # pts 0.0, 0.1, 0.2 s arriving with 50, 30, 40 ms of delay after t=1000 s
+    src.cap = _FakeCap([0.0 + 1e-9, 100.0, 200.0, 0.0, 300.0])
+    t0 = src._driver_time(1000.05)
+    assert t0 == pytest.approx(1000.05)  # first frame: its delay is all we know
+    t1 = src._driver_time(1000.13)  # smaller delay (30 ms): the anchor moves
+    assert t1 == pytest.approx(1000.13)
+    t2 = src._driver_time(1000.24)  # 40 ms delay: timed by the 30 ms anchor
+    assert t2 == pytest.approx(1000.23)
+    t3 = src._driver_time(1000.30)  # no timestamp (0): arrival time, counted
+    assert t3 == pytest.approx(1000.30) and src.timestamp_fallbacks == 1
+    t4 = src._driver_time(1000.34)  # pts 0.3 -> 1000.33
+    assert t4 == pytest.approx(1000.33)
+    arrival = SourceConfig(kind="device", location=0, timestamps="arrival")
+    assert VideoSource("left", arrival, PlaybackClock())._driver_time(5.0) == 5.0

@@ -40,6 +40,9 @@ import numpy as np
 from vispos.daemon_config import SourceConfig
 from vispos.errors import ConfigError, RecordingError
 
+STREAM_OPEN_TIMEOUT_MS = 5000
+STREAM_READ_TIMEOUT_MS = 2000
+
 
 class CaptureError(Exception):
     """The source cannot deliver (not there, unplugged, stream broken): retried."""
@@ -181,7 +184,10 @@ class VideoSource(Source):
         elif cfg.kind == "gstreamer":
             cap = cv2.VideoCapture(cfg.location, cv2.CAP_GSTREAMER)
         else:
-            cap = cv2.VideoCapture(cfg.location, cv2.CAP_FFMPEG)
+            # a stalled stream must fail within seconds (and be reopened), not hang a thread
+            cap = cv2.VideoCapture(cfg.location, cv2.CAP_FFMPEG,
+                                   [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, STREAM_OPEN_TIMEOUT_MS,
+                                    cv2.CAP_PROP_READ_TIMEOUT_MSEC, STREAM_READ_TIMEOUT_MS])
         if not cap.isOpened():
             cap.release()
             raise CaptureError(f"cannot open {self.describe()}")

@@ -153,6 +153,7 @@ class Daemon:
                                           d.record.queue_frames, on_event=self.event)
         self.notifier = Notifier()
         self._reopen = False
+        self._stale = False
         self._workers: list[_Worker] = []
         self.run_started_s = time.time()
 
@@ -315,7 +316,8 @@ class Daemon:
                 except OSError as exc:
                     ok = False
                     self.event(f"output {name}: {exc}", "warning")
-                reason = f"status {est.status}" if not ok else None
+                reason = None if ok else (getattr(bridge, "last_suppressed_reason", None)
+                                          or f"status {est.status}")
             if ok:
                 self.sent[name] += 1
                 any_sent = True
@@ -323,9 +325,13 @@ class Daemon:
                 self.withheld[name] += 1
                 rs = self.withheld_reasons[name]
                 rs[reason or "error"] = rs.get(reason or "error", 0) + 1
-        if stale and self.outputs:
-            self.event(f"estimate withheld: {age:.2f} s old > {self.d.max_output_latency_s} s "
-                       f"(daemon.max_output_latency_s)", "warning")
+        if stale != self._stale and self.outputs:  # log the start and end of a run, not each
+            self._stale = stale
+            if stale:
+                self.event(f"estimates withheld: {age:.2f} s old > {self.d.max_output_latency_s} s"
+                           f" (daemon.max_output_latency_s): the pipeline is behind", "warning")
+            else:
+                self.event("estimates fresh again: sending")
         if any_sent:
             self.latency.add(time.time() - est.t_s)
         self.stages["output"].add(time.perf_counter() - t0)
