@@ -140,7 +140,8 @@ daemon:                            # `vispos daemon` only (the vessel service; `
                                    #   file:      location = video file, played in real time at its frame rate
                                    #   recording: location = FORMATS recording directory (frames.csv; this
                                    #              camera plays its column), at its own timestamps
-      location: 0
+      location: 0                  # prefer a stable path such as /dev/v4l/by-id/usb-...-video-index0
+                                   # (indices can change between boots)
       loop: false                  # default false; file/recording: start again at the end (else the
                                    # camera ends; when every camera has ended the daemon exits 0)
       fps: null                    # default null; device: frame rate to request; file: override the file's

@@ -216,9 +216,10 @@ def test_daemon_video_files_mavlink_camera_loss_and_sigterm(tmp_path, short_rec,
         assert st["cameras"]["right"]["attempts"] == 0
         lat = st["latency_s"]["capture_to_message"]
         assert lat["n"] > 0 and 0.0 < lat["median"] <= lat["p99"]
-        assert st["outputs"]["mavlink"]["sent"] >= len(vpe()) - 1
+        assert st["outputs"]["mavlink"]["sent"] >= n_before
         n_stereo = st["frames"]["stereo"]
-        _wait(lambda: (_status(status_file) or {})["frames"]["stereo"] >= n_stereo + 3, 20,
+        _wait(lambda: (_status(status_file) or {}).get("frames", {}).get("stereo", 0)
+              >= n_stereo + 3, 20,
               "stereo frames again", proc, out)
         _wait(lambda: any("WATCHDOG=1" in m for _, m in notes.items), 10, "WATCHDOG=1", proc, out)
 
