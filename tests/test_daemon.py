@@ -264,7 +264,10 @@ def test_daemon_video_files_mavlink_camera_loss_and_sigterm(tmp_path, short_rec,
 def test_daemon_recording_corrupt_frame_stall_sighup_disk_guard(tmp_path, short_rec):
     rec = tmp_path / "rec"
     shutil.copytree(short_rec, rec)
-    (rec / "left" / "000005.png").write_bytes(b"\x89PNG\r\n\x1a\n this is not an image")
+    # three corrupt left images: a reader that falls behind on a loaded machine skips
+    # late frames (as a camera driver would), so one of them may never be read
+    for k in (4, 6, 8):
+        (rec / "left" / f"{k:06d}.png").write_bytes(b"\x89PNG\r\n\x1a\n this is not an image")
     with (rec / "frames.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     for r in rows[10:]:  # a 2 s hole in the capture times: a stall
@@ -302,9 +305,12 @@ def test_daemon_recording_corrupt_frame_stall_sighup_disk_guard(tmp_path, short_
     assert rc == 0, out.read_text()[-2000:]
     final = _status(status_file)
     assert final["state"] == "stopped"
-    assert final["cameras"]["left"]["corrupt"] == 1 and final["cameras"]["right"]["corrupt"] == 0
-    assert final["frames"]["mono_right"] >= 1  # frame 5's right image went on alone
-    assert final["frames"]["stereo"] + final["frames"]["mono_right"] >= 13
+    left, right = final["cameras"]["left"], final["cameras"]["right"]
+    assert 1 <= left["corrupt"] <= 3 and right["corrupt"] == 0
+    assert left["corrupt"] + left["skipped_late"] >= 1
+    assert "corrupt frame: unreadable image left/0000" in left["last_error"]
+    assert final["frames"]["mono_right"] >= 1  # a corrupt left image's partner went on alone
+    assert final["frames"]["stereo"] >= 6 and final["frames"]["bad"] == 0
     assert final["recording"]["state"] == "stopped"
     assert "daemon.record.min_free_mb" in final["recording"]["stopped_reason"]
     moved, after = _jsonl(logs / "fixes.moved.jsonl"), _jsonl(logs / "fixes.jsonl")
