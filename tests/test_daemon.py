@@ -315,7 +315,10 @@ def test_daemon_recording_corrupt_frame_stall_sighup_disk_guard(tmp_path, short_
     assert "daemon.record.min_free_mb" in final["recording"]["stopped_reason"]
     moved, after = _jsonl(logs / "fixes.moved.jsonl"), _jsonl(logs / "fixes.jsonl")
     assert moved and after  # SIGHUP: the renamed file closed, a new one opened
-    assert max(f["t_s"] for f in moved) <= min(f["t_s"] for f in after)
+    assert max(f["t_s"] for f in moved if "t_s" in f) <= min(f["t_s"] for f in after if "t_s" in f)
+    # the recording's attitude.csv went to the filter with the frames, logged for replay
+    att = [r["attitude"]["t_s"] for r in moved + after if "attitude" in r]
+    assert len(att) == final["attitude"]["samples"] > 10 and att == sorted(att)
     events = (logs / "events.log").read_text()
     for text in ("SIGHUP: logs reopened", "stalled: no frame for", "stall over",
                  "recording stopped", "all sources ended"):

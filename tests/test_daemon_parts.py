@@ -288,3 +288,19 @@ def test_stream_timestamps_anchor_on_the_smallest_delay_and_fall_back():
     assert t4 == pytest.approx(1000.33)
     arrival = SourceConfig(kind="device", location=0, timestamps="arrival")
     assert VideoSource("left", arrival, PlaybackClock())._driver_time(5.0) == 5.0
+
+
+def test_recording_attitude_follows_the_frame_schedule_and_loops():
+    from vispos.capture import ScheduledAttitude
+    from vispos.records import AttitudeSample
+
+    samples = [AttitudeSample(1000.0 + dt, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0) for dt in (0.0, 0.5, 1.0)]
+    att = ScheduledAttitude(samples, t0_s=1000.0, duration_s=1.5,
+                            clock=PlaybackClock(epoch_s=100.0, clock=lambda: 0.0), loop=True)
+    assert [a.t_s for a in att.until(100.0)] == [100.0]
+    assert [a.t_s for a in att.until(100.6)] == [100.5]
+    assert [a.t_s for a in att.until(101.6)] == [101.0, 101.5]  # the second pass begins
+    assert att.until(101.6) == []  # each sample once
+    late = ScheduledAttitude(samples, 1000.0, 1.5, PlaybackClock(100.0, lambda: 0.0), loop=False)
+    assert [a.t_s for a in late.until(104.2, history_s=0.3)] == [104.0]  # joins pass 2
+    assert late.until(110.0) == []  # no loop: the stream ends with the recording

@@ -373,6 +373,75 @@ class RecordingSide(Source):
         return CapturedImage(self.name, self.seq, t_capture, time.time(), img, None, read_s)
 
 
+class ScheduledAttitude:
+    """A recording's ``attitude.csv`` played on the same schedule as its frames
+    (what the autopilot would have sent alongside them), looping with them.
+
+    :meth:`until` returns the samples due up to a capture time, each once, in
+    time order, with ``t_s`` mapped onto the capture clock.
+    """
+
+    def __init__(self, samples: list, t0_s: float, duration_s: float, clock: PlaybackClock,
+                 loop: bool):
+        self.samples = samples
+        self.t0_s = t0_s
+        self.duration_s = duration_s
+        self.clock = clock
+        self.loop = loop
+        self._pass = 0
+        self._k: int | None = None
+
+    def _mapped(self, k: int, n: int) -> float:
+        return self.clock.epoch_s + n * self.duration_s + (self.samples[k].t_s - self.t0_s)
+
+    def until(self, t_s: float, history_s: float = 0.5) -> list:
+        from dataclasses import replace
+
+        out: list = []
+        if not self.samples:
+            return out
+        if self._k is None:  # join: nothing older than history_s before the first frame
+            self._pass = max(0, math.floor((t_s - history_s - self.clock.epoch_s)
+                                           / self.duration_s))
+            self._k = 0
+            while (self._k < len(self.samples)
+                   and self._mapped(self._k, self._pass) < t_s - history_s):
+                self._k += 1
+        while True:
+            if self._k >= len(self.samples):
+                if not self.loop:
+                    return out
+                self._pass += 1
+                self._k = 0
+            t = self._mapped(self._k, self._pass)
+            if t > t_s:
+                return out
+            out.append(replace(self.samples[self._k], t_s=t))
+            self._k += 1
+
+
+def recording_attitude(cfg: SourceConfig, clock: PlaybackClock) -> ScheduledAttitude | None:
+    """The attitude stream of a ``recording`` source, or None (no attitude.csv, unreadable)."""
+    from vispos.sources import RecordingSource
+
+    try:
+        rec = RecordingSource(str(cfg.location))
+        samples = rec.attitude()
+    except RecordingError:
+        return None
+    times = []
+    for row in rec.rows:
+        try:
+            times.append(float(row["t_left_s"]))
+        except (TypeError, ValueError):
+            continue
+    times = sorted(t for t in times if math.isfinite(t))
+    if not samples or not times:
+        return None
+    sched = _Schedule([t - times[0] for t in times], clock)
+    return ScheduledAttitude(samples, times[0], sched.duration_s, clock, cfg.loop)
+
+
 def make_source(name: str, cfg: SourceConfig, clock: PlaybackClock,
                 size_px: tuple[int, int] | None = None) -> Source:
     """The source for ``daemon.sources.<name>``; ConfigError where this OpenCV cannot."""

@@ -35,12 +35,19 @@ import time
 from pathlib import Path
 
 from vispos import __version__
-from vispos.capture import Backoff, CaptureThread, FrameQueue, PlaybackClock, make_source
+from vispos.capture import (
+    Backoff,
+    CaptureThread,
+    FrameQueue,
+    PlaybackClock,
+    make_source,
+    recording_attitude,
+)
 from vispos.daemon_config import DaemonConfig
 from vispos.daemon_logs import FrameRecorder, RotatingJsonl, event_logger
 from vispos.errors import VisposError
 from vispos.health import Rolling, write_status
-from vispos.logs import estimate_to_dict, fix_to_dict, gate_to_dict
+from vispos.logs import attitude_to_dict, estimate_to_dict, fix_to_dict, gate_to_dict
 from vispos.pairing import Pair, pair_ready
 from vispos.sdnotify import Notifier
 
@@ -115,6 +122,10 @@ class Daemon:
                 src, q, self.stop_event, Backoff(d.reconnect_first_s, d.reconnect_max_s),
                 on_event=self.event)
         self.max_skew_s = cfg.stereo.max_skew_s if cfg.stereo else 0.0
+        # a recording's attitude.csv is played with its frames (live: the autopilot's)
+        self.attitude = (recording_attitude(d.sources.left, clock)
+                         if d.sources.left.kind == "recording" else None)
+        self.attitude_samples = 0
 
         # pair -> vision
         self.vcond = threading.Condition()
@@ -252,8 +263,14 @@ class Daemon:
             if fixes is None:
                 self.frame_counts["bad"] += 1
                 continue
+            att_lines = []
+            if self.attitude is not None:
+                for a in self.attitude.until(frame.t_s, self.cfg.filter.history_s / 2):
+                    pipe.filter.process_attitude(a)
+                    att_lines.append(attitude_to_dict(a))
+                self.attitude_samples += len(att_lines)
             est = pipe.fuse(frame, fixes)
-            fix_lines = [fix_to_dict(f) for f in r.fixes]
+            fix_lines = att_lines + [fix_to_dict(f) for f in r.fixes]
             nav_lines = [gate_to_dict(g) for g in r.gates]
             if any(g.accepted for g in r.gates):
                 self.last_accepted_fix_s = max(g.t_s for g in r.gates if g.accepted)
@@ -404,6 +421,8 @@ class Daemon:
                        "estimates": self.estimates, "last_accepted_fix_age_s": last_fix_age,
                        "p_ned_m": None if est is None else [float(v) for v in est.p_ned_m]},
             "outputs": outs,
+            "attitude": {"source": ("recording attitude.csv" if self.attitude is not None
+                                    else None), "samples": self.attitude_samples},
             "latency_s": {"capture_to_message": self.latency.summary()},
             "stages_s": {k: v.summary() for k, v in self.stages.items()},
             "recording": self._recording_status(),
