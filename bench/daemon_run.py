@@ -87,7 +87,7 @@ def rss_mb(pid: int) -> float:
 class DaemonRun:
     """``vispos daemon`` on ``rec`` (both sides, looping), MAVLink to a local sink."""
 
-    def __init__(self, rec: Path, work: Path, vision_threads: int = 2):
+    def __init__(self, rec: Path, work: Path, vision_threads: int = 1):
         from vispos.config import config_from_rig_json
 
         self.work = work

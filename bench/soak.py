@@ -1,6 +1,6 @@
 """Soak: `vispos daemon` for N minutes on a looping simulated 1280x1024 stereo source.
 
-    python bench/soak.py [--minutes 10] [--fps 8] [--scenario short] [--vision-threads 2]
+    python bench/soak.py [--minutes 10] [--fps 8] [--scenario short] [--vision-threads 1]
 
 Prints, at the start (after --warmup-s) and the end: camera and processed fps, frames
 dropped (queue, late, vision overload), capture -> MAVLink latency median/p99, RSS; then
@@ -21,7 +21,7 @@ def main() -> int:
     ap.add_argument("--fps", type=float, default=8.0,
                     help="camera rate the recording is re-timed to (default 8: the seed rig acquires 8-9)")
     ap.add_argument("--scenario", default="short", help="simulated scenario (default short)")
-    ap.add_argument("--vision-threads", type=int, default=2)
+    ap.add_argument("--vision-threads", type=int, default=1)
     ap.add_argument("--warmup-s", type=float, default=20.0)
     args = ap.parse_args()
 

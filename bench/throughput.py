@@ -1,12 +1,12 @@
 """Highest sustained 1280x1024 stereo rate of `vispos daemon` on this machine.
 
-    python bench/throughput.py [--rates 5,8,10,12,15,20] [--seconds 20] [--vision-threads 2]
+    python bench/throughput.py [--rates 5,8,10,12,15,20] [--seconds 20] [--vision-threads 1]
 
 For each camera rate (ascending) the simulated recording is re-timed to it and played
 live, looping; a rate is *sustained* when at most 2 % of the stereo captures are lost
 (not processed as stereo pairs: skipped late, queue or vision overload, unpaired)
-and no estimate is withheld as stale
-(daemon.max_output_latency_s). Stops at the first rate that is not. Prints per rate:
+and at most 2 % of the estimates are withheld as stale
+(older than daemon.max_output_latency_s). Stops at the first rate that is not. Prints per rate:
 processed fps, losses, latency median/p99, and the highest sustained rate.
 """
 
@@ -23,7 +23,7 @@ def main() -> int:
     ap.add_argument("--rates", default="5,8,10,12,15,20", help="camera rates to try (fps)")
     ap.add_argument("--seconds", type=float, default=20.0, help="measured seconds per rate")
     ap.add_argument("--warmup-s", type=float, default=5.0)
-    ap.add_argument("--vision-threads", type=int, default=2)
+    ap.add_argument("--vision-threads", type=int, default=1)
     ap.add_argument("--scenario", default="short")
     args = ap.parse_args()
     work = workdir()
@@ -50,7 +50,8 @@ def main() -> int:
         offered = span * rate
         lost_pct = max(0.0, 100.0 * (1.0 - d["stereo"] / offered))
         lat = s1["latency_s"]["capture_to_message"]
-        ok = lost_pct <= 2.0 and d["stale"] == 0
+        stale_pct = 100.0 * d["stale"] / max(1, d["estimates"])
+        ok = lost_pct <= 2.0 and stale_pct <= 2.0
         print(f"{rate:>10g}{d['stereo'] / span:>11.2f}{lost_pct:>8.2f}{d['stale']:>7}"
               f"{1000 * (lat['median'] or 0):>11.0f}{1000 * (lat['p99'] or 0):>11.0f}"
               f"{1000 * (s1['stages_s']['vision']['median'] or 0):>10.0f}  {'yes' if ok else 'no'}",

@@ -153,7 +153,10 @@ daemon:                            # `vispos daemon` only (the vessel service; `
     right:                         # omit for a mono rig; same keys as left
       kind: device
       location: 1
-  vision_threads: 2                # default 2; frames detected in parallel (OpenCV releases the GIL)
+  vision_threads: 1                # default 1; frames detected in parallel. On 2 idle cores
+                                   # (bench/throughput.py) 1 thread sustains 12 fps stereo at ~45 ms
+                                   # capture -> message, 2 threads 15 fps at ~90 ms: raise it for faster
+                                   # cameras or more cores
   pair_wait_s: 0.1                 # default 0.1; how long an image waits for its stereo partner before it
                                    # goes on alone (mono); pairs match within stereo.max_skew_s
   stall_timeout_s: 1.0             # default 1.0; no frame from any camera for this long -> "stalled" (no

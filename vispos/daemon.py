@@ -132,7 +132,9 @@ class Daemon:
         self.vqueue: collections.deque = collections.deque()
         self.next_seq = 0
         self.dropped_overload = 0
+        # frames the filter processed, by kind; "paired" counts what the pairing emitted
         self.frame_counts = {"stereo": 0, "mono_left": 0, "mono_right": 0, "bad": 0}
+        self.paired = 0
         self.markers_in_view: dict[str, list[int]] = {"left": [], "right": []}
         self.last_frame_s: float | None = None
         self._pair_times: collections.deque[float] = collections.deque(maxlen=64)
@@ -188,16 +190,21 @@ class Daemon:
         while not self.stop_event.is_set():
             w.beat_s = time.monotonic()
             with self.cond:
-                self.cond.wait(0.02)
-                pairs = pair_ready(left, right, time.time(), self.max_skew_s, self.d.pair_wait_s,
-                                   left_live=cams["left"].state == "streaming",
-                                   right_live="right" in cams and cams["right"].state == "streaming")
+                pairs = []
+                for attempt in range(2):  # what is ready now, else after a wake-up
+                    pairs = pair_ready(
+                        left, right, time.time(), self.max_skew_s, self.d.pair_wait_s,
+                        left_live=cams["left"].state == "streaming",
+                        right_live="right" in cams and cams["right"].state == "streaming")
+                    if pairs or attempt:
+                        break
+                    self.cond.wait(0.02)  # a put or 20 ms (a partner's wait running out)
             for p in pairs:
                 self._dispatch(p)
 
     def _dispatch(self, p: Pair) -> None:
         now = time.time()
-        self.frame_counts[p.kind] += 1
+        self.paired += 1
         self.last_frame_s = now
         self._pair_times.append(now)
         # the frame's wait for its partner, from the later image's arrival
@@ -263,6 +270,9 @@ class Daemon:
             if fixes is None:
                 self.frame_counts["bad"] += 1
                 continue
+            kind = ("stereo" if frame.left is not None and frame.right is not None
+                    else "mono_left" if frame.left is not None else "mono_right")
+            self.frame_counts[kind] += 1
             att_lines = []
             if self.attitude is not None:
                 for a in self.attitude.until(frame.t_s, self.cfg.filter.history_s / 2):
@@ -412,7 +422,8 @@ class Daemon:
             "started_unix_s": self.started_s, "updated_unix_s": now,
             "uptime_s": now - self.started_s,
             "cameras": cams,
-            "frames": {**self.frame_counts, "dropped_overload": self.dropped_overload,
+            "frames": {**self.frame_counts, "paired": self.paired,
+                       "dropped_overload": self.dropped_overload,
                        "fps": round(fps, 2), "in_vision": len(self.vqueue),
                        "last_frame_age_s": None if self.last_frame_s is None
                        else now - self.last_frame_s},

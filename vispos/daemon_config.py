@@ -82,7 +82,7 @@ class RecordConfig(_Model):
 
 class DaemonConfig(_Model):
     sources: SourcesConfig
-    vision_threads: int = Field(2, ge=1, le=16)
+    vision_threads: int = Field(1, ge=1, le=16)
     pair_wait_s: float = Field(0.1, gt=0.0, le=5.0)
     stall_timeout_s: float = Field(1.0, gt=0.0, le=60.0)
     max_output_latency_s: float = Field(0.5, gt=0.0, le=10.0)
