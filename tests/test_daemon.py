@@ -29,6 +29,7 @@ import pytest
 import yaml
 
 from vispos.config import config_from_rig_json
+from vispos.records import StereoFrame
 from vispos.sources import RecordingSource, read_truth
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -358,3 +359,27 @@ def test_truth_bounds_are_meaningful(short_rec):
     """The position check above would catch a sign or axis error: the track is well off 0."""
     truth = read_truth(short_rec / "truth.csv")
     assert np.all(truth[:, 1] < -4.5)
+
+
+def test_right_only_frames_give_mono_right_fixes(short_rec):
+    """With the left camera down the daemon sends right-only frames: the pipeline makes
+    mono_right (and right-only multi) fixes of them and the filter fuses them."""
+    from vispos.config import load_config
+    from vispos.pipeline import Pipeline
+
+    cfg = load_config(short_rec / "rig.json")
+    pipe = Pipeline(cfg, None)
+    methods = set()
+    est = None
+    for f in RecordingSource(short_rec):
+        right_only = StereoFrame(f.index, f.t_right_s, None, f.t_right_s, f.right)
+        fixes = pipe.vision(right_only)
+        assert fixes is not None
+        methods |= {x.method for x in fixes}
+        est = pipe.fuse(right_only, fixes) or est
+    assert methods and methods <= {"mono_right", "multi"} and "mono_right" in methods
+    assert pipe.result.bad_frames == 0
+    assert est is not None and est.status == "ok"
+    truth = read_truth(short_rec / "truth.csv")
+    north = np.interp(est.t_s, truth[:, 0], truth[:, 1])
+    assert abs(est.p_ned_m[0] - north) < 0.3

@@ -304,3 +304,23 @@ def test_recording_attitude_follows_the_frame_schedule_and_loops():
     late = ScheduledAttitude(samples, 1000.0, 1.5, PlaybackClock(100.0, lambda: 0.0), loop=False)
     assert [a.t_s for a in late.until(104.2, history_s=0.3)] == [104.0]  # joins pass 2
     assert late.until(110.0) == []  # no loop: the stream ends with the recording
+
+
+def test_unreachable_stream_is_retried_with_backoff():
+    from vispos.capture import CaptureThread, VideoSource
+    from vispos.daemon_config import SourceConfig
+
+    events = []
+    stop = threading.Event()
+    src = VideoSource("right", SourceConfig(kind="url", location="rtsp://127.0.0.1:1/none"),
+                      PlaybackClock())
+    q, _ = _queues()
+    t = CaptureThread(src, q, stop, Backoff(0.05, 0.1), on_event=events.append)
+    t.start()
+    _until(lambda: t.attempts >= 3, n=1000)
+    assert t.state == "reconnecting"
+    stop.set()
+    t.join(5)
+    assert not t.is_alive() and t.state == "stopped" and t.frames == 0
+    assert "cannot open url rtsp://127.0.0.1:1/none" in t.last_error
+    assert len([e for e in events if "retrying with backoff" in e]) == 1  # logged once, not per try
