@@ -10,6 +10,7 @@ RSS growth (goal < 5 %) and the SIGTERM stop time (goal < 2 s).
 from __future__ import annotations
 
 import argparse
+import shutil
 import time
 
 from daemon_run import DaemonRun, counts, retimed, rss_mb, simulated_recording, workdir
@@ -23,6 +24,7 @@ def main() -> int:
     ap.add_argument("--scenario", default="short", help="simulated scenario (default short)")
     ap.add_argument("--vision-threads", type=int, default=1)
     ap.add_argument("--warmup-s", type=float, default=20.0)
+    ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, status)")
     args = ap.parse_args()
 
     work = workdir()
@@ -59,6 +61,8 @@ def main() -> int:
           f"(goal < 5 %)")
     rc, stop_s = run.stop()
     print(f"SIGTERM: rc {rc}, stopped in {stop_s:.2f} s (goal < 2 s)")
+    if not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
     return 0 if rc == 0 else 1
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 
 from daemon_run import DaemonRun, counts, retimed, simulated_recording, workdir
 
@@ -25,6 +26,7 @@ def main() -> int:
     ap.add_argument("--warmup-s", type=float, default=5.0)
     ap.add_argument("--vision-threads", type=int, default=1)
     ap.add_argument("--scenario", default="short")
+    ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, status)")
     args = ap.parse_args()
     work = workdir()
     rec = simulated_recording(work, args.scenario)
@@ -61,6 +63,8 @@ def main() -> int:
         best = rate
     print(f"highest sustained stereo rate: {best if best is not None else 'none'} fps "
           f"(seed camera acquires 8-9 fps)")
+    if not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
     return 0
 
 
