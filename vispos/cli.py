@@ -78,6 +78,8 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "vispos.markers_cmd",
     "vispos.check_cmd",
     "vispos.survey_cmd",
+    "vispos.daemon_cmd",
+    "vispos.status_cmd",
 )
 
 

@@ -6,6 +6,7 @@ own modules; this class wires them, counts what it skips and writes the logs.
 
 from __future__ import annotations
 
+import threading
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
@@ -109,6 +110,7 @@ class Pipeline:
         self._last_status: str | None = None
         self._skewed = False  # in a run of skewed pairs (one event per run, not per frame)
         self._recent_t: deque[float] = deque(maxlen=64)  # capture times of recent frames
+        self._admit_lock = threading.Lock()
         self._clock = FrameClock(cfg.checks.stamp_tolerance_periods if cfg.checks.enabled else 0.0)
 
     def run(self, frames: Iterable[StereoFrame], attitude: list[AttitudeSample] | None = None,
@@ -138,37 +140,52 @@ class Pipeline:
 
     def step(self, frame: StereoFrame) -> NavEstimate | None:
         """Process one frame; returns the estimate written for it (or None)."""
-        r = self.result
-        r.frames += 1
-        if self.attitude_source is not None:
-            for a in self.attitude_source(frame.t_s):
-                self._attitude(a)
-        error = frame.error or self._frame_problem(frame)
-        if error is None:
-            jump = self._clock.check(frame.index, frame.t_left_s)
-            t_fix = self._clock.expected_s(frame.index) if jump is not None else None
-            if jump is not None and self.cfg.checks.stamp_repair and t_fix is not None:
-                # a clock glitch: the frame counter says when it was captured
-                dt = t_fix - frame.t_left_s
-                frame = replace(frame, t_left_s=t_fix,
-                                t_right_s=None if frame.t_right_s is None else frame.t_right_s + dt)
-                r.restamped += 1
-                r.events.append(f"frame {frame.index}: {jump}: re-stamped {t_fix:.3f} s "
-                                f"from the frame counter")
-            elif jump is not None:
-                error = jump
-        if error is None and frame.t_left_s in self._recent_t:
-            # the same capture twice (a driver or recorder duplicating a frame): fusing it
-            # again would count the same measurement twice
-            error = f"duplicate timestamp: t {frame.t_left_s:.6f} s already processed"
-        if error is not None:
-            r.bad_frames += 1
-            reason = error.split(":")[0]
-            r.bad_frame_reasons[reason] = r.bad_frame_reasons.get(reason, 0) + 1
-            r.events.append(f"frame {frame.index} skipped: {error}")
+        admitted = self.admit(frame)
+        if admitted is None:
             return None
-        self._recent_t.append(frame.t_left_s)
-        obs_l = self.finder.detect(frame.left, frame.t_left_s, "left")
+        return self.fuse(admitted, self.vision(admitted))
+
+    def admit(self, frame: StereoFrame) -> StereoFrame | None:
+        """Frame-level checks, in capture order: the frame to process (re-stamped from the
+        frame counter after a clock glitch), or None for a bad frame (counted, with an
+        event): a read error, no image, a wrong image size or type, a non-finite or
+        duplicated timestamp. Thread-safe (a daemon calls it from its vision threads)."""
+        r = self.result
+        with self._admit_lock:
+            r.frames += 1
+            error = frame.error or self._frame_problem(frame)
+            if error is None:
+                jump = self._clock.check(frame.index, frame.t_left_s)
+                t_fix = self._clock.expected_s(frame.index) if jump is not None else None
+                if jump is not None and self.cfg.checks.stamp_repair and t_fix is not None:
+                    # a clock glitch: the frame counter says when it was captured
+                    dt = t_fix - frame.t_left_s
+                    frame = replace(frame, t_left_s=t_fix,
+                                    t_right_s=None if frame.t_right_s is None else frame.t_right_s + dt)
+                    r.restamped += 1
+                    r.events.append(f"frame {frame.index}: {jump}: re-stamped {t_fix:.3f} s "
+                                    f"from the frame counter")
+                elif jump is not None:
+                    error = jump
+            if error is None and frame.t_left_s in self._recent_t:
+                # the same capture twice (a driver or recorder duplicating a frame): fusing
+                # it again would count the same measurement twice
+                error = f"duplicate timestamp: t {frame.t_left_s:.6f} s already processed"
+            if error is not None:
+                r.bad_frames += 1
+                reason = error.split(":")[0]
+                r.bad_frame_reasons[reason] = r.bad_frame_reasons.get(reason, 0) + 1
+                r.events.append(f"frame {frame.index} skipped: {error}")
+                return None
+            self._recent_t.append(frame.t_left_s)
+        return frame
+
+    def vision(self, frame: StereoFrame) -> list[Fix]:
+        """Detection and fixes of one admitted frame (no filter state: a daemon runs it in
+        threads of its own). A frame with only a right image (left camera down) gives
+        mono_right fixes."""
+        r = self.result
+        obs_l = [] if frame.left is None else self.finder.detect(frame.left, frame.t_left_s, "left")
         obs_r = []
         t_right = None
         if frame.right is not None and self.rig.right is not None and frame.t_right_s is not None:
@@ -179,6 +196,14 @@ class Pipeline:
         if unpaired is not None and not self._skewed:
             r.events.append(f"frame {frame.index}: {unpaired} (mono fixes only)")
         self._skewed = unpaired is not None
+        return fixes
+
+    def fuse(self, frame: StereoFrame, fixes: list[Fix]) -> NavEstimate | None:
+        """Filter, logs and outputs for the fixes :meth:`vision` made of ``frame``."""
+        r = self.result
+        if self.attitude_source is not None:
+            for a in self.attitude_source(frame.t_s):
+                self._attitude(a)
         gates, est = [], None
         if self.filter is not None:
             gates, est = self.filter.process_frame(frame.t_s, fixes)
@@ -213,10 +238,10 @@ class Pipeline:
         """Why a frame's images cannot be used (wrong size, type or layout), or None."""
         if not np.isfinite(frame.t_left_s):
             return "bad timestamp: non-finite left capture time"
+        if frame.left is None and frame.right is None:
+            return "no image"
         for name, img, cam in (("left", frame.left, self.rig.left), ("right", frame.right, self.rig.right)):
             if img is None:
-                if name == "left":
-                    return "no left image"
                 continue
             if cam is None:
                 continue

@@ -1,0 +1,72 @@
+"""Highest sustained 1280x1024 stereo rate of `vispos daemon` on this machine.
+
+    python bench/throughput.py [--rates 5,8,10,12,15,20] [--seconds 20] [--vision-threads 1]
+
+For each camera rate (ascending) the simulated recording is re-timed to it and played
+live, looping; a rate is *sustained* when at most 2 % of the stereo captures are lost
+(not processed as stereo pairs: skipped late, queue or vision overload, unpaired)
+and at most 2 % of the estimates are withheld as stale
+(older than daemon.max_output_latency_s). Stops at the first rate that is not. Prints per rate:
+processed fps, losses, latency median/p99, and the highest sustained rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+
+from daemon_run import DaemonRun, counts, retimed, simulated_recording, workdir
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rates", default="5,8,10,12,15,20", help="camera rates to try (fps)")
+    ap.add_argument("--seconds", type=float, default=20.0, help="measured seconds per rate")
+    ap.add_argument("--warmup-s", type=float, default=5.0)
+    ap.add_argument("--vision-threads", type=int, default=1)
+    ap.add_argument("--scenario", default="short")
+    ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, status)")
+    args = ap.parse_args()
+    work = workdir()
+    rec = simulated_recording(work, args.scenario)
+    print(f"throughput: 1280x1024 stereo, {os.cpu_count()} cores (load average "
+          f"{os.getloadavg()[0]:.1f}), vision threads {args.vision_threads}, "
+          f"{args.seconds:g} s per rate")
+    print(f"{'camera fps':>10}{'processed':>11}{'lost %':>8}{'stale':>7}"
+          f"{'lat med ms':>11}{'lat p99 ms':>11}{'vision ms':>10}  sustained")
+    best = None
+    for rate in (float(r) for r in args.rates.split(",")):
+        wd = work / f"r{rate:g}"
+        wd.mkdir()
+        run = DaemonRun(retimed(rec, rate, work), wd, args.vision_threads)
+        run.wait_ready()
+        run.sleep(args.warmup_s)
+        s0 = run.status()
+        run.sleep(args.seconds)
+        s1 = run.status()
+        run.stop()
+        c0, c1 = counts(s0), counts(s1)
+        d = {k: c1[k] - c0[k] for k in c0}
+        span = s1["updated_unix_s"] - s0["updated_unix_s"]
+        offered = span * rate
+        lost_pct = max(0.0, 100.0 * (1.0 - d["stereo"] / offered))
+        lat = s1["latency_s"]["capture_to_message"]
+        stale_pct = 100.0 * d["stale"] / max(1, d["estimates"])
+        ok = lost_pct <= 2.0 and stale_pct <= 2.0
+        print(f"{rate:>10g}{d['stereo'] / span:>11.2f}{lost_pct:>8.2f}{d['stale']:>7}"
+              f"{1000 * (lat['median'] or 0):>11.0f}{1000 * (lat['p99'] or 0):>11.0f}"
+              f"{1000 * (s1['stages_s']['vision']['median'] or 0):>10.0f}  {'yes' if ok else 'no'}",
+              flush=True)
+        if not ok:
+            break
+        best = rate
+    print(f"highest sustained stereo rate: {best if best is not None else 'none'} fps "
+          f"(seed camera acquires 8-9 fps)")
+    if not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
