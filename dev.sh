@@ -92,7 +92,7 @@ case "$cmd" in
         setup_python
         setup_decoders
         setup_postgres
-        "$VENV/bin/ruff" check vispos filters bridges tests bench
+        "$VENV/bin/ruff" check vispos filters bridges tests bench tools
         exec "$VENV/bin/python" -m pytest "$@"
         ;;
     setup)
