@@ -225,6 +225,62 @@ def test_skewed_recording_frames_csv_has_true_capture_times(tmp_path):
     assert len(frames) == 4 and np.array_equal(frames[2].left, frames[3].left)
 
 
+# ------------------------------------------------------------------ the scoring rules
+def _fix(err_body_m, sigma_m, t_s=1000.0, method="stereo", marker_id=1):
+    """A per-marker fix of the seed rig's marker 1 seen from the body at rest at (-5, 0, 0),
+    level, heading north, off by ``err_body_m`` (body frame), with covariance sigma^2 I."""
+    rig = _seed_rig()
+    m_body = rig.markers[marker_id].center_ned_m - np.array([-5.0, 0.0, 0.0])
+    from vispos.records import Fix
+
+    return Fix(t_s, marker_id, method, m_body + np.asarray(err_body_m, float),
+               sigma_m**2 * np.eye(3), None, None, None, None, 5.0, 0.1)
+
+
+_TRUTH_AT_REST = np.array([[999.0, -5.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                           [1010.0, -5.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+
+
+def test_bad_fix_rule_needs_both_5_sigma_and_10_cm():
+    from vispos.simulator.faults import fix_error, is_bad
+
+    rig, truth = _seed_rig(), Truth(_TRUTH_AT_REST)
+    assert is_bad(fix_error(rig, truth, _fix([0.3, 0.0, 0.0], 0.01)))       # 30 sigma, 30 cm
+    assert not is_bad(fix_error(rig, truth, _fix([0.3, 0.0, 0.0], 0.1)))    # 3 sigma: honest
+    assert not is_bad(fix_error(rig, truth, _fix([0.05, 0.0, 0.0], 0.001)))  # 50 sigma, 5 cm
+    e, d, nees = fix_error(rig, truth, _fix([0.0, 0.3, 0.0], 0.1))
+    assert e == pytest.approx(0.3) and d == pytest.approx(3.0) and nees == pytest.approx(9.0)
+
+
+def test_gate_records_are_matched_one_to_one():
+    from vispos.records import GateRecord
+
+    a, b = _fix([0, 0, 0], 0.01), _fix([0.5, 0, 0], 0.01)  # same time, id, method (a phantom)
+    g = GateRecord(1000.0, 1, "stereo", False, 99.0, 20.0, "NIS 99 > gate 20")
+    assert match_gates([a, b], [g]) == [g, None]
+
+
+def test_availability_counts_captures_not_deliveries():
+    from vispos.simulator.faults import FrameTruth, PipelineOutcome, SceneRun
+    from vispos.simulator.timing import FrameSpec
+
+    def est(status):
+        from vispos.records import NavEstimate
+
+        return NavEstimate(1000.0, np.array([-5.0, 0, 0]), np.zeros(3), 0, 0, 0, np.eye(3) * 1e-4,
+                           1e-4, np.eye(6) * 1e-4, status, 0)
+
+    specs = [FrameSpec(i, 1000 + 0.2 * i, None, 1000 + 0.2 * i, None) for i in (0, 1, 1, 2, 3)]
+    seen = [{1}, {1}, {1}, {1}, set()]
+    run = SceneRun("x", load_scenario("fault_phantom_short"), [], _TRUTH_AT_REST, [],
+                   [FrameTruth(s, (v,)) for s, v in zip(specs, seen, strict=True)], [],
+                   load_config(builtin_config_path("thesis")))
+    # frame 1 delivered twice: ok once; frame 2 not ok; frame 3 sees nothing (not counted)
+    out = PipelineOutcome([], [], [], [est("ok"), None, est("ok"), est("coasting"), None])
+    s = score(run, out)
+    assert s.frames_in_view == 3 and s.availability == pytest.approx(2 / 3)
+
+
 # ------------------------------------------------------------ faults really present
 def test_phantom_id_is_seen_at_two_places(scene):
     run = scene("fault_phantom")

@@ -29,7 +29,8 @@ Other figures:
   is in view of a camera (truth pose, fully inside the image, facing the
   camera, at least the detector's minimum size, not behind an occluder), the
   share whose filter output (the one the pipeline produced for that frame)
-  has status ``ok``.
+  has status ``ok``. Frames are captures (frame indices): a frame delivered
+  twice counts once, available if either delivery gave an ``ok`` output.
 * *filtered* outputs (status ``ok``): horizontal error against truth; those
   more than 50 cm off, and of those the ones outside their own 99.9 % ellipse
   (horizontal NEES > :data:`CHI2_2DOF_999`); mean horizontal NEES.
@@ -348,11 +349,15 @@ def score(run: SceneRun, out: PipelineOutcome, cfg=None) -> SceneScore:
         if err > OFF_M:
             off += 1
             unexplained += nees > CHI2_2DOF_999
-    n_view = n_ok = 0
+    # per capture (frame index): a duplicated delivery is the same frame, not one more
+    view: dict[int, bool] = {}
+    ok_frame: dict[int, bool] = {}
     for ft, est in zip(run.frame_truth, out.per_frame, strict=False):
-        if ft.any_marker:
-            n_view += 1
-            n_ok += est is not None and est.status == "ok"
+        i = ft.spec.index
+        view[i] = view.get(i, False) or ft.any_marker
+        ok_frame[i] = ok_frame.get(i, False) or (est is not None and est.status == "ok")
+    n_view = sum(view.values())
+    n_ok = sum(ok_frame[i] for i, v in view.items() if v)
     recovery = None
     if run.teleport_times_s:
         recovery = recovery_time_s(run, out, run.teleport_times_s[0])
