@@ -488,8 +488,9 @@ def test_every_raw_fix_updated_the_filter_or_has_a_gate_record(name):
 @pytest.mark.parametrize("name", FAULT_SCENES)
 def test_covariance_honesty_nees(name):
     s = score(_run(name), _outcome(name))
-    assert 1.0 <= s.nees_filtered <= 4.0, f"{name}: filtered NEES {s.nees_filtered:.2f}"
-    assert 1.0 <= s.nees_raw <= 4.0, f"{name}: raw NEES {s.nees_raw:.2f}"
+    problems = [f"{what} NEES {v:.2f}" for what, v in (("filtered", s.nees_filtered), ("raw", s.nees_raw))
+                if not 1.0 <= v <= 4.0]
+    assert problems == [], f"{name}: " + ", ".join(problems) + " (want [1, 4] = [0.5, 2] x 2 dof)"
 
 
 def test_unaided_unknown_heading_also_meets_the_targets():
