@@ -412,26 +412,31 @@ class NavFilter:
         return None
 
     def _resolve_by_attitude(self, f: Fix) -> Fix | None:
-        """An unambiguous multi fix as it is; an ambiguous one (two pose minima, the planar
-        flip) resolved by the autopilot's roll and pitch, with the compass yaw as a weak
-        vote (sigma ``compass_sigma_rad`` plus 5 degrees); None when no attitude decides."""
-        if not f.extra.get("ambiguous"):
-            return f
+        """A multi fix fit to start from, checked against the autopilot's attitude when there
+        is one: roll and pitch, with the compass yaw as a weak vote (sigma
+        ``compass_sigma_rad`` plus 5 degrees). An ambiguous fix (two pose minima, the planar
+        flip) is resolved by it; a fix (or both minima) that disagrees with it is refused.
+        Without attitude an unambiguous fix is taken as it is, an ambiguous one refused."""
         a = self.last_attitude
         if a is None or not self.cfg.use_attitude:
-            return None
-        alt = _alternative(f)
-        s_tilt2 = self.cfg.attitude_tilt_sigma_rad ** 2 + f.cov_pose[3, 3] + f.cov_pose[4, 4]
-        s_yaw2 = (self.cfg.compass_sigma_rad + np.deg2rad(5.0)) ** 2 + f.cov_pose[5, 5]
+            return None if f.extra.get("ambiguous") else f
+        s_tilt2 = self.cfg.attitude_tilt_sigma_rad ** 2
+        s_yaw2 = (self.cfg.compass_sigma_rad + np.deg2rad(5.0)) ** 2
 
         def d2(g: Fix) -> float:
             e = wrap_angle(np.asarray(g.rpy_rad) - np.array([a.roll_rad, a.pitch_rad, a.yaw_rad]))
-            return float((e[0] ** 2 + e[1] ** 2) / s_tilt2 + e[2] ** 2 / s_yaw2)
+            return float(e[0] ** 2 / (s_tilt2 + g.cov_pose[3, 3]) + e[1] ** 2 / (s_tilt2 + g.cov_pose[4, 4])
+                         + e[2] ** 2 / (s_yaw2 + g.cov_pose[5, 5]))
 
-        d_main, d_alt = d2(f), d2(alt)
-        if abs(d_main - d_alt) < MULTI_DECIDE_D2:
-            return None
-        return f if d_main < d_alt else alt
+        limit = chi2_threshold(3, self.cfg.gate_probability)
+        cands = [f, _alternative(f)] if f.extra.get("ambiguous") else [f]
+        scored = sorted((d2(g), k, g) for k, g in enumerate(cands))
+        best_d2, _, best = scored[0]
+        if best_d2 > limit:
+            return None  # neither pose agrees with the autopilot
+        if len(scored) > 1 and scored[1][0] - best_d2 < MULTI_DECIDE_D2:
+            return None  # the attitude does not tell the flip apart
+        return best
 
     def _resolve_by_prediction(self, f: Fix, x: np.ndarray, P: np.ndarray) -> Fix:
         """An ambiguous multi fix: the pose minimum that fits the filter's prediction."""

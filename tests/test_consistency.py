@@ -342,3 +342,24 @@ def test_pipeline_restamps_a_clock_glitch_from_the_frame_counter(tmp_path):
     cfg_skip = cfg.model_copy(update={"checks": cfg.checks.model_copy(update={"stamp_repair": False})})
     res = Pipeline(cfg_skip, tmp_path / "skip").run(frames)
     assert res.bad_frames == 1 and res.bad_frame_reasons == {"timestamp jump": 1}
+
+
+def test_multi_pose_that_disagrees_with_the_autopilot_never_starts_the_filter():
+    """A blurred first frame gives a multi pose 12 degrees off in pitch with a small claimed
+    sigma: the autopilot's roll/pitch refuse it; a consistent one is taken."""
+    from vispos.records import AttitudeSample
+
+    markers = {1: np.array([0.0, -0.4, -1.0]), 2: np.array([0.0, 0.4, -1.0])}
+    C = np.diag([0.02 ** 2] * 3 + [0.003 ** 2] * 3)
+
+    def multi(t, rpy):
+        return Fix(t, (1, 2), "multi", None, None, np.array([-6.0, 0.0, 0.0]), C[:3, :3], rpy[2],
+                   float(C[5, 5]), 6.0, 0.2, rpy_rad=np.array(rpy, float), cov_pose=C,
+                   extra={"cameras": ["left", "right"]})
+
+    filt = NavFilter(markers, FilterConfig())
+    filt.process_attitude(AttitudeSample(0.0, -0.05, -0.035, 0.03, 0.0, 0.0, 0.0))
+    gates, est = filt.process_frame(0.01, [multi(0.01, [-0.05, -0.25, 0.0])])
+    assert est is None and gates[0].reason == "waiting for initialisation"
+    gates, est = filt.process_frame(0.2, [multi(0.2, [-0.05, -0.036, 0.01])])
+    assert est is not None and gates[0].accepted
