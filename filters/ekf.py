@@ -329,10 +329,16 @@ class NavFilter:
                 used |= cov
                 batch.append((f, g))
             if batch:
-                if self.t_last_accept is not None and t_g - self.t_last_accept > 2.0 * self.cfg.coast_after_s:
-                    # re-acquired after a long coast: the prior is stale (a stall, a teleport), so
-                    # confirm again over INIT_MIN_FIXES capture times before vouching "ok"
+                gap = None if self.t_last_accept is None else t_g - self.t_last_accept
+                if gap is not None and gap > 2.0 * self.cfg.coast_after_s:
+                    # re-acquired after a long coast: the prior is stale (a stall, a teleport),
+                    # so confirm again over INIT_MIN_FIXES capture times before vouching "ok",
+                    # and tell the autopilot the track restarts (reset_counter + 1): the new
+                    # position need not continue the old one
                     self.accepted_since_init = 0
+                    self.n_inits += 1
+                    self.events.append(f"t={t_g:.2f} s: re-acquired after {gap:.2f} s without an "
+                                       f"accepted fix (reset_counter {self.reset_counter})")
                 self._adapt_noise(batch)
                 self._batch_update([f for f, _ in batch])
                 self.t_last_accept = t_g

@@ -306,3 +306,18 @@ def test_adaptive_noise_scales_up_only_when_the_fused_fixes_say_so():
     assert scale_after(1.0) < 1.5
     assert scale_after(3.0) > 3.0
     assert scale_after(3.0, adaptive=False) == 1.0
+
+
+def test_reacquisition_after_a_long_coast_restarts_the_track():
+    """1.6 s without fixes (longer than 2 x coast_after_s, shorter than lost_after_s): the
+    first fixes after it are fused, but the track restarts: reset_counter + 1, an event,
+    and status init until confirmed again."""
+    rng = np.random.default_rng(9)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng)])
+    assert f.reset_counter == 0
+    gates, est = f.process_frame(4.6, [multi_fix(4.6, rng)])
+    assert gates[0].accepted and est.reset_counter == 1 and est.status == "init"
+    assert any("re-acquired after 1.8" in e and "reset_counter 1" in e for e in f.events)
+    res = run(f, [4.8, 5.0], lambda t: [multi_fix(t, rng)])
+    assert res[-1][2].status == "ok" and res[-1][2].reset_counter == 1
