@@ -195,7 +195,7 @@ def _cmd_run(args) -> int:
         scenario = load_scenario(args.scenario or DEFAULT_SCENARIO)
         cfg = load_config(args.config) if args.config else scenario.load_rig_config()
         sim = simulated_frames(scenario, workers=args.workers)
-        frames, total, name = sim, scenario.n_frames, Path(str(args.scenario or DEFAULT_SCENARIO)).stem
+        frames, total, name = sim, len(sim), Path(str(args.scenario or DEFAULT_SCENARIO)).stem
         truth_rows = sim.truth_rows()
         attitude = sim.attitude_samples()
 
