@@ -69,11 +69,11 @@ def _parser() -> argparse.ArgumentParser:
 # function ``handler(args) -> int`` (exit status). Keep one name per line.
 _COMMAND_MODULES: tuple[str, ...] = (
     "vispos.bridges.mavlink_key",
-    "vispos.cmd_process",
-    "vispos.cmd_replay",
-    "vispos.cmd_metrics",
-    "vispos.cmd_report",
-    "vispos.cmd_tune",
+    "vispos.process_cmd",
+    "vispos.replay_cmd",
+    "vispos.metrics_cmd",
+    "vispos.report_cmd",
+    "vispos.tune_cmd",
     "vispos.calibrate_cmd",
     "vispos.markers_cmd",
     "vispos.check_cmd",

@@ -26,7 +26,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from vispos.cmd_metrics import load_inputs
+    from vispos.metrics_cmd import load_inputs
     from vispos.report import PLOTS, make_report
 
     _, rig, truth, filt, fixlog = load_inputs(args)
