@@ -3,6 +3,10 @@
     vispos run [--config FILE] [--recording DIR | --scenario NAME|FILE] [--out DIR]
     vispos simulate [--scenario NAME|FILE] OUT_DIR
 
+The other commands (process, replay, metrics, report, tune, calibrate, markers,
+check, survey, daemon, status, mavlink-key) live in their own ``*_cmd`` modules,
+listed in ``_COMMAND_MODULES``; ``vispos --help`` lists them all.
+
 Errors the user can fix (bad config, bad recording, bad scenario) are printed
 as one line ``vispos: error: ...`` with exit status 2, never a traceback.
 """
