@@ -495,7 +495,14 @@ class FixMaker:
             return np.concatenate(out) / sigmas
 
         sols = []
+        tried: list[np.ndarray] = []
         for x0 in starts:
+            # a start next to one already solved from (or a minimum found) converges to
+            # the same minimum: skip the solve
+            if any(np.abs(wrap_angle(x0[3:] - y[3:])).max() < np.deg2rad(2.0)
+                   and np.linalg.norm(x0[:3] - y[:3]) < 0.1 for y in tried + [t[1] for t in sols]):
+                continue
+            tried.append(x0)
             x, J, r = _levenberg_marquardt(residual, x0)
             if x is not None:
                 sols.append((float(r @ r), x, J, r))
@@ -623,15 +630,17 @@ def _levenberg_marquardt(residual, x0: np.ndarray, iters: int = 20):
     cost = r @ r
     steps = np.array([1e-6] * 3 + [1e-7] * 3)
 
-    def jac(x):
+    def jac(x, r0):
+        # forward differences (half the residual evaluations of central ones; the steps
+        # are small against the curvature, so the covariance is unchanged to ~1e-6)
         cols = []
         for k in range(len(x)):
             d = np.zeros_like(x)
             d[k] = steps[k]
-            cols.append((residual(x + d) - residual(x - d)) / (2 * steps[k]))
+            cols.append((residual(x + d) - r0) / steps[k])
         return np.column_stack(cols)
 
-    J = jac(x)
+    J = jac(x, r)
     for _ in range(iters):
         A = J.T @ J
         g = J.T @ r
@@ -645,7 +654,7 @@ def _levenberg_marquardt(residual, x0: np.ndarray, iters: int = 20):
         if cn < cost:
             x, r, cost = xn, rn, cn
             lam = max(lam / 10, 1e-9)
-            J = jac(x)
+            J = jac(x, r)
             if np.abs(dx).max() < 1e-9:
                 break
         else:
