@@ -125,6 +125,7 @@ def _mavlink_receiver(port: int) -> Collector:
         return m
 
     c = Collector(recv)
+    c.conn = conn  # to answer as the autopilot (udpin replies to the daemon's address)
     c.start()
     return c
 
@@ -187,6 +188,14 @@ def test_daemon_video_files_mavlink_camera_loss_and_sigterm(tmp_path, short_rec,
         def vpe():
             return [m for _, m in mav.items if m.get_type() == "VISION_POSITION_ESTIMATE"]
         _wait(lambda: len(vpe()) >= 5, 30, "5 VISION_POSITION_ESTIMATE", proc, out)
+        # the autopilot (system 1) answers with ATTITUDE: the daemon feeds it to the filter
+        mav.conn.mav.srcSystem, mav.conn.mav.srcComponent = 1, 1
+        for k in range(10):
+            mav.conn.mav.attitude_send(1000 + 50 * k, 0.01, -0.01, 0.02, 0.0, 0.0, 0.0)
+            time.sleep(0.05)
+        st = _wait(lambda: (lambda s: s if s and s["attitude"]["samples"] >= 5 else None)(
+            _status(status_file)), 20, "link ATTITUDE fused", proc, out)
+        assert st["attitude"]["source"] == "mavlink ATTITUDE"
         # positions where the simulated vessel was (truth.csv, independent of the daemon)
         truth = read_truth(short_rec / "truth.csv")
         for m in vpe():
@@ -241,7 +250,10 @@ def test_daemon_video_files_mavlink_camera_loss_and_sigterm(tmp_path, short_rec,
     logs = tmp_path / "logs"
     final = _status(status_file)
     assert final["state"] == "stopped"
-    fixes = _jsonl(logs / "fixes.jsonl")
+    lines = _jsonl(logs / "fixes.jsonl")
+    fixes = [x for x in lines if "method" in x]  # not the attitude / frame lines
+    # the link's ATTITUDE and one frame line per processed frame are logged (replayable)
+    assert any("attitude" in x for x in lines) and any("frame" in x for x in lines)
     nav = _jsonl(logs / "filtered.jsonl")
     estimates = [r for r in nav if "gate" not in r]
     assert len(estimates) == final["filter"]["estimates"] > 0  # all flushed

@@ -47,7 +47,7 @@ from vispos.daemon_config import DaemonConfig
 from vispos.daemon_logs import FrameRecorder, RotatingJsonl, event_logger
 from vispos.errors import VisposError
 from vispos.health import Rolling, write_status
-from vispos.logs import attitude_to_dict, estimate_to_dict, fix_to_dict, gate_to_dict
+from vispos.logs import attitude_to_dict, estimate_to_dict, fix_to_dict, frame_to_dict, gate_to_dict
 from vispos.pairing import Pair, pair_ready
 from vispos.sdnotify import Notifier
 
@@ -126,6 +126,7 @@ class Daemon:
         self.attitude = (recording_attitude(d.sources.left, clock)
                          if d.sources.left.kind == "recording" else None)
         self.attitude_samples = 0
+        self.attitude_source = "recording attitude.csv" if self.attitude is not None else None
 
         # pair -> vision
         self.vcond = threading.Condition()
@@ -277,12 +278,24 @@ class Daemon:
             self.frame_counts[kind] += 1
             att_lines = []
             if self.attitude is not None:
-                for a in self.attitude.until(frame.t_s, self.cfg.filter.history_s / 2):
-                    pipe.filter.process_attitude(a)
-                    att_lines.append(attitude_to_dict(a))
-                self.attitude_samples += len(att_lines)
+                samples = list(self.attitude.until(frame.t_s, self.cfg.filter.history_s / 2))
+            else:
+                # live: the autopilot's ATTITUDE from the MAVLink link, already on the capture
+                # clock (the bridge maps its boot time through TIMESYNC / SYSTEM_TIME)
+                samples = [a for bridge, _, _ in self.outputs
+                           if self.cfg.filter.use_attitude and hasattr(bridge, "attitude_samples")
+                           for a in bridge.attitude_samples(frame.t_s)]
+                if samples:
+                    self.attitude_source = "mavlink ATTITUDE"
+            for a in samples:
+                pipe.filter.process_attitude(a)
+                att_lines.append(attitude_to_dict(a))
+            self.attitude_samples += len(att_lines)
             est = pipe.fuse(frame, fixes)
-            fix_lines = att_lines + [fix_to_dict(f) for f in r.fixes]
+            # as vispos run writes it: attitude, the frame's fixes, then its frame line, so
+            # `vispos replay` reproduces the daemon's filtered log
+            fix_lines = att_lines + [fix_to_dict(f) for f in r.fixes] + [
+                frame_to_dict(frame.t_s, frame.index, len(r.fixes))]
             nav_lines = [gate_to_dict(g) for g in r.gates]
             if any(g.accepted for g in r.gates):
                 self.last_accepted_fix_s = max(g.t_s for g in r.gates if g.accepted)
@@ -434,8 +447,7 @@ class Daemon:
                        "estimates": self.estimates, "last_accepted_fix_age_s": last_fix_age,
                        "p_ned_m": None if est is None else [float(v) for v in est.p_ned_m]},
             "outputs": outs,
-            "attitude": {"source": ("recording attitude.csv" if self.attitude is not None
-                                    else None), "samples": self.attitude_samples},
+            "attitude": {"source": self.attitude_source, "samples": self.attitude_samples},
             "latency_s": {"capture_to_message": self.latency.summary()},
             "stages_s": {k: v.summary() for k, v in self.stages.items()},
             "recording": self._recording_status(),
