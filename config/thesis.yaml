@@ -219,6 +219,9 @@ daemon:                            # `vispos daemon` only (the vessel service; `
                                    #   file:      location = video file, played in real time at its frame rate
                                    #   recording: location = FORMATS recording directory (frames.csv; this
                                    #              camera plays its column), at its own timestamps
+                                   #   genicam:   GenICam/GigE camera (pip install 'vispos[genicam]');
+                                   #              location = serial number or "first"; capture times
+                                   #              from the camera's clock (vispos/genicam.py)
       location: 0                  # prefer a stable path such as /dev/v4l/by-id/usb-...-video-index0
                                    # (indices can change between boots)
       loop: false                  # default false; file/recording: start again at the end (else the
@@ -229,6 +232,10 @@ daemon:                            # `vispos daemon` only (the vessel service; `
                                    # stream timestamps), falling back to arrival when unusable (counted);
                                    # arrival: the time the frame reached us. Files/recordings: their schedule
       queue_frames: 4              # default 4; frames waiting for pairing; when full the oldest is dropped
+      cti: null                    # default null; genicam: GenTL producer .cti file (null: $GENICAM_GENTL64_PATH)
+      trigger: free                # default free; genicam: free (free-running at fps) | hardware (exposure
+                                   # starts on a pulse: both cameras of a triggered pair share the instant)
+      trigger_line: Line0          # default Line0; genicam with trigger hardware: the input line
     right:                         # omit for a mono rig; same keys as left
       kind: device
       location: 1

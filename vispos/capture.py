@@ -447,6 +447,10 @@ def make_source(name: str, cfg: SourceConfig, clock: PlaybackClock,
     """The source for ``daemon.sources.<name>``; ConfigError where this OpenCV cannot."""
     if cfg.kind == "recording":
         return RecordingSide(name, cfg, clock, size_px)
+    if cfg.kind == "genicam":
+        from vispos.genicam import GenICamSource
+
+        return GenICamSource(name, cfg, clock, size_px)
     if cfg.kind == "gstreamer" and not _has_backend(cv2.CAP_GSTREAMER):
         raise ConfigError(f"daemon.sources.{name}.kind: gstreamer, but this OpenCV "
                           f"({cv2.__version__}) was built without GStreamer; use an OpenCV "

@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from vispos.errors import ConfigError
 
-SOURCE_KINDS = ("device", "gstreamer", "url", "file", "recording")
+SOURCE_KINDS = ("device", "gstreamer", "url", "file", "recording", "genicam")
 URL_SCHEMES = ("rtsp://", "rtsps://", "http://", "https://")
 
 
@@ -35,6 +35,11 @@ class SourceConfig(_Model):
     fourcc: str | None = Field(None, pattern=r"^[A-Za-z0-9 ]{4}$")
     timestamps: Literal["driver", "arrival"] = "driver"
     queue_frames: int = Field(4, ge=1, le=64)
+    # genicam only: the GenTL producer file (default $GENICAM_GENTL64_PATH), the trigger
+    # (free-running, or hardware: exposure starts on a pulse at trigger_line)
+    cti: str | None = None
+    trigger: Literal["free", "hardware"] = "free"
+    trigger_line: str = "Line0"
 
     @model_validator(mode="after")
     def _location_fits_kind(self) -> SourceConfig:
@@ -55,6 +60,8 @@ class SourceConfig(_Model):
                              f", got {loc!r}")
         elif self.kind == "gstreamer" and "appsink" not in loc:
             raise ValueError("location: a GStreamer pipeline must end in appsink")
+        if self.kind != "genicam" and (self.cti is not None or self.trigger != "free"):
+            raise ValueError(f"cti, trigger: only for kind genicam, not {self.kind}")
         if self.loop and self.kind not in ("file", "recording"):
             raise ValueError(f"loop: only for kind file or recording, not {self.kind}")
         return self
