@@ -288,11 +288,18 @@ def test_phantom_copy_in_the_same_image_is_resolved_by_the_map(thesis_dict):
     (multi,) = [f for f in fixes if f.method == "multi"]
     assert np.linalg.norm(multi.p_ned_m[:2] - p[:2]) < 0.1
     assert fm.stats.duplicates_resolved == 2 and fm.stats.duplicates_dropped == 2
-    assert len([f for f in fixes if f.marker_id == 1]) == 3  # stereo + two monos of the real copy
+    used = [f for f in fixes if f.marker_id == 1 and "check_failed" not in f.extra]
+    assert len(used) == 3  # stereo + two monos of the real copy
+    # the phantom copies are logged as mono fixes that failed, with the reason
+    ph = [f for f in fixes if f.marker_id == 1 and "check_failed" in f.extra]
+    assert sorted(f.method for f in ph) == ["mono_left", "mono_right"]
+    assert all(f.extra["check_failed"].startswith("duplicate: id 1 seen 2 times") for f in ph)
+    assert all(np.linalg.norm(f.p_ned_m[:2] - p[:2]) > 1.0 for f in ph)  # they are the phantom
     # with no other marker in view, neither copy is trusted
     fm2 = FixMaker(rig, FixSettings())
     only1 = {cam: [o for o in obs[cam] if o.marker_id == 1] for cam in obs}
-    assert fm2.frame_fixes(only1["left"], only1["right"], 0.0, 0.0) == []
+    out = fm2.frame_fixes(only1["left"], only1["right"], 0.0, 0.0)
+    assert len(out) == 4 and all("no other marker in view" in f.extra["check_failed"] for f in out)
 
 
 def test_frame_clock_flags_jumps_not_drops_or_swaps():

@@ -103,16 +103,18 @@ class FixMaker:
     def frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
                     t_left_s: float, t_right_s: float | None,
                     frame_index: int | None = None) -> list[Fix]:
-        """All fixes of one frame: multi (if >= 2 markers), stereo, mono, in that order.
+        """All fixes of one frame: dropped duplicate copies, multi (if >= 2 markers), stereo,
+        mono, in that order.
 
         Fixes that fail a consistency check (vispos/consistency.py) are returned too,
         with the reason in ``extra["check_failed"]``: they are logged, never fused.
         """
         c = self.checks
+        dropped: list[Fix] = []  # phantom / decoy copies, logged with their reason
         if self.rig.left is not None:
-            obs_left = self._resolve_duplicates(self.rig.left, obs_left)
+            obs_left = self._resolve_duplicates(self.rig.left, obs_left, frame_index, dropped)
         if self.rig.right is not None:
-            obs_right = self._resolve_duplicates(self.rig.right, obs_right)
+            obs_right = self._resolve_duplicates(self.rig.right, obs_right, frame_index, dropped)
         skew = None if t_right_s is None else float(t_right_s - t_left_s)
         paired = skew is not None and abs(skew) <= self.s.max_skew_s
         unpaired_reason = None
@@ -193,14 +195,19 @@ class FixMaker:
                 f.extra["check_failed"] = failed[i]
         for k, why in multi_failed.items():
             multis[k].extra["check_failed"] = why
-        return multis + per_marker
+        # the dropped copies first: the filter writes check records before the others, so a
+        # copy and the kept fix of the same id keep their order in both logs
+        return dropped + multis + per_marker
 
     # -- duplicate ids: phantoms and decoys -------------------------------------------
-    def _resolve_duplicates(self, cam: CameraGeometry, obs: list[MarkerObservation]
+    def _resolve_duplicates(self, cam: CameraGeometry, obs: list[MarkerObservation],
+                            frame_index: int | None, dropped: list[Fix]
                             ) -> list[MarkerObservation]:
         """Of several copies of one id in an image keep the one whose position fits the map
         with the other markers in view (the ``map`` check); keep none when no copy or more
-        than one fits, or when no other marker is in view to tell them apart."""
+        than one fits, or when no other marker is in view to tell them apart. The mono fix
+        of every copy not kept goes to ``dropped`` with ``check_failed = "duplicate: ..."``
+        (logged, never fused)."""
         dup = [o for o in obs if o.duplicate]
         if not dup:
             return obs
@@ -213,21 +220,31 @@ class FixMaker:
         centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
         for mid in sorted({o.marker_id for o in dup}):
             copies = [o for o in dup if o.marker_id == mid]
-            fits = []
+            fits, fixes = [], []
             for o in copies:
-                f = self.mono_fix(cam, o, None)
+                f = self.mono_fix(cam, o, frame_index)
+                fixes.append(f)
                 if f is None or f.reproj_px > self.checks.max_reproj_px or not ref:
                     continue
                 failed, conflict = check_map({**ref, mid: (f.p_marker_body_m, f.cov_body_m2)},
                                              centres, self.checks)
                 if mid not in failed and mid not in conflict:
                     fits.append(o)
-            if len(fits) == 1:
-                keep.append(replace(fits[0], duplicate=False))
+            kept = fits[0] if len(fits) == 1 else None
+            if kept is not None:
+                keep.append(replace(kept, duplicate=False))
                 self.stats.duplicates_resolved += 1
-                self.stats.duplicates_dropped += len(copies) - 1
-            else:
-                self.stats.duplicates_dropped += len(copies)
+            why = (f"duplicate: id {mid} seen {len(copies)} times in the {cam.name} image; "
+                   + ("this copy does not fit the map with the other markers" if kept is not None
+                      else "no other marker in view tells the copies apart" if not ref
+                      else "not exactly one copy fits the map"))
+            for o, f in zip(copies, fixes, strict=True):
+                if o is kept:
+                    continue
+                self.stats.duplicates_dropped += 1
+                if f is not None:
+                    f.extra["check_failed"] = why
+                    dropped.append(f)
         return keep
 
     # -- consistency checks ---------------------------------------------------------
