@@ -370,3 +370,16 @@ def test_multi_pose_that_disagrees_with_the_autopilot_never_starts_the_filter():
     assert est is None and gates[0].reason == "waiting for initialisation"
     gates, est = filt.process_frame(0.2, [multi(0.2, [-0.05, -0.036, 0.01])])
     assert est is not None and gates[0].accepted
+
+
+def test_rejection_summary_counts_what_was_kept_out():
+    from vispos.metrics import rejection_summary
+    from vispos.records import GateRecord
+
+    def g(acc, reason):
+        return GateRecord(0.0, 1, "stereo", acc, None, None, reason)
+
+    gates = [g(True, "fused"), g(False, "redundant: ..."), g(False, "waiting for initialisation"),
+             g(False, "NIS 41.2 > gate 21.1"), g(False, "NIS 30.0 > gate 21.1"),
+             g(False, "check size: marker measures 0.18 m"), g(False, "too_late: t 1.0")]
+    assert rejection_summary(gates) == [("NIS gate", 2), ("check size", 1), ("too_late", 1)]

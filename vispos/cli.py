@@ -232,6 +232,11 @@ def _cmd_run(args) -> int:
           f"{ok} outputs ok, in {elapsed:.1f} s")
     for reason, n in sorted(result.bad_frame_reasons.items()):
         print(f"  skipped frames: {n} x {reason}")
+    from vispos.metrics import rejection_summary
+
+    kept_out = rejection_summary(result.gates)
+    if kept_out:
+        print("  fixes kept out: " + ", ".join(f"{n} x {kind}" for kind, n in kept_out))
     for ev in result.events[:20]:
         print(f"  {ev}")
     if bridge is not None:

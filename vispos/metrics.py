@@ -203,3 +203,18 @@ def format_report(report: Report, title: str = "horizontal error by range") -> s
                  f"> 50 cm off: {report.filtered_outliers_50cm} "
                  f"(outside own 99.9 % ellipse: {report.filtered_outliers_unexplained})")
     return "\n".join(lines)
+
+
+def rejection_summary(gates) -> list[tuple[str, int]]:
+    """(reason kind, count) of the fixes kept out of the filter, most frequent first.
+
+    The kind is the reason up to its first ``:`` (``check size``, ``check duplicate``,
+    ``too_late``), or ``NIS gate`` for a gate rejection; ``redundant`` and ``waiting for
+    initialisation`` are not rejections of bad data and are left out."""
+    counts: dict[str, int] = {}
+    for g in gates:
+        if g.accepted or g.reason.startswith(("redundant", "waiting for initialisation")):
+            continue
+        kind = "NIS gate" if g.reason.startswith("NIS") else g.reason.split(":")[0]
+        counts[kind] = counts.get(kind, 0) + 1
+    return sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
