@@ -48,14 +48,20 @@ aruco:
   #   none:         raw contour corners, ~0.6 px inward (ranges come out long); 0.7 px.
   corner_refinement: edge_fit
   # Corner noise (1 sigma per pixel coordinate) propagated into every fix covariance:
-  #   adaptive (default): edge_noise_scale x the edge-fit's own noise estimate (the scatter of
-  #             the edge points about the fitted sides), at least corner_sigma_min_px; follows
-  #             image quality. Needs edge_fit corners (other refinements use corner_sigma_px).
+  #   adaptive (default): from the edge-fit's own noise estimate w (the scatter of the edge
+  #             points about the fitted sides) and the border contrast C (grey levels):
+  #             sqrt((edge_noise_scale * w * min(1, C / edge_contrast_ref))^2
+  #                  + (edge_white_scale * w)^2), at least corner_sigma_min_px; follows
+  #             image quality (noise, blur) without reading glare's lower contrast as noise.
+  #             Needs edge_fit corners (other refinements use corner_sigma_px).
   #   fixed:    corner_sigma_px for every corner.
   corner_noise: adaptive
   corner_sigma_px: 0.15            # default 0.15 (px); measured ~0.13 on the independent sample renders
   edge_noise_scale: 5.0            # default 5.0; real corner error / edge-fit noise (4.3-5.8 on two renderers)
   corner_sigma_min_px: 0.03        # default 0.03 (px); floor of the adaptive sigma
+  edge_contrast_ref: 90.0          # default 90 (grey levels); below this border contrast the non-white
+                                   # part of the corner error stops growing with w; 0 = always scale * w
+  edge_white_scale: 1.0            # default 1.0; real white-noise corner error / w (glare scenes: 1-1.5)
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)
 

@@ -413,19 +413,43 @@ class NavFilter:
         for f in fixes:
             if f.method == "multi" and np.linalg.eigvalsh(f.cov_ned_m2[:2, :2]).max() < limit2:
                 f = self._resolve_by_attitude(f)
-                if f is not None:
+                if f is not None and self._agrees_with_stereo(f, fixes):
                     return f
         return None
+
+    def _hull_prior(self) -> tuple[list[int], np.ndarray, np.ndarray]:
+        """The floating-hull prior the motion model reverts to: (state indices [D, roll,
+        pitch], mean, covariance) from ``down_mean_m``, ``heave_sigma_m``, ``tilt_sigma_rad``."""
+        c = self.cfg
+        return ([D, ROLL, PITCH], np.array([c.down_mean_m, 0.0, 0.0]),
+                np.diag([c.heave_sigma_m ** 2, c.tilt_sigma_rad ** 2, c.tilt_sigma_rad ** 2]))
+
+    def _hull_plausible(self, f: Fix) -> bool:
+        """Without the autopilot's attitude, a multi pose to start from must have a height,
+        roll and pitch the hull prior finds plausible at the gate probability. A blurred
+        solve can land on a wrong minimum (pitched by ~10 degrees and a metre low, the
+        direction two markers at one height leave weak) with too small a covariance."""
+        _, mean, C = self._hull_prior()
+        z = np.array([f.p_ned_m[2], f.rpy_rad[0], f.rpy_rad[1]])
+        d2 = nis(z - mean, C + f.cov_pose[2:5, 2:5])
+        if d2 <= chi2_threshold(3, self.cfg.gate_probability):
+            return True
+        self.events.append(f"t={f.t_s:.2f} s: multi fix {f.marker_id} not used to start: down "
+                           f"{f.p_ned_m[2]:.2f} m, roll {np.rad2deg(f.rpy_rad[0]):.1f} deg, pitch "
+                           f"{np.rad2deg(f.rpy_rad[1]):.1f} deg are not plausible for a floating "
+                           f"hull (filter.down_mean_m, heave_sigma_m, tilt_sigma_rad)")
+        return False
 
     def _resolve_by_attitude(self, f: Fix) -> Fix | None:
         """A multi fix fit to start from, checked against the autopilot's attitude when there
         is one: roll and pitch, with the compass yaw as a weak vote (sigma
         ``compass_sigma_rad`` plus 5 degrees). An ambiguous fix (two pose minima, the planar
         flip) is resolved by it; a fix (or both minima) that disagrees with it is refused.
-        Without attitude an unambiguous fix is taken as it is, an ambiguous one refused."""
+        Without attitude an unambiguous fix with a plausible height and tilt is taken as
+        it is, an ambiguous one refused."""
         a = self.last_attitude
         if a is None or not self.cfg.use_attitude:
-            return None if f.extra.get("ambiguous") else f
+            return None if f.extra.get("ambiguous") or not self._hull_plausible(f) else f
         s_tilt2 = self.cfg.attitude_tilt_sigma_rad ** 2
         s_yaw2 = (self.cfg.compass_sigma_rad + np.deg2rad(5.0)) ** 2
 
@@ -474,14 +498,48 @@ class NavFilter:
                 return f
         return None
 
+    def _multi_start_state(self, f: Fix) -> tuple[np.ndarray, np.ndarray]:
+        """(x, P) of a start from a multi fix: its pose and covariance, fused with the hull
+        prior (height and tilt revert to the waterline and level trim, what the motion
+        model pulls towards). Fused now, the prior resolves the direction two markers at
+        one height leave weak (pitch against height) at the start, not seconds later."""
+        x = np.zeros(DIM)
+        P = np.zeros((DIM, DIM))
+        x[POSE_IDX] = np.concatenate([f.p_ned_m, f.rpy_rad])
+        P[np.ix_(POSE_IDX, POSE_IDX)] = f.cov_pose * self.cfg.fix_noise_scale
+        h_idx, mean, C = self._hull_prior()
+        H = np.zeros((3, DIM))
+        H[[0, 1, 2], h_idx] = 1.0
+        K = np.linalg.solve(H @ P @ H.T + C, H @ P).T
+        x = x + K @ (mean - H @ x)
+        IKH = np.eye(DIM) - K @ H
+        P = IKH @ P @ IKH.T + K @ C @ K.T
+        return x, 0.5 * (P + P.T)
+
+    def _agrees_with_stereo(self, f: Fix, fixes: list[Fix]) -> bool:
+        """A multi fix to start from must predict, from its start state, the frame's own
+        stereo fixes of its markers (triangulated, independent of the pose solve's
+        minimum) within the gate: a blurred solve on a wrong minimum does not."""
+        ids = set(f.marker_id) if isinstance(f.marker_id, tuple) else {f.marker_id}
+        x, P = self._multi_start_state(f)
+        limit = chi2_threshold(3, self._gate_probability("stereo"))
+        for g in fixes:
+            if g.method != "stereo" or g.marker_id not in ids or g.p_marker_body_m is None:
+                continue
+            z, H, hx, R = self._fix_model(g, x)
+            d2 = nis(_residual(z, hx(x), g.method), H @ P @ H.T + R)
+            if d2 > limit:
+                self.events.append(f"t={f.t_s:.2f} s: multi fix {f.marker_id} not used to start: "
+                                   f"the stereo fix of marker {g.marker_id} disagrees with it "
+                                   f"(NIS {d2:.1f} > {limit:.1f})")
+                return False
+        return True
+
     def _initialise(self, t_s: float, f: Fix) -> None:
         x = np.zeros(DIM)
         P = np.zeros((DIM, DIM))
         if f.method == "multi":
-            x[[N, E, D]] = f.p_ned_m
-            x[[ROLL, PITCH, YAW]] = f.rpy_rad
-            idx = [N, E, D, ROLL, PITCH, YAW]
-            P[np.ix_(idx, idx)] = f.cov_pose * self.cfg.fix_noise_scale
+            x, P = self._multi_start_state(f)
         else:
             # one marker: p = c - R_nb(roll, pitch, yaw) m_body. The position error is tied
             # to the heading error (range x yaw): keep that correlation, or the next fix of

@@ -169,3 +169,16 @@ def test_edge_noise_estimate_follows_image_noise():
     # conservative here, but never optimistic and not absurdly large.
     for n in (1.0, 4.0, 12.0):
         assert 1.0 < est[n] / err[n] < 7.0, (n, est[n], err[n])
+
+
+@pytest.mark.parametrize("black,white", [(0, 255), (40, 200), (120, 160)])
+def test_border_contrast_is_the_grey_step_from_border_to_quiet_zone(black, white):
+    """Veiling glare lifts the black border and compresses the step: the observation's
+    edge_contrast reads the step the image really has (independent of the noise)."""
+    img, _ = _render_marker()
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    img = (black + (white - black) * img / 255.0).round().astype(np.uint8)
+    (o,) = MarkerDetector("DICT_4X4_50", [7], "edge_fit").detect(img, 0.0, "left")
+    assert o.edge_contrast == pytest.approx(white - black, abs=3.0)
+    (raw,) = MarkerDetector("DICT_4X4_50", [7], "none").detect(img, 0.0, "left")
+    assert raw.edge_contrast is None

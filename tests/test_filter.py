@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vispos.config import FilterConfig
-from vispos.filters.ekf import NavFilter
+from vispos.filters.ekf import PITCH, D, NavFilter
 from vispos.filters.gating import chi2_threshold, gate
 from vispos.geometry import ned_from_body_rpy
 from vispos.records import AttitudeSample, Fix
@@ -321,3 +321,63 @@ def test_reacquisition_after_a_long_coast_restarts_the_track():
     assert any("re-acquired after 1.8" in e and "reset_counter 1" in e for e in f.events)
     res = run(f, [4.8, 5.0], lambda t: [multi_fix(t, rng)])
     assert res[-1][2].status == "ok" and res[-1][2].reset_counter == 1
+
+
+def _pitched_low_multi(t, pitch_err_rad, down_err_m, sd_pitch, sd_down):
+    """A multi fix pitched by ``pitch_err_rad`` and ``down_err_m`` low (the weak direction
+    two markers at one height leave), with a covariance correlating the two."""
+    p, rpy = truth(t)
+    z = np.concatenate([p + [0.0, 0.0, down_err_m], rpy + [0.0, pitch_err_rad, 0.0]])
+    C = np.diag([0.01 ** 2, 0.01 ** 2, sd_down ** 2, 0.002 ** 2, sd_pitch ** 2, 0.005 ** 2])
+    rho = 0.99 * np.sign(down_err_m * pitch_err_rad)
+    C[2, 4] = C[4, 2] = rho * sd_down * sd_pitch
+    return Fix(t, (1, 2), "multi", None, None, z[:3], C[:3, :3], float(z[5]), float(C[5, 5]),
+               8.0, 0.2, rpy_rad=z[3:], cov_pose=C, extra={"cameras": ["left", "right"]})
+
+
+def test_start_fuses_the_hull_prior_into_a_weak_pitch_height_direction():
+    """A start pose 1 m low and pitched 10 deg along its own weak direction: the hull prior
+    (heave 5 cm, tilt 3 deg) pulls height and pitch back together at the start."""
+    cfg = FilterConfig(fuse="multi", use_attitude=False)
+    f = NavFilter(MARKERS, cfg)
+    fix = _pitched_low_multi(0.0, np.deg2rad(-10.0), -1.0, np.deg2rad(3.0), 0.3)
+    f.process_frame(0.0, [fix])
+    assert f.initialised
+    x, P = f._ekf.x, f._ekf.P
+    p, rpy = truth(0.0)
+    # the fix alone is 3.3 sigma off in pitch; after the prior, within 1.5 sigma and < 3 deg
+    assert abs(x[PITCH] - rpy[1]) < np.deg2rad(3.0)
+    assert abs(x[PITCH] - rpy[1]) < 1.5 * np.sqrt(P[PITCH, PITCH])
+    assert abs(x[D] - p[2]) < 0.3 and abs(x[D] - p[2]) < 1.5 * np.sqrt(P[D, D])
+
+
+def test_implausible_start_pose_is_refused_without_attitude():
+    """Pitched 30 deg with a tight covariance: no floating hull does that, so it does not
+    start the filter (unaided) and the event says why; a plausible fix then does."""
+    cfg = FilterConfig(fuse="multi", use_attitude=False)
+    f = NavFilter(MARKERS, cfg)
+    bad = _pitched_low_multi(0.0, np.deg2rad(30.0), 0.0, np.deg2rad(0.5), 0.02)
+    gates, est = f.process_frame(0.0, [bad])
+    assert not f.initialised and est is None
+    assert any("not plausible for a floating hull" in e for e in f.events)
+    assert [g.accepted for g in gates] == [False]
+    f.process_frame(0.2, [multi_fix(0.2, np.random.default_rng(3))])
+    assert f.initialised
+
+
+def test_start_waits_when_the_multi_pose_disagrees_with_the_frames_stereo_fixes():
+    """A multi solve on a wrong minimum (here 0.5 m off with a 1 cm covariance) does not
+    predict the same frame's triangulated stereo fixes: it does not start the track; a
+    frame whose multi and stereo fixes agree does."""
+    rng = np.random.default_rng(5)
+    f = NavFilter(MARKERS, FilterConfig(fuse="per_marker", use_attitude=False))
+    frame = [multi_fix(0.0, rng, sigma_pos=0.01, sigma_ang=0.002, offset=(0.5, 0.0, 0.0)),
+             marker_fix(0.0, 1, rng), marker_fix(0.0, 2, rng)]
+    gates, est = f.process_frame(0.0, frame)
+    assert not f.initialised and est is None
+    assert any("disagrees with it" in e for e in f.events)
+    assert len(gates) == 3 and not any(g.accepted for g in gates)
+    frame = [multi_fix(0.2, rng, sigma_pos=0.01, sigma_ang=0.002),
+             marker_fix(0.2, 1, rng), marker_fix(0.2, 2, rng)]
+    f.process_frame(0.2, frame)
+    assert f.initialised

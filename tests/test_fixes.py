@@ -102,3 +102,28 @@ def test_skewed_pair_gives_no_stereo(rig):
     assert "stereo" not in methods
     assert methods.count("multi") == 2  # one per camera, never a joint solve across the skew
     assert fm.stats.skewed_pairs == 1
+
+
+def test_adaptive_sigma_does_not_read_low_contrast_as_non_white_error():
+    """At good contrast the sigma is ~edge_noise_scale x the edge-fit noise w; when glare
+    halves or quarters the contrast (w grows by the same factor, the sensor noise is the
+    same), only the white part grows: the sigma grows like w, not like scale x w."""
+    from vispos.records import MarkerObservation
+
+    s = FixSettings(edge_noise_scale=5.0, edge_contrast_ref=90.0, edge_white_scale=1.0,
+                    corner_sigma_min_px=0.001)
+
+    def sig(w, c):
+        return s.sigma_px(MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), w, edge_contrast=c))
+
+    clear = sig(0.015, 160.0)
+    assert clear == pytest.approx(np.hypot(5 * 0.015, 0.015))
+    glare = sig(0.015 * 4, 40.0)  # a quarter of the contrast: w is 4x
+    # non-white part: 5 x w x min(1, C / 90); white part: 1 x w
+    assert glare == pytest.approx(np.hypot(5 * 0.06 * 40 / 90, 0.06))
+    assert glare < 2.0 * clear < 5 * 0.06
+    # no contrast known (another refinement, the learned detector): scale x w as before
+    assert sig(0.02, None) == pytest.approx(np.hypot(0.1, 0.02))
+    assert FixSettings(edge_contrast_ref=0.0, edge_white_scale=0.0).sigma_px(
+        MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), 0.02, edge_contrast=10.0)) == \
+        pytest.approx(0.1)

@@ -75,11 +75,7 @@ def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = 
     rig = Rig.from_config(cfg)
     det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(), cfg.aruco.corner_refinement,
                          cfg.aruco.min_marker_px, intrinsics={c.name: (c.K, c.D) for c in rig.cameras})
-    fm = FixMaker(rig, FixSettings(
-        corner_sigma_px=cfg.aruco.corner_sigma_px, max_reproj_px=cfg.aruco.max_reproj_px,
-        corner_noise=cfg.aruco.corner_noise, edge_noise_scale=cfg.aruco.edge_noise_scale,
-        corner_sigma_min_px=cfg.aruco.corner_sigma_min_px,
-        max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0))
+    fm = FixMaker(rig, FixSettings.from_config(cfg))
     st = FrameStats()
     for frame in frames:
         if max_frames is not None and st.frames >= max_frames:

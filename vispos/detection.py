@@ -120,7 +120,10 @@ class MarkerDetector:
             seen.add(mid)
             refined, edge_noise = self._refine(image, c, mid, side, camera)
             self.stats.mapped += 1
-            out.append(MarkerObservation(t_s, camera, mid, refined, edge_noise))
+            contrast = (border_contrast(image, refined, side / (self.bits + 2))
+                        if edge_noise is not None else None)
+            out.append(MarkerObservation(t_s, camera, mid, refined, edge_noise,
+                                         edge_contrast=contrast))
         # Two copies of one id in one image (a phantom copy, a decoy): both are kept and
         # flagged; the FixMaker keeps the one that fits the map, or neither.
         counts = {mid: sum(o.marker_id == mid for o in out) for mid in seen}
@@ -178,6 +181,31 @@ class MarkerDetector:
 
 def _min_side_px(c: np.ndarray) -> float:
     return float(np.min(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+
+
+def border_contrast(image: np.ndarray, corners_px: np.ndarray, cell_px: float) -> float:
+    """Grey-level step across a marker's outer edge: quiet zone minus black border.
+
+    Samples 8 points along each side at 0.6 cells (at most 6 px) inside and outside
+    the refined edge and returns the median of the outside-minus-inside differences
+    (image grey levels). Veiling glare and dusk lower it while the sensor noise stays,
+    which is what the adaptive corner noise needs to know (vispos/fixes.py).
+    """
+    c = np.asarray(corners_px, dtype=np.float64)
+    d_px = float(np.clip(0.6 * cell_px, 1.0, 6.0))
+    centre = c.mean(axis=0)
+    s = np.linspace(0.2, 0.8, 8)[:, None]
+    a = c
+    b = np.roll(c, -1, axis=0)
+    base = a[:, None, :] + s[None] * (b - a)[:, None, :]  # 4 x 8 x 2 points on the sides
+    t = (b - a) / np.maximum(np.linalg.norm(b - a, axis=1, keepdims=True), 1e-9)
+    n = np.stack([-t[:, 1], t[:, 0]], axis=1)
+    n *= np.where(np.sum((centre - a) * n, axis=1) > 0, -1.0, 1.0)[:, None]  # outward
+    pts = np.concatenate([base + d_px * n[:, None, :], base - d_px * n[:, None, :]]).reshape(-1, 2)
+    v = cv2.remap(image, pts[:, 0].astype(np.float32).reshape(1, -1),
+                  pts[:, 1].astype(np.float32).reshape(1, -1), cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_REPLICATE).astype(np.float64).reshape(2, -1)
+    return float(np.median(v[0] - v[1]))
 
 
 def refine_edge_fit(image: np.ndarray, corners_px: np.ndarray, cell_px: float,

@@ -70,11 +70,35 @@ class FixSettings:
     corner_noise: str = "adaptive"  # "adaptive" | "fixed"
     edge_noise_scale: float = 5.0
     corner_sigma_min_px: float = 0.03
+    edge_contrast_ref: float = 90.0
+    edge_white_scale: float = 1.0
+
+    @classmethod
+    def from_config(cls, cfg) -> FixSettings:
+        """The settings of a validated VisposConfig (its ``aruco`` and ``stereo`` sections)."""
+        a = cfg.aruco
+        return cls(corner_sigma_px=a.corner_sigma_px, max_reproj_px=a.max_reproj_px,
+                   max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0,
+                   corner_noise=a.corner_noise, edge_noise_scale=a.edge_noise_scale,
+                   corner_sigma_min_px=a.corner_sigma_min_px,
+                   edge_contrast_ref=a.edge_contrast_ref, edge_white_scale=a.edge_white_scale)
 
     def sigma_px(self, o: MarkerObservation) -> float:
-        """1-sigma corner noise (px) of one observation."""
+        """1-sigma corner noise (px) of one observation.
+
+        Adaptive: the edge-fit noise ``w`` (px) is the white-noise part of the corner
+        error; the measured error is mostly not white (rendering, optics, pixel
+        response) and ``edge_noise_scale`` times ``w`` at good contrast. That part does
+        not grow when veiling glare or dusk lowers the contrast ``C`` (which raises
+        ``w``), so it is ``scale * w * min(1, C / edge_contrast_ref)``, added in
+        quadrature to ``edge_white_scale * w``.
+        """
         if self.corner_noise == "adaptive" and o.edge_noise_px is not None:
-            return max(self.corner_sigma_min_px, self.edge_noise_scale * o.edge_noise_px)
+            w = o.edge_noise_px
+            sys = self.edge_noise_scale * w
+            if o.edge_contrast is not None and self.edge_contrast_ref > 0:
+                sys *= min(1.0, max(o.edge_contrast, 0.0) / self.edge_contrast_ref)
+            return max(self.corner_sigma_min_px, float(np.hypot(sys, self.edge_white_scale * w)))
         return self.corner_sigma_px
 
 

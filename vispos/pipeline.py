@@ -85,11 +85,7 @@ class Pipeline:
                                        intrinsics={c.name: (c.K, c.D) for c in self.rig.cameras})
         # the detector itself, or ROI tracking around it (config `tracking`)
         self.finder = marker_finder(self.detector, self.rig, cfg)
-        self.fixmaker = FixMaker(self.rig, FixSettings(
-            corner_sigma_px=cfg.aruco.corner_sigma_px, max_reproj_px=cfg.aruco.max_reproj_px,
-            corner_noise=cfg.aruco.corner_noise, edge_noise_scale=cfg.aruco.edge_noise_scale,
-            corner_sigma_min_px=cfg.aruco.corner_sigma_min_px,
-            max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0), CheckSettings(
+        self.fixmaker = FixMaker(self.rig, FixSettings.from_config(cfg), CheckSettings(
             enabled=cfg.checks.enabled, probability=cfg.checks.probability,
             max_reproj_px=cfg.aruco.max_reproj_px, size_min_rel_error=cfg.checks.size_min_rel_error,
             agree_min_error_m=cfg.checks.agree_min_error_m, map_min_error_m=cfg.checks.map_min_error_m))

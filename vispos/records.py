@@ -47,7 +47,9 @@ class MarkerObservation:
     ``corners_px`` is 4x2 (TL, TR, BR, BL as OpenCV's ArUco detector returns
     them) in *distorted* pixel coordinates, OpenCV pixel-centre convention.
     ``edge_noise_px``: the edge-fit refinement's white-noise corner sigma
-    estimate (px), or None for other refinements.
+    estimate (px), or None for other refinements. ``edge_contrast``: the grey-level
+    step from the black border to the white quiet zone (median over the four
+    sides, image grey levels), or None for other refinements.
     """
 
     t_s: float
@@ -58,6 +60,7 @@ class MarkerObservation:
     # more than one copy of this id in the image (a phantom or a decoy): the FixMaker keeps
     # the copy that fits the map with the other markers in view, or none
     duplicate: bool = False
+    edge_contrast: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
