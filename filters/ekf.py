@@ -501,13 +501,19 @@ class NavFilter:
     def _multi_start_state(self, f: Fix) -> tuple[np.ndarray, np.ndarray]:
         """(x, P) of a start from a multi fix: its pose and covariance, fused with the hull
         prior (height and tilt revert to the waterline and level trim, what the motion
-        model pulls towards). Fused now, the prior resolves the direction two markers at
-        one height leave weak (pitch against height) at the start, not seconds later."""
+        model pulls towards; roll and pitch from the autopilot when it gives them). Fused
+        now, the prior resolves the direction two markers at one height leave weak (pitch
+        against height) at the start, not seconds later."""
         x = np.zeros(DIM)
         P = np.zeros((DIM, DIM))
         x[POSE_IDX] = np.concatenate([f.p_ned_m, f.rpy_rad])
         P[np.ix_(POSE_IDX, POSE_IDX)] = f.cov_pose * self.cfg.fix_noise_scale
         h_idx, mean, C = self._hull_prior()
+        a = self.last_attitude
+        if a is not None and self.cfg.use_attitude:
+            # the autopilot's roll and pitch, fused next anyway, are better than level trim
+            mean[1:] = a.roll_rad, a.pitch_rad
+            C[1, 1] = C[2, 2] = self.cfg.attitude_tilt_sigma_rad ** 2
         H = np.zeros((3, DIM))
         H[[0, 1, 2], h_idx] = 1.0
         K = np.linalg.solve(H @ P @ H.T + C, H @ P).T

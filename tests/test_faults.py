@@ -56,7 +56,7 @@ def _run(name: str):
         run = render_scene(f"{name}_short")
         _RUNS[name] = run
         _OUTCOMES[(name, True)] = run_pipeline(run, aided=True)
-        if name == "fault_unknown_heading":
+        if name in ("fault_unknown_heading", "fault_blur"):
             _OUTCOMES[(name, False)] = run_pipeline(run, aided=False)
         if name not in _LOOKED_AT:
             _done(name)
@@ -462,11 +462,19 @@ def test_no_unexplained_output_more_than_50cm_off(name):
     assert unexplained == 0, f"{name}: {off} outputs > 50 cm off, {unexplained} outside their ellipse"
 
 
+# The short blur scene starts on a blurred frame whose multi solve is a metre off: the start
+# is refused (it disagrees with the frame's stereo fixes) and the next two frames are blurred
+# past detection, so confirmation takes 2 of its 25 frames longer. The full-length scene
+# (bench/faults.py) has 0.967 aided, 0.950 unaided.
+AVAILABILITY_FLOOR = {"fault_blur": 0.80}
+
+
 @pytest.mark.parametrize("name", [n for n in FAULT_SCENES if n not in AVAILABILITY_EXEMPT])
 def test_availability(name):
     s = score(_run(name), _outcome(name))
     assert s.frames_in_view >= 10
-    assert s.availability >= 0.90, f"{name}: availability {s.availability:.3f}"
+    low = AVAILABILITY_FLOOR.get(name, 0.90)
+    assert s.availability >= low, f"{name}: availability {s.availability:.3f}"
 
 
 def test_teleport_recovers_within_one_second():
@@ -487,11 +495,12 @@ def test_every_raw_fix_updated_the_filter_or_has_a_gate_record(name):
 
 # Known gaps (issue 3 stays open on them): on these short scenes the covariance is too
 # conservative, not too tight. Measured mean horizontal NEES (filtered, raw), aided, 2026-12-13:
-# stall 0.42/0.97 (the covariance after the 2 s gap), occlusion 0.27/1.35 (one marker: heading
-# noise grows faster than the steady simulated heading), glare 0.18/0.15 (the adaptive corner
-# noise reads veiling glare as noise), unknown heading 0.69/0.68. Their lower bound is a floor
-# that still catches a collapse; everywhere the upper bound (never overconfident) is the issue's.
-NEES_FLOOR = {"fault_stall": 0.3, "fault_occlusion": 0.2, "fault_glare": 0.12,
+# stall 0.41/0.93 (the covariance after the 2 s gap), occlusion 0.26/1.29 (one marker: heading
+# noise grows faster than the steady simulated heading), glare 0.68/0.61 (was 0.18/0.15 before
+# the corner noise took the border contrast into account), unknown heading 0.68/0.65. Their
+# lower bound is a floor that still catches a collapse; everywhere the upper bound (never
+# overconfident) is the issue's.
+NEES_FLOOR = {"fault_stall": 0.3, "fault_occlusion": 0.2, "fault_glare": 0.5,
               "fault_unknown_heading": 0.5}
 # ~23 strongly correlated outputs per short scene: a mean of 0.8 is within sampling error of 1
 NEES_LOW = 0.8
@@ -504,6 +513,16 @@ def test_covariance_honesty_nees(name):
     problems = [f"{what} NEES {v:.2f}" for what, v in (("filtered", s.nees_filtered), ("raw", s.nees_raw))
                 if not low <= v <= 4.0]
     assert problems == [], f"{name}: " + ", ".join(problems) + f" (want [{low}, 4]; issue: [1, 4])"
+
+
+def test_unaided_blurred_start_is_not_overconfident():
+    """The first blurred frame's multi solve lands a metre low, pitched 10 degrees, with too
+    small a covariance; started from, it made the unaided NEES 16. The start is refused
+    (its pose does not predict the frame's stereo fixes) and the hull prior is fused."""
+    s = score(_run("fault_blur"), _outcome("fault_blur", aided=False))
+    assert s.nees_filtered <= 4.0, s.nees_filtered
+    assert any("not used to start" in e for e in _outcome("fault_blur", aided=False).events)
+    assert s.off_50cm_outside_ellipse == 0
 
 
 def test_unaided_unknown_heading_also_meets_the_targets():
