@@ -10,8 +10,11 @@ cell and the marker's log side length. Every proposal is then *decoded*:
 
 1. a crop around it (2.4 x the proposed side, at least 48 px) is upscaled
    2-4x (cubic) so each marker cell spans several pixels;
-2. ArUco detects and decodes the marker in the crop; quads it finds but rejects
-   are decoded again from their cell means (:func:`decode_quad`, strict);
+2. ArUco detects and decodes the marker in the crop (one pre-built detector:
+   threshold windows 13 and 23 px, contours shorter than a ``min_marker_px``
+   marker's skipped); quads it finds but rejects, near the proposal and of
+   0.4-2x its side, are decoded again from their cell means
+   (:func:`decode_quad`, strict);
    **the id must decode and be in the marker map**, so the network can only
    say where to look, never invent a marker;
 3. the corners are refined with ``edge_fit`` on the upscaled crop and mapped
@@ -46,6 +49,16 @@ from vispos.records import MarkerObservation
 CELL_PX = 8  # full-resolution pixels per output cell
 INPUT_SCALE = 0.5  # the network sees the image at half resolution
 MODEL_NAME = "marker_heatmap.onnx"
+CROP_HALF_SIDES = 1.2  # crop half-width in proposed sides (at least CROP_MIN_HALF_PX)
+CROP_MIN_HALF_PX = 24.0
+UPSCALE_SIDE_PX = 48.0  # the crop is upscaled (2-4x) so the proposed side is about this
+# ArUco's rejected quads decoded by cell means only when their side is within this range
+# of the proposed side (decoded markers measured 0.54-1.27; most rejects are small noise)
+QUAD_SIDE_RATIO = (0.4, 2.0)
+# ArUco's minimum contour length: this times the perimeter of a min_marker_px square
+# (contour points along a 45-degree side are 1/sqrt(2) per px; smaller decodes are
+# dropped anyway), so the crop's small noise contours are never decoded
+MIN_PERIMETER_FACTOR = 0.7
 
 
 def builtin_model_path() -> Path:
@@ -76,18 +89,21 @@ class Proposal:
 
 def proposals_from_maps(heat_logit: np.ndarray, log_side: np.ndarray, threshold: float,
                         max_proposals: int) -> list[Proposal]:
-    """Local maxima (3x3) of the sigmoid heat map above ``threshold``, best first."""
-    p = 1.0 / (1.0 + np.exp(-heat_logit.astype(np.float64)))
-    peak = cv2.dilate(p.astype(np.float32), np.ones((3, 3), np.uint8))
-    ys, xs = np.nonzero((p >= threshold) & (p >= peak - 1e-7))
-    order = np.argsort(-p[ys, xs])[:max_proposals]
-    out = []
-    for k in order:
-        y, x = int(ys[k]), int(xs[k])
-        side = float(np.clip(np.exp(log_side[y, x]) * CELL_PX, 4.0, 400.0))
-        # output cell j is centred on half-resolution pixel 4 j, full-resolution 8 j + 0.5
-        out.append(Proposal(CELL_PX * x + 0.5, CELL_PX * y + 0.5, side, float(p[y, x])))
-    return out
+    """Local maxima (3x3) of the sigmoid heat map above ``threshold``, best first.
+
+    The maxima are found on the logits (the sigmoid is monotonic: the same maxima)
+    and the sigmoid is taken of those cells only, not of the whole map."""
+    z = np.ascontiguousarray(heat_logit, dtype=np.float32)
+    peak = cv2.dilate(z, np.ones((3, 3), np.uint8))
+    ys, xs = np.nonzero(z >= peak)
+    p = 1.0 / (1.0 + np.exp(-z[ys, xs].astype(np.float64)))
+    keep = np.flatnonzero(p >= threshold)
+    order = keep[np.argsort(-p[keep], kind="stable")[:max_proposals]]
+    ys, xs, p = ys[order], xs[order], p[order]
+    side = np.clip(np.exp(log_side[ys, xs]) * CELL_PX, 4.0, 400.0)
+    # output cell j is centred on half-resolution pixel 4 j, full-resolution 8 j + 0.5
+    return [Proposal(CELL_PX * int(x) + 0.5, CELL_PX * int(y) + 0.5, float(sd), float(sc))
+            for x, y, sd, sc in zip(xs, ys, side, p, strict=True)]
 
 
 class LearnedDetector:
@@ -117,14 +133,17 @@ class LearnedDetector:
         self.max_proposals = int(max_proposals)
         self.min_marker_px = float(min_marker_px)
         self.sigma_scale = float(sigma_scale)
-        self._decoders = []
-        for const in (3.0,):
-            p = cv2.aruco.DetectorParameters()
-            p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
-            p.perspectiveRemovePixelPerCell = 8
-            p.adaptiveThreshConstant = const
-            p.minMarkerPerimeterRate = 0.1
-            self._decoders.append(cv2.aruco.ArucoDetector(detector.dictionary, p))
+        p = cv2.aruco.DetectorParameters()
+        p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+        p.perspectiveRemovePixelPerCell = 8
+        p.adaptiveThreshConstant = 3.0
+        # threshold windows 13 and 23 px (the default's 3 px window adds only noise
+        # contours at the crop's 6-8 px per cell; the decodes are the same without it)
+        p.adaptiveThreshWinSizeMin = 13
+        p.adaptiveThreshWinSizeMax = 23
+        p.adaptiveThreshWinSizeStep = 10
+        self._params = p
+        self._aruco = cv2.aruco.ArucoDetector(detector.dictionary, p)
         self.calls = 0
         self.proposals = 0
         self.decoded = 0
@@ -142,54 +161,66 @@ class LearnedDetector:
                ) -> MarkerObservation | None:
         """The mapped marker at a proposal, decoded by ArUco on an upscaled crop, or None."""
         h, w = image.shape[:2]
-        half = max(24.0, 1.2 * prop.side_px)
+        half = max(CROP_MIN_HALF_PX, CROP_HALF_SIDES * prop.side_px)
         x0 = int(max(0, np.floor(prop.x_px - half)))
         y0 = int(max(0, np.floor(prop.y_px - half)))
         x1 = int(min(w, np.ceil(prop.x_px + half) + 1))
         y1 = int(min(h, np.ceil(prop.y_px + half) + 1))
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
-        s = int(np.clip(round(48.0 / max(prop.side_px, 1.0)), 2, 4))
-        big = cv2.resize(np.ascontiguousarray(image[y0:y1, x0:x1]), None, fx=s, fy=s,
-                         interpolation=cv2.INTER_CUBIC)
-        rejected: list[np.ndarray] = []
-        for stage in range(len(self._decoders) + 1):
-            if stage < len(self._decoders):
-                corners, ids, rej = self._decoders[stage].detectMarkers(big)
-                rejected.extend(r.reshape(4, 2) for r in rej)
-                found = [] if ids is None else [(c.reshape(4, 2), int(i))
-                                                 for c, i in zip(corners, ids.ravel(), strict=True)]
-            else:  # ArUco's rejected quads near the proposal, decoded by cell means
-                found = []
-                ctr = (np.array([prop.x_px - x0, prop.y_px - y0]) + 0.5) * s - 0.5
-                tried: list[np.ndarray] = []
-                for r in rejected:
-                    if np.abs(r.mean(axis=0) - ctr).max() > 0.6 * s * prop.side_px + 4 * s:
-                        continue
-                    if any(np.abs(r.mean(axis=0) - t).max() < 2.0 for t in tried):
-                        continue  # the same candidate from the other threshold setting
-                    tried.append(r.mean(axis=0))
-                    fit = refine_edge_fit(big, r.astype(np.float64), _side(r) / (self.detector.bits + 2))
-                    quad = fit[0] if fit is not None else r
-                    d = decode_quad(big, quad, self.detector.dictionary, self.detector.bits)
-                    if d is not None:
-                        found.append((d[1], d[0]))
-                        self.quad_decoded += 1
-            for c, mid in found:
-                if mid not in self.detector.mapped_ids:
-                    continue
-                c = c.reshape(4, 2).astype(np.float64)
-                side_big = float(np.min(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
-                if side_big / s < self.min_marker_px:
-                    continue
-                fit = refine_edge_fit(big, c, side_big / (self.detector.bits + 2))
-                noise = None
-                if fit is not None and np.abs(fit[0] - c).max() < max(2.0, 0.2 * side_big):
-                    c, noise = fit
-                full = (c + 0.5) / s - 0.5 + [x0, y0]
-                self.decoded += 1
-                edge = None if noise is None else self.sigma_scale * noise / s
-                return MarkerObservation(t_s, camera, mid, full, edge)
+        s = int(np.clip(round(UPSCALE_SIDE_PX / max(prop.side_px, 1.0)), 2, 4))
+        big = cv2.resize(image[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
+        self._params.minMarkerPerimeterRate = max(0.1, min(
+            0.9, 4.0 * self.min_marker_px * s / max(big.shape) * MIN_PERIMETER_FACTOR))
+        self._aruco.setDetectorParameters(self._params)
+        corners, ids, rej = self._aruco.detectMarkers(big)
+        found = [] if ids is None else [(c.reshape(4, 2), int(i))
+                                         for c, i in zip(corners, ids.ravel(), strict=True)]
+        obs = self._accept(big, found, s, x0, y0, t_s, camera)
+        if obs is not None:
+            return obs
+        # ArUco's rejected quads near the proposal and of about its size, decoded by cell means
+        ctr = (np.array([prop.x_px - x0, prop.y_px - y0]) + 0.5) * s - 0.5
+        side_big = s * prop.side_px
+        tried: list[np.ndarray] = []
+        for r in (r.reshape(4, 2) for r in rej):
+            m = r.mean(axis=0)
+            if np.abs(m - ctr).max() > 0.6 * side_big + 4 * s:
+                continue
+            if not QUAD_SIDE_RATIO[0] <= _side(r) / side_big <= QUAD_SIDE_RATIO[1]:
+                continue
+            if any(np.abs(m - t).max() < 2.0 for t in tried):
+                continue
+            tried.append(m)
+            fit = refine_edge_fit(big, r.astype(np.float64), _side(r) / (self.detector.bits + 2))
+            quad = fit[0] if fit is not None else r
+            d = decode_quad(big, quad, self.detector.dictionary, self.detector.bits)
+            if d is not None:
+                obs = self._accept(big, [(d[1], d[0])], s, x0, y0, t_s, camera)
+                if obs is not None:
+                    self.quad_decoded += 1
+                    return obs
+        return None
+
+    def _accept(self, big: np.ndarray, found, s: int, x0: int, y0: int, t_s: float,
+                camera: str) -> MarkerObservation | None:
+        """The first mapped, large enough marker among ``found`` (crop corners, id), its
+        corners refined on the upscaled crop and mapped back to full-image pixels."""
+        for c, mid in found:
+            if mid not in self.detector.mapped_ids:
+                continue
+            c = c.reshape(4, 2).astype(np.float64)
+            side_big = _side(c)
+            if side_big / s < self.min_marker_px:
+                continue
+            fit = refine_edge_fit(big, c, side_big / (self.detector.bits + 2))
+            noise = None
+            if fit is not None and np.abs(fit[0] - c).max() < max(2.0, 0.2 * side_big):
+                c, noise = fit
+            full = (c + 0.5) / s - 0.5 + [x0, y0]
+            self.decoded += 1
+            edge = None if noise is None else self.sigma_scale * noise / s
+            return MarkerObservation(t_s, camera, mid, full, edge)
         return None
 
     def detect(self, image: np.ndarray, t_s: float, camera: str,
@@ -221,6 +252,91 @@ def _blur_matrix(ext: int, beta: float) -> np.ndarray:
     return np.kron(k1, k1)
 
 
+_BETAS = (0.0, 0.08, 0.16, 0.24)
+
+
+@dataclass(frozen=True)
+class _CellMasks:
+    """Cell layout of a marker with a one-cell ring, ``ext`` x ``ext`` cells, raveled."""
+
+    T: np.ndarray  # template: 1 on the white ring, 0 inside
+    U: np.ndarray  # indices of the unknown bit cells
+    obs: np.ndarray  # cells fitted (the marker and its ring's inner half: not the corners' outside)
+    ring: np.ndarray  # white ring cells
+    border: np.ndarray  # black border cells
+
+
+@lru_cache(maxsize=8)
+def _cell_model(ext: int) -> _CellMasks:
+    T = np.ones((ext, ext))
+    T[1:-1, 1:-1] = 0.0
+    unknown = np.zeros((ext, ext), bool)
+    unknown[2:-2, 2:-2] = True
+    obs = np.zeros((ext, ext), bool)
+    obs[1:-1, 1:-1] = True  # the ring's own outer neighbours are unknown: not fitted
+    border = np.zeros((ext, ext), bool)
+    border[1:-1, 1:-1] = True
+    border[2:-2, 2:-2] = False
+    return _CellMasks(T.ravel(), np.flatnonzero(unknown.ravel()), obs.ravel(),
+                      T.ravel() > 0.5, border.ravel())
+
+
+@lru_cache(maxsize=32)
+def _beta_model(ext: int, beta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For blur ``beta``: the blurred template on the fitted cells, the pseudo-inverse of
+    the bits' blur columns there (the least-squares bit solve) and the blur rows there."""
+    cm = _cell_model(ext)
+    M = _blur_matrix(ext, beta)
+    return (M @ cm.T)[cm.obs], np.linalg.pinv(M[:, cm.U][cm.obs]), M[cm.obs]
+
+
+def _line_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least-squares a, b of y = a + b x."""
+    xm, ym = float(x.mean()), float(y.mean())
+    dx = x - xm
+    sxx = float(dx @ dx)
+    b = float(dx @ (y - ym)) / sxx if sxx > 1e-12 else 0.0
+    return ym - b * xm, b
+
+
+def cell_fit(image: np.ndarray, quad_px: np.ndarray, bits: int,
+             ) -> tuple[float, float, np.ndarray, float]:
+    """The cell-mean model of :func:`decode_quad` fitted to the marker at ``quad_px``
+    (4x2, clockwise): (rms residual DN, contrast b DN, the bits t (row-major,
+    unclipped), the best cell-level blur beta 0-0.24)."""
+    ext = bits + 4
+    k = 8  # canonical px per cell
+    q = np.asarray(quad_px, np.float32).reshape(4, 2)
+    dst = np.array([[k, k], [(ext - 1) * k, k], [(ext - 1) * k, (ext - 1) * k],
+                    [k, (ext - 1) * k]], np.float32)
+    H = cv2.getPerspectiveTransform(q, dst)
+    canon = cv2.warpPerspective(image, H, (ext * k, ext * k), flags=cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    v = canon.reshape(ext, k, ext, k).mean(axis=(1, 3)).ravel()
+    cm = _cell_model(ext)
+    vo = v[cm.obs]
+    a0 = float(np.median(v[cm.border]))
+    b0 = float(np.median(v[cm.ring])) - a0
+    best = None
+    for beta in _BETAS:
+        base_o, A_pinv, M_o = _beta_model(ext, beta)
+        a, b = a0, b0
+        t = np.full(len(cm.U), 0.5)
+        for _ in range(3):
+            if b < 1e-6:
+                break
+            t = A_pinv @ ((vo - a) / b - base_o)
+            Tf = cm.T.copy()
+            Tf[cm.U] = np.clip(t, 0.0, 1.0)
+            a, b = _line_fit(M_o @ Tf, vo)
+        Tf = cm.T.copy()
+        Tf[cm.U] = t
+        rms = float(np.sqrt(np.mean((vo - (a + b * (M_o @ Tf))) ** 2)))
+        if best is None or rms < best[0]:
+            best = (rms, float(b), t, beta)
+    return best
+
+
 def decode_quad(image: np.ndarray, quad_px: np.ndarray, dictionary, bits: int,
                 min_contrast_dn: float = 10.0, min_margin: float = 0.15,
                 max_resid: float = 0.15) -> tuple[int, np.ndarray] | None:
@@ -238,51 +354,7 @@ def decode_quad(image: np.ndarray, quad_px: np.ndarray, dictionary, bits: int,
     id in 480 perturbed-corner trials and no random texture quad. Returns (id, corners
     rotated so that the first is the marker's top-left, as ArUco orders them) or None.
     """
-    n = bits + 2
-    ext = n + 2
-    k = 8  # canonical px per cell
-    q = np.asarray(quad_px, np.float32).reshape(4, 2)
-    dst = np.array([[k, k], [(ext - 1) * k, k], [(ext - 1) * k, (ext - 1) * k],
-                    [k, (ext - 1) * k]], np.float32)
-    H = cv2.getPerspectiveTransform(q, dst)
-    canon = cv2.warpPerspective(image, H, (ext * k, ext * k), flags=cv2.INTER_LINEAR,
-                                borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-    v = canon.reshape(ext, k, ext, k).mean(axis=(1, 3)).ravel()
-    T = np.ones((ext, ext))
-    T[1:-1, 1:-1] = 0.0
-    unknown = np.zeros((ext, ext), bool)
-    unknown[2:-2, 2:-2] = True
-    U = np.flatnonzero(unknown.ravel())
-    obs = np.zeros((ext, ext), bool)
-    obs[1:-1, 1:-1] = True  # the ring's own outer neighbours are unknown: not fitted
-    obs = obs.ravel()
-    ring = T.ravel() > 0.5
-    border = np.zeros((ext, ext), bool)
-    border[1:-1, 1:-1] = True
-    border[2:-2, 2:-2] = False
-    best = None
-    for beta in (0.0, 0.08, 0.16, 0.24):
-        M = _blur_matrix(ext, beta)
-        a = float(np.median(v[border.ravel()]))
-        b = float(np.median(v[ring])) - a
-        Tk = T.ravel().copy()
-        base = M @ Tk
-        A = M[:, U][obs]
-        t = np.full(len(U), 0.5)
-        for _ in range(3):
-            if b < 1e-6:
-                break
-            t = np.linalg.lstsq(A, (v[obs] - a) / b - base[obs], rcond=None)[0]
-            Tf = Tk.copy()
-            Tf[U] = np.clip(t, 0.0, 1.0)
-            G = np.column_stack([np.ones(int(obs.sum())), (M @ Tf)[obs]])
-            a, b = np.linalg.lstsq(G, v[obs], rcond=None)[0]
-        Tf = Tk.copy()
-        Tf[U] = t
-        rms = float(np.sqrt(np.mean((v[obs] - (a + b * (M @ Tf)[obs])) ** 2)))
-        if best is None or rms < best[0]:
-            best = (rms, float(b), t)
-    rms, b, t = best
+    rms, b, t, _ = cell_fit(image, quad_px, bits)
     if b < min_contrast_dn or rms > max_resid * b or np.any(np.abs(t - 0.5) < min_margin):
         return None
     ok, idx, rot = dictionary.identify((t > 0.5).astype(np.uint8).reshape(bits, bits), 0.0)
