@@ -12,7 +12,11 @@ fix* for a decoded wrong id (one not in view) or a pose more than 0.5 m off.
 Plain = MarkerDetector (edge_fit) on the full frame; learned = plain plus the
 learned detector run on every frame (LearnedDetector.detect). Prints, per
 condition, marker size and range bin, the share of frames with a fix, and the
-cost of one learned call (network + decoding) per 1280x1024 frame.
+cost of one learned call per 1280x1024 frame: the network (input + inference),
+a call as the pipeline makes it (proposals on markers plain detection found are
+skipped) and a call that decodes every proposal (nothing known), each the
+per-frame minimum of ``--repeats`` runs (robust to a loaded machine), median
+over frames.
 """
 
 from __future__ import annotations
@@ -104,6 +108,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=48, help="frames per condition (default 48)")
     ap.add_argument("--model", help="ONNX model (default: the packaged one)")
     ap.add_argument("--seed", type=int, default=424242, help="render seed (default 424242)")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timed runs per frame, the fastest kept (default 3)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     from vispos.detection import MarkerDetector
@@ -116,7 +122,7 @@ def main() -> None:
                          intrinsics={c.name: (c.K, c.D) for c in rig.cameras})
     learned = LearnedDetector(det, args.model)
     sizes = {mid: m.size_m for mid, m in rig.markers.items()}
-    t_net, t_call, t_plain, n_props = [], [], [], []
+    t_net, t_call, t_all, t_plain, n_props = [], [], [], [], []
     print("one core (cv2 and onnxruntime threads 1); share of frames with a fix "
           "(plain ArUco -> with the learned detector)")
     for cond in CONDITIONS:
@@ -126,16 +132,15 @@ def main() -> None:
         for img, p, R, rng_m in frames:
             t0 = time.perf_counter()
             plain = det.detect(img, 0.0, "left")
-            t1 = time.perf_counter()
-            network_input(img)
-            learned.session.run(None, {learned._input: network_input(img)})
-            t2 = time.perf_counter()
+            t_plain.append(time.perf_counter() - t0)
+            before = learned.proposals
             extra = learned.detect(img, 0.0, "left", plain)
-            t3 = time.perf_counter()
-            t_plain.append(t1 - t0)
-            t_net.append((t2 - t1) / 2)
-            t_call.append(t3 - t2)
-            n_props.append(learned.proposals)
+            n_props.append(learned.proposals - before)
+            t_net.append(_fastest(args.repeats, lambda img=img: learned.session.run(
+                None, {learned._input: network_input(img)})))
+            t_call.append(_fastest(args.repeats, lambda img=img, plain=plain: learned.detect(
+                img, 0.0, "left", plain)))
+            t_all.append(_fastest(args.repeats, lambda img=img: learned.detect(img, 0.0, "left")))
             vis = visible(rig, p, R)
             sp, sl = score(plain, rig, p, R), score(plain + extra, rig, p, R)
             false["plain"] += sum(not v or k not in vis for k, v in sp.items())
@@ -157,12 +162,24 @@ def main() -> None:
                 n, a, c = table.get((size, b), [0, 0, 0])
                 row += f"{'':>14}" if n == 0 else f"{f'{100 * a / n:.0f}->{100 * c / n:.0f}%':>14}"
             print(row)
-    props = np.diff([0] + n_props)
-    print(f"\ncost per 1280x1024 frame, one core (medians): plain detection "
-          f"{1000 * statistics.median(t_plain):.1f} ms; learned network (input + inference) "
-          f"{1000 * statistics.median(t_net):.1f} ms; learned call (network + decoding "
-          f"{props.mean():.1f} proposals) {1000 * statistics.median(t_call):.1f} ms")
+    med = {k: 1000 * statistics.median(v) for k, v in
+           (("plain", t_plain), ("net", t_net), ("call", t_call), ("all", t_all))}
+    print(f"\ncost per 1280x1024 frame, one core (medians over frames): plain detection "
+          f"{med['plain']:.1f} ms; learned network (input + inference) {med['net']:.1f} ms; "
+          f"learned call (network + decoding, {np.mean(n_props):.1f} proposals, those on "
+          f"plain detections skipped) {med['call']:.1f} ms (decoding {med['call'] - med['net']:.1f}"
+          f" ms); decoding every proposal {med['all']:.1f} ms (decoding "
+          f"{med['all'] - med['net']:.1f} ms)")
 
+
+def _fastest(repeats: int, fn) -> float:
+    """The fastest of ``repeats`` timed runs of ``fn()`` (s)."""
+    best = float("inf")
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 if __name__ == "__main__":
     main()
