@@ -383,3 +383,25 @@ def test_rejection_summary_counts_what_was_kept_out():
              g(False, "NIS 41.2 > gate 21.1"), g(False, "NIS 30.0 > gate 21.1"),
              g(False, "check size: marker measures 0.18 m"), g(False, "too_late: t 1.0")]
     assert rejection_summary(gates) == [("NIS gate", 2), ("check size", 1), ("too_late", 1)]
+
+
+def test_check_finite_symmetry_and_definiteness():
+    from vispos.consistency import check_finite
+
+    def fix(cov):
+        return Fix(t_s=0.0, marker_id=1, method="stereo", p_marker_body_m=np.zeros(3),
+                   cov_body_m2=cov, p_ned_m=None, cov_ned_m2=None, yaw_rad=0.0, yaw_var_rad2=0.1,
+                   range_m=5.0, reproj_px=0.1)
+
+    good = np.array([[2.0, 0.5, 0.0], [0.5, 1.0, 0.1], [0.0, 0.1, 3.0]])
+    assert check_finite(fix(good)) is None
+    assert check_finite(fix(good + np.diag([0.0, 0.0, 1e-9]))) is None
+    lopsided = good.copy()
+    lopsided[0, 1] *= 1.0 + 1e-5  # beyond the 1e-6 relative tolerance
+    assert check_finite(fix(lopsided)) == "finite: cov_body_m2 not a symmetric matrix"
+    assert check_finite(fix(np.diag([1.0, 0.0, 1.0]))) == "finite: cov_body_m2 not positive definite"
+    assert check_finite(fix(np.diag([1.0, -1e-12, 1.0]))) == "finite: cov_body_m2 not positive definite"
+    assert check_finite(fix(np.ones((3, 2)))) == "finite: cov_body_m2 not a symmetric matrix"
+    nan = good.copy()
+    nan[2, 2] = np.nan
+    assert check_finite(fix(nan)) == "finite: non-finite cov_body_m2"

@@ -102,3 +102,58 @@ def test_skewed_pair_gives_no_stereo(rig):
     assert "stereo" not in methods
     assert methods.count("multi") == 2  # one per camera, never a joint solve across the skew
     assert fm.stats.skewed_pairs == 1
+
+
+@pytest.mark.parametrize("north", [-4.0, -12.0])
+def test_multi_pose_is_the_minimum_of_the_cv2_reprojection_cost(rig, north):
+    """The multi solve against an independent reference: the whitened reprojection cost
+    built on cv2.projectPoints and Euler angles, differentiated numerically. At the returned
+    pose the step to its minimum is below 1e-5 of the pose's own sigma (Mahalanobis), the
+    6x6 covariance matches the numeric one, and moving the pose by a fraction of a sigma
+    along any principal direction only raises the cost."""
+    import cv2
+
+    from vispos.consistency import CheckSettings
+
+    # checks off: the solve then uses every observation, as the reference cost does
+    fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0, corner_noise="fixed"),
+                  CheckSettings(enabled=False))
+    rng = np.random.default_rng(5)
+    p = np.array([north, 0.4, 0.05])
+    rpy = np.array([0.03, -0.02, 0.3])
+    for _ in range(3):
+        obs = _observe(rig, p, rpy, rng)
+        multi = [f for f in fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0) if f.method == "multi"]
+        assert len(multi) == 1
+        f = multi[0]
+        pts = [(cam, np.concatenate([rig.markers[o.marker_id].corners_ned_m for o in obs[cam.name]]),
+                np.concatenate([o.corners_px for o in obs[cam.name]])) for cam in rig.cameras]
+
+        def residual(x, pts=pts):
+            R = ned_from_body_rpy(*x[3:])
+            out = []
+            for cam, Xn, px in pts:
+                pc = ((Xn - x[:3]) @ R - cam.t_body_cam_m) @ cam.R_body_from_cam
+                img, _ = cv2.projectPoints(pc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, cam.D)
+                out.append((img.reshape(-1, 2) - px).ravel())
+            return np.concatenate(out) / SIGMA
+
+        x = np.concatenate([f.p_ned_m, f.rpy_rad])
+        h = np.array([1e-5] * 3 + [1e-6] * 3)
+        J = np.column_stack([(residual(x + h[k] * np.eye(6)[k]) - residual(x - h[k] * np.eye(6)[k]))
+                             / (2 * h[k]) for k in range(6)])
+        cov = np.linalg.inv(J.T @ J)
+        np.testing.assert_allclose(f.cov_pose, cov, rtol=1e-4, atol=1e-4 * np.abs(cov).max())
+        sd = np.sqrt(np.diag(cov))
+        cost = lambda v: float(residual(v) @ residual(v))  # noqa: E731
+        c0 = cost(x)
+        # distance to the minimum: the Gauss-Newton step from x, in sigmas (Mahalanobis)
+        step = np.linalg.solve(J.T @ J, J.T @ residual(x))
+        assert np.linalg.norm(J @ step) < 1e-5, step / sd
+        # the cost's weakest directions (where a slow solve stops short) rise too
+        w, V = np.linalg.eigh(np.linalg.inv(np.diag(sd)) @ J.T @ J @ np.linalg.inv(np.diag(sd)))
+        for k in range(6):
+            step = 0.05 * sd * V[:, k]
+            assert cost(x + step) > c0 and cost(x - step) > c0
+        assert f.reproj_px == pytest.approx(np.sqrt(np.mean(np.sum(
+            (residual(x) * SIGMA).reshape(-1, 2) ** 2, axis=1))), rel=1e-9)

@@ -81,3 +81,42 @@ def test_triangulation_exact_and_rigid_fit_recovers_pose():
     np.testing.assert_allclose(R, R_true, atol=1e-12)
     np.testing.assert_allclose(t, t_true, atol=1e-12)
     assert rms < 1e-12
+
+
+def test_euler_matrix_and_its_derivatives_against_elementary_rotations():
+    from vispos.geometry import ned_from_body_rpy_derivatives, rot_x, rot_y, rot_z
+
+    rng = np.random.default_rng(3)
+    for r, p, y in rng.uniform(-3.0, 3.0, (20, 3)):
+        R, dR = ned_from_body_rpy_derivatives(r, p, y)
+        np.testing.assert_allclose(R, rot_z(y) @ rot_y(p) @ rot_x(r), atol=1e-14)
+        np.testing.assert_allclose(ned_from_body_rpy(r, p, y), R, atol=1e-14)
+        h = 1e-6
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = h
+            a, b = np.array([r, p, y]) + e, np.array([r, p, y]) - e
+            num = (rot_z(a[2]) @ rot_y(a[1]) @ rot_x(a[0]) - rot_z(b[2]) @ rot_y(b[1]) @ rot_x(b[0])) / (2 * h)
+            np.testing.assert_allclose(dR[k], num, atol=1e-8)
+
+
+def test_own_projection_and_jacobian_match_cv2_project_points():
+    """The numpy pinhole + distortion model (4, 5 and 8 coefficients) against
+    cv2.projectPoints, pixels and d pixel / d point (cv2's d / d tvec at zero pose)."""
+    import cv2
+
+    from vispos.geometry import project_cam_jacobian
+
+    rng = np.random.default_rng(11)
+    K = np.array([[729.0, 0.4, 640.5], [0.0, 731.0, 511.5], [0.0, 0.0, 1.0]])  # cv2 ignores skew
+    for D in ([0.1, -0.05, 0.002, 0.001],
+              [-0.021, 0.006, 0.0002, -0.0003, 0.0],
+              [-0.2, 0.05, 0.001, -0.002, 0.01, 0.02, -0.01, 0.003]):
+        D = np.array(D)
+        P = np.column_stack([rng.uniform(-4, 4, 60), rng.uniform(-3, 3, 60), rng.uniform(0.5, 25, 60)])
+        px, J = project_cam_jacobian(P, K, D)
+        ref, J_cv = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, D)
+        np.testing.assert_allclose(px, ref.reshape(-1, 2), atol=1e-9)
+        J_ref = J_cv[:, 3:6].reshape(-1, 2, 3)
+        np.testing.assert_allclose(J, J_ref, rtol=1e-9, atol=1e-9 * np.abs(J_ref).max())
+        assert project_cam_jacobian(P, K, D, jacobian=False)[1] is None

@@ -31,6 +31,7 @@ The checks, in the order they run (names as they appear in the records):
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,23 +51,33 @@ class CheckSettings:
 
 
 def check_finite(f: Fix) -> str | None:
-    """Reason the fix holds a non-finite number or a non-PD covariance, else None."""
+    """Reason the fix holds a non-finite number or a non-PD covariance, else None.
+
+    Symmetric: ``|c - c^T| <= 1e-15 + 1e-6 |c^T|`` elementwise (``np.allclose``'s test,
+    written out: this runs for every fix). Positive definite: a Cholesky factorisation
+    exists (the lower triangle, as ``eigvalsh`` reads it; a matrix with an eigenvalue
+    <= 0 has none)."""
     for name in ("p_marker_body_m", "cov_body_m2", "p_ned_m", "cov_ned_m2", "rpy_rad", "cov_pose"):
         v = getattr(f, name)
-        if v is not None and not np.all(np.isfinite(np.asarray(v, float))):
+        if v is not None and not np.isfinite(np.asarray(v, float)).all():
             return f"finite: non-finite {name}"
     for name in ("t_s", "range_m", "reproj_px", "yaw_rad", "yaw_var_rad2"):
         v = getattr(f, name)
-        if v is not None and not np.isfinite(v):
+        if v is not None and not math.isfinite(v):
             return f"finite: non-finite {name}"
     for name in ("cov_body_m2", "cov_ned_m2", "cov_pose"):
         c = getattr(f, name)
         if c is None:
             continue
         c = np.asarray(c, float)
-        if c.ndim != 2 or c.shape[0] != c.shape[1] or not np.allclose(c, c.T, rtol=1e-6, atol=1e-15):
+        if c.ndim != 2 or c.shape[0] != c.shape[1]:
             return f"finite: {name} not a symmetric matrix"
-        if np.linalg.eigvalsh(c).min() <= 0.0:
+        ct = c.T
+        if not (np.abs(c - ct) <= 1e-15 + 1e-6 * np.abs(ct)).all():
+            return f"finite: {name} not a symmetric matrix"
+        try:
+            np.linalg.cholesky(c)
+        except np.linalg.LinAlgError:
             return f"finite: {name} not positive definite"
     if f.yaw_var_rad2 is not None and f.yaw_var_rad2 < 0:
         return "finite: negative yaw_var_rad2"

@@ -30,6 +30,7 @@ heading term.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import cv2
@@ -49,6 +50,9 @@ from vispos.geometry import (
     Rig,
     marker_corners_local,
     ned_from_body_rpy,
+    ned_from_body_rpy_derivatives,
+    project_points,
+    projection_params,
     rigid_fit,
     rpy_from_ned_from_body,
     triangulate_normalized,
@@ -500,16 +504,7 @@ class FixMaker:
             return None
 
         sigmas = np.concatenate([g[2] for g in groups.values()])
-
-        def residual(x: np.ndarray) -> np.ndarray:
-            """Reprojection residuals whitened by each observation's corner sigma."""
-            R_nb = ned_from_body_rpy(x[3], x[4], x[5])
-            out = []
-            for name, (Xn, px, _) in groups.items():
-                cam = cams[name]
-                pb = (Xn - x[:3]) @ R_nb
-                out.append((cam.project_body(pb) - px).ravel())
-            return np.concatenate(out) / sigmas
+        problem = _PoseProblem([(cams[name], Xn, px, sig[::2]) for name, (Xn, px, sig) in groups.items()])
 
         sols = []
         tried: list[np.ndarray] = []
@@ -520,7 +515,7 @@ class FixMaker:
                    and np.linalg.norm(x0[:3] - y[:3]) < 0.1 for y in tried + [t[1] for t in sols]):
                 continue
             tried.append(x0)
-            x, J, r = _levenberg_marquardt(residual, x0)
+            x, J, r = _levenberg_marquardt(problem, x0)
             if x is not None:
                 sols.append((float(r @ r), x, J, r))
         if not sols:
@@ -636,48 +631,166 @@ def _gn_covariance(J: np.ndarray, sigma_px: float) -> np.ndarray | None:
     JtJ = J.T @ J
     if not np.all(np.isfinite(JtJ)) or np.linalg.cond(JtJ) > 1e12:
         return None
-    return sigma_px ** 2 * np.linalg.inv(JtJ)
+    C = np.linalg.inv(JtJ)
+    # symmetric to the last bit: inv() of an ill-conditioned J^T J (multi pose at range) is
+    # not, by more than the finite check's 1e-6 relative tolerance
+    return sigma_px ** 2 * (0.5 * (C + C.T))
 
 
-def _levenberg_marquardt(residual, x0: np.ndarray, iters: int = 20):
-    """Small dense LM with a numeric Jacobian; returns (x, J, r) or (None, None, None)."""
-    x = x0.astype(float).copy()
-    lam = 1e-3
-    r = residual(x)
+class _PoseProblem:
+    """Whitened reprojection residuals of one body pose over mapped corners seen by one or
+    more cameras, with analytic Jacobians (one numpy pass per camera, no OpenCV calls).
+
+    ``parts``: (camera, Nx3 corners in NED (m), Nx2 observed pixels, N corner sigmas (px)).
+    The solve runs on a local parametrisation that is well conditioned at range: the body
+    rotation ``R_ned_from_body`` updated by a body-frame rotation vector, and ``q_body_m``,
+    the centroid of all the corners in the body frame (rotating about the markers moves q
+    not at all, so the long valley of (position, Euler angles) at range is a straight one).
+    """
+
+    def __init__(self, parts: list[tuple[CameraGeometry, np.ndarray, np.ndarray, np.ndarray]]):
+        self.Xn = np.concatenate([p[1] for p in parts]).astype(float)
+        self.obs_px = np.concatenate([p[2] for p in parts]).astype(float)
+        self.w = 1.0 / np.concatenate([np.asarray(p[3], float) for p in parts])
+        self.centroid_ned_m = self.Xn.mean(axis=0)
+        self.rel = self.Xn - self.centroid_ned_m
+        # per camera: its rows, R_body_from_cam, camera centre in body; per point: the camera's
+        # projection parameters (one projection pass for all cameras)
+        self.cams = []
+        i = 0
+        for cam, Xn, _, _ in parts:
+            self.cams.append((slice(i, i + len(Xn)), cam.R_body_from_cam, cam.t_body_cam_m))
+            i += len(Xn)
+        params = [projection_params(cam.K, cam.D) for cam, *_ in parts]
+        if len(parts) == 1:
+            self.params = params[0]
+        else:
+            counts = [len(p[1]) for p in parts]
+            self.params = tuple(np.repeat([pr[k] for pr in params], counts) for k in range(12))
+        self.pc = np.empty_like(self.Xn)
+        self.R_bc_t = np.empty((len(self.Xn), 3, 3))  # R_cam_from_body per point
+        for sl, R_bc, _ in self.cams:
+            self.R_bc_t[sl] = R_bc.T
+
+    def local_from_pose(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(R_ned_from_body, q_body_m) of x = (p_ned_m, rpy_rad)."""
+        R = ned_from_body_rpy(x[3], x[4], x[5])
+        return R, (self.centroid_ned_m - x[:3]) @ R
+
+    def pose_from_local(self, R: np.ndarray, q: np.ndarray) -> np.ndarray:
+        return np.concatenate([self.centroid_ned_m - R @ q, rpy_from_ned_from_body(R)])
+
+    def evaluate(self, R: np.ndarray, q: np.ndarray, jacobian: bool = True):
+        """Whitened residuals r (2N: u, v per corner) at the local pose and, with
+        ``jacobian``, J = d r / d (body rotation vector, q_body_m) (2N x 6) and the
+        rotation part of the second-order term sum(r_k d2 r_k) of the cost's Hessian (3x3).
+
+        That term is what makes the cost at range far from its Gauss-Newton model (the
+        markers swing about their centroid; the projection's own curvature is negligible
+        there): with it the solve is a Newton one and converges in a few steps."""
+        a = self.rel @ R  # corners relative to the centroid, body axes
+        pb = a + q
+        n = len(pb)
+        pc = self.pc
+        for sl, R_bc, t_bc in self.cams:
+            np.matmul(pb[sl] - t_bc, R_bc, out=pc[sl])
+        px, Jc = project_points(pc, self.params, jacobian)
+        r = px
+        r -= self.obs_px
+        r *= self.w[:, None]
+        if not jacobian:
+            return r.ravel(), None, None
+        Jc *= self.w[:, None, None]
+        Jb = Jc @ self.R_bc_t  # d r / d body point
+        # pb(omega) = expm(-[omega]x) a + q = a + a x omega + 1/2 omega x (omega x a) + ...
+        # so d r / d omega (row v of Jb) = v x a
+        J = np.empty((n, 2, 6))
+        J[:, :, 3:] = Jb
+        v0, v1, v2 = Jb[:, :, 0], Jb[:, :, 1], Jb[:, :, 2]
+        a0, a1, a2 = a[:, 0:1], a[:, 1:2], a[:, 2:3]
+        J[:, :, 0] = v1 * a2 - v2 * a1
+        J[:, :, 1] = v2 * a0 - v0 * a2
+        J[:, :, 2] = v0 * a1 - v1 * a0
+        g = np.einsum("nk,nkj->nj", r, Jb)  # sum_k r_k d r_k / d pb, per corner
+        G = g.T @ a
+        S = 0.5 * (G + G.T) - np.trace(G) * np.eye(3)
+        return r.ravel(), J.reshape(2 * n, 6), S
+
+    def pose_jacobian(self, J_local: np.ndarray, R: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """d residual / d (p_ned_m, rpy_rad) from the local Jacobian (chain rule, exact)."""
+        x = self.pose_from_local(R, q)
+        _, dR = ned_from_body_rpy_derivatives(x[3], x[4], x[5])
+        T = np.zeros((6, 6))
+        d = self.centroid_ned_m - x[:3]
+        for k in range(3):
+            W = R.T @ dR[k]  # skew: the body rotation vector of d rpy_k
+            T[:3, 3 + k] = (W[2, 1], W[0, 2], W[1, 0])
+            T[3:, 3 + k] = d @ dR[k]
+        T[3:, :3] = -R.T
+        return J_local @ T
+
+
+def _rotation_from_vector(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues' formula), radians."""
+    th = math.sqrt(float(w @ w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / (th * th)) * (K @ K)
+
+
+def _levenberg_marquardt(problem: _PoseProblem, x0: np.ndarray, iters: int = 50,
+                         step_tol_sigma: float = 1e-6):
+    """Damped Newton (Levenberg-Marquardt) on the pose's whitened reprojection residuals.
+
+    Starts at x0 = (p_ned_m, rpy_rad); steps on the problem's local parametrisation with
+    the analytic Jacobian and the Hessian J^T J + S (S: the rotation's second-order term,
+    see ``_PoseProblem.evaluate``; plain Gauss-Newton where that is not positive definite,
+    between the two flip minima). Converged when the next (nearly undamped) step
+    is below ``step_tol_sigma`` standard deviations of the solution (its Mahalanobis length
+    in J^T J), or when no smaller cost is found (damping above 1e6). Returns (x, J, r) with
+    J = d r / d x at the solution, or (None, None, None) for a singular or non-finite solve."""
+    R, q = problem.local_from_pose(np.asarray(x0, dtype=float))
+    r, J, S = problem.evaluate(R, q)
     cost = r @ r
-    steps = np.array([1e-6] * 3 + [1e-7] * 3)
-
-    def jac(x, r0):
-        # forward differences (half the residual evaluations of central ones; the steps
-        # are small against the curvature, so the covariance is unchanged to ~1e-6)
-        cols = []
-        for k in range(len(x)):
-            d = np.zeros_like(x)
-            d[k] = steps[k]
-            cols.append((residual(x + d) - r0) / steps[k])
-        return np.column_stack(cols)
-
-    J = jac(x, r)
+    lam = 1e-3
+    tol2 = step_tol_sigma ** 2
     for _ in range(iters):
         A = J.T @ J
         g = J.T @ r
-        try:
-            dx = -np.linalg.solve(A + lam * np.diag(np.diag(A)), g)
-        except np.linalg.LinAlgError:
+        d = np.diag(A)
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(S))) or d.min() <= 0.0:
             return None, None, None
-        xn = x + dx
-        rn = residual(xn)
+        H = A.copy()
+        H[:3, :3] += S
+        H[np.diag_indices(6)] += lam * d
+        try:
+            dx = -_solve_pd(H, g)
+        except np.linalg.LinAlgError:
+            try:
+                dx = -_solve_pd(A + lam * np.diag(d), g)
+            except np.linalg.LinAlgError:
+                return None, None, None
+        if lam <= 1e-3 and dx @ A @ dx < tol2:
+            break  # the (nearly undamped) Newton step is negligible: at the minimum
+        Rn = R @ _rotation_from_vector(dx[:3])
+        qn = q + dx[3:]
+        rn, Jn, Sn = problem.evaluate(Rn, qn)
         cn = rn @ rn
         if cn < cost:
-            x, r, cost = xn, rn, cn
+            R, q, r, J, S, cost = Rn, qn, rn, Jn, Sn, cn
             lam = max(lam / 10, 1e-9)
-            J = jac(x, r)
-            if np.abs(dx).max() < 1e-9:
-                break
         else:
             lam *= 10
             if lam > 1e6:
                 break
-    if not np.all(np.isfinite(x)):
+    x = problem.pose_from_local(R, q)
+    if not np.all(np.isfinite(x)) or not np.all(np.isfinite(J)):
         return None, None, None
-    return x, J, r
+    return x, problem.pose_jacobian(J, R, q), r
+
+
+def _solve_pd(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A^-1 b for a symmetric positive definite A (Cholesky; LinAlgError if it is not)."""
+    np.linalg.cholesky(A)
+    return np.linalg.solve(A, b)

@@ -13,6 +13,7 @@ No clocks, sockets or logging here (STYLE.md principle 3). Conventions:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -37,8 +38,36 @@ def rot_z(a: float) -> np.ndarray:
 
 
 def ned_from_body_rpy(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """``R_ned_from_body`` for Z-Y-X Euler angles (radians)."""
-    return rot_z(yaw_rad) @ rot_y(pitch_rad) @ rot_x(roll_rad)
+    """``R_ned_from_body`` for Z-Y-X Euler angles (radians): ``Rz(yaw) Ry(pitch) Rx(roll)``."""
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def ned_from_body_rpy_derivatives(roll_rad: float, pitch_rad: float, yaw_rad: float
+                                  ) -> tuple[np.ndarray, np.ndarray]:
+    """``R_ned_from_body`` and its partial derivatives (3x3x3: d/droll, d/dpitch, d/dyaw)."""
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    R = np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                  [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                  [-sp, cp * sr, cp * cr]])
+    dR = np.array([
+        [[0.0, cy * sp * cr + sy * sr, -cy * sp * sr + sy * cr],
+         [0.0, sy * sp * cr - cy * sr, -sy * sp * sr - cy * cr],
+         [0.0, cp * cr, -cp * sr]],
+        [[-cy * sp, cy * cp * sr, cy * cp * cr],
+         [-sy * sp, sy * cp * sr, sy * cp * cr],
+         [-cp, -sp * sr, -sp * cr]],
+        [[-sy * cp, -sy * sp * sr - cy * cr, -sy * sp * cr + cy * sr],
+         [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+         [0.0, 0.0, 0.0]],
+    ])
+    return R, dR
 
 
 def rpy_from_ned_from_body(R: np.ndarray) -> np.ndarray:
@@ -126,6 +155,70 @@ def project_cam(p_cam_m: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray
     pts = np.ascontiguousarray(np.asarray(p_cam_m, dtype=np.float64).reshape(-1, 1, 3))
     img, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, D)
     return img.reshape(-1, 2)
+
+
+def distortion_coefficients(D: np.ndarray) -> np.ndarray:
+    """OpenCV distortion (k1, k2, p1, p2[, k3[, k4, k5, k6]]) padded with zeros to 8 values."""
+    d = np.zeros(8)
+    D = np.asarray(D, dtype=np.float64).ravel()
+    if len(D) not in (4, 5, 8):
+        raise ValueError(f"distortion needs 4, 5 or 8 coefficients, got {len(D)}")
+    d[:len(D)] = D
+    return d
+
+
+def project_cam_jacobian(p_cam_m: np.ndarray, K: np.ndarray, D: np.ndarray,
+                         jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Project Nx3 camera-frame points to Nx2 distorted pixels, in one numpy pass.
+
+    The model of ``cv2.projectPoints`` (pinhole, radial rational k1..k6, tangential p1, p2;
+    like OpenCV it uses fx, fy, cx, cy of ``K`` and no skew). Returns the pixels and, with
+    ``jacobian``, d pixel / d point (N x 2 x 3, px per metre of the camera-frame point).
+    """
+    return project_points(np.asarray(p_cam_m, dtype=np.float64), projection_params(K, D), jacobian)
+
+
+def projection_params(K: np.ndarray, D: np.ndarray) -> tuple[float, ...]:
+    """(fx, fy, cx, cy, k1, k2, k3, k4, k5, k6, p1, p2) of a camera, for :func:`project_points`.
+    Each may also be an array with one value per point (several cameras in one pass)."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = (float(v) for v in distortion_coefficients(D))
+    return (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
+            k1, k2, k3, k4, k5, k6, p1, p2)
+
+
+def project_points(P: np.ndarray, params: tuple, jacobian: bool = True
+                   ) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`project_cam_jacobian` with the camera as :func:`projection_params`."""
+    fx, fy, cx, cy, k1, k2, k3, k4, k5, k6, p1, p2 = params
+    iz = 1.0 / P[:, 2]
+    x = P[:, 0] * iz
+    y = P[:, 1] * iz
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    rational = not (np.all(np.equal(k4, 0.0)) and np.all(np.equal(k5, 0.0))
+                    and np.all(np.equal(k6, 0.0)))
+    if rational:
+        den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        rad = num / den
+    else:
+        rad = num
+    px = np.empty((len(P), 2))
+    px[:, 0] = fx * (x * rad + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)) + cx
+    px[:, 1] = fy * (y * rad + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy) + cy
+    if not jacobian:
+        return px, None
+    # d rad / d r2, then the 2x2 d (xd, yd) / d (x, y), then d (x, y) / d P
+    g = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))
+    if rational:
+        g = (g * den - 2.0 * num * (k4 + r2 * (2.0 * k5 + 3.0 * k6 * r2))) / (den * den)
+    fxz, fyz = fx * iz, fy * iz
+    a = (rad + g * xx + 2.0 * p1 * y + 6.0 * p2 * x) * fxz  # fx d xd / dx / z
+    b = g * xy + 2.0 * p1 * x + 2.0 * p2 * y                # d xd / dy = d yd / dx
+    c = (rad + g * yy + 6.0 * p1 * y + 2.0 * p2 * x) * fyz  # fy d yd / dy / z
+    bx, by = b * fxz, b * fyz
+    J = np.stack([a, bx, -(a * x + bx * y), by, c, -(by * x + c * y)], axis=1)
+    return px, J.reshape(-1, 2, 3)
 
 
 def undistort_normalized(px: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
