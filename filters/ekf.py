@@ -62,13 +62,13 @@ from filterpy.kalman import ExtendedKalmanFilter
 from vispos.config import FilterConfig
 from vispos.consistency import check_finite
 from vispos.filters.gating import GateResult, chi2_threshold, gate, nis
-from vispos.geometry import ned_from_body_rpy, wrap_angle
+from vispos.geometry import ned_from_body_rpy, rot_x, rot_y, rot_z, wrap_angle
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate
 
 N, E, D, VN, VE, VD, YAW, YAWRATE, ROLL, PITCH, BIAS = range(11)
 DIM = 11
 POSE_IDX = [N, E, D, ROLL, PITCH, YAW]
-ANGLE_IDX = (YAW, ROLL, PITCH)
+JACOBIAN_STEP_RAD = 1e-6  # central-difference step of the attitude columns of H
 _RANK = {"attitude": 0, "frame": 1}
 LOCKOUT_AGREE_M = 0.5  # consecutive lock-out candidates agree within this ...
 LOCKOUT_MAX_SPEED_MPS = 3.0  # ... plus this speed times their time apart
@@ -302,6 +302,7 @@ class NavFilter:
                 continue
             self._predict(t_g)
             x0, P0 = self._ekf.x.copy(), self._ekf.P.copy()
+            lin0 = _Linearisation(x0)
             batch: list[tuple[Fix, GateResult]] = []
             for i in idxs:
                 f = fixes[i]
@@ -312,10 +313,10 @@ class NavFilter:
                     gates.append(self._record(f, False, None, None, "marker not in map"))
                     continue
                 if f.method == "multi":
-                    f = self._resolve_by_prediction(f, x0, P0)
+                    f = self._resolve_by_prediction(f, x0, P0, lin0)
                 cov = _coverage(f)
-                z, H, hx, R = self._fix_model(f, x0)
-                y = _residual(z, hx(x0), f.method)
+                z, H, h, R = self._fix_model(f, lin0)
+                y = _residual(z, h, f.method)
                 p_gate = self._gate_probability(f.method)
                 if cov & used:
                     gates.append(self._record(
@@ -340,7 +341,7 @@ class NavFilter:
                     self.events.append(f"t={t_g:.2f} s: re-acquired after {gap:.2f} s without an "
                                        f"accepted fix (reset_counter {self.reset_counter})")
                 self._adapt_noise(batch)
-                self._batch_update([f for f, _ in batch])
+                self._batch_update([f for f, _ in batch], lin0=lin0)
                 self.t_last_accept = t_g
                 self.accepted_since_init += 1  # fused capture times, not fixes
                 for f, g in batch:
@@ -444,16 +445,20 @@ class NavFilter:
             return None  # the attitude does not tell the flip apart
         return best
 
-    def _resolve_by_prediction(self, f: Fix, x: np.ndarray, P: np.ndarray) -> Fix:
-        """An ambiguous multi fix: the pose minimum that fits the filter's prediction."""
+    def _resolve_by_prediction(self, f: Fix, x: np.ndarray, P: np.ndarray,
+                               lin: _Linearisation | None = None) -> Fix:
+        """An ambiguous multi fix: the pose minimum that fits the filter's prediction
+        (``lin``: the linearisation at ``x`` when the caller has it)."""
         if not f.extra.get("ambiguous"):
             return f
         alt = _alternative(f)
 
         def d2(g: Fix) -> float:
-            z, H, hx, R = self._fix_model(g, x)
-            return nis(_residual(z, hx(x), g.method), H @ P @ H.T + R)
+            z, H, h, R = self._fix_model(g, lin)
+            return nis(_residual(z, h, g.method), H @ P @ H.T + R)
 
+        if lin is None:
+            lin = _Linearisation(x)
         return f if d2(f) <= d2(alt) else alt
 
     # -- initialisation -----------------------------------------------------------
@@ -568,42 +573,50 @@ class NavFilter:
         self.t_s = t_s
 
     # -- updates --------------------------------------------------------------------
-    def _fix_model(self, f: Fix, x: np.ndarray):
-        """(z, H, hx, R) of a fix, H linearised at state ``x``."""
+    def _fix_model(self, f: Fix, lin: _Linearisation):
+        """(z, H, h, R) of a fix: measurement, Jacobian and predicted measurement h(x) at
+        the state ``lin.x``, and the measurement noise."""
         scale = self.cfg.fix_noise_scale
         if f.method == "multi":
             z = np.concatenate([f.p_ned_m, f.rpy_rad])
-            return z, _POSE_H, (lambda xx: xx[POSE_IDX]), f.cov_pose * scale
-        c = self.markers[f.marker_id]
-        return f.p_marker_body_m, _marker_body_jacobian(x, c), _marker_body_fn(c), \
-            f.cov_body_m2 * scale
+            return z, _POSE_H, lin.x[POSE_IDX], f.cov_pose * scale
+        h, H = lin.marker_body(self.markers[f.marker_id])
+        return f.p_marker_body_m, H, h, f.cov_body_m2 * scale
 
-    def _batch_update(self, fixes: list[Fix], max_iter: int = 5) -> None:
+    def _batch_update(self, fixes: list[Fix], max_iter: int = 5,
+                      lin0: _Linearisation | None = None) -> None:
         """One iterated-EKF update with all accepted fixes of a capture time.
 
         Relinearising around the updated state matters at range, where the
         prior's heading uncertainty times the range is much larger than the
-        measurement noise (a single linearisation would be biased).
+        measurement noise (a single linearisation would be biased). ``lin0``: the
+        linearisation at the current state when the caller has it (gating).
         """
         x0, P0 = self._ekf.x.copy(), self._ekf.P.copy()
-        R = _block_diag([self._fix_model(f, x0)[3] for f in fixes])
+        scale = self.cfg.fix_noise_scale
+        R = _block_diag([(f.cov_pose if f.method == "multi" else f.cov_body_m2) * scale
+                         for f in fixes])
         xi = x0
+        lin = lin0 if lin0 is not None and np.array_equal(lin0.x, x0) else _Linearisation(x0)
         for _ in range(max_iter):
             Hs, ys = [], []
+            dx = x0 - xi
             for f in fixes:
-                z, H, hx, _ = self._fix_model(f, xi)
-                ys.append(_residual(z, hx(xi), f.method) - H @ (x0 - xi))
+                z, H, h, _ = self._fix_model(f, lin)
+                ys.append(_residual(z, h, f.method) - H @ dx)
                 Hs.append(H)
             H = np.vstack(Hs)
             y = np.concatenate(ys)
-            S = H @ P0 @ H.T + R
-            K = np.linalg.solve(S, H @ P0).T
+            HP = H @ P0
+            S = HP @ H.T + R
+            K = np.linalg.solve(S, HP).T
             x_new = x0 + K @ y
             x_new[YAW] = wrap_angle(x_new[YAW])
             done = np.abs(x_new - xi).max() < 1e-10
             xi = x_new
             if done:
                 break
+            lin = _Linearisation(xi)
         I_KH = np.eye(DIM) - K @ H
         P = I_KH @ P0 @ I_KH.T + K @ R @ K.T
         self._ekf.x = xi
@@ -687,23 +700,39 @@ def _residual(z: np.ndarray, hz: np.ndarray, method: str) -> np.ndarray:
     return y
 
 
-def _marker_body_fn(c: np.ndarray):
-    def hx(x: np.ndarray) -> np.ndarray:
-        R_nb = ned_from_body_rpy(x[ROLL], x[PITCH], x[YAW])
-        return R_nb.T @ (c - x[[N, E, D]])
-    return hx
+class _Linearisation:
+    """The attitude terms of the marker-in-body model at one state ``x``, shared by every
+    fix linearised there: ``R_ned<-body`` and the rotations at the angles stepped by
+    +-``JACOBIAN_STEP_RAD`` (central differences for the attitude columns of H, the
+    position columns are analytic). Computed once per state instead of once per fix;
+    the numbers are those of the per-fix computation."""
 
+    __slots__ = ("x", "p_ned_m", "R_nb", "minus_R_bn", "stepped")
 
-def _marker_body_jacobian(x: np.ndarray, c: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    """d h / d x for the marker-in-body measurement (analytic in p, numeric in angles)."""
-    H = np.zeros((3, DIM))
-    R_nb = ned_from_body_rpy(x[ROLL], x[PITCH], x[YAW])
-    H[:, [N, E, D]] = -R_nb.T
-    hx = _marker_body_fn(c)
-    for k in ANGLE_IDX:
-        xp = x.copy()
-        xm = x.copy()
-        xp[k] += eps
-        xm[k] -= eps
-        H[:, k] = (hx(xp) - hx(xm)) / (2 * eps)
-    return H
+    def __init__(self, x: np.ndarray):
+        self.x = x
+        self.p_ned_m = x[[N, E, D]]
+        # R = (Rz(yaw) Ry(pitch)) Rx(roll), as ned_from_body_rpy multiplies; the factors
+        # an angle step leaves unchanged are shared (same operations, same numbers)
+        roll, pitch, yaw = x[ROLL], x[PITCH], x[YAW]
+        eps = JACOBIAN_STEP_RAD
+        Rz, Ry, Rx = rot_z(yaw), rot_y(pitch), rot_x(roll)
+        Rzy = Rz @ Ry
+        self.R_nb = Rzy @ Rx
+        self.minus_R_bn = -self.R_nb.T
+        self.stepped = [
+            (YAW, (rot_z(yaw + eps) @ Ry @ Rx).T, (rot_z(yaw - eps) @ Ry @ Rx).T),
+            (ROLL, (Rzy @ rot_x(roll + eps)).T, (Rzy @ rot_x(roll - eps)).T),
+            (PITCH, (Rz @ rot_y(pitch + eps) @ Rx).T, (Rz @ rot_y(pitch - eps) @ Rx).T),
+        ]
+
+    def marker_body(self, c_ned_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(h, H) of the marker centre ``c_ned_m`` (dock NED, m) seen from the body:
+        ``h = R_body<-ned (c - p)`` (m, body FRD) and d h / d x (3 x DIM)."""
+        v = c_ned_m - self.p_ned_m
+        H = np.zeros((3, DIM))
+        H[:, N:D + 1] = self.minus_R_bn
+        two_eps = 2 * JACOBIAN_STEP_RAD
+        for k, R_bn_plus, R_bn_minus in self.stepped:
+            H[:, k] = (R_bn_plus @ v - R_bn_minus @ v) / two_eps
+        return self.R_nb.T @ v, H
