@@ -106,6 +106,7 @@ class MarkerDetector:
         (vispos/tracking.py), so both apply exactly the same rules."""
         out: list[MarkerObservation] = []
         seen: set[int] = set()
+        todo: list[tuple[np.ndarray, int, float]] = []
         for c, mid in zip(corners, ids, strict=True):
             if mid not in self.mapped_ids:
                 self.stats.unmapped += 1
@@ -118,7 +119,15 @@ class MarkerDetector:
             if mid in seen:
                 self.stats.duplicates += 1
             seen.add(mid)
-            refined, edge_noise = self._refine(image, c, mid, side, camera)
+            todo.append((c, mid, side))
+        fits: list = [None] * len(todo)
+        if self.refinement == "edge_fit" and todo:
+            # the edge fits of all markers of the image in one go
+            K, D = self.intrinsics.get(camera, (None, None))
+            fits = refine_edge_fit_many(image, [c for c, _, _ in todo],
+                                        [side / (self.bits + 2) for _, _, side in todo], K, D)
+        for (c, mid, side), fit in zip(todo, fits, strict=True):
+            refined, edge_noise = self._refine(image, c, mid, side, fit)
             self.stats.mapped += 1
             out.append(MarkerObservation(t_s, camera, mid, refined, edge_noise))
         # Two copies of one id in one image (a phantom copy, a decoy): both are kept and
@@ -127,13 +136,12 @@ class MarkerDetector:
         return [replace(o, duplicate=True) if counts[o.marker_id] > 1 else o for o in out]
 
     def _refine(self, image: np.ndarray, c: np.ndarray, mid: int, side_px: float,
-                camera: str) -> tuple[np.ndarray, float | None]:
-        """Refined corners and, for edge_fit, the line-fit noise estimate (px)."""
+                fit: tuple[np.ndarray, float] | None) -> tuple[np.ndarray, float | None]:
+        """Refined corners and, for edge_fit, the line-fit noise estimate (px).
+        ``fit``: the marker's :func:`refine_edge_fit` result (edge_fit only)."""
         if self.refinement == "none":
             return c, None
         if self.refinement == "edge_fit":
-            K, D = self.intrinsics.get(camera, (None, None))
-            fit = refine_edge_fit(image, c, side_px / (self.bits + 2), K, D)
             if fit is not None and np.abs(fit[0] - c).max() < max(2.0, 0.2 * side_px):
                 return fit
             self.stats.refine_fallbacks += 1
@@ -176,6 +184,11 @@ class MarkerDetector:
         return pts.reshape(4, 2).astype(np.float64)
 
 
+_NEXT = np.array([1, 2, 3, 0])
+_ROT90 = np.array([-1.0, 1.0])
+_ZERO3 = np.zeros(3)
+
+
 def _min_side_px(c: np.ndarray) -> float:
     return float(np.min(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
 
@@ -196,54 +209,104 @@ def refine_edge_fit(image: np.ndarray, corners_px: np.ndarray, cell_px: float,
     are a stable multiple of it (measured ~5x on two renderers, see
     ``aruco.edge_noise_scale``), so it tells a sharp image from a noisy one.
     """
-    c = np.asarray(corners_px, dtype=np.float64)
-    half = float(np.clip(0.7 * cell_px, 1.5, 6.0))
-    offs = np.arange(-half, half + 1e-9, 0.25)
-    mids = 0.5 * (offs[:-1] + offs[1:])
-    centre = c.mean(axis=0)
-    lines = []
-    end_var = []
-    for i in range(4):
-        a, b = c[i], c[(i + 1) % 4]
-        d = b - a
-        length = float(np.linalg.norm(d))
-        if length < 1e-6:
-            return None
-        t = d / length
-        n = np.array([-t[1], t[0]])
-        if np.dot(centre - a, n) > 0:
-            n = -n  # outward: from the black border to the white quiet zone
-        s = np.linspace(0.12, 0.88, int(np.clip(length / 1.5, 6, 60)))
-        base = a + s[:, None] * d
-        P = base[:, None, :] + offs[None, :, None] * n[None, None, :]
-        prof = cv2.remap(image, P[..., 0].astype(np.float32), P[..., 1].astype(np.float32),
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-        g = np.clip(np.diff(prof, axis=1), 0.0, None)  # dark -> bright along the normal
-        w = np.clip(g - 0.25 * g.max(axis=1, keepdims=True), 0.0, None)
-        ws = w.sum(axis=1)
-        ok = ws > 1e-6
-        if ok.sum() < 3:
-            return None
-        off = (w[ok] @ mids) / ws[ok]
-        e = base[ok] + off[:, None] * n
-        # scatter of the edge offsets about a straight line along the side (px)
-        A = np.column_stack([s[ok], np.ones(len(off))])
-        r = off - A @ np.linalg.lstsq(A, off, rcond=None)[0]
-        end_var.append(4.0 * float(r @ r) / max(len(r) - 2, 1) / len(r))
-        if K is not None:
-            e = cv2.undistortPoints(e.reshape(-1, 1, 2), K, D).reshape(-1, 2)
-        m0 = e.mean(axis=0)
-        _, _, Vt = np.linalg.svd(e - m0)
-        nn = np.array([-Vt[0, 1], Vt[0, 0]])
-        lines.append((nn, float(nn @ m0)))
-    out = np.empty((4, 2))
-    for i in range(4):
-        (n1, d1), (n2, d2) = lines[(i - 1) % 4], lines[i]
-        A = np.array([n1, n2])
-        if abs(np.linalg.det(A)) < 1e-9:
-            return None
-        out[i] = np.linalg.solve(A, [d1, d2])
+    return refine_edge_fit_many(image, [corners_px], [cell_px], K, D)[0]
+
+
+def refine_edge_fit_many(image: np.ndarray, corners_px: list[np.ndarray], cells_px: list[float],
+                         K: np.ndarray | None = None, D: np.ndarray | None = None,
+                         ) -> list[tuple[np.ndarray, float] | None]:
+    """:func:`refine_edge_fit` of several markers of one image (same camera), vectorised over
+    all their sides: one ``cv2.remap`` for every edge sample of every marker, one
+    undistortion and one projection; per marker its result or None."""
+    results: list[tuple[np.ndarray, float] | None] = [None] * len(corners_px)
+    C = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
+    d = C[:, _NEXT] - C  # side i of a marker runs from its corner i to corner i+1
+    length = np.sqrt(np.add.reduce(d * d, axis=2))
+    keep = np.flatnonzero(np.minimum.reduce(length, axis=1) >= 1e-6)
+    if len(keep) == 0:
+        return results
+    C, d, length = C[keep], d[keep], length[keep]
+    k = len(keep)
+    ns = 4 * k  # sides, marker-major
+    # search window along the normal: offsets -half..half step 0.25 px (per marker)
+    halves = [min(max(0.7 * float(cells_px[m]), 1.5), 6.0) for m in keep]
+    offs_m = [np.arange(-h, h + 1e-9, 0.25) for h in halves]
+    L = np.array([len(o) for o in offs_m])
+    width = int(L.max())
+    OFFS = np.zeros((k, width))
+    MIDS = np.zeros((k, width - 1))  # 0 beyond a marker's window: weightless
+    for m, o in enumerate(offs_m):
+        OFFS[m, :len(o)] = o
+        MIDS[m, :len(o) - 1] = 0.5 * (o[:-1] + o[1:])
+    t = d / length[:, :, None]
+    n = t[:, :, ::-1] * _ROT90  # (-t_y, t_x)
+    centre = np.add.reduce(C, axis=1) / 4.0
+    n[np.add.reduce((centre[:, None, :] - C) * n, axis=2) > 0] *= -1.0  # outward: black -> white
+    a, d, n, length = C.reshape(ns, 2), d.reshape(ns, 2), n.reshape(ns, 2), length.ravel()
+    counts = np.minimum(np.maximum(length / 1.5, 6.0), 60.0).astype(np.intp)
+    E = np.arange(ns).repeat(counts)  # the side of each sample row
+    M = E >> 2  # its marker (index into keep)
+    first = counts.cumsum() - counts
+    j = np.arange(len(E)) - first[E]
+    s = 0.12 + j * (0.76 / (counts - 1))[E]  # np.linspace(0.12, 0.88, count) per side
+    base = a[E] + s[:, None] * d[E]
+    nE = n[E]
+    offs = OFFS[M]
+    px = base[:, 0, None] + offs * nE[:, 0, None]
+    py = base[:, 1, None] + offs * nE[:, 1, None]
+    prof = cv2.remap(image, px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    g = prof[:, 1:] - prof[:, :-1]
+    np.maximum(g, 0.0, out=g)  # dark -> bright along the normal
+    if (L != width).any():
+        g[np.arange(width - 1)[None, :] >= (L - 1)[M][:, None]] = 0.0  # beyond the window
+    w = g - 0.25 * np.maximum.reduce(g, axis=1, keepdims=True)
+    np.maximum(w, 0.0, out=w)
+    ws = np.add.reduce(w, axis=1)
+    ok = ws > 1e-6
+    Eo = E[ok]
+    cnt = np.bincount(Eo, minlength=ns).astype(np.float64)
+    good = np.minimum.reduce(cnt.reshape(k, 4), axis=1) >= 3  # >= 3 edge points per side
+    if not good.any():
+        return results
+    cnt = np.maximum(cnt, 1.0)
+    off = np.add.reduce(w[ok] * MIDS[M[ok]], axis=1) / ws[ok]
+    so = s[ok]
+    # scatter of the edge offsets about a straight line along each side (px): residuals of
+    # the least-squares line off = a s + b, per side
+    ds = so - (np.bincount(Eo, so, ns) / cnt)[Eo]
+    do = off - (np.bincount(Eo, off, ns) / cnt)[Eo]
+    sxx = np.maximum(np.bincount(Eo, ds * ds, ns), 1e-300)
+    r = do - (np.bincount(Eo, ds * do, ns) / sxx)[Eo] * ds
+    end_var = 4.0 * np.bincount(Eo, r * r, ns) / np.maximum(cnt - 2.0, 1.0) / cnt
+    e = base[ok] + off[:, None] * nE[ok]
     if K is not None:
-        pts = np.hstack([out, np.ones((4, 1))]).reshape(-1, 1, 3)
-        out = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, D)[0].reshape(-1, 2)
-    return out, float(np.sqrt(np.mean(end_var)))
+        e = cv2.undistortPoints(e.reshape(-1, 1, 2), K, D).reshape(-1, 2)
+    # total least squares line per side: through the centroid, along the principal axis of
+    # the points' scatter (closed form in 2-D), as normal . p = dist
+    mx = np.bincount(Eo, e[:, 0], ns) / cnt
+    my = np.bincount(Eo, e[:, 1], ns) / cnt
+    qx = e[:, 0] - mx[Eo]
+    qy = e[:, 1] - my[Eo]
+    theta = 0.5 * np.arctan2(2.0 * np.bincount(Eo, qx * qy, ns),
+                             np.bincount(Eo, qx * qx, ns) - np.bincount(Eo, qy * qy, ns))
+    nx, ny = -np.sin(theta), np.cos(theta)
+    dist = nx * mx + ny * my
+    # corner i of a marker is where its side i-1 meets side i
+    idx = np.arange(ns)
+    prev = (idx & ~3) | ((idx + 3) & 3)
+    n1x, n1y, d1 = nx[prev], ny[prev], dist[prev]
+    det = n1x * ny - n1y * nx
+    good &= np.minimum.reduce(np.abs(det).reshape(k, 4), axis=1) >= 1e-9
+    det[np.abs(det) < 1e-9] = 1.0  # (those markers fail; keep the arithmetic finite)
+    out = np.empty((ns, 2))
+    out[:, 0] = (d1 * ny - n1y * dist) / det
+    out[:, 1] = (n1x * dist - d1 * nx) / det
+    if K is not None:
+        pts = np.hstack([out, np.ones((ns, 1))]).reshape(-1, 1, 3)
+        out = cv2.projectPoints(pts, _ZERO3, _ZERO3, K, D)[0].reshape(-1, 2)
+    out = out.reshape(k, 4, 2)
+    noise = np.sqrt(np.add.reduce(end_var.reshape(k, 4), axis=1) / 4.0)
+    for m in np.flatnonzero(good):
+        results[keep[m]] = (out[m], float(noise[m]))
+    return results
