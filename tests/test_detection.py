@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vispos.detection import MarkerDetector, make_dictionary
+from vispos.detection import MarkerDetector, make_dictionary, refine_edge_fit, refine_edge_fit_many
 
 
 def _expected(path):
@@ -169,3 +169,110 @@ def test_edge_noise_estimate_follows_image_noise():
     # conservative here, but never optimistic and not absurdly large.
     for n in (1.0, 4.0, 12.0):
         assert 1.0 < est[n] / err[n] < 7.0, (n, est[n], err[n])
+
+
+def _reference_edge_fit(image, c, cell_px, K=None, D=None):
+    """refine_edge_fit written side by side, one side at a time, with library fits
+    (np.linalg.lstsq, SVD line, np.linalg.solve): what the vectorised version must equal."""
+    c = np.asarray(c, float)
+    half = float(np.clip(0.7 * cell_px, 1.5, 6.0))
+    offs = np.arange(-half, half + 1e-9, 0.25)
+    mids = 0.5 * (offs[:-1] + offs[1:])
+    centre = c.mean(axis=0)
+    lines, end_var = [], []
+    for i in range(4):
+        a, b = c[i], c[(i + 1) % 4]
+        length = float(np.linalg.norm(b - a))
+        if length < 1e-6:
+            return None
+        t = (b - a) / length
+        n = np.array([-t[1], t[0]])
+        if np.dot(centre - a, n) > 0:
+            n = -n
+        s = np.linspace(0.12, 0.88, int(np.clip(length / 1.5, 6, 60)))
+        base = a + s[:, None] * (b - a)
+        P = base[:, None, :] + offs[None, :, None] * n
+        prof = cv2.remap(image, P[..., 0].astype(np.float32), P[..., 1].astype(np.float32),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(float)
+        g = np.clip(np.diff(prof, axis=1), 0.0, None)
+        w = np.clip(g - 0.25 * g.max(axis=1, keepdims=True), 0.0, None)
+        ok = w.sum(axis=1) > 1e-6
+        if ok.sum() < 3:
+            return None
+        off = (w[ok] @ mids) / w[ok].sum(axis=1)
+        A = np.column_stack([s[ok], np.ones(ok.sum())])
+        r = off - A @ np.linalg.lstsq(A, off, rcond=None)[0]
+        end_var.append(4.0 * float(r @ r) / max(len(r) - 2, 1) / len(r))
+        e = base[ok] + off[:, None] * n
+        if K is not None:
+            e = cv2.undistortPoints(e.reshape(-1, 1, 2), K, D).reshape(-1, 2)
+        m0 = e.mean(axis=0)
+        v = np.linalg.svd(e - m0)[2][0]
+        lines.append((np.array([-v[1], v[0]]), float(np.array([-v[1], v[0]]) @ m0)))
+    out = np.empty((4, 2))
+    for i in range(4):
+        (n1, d1), (n2, d2) = lines[i - 1], lines[i]
+        if abs(np.linalg.det(np.array([n1, n2]))) < 1e-9:
+            return None
+        out[i] = np.linalg.solve(np.array([n1, n2]), [d1, d2])
+    if K is not None:
+        out = cv2.projectPoints(np.hstack([out, np.ones((4, 1))]).reshape(-1, 1, 3), np.zeros(3),
+                                np.zeros(3), K, D)[0].reshape(-1, 2)
+    return out, float(np.sqrt(np.mean(end_var)))
+
+
+def _assert_fits_equal(got, ref):
+    assert (got is None) == (ref is None)
+    if ref is not None:
+        assert np.abs(got[0] - ref[0]).max() < 1e-9  # px
+        assert got[1] == pytest.approx(ref[1], rel=1e-9)
+
+
+def test_vectorised_edge_fit_equals_per_side_reference_on_independent_renders(sample_quay):
+    """All markers of an image in one call, with the lens model (sample recording's rig),
+    give the per-side reference's corners and edge noise (to 1e-9 px)."""
+    from vispos.config import load_config
+    from vispos.geometry import Rig
+    from vispos.sources import RecordingSource
+
+    rig = Rig.from_config(load_config(sample_quay / "rig.json"))
+    det = MarkerDetector("DICT_4X4_50", rig.markers.keys(), "none")
+    n = 0
+    for k, fr in enumerate(RecordingSource(sample_quay)):
+        if k % 4:
+            continue
+        for cam, img in ((rig.left, fr.left), (rig.right, fr.right)):
+            obs = det.detect(img, fr.t_s, cam.name)
+            cells = [float(np.min(np.linalg.norm(o.corners_px - np.roll(o.corners_px, -1, 0), axis=1)))
+                     / 6 for o in obs]
+            got = refine_edge_fit_many(img, [o.corners_px for o in obs], cells, cam.K, cam.D)
+            for o, cell, g in zip(obs, cells, got, strict=True):
+                _assert_fits_equal(g, _reference_edge_fit(img, o.corners_px, cell, cam.K, cam.D))
+                n += g is not None
+    assert n >= 20
+
+
+@pytest.mark.parametrize("cell_px", [1.0, 3.0, 20.0])  # window half-widths 1.5, 2.1, 6 px
+def test_vectorised_edge_fit_equals_reference_without_lens_and_per_marker_failures(cell_px):
+    """Without K/D, markers of different window sizes in one call; a degenerate box (two
+    equal corners) and one on a flat patch (no edges) fail alone (None), the others match
+    the reference and the single-marker call."""
+    rng = np.random.default_rng(4)
+    img, exp = _render_marker((0.3, 0.6))
+    img = np.clip(cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+                  + rng.normal(0, 3.0, img.shape), 0, 255).astype(np.uint8)
+    img[:60, :60] = 200  # a flat patch: no edge anywhere
+    rough = exp + rng.uniform(-0.6, 0.6, exp.shape)
+    flat = np.array([[5.0, 5.0], [40.0, 5.0], [40.0, 40.0], [5.0, 40.0]])
+    degenerate = rough.copy()
+    degenerate[1] = degenerate[0]
+    batch = [rough, degenerate, flat, rough + 0.2]
+    cells = [cell_px, cell_px, cell_px, 20.0]
+    got = refine_edge_fit_many(img, batch, cells)
+    assert got[1] is None and got[2] is None
+    assert got[0] is not None and got[3] is not None
+    for c, cell, g in zip(batch, cells, got, strict=True):
+        _assert_fits_equal(g, _reference_edge_fit(img, c, cell))
+    single = refine_edge_fit(img, rough, cell_px)
+    np.testing.assert_allclose(single[0], got[0][0], rtol=0, atol=1e-12)
+    assert refine_edge_fit_many(img, [], []) == []

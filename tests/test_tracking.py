@@ -272,3 +272,19 @@ def test_tracking_config_is_validated():
     with pytest.raises(ConfigError, match=r"tracking\.full_every: unknown key"):
         config_from_dict(data)
 
+
+
+def test_track_helpers_equal_the_numpy_reductions_bit_for_bit():
+    """The tracker's small-array helpers give exactly (==) the numbers of the numpy calls they
+    stand for, so ROI boxes (floor/ceil of them) are those of the plain formulas."""
+    from vispos.tracking import _centre_px, _median_velocity, _size_px
+
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        c = rng.uniform(0, 1280, (4, 2)) * rng.uniform(0.001, 1.0)
+        assert np.array_equal(_centre_px(c), c.mean(axis=0))
+        assert _size_px(c) == float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    for n in range(6):
+        v = [rng.normal(0, 300, 2) for _ in range(n)]
+        ref = np.median(v, axis=0) if v else np.zeros(2)
+        assert np.array_equal(_median_velocity(v), ref)

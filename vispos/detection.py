@@ -190,7 +190,8 @@ _ZERO3 = np.zeros(3)
 
 
 def _min_side_px(c: np.ndarray) -> float:
-    return float(np.min(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    d = c[_NEXT] - c
+    return float(np.minimum.reduce(np.sqrt(np.add.reduce(d * d, axis=1))))
 
 
 def refine_edge_fit(image: np.ndarray, corners_px: np.ndarray, cell_px: float,

@@ -29,6 +29,7 @@ times are capture-clock seconds.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -52,14 +53,14 @@ def roi_about_centre(corners_px: np.ndarray, scale: float, margin_px: float,
     image. None when nothing of the box is inside the image.
     """
     c = np.asarray(corners_px, dtype=np.float64).reshape(-1, 2)
-    lo, hi = c.min(axis=0), c.max(axis=0)
+    lo, hi = np.minimum.reduce(c, axis=0), np.maximum.reduce(c, axis=0)
     centre = 0.5 * (lo + hi)
     half = 0.5 * (hi - lo) * float(scale) + float(margin_px)
     w, h = image_size_px
-    x0 = max(0, int(np.floor(centre[0] - half[0])))
-    y0 = max(0, int(np.floor(centre[1] - half[1])))
-    x1 = min(w, int(np.ceil(centre[0] + half[0])) + 1)
-    y1 = min(h, int(np.ceil(centre[1] + half[1])) + 1)
+    x0 = max(0, math.floor(centre[0] - half[0]))
+    y0 = max(0, math.floor(centre[1] - half[1]))
+    x1 = min(w, math.ceil(centre[0] + half[0]) + 1)
+    y1 = min(h, math.ceil(centre[1] + half[1]) + 1)
     if x1 - x0 < 2 or y1 - y0 < 2:
         return None
     return x0, y0, x1, y1
@@ -103,27 +104,45 @@ class _Track:
     t_s: float
     velocity_pxps: np.ndarray = field(default_factory=lambda: np.zeros(2))
     growth_per_s: float = 0.0  # d ln(size) / dt
+    centre_px: np.ndarray = field(init=False)  # mean of corners_px
+    size_px: float = field(init=False)  # _size_px(corners_px)
+
+    def __post_init__(self) -> None:
+        self.centre_px = _centre_px(self.corners_px)
+        self.size_px = _size_px(self.corners_px)
 
     def predict(self, t_s: float) -> np.ndarray:
         dt = t_s - self.t_s
-        c = self.corners_px.mean(axis=0)
-        k = float(np.exp(np.clip(self.growth_per_s * dt, -0.7, 0.7)))
+        c = self.centre_px
+        k = float(np.exp(min(max(self.growth_per_s * dt, -0.7), 0.7)))
         return c + self.velocity_pxps * dt + (self.corners_px - c) * k
 
     def update(self, corners_px: np.ndarray, t_s: float) -> None:
         dt = t_s - self.t_s
+        centre, size = _centre_px(corners_px), _size_px(corners_px)
         if dt > 1e-6:
-            v = (corners_px.mean(axis=0) - self.corners_px.mean(axis=0)) / dt
-            g = np.log(_size_px(corners_px) / max(_size_px(self.corners_px), 1e-6)) / dt
+            v = (centre - self.centre_px) / dt
+            g = np.log(size / max(self.size_px, 1e-6)) / dt
             # light smoothing: one frame of noise does not throw the next ROI off
             self.velocity_pxps = 0.7 * v + 0.3 * self.velocity_pxps
             self.growth_per_s = 0.7 * g + 0.3 * self.growth_per_s
         self.corners_px = corners_px
+        self.centre_px, self.size_px = centre, size
         self.t_s = t_s
 
 
+_NEXT = np.array([1, 2, 3, 0])
+
+
+def _centre_px(c: np.ndarray) -> np.ndarray:
+    """Mean of the 4 corners (as ``c.mean(axis=0)``)."""
+    return np.add.reduce(c, axis=0) / 4.0
+
+
 def _size_px(c: np.ndarray) -> float:
-    return float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    """Mean side length of a 4-corner box (px)."""
+    d = c[_NEXT] - c
+    return float(np.add.reduce(np.sqrt(np.add.reduce(d * d, axis=1))) / 4.0)
 
 
 class RoiTracker:
@@ -181,11 +200,12 @@ class RoiTracker:
         expected: set[int] = set()
         for mid, tr in list(tracks.items()):
             pred = tr.predict(t_s)
-            ctr = pred.mean(axis=0)
+            ctr = _centre_px(pred)
             if not (0 <= ctr[0] < w and 0 <= ctr[1] < h):
                 del tracks[mid]  # predicted out of the image: it left the view
                 continue
-            motion = float(np.linalg.norm(tr.velocity_pxps)) * abs(t_s - tr.t_s)
+            v = tr.velocity_pxps
+            motion = math.sqrt(v.dot(v)) * abs(t_s - tr.t_s)
             box = roi_about_centre(pred, self.roi_scale,
                                    self.roi_margin_px + self.motion_margin * motion, (w, h))
             if box is not None:
@@ -224,8 +244,7 @@ class RoiTracker:
     def _update_tracks(self, camera, corners, ids, found, t_s) -> None:
         tracks = self._tracks[camera]
         # image motion is mostly the vessel's own: a new track starts with that of the others
-        common = (np.median([tr.velocity_pxps for tr in tracks.values()], axis=0)
-                  if tracks else np.zeros(2))
+        common = _median_velocity([tr.velocity_pxps for tr in tracks.values()])
         for c, mid in zip(corners, ids, strict=True):
             if mid not in found:
                 continue
@@ -298,6 +317,17 @@ class RoiTracker:
             if box is not None:
                 boxes.append(box)
         return boxes
+
+
+def _median_velocity(v: list[np.ndarray]) -> np.ndarray:
+    """Per-axis median of velocities (px/s; zero for none), as np.median(v, axis=0)."""
+    if not v:
+        return np.zeros(2)
+    if len(v) == 1:
+        return v[0].copy()
+    if len(v) == 2:
+        return (v[0] + v[1]) / 2.0
+    return np.median(v, axis=0)
 
 
 def marker_finder(detector: MarkerDetector, rig: Rig, cfg):
