@@ -321,3 +321,115 @@ def test_reacquisition_after_a_long_coast_restarts_the_track():
     assert any("re-acquired after 1.8" in e and "reset_counter 1" in e for e in f.events)
     res = run(f, [4.8, 5.0], lambda t: [multi_fix(t, rng)])
     assert res[-1][2].status == "ok" and res[-1][2].reset_counter == 1
+
+
+# -- the linearised marker-in-body model and the iterated update, against plain references --
+
+def _reference_marker_body(x, c, eps=1e-6):
+    """h = R_body<-ned (c - p) and its Jacobian, one fix at a time: analytic in position,
+    central differences (step eps) in yaw, roll and pitch."""
+    def h(xx):
+        return ned_from_body_rpy(xx[8], xx[9], xx[6]).T @ (c - xx[:3])
+
+    H = np.zeros((3, 11))
+    H[:, :3] = -ned_from_body_rpy(x[8], x[9], x[6]).T
+    for k in (6, 8, 9):
+        xp, xm = x.copy(), x.copy()
+        xp[k] += eps
+        xm[k] -= eps
+        H[:, k] = (h(xp) - h(xm)) / (2 * eps)
+    return h(x), H
+
+
+def _true_angle_columns(x, c):
+    """d h / d (yaw, roll, pitch) in closed form: derivatives of Rz(yaw) Ry(pitch) Rx(roll)."""
+    def rots(a):
+        ca, sa = np.cos(a), np.sin(a)
+        return ca, sa
+    (cy, sy), (cp, sp), (cr, sr) = rots(x[6]), rots(x[9]), rots(x[8])
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    dRz = np.array([[-sy, -cy, 0], [cy, -sy, 0], [0, 0, 0]])
+    dRy = np.array([[-sp, 0, cp], [0, 0, 0], [-cp, 0, -sp]])
+    dRx = np.array([[0, 0, 0], [0, -sr, -cr], [0, cr, -sr]])
+    v = c - x[:3]
+    return np.column_stack([(dRz @ Ry @ Rx).T @ v, (Rz @ Ry @ dRx).T @ v, (Rz @ dRy @ Rx).T @ v])
+
+
+def test_marker_body_linearisation_matches_the_plain_formula():
+    """The shared per-state linearisation gives each fix the h and H of the one-fix formula
+    (the attitude columns to within central-difference rounding, and they are the true
+    derivatives)."""
+    from vispos.filters.ekf import _Linearisation
+
+    rng = np.random.default_rng(21)
+    for _ in range(50):
+        x = rng.normal(0.0, 0.5, 11)
+        x[:3] *= 20.0
+        c = rng.normal(0.0, 5.0, 3)
+        h, H = _Linearisation(x).marker_body(c)
+        h_ref, H_ref = _reference_marker_body(x, c)
+        np.testing.assert_allclose(h, h_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(H, H_ref, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(H[:, [6, 8, 9]], _true_angle_columns(x, c), rtol=0, atol=1e-6)
+
+
+def _wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _reference_iekf(x0, P0, fixes, scale=1.0, max_iter=5):
+    """The iterated EKF update of one capture time written plainly (every fix relinearised
+    on its own at every iterate)."""
+    pose = [0, 1, 2, 8, 9, 6]
+    R = np.zeros((0, 0))
+    for f in fixes:
+        C = (f.cov_pose if f.method == "multi" else f.cov_body_m2) * scale
+        R = np.block([[R, np.zeros((len(R), len(C)))], [np.zeros((len(C), len(R))), C]])
+    xi = x0
+    for _ in range(max_iter):
+        Hs, ys = [], []
+        for f in fixes:
+            if f.method == "multi":
+                H = np.zeros((6, 11))
+                H[range(6), pose] = 1.0
+                y = np.concatenate([f.p_ned_m, f.rpy_rad]) - xi[pose]
+                y[3:] = _wrap(y[3:])
+            else:
+                h, H = _reference_marker_body(xi, MARKERS[f.marker_id])
+                y = f.p_marker_body_m - h
+            ys.append(y - H @ (x0 - xi))
+            Hs.append(H)
+        H, y = np.vstack(Hs), np.concatenate(ys)
+        K = np.linalg.solve(H @ P0 @ H.T + R, H @ P0).T
+        x_new = x0 + K @ y
+        x_new[6] = _wrap(x_new[6])
+        done = np.abs(x_new - xi).max() < 1e-10
+        xi = x_new
+        if done:
+            break
+    I_KH = np.eye(11) - K @ H
+    P = I_KH @ P0 @ I_KH.T + K @ R @ K.T
+    return xi, 0.5 * (P + P.T)
+
+
+@pytest.mark.parametrize("kind", ["stereo", "multi", "mixed"])
+def test_batch_update_equals_the_plain_iterated_ekf(kind):
+    rng = np.random.default_rng(17)
+    f = NavFilter(MARKERS, FilterConfig(fix_noise_scale=1.5))
+    run(f, np.arange(0.0, 2.0, 0.2), lambda t: [multi_fix(t, rng)])
+    t = 2.0
+    f._predict(t)
+    # a prior whose heading is off, so the update relinearises several times
+    f._ekf.x[6] += 0.05
+    f._ekf.P[6, 6] += 0.05 ** 2
+    fixes = {"stereo": [marker_fix(t, 1, rng), marker_fix(t, 2, rng, method="mono_left")],
+             "multi": [multi_fix(t, rng)],
+             "mixed": [marker_fix(t, 2, rng), multi_fix(t, rng)]}[kind]
+    x0, P0 = f._ekf.x.copy(), f._ekf.P.copy()
+    x_ref, P_ref = _reference_iekf(x0, P0, fixes, scale=1.5)
+    f._batch_update(fixes)
+    assert np.abs(f._ekf.x - x0).max() > 1e-3  # the fixes moved the state
+    np.testing.assert_allclose(f._ekf.x, x_ref, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(f._ekf.P, P_ref, rtol=1e-12, atol=1e-18)
