@@ -276,3 +276,14 @@ def test_vectorised_edge_fit_equals_reference_without_lens_and_per_marker_failur
     single = refine_edge_fit(img, rough, cell_px)
     np.testing.assert_allclose(single[0], got[0][0], rtol=0, atol=1e-12)
     assert refine_edge_fit_many(img, [], []) == []
+
+
+def test_edge_fit_of_very_many_markers_in_one_image():
+    """More edge samples than cv2.remap takes in one map (SHRT_MAX rows) are sampled in
+    pieces: the same fits as one marker at a time."""
+    img, exp = _render_marker((0.2, 0.4))
+    img = cv2.GaussianBlur(img, (0, 0), 0.7)
+    batch = [exp + 0.01 * k for k in range(150)]  # 150 x 4 sides x 60 samples = 36000 rows
+    got = refine_edge_fit_many(img, batch, [20.0] * len(batch))
+    for c, g in zip(batch[::37], got[::37], strict=True):
+        _assert_fits_equal(g, _reference_edge_fit(img, c, 20.0))

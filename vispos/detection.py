@@ -189,6 +189,17 @@ _ROT90 = np.array([-1.0, 1.0])
 _ZERO3 = np.zeros(3)
 
 
+_REMAP_MAX_ROWS = 32000  # cv2.remap wants maps below SHRT_MAX rows
+
+
+def _sample(image: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``image`` at float32 maps (px, py), as float64 (border replicated)."""
+    parts = [cv2.remap(image, px[k:k + _REMAP_MAX_ROWS], py[k:k + _REMAP_MAX_ROWS],
+                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+             for k in range(0, len(px), _REMAP_MAX_ROWS)]
+    return (parts[0] if len(parts) == 1 else np.vstack(parts)).astype(np.float64)
+
+
 def _min_side_px(c: np.ndarray) -> float:
     d = c[_NEXT] - c
     return float(np.minimum.reduce(np.sqrt(np.add.reduce(d * d, axis=1))))
@@ -255,8 +266,7 @@ def refine_edge_fit_many(image: np.ndarray, corners_px: list[np.ndarray], cells_
     offs = OFFS[M]
     px = base[:, 0, None] + offs * nE[:, 0, None]
     py = base[:, 1, None] + offs * nE[:, 1, None]
-    prof = cv2.remap(image, px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    prof = _sample(image, px.astype(np.float32), py.astype(np.float32))
     g = prof[:, 1:] - prof[:, :-1]
     np.maximum(g, 0.0, out=g)  # dark -> bright along the normal
     if (L != width).any():
