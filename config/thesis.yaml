@@ -71,7 +71,8 @@ aruco:
 #   reproj:    RMS reprojection error <= aruco.max_reproj_px
 #   size:      the stereo-triangulated square's side matches the marker's mapped size_m (a decoy
 #              printed at another size, a reflection); fails every fix of that marker in the frame
-#   agree:     mono left, mono right and stereo of one marker agree within their covariances
+#   agree:     mono left, mono right and stereo of one marker agree within their covariances, and
+#              the multi pose predicts the stereo fixes of its markers (a solve on a wrong minimum)
 #   map:       distances between the markers in view match the map (a phantom copy of an id)
 #   (frames)   a duplicated timestamp skips the whole frame (counted); a clock jump is re-stamped
 #   ippe:      the mono pose's two-fold ambiguity is resolved with the multi pose, the stereo

@@ -11,7 +11,13 @@ import pytest
 import yaml
 
 from vispos.config import FilterConfig, builtin_config_path, config_from_dict
-from vispos.consistency import CheckSettings, check_agreement, check_map, square_side
+from vispos.consistency import (
+    CheckSettings,
+    check_agreement,
+    check_map,
+    check_multi_agreement,
+    square_side,
+)
 from vispos.errors import ConfigError
 from vispos.filters.ekf import NavFilter
 from vispos.filters.gating import chi2_threshold
@@ -132,6 +138,29 @@ def test_agreement_names_the_odd_one_out():
     assert sorted(out) == [0, 2]
     # within the noise: nobody fails
     assert check_agreement(fixes, [0, 1], s) == {}
+
+
+def test_multi_pose_must_predict_the_stereo_fixes_of_its_markers():
+    """A multi pose on a wrong minimum (blur in a hard turn) is named by the stereo fix it
+    fails to predict; the right pose, or one off by less than the noise, passes."""
+    s = CheckSettings()
+    centres = {1: np.array([0.0, -0.5, -1.0]), 2: np.array([0.0, 0.5, -1.0])}
+    p, rpy = np.array([-5.0, 0.2, 0.0]), np.array([0.02, -0.03, 0.3])
+    R = ned_from_body_rpy(*rpy)
+    C = np.diag([0.01 ** 2] * 3 + [0.002 ** 2] * 3)
+
+    def multi(p_, rpy_):
+        return Fix(0.0, (1, 2), "multi", None, None, p_, C[:3, :3], float(rpy_[2]), C[5, 5], 5.0,
+                   0.1, rpy_rad=np.asarray(rpy_), cov_pose=C)
+
+    stereos = [Fix(0.0, i, "stereo", R.T @ (c - p), np.eye(3) * 0.005 ** 2, None, None, None,
+                   None, 5.0, 0.1) for i, c in centres.items()]
+    assert check_multi_agreement(multi(p, rpy), stereos, centres, s) is None
+    assert check_multi_agreement(multi(p + [0.005, 0, 0], rpy), stereos, centres, s) is None
+    why = check_multi_agreement(multi(p, rpy + [0.0, 0.0, np.deg2rad(3.0)]), stereos, centres, s)
+    assert why is not None and why.startswith("agree: multi differs from stereo of marker")
+    # a stereo fix of another time or marker is not asked
+    assert check_multi_agreement(multi(p + [0.3, 0, 0], rpy), [], centres, s) is None
 
 
 def test_map_check_picks_the_largest_consistent_set():

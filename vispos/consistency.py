@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vispos.filters.gating import chi2_threshold
+from vispos.geometry import ned_from_body_rpy_derivatives
 from vispos.records import Fix
 
 
@@ -152,6 +153,37 @@ def check_agreement(fixes: list[Fix], idx: list[int], s: CheckSettings) -> dict[
             out[i] = (f"agree: {fixes[i].method} differs from {fixes[j].method} of marker "
                       f"{fixes[i].marker_id} by {dist:.3f} m (d2 {d2:.1f} > {thr:.1f})")
     return out
+
+
+def check_multi_agreement(multi: Fix, stereos: list[Fix], centres_ned_m: dict[int, np.ndarray],
+                          s: CheckSettings) -> str | None:
+    """Reason the multi-marker pose fails to predict the same time's stereo fixes of its
+    markers (each triangulated on its own, independent of the pose solve's minimum), or
+    None. A solve on a wrong minimum (motion blur in a hard turn) is kept out: it would
+    otherwise decide the IPPE flip of the mono fixes for the wrong side."""
+    ids = set(multi.marker_id) if isinstance(multi.marker_id, tuple) else {multi.marker_id}
+    thr = chi2_threshold(3, s.probability)
+    R, dR = ned_from_body_rpy_derivatives(*multi.rpy_rad)
+    worst = None
+    for f in stereos:
+        if f.marker_id not in ids or f.p_marker_body_m is None or f.t_s != multi.t_s:
+            continue
+        v = centres_ned_m[f.marker_id] - multi.p_ned_m
+        m = R.T @ v  # predicted centre in the body frame
+        J = np.zeros((3, 6))
+        J[:, :3] = -R.T
+        for k in range(3):
+            J[:, 3 + k] = dR[k].T @ v
+        d = f.p_marker_body_m - m
+        if np.linalg.norm(d) <= s.agree_min_error_m:
+            continue
+        d2 = float(d @ np.linalg.solve(f.cov_body_m2 + J @ multi.cov_pose @ J.T, d))
+        if d2 > thr and (worst is None or d2 > worst[0]):
+            worst = (d2, f.marker_id, float(np.linalg.norm(d)))
+    if worst is None:
+        return None
+    return (f"agree: multi differs from stereo of marker {worst[1]} by {worst[2]:.3f} m "
+            f"(d2 {worst[0]:.1f} > {thr:.1f})")
 
 
 def check_map(positions: dict[int, tuple[np.ndarray, np.ndarray]],

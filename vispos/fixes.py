@@ -41,6 +41,7 @@ from vispos.consistency import (
     check_agreement,
     check_finite,
     check_map,
+    check_multi_agreement,
     check_reproj,
     check_size,
     square_side,
@@ -199,9 +200,12 @@ class FixMaker:
                 if f is not None:
                     multis.append(f)
         multi_failed: dict[int, str] = {}
+        centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
         if c.enabled:
             for k, f in enumerate(multis):
-                why = check_finite(f) or check_reproj(f, c.max_reproj_px)
+                why = (check_finite(f) or check_reproj(f, c.max_reproj_px)
+                       or check_multi_agreement(f, [g for i, g in enumerate(stereos)
+                                                    if i not in failed], centres, c))
                 if why is not None:
                     multi_failed[k] = why
 
