@@ -181,3 +181,31 @@ def test_multi_pose_is_the_minimum_of_the_cv2_reprojection_cost(rig, north):
             assert cost(x + step) > c0 and cost(x - step) > c0
         assert f.reproj_px == pytest.approx(np.sqrt(np.mean(np.sum(
             (residual(x) * SIGMA).reshape(-1, 2) ** 2, axis=1))), rel=1e-9)
+
+
+def test_stereo_covariance_matches_central_difference_triangulation(rig):
+    """The stereo fix's covariance (analytic triangulation Jacobian through the
+    undistortion) against one built from central differences of the triangulation of
+    the corner pixels; the fixes of a frame, solved together, equal those solved one by one."""
+    fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0))
+    obs = _observe(rig, np.array([-6.0, 0.3, 0.02]), np.array([0.02, -0.015, 0.05]),
+                   np.random.default_rng(8), sigma=1.0)
+    pairs = list(zip(obs["left"], obs["right"], strict=True))
+    fixes = fm.stereo_fixes(pairs, 0.0, None)
+    assert len(fixes) >= 2 and all(f is not None for f in fixes)
+    h = 1e-3
+    for (ol, orr), f in zip(pairs, fixes, strict=True):
+        J = np.zeros((4, 3, 4))
+        for k in range(4):
+            d = np.zeros((4, 4))
+            d[:, k] = h
+            J[:, :, k] = (fm._triangulate(ol.corners_px + d[:, :2], orr.corners_px + d[:, 2:])
+                          - fm._triangulate(ol.corners_px - d[:, :2], orr.corners_px - d[:, 2:])) / (2 * h)
+        cov_cam = np.einsum("nij,nkj->ik", J, J) * SIGMA ** 2 / 16
+        R_bc = rig.left.R_body_from_cam
+        np.testing.assert_allclose(f.cov_body_m2, R_bc @ cov_cam @ R_bc.T, rtol=1e-6,
+                                   atol=1e-6 * np.abs(cov_cam).max())
+        one = fm.stereo_fix(ol, orr, 0.0, None)
+        np.testing.assert_array_equal(one.p_marker_body_m, f.p_marker_body_m)
+        np.testing.assert_allclose(one.cov_body_m2, f.cov_body_m2, rtol=1e-14)
+        assert one.reproj_px == pytest.approx(f.reproj_px, rel=1e-12)

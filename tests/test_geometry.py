@@ -9,12 +9,15 @@ from hypothesis import strategies as st
 from vispos.config import builtin_config_path, load_config
 from vispos.geometry import (
     Rig,
+    _triangulation_system,
     ned_from_body_rpy,
     ned_from_marker,
     project_cam,
     rigid_fit,
     rpy_from_ned_from_body,
     triangulate_normalized,
+    triangulate_normalized_jacobian,
+    undistort_jacobian,
     undistort_normalized,
 )
 
@@ -120,3 +123,57 @@ def test_own_projection_and_jacobian_match_cv2_project_points():
         J_ref = J_cv[:, 3:6].reshape(-1, 2, 3)
         np.testing.assert_allclose(J, J_ref, rtol=1e-9, atol=1e-9 * np.abs(J_ref).max())
         assert project_cam_jacobian(P, K, D, jacobian=False)[1] is None
+
+
+def _central_difference(fun, x: np.ndarray, h: float) -> np.ndarray:
+    """d fun / d x (N x out x in) of a row-wise function of Nxin inputs."""
+    cols = []
+    for k in range(x.shape[1]):
+        e = np.zeros_like(x)
+        e[:, k] = h
+        cols.append((fun(x + e) - fun(x - e)) / (2 * h))
+    return np.stack(cols, axis=2)
+
+
+def test_triangulation_jacobian_through_distortion_against_central_differences():
+    """d X / d (left u, v, right u, v) of undistort + DLT against central differences of the
+    same pipeline (cv2.undistortPoints iterated to convergence), with strong distortion and
+    noisy pairs (the rays miss each other): the tolerance is far below what dropping the
+    distortion or the rays' residual term from the Jacobian costs."""
+    rng = np.random.default_rng(5)
+    K = np.array([[729.0, 0.0, 640.5], [0.0, 731.0, 511.5], [0.0, 0.0, 1.0]])
+    D_l = np.array([-0.2, 0.05, 0.001, -0.002, 0.01, 0.02, -0.01, 0.003])
+    D_r = np.array([-0.15, 0.03, -0.002, 0.001, 0.0])
+    R_rl = ned_from_body_rpy(0.01, -0.02, 0.005)
+    T = np.array([-0.62, 0.01, 0.002])
+    X = rng.uniform([-2, -1, 2], [2, 1, 15], size=(40, 3))
+    px = np.hstack([project_cam(X, K, D_l), project_cam(X @ R_rl.T + T, K, D_r)])
+    px += rng.normal(0.0, 3.0, px.shape)
+
+    def tri(p):
+        return triangulate_normalized(undistort_normalized(p[:, :2], K, D_l),
+                                      undistort_normalized(p[:, 2:], K, D_r), R_rl, T)
+
+    xl = undistort_normalized(px[:, :2], K, D_l)
+    xr = undistort_normalized(px[:, 2:], K, D_r)
+    X0, Jn = triangulate_normalized_jacobian(xl, xr, R_rl, T)
+    np.testing.assert_allclose(X0, tri(px), rtol=1e-12, atol=0)
+    J = np.concatenate([Jn[:, :, :2] @ undistort_jacobian(xl, K, D_l),
+                        Jn[:, :, 2:] @ undistort_jacobian(xr, K, D_r)], axis=2)
+    ref = _central_difference(tri, px, 1e-3)
+    tol = 1e-6 * np.abs(ref).max(axis=(1, 2))
+    assert (np.abs(J - ref).max(axis=(1, 2)) < tol).all()
+    # what the test tells apart: the distortion left out, or the rays' residuals
+    no_dist = np.concatenate([Jn[:, :, :2] / K[0, 0], Jn[:, :, 2:] / K[0, 0]], axis=2)
+    assert (np.abs(no_dist - ref).max(axis=(1, 2)) > 100 * tol).all()
+    # the rays' residual term: the Jacobian of the DLT without it
+    M, _ = _triangulation_system(xl, xr, R_rl, T)
+    depth = np.stack([X0[:, 2], X0[:, 2], X0 @ R_rl[2] + T[2], X0 @ R_rl[2] + T[2]], axis=1)
+    Jn_no_r = -np.linalg.solve(M.transpose(0, 2, 1) @ M, M.transpose(0, 2, 1) * depth[:, None, :])
+    no_r = np.concatenate([Jn_no_r[:, :, :2] @ undistort_jacobian(xl, K, D_l),
+                           Jn_no_r[:, :, 2:] @ undistort_jacobian(xr, K, D_r)], axis=2)
+    assert np.median(np.abs(no_r - ref).max(axis=(1, 2)) / tol) > 10
+    # the undistortion's own Jacobian
+    ref_u = _central_difference(lambda p: undistort_normalized(p, K, D_l), px[:, :2], 1e-3)
+    np.testing.assert_allclose(undistort_jacobian(xl, K, D_l), ref_u, rtol=0,
+                               atol=1e-7 * np.abs(ref_u).max())

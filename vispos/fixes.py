@@ -55,7 +55,8 @@ from vispos.geometry import (
     projection_params,
     rigid_fit,
     rpy_from_ned_from_body,
-    triangulate_normalized,
+    triangulate_normalized_jacobian,
+    undistort_jacobian,
     undistort_normalized,
     wrap_angle,
 )
@@ -167,12 +168,8 @@ class FixMaker:
         self._stereo_R: dict[int, np.ndarray] = {}
         if paired and self.rig.right is not None:
             right_by_id = {o.marker_id: o for o in obs_right}
-            for o in obs_left:
-                r = right_by_id.get(o.marker_id)
-                if r is not None:
-                    f = self.stereo_fix(o, r, skew, frame_index)
-                    if f is not None:
-                        stereos.append(f)
+            pairs = [(o, right_by_id[o.marker_id]) for o in obs_left if o.marker_id in right_by_id]
+            stereos = [f for f in self.stereo_fixes(pairs, skew, frame_index) if f is not None]
 
         per_marker = stereos + monos
         failed: dict[int, str] = {}  # index into per_marker -> reason
@@ -447,68 +444,97 @@ class FixMaker:
     # -- stereo -----------------------------------------------------------------
     def stereo_fix(self, ol: MarkerObservation, orr: MarkerObservation, skew_s: float,
                    frame_index: int | None) -> Fix | None:
+        """Stereo fix of one marker seen in both images (see :meth:`stereo_fixes`)."""
+        return self.stereo_fixes([(ol, orr)], skew_s, frame_index)[0]
+
+    def stereo_fixes(self, pairs: list[tuple[MarkerObservation, MarkerObservation]],
+                     skew_s: float, frame_index: int | None) -> list[Fix | None]:
+        """Stereo fixes of (left, right) observation pairs of one marker each, in one pass:
+        every corner of every pair undistorted, triangulated and differentiated at once.
+        None for a pair whose triangulation is degenerate."""
+        if not pairs:
+            return []
         rig = self.rig
         L, R = rig.left, rig.right
-        m = rig.markers[ol.marker_id]
-        X = self._triangulate(ol.corners_px, orr.corners_px)
-        if not np.all(np.isfinite(X)) or np.any(X[:, 2] <= 0):
-            self.stats.dropped_degenerate += 1
-            return None
-        obj = marker_corners_local(m.size_m)
-        R_lm, t_lm, _ = rigid_fit(obj, X)
-        model = obj @ R_lm.T + t_lm  # fitted corners, left camera frame
-        pl = _project(model, L.K, L.D)
-        pr = _project(model @ rig.R_right_from_left.T + rig.T_right_from_left_m, R.K, R.D)
-        reproj = float(np.sqrt(np.mean(np.concatenate([
-            np.sum((pl - ol.corners_px) ** 2, axis=1), np.sum((pr - orr.corners_px) ** 2, axis=1)]))))
-        if reproj > self.s.max_reproj_px:
-            self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
-        # Corner covariances from the triangulation Jacobian (d X_i / d [ul vl ur vr]_i).
-        Jc = self._triangulation_jacobian(ol.corners_px, orr.corners_px, X)
-        sig_l, sig_r = self.s.sigma_px(ol), self.s.sigma_px(orr)
-        Jc[:, :, :2] *= sig_l
-        Jc[:, :, 2:] *= sig_r
-        cov_corners = np.einsum("nij,nkj->nik", Jc, Jc)
-        centre = X.mean(axis=0)
-        cov_centre = cov_corners.sum(axis=0) / len(X) ** 2
-        p_body = L.body_from_cam(centre)
-        cov_body = L.R_body_from_cam @ cov_centre @ L.R_body_from_cam.T
-        R_nb = m.R_ned_from_marker @ R_lm.T @ L.R_body_from_cam.T
-        yaw = float(rpy_from_ned_from_body(R_nb)[2])
-        # yaw information from the square's depth profile: horizontal edge length vs
-        # the depth noise of its ends (informational, not fused)
-        edge = np.linalg.norm(X[1] - X[0])
-        yaw_var = float(2.0 * np.trace(cov_corners.mean(axis=0)) / max(edge, 1e-6) ** 2)
-        side_m, side_sigma_m = square_side(X, cov_corners)
-        extra = {"corners_left_px": ol.corners_px.round(3).tolist(),
-                 "corners_right_px": orr.corners_px.round(3).tolist(),
-                 "corner_sigma_px": [sig_l, sig_r], "side_m": side_m, "side_sigma_m": side_sigma_m}
-        f = Fix(t_s=ol.t_s, marker_id=ol.marker_id, method="stereo", p_marker_body_m=p_body,
-                cov_body_m2=cov_body, p_ned_m=None, cov_ned_m2=None, yaw_rad=yaw,
-                yaw_var_rad2=yaw_var, range_m=float(np.linalg.norm(centre)), reproj_px=reproj,
-                frame_index=frame_index, skew_s=skew_s, extra=extra)
-        f = self._with_ned(f, R_nb, yaw_var)
-        self._stereo_R[_key(f)] = R_nb
-        return f
+        pl = np.concatenate([ol.corners_px for ol, _ in pairs]).astype(np.float64)
+        pr = np.concatenate([orr.corners_px for _, orr in pairs]).astype(np.float64)
+        X_all, Jc_all = self._triangulate_with_jacobian(pl, pr)
+        # corner covariances from the triangulation Jacobian (d X_i / d [ul vl ur vr]_i)
+        sig = np.array([(self.s.sigma_px(ol), self.s.sigma_px(orr)) for ol, orr in pairs])
+        Jc_all[:, :, :2] *= np.repeat(sig[:, 0], 4)[:, None, None]
+        Jc_all[:, :, 2:] *= np.repeat(sig[:, 1], 4)[:, None, None]
+        cov_all = Jc_all @ Jc_all.transpose(0, 2, 1)
+        out: list[Fix | None] = [None] * len(pairs)
+        fits = []  # (pair index, X, R_lm, model corners in the left camera frame)
+        for k, (ol, _) in enumerate(pairs):
+            X = X_all[4 * k:4 * k + 4]
+            if not np.all(np.isfinite(X)) or np.any(X[:, 2] <= 0):
+                self.stats.dropped_degenerate += 1
+                continue
+            obj = marker_corners_local(rig.markers[ol.marker_id].size_m)
+            R_lm, t_lm, _ = rigid_fit(obj, X)
+            fits.append((k, X, R_lm, obj @ R_lm.T + t_lm))
+        if not fits:
+            return out
+        # reprojection of every fitted square, one projection per camera
+        model = np.concatenate([f[3] for f in fits])
+        proj_l = _project(model, L.K, L.D)
+        proj_r = _project(model @ rig.R_right_from_left.T + rig.T_right_from_left_m, R.K, R.D)
+        for j, (k, X, R_lm, _) in enumerate(fits):
+            ol, orr = pairs[k]
+            m = rig.markers[ol.marker_id]
+            dl = proj_l[4 * j:4 * j + 4] - ol.corners_px
+            dr = proj_r[4 * j:4 * j + 4] - orr.corners_px
+            reproj = float(np.sqrt(np.mean(np.concatenate([
+                np.sum(dl ** 2, axis=1), np.sum(dr ** 2, axis=1)]))))
+            if reproj > self.s.max_reproj_px:
+                self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
+            cov_corners = cov_all[4 * k:4 * k + 4]
+            centre = X.mean(axis=0)
+            cov_centre = cov_corners.sum(axis=0) / len(X) ** 2
+            p_body = L.body_from_cam(centre)
+            cov_body = L.R_body_from_cam @ cov_centre @ L.R_body_from_cam.T
+            R_nb = m.R_ned_from_marker @ R_lm.T @ L.R_body_from_cam.T
+            yaw = float(rpy_from_ned_from_body(R_nb)[2])
+            # yaw information from the square's depth profile: horizontal edge length vs
+            # the depth noise of its ends (informational, not fused)
+            edge = np.linalg.norm(X[1] - X[0])
+            yaw_var = float(2.0 * np.trace(cov_corners.mean(axis=0)) / max(edge, 1e-6) ** 2)
+            side_m, side_sigma_m = square_side(X, cov_corners)
+            extra = {"corners_left_px": ol.corners_px.round(3).tolist(),
+                     "corners_right_px": orr.corners_px.round(3).tolist(),
+                     "corner_sigma_px": [float(sig[k, 0]), float(sig[k, 1])],
+                     "side_m": side_m, "side_sigma_m": side_sigma_m}
+            f = Fix(t_s=ol.t_s, marker_id=ol.marker_id, method="stereo", p_marker_body_m=p_body,
+                    cov_body_m2=cov_body, p_ned_m=None, cov_ned_m2=None, yaw_rad=yaw,
+                    yaw_var_rad2=yaw_var, range_m=float(np.linalg.norm(centre)), reproj_px=reproj,
+                    frame_index=frame_index, skew_s=skew_s, extra=extra)
+            f = self._with_ned(f, R_nb, yaw_var)
+            self._stereo_R[_key(f)] = R_nb
+            out[k] = f
+        return out
 
     def _triangulate(self, pl: np.ndarray, pr: np.ndarray) -> np.ndarray:
+        """Left-camera points (Nx3, m) of N distorted pixel pairs (left, right)."""
+        return self._triangulate_with_jacobian(pl, pr, jacobian=False)[0]
+
+    def _triangulate_with_jacobian(self, pl: np.ndarray, pr: np.ndarray, jacobian: bool = True
+                                   ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Left-camera points (Nx3, m) of N distorted pixel pairs and, with ``jacobian``,
+        d X / d (u_left, v_left, u_right, v_right) (N x 3 x 4, m/px): the DLT's exact
+        Jacobian through the inverse of each camera's distortion (implicit function
+        theorem on the forward projection, see geometry.undistort_jacobian)."""
         L, R = self.rig.left, self.rig.right
         xl = undistort_normalized(pl, L.K, L.D)
         xr = undistort_normalized(pr, R.K, R.D)
-        return triangulate_normalized(xl, xr, self.rig.R_right_from_left, self.rig.T_right_from_left_m)
-
-    def _triangulation_jacobian(self, pl, pr, X0, h: float = 1e-3) -> np.ndarray:
-        J = np.zeros((len(pl), 3, 4))
-        for k in range(4):
-            dl = np.zeros_like(pl)
-            dr = np.zeros_like(pr)
-            if k < 2:
-                dl[:, k] = h
-            else:
-                dr[:, k - 2] = h
-            J[:, :, k] = (self._triangulate(pl + dl, pr + dr) -
-                          self._triangulate(pl - dl, pr - dr)) / (2 * h)
-        return J
+        X, Jn = triangulate_normalized_jacobian(xl, xr, self.rig.R_right_from_left,
+                                                self.rig.T_right_from_left_m, jacobian)
+        if not jacobian:
+            return X, None
+        J = np.empty((len(X), 3, 4))
+        J[:, :, :2] = Jn[:, :, :2] @ undistort_jacobian(xl, L.K, L.D)
+        J[:, :, 2:] = Jn[:, :, 2:] @ undistort_jacobian(xr, R.K, R.D)
+        return X, J
 
     # -- multi ------------------------------------------------------------------
     def multi_fix(self, obs: list[MarkerObservation], t_s: float, frame_index: int | None,

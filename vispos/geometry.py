@@ -265,6 +265,28 @@ class Rig:
         return cls(left, right, markers, R_rl, T_rl)
 
 
+def _triangulation_system(xl: np.ndarray, xr: np.ndarray, R_rl: np.ndarray, T_rl: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """The DLT rows of :func:`triangulate_normalized`: M (N x 4 x 3) and b (N x 4) with
+    ``M X = b`` (rows: left u, left v, right u, right v)."""
+    n = len(xl)
+    M = np.empty((n, 4, 3))
+    b = np.zeros((n, 4))
+    # P_left = [I|0]: row x P[2] - P[j] = (-1, 0, x) and (0, -1, y), b = 0
+    M[:, 0, 0] = -1.0
+    M[:, 0, 1] = 0.0
+    M[:, 0, 2] = xl[:, 0]
+    M[:, 1, 0] = 0.0
+    M[:, 1, 1] = -1.0
+    M[:, 1, 2] = xl[:, 1]
+    # P_right = [R|T]: row x R[2] - R[j], b = -(x T[2] - T[j])
+    for k, j in ((2, 0), (3, 1)):
+        x = xr[:, j:j + 1]
+        M[:, k] = x * R_rl[2] - R_rl[j]
+        b[:, k] = T_rl[j] - x[:, 0] * T_rl[2]
+    return M, b
+
+
 def triangulate_normalized(xl: np.ndarray, xr: np.ndarray, R_rl: np.ndarray,
                            T_rl: np.ndarray) -> np.ndarray:
     """Triangulate Nx2 normalised coordinates (left, right) into Nx3 left-camera points.
@@ -272,22 +294,62 @@ def triangulate_normalized(xl: np.ndarray, xr: np.ndarray, R_rl: np.ndarray,
     Linear least squares (DLT) with P_left = [I|0], P_right = [R|T]; exact for
     noise-free input. Vectorised over N.
     """
-    xl = np.asarray(xl, float)
-    xr = np.asarray(xr, float)
-    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
-    P2 = np.hstack([R_rl, T_rl.reshape(3, 1)])
-    A = np.stack([
-        xl[:, 0:1] * P1[2] - P1[0],
-        xl[:, 1:2] * P1[2] - P1[1],
-        xr[:, 0:1] * P2[2] - P2[0],
-        xr[:, 1:2] * P2[2] - P2[1],
-    ], axis=1)  # N x 4 x 4
-    # Solve A [X;1] = 0 in the least-squares sense with the last coordinate fixed to 1.
-    M = A[:, :, :3]
-    b = -A[:, :, 3]
-    MtM = np.einsum("nij,nik->njk", M, M)
-    Mtb = np.einsum("nij,ni->nj", M, b)
-    return np.linalg.solve(MtM, Mtb[..., None])[..., 0]
+    return triangulate_normalized_jacobian(xl, xr, R_rl, T_rl, jacobian=False)[0]
+
+
+def triangulate_normalized_jacobian(xl: np.ndarray, xr: np.ndarray, R_rl: np.ndarray,
+                                    T_rl: np.ndarray, jacobian: bool = True
+                                    ) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`triangulate_normalized` and, with ``jacobian``, d X / d (xl, yl, xr, yr)
+    (N x 3 x 4, metres per unit of normalised coordinate), exact.
+
+    X solves the normal equations ``F = sum_k M_k^T (M_k X - b_k) = 0`` of the DLT
+    rows k; row k depends on one coordinate s_k only: ``d (M_k, -b_k) / d s_k = P_c[2]``,
+    the depth row of that row's camera c. By the implicit function theorem
+    ``d X / d s_k = -(M^T M)^-1 (P_c[2, :3] r_k + M_k^T (P_c[2] . [X; 1]))`` with the
+    row's residual ``r_k = M_k X - b_k`` (zero for noise-free input) and the point's
+    depth in camera c.
+    """
+    xl = np.asarray(xl, float).reshape(-1, 2)
+    xr = np.asarray(xr, float).reshape(-1, 2)
+    R_rl = np.asarray(R_rl, float)
+    T_rl = np.asarray(T_rl, float).ravel()
+    M, b = _triangulation_system(xl, xr, R_rl, T_rl)
+    Mt = M.transpose(0, 2, 1)
+    MtM = Mt @ M
+    X = np.linalg.solve(MtM, (Mt @ b[:, :, None]))[..., 0]
+    if not jacobian:
+        return X, None
+    r = (M @ X[:, :, None])[..., 0] - b                     # N x 4 row residuals
+    depth_r = X @ R_rl[2] + T_rl[2]                          # depth in the right camera
+    G = np.empty((len(X), 3, 4))
+    # left rows: P[2] = (0, 0, 1 | 0), depth X_z
+    G[:, :, 0:2] = M[:, 0:2].transpose(0, 2, 1) * X[:, None, 2:3]
+    G[:, 2, 0:2] += r[:, 0:2]
+    # right rows: P[2] = (R[2] | T[2])
+    G[:, :, 2:4] = M[:, 2:4].transpose(0, 2, 1) * depth_r[:, None, None]
+    G[:, :, 2:4] += R_rl[2][None, :, None] * r[:, None, 2:4]
+    return X, -np.linalg.solve(MtM, G)
+
+
+def undistort_jacobian(x_norm: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """d (undistorted normalised x, y) / d (distorted pixel u, v) at Nx2 undistorted
+    normalised points (N x 2 x 2): the inverse of the forward model's d pixel / d (x, y)
+    (implicit function theorem; exact where the undistortion has converged)."""
+    x_norm = np.asarray(x_norm, float).reshape(-1, 2)
+    P = np.empty((len(x_norm), 3))
+    P[:, :2] = x_norm
+    P[:, 2] = 1.0
+    _, J = project_points(P, projection_params(K, D))
+    a, b = J[:, 0, 0], J[:, 0, 1]
+    c, d = J[:, 1, 0], J[:, 1, 1]
+    inv_det = 1.0 / (a * d - b * c)
+    out = np.empty((len(P), 2, 2))
+    out[:, 0, 0] = d * inv_det
+    out[:, 0, 1] = -b * inv_det
+    out[:, 1, 0] = -c * inv_det
+    out[:, 1, 1] = a * inv_det
+    return out
 
 
 def rigid_fit(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None):
