@@ -209,3 +209,39 @@ def test_stereo_covariance_matches_central_difference_triangulation(rig):
         np.testing.assert_array_equal(one.p_marker_body_m, f.p_marker_body_m)
         np.testing.assert_allclose(one.cov_body_m2, f.cov_body_m2, rtol=1e-14)
         assert one.reproj_px == pytest.approx(f.reproj_px, rel=1e-12)
+
+
+def test_mono_yaw_variance_matches_central_differences(rig):
+    """The mono fix's yaw variance (analytic d yaw / d rvec) against central differences of
+    the implied body yaw over the IPPE rotation vector, with the pose covariance from
+    cv2.projectPoints' own Jacobian."""
+    import cv2
+
+    from vispos.geometry import marker_corners_local, rpy_from_ned_from_body
+
+    fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0))
+    obs = _observe(rig, np.array([-5.0, 0.3, 0.02]), np.array([0.02, -0.015, 0.4]),
+                   np.random.default_rng(4))
+    n_checked = 0
+    for cam in rig.cameras:
+        for o in obs[cam.name]:
+            f = fm.mono_fix(cam, o, None)
+            m = rig.markers[o.marker_id]
+            obj = marker_corners_local(m.size_m)
+            _, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, o.corners_px.reshape(-1, 1, 2), cam.K,
+                                                     cam.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            rv = rvecs[0].ravel()
+            _, J = cv2.projectPoints(obj, rv, tvecs[0].ravel(), cam.K, cam.D)
+            cov = np.linalg.inv(J[:, :3].T @ J[:, :3] - J[:, :3].T @ J[:, 3:6] @ np.linalg.solve(
+                J[:, 3:6].T @ J[:, 3:6], J[:, 3:6].T @ J[:, :3])) * SIGMA ** 2
+
+            def yaw(r, m=m, cam=cam):
+                R_nb = m.R_ned_from_marker @ cv2.Rodrigues(r)[0].T @ cam.R_body_from_cam.T
+                return rpy_from_ned_from_body(R_nb)[2]
+
+            h = 1e-5
+            jy = np.array([wrap_angle(yaw(rv + e) - yaw(rv - e)) / (2 * h) for e in np.eye(3) * h])
+            assert f.yaw_rad == pytest.approx(yaw(rv), abs=1e-12)
+            assert f.yaw_var_rad2 == pytest.approx(jy @ cov @ jy, rel=1e-6)
+            n_checked += 1
+    assert n_checked == 2 * len(rig.markers)

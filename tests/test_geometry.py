@@ -177,3 +177,21 @@ def test_triangulation_jacobian_through_distortion_against_central_differences()
     ref_u = _central_difference(lambda p: undistort_normalized(p, K, D_l), px[:, :2], 1e-3)
     np.testing.assert_allclose(undistort_jacobian(xl, K, D_l), ref_u, rtol=0,
                                atol=1e-7 * np.abs(ref_u).max())
+
+
+def test_batched_rigid_fits_equal_one_by_one_and_stay_proper():
+    from vispos.geometry import rigid_fits
+
+    rng = np.random.default_rng(9)
+    src = rng.normal(size=(6, 4, 3))
+    src[5] *= [1.0, 1.0, 1e-9]  # flat: the SVD alone may give a reflection
+    R_true = np.stack([ned_from_body_rpy(*a) for a in rng.uniform(-3, 3, (6, 3))])
+    dst = src @ R_true.transpose(0, 2, 1) + rng.normal(size=(6, 1, 3))
+    dst[:5] += rng.normal(0.0, 0.05, (5, 4, 3))
+    dst[5, :, 2] *= -1.0  # mirrored: the best proper rotation, not the reflection
+    R, t = rigid_fits(src, dst)
+    for k in range(6):
+        R1, t1, _ = rigid_fit(src[k], dst[k])
+        np.testing.assert_allclose(R[k], R1, atol=1e-12)
+        np.testing.assert_allclose(t[k], t1, atol=1e-12)
+        assert np.isclose(np.linalg.det(R[k]), 1.0)

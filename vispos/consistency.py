@@ -95,15 +95,25 @@ def square_side(corners_m: np.ndarray, cov_corners_m2: np.ndarray) -> tuple[floa
 
     ``cov_corners_m2``: (4, 3, 3), the corners' covariances (independent corners).
     """
+    side, sigma = square_sides(np.asarray(corners_m, float)[None], np.asarray(cov_corners_m2)[None])
+    return float(side[0]), float(sigma[0])
+
+
+_NEXT = [1, 2, 3, 0]
+_PREV = [3, 0, 1, 2]
+
+
+def square_sides(corners_m: np.ndarray, cov_corners_m2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`square_side` of K squares at once: corners K x 4 x 3, covariances
+    K x 4 x 3 x 3; returns the K mean sides (m) and their K 1-sigmas (m)."""
     X = np.asarray(corners_m, float)
-    nxt = np.roll(X, -1, axis=0)
-    d = nxt - X
-    lengths = np.linalg.norm(d, axis=1)
-    u = d / np.maximum(lengths, 1e-12)[:, None]
+    d = X[:, _NEXT] - X
+    lengths = np.sqrt(np.einsum("kni,kni->kn", d, d))
+    u = d / np.maximum(lengths, 1e-12)[:, :, None]
     # d mean / d X_j = (u_{j-1} - u_j) / 4
-    g = (np.roll(u, 1, axis=0) - u) / 4.0
-    var = float(np.einsum("ni,nij,nj->", g, cov_corners_m2, g))
-    return float(lengths.mean()), float(np.sqrt(max(var, 0.0)))
+    g = (u[:, _PREV] - u) / 4.0
+    var = np.einsum("kni,knij,knj->k", g, cov_corners_m2, g)
+    return lengths.mean(axis=1), np.sqrt(np.maximum(var, 0.0))
 
 
 def check_size(side_m: float, sigma_m: float, size_m: float, s: CheckSettings) -> str | None:

@@ -43,7 +43,7 @@ from vispos.consistency import (
     check_map,
     check_reproj,
     check_size,
-    square_side,
+    square_sides,
 )
 from vispos.geometry import (
     CameraGeometry,
@@ -53,7 +53,7 @@ from vispos.geometry import (
     ned_from_body_rpy_derivatives,
     project_points,
     projection_params,
-    rigid_fit,
+    rigid_fits,
     rpy_from_ned_from_body,
     triangulate_normalized_jacobian,
     undistort_jacobian,
@@ -127,6 +127,7 @@ class FixMaker:
         self.stats = FixStats()
         self._ippe: dict[int, tuple] = {}
         self._stereo_R: dict[int, np.ndarray] = {}
+        self._params = {c.name: projection_params(c.K, c.D) for c in rig.cameras}
 
     # -- public -----------------------------------------------------------------
     def frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
@@ -337,7 +338,7 @@ class FixMaker:
         sols = self._ippe.get(_key(f))
         if sols is None:
             return f
-        cam, o, R_sols = sols
+        cam, o, R_sols, pnp = sols
         if len(R_sols) < 2:
             f.extra["ippe"] = "unique"
             return f
@@ -373,7 +374,7 @@ class FixMaker:
         if k == 0:
             f.extra["ippe"] = how
             return f
-        g = self.mono_fix(cam, o, f.frame_index, solution=1)
+        g = self._mono_from_solution(cam, o, pnp, f.frame_index, 1)
         if g is None:
             f.extra["ippe"] = "ambiguous"
             return f
@@ -389,23 +390,42 @@ class FixMaker:
                  frame_index: int | None, solution: int = 0) -> Fix | None:
         """IPPE fix of one observation; ``solution`` picks which of the two poses (0: the
         lower reprojection error). A large reprojection error is left to the checks."""
+        pnp = self._ippe_solve(cam, o)
+        if pnp is None:
+            self.stats.dropped_degenerate += 1
+            return None
+        return self._mono_from_solution(cam, o, pnp, frame_index, solution)
+
+    def _ippe_solve(self, cam: CameraGeometry, o: MarkerObservation) -> _Ippe | None:
+        """Both IPPE poses of one observation with their body attitudes, or None."""
         m = self.rig.markers[o.marker_id]
         obj = marker_corners_local(m.size_m)
         img = o.corners_px.reshape(-1, 1, 2).astype(np.float64)
         n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
             obj, img, cam.K, cam.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
         if n == 0:
-            self.stats.dropped_degenerate += 1
             return None
+        rvecs = [rv.ravel() for rv in rvecs[:n]]
+        # R_ned_from_body = R_ned_from_marker R_cam_from_marker^T R_body_from_cam^T, and
+        # d R_cam_from_marker / d rvec (3 x 9, row-major) for the yaw variance
+        rod = [cv2.Rodrigues(rv) for rv in rvecs]
+        R_nb = [m.R_ned_from_marker @ R_cm.T @ cam.R_body_from_cam.T for R_cm, _ in rod]
+        return _Ippe(obj, rvecs, [tv.ravel() for tv in tvecs[:n]],
+                     [float(e) for e in np.asarray(errs).ravel()[:n]], R_nb, [J for _, J in rod])
+
+    def _mono_from_solution(self, cam: CameraGeometry, o: MarkerObservation, pnp: _Ippe,
+                            frame_index: int | None, solution: int) -> Fix | None:
+        m = self.rig.markers[o.marker_id]
+        n = len(pnp.rvecs)
         solution = min(solution, n - 1)
-        rvec, tvec = rvecs[solution].ravel(), tvecs[solution].ravel()
-        reproj = float(np.asarray(errs).ravel()[solution])
-        if not np.isfinite(reproj) or tvec[2] <= 0:
+        rvec, tvec = pnp.rvecs[solution], pnp.tvecs[solution]
+        reproj = pnp.errs[solution]
+        if not math.isfinite(reproj) or tvec[2] <= 0:
             self.stats.dropped_degenerate += 1
             return None
         if reproj > self.s.max_reproj_px:
             self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
-        _, J = cv2.projectPoints(obj, rvec, tvec, cam.K, cam.D)
+        _, J = cv2.projectPoints(pnp.obj, rvec, tvec, cam.K, cam.D)
         sigma = self.s.sigma_px(o)
         cov6 = _gn_covariance(J[:, :6], sigma)
         if cov6 is None:
@@ -413,32 +433,27 @@ class FixMaker:
             return None
         p_body = cam.body_from_cam(tvec)
         cov_body = cam.R_body_from_cam @ cov6[3:, 3:] @ cam.R_body_from_cam.T
-
-        def body_att(rv):
-            R_cam_marker = cv2.Rodrigues(rv)[0]
-            return m.R_ned_from_marker @ R_cam_marker.T @ cam.R_body_from_cam.T
-
-        R_nb = body_att(rvec)
-        yaw = float(rpy_from_ned_from_body(R_nb)[2])
-        # yaw variance: numeric Jacobian of the implied yaw w.r.t. the rotation vector
-        jy = np.zeros(3)
-        for k in range(3):
-            d = np.zeros(3)
-            d[k] = 1e-6
-            jy[k] = wrap_angle(rpy_from_ned_from_body(body_att(rvec + d))[2] - yaw) / 1e-6
+        R_nb = pnp.R_nb[solution]
+        yaw = _yaw(R_nb)
+        # yaw variance through d yaw / d rvec: yaw = atan2(R_nb[1, 0], R_nb[0, 0]) with
+        # R_nb[r, 0] = R_body_from_cam[0] . R_cam_from_marker R_ned_from_marker[r]
+        r00, r10 = R_nb[0, 0], R_nb[1, 0]
+        A = m.R_ned_from_marker
+        w = np.outer(cam.R_body_from_cam[0], r00 * A[1] - r10 * A[0]).ravel()
+        jy = (pnp.dR_cm[solution] @ w) / (r00 * r00 + r10 * r10)
         yaw_var = float(jy @ cov6[:3, :3] @ jy)
         extra = {"camera": cam.name, "corners_px": o.corners_px.round(3).tolist(),
                  "corner_sigma_px": sigma}
         if n > 1:
             alt = 1 - solution
-            extra["ippe_alt_yaw_rad"] = float(rpy_from_ned_from_body(body_att(rvecs[alt].ravel()))[2])
-            extra["ippe_alt_reproj_px"] = float(np.asarray(errs).ravel()[alt])
+            extra["ippe_alt_yaw_rad"] = _yaw(pnp.R_nb[alt])
+            extra["ippe_alt_reproj_px"] = pnp.errs[alt]
         f = Fix(t_s=o.t_s, marker_id=o.marker_id, method=f"mono_{cam.name}",
                 p_marker_body_m=p_body, cov_body_m2=cov_body, p_ned_m=None, cov_ned_m2=None,
                 yaw_rad=yaw, yaw_var_rad2=yaw_var, range_m=float(np.linalg.norm(tvec)),
                 reproj_px=reproj, frame_index=frame_index, extra=extra)
         f = self._with_ned(f, R_nb, yaw_var)
-        self._ippe[_key(f)] = (cam, o, [body_att(rv.ravel()) for rv in rvecs[:n]])
+        self._ippe[_key(f)] = (cam, o, pnp.R_nb, pnp)
         return f
 
     # -- stereo -----------------------------------------------------------------
@@ -459,58 +474,59 @@ class FixMaker:
         pl = np.concatenate([ol.corners_px for ol, _ in pairs]).astype(np.float64)
         pr = np.concatenate([orr.corners_px for _, orr in pairs]).astype(np.float64)
         X_all, Jc_all = self._triangulate_with_jacobian(pl, pr)
+        X4 = X_all.reshape(-1, 4, 3)
+        ok = np.isfinite(X4).all(axis=(1, 2)) & (X4[:, :, 2] > 0).all(axis=1)
+        out: list[Fix | None] = [None] * len(pairs)
+        self.stats.dropped_degenerate += int(len(pairs) - ok.sum())
+        if not ok.any():
+            return out
+        sel = np.flatnonzero(ok)
+        if len(sel) < len(pairs):
+            X4 = X4[sel]
+            Jc_all = Jc_all.reshape(-1, 4, 3, 4)[sel].reshape(-1, 3, 4)
+            pl = pl.reshape(-1, 4, 2)[sel].reshape(-1, 2)
+            pr = pr.reshape(-1, 4, 2)[sel].reshape(-1, 2)
+        kept = [pairs[k] for k in sel]
+        markers = [rig.markers[ol.marker_id] for ol, _ in kept]
         # corner covariances from the triangulation Jacobian (d X_i / d [ul vl ur vr]_i)
-        sig = np.array([(self.s.sigma_px(ol), self.s.sigma_px(orr)) for ol, orr in pairs])
+        sig = np.array([(self.s.sigma_px(ol), self.s.sigma_px(orr)) for ol, orr in kept])
         Jc_all[:, :, :2] *= np.repeat(sig[:, 0], 4)[:, None, None]
         Jc_all[:, :, 2:] *= np.repeat(sig[:, 1], 4)[:, None, None]
-        cov_all = Jc_all @ Jc_all.transpose(0, 2, 1)
-        out: list[Fix | None] = [None] * len(pairs)
-        fits = []  # (pair index, X, R_lm, model corners in the left camera frame)
-        for k, (ol, _) in enumerate(pairs):
-            X = X_all[4 * k:4 * k + 4]
-            if not np.all(np.isfinite(X)) or np.any(X[:, 2] <= 0):
-                self.stats.dropped_degenerate += 1
-                continue
-            obj = marker_corners_local(rig.markers[ol.marker_id].size_m)
-            R_lm, t_lm, _ = rigid_fit(obj, X)
-            fits.append((k, X, R_lm, obj @ R_lm.T + t_lm))
-        if not fits:
-            return out
-        # reprojection of every fitted square, one projection per camera
-        model = np.concatenate([f[3] for f in fits])
-        proj_l = _project(model, L.K, L.D)
-        proj_r = _project(model @ rig.R_right_from_left.T + rig.T_right_from_left_m, R.K, R.D)
-        for j, (k, X, R_lm, _) in enumerate(fits):
-            ol, orr = pairs[k]
-            m = rig.markers[ol.marker_id]
-            dl = proj_l[4 * j:4 * j + 4] - ol.corners_px
-            dr = proj_r[4 * j:4 * j + 4] - orr.corners_px
-            reproj = float(np.sqrt(np.mean(np.concatenate([
-                np.sum(dl ** 2, axis=1), np.sum(dr ** 2, axis=1)]))))
-            if reproj > self.s.max_reproj_px:
-                self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
-            cov_corners = cov_all[4 * k:4 * k + 4]
-            centre = X.mean(axis=0)
-            cov_centre = cov_corners.sum(axis=0) / len(X) ** 2
-            p_body = L.body_from_cam(centre)
-            cov_body = L.R_body_from_cam @ cov_centre @ L.R_body_from_cam.T
-            R_nb = m.R_ned_from_marker @ R_lm.T @ L.R_body_from_cam.T
-            yaw = float(rpy_from_ned_from_body(R_nb)[2])
-            # yaw information from the square's depth profile: horizontal edge length vs
-            # the depth noise of its ends (informational, not fused)
-            edge = np.linalg.norm(X[1] - X[0])
-            yaw_var = float(2.0 * np.trace(cov_corners.mean(axis=0)) / max(edge, 1e-6) ** 2)
-            side_m, side_sigma_m = square_side(X, cov_corners)
+        cov4 = (Jc_all @ Jc_all.transpose(0, 2, 1)).reshape(-1, 4, 3, 3)
+        # the known square fitted rigidly to the four corners; its reprojection
+        obj = np.stack([marker_corners_local(m.size_m) for m in markers])
+        R_lm, t_lm = rigid_fits(obj, X4)
+        model = (obj @ R_lm.transpose(0, 2, 1) + t_lm[:, None]).reshape(-1, 3)
+        e2 = (np.sum((_project(model, L.K, L.D) - pl) ** 2, axis=1)
+              + np.sum((_project(model @ rig.R_right_from_left.T + rig.T_right_from_left_m,
+                                 R.K, R.D) - pr) ** 2, axis=1))
+        reproj = np.sqrt(e2.reshape(-1, 4).sum(axis=1) / 8.0)
+        self.stats.dropped_reproj += int((reproj > self.s.max_reproj_px).sum())  # kept, and failed by the reproj check
+        centre = X4.mean(axis=1)
+        cov_centre = cov4.sum(axis=1) / 16.0
+        R_bc = L.R_body_from_cam
+        p_body = centre @ R_bc.T + L.t_body_cam_m
+        cov_body = R_bc @ cov_centre @ R_bc.T
+        R_nb = np.stack([m.R_ned_from_marker for m in markers]) @ R_lm.transpose(0, 2, 1) @ R_bc.T
+        yaw = np.arctan2(R_nb[:, 1, 0], R_nb[:, 0, 0])
+        # yaw information from the square's depth profile: horizontal edge length vs
+        # the depth noise of its ends (informational, not fused)
+        edge = np.linalg.norm(X4[:, 1] - X4[:, 0], axis=1)
+        yaw_var = 2.0 * np.trace(cov4.mean(axis=1), axis1=1, axis2=2) / np.maximum(edge, 1e-6) ** 2
+        side_m, side_sigma_m = square_sides(X4, cov4)
+        rng_m = np.linalg.norm(centre, axis=1)
+        for j, k in enumerate(sel):
+            ol, orr = kept[j]
             extra = {"corners_left_px": ol.corners_px.round(3).tolist(),
                      "corners_right_px": orr.corners_px.round(3).tolist(),
-                     "corner_sigma_px": [float(sig[k, 0]), float(sig[k, 1])],
-                     "side_m": side_m, "side_sigma_m": side_sigma_m}
-            f = Fix(t_s=ol.t_s, marker_id=ol.marker_id, method="stereo", p_marker_body_m=p_body,
-                    cov_body_m2=cov_body, p_ned_m=None, cov_ned_m2=None, yaw_rad=yaw,
-                    yaw_var_rad2=yaw_var, range_m=float(np.linalg.norm(centre)), reproj_px=reproj,
-                    frame_index=frame_index, skew_s=skew_s, extra=extra)
-            f = self._with_ned(f, R_nb, yaw_var)
-            self._stereo_R[_key(f)] = R_nb
+                     "corner_sigma_px": [float(sig[j, 0]), float(sig[j, 1])],
+                     "side_m": float(side_m[j]), "side_sigma_m": float(side_sigma_m[j])}
+            f = Fix(t_s=ol.t_s, marker_id=ol.marker_id, method="stereo", p_marker_body_m=p_body[j].copy(),
+                    cov_body_m2=cov_body[j].copy(), p_ned_m=None, cov_ned_m2=None,
+                    yaw_rad=float(yaw[j]), yaw_var_rad2=float(yaw_var[j]), range_m=float(rng_m[j]),
+                    reproj_px=float(reproj[j]), frame_index=frame_index, skew_s=skew_s, extra=extra)
+            f = self._with_ned(f, R_nb[j], float(yaw_var[j]))
+            self._stereo_R[_key(f)] = R_nb[j]
             out[k] = f
         return out
 
@@ -532,8 +548,8 @@ class FixMaker:
         if not jacobian:
             return X, None
         J = np.empty((len(X), 3, 4))
-        J[:, :, :2] = Jn[:, :, :2] @ undistort_jacobian(xl, L.K, L.D)
-        J[:, :, 2:] = Jn[:, :, 2:] @ undistort_jacobian(xr, R.K, R.D)
+        J[:, :, :2] = Jn[:, :, :2] @ undistort_jacobian(xl, None, None, self._params["left"])
+        J[:, :, 2:] = Jn[:, :, 2:] @ undistort_jacobian(xr, None, None, self._params["right"])
         return X, J
 
     # -- multi ------------------------------------------------------------------
@@ -660,6 +676,25 @@ class FixMaker:
                    f.cov_pose, f.skew_s, f.extra)
 
 
+@dataclass(frozen=True, slots=True)
+class _Ippe:
+    """The IPPE poses of one observation: marker corners (4x3, marker frame, m), per
+    solution its rotation vector and translation (camera frame), RMS reprojection
+    error (px), body attitude R_ned_from_body and d R_cam_from_marker / d rvec (3x9)."""
+
+    obj: np.ndarray
+    rvecs: list[np.ndarray]
+    tvecs: list[np.ndarray]
+    errs: list[float]
+    R_nb: list[np.ndarray]
+    dR_cm: list[np.ndarray]
+
+
+def _yaw(R_nb: np.ndarray) -> float:
+    """Yaw (rad) of R_ned_from_body, as rpy_from_ned_from_body gives it."""
+    return math.atan2(R_nb[1, 0], R_nb[0, 0])
+
+
 def _key(f: Fix) -> tuple:
     return (f.method, f.marker_id, f.t_s)
 
@@ -679,7 +714,10 @@ def _project(p_cam: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
 def _gn_covariance(J: np.ndarray, sigma_px: float) -> np.ndarray | None:
     """sigma^2 (J^T J)^-1, or None if the geometry is degenerate."""
     JtJ = J.T @ J
-    if not np.all(np.isfinite(JtJ)) or np.linalg.cond(JtJ) > 1e12:
+    if not np.all(np.isfinite(JtJ)):
+        return None
+    ev = np.abs(np.linalg.eigvalsh(JtJ))  # J^T J symmetric: its 2-norm condition number
+    if not ev.min() * 1e12 >= ev.max():
         return None
     C = np.linalg.inv(JtJ)
     # symmetric to the last bit: inv() of an ill-conditioned J^T J (multi pose at range) is

@@ -196,8 +196,10 @@ def project_points(P: np.ndarray, params: tuple, jacobian: bool = True
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
     num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    rational = not (np.all(np.equal(k4, 0.0)) and np.all(np.equal(k5, 0.0))
-                    and np.all(np.equal(k6, 0.0)))
+    if isinstance(k4, float) and isinstance(k5, float) and isinstance(k6, float):
+        rational = k4 != 0.0 or k5 != 0.0 or k6 != 0.0
+    else:
+        rational = bool(np.any(k4) or np.any(k5) or np.any(k6))
     if rational:
         den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
         rad = num / den
@@ -217,8 +219,14 @@ def project_points(P: np.ndarray, params: tuple, jacobian: bool = True
     b = g * xy + 2.0 * p1 * x + 2.0 * p2 * y                # d xd / dy = d yd / dx
     c = (rad + g * yy + 6.0 * p1 * y + 2.0 * p2 * x) * fyz  # fy d yd / dy / z
     bx, by = b * fxz, b * fyz
-    J = np.stack([a, bx, -(a * x + bx * y), by, c, -(by * x + c * y)], axis=1)
-    return px, J.reshape(-1, 2, 3)
+    J = np.empty((len(P), 2, 3))
+    J[:, 0, 0] = a
+    J[:, 0, 1] = bx
+    J[:, 0, 2] = -(a * x + bx * y)
+    J[:, 1, 0] = by
+    J[:, 1, 1] = c
+    J[:, 1, 2] = -(by * x + c * y)
+    return px, J
 
 
 def undistort_normalized(px: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
@@ -332,15 +340,17 @@ def triangulate_normalized_jacobian(xl: np.ndarray, xr: np.ndarray, R_rl: np.nda
     return X, -np.linalg.solve(MtM, G)
 
 
-def undistort_jacobian(x_norm: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+def undistort_jacobian(x_norm: np.ndarray, K: np.ndarray | None, D: np.ndarray | None,
+                       params: tuple | None = None) -> np.ndarray:
     """d (undistorted normalised x, y) / d (distorted pixel u, v) at Nx2 undistorted
     normalised points (N x 2 x 2): the inverse of the forward model's d pixel / d (x, y)
-    (implicit function theorem; exact where the undistortion has converged)."""
+    (implicit function theorem; exact where the undistortion has converged).
+    ``params``: the camera's :func:`projection_params`, instead of ``K`` and ``D``."""
     x_norm = np.asarray(x_norm, float).reshape(-1, 2)
     P = np.empty((len(x_norm), 3))
     P[:, :2] = x_norm
     P[:, 2] = 1.0
-    _, J = project_points(P, projection_params(K, D))
+    _, J = project_points(P, projection_params(K, D) if params is None else params)
     a, b = J[:, 0, 0], J[:, 0, 1]
     c, d = J[:, 1, 0], J[:, 1, 1]
     inv_det = 1.0 / (a * d - b * c)
@@ -370,3 +380,21 @@ def rigid_fit(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = Non
     t = cd - R @ cs
     res = dst - (src @ R.T + t)
     return R, t, float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
+
+
+def rigid_fits(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`rigid_fit` (equal weights) of K point sets at once: ``src``, ``dst`` K x N x 3.
+
+    Returns R (K x 3 x 3) and t (K x 3) with dst[k] ~ R[k] @ src[k] + t[k]."""
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    cs = src.mean(axis=1)
+    cd = dst.mean(axis=1)
+    H = (src - cs[:, None]).transpose(0, 2, 1) @ ((dst - cd[:, None]) / src.shape[1])
+    U, _, Vt = np.linalg.svd(H)
+    V = Vt.transpose(0, 2, 1)
+    Ut = U.transpose(0, 2, 1)
+    V[:, :, 2] *= np.sign(np.linalg.det(V @ Ut))[:, None]
+    R = V @ Ut
+    t = cd - (R @ cs[:, :, None])[..., 0]
+    return R, t
