@@ -211,7 +211,12 @@ class FixMaker:
             yaw_var = float(good_multi[0].cov_pose[5, 5])
             per_marker = [self._with_ned(f, R_nb, yaw_var) for f in per_marker]
         n_st = len(stereos)
-        monos = [self._disambiguate(f, good_multi, per_marker[:n_st], monos_all=per_marker[n_st:])
+        # the multi attitudes as references, with their largest attitude sigma (once a frame)
+        multi_refs = [(m.t_s, ned_from_body_rpy(*m.rpy_rad),
+                       float(np.sqrt(np.linalg.eigvalsh(m.cov_pose[3:, 3:]).max())))
+                      for m in good_multi]
+        monos = [self._disambiguate(f, good_multi, per_marker[:n_st], monos_all=per_marker[n_st:],
+                                    multi_refs=multi_refs)
                  for f in per_marker[n_st:]]
         per_marker = per_marker[:n_st] + monos
         for i, f in enumerate(per_marker):
@@ -332,7 +337,7 @@ class FixMaker:
 
     # -- IPPE ambiguity -------------------------------------------------------------
     def _disambiguate(self, f: Fix, multis: list[Fix], stereos: list[Fix],
-                      monos_all: list[Fix]) -> Fix:
+                      monos_all: list[Fix], multi_refs: list | None = None) -> Fix:
         """Pick the IPPE solution that agrees with the multi pose, the stereo pose or the
         other camera; never by the lower reprojection error alone (BRIEF: heading flips)."""
         sols = self._ippe.get(_key(f))
@@ -345,8 +350,11 @@ class FixMaker:
         ref, how = None, None
         # a reference decides only where it tells the two solutions apart well beyond its own
         # uncertainty (a stereo orientation at 10 m is too poor to pick a flip)
-        refs = [(ned_from_body_rpy(*m.rpy_rad), float(np.sqrt(np.linalg.eigvalsh(m.cov_pose[3:, 3:]).max())),
-                 "multi") for m in multis if abs(m.t_s - f.t_s) < 1e-9]
+        if multi_refs is None:
+            multi_refs = [(m.t_s, ned_from_body_rpy(*m.rpy_rad),
+                           float(np.sqrt(np.linalg.eigvalsh(m.cov_pose[3:, 3:]).max())))
+                          for m in multis]
+        refs = [(R_m, sigma_m, "multi") for t_m, R_m, sigma_m in multi_refs if abs(t_m - f.t_s) < 1e-9]
         refs += [(self._stereo_R[_key(s_)], float(np.sqrt(s_.yaw_var_rad2)), "stereo") for s_ in stereos
                  if s_.marker_id == f.marker_id and _key(s_) in self._stereo_R
                  and abs(s_.t_s - f.t_s) < 1e-9]
@@ -692,7 +700,7 @@ class _Ippe:
 
 def _yaw(R_nb: np.ndarray) -> float:
     """Yaw (rad) of R_ned_from_body, as rpy_from_ned_from_body gives it."""
-    return math.atan2(R_nb[1, 0], R_nb[0, 0])
+    return float(np.arctan2(R_nb[1, 0], R_nb[0, 0]))
 
 
 def _key(f: Fix) -> tuple:
@@ -701,8 +709,8 @@ def _key(f: Fix) -> tuple:
 
 def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     """Angle (rad) of the rotation between two rotation matrices."""
-    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+    c = (float(np.vdot(Ra, Rb)) - 1.0) / 2.0  # trace(Ra^T Rb)
+    return math.acos(min(1.0, max(-1.0, c)))
 
 
 def _project(p_cam: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:

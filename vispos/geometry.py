@@ -72,10 +72,9 @@ def ned_from_body_rpy_derivatives(roll_rad: float, pitch_rad: float, yaw_rad: fl
 
 def rpy_from_ned_from_body(R: np.ndarray) -> np.ndarray:
     """Inverse of :func:`ned_from_body_rpy`: (roll, pitch, yaw) in radians, yaw in (-pi, pi]."""
-    pitch = -np.arcsin(np.clip(R[2, 0], -1.0, 1.0))
-    roll = np.arctan2(R[2, 1], R[2, 2])
-    yaw = np.arctan2(R[1, 0], R[0, 0])
-    return np.array([roll, pitch, yaw])
+    s = R[2, 0]
+    pitch = -np.arcsin(s if -1.0 <= s <= 1.0 else np.clip(s, -1.0, 1.0))
+    return np.array([np.arctan2(R[2, 1], R[2, 2]), pitch, np.arctan2(R[1, 0], R[0, 0])])
 
 
 def wrap_angle(a):
