@@ -405,3 +405,28 @@ def test_check_finite_symmetry_and_definiteness():
     nan = good.copy()
     nan[2, 2] = np.nan
     assert check_finite(fix(nan)) == "finite: non-finite cov_body_m2"
+
+
+def test_small_covariance_definiteness_agrees_with_numpy_cholesky():
+    """The 3x3 path of check_finite (Python floats) against np.linalg.cholesky on positive
+    definite, nearly singular, indefinite and lopsided (upper triangle ignored) matrices of
+    1, 2 and 3 rows (exactly singular ones are decided by rounding, in both)."""
+    from vispos.consistency import _cholesky_exists
+
+    rng = np.random.default_rng(12)
+    n_pd = n_not = 0
+    for _ in range(3000):
+        n = int(rng.integers(1, 4))
+        A = rng.normal(size=(n, n))
+        w = rng.choice([1.0, 1e-4, -1e-4, -1.0], size=n)
+        C = A @ np.diag(w) @ A.T
+        C[np.triu_indices(n, 1)] += rng.normal(0.0, 0.1, size=n * (n - 1) // 2)
+        try:
+            np.linalg.cholesky(C)
+            ref = True
+        except np.linalg.LinAlgError:
+            ref = False
+        assert _cholesky_exists(C.tolist()) == ref, C
+        n_pd += ref
+        n_not += not ref
+    assert n_pd > 300 and n_not > 300

@@ -50,6 +50,11 @@ class CheckSettings:
     map_min_error_m: float = 0.05
 
 
+_FINITE_ARRAYS = ("p_marker_body_m", "cov_body_m2", "p_ned_m", "cov_ned_m2", "rpy_rad", "cov_pose")
+_FINITE_SCALARS = ("t_s", "range_m", "reproj_px", "yaw_rad", "yaw_var_rad2")
+_COVARIANCES = ("cov_body_m2", "cov_ned_m2", "cov_pose")
+
+
 def check_finite(f: Fix) -> str | None:
     """Reason the fix holds a non-finite number or a non-PD covariance, else None.
 
@@ -57,21 +62,31 @@ def check_finite(f: Fix) -> str | None:
     written out: this runs for every fix). Positive definite: a Cholesky factorisation
     exists (the lower triangle, as ``eigvalsh`` reads it; a matrix with an eigenvalue
     <= 0 has none)."""
-    for name in ("p_marker_body_m", "cov_body_m2", "p_ned_m", "cov_ned_m2", "rpy_rad", "cov_pose"):
+    for name in _FINITE_ARRAYS:
         v = getattr(f, name)
-        if v is not None and not np.isfinite(np.asarray(v, float)).all():
+        if v is not None and not all(map(math.isfinite, np.asarray(v, float).ravel().tolist())):
             return f"finite: non-finite {name}"
-    for name in ("t_s", "range_m", "reproj_px", "yaw_rad", "yaw_var_rad2"):
+    for name in _FINITE_SCALARS:
         v = getattr(f, name)
         if v is not None and not math.isfinite(v):
             return f"finite: non-finite {name}"
-    for name in ("cov_body_m2", "cov_ned_m2", "cov_pose"):
+    for name in _COVARIANCES:
         c = getattr(f, name)
         if c is None:
             continue
         c = np.asarray(c, float)
         if c.ndim != 2 or c.shape[0] != c.shape[1]:
             return f"finite: {name} not a symmetric matrix"
+        if len(c) <= 3:
+            # small (the per-marker 3x3): the same tests on Python floats, no array temporaries
+            a = c.tolist()
+            n = len(a)
+            if any(abs(a[i][j] - a[j][i]) > 1e-15 + 1e-6 * abs(a[j][i])
+                   for i in range(n) for j in range(n) if i != j):
+                return f"finite: {name} not a symmetric matrix"
+            if not _cholesky_exists(a):
+                return f"finite: {name} not positive definite"
+            continue
         ct = c.T
         if not (np.abs(c - ct) <= 1e-15 + 1e-6 * np.abs(ct)).all():
             return f"finite: {name} not a symmetric matrix"
@@ -82,6 +97,21 @@ def check_finite(f: Fix) -> str | None:
     if f.yaw_var_rad2 is not None and f.yaw_var_rad2 < 0:
         return "finite: negative yaw_var_rad2"
     return None
+
+
+def _cholesky_exists(a: list[list[float]]) -> bool:
+    """Whether the Cholesky factorisation of the lower triangle of a small square matrix
+    (nested lists) exists: every pivot > 0 (the test ``np.linalg.cholesky`` makes)."""
+    n = len(a)
+    L = [[0.0] * n for _ in range(n)]
+    for j in range(n):
+        d = a[j][j] - sum(L[j][k] * L[j][k] for k in range(j))
+        if not d > 0.0:  # also NaN
+            return False
+        L[j][j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            L[i][j] = (a[i][j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    return True
 
 
 def check_reproj(f: Fix, max_reproj_px: float) -> str | None:

@@ -761,8 +761,12 @@ class _PoseProblem:
         if len(parts) == 1:
             self.params = params[0]
         else:
+            # one value per point only where the cameras differ (the distortion terms all
+            # cameras leave at zero stay scalars: project_points skips them)
             counts = [len(p[1]) for p in parts]
-            self.params = tuple(np.repeat([pr[k] for pr in params], counts) for k in range(12))
+            self.params = tuple(
+                params[0][k] if all(pr[k] == params[0][k] for pr in params)
+                else np.repeat([pr[k] for pr in params], counts) for k in range(12))
         self.pc = np.empty_like(self.Xn)
         self.R_bc_t = np.empty((len(self.Xn), 3, 3))  # R_cam_from_body per point
         for sl, R_bc, _ in self.cams:
