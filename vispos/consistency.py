@@ -51,6 +51,11 @@ class CheckSettings:
     map_min_error_m: float = 0.05
 
 
+_FINITE_ARRAYS = ("p_marker_body_m", "cov_body_m2", "p_ned_m", "cov_ned_m2", "rpy_rad", "cov_pose")
+_FINITE_SCALARS = ("t_s", "range_m", "reproj_px", "yaw_rad", "yaw_var_rad2")
+_COVARIANCES = ("cov_body_m2", "cov_ned_m2", "cov_pose")
+
+
 def check_finite(f: Fix) -> str | None:
     """Reason the fix holds a non-finite number or a non-PD covariance, else None.
 
@@ -58,21 +63,31 @@ def check_finite(f: Fix) -> str | None:
     written out: this runs for every fix). Positive definite: a Cholesky factorisation
     exists (the lower triangle, as ``eigvalsh`` reads it; a matrix with an eigenvalue
     <= 0 has none)."""
-    for name in ("p_marker_body_m", "cov_body_m2", "p_ned_m", "cov_ned_m2", "rpy_rad", "cov_pose"):
+    for name in _FINITE_ARRAYS:
         v = getattr(f, name)
-        if v is not None and not np.isfinite(np.asarray(v, float)).all():
+        if v is not None and not all(map(math.isfinite, np.asarray(v, float).ravel().tolist())):
             return f"finite: non-finite {name}"
-    for name in ("t_s", "range_m", "reproj_px", "yaw_rad", "yaw_var_rad2"):
+    for name in _FINITE_SCALARS:
         v = getattr(f, name)
         if v is not None and not math.isfinite(v):
             return f"finite: non-finite {name}"
-    for name in ("cov_body_m2", "cov_ned_m2", "cov_pose"):
+    for name in _COVARIANCES:
         c = getattr(f, name)
         if c is None:
             continue
         c = np.asarray(c, float)
         if c.ndim != 2 or c.shape[0] != c.shape[1]:
             return f"finite: {name} not a symmetric matrix"
+        if len(c) <= 3:
+            # small (the per-marker 3x3): the same tests on Python floats, no array temporaries
+            a = c.tolist()
+            n = len(a)
+            if any(abs(a[i][j] - a[j][i]) > 1e-15 + 1e-6 * abs(a[j][i])
+                   for i in range(n) for j in range(n) if i != j):
+                return f"finite: {name} not a symmetric matrix"
+            if not _cholesky_exists(a):
+                return f"finite: {name} not positive definite"
+            continue
         ct = c.T
         if not (np.abs(c - ct) <= 1e-15 + 1e-6 * np.abs(ct)).all():
             return f"finite: {name} not a symmetric matrix"
@@ -83,6 +98,21 @@ def check_finite(f: Fix) -> str | None:
     if f.yaw_var_rad2 is not None and f.yaw_var_rad2 < 0:
         return "finite: negative yaw_var_rad2"
     return None
+
+
+def _cholesky_exists(a: list[list[float]]) -> bool:
+    """Whether the Cholesky factorisation of the lower triangle of a small square matrix
+    (nested lists) exists: every pivot > 0 (the test ``np.linalg.cholesky`` makes)."""
+    n = len(a)
+    L = [[0.0] * n for _ in range(n)]
+    for j in range(n):
+        d = a[j][j] - sum(L[j][k] * L[j][k] for k in range(j))
+        if not d > 0.0:  # also NaN
+            return False
+        L[j][j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            L[i][j] = (a[i][j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    return True
 
 
 def check_reproj(f: Fix, max_reproj_px: float) -> str | None:
@@ -96,15 +126,25 @@ def square_side(corners_m: np.ndarray, cov_corners_m2: np.ndarray) -> tuple[floa
 
     ``cov_corners_m2``: (4, 3, 3), the corners' covariances (independent corners).
     """
+    side, sigma = square_sides(np.asarray(corners_m, float)[None], np.asarray(cov_corners_m2)[None])
+    return float(side[0]), float(sigma[0])
+
+
+_NEXT = [1, 2, 3, 0]
+_PREV = [3, 0, 1, 2]
+
+
+def square_sides(corners_m: np.ndarray, cov_corners_m2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`square_side` of K squares at once: corners K x 4 x 3, covariances
+    K x 4 x 3 x 3; returns the K mean sides (m) and their K 1-sigmas (m)."""
     X = np.asarray(corners_m, float)
-    nxt = np.roll(X, -1, axis=0)
-    d = nxt - X
-    lengths = np.linalg.norm(d, axis=1)
-    u = d / np.maximum(lengths, 1e-12)[:, None]
+    d = X[:, _NEXT] - X
+    lengths = np.sqrt(np.einsum("kni,kni->kn", d, d))
+    u = d / np.maximum(lengths, 1e-12)[:, :, None]
     # d mean / d X_j = (u_{j-1} - u_j) / 4
-    g = (np.roll(u, 1, axis=0) - u) / 4.0
-    var = float(np.einsum("ni,nij,nj->", g, cov_corners_m2, g))
-    return float(lengths.mean()), float(np.sqrt(max(var, 0.0)))
+    g = (u[:, _PREV] - u) / 4.0
+    var = np.einsum("kni,knij,knj->k", g, cov_corners_m2, g)
+    return lengths.mean(axis=1), np.sqrt(np.maximum(var, 0.0))
 
 
 def check_size(side_m: float, sigma_m: float, size_m: float, s: CheckSettings) -> str | None:

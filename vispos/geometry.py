@@ -72,10 +72,9 @@ def ned_from_body_rpy_derivatives(roll_rad: float, pitch_rad: float, yaw_rad: fl
 
 def rpy_from_ned_from_body(R: np.ndarray) -> np.ndarray:
     """Inverse of :func:`ned_from_body_rpy`: (roll, pitch, yaw) in radians, yaw in (-pi, pi]."""
-    pitch = -np.arcsin(np.clip(R[2, 0], -1.0, 1.0))
-    roll = np.arctan2(R[2, 1], R[2, 2])
-    yaw = np.arctan2(R[1, 0], R[0, 0])
-    return np.array([roll, pitch, yaw])
+    s = R[2, 0]
+    pitch = -np.arcsin(s if -1.0 <= s <= 1.0 else np.clip(s, -1.0, 1.0))
+    return np.array([np.arctan2(R[2, 1], R[2, 2]), pitch, np.arctan2(R[1, 0], R[0, 0])])
 
 
 def wrap_angle(a):
@@ -196,8 +195,10 @@ def project_points(P: np.ndarray, params: tuple, jacobian: bool = True
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
     num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    rational = not (np.all(np.equal(k4, 0.0)) and np.all(np.equal(k5, 0.0))
-                    and np.all(np.equal(k6, 0.0)))
+    if isinstance(k4, float) and isinstance(k5, float) and isinstance(k6, float):
+        rational = k4 != 0.0 or k5 != 0.0 or k6 != 0.0
+    else:
+        rational = bool(np.any(k4) or np.any(k5) or np.any(k6))
     if rational:
         den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
         rad = num / den
@@ -217,8 +218,14 @@ def project_points(P: np.ndarray, params: tuple, jacobian: bool = True
     b = g * xy + 2.0 * p1 * x + 2.0 * p2 * y                # d xd / dy = d yd / dx
     c = (rad + g * yy + 6.0 * p1 * y + 2.0 * p2 * x) * fyz  # fy d yd / dy / z
     bx, by = b * fxz, b * fyz
-    J = np.stack([a, bx, -(a * x + bx * y), by, c, -(by * x + c * y)], axis=1)
-    return px, J.reshape(-1, 2, 3)
+    J = np.empty((len(P), 2, 3))
+    J[:, 0, 0] = a
+    J[:, 0, 1] = bx
+    J[:, 0, 2] = -(a * x + bx * y)
+    J[:, 1, 0] = by
+    J[:, 1, 1] = c
+    J[:, 1, 2] = -(by * x + c * y)
+    return px, J
 
 
 def undistort_normalized(px: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
@@ -265,6 +272,28 @@ class Rig:
         return cls(left, right, markers, R_rl, T_rl)
 
 
+def _triangulation_system(xl: np.ndarray, xr: np.ndarray, R_rl: np.ndarray, T_rl: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """The DLT rows of :func:`triangulate_normalized`: M (N x 4 x 3) and b (N x 4) with
+    ``M X = b`` (rows: left u, left v, right u, right v)."""
+    n = len(xl)
+    M = np.empty((n, 4, 3))
+    b = np.zeros((n, 4))
+    # P_left = [I|0]: row x P[2] - P[j] = (-1, 0, x) and (0, -1, y), b = 0
+    M[:, 0, 0] = -1.0
+    M[:, 0, 1] = 0.0
+    M[:, 0, 2] = xl[:, 0]
+    M[:, 1, 0] = 0.0
+    M[:, 1, 1] = -1.0
+    M[:, 1, 2] = xl[:, 1]
+    # P_right = [R|T]: row x R[2] - R[j], b = -(x T[2] - T[j])
+    for k, j in ((2, 0), (3, 1)):
+        x = xr[:, j:j + 1]
+        M[:, k] = x * R_rl[2] - R_rl[j]
+        b[:, k] = T_rl[j] - x[:, 0] * T_rl[2]
+    return M, b
+
+
 def triangulate_normalized(xl: np.ndarray, xr: np.ndarray, R_rl: np.ndarray,
                            T_rl: np.ndarray) -> np.ndarray:
     """Triangulate Nx2 normalised coordinates (left, right) into Nx3 left-camera points.
@@ -272,22 +301,64 @@ def triangulate_normalized(xl: np.ndarray, xr: np.ndarray, R_rl: np.ndarray,
     Linear least squares (DLT) with P_left = [I|0], P_right = [R|T]; exact for
     noise-free input. Vectorised over N.
     """
-    xl = np.asarray(xl, float)
-    xr = np.asarray(xr, float)
-    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
-    P2 = np.hstack([R_rl, T_rl.reshape(3, 1)])
-    A = np.stack([
-        xl[:, 0:1] * P1[2] - P1[0],
-        xl[:, 1:2] * P1[2] - P1[1],
-        xr[:, 0:1] * P2[2] - P2[0],
-        xr[:, 1:2] * P2[2] - P2[1],
-    ], axis=1)  # N x 4 x 4
-    # Solve A [X;1] = 0 in the least-squares sense with the last coordinate fixed to 1.
-    M = A[:, :, :3]
-    b = -A[:, :, 3]
-    MtM = np.einsum("nij,nik->njk", M, M)
-    Mtb = np.einsum("nij,ni->nj", M, b)
-    return np.linalg.solve(MtM, Mtb[..., None])[..., 0]
+    return triangulate_normalized_jacobian(xl, xr, R_rl, T_rl, jacobian=False)[0]
+
+
+def triangulate_normalized_jacobian(xl: np.ndarray, xr: np.ndarray, R_rl: np.ndarray,
+                                    T_rl: np.ndarray, jacobian: bool = True
+                                    ) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`triangulate_normalized` and, with ``jacobian``, d X / d (xl, yl, xr, yr)
+    (N x 3 x 4, metres per unit of normalised coordinate), exact.
+
+    X solves the normal equations ``F = sum_k M_k^T (M_k X - b_k) = 0`` of the DLT
+    rows k; row k depends on one coordinate s_k only: ``d (M_k, -b_k) / d s_k = P_c[2]``,
+    the depth row of that row's camera c. By the implicit function theorem
+    ``d X / d s_k = -(M^T M)^-1 (P_c[2, :3] r_k + M_k^T (P_c[2] . [X; 1]))`` with the
+    row's residual ``r_k = M_k X - b_k`` (zero for noise-free input) and the point's
+    depth in camera c.
+    """
+    xl = np.asarray(xl, float).reshape(-1, 2)
+    xr = np.asarray(xr, float).reshape(-1, 2)
+    R_rl = np.asarray(R_rl, float)
+    T_rl = np.asarray(T_rl, float).ravel()
+    M, b = _triangulation_system(xl, xr, R_rl, T_rl)
+    Mt = M.transpose(0, 2, 1)
+    MtM = Mt @ M
+    X = np.linalg.solve(MtM, (Mt @ b[:, :, None]))[..., 0]
+    if not jacobian:
+        return X, None
+    r = (M @ X[:, :, None])[..., 0] - b                     # N x 4 row residuals
+    depth_r = X @ R_rl[2] + T_rl[2]                          # depth in the right camera
+    G = np.empty((len(X), 3, 4))
+    # left rows: P[2] = (0, 0, 1 | 0), depth X_z
+    G[:, :, 0:2] = M[:, 0:2].transpose(0, 2, 1) * X[:, None, 2:3]
+    G[:, 2, 0:2] += r[:, 0:2]
+    # right rows: P[2] = (R[2] | T[2])
+    G[:, :, 2:4] = M[:, 2:4].transpose(0, 2, 1) * depth_r[:, None, None]
+    G[:, :, 2:4] += R_rl[2][None, :, None] * r[:, None, 2:4]
+    return X, -np.linalg.solve(MtM, G)
+
+
+def undistort_jacobian(x_norm: np.ndarray, K: np.ndarray | None, D: np.ndarray | None,
+                       params: tuple | None = None) -> np.ndarray:
+    """d (undistorted normalised x, y) / d (distorted pixel u, v) at Nx2 undistorted
+    normalised points (N x 2 x 2): the inverse of the forward model's d pixel / d (x, y)
+    (implicit function theorem; exact where the undistortion has converged).
+    ``params``: the camera's :func:`projection_params`, instead of ``K`` and ``D``."""
+    x_norm = np.asarray(x_norm, float).reshape(-1, 2)
+    P = np.empty((len(x_norm), 3))
+    P[:, :2] = x_norm
+    P[:, 2] = 1.0
+    _, J = project_points(P, projection_params(K, D) if params is None else params)
+    a, b = J[:, 0, 0], J[:, 0, 1]
+    c, d = J[:, 1, 0], J[:, 1, 1]
+    inv_det = 1.0 / (a * d - b * c)
+    out = np.empty((len(P), 2, 2))
+    out[:, 0, 0] = d * inv_det
+    out[:, 0, 1] = -b * inv_det
+    out[:, 1, 0] = -c * inv_det
+    out[:, 1, 1] = a * inv_det
+    return out
 
 
 def rigid_fit(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None):
@@ -308,3 +379,21 @@ def rigid_fit(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = Non
     t = cd - R @ cs
     res = dst - (src @ R.T + t)
     return R, t, float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
+
+
+def rigid_fits(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`rigid_fit` (equal weights) of K point sets at once: ``src``, ``dst`` K x N x 3.
+
+    Returns R (K x 3 x 3) and t (K x 3) with dst[k] ~ R[k] @ src[k] + t[k]."""
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    cs = src.mean(axis=1)
+    cd = dst.mean(axis=1)
+    H = (src - cs[:, None]).transpose(0, 2, 1) @ ((dst - cd[:, None]) / src.shape[1])
+    U, _, Vt = np.linalg.svd(H)
+    V = Vt.transpose(0, 2, 1)
+    Ut = U.transpose(0, 2, 1)
+    V[:, :, 2] *= np.sign(np.linalg.det(V @ Ut))[:, None]
+    R = V @ Ut
+    t = cd - (R @ cs[:, :, None])[..., 0]
+    return R, t
