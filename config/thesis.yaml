@@ -137,9 +137,11 @@ filter:
   # Process noise (1-sigma spectral densities of white noise driving the motion model).
   accel_noise_mps2: 0.4            # default 0.4; horizontal acceleration (a docking stop is ~0.5 m/s^2)
   yaw_accel_noise_radps2: 0.05     # default 0.05; yaw acceleration (waves turn the hull)
-  yaw_accel_noise_aided_radps2: 0.3  # default 0.3; the same while the autopilot's gyro is fused (an
-                                   # attitude sample in the last 0.5 s): the gyro measures the rate, so a
-                                   # hard turn may change it quickly without its samples being gated away
+  yaw_accel_noise_aided_radps2: 0.3  # default 0.3; while the autopilot's gyro is fused (an attitude sample in
+                                   # the last 0.5 s) the yaw-acceleration noise follows the measured rate:
+                                   # the change between two gyro samples, less the gyro noise, over their
+                                   # interval, between yaw_accel_noise_radps2 and this maximum. A steady
+                                   # heading keeps a small covariance; a hard turn is not gated away.
   # Heave, roll and pitch revert to the waterline and level trim (Ornstein-Uhlenbeck):
   down_mean_m: 0.0                 # default 0; mean down of the body origin (0 = at the waterline)
   heave_sigma_m: 0.05              # default 0.05; 1-sigma heave amplitude
@@ -148,6 +150,9 @@ filter:
   tilt_time_s: 1.5                 # default 1.5; roll/pitch correlation time
   gyro_noise_radps: 0.003          # default 0.003; autopilot yaw-rate noise (attitude.csv / ATTITUDE)
   gyro_bias_noise_radps2: 0.0001   # default 1e-4; yaw-rate bias random walk
+  gyro_bias_sigma_radps: 0.005     # default 0.005 (~0.3 deg/s); 1-sigma bias of the autopilot's yaw rate at a
+                                   # start: its rates are already corrected by the autopilot's own EKF
+                                   # (raw MEMS turn-on bias is ~1 deg/s; use 0.0175 for an uncorrected gyro)
   attitude_tilt_sigma_rad: 0.006   # default 0.006; autopilot roll/pitch 1-sigma
   use_attitude: true               # default true; fuse autopilot roll/pitch and yaw rate when present
   use_compass_yaw: false           # default false; the compass yaw near steel quays can be off by degrees

@@ -134,6 +134,10 @@ class NavFilter:
         # follows the running NIS per degree of freedom of the fused fixes
         self.q_scale = 1.0
         self._nis_ewma = 1.0
+        # aided: the autopilot's previous Euler yaw rate (t_s, rad/s) and the yaw-acceleration
+        # noise its change implies (rad/s^2), used for the prediction to the next input
+        self._gyro_prev: tuple[float, float] | None = None
+        self._q_yaw_gyro: float | None = None
         # ((t_s, rank), ("frame", fixes) | ("attitude", sample), state before it), in order
         self._history: list = []
 
@@ -216,12 +220,13 @@ class NavFilter:
         return (self._ekf.x.copy(), self._ekf.P.copy(), self.t_s, self.initialised, self.n_inits,
                 self.t_last_accept, self.accepted_since_init, self.t_first_fix,
                 self.last_attitude, list(self._lockout), self.attitude_rejected, self.q_scale,
-                self._nis_ewma)
+                self._nis_ewma, self._gyro_prev, self._q_yaw_gyro)
 
     def _restore(self, snap) -> None:
         (x, P, self.t_s, self.initialised, self.n_inits, self.t_last_accept,
          self.accepted_since_init, self.t_first_fix, self.last_attitude, lockout,
-         self.attitude_rejected, self.q_scale, self._nis_ewma) = snap
+         self.attitude_rejected, self.q_scale, self._nis_ewma, self._gyro_prev,
+         self._q_yaw_gyro) = snap
         self._ekf.x, self._ekf.P = x.copy(), P.copy()
         self._lockout = list(lockout)
 
@@ -230,6 +235,10 @@ class NavFilter:
         if not self.cfg.use_attitude:
             return
         self.last_attitude = a
+        cphi, sphi = np.cos(a.roll_rad), np.sin(a.roll_rad)
+        ctheta = max(np.cos(a.pitch_rad), 1e-3)
+        psi_dot = (a.pitchspeed_radps * sphi + a.yawspeed_radps * cphi) / ctheta
+        self._gyro_yaw_noise(a.t_s, psi_dot)
         if not self.initialised or (self.t_s is not None and a.t_s < self.t_s - TIME_EPS_S):
             return
         self._predict(a.t_s)
@@ -237,9 +246,6 @@ class NavFilter:
         s2 = self.cfg.attitude_tilt_sigma_rad ** 2
         self._update_linear(np.array([a.roll_rad, a.pitch_rad]), [ROLL, PITCH],
                             np.diag([s2, s2]), thr)
-        cphi, sphi = np.cos(a.roll_rad), np.sin(a.roll_rad)
-        ctheta = max(np.cos(a.pitch_rad), 1e-3)
-        psi_dot = (a.pitchspeed_radps * sphi + a.yawspeed_radps * cphi) / ctheta
         H = np.zeros((1, DIM))
         H[0, YAWRATE] = 1.0
         H[0, BIAS] = 1.0
@@ -248,6 +254,22 @@ class NavFilter:
         if self.cfg.use_compass_yaw:
             self._update_linear(np.array([a.yaw_rad]), [YAW],
                                 np.array([[self.cfg.compass_sigma_rad ** 2]]), thr)
+
+    def _gyro_yaw_noise(self, t_s: float, psi_dot: float) -> None:
+        """The yaw-acceleration noise for the prediction to this gyro sample and on to the
+        next input: the change of the measured yaw rate since the previous sample, less the
+        gyro's own noise, over the interval (covariance matching on one difference), between
+        ``yaw_accel_noise_radps2`` and ``yaw_accel_noise_aided_radps2``. A steady heading
+        then keeps a steady covariance, and a hard turn still never gates the gyro away."""
+        prev, self._gyro_prev = self._gyro_prev, (t_s, psi_dot)
+        if prev is None or not 0.0 < t_s - prev[0] < ATTITUDE_FRESH_S:
+            self._q_yaw_gyro = None
+            return
+        dt = t_s - prev[0]
+        d2 = (psi_dot - prev[1]) ** 2 - 2.0 * self.cfg.gyro_noise_radps ** 2
+        q = np.sqrt(max(d2, 0.0) / dt)
+        self._q_yaw_gyro = float(np.clip(q, self.cfg.yaw_accel_noise_radps2,
+                                         self.cfg.yaw_accel_noise_aided_radps2))
 
     def _process_frame(self, t_s: float, fixes: list[Fix]) -> tuple[list[GateRecord], NavEstimate | None]:
         gates: list[GateRecord] = []
@@ -583,7 +605,7 @@ class NavFilter:
         P[VN, VN] = P[VE, VE] = 1.0 ** 2
         P[VD, VD] = 0.0
         P[YAWRATE, YAWRATE] = np.deg2rad(10.0) ** 2
-        P[BIAS, BIAS] = np.deg2rad(1.0) ** 2
+        P[BIAS, BIAS] = self.cfg.gyro_bias_sigma_radps ** 2
         x[YAW] = wrap_angle(x[YAW])
         self._ekf.x = x
         self._ekf.P = P
@@ -607,12 +629,15 @@ class NavFilter:
         F[N, VN] = F[E, VE] = dt
         F[YAW, YAWRATE] = dt
         Q = np.zeros((DIM, DIM))
-        # With the autopilot's gyro fused, the yaw rate is measured, not assumed smooth: a
-        # hard turn may change it quickly without being gated away.
+        # With the autopilot's gyro fused, the yaw rate is measured, not assumed smooth: the
+        # noise follows the measured rate changes (a hard turn is not gated away).
         a = self.last_attitude
         aided = (cfg.use_attitude and a is not None and self.t_s is not None
                  and self.t_s - a.t_s < ATTITUDE_FRESH_S)
-        q_yaw = cfg.yaw_accel_noise_aided_radps2 if aided else cfg.yaw_accel_noise_radps2
+        q_yaw = cfg.yaw_accel_noise_radps2
+        if aided:
+            q_yaw = (self._q_yaw_gyro if self._q_yaw_gyro is not None
+                     else cfg.yaw_accel_noise_aided_radps2)
         for p, v, q in ((N, VN, cfg.accel_noise_mps2), (E, VE, cfg.accel_noise_mps2),
                         (YAW, YAWRATE, q_yaw)):
             q2 = q * q

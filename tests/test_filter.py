@@ -495,3 +495,50 @@ def test_batch_update_equals_the_plain_iterated_ekf(kind):
     # on the state, ~1e-8 relative on small cross-covariances
     np.testing.assert_allclose(f._ekf.x, x_ref, rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(f._ekf.P, P_ref, rtol=1e-6, atol=1e-12)
+
+
+def test_aided_yaw_noise_follows_the_measured_rate_changes():
+    """With the autopilot's gyro, a steady yaw rate keeps the yaw-acceleration noise at the
+    unaided floor (the heading covariance stays small while one marker is in view); a
+    rate that changes fast (a hard turn) raises it, at most to the aided maximum."""
+    cfg = FilterConfig(fuse="multi", yaw_accel_noise_radps2=0.05, yaw_accel_noise_aided_radps2=0.3,
+                       gyro_noise_radps=0.003)
+    f = NavFilter(MARKERS, cfg)
+    rng = np.random.default_rng(2)
+
+    def att(t, rate):
+        return AttitudeSample(t, 0.0, 0.0, 0.05, 0.0, 0.0, rate)
+
+    for k in range(20):  # steady: only gyro noise between samples
+        f.process_attitude(att(0.05 * k, 0.02 + rng.normal(0, 0.003)))
+    assert f._q_yaw_gyro == pytest.approx(0.05)
+    f.process_attitude(att(0.97, 0.02))
+    f.process_attitude(att(1.0, 0.05))  # 1 rad/s^2 over 30 ms
+    expect = np.sqrt((0.03 ** 2 - 2 * 0.003 ** 2) / 0.03)
+    assert f._q_yaw_gyro == pytest.approx(expect)
+    f.process_attitude(att(1.05, 0.5))  # a jump beyond any boat: capped
+    assert f._q_yaw_gyro == pytest.approx(0.3)
+    f.process_attitude(att(2.0, 0.5))  # a gap: no difference, the aided maximum is used
+    assert f._q_yaw_gyro is None
+
+
+def test_steady_gyro_keeps_the_heading_covariance_smaller_than_a_shaking_one():
+    """One marker in view, aided: with a steady gyro the heading sigma grows only as the
+    gyro noise and bias allow; a gyro whose rate jumps sample to sample gets the aided
+    maximum noise (with the old fixed 0.3 rad/s^2 both grew alike, ~0.3 deg/s)."""
+    def heading_sd_deg(shake_radps):
+        rng = np.random.default_rng(4)
+        # a well-known bias, so the yaw-acceleration noise is what the heading sigma shows
+        f = NavFilter(MARKERS, FilterConfig(fuse="per_marker", gyro_bias_sigma_radps=1e-4))
+        for k in range(20):
+            t = 0.2 * k
+            for j in range(4):
+                ta = t + 0.05 * j
+                _, rpy = truth(ta)
+                rate = rng.normal(0, 0.003) + shake_radps * (-1) ** j
+                f.process_attitude(AttitudeSample(ta, rpy[0], rpy[1], rpy[2], 0.0, 0.0, rate))
+            f.process_frame(t, [multi_fix(t, rng)] if k < 10 else [marker_fix(t, 1, rng)])
+        return float(np.rad2deg(np.sqrt(f._ekf.P[6, 6])))
+
+    steady, shaking = heading_sd_deg(0.0), heading_sd_deg(0.02)
+    assert steady < 0.85 * shaking, (steady, shaking)

@@ -186,6 +186,7 @@ class FilterConfig(_Model):
     tilt_time_s: float = Field(1.5, gt=0.0)
     gyro_noise_radps: float = Field(0.003, gt=0.0)
     gyro_bias_noise_radps2: float = Field(1e-4, gt=0.0)
+    gyro_bias_sigma_radps: float = Field(0.005, gt=0.0)
     attitude_tilt_sigma_rad: float = Field(0.006, gt=0.0)
     use_attitude: bool = True
     use_compass_yaw: bool = False
