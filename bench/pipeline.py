@@ -75,9 +75,9 @@ def bench(cfg, frames, label: str) -> None:
         bare.append(time.perf_counter() - t0)
     b = statistics.median(bare)
     variants = [("config" + (" (on)" if cfg.tracking.enabled else " (off)"), cfg)]
-    if not cfg.tracking.enabled:
-        variants.append(("on", cfg.model_copy(update={
-            "tracking": cfg.tracking.model_copy(update={"enabled": True})})))
+    other = not cfg.tracking.enabled
+    variants.append(("on" if other else "off", cfg.model_copy(update={
+        "tracking": cfg.tracking.model_copy(update={"enabled": other})})))
     for name, c in variants:
         per_frame, acc = run_pipeline(c, frames)
         w = statistics.median(per_frame)

@@ -94,7 +94,8 @@ checks:
 
 tracking:                          # ROI tracking (vispos/tracking.py, bench/tracking.py): find each marker
                                    # in a region predicted from its last detections instead of the full image
-  enabled: false                   # default false; true = ROI tracking with full-frame search as fallback
+  enabled: true                    # default true (full frame rate: bench/pipeline.py); false = full-frame
+                                   # detection on every image
   roi_scale: 2.0                   # default 2.0 (1.2-10); ROI size / predicted marker box, scaled about its centre
   roi_margin_px: 16.0              # default 16 (>= 12); added on every side of the ROI (px)
   motion_margin: 0.5               # default 0.5; extra margin, as a fraction of the predicted image motion

@@ -184,7 +184,7 @@ def test_pipeline_with_learned_on_off_and_without_its_model(sample_quay, tmp_pat
     assert len(r_on.fixes) >= len(r_off.fixes) > 0
     with pytest.warns(RuntimeWarning, match="learned detector disabled.*not found"):
         p2 = Pipeline(with_learned(model=str(tmp_path / "missing.onnx")))
-    assert p2.finder is p2.detector
+    assert not isinstance(p2.finder, LearnedAssist)  # plain detection (ROI tracking by default)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         r_missing = p2.run(frames)

@@ -252,7 +252,9 @@ def test_sample_quay_recall_and_corners(sample_quay):
 def test_pipeline_with_tracking_gives_the_full_frame_fixes(sample_quay):
     from vispos.pipeline import Pipeline
 
-    base = load_config(builtin_config_path("sample_quay"))
+    cfg = load_config(builtin_config_path("sample_quay"))
+    assert cfg.tracking.enabled  # the default
+    base = cfg.model_copy(update={"tracking": cfg.tracking.model_copy(update={"enabled": False})})
     on = base.model_copy(update={"tracking": base.tracking.model_copy(update={"enabled": True})})
     frames = list(RecordingSource(sample_quay))[:5]
     r_off, r_on = Pipeline(base).run(frames), Pipeline(on).run(frames)

@@ -138,7 +138,7 @@ class ChecksConfig(_Model):
 class TrackingConfig(_Model):
     """ROI tracking (vispos/tracking.py): detect in predicted regions, full frame as fallback."""
 
-    enabled: bool = False
+    enabled: bool = True
     roi_scale: float = Field(2.0, ge=1.2, le=10.0)
     roi_margin_px: float = Field(16.0, ge=12.0, le=400.0)
     motion_margin: float = Field(0.5, ge=0.0, le=5.0)
