@@ -82,7 +82,14 @@ def main(argv: list[str] | None = None) -> int:
         score,
     )
 
-    names = args.scenes.split(",") if args.scenes else available_scenes()
+    names = available_scenes()
+    if args.scenes:
+        # "glare" and "fault_glare" both name fault_glare
+        wanted = [n if n.startswith("fault_") else f"fault_{n}" for n in args.scenes.split(",")]
+        unknown = [n for n in wanted if n not in names]
+        if unknown:
+            ap.error(f"--scenes: unknown {', '.join(unknown)} (have: {', '.join(names)})")
+        names = wanted
     rig = args.rig or "scene's own (seed rig)"
     print(f"fault scenes ({'short' if args.short else 'full'}) on rig: {rig}")
     head = _row("scene", "fixes", HEAD, HEAD)

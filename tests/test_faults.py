@@ -542,3 +542,15 @@ def test_scenes_run_on_the_second_rig():
     ids = sorted(i for i, _ in det)
     assert ids.count(1) == 2 and 2 in ids  # the phantom copy of id 1 is there on this rig too
     assert fr.left.shape == (768, 1024)
+
+
+def test_fault_bench_names_an_unknown_scene_and_the_ones_it_has():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "bench" / "faults.py"
+    r = subprocess.run([sys.executable, str(bench), "--short", "--scenes", "glare,nope"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert "--scenes: unknown fault_nope" in r.stderr and "fault_glare" in r.stderr
