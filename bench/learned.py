@@ -92,6 +92,23 @@ def score(obs, rig, p, R):
     return res
 
 
+def describe_false(o, rig, fixmaker, p, R, rng_m: float) -> str:
+    """One line on a false fix: its id and range, how far off its mono pose is and its own
+    predicted range 1-sigma (the FixMaker mono fix's covariance along the line of sight)."""
+    m = rig.markers.get(o.marker_id)
+    if m is None:
+        return f"id {o.marker_id} decoded, not mapped ({rng_m:.1f} m frame)"
+    f = fixmaker.mono_fix(rig.left, o, None)
+    if f is None:
+        return f"marker {o.marker_id}: no mono fix"
+    err = float(np.linalg.norm(f.p_marker_body_m - (m.center_ned_m - p) @ R))
+    u = f.p_marker_body_m / np.linalg.norm(f.p_marker_body_m)
+    sigma = float(np.sqrt(u @ f.cov_body_m2 @ u))
+    return (f"marker {o.marker_id} ({m.size_m:g} m), {rng_m:.1f} m frame (measured range "
+            f"{f.range_m:.1f} m): {err:.2f} m off, "
+            f"own range 1-sigma {sigma:.2f} m ({err / sigma:.1f} sigma)")
+
+
 def visible(rig, p, R):
     cam = rig.left
     w, h = cam.size_px
@@ -113,6 +130,7 @@ def main() -> None:
     args = ap.parse_args()
     cv2.setNumThreads(1)
     from vispos.detection import MarkerDetector
+    from vispos.fixes import FixMaker, FixSettings
     from vispos.geometry import Rig
     from vispos.learned import LearnedDetector, network_input
 
@@ -121,6 +139,7 @@ def main() -> None:
     det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(),
                          intrinsics={c.name: (c.K, c.D) for c in rig.cameras})
     learned = LearnedDetector(det, args.model)
+    fixmaker = FixMaker(rig, FixSettings.from_config(cfg))
     sizes = {mid: m.size_m for mid, m in rig.markers.items()}
     t_net, t_call, t_all, t_plain, n_props = [], [], [], [], []
     print("one core (cv2 and onnxruntime threads 1); share of frames with a fix "
@@ -129,6 +148,7 @@ def main() -> None:
         frames, _ = make_frames(cfg, args.frames, args.seed, cond)
         table: dict = {}
         false = {"plain": 0, "learned": 0}
+        false_lines = []
         for img, p, R, rng_m in frames:
             t0 = time.perf_counter()
             plain = det.detect(img, 0.0, "left")
@@ -145,6 +165,11 @@ def main() -> None:
             sp, sl = score(plain, rig, p, R), score(plain + extra, rig, p, R)
             false["plain"] += sum(not v or k not in vis for k, v in sp.items())
             false["learned"] += sum(not v or k not in vis for k, v in sl.items())
+            for o in plain + extra:
+                if not sl.get(o.marker_id, True) or o.marker_id not in vis:
+                    src = "plain" if any(o is q for q in plain) else "learned"
+                    false_lines.append(f"  false fix ({src}): "
+                                       + describe_false(o, rig, fixmaker, p, R, rng_m))
             b = next((i for i, (lo, hi) in enumerate(BINS_M) if lo <= rng_m < hi + 1e-9), None)
             if b is None:
                 continue
@@ -155,6 +180,8 @@ def main() -> None:
                 cell[2] += bool(sl.get(mid))
         print(f"\n{cond}: {len(frames)} frames; false fixes plain {false['plain']}, "
               f"with learned {false['learned']}")
+        for line in false_lines:
+            print(line)
         print(f"  {'marker m':>9}" + "".join(f"{f'{lo:g}-{hi:g} m':>14}" for lo, hi in BINS_M))
         for size in sorted(set(sizes.values())):
             row = f"  {size:>9.4g}"
