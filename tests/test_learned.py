@@ -86,6 +86,9 @@ def test_decoding_maps_upscaled_corners_back_exactly(learned):
     assert o is not None and o.marker_id == 1 and o.t_s == 0.5 and o.camera == "left"
     assert np.abs(o.corners_px - exp).max() < 0.25
     assert o.edge_noise_px is not None and o.edge_noise_px > 0
+    # the border contrast for the corner noise model: quiet zone 235 minus border 20, a
+    # little less on a 2.4 px cell blurred by the optics
+    assert o.edge_contrast is not None and 170.0 < o.edge_contrast <= 216.0, o.edge_contrast
 
 
 def test_a_proposal_without_a_marker_decodes_nothing(learned):

@@ -23,7 +23,8 @@ cell and the marker's log side length. Every proposal is then *decoded*:
    ``x0 + (u + 0.5) / s - 0.5``);
 4. the observation's ``edge_noise_px`` is the fit's noise in full-image pixels
    times ``sigma_scale``, so the fix covariance reflects the lower resolution
-   (with ``aruco.corner_noise: adaptive``).
+   (with ``aruco.corner_noise: adaptive``), and its ``edge_contrast`` the border
+   contrast on the crop, so dusk and glare are weighed as for plain detections.
 
 :class:`LearnedAssist` wraps the pipeline's marker finder and calls the
 network only where it pays: when a marker seen recently in this camera is
@@ -43,7 +44,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vispos.detection import MarkerDetector, refine_edge_fit
+from vispos.detection import MarkerDetector, border_contrast, refine_edge_fit
 from vispos.records import MarkerObservation
 
 CELL_PX = 8  # full-resolution pixels per output cell
@@ -220,7 +221,11 @@ class LearnedDetector:
             full = (c + 0.5) / s - 0.5 + [x0, y0]
             self.decoded += 1
             edge = None if noise is None else self.sigma_scale * noise / s
-            return MarkerObservation(t_s, camera, mid, full, edge)
+            # the border contrast (grey levels survive the cubic upscale), so the corner
+            # noise model treats dusk and glare as it does for plain detections
+            contrast = (None if noise is None
+                        else border_contrast(big, c, side_big / (self.detector.bits + 2)))
+            return MarkerObservation(t_s, camera, mid, full, edge, edge_contrast=contrast)
         return None
 
     def detect(self, image: np.ndarray, t_s: float, camera: str,
