@@ -167,7 +167,9 @@ filter:
   # Per-method gates (default: none, every method uses gate_probability). Keys: stereo, mono
   # (both cameras), multi; values as gate_probability, e.g. a tighter gate on mono fixes, whose
   # range comes from the marker's printed size alone:
-  gate_probability_by_method: {}   # e.g. {mono: 0.999, stereo: 0.9999}
+  gate_probability_by_method: {mono: 0.999}  # default {mono: 0.999}; per-method gates (mono covers both
+                                   # cameras): a mono fix rests on one camera's four corners, the least
+                                   # redundant of the fixes (motion blur in a hard turn passed 0.9999)
   fix_noise_scale: 1.0             # default 1.0; multiplies every fix covariance (tuning knob)
   init_max_pos_sigma_m: 0.5        # default 0.5; only initialise from a fix whose position sigma is below this
   init_wait_for_multi_s: 2.0       # default 2.0; prefer a multi-marker fix for initialisation for this long

@@ -459,3 +459,14 @@ def test_small_covariance_definiteness_agrees_with_numpy_cholesky():
         n_pd += ref
         n_not += not ref
     assert n_pd > 300 and n_not > 300
+
+
+def test_default_mono_gate_is_tighter_than_the_stereo_gate():
+    """A mono fix rests on one camera's four corners (motion blur in a hard turn passed the
+    0.9999 gate): by default it is gated at 0.999, the other fixes at 0.9999."""
+    cfg = FilterConfig()
+    assert cfg.gate_probability_by_method == {"mono": 0.999}
+    filt = NavFilter({1: np.zeros(3)}, cfg)
+    assert filt._gate_probability("mono_left") == filt._gate_probability("mono_right") == 0.999
+    assert filt._gate_probability("stereo") == filt._gate_probability("multi") == 0.9999
+    assert chi2_threshold(3, 0.999) < 17.0 < chi2_threshold(3, 0.9999)
