@@ -50,7 +50,7 @@ aruco:
   # Corner noise (1 sigma per pixel coordinate) propagated into every fix covariance:
   #   adaptive (default): from the edge-fit's own noise estimate w (the scatter of the edge
   #             points about the fitted sides) and the border contrast C (grey levels):
-  #             sqrt((edge_noise_scale * w * min(1, C / edge_contrast_ref))^2
+  #             sqrt((edge_noise_scale * w * min(1, C / edge_contrast_ref)^edge_contrast_power)^2
   #                  + (edge_white_scale * w)^2), at least corner_sigma_min_px; follows
   #             image quality (noise, blur) without reading glare's lower contrast as noise.
   #             Needs edge_fit corners (other refinements use corner_sigma_px).
@@ -61,6 +61,8 @@ aruco:
   corner_sigma_min_px: 0.03        # default 0.03 (px); floor of the adaptive sigma
   edge_contrast_ref: 90.0          # default 90 (grey levels); below this border contrast the non-white
                                    # part of the corner error stops growing with w; 0 = always scale * w
+  edge_contrast_power: 1.5         # default 1.5; how fast that part falls below edge_contrast_ref (1 = as C;
+                                   # 1.5 measured on the low-contrast glare scene: corner sigma = real error)
   edge_white_scale: 1.0            # default 1.0; real white-noise corner error / w (glare scenes: 1-1.5)
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)

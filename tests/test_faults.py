@@ -496,12 +496,14 @@ def test_every_raw_fix_updated_the_filter_or_has_a_gate_record(name):
 # Known gaps (issue 3 stays open on them): on these short scenes the covariance is too
 # conservative, not too tight. Measured mean horizontal NEES (filtered, raw), aided, 2026-12-13:
 # stall 0.41/0.93 (the covariance after the 2 s gap), occlusion 0.39/1.29 (one marker: the
-# heading sigma grows with the gyro bias prior), glare 0.59/0.61 (was 0.18/0.15 before the
-# corner noise took the border contrast into account), hard turn 0.65/0.99 (since the aided
+# heading sigma grows with the gyro bias prior), hard turn 0.65/0.99 (since the aided
 # yaw noise follows the gyro, the estimate is closer than its covariance), unknown heading
 # 0.64/0.65, decoy 0.65/1.33 (with ROI tracking, the default: 0.96/1.44 without). Their lower bound is a floor that still catches a collapse; everywhere the upper
 # bound (never overconfident) is the issue's.
-NEES_FLOOR = {"fault_stall": 0.3, "fault_occlusion": 0.3, "fault_glare": 0.45,
+# Glare (1.09/1.13) meets the common floor since the corner noise's non-white part falls
+# with the border contrast to the power 1.5 (0.18/0.15 with no contrast term, 0.59/0.61 with
+# the power 1).
+NEES_FLOOR = {"fault_stall": 0.3, "fault_occlusion": 0.3,
               "fault_hard_turn": 0.5, "fault_unknown_heading": 0.5, "fault_decoy": 0.5}
 # ~23 strongly correlated outputs per short scene: a mean of 0.8 is within sampling error of 1
 NEES_LOW = 0.8

@@ -111,7 +111,7 @@ def test_adaptive_sigma_does_not_read_low_contrast_as_non_white_error():
     from vispos.records import MarkerObservation
 
     s = FixSettings(edge_noise_scale=5.0, edge_contrast_ref=90.0, edge_white_scale=1.0,
-                    corner_sigma_min_px=0.001)
+                    edge_contrast_power=1.0, corner_sigma_min_px=0.001)
 
     def sig(w, c):
         return s.sigma_px(MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), w, edge_contrast=c))
@@ -124,6 +124,14 @@ def test_adaptive_sigma_does_not_read_low_contrast_as_non_white_error():
     assert glare < 2.0 * clear < 5 * 0.06
     # no contrast known (another refinement, the learned detector): scale x w as before
     assert sig(0.02, None) == pytest.approx(np.hypot(0.1, 0.02))
+    # the default power 1.5: the non-white part falls faster than the contrast
+    s15 = FixSettings(edge_noise_scale=5.0, edge_contrast_ref=90.0, edge_white_scale=1.0,
+                      corner_sigma_min_px=0.001)
+    assert s15.sigma_px(MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), 0.06, edge_contrast=40.0)) \
+        == pytest.approx(np.hypot(5 * 0.06 * (40 / 90) ** 1.5, 0.06))
+    # above the reference contrast the power does not matter
+    assert s15.sigma_px(MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), 0.015, edge_contrast=160.0)) \
+        == pytest.approx(clear)
     assert FixSettings(edge_contrast_ref=0.0, edge_white_scale=0.0).sigma_px(
         MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), 0.02, edge_contrast=10.0)) == \
         pytest.approx(0.1)

@@ -78,6 +78,7 @@ class FixSettings:
     corner_sigma_min_px: float = 0.03
     edge_contrast_ref: float = 90.0
     edge_white_scale: float = 1.0
+    edge_contrast_power: float = 1.5
 
     @classmethod
     def from_config(cls, cfg) -> FixSettings:
@@ -87,7 +88,8 @@ class FixSettings:
                    max_skew_s=cfg.stereo.max_skew_s if cfg.stereo else 0.0,
                    corner_noise=a.corner_noise, edge_noise_scale=a.edge_noise_scale,
                    corner_sigma_min_px=a.corner_sigma_min_px,
-                   edge_contrast_ref=a.edge_contrast_ref, edge_white_scale=a.edge_white_scale)
+                   edge_contrast_ref=a.edge_contrast_ref, edge_white_scale=a.edge_white_scale,
+                   edge_contrast_power=a.edge_contrast_power)
 
     def sigma_px(self, o: MarkerObservation) -> float:
         """1-sigma corner noise (px) of one observation.
@@ -103,7 +105,8 @@ class FixSettings:
             w = o.edge_noise_px
             sys = self.edge_noise_scale * w
             if o.edge_contrast is not None and self.edge_contrast_ref > 0:
-                sys *= min(1.0, max(o.edge_contrast, 0.0) / self.edge_contrast_ref)
+                sys *= min(1.0, max(o.edge_contrast, 0.0) / self.edge_contrast_ref) \
+                    ** self.edge_contrast_power
             return max(self.corner_sigma_min_px, float(np.hypot(sys, self.edge_white_scale * w)))
         return self.corner_sigma_px
 
