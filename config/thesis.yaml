@@ -64,6 +64,13 @@ aruco:
   edge_contrast_power: 1.5         # default 1.5; how fast that part falls below edge_contrast_ref (1 = as C;
                                    # 1.5 measured on the low-contrast glare scene: corner sigma = real error)
   edge_white_scale: 1.0            # default 1.0; real white-noise corner error / w (glare scenes: 1-1.5)
+  # Motion blur: the edge ramp's half-length b (sqrt(3) x the rms width of the widest side's
+  # dark-to-bright gradient, px) beyond blur_onset x the edge fit's search half-window h
+  # (0.7 cells, at most 6 px) adds blur_scale * (b - blur_onset * h) in quadrature to the
+  # corner sigma: a ramp that fills the window pulls the fitted edge towards the rough
+  # corner, which the scatter w does not show (hard-turn and blur scenes: 0.4-1.5 px off).
+  blur_onset: 0.75                 # default 0.75 (of the search half-window)
+  blur_scale: 1.0                  # default 1.0 (px of sigma per px of ramp beyond the onset; 0 = off)
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)
 

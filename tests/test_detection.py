@@ -299,3 +299,68 @@ def test_edge_fit_of_very_many_markers_in_one_image():
     got = refine_edge_fit_many(img, batch, [20.0] * len(batch))
     for c, g in zip(batch[::37], got[::37], strict=True):
         _assert_fits_equal(g, _reference_edge_fit(img, c, 20.0))
+
+
+@pytest.mark.parametrize("length", [4, 8, 12])
+def test_edge_blur_reads_the_half_length_of_a_box_motion_blur(length):
+    """A box blur of length L across two sides adds L^2 / 12 to the variance of their edge
+    ramp: edge_blur (sqrt(3) x the widest ramp's rms width) becomes
+    sqrt(sharp^2 + (L / 2)^2), whatever the sharp ramp was."""
+    from vispos.detection import edge_blur
+
+    img, exp = _render_marker()
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    cell = 20.0
+    sharp = edge_blur(img, exp, cell)
+    assert 0.5 < sharp < 2.0  # the optics' 0.7 px Gaussian: sqrt(3) x ~0.75 px
+    moved = cv2.blur(img, (length, 1), borderType=cv2.BORDER_REPLICATE)  # horizontal motion
+    assert edge_blur(moved, exp, cell) == pytest.approx(np.hypot(sharp, length / 2.0), rel=0.12)
+    # the observation carries it, with the edge fit's search half-window
+    (o,) = MarkerDetector("DICT_4X4_50", [7], "edge_fit").detect(
+        np.clip(moved, 0, 255).astype(np.uint8), 0.0, "left")
+    assert o.edge_blur_px == pytest.approx(np.hypot(sharp, length / 2.0), rel=0.15)
+    assert o.edge_window_px == pytest.approx(6.0)  # 0.7 cells, at most 6 px
+    (raw,) = MarkerDetector("DICT_4X4_50", [7], "none").detect(
+        np.clip(moved, 0, 255).astype(np.uint8), 0.0, "left")
+    assert raw.edge_blur_px is None
+
+
+def test_edge_blur_of_sharp_independent_renders_stays_below_the_onset(sample_quay):
+    """The independent renderer's markers (2 fps, no motion blur, a textured wall right
+    beyond the quiet zone) at every range: the ramp stays well inside the edge fit's
+    window, so the motion-blur term never fires (measured: at most 0.39 of the window)."""
+    from vispos.config import load_config
+    from vispos.fixes import FixSettings
+    from vispos.geometry import Rig
+    from vispos.sources import RecordingSource
+
+    rec = sample_quay
+    cfg = load_config(rec / "rig.json")
+    rig = Rig.from_config(cfg)
+    det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(), "edge_fit",
+                         intrinsics={c.name: (c.K, c.D) for c in rig.cameras})
+    fs = FixSettings.from_config(cfg)
+    ratios = []
+    for fr in list(RecordingSource(rec))[::2]:
+        for cam, img in ((rig.left, fr.left), (rig.right, fr.right)):
+            for o in det.detect(img, fr.t_s, cam.name):
+                ratios.append(o.edge_blur_px / o.edge_window_px)
+                assert fs.blur_sigma_px(o) == 0.0
+    assert len(ratios) > 50
+    assert max(ratios) < 0.6
+
+
+def test_edge_blur_of_many_markers_equals_one_at_a_time():
+    """Markers of different sizes in one image (different windows): the vectorised call
+    gives each marker what the single call gives it."""
+    from vispos.detection import edge_blur, edge_blur_many
+
+    img, exp = _render_marker()
+    img = cv2.blur(cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7), (7, 1))
+    small = (exp - exp.mean(axis=0)) * 0.5 + exp.mean(axis=0)  # not a marker: a smaller quad
+    cells = [20.0, 3.0]
+    many = edge_blur_many(img, [exp, small], cells)
+    one = [edge_blur(img, exp, cells[0]), edge_blur(img, small, cells[1])]
+    np.testing.assert_allclose(many, one, rtol=1e-12, equal_nan=True)
+    assert np.isfinite(many[0])
+    assert edge_blur_many(img, [], []) == []

@@ -408,6 +408,44 @@ def test_motion_blur_softens_the_marker_edges():
     assert grad(a) < 0.8 * grad(b)
 
 
+def test_motion_blur_corner_sigma_is_honest_where_the_ramp_fills_the_edge_window():
+    """The most blurred frames of the full-length hard turn and blur scenes (ramps of
+    ~10 px across the motion): the corners are 0.4-1.5 px off, which the edge points'
+    scatter does not show. With the blur term the corner sigma is the size of the real
+    error (rms of error/sigma ~0.8, measured); without it, several times too small."""
+    from dataclasses import replace
+
+    from vispos.detection import MarkerDetector
+    from vispos.fixes import FixSettings
+
+    cfg = load_config(builtin_config_path("thesis"))
+    rig = Rig.from_config(cfg)
+    det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(), "edge_fit",
+                         intrinsics={c.name: (c.K, c.D) for c in rig.cameras})
+    fs = FixSettings.from_config(cfg)
+    fs0 = replace(fs, blur_scale=0.0)
+    ratio, ratio0 = [], []
+    for name, frames in (("fault_hard_turn", (41, 42, 43)), ("fault_blur", (0, 3, 13))):
+        sc = load_scenario(name)
+        maker = FrameMaker(sc)
+        for k in frames:
+            pair = maker.pair(k)
+            p, R = Trajectory(sc).pose(sc.frame_time_s(k))
+            for ci, img in enumerate((pair.left, pair.right)):
+                for o in det.detect(img, 0.0, rig.cameras[ci].name):
+                    if fs.blur_sigma_px(o) < 0.3:
+                        continue
+                    exact = _project_ned(rig, ci, p, R, rig.markers[o.marker_id].corners_ned_m)
+                    err = float(np.sqrt(np.mean((o.corners_px - exact) ** 2)))
+                    ratio.append(err / fs.sigma_px(o))
+                    ratio0.append(err / fs0.sigma_px(o))
+    assert len(ratio) >= 6
+    rms = float(np.sqrt(np.mean(np.square(ratio))))
+    rms0 = float(np.sqrt(np.mean(np.square(ratio0))))
+    assert 0.5 <= rms <= 1.5, rms
+    assert rms0 >= 2.0, rms0
+
+
 def test_hard_turn_turns_fast_with_markers_in_view(scene):
     run = scene("fault_hard_turn")
     s = Trajectory(run.scenario).sample(np.array([f.spec.t_left_true_s for f in run.frame_truth]))

@@ -253,3 +253,28 @@ def test_mono_yaw_variance_matches_central_differences(rig):
             assert f.yaw_var_rad2 == pytest.approx(jy @ cov @ jy, rel=1e-6)
             n_checked += 1
     assert n_checked == 2 * len(rig.markers)
+
+
+def test_blur_term_adds_the_ramp_beyond_the_onset_in_quadrature():
+    """Motion blur: the ramp's half-length beyond blur_onset x the edge fit's half-window is
+    added (times blur_scale) in quadrature to the rest of the corner sigma; a ramp inside
+    the onset, or no blur measurement, adds nothing."""
+    from vispos.records import MarkerObservation
+
+    s = FixSettings(edge_noise_scale=5.0, edge_white_scale=1.0, corner_sigma_min_px=0.001,
+                    blur_onset=0.75, blur_scale=1.0)
+    base = np.hypot(5 * 0.02, 0.02)
+
+    def obs(blur, window=6.0):
+        return MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), 0.02, edge_contrast=160.0,
+                                 edge_blur_px=blur, edge_window_px=window)
+
+    assert s.blur_sigma_px(obs(None)) == 0.0
+    assert s.sigma_px(obs(None)) == pytest.approx(base)
+    assert s.blur_sigma_px(obs(4.4)) == 0.0  # 4.4 < 0.75 x 6
+    assert s.sigma_px(obs(4.4)) == pytest.approx(base)
+    assert s.blur_sigma_px(obs(5.5)) == pytest.approx(1.0)
+    assert s.sigma_px(obs(5.5)) == pytest.approx(np.hypot(base, 1.0))
+    assert s.blur_sigma_px(obs(3.0, window=2.0)) == pytest.approx(1.5)  # small marker, small window
+    assert FixSettings(blur_scale=0.0).blur_sigma_px(obs(5.5)) == 0.0
+    assert s.blur_sigma_px(obs(float("nan"))) == 0.0

@@ -126,13 +126,21 @@ class MarkerDetector:
             K, D = self.intrinsics.get(camera, (None, None))
             fits = refine_edge_fit_many(image, [c for c, _, _ in todo],
                                         [side / (self.bits + 2) for _, _, side in todo], K, D)
-        for (c, mid, side), fit in zip(todo, fits, strict=True):
-            refined, edge_noise = self._refine(image, c, mid, side, fit)
+        refined = [self._refine(image, c, mid, side, fit)
+                   for (c, mid, side), fit in zip(todo, fits, strict=True)]
+        edged = [k for k, (_, noise) in enumerate(refined) if noise is not None]
+        cells = [todo[k][2] / (self.bits + 2) for k in range(len(todo))]
+        blurs = dict(zip(edged, edge_blur_many(image, [refined[k][0] for k in edged],
+                                               [cells[k] for k in edged]), strict=True))
+        for k, ((_, mid, _), (corners, edge_noise)) in enumerate(zip(todo, refined, strict=True)):
             self.stats.mapped += 1
-            contrast = (border_contrast(image, refined, side / (self.bits + 2))
-                        if edge_noise is not None else None)
-            out.append(MarkerObservation(t_s, camera, mid, refined, edge_noise,
-                                         edge_contrast=contrast))
+            contrast = window = None
+            if edge_noise is not None:
+                contrast = border_contrast(image, corners, cells[k])
+                window = edge_window_px(cells[k])
+            out.append(MarkerObservation(t_s, camera, mid, corners, edge_noise,
+                                         edge_contrast=contrast, edge_blur_px=blurs.get(k),
+                                         edge_window_px=window))
         # Two copies of one id in one image (a phantom copy, a decoy): both are kept and
         # flagged; the FixMaker keeps the one that fits the map, or neither.
         counts = {mid: sum(o.marker_id == mid for o in out) for mid in seen}
@@ -233,6 +241,73 @@ def border_contrast(image: np.ndarray, corners_px: np.ndarray, cell_px: float) -
     return float(np.median(v[0] - v[1]))
 
 
+def edge_window_px(cell_px: float) -> float:
+    """Half-width (px) of the edge fit's search window across a side: 0.7 cells, so it
+    never reaches the neighbouring bit edges, within [1.5, 6] px."""
+    return min(max(0.7 * float(cell_px), 1.5), 6.0)
+
+
+def edge_blur(image: np.ndarray, corners_px: np.ndarray, cell_px: float) -> float:
+    """Half-length (px) of the widest side's edge ramp: sqrt(3) x the rms width of the
+    dark-to-bright gradient across the side (a box blur of length L gives L / 2).
+
+    The profile across each side is averaged over 12 points along it (0.2 .. 0.8 of the
+    side) and sampled every 0.5 px out to 1.4 search windows (at most 8 px) either side
+    of the refined edge; only the ramp counts (the run of samples around the gradient's
+    peak above 2 % of it: texture or bit edges further out are not the edge's blur).
+    A sharp edge gives ~1 px (optics and pixel response); motion blur widens the sides
+    across the motion. When the ramp outgrows the edge fit's window
+    (:func:`edge_window_px`) the fitted edge is pulled towards the window's centre, an
+    error the edge points' scatter does not show (vispos/fixes.py). NaN when a side
+    has no dark-to-bright step."""
+    return edge_blur_many(image, [corners_px], [cell_px])[0]
+
+
+def edge_blur_many(image: np.ndarray, corners_px: list[np.ndarray],
+                   cells_px: list[float]) -> list[float]:
+    """:func:`edge_blur` of several markers of one image in one ``cv2.remap``."""
+    if not len(corners_px):
+        return []
+    C = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
+    k = len(C)
+    halves = np.minimum(1.4 * np.array([edge_window_px(c) for c in cells_px]), 8.0)
+    n_off = int(np.floor(2.0 * halves.max())) * 2 + 1  # offsets -h..h step 0.5 (widest)
+    steps = (np.arange(n_off) - n_off // 2) * 0.5
+    offs = np.where(np.abs(steps)[None, :] <= halves[:, None] + 1e-9, steps[None, :], np.nan)
+    centre = C.mean(axis=1)
+    s = np.linspace(0.2, 0.8, 12)
+    B = np.roll(C, -1, axis=1)
+    base = C[:, :, None, :] + s[None, None, :, None] * (B - C)[:, :, None, :]  # k x 4 x 12 x 2
+    t = B - C
+    t /= np.maximum(np.linalg.norm(t, axis=2, keepdims=True), 1e-9)
+    n = np.stack([-t[..., 1], t[..., 0]], axis=2)
+    n *= np.where(np.sum((centre[:, None, :] - C) * n, axis=2) > 0, -1.0, 1.0)[..., None]
+    o = np.nan_to_num(offs)  # sampled anyway; masked out below
+    pts = (base[:, :, :, None, :]
+           + o[:, None, None, :, None] * n[:, :, None, None, :]).reshape(-1, 2)
+    v = _sample(image, pts[:, 0].astype(np.float32).reshape(1, -1),
+                pts[:, 1].astype(np.float32).reshape(1, -1))
+    prof = v.reshape(k, 4, len(s), n_off).mean(axis=2)  # k x 4 x n_off
+    g = np.maximum(np.diff(prof, axis=2), 0.0)
+    valid = ~np.isnan(offs[:, 1:] + offs[:, :-1])  # both samples of a step inside the window
+    g = np.where(valid[:, None, :], g, 0.0)
+    peak = g.max(axis=2, keepdims=True)
+    below = g <= 0.02 * peak
+    i0 = np.argmax(g, axis=2)[..., None]
+    idx = np.arange(g.shape[2])
+    lo = np.max(np.where(below & (idx < i0), idx, -1), axis=2, keepdims=True)
+    hi = np.min(np.where(below & (idx > i0), idx, g.shape[2]), axis=2, keepdims=True)
+    g = np.where((idx > lo) & (idx < hi), g, 0.0)
+    mids = 0.5 * (steps[1:] + steps[:-1])
+    total = g.sum(axis=2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mu = (g * mids).sum(axis=2) / total
+        rms = np.sqrt((g * (mids - mu[..., None]) ** 2).sum(axis=2) / total)
+    out = np.sqrt(3.0) * rms.max(axis=1)
+    out[~(peak[..., 0] > 0.0).all(axis=1)] = np.nan
+    return [float(x) for x in out]
+
+
 def refine_edge_fit(image: np.ndarray, corners_px: np.ndarray, cell_px: float,
                     K: np.ndarray | None = None, D: np.ndarray | None = None,
                     ) -> tuple[np.ndarray, float] | None:
@@ -269,7 +344,7 @@ def refine_edge_fit_many(image: np.ndarray, corners_px: list[np.ndarray], cells_
     k = len(keep)
     ns = 4 * k  # sides, marker-major
     # search window along the normal: offsets -half..half step 0.25 px (per marker)
-    halves = [min(max(0.7 * float(cells_px[m]), 1.5), 6.0) for m in keep]
+    halves = [edge_window_px(cells_px[m]) for m in keep]
     offs_m = [np.arange(-h, h + 1e-9, 0.25) for h in halves]
     L = np.array([len(o) for o in offs_m])
     width = int(L.max())

@@ -5,7 +5,8 @@ pixel coordinate) through the solve, so near and far, stereo and mono are
 weighed correctly. The corner noise of each observation is, with
 ``corner_noise = "adaptive"`` (default, needs ``edge_fit`` corners),
 ``edge_noise_scale`` times the edge-fit's own noise estimate, floored at
-``corner_sigma_min_px``: it follows image quality (sensor noise, blur, JPEG).
+``corner_sigma_min_px``: it follows image quality (sensor noise, blur, JPEG);
+``FixSettings.sigma_px`` has the model (border contrast, motion blur).
 Otherwise it is the configured ``corner_sigma_px``.
 
 * ``mono_left`` / ``mono_right``: IPPE (``SOLVEPNP_IPPE_SQUARE``, both
@@ -79,6 +80,10 @@ class FixSettings:
     edge_contrast_ref: float = 90.0
     edge_white_scale: float = 1.0
     edge_contrast_power: float = 1.5
+    # motion blur: the ramp half-length beyond blur_onset x the edge fit's window adds
+    # blur_scale x the excess (px) to the corner sigma (0 = off)
+    blur_onset: float = 0.75
+    blur_scale: float = 1.0
 
     @classmethod
     def from_config(cls, cfg) -> FixSettings:
@@ -89,7 +94,8 @@ class FixSettings:
                    corner_noise=a.corner_noise, edge_noise_scale=a.edge_noise_scale,
                    corner_sigma_min_px=a.corner_sigma_min_px,
                    edge_contrast_ref=a.edge_contrast_ref, edge_white_scale=a.edge_white_scale,
-                   edge_contrast_power=a.edge_contrast_power)
+                   edge_contrast_power=a.edge_contrast_power,
+                   blur_onset=a.blur_onset, blur_scale=a.blur_scale)
 
     def sigma_px(self, o: MarkerObservation) -> float:
         """1-sigma corner noise (px) of one observation.
@@ -107,8 +113,24 @@ class FixSettings:
             if o.edge_contrast is not None and self.edge_contrast_ref > 0:
                 sys *= min(1.0, max(o.edge_contrast, 0.0) / self.edge_contrast_ref) \
                     ** self.edge_contrast_power
-            return max(self.corner_sigma_min_px, float(np.hypot(sys, self.edge_white_scale * w)))
+            sigma = float(np.hypot(sys, self.edge_white_scale * w))
+            blur = self.blur_sigma_px(o)
+            if blur > 0.0:
+                sigma = float(np.hypot(sigma, blur))
+            return max(self.corner_sigma_min_px, sigma)
         return self.corner_sigma_px
+
+    def blur_sigma_px(self, o: MarkerObservation) -> float:
+        """The motion-blur part of the corner sigma (px): ``blur_scale`` times how far the
+        edge ramp's half-length reaches beyond ``blur_onset`` of the edge fit's search
+        half-window. A ramp that fills the window pulls the fitted edge towards the
+        window's centre (the rough contour corner), and the edge points' scatter ``w``
+        does not show it: on the blur and hard-turn scenes corners with a ramp past 0.75
+        of the window were 0.4-1.5 px off while ``w`` put them at 0.17-0.27 px."""
+        if (self.blur_scale <= 0.0 or o.edge_blur_px is None or o.edge_window_px is None
+                or not math.isfinite(o.edge_blur_px)):
+            return 0.0
+        return self.blur_scale * max(0.0, o.edge_blur_px - self.blur_onset * o.edge_window_px)
 
 
 @dataclass

@@ -44,7 +44,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vispos.detection import MarkerDetector, border_contrast, refine_edge_fit
+from vispos.detection import (
+    MarkerDetector,
+    border_contrast,
+    edge_blur,
+    edge_window_px,
+    refine_edge_fit,
+)
 from vispos.records import MarkerObservation
 
 CELL_PX = 8  # full-resolution pixels per output cell
@@ -223,9 +229,15 @@ class LearnedDetector:
             edge = None if noise is None else self.sigma_scale * noise / s
             # the border contrast (grey levels survive the cubic upscale), so the corner
             # noise model treats dusk and glare as it does for plain detections
-            contrast = (None if noise is None
-                        else border_contrast(big, c, side_big / (self.detector.bits + 2)))
-            return MarkerObservation(t_s, camera, mid, full, edge, edge_contrast=contrast)
+            cell_big = side_big / (self.detector.bits + 2)
+            contrast = blur = window = None
+            if noise is not None:
+                contrast = border_contrast(big, c, cell_big)
+                # the ramp and the fit's window measured on the crop, in full-image px
+                blur = edge_blur(big, c, cell_big) / s
+                window = edge_window_px(cell_big) / s
+            return MarkerObservation(t_s, camera, mid, full, edge, edge_contrast=contrast,
+                                     edge_blur_px=blur, edge_window_px=window)
         return None
 
     def detect(self, image: np.ndarray, t_s: float, camera: str,

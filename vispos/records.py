@@ -61,6 +61,10 @@ class MarkerObservation:
     # the copy that fits the map with the other markers in view, or none
     duplicate: bool = False
     edge_contrast: float | None = None
+    # half-length of the widest side's edge ramp (px, detection.edge_blur) and the edge
+    # fit's search half-window (px) it is compared with; None for other refinements
+    edge_blur_px: float | None = None
+    edge_window_px: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
