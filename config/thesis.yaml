@@ -120,6 +120,10 @@ learned_detector:                  # learned proposals + ArUco decoding (vispos/
   min_marker_px: 8.0               # default 8; shortest side (px) a decoded marker may have
   sigma_scale: 1.5                 # default 1.5; its corner noise = this x the edge-fit noise on the
                                    # upscaled crop, in image px (lower resolution, larger covariance)
+  sigma_floor_px: 0.09             # default 0.09 (px, >= 0); added in quadrature to that corner noise:
+                                   # corners fitted on the cubic upscale err by ~0.1 px whatever the
+                                   # noise (bench/learned.py honesty table: range error / own sigma
+                                   # 1.02 day, 1.00 dusk with it; 1.76 / 1.11 without)
 
 markers:                           # the surveyed marker map
   - id: 1                          # ArUco id in `aruco.dictionary`

@@ -159,6 +159,7 @@ class LearnedDetectorConfig(_Model):
     max_proposals: int = Field(8, ge=1, le=100)
     min_marker_px: float = Field(8.0, ge=4.0)
     sigma_scale: float = Field(1.5, ge=1.0, le=10.0)
+    sigma_floor_px: float = Field(0.09, ge=0.0, le=5.0)
 
 
 class MarkerConfig(_Model):

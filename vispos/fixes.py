@@ -98,8 +98,9 @@ class FixSettings:
         error; the measured error is mostly not white (rendering, optics, pixel
         response) and ``edge_noise_scale`` times ``w`` at good contrast. That part does
         not grow when veiling glare or dusk lowers the contrast ``C`` (which raises
-        ``w``), so it is ``scale * w * min(1, C / edge_contrast_ref)``, added in
-        quadrature to ``edge_white_scale * w``.
+        ``w``), so it is ``scale * w * min(1, C / edge_contrast_ref) ** edge_contrast_power``,
+        added in quadrature to ``edge_white_scale * w`` and to the observation's own
+        ``corner_sigma_floor_px`` (the learned detector's interpolation error).
         """
         if self.corner_noise == "adaptive" and o.edge_noise_px is not None:
             w = o.edge_noise_px
@@ -107,7 +108,9 @@ class FixSettings:
             if o.edge_contrast is not None and self.edge_contrast_ref > 0:
                 sys *= min(1.0, max(o.edge_contrast, 0.0) / self.edge_contrast_ref) \
                     ** self.edge_contrast_power
-            return max(self.corner_sigma_min_px, float(np.hypot(sys, self.edge_white_scale * w)))
+            # hypot(x, 0) == |x|: without a floor the value is the two-term one, bit for bit
+            sigma = np.hypot(np.hypot(sys, self.edge_white_scale * w), o.corner_sigma_floor_px)
+            return max(self.corner_sigma_min_px, float(sigma))
         return self.corner_sigma_px
 
 

@@ -23,8 +23,12 @@ cell and the marker's log side length. Every proposal is then *decoded*:
    ``x0 + (u + 0.5) / s - 0.5``);
 4. the observation's ``edge_noise_px`` is the fit's noise in full-image pixels
    times ``sigma_scale``, so the fix covariance reflects the lower resolution
-   (with ``aruco.corner_noise: adaptive``), and its ``edge_contrast`` the border
-   contrast on the crop, so dusk and glare are weighed as for plain detections.
+   (with ``aruco.corner_noise: adaptive``), its ``edge_contrast`` the border
+   contrast on the crop, so dusk and glare are weighed as for plain detections,
+   and its ``corner_sigma_floor_px`` ``sigma_floor_px``: corners fitted on a cubic
+   upscale of a sharp small marker err by ~0.1 px whatever the noise (in daylight
+   the real corner error is 9-16x the fit's noise, at dusk 2-4x), which no scale
+   of the fit's noise gives in both (``python bench/learned.py``, honesty table).
 
 :class:`LearnedAssist` wraps the pipeline's marker finder and calls the
 network only where it pays: when a marker seen recently in this camera is
@@ -117,7 +121,7 @@ class LearnedDetector:
 
     def __init__(self, detector: MarkerDetector, model_path: Path | None = None,
                  threshold: float = 0.3, max_proposals: int = 8, min_marker_px: float = 8.0,
-                 sigma_scale: float = 1.5):
+                 sigma_scale: float = 1.5, sigma_floor_px: float = 0.09):
         import onnxruntime as ort
 
         path = Path(model_path) if model_path else builtin_model_path()
@@ -134,6 +138,7 @@ class LearnedDetector:
         self.max_proposals = int(max_proposals)
         self.min_marker_px = float(min_marker_px)
         self.sigma_scale = float(sigma_scale)
+        self.sigma_floor_px = float(sigma_floor_px)
         p = cv2.aruco.DetectorParameters()
         p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         p.perspectiveRemovePixelPerCell = 8
@@ -225,7 +230,8 @@ class LearnedDetector:
             # noise model treats dusk and glare as it does for plain detections
             contrast = (None if noise is None
                         else border_contrast(big, c, side_big / (self.detector.bits + 2)))
-            return MarkerObservation(t_s, camera, mid, full, edge, edge_contrast=contrast)
+            return MarkerObservation(t_s, camera, mid, full, edge, edge_contrast=contrast,
+                                     corner_sigma_floor_px=self.sigma_floor_px)
         return None
 
     def detect(self, image: np.ndarray, t_s: float, camera: str,
@@ -418,7 +424,8 @@ def load_learned(detector: MarkerDetector, cfg) -> LearnedDetector | None:
     try:
         return LearnedDetector(detector, Path(c.model) if c.model else None,
                                threshold=c.threshold, max_proposals=c.max_proposals,
-                               min_marker_px=c.min_marker_px, sigma_scale=c.sigma_scale)
+                               min_marker_px=c.min_marker_px, sigma_scale=c.sigma_scale,
+                               sigma_floor_px=c.sigma_floor_px)
     except Exception as exc:  # noqa: BLE001 - any load failure: warn, plain detection
         warnings.warn(f"vispos: learned detector disabled, plain detection only: {exc}",
                       RuntimeWarning, stacklevel=2)

@@ -50,6 +50,9 @@ class MarkerObservation:
     estimate (px), or None for other refinements. ``edge_contrast``: the grey-level
     step from the black border to the white quiet zone (median over the four
     sides, image grey levels), or None for other refinements.
+    ``corner_sigma_floor_px``: a part of the corner noise (px, 1-sigma per coordinate)
+    the detector knows of beyond the edge fit's estimate, added in quadrature by the
+    adaptive corner noise (the learned detector's interpolation error, 0 for plain ArUco).
     """
 
     t_s: float
@@ -61,6 +64,7 @@ class MarkerObservation:
     # the copy that fits the map with the other markers in view, or none
     duplicate: bool = False
     edge_contrast: float | None = None
+    corner_sigma_floor_px: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
