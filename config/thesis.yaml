@@ -86,6 +86,13 @@ checks:
   size_min_rel_error: 0.05         # default 0.05; size mismatches below this fraction always pass
   agree_min_error_m: 0.02          # default 0.02 (m); per-marker disagreements below this always pass
   map_min_error_m: 0.05            # default 0.05 (m); marker-distance errors below this always pass
+  # Precision: a per-marker (stereo or mono) fix whose own 1-sigma along its line of sight is
+  # above this is kept out of the filter ("check precision: ..."): a marker seen a few pixels
+  # large at range, honest but so imprecise that its 2-sigma tail is > 0.5 m off. Its corners
+  # still serve the other checks and the multi-marker solve. 0 turns the check off.
+  # bench/learned.py --sweep prints false fixes and range recall against it (0.25: 0 false
+  # fixes there and the range goals kept; 0.26 and above let a 0.5 m-off dusk fix through).
+  max_range_sigma_m: 0.25          # default 0.25 (m, >= 0)
   # Frame timestamps against the frame counter (FORMATS `index`): a frame stamped more than this
   # many frame periods from where the counter puts it is a clock glitch ("timestamp jump").
   # Dropped frames, late or swapped delivery pass; 3 frames agreeing on a new offset are a new

@@ -132,6 +132,7 @@ class ChecksConfig(_Model):
     size_min_rel_error: float = Field(0.05, ge=0.0, le=1.0)
     agree_min_error_m: float = Field(0.02, ge=0.0)
     map_min_error_m: float = Field(0.05, ge=0.0)
+    max_range_sigma_m: float = Field(0.25, ge=0.0, le=1000.0)
     stamp_tolerance_periods: float = Field(0.5, ge=0.0, le=100.0)
     stamp_repair: bool = True
 

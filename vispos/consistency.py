@@ -26,6 +26,14 @@ The checks, in the order they run (names as they appear in the records):
             mutually consistent set pass; markers in none fail; markers in some
             but not all (two markers that disagree, nothing else to ask) are
             marked ``map_conflict``: not failed, but never used to initialise.
+``precision`` a per-marker fix (stereo or mono) whose own 1-sigma along its line of
+            sight (``sqrt(u^T cov_body_m2 u)``, ``u`` the unit vector to the marker
+            in the body frame) exceeds ``max_range_sigma_m``. Such a fix may be
+            honest but is too imprecise to be worth the risk: a marker seen a few
+            pixels large at range, 0.5 m off in its 2-sigma tail. It runs
+            after the others on the fixes they passed, and only keeps the fix out of
+            the filter: its corners still take part in the other checks and in the
+            multi-marker solve (they are not wrong, only noisy, and weighed so there).
 """
 
 from __future__ import annotations
@@ -49,6 +57,17 @@ class CheckSettings:
     size_min_rel_error: float = 0.05
     agree_min_error_m: float = 0.02
     map_min_error_m: float = 0.05
+    max_range_sigma_m: float = 0.25  # 0: the precision check is off
+
+    @classmethod
+    def from_config(cls, cfg) -> CheckSettings:
+        """The settings of a validated VisposConfig (its ``checks`` section and
+        ``aruco.max_reproj_px``)."""
+        c = cfg.checks
+        return cls(enabled=c.enabled, probability=c.probability,
+                   max_reproj_px=cfg.aruco.max_reproj_px, size_min_rel_error=c.size_min_rel_error,
+                   agree_min_error_m=c.agree_min_error_m, map_min_error_m=c.map_min_error_m,
+                   max_range_sigma_m=c.max_range_sigma_m)
 
 
 _FINITE_ARRAYS = ("p_marker_body_m", "cov_body_m2", "p_ned_m", "cov_ned_m2", "rpy_rad", "cov_pose")
@@ -118,6 +137,28 @@ def _cholesky_exists(a: list[list[float]]) -> bool:
 def check_reproj(f: Fix, max_reproj_px: float) -> str | None:
     if f.reproj_px > max_reproj_px:
         return f"reproj: {f.reproj_px:.2f} px > {max_reproj_px:.2f} px"
+    return None
+
+
+def range_sigma_m(f: Fix) -> float:
+    """1-sigma (m) of a per-marker fix along its line of sight: ``sqrt(u^T C u)`` with ``u``
+    the unit vector from the body origin to the measured marker centre (body frame) and
+    ``C`` the fix's ``cov_body_m2``. For a mono fix this is its range uncertainty (its
+    covariance is long along the line of sight)."""
+    p = np.asarray(f.p_marker_body_m, float)
+    u = p / max(float(np.linalg.norm(p)), 1e-12)
+    return float(np.sqrt(max(float(u @ np.asarray(f.cov_body_m2, float) @ u), 0.0)))
+
+
+def check_precision(f: Fix, max_range_sigma_m: float) -> str | None:
+    """Reason a per-marker fix is too imprecise along its line of sight, else None (also
+    for multi fixes, which have no line of sight, and with ``max_range_sigma_m`` 0: off)."""
+    if max_range_sigma_m <= 0 or f.p_marker_body_m is None or f.cov_body_m2 is None:
+        return None
+    sigma = range_sigma_m(f)
+    if sigma > max_range_sigma_m:
+        return (f"precision: range 1-sigma {sigma:.2f} m > {max_range_sigma_m:.2f} m "
+                f"at {f.range_m:.1f} m")
     return None
 
 

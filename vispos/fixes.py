@@ -42,6 +42,7 @@ from vispos.consistency import (
     check_finite,
     check_map,
     check_multi_agreement,
+    check_precision,
     check_reproj,
     check_size,
     square_sides,
@@ -234,6 +235,12 @@ class FixMaker:
                 f.extra["map_conflict"] = True
             if i in failed:
                 f.extra["check_failed"] = failed[i]
+            elif c.enabled:
+                # last, on the fixes every other check passed: an imprecise fix is kept out
+                # of the filter, its corners still served the checks and the multi solve
+                why = check_precision(f, c.max_range_sigma_m)
+                if why is not None:
+                    f.extra["check_failed"] = why
         for k, why in multi_failed.items():
             multis[k].extra["check_failed"] = why
         # the dropped copies first: the filter writes check records before the others, so a

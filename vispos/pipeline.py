@@ -85,10 +85,8 @@ class Pipeline:
                                        intrinsics={c.name: (c.K, c.D) for c in self.rig.cameras})
         # the detector itself, or ROI tracking around it (config `tracking`)
         self.finder = marker_finder(self.detector, self.rig, cfg)
-        self.fixmaker = FixMaker(self.rig, FixSettings.from_config(cfg), CheckSettings(
-            enabled=cfg.checks.enabled, probability=cfg.checks.probability,
-            max_reproj_px=cfg.aruco.max_reproj_px, size_min_rel_error=cfg.checks.size_min_rel_error,
-            agree_min_error_m=cfg.checks.agree_min_error_m, map_min_error_m=cfg.checks.map_min_error_m))
+        self.fixmaker = FixMaker(self.rig, FixSettings.from_config(cfg),
+                                 CheckSettings.from_config(cfg))
         self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()},
                                 cfg.filter) if fuse else None
         self.mavlink = mavlink
