@@ -134,6 +134,7 @@ class ChecksConfig(_Model):
     size_min_rel_error: float = Field(0.05, ge=0.0, le=1.0)
     agree_min_error_m: float = Field(0.02, ge=0.0)
     map_min_error_m: float = Field(0.05, ge=0.0)
+    max_range_sigma_m: float = Field(0.25, ge=0.0, le=1000.0)
     stamp_tolerance_periods: float = Field(0.5, ge=0.0, le=100.0)
     stamp_repair: bool = True
 
@@ -161,6 +162,7 @@ class LearnedDetectorConfig(_Model):
     max_proposals: int = Field(8, ge=1, le=100)
     min_marker_px: float = Field(8.0, ge=4.0)
     sigma_scale: float = Field(1.5, ge=1.0, le=10.0)
+    sigma_floor_px: float = Field(0.09, ge=0.0, le=5.0)
 
 
 class MarkerConfig(_Model):

@@ -43,6 +43,7 @@ from vispos.consistency import (
     check_finite,
     check_map,
     check_multi_agreement,
+    check_precision,
     check_reproj,
     check_size,
     square_sides,
@@ -104,8 +105,9 @@ class FixSettings:
         error; the measured error is mostly not white (rendering, optics, pixel
         response) and ``edge_noise_scale`` times ``w`` at good contrast. That part does
         not grow when veiling glare or dusk lowers the contrast ``C`` (which raises
-        ``w``), so it is ``scale * w * min(1, C / edge_contrast_ref)``, added in
-        quadrature to ``edge_white_scale * w``.
+        ``w``), so it is ``scale * w * min(1, C / edge_contrast_ref) ** edge_contrast_power``,
+        added in quadrature to ``edge_white_scale * w`` and to the observation's own
+        ``corner_sigma_floor_px`` (the learned detector's interpolation error).
         """
         if self.corner_noise == "adaptive" and o.edge_noise_px is not None:
             w = o.edge_noise_px
@@ -113,7 +115,8 @@ class FixSettings:
             if o.edge_contrast is not None and self.edge_contrast_ref > 0:
                 sys *= min(1.0, max(o.edge_contrast, 0.0) / self.edge_contrast_ref) \
                     ** self.edge_contrast_power
-            sigma = float(np.hypot(sys, self.edge_white_scale * w))
+            # hypot(x, 0) == |x|: without a floor or blur the value is the two-term one, bit for bit
+            sigma = float(np.hypot(np.hypot(sys, self.edge_white_scale * w), o.corner_sigma_floor_px))
             blur = self.blur_sigma_px(o)
             if blur > 0.0:
                 sigma = float(np.hypot(sigma, blur))
@@ -253,6 +256,12 @@ class FixMaker:
                 f.extra["map_conflict"] = True
             if i in failed:
                 f.extra["check_failed"] = failed[i]
+            elif c.enabled:
+                # last, on the fixes every other check passed: an imprecise fix is kept out
+                # of the filter, its corners still served the checks and the multi solve
+                why = check_precision(f, c.max_range_sigma_m)
+                if why is not None:
+                    f.extra["check_failed"] = why
         for k, why in multi_failed.items():
             multis[k].extra["check_failed"] = why
         # the dropped copies first: the filter writes check records before the others, so a
