@@ -201,3 +201,23 @@ def test_missing_recording(tmp_path, capsys, bad):
     rc, out = _run(capsys, ["--config", str(_config(tmp_path)), *bad, "--no-link"])
     assert rc == 1
     assert "does not exist" in _line(out, "PROBLEM", "recording")
+
+
+def test_gather_applies_the_configs_consistency_checks(sample_quay):
+    """`vispos check` runs the fix maker with the config's `checks:` section, not defaults:
+    a precision limit below every fix keeps them all out, checks switched off keep none out."""
+    from vispos.check import gather
+    from vispos.config import config_from_dict, load_config
+    from vispos.sources import RecordingSource
+
+    base = load_config(sample_quay / "rig.json").model_dump()
+
+    def failed(**checks):
+        data = {**base, "checks": {**base["checks"], **checks}}
+        st = gather(config_from_dict(data), RecordingSource(sample_quay), max_frames=3)
+        per_marker = [f for f in st.fixes if f.method != "multi"]
+        assert per_marker
+        return [f.extra.get("check_failed", "") for f in per_marker]
+
+    assert all(r.startswith("precision") for r in failed(max_range_sigma_m=1e-6))
+    assert not any(failed(enabled=False))

@@ -68,6 +68,7 @@ class FrameStats:
 def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = None,
            progress: Callable[[int], None] | None = None) -> FrameStats:
     """Run detection and the fix maker (no filter) over the frames, collecting statistics."""
+    from vispos.consistency import CheckSettings
     from vispos.detection import MarkerDetector
     from vispos.fixes import FixMaker, FixSettings
     from vispos.geometry import Rig
@@ -75,7 +76,7 @@ def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = 
     rig = Rig.from_config(cfg)
     det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(), cfg.aruco.corner_refinement,
                          cfg.aruco.min_marker_px, intrinsics={c.name: (c.K, c.D) for c in rig.cameras})
-    fm = FixMaker(rig, FixSettings.from_config(cfg))
+    fm = FixMaker(rig, FixSettings.from_config(cfg), CheckSettings.from_config(cfg))
     st = FrameStats()
     for frame in frames:
         if max_frames is not None and st.frames >= max_frames:
