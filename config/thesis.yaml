@@ -70,6 +70,8 @@ aruco:
   # corner sigma: a ramp that fills the window pulls the fitted edge towards the rough
   # corner, which the scatter w does not show (hard-turn and blur scenes: 0.4-1.5 px off).
   blur_onset: 0.75                 # default 0.75 (of the search half-window)
+  blur_onset_min_px: 2.5           # default 2.5 (px); the onset is never below this: the optics' own
+                                   # symmetric ramp (1-2 px) fills a small marker's window harmlessly
   blur_scale: 1.0                  # default 1.0 (px of sigma per px of ramp beyond the onset; 0 = off)
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)

@@ -275,6 +275,10 @@ def test_blur_term_adds_the_ramp_beyond_the_onset_in_quadrature():
     assert s.sigma_px(obs(4.4)) == pytest.approx(base)
     assert s.blur_sigma_px(obs(5.5)) == pytest.approx(1.0)
     assert s.sigma_px(obs(5.5)) == pytest.approx(np.hypot(base, 1.0))
-    assert s.blur_sigma_px(obs(3.0, window=2.0)) == pytest.approx(1.5)  # small marker, small window
+    # a small marker's small window: the onset is at least blur_onset_min_px (2.5 px)
+    assert s.blur_sigma_px(obs(2.4, window=2.0)) == 0.0
+    assert s.blur_sigma_px(obs(3.0, window=2.0)) == pytest.approx(0.5)
+    assert FixSettings(blur_onset_min_px=0.0).blur_sigma_px(obs(3.0, window=2.0)) == \
+        pytest.approx(1.5)
     assert FixSettings(blur_scale=0.0).blur_sigma_px(obs(5.5)) == 0.0
     assert s.blur_sigma_px(obs(float("nan"))) == 0.0

@@ -120,6 +120,7 @@ class ArucoConfig(_Model):
     edge_contrast_ref: float = Field(90.0, ge=0.0, le=65535.0)
     edge_contrast_power: float = Field(1.5, ge=0.0, le=10.0)
     blur_onset: float = Field(0.75, ge=0.0, le=10.0)
+    blur_onset_min_px: float = Field(2.5, ge=0.0, le=100.0)
     blur_scale: float = Field(1.0, ge=0.0, le=100.0)
     edge_white_scale: float = Field(1.0, ge=0.0, le=100.0)
     max_reproj_px: float = Field(2.0, gt=0.0)

@@ -84,6 +84,7 @@ class FixSettings:
     # motion blur: the ramp half-length beyond blur_onset x the edge fit's window adds
     # blur_scale x the excess (px) to the corner sigma (0 = off)
     blur_onset: float = 0.75
+    blur_onset_min_px: float = 2.5
     blur_scale: float = 1.0
 
     @classmethod
@@ -96,7 +97,8 @@ class FixSettings:
                    corner_sigma_min_px=a.corner_sigma_min_px,
                    edge_contrast_ref=a.edge_contrast_ref, edge_white_scale=a.edge_white_scale,
                    edge_contrast_power=a.edge_contrast_power,
-                   blur_onset=a.blur_onset, blur_scale=a.blur_scale)
+                   blur_onset=a.blur_onset, blur_onset_min_px=a.blur_onset_min_px,
+                   blur_scale=a.blur_scale)
 
     def sigma_px(self, o: MarkerObservation) -> float:
         """1-sigma corner noise (px) of one observation.
@@ -129,11 +131,15 @@ class FixSettings:
         half-window. A ramp that fills the window pulls the fitted edge towards the
         window's centre (the rough contour corner), and the edge points' scatter ``w``
         does not show it: on the blur and hard-turn scenes corners with a ramp past 0.75
-        of the window were 0.4-1.5 px off while ``w`` put them at 0.17-0.27 px."""
+        of the window were 0.4-1.5 px off while ``w`` put them at 0.17-0.27 px. The onset
+        is at least ``blur_onset_min_px``: the symmetric ramp of the optics alone (1-2 px
+        half-length, more at dusk) fills much of a small marker's window without pulling
+        its edges (bench/learned.py: far dusk fixes stayed honest without the term)."""
         if (self.blur_scale <= 0.0 or o.edge_blur_px is None or o.edge_window_px is None
                 or not math.isfinite(o.edge_blur_px)):
             return 0.0
-        return self.blur_scale * max(0.0, o.edge_blur_px - self.blur_onset * o.edge_window_px)
+        onset = max(self.blur_onset * o.edge_window_px, self.blur_onset_min_px)
+        return self.blur_scale * max(0.0, o.edge_blur_px - onset)
 
 
 @dataclass
