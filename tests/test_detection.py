@@ -364,3 +364,31 @@ def test_edge_blur_of_many_markers_equals_one_at_a_time():
     np.testing.assert_allclose(many, one, rtol=1e-12, equal_nan=True)
     assert np.isfinite(many[0])
     assert edge_blur_many(img, [], []) == []
+
+
+def test_edge_measures_of_many_markers_equal_the_single_calls_bit_for_bit():
+    """Blur and border contrast of several markers in one remap (the pipeline's path) are
+    exactly edge_blur's and border_contrast's one marker at a time, for markers of varied
+    sizes, orientations and cells (seeded), including ones partly off the image."""
+    from vispos.detection import border_contrast, edge_blur, edge_measures_many
+
+    img, exp = _render_marker()
+    img = cv2.blur(cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7), (7, 1))
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    rng = np.random.default_rng(7)
+    centre = exp.mean(axis=0)
+    quads = [exp]
+    for _ in range(7):
+        ang = rng.uniform(-0.5, 0.5)
+        R = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+        q = (exp - centre) @ R.T * rng.uniform(0.3, 1.2) + centre + rng.uniform(-40, 40, 2)
+        quads.append(q + rng.normal(0.0, 0.7, q.shape))
+    quads.append(exp + [img.shape[1] * 0.8, 0.0])  # partly outside: border replicated
+    cells = list(rng.uniform(1.0, 25.0, len(quads)))
+    blurs, contrasts = edge_measures_many(img, quads, cells)
+    for q, c, b, k in zip(quads, cells, blurs, contrasts, strict=True):
+        one_b, one_k = edge_blur(img, q, c), border_contrast(img, q, c)
+        assert (b == one_b) or (np.isnan(b) and np.isnan(one_b))
+        assert k == one_k
+    assert len({round(k, 6) for k in contrasts}) > 3  # the quads read different points
+    assert edge_measures_many(img, [], []) == ([], [])

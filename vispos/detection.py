@@ -130,16 +130,17 @@ class MarkerDetector:
                    for (c, mid, side), fit in zip(todo, fits, strict=True)]
         edged = [k for k, (_, noise) in enumerate(refined) if noise is not None]
         cells = [todo[k][2] / (self.bits + 2) for k in range(len(todo))]
-        blurs = dict(zip(edged, edge_blur_many(image, [refined[k][0] for k in edged],
-                                               [cells[k] for k in edged]), strict=True))
+        # blur and border contrast of the edge-fitted markers, in one remap
+        blur, contrast = edge_measures_many(image, [refined[k][0] for k in edged],
+                                            [cells[k] for k in edged])
+        blurs = dict(zip(edged, blur, strict=True))
+        contrasts = dict(zip(edged, contrast, strict=True))
         for k, ((_, mid, _), (corners, edge_noise)) in enumerate(zip(todo, refined, strict=True)):
             self.stats.mapped += 1
-            contrast = window = None
-            if edge_noise is not None:
-                contrast = border_contrast(image, corners, cells[k])
-                window = edge_window_px(cells[k])
+            window = None if edge_noise is None else edge_window_px(cells[k])
             out.append(MarkerObservation(t_s, camera, mid, corners, edge_noise,
-                                         edge_contrast=contrast, edge_blur_px=blurs.get(k),
+                                         edge_contrast=contrasts.get(k),
+                                         edge_blur_px=blurs.get(k),
                                          edge_window_px=window))
         # Two copies of one id in one image (a phantom copy, a decoy): both are kept and
         # flagged; the FixMaker keeps the one that fits the map, or neither.
@@ -266,8 +267,32 @@ def edge_blur(image: np.ndarray, corners_px: np.ndarray, cell_px: float) -> floa
 def edge_blur_many(image: np.ndarray, corners_px: list[np.ndarray],
                    cells_px: list[float]) -> list[float]:
     """:func:`edge_blur` of several markers of one image in one ``cv2.remap``."""
+    return edge_measures_many(image, corners_px, cells_px, contrast=False)[0]
+
+
+def _border_points_many(C: np.ndarray, cells_px: list[float]) -> np.ndarray:
+    """The sample points of :func:`border_contrast` of k markers (k x 4 corners) as a
+    k x 64 x 2 array: for each marker exactly the numbers border_contrast computes (the
+    same operations elementwise, so its remap reads the same points to the last bit)."""
+    d_px = np.array([float(np.clip(0.6 * c, 1.0, 6.0)) for c in cells_px])
+    centre = C.mean(axis=1)
+    s = np.linspace(0.2, 0.8, 8)[:, None]
+    B = np.roll(C, -1, axis=1)
+    base = C[:, :, None, :] + s[None, None] * (B - C)[:, :, None, :]  # k x 4 x 8 x 2
+    t = (B - C) / np.maximum(np.linalg.norm(B - C, axis=2, keepdims=True), 1e-9)
+    n = np.stack([-t[..., 1], t[..., 0]], axis=2)
+    n *= np.where(np.sum((centre[:, None, :] - C) * n, axis=2) > 0, -1.0, 1.0)[..., None]
+    dn = d_px[:, None, None, None] * n[:, :, None, :]
+    return np.concatenate([base + dn, base - dn], axis=1).reshape(len(C), -1, 2)
+
+
+def edge_measures_many(image: np.ndarray, corners_px: list[np.ndarray], cells_px: list[float],
+                       contrast: bool = True) -> tuple[list[float], list[float]]:
+    """:func:`edge_blur` and (with ``contrast``) :func:`border_contrast` of several markers
+    of one image, all samples in one ``cv2.remap`` (each sample reads its own bilinear
+    neighbourhood, so the values equal the single calls' exactly)."""
     if not len(corners_px):
-        return []
+        return [], []
     C = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
     k = len(C)
     halves = np.minimum(1.4 * np.array([edge_window_px(c) for c in cells_px]), 8.0)
@@ -285,9 +310,16 @@ def edge_blur_many(image: np.ndarray, corners_px: list[np.ndarray],
     o = np.nan_to_num(offs)  # sampled anyway; masked out below
     pts = (base[:, :, :, None, :]
            + o[:, None, None, :, None] * n[:, :, None, None, :]).reshape(-1, 2)
+    n_blur = len(pts)
+    if contrast:
+        pts = np.concatenate([pts, _border_points_many(C, cells_px).reshape(-1, 2)])
     v = _sample(image, pts[:, 0].astype(np.float32).reshape(1, -1),
-                pts[:, 1].astype(np.float32).reshape(1, -1))
-    prof = v.reshape(k, 4, len(s), n_off).mean(axis=2)  # k x 4 x n_off
+                pts[:, 1].astype(np.float32).reshape(1, -1)).ravel()
+    contrasts: list[float] = []
+    if contrast:
+        vb = v[n_blur:].reshape(k, 2, -1)
+        contrasts = [float(x) for x in np.median(vb[:, 0] - vb[:, 1], axis=1)]
+    prof = v[:n_blur].reshape(k, 4, len(s), n_off).mean(axis=2)  # k x 4 x n_off
     g = np.maximum(np.diff(prof, axis=2), 0.0)
     valid = ~np.isnan(offs[:, 1:] + offs[:, :-1])  # both samples of a step inside the window
     g = np.where(valid[:, None, :], g, 0.0)
@@ -305,7 +337,7 @@ def edge_blur_many(image: np.ndarray, corners_px: list[np.ndarray],
         rms = np.sqrt((g * (mids - mu[..., None]) ** 2).sum(axis=2) / total)
     out = np.sqrt(3.0) * rms.max(axis=1)
     out[~(peak[..., 0] > 0.0).all(axis=1)] = np.nan
-    return [float(x) for x in out]
+    return [float(x) for x in out], contrasts
 
 
 def refine_edge_fit(image: np.ndarray, corners_px: np.ndarray, cell_px: float,
