@@ -392,3 +392,17 @@ def test_edge_measures_of_many_markers_equal_the_single_calls_bit_for_bit():
         assert k == one_k
     assert len({round(k, 6) for k in contrasts}) > 3  # the quads read different points
     assert edge_measures_many(img, [], []) == ([], [])
+
+
+def test_median_rows_equals_numpy_median():
+    """The border contrast's median from one sort equals np.median row by row, with ties
+    (grey-level differences are integers), fractions, odd lengths and non-finite rows."""
+    from vispos.detection import _median_rows
+
+    rng = np.random.default_rng(3)
+    cases = [rng.integers(-40, 40, (6, 32)).astype(float), rng.normal(0, 30, (5, 32)),
+             rng.normal(0, 1, (3, 7)), np.array([[1.0, np.nan, 2.0, 3.0], [np.inf, 1.0, 2.0, 3.0]])]
+    for a in cases:
+        want = np.median(a, axis=1)
+        got = np.array(_median_rows(a))
+        assert np.array_equal(got, want, equal_nan=True)

@@ -274,16 +274,30 @@ def _border_points_many(C: np.ndarray, cells_px: list[float]) -> np.ndarray:
     """The sample points of :func:`border_contrast` of k markers (k x 4 corners) as a
     k x 64 x 2 array: for each marker exactly the numbers border_contrast computes (the
     same operations elementwise, so its remap reads the same points to the last bit)."""
-    d_px = np.array([float(np.clip(0.6 * c, 1.0, 6.0)) for c in cells_px])
+    d_px = np.array([min(max(0.6 * float(c), 1.0), 6.0) for c in cells_px])
     centre = C.mean(axis=1)
-    s = np.linspace(0.2, 0.8, 8)[:, None]
-    B = np.roll(C, -1, axis=1)
-    base = C[:, :, None, :] + s[None, None] * (B - C)[:, :, None, :]  # k x 4 x 8 x 2
+    B = C[:, _NEXT]
+    base = C[:, :, None, :] + _S8[None, None] * (B - C)[:, :, None, :]  # k x 4 x 8 x 2
     t = (B - C) / np.maximum(np.linalg.norm(B - C, axis=2, keepdims=True), 1e-9)
     n = np.stack([-t[..., 1], t[..., 0]], axis=2)
     n *= np.where(np.sum((centre[:, None, :] - C) * n, axis=2) > 0, -1.0, 1.0)[..., None]
     dn = d_px[:, None, None, None] * n[:, :, None, :]
     return np.concatenate([base + dn, base - dn], axis=1).reshape(len(C), -1, 2)
+
+
+_S8 = np.linspace(0.2, 0.8, 8)[:, None]  # border_contrast's points along a side
+_S12 = np.linspace(0.2, 0.8, 12)  # edge_blur's
+
+
+def _median_rows(a: np.ndarray) -> list[float]:
+    """``np.median(a, axis=1)`` of finite rows of even length, from one sort (np.median's
+    own partition and mean cost more than the work on a few dozen values): the mean of
+    the two middle values, summed and halved as np.median does."""
+    if not np.isfinite(a).all() or a.shape[1] % 2:
+        return [float(x) for x in np.median(a, axis=1)]
+    m = a.shape[1] // 2
+    srt = np.sort(a, axis=1)
+    return [float(x) for x in (srt[:, m - 1] + srt[:, m]) / 2.0]
 
 
 def edge_measures_many(image: np.ndarray, corners_px: list[np.ndarray], cells_px: list[float],
@@ -298,16 +312,17 @@ def edge_measures_many(image: np.ndarray, corners_px: list[np.ndarray], cells_px
     halves = np.minimum(1.4 * np.array([edge_window_px(c) for c in cells_px]), 8.0)
     n_off = int(np.floor(2.0 * halves.max())) * 2 + 1  # offsets -h..h step 0.5 (widest)
     steps = (np.arange(n_off) - n_off // 2) * 0.5
-    offs = np.where(np.abs(steps)[None, :] <= halves[:, None] + 1e-9, steps[None, :], np.nan)
+    inside = np.abs(steps)[None, :] <= halves[:, None] + 1e-9
+    offs = np.where(inside, steps[None, :], np.nan)
     centre = C.mean(axis=1)
-    s = np.linspace(0.2, 0.8, 12)
-    B = np.roll(C, -1, axis=1)
+    s = _S12
+    B = C[:, _NEXT]
     base = C[:, :, None, :] + s[None, None, :, None] * (B - C)[:, :, None, :]  # k x 4 x 12 x 2
     t = B - C
     t /= np.maximum(np.linalg.norm(t, axis=2, keepdims=True), 1e-9)
     n = np.stack([-t[..., 1], t[..., 0]], axis=2)
     n *= np.where(np.sum((centre[:, None, :] - C) * n, axis=2) > 0, -1.0, 1.0)[..., None]
-    o = np.nan_to_num(offs)  # sampled anyway; masked out below
+    o = np.where(inside, steps[None, :], 0.0)  # sampled anyway; masked out below
     pts = (base[:, :, :, None, :]
            + o[:, None, None, :, None] * n[:, :, None, None, :]).reshape(-1, 2)
     n_blur = len(pts)
@@ -318,7 +333,7 @@ def edge_measures_many(image: np.ndarray, corners_px: list[np.ndarray], cells_px
     contrasts: list[float] = []
     if contrast:
         vb = v[n_blur:].reshape(k, 2, -1)
-        contrasts = [float(x) for x in np.median(vb[:, 0] - vb[:, 1], axis=1)]
+        contrasts = _median_rows(vb[:, 0] - vb[:, 1])
     prof = v[:n_blur].reshape(k, 4, len(s), n_off).mean(axis=2)  # k x 4 x n_off
     g = np.maximum(np.diff(prof, axis=2), 0.0)
     valid = ~np.isnan(offs[:, 1:] + offs[:, :-1])  # both samples of a step inside the window
