@@ -857,7 +857,7 @@ class _PoseProblem:
         J[:, :, 2] = v0 * a1 - v1 * a0
         g = np.einsum("nk,nkj->nj", r, Jb)  # sum_k r_k d r_k / d pb, per corner
         G = g.T @ a
-        S = 0.5 * (G + G.T) - np.trace(G) * np.eye(3)
+        S = 0.5 * (G + G.T) - G.trace() * _EYE3
         return r.ravel(), J.reshape(2 * n, 6), S
 
     def pose_jacobian(self, J_local: np.ndarray, R: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -874,13 +874,19 @@ class _PoseProblem:
         return J_local @ T
 
 
+# constants of the multi solve's inner loop (built once, not per evaluation)
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
+_DIAG6 = np.diag_indices(6)
+
+
 def _rotation_from_vector(w: np.ndarray) -> np.ndarray:
     """Rotation matrix of a rotation vector (Rodrigues' formula), radians."""
     th = math.sqrt(float(w @ w))
     K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / (th * th)) * (K @ K)
+        return _EYE3 + K
+    return _EYE3 + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / (th * th)) * (K @ K)
 
 
 def _levenberg_marquardt(problem: _PoseProblem, x0: np.ndarray, iters: int = 50,
@@ -902,12 +908,12 @@ def _levenberg_marquardt(problem: _PoseProblem, x0: np.ndarray, iters: int = 50,
     for _ in range(iters):
         A = J.T @ J
         g = J.T @ r
-        d = np.diag(A)
-        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(S))) or d.min() <= 0.0:
+        d = A.diagonal()
+        if not (np.isfinite(A).all() and np.isfinite(S).all()) or d.min() <= 0.0:
             return None, None, None
         H = A.copy()
         H[:3, :3] += S
-        H[np.diag_indices(6)] += lam * d
+        H[_DIAG6] += lam * d
         try:
             dx = -_solve_pd(H, g)
         except np.linalg.LinAlgError:
