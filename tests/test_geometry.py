@@ -125,6 +125,57 @@ def test_own_projection_and_jacobian_match_cv2_project_points():
         assert project_cam_jacobian(P, K, D, jacobian=False)[1] is None
 
 
+def _plain_projection(P, params):
+    """project_points' model written term by term as the textbook formulas read (each
+    2 p1 / 2 p2 factor where it appears)."""
+    fx, fy, cx, cy, k1, k2, k3, k4, k5, k6, p1, p2 = params
+    iz = 1.0 / P[:, 2]
+    x, y = P[:, 0] * iz, P[:, 1] * iz
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    rational = bool(np.any(k4) or np.any(k5) or np.any(k6))
+    rad = num / den if rational else num
+    px = np.column_stack([fx * (x * rad + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)) + cx,
+                          fy * (y * rad + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy) + cy])
+    g = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))
+    if rational:
+        g = (g * den - 2.0 * num * (k4 + r2 * (2.0 * k5 + 3.0 * k6 * r2))) / (den * den)
+    fxz, fyz = fx * iz, fy * iz
+    a = (rad + g * xx + 2.0 * p1 * y + 6.0 * p2 * x) * fxz
+    b = g * xy + 2.0 * p1 * x + 2.0 * p2 * y
+    c = (rad + g * yy + 6.0 * p1 * y + 2.0 * p2 * x) * fyz
+    bx, by = b * fxz, b * fyz
+    J = np.stack([np.column_stack([a, bx, -(a * x + bx * y)]),
+                  np.column_stack([by, c, -(by * x + c * y)])], axis=1)
+    return px, J
+
+
+def test_projection_equals_the_plain_formulas_bit_for_bit():
+    """project_points (shared 2 p1, 2 p2 factors) gives exactly the numbers of the
+    formulas written out, for one camera (scalars) and for two cameras in one pass (one
+    value per point), plain and rational distortion: the multi solve's results do not
+    depend on how the terms are grouped in code."""
+    from vispos.geometry import project_points, projection_params
+
+    rng = np.random.default_rng(4)
+    K1 = np.array([[729.0, 0.0, 640.5], [0.0, 729.0, 511.5], [0.0, 0.0, 1.0]])
+    K2 = np.array([[731.0, 0.0, 636.0], [0.0, 731.0, 514.0], [0.0, 0.0, 1.0]])
+    for D1, D2 in (([-0.021, 0.006, 0.0002, -0.0003, 0.0], [-0.019, 0.005, -0.0002, 0.0002, 0.0]),
+                   ([-0.2, 0.05, 0.001, -0.002, 0.01, 0.02, -0.01, 0.003],
+                    [-0.1, 0.04, -0.001, 0.002, 0.0, 0.01, 0.0, 0.0])):
+        P = np.column_stack([rng.uniform(-4, 4, 40), rng.uniform(-3, 3, 40), rng.uniform(0.5, 25, 40)])
+        one = projection_params(K1, np.array(D1))
+        two = tuple(np.repeat([u, v], 20) for u, v in zip(one, projection_params(K2, np.array(D2)),
+                                                         strict=True))
+        for params in (one, two):
+            px, J = project_points(P, params)
+            ref_px, ref_J = _plain_projection(P, params)
+            assert np.array_equal(px, ref_px) and np.array_equal(J, ref_J)
+            assert np.array_equal(project_points(P, params, jacobian=False)[0], ref_px)
+
+
 def _central_difference(fun, x: np.ndarray, h: float) -> np.ndarray:
     """d fun / d x (N x out x in) of a row-wise function of Nxin inputs."""
     cols = []

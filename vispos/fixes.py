@@ -792,6 +792,7 @@ class _PoseProblem:
         self.Xn = np.concatenate([p[1] for p in parts]).astype(float)
         self.obs_px = np.concatenate([p[2] for p in parts]).astype(float)
         self.w = 1.0 / np.concatenate([np.asarray(p[3], float) for p in parts])
+        self.w_col, self.w_col3 = self.w[:, None], self.w[:, None, None]  # broadcast views
         self.centroid_ned_m = self.Xn.mean(axis=0)
         self.rel = self.Xn - self.centroid_ned_m
         # per camera: its rows, R_body_from_cam, camera centre in body; per point: the camera's
@@ -841,10 +842,10 @@ class _PoseProblem:
         px, Jc = project_points(pc, self.params, jacobian)
         r = px
         r -= self.obs_px
-        r *= self.w[:, None]
+        r *= self.w_col
         if not jacobian:
             return r.ravel(), None, None
-        Jc *= self.w[:, None, None]
+        Jc *= self.w_col3
         Jb = Jc @ self.R_bc_t  # d r / d body point
         # pb(omega) = expm(-[omega]x) a + q = a + a x omega + 1/2 omega x (omega x a) + ...
         # so d r / d omega (row v of Jb) = v x a

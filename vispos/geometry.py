@@ -204,9 +204,13 @@ def project_points(P: np.ndarray, params: tuple, jacobian: bool = True
         rad = num / den
     else:
         rad = num
+    # 2 p1, 2 p2 once (arrays with one value per point where cameras differ); each
+    # product below is the same (2.0 * p1) * t Python's left-to-right order makes of
+    # 2.0 * p1 * t, so the numbers do not change
+    p1x2, p2x2 = 2.0 * p1, 2.0 * p2
     px = np.empty((len(P), 2))
-    px[:, 0] = fx * (x * rad + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)) + cx
-    px[:, 1] = fy * (y * rad + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy) + cy
+    px[:, 0] = fx * (x * rad + p1x2 * xy + p2 * (r2 + 2.0 * xx)) + cx
+    px[:, 1] = fy * (y * rad + p1 * (r2 + 2.0 * yy) + p2x2 * xy) + cy
     if not jacobian:
         return px, None
     # d rad / d r2, then the 2x2 d (xd, yd) / d (x, y), then d (x, y) / d P
@@ -214,9 +218,9 @@ def project_points(P: np.ndarray, params: tuple, jacobian: bool = True
     if rational:
         g = (g * den - 2.0 * num * (k4 + r2 * (2.0 * k5 + 3.0 * k6 * r2))) / (den * den)
     fxz, fyz = fx * iz, fy * iz
-    a = (rad + g * xx + 2.0 * p1 * y + 6.0 * p2 * x) * fxz  # fx d xd / dx / z
-    b = g * xy + 2.0 * p1 * x + 2.0 * p2 * y                # d xd / dy = d yd / dx
-    c = (rad + g * yy + 6.0 * p1 * y + 2.0 * p2 * x) * fyz  # fy d yd / dy / z
+    a = (rad + g * xx + p1x2 * y + 6.0 * p2 * x) * fxz  # fx d xd / dx / z
+    b = g * xy + p1x2 * x + p2x2 * y                    # d xd / dy = d yd / dx
+    c = (rad + g * yy + 6.0 * p1 * y + p2x2 * x) * fyz  # fy d yd / dy / z
     bx, by = b * fxz, b * fyz
     J = np.empty((len(P), 2, 3))
     J[:, 0, 0] = a
