@@ -322,14 +322,16 @@ def edge_measures_many(image: np.ndarray, corners_px: list[np.ndarray], cells_px
     t /= np.maximum(np.linalg.norm(t, axis=2, keepdims=True), 1e-9)
     n = np.stack([-t[..., 1], t[..., 0]], axis=2)
     n *= np.where(np.sum((centre[:, None, :] - C) * n, axis=2) > 0, -1.0, 1.0)[..., None]
-    o = np.where(inside, steps[None, :], 0.0)  # sampled anyway; masked out below
-    pts = (base[:, :, :, None, :]
-           + o[:, None, None, :, None] * n[:, :, None, None, :]).reshape(-1, 2)
-    n_blur = len(pts)
+    o = np.where(inside, steps[None, :], 0.0)[:, None, None, :]  # sampled anyway; masked below
+    # x and y of the points apart (the same sums as one k x 4 x 12 x n_off x 2 array)
+    px = (base[:, :, :, None, 0] + o * n[:, :, None, None, 0]).ravel()
+    py = (base[:, :, :, None, 1] + o * n[:, :, None, None, 1]).ravel()
+    n_blur = len(px)
     if contrast:
-        pts = np.concatenate([pts, _border_points_many(C, cells_px).reshape(-1, 2)])
-    v = _sample(image, pts[:, 0].astype(np.float32).reshape(1, -1),
-                pts[:, 1].astype(np.float32).reshape(1, -1)).ravel()
+        bp = _border_points_many(C, cells_px)
+        px, py = np.concatenate([px, bp[..., 0].ravel()]), np.concatenate([py, bp[..., 1].ravel()])
+    v = _sample(image, px.astype(np.float32).reshape(1, -1),
+                py.astype(np.float32).reshape(1, -1)).ravel()
     contrasts: list[float] = []
     if contrast:
         vb = v[n_blur:].reshape(k, 2, -1)

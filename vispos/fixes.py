@@ -884,7 +884,8 @@ _DIAG6 = np.diag_indices(6)
 def _rotation_from_vector(w: np.ndarray) -> np.ndarray:
     """Rotation matrix of a rotation vector (Rodrigues' formula), radians."""
     th = math.sqrt(float(w @ w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    w0, w1, w2 = w.tolist()  # Python floats: the 3x3 is built without numpy scalars
+    K = np.array([[0.0, -w2, w1], [w2, 0.0, -w0], [-w1, w0, 0.0]])
     if th < 1e-12:
         return _EYE3 + K
     return _EYE3 + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / (th * th)) * (K @ K)
