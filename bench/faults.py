@@ -15,7 +15,7 @@ aided | unaided side by side:
     >50cm    ok outputs more than 50 cm off (horizontal), and (in brackets) how many of
              those lay outside their own 99.9 % ellipse (chi2 2 dof 13.82; must be 0)
     avail    share of frames with a mapped marker in view that have an ok output
-             (>= 0.90 except on the stall and teleport scenes)
+             (>= 0.90 except on the stall scene)
     recov    teleport: first frame seeing two markers -> first ok output with a new
              reset_counter (s; target <= 1)
     NEESf    mean horizontal NEES of ok outputs (2 = consistent; target [1, 4])

@@ -204,7 +204,10 @@ filter:
   # noises are scaled up until it does not; never below the values above.
   adaptive_noise: true             # default true
   adaptive_noise_max: 30.0         # default 30; largest scale of the process noise
-  coast_after_s: 0.5               # default 0.5; no accepted fix for this long -> status "coasting"
+  coast_after_s: 0.5               # default 0.5; no accepted fix for this long -> status "coasting";
+                                   # after twice this long the track restarts (reset_counter + 1): from
+                                   # the first multi fix that passes the start-up checks when no fix at
+                                   # all came meanwhile (a stall), else from the first fused fixes
   lost_after_s: 3.0                # default 3.0; no accepted fix for this long -> "lost": output stops
 
 outputs:

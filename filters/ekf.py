@@ -122,6 +122,7 @@ class NavFilter:
         self.t_s: float | None = None
         self.n_inits = 0
         self.t_last_accept: float | None = None
+        self.t_last_fixes: float | None = None  # newest frame time with a usable fix (fused or not)
         self.accepted_since_init = 0
         self.t_first_fix: float | None = None
         self.last_attitude: AttitudeSample | None = None
@@ -220,13 +221,13 @@ class NavFilter:
         return (self._ekf.x.copy(), self._ekf.P.copy(), self.t_s, self.initialised, self.n_inits,
                 self.t_last_accept, self.accepted_since_init, self.t_first_fix,
                 self.last_attitude, list(self._lockout), self.attitude_rejected, self.q_scale,
-                self._nis_ewma, self._gyro_prev, self._q_yaw_gyro)
+                self._nis_ewma, self._gyro_prev, self._q_yaw_gyro, self.t_last_fixes)
 
     def _restore(self, snap) -> None:
         (x, P, self.t_s, self.initialised, self.n_inits, self.t_last_accept,
          self.accepted_since_init, self.t_first_fix, self.last_attitude, lockout,
          self.attitude_rejected, self.q_scale, self._nis_ewma, self._gyro_prev,
-         self._q_yaw_gyro) = snap
+         self._q_yaw_gyro, self.t_last_fixes) = snap
         self._ekf.x, self._ekf.P = x.copy(), P.copy()
         self._lockout = list(lockout)
 
@@ -302,6 +303,9 @@ class NavFilter:
                     gates.append(self._record(f, False, None, None, "lost: filter reset"))
                 self._reset()
                 return gates, est
+            self._restart_if_stale(t_s, [fixes[i] for i in order])
+        if fixes:
+            self.t_last_fixes = t_s if self.t_last_fixes is None else max(self.t_last_fixes, t_s)
 
         if not self.initialised:
             init_fix = self._choose_init(t_s, [fixes[i] for i in order])
@@ -398,6 +402,30 @@ class NavFilter:
     def _gate_probability(self, method: str) -> float:
         by = self.cfg.gate_probability_by_method
         return by.get("mono" if method.startswith("mono") else method, self.cfg.gate_probability)
+
+    def _restart_if_stale(self, t_s: float, fixes: list[Fix]) -> None:
+        """After more than ``2 x coast_after_s`` without any fix, accepted or not (a stall, a
+        long occlusion), the coasted state is stale: the vessel may be anywhere its motion allows,
+        or somewhere else entirely (a teleport). When the frame has a fix fit to start a
+        track (:meth:`_init_candidate`: a multi fix precise enough, its attitude resolved,
+        agreeing with the frame's stereo fixes: the start-up defences), the track restarts
+        from it, as at start-up (reset_counter + 1, status ``init`` until confirmed), rather
+        than gating the new fixes against the stale prediction, which can take in one
+        loosely gated fix and then lock out the rest (teleport recovery 0.6 -> 0.4 s at
+        5 fps). Without such a fix the coasted state is kept and the first fused fixes
+        restart the track (the "re-acquired" path of :meth:`process_frame`)."""
+        stale = 2.0 * self.cfg.coast_after_s
+        if (self.t_last_accept is None or t_s - self.t_last_accept <= stale
+                or self.t_last_fixes is None or t_s - self.t_last_fixes <= stale):
+            return  # fixes kept coming and were gated away: the lock-out detector's case
+        cand = self._init_candidate(fixes)
+        if cand is None:
+            return
+        gap = t_s - self.t_last_accept
+        self._initialise(t_s, cand)
+        self._lockout = []
+        self.events.append(f"t={t_s:.2f} s: re-acquired after {gap:.2f} s without an accepted fix: "
+                           f"re-initialised from the multi fix (reset_counter {self.reset_counter})")
 
     def _check_lockout(self, t_s: float, fixes: list[Fix], gates: list[GateRecord]) -> None:
         """Re-initialise when every fix is gated away frame after frame while the fixes

@@ -7,8 +7,9 @@ alone. Acceptance (aided: the simulated autopilot's attitude is given to the fil
 
 * no ``ok`` output more than 50 cm off outside its own 99.9 % ellipse (chi2 2 dof 13.82);
 * availability >= 0.90 (share of frames with a mapped marker in view that have an ``ok``
-  output), except on the stall and teleport scenes; the teleport recovers within 1 s of the
-  first frame that sees two markers, with a new reset_counter;
+  output), except on the stall scene (floors for two short scenes: AVAILABILITY_FLOOR); the
+  teleport recovers within 1 s of the first frame that sees two markers, with a new
+  reset_counter;
 * every raw fix either updated the filter or has a gate record with a reason;
 * mean horizontal NEES of ok outputs and of fused raw fixes within [0.5, 2] x 2.
 """
@@ -504,7 +505,10 @@ def test_no_unexplained_output_more_than_50cm_off(name):
 # is refused (it disagrees with the frame's stereo fixes) and the next two frames are blurred
 # past detection, so confirmation takes 2 of its 25 frames longer. The full-length scene
 # (bench/faults.py) has 0.967 aided, 0.950 unaided.
-AVAILABILITY_FLOOR = {"fault_blur": 0.80}
+# The short teleport scene has 25 frames in view: 2 at start-up and 2 after the jump are the
+# track's confirmation (status init); 0.800 before a stale prior restarted the track from the
+# first multi fix after the stall. The full scene has 0.900.
+AVAILABILITY_FLOOR = {"fault_blur": 0.80, "fault_teleport": 0.84}
 
 
 @pytest.mark.parametrize("name", [n for n in FAULT_SCENES if n not in AVAILABILITY_EXEMPT])

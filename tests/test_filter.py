@@ -542,3 +542,21 @@ def test_steady_gyro_keeps_the_heading_covariance_smaller_than_a_shaking_one():
 
     steady, shaking = heading_sd_deg(0.0), heading_sd_deg(0.02)
     assert steady < 0.85 * shaking, (steady, shaking)
+
+
+def test_stale_prior_restarts_from_the_first_multi_fix_after_a_stall():
+    """A 2 s stall (no frames) during which the vessel moved 6 m: the coasted state is stale,
+    so the first frame's multi fix (fit to start a track) restarts it at once, as at
+    start-up: no fix is gated against the stale prediction, reset_counter + 1, status init
+    for INIT_MIN_FIXES capture times, then ok at the new place. Before, one loosely gated fix
+    was taken in and the lock-out detector needed three more frames."""
+    rng = np.random.default_rng(12)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng)])
+    jump = np.array([-3.0, 5.0, 0.0])
+    res = run(f, [5.0, 5.2, 5.4], lambda t: [multi_fix(t, rng, offset=jump)])
+    assert [g[0].accepted for _, g, _ in res] == [True, True, True]
+    assert [e.status for _, _, e in res] == ["init", "init", "ok"]
+    assert all(e.reset_counter == 1 for _, _, e in res)
+    assert np.linalg.norm(res[-1][2].p_ned_m - truth(5.4)[0] - jump) < 0.2
+    assert any("re-initialised from the multi fix (reset_counter 1)" in e for e in f.events)

@@ -69,9 +69,8 @@ FAULT_SCENES = (
     "fault_timestamps", "fault_occlusion", "fault_glare", "fault_blur", "fault_hard_turn",
     "fault_teleport", "fault_unknown_heading",
 )
-# scenes exempt from the availability target (the issue: "except the stall itself"; a
-# teleport is judged by its recovery time instead)
-AVAILABILITY_EXEMPT = ("fault_stall", "fault_teleport")
+# scenes exempt from the availability target (the issue: "except the stall itself")
+AVAILABILITY_EXEMPT = ("fault_stall",)
 
 
 def available_scenes() -> list[str]:
