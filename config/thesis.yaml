@@ -73,6 +73,20 @@ aruco:
   blur_onset_min_px: 2.5           # default 2.5 (px); the onset is never below this: the optics' own
                                    # symmetric ramp (1-2 px) fills a small marker's window harmlessly
   blur_scale: 1.0                  # default 1.0 (px of sigma per px of ramp beyond the onset; 0 = off)
+  # Correlation of a marker's four corners: each corner is where two fitted sides meet, so
+  # corners on one side move together along its normal. corner_end_correlation is the
+  # correlation of the two ends of one fitted side (-0.5: a least-squares line through points
+  # spread along the whole side); then the marker's common shift and its scale, which the
+  # position and range of a fix rest on, have half the variance independent corners would
+  # give, and its rotation 1.5x. Measured on our renderer's corners: shift 0.68-0.75, scale
+  # 0.71, rotation 1.21 sigma (-0.5 predicts 0.71, 0.71, 1.22). 0 = independent corners. The
+  # learned detector's floor and the blur term are independent per corner.
+  corner_end_correlation: -0.5     # default -0.5 (-0.9 .. 0.9)
+  # One observation's edge scatter w is a noisy estimate of the image noise (it varied 5x from
+  # frame to frame on the independent JPEG sample); a w far below the running mean of its
+  # camera and marker would claim a precision the corners do not have. w^2 is kept at or above
+  # half that running mean (of w^2, this weight on the newest frame; 1 = off).
+  edge_noise_smoothing: 0.3        # default 0.3
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)
 
@@ -176,7 +190,14 @@ filter:
   gyro_bias_sigma_radps: 0.005     # default 0.005 (~0.3 deg/s); 1-sigma bias of the autopilot's yaw rate at a
                                    # start: its rates are already corrected by the autopilot's own EKF
                                    # (raw MEMS turn-on bias is ~1 deg/s; use 0.0175 for an uncorrected gyro)
-  attitude_tilt_sigma_rad: 0.006   # default 0.006; autopilot roll/pitch 1-sigma
+  attitude_tilt_sigma_rad: 0.006   # default 0.006; autopilot roll/pitch 1-sigma: the starting guess when
+                                   # adaptive_attitude_noise is on
+  adaptive_attitude_noise: true    # default true; learn the autopilot's real roll/pitch accuracy from the
+                                   # multi fixes' roll (vision resolves roll well, pitch poorly): the
+                                   # variance above is scaled by 0.1..25 until the autopilot-vs-vision
+                                   # roll differences fit it. Along the line of sight the position rests
+                                   # on the pitch (height of the markers above the body origin x pitch
+                                   # error), so a guess 1.7x too loose made the aided NEES 0.6-0.8
   use_attitude: true               # default true; fuse autopilot roll/pitch and yaw rate when present
   use_compass_yaw: false           # default false; the compass yaw near steel quays can be off by degrees
   compass_sigma_rad: 0.1           # default 0.1; its 1-sigma when use_compass_yaw is true

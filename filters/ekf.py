@@ -76,6 +76,15 @@ INIT_MIN_FIXES = 3  # fused capture times after (re)initialisation before status
 MULTI_DECIDE_D2 = 9.0  # attitude decides an ambiguous multi fix when it favours one by this much
 ADAPT_ALPHA = 0.1  # weight of the newest frame in the running NIS for adaptive noise
 ATTITUDE_FRESH_S = 0.5  # an autopilot sample younger than this counts as "aided"
+# adaptive autopilot tilt noise: the stochastic approximation on the multi fixes' roll NIS
+# takes its n-th step with gain max(ATT_ADAPT_GAIN, 1 / (ATT_ADAPT_N0 + n)) (a running mean at
+# first, then tracking), each step a factor of at most ATT_ADAPT_STEP_MAX; the variance scale
+# stays within [ATT_SCALE_MIN, ATT_SCALE_MAX]
+ATT_ADAPT_GAIN = 0.03
+ATTITUDE_ADAPT_MAX_DT_S = 0.1  # the autopilot sample compared with a multi fix is at most this old
+ATT_ADAPT_N0 = 2
+ATT_ADAPT_STEP_MAX = 1.25
+ATT_SCALE_MIN, ATT_SCALE_MAX = 0.1, 25.0
 TIME_EPS_S = 1e-9  # times closer than this are the same instant (float rounding of sums)
 
 
@@ -135,6 +144,13 @@ class NavFilter:
         # follows the running NIS per degree of freedom of the fused fixes
         self.q_scale = 1.0
         self._nis_ewma = 1.0
+        # adaptive autopilot tilt noise: the variance of attitude_tilt_sigma_rad is scaled by
+        # att_scale, which follows the roll NIS of the multi fixes against the prediction
+        self.att_scale = 1.0
+        self._att_steps = 0
+        # horizontal centroid (NED, m) of the markers of the newest fused frame: the centre of
+        # the arc a heading error swings the position along (see _estimate)
+        self._anchor: np.ndarray | None = None
         # aided: the autopilot's previous Euler yaw rate (t_s, rad/s) and the yaw-acceleration
         # noise its change implies (rad/s^2), used for the prediction to the next input
         self._gyro_prev: tuple[float, float] | None = None
@@ -221,13 +237,15 @@ class NavFilter:
         return (self._ekf.x.copy(), self._ekf.P.copy(), self.t_s, self.initialised, self.n_inits,
                 self.t_last_accept, self.accepted_since_init, self.t_first_fix,
                 self.last_attitude, list(self._lockout), self.attitude_rejected, self.q_scale,
-                self._nis_ewma, self._gyro_prev, self._q_yaw_gyro, self.t_last_fixes)
+                self._nis_ewma, self._gyro_prev, self._q_yaw_gyro, self.t_last_fixes, self.att_scale,
+                self._att_steps, self._anchor)
 
     def _restore(self, snap) -> None:
         (x, P, self.t_s, self.initialised, self.n_inits, self.t_last_accept,
          self.accepted_since_init, self.t_first_fix, self.last_attitude, lockout,
          self.attitude_rejected, self.q_scale, self._nis_ewma, self._gyro_prev,
-         self._q_yaw_gyro, self.t_last_fixes) = snap
+         self._q_yaw_gyro, self.t_last_fixes, self.att_scale,
+         self._att_steps, self._anchor) = snap
         self._ekf.x, self._ekf.P = x.copy(), P.copy()
         self._lockout = list(lockout)
 
@@ -244,7 +262,7 @@ class NavFilter:
             return
         self._predict(a.t_s)
         thr = self.cfg.gate_probability
-        s2 = self.cfg.attitude_tilt_sigma_rad ** 2
+        s2 = self.cfg.attitude_tilt_sigma_rad ** 2 * self.att_scale
         self._update_linear(np.array([a.roll_rad, a.pitch_rad]), [ROLL, PITCH],
                             np.diag([s2, s2]), thr)
         H = np.zeros((1, DIM))
@@ -344,6 +362,8 @@ class NavFilter:
                 z, H, h, R = self._fix_model(f, lin0)
                 y = _residual(z, h, f.method)
                 p_gate = self._gate_probability(f.method)
+                if f.method == "multi":
+                    self._adapt_attitude_noise(f, y, H @ P0 @ H.T + R, p_gate)
                 if cov & used:
                     gates.append(self._record(
                         f, False, nis(y, H @ P0 @ H.T + R), chi2_threshold(len(z), p_gate),
@@ -368,6 +388,7 @@ class NavFilter:
                                        f"accepted fix (reset_counter {self.reset_counter})")
                 self._adapt_noise(batch)
                 self._batch_update([f for f, _ in batch], lin0=lin0)
+                self._anchor = self._marker_centroid([f for f, _ in batch])
                 self.t_last_accept = t_g
                 self.accepted_since_init += 1  # fused capture times, not fixes
                 for f, g in batch:
@@ -398,6 +419,43 @@ class NavFilter:
         e = self._nis_ewma
         step = np.sqrt(e) if e > 1.0 else (np.sqrt(e / 0.5) if e < 0.5 else 1.0)
         self.q_scale = float(np.clip(self.q_scale * step, 1.0, self.cfg.adaptive_noise_max))
+
+    def _adapt_attitude_noise(self, f: Fix, y: np.ndarray, S: np.ndarray, p_gate: float) -> None:
+        """Covariance matching of the autopilot's roll/pitch noise against the vision roll.
+
+        Along the line of sight the body origin's position rests on the pitch (it swings
+        fore and aft by its height below the markers times the pitch error), and pitch is
+        what vision resolves worst (confounded with heave when the markers stand in a row);
+        while aided it comes from the autopilot, whose real accuracy ``attitude_tilt_sigma_rad``
+        only guesses (white noise, a slowly varying error, a mounting misalignment).
+        Roll is what vision resolves best (markers side by side): the difference between a
+        multi fix's roll and the autopilot's (its newest sample, carried to the fix time
+        with its roll rate) has the variance ``attitude_tilt_sigma_rad^2 att_scale`` plus
+        the fix's own roll variance, so its NIS should average 1. The variance scale
+        ``att_scale`` of both roll and pitch noise follows it by stochastic approximation
+        (each step a factor 1 + gain (NIS - 1), at most ``ATT_ADAPT_STEP_MAX``; the gain
+        falls from 1 / ``ATT_ADAPT_N0`` to ``ATT_ADAPT_GAIN``), within [``ATT_SCALE_MIN``,
+        ``ATT_SCALE_MAX``]. Only fixes that pass their gate against the prediction (``y``,
+        ``S``) count (a wrong pose must not teach it), and only while aided."""
+        a = self.last_attitude
+        if not self.cfg.adaptive_attitude_noise or not self._aided() or f.rpy_rad is None:
+            return
+        dt = f.t_s - a.t_s
+        if abs(dt) > ATTITUDE_ADAPT_MAX_DT_S or nis(y, S) > chi2_threshold(len(y), p_gate):
+            return
+        d = float(wrap_angle(f.rpy_rad[0] - (a.roll_rad + a.rollspeed_radps * dt)))
+        var = self.cfg.attitude_tilt_sigma_rad ** 2 * self.att_scale + float(f.cov_pose[3, 3])
+        r = d * d / var
+        gain = max(ATT_ADAPT_GAIN, 1.0 / (ATT_ADAPT_N0 + self._att_steps))
+        self._att_steps += 1
+        step = min(1.0 + gain * (r - 1.0), ATT_ADAPT_STEP_MAX)
+        self.att_scale = float(np.clip(self.att_scale * step, ATT_SCALE_MIN, ATT_SCALE_MAX))
+
+    def _aided(self) -> bool:
+        """The autopilot's attitude is being fused (a sample younger than ATTITUDE_FRESH_S)."""
+        a = self.last_attitude
+        return (self.cfg.use_attitude and a is not None and self.t_s is not None
+                and self.t_s - a.t_s < ATTITUDE_FRESH_S)
 
     def _gate_probability(self, method: str) -> float:
         by = self.cfg.gate_probability_by_method
@@ -776,8 +834,37 @@ class NavFilter:
         st = self._status(t_s)
         return self._estimate(t_s, st) if st == "lost" else None
 
+    def _marker_centroid(self, fixes: list[Fix]) -> np.ndarray | None:
+        ids = set()
+        for f in fixes:
+            ids |= set(f.marker_id) if isinstance(f.marker_id, tuple) else {f.marker_id}
+        pts = [self.markers[i][:2] for i in ids if i in self.markers]
+        return np.mean(pts, axis=0) if pts else None
+
+    def _arc_covariance(self, x: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """2x2 horizontal covariance (m^2) of the position's second-order heading term.
+
+        The markers fix the body's range and bearing to them, so a heading error d swings
+        the position along a circle about them, radius r; the linear covariance is its
+        tangent, and the true position lies r (1 - cos d) ~ r d^2 / 2 inside it, towards the
+        markers: for Gaussian d of variance s2, a mean r s2 / 2 and a variance r^2 s2^2 / 2,
+        reported as 3/4 r^2 s2^2 along the radius (mean squared, the estimate is not moved).
+        Negligible while the heading is held (0.1 mm at 5 m and 0.3 deg); with one marker
+        and no gyro the heading can wander by 10 degrees, and the tangent then put the
+        truth 7 cm outside a 1 cm wide ellipse (unaided decoy scene: NEES 31)."""
+        if self._anchor is None:
+            return np.zeros((2, 2))
+        d = self._anchor - x[[N, E]]
+        r2 = float(d @ d)
+        if r2 < 1e-12:
+            return np.zeros((2, 2))
+        u = d / np.sqrt(r2)
+        return 0.75 * r2 * float(P[YAW, YAW]) ** 2 * np.outer(u, u)
+
     def _estimate(self, t_s: float, status: str) -> NavEstimate:
         x, P = self._ekf.x, self._ekf.P
+        P = P.copy()
+        P[:2, :2] += self._arc_covariance(x, P)
         cov_pose = P[np.ix_(POSE_IDX, POSE_IDX)].copy()
         return NavEstimate(t_s=t_s, p_ned_m=x[[N, E, D]].copy(), v_ned_mps=x[[VN, VE, VD]].copy(),
                            roll_rad=float(x[ROLL]), pitch_rad=float(x[PITCH]), yaw_rad=float(x[YAW]),

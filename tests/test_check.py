@@ -219,5 +219,9 @@ def test_gather_applies_the_configs_consistency_checks(sample_quay):
         assert per_marker
         return [f.extra.get("check_failed", "") for f in per_marker]
 
-    assert all(r.startswith("precision") for r in failed(max_range_sigma_m=1e-6))
+    reasons = failed(max_range_sigma_m=1e-6)
+    # every fix is kept out; those another check fails first (a mono pair that disagrees) aside,
+    # by the precision check
+    assert all(reasons) and any(r.startswith("precision") for r in reasons)
+    assert all(r.startswith("precision") for r in reasons if not r.startswith("agree"))
     assert not any(failed(enabled=False))

@@ -535,20 +535,14 @@ def test_every_raw_fix_updated_the_filter_or_has_a_gate_record(name):
     assert len(out.gates) == len(out.fixes)
 
 
-# Known gaps (issue 3 stays open on them): on these short scenes the covariance is too
-# conservative, not too tight. Measured mean horizontal NEES (filtered, raw), aided, 2026-12-13:
-# stall 0.41/0.93 (the covariance after the 2 s gap), occlusion 0.39/1.29 (one marker: the
-# heading sigma grows with the gyro bias prior), hard turn 0.65/0.99 (since the aided
-# yaw noise follows the gyro, the estimate is closer than its covariance), unknown heading
-# 0.64/0.65, decoy 0.65/1.33 (with ROI tracking, the default: 0.96/1.44 without). Their lower bound is a floor that still catches a collapse; everywhere the upper
-# bound (never overconfident) is the issue's.
-# Glare (1.09/1.13) meets the common floor since the corner noise's non-white part falls
-# with the border contrast to the power 1.5 (0.18/0.15 with no contrast term, 0.59/0.61 with
-# the power 1).
-NEES_FLOOR = {"fault_stall": 0.3, "fault_occlusion": 0.3,
-              "fault_hard_turn": 0.5, "fault_unknown_heading": 0.5, "fault_decoy": 0.5}
-# ~23 strongly correlated outputs per short scene: a mean of 0.8 is within sampling error of 1
-NEES_LOW = 0.8
+# Mean horizontal NEES (filtered, raw), aided, on these short scenes (2026-12-14): 0.94-2.48
+# filtered, 0.98-3.67 raw; the lowest are decoy 0.94 / 2.65 and blur 0.98 / 0.98. Before the
+# corners' correlation, the learned autopilot tilt noise, the smoothed edge noise and the
+# heading-arc term they were 0.39-1.23 / 0.65-1.83 (stall 0.41, occlusion 0.39 needed floors
+# of 0.3). ~23 strongly correlated outputs per short scene: the floor 0.9 is the issue's 1
+# within sampling error; the upper bound 4 (never overconfident) is the issue's.
+NEES_FLOOR: dict[str, float] = {}
+NEES_LOW = 0.9
 
 
 @pytest.mark.parametrize("name", FAULT_SCENES)

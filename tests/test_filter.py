@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vispos.config import FilterConfig
-from vispos.filters.ekf import PITCH, D, NavFilter
+from vispos.filters.ekf import PITCH, YAW, D, NavFilter
 from vispos.filters.gating import chi2_threshold, gate
 from vispos.geometry import ned_from_body_rpy
 from vispos.records import AttitudeSample, Fix
@@ -560,3 +560,52 @@ def test_stale_prior_restarts_from_the_first_multi_fix_after_a_stall():
     assert all(e.reset_counter == 1 for _, _, e in res)
     assert np.linalg.norm(res[-1][2].p_ned_m - truth(5.4)[0] - jump) < 0.2
     assert any("re-initialised from the multi fix (reset_counter 1)" in e for e in f.events)
+
+
+def _tilt_scale_after(ahrs_sigma_rad, adaptive=True, seconds=30.0):
+    """att_scale after `seconds` of 20 Hz autopilot roll/pitch with white noise
+    `ahrs_sigma_rad` and 5 Hz multi fixes whose roll is good to 0.03 deg (the config says
+    the autopilot is good to 0.006 rad)."""
+    rng = np.random.default_rng(21)
+    f = NavFilter(MARKERS, FilterConfig(adaptive_attitude_noise=adaptive))
+    for t in np.arange(0.0, seconds, 0.2):
+        for k in (3, 2, 1):
+            ta = round(t - 0.05 * k, 9)
+            if ta <= 0:
+                continue
+            _, rpy = truth(ta)
+            f.process_attitude(AttitudeSample(ta, rpy[0] + rng.normal(0, ahrs_sigma_rad),
+                                              rpy[1] + rng.normal(0, ahrs_sigma_rad), 0.05, 0.0, 0.0, 0.0))
+        f.process_frame(t, [multi_fix(t, rng, sigma_pos=0.01, sigma_ang=0.0005)])
+    return f.att_scale
+
+
+def test_autopilot_tilt_noise_is_learned_from_the_vision_roll():
+    """The autopilot's roll/pitch noise variance follows what the multi fixes' roll shows:
+    an autopilot 3x better than configured scales it down, one 2.5x worse scales it up;
+    with filter.adaptive_attitude_noise off it stays as configured."""
+    assert _tilt_scale_after(0.002) < 0.5
+    assert _tilt_scale_after(0.015) > 2.5
+    assert _tilt_scale_after(0.015, adaptive=False) == 1.0
+
+
+def test_reported_covariance_covers_the_heading_arc():
+    """With one marker and a wide heading, the position lies on an arc about the marker, not
+    on the linear covariance's tangent: the reported horizontal covariance adds
+    3/4 r^2 yaw_var^2 along the line to the marker; with a held heading it is negligible."""
+    rng = np.random.default_rng(4)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 2, 0.2), lambda t: [multi_fix(t, rng)])
+    f._ekf.P[YAW, YAW] = np.deg2rad(15.0) ** 2
+    _, est = f.process_frame(2.0, [])
+    x = f._ekf.x
+    d = MARKERS[1][:2] / 2 + MARKERS[2][:2] / 2 - x[:2]
+    u = d / np.linalg.norm(d)
+    added = est.cov_ned_m2[:2, :2] - f._ekf.P[:2, :2]
+    want = 0.75 * (d @ d) * f._ekf.P[YAW, YAW] ** 2
+    assert u @ added @ u == pytest.approx(want, rel=1e-9)
+    assert want > 0.01  # 10 m, 15 deg: a 10 cm term
+    np.testing.assert_allclose(est.cov_pose[:2, :2], est.cov_ned_m2[:2, :2])
+    P = f._ekf.P.copy()
+    P[YAW, YAW] = np.deg2rad(0.3) ** 2
+    assert np.abs(f._arc_covariance(x, P)).max() < 1e-7  # 0.2 mm at 10 m

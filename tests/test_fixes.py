@@ -282,3 +282,111 @@ def test_blur_term_adds_the_ramp_beyond_the_onset_in_quadrature():
         pytest.approx(1.5)
     assert FixSettings(blur_scale=0.0).blur_sigma_px(obs(5.5)) == 0.0
     assert s.blur_sigma_px(obs(float("nan"))) == 0.0
+
+
+def _line_fit_corners(px: np.ndarray, sigma_pt: float, n: int, rng) -> np.ndarray:
+    """Corners as an edge fit makes them: on each side (corner j to j+1) n edge points with
+    white noise sigma_pt along its normal, a least-squares line through them, and each
+    corner where its two fitted sides meet (simulated, independent of vispos.fixes)."""
+    s = np.linspace(0.0, 1.0, n)
+    A = np.stack([np.ones(n), s - 0.5], axis=1)
+    lines = []
+    for j in range(4):
+        a, b = px[j], px[(j + 1) % 4]
+        d = b - a
+        nrm = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+        off = np.linalg.lstsq(A, rng.normal(0.0, sigma_pt, n), rcond=None)[0]
+        # the fitted side: points a + s d + (off0 + off1 (s - 1/2)) nrm
+        lines.append((a + (off[0] - 0.5 * off[1]) * nrm, d + off[1] * nrm))
+    out = np.empty((4, 2))
+    for i in range(4):
+        (p1, d1), (p2, d2) = lines[(i - 1) % 4], lines[i]
+        t = np.linalg.solve(np.stack([d1, -d2], axis=1), p2 - p1)
+        out[i] = p1 + t[0] * d1
+    return out
+
+
+def test_correlated_corner_noise_of_line_fits_is_propagated(rig):
+    """Corners from simulated line fits (20 noisy edge points per side) are correlated: those
+    on one side move together along its normal. With corner_end_correlation -0.5 (a fitted
+    side's two ends) every fix's NEES matches its dimension (measured 3.1-3.2 of 3); treating
+    the corners as independent (0) overstates the position covariance (stereo 1.7, mono 2.0
+    of 3): the translation mode they rest on has half the variance."""
+    n, sigma_pt = 20, 0.4
+    var_s = (n + 1) / (12.0 * (n - 1))
+    sigma_end = sigma_pt * np.sqrt(1.0 / n + 0.25 / (n * var_s))  # 1-sigma of a fitted end
+    p = np.array([-6.0, 0.3, 0.02])
+    rpy = np.array([0.02, -0.015, 0.05])
+    R_nb = ned_from_body_rpy(*rpy)
+    means = {}
+    for c in (-0.5, 0.0):
+        fm = FixMaker(rig, FixSettings(corner_sigma_px=sigma_end, max_reproj_px=5.0,
+                                       corner_end_correlation=c))
+        rng = np.random.default_rng(17)
+        nees = {"stereo": [], "mono": [], "multi": []}
+        for _ in range(150):
+            obs = {"left": [], "right": []}
+            for cam in rig.cameras:
+                for mid, m in rig.markers.items():
+                    px = cam.project_body((m.corners_ned_m - p) @ R_nb)
+                    obs[cam.name].append(MarkerObservation(0.0, cam.name, mid,
+                                                           _line_fit_corners(px, sigma_pt, n, rng)))
+            for f in fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0):
+                if f.method == "multi":
+                    e = np.concatenate([f.p_ned_m - p, wrap_angle(f.rpy_rad - rpy)])[[0, 1, 5]]
+                    nees["multi"].append(e @ np.linalg.solve(f.cov_pose[np.ix_([0, 1, 5], [0, 1, 5])], e))
+                else:
+                    e = f.p_marker_body_m - R_nb.T @ (rig.markers[f.marker_id].center_ned_m - p)
+                    nees["mono" if f.method.startswith("mono") else "stereo"].append(
+                        e @ np.linalg.solve(f.cov_body_m2, e))
+        means[c] = {k: float(np.mean(v)) for k, v in nees.items()}
+    for k in ("stereo", "mono", "multi"):
+        assert 0.75 * 3 < means[-0.5][k] < 1.3 * 3, (k, means)
+    assert means[0.0]["stereo"] < 0.7 * 3 and means[0.0]["mono"] < 0.7 * 3, means
+
+
+def test_corner_structure_modes_and_identity():
+    """The structure of a square's corners: unit variance per coordinate, translation and
+    scale modes 1 + c, rotation 1 - c; c = 0 is the identity."""
+    from vispos.fixes import corner_structure
+
+    sq = np.array([[100.0, 100.0], [140.0, 100.0], [140.0, 140.0], [100.0, 140.0]])
+    np.testing.assert_allclose(corner_structure(sq, 0.0), np.eye(8), atol=1e-12)
+    S = corner_structure(sq, -0.5)
+    q = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) / np.sqrt(2)
+    modes = {"tx": np.tile([1.0, 0.0], 4) / 2, "ty": np.tile([0.0, 1.0], 4) / 2,
+             "scale": q.ravel() / 2, "rot": np.stack([-q[:, 1], q[:, 0]], 1).ravel() / 2}
+    np.testing.assert_allclose(np.diag(S), 1.0, atol=1e-12)
+    for k, want in (("tx", 0.5), ("ty", 0.5), ("scale", 0.5), ("rot", 1.5)):
+        assert modes[k] @ S @ modes[k] == pytest.approx(want), k
+    assert np.linalg.eigvalsh(S).min() > -1e-12
+    batch = corner_structure(np.stack([sq, sq + 5.0]), -0.5)
+    np.testing.assert_allclose(batch[1], S, atol=1e-12)
+
+
+def test_edge_noise_is_kept_from_falling_far_below_its_running_mean(rig):
+    """A (camera, marker)'s edge noise w^2 is held at >= half its running mean (weight 0.3
+    on the newest frame): a fluke of small scatter is lifted, a worse frame keeps its own w,
+    a frame older than the track's newest does not change it, a gap restarts it, a
+    duplicated id keeps its own, and smoothing 1 leaves everything as it came."""
+    fm = FixMaker(rig, FixSettings(edge_noise_smoothing=0.3))
+    c = np.zeros((4, 2))
+
+    def w(t, value, mid=1, cam="left", dup=False):
+        o = MarkerObservation(t, cam, mid, c, edge_noise_px=value, duplicate=dup)
+        return fm.smooth_edge_noise([o])[0].edge_noise_px
+
+    assert w(0.0, 0.02) == pytest.approx(0.02)
+    assert w(0.2, 0.02) == pytest.approx(0.02)
+    mean = 0.7 * 0.02 ** 2 + 0.3 * 0.002 ** 2
+    assert w(0.4, 0.002) == pytest.approx(np.sqrt(0.5 * mean))  # lifted
+    assert w(0.6, 0.05) == pytest.approx(0.05)  # worse: its own
+    before = fm._noise[("left", 1)]
+    assert w(0.5, 0.001) > 0.001 and fm._noise[("left", 1)] == before  # out of order
+    assert w(3.0, 0.001) == pytest.approx(0.001)  # after a gap: a new track
+    assert w(3.2, 0.0001, dup=True) == pytest.approx(0.0001)
+    assert w(3.2, 0.0001, cam="right") == pytest.approx(0.0001)  # another camera's track
+    off = FixMaker(rig, FixSettings(edge_noise_smoothing=1.0))
+    o = MarkerObservation(0.0, "left", 1, c, edge_noise_px=0.02)
+    o2 = MarkerObservation(0.2, "left", 1, c, edge_noise_px=0.001)
+    assert off.smooth_edge_noise([o])[0] is o and off.smooth_edge_noise([o2])[0] is o2

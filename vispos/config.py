@@ -123,6 +123,8 @@ class ArucoConfig(_Model):
     blur_onset_min_px: float = Field(2.5, ge=0.0, le=100.0)
     blur_scale: float = Field(1.0, ge=0.0, le=100.0)
     edge_white_scale: float = Field(1.0, ge=0.0, le=100.0)
+    corner_end_correlation: float = Field(-0.5, ge=-0.9, le=0.9)
+    edge_noise_smoothing: float = Field(0.3, gt=0.0, le=1.0)
     max_reproj_px: float = Field(2.0, gt=0.0)
     min_marker_px: float = Field(12.0, ge=4.0)
 
@@ -194,6 +196,7 @@ class FilterConfig(_Model):
     gyro_bias_noise_radps2: float = Field(1e-4, gt=0.0)
     gyro_bias_sigma_radps: float = Field(0.005, gt=0.0)
     attitude_tilt_sigma_rad: float = Field(0.006, gt=0.0)
+    adaptive_attitude_noise: bool = True
     use_attitude: bool = True
     use_compass_yaw: bool = False
     compass_sigma_rad: float = Field(0.1, gt=0.0)

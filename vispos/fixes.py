@@ -86,6 +86,11 @@ class FixSettings:
     blur_onset: float = 0.75
     blur_onset_min_px: float = 2.5
     blur_scale: float = 1.0
+    # correlation of the two end points of one fitted side (0: independent corners)
+    corner_end_correlation: float = 0.0
+    # weight of the newest frame in the running mean of each (camera, marker)'s squared edge
+    # noise (1: each observation's own)
+    edge_noise_smoothing: float = 1.0
 
     @classmethod
     def from_config(cls, cfg) -> FixSettings:
@@ -98,7 +103,8 @@ class FixSettings:
                    edge_contrast_ref=a.edge_contrast_ref, edge_white_scale=a.edge_white_scale,
                    edge_contrast_power=a.edge_contrast_power,
                    blur_onset=a.blur_onset, blur_onset_min_px=a.blur_onset_min_px,
-                   blur_scale=a.blur_scale)
+                   blur_scale=a.blur_scale, corner_end_correlation=a.corner_end_correlation,
+                   edge_noise_smoothing=a.edge_noise_smoothing)
 
     def sigma_px(self, o: MarkerObservation) -> float:
         """1-sigma corner noise (px) of one observation.
@@ -124,6 +130,19 @@ class FixSettings:
                 sigma = float(np.hypot(sigma, blur))
             return max(self.corner_sigma_min_px, sigma)
         return self.corner_sigma_px
+
+    def corner_correlation(self, obs: list[MarkerObservation]) -> np.ndarray:
+        """k x 8 x 8 correlation of each observation's corner errors (unit corner variance):
+        the edge fit's line structure (:func:`corner_structure`, ``corner_end_correlation``)
+        for the part of its corner sigma the edge fit makes, independent corners for the
+        part it does not (the learned detector's interpolation floor, motion blur)."""
+        S = corner_structure(np.stack([o.corners_px for o in obs]), self.corner_end_correlation)
+        for k, o in enumerate(obs):
+            extra = o.corner_sigma_floor_px ** 2 + self.blur_sigma_px(o) ** 2
+            if extra > 0.0:
+                beta = min(1.0, extra / self.sigma_px(o) ** 2)
+                S[k] = (1.0 - beta) * S[k] + beta * np.eye(8)
+        return S
 
     def blur_sigma_px(self, o: MarkerObservation) -> float:
         """The motion-blur part of the corner sigma (px): ``blur_scale`` times how far the
@@ -151,8 +170,15 @@ class FixStats:
     duplicates_dropped: int = 0  # copies dropped (phantoms, decoys, undecidable)
 
 
+# a (camera, marker)'s running edge noise restarts after this long without it; an
+# observation's squared edge noise is kept at or above this share of the running mean
+EDGE_NOISE_TRACK_GAP_S = 1.0
+EDGE_NOISE_FLOOR = 0.5
+
+
 class FixMaker:
-    """Turns one frame's observations into Fixes (pure maths, keeps counters only)."""
+    """Turns one frame's observations into Fixes (pure maths; keeps counters and each
+    (camera, marker)'s running edge noise, see :meth:`smooth_edge_noise`)."""
 
     def __init__(self, rig: Rig, settings: FixSettings, checks: CheckSettings | None = None):
         self.rig = rig
@@ -163,6 +189,49 @@ class FixMaker:
         self._ippe: dict[int, tuple] = {}
         self._stereo_R: dict[int, np.ndarray] = {}
         self._params = {c.name: projection_params(c.K, c.D) for c in rig.cameras}
+        self._noise: dict[tuple[str, int], tuple[float, float]] = {}  # -> (t_s, mean w^2)
+
+    def smooth_edge_noise(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
+        """The observations with ``edge_noise_px`` kept from falling far below the running
+        mean (in variance) over the frames of the same camera and marker: w^2 becomes
+        max(w^2, ``EDGE_NOISE_FLOOR`` x mean), the mean weighting the newest frame
+        ``edge_noise_smoothing``.
+
+        One observation's edge-point scatter is a noisy estimate of its image noise: on the
+        independent sample renders (JPEG) it varies 5x from frame to frame for one marker
+        (std of log w 0.37, against 0.11 on our renderer), and a sigma proportional to it
+        made the fixes whose scatter happened to be small overconfident: the mean NEES
+        follows E[1 / w^2], 1.15-3.0 x 1 / median(w)^2 there. Only the low side is cut:
+        a frame that is really worse (motion blur, a longer exposure) keeps its own w at
+        once, and one that is really better comes down within a few frames. A track
+        restarts after ``EDGE_NOISE_TRACK_GAP_S`` without it; a frame older than its
+        track's newest (out of order) uses the track without changing it; duplicated ids
+        (a phantom copy) keep their own."""
+        a = self.s.edge_noise_smoothing
+        if a >= 1.0:
+            return obs
+        dup = {o.marker_id for o in obs if o.duplicate}
+        out = []
+        for o in obs:
+            w = o.edge_noise_px
+            if w is None or not math.isfinite(w) or o.marker_id in dup:
+                out.append(o)
+                continue
+            key = (o.camera, o.marker_id)
+            prev = self._noise.get(key)
+            w2 = w * w
+            if prev is not None and 0.0 <= o.t_s - prev[0] <= EDGE_NOISE_TRACK_GAP_S:
+                mean = (1.0 - a) * prev[1] + a * w2
+                self._noise[key] = (o.t_s, mean)
+            elif prev is not None and -EDGE_NOISE_TRACK_GAP_S <= o.t_s - prev[0] < 0.0:
+                mean = (1.0 - a) * prev[1] + a * w2  # out of order: not stored
+            else:
+                mean = w2
+                self._noise[key] = (o.t_s, mean)
+            if w2 < EDGE_NOISE_FLOOR * mean:
+                o = replace(o, edge_noise_px=math.sqrt(EDGE_NOISE_FLOOR * mean))
+            out.append(o)
+        return out
 
     # -- public -----------------------------------------------------------------
     def frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
@@ -175,6 +244,8 @@ class FixMaker:
         with the reason in ``extra["check_failed"]``: they are logged, never fused.
         """
         c = self.checks
+        obs_left = self.smooth_edge_noise(obs_left)
+        obs_right = self.smooth_edge_noise(obs_right)
         dropped: list[Fix] = []  # phantom / decoy copies, logged with their reason
         if self.rig.left is not None:
             obs_left = self._resolve_duplicates(self.rig.left, obs_left, frame_index, dropped)
@@ -480,6 +551,8 @@ class FixMaker:
         _, J = cv2.projectPoints(pnp.obj, rvec, tvec, cam.K, cam.D)
         sigma = self.s.sigma_px(o)
         cov6 = _gn_covariance(J[:, :6], sigma)
+        if cov6 is not None and self.s.corner_end_correlation != 0.0:
+            cov6 = _sandwich(cov6, J[:, :6], self.s.corner_correlation([o])[0], 1.0 / sigma)
         if cov6 is None:
             self.stats.dropped_degenerate += 1
             return None
@@ -555,7 +628,18 @@ class FixMaker:
         reproj = np.sqrt(e2.reshape(-1, 4).sum(axis=1) / 8.0)
         self.stats.dropped_reproj += int((reproj > self.s.max_reproj_px).sum())  # kept, and failed by the reproj check
         centre = X4.mean(axis=1)
-        cov_centre = cov4.sum(axis=1) / 16.0
+        c_end = self.s.corner_end_correlation
+        if c_end != 0.0:
+            # the centre through every corner's pixels, with the corners' correlations in
+            # each image (d centre / d the 8 pixel coordinates of one image is 3 x 8)
+            Jq = Jc_all.reshape(-1, 4, 3, 4)
+            GL = Jq[:, :, :, :2].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
+            GR = Jq[:, :, :, 2:].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
+            SL = self.s.corner_correlation([ol for ol, _ in kept])
+            SR = self.s.corner_correlation([orr for _, orr in kept])
+            cov_centre = (GL @ SL @ GL.transpose(0, 2, 1) + GR @ SR @ GR.transpose(0, 2, 1)) / 16.0
+        else:
+            cov_centre = cov4.sum(axis=1) / 16.0
         R_bc = L.R_body_from_cam
         p_body = centre @ R_bc.T + L.t_body_cam_m
         cov_body = R_bc @ cov_centre @ R_bc.T
@@ -649,6 +733,14 @@ class FixMaker:
         if reproj > self.s.max_reproj_px:
             self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
         cov = _gn_covariance(J, 1.0)
+        if cov is not None and self.s.corner_end_correlation != 0.0:
+            # whitened residuals: each observation's 8 have the unit corner structure
+            sel = [o for name in ("left", "right") for o in obs if o.camera == name]
+            S = np.zeros((len(r), len(r)))
+            blocks = self.s.corner_correlation(sel)
+            for k in range(len(sel)):
+                S[8 * k:8 * k + 8, 8 * k:8 * k + 8] = blocks[k]
+            cov = _sandwich(cov, J, S, 1.0)
         if cov is None:
             self.stats.dropped_degenerate += 1
             return None
@@ -761,6 +853,54 @@ def _project(p_cam: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
     img, _ = cv2.projectPoints(np.ascontiguousarray(p_cam.reshape(-1, 1, 3)), np.zeros(3),
                                np.zeros(3), K, D)
     return img.reshape(-1, 2)
+
+
+def corner_structure(corners_px: np.ndarray, c: float) -> np.ndarray:
+    """Correlation structure of edge-fit corners: 8x8 (u, v per corner, TL TR BR BL) for
+    one marker's 4x2 corners, or k x 8 x 8 for k x 4 x 2, in units of the corner sigma.
+
+    Each corner is where two fitted sides meet, so it moves with the two sides' normal
+    offsets at that end; the two ends of one side have unit variance and correlation
+    ``c`` (a least-squares line through points spread evenly along a whole side: -0.5;
+    the offset and slope errors move the ends together and apart), and different sides
+    are independent. Corners sharing a side are then correlated along its normal: the
+    marker's translation and scale modes have variance 1 + c, its rotation 1 - c, per
+    unit corner variance (``c`` = 0: independent corners, the identity for a square).
+    Measured on our renderer (bench/corners.py): translation 0.68-0.75, scale 0.71,
+    rotation 1.21, other modes 1.11 sigma, which is c = -0.5 (0.71, 0.71, 1.22, 1.12).
+    """
+    C = np.asarray(corners_px, dtype=np.float64)
+    one = C.ndim == 2
+    C = C.reshape(-1, 4, 2)
+    d = C[:, _NEXT_CORNER] - C  # side j runs from corner j to corner j+1
+    n = np.stack([-d[..., 1], d[..., 0]], axis=-1)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    k = len(C)
+    M = np.zeros((k, 8, 8))  # corner coordinates from the 8 end offsets (side j: 2j start, 2j+1 end)
+    for i in range(4):
+        A = np.stack([n[:, (i - 1) % 4], n[:, i]], axis=1)  # rows: the normals of the two sides
+        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+        det = np.where(np.abs(det) < 1e-9, 1e-9, det)
+        inv = np.stack([np.stack([A[:, 1, 1], -A[:, 0, 1]], -1),
+                        np.stack([-A[:, 1, 0], A[:, 0, 0]], -1)], 1) / det[:, None, None]
+        M[:, 2 * i:2 * i + 2, 2 * ((i - 1) % 4) + 1] = inv[:, :, 0]
+        M[:, 2 * i:2 * i + 2, 2 * i] = inv[:, :, 1]
+    D = np.kron(np.eye(4), np.array([[1.0, c], [c, 1.0]]))
+    S = M @ D @ M.transpose(0, 2, 1)
+    return S[0] if one else S
+
+
+_NEXT_CORNER = np.array([1, 2, 3, 0])
+
+
+def _sandwich(cov: np.ndarray, J: np.ndarray, S: np.ndarray, w: float) -> np.ndarray:
+    """Covariance of a least-squares estimate (Jacobian ``J`` of the residuals it was solved
+    on) whose covariance assuming independent residuals was ``cov``, when the residuals
+    divided by ``w`` (1 / their sigma; 1 for whitened ones) have the correlation ``S``:
+    ``w^2 cov J^T S J cov`` (``S`` = identity gives ``cov`` back)."""
+    A = cov @ J.T * w
+    C = A @ S @ A.T
+    return 0.5 * (C + C.T)
 
 
 def _gn_covariance(J: np.ndarray, sigma_px: float) -> np.ndarray | None:
