@@ -75,13 +75,17 @@ aruco:
   blur_scale: 1.0                  # default 1.0 (px of sigma per px of ramp beyond the onset; 0 = off)
   # Correlation of a marker's four corners: each corner is where two fitted sides meet, so
   # corners on one side move together along its normal. corner_end_correlation is the
-  # correlation of the two ends of one fitted side (-0.5: a least-squares line through points
-  # spread along the whole side); then the marker's common shift and its scale, which the
-  # position and range of a fix rest on, have half the variance independent corners would
-  # give, and its rotation 1.5x. Measured on our renderer's corners: shift 0.68-0.75, scale
-  # 0.71, rotation 1.21 sigma (-0.5 predicts 0.71, 0.71, 1.22). 0 = independent corners. The
-  # learned detector's floor and the blur term are independent per corner.
-  corner_end_correlation: -0.5     # default -0.5 (-0.9 .. 0.9)
+  # correlation of the two ends of one fitted side: -0.5 for a least-squares line through
+  # points spread along the whole side with independent noise; then the marker's common
+  # shift and its scale, which the position and range of a fix rest on, have 1 + c = half the
+  # variance independent corners would give, and its rotation 1 - c = 1.5x. Errors common to
+  # a whole side (rendering, optics, JPEG) push c towards 0 and above. Measured against exact
+  # projections: this rig's corners (our renderer): shift 0.68-0.75, scale 0.71, rotation
+  # 1.21 sigma, i.e. -0.5 (set here); the second rig -0.35 on a full scene, about +0.3 at its
+  # lowest noise; the independent sample recording -0.2 .. 0 (its fix NEES per degree of
+  # freedom 1.1-1.2 at -0.3, 1.4-1.6 at -0.5). The default -0.3 hedges for a rig not measured.
+  # 0 = independent corners. The learned detector's floor and the blur term are independent.
+  corner_end_correlation: -0.5     # default -0.3 (-0.9 .. 0.9); -0.5 measured for this rig
   # One observation's edge scatter w is a noisy estimate of the image noise (it varied 5x from
   # frame to frame on the independent JPEG sample); a w far below the running mean of its
   # camera and marker would claim a precision the corners do not have. w^2 is kept at or above

@@ -7,6 +7,8 @@ import sys
 
 import numpy as np
 
+from vispos.config import builtin_config_path
+
 
 def _vispos(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "vispos.cli", *args], capture_output=True,
@@ -29,12 +31,14 @@ def test_simulate_then_run_the_recording(tmp_path):
 
 
 def test_run_in_memory_equals_run_from_the_written_recording(tmp_path):
-    """The simulator as a source and its recording on disk give the same filtered log."""
+    """The simulator as a source and its recording on disk give the same filtered log (with
+    the scenario's config: the recording's rig.json carries the rig, not the processing
+    settings the seed rig's config tunes, e.g. aruco.corner_end_correlation)."""
     rec = tmp_path / "rec"
     assert _vispos("simulate", "--scenario", "short", str(rec), "--quiet").returncode == 0
     a, b = tmp_path / "a", tmp_path / "b"
     ra = _vispos("run", "--scenario", "short", "--out", str(a), "--no-mavlink", "--quiet")
-    rb = _vispos("run", "--recording", str(rec), "--config", str(rec / "rig.json"),
+    rb = _vispos("run", "--recording", str(rec), "--config", str(builtin_config_path("thesis")),
                  "--out", str(b), "--no-mavlink", "--quiet")
     assert ra.returncode == 0 and rb.returncode == 0, (ra.stderr, rb.stderr)
     assert (a / "filtered.jsonl").read_bytes() == (b / "filtered.jsonl").read_bytes()

@@ -123,7 +123,7 @@ class ArucoConfig(_Model):
     blur_onset_min_px: float = Field(2.5, ge=0.0, le=100.0)
     blur_scale: float = Field(1.0, ge=0.0, le=100.0)
     edge_white_scale: float = Field(1.0, ge=0.0, le=100.0)
-    corner_end_correlation: float = Field(-0.5, ge=-0.9, le=0.9)
+    corner_end_correlation: float = Field(-0.3, ge=-0.9, le=0.9)
     edge_noise_smoothing: float = Field(0.3, gt=0.0, le=1.0)
     max_reproj_px: float = Field(2.0, gt=0.0)
     min_marker_px: float = Field(12.0, ge=4.0)
