@@ -1,7 +1,8 @@
 """Learned detector: cost per 1280x1024 frame and detection range gain over plain ArUco.
 
     python bench/learned.py [--frames N] [--model FILE] [--seed S] [--repeats R]
-        [--max-range-sigma M] [--sigma-scale K] [--sigma-floor PX] [--sweep [M,M,...]]
+        [--max-range-sigma M] [--sigma-scale K] [--sigma-floor PX] [--corner-end-correlation C]
+        [--sweep [M,M,...]]
 
 Renders (this process, one core) far approaches of the seed rig's camera to a quay
 wall with four markers (0.15, 0.2628, 0.2628, 0.40 m), from 20 m to 4 m, under
@@ -172,6 +173,8 @@ def main() -> None:
                     help="learned_detector.sigma_scale (default: the config's)")
     ap.add_argument("--sigma-floor", type=float, default=None, metavar="PX",
                     help="learned_detector.sigma_floor_px (default: the config's)")
+    ap.add_argument("--corner-end-correlation", type=float, default=None, metavar="C",
+                    help="aruco.corner_end_correlation (default: the seed rig config's)")
     ap.add_argument("--sweep", nargs="?", const=",".join(f"{v:g}" for v in SWEEP_M),
                     metavar="M,M,...",
                     help="also print false fixes and the goal cells against the precision "
@@ -185,6 +188,9 @@ def main() -> None:
     from vispos.learned import LearnedDetector, network_input
 
     cfg = bench_rig()
+    if args.corner_end_correlation is not None:
+        cfg = cfg.model_copy(update={"aruco": cfg.aruco.model_copy(
+            update={"corner_end_correlation": args.corner_end_correlation})})
     rig = Rig.from_config(cfg)
     det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(),
                          intrinsics={c.name: (c.K, c.D) for c in rig.cameras})

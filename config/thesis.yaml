@@ -85,6 +85,9 @@ aruco:
   # lowest noise; the independent sample recording -0.2 .. 0 (its fix NEES per degree of
   # freedom 1.1-1.2 at -0.3, 1.4-1.6 at -0.5). The default -0.3 hedges for a rig not measured.
   # 0 = independent corners. The learned detector's floor and the blur term are independent.
+  # On small markers errors common to a side take over: the correlation fades from full at
+  # 40 px sides to none at 20 px (plain ArUco mono range at 6-12 m, 16-32 px: rms(error /
+  # own sigma) 1.25-1.34 with -0.5 everywhere, 1.04-1.14 independent).
   corner_end_correlation: -0.5     # default -0.3 (-0.9 .. 0.9); -0.5 measured for this rig
   # One observation's edge scatter w is a noisy estimate of the image noise (it varied 5x from
   # frame to frame on the independent JPEG sample); a w far below the running mean of its

@@ -56,13 +56,14 @@ def test_help_lists_the_commands():
         assert opt in r.stdout
 
 
-def test_run_prints_what_was_kept_out_of_the_filter(tmp_path, sample_quay):
+def test_run_prints_what_was_kept_out_of_the_filter(tmp_path):
     """The summary names the fixes the checks and gates kept out, with the counts the
-    filtered log's gate records give."""
+    filtered log's gate records give (the short decoy scene: a wrong-size copy of a mapped
+    id and unmapped ids)."""
     import json
 
     out = tmp_path / "out"
-    r = _vispos("run", "--recording", str(sample_quay), "--out", str(out), "--no-mavlink", "--quiet")
+    r = _vispos("run", "--scenario", "fault_decoy_short", "--out", str(out), "--no-mavlink", "--quiet")
     assert r.returncode == 0, r.stderr
     counts: dict[str, int] = {}
     for line in (out / "filtered.jsonl").read_text().splitlines():
@@ -70,7 +71,7 @@ def test_run_prints_what_was_kept_out_of_the_filter(tmp_path, sample_quay):
         if g and not g["accepted"] and g["reason"].startswith("check"):
             kind = g["reason"].split(":")[0]
             counts[kind] = counts.get(kind, 0) + 1
-    assert counts, "the sample recording has fixes the checks keep out"
+    assert counts, "the decoy scene has fixes the checks keep out"
     summary = next(s for s in r.stdout.splitlines() if s.strip().startswith("fixes kept out:"))
     for kind, n in counts.items():
         assert f"{n} x {kind}" in summary

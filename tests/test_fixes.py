@@ -315,7 +315,7 @@ def test_correlated_corner_noise_of_line_fits_is_propagated(rig):
     n, sigma_pt = 20, 0.4
     var_s = (n + 1) / (12.0 * (n - 1))
     sigma_end = sigma_pt * np.sqrt(1.0 / n + 0.25 / (n * var_s))  # 1-sigma of a fitted end
-    p = np.array([-6.0, 0.3, 0.02])
+    p = np.array([-4.0, 0.3, 0.02])  # 48 px sides: the full correlation (STRUCTURE_FULL_PX)
     rpy = np.array([0.02, -0.015, 0.05])
     R_nb = ned_from_body_rpy(*rpy)
     means = {}
@@ -362,6 +362,31 @@ def test_corner_structure_modes_and_identity():
     assert np.linalg.eigvalsh(S).min() > -1e-12
     batch = corner_structure(np.stack([sq, sq + 5.0]), -0.5)
     np.testing.assert_allclose(batch[1], S, atol=1e-12)
+    per = corner_structure(np.stack([sq, sq]), np.array([-0.5, 0.0]))  # one c per marker
+    np.testing.assert_allclose(per[0], S, atol=1e-12)
+    np.testing.assert_allclose(per[1], np.eye(8), atol=1e-12)
+
+
+def test_the_corner_correlation_fades_on_small_markers():
+    """Full at >= 40 px sides, none at <= 20 px, linear between; the learned floor's share
+    is independent."""
+    from vispos.fixes import corner_structure
+
+    fs = FixSettings(corner_end_correlation=-0.5)
+
+    def obs(side, floor=0.0):
+        c = np.array([[0.0, 0.0], [side, 0.0], [side, side], [0.0, side]]) + 100.0
+        return MarkerObservation(0.0, "left", 1, c, edge_noise_px=0.02, corner_sigma_floor_px=floor)
+
+    big, mid, small = fs.corner_correlation([obs(50.0), obs(30.0), obs(15.0)])
+    np.testing.assert_allclose(big, corner_structure(obs(50.0).corners_px, -0.5), atol=1e-12)
+    np.testing.assert_allclose(mid, corner_structure(obs(30.0).corners_px, -0.25), atol=1e-12)
+    np.testing.assert_allclose(small, np.eye(8), atol=1e-12)
+    o = obs(50.0, floor=0.1)
+    beta = 0.1 ** 2 / fs.sigma_px(o) ** 2
+    np.testing.assert_allclose(fs.corner_correlation([o])[0],
+                               (1 - beta) * corner_structure(o.corners_px, -0.5) + beta * np.eye(8),
+                               atol=1e-12)
 
 
 def test_edge_noise_is_kept_from_falling_far_below_its_running_mean(rig):

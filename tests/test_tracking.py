@@ -290,3 +290,40 @@ def test_track_helpers_equal_the_numpy_reductions_bit_for_bit():
         v = [rng.normal(0, 300, 2) for _ in range(n)]
         ref = np.median(v, axis=0) if v else np.zeros(2)
         assert np.array_equal(_median_velocity(v), ref)
+
+
+def test_a_forgotten_copy_is_not_followed_and_the_next_image_is_searched_whole():
+    """The tracker followed a copy of id 2 (the real marker hidden); when the pipeline says
+    that copy failed the size or map check, the track is dropped and the next image gets a
+    full-frame search, which finds the real marker where the ROI never looked."""
+    trk = RoiTracker(_detector(), RIG, predict_entries=False, full_search_every_frames=1000)
+    copy_only = _scene([(1, 150, 200, 50), (2, 450, 260, 50)])
+    both = _scene([(1, 150, 200, 50), (2, 450, 260, 50), (2, 560, 400, 50)])
+    trk.detect(copy_only, 0.0, "left")
+    found = trk.detect(both, 0.1, "left")  # ROI search: only the copy it follows
+    assert not trk.last_full_search and [o.corners_px.mean(axis=0)[0] < 500 for o in found
+                                         if o.marker_id == 2] == [True]
+    trk.forget("left", 2)
+    trk.forget("right", 2)  # no track there: nothing happens
+    assert trk.stats.forgotten == 1
+    found = trk.detect(both, 0.2, "left")
+    assert trk.last_full_search
+    assert any(o.marker_id == 2 and o.corners_px.mean(axis=0)[0] > 500 for o in found)
+
+
+def test_pipeline_forgets_copies_that_fail_the_size_or_map_check():
+    from vispos.pipeline import Pipeline
+    from vispos.records import Fix
+
+    pipe = Pipeline(load_config(builtin_config_path("thesis")), None)
+    told = []
+    pipe.finder = type("F", (), {"forget": lambda self, cam, mid: told.append((cam, mid))})()
+
+    def fix(method, mid, why):
+        return Fix(0.0, mid, method, np.zeros(3), np.eye(3), None, None, None, None, 5.0, 0.1,
+                   extra={"check_failed": why} if why else {})
+
+    pipe._forget_wrong_copies([fix("stereo", 2, "size: side 0.18 m"), fix("mono_left", 1, "map: 3 m"),
+                               fix("mono_right", 1, "agree: differs"), fix("mono_left", 4, None),
+                               fix("stereo", 5, "duplicate: a copy")])
+    assert told == [("left", 2), ("right", 2), ("left", 1)]

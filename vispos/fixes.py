@@ -135,8 +135,18 @@ class FixSettings:
         """k x 8 x 8 correlation of each observation's corner errors (unit corner variance):
         the edge fit's line structure (:func:`corner_structure`, ``corner_end_correlation``)
         for the part of its corner sigma the edge fit makes, independent corners for the
-        part it does not (the learned detector's interpolation floor, motion blur)."""
-        S = corner_structure(np.stack([o.corners_px for o in obs]), self.corner_end_correlation)
+        part it does not (the learned detector's interpolation floor, motion blur).
+
+        The structure needs many edge points with independent errors along each side; on
+        a small marker (few points, an edge window and an optical blur that span much of
+        the side) errors common to a side take over: the correlation fades from the full
+        value at ``STRUCTURE_FULL_PX`` mean side length to none at ``STRUCTURE_NONE_PX``.
+        Measured (bench/learned.py, plain ArUco mono range, 16-32 px markers at 6-12 m):
+        rms(error / own sigma) 1.25-1.34 with -0.5 everywhere, 1.04-1.14 independent."""
+        C = np.stack([o.corners_px for o in obs])
+        side = np.linalg.norm(C[:, _NEXT_CORNER] - C, axis=2).mean(axis=1)
+        ramp = np.clip((side - STRUCTURE_NONE_PX) / (STRUCTURE_FULL_PX - STRUCTURE_NONE_PX), 0.0, 1.0)
+        S = corner_structure(C, self.corner_end_correlation * ramp)
         for k, o in enumerate(obs):
             extra = o.corner_sigma_floor_px ** 2 + self.blur_sigma_px(o) ** 2
             if extra > 0.0:
@@ -866,6 +876,7 @@ def corner_structure(corners_px: np.ndarray, c: float) -> np.ndarray:
     are independent. Corners sharing a side are then correlated along its normal: the
     marker's translation and scale modes have variance 1 + c, its rotation 1 - c, per
     unit corner variance (``c`` = 0: independent corners, the identity for a square).
+    ``c``: one value, or one per marker.
     Measured on our renderer (bench/corners.py): translation 0.68-0.75, scale 0.71,
     rotation 1.21, other modes 1.11 sigma, which is c = -0.5 (0.71, 0.71, 1.22, 1.12).
     """
@@ -885,12 +896,21 @@ def corner_structure(corners_px: np.ndarray, c: float) -> np.ndarray:
                         np.stack([-A[:, 1, 0], A[:, 0, 0]], -1)], 1) / det[:, None, None]
         M[:, 2 * i:2 * i + 2, 2 * ((i - 1) % 4) + 1] = inv[:, :, 0]
         M[:, 2 * i:2 * i + 2, 2 * i] = inv[:, :, 1]
-    D = np.kron(np.eye(4), np.array([[1.0, c], [c, 1.0]]))
+    cs = np.broadcast_to(np.asarray(c, dtype=np.float64), (k,))
+    D = np.zeros((k, 8, 8))
+    idx = np.arange(8)
+    D[:, idx, idx] = 1.0
+    D[:, idx[0::2], idx[1::2]] = cs[:, None]
+    D[:, idx[1::2], idx[0::2]] = cs[:, None]
     S = M @ D @ M.transpose(0, 2, 1)
     return S[0] if one else S
 
 
 _NEXT_CORNER = np.array([1, 2, 3, 0])
+# the corners' correlation is full on markers with sides of at least STRUCTURE_FULL_PX and
+# none below STRUCTURE_NONE_PX (FixSettings.corner_correlation)
+STRUCTURE_FULL_PX = 40.0
+STRUCTURE_NONE_PX = 20.0
 
 
 def _sandwich(cov: np.ndarray, J: np.ndarray, S: np.ndarray, w: float) -> np.ndarray:

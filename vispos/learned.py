@@ -428,6 +428,12 @@ class LearnedAssist:
             seen[o.marker_id] = t_s
         return obs
 
+    def forget(self, camera: str, marker_id: int) -> None:
+        """Pass on to the base finder (see :meth:`RoiTracker.forget`)."""
+        forget = getattr(self.base, "forget", None)
+        if forget is not None:
+            forget(camera, marker_id)
+
 
 def load_learned(detector: MarkerDetector, cfg) -> LearnedDetector | None:
     """The configured LearnedDetector, or None (with a warning) when its model cannot be

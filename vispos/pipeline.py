@@ -186,11 +186,27 @@ class Pipeline:
             t_right = frame.t_right_s
             obs_r = self.finder.detect(frame.right, t_right, "right")
         fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
+        self._forget_wrong_copies(fixes)
         unpaired = next((f.extra["unpaired"] for f in fixes if "unpaired" in f.extra), None)
         if unpaired is not None and not self._skewed:
             r.events.append(f"frame {frame.index}: {unpaired} (mono fixes only)")
         self._skewed = unpaired is not None
         return fixes
+
+    def _forget_wrong_copies(self, fixes: list[Fix]) -> None:
+        """A marker whose fix failed the size or map check was a copy of its id (a decoy
+        printed at another size, a phantom elsewhere): the ROI tracker stops following it
+        in that camera (:meth:`vispos.tracking.RoiTracker.forget`)."""
+        forget = getattr(self.finder, "forget", None)
+        if forget is None:
+            return
+        for f in fixes:
+            why = f.extra.get("check_failed") or ""
+            if f.method == "multi" or not why.startswith(("size", "map")):
+                continue
+            cams = ("left", "right") if f.method == "stereo" else (f.method.removeprefix("mono_"),)
+            for cam in cams:
+                forget(cam, int(f.marker_id))
 
     def fuse(self, frame: StereoFrame, fixes: list[Fix]) -> NavEstimate | None:
         """Filter, logs and outputs for the fixes :meth:`vision` made of ``frame``."""

@@ -96,6 +96,7 @@ class TrackingStats:
     roi_searches: int = 0  # crops searched
     roi_px: int = 0  # pixels searched in crops
     entered: int = 0  # markers found through a map prediction (not tracked before)
+    forgotten: int = 0  # tracks dropped because their copy failed the size or map check
 
 
 @dataclass
@@ -226,6 +227,18 @@ class RoiTracker:
         self._update_tracks(camera, corners, ids, found, t_s)
         self.last_full_search = False
         return obs
+
+    def forget(self, camera: str, marker_id: int) -> None:
+        """Drop the track of ``marker_id`` in ``camera``: the copy it followed is not the
+        mapped marker (its fixes failed the size or map check: a decoy or phantom copy of
+        the id). While the real marker was hidden, its ROI found only the copy, and without
+        this the real one came back only at the next full-frame search (2.3 s on the
+        decoy scene at 5 fps). The camera's next image gets a full-frame search (which
+        finds every copy; the fix maker keeps the one that fits the map)."""
+        tracks = self._tracks.get(camera)
+        if tracks is not None and tracks.pop(marker_id, None) is not None:
+            self.stats.forgotten += 1
+            self._since_full[camera] = self.full_every
 
     # ------------------------------------------------------------ internals
     def _full(self, image, t_s, camera) -> list[MarkerObservation]:
