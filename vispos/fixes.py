@@ -200,6 +200,20 @@ class FixMaker:
         self._stereo_R: dict[int, np.ndarray] = {}
         self._params = {c.name: projection_params(c.K, c.D) for c in rig.cameras}
         self._noise: dict[tuple[str, int], tuple[float, float]] = {}  # -> (t_s, mean w^2)
+        # id(observation) -> its corner correlation, during frame_fixes only (None outside:
+        # an id can be reused once its observation is freed)
+        self._corr: dict[int, np.ndarray] | None = None
+
+    def _correlation(self, obs: list[MarkerObservation]) -> np.ndarray:
+        """k x 8 x 8 corner correlations (FixSettings.corner_correlation) of observations,
+        from the frame's cache (computed for all its observations at once) where present."""
+        if self._corr is None:
+            return self.s.corner_correlation(obs)
+        missing = [o for o in obs if id(o) not in self._corr]
+        if missing:
+            for o, S in zip(missing, self.s.corner_correlation(missing), strict=True):
+                self._corr[id(o)] = S
+        return np.stack([self._corr[id(o)] for o in obs])
 
     def smooth_edge_noise(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
         """The observations with ``edge_noise_px`` kept from falling far below the running
@@ -247,6 +261,16 @@ class FixMaker:
     def frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
                     t_left_s: float, t_right_s: float | None,
                     frame_index: int | None = None) -> list[Fix]:
+        """All fixes of one frame (see :meth:`_frame_fixes`)."""
+        self._corr = {}
+        try:
+            return self._frame_fixes(obs_left, obs_right, t_left_s, t_right_s, frame_index)
+        finally:
+            self._corr = None
+
+    def _frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
+                     t_left_s: float, t_right_s: float | None,
+                     frame_index: int | None = None) -> list[Fix]:
         """All fixes of one frame: dropped duplicate copies, multi (if >= 2 markers), stereo,
         mono, in that order.
 
@@ -261,6 +285,8 @@ class FixMaker:
             obs_left = self._resolve_duplicates(self.rig.left, obs_left, frame_index, dropped)
         if self.rig.right is not None:
             obs_right = self._resolve_duplicates(self.rig.right, obs_right, frame_index, dropped)
+        if self.s.corner_end_correlation != 0.0 and (obs_left or obs_right):
+            self._correlation(obs_left + obs_right)  # one pass for the whole frame
         skew = None if t_right_s is None else float(t_right_s - t_left_s)
         paired = skew is not None and abs(skew) <= self.s.max_skew_s
         unpaired_reason = None
@@ -562,7 +588,7 @@ class FixMaker:
         sigma = self.s.sigma_px(o)
         cov6 = _gn_covariance(J[:, :6], sigma)
         if cov6 is not None and self.s.corner_end_correlation != 0.0:
-            cov6 = _sandwich(cov6, J[:, :6], self.s.corner_correlation([o])[0], 1.0 / sigma)
+            cov6 = _sandwich(cov6, J[:, :6], self._correlation([o])[0], 1.0 / sigma)
         if cov6 is None:
             self.stats.dropped_degenerate += 1
             return None
@@ -645,8 +671,8 @@ class FixMaker:
             Jq = Jc_all.reshape(-1, 4, 3, 4)
             GL = Jq[:, :, :, :2].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
             GR = Jq[:, :, :, 2:].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
-            SL = self.s.corner_correlation([ol for ol, _ in kept])
-            SR = self.s.corner_correlation([orr for _, orr in kept])
+            SL = self._correlation([ol for ol, _ in kept])
+            SR = self._correlation([orr for _, orr in kept])
             cov_centre = (GL @ SL @ GL.transpose(0, 2, 1) + GR @ SR @ GR.transpose(0, 2, 1)) / 16.0
         else:
             cov_centre = cov4.sum(axis=1) / 16.0
@@ -747,7 +773,7 @@ class FixMaker:
             # whitened residuals: each observation's 8 have the unit corner structure
             sel = [o for name in ("left", "right") for o in obs if o.camera == name]
             S = np.zeros((len(r), len(r)))
-            blocks = self.s.corner_correlation(sel)
+            blocks = self._correlation(sel)
             for k in range(len(sel)):
                 S[8 * k:8 * k + 8, 8 * k:8 * k + 8] = blocks[k]
             cov = _sandwich(cov, J, S, 1.0)
@@ -887,26 +913,30 @@ def corner_structure(corners_px: np.ndarray, c: float) -> np.ndarray:
     n = np.stack([-d[..., 1], d[..., 0]], axis=-1)
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     k = len(C)
-    M = np.zeros((k, 8, 8))  # corner coordinates from the 8 end offsets (side j: 2j start, 2j+1 end)
-    for i in range(4):
-        A = np.stack([n[:, (i - 1) % 4], n[:, i]], axis=1)  # rows: the normals of the two sides
-        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
-        det = np.where(np.abs(det) < 1e-9, 1e-9, det)
-        inv = np.stack([np.stack([A[:, 1, 1], -A[:, 0, 1]], -1),
-                        np.stack([-A[:, 1, 0], A[:, 0, 0]], -1)], 1) / det[:, None, None]
-        M[:, 2 * i:2 * i + 2, 2 * ((i - 1) % 4) + 1] = inv[:, :, 0]
-        M[:, 2 * i:2 * i + 2, 2 * i] = inv[:, :, 1]
+    # corner i = A_i^-1 (end offset of side i-1, start offset of side i), A_i's rows the two
+    # sides' normals: a_i, b_i are A_i^-1's columns
+    npv, ncu = n[:, _PREV_CORNER], n
+    det = npv[..., 0] * ncu[..., 1] - npv[..., 1] * ncu[..., 0]
+    det = np.where(np.abs(det) < 1e-9, 1e-9, det)[..., None]
+    a = np.stack([ncu[..., 1], -ncu[..., 0]], axis=-1) / det
+    b = np.stack([-npv[..., 1], npv[..., 0]], axis=-1) / det
     cs = np.broadcast_to(np.asarray(c, dtype=np.float64), (k,))
-    D = np.zeros((k, 8, 8))
-    idx = np.arange(8)
-    D[:, idx, idx] = 1.0
-    D[:, idx[0::2], idx[1::2]] = cs[:, None]
-    D[:, idx[1::2], idx[0::2]] = cs[:, None]
-    S = M @ D @ M.transpose(0, 2, 1)
+    # different sides are independent; the two ends of side i (corner i's b, corner i+1's a)
+    # have correlation c
+    diag = a[..., :, None] * a[..., None, :] + b[..., :, None] * b[..., None, :]
+    off = cs[:, None, None, None] * (b[..., :, None] * a[:, _NEXT_CORNER][..., None, :])
+    S5 = np.zeros((k, 4, 2, 4, 2))
+    for i in range(4):
+        j = (i + 1) % 4
+        S5[:, i, :, i, :] = diag[:, i]
+        S5[:, i, :, j, :] = off[:, i]
+        S5[:, j, :, i, :] = off[:, i].transpose(0, 2, 1)
+    S = S5.reshape(k, 8, 8)
     return S[0] if one else S
 
 
 _NEXT_CORNER = np.array([1, 2, 3, 0])
+_PREV_CORNER = np.array([3, 0, 1, 2])
 # the corners' correlation is full on markers with sides of at least STRUCTURE_FULL_PX and
 # none below STRUCTURE_NONE_PX (FixSettings.corner_correlation)
 STRUCTURE_FULL_PX = 40.0
