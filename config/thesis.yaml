@@ -80,10 +80,9 @@ aruco:
   # shift and its scale, which the position and range of a fix rest on, have 1 + c = half the
   # variance independent corners would give, and its rotation 1 - c = 1.5x. Errors common to
   # a whole side (rendering, optics, JPEG) push c towards 0 and above. Measured against exact
-  # projections: this rig's corners (our renderer): shift 0.68-0.75, scale 0.71, rotation
-  # 1.21 sigma, i.e. -0.5 (set here); the second rig -0.35 on a full scene, about +0.3 at its
-  # lowest noise; the independent sample recording -0.2 .. 0 (its fix NEES per degree of
-  # freedom 1.1-1.2 at -0.3, 1.4-1.6 at -0.5). The default -0.3 hedges for a rig not measured.
+  # projections (python bench/corner_modes.py): this rig's corners (our renderer) -0.53 (set
+  # here: -0.5); the independent sample recording -0.36 (-0.22 on 20-40 px sides); the second
+  # rig -0.07 on a low-noise scene. The default -0.3 hedges for a rig not measured.
   # 0 = independent corners. The learned detector's floor and the blur term are independent.
   # On small markers errors common to a side take over: the correlation fades from full at
   # 40 px sides to none at 20 px (plain ArUco mono range at 6-12 m, 16-32 px: rms(error /

@@ -415,3 +415,23 @@ def test_edge_noise_is_kept_from_falling_far_below_its_running_mean(rig):
     o = MarkerObservation(0.0, "left", 1, c, edge_noise_px=0.02)
     o2 = MarkerObservation(0.2, "left", 1, c, edge_noise_px=0.001)
     assert off.smooth_edge_noise([o])[0] is o and off.smooth_edge_noise([o2])[0] is o2
+
+
+def test_corner_modes_bench_splits_shift_scale_and_rotation():
+    """bench/corner_modes.py's modes: a pure shift, scale or rotation of the corners lands on
+    its own coefficient only (the basis is orthonormal on a square)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "corner_modes.py"
+    spec = importlib.util.spec_from_file_location("corner_modes", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    sq = np.array([[0.0, 0.0], [40.0, 0.0], [40.0, 40.0], [0.0, 40.0]])
+    c = sq - sq.mean(axis=0)
+    shift = mod.mode_coefficients(np.tile([0.3, 0.0], (4, 1)), sq)
+    assert abs(shift[0]) == pytest.approx(0.6) and np.allclose(shift[1:], 0.0, atol=1e-12)
+    scale = mod.mode_coefficients(0.01 * c, sq)
+    assert abs(scale[2]) == pytest.approx(np.linalg.norm(0.01 * c)) and np.allclose(scale[[0, 1, 3, 4]], 0.0, atol=1e-12)
+    rot = mod.mode_coefficients(0.01 * np.stack([-c[:, 1], c[:, 0]], axis=1), sq)
+    assert abs(rot[3]) == pytest.approx(np.linalg.norm(0.01 * c)) and np.allclose(rot[[0, 1, 2, 4]], 0.0, atol=1e-12)
