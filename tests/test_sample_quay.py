@@ -48,7 +48,23 @@ def test_raw_and_filtered_accuracy(run):
     rep = evaluate(p.rig, truth, result.fixes, result.estimates)
     assert rep.filtered_count == len(ok)
     assert rep.filtered_outliers_unexplained == 0
-    assert 0.5 < rep.mean_nees_filtered < 4.0  # 2 dof
+    # 2 dof; the issue's [1, 4] with room below 4: measured 1.43 (2026-12-14). It was 2.61
+    # before the smoothed edge noise and the heading-arc term, 5.17 with the corners'
+    # correlation but not the smoothing (one output at NEES 82), 1.20 with independent corners.
+    assert 1.0 <= rep.mean_nees_filtered <= 3.0, rep.mean_nees_filtered
+    # raw per-marker fixes: mean NEES per degree of freedom within [0.5, 2] (measured 0.9-1.2)
+    for method in ("stereo", "mono"):
+        z = [fix_nees(p.rig, truth, f) for f in result.fixes
+             if f.method.startswith(method) and f.extra.get("check_failed") is None]
+        assert 0.5 <= np.mean(z) / 3.0 <= 2.0, (method, np.mean(z) / 3.0)
+
+
+def fix_nees(rig, truth, f) -> float:
+    """3-dof NEES of a per-marker fix's body-frame marker position against the truth."""
+    pos, rpy = truth.at(f.t_s)
+    R = ned_from_body_rpy(*rpy)
+    e = f.p_marker_body_m - R.T @ (rig.markers[f.marker_id].center_ned_m - pos)
+    return float(e @ np.linalg.solve(f.cov_body_m2, e))
 
 
 def test_logs_follow_formats(run):
