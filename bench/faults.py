@@ -22,6 +22,7 @@ aided | unaided side by side:
     NEESr    mean horizontal NEES of the raw fixes the filter accepted
     ms/f     pipeline milliseconds per frame
 
+After the table, the range of each NEES column and the scenes outside the issue's [1, 4].
 Absolute numbers and the time per frame are printed; nothing is asserted here
 (tests/test_faults.py asserts the acceptance figures on the short scenes).
 """
@@ -98,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     print(head)
     print("-" * len(head))
     problems = []
+    nees: dict[str, list[tuple[str, float, float]]] = {"aided": [], "unaided": []}
     t_all = time.perf_counter()
     for base in names:
         name = f"{base}_short" if args.short else base
@@ -113,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
             cells.append(_cells(s, ms))
         print(_row(base, str(scores[0].fixes), cells[0], cells[1]), flush=True)
         for label, s in zip(("aided", "unaided"), scores, strict=True):
+            nees[label].append((base, s.nees_filtered, s.nees_raw))
             why = []
             if s.off_50cm_outside_ellipse:
                 why.append(f"{s.off_50cm_outside_ellipse} outputs > 50 cm off outside their ellipse")
@@ -126,6 +129,15 @@ def main(argv: list[str] | None = None) -> int:
                 problems.append(f"{base} {label}: " + "; ".join(why))
     print("-" * len(head))
     print(f"{len(names)} scenes in {time.perf_counter() - t_all:.0f} s")
+    for label, rows in nees.items():
+        # mean horizontal NEES against the issue's [1, 4] (2 dof x [0.5, 2])
+        for what, k in (("filtered", 1), ("raw", 2)):
+            vals = [(r[k], r[0]) for r in rows if math.isfinite(r[k])]
+            if not vals:
+                continue
+            out = [f"{n} {v:.2f}" for v, n in sorted(vals) if not 1.0 <= v <= 4.0]
+            print(f"NEES {label} {what}: {min(vals)[0]:.2f}-{max(vals)[0]:.2f}"
+                  + (f"; outside [1, 4]: {', '.join(out)}" if out else "; all within [1, 4]"))
     if problems:
         print("not meeting the issue's targets:")
         for p in problems:
