@@ -435,3 +435,25 @@ def test_corner_modes_bench_splits_shift_scale_and_rotation():
     assert abs(scale[2]) == pytest.approx(np.linalg.norm(0.01 * c)) and np.allclose(scale[[0, 1, 3, 4]], 0.0, atol=1e-12)
     rot = mod.mode_coefficients(0.01 * np.stack([-c[:, 1], c[:, 0]], axis=1), sq)
     assert abs(rot[3]) == pytest.approx(np.linalg.norm(0.01 * c)) and np.allclose(rot[[0, 1, 2, 4]], 0.0, atol=1e-12)
+
+
+def test_a_mono_pair_split_by_a_phantom_keeps_the_one_that_fits_the_map(rig):
+    """One camera sees marker 1, the other a phantom copy of id 1 three metres away: the two
+    mono fixes disagree. Held against marker 2's fix, the real one fits the map and is kept;
+    the copy fails the map check. With nothing else in view both stay out."""
+    from dataclasses import replace as dc_replace
+
+    fm = FixMaker(rig, FixSettings(corner_sigma_px=0.2, max_reproj_px=5.0))
+    p, rpy = np.array([-5.0, 0.2, 0.0]), np.array([0.0, 0.0, 0.05])
+    R_nb = ned_from_body_rpy(*rpy)
+    fixes = []
+    for cam, mids in ((rig.left, (1, 2)), (rig.right, (1,))):
+        for mid in mids:
+            px = cam.project_body((rig.markers[mid].corners_ned_m - p) @ R_nb)
+            fixes.append(fm.mono_fix(cam, MarkerObservation(0.0, cam.name, mid, px), None))
+    left1, left2, right1 = fixes
+    phantom = dc_replace(right1, p_marker_body_m=right1.p_marker_body_m + np.array([0.0, 3.0, 0.0]))
+    failed = fm._check_per_marker([left1, phantom, left2])
+    assert 0 not in failed and failed[1].startswith("map"), failed
+    alone = fm._check_per_marker([left1, phantom])
+    assert alone[0].startswith("agree") and alone[1].startswith("agree")

@@ -458,11 +458,51 @@ class FixMaker:
         for i, f in enumerate(fixes):
             if i not in failed:
                 by_key.setdefault((f.t_s, f.marker_id), []).append(i)
+        split: list[list[int]] = []
         for idx in by_key.values():
             if len(idx) >= 2:
-                for i, why in check_agreement(fixes, idx, c).items():
+                out = check_agreement(fixes, idx, c)
+                for i, why in out.items():
                     failed.setdefault(i, why)
+                if len(idx) == 2 and set(out) == set(idx) and all(fixes[i].method.startswith("mono") for i in idx):
+                    split.append(idx)
+        for idx in split:
+            self._settle_split_monos(fixes, idx, failed)
         return failed
+
+    def _settle_split_monos(self, fixes: list[Fix], idx: list[int], failed: dict[int, str]) -> None:
+        """Two mono fixes of one marker (one per camera) that disagree fail each other's
+        agreement check, though often one camera saw the marker and the other a phantom copy
+        of its id. Each is held against the other markers' fixes of the same time that
+        passed their checks (marker-to-marker distance against the map,
+        :func:`check_map`): when exactly one fits, it is kept, and the other fails the map
+        check. Phantom scene: 13 good mono fixes had been kept out this way."""
+        t = fixes[idx[0]].t_s
+        mid = fixes[idx[0]].marker_id
+        others: dict[int, Fix] = {}
+        for j, g in enumerate(fixes):
+            if j in failed or g.marker_id == mid or abs(g.t_s - t) > 1e-9 or g.p_marker_body_m is None:
+                continue
+            cur = others.get(g.marker_id)
+            if cur is None or np.trace(g.cov_body_m2) < np.trace(cur.cov_body_m2):
+                others[g.marker_id] = g
+        if not others:
+            return
+        centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
+        fits = {}
+        for i in idx:
+            pos = {k: (g.p_marker_body_m, g.cov_body_m2) for k, g in others.items()}
+            pos[mid] = (fixes[i].p_marker_body_m, fixes[i].cov_body_m2)
+            bad, conflict = check_map(pos, centres, self.checks)
+            fits[i] = (mid not in bad and mid not in conflict, bad.get(mid))
+        good = [i for i in idx if fits[i][0]]
+        if len(good) == 1:
+            keep = good[0]
+            drop = next(i for i in idx if i != keep)
+            del failed[keep]
+            why = fits[drop][1] or (f"map: {fixes[drop].method} of marker {mid} does not fit the "
+                                    f"other markers (its other camera's fix does)")
+            failed[drop] = why
 
     def _check_map(self, fixes: list[Fix], failed: dict[int, str]) -> set[tuple[float, int]]:
         """Marker-to-marker distances against the map, per capture time; marks failures in
