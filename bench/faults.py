@@ -22,7 +22,11 @@ aided | unaided side by side:
     NEESr    mean horizontal NEES of the raw fixes the filter accepted
     ms/f     pipeline milliseconds per frame
 
-After the table, the range of each NEES column and the scenes outside the issue's [1, 4].
+After the table, the range of each NEES column and the scenes outside the issue's [1, 4],
+then a second table: the median horizontal error of the ok outputs per range bin (left
+camera to the nearest mapped marker), aided | unaided, against the issue's held-out
+targets: aided <= 2 / 4 / 15 cm (< 4 / 4-7 / 7-12 m), unaided within 1.25 x the vertical
+slice's 3 / 8 / 25 cm (3.75 / 10 / 31.25 cm). Medians above them are marked with '!'.
 Absolute numbers and the time per frame are printed; nothing is asserted here
 (tests/test_faults.py asserts the acceptance figures on the short scenes).
 """
@@ -65,6 +69,17 @@ def _row(name: str, fixes: str, left: list[str], right: list[str]) -> str:
     return f"{name:<22}{fixes:>6} |{a} |{b}"
 
 
+# issue 3's held-out medians (m) per range bin: aided, and 1.25 x the slice's (unaided)
+MEDIAN_TARGET_M = {"aided": (0.02, 0.04, 0.15), "unaided": (0.0375, 0.10, 0.3125)}
+
+
+def _median_cells(s, targets: tuple[float, ...]) -> list[str]:
+    cells = []
+    for v, lim in zip(s.median_by_range_m.values(), targets, strict=True):
+        cells.append("-" if math.isnan(v) else f"{100 * v:.1f}{'!' if v > lim else ''}")
+    return cells
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--short", action="store_true", help="the short variants (as the tests)")
@@ -100,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     print("-" * len(head))
     problems = []
     nees: dict[str, list[tuple[str, float, float]]] = {"aided": [], "unaided": []}
+    medians = []
     t_all = time.perf_counter()
     for base in names:
         name = f"{base}_short" if args.short else base
@@ -114,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
             scores.append(s)
             cells.append(_cells(s, ms))
         print(_row(base, str(scores[0].fixes), cells[0], cells[1]), flush=True)
+        medians.append((base, scores))
         for label, s in zip(("aided", "unaided"), scores, strict=True):
             nees[label].append((base, s.nees_filtered, s.nees_raw))
             why = []
@@ -138,6 +155,21 @@ def main(argv: list[str] | None = None) -> int:
             out = [f"{n} {v:.2f}" for v, n in sorted(vals) if not 1.0 <= v <= 4.0]
             print(f"NEES {label} {what}: {min(vals)[0]:.2f}-{max(vals)[0]:.2f}"
                   + (f"; outside [1, 4]: {', '.join(out)}" if out else "; all within [1, 4]"))
+    bins = list(medians[0][1][0].median_by_range_m) if medians else []
+    print()
+    print("median horizontal error (cm) by range to the nearest marker; '!' above the target")
+    sub = "".join(b.rjust(8) for b in bins)
+    print(f"{'scene':<22} |{'aided (<= 2 / 4 / 15)'.center(len(sub))} |"
+          f"{'unaided (<= 3.75 / 10 / 31.25)'.center(len(sub))}")
+    print(f"{'':<22} |{sub} |{sub}")
+    above = []
+    for base, (sa, su) in medians:
+        ca = _median_cells(sa, MEDIAN_TARGET_M["aided"])
+        cu = _median_cells(su, MEDIAN_TARGET_M["unaided"])
+        print(f"{base:<22} |" + "".join(c.rjust(8) for c in ca) + " |" + "".join(c.rjust(8) for c in cu))
+        above += [f"{base} {lab} {b}" for lab, cells in (("aided", ca), ("unaided", cu))
+                  for b, c in zip(bins, cells, strict=True) if c.endswith("!")]
+    print("medians above the held-out targets: " + (", ".join(above) if above else "none"))
     if problems:
         print("not meeting the issue's targets:")
         for p in problems:

@@ -594,3 +594,32 @@ def test_fault_bench_names_an_unknown_scene_and_the_ones_it_has():
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert "--scenes: unknown fault_nope" in r.stderr and "fault_glare" in r.stderr
+
+
+def test_score_medians_by_range_match_an_independent_count():
+    """The fault table's per-range medians: ok outputs binned by the true left camera's
+    distance to the nearest mapped marker (< 4, 4-7, 7-12 m), recomputed here from the
+    truth rows with plain numpy."""
+    name = "fault_phantom"
+    run, out = _run(name), _outcome(name)
+    rig = Rig.from_config(run.cfg)
+    rows = np.asarray(run.truth_rows, float)
+    bins: dict[str, list[float]] = {"< 4 m": [], "4-7 m": [], "7-12 m": []}
+    for est in out.estimates:
+        if est.status != "ok" or not rows[0, 0] <= est.t_s <= rows[-1, 0]:
+            continue
+        v = [np.interp(est.t_s, rows[:, 0], rows[:, k]) for k in range(1, 7)]
+        cam = np.array(v[:3]) + ned_from_body_rpy(*v[3:]) @ rig.left.t_body_cam_m
+        r = min(np.linalg.norm(m.center_ned_m - cam) for m in rig.markers.values())
+        err = math.hypot(est.p_ned_m[0] - v[0], est.p_ned_m[1] - v[1])
+        key = "< 4 m" if r < 4 else "4-7 m" if r < 7 else "7-12 m" if r < 12 else None
+        if key:
+            bins[key].append(err)
+    medians = score(run, out).median_by_range_m
+    assert list(medians) == list(bins)
+    assert sum(len(v) > 0 for v in bins.values()) >= 2
+    for k, v in bins.items():
+        if v:
+            assert medians[k] == pytest.approx(float(np.median(v)), abs=1e-12)
+        else:
+            assert math.isnan(medians[k])

@@ -80,7 +80,8 @@ class Report:
         return None
 
 
-def _bin(r: float) -> str | None:
+def range_bin(r: float) -> str | None:
+    """The BINS_M label of a range (m), None outside 0-12 m."""
     for lo, hi, label in BINS_M:
         if lo <= r < hi:
             return label
@@ -129,7 +130,7 @@ def evaluate(rig: Rig, truth: Truth, fixes: list[Fix], estimates: list[NavEstima
     samples: dict[tuple[str, str], list[tuple[float, float]]] = {}
 
     def add(group: str, rng: float, err: float, nees: float) -> None:
-        b = _bin(rng)
+        b = range_bin(rng)
         if b is not None:
             samples.setdefault((group, b), []).append((err, nees))
 

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vispos.geometry import Rig, ned_from_body_rpy, project_cam
-from vispos.metrics import CHI2_2DOF_999, Truth
+from vispos.metrics import BINS_M, CHI2_2DOF_999, Truth, range_bin, score_estimates
 from vispos.records import Fix, GateRecord, NavEstimate, StereoFrame
 from vispos.simulator.scenario import Scenario, load_scenario
 from vispos.simulator.timing import FrameSpec, frame_schedule
@@ -267,6 +267,9 @@ class SceneScore:
     nees_filtered: float
     nees_raw: float
     resets: int
+    # median horizontal error (m) of the ok outputs per range bin (vispos.metrics.BINS_M: left
+    # camera to the nearest mapped marker, true pose); nan where a bin has no output
+    median_by_range_m: dict[str, float] = field(default_factory=dict)
 
 
 def render_scene(name_or_scenario: str | Scenario, workers: int | None = None,
@@ -361,10 +364,16 @@ def score(run: SceneRun, out: PipelineOutcome, cfg=None) -> SceneScore:
     if run.teleport_times_s:
         recovery = recovery_time_s(run, out, run.teleport_times_s[0])
     resets = max((e.reset_counter for e in out.estimates), default=0)
+    by_bin: dict[str, list[float]] = {label: [] for _, _, label in BINS_M}
+    for se in score_estimates(rig, truth, out.estimates):
+        label = range_bin(se.range_m)
+        if label is not None:
+            by_bin[label].append(se.horizontal_m)
+    medians = {k: float(np.median(v)) if v else float("nan") for k, v in by_bin.items()}
     return SceneScore(len(out.fixes), bad, bad_rej, bad_pass, good_rej, unrec, ok, off, unexplained,
                       max_err, n_ok / n_view if n_view else float("nan"), n_view, recovery,
                       float(np.mean(nees_f)) if nees_f else float("nan"),
-                      float(np.mean(raw_nees)) if raw_nees else float("nan"), resets)
+                      float(np.mean(raw_nees)) if raw_nees else float("nan"), resets, medians)
 
 
 def recovery_time_s(run: SceneRun, out: PipelineOutcome, t_jump_s: float) -> float:
