@@ -503,12 +503,10 @@ def test_no_unexplained_output_more_than_50cm_off(name):
 
 # The short blur scene starts on a blurred frame whose multi solve is a metre off: the start
 # is refused (it disagrees with the frame's stereo fixes) and the next two frames are blurred
-# past detection, so confirmation takes 2 of its 25 frames longer. The full-length scene
-# (bench/faults.py) has 0.967 aided, 0.950 unaided.
-# The short teleport scene has 25 frames in view: 2 at start-up and 2 after the jump are the
-# track's confirmation (status init); 0.800 before a stale prior restarted the track from the
-# first multi fix after the stall. The full scene has 0.900.
-AVAILABILITY_FLOOR = {"fault_blur": 0.80, "fault_teleport": 0.84}
+# past detection. The short teleport scene has 25 frames in view; one at start-up and one
+# after the jump are the track's confirmation (status init). Both are 0.92 since a start is
+# confirmed by one more frame (INIT_MIN_FIXES 2; with 3 they were 0.80 and 0.84).
+AVAILABILITY_FLOOR: dict[str, float] = {}
 
 
 @pytest.mark.parametrize("name", [n for n in FAULT_SCENES if n not in AVAILABILITY_EXEMPT])

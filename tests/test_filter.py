@@ -118,7 +118,8 @@ def test_status_coasting_lost_and_reset_counter():
     cfg = FilterConfig(coast_after_s=0.5, lost_after_s=2.0)
     f = NavFilter(MARKERS, cfg)
     res = run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng)])
-    assert [e.status for _, _, e in res][:2] == ["init", "init"]
+    # the start is confirmed by the next capture's fixes passing their gates (INIT_MIN_FIXES 2)
+    assert [e.status for _, _, e in res][:3] == ["init", "ok", "ok"]
     assert res[-1][2].status == "ok" and res[-1][2].reset_counter == 0
     # no fixes: ok -> coasting -> one "lost" record -> nothing
     statuses = [f.process_frame(t, [])[1] for t in np.arange(3.0, 6.0, 0.2)]
@@ -556,7 +557,7 @@ def test_stale_prior_restarts_from_the_first_multi_fix_after_a_stall():
     jump = np.array([-3.0, 5.0, 0.0])
     res = run(f, [5.0, 5.2, 5.4], lambda t: [multi_fix(t, rng, offset=jump)])
     assert [g[0].accepted for _, g, _ in res] == [True, True, True]
-    assert [e.status for _, _, e in res] == ["init", "init", "ok"]
+    assert [e.status for _, _, e in res] == ["init", "ok", "ok"]
     assert all(e.reset_counter == 1 for _, _, e in res)
     assert np.linalg.norm(res[-1][2].p_ned_m - truth(5.4)[0] - jump) < 0.2
     assert any("re-initialised from the multi fix (reset_counter 1)" in e for e in f.events)

@@ -929,5 +929,5 @@ def test_vispos_run_prints_latency_and_the_delay_to_set(sample_quay, tmp_path, c
     assert "capture -> send latency: median " in out and " ms, p99 " in out
     line = next(x for x in out.splitlines() if "set VISO_DELAY_MS = " in x)
     assert int(line.split("= ")[1].split()[0]) >= 0
-    assert "withheld: 2 x status init" in out
+    assert "withheld: 1 x status init" in out  # the start, until the next frame confirms it
     assert {"TIMESYNC", "VISION_POSITION_ESTIMATE", "HEARTBEAT"} <= kinds
