@@ -1,6 +1,7 @@
 """The fault table (issue 3): every fault scene through the pipeline, aided and unaided.
 
     python bench/faults.py [--short] [--rig thesis|rig2|FILE] [--scenes a,b] [--workers N]
+                           [--sea-state config|scene] [--set KEY=VALUE ...]
 
 Each scene is rendered once (``--short``: its ``_short`` variant, the one the tests
 run) and processed twice: *aided* (the simulated autopilot's attitude.csv
@@ -21,6 +22,12 @@ aided | unaided side by side:
     NEESf    mean horizontal NEES of ok outputs (2 = consistent; target [1, 4])
     NEESr    mean horizontal NEES of the raw fixes the filter accepted
     ms/f     pipeline milliseconds per frame
+
+``--sea-state scene`` sets the filter's hull prior (``filter.heave_sigma_m``,
+``tilt_sigma_rad``) to each scene's own waves (their RMS; vispos.simulator.scenario
+WavesConfig.filter_sea_state), as a user who knew the water would; the default keeps the
+config's (rougher water than most scenes). ``--set filter.heave_sigma_m=0.02`` overrides any
+config key for every scene (the value is read as YAML).
 
 After the table, the range of each NEES column and the scenes outside the issue's [1, 4],
 then a second table: the median horizontal error of the ok outputs per range bin (left
@@ -88,8 +95,16 @@ def main(argv: list[str] | None = None) -> int:
                          "each scene's own, the seed rig)")
     ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
+    ap.add_argument("--sea-state", choices=("config", "scene"), default="config",
+                    help="filter hull prior: the config's (default) or each scene's own waves")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key for every scene (repeatable; value read as YAML)")
     args = ap.parse_args(argv)
 
+    import yaml
+
+    from vispos.config import config_with_overrides
+    from vispos.errors import ConfigError
     from vispos.simulator.faults import (
         AVAILABILITY_EXEMPT,
         available_scenes,
@@ -106,8 +121,16 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             ap.error(f"--scenes: unknown {', '.join(unknown)} (have: {', '.join(names)})")
         names = wanted
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            ap.error(f"--set {item!r}: expected KEY=VALUE, e.g. filter.heave_sigma_m=0.02")
+        overrides[key.strip()] = yaml.safe_load(value)
     rig = args.rig or "scene's own (seed rig)"
-    print(f"fault scenes ({'short' if args.short else 'full'}) on rig: {rig}")
+    print(f"fault scenes ({'short' if args.short else 'full'}) on rig: {rig}"
+          + ("; filter sea state: each scene's waves" if args.sea_state == "scene" else "")
+          + "".join(f"; {k} = {v}" for k, v in overrides.items()))
     head = _row("scene", "fixes", HEAD, HEAD)
     print(" " * 28 + "|" + "aided (attitude.csv)".center(sum(WIDTH)) + " |"
           + "unaided (no attitude)".center(sum(WIDTH)))
@@ -120,13 +143,22 @@ def main(argv: list[str] | None = None) -> int:
     for base in names:
         name = f"{base}_short" if args.short else base
         run = render_scene(name, workers=args.workers, config=args.rig)
+        cfg = run.cfg or run.scenario.load_rig_config()
+        extra = {}
+        if args.sea_state == "scene":
+            extra.update({f"filter.{k}": v for k, v in run.scenario.waves.filter_sea_state().items()})
+        extra.update(overrides)
+        try:
+            cfg = config_with_overrides(cfg, extra, "--set / --sea-state") if extra else cfg
+        except ConfigError as exc:
+            ap.error(str(exc))
         cells = []
         scores = []
         for aided in (True, False):
             t0 = time.perf_counter()
-            out = run_pipeline(run, aided)
+            out = run_pipeline(run, aided, cfg)
             ms = 1000 * (time.perf_counter() - t0) / max(len(run.frames), 1)
-            s = score(run, out)
+            s = score(run, out, cfg)
             scores.append(s)
             cells.append(_cells(s, ms))
         print(_row(base, str(scores[0].fixes), cells[0], cells[1]), flush=True)

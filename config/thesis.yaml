@@ -190,7 +190,9 @@ filter:
   heave_sigma_m: 0.05              # default 0.05; 1-sigma heave amplitude. Without the autopilot's
                                    # attitude it also bounds the pitch (markers in a row cannot tell
                                    # pitch from heave): set it to your harbour's heave (the fault
-                                   # scenes' 3 cm heave: 0.02 makes the unaided NEES 0.42 -> 0.94)
+                                   # scenes' 3 cm heave: 0.02 makes the unaided NEES 0.42 -> 0.94);
+                                   # not tighter than the sea: a tight prior loses fixes in hard
+                                   # turns (bench/faults.py --sea-state scene, README)
   heave_time_s: 2.0                # default 2; heave correlation time
   tilt_sigma_rad: 0.05             # default 0.05 (~3 deg); 1-sigma roll/pitch amplitude from waves
   tilt_time_s: 1.5                 # default 1.5; roll/pitch correlation time

@@ -11,6 +11,7 @@ from vispos.config import (
     builtin_config_path,
     config_from_dict,
     config_from_rig_json,
+    config_with_overrides,
     load_config,
     rig_json_from_config,
 )
@@ -121,3 +122,15 @@ def test_every_option_is_documented_in_the_annotated_example():
 
     missing = [k for k in set(keys(Config)) if f"{k}:" not in text and f"{k}: " not in text]
     assert missing == []
+
+
+def test_config_with_overrides_replaces_dotted_keys_and_names_bad_ones():
+    cfg = load_config(builtin_config_path("thesis"))
+    new = config_with_overrides(cfg, {"filter.heave_sigma_m": 0.02, "stereo.max_skew_s": 0.01})
+    assert new.filter.heave_sigma_m == 0.02 and new.stereo.max_skew_s == 0.01
+    assert cfg.filter.heave_sigma_m == 0.05  # the original is untouched
+    assert new.filter.tilt_sigma_rad == cfg.filter.tilt_sigma_rad
+    with pytest.raises(ConfigError, match=r"filter\.heave_sigma: unknown key \(have: .*heave_sigma_m"):
+        config_with_overrides(cfg, {"filter.heave_sigma": 0.02})
+    with pytest.raises(ConfigError, match=r"filter\.heave_sigma_m"):
+        config_with_overrides(cfg, {"filter.heave_sigma_m": -1.0})

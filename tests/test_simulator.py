@@ -294,3 +294,17 @@ def test_extra_marker_is_rendered_where_the_scene_puts_it():
 
     want = np.array([0.0, -1.5, -1.2]) + marker_corners_local(0.3) @ ned_from_marker(180.0).T
     assert np.abs(found[7] - r.rig.left.project_body((want - p) @ R)).max() < 1.5
+
+
+def test_filter_sea_state_is_the_waves_rms():
+    """RMS of a sum of sinusoids: sqrt(sum A^2 / 2); tilt takes the larger of roll and pitch."""
+    from vispos.simulator.scenario import WavesConfig
+    w = WavesConfig.model_validate({"heave_m": [{"amplitude": 0.03, "period_s": 3.9},
+                                                {"amplitude": 0.04, "period_s": 7.0}],
+                                    "roll_deg": [{"amplitude": 2.0, "period_s": 4.0}],
+                                    "pitch_deg": [{"amplitude": 1.0, "period_s": 3.0}]})
+    s = w.filter_sea_state()
+    assert s["heave_sigma_m"] == pytest.approx(0.05 / np.sqrt(2.0))
+    assert s["tilt_sigma_rad"] == pytest.approx(np.deg2rad(2.0) / np.sqrt(2.0))
+    calm = WavesConfig().filter_sea_state()
+    assert calm["heave_sigma_m"] == pytest.approx(1e-3) and calm["tilt_sigma_rad"] == pytest.approx(np.deg2rad(0.1))

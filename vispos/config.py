@@ -324,6 +324,26 @@ def config_from_dict(data: object, source: str = "<dict>") -> Config:
         raise ConfigError(format_validation_error(exc, "config", source)) from None
 
 
+def config_with_overrides(cfg: Config, overrides: dict[str, object], source: str = "overrides") -> Config:
+    """A copy of ``cfg`` with dotted keys replaced (``{"filter.heave_sigma_m": 0.02}``),
+    validated like a config file: an unknown key or a bad value raises ConfigError naming
+    the key and what is allowed."""
+    data = cfg.model_dump()
+    for key, value in overrides.items():
+        node = data
+        parts = key.split(".")
+        for i, p in enumerate(parts):
+            if not isinstance(node, dict) or p not in node:
+                have = ", ".join(sorted(node)) if isinstance(node, dict) else "(not a section)"
+                raise ConfigError(f"invalid {source}: {'.'.join(parts[:i + 1])}: unknown key "
+                                  f"(have: {have})")
+            if i == len(parts) - 1:
+                node[p] = value
+            else:
+                node = node[p]
+    return config_from_dict(data, source)
+
+
 def load_config(path: str | Path) -> Config:
     """Load a YAML config, or a ``rig.json`` recording description."""
     p = Path(path)

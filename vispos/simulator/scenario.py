@@ -14,6 +14,7 @@ is allowed.
 
 from __future__ import annotations
 
+import math
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal
@@ -75,6 +76,17 @@ class WavesConfig(_Model):
     pitch_deg: list[Sinusoid] = []
     yaw_deg: list[Sinusoid] = []
     heave_m: list[Sinusoid] = []
+
+    def filter_sea_state(self) -> dict[str, float]:
+        """The filter's hull prior matched to these waves: ``heave_sigma_m`` the heave's RMS
+        (m), ``tilt_sigma_rad`` the larger of the roll and pitch RMS (rad); the RMS of a sum
+        of sinusoids is sqrt(sum amplitude^2 / 2). What a user who knew the sea state would
+        configure (the defaults assume rougher water); a component with no waves keeps a
+        floor of 1 mm / 0.1 deg so the prior stays proper."""
+        def rms(w: list[Sinusoid]) -> float:
+            return math.sqrt(sum(c.amplitude ** 2 for c in w) / 2.0)
+        return {"heave_sigma_m": max(rms(self.heave_m), 1e-3),
+                "tilt_sigma_rad": math.radians(max(rms(self.roll_deg), rms(self.pitch_deg), 0.1))}
 
 
 class SceneConfig(_Model):
