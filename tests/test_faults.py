@@ -50,15 +50,13 @@ _LOOKED_AT = {"fault_phantom", "fault_decoy", "fault_reflections", "fault_skew",
 
 
 def _run(name: str):
-    """The short scene rendered and processed once per test session (aided, and unaided for the
-    unknown-heading start). Its images are kept only until its presence test has looked at
+    """The short scene rendered and processed once per test session, aided and unaided. Its images are kept only until its presence test has looked at
     them (:func:`_done`): ~80 MB a scene."""
     if name not in _RUNS:
         run = render_scene(f"{name}_short")
         _RUNS[name] = run
         _OUTCOMES[(name, True)] = run_pipeline(run, aided=True)
-        if name in ("fault_unknown_heading", "fault_blur"):
-            _OUTCOMES[(name, False)] = run_pipeline(run, aided=False)
+        _OUTCOMES[(name, False)] = run_pipeline(run, aided=False)
         if name not in _LOOKED_AT:
             _done(name)
     return _RUNS[name]
@@ -552,6 +550,24 @@ def test_covariance_honesty_nees(name):
     problems = [f"{what} NEES {v:.2f}" for what, v in (("filtered", s.nees_filtered), ("raw", s.nees_raw))
                 if not low <= v <= 4.0]
     assert problems == [], f"{name}: " + ", ".join(problems) + f" (want [{low}, 4]; issue: [1, 4])"
+
+
+# Unaided, on the same short scenes (2026-12-14): filtered 0.20-2.37, raw 0.91-3.67. The low
+# end is conservative by design: without the autopilot's attitude the heave prior
+# (filter.heave_sigma_m 5 cm, the scenes' heave is 2 cm RMS) sets the sigma along the line of
+# sight, and on single-marker stretches the heading coasts on the yaw-acceleration noise
+# (occlusion 0.20, phantom 0.28; with the scenes' own sea state, bench/faults.py --sea-state
+# scene, 0.46 / 0.60 and the rest 1.2-3.0). Never overconfident is the issue's upper bound.
+UNAIDED_NEES_LOW = 0.15
+
+
+@pytest.mark.parametrize("name", FAULT_SCENES)
+def test_unaided_covariance_is_never_overconfident(name):
+    s = score(_run(name), _outcome(name, aided=False))
+    problems = [f"{what} NEES {v:.2f}" for what, v in (("filtered", s.nees_filtered), ("raw", s.nees_raw))
+                if not UNAIDED_NEES_LOW <= v <= 4.0]
+    assert problems == [], f"{name} unaided: " + ", ".join(problems) + f" (want [{UNAIDED_NEES_LOW}, 4])"
+    assert s.off_50cm_outside_ellipse == 0
 
 
 def test_unaided_blurred_start_is_not_overconfident():
