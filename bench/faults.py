@@ -2,6 +2,7 @@
 
     python bench/faults.py [--short] [--rig thesis|rig2|FILE] [--scenes a,b] [--workers N]
                            [--sea-state config|scene] [--set KEY=VALUE ...]
+                           [--ahrs-tilt-bias ROLL_DEG,PITCH_DEG]
 
 Each scene is rendered once (``--short``: its ``_short`` variant, the one the tests
 run) and processed twice: *aided* (the simulated autopilot's attitude.csv
@@ -27,7 +28,10 @@ aided | unaided side by side:
 ``tilt_sigma_rad``) to each scene's own waves (their RMS; vispos.simulator.scenario
 WavesConfig.filter_sea_state), as a user who knew the water would; the default keeps the
 config's (rougher water than most scenes). ``--set filter.heave_sigma_m=0.02`` overrides any
-config key for every scene (the value is read as YAML).
+config key for every scene (the value is read as YAML). ``--ahrs-tilt-bias 1,-1`` gives the
+simulated autopilot a constant roll/pitch error (degrees; ``attitude.tilt_bias_deg``, an
+autopilot board not levelled to the cameras); ``--set filter.attitude_bias_sigma_rad=0.01``
+lets the filter learn it.
 
 After the table, the range of each NEES column and the scenes outside the issue's [1, 4],
 then a second table: the median horizontal error of the ok outputs per range bin (left
@@ -97,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
     ap.add_argument("--sea-state", choices=("config", "scene"), default="config",
                     help="filter hull prior: the config's (default) or each scene's own waves")
+    ap.add_argument("--ahrs-tilt-bias", default=None, metavar="ROLL_DEG,PITCH_DEG",
+                    help="constant roll/pitch error of the simulated autopilot (degrees)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key for every scene (repeatable; value read as YAML)")
     args = ap.parse_args(argv)
@@ -105,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from vispos.config import config_with_overrides
     from vispos.errors import ConfigError
+    from vispos.simulator import load_scenario
     from vispos.simulator.faults import (
         AVAILABILITY_EXEMPT,
         available_scenes,
@@ -127,10 +134,19 @@ def main(argv: list[str] | None = None) -> int:
         if not sep or not key:
             ap.error(f"--set {item!r}: expected KEY=VALUE, e.g. filter.heave_sigma_m=0.02")
         overrides[key.strip()] = yaml.safe_load(value)
+    tilt_bias = None
+    if args.ahrs_tilt_bias:
+        try:
+            tilt_bias = [float(v) for v in args.ahrs_tilt_bias.split(",")]
+        except ValueError:
+            tilt_bias = []
+        if len(tilt_bias) != 2:
+            ap.error(f"--ahrs-tilt-bias {args.ahrs_tilt_bias!r}: expected ROLL_DEG,PITCH_DEG, e.g. 1,-1")
     rig = args.rig or "scene's own (seed rig)"
     print(f"fault scenes ({'short' if args.short else 'full'}) on rig: {rig}"
           + ("; filter sea state: each scene's waves" if args.sea_state == "scene" else "")
-          + "".join(f"; {k} = {v}" for k, v in overrides.items()))
+          + "".join(f"; {k} = {v}" for k, v in overrides.items())
+          + (f"; autopilot tilt bias {tilt_bias} deg" if tilt_bias else ""))
     head = _row("scene", "fixes", HEAD, HEAD)
     print(" " * 28 + "|" + "aided (attitude.csv)".center(sum(WIDTH)) + " |"
           + "unaided (no attitude)".center(sum(WIDTH)))
@@ -142,7 +158,12 @@ def main(argv: list[str] | None = None) -> int:
     t_all = time.perf_counter()
     for base in names:
         name = f"{base}_short" if args.short else base
-        run = render_scene(name, workers=args.workers, config=args.rig)
+        scene = name
+        if tilt_bias:
+            sc = load_scenario(name)
+            scene = sc.model_copy(update={"attitude": sc.attitude.model_copy(
+                update={"tilt_bias_deg": tilt_bias})})
+        run = render_scene(scene, workers=args.workers, config=args.rig)
         cfg = run.cfg or run.scenario.load_rig_config()
         extra = {}
         if args.sea_state == "scene":

@@ -209,6 +209,14 @@ filter:
                                    # roll differences fit it. Along the line of sight the position rests
                                    # on the pitch (height of the markers above the body origin x pitch
                                    # error), so a guess 1.7x too loose made the aided NEES 0.6-0.8
+  attitude_bias_sigma_rad: 0.0      # default 0 (off); 1-sigma constant roll/pitch error of the autopilot
+                                   # against the cameras (its board not levelled to them; `vispos check`
+                                   # on a recording with attitude.csv measures it, line "level"). > 0
+                                   # makes it two filter states learned from the markers. 0.01 for a
+                                   # 1-degree misalignment: aided NEES 4.0-8.0 -> 1.04-2.21, < 4 m
+                                   # medians 1.3-1.7 -> 0.3-0.8 cm; on a levelled board it costs
+                                   # (NEES 1.09-2.35 -> 0.52-2.00), so it is off by default
+  attitude_bias_time_s: 300.0      # default 300; correlation time of that error (Gauss-Markov)
   use_attitude: true               # default true; fuse autopilot roll/pitch and yaw rate when present
   use_compass_yaw: false           # default false; the compass yaw near steel quays can be off by degrees
   compass_sigma_rad: 0.1           # default 0.1; its 1-sigma when use_compass_yaw is true

@@ -7,12 +7,15 @@ State (dock NED, body FRD)::
     6 yaw_rad   7 yaw_rate_radps
     8 roll_rad  9 pitch_rad
     10 gyro_bias_radps   (bias of the autopilot's Euler yaw rate)
+    11 att_roll_bias_rad  12 att_pitch_bias_rad   (the autopilot's roll/pitch minus the
+       vision body's: a mounting misalignment, a slowly varying AHRS error)
 
 Motion model: constant velocity in north/east (white acceleration noise),
 constant yaw rate (white yaw acceleration), heave, roll and pitch
 mean-reverting around the waterline (``down_mean_m``) and level trim with the
 configured wave amplitudes and time constants (a floating hull does not drift
-in height or tilt), a random-walk gyro bias. The vertical velocity state is
+in height or tilt), a random-walk gyro bias, and the autopilot's roll/pitch bias
+as a slow Gauss-Markov process (``attitude_bias_sigma_rad``, ``attitude_bias_time_s``). The vertical velocity state is
 kept for the log format and is always 0.
 
 Measurements:
@@ -25,7 +28,7 @@ Measurements:
   marker over time).
 * ``multi`` fixes: the full body pose (north, east, down, roll, pitch, yaw).
 * autopilot attitude (``attitude.csv`` / MAVLink ATTITUDE): roll and pitch
-  directly; the body rates converted to an Euler yaw rate, measuring
+  plus their bias states; the body rates converted to an Euler yaw rate, measuring
   ``yaw_rate + gyro_bias``. The compass yaw is off by degrees near steel
   quays and is only fused when ``use_compass_yaw`` is set.
 
@@ -65,8 +68,9 @@ from vispos.filters.gating import GateResult, chi2_threshold, gate, nis
 from vispos.geometry import ned_from_body_rpy, rot_x, rot_y, rot_z, wrap_angle
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate
 
-N, E, D, VN, VE, VD, YAW, YAWRATE, ROLL, PITCH, BIAS = range(11)
-DIM = 11
+N, E, D, VN, VE, VD, YAW, YAWRATE, ROLL, PITCH, BIAS, ROLL_BIAS, PITCH_BIAS = range(13)
+DIM = 13
+TILT_BIAS = [ROLL_BIAS, PITCH_BIAS]
 POSE_IDX = [N, E, D, ROLL, PITCH, YAW]
 JACOBIAN_STEP_RAD = 1e-6  # central-difference step of the attitude columns of H
 _RANK = {"attitude": 0, "frame": 1}
@@ -104,6 +108,8 @@ PRIORITY = {
 _POSE_H = np.zeros((6, DIM))
 for _r, _c in enumerate(POSE_IDX):
     _POSE_H[_r, _c] = 1.0
+_TILT_H = np.zeros((2, DIM))  # the autopilot's roll and pitch: the body's plus its bias
+_TILT_H[0, ROLL] = _TILT_H[0, ROLL_BIAS] = _TILT_H[1, PITCH] = _TILT_H[1, PITCH_BIAS] = 1.0
 
 
 def _block_diag(blocks: list[np.ndarray]) -> np.ndarray:
@@ -263,8 +269,9 @@ class NavFilter:
         self._predict(a.t_s)
         thr = self.cfg.gate_probability
         s2 = self.cfg.attitude_tilt_sigma_rad ** 2 * self.att_scale
-        self._update_linear(np.array([a.roll_rad, a.pitch_rad]), [ROLL, PITCH],
-                            np.diag([s2, s2]), thr)
+        # the autopilot reports roll + roll_bias, pitch + pitch_bias
+        self._update(np.array([a.roll_rad, a.pitch_rad]), _TILT_H, lambda x: _TILT_H @ x,
+                     np.diag([s2, s2]), thr, method="angles")
         H = np.zeros((1, DIM))
         H[0, YAWRATE] = 1.0
         H[0, BIAS] = 1.0
@@ -443,8 +450,10 @@ class NavFilter:
         dt = f.t_s - a.t_s
         if abs(dt) > ATTITUDE_ADAPT_MAX_DT_S or nis(y, S) > chi2_threshold(len(y), p_gate):
             return
-        d = float(wrap_angle(f.rpy_rad[0] - (a.roll_rad + a.rollspeed_radps * dt)))
-        var = self.cfg.attitude_tilt_sigma_rad ** 2 * self.att_scale + float(f.cov_pose[3, 3])
+        x, P = self._ekf.x, self._ekf.P
+        d = float(wrap_angle(f.rpy_rad[0] - (a.roll_rad - x[ROLL_BIAS] + a.rollspeed_radps * dt)))
+        var = (self.cfg.attitude_tilt_sigma_rad ** 2 * self.att_scale + float(f.cov_pose[3, 3])
+               + float(P[ROLL_BIAS, ROLL_BIAS]))
         r = d * d / var
         gain = max(ATT_ADAPT_GAIN, 1.0 / (ATT_ADAPT_N0 + self._att_steps))
         self._att_steps += 1
@@ -559,11 +568,13 @@ class NavFilter:
         a = self.last_attitude
         if a is None or not self.cfg.use_attitude:
             return None if f.extra.get("ambiguous") or not self._hull_plausible(f) else f
-        s_tilt2 = self.cfg.attitude_tilt_sigma_rad ** 2
+        b, b_var = self._tilt_bias()
+        s_tilt2 = self.cfg.attitude_tilt_sigma_rad ** 2 + float(b_var.max())
         s_yaw2 = (self.cfg.compass_sigma_rad + np.deg2rad(5.0)) ** 2
 
         def d2(g: Fix) -> float:
-            e = wrap_angle(np.asarray(g.rpy_rad) - np.array([a.roll_rad, a.pitch_rad, a.yaw_rad]))
+            e = wrap_angle(np.asarray(g.rpy_rad) - np.array([a.roll_rad - b[0], a.pitch_rad - b[1],
+                                                               a.yaw_rad]))
             return float(e[0] ** 2 / (s_tilt2 + g.cov_pose[3, 3]) + e[1] ** 2 / (s_tilt2 + g.cov_pose[4, 4])
                          + e[2] ** 2 / (s_yaw2 + g.cov_pose[5, 5]))
 
@@ -624,9 +635,11 @@ class NavFilter:
         h_idx, mean, C = self._hull_prior()
         a = self.last_attitude
         if a is not None and self.cfg.use_attitude:
-            # the autopilot's roll and pitch, fused next anyway, are better than level trim
-            mean[1:] = a.roll_rad, a.pitch_rad
-            C[1, 1] = C[2, 2] = self.cfg.attitude_tilt_sigma_rad ** 2
+            # the autopilot's roll and pitch (less their bias), fused next anyway, are better
+            # than level trim
+            b, b_var = self._tilt_bias()
+            mean[1:] = a.roll_rad - b[0], a.pitch_rad - b[1]
+            C[1, 1], C[2, 2] = self.cfg.attitude_tilt_sigma_rad ** 2 + b_var
         H = np.zeros((3, DIM))
         H[[0, 1, 2], h_idx] = 1.0
         K = np.linalg.solve(H @ P @ H.T + C, H @ P).T
@@ -668,8 +681,9 @@ class NavFilter:
             tilt_var = np.deg2rad(3.0) ** 2
             a = self.last_attitude
             if a is not None and self.cfg.use_attitude:
-                x[ROLL], x[PITCH] = a.roll_rad, a.pitch_rad
-                tilt_var = self.cfg.attitude_tilt_sigma_rad ** 2
+                b, b_var = self._tilt_bias()
+                x[ROLL], x[PITCH] = a.roll_rad - b[0], a.pitch_rad - b[1]
+                tilt_var = self.cfg.attitude_tilt_sigma_rad ** 2 + float(b_var.max())
             c = self.markers[f.marker_id]
             R_nb = ned_from_body_rpy(x[ROLL], x[PITCH], x[YAW])
             x[[N, E, D]] = c - R_nb @ f.p_marker_body_m
@@ -692,6 +706,9 @@ class NavFilter:
         P[VD, VD] = 0.0
         P[YAWRATE, YAWRATE] = np.deg2rad(10.0) ** 2
         P[BIAS, BIAS] = self.cfg.gyro_bias_sigma_radps ** 2
+        # the autopilot's tilt bias belongs to the autopilot, not to the track: a restart
+        # keeps what was learned (uncorrelated with the new start)
+        x[TILT_BIAS], P[np.ix_(TILT_BIAS, TILT_BIAS)] = self._tilt_bias_state()
         x[YAW] = wrap_angle(x[YAW])
         self._ekf.x = x
         self._ekf.P = P
@@ -700,6 +717,18 @@ class NavFilter:
         self.n_inits += 1
         self.accepted_since_init = 0
         self.t_last_accept = t_s
+
+    def _tilt_bias_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, 2x2 covariance) of the autopilot's roll/pitch bias (rad): the filter's while
+        it has a track or had one, else the prior (0, ``attitude_bias_sigma_rad`` ^ 2)."""
+        if self.n_inits > 0:
+            return self._ekf.x[TILT_BIAS].copy(), self._ekf.P[np.ix_(TILT_BIAS, TILT_BIAS)].copy()
+        return np.zeros(2), np.eye(2) * self.cfg.attitude_bias_sigma_rad ** 2
+
+    def _tilt_bias(self) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, variances) of the autopilot's roll and pitch bias (rad, rad^2)."""
+        b, B = self._tilt_bias_state()
+        return b, np.diag(B).copy()
 
     def _reset(self) -> None:
         self.initialised = False
@@ -741,8 +770,14 @@ class NavFilter:
         Q[D, D] = cfg.heave_sigma_m ** 2 * (1.0 - a_d * a_d)
         Q[ROLL, ROLL] = Q[PITCH, PITCH] = cfg.tilt_sigma_rad ** 2 * (1.0 - a_t * a_t)
         Q[BIAS, BIAS] = cfg.gyro_bias_noise_radps2 ** 2 * dt
+        a_b = np.exp(-dt / cfg.attitude_bias_time_s)
+        F[ROLL_BIAS, ROLL_BIAS] = F[PITCH_BIAS, PITCH_BIAS] = a_b
         self._ekf.F = F
-        self._ekf.Q = Q * self.q_scale
+        Q *= self.q_scale
+        # the autopilot's tilt bias drifts at its own pace, whatever the sea state
+        Q[ROLL_BIAS, ROLL_BIAS] = Q[PITCH_BIAS, PITCH_BIAS] = \
+            cfg.attitude_bias_sigma_rad ** 2 * (1.0 - a_b * a_b)
+        self._ekf.Q = Q
         self._ekf.predict()
         self._ekf.x[D] += (1.0 - a_d) * cfg.down_mean_m
         self._ekf.x[YAW] = wrap_angle(self._ekf.x[YAW])

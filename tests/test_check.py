@@ -5,6 +5,7 @@ PROBLEM line and a nonzero exit status."""
 from __future__ import annotations
 
 import csv
+import math
 import os
 import shutil
 import socket
@@ -225,3 +226,33 @@ def test_gather_applies_the_configs_consistency_checks(sample_quay):
     assert all(reasons) and any(r.startswith("precision") for r in reasons)
     assert all(r.startswith("precision") for r in reasons if not r.startswith("agree"))
     assert not any(failed(enabled=False))
+
+
+def _with_attitude(sample: Path, dst: Path, roll_bias_deg: float, pitch_bias_deg: float) -> Path:
+    """The sample recording with an attitude.csv made from its truth (an independent renderer's
+    pose) plus a constant roll/pitch error: an autopilot board not levelled to the cameras."""
+    rec = _copy_recording(sample, dst, 24)
+    with (sample / "truth.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    with (rec / "attitude.csv").open("w") as f:
+        f.write("t_s,roll_rad,pitch_rad,yaw_rad,rollspeed_radps,pitchspeed_radps,yawspeed_radps\n")
+        for r in rows:
+            f.write(f"{r['t_s']},{float(r['roll_rad']) + math.radians(roll_bias_deg)},"
+                    f"{float(r['pitch_rad']) + math.radians(pitch_bias_deg)},{r['yaw_rad']},0,0,0\n")
+    return rec
+
+
+def test_level_check_finds_an_autopilot_not_levelled_to_the_cameras(sample_quay, tmp_path, capsys):
+    cfg = builtin_config_path("sample_quay")
+    rec = _with_attitude(sample_quay, tmp_path / "biased", 1.0, -0.8)
+    rc, out = _run(capsys, ["--config", str(cfg), "--recording", str(rec), "--no-link"])
+    line = _line(out, "WARN", "level")
+    roll = float(line.split("roll ")[1].split(" deg")[0])
+    pitch = float(line.split("pitch ")[1].split(" deg")[0])
+    assert abs(roll - 1.0) < 0.2 and abs(pitch + 0.8) < 0.3, line
+    assert "filter.attitude_bias_sigma_rad" in line and "AHRS_TRIM" in line
+    assert rc == 0  # a WARN, not a reason to stay in port
+    rec0 = _with_attitude(sample_quay, tmp_path / "level", 0.0, 0.0)
+    rc, out = _run(capsys, ["--config", str(cfg), "--recording", str(rec0), "--no-link"])
+    line = _line(out, "OK", "level")
+    assert abs(float(line.split("roll ")[1].split(" deg")[0])) < 0.2, line

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vispos.config import FilterConfig
-from vispos.filters.ekf import PITCH, YAW, D, NavFilter
+from vispos.filters.ekf import DIM, PITCH, PITCH_BIAS, ROLL_BIAS, YAW, D, NavFilter
 from vispos.filters.gating import chi2_threshold, gate
 from vispos.geometry import ned_from_body_rpy
 from vispos.records import AttitudeSample, Fix
@@ -391,7 +391,7 @@ def _reference_marker_body(x, c, eps=1e-6):
     def h(xx):
         return ned_from_body_rpy(xx[8], xx[9], xx[6]).T @ (c - xx[:3])
 
-    H = np.zeros((3, 11))
+    H = np.zeros((3, DIM))
     H[:, :3] = -ned_from_body_rpy(x[8], x[9], x[6]).T
     for k in (6, 8, 9):
         xp, xm = x.copy(), x.copy()
@@ -425,7 +425,7 @@ def test_marker_body_linearisation_matches_the_plain_formula():
 
     rng = np.random.default_rng(21)
     for _ in range(50):
-        x = rng.normal(0.0, 0.5, 11)
+        x = rng.normal(0.0, 0.5, DIM)
         x[:3] *= 20.0
         c = rng.normal(0.0, 5.0, 3)
         h, H = _Linearisation(x).marker_body(c)
@@ -452,7 +452,7 @@ def _reference_iekf(x0, P0, fixes, scale=1.0, max_iter=5):
         Hs, ys = [], []
         for f in fixes:
             if f.method == "multi":
-                H = np.zeros((6, 11))
+                H = np.zeros((6, DIM))
                 H[range(6), pose] = 1.0
                 y = np.concatenate([f.p_ned_m, f.rpy_rad]) - xi[pose]
                 y[3:] = _wrap(y[3:])
@@ -469,7 +469,7 @@ def _reference_iekf(x0, P0, fixes, scale=1.0, max_iter=5):
         xi = x_new
         if done:
             break
-    I_KH = np.eye(11) - K @ H
+    I_KH = np.eye(DIM) - K @ H
     P = I_KH @ P0 @ I_KH.T + K @ R @ K.T
     return xi, 0.5 * (P + P.T)
 
@@ -610,3 +610,45 @@ def test_reported_covariance_covers_the_heading_arc():
     P = f._ekf.P.copy()
     P[YAW, YAW] = np.deg2rad(0.3) ** 2
     assert np.abs(f._arc_covariance(x, P)).max() < 1e-7  # 0.2 mm at 10 m
+
+
+def _biased_autopilot_run(bias_sigma_rad: float, seed: int = 21):
+    """20 s of two markers 0.8 m apart, 1 m above the body origin, ~6-10 m ahead, with an
+    autopilot whose roll reads 1 deg high and pitch 1 deg low (its board not levelled to
+    the cameras) plus 0.1 deg white noise at 20 Hz."""
+    rng = np.random.default_rng(seed)
+    cfg = FilterConfig(attitude_bias_sigma_rad=bias_sigma_rad)
+    f = NavFilter(MARKERS, cfg)
+    bias = np.deg2rad([1.0, -1.0])
+    nees, errs = [], []
+    for t in np.arange(0.0, 20.0, 0.2):
+        for ta in t - 0.2 + np.arange(1, 5) * 0.05:
+            if ta < 0:
+                continue
+            _, rpy = truth(ta)
+            f.process_attitude(AttitudeSample(ta, rpy[0] + bias[0] + rng.normal(0, 0.0017),
+                                              rpy[1] + bias[1] + rng.normal(0, 0.0017), rpy[2],
+                                              0.0, 0.0, 0.0))
+        _, est = f.process_frame(t, [multi_fix(t, rng, sigma_pos=0.02, sigma_ang=0.003),
+                                     marker_fix(t, 1, rng, sigma=0.005),
+                                     marker_fix(t, 2, rng, sigma=0.005)])
+        if est is not None and est.status == "ok" and t > 5.0:
+            e = est.p_ned_m[:2] - truth(t)[0][:2]
+            errs.append(np.linalg.norm(e))
+            nees.append(e @ np.linalg.solve(est.cov_ned_m2[:2, :2], e))
+    return f, float(np.mean(nees)), float(np.median(errs))
+
+
+def test_autopilot_tilt_bias_is_learned_when_enabled():
+    """filter.attitude_bias_sigma_rad > 0: the autopilot's roll/pitch bias is a state. Roll
+    (markers side by side) learns it; the pitch bias moves the position along the line of
+    sight by the markers' height above the body origin times the bias, and is carried in the
+    covariance instead of being averaged away as white noise."""
+    f_off, nees_off, med_off = _biased_autopilot_run(0.0)
+    f_on, nees_on, med_on = _biased_autopilot_run(0.01)
+    b = np.rad2deg(f_on._ekf.x[[ROLL_BIAS, PITCH_BIAS]])
+    assert abs(b[0] - 1.0) < 0.3, b
+    assert np.all(f_off._ekf.x[[ROLL_BIAS, PITCH_BIAS]] == 0.0)  # off: the bias stays 0
+    assert nees_on <= 4.0, nees_on
+    assert nees_off > 2.0 * nees_on, (nees_off, nees_on)
+    assert med_on < 0.6 * med_off, (med_on, med_off)  # measured 0.54 vs 1.59 cm

@@ -205,6 +205,14 @@ def test_truth_and_attitude_are_consistent():
     att = simulated_frames(sc).attitude_rows()
     yaw_err = np.angle(np.exp(1j * (att[:, 3] - traj.sample(att[:, 0]).rpy_rad[:, 2])))
     assert np.rad2deg(np.mean(yaw_err)) == pytest.approx(sc.attitude.compass_offset_deg, abs=0.2)
+    # roll/pitch: white noise about the truth, plus a constant offset when configured
+    tilt_err = np.rad2deg(att[:, 1:3] - traj.sample(att[:, 0]).rpy_rad[:, :2])
+    assert np.abs(tilt_err.mean(axis=0)).max() < 0.05
+    assert tilt_err.std(axis=0) == pytest.approx([sc.attitude.tilt_noise_deg] * 2, rel=0.15)
+    sc_b = sc.model_copy(update={"attitude": sc.attitude.model_copy(update={"tilt_bias_deg": [1.0, -0.7]})})
+    att_b = simulated_frames(sc_b).attitude_rows()
+    np.testing.assert_allclose(np.rad2deg(att_b[:, 1:3] - att[:, 1:3]), np.tile([1.0, -0.7], (len(att), 1)),
+                               atol=1e-9)
 
 
 # ------------------------------------------------------------- (d) scenario errors

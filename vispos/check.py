@@ -260,6 +260,63 @@ def frame_checks(cfg: Config, st: FrameStats, limits: Limits, has_attitude: bool
     return out
 
 
+# the autopilot's roll/pitch read off the cameras' by more than this (and 3 standard errors):
+# its board is not levelled to the cameras, which the filter's white tilt noise cannot absorb
+LEVEL_WARN_DEG = 0.5
+
+
+def attitude_level_check(cfg: Config, fixes: list[Fix], attitude: list) -> list[CheckLine]:
+    """Does the autopilot's roll/pitch agree with the cameras'?
+
+    Each multi-marker fix's roll and pitch (the body pose from the markers, through the
+    camera mounting of the config) is compared with the autopilot's attitude interpolated
+    to its capture time; the differences are averaged with weights 1 / (fix variance +
+    ``filter.attitude_tilt_sigma_rad`` ^ 2). Pitch is what markers in a row resolve worst
+    (against height), so its mean is looser; both come with their standard error. An offset
+    above ``LEVEL_WARN_DEG`` (and 3 standard errors) is a WARN: a constant tilt error moves the
+    position along the line of sight by the markers' height above the body origin times the
+    error, and the filter averages the autopilot's tilt as white noise unless
+    ``filter.attitude_bias_sigma_rad`` makes it a state."""
+    if not attitude:
+        return []
+    t = np.array([a.t_s for a in attitude])
+    roll = np.array([a.roll_rad for a in attitude])
+    pitch = np.array([a.pitch_rad for a in attitude])
+    s2 = cfg.filter.attitude_tilt_sigma_rad ** 2
+    d = {0: [], 1: []}
+    for f in fixes:
+        if f.method != "multi" or f.rpy_rad is None or f.cov_pose is None or not t[0] <= f.t_s <= t[-1]:
+            continue
+        if f.extra.get("check_failed") or f.extra.get("ambiguous"):
+            continue
+        ap = (np.interp(f.t_s, t, roll), np.interp(f.t_s, t, pitch))
+        for k in (0, 1):
+            diff = float(np.angle(np.exp(1j * (ap[k] - f.rpy_rad[k]))))
+            d[k].append((diff, 1.0 / (float(f.cov_pose[3 + k, 3 + k]) + s2)))
+    if len(d[0]) < 3:
+        return [CheckLine(WARN, "level", f"only {len(d[0])} multi-marker fixes inside the attitude "
+                                         "stream: the autopilot's level against the cameras is unchecked")]
+    parts, off = [], []
+    for k, name in ((0, "roll"), (1, "pitch")):
+        a = np.array(d[k])
+        w = a[:, 1]
+        mean = float(np.sum(w * a[:, 0]) / np.sum(w))
+        # standard error from the scatter (waves, timing) or from the weights, the larger
+        se = float(max(np.sqrt(np.sum(w * (a[:, 0] - mean) ** 2) / np.sum(w) / (len(a) - 1)),
+                       1.0 / np.sqrt(np.sum(w))))
+        mean_deg, se_deg = np.rad2deg(mean), np.rad2deg(se)
+        parts.append(f"{name} {mean_deg:+.2f} deg (+-{se_deg:.2f})")
+        if abs(mean_deg) > LEVEL_WARN_DEG and abs(mean) > 3.0 * se:
+            off.append(name)
+    msg = f"autopilot minus cameras over {len(d[0])} multi-marker fixes: " + ", ".join(parts)
+    if off:
+        return [CheckLine(WARN, "level", msg + f"; {' and '.join(off)} off by more than "
+                          f"{LEVEL_WARN_DEG:g} deg: level the autopilot board to the cameras "
+                          "(ArduPilot AHRS_TRIM_X/Y, PX4 SENS_BOARD_X/Y_OFF) or set "
+                          "filter.attitude_bias_sigma_rad (e.g. 0.01) so the filter learns it")]
+    return [CheckLine(OK, "level", msg)]
+
+
 def mavlink_check(cfg: Config, url: str | None = None, timeout_s: float = 3.0,
                   clock: Callable[[], float] = time.monotonic) -> list[CheckLine]:
     """Open the MAVLink link and wait for the autopilot's HEARTBEAT (and ATTITUDE).

@@ -152,6 +152,13 @@ def run_checks(args) -> list[CheckLine]:
             lines.append(CheckLine(PROBLEM, "cameras", str(exc)))
         else:
             lines += frame_checks(cfg, st, limits, has_attitude)
+            if has_attitude:
+                from vispos.check import attitude_level_check
+
+                try:
+                    lines += attitude_level_check(cfg, st.fixes, frames.attitude())
+                except VisposError as exc:
+                    lines.append(CheckLine(PROBLEM, "attitude", str(exc)))
     if not args.no_link:
         if cfg.outputs.mavlink.enabled or args.mavlink:
             lines += mavlink_check(cfg, args.mavlink, args.link_timeout_s)

@@ -196,6 +196,8 @@ class FilterConfig(_Model):
     gyro_bias_noise_radps2: float = Field(1e-4, gt=0.0)
     gyro_bias_sigma_radps: float = Field(0.005, gt=0.0)
     attitude_tilt_sigma_rad: float = Field(0.006, gt=0.0)
+    attitude_bias_sigma_rad: float = Field(0.0, ge=0.0, le=0.2)
+    attitude_bias_time_s: float = Field(300.0, gt=0.0)
     adaptive_attitude_noise: bool = True
     use_attitude: bool = True
     use_compass_yaw: bool = False

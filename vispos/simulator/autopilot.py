@@ -1,6 +1,7 @@
 """The autopilot's ATTITUDE stream as the simulated vessel would report it.
 
-Errors modelled (FORMATS.md ``attitude.csv``): white noise on roll/pitch; body
+Errors modelled (FORMATS.md ``attitude.csv``): white noise and a constant bias
+(``tilt_bias_deg``, default none: a board not levelled to the cameras) on roll/pitch; body
 rates from the true motion plus white noise plus a constant gyro bias; a
 compass yaw with a constant offset (steel quay) plus white noise, wrapped to
 [-pi, pi) as MAVLink ATTITUDE gives it. Seeded by ``[seed, 5]``.
@@ -32,7 +33,8 @@ def attitude_rows(scenario: Scenario, trajectory: Trajectory | None = None) -> n
     rng = np.random.default_rng([scenario.seed, 5])
     d2r = np.pi / 180.0
     n = len(t)
-    tilt = s.rpy_rad[:, :2] + a.tilt_noise_deg * d2r * rng.standard_normal((n, 2))
+    tilt = (s.rpy_rad[:, :2] + np.asarray(a.tilt_bias_deg) * d2r
+            + a.tilt_noise_deg * d2r * rng.standard_normal((n, 2)))
     yaw = wrap_angle(s.rpy_rad[:, 2] + a.compass_offset_deg * d2r
                      + a.compass_noise_deg * d2r * rng.standard_normal(n))
     rates = (s.pqr_radps + np.asarray(a.gyro_bias_degps) * d2r

@@ -250,6 +250,8 @@ class AttitudeConfig(_Model):
     enabled: bool = True
     rate_hz: float = Field(20.0, gt=0.0, le=1000.0)
     tilt_noise_deg: float = Field(0.2, ge=0.0, le=10.0)  # roll/pitch white noise, 1 sigma
+    # constant roll, pitch error (an autopilot board not levelled to the cameras)
+    tilt_bias_deg: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 0.0]
     rate_noise_degps: float = Field(0.05, ge=0.0, le=10.0)  # gyro white noise, 1 sigma
     gyro_bias_degps: Annotated[list[float], Field(min_length=3, max_length=3)] = [0.03, -0.02, 0.05]
     compass_offset_deg: float = Field(3.0, ge=-180.0, le=180.0)  # constant compass error (steel quay)

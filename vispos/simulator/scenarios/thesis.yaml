@@ -90,6 +90,8 @@ attitude:
   enabled: true                  # default true
   rate_hz: 20.0                  # default 20
   tilt_noise_deg: 0.2            # default 0.2; roll/pitch white noise, 1 sigma
+  tilt_bias_deg: [0.0, 0.0]      # default [0, 0]; constant roll, pitch error (board not levelled
+                                 # to the cameras; filter.attitude_bias_sigma_rad learns it)
   rate_noise_degps: 0.05         # default 0.05; gyro white noise, 1 sigma
   gyro_bias_degps: [0.03, -0.02, 0.05]   # default [0.03, -0.02, 0.05]; constant p, q, r bias
   compass_offset_deg: 3.0        # default 3.0; constant compass yaw error (steel quay)
