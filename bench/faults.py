@@ -107,9 +107,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="override a config key for every scene (repeatable; value read as YAML)")
     args = ap.parse_args(argv)
 
-    import yaml
-
-    from vispos.config import config_with_overrides
+    from vispos.config import config_with_overrides, parse_overrides
     from vispos.errors import ConfigError
     from vispos.simulator import load_scenario
     from vispos.simulator.faults import (
@@ -128,12 +126,10 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             ap.error(f"--scenes: unknown {', '.join(unknown)} (have: {', '.join(names)})")
         names = wanted
-    overrides = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            ap.error(f"--set {item!r}: expected KEY=VALUE, e.g. filter.heave_sigma_m=0.02")
-        overrides[key.strip()] = yaml.safe_load(value)
+    try:
+        overrides = parse_overrides(args.set)
+    except ConfigError as exc:
+        ap.error(str(exc))
     tilt_bias = None
     if args.ahrs_tilt_bias:
         try:

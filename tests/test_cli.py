@@ -75,3 +75,21 @@ def test_run_prints_what_was_kept_out_of_the_filter(tmp_path):
     summary = next(s for s in r.stdout.splitlines() if s.strip().startswith("fixes kept out:"))
     for kind, n in counts.items():
         assert f"{n} x {kind}" in summary
+
+
+def test_run_set_overrides_a_config_key_and_names_a_bad_one(tmp_path):
+    """--set KEY=VALUE changes the loaded config (here markers smaller than 500 px are not
+    detected, so no fix is made); an unknown key or a bad value is a clear error, no run."""
+    rec = tmp_path / "rec"
+    assert _vispos("simulate", "--scenario", "short", str(rec), "--quiet").returncode == 0
+    r = _vispos("run", "--recording", str(rec), "--out", str(tmp_path / "o"), "--no-mavlink", "--quiet",
+                "--set", "aruco.min_marker_px=500")
+    assert r.returncode == 0, r.stderr
+    assert " 0 fixes" in r.stdout, r.stdout
+    r = _vispos("run", "--recording", str(rec), "--no-mavlink", "--quiet", "--set", "filter.heave_sigma=0.02")
+    assert r.returncode != 0
+    assert "filter.heave_sigma: unknown key" in r.stderr and "heave_sigma_m" in r.stderr
+    r = _vispos("run", "--recording", str(rec), "--no-mavlink", "--quiet", "--set", "filter.heave_sigma_m=-1")
+    assert r.returncode != 0 and "filter.heave_sigma_m" in r.stderr
+    r = _vispos("run", "--recording", str(rec), "--no-mavlink", "--quiet", "--set", "filter.heave_sigma_m")
+    assert r.returncode != 0 and "expected KEY=VALUE" in r.stderr

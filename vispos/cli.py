@@ -43,6 +43,9 @@ def _parser() -> argparse.ArgumentParser:
     src.add_argument("--recording", metavar="DIR", help="a FORMATS.md recording directory")
     src.add_argument("--scenario", metavar="NAME|FILE",
                      help=f"simulate this scenario (built-in name or YAML file; default {DEFAULT_SCENARIO})")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key after loading it (repeatable; the value is read as "
+                        "YAML), e.g. --set filter.attitude_bias_sigma_rad=0.01")
     r.add_argument("--out", metavar="DIR", help="output directory (default: ./vispos_out/<name>)")
     r.add_argument("--mavlink", metavar="URL",
                    help="MAVLink output URL (default: the config's outputs.mavlink.url)")
@@ -203,6 +206,10 @@ def _cmd_run(args) -> int:
         truth_rows = sim.truth_rows()
         attitude = sim.attitude_samples()
 
+    if args.set:
+        from vispos.config import config_with_overrides, parse_overrides
+
+        cfg = config_with_overrides(cfg, parse_overrides(args.set), "--set")
     out_dir = Path(args.out) if args.out else Path("vispos_out") / name
     from vispos.bridges.timesync import ReplayClock
 

@@ -326,6 +326,21 @@ def config_from_dict(data: object, source: str = "<dict>") -> Config:
         raise ConfigError(format_validation_error(exc, "config", source)) from None
 
 
+def parse_overrides(items: list[str]) -> dict[str, object]:
+    """``["filter.heave_sigma_m=0.02", ...]`` -> ``{"filter.heave_sigma_m": 0.02}`` (values read
+    as YAML: numbers, true/false, lists); ConfigError for an item without ``KEY=``."""
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. filter.heave_sigma_m=0.02")
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {item!r}: the value is not YAML ({exc})") from None
+    return out
+
+
 def config_with_overrides(cfg: Config, overrides: dict[str, object], source: str = "overrides") -> Config:
     """A copy of ``cfg`` with dotted keys replaced (``{"filter.heave_sigma_m": 0.02}``),
     validated like a config file: an unknown key or a bad value raises ConfigError naming
