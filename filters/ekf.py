@@ -58,6 +58,7 @@ per-marker body vectors stay Gaussian and the filter brings its own attitude
 from __future__ import annotations
 
 import bisect
+import dataclasses
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -173,7 +174,11 @@ class NavFilter:
         """Fuse one autopilot attitude sample (roll/pitch, yaw rate, optional compass).
 
         A sample older than the newest input (but within ``history_s``) is fused in
-        time order by rewinding and replaying; an older one is dropped (counted)."""
+        time order by rewinding and replaying; an older one is dropped (counted).
+        ``attitude_delay_s``: a sample stamped t describes the hull at t - delay (the
+        autopilot's estimate lags; ``vispos check`` measures it), and is fused there."""
+        if self.cfg.attitude_delay_s:
+            a = dataclasses.replace(a, t_s=a.t_s - self.cfg.attitude_delay_s)
         self._input(a.t_s, ("attitude", a))
 
     def process_frame(self, t_s: float, fixes: list[Fix]) -> tuple[list[GateRecord], NavEstimate | None]:

@@ -256,3 +256,41 @@ def test_level_check_finds_an_autopilot_not_levelled_to_the_cameras(sample_quay,
     rc, out = _run(capsys, ["--config", str(cfg), "--recording", str(rec0), "--no-link"])
     line = _line(out, "OK", "level")
     assert abs(float(line.split("roll ")[1].split(" deg")[0])) < 0.2, line
+
+
+def _lagged_recording(tmp_path: Path, lag_s: float) -> Path:
+    """The short hard-turn scene recorded by the simulator, its attitude.csv stamped lag_s
+    late (the autopilot reports each attitude lag_s after the instant it describes)."""
+    rec = tmp_path / f"turn_{lag_s:g}"
+    assert main(["simulate", "--scenario", "fault_hard_turn_short", str(rec), "--quiet"]) == 0
+    p = rec / "attitude.csv"
+    with p.open() as f:
+        rows = list(csv.DictReader(f))
+    with p.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        for r in rows:
+            r["t_s"] = f"{float(r['t_s']) + lag_s:.6f}"
+            w.writerow(r)
+    return rec
+
+
+def test_delay_check_measures_a_late_autopilot_and_the_filter_takes_it_out(tmp_path, capsys):
+    """A 40 ms late attitude in a hard turn (50 deg/s: 2 degrees of heading): `vispos check`
+    measures the delay from roll and yaw (the scene's own timing reads +10 ms, hence the
+    tolerance), and `filter.attitude_delay_s` brings the filtered NEES back from ~8."""
+    cfg = builtin_config_path("thesis")
+    rec = _lagged_recording(tmp_path, 0.04)
+    capsys.readouterr()
+    rc, out = _run(capsys, ["--config", str(cfg), "--recording", str(rec), "--no-link"])
+    line = _line(out, "WARN", "delay")
+    lag_ms = float(line.split("attitude ")[1].split(" ms")[0])
+    assert 30 <= lag_ms <= 60, line
+    assert "filter.attitude_delay_s" in line
+    nees = {}
+    for d in (0.0, 0.04):
+        assert main(["run", "--recording", str(rec), "--config", str(cfg), "--no-mavlink", "--quiet",
+                     "--out", str(tmp_path / f"o{d}"), "--set", f"filter.attitude_delay_s={d}"]) == 0
+        o = capsys.readouterr().out
+        nees[d] = float(o.split("mean horizontal NEES ")[1].split(",")[0])
+    assert nees[0.0] > 4.0 and nees[0.04] < 2.5, nees

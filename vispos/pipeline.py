@@ -112,11 +112,14 @@ class Pipeline:
         att = list(attitude or [])
         k = 0
         try:
+            # a late autopilot (filter.attitude_delay_s) describes earlier instants: its samples
+            # up to the frame time plus the delay go first (no rewind needed)
+            delay = self.cfg.filter.attitude_delay_s
             for frame in frames:
                 t = frame.t_s
                 # autopilot samples up to this frame's capture time go first
                 # (a broken row has a NaN time: it consumes none)
-                while k < len(att) and att[k].t_s <= t:
+                while k < len(att) and att[k].t_s - delay <= t:
                     self._attitude(att[k])
                     k += 1
                 self.step(frame)
