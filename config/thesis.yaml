@@ -218,9 +218,9 @@ filter:
                                    # (NEES 1.09-2.35 -> 0.52-2.00), so it is off by default
   attitude_bias_time_s: 300.0      # default 300; correlation time of that error (Gauss-Markov)
   attitude_delay_s: 0.0            # default 0; seconds the autopilot's attitude is late: a sample
-                                   # stamped t describes the hull at t - delay (`vispos check`, line
-                                   # "delay", measures it). 40 ms late in the hard-turn scene: the
-                                   # heading trails by yaw rate x delay, filtered NEES 8.3 -> 1.3
+                                   # stamped t describes the hull at t - delay. 40 ms late in the
+                                   # hard-turn scene: the heading trails by yaw rate x delay,
+                                   # filtered NEES 8.3 -> 1.3 with it set
   use_attitude: true               # default true; fuse autopilot roll/pitch and yaw rate when present
   use_compass_yaw: false           # default false; the compass yaw near steel quays can be off by degrees
   compass_sigma_rad: 0.1           # default 0.1; its 1-sigma when use_compass_yaw is true

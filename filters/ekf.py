@@ -164,6 +164,8 @@ class NavFilter:
         self._q_yaw_gyro: float | None = None
         # ((t_s, rank), ("frame", fixes) | ("attitude", sample), state before it), in order
         self._history: list = []
+        # seconds the autopilot's attitude is late (filter.attitude_delay_s)
+        self.attitude_delay_s = settings.attitude_delay_s
 
     # -- public -----------------------------------------------------------------
     @property
@@ -176,9 +178,9 @@ class NavFilter:
         A sample older than the newest input (but within ``history_s``) is fused in
         time order by rewinding and replaying; an older one is dropped (counted).
         ``attitude_delay_s``: a sample stamped t describes the hull at t - delay (the
-        autopilot's estimate lags; ``vispos check`` measures it), and is fused there."""
-        if self.cfg.attitude_delay_s:
-            a = dataclasses.replace(a, t_s=a.t_s - self.cfg.attitude_delay_s)
+        autopilot's estimate lags), and is fused there."""
+        if self.attitude_delay_s:
+            a = dataclasses.replace(a, t_s=a.t_s - self.attitude_delay_s)
         self._input(a.t_s, ("attitude", a))
 
     def process_frame(self, t_s: float, fixes: list[Fix]) -> tuple[list[GateRecord], NavEstimate | None]:

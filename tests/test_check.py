@@ -275,18 +275,13 @@ def _lagged_recording(tmp_path: Path, lag_s: float) -> Path:
     return rec
 
 
-def test_delay_check_measures_a_late_autopilot_and_the_filter_takes_it_out(tmp_path, capsys):
-    """A 40 ms late attitude in a hard turn (50 deg/s: 2 degrees of heading): `vispos check`
-    measures the delay from roll and yaw (the scene's own timing reads +10 ms, hence the
-    tolerance), and `filter.attitude_delay_s` brings the filtered NEES back from ~8."""
+def test_attitude_delay_setting_takes_a_late_autopilot_out(tmp_path, capsys):
+    """A 40 ms late attitude in a hard turn (50 deg/s: 2 degrees of heading, as the gyro's
+    rate is integrated): filter.attitude_delay_s fuses each sample at its stamp minus the
+    delay and brings the filtered NEES back from ~8."""
     cfg = builtin_config_path("thesis")
     rec = _lagged_recording(tmp_path, 0.04)
     capsys.readouterr()
-    rc, out = _run(capsys, ["--config", str(cfg), "--recording", str(rec), "--no-link"])
-    line = _line(out, "WARN", "delay")
-    lag_ms = float(line.split("attitude ")[1].split(" ms")[0])
-    assert 30 <= lag_ms <= 60, line
-    assert "filter.attitude_delay_s" in line
     nees = {}
     for d in (0.0, 0.04):
         assert main(["run", "--recording", str(rec), "--config", str(cfg), "--no-mavlink", "--quiet",

@@ -314,63 +314,7 @@ def attitude_level_check(cfg: Config, fixes: list[Fix], attitude: list) -> list[
                      "(ArduPilot AHRS_TRIM_X/Y, PX4 SENS_BOARD_X/Y_OFF) or set "
                      "filter.attitude_bias_sigma_rad (e.g. 0.01) so the filter learns it")
            if off else CheckLine(OK, "level", msg)]
-    yaw = np.unwrap(np.array([a.yaw_rad for a in attitude]))
-    out.append(_attitude_delay_line(cfg, fixes, t, roll, yaw))
     return out
-
-
-DELAY_GRID_S = np.arange(-0.25, 0.25 + 1e-9, 0.005)  # candidate delays of the autopilot's attitude
-DELAY_WARN_S = 0.015  # a delay beyond this is reported (50 deg/s turn: 0.75 deg of heading)
-DELAY_MIN_CHI2 = 9.0  # ... when it explains the roll this much better than no delay (3 sigma)
-
-
-def _attitude_delay_line(cfg: Config, fixes: list[Fix], t: np.ndarray, roll: np.ndarray,
-                         yaw: np.ndarray) -> CheckLine:
-    """How late the autopilot's attitude is against the cameras: the delay ``L`` for which
-    its roll and yaw at ``t + L`` best match the multi fixes' at ``t`` (weighted least
-    squares over a 5 ms grid within +-0.25 s; each angle's mean offset removed, the compass
-    yaw's included). Turns and waves make it measurable; a hull at rest and on a steady
-    heading does not (its standard error says so). A delay moves the heading by the yaw rate
-    times it in every turn, as the gyro's rate is integrated: set ``filter.attitude_delay_s``."""
-    s2 = cfg.filter.attitude_tilt_sigma_rad ** 2
-    fs = [f for f in fixes if f.method == "multi" and f.rpy_rad is not None and f.cov_pose is not None
-          and not f.extra.get("check_failed") and not f.extra.get("ambiguous")
-          and t[0] + DELAY_GRID_S[-1] <= f.t_s <= t[-1] + DELAY_GRID_S[0]]
-    if len(fs) < 5:
-        return CheckLine(OK, "delay", f"attitude delay not measured ({len(fs)} multi-marker fixes "
-                                      "inside the attitude stream)")
-    tf = np.array([f.t_s for f in fs])
-    terms = []
-    for k, series in ((0, roll), (2, yaw)):
-        vis = np.array([f.rpy_rad[k] for f in fs])
-        if k == 2:  # near the autopilot's unwrapped yaw
-            vis = np.interp(tf, t, series) + np.angle(np.exp(1j * (vis - np.interp(tf, t, series))))
-        w = 1.0 / (np.array([f.cov_pose[3 + k, 3 + k] for f in fs]) + s2)
-        terms.append((series, vis, w))
-    cost = []
-    for lag in DELAY_GRID_S:
-        c = 0.0
-        for series, vis, w in terms:
-            r = np.interp(tf + lag, t, series) - vis
-            r -= np.sum(w * r) / np.sum(w)  # a constant offset (level, compass) is not a delay
-            c += float(np.sum(w * r * r))
-        cost.append(c)
-    cost = np.array(cost)
-    k0 = int(np.argmin(np.abs(DELAY_GRID_S)))
-    best = int(np.argmin(cost))
-    lag = float(DELAY_GRID_S[best])
-    gain = cost[k0] - cost[best]
-    # the cost's curvature at its minimum gives the delay's standard error
-    lo, hi = max(best - 1, 0), min(best + 1, len(cost) - 1)
-    step = DELAY_GRID_S[1] - DELAY_GRID_S[0]
-    curv = (cost[hi] - 2 * cost[best] + cost[lo]) / step ** 2 if hi - lo == 2 else 0.0
-    se = float(np.sqrt(2.0 / curv)) if curv > 0 else float("inf")
-    msg = f"autopilot attitude {1000 * lag:+.0f} ms (+-{1000 * min(se, 9.999):.0f}) against the cameras"
-    if abs(lag) > DELAY_WARN_S and gain > DELAY_MIN_CHI2:
-        return CheckLine(WARN, "delay", msg + f" over {len(fs)} multi-marker fixes (explains roll and yaw "
-                         f"better by chi2 {gain:.0f}): set filter.attitude_delay_s {lag:.3f} (a late "
-                         "attitude turns the heading by yaw rate x delay in every turn)")
-    return CheckLine(OK, "delay", msg + f" over {len(fs)} multi-marker fixes")
 
 
 def mavlink_check(cfg: Config, url: str | None = None, timeout_s: float = 3.0,

@@ -112,11 +112,11 @@ class Pipeline:
         att = list(attitude or [])
         k = 0
         try:
-            # a late autopilot (filter.attitude_delay_s) describes earlier instants: its samples
-            # up to the frame time plus the delay go first (no rewind needed)
-            delay = self.cfg.filter.attitude_delay_s
             for frame in frames:
                 t = frame.t_s
+                # a late autopilot (filter.attitude_delay_s) describes earlier instants: its
+                # samples up to the frame time plus the delay go first (nothing is rewound)
+                delay = self.filter.attitude_delay_s if self.filter is not None else 0.0
                 # autopilot samples up to this frame's capture time go first
                 # (a broken row has a NaN time: it consumes none)
                 while k < len(att) and att[k].t_s - delay <= t:
