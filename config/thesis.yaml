@@ -217,6 +217,10 @@ filter:
                                    # medians 1.3-1.7 -> 0.3-0.8 cm; on a levelled board it costs
                                    # (NEES 1.09-2.35 -> 0.52-2.00), so it is off by default
   attitude_bias_time_s: 300.0      # default 300; correlation time of that error (Gauss-Markov)
+  attitude_bias_auto: true         # default true; with attitude_bias_sigma_rad 0, switch the bias
+                                   # states on (prior 0.01) once 8+ multi fixes show the cameras'
+                                   # roll > 0.5 deg (and 3 standard errors) off the autopilot's: 1 deg
+                                   # misaligned, NEES 4.00-8.00 -> 1.28-5.22; never on a level one
   attitude_delay_s: 0.0            # default 0; seconds the autopilot's attitude is late: a sample
                                    # stamped t describes the hull at t - delay. 40 ms late in the
                                    # hard-turn scene: the heading trails by yaw rate x delay,

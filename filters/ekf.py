@@ -90,6 +90,12 @@ ATTITUDE_ADAPT_MAX_DT_S = 0.1  # the autopilot sample compared with a multi fix 
 ATT_ADAPT_N0 = 2
 ATT_ADAPT_STEP_MAX = 1.25
 ATT_SCALE_MIN, ATT_SCALE_MAX = 0.1, 25.0
+# attitude_bias_auto: the cameras' roll off the autopilot's by more than AUTO_BIAS_MIN_RAD (and
+# 3 standard errors) over at least AUTO_BIAS_MIN_FIXES multi fixes switches the tilt-bias states
+# on with the prior AUTO_BIAS_SIGMA_RAD (the vispos check "level" line's threshold)
+AUTO_BIAS_MIN_RAD = np.deg2rad(0.5)
+AUTO_BIAS_MIN_FIXES = 8
+AUTO_BIAS_SIGMA_RAD = 0.01
 TIME_EPS_S = 1e-9  # times closer than this are the same instant (float rounding of sums)
 
 
@@ -166,6 +172,11 @@ class NavFilter:
         self._history: list = []
         # seconds the autopilot's attitude is late (filter.attitude_delay_s)
         self.attitude_delay_s = settings.attitude_delay_s
+        # the autopilot's tilt-bias prior (rad): attitude_bias_sigma_rad, or AUTO_BIAS_SIGMA_RAD
+        # once attitude_bias_auto has seen its roll off the cameras'; the evidence so far:
+        # sums of w, w d, w d^2 and the count, d = multi-fix roll - autopilot roll, w = 1 / var
+        self.bias_sigma_rad = settings.attitude_bias_sigma_rad
+        self._level = [0.0, 0.0, 0.0, 0]
 
     # -- public -----------------------------------------------------------------
     @property
@@ -251,16 +262,17 @@ class NavFilter:
                 self.t_last_accept, self.accepted_since_init, self.t_first_fix,
                 self.last_attitude, list(self._lockout), self.attitude_rejected, self.q_scale,
                 self._nis_ewma, self._gyro_prev, self._q_yaw_gyro, self.t_last_fixes, self.att_scale,
-                self._att_steps, self._anchor)
+                self._att_steps, self._anchor, self.bias_sigma_rad, list(self._level))
 
     def _restore(self, snap) -> None:
         (x, P, self.t_s, self.initialised, self.n_inits, self.t_last_accept,
          self.accepted_since_init, self.t_first_fix, self.last_attitude, lockout,
          self.attitude_rejected, self.q_scale, self._nis_ewma, self._gyro_prev,
          self._q_yaw_gyro, self.t_last_fixes, self.att_scale,
-         self._att_steps, self._anchor) = snap
+         self._att_steps, self._anchor, self.bias_sigma_rad, level) = snap
         self._ekf.x, self._ekf.P = x.copy(), P.copy()
         self._lockout = list(lockout)
+        self._level = list(level)
 
     # -- one input, in time order -----------------------------------------------------
     def _process_attitude(self, a: AttitudeSample) -> None:
@@ -378,6 +390,7 @@ class NavFilter:
                 p_gate = self._gate_probability(f.method)
                 if f.method == "multi":
                     self._adapt_attitude_noise(f, y, H @ P0 @ H.T + R, p_gate)
+                    self._detect_tilt_bias(f, y, H @ P0 @ H.T + R, p_gate)
                 if cov & used:
                     gates.append(self._record(
                         f, False, nis(y, H @ P0 @ H.T + R), chi2_threshold(len(z), p_gate),
@@ -466,6 +479,44 @@ class NavFilter:
         self._att_steps += 1
         step = min(1.0 + gain * (r - 1.0), ATT_ADAPT_STEP_MAX)
         self.att_scale = float(np.clip(self.att_scale * step, ATT_SCALE_MIN, ATT_SCALE_MAX))
+
+    def _detect_tilt_bias(self, f: Fix, y: np.ndarray, S: np.ndarray, p_gate: float) -> None:
+        """``attitude_bias_auto``: switch the autopilot's tilt-bias states on when its roll is
+        off the cameras'. Vision resolves roll well (markers side by side), so the weighted
+        mean of (multi-fix roll - autopilot roll) over fixes that fit the prediction tells a
+        board not levelled to the cameras (the ``level`` line of ``vispos check``); once it is
+        over ``AUTO_BIAS_MIN_RAD`` and 3 standard errors after ``AUTO_BIAS_MIN_FIXES`` fixes,
+        the bias prior becomes ``AUTO_BIAS_SIGMA_RAD`` (an event says so) and the filter
+        learns roll and pitch bias from then on. Off, or with a bias prior configured, it does
+        nothing."""
+        a = self.last_attitude
+        if (not self.cfg.attitude_bias_auto or self.bias_sigma_rad > 0.0 or not self._aided()
+                or f.rpy_rad is None or f.cov_pose is None or f.extra.get("ambiguous")):
+            return
+        dt = f.t_s - a.t_s
+        if abs(dt) > ATTITUDE_ADAPT_MAX_DT_S or nis(y, S) > chi2_threshold(len(y), p_gate):
+            return
+        d = float(wrap_angle(f.rpy_rad[0] - (a.roll_rad + a.rollspeed_radps * dt)))
+        w = 1.0 / (float(f.cov_pose[3, 3]) + self.cfg.attitude_tilt_sigma_rad ** 2)
+        lv = self._level
+        lv[0] += w
+        lv[1] += w * d
+        lv[2] += w * d * d
+        lv[3] += 1
+        n = lv[3]
+        if n < AUTO_BIAS_MIN_FIXES:
+            return
+        mean = lv[1] / lv[0]
+        scatter = max(lv[2] / lv[0] - mean * mean, 0.0) / (n - 1)
+        se = max(np.sqrt(scatter), 1.0 / np.sqrt(lv[0]))
+        if abs(mean) > AUTO_BIAS_MIN_RAD and abs(mean) > 3.0 * se:
+            self.bias_sigma_rad = AUTO_BIAS_SIGMA_RAD
+            self._ekf.P[ROLL_BIAS, ROLL_BIAS] = self._ekf.P[PITCH_BIAS, PITCH_BIAS] = AUTO_BIAS_SIGMA_RAD ** 2
+            self.events.append(
+                f"t={f.t_s:.2f} s: the cameras' roll reads {np.rad2deg(mean):+.2f} deg "
+                f"(+-{np.rad2deg(se):.2f}) off the autopilot's over {n} multi fixes: its roll/pitch "
+                f"bias is estimated from now on (prior {np.rad2deg(AUTO_BIAS_SIGMA_RAD):.2f} deg; "
+                "filter.attitude_bias_auto)")
 
     def _aided(self) -> bool:
         """The autopilot's attitude is being fused (a sample younger than ATTITUDE_FRESH_S)."""
@@ -730,7 +781,7 @@ class NavFilter:
         it has a track or had one, else the prior (0, ``attitude_bias_sigma_rad`` ^ 2)."""
         if self.n_inits > 0:
             return self._ekf.x[TILT_BIAS].copy(), self._ekf.P[np.ix_(TILT_BIAS, TILT_BIAS)].copy()
-        return np.zeros(2), np.eye(2) * self.cfg.attitude_bias_sigma_rad ** 2
+        return np.zeros(2), np.eye(2) * self.bias_sigma_rad ** 2
 
     def _tilt_bias(self) -> tuple[np.ndarray, np.ndarray]:
         """(mean, variances) of the autopilot's roll and pitch bias (rad, rad^2)."""
@@ -783,7 +834,7 @@ class NavFilter:
         Q *= self.q_scale
         # the autopilot's tilt bias drifts at its own pace, whatever the sea state
         Q[ROLL_BIAS, ROLL_BIAS] = Q[PITCH_BIAS, PITCH_BIAS] = \
-            cfg.attitude_bias_sigma_rad ** 2 * (1.0 - a_b * a_b)
+            self.bias_sigma_rad ** 2 * (1.0 - a_b * a_b)
         self._ekf.Q = Q
         self._ekf.predict()
         self._ekf.x[D] += (1.0 - a_d) * cfg.down_mean_m

@@ -612,12 +612,12 @@ def test_reported_covariance_covers_the_heading_arc():
     assert np.abs(f._arc_covariance(x, P)).max() < 1e-7  # 0.2 mm at 10 m
 
 
-def _biased_autopilot_run(bias_sigma_rad: float, seed: int = 21):
+def _biased_autopilot_run(bias_sigma_rad: float, seed: int = 21, auto: bool = False):
     """20 s of two markers 0.8 m apart, 1 m above the body origin, ~6-10 m ahead, with an
     autopilot whose roll reads 1 deg high and pitch 1 deg low (its board not levelled to
     the cameras) plus 0.1 deg white noise at 20 Hz."""
     rng = np.random.default_rng(seed)
-    cfg = FilterConfig(attitude_bias_sigma_rad=bias_sigma_rad)
+    cfg = FilterConfig(attitude_bias_sigma_rad=bias_sigma_rad, attitude_bias_auto=auto)
     f = NavFilter(MARKERS, cfg)
     bias = np.deg2rad([1.0, -1.0])
     nees, errs = [], []
@@ -652,3 +652,27 @@ def test_autopilot_tilt_bias_is_learned_when_enabled():
     assert nees_on <= 4.0, nees_on
     assert nees_off > 2.0 * nees_on, (nees_off, nees_on)
     assert med_on < 0.6 * med_off, (med_on, med_off)  # measured 0.54 vs 1.59 cm
+
+
+def test_autopilot_tilt_bias_states_switch_on_when_its_roll_is_off():
+    """filter.attitude_bias_auto (default on): the multi fixes' roll against the autopilot's
+    shows the 1-degree misalignment, the bias states switch on (an event) and learn it; an
+    autopilot that is level never switches them on."""
+    f_auto, nees_auto, med_auto = _biased_autopilot_run(0.0, auto=True)
+    _, nees_off, med_off = _biased_autopilot_run(0.0, auto=False)
+    assert any("bias is estimated from now on" in e for e in f_auto.events)
+    assert f_auto.bias_sigma_rad > 0.0
+    assert abs(np.rad2deg(f_auto._ekf.x[ROLL_BIAS]) - 1.0) < 0.3
+    assert nees_auto < 0.5 * nees_off and med_auto < 0.7 * med_off, (nees_auto, nees_off, med_auto, med_off)
+    # level: the same run with an unbiased autopilot never switches on
+    rng = np.random.default_rng(5)
+    f = NavFilter(MARKERS, FilterConfig())
+    for t in np.arange(0.0, 20.0, 0.2):
+        for ta in t - 0.2 + np.arange(1, 5) * 0.05:
+            if ta >= 0:
+                _, rpy = truth(ta)
+                f.process_attitude(AttitudeSample(ta, rpy[0] + rng.normal(0, 0.0017),
+                                                  rpy[1] + rng.normal(0, 0.0017), rpy[2], 0.0, 0.0, 0.0))
+        f.process_frame(t, [multi_fix(t, rng, sigma_pos=0.02, sigma_ang=0.003),
+                            marker_fix(t, 1, rng, sigma=0.005), marker_fix(t, 2, rng, sigma=0.005)])
+    assert f.bias_sigma_rad == 0.0 and not any("bias is estimated" in e for e in f.events)

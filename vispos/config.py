@@ -198,6 +198,7 @@ class FilterConfig(_Model):
     attitude_tilt_sigma_rad: float = Field(0.006, gt=0.0)
     attitude_bias_sigma_rad: float = Field(0.0, ge=0.0, le=0.2)
     attitude_bias_time_s: float = Field(300.0, gt=0.0)
+    attitude_bias_auto: bool = True
     attitude_delay_s: float = Field(0.0, ge=-0.5, le=0.5)
     adaptive_attitude_noise: bool = True
     use_attitude: bool = True
