@@ -187,12 +187,14 @@ filter:
                                    # heading keeps a small covariance; a hard turn is not gated away.
   # Heave, roll and pitch revert to the waterline and level trim (Ornstein-Uhlenbeck):
   down_mean_m: 0.0                 # default 0; mean down of the body origin (0 = at the waterline)
-  heave_sigma_m: 0.05              # default 0.05; 1-sigma heave amplitude. Without the autopilot's
-                                   # attitude it also bounds the pitch (markers in a row cannot tell
-                                   # pitch from heave): set it to your harbour's heave (the fault
-                                   # scenes' 3 cm heave: 0.02 makes the unaided NEES 0.42 -> 0.94);
-                                   # not tighter than the sea: a tight prior loses fixes in hard
-                                   # turns (bench/faults.py --sea-state scene, README)
+  heave_sigma_m: 0.03              # default 0.03; 1-sigma heave: the start of what adaptive_heave learns,
+                                   # and, without the autopilot's attitude, what bounds the pitch
+                                   # (markers in a row cannot tell pitch from heave, so nothing is
+                                   # learned then): set it to your harbour's heave. 0.05 made the
+                                   # unaided fault scenes conservative (NEES 0.97-2.41 against 1.25-2.65)
+  adaptive_heave: true             # default true; learn the heave from the estimates where the markers
+                                   # observe the height (aided): EM step towards (down - down_mean)^2 +
+                                   # P_down after each fused frame, within 0.25..3 x heave_sigma_m
   heave_time_s: 2.0                # default 2; heave correlation time
   tilt_sigma_rad: 0.05             # default 0.05 (~3 deg); 1-sigma roll/pitch amplitude from waves
   tilt_time_s: 1.5                 # default 1.5; roll/pitch correlation time
@@ -233,6 +235,11 @@ filter:
   #               capture time in one iterated update; the multi fix only initialises.
   #   multi:      the frame's multi-marker pose (needs two or more markers in view).
   fuse: per_marker
+  fuse_marker_yaw: true            # default true; a stereo fix also measures the body yaw from its marker's
+                                   # orientation (the square fitted to the triangulated corners, with the
+                                   # fit's variance). Holds the heading with one marker in view and no
+                                   # gyro: unaided short occlusion scene, 4-7 m median 4.2 -> 1.3 cm.
+                                   # Mono fixes never (IPPE's two-fold ambiguity: heading flips)
   gate_probability: 0.9999         # default 0.9999; chi-square gate: fixes with NIS above its quantile are rejected
   # Per-method gates (default: none, every method uses gate_probability). Keys: stereo, mono
   # (both cameras), multi; values as gate_probability, e.g. a tighter gate on mono fixes, whose

@@ -14,14 +14,17 @@ Motion model: constant velocity in north/east (white acceleration noise),
 constant yaw rate (white yaw acceleration), heave, roll and pitch
 mean-reverting around the waterline (``down_mean_m``) and level trim with the
 configured wave amplitudes and time constants (a floating hull does not drift
-in height or tilt), a random-walk gyro bias, and the autopilot's roll/pitch bias
+in height or tilt; the heave's variance is learned where the markers observe
+the height, ``adaptive_heave``), a random-walk gyro bias, and the autopilot's roll/pitch bias
 as a slow Gauss-Markov process (``attitude_bias_sigma_rad``, ``attitude_bias_time_s``). The vertical velocity state is
 kept for the log format and is always 0.
 
 Measurements:
 
 * per-marker fixes (``stereo``, ``mono_*``): the marker centre in the body
-  frame, ``h(x) = R_body<-ned(roll, pitch, yaw) (c_marker - p)``. Because the
+  frame, ``h(x) = R_body<-ned(roll, pitch, yaw) (c_marker - p)``, and for a
+  stereo fix (``fuse_marker_yaw``) also the body yaw its marker's orientation
+  gives, ``h(x) = yaw`` (see :meth:`NavFilter._fuses_yaw`). Because the
   full 3-D attitude enters, roll and pitch from waves level each observation:
   they are states, fed by the autopilot's attitude when it is available and
   otherwise observed through the markers (several markers in view, or one
@@ -59,6 +62,7 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
+import math
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -96,6 +100,12 @@ ATT_SCALE_MIN, ATT_SCALE_MAX = 0.1, 25.0
 AUTO_BIAS_MIN_RAD = np.deg2rad(0.5)
 AUTO_BIAS_MIN_FIXES = 8
 AUTO_BIAS_SIGMA_RAD = 0.01
+# adaptive_heave: the heave variance's n-th step has gain max(HEAVE_ADAPT_GAIN, 1 / (HEAVE_ADAPT_N0
+# + n)); the learned sigma stays within [HEAVE_SCALE_MIN, HEAVE_SCALE_MAX] x heave_sigma_m
+HEAVE_ADAPT_GAIN = 0.01
+HEAVE_ADAPT_N0 = 10
+HEAVE_SCALE_MIN, HEAVE_SCALE_MAX = 0.25, 3.0
+HEAVE_OBSERVED = 0.5  # learn only while P_down < this x the prior's variance
 TIME_EPS_S = 1e-9  # times closer than this are the same instant (float rounding of sums)
 
 
@@ -115,6 +125,8 @@ PRIORITY = {
 _POSE_H = np.zeros((6, DIM))
 for _r, _c in enumerate(POSE_IDX):
     _POSE_H[_r, _c] = 1.0
+_YAW_H = np.zeros((1, DIM))
+_YAW_H[0, YAW] = 1.0
 _TILT_H = np.zeros((2, DIM))  # the autopilot's roll and pitch: the body's plus its bias
 _TILT_H[0, ROLL] = _TILT_H[0, ROLL_BIAS] = _TILT_H[1, PITCH] = _TILT_H[1, PITCH_BIAS] = 1.0
 
@@ -177,6 +189,10 @@ class NavFilter:
         # sums of w, w d, w d^2 and the count, d = multi-fix roll - autopilot roll, w = 1 / var
         self.bias_sigma_rad = settings.attitude_bias_sigma_rad
         self._level = [0.0, 0.0, 0.0, 0]
+        # adaptive sea state: the heave prior's variance (m^2) learned from the estimates
+        # (adaptive_heave), and the number of fused frames it has seen
+        self.heave_var_m2 = settings.heave_sigma_m ** 2
+        self._heave_steps = 0
 
     # -- public -----------------------------------------------------------------
     @property
@@ -262,14 +278,16 @@ class NavFilter:
                 self.t_last_accept, self.accepted_since_init, self.t_first_fix,
                 self.last_attitude, list(self._lockout), self.attitude_rejected, self.q_scale,
                 self._nis_ewma, self._gyro_prev, self._q_yaw_gyro, self.t_last_fixes, self.att_scale,
-                self._att_steps, self._anchor, self.bias_sigma_rad, list(self._level))
+                self._att_steps, self._anchor, self.bias_sigma_rad, list(self._level),
+                self.heave_var_m2, self._heave_steps)
 
     def _restore(self, snap) -> None:
         (x, P, self.t_s, self.initialised, self.n_inits, self.t_last_accept,
          self.accepted_since_init, self.t_first_fix, self.last_attitude, lockout,
          self.attitude_rejected, self.q_scale, self._nis_ewma, self._gyro_prev,
          self._q_yaw_gyro, self.t_last_fixes, self.att_scale,
-         self._att_steps, self._anchor, self.bias_sigma_rad, level) = snap
+         self._att_steps, self._anchor, self.bias_sigma_rad, level,
+         self.heave_var_m2, self._heave_steps) = snap
         self._ekf.x, self._ekf.P = x.copy(), P.copy()
         self._lockout = list(lockout)
         self._level = list(level)
@@ -374,6 +392,7 @@ class NavFilter:
             x0, P0 = self._ekf.x.copy(), self._ekf.P.copy()
             lin0 = _Linearisation(x0)
             batch: list[tuple[Fix, GateResult]] = []
+            nis_centre: list[float] = []  # per fused fix, per dof, without a fused yaw
             for i in idxs:
                 f = fixes[i]
                 if f.method not in self._priority:
@@ -402,6 +421,11 @@ class NavFilter:
                     continue
                 used |= cov
                 batch.append((f, g))
+                if len(z) == 4:  # a stereo fix with its marker yaw: the centre's NIS alone
+                    S = H @ P0 @ H.T + R
+                    nis_centre.append(nis(y[:3], S[:3, :3]) / 3.0)
+                else:
+                    nis_centre.append(g.nis / len(z))
             if batch:
                 gap = None if self.t_last_accept is None else t_g - self.t_last_accept
                 if gap is not None and gap > 2.0 * self.cfg.coast_after_s:
@@ -413,8 +437,9 @@ class NavFilter:
                     self.n_inits += 1
                     self.events.append(f"t={t_g:.2f} s: re-acquired after {gap:.2f} s without an "
                                        f"accepted fix (reset_counter {self.reset_counter})")
-                self._adapt_noise(batch)
+                self._adapt_noise(nis_centre)
                 self._batch_update([f for f, _ in batch], lin0=lin0)
+                self._adapt_heave()
                 self._anchor = self._marker_centroid([f for f, _ in batch])
                 self.t_last_accept = t_g
                 self.accepted_since_init += 1  # fused capture times, not fixes
@@ -433,19 +458,49 @@ class NavFilter:
             status = "coasting"
         return gates, self._estimate(t_s, status)
 
-    def _adapt_noise(self, batch: list[tuple[Fix, GateResult]]) -> None:
+    def _adapt_noise(self, nis_per_dof: list[float]) -> None:
         """Covariance matching: a motion model too smooth for the sea state (waves turning
         the hull faster than ``yaw_accel_noise_radps2`` allows) shows as fused fixes whose
         NIS per degree of freedom stays above 1. The process noise is then scaled up until
-        it does not, never below the configured noise nor above ``adaptive_noise_max``."""
+        it does not, never below the configured noise nor above ``adaptive_noise_max``.
+        ``nis_per_dof``: the frame's fused fixes' NIS per degree of freedom, a stereo fix's
+        without its marker yaw (that yaw is conservative and heavy-tailed: counted in, it
+        diluted the evidence, and the unaided blurred second-rig scene turned overconfident,
+        NEES 3.3 -> 4.6)."""
         if not self.cfg.adaptive_noise:
             return
-        r = float(np.mean([g.nis / (6.0 if f.method == "multi" else 3.0) for f, g in batch]))
+        r = float(np.mean(nis_per_dof))
         self._nis_ewma = (1.0 - ADAPT_ALPHA) * self._nis_ewma + ADAPT_ALPHA * r
         # a dead band (0.5 .. 1) keeps the scale from cycling once the model fits
         e = self._nis_ewma
         step = np.sqrt(e) if e > 1.0 else (np.sqrt(e / 0.5) if e < 0.5 else 1.0)
         self.q_scale = float(np.clip(self.q_scale * step, 1.0, self.cfg.adaptive_noise_max))
+
+    def _adapt_heave(self) -> None:
+        """Learn the sea state's heave from the estimates (``adaptive_heave``).
+
+        The heave prior (an Ornstein-Uhlenbeck process about ``down_mean_m``, variance
+        ``heave_sigma_m^2``) also holds the pitch where the markers leave it confounded with
+        the height (a row at one height), and through the pitch the position along the line
+        of sight: a prior looser than the water makes that covariance conservative (unaided
+        NEES along the line of sight ~0.2 per degree of freedom at 5 cm against 2 cm of real
+        heave). After each fused frame the variance moves towards
+        ``(down - down_mean)^2 + P_down`` (the EM step for a process variance: what the
+        estimate swings plus what it does not know) with gain max(``HEAVE_ADAPT_GAIN``,
+        1 / (``HEAVE_ADAPT_N0`` + n)), a running mean at first, then tracking; it stays within
+        [``HEAVE_SCALE_MIN``, ``HEAVE_SCALE_MAX``] x ``heave_sigma_m`` (the configured value
+        is the start). It survives re-initialisations (the water does not change)."""
+        if not self.cfg.adaptive_heave:
+            return
+        x, P = self._ekf.x, self._ekf.P
+        if P[D, D] > HEAVE_OBSERVED * self.heave_var_m2:
+            return  # the markers do not tell the height from the pitch: nothing to learn
+        sample = (x[D] - self.cfg.down_mean_m) ** 2 + P[D, D]
+        gain = max(HEAVE_ADAPT_GAIN, 1.0 / (HEAVE_ADAPT_N0 + self._heave_steps))
+        self._heave_steps += 1
+        v = (1.0 - gain) * self.heave_var_m2 + gain * sample
+        s2 = self.cfg.heave_sigma_m ** 2
+        self.heave_var_m2 = float(np.clip(v, HEAVE_SCALE_MIN ** 2 * s2, HEAVE_SCALE_MAX ** 2 * s2))
 
     def _adapt_attitude_noise(self, f: Fix, y: np.ndarray, S: np.ndarray, p_gate: float) -> None:
         """Covariance matching of the autopilot's roll/pitch noise against the vision roll.
@@ -717,7 +772,7 @@ class NavFilter:
         for g in fixes:
             if g.method != "stereo" or g.marker_id not in ids or g.p_marker_body_m is None:
                 continue
-            z, H, h, R = self._fix_model(g, lin)
+            z, H, h, R = self._fix_model(g, lin, with_yaw=False)
             d2 = nis(_residual(z, h, g.method), H @ P @ H.T + R)
             if d2 > limit:
                 self.events.append(f"t={f.t_s:.2f} s: multi fix {f.marker_id} not used to start: "
@@ -825,7 +880,7 @@ class NavFilter:
         F[D, D] = a_d
         F[VD, VD] = 0.0  # vertical velocity is not modelled (reported as 0)
         F[ROLL, ROLL] = F[PITCH, PITCH] = a_t
-        Q[D, D] = cfg.heave_sigma_m ** 2 * (1.0 - a_d * a_d)
+        Q[D, D] = self.heave_var_m2 * (1.0 - a_d * a_d)
         Q[ROLL, ROLL] = Q[PITCH, PITCH] = cfg.tilt_sigma_rad ** 2 * (1.0 - a_t * a_t)
         Q[BIAS, BIAS] = cfg.gyro_bias_noise_radps2 ** 2 * dt
         a_b = np.exp(-dt / cfg.attitude_bias_time_s)
@@ -842,15 +897,38 @@ class NavFilter:
         self.t_s = t_s
 
     # -- updates --------------------------------------------------------------------
-    def _fix_model(self, f: Fix, lin: _Linearisation):
+    def _fix_model(self, f: Fix, lin: _Linearisation, with_yaw: bool = True):
         """(z, H, h, R) of a fix: measurement, Jacobian and predicted measurement h(x) at
-        the state ``lin.x``, and the measurement noise."""
+        the state ``lin.x``, and the measurement noise. A stereo fix measures the marker
+        centre in the body and, with ``fuse_marker_yaw`` (and ``with_yaw``), the body yaw
+        from the marker's orientation (:meth:`_fuses_yaw`)."""
         scale = self.cfg.fix_noise_scale
         if f.method == "multi":
             z = np.concatenate([f.p_ned_m, f.rpy_rad])
             return z, _POSE_H, lin.x[POSE_IDX], f.cov_pose * scale
         h, H = lin.marker_body(self.markers[f.marker_id])
+        if with_yaw and self._fuses_yaw(f):
+            R = np.zeros((4, 4))
+            R[:3, :3] = f.cov_body_m2 * scale
+            R[3, 3] = f.yaw_var_rad2 * scale
+            return (np.append(f.p_marker_body_m, f.yaw_rad), np.vstack([H, _YAW_H]),
+                    np.append(h, lin.x[YAW]), R)
         return f.p_marker_body_m, H, h, f.cov_body_m2 * scale
+
+    def _fuses_yaw(self, f: Fix) -> bool:
+        """Whether the fix's yaw is fused beside its marker centre (``fuse_marker_yaw``).
+
+        Only stereo fixes: their orientation is the rigid square fitted to the triangulated
+        corners, unique, with the fit's variance (vispos/fixes.py _rigid_rotation_cov); the
+        centre is the corners' mean and the rotation their differences, uncorrelated to
+        first order. A mono fix's orientation has the IPPE two-fold ambiguity (the thesis's
+        heading flips) and stays out. With one marker in view and no gyro the heading is
+        otherwise held only by the yaw-acceleration noise and the position swings about the
+        marker with it (unaided short occlusion scene: NEES 0.19, median 4.2 cm at 4-7 m
+        without; 0.44 and 1.3 cm with)."""
+        return (self.cfg.fuse_marker_yaw and f.method == "stereo" and f.yaw_rad is not None
+                and f.yaw_var_rad2 is not None and math.isfinite(f.yaw_rad)
+                and math.isfinite(f.yaw_var_rad2) and f.yaw_var_rad2 > 0.0)
 
     def _batch_update(self, fixes: list[Fix], max_iter: int = 5,
                       lin0: _Linearisation | None = None) -> None:
@@ -862,11 +940,9 @@ class NavFilter:
         linearisation at the current state when the caller has it (gating).
         """
         x0, P0 = self._ekf.x.copy(), self._ekf.P.copy()
-        scale = self.cfg.fix_noise_scale
-        R = _block_diag([(f.cov_pose if f.method == "multi" else f.cov_body_m2) * scale
-                         for f in fixes])
         xi = x0
         lin = lin0 if lin0 is not None and np.array_equal(lin0.x, x0) else _Linearisation(x0)
+        R = _block_diag([self._fix_model(f, lin)[3] for f in fixes])  # R does not depend on x
         for _ in range(max_iter):
             Hs, ys = [], []
             dx = x0 - xi
@@ -970,7 +1046,7 @@ class NavFilter:
         its variance is the heave process's: 2 (heave_sigma_m / heave_time_s)^2."""
         C = P[np.ix_([VN, VE, VD], [VN, VE, VD])].copy()
         C[2, :] = C[:, 2] = 0.0
-        C[2, 2] = 2.0 * (self.cfg.heave_sigma_m / self.cfg.heave_time_s) ** 2
+        C[2, 2] = 2.0 * self.heave_var_m2 / self.cfg.heave_time_s ** 2
         return C
 
     @staticmethod
@@ -992,6 +1068,8 @@ def _alternative(f: Fix) -> Fix:
 def _residual(z: np.ndarray, hz: np.ndarray, method: str) -> np.ndarray:
     y = np.asarray(z, float) - np.asarray(hz, float)
     if method == "multi":
+        y[3:] = wrap_angle(y[3:])
+    elif len(y) > 3:
         y[3:] = wrap_angle(y[3:])
     elif method == "angles":
         y = wrap_angle(y)

@@ -128,7 +128,7 @@ def test_config_with_overrides_replaces_dotted_keys_and_names_bad_ones():
     cfg = load_config(builtin_config_path("thesis"))
     new = config_with_overrides(cfg, {"filter.heave_sigma_m": 0.02, "stereo.max_skew_s": 0.01})
     assert new.filter.heave_sigma_m == 0.02 and new.stereo.max_skew_s == 0.01
-    assert cfg.filter.heave_sigma_m == 0.05  # the original is untouched
+    assert cfg.filter.heave_sigma_m == 0.03  # the original is untouched
     assert new.filter.tilt_sigma_rad == cfg.filter.tilt_sigma_rad
     with pytest.raises(ConfigError, match=r"filter\.heave_sigma: unknown key \(have: .*heave_sigma_m"):
         config_with_overrides(cfg, {"filter.heave_sigma": 0.02})

@@ -535,12 +535,13 @@ def test_every_raw_fix_updated_the_filter_or_has_a_gate_record(name):
 # filtered, 0.98-3.67 raw; the lowest are decoy 0.94 / 2.65 and blur 0.98 / 0.98. Before the
 # corners' correlation, the learned autopilot tilt noise, the smoothed edge noise and the
 # heading-arc term they were 0.39-1.23 / 0.65-1.83 (stall 0.41, occlusion 0.39 needed floors
-# of 0.3). ~23 strongly correlated outputs per short scene: the floor 0.9 is the issue's 1
-# within sampling error; the upper bound 4 (never overconfident) is the issue's.
+# of 0.3). ~23 strongly correlated outputs per short scene; the floor was 0.9 (the issue's 1
+# within sampling error) until the learned heave and the marker yaw lifted every scene above 1
+# (blur 0.87 -> 1.86). The upper bound 4 (never overconfident) is the issue's.
 # The short blur scene's raw fixes are conservative (0.89): the blur term, added as
 # independent per corner, overstates the most blurred corners a little (full scene: 1.48).
 NEES_FLOOR: dict[str, float] = {"fault_blur": 0.85}
-NEES_LOW = 0.9
+NEES_LOW = 1.0  # the issue's bound; aided, measured 1.10-2.34 filtered, 1.04-3.67 raw (2026-12-14)
 
 
 @pytest.mark.parametrize("name", FAULT_SCENES)
@@ -552,13 +553,13 @@ def test_covariance_honesty_nees(name):
     assert problems == [], f"{name}: " + ", ".join(problems) + f" (want [{low}, 4]; issue: [1, 4])"
 
 
-# Unaided, on the same short scenes (2026-12-14): filtered 0.20-2.37, raw 0.91-3.67. The low
-# end is conservative by design: without the autopilot's attitude the heave prior
-# (filter.heave_sigma_m 5 cm, the scenes' heave is 2 cm RMS) sets the sigma along the line of
-# sight, and on single-marker stretches the heading coasts on the yaw-acceleration noise
-# (occlusion 0.20, phantom 0.28; with the scenes' own sea state, bench/faults.py --sea-state
-# scene, 0.46 / 0.60 and the rest 1.2-3.0). Never overconfident is the issue's upper bound.
-UNAIDED_NEES_LOW = 0.15
+# Unaided, on the same short scenes (2026-12-14): filtered 0.61-2.56, raw 0.89-3.67 (0.20-2.37
+# before the stereo fixes' marker yaw was fused and the heave prior went 5 -> 3 cm). The low end
+# is conservative by design: on single-marker stretches (occlusion 0.74, phantom 0.61) the
+# heading rests on one marker's stereo yaw, good to a few degrees at 7-10 m, and on the
+# yaw-acceleration noise that lets the hull turn; without an attitude source the heave prior
+# sets the sigma along the line of sight. Never overconfident is the issue's upper bound.
+UNAIDED_NEES_LOW = 0.5
 
 
 @pytest.mark.parametrize("name", FAULT_SCENES)
@@ -568,6 +569,15 @@ def test_unaided_covariance_is_never_overconfident(name):
                 if not UNAIDED_NEES_LOW <= v <= 4.0]
     assert problems == [], f"{name} unaided: " + ", ".join(problems) + f" (want [{UNAIDED_NEES_LOW}, 4])"
     assert s.off_50cm_outside_ellipse == 0
+
+
+def test_unaided_single_marker_stretch_keeps_its_heading():
+    """The short occlusion scene hides one of the two markers for a while: without a gyro,
+    the heading is then held by the remaining marker's stereo yaw (filter.fuse_marker_yaw)
+    instead of coasting, and the position does not swing about that marker. Unaided 4-7 m
+    median (ground truth): 4.2 cm without the marker yaw, 1.3 cm with (2026-12-14)."""
+    med = score(_run("fault_occlusion"), _outcome("fault_occlusion", aided=False)).median_by_range_m
+    assert med["4-7 m"] <= 0.025, med
 
 
 def test_unaided_blurred_start_is_not_overconfident():
@@ -637,3 +647,15 @@ def test_score_medians_by_range_match_an_independent_count():
             assert medians[k] == pytest.approx(float(np.median(v)), abs=1e-12)
         else:
             assert math.isnan(medians[k])
+
+
+def test_second_rig_blurred_scene_unaided_is_not_overconfident():
+    """The second rig's short blur scene, without attitude: strong yaw waves (3 deg at
+    1.7 s) outrun the configured yaw-acceleration noise, and the covariance matching must
+    see it in the fused fixes' NIS. Counting the stereo fixes' marker yaw in that NIS (a
+    conservative, heavy-tailed measurement) diluted it: NEES 4.63; with only the centre's
+    NIS 3.37 (2026-12-14)."""
+    run = render_scene(with_rig(load_scenario("fault_blur_short"), "rig2"))
+    s = score(run, run_pipeline(run, aided=False))
+    assert s.nees_filtered <= 4.0, s.nees_filtered
+    assert s.off_50cm_outside_ellipse == 0

@@ -3,11 +3,13 @@ consistency, gating records, status timeouts, reset_counter, out-of-order input.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from vispos.config import FilterConfig
-from vispos.filters.ekf import DIM, PITCH, PITCH_BIAS, ROLL_BIAS, YAW, D, NavFilter
+from vispos.filters.ekf import DIM, PITCH, PITCH_BIAS, ROLL_BIAS, YAW, D, NavFilter, _Linearisation
 from vispos.filters.gating import chi2_threshold, gate
 from vispos.geometry import ned_from_body_rpy
 from vispos.records import AttitudeSample, Fix
@@ -99,18 +101,22 @@ def test_per_marker_fixes_alone_give_heading_and_position():
     rng = np.random.default_rng(3)
     f = NavFilter(MARKERS, FilterConfig(init_wait_for_multi_s=0.5, init_max_pos_sigma_m=2.0))
     res = run(f, np.arange(0, 20, 0.2), lambda t: [
-        _with_yaw(marker_fix(t, 1, rng)), _with_yaw(marker_fix(t, 2, rng))])
+        _with_yaw(marker_fix(t, 1, rng), rng), _with_yaw(marker_fix(t, 2, rng), rng)])
     ests = [(t, e) for t, _, e in res if e is not None and e.status == "ok"]
     assert len(ests) > 80
     t, e = ests[-1]
     assert np.linalg.norm(e.p_ned_m[:2] - truth(t)[0][:2]) < 0.1
-    assert abs(e.yaw_rad - 0.05) < 0.02
+    # the heading from two markers 0.8 m apart (5 mm across the line of sight) and their
+    # 3-degree stereo yaws: ~1 deg, within 3 of its own sigma
+    assert np.sqrt(e.yaw_var_rad2) < 0.025
+    assert abs(e.yaw_rad - 0.05) < 3.0 * np.sqrt(e.yaw_var_rad2)
 
 
-def _with_yaw(f: Fix) -> Fix:
-    # per-marker fixes carry the (poor) PnP yaw used only for initialisation
+def _with_yaw(f: Fix, rng: np.random.Generator) -> Fix:
+    # per-marker fixes carry the marker's (poor, 3 deg) yaw: a stereo fix's is fused too
     return Fix(f.t_s, f.marker_id, f.method, f.p_marker_body_m, f.cov_body_m2, f.p_ned_m,
-               f.cov_ned_m2 + np.diag([0.05, 0.05, 0]), 0.1, 0.05 ** 2, f.range_m, f.reproj_px)
+               f.cov_ned_m2 + np.diag([0.05, 0.05, 0]), float(0.05 + rng.normal(0, 0.05)),
+               0.05 ** 2, f.range_m, f.reproj_px)
 
 
 def test_status_coasting_lost_and_reset_counter():
@@ -615,9 +621,12 @@ def test_reported_covariance_covers_the_heading_arc():
 def _biased_autopilot_run(bias_sigma_rad: float, seed: int = 21, auto: bool = False):
     """20 s of two markers 0.8 m apart, 1 m above the body origin, ~6-10 m ahead, with an
     autopilot whose roll reads 1 deg high and pitch 1 deg low (its board not levelled to
-    the cameras) plus 0.1 deg white noise at 20 Hz."""
+    the cameras) plus 0.1 deg white noise at 20 Hz. The heave prior is not learned here
+    (adaptive_heave off): a pitch bias also shows as height, and a learned heave would
+    absorb part of it (NEES without the bias states 4.45 -> 3.61), blurring what is tested."""
     rng = np.random.default_rng(seed)
-    cfg = FilterConfig(attitude_bias_sigma_rad=bias_sigma_rad, attitude_bias_auto=auto)
+    cfg = FilterConfig(attitude_bias_sigma_rad=bias_sigma_rad, attitude_bias_auto=auto,
+                       adaptive_heave=False)
     f = NavFilter(MARKERS, cfg)
     bias = np.deg2rad([1.0, -1.0])
     nees, errs = [], []
@@ -676,3 +685,79 @@ def test_autopilot_tilt_bias_states_switch_on_when_its_roll_is_off():
         f.process_frame(t, [multi_fix(t, rng, sigma_pos=0.02, sigma_ang=0.003),
                             marker_fix(t, 1, rng, sigma=0.005), marker_fix(t, 2, rng, sigma=0.005)])
     assert f.bias_sigma_rad == 0.0 and not any("bias is estimated" in e for e in f.events)
+
+
+def _one_marker_run(fuse_yaw: bool, seed: int = 31, seconds: float = 12.0):
+    """Unaided: two markers for 2 s (a multi start), then marker 1 alone, its stereo fixes
+    carrying the marker's yaw (truth + 1.5 deg noise, as the rigid square fit gives at
+    5-10 m). Returns the filter and its ok estimates after the first 4 s."""
+    rng = np.random.default_rng(seed)
+    sig_yaw = np.deg2rad(1.5)
+
+    def with_marker_yaw(f: Fix) -> Fix:
+        return dataclasses.replace(f, yaw_rad=float(truth(f.t_s)[1][2] + rng.normal(0, sig_yaw)),
+                                   yaw_var_rad2=float(sig_yaw ** 2))
+
+    filt = NavFilter(MARKERS, FilterConfig(fuse_marker_yaw=fuse_yaw))
+    res = run(filt, np.arange(0.0, seconds, 0.2), lambda t: (
+        [multi_fix(t, rng)] if t < 2.0 else []) + [with_marker_yaw(marker_fix(t, 1, rng))])
+    return filt, res
+
+
+def test_stereo_fixes_also_fuse_the_marker_yaw():
+    """filter.fuse_marker_yaw: with one marker in view and no gyro the heading is held by
+    the stereo fixes' yaw (the marker's orientation) instead of coasting on the
+    yaw-acceleration noise: its sigma stays near the fix's, the heading error small, and
+    the fix's gate counts 4 degrees of freedom (3 without). Mono fixes never fuse theirs."""
+    f_on, res_on = _one_marker_run(True)
+    f_off, res_off = _one_marker_run(False)
+    sig_on = np.sqrt([e.yaw_var_rad2 for t, _, e in res_on if t > 4 and e is not None])
+    sig_off = np.sqrt([e.yaw_var_rad2 for t, _, e in res_off if t > 4 and e is not None])
+    err_on = [abs(e.yaw_rad - truth(t)[1][2]) for t, _, e in res_on if t > 4 and e is not None]
+    assert sig_on.max() < np.deg2rad(1.5) < np.deg2rad(5.0) < sig_off.max()
+    assert np.sqrt(np.mean(np.square(err_on))) < 2.5 * np.sqrt(np.mean(sig_on ** 2))
+    g_on = [g for t, gates, _ in res_on if t > 4 for g in gates if g.method == "stereo"]
+    g_off = [g for t, gates, _ in res_off if t > 4 for g in gates if g.method == "stereo"]
+    assert all(g.accepted for g in g_on + g_off)
+    assert all(g.threshold == pytest.approx(chi2_threshold(4, 0.9999)) for g in g_on)
+    assert all(g.threshold == pytest.approx(chi2_threshold(3, 0.9999)) for g in g_off)
+    mono = dataclasses.replace(marker_fix(5.0, 1, np.random.default_rng(1), method="mono_left"),
+                               yaw_rad=0.05, yaw_var_rad2=1e-4)
+    assert not f_on._fuses_yaw(mono)
+    assert f_on._fix_model(mono, _Linearisation(f_on._ekf.x))[0].shape == (3,)
+
+
+def _heave_run(aided: bool, adaptive: bool = True, seconds: float = 14.0):
+    """Multi and stereo fixes of a hull that does not heave (the truth's down is 0), the
+    filter configured for 5 cm of heave; aided: the autopilot's roll/pitch at 10 Hz. The
+    stereo fixes' range sigma is 4 cm (as at 5 m), so the range does not pin the pitch."""
+    rng = np.random.default_rng(9)
+    filt = NavFilter(MARKERS, FilterConfig(heave_sigma_m=0.05, adaptive_heave=adaptive))
+    for t in np.arange(0.0, seconds, 0.2):
+        if aided:
+            for k in (1, 0):
+                ta = round(t - 0.1 * k, 9)
+                if ta > 0:
+                    _, rpy = truth(ta)
+                    filt.process_attitude(AttitudeSample(ta, rpy[0] + rng.normal(0, 0.002),
+                                                         rpy[1] + rng.normal(0, 0.002), 0.05, 0, 0, 0))
+        fixes = [marker_fix(t, 1, rng, sigma=0.04), marker_fix(t, 2, rng, sigma=0.04)]
+        filt.process_frame(t, ([multi_fix(t, rng)] if t < 1.0 else []) + fixes)
+    return filt
+
+
+def test_heave_prior_is_learned_where_the_markers_observe_the_height():
+    """filter.adaptive_heave: aided (pitch from the autopilot, so the markers fix the
+    height) the heave variance moves towards what the estimates show: 5 cm configured, a
+    hull that does not heave -> below 3 cm, never below the floor (0.25 x, 1.25 cm). Off,
+    it stays. Unaided with two markers at one height and range (10 -> 3 m), height and pitch
+    cannot be told apart (P_down stays near the prior): nothing is learned (but from the
+    multi start's first frame)."""
+    from vispos.filters.ekf import HEAVE_SCALE_MIN
+
+    learned = np.sqrt(_heave_run(aided=True).heave_var_m2)
+    assert HEAVE_SCALE_MIN * 0.05 - 1e-12 <= learned < 0.03
+    assert _heave_run(aided=True, adaptive=False).heave_var_m2 == 0.05 ** 2
+    unaided = _heave_run(aided=False)
+    assert np.sqrt(unaided.heave_var_m2) == pytest.approx(0.05, rel=0.02)
+    assert unaided._ekf.P[D, D] > 0.5 * 0.05 ** 2

@@ -457,3 +457,56 @@ def test_a_mono_pair_split_by_a_phantom_keeps_the_one_that_fits_the_map(rig):
     assert 0 not in failed and failed[1].startswith("map"), failed
     alone = fm._check_per_marker([left1, phantom])
     assert alone[0].startswith("agree") and alone[1].startswith("agree")
+
+
+@pytest.mark.parametrize("north", [-3.0, -6.0])
+def test_stereo_yaw_variance_fits_its_errors(rig, north):
+    """A stereo fix's yaw (the rigid square fitted to the triangulated corners) with its
+    variance from the fit (fixes._rigid_rotation_cov): on pixel noise drawn from the
+    configured sigma, the mean NEES of the yaw against the truth is 1 (300 draws: +-0.08).
+    The rough 2 tr(C) / side^2 it replaced gave about 0.5 (twice the variance), and the
+    filter fuses this yaw (filter.fuse_marker_yaw)."""
+    fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0))
+    rng = np.random.default_rng(11)
+    p = np.array([north, 0.3, 0.02])
+    rpy = np.array([0.02, -0.015, 0.05])
+    nees = []
+    for _ in range(150):
+        obs = _observe(rig, p, rpy, rng)
+        pairs = list(zip(obs["left"], obs["right"], strict=True))
+        for f in fm.stereo_fixes(pairs, 0.0, None):
+            e = float(wrap_angle(f.yaw_rad - rpy[2]))
+            nees.append(e * e / f.yaw_var_rad2)
+    assert len(nees) == 300
+    assert 0.8 < np.mean(nees) < 1.25, np.mean(nees)
+
+
+def test_rigid_rotation_covariance_of_a_square():
+    """_rigid_rotation_cov against the closed form: a square of side s facing the camera,
+    every corner with depth noise sz only, has rotation variance sz^2 / s^2 about both
+    in-plane axes and none about the optical axis; and against a Monte Carlo of
+    geometry.rigid_fits (in-plane noise too)."""
+    from vispos.fixes import _rigid_rotation_cov
+    from vispos.geometry import rigid_fits
+
+    s, sz = 0.3, 0.01
+    X = np.array([[-s / 2, -s / 2, 5.0], [s / 2, -s / 2, 5.0], [s / 2, s / 2, 5.0], [-s / 2, s / 2, 5.0]])
+    C = np.zeros((4, 3, 3))
+    C[:, 2, 2] = sz ** 2
+    cw = _rigid_rotation_cov(X[None], C[None])[0]
+    np.testing.assert_allclose(np.diag(cw), [sz ** 2 / s ** 2, sz ** 2 / s ** 2, 0.0], atol=1e-12)
+    # anisotropic noise, a tilted square: the least-squares fit's scatter
+    rng = np.random.default_rng(5)
+    L = np.array([[0.004, 0.0, 0.0], [0.001, 0.003, 0.0], [0.002, 0.0, 0.012]])
+    C = np.repeat((L @ L.T)[None], 4, axis=0)
+    th = 0.4
+    Rt = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+    obj = X - X.mean(axis=0)
+    Xt = obj @ Rt.T + X.mean(axis=0)
+    cw = _rigid_rotation_cov(Xt[None], C[None])[0]
+    n = 4000
+    noisy = Xt[None] + rng.normal(size=(n, 4, 3)) @ L.T
+    R, _ = rigid_fits(np.repeat(obj[None], n, axis=0), noisy)
+    dR = R @ Rt.T  # exp([w]x) ~ I + [w]x
+    w = np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0], dR[:, 1, 0] - dR[:, 0, 1]], axis=1) / 2
+    np.testing.assert_allclose(np.cov(w.T), cw, rtol=0.1, atol=0.05 * np.abs(cw).max())

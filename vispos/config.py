@@ -188,8 +188,9 @@ class FilterConfig(_Model):
     yaw_accel_noise_radps2: float = Field(0.05, gt=0.0)
     yaw_accel_noise_aided_radps2: float = Field(0.3, gt=0.0)
     down_mean_m: float = Field(0.0, ge=-10.0, le=10.0)
-    heave_sigma_m: float = Field(0.05, gt=0.0)
+    heave_sigma_m: float = Field(0.03, gt=0.0)
     heave_time_s: float = Field(2.0, gt=0.0)
+    adaptive_heave: bool = True
     tilt_sigma_rad: float = Field(0.05, gt=0.0)
     tilt_time_s: float = Field(1.5, gt=0.0)
     gyro_noise_radps: float = Field(0.003, gt=0.0)
@@ -205,6 +206,7 @@ class FilterConfig(_Model):
     use_compass_yaw: bool = False
     compass_sigma_rad: float = Field(0.1, gt=0.0)
     fuse: Literal["per_marker", "multi"] = "per_marker"
+    fuse_marker_yaw: bool = True
     gate_probability: float = Field(0.9999, gt=0.5, lt=1.0)
     # per-method overrides of gate_probability ("mono" covers mono_left and mono_right)
     gate_probability_by_method: dict[Literal["stereo", "mono", "multi"],

@@ -13,11 +13,14 @@ Otherwise it is the configured ``corner_sigma_px``.
   solutions kept) per camera per marker. The measurement is the marker centre
   in the body frame, with the Gauss-Newton covariance of the PnP translation
   (long along the line of sight). The PnP rotation is poor at range (BRIEF), so
-  it only gives an informational yaw with a large variance.
+  it only gives an informational yaw with a large variance (not fused: the
+  IPPE two-fold ambiguity).
 * ``stereo``: undistorted corners triangulated (left and right paired by
   capture time, skew limited), the known square fitted rigidly to the four 3-D
   corners; centre and orientation out. Covariance from the triangulation
-  Jacobian of every corner.
+  Jacobian of every corner; the yaw's variance is the rigid fit's
+  (:func:`_rigid_rotation_cov`: about sz^2 / side^2 for corners of depth noise
+  sz), and the filter fuses that yaw (``filter.fuse_marker_yaw``).
 * ``multi``: all mapped markers of the frame, in every camera of the pair, in
   one maximum-likelihood pose solve (Levenberg-Marquardt on the reprojection
   error over the map's 3-D corners). Full body pose in the dock frame with the
@@ -721,12 +724,16 @@ class FixMaker:
         cov_body = R_bc @ cov_centre @ R_bc.T
         R_nb = np.stack([m.R_ned_from_marker for m in markers]) @ R_lm.transpose(0, 2, 1) @ R_bc.T
         yaw = np.arctan2(R_nb[:, 1, 0], R_nb[:, 0, 0])
-        # yaw information from the square's depth profile: horizontal edge length vs
-        # the depth noise of its ends (informational, not fused)
-        edge = np.linalg.norm(X4[:, 1] - X4[:, 0], axis=1)
-        yaw_var = 2.0 * np.trace(cov4.mean(axis=1), axis1=1, axis2=2) / np.maximum(edge, 1e-6) ** 2
+        cov_w = _rigid_rotation_cov(model.reshape(-1, 4, 3), cov4)
         side_m, side_sigma_m = square_sides(X4, cov4)
         rng_m = np.linalg.norm(centre, axis=1)
+        # the body yaw from the square's orientation: R_ned<-body is perturbed by
+        # exp(-[R_bc w]x) on the right, so d yaw = -(E R_bc w)[yaw] (E: euler_rate_matrix)
+        yaw_var = np.empty(len(sel))
+        for j in range(len(sel)):
+            rpy = rpy_from_ned_from_body(R_nb[j])
+            g = euler_rate_matrix(rpy[0], rpy[1])[2] @ R_bc
+            yaw_var[j] = g @ cov_w[j] @ g
         for j, k in enumerate(sel):
             ol, orr = kept[j]
             extra = {"corners_left_px": ol.corners_px.round(3).tolist(),
@@ -1176,3 +1183,36 @@ def _solve_pd(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """A^-1 b for a symmetric positive definite A (Cholesky; LinAlgError if it is not)."""
     np.linalg.cholesky(A)
     return np.linalg.solve(A, b)
+
+
+def _rigid_rotation_cov(X4: np.ndarray, cov4: np.ndarray) -> np.ndarray:
+    """Covariance (K x 3 x 3, rad^2) of K rigid square fits' rotation error, from the
+    corners' triangulation covariances.
+
+    ``X4`` (K x 4 x 3, m): the fitted corners in the left-camera frame; ``cov4`` (K x 4 x 3
+    x 3, m^2): each corner's covariance (independent corners). A rotation error w (camera
+    frame, R -> exp([w]x) R) moves corner i by w x r_i = A_i w, A_i = -[r_i]x (r_i: the
+    corner about the centre); the least-squares fit recovers w = M^-1 sum A_i^T dX_i with
+    M = sum A_i^T A_i (sum A_i = 0: the centre drops out, and with equal C_i the rotation
+    is uncorrelated with the centre), so cov w = M^-1 (sum A_i^T C_i A_i) M^-1. For a
+    square of side s whose corners have depth noise sz, the rotations about the square's
+    in-plane axes have variance about sz^2 / s^2 (the rough 2 tr(C) / s^2 used before was
+    twice that)."""
+    r = X4 - X4.mean(axis=1, keepdims=True)
+    A = np.zeros(r.shape[:2] + (3, 3))
+    A[..., 0, 1], A[..., 0, 2] = r[..., 2], -r[..., 1]
+    A[..., 1, 0], A[..., 1, 2] = -r[..., 2], r[..., 0]
+    A[..., 2, 0], A[..., 2, 1] = r[..., 1], -r[..., 0]
+    At = np.swapaxes(A, -1, -2)
+    Mi = np.linalg.inv((At @ A).sum(axis=1))
+    cw = Mi @ (At @ cov4 @ A).sum(axis=1) @ Mi
+    return 0.5 * (cw + np.swapaxes(cw, -1, -2))
+
+
+def euler_rate_matrix(roll_rad: float, pitch_rad: float) -> np.ndarray:
+    """E with d(roll, pitch, yaw) = E w for a small body-frame rotation w (R_ned<-body ->
+    R exp([w]x)), Z-Y-X Euler angles."""
+    sr, cr = math.sin(roll_rad), math.cos(roll_rad)
+    cp = max(math.cos(pitch_rad), 1e-6)
+    tp = math.sin(pitch_rad) / cp
+    return np.array([[1.0, sr * tp, cr * tp], [0.0, cr, -sr], [0.0, sr / cp, cr / cp]])
