@@ -289,3 +289,27 @@ def test_attitude_delay_setting_takes_a_late_autopilot_out(tmp_path, capsys):
         o = capsys.readouterr().out
         nees[d] = float(o.split("mean horizontal NEES ")[1].split(",")[0])
     assert nees[0.0] > 4.0 and nees[0.04] < 2.5, nees
+
+
+def test_facing_check_finds_a_marker_facing_off_its_map(sample_quay, tmp_path, capsys):
+    """The independent sample recording, its map's marker 4 turned 2 degrees: the stereo
+    yaw of marker 4 against the heading the other markers' centres give reads +2 (its map
+    facing minus its true one) and the line is a WARN naming it; the exact map reads within
+    0.5 deg for every marker (measured +0.13 / +0.27 / -0.42) and is OK."""
+    cfg = builtin_config_path("sample_quay")
+    rc, out = _run(capsys, ["--config", str(cfg), "--recording", str(sample_quay), "--no-link"])
+    line = _line(out, "OK", "facing")
+    vals = [float(p.split(" deg")[0].split()[1]) for p in line.split("id ")[1:]]
+    assert len(vals) == 3 and max(abs(v) for v in vals) < 0.6, line
+    d = yaml.safe_load(cfg.read_text())
+    for m in d["markers"]:
+        if m["id"] == 4:
+            m["facing_deg"] += 2.0
+    bad = tmp_path / "turned.yaml"
+    bad.write_text(yaml.safe_dump(d))
+    rc, out = _run(capsys, ["--config", str(bad), "--recording", str(sample_quay), "--no-link"])
+    line = _line(out, "WARN", "facing")
+    v4 = float(line.split("id 4 ")[1].split(" deg")[0])
+    assert 1.5 < v4 < 3.0, line
+    assert "id 4: facing_deg" in line and "id 3: facing_deg" not in line and "id 5: facing_deg" not in line
+    assert rc == 0

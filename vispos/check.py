@@ -317,6 +317,92 @@ def attitude_level_check(cfg: Config, fixes: list[Fix], attitude: list) -> list[
     return out
 
 
+# a marker's stereo yaw off the heading its neighbours' positions give by more than this (and
+# 3 standard errors): its mapped facing_deg is off, and the filter fuses that yaw
+FACING_WARN_DEG = 1.0
+
+
+def marker_facing_check(cfg: Config, fixes: list[Fix]) -> list[CheckLine]:
+    """Does each marker face the way the map says?
+
+    The filter fuses a stereo fix's yaw (``filter.fuse_marker_yaw``), the marker's
+    orientation read through its mapped ``facing_deg``: a marker mounted, or surveyed, a
+    degree off turns the heading by a degree while it is the only one in view (17 cm at
+    10 m). The reference is independent of any facing: in a frame with stereo fixes of two
+    or more markers, the direction between two markers' centres in the body (levelled with
+    the frame's multi fix when there is one) against the same direction in the map gives the
+    heading. Each marker's stereo yaw minus that heading (map facing minus the marker's
+    true facing) is averaged with weights 1 / (its yaw variance + the reference's), with a
+    standard error from the scatter or the weights, the larger; above ``FACING_WARN_DEG``
+    (and 3 standard errors) a WARN names the marker."""
+    from vispos.geometry import Rig, ned_from_body_rpy
+
+    if cfg.stereo is None:
+        return []
+    rig = Rig.from_config(cfg)
+    frames: dict[float, list[Fix]] = {}
+    multi: dict[float, Fix] = {}
+    for f in fixes:
+        if f.extra.get("check_failed"):
+            continue
+        if f.method == "multi" and f.rpy_rad is not None and not f.extra.get("ambiguous"):
+            multi[f.t_s] = f
+        elif (f.method == "stereo" and f.marker_id in rig.markers and f.yaw_rad is not None
+              and f.yaw_var_rad2 is not None and np.isfinite(f.yaw_var_rad2)):
+            frames.setdefault(f.t_s, []).append(f)
+    d: dict[int, list[tuple[float, float]]] = {}
+    for t, fs in frames.items():
+        if len({f.marker_id for f in fs}) < 2:
+            continue
+        m = multi.get(t)
+        R_level = ned_from_body_rpy(m.rpy_rad[0], m.rpy_rad[1], 0.0) if m is not None else np.eye(3)
+        for f in fs:
+            refs = []
+            for g in fs:
+                if g.marker_id == f.marker_id:
+                    continue
+                # the heading from the two centres: map direction minus body direction
+                b = R_level @ (g.p_marker_body_m - f.p_marker_body_m)
+                c = rig.markers[g.marker_id].center_ned_m - rig.markers[f.marker_id].center_ned_m
+                L2 = float(b[0] ** 2 + b[1] ** 2)
+                if L2 < 0.04:  # centres closer than 20 cm across: no heading
+                    continue
+                perp = np.array([-b[1], b[0], 0.0]) / np.sqrt(L2)
+                C = R_level @ (f.cov_body_m2 + g.cov_body_m2) @ R_level.T
+                refs.append((np.arctan2(c[1], c[0]) - np.arctan2(b[1], b[0]), float(perp @ C @ perp) / L2))
+            if not refs:
+                continue
+            w = np.array([1.0 / v for _, v in refs])
+            ang = np.array([a for a, _ in refs])
+            ref = float(np.angle(np.sum(w * np.exp(1j * ang)) / np.sum(w)))
+            diff = float(np.angle(np.exp(1j * (f.yaw_rad - ref))))
+            d.setdefault(f.marker_id, []).append((diff, 1.0 / (f.yaw_var_rad2 + 1.0 / np.sum(w))))
+    if not d:
+        return []
+    parts, off = [], []
+    for mid in sorted(d):
+        a = np.array(d[mid])
+        if len(a) < 3:
+            continue
+        w = a[:, 1]
+        mean = float(np.sum(w * a[:, 0]) / np.sum(w))
+        se = float(max(np.sqrt(np.sum(w * (a[:, 0] - mean) ** 2) / np.sum(w) / (len(a) - 1)),
+                       1.0 / np.sqrt(np.sum(w))))
+        mean_deg, se_deg = np.rad2deg(mean), np.rad2deg(se)
+        parts.append(f"id {mid} {mean_deg:+.2f} deg (+-{se_deg:.2f}, {len(a)} fixes)")
+        if abs(mean_deg) > FACING_WARN_DEG and abs(mean) > 3.0 * se:
+            off.append((mid, mean_deg))
+    if not parts:
+        return []
+    msg = "map facing minus the markers' (stereo yaw against their positions): " + ", ".join(parts)
+    if off:
+        fix = "; ".join(f"id {mid}: facing_deg {mean:+.1f} deg off" for mid, mean in off)
+        return [CheckLine(WARN, "facing", msg + f"; {fix}: correct markers[].facing_deg (subtract "
+                          "it) or re-survey (vispos survey); while such a marker is alone in view "
+                          "the heading follows it (filter.fuse_marker_yaw)")]
+    return [CheckLine(OK, "facing", msg)]
+
+
 def mavlink_check(cfg: Config, url: str | None = None, timeout_s: float = 3.0,
                   clock: Callable[[], float] = time.monotonic) -> list[CheckLine]:
     """Open the MAVLink link and wait for the autopilot's HEARTBEAT (and ATTITUDE).

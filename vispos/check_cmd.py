@@ -152,6 +152,9 @@ def run_checks(args) -> list[CheckLine]:
             lines.append(CheckLine(PROBLEM, "cameras", str(exc)))
         else:
             lines += frame_checks(cfg, st, limits, has_attitude)
+            from vispos.check import marker_facing_check
+
+            lines += marker_facing_check(cfg, st.fixes)
             if has_attitude:
                 from vispos.check import attitude_level_check
 
