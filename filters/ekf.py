@@ -406,26 +406,24 @@ class NavFilter:
                 cov = _coverage(f)
                 z, H, h, R = self._fix_model(f, lin0)
                 y = _residual(z, h, f.method)
+                S = H @ P0 @ H.T + R
                 p_gate = self._gate_probability(f.method)
                 if f.method == "multi":
-                    self._adapt_attitude_noise(f, y, H @ P0 @ H.T + R, p_gate)
-                    self._detect_tilt_bias(f, y, H @ P0 @ H.T + R, p_gate)
+                    self._adapt_attitude_noise(f, y, S, p_gate)
+                    self._detect_tilt_bias(f, y, S, p_gate)
                 if cov & used:
                     gates.append(self._record(
-                        f, False, nis(y, H @ P0 @ H.T + R), chi2_threshold(len(z), p_gate),
+                        f, False, nis(y, S), chi2_threshold(len(z), p_gate),
                         "redundant: its corners are in a fused fix of this frame"))
                     continue
-                g = gate(y, H @ P0 @ H.T + R, p_gate)
+                g = gate(y, S, p_gate)
                 if not g.accepted:
                     gates.append(self._record(f, False, g.nis, g.threshold, g.reason))
                     continue
                 used |= cov
                 batch.append((f, g))
-                if len(z) == 4:  # a stereo fix with its marker yaw: the centre's NIS alone
-                    S = H @ P0 @ H.T + R
-                    nis_centre.append(nis(y[:3], S[:3, :3]) / 3.0)
-                else:
-                    nis_centre.append(g.nis / len(z))
+                # a stereo fix with its marker yaw: the centre's NIS alone
+                nis_centre.append(nis(y[:3], S[:3, :3]) / 3.0 if len(z) == 4 else g.nis / len(z))
             if batch:
                 gap = None if self.t_last_accept is None else t_g - self.t_last_accept
                 if gap is not None and gap > 2.0 * self.cfg.coast_after_s:
@@ -908,12 +906,21 @@ class NavFilter:
             return z, _POSE_H, lin.x[POSE_IDX], f.cov_pose * scale
         h, H = lin.marker_body(self.markers[f.marker_id])
         if with_yaw and self._fuses_yaw(f):
+            return (np.append(f.p_marker_body_m, f.yaw_rad), np.vstack([H, _YAW_H]),
+                    np.append(h, lin.x[YAW]), self._fix_noise(f))
+        return f.p_marker_body_m, H, h, f.cov_body_m2 * scale
+
+    def _fix_noise(self, f: Fix) -> np.ndarray:
+        """The measurement noise R of :meth:`_fix_model` (it does not depend on the state)."""
+        scale = self.cfg.fix_noise_scale
+        if f.method == "multi":
+            return f.cov_pose * scale
+        if self._fuses_yaw(f):
             R = np.zeros((4, 4))
             R[:3, :3] = f.cov_body_m2 * scale
             R[3, 3] = f.yaw_var_rad2 * scale
-            return (np.append(f.p_marker_body_m, f.yaw_rad), np.vstack([H, _YAW_H]),
-                    np.append(h, lin.x[YAW]), R)
-        return f.p_marker_body_m, H, h, f.cov_body_m2 * scale
+            return R
+        return f.cov_body_m2 * scale
 
     def _fuses_yaw(self, f: Fix) -> bool:
         """Whether the fix's yaw is fused beside its marker centre (``fuse_marker_yaw``).
@@ -942,7 +949,7 @@ class NavFilter:
         x0, P0 = self._ekf.x.copy(), self._ekf.P.copy()
         xi = x0
         lin = lin0 if lin0 is not None and np.array_equal(lin0.x, x0) else _Linearisation(x0)
-        R = _block_diag([self._fix_model(f, lin)[3] for f in fixes])  # R does not depend on x
+        R = _block_diag([self._fix_noise(f) for f in fixes])
         for _ in range(max_iter):
             Hs, ys = [], []
             dx = x0 - xi
