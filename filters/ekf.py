@@ -220,8 +220,20 @@ class NavFilter:
         buffered inputs after it, so the result is bit-identical to processing
         everything sorted; the estimate returned is then the newest one. Older
         frames are rejected with ``too_late`` records.
+
+        Fixes captured before ``t_s`` (a right image from an earlier instant: a camera that
+        missed a trigger delivers its last frame) are their own input at their own time,
+        fused first (rewound into place when the filter is already past them, e.g. by the
+        autopilot's samples up to ``t_s``); refused as out of order, they were lost.
         """
-        return self._input(t_s, ("frame", fixes))
+        early = [f for f in fixes if f.t_s < t_s - TIME_EPS_S]
+        if not early:
+            return self._input(t_s, ("frame", fixes))
+        gates: list[GateRecord] = []
+        for t_g in sorted({f.t_s for f in early}):
+            gates += self._input(t_g, ("frame", [f for f in early if f.t_s == t_g]))[0]
+        g, est = self._input(t_s, ("frame", [f for f in fixes if f.t_s >= t_s - TIME_EPS_S]))
+        return gates + g, est
 
     # -- history: rewind and replay -------------------------------------------------
     def _input(self, t_s: float, item):

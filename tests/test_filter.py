@@ -761,3 +761,34 @@ def test_heave_prior_is_learned_where_the_markers_observe_the_height():
     unaided = _heave_run(aided=False)
     assert np.sqrt(unaided.heave_var_m2) == pytest.approx(0.05, rel=0.02)
     assert unaided._ekf.P[D, D] > 0.5 * 0.05 ** 2
+
+
+def test_right_image_from_an_earlier_instant_is_fused_at_its_own_time():
+    """A pair whose right image is the previous trigger's (its fixes stamped 0.15 s before
+    the frame), the autopilot's samples having already carried the filter to the frame
+    time: the right fixes are fused, rewound into place (not refused as out of order), and
+    the state equals, to the last bit, feeding them as their own earlier frame, sorted."""
+    rng = np.random.default_rng(23)
+    items = _inputs()
+    t, t_r = 4.2, 4.05
+    left = [marker_fix(t, 1, rng, method="mono_left")]
+    p, rpy = truth(t_r)
+    right = [dataclasses.replace(marker_fix(t_r, 2, rng, method="mono_right"), t_s=t_r)]
+    late_att = [AttitudeSample(ta, *truth(ta)[1][:2], 0.05, 0.0, 0.0, 0.0) for ta in (4.0, 4.1, 4.2)]
+    f = NavFilter(MARKERS, FilterConfig())
+    _feed(f, items)
+    for a in late_att:
+        f.process_attitude(a)
+    gates, est = f.process_frame(t, left + right)
+    g_right = [g for g in gates if g.method == "mono_right"]
+    assert g_right and all(g.accepted for g in g_right), [g.reason for g in g_right]
+    assert f.replays >= 1 and est.t_s == pytest.approx(t)
+    ref = NavFilter(MARKERS, FilterConfig())
+    _feed(ref, items)
+    ref.process_attitude(late_att[0])
+    ref.process_frame(t_r, right)
+    for a in late_att[1:]:
+        ref.process_attitude(a)
+    ref.process_frame(t, left)
+    np.testing.assert_array_equal(f._ekf.x, ref._ekf.x)
+    np.testing.assert_array_equal(f._ekf.P, ref._ekf.P)
