@@ -1,0 +1,77 @@
+"""Issue 3's held-out kinds of fault on images the project did not render.
+
+The independent renderer's sample (shared/data/vispos_sample_quay) with dropped frames,
+right images from an earlier trigger, a phantom copy of a mapped id, an unmapped id and a
+mapped id of the wrong size drawn into both images, and the camera turned 20 degrees in the
+body (vispos/simulator/degrade.py), run through the CLI as the held-out evaluation would
+(bench/heldout_rehearsal.py prints the table for every variant).
+"""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import yaml
+
+from vispos.config import Config, builtin_config_path
+from vispos.geometry import Rig, ned_from_body_rpy
+from vispos.simulator.degrade import (
+    SAMPLE_SKEWED,
+    TARGETS_CM,
+    build_variant,
+    read_frames,
+    rehearse,
+    yaw_mount,
+)
+from vispos.sources import read_truth
+
+
+@pytest.mark.parametrize("mode", ["unaided", "aided"])
+def test_every_held_out_kind_at_once_meets_the_targets(sample_quay, tmp_path, mode):
+    """Written (2026-12-14): unaided availability 0.944, medians 0.4 / 0.7 / 4.0 cm, NEES
+    0.96; aided 0.944, 0.4 / 0.9 / 1.5 cm, NEES 1.68; no output > 50 cm off. (With more
+    frames dropped, gaps of 1.5 s at 2 fps, the aided run once refused the earlier right
+    images as out of order, the autopilot's samples having carried the filter past them,
+    and a phantom among three mono fixes then put outputs 2 m off at a 1.5 cm sigma: those
+    images are fused at their own time now, tests/test_filter.py.)"""
+    m = rehearse("all", mode == "aided", tmp_path, sample_quay)
+    assert m["frames"] == 18  # 24 less 3 dropped, less the 3 pairs before a skewed right image
+    assert m["availability"]["fraction"] >= 0.90
+    assert m["outliers_0_5m"]["outside_own_99_9_ellipse"] == 0 and m["outliers_0_5m"]["count"] == 0
+    for b, target in zip(("< 4 m", "4-7 m", "7-12 m"), TARGETS_CM[mode], strict=True):
+        med = m["filtered_by_range"][b]["horizontal_m"]["median"]
+        assert med is not None and 100.0 * med <= target, (b, med)
+    nees = m["nees_horizontal"]["mean"]
+    assert nees <= 6.0 if mode == "unaided" else 1.0 <= nees <= 6.0  # aided: the issue's [0.5, 3] x 2
+    # the decoys were kept out before the filter, by the checks that name them
+    assert m["check_rejections"].get("duplicate", 0) > 20 and m["check_rejections"].get("size", 0) > 5
+
+
+def test_yawed_mount_leaves_the_cameras_where_the_images_show_them(sample_quay, tmp_path):
+    """yaw_mount turns the camera 20 deg in the body and the body under it: each camera's
+    pose in the dock frame (what the images show) is unchanged, to rounding."""
+    data = yaml.safe_load(builtin_config_path("sample_quay").read_text())
+    rec, _ = build_variant("clean", sample_quay, tmp_path / "rec", data)
+    new = yaw_mount(rec, data, 20.0)
+    old_rig, new_rig = Rig.from_config(Config.model_validate(data)), Rig.from_config(Config.model_validate(new))
+    t_old, t_new = read_truth(sample_quay / "truth.csv"), read_truth(rec / "truth.csv")
+    assert np.abs(np.rad2deg(t_new[:, 6] - t_old[:, 6]) + 20.0).max() < 1.0  # the body turned back
+    for a, b in zip(t_old, t_new, strict=True):
+        Ra, Rb = ned_from_body_rpy(*a[4:7]), ned_from_body_rpy(*b[4:7])
+        for ca, cb in zip(old_rig.cameras, new_rig.cameras, strict=True):
+            np.testing.assert_allclose(Ra @ ca.R_body_from_cam, Rb @ cb.R_body_from_cam, atol=1e-8)
+            np.testing.assert_allclose(a[1:4] + Ra @ ca.t_body_cam_m, b[1:4] + Rb @ cb.t_body_cam_m, atol=1e-8)
+
+
+def test_skewed_pairs_take_the_previous_right_image(sample_quay, tmp_path):
+    data = yaml.safe_load(builtin_config_path("sample_quay").read_text())
+    rec, _ = build_variant("skew", sample_quay, tmp_path / "rec", data)
+    rows = {int(r["index"]): r for r in read_frames(rec)}
+    with (sample_quay / "frames.csv").open() as f:
+        orig = {int(r["index"]): r for r in csv.DictReader(f)}
+    for k in SAMPLE_SKEWED:
+        assert k - 1 not in rows  # no image is seen twice
+        assert rows[k]["right"] == orig[k - 1]["right"] and rows[k]["t_right_s"] == orig[k - 1]["t_right_s"]
+        assert rows[k]["left"] == orig[k]["left"] and rows[k]["t_left_s"] == orig[k]["t_left_s"]
