@@ -106,6 +106,10 @@ HEAVE_ADAPT_GAIN = 0.01
 HEAVE_ADAPT_N0 = 10
 HEAVE_SCALE_MIN, HEAVE_SCALE_MAX = 0.25, 3.0
 HEAVE_OBSERVED = 0.5  # learn only while P_down < this x the prior's variance
+# the joint check of a frame's fixes (NavFilter._inconsistent): the prior widened this much
+# (variance), and a gross disagreement only: the joint NIS over this many times its quantile
+JOINT_PRIOR_INFLATION = 100.0
+JOINT_MARGIN = 10.0
 TIME_EPS_S = 1e-9  # times closer than this are the same instant (float rounding of sums)
 
 
@@ -436,6 +440,13 @@ class NavFilter:
                 batch.append((f, g))
                 # a stereo fix with its marker yaw: the centre's NIS alone
                 nis_centre.append(nis(y[:3], S[:3, :3]) / 3.0 if len(z) == 4 else g.nis / len(z))
+            if len(batch) > 1:
+                dropped = self._inconsistent([f for f, _ in batch], lin0, P0)
+                for k, why in dropped.items():
+                    f, g = batch[k]
+                    gates.append(self._record(f, False, g.nis, g.threshold, why))
+                batch = [b for k, b in enumerate(batch) if k not in dropped]
+                nis_centre = [v for k, v in enumerate(nis_centre) if k not in dropped]
             if batch:
                 gap = None if self.t_last_accept is None else t_g - self.t_last_accept
                 if gap is not None and gap > 2.0 * self.cfg.coast_after_s:
@@ -467,6 +478,54 @@ class NavFilter:
             # bad start): do not vouch for it until the lock-out detector has decided
             status = "coasting"
         return gates, self._estimate(t_s, status)
+
+    def _inconsistent(self, fixes: list[Fix], lin: _Linearisation, P0: np.ndarray) -> dict[int, str]:
+        """The fixes of one capture time that passed their gates one by one, checked together:
+        {index: reason} of those to keep out.
+
+        Each fix is gated against the prior alone; under a wide prior (a track just
+        restarted, its velocity unknown) fixes that disagree with one another can each pass,
+        and fused together they pull the state to a compromise none of them supports, with
+        the small covariance of all of them (the held-out rehearsal, its right images refused
+        as late: a phantom copy among three mono fixes put outputs 2 m off at a 1.5 cm sigma,
+        unaided the iterated update ran 134 m off, reported ok). Their marker centres'
+        innovations, stacked, against ``H (JOINT_PRIOR_INFLATION P0) H^T + R`` (the prior
+        widened, so that fixes agreeing with one another but not with a lagging prior, as in
+        a hard turn, are not the question), have a chi-square NIS when they agree. While it is
+        over ``JOINT_MARGIN`` times its ``gate_probability`` quantile, the fix whose removal
+        lowers it most (relative to its limit) is kept out, until the rest agree or one is
+        left. Only a gross disagreement: the fixes' errors are heavy-tailed (a marker yaw's
+        median NEES is a fifth of its mean) and correlated between markers in a blurred
+        frame, so at the quantile itself good fixes went (unaided hard turn: 34 kept out,
+        NEES 2.5 -> 65); the phantom's joint NIS was 2.4 million on 9 dof."""
+        ys, Hs, Rs = [], [], []
+        for f in fixes:
+            z, H, h, R = self._fix_model(f, lin, with_yaw=False)
+            ys.append(_residual(z, h, f.method))
+            Hs.append(H)
+            Rs.append(R)
+        p = self.cfg.gate_probability
+        P_wide = P0 * JOINT_PRIOR_INFLATION
+
+        def joint(ix: list[int]) -> tuple[float, int]:
+            H = np.vstack([Hs[i] for i in ix])
+            y = np.concatenate([ys[i] for i in ix])
+            return nis(y, H @ P_wide @ H.T + _block_diag([Rs[i] for i in ix])), len(y)
+
+        def limit(m: int) -> float:
+            return JOINT_MARGIN * chi2_threshold(m, p)
+
+        keep = list(range(len(fixes)))
+        d2, m = joint(keep)
+        out: dict[int, str] = {}
+        while len(keep) > 1 and d2 > limit(m):
+            trials = [(joint([j for j in keep if j != i]), i) for i in keep]
+            (d2_new, m_new), worst = min(trials, key=lambda t: t[0][0] / limit(t[0][1]))
+            out[worst] = (f"inconsistent: the frame's fixes disagree together (joint NIS {d2:.1f} > "
+                          f"{limit(m):.1f} on {m} dof), {d2_new:.1f} without this one")
+            keep.remove(worst)
+            d2, m = d2_new, m_new
+        return out
 
     def _adapt_noise(self, nis_per_dof: list[float]) -> None:
         """Covariance matching: a motion model too smooth for the sea state (waves turning

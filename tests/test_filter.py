@@ -792,3 +792,42 @@ def test_right_image_from_an_earlier_instant_is_fused_at_its_own_time():
     ref.process_frame(t, left)
     np.testing.assert_array_equal(f._ekf.x, ref._ekf.x)
     np.testing.assert_array_equal(f._ekf.P, ref._ekf.P)
+
+
+def _phantom_mono(t, rng, shift_east_m: float) -> Fix:
+    """A mono fix of marker 1 made from a physical copy ``shift_east_m`` east of it."""
+    p, rpy = truth(t)
+    R = ned_from_body_rpy(*rpy)
+    m = R.T @ (MARKERS[1] + np.array([0.0, shift_east_m, 0.0]) - p)
+    C = np.diag([0.3 ** 2, 0.02 ** 2, 0.02 ** 2])
+    z = m + rng.multivariate_normal(np.zeros(3), C)
+    return Fix(t, 1, "mono_left", z, C, MARKERS[1] - R @ z, R @ C @ R.T, None, None,
+               float(np.linalg.norm(m)), 0.2)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_fixes_that_disagree_together_are_kept_out(seed, monkeypatch):
+    """A track restarted a second ago (its velocity unknown: the prior spans metres) and a
+    frame with three mono fixes at 10 m, one of them from a phantom copy of marker 1, 2.4 m
+    aside: each passes its gate against the wide prior; together they disagree (joint NIS
+    in the thousands), and the phantom is kept out with a record saying so. Without the
+    joint check (JOINT_MARGIN huge) all three are fused and the state lands 4-13 m off."""
+    import vispos.filters.ekf as ekf_mod
+
+    def frame(margin):
+        monkeypatch.setattr(ekf_mod, "JOINT_MARGIN", margin)
+        rng = np.random.default_rng(seed)
+        f = NavFilter(MARKERS, FilterConfig())
+        f.process_frame(0.0, [multi_fix(0.0, rng)])
+        fixes = [marker_fix(1.0, 2, rng, method="mono_right", sigma=0.3), _phantom_mono(1.0, rng, 2.4),
+                 marker_fix(1.0, 1, rng, method="mono_right", sigma=0.3)]
+        gates, _ = f.process_frame(1.0, fixes)
+        return gates, np.linalg.norm(f._ekf.x[:2] - truth(1.0)[0][:2])
+
+    gates, err = frame(ekf_mod.JOINT_MARGIN)
+    (g,) = [g for g in gates if g.method == "mono_left"]
+    assert not g.accepted and g.reason.startswith("inconsistent")
+    assert all(g.accepted for g in gates if g.method == "mono_right")
+    assert err < 0.5
+    gates_off, err_off = frame(1e12)
+    assert all(g.accepted for g in gates_off) and err_off > 3.0
