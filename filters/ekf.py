@@ -42,8 +42,9 @@ stereo fix; the multi fix (same corners) is then redundant and serves
 initialisation and the logs. With ``fuse: multi`` the multi fix is fused and
 covers every per-marker fix of its images. Covered fixes get a gate record
 with ``reason = "redundant: ..."`` and their NIS against the prior. All fixes
-of one capture time are gated one by one against the prior, then fused in
-one iterated-EKF update (relinearised around the updated state: at range the
+of one capture time are gated one by one against the prior, checked together
+(one that grossly disagrees with the rest is kept out, :meth:`NavFilter._inconsistent`), then
+fused in one iterated-EKF update (relinearised around the updated state: at range the
 prior's heading uncertainty times the range dwarfs the measurement noise).
 
 Inputs may arrive late: the filter keeps ``history_s`` of inputs with the state
