@@ -5,6 +5,7 @@ another view, not by the lower reprojection error."""
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -329,6 +330,72 @@ def test_phantom_copy_in_the_same_image_is_resolved_by_the_map(thesis_dict):
     only1 = {cam: [o for o in obs[cam] if o.marker_id == 1] for cam in obs}
     out = fm2.frame_fixes(only1["left"], only1["right"], 0.0, 0.0)
     assert len(out) == 4 and all("no other marker in view" in f.extra["check_failed"] for f in out)
+
+
+def test_two_duplicated_ids_are_resolved_together(thesis_dict):
+    """Markers 1, 2, 3 on the quay (east -0.4, 0.4, 1.2), a phantom copy of 1 below marker
+    2 (0.8 m from it, as the real 1 is) and one of 3 far to the east. Marker 2, the only one
+    seen once, cannot tell the copies of 1 apart; together with the real 3 only the real 1
+    fits the map (1.6 m to 3; the phantom is 1.13 m from it), so both ids keep their real
+    copy. One id at a time (before), both copies of 1 were dropped."""
+    rig = _rig(thesis_dict, [{"id": 3, "size_m": 0.2628, "center_ned_m": [0.0, 1.2, -1.0],
+                              "facing_deg": 180.0}])
+    ph1 = rig.markers[1].corners_ned_m + [0.0, 0.8, -0.8]
+    ph3 = rig.markers[3].corners_ned_m + [0.0, 2.3, 0.0]
+    c2 = rig.markers[2].center_ned_m
+    assert abs(np.linalg.norm(ph1.mean(axis=0) - c2) - np.linalg.norm(rig.markers[1].center_ned_m - c2)) < 1e-9
+    p, rpy = np.array([-6.0, 0.4, 0.0]), np.array([0.0, 0.0, 0.02])
+    rng = np.random.default_rng(5)
+    obs = _observe(rig, p, rpy, rng)
+    phantom = _observe(rig, p, rpy, rng, corners_of={1: ph1, 3: ph3})
+    for cam in ("left", "right"):
+        obs[cam] = [replace(o, duplicate=o.marker_id in (1, 3)) for o in obs[cam]]
+        obs[cam] += [replace(o, duplicate=True) for o in phantom[cam] if o.marker_id in (1, 3)]
+    fm = FixMaker(rig, FixSettings())
+    fixes = fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0)
+    assert fm.stats.duplicates_resolved == 4 and fm.stats.duplicates_dropped == 4
+    for mid in (1, 3):
+        used = [f for f in fixes if f.marker_id == mid and "check_failed" not in f.extra]
+        assert sorted(f.method for f in used) == ["mono_left", "mono_right", "stereo"]
+        assert all(np.linalg.norm(f.p_ned_m[:2] - p[:2]) < 0.2 for f in used)
+        dropped = [f for f in fixes if f.marker_id == mid and "check_failed" in f.extra]
+        assert len(dropped) == 2 and all(f.extra["check_failed"].startswith("duplicate") for f in dropped)
+    (multi,) = [f for f in fixes if f.method == "multi"]
+    assert multi.marker_id == (1, 2, 3) and np.linalg.norm(multi.p_ned_m[:2] - p[:2]) < 0.1
+
+
+def test_kept_copy_of_a_duplicated_id_has_its_edge_noise_smoothed(thesis_dict):
+    """The copy kept as the real marker has its edge noise smoothed on its track like any
+    marker's: a frame whose real copy of 1 shows a tenth of its usual edge scatter gives the
+    same stereo covariance with a phantom in view as without. Unsmoothed (before), the kept
+    copy's fixes were overconfident (held-out rehearsal, decoys, aided: NEES 6.4 -> 2.3).
+    The phantom stands 4 m west of marker 1."""
+    rig = _rig(thesis_dict, [{"id": 3, "size_m": 0.2628, "center_ned_m": [0.0, 1.2, -1.0],
+                              "facing_deg": 180.0}])
+    p, rpy = np.array([-6.0, 0.4, 0.0]), np.array([0.0, 0.0, 0.02])
+    history = [_observe(rig, p, rpy, np.random.default_rng(k)) for k in range(3)]
+    obs = _observe(rig, p, rpy, np.random.default_rng(9))
+    phantom = _observe(rig, p, rpy, np.random.default_rng(10),
+                       corners_of={1: rig.markers[1].corners_ned_m + [0.0, -4.0, 0.0]})
+    stereo_cov = []
+    for with_phantom in (False, True):
+        fm = FixMaker(rig, FixSettings(edge_noise_smoothing=0.3))  # the config's default
+        for k, h in enumerate(history):  # an edge scatter of 1 px (above the sigma floor)
+            fm.frame_fixes([replace(o, t_s=0.2 * k, edge_noise_px=1.0) for o in h["left"]],
+                           [replace(o, t_s=0.2 * k, edge_noise_px=1.0) for o in h["right"]],
+                           0.2 * k, 0.2 * k)
+        cur = {}
+        for cam in ("left", "right"):
+            cur[cam] = [replace(o, t_s=0.6, duplicate=with_phantom and o.marker_id == 1,
+                                edge_noise_px=0.1 if o.marker_id == 1 else 1.0) for o in obs[cam]]
+            if with_phantom:
+                cur[cam] += [replace(o, t_s=0.6, duplicate=True, edge_noise_px=1.0)
+                             for o in phantom[cam] if o.marker_id == 1]
+        fixes = fm.frame_fixes(cur["left"], cur["right"], 0.6, 0.6)
+        (st,) = [f for f in fixes if f.method == "stereo" and f.marker_id == 1]
+        assert "check_failed" not in st.extra
+        stereo_cov.append(st.cov_body_m2)
+    np.testing.assert_allclose(stereo_cov[1], stereo_cov[0], rtol=1e-12)
 
 
 def test_frame_clock_flags_jumps_not_drops_or_swaps():

@@ -30,8 +30,8 @@ from vispos.sources import read_truth
 
 @pytest.mark.parametrize("mode", ["unaided", "aided"])
 def test_every_held_out_kind_at_once_meets_the_targets(sample_quay, tmp_path, mode):
-    """Written (2026-12-14): unaided availability 0.944, medians 0.4 / 0.7 / 4.0 cm, NEES
-    0.96; aided 0.944, 0.4 / 0.9 / 1.5 cm, NEES 1.68; no output > 50 cm off. (With more
+    """Written (2026-12-14): unaided availability 0.944, medians 0.5 / 0.8 / 3.7 cm, NEES
+    1.30; aided 0.944, 0.4 / 0.6 / 2.5 cm, NEES 1.91; no output > 50 cm off. (With more
     frames dropped, gaps of 1.5 s at 2 fps, the aided run once refused the earlier right
     images as out of order, the autopilot's samples having carried the filter past them,
     and a phantom among three mono fixes then put outputs 2 m off at a 1.5 cm sigma: those

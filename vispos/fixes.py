@@ -34,6 +34,7 @@ heading term.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, replace
 
@@ -71,6 +72,7 @@ from vispos.records import Fix, MarkerObservation
 # Two minima of the multi pose whose costs (chi-square, whitened) differ by less than this
 # are ambiguous: a likelihood ratio of e^(16/2) ~ 3000 decides a flip.
 MULTI_AMBIGUITY_DELTA = 16.0
+MAX_DUPLICATE_CHOICES = 256  # joint choices of duplicated ids' copies tried per image
 
 
 @dataclass(frozen=True, slots=True)
@@ -232,8 +234,9 @@ class FixMaker:
         a frame that is really worse (motion blur, a longer exposure) keeps its own w at
         once, and one that is really better comes down within a few frames. A track
         restarts after ``EDGE_NOISE_TRACK_GAP_S`` without it; a frame older than its
-        track's newest (out of order) uses the track without changing it; duplicated ids
-        (a phantom copy) keep their own."""
+        track's newest (out of order) uses the track without changing it; the copies of a
+        duplicated id (a phantom) keep their own, until one is kept as the real one
+        (:meth:`_resolve_duplicates` smooths it then)."""
         a = self.s.edge_noise_smoothing
         if a >= 1.0:
             return obs
@@ -392,7 +395,16 @@ class FixMaker:
         with the other markers in view (the ``map`` check); keep none when no copy or more
         than one fits, or when no other marker is in view to tell them apart. The mono fix
         of every copy not kept goes to ``dropped`` with ``check_failed = "duplicate: ..."``
-        (logged, never fused)."""
+        (logged, never fused).
+
+        Several ids duplicated at once are resolved together: every choice of one copy (or
+        none) per duplicated id is checked against the map with the markers seen once, and
+        of the choices that fit with the most ids, a copy is kept where they all agree on it;
+        an id they leave open is then tried alone, as before. One id at a time, the copies
+        of the others were no reference: a phantom copy as far
+        from the one marker seen once as the real one cannot be told from it by distance
+        (held-out rehearsal: phantom 4 and a wrong-size 3 beside the sample's 3, 4, 5).
+        At most ``MAX_DUPLICATE_CHOICES`` choices are tried; beyond that, one id at a time."""
         dup = [o for o in obs if o.duplicate]
         if not dup:
             return obs
@@ -403,28 +415,52 @@ class FixMaker:
             if f is not None and f.reproj_px <= self.checks.max_reproj_px:
                 ref[o.marker_id] = (f.p_marker_body_m, f.cov_body_m2)
         centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
-        for mid in sorted({o.marker_id for o in dup}):
-            copies = [o for o in dup if o.marker_id == mid]
-            fits, fixes = [], []
-            for o in copies:
-                f = self.mono_fix(cam, o, frame_index)
-                fixes.append(f)
-                if f is None or f.reproj_px > self.checks.max_reproj_px or not ref:
+        ids = sorted({o.marker_id for o in dup})
+        copies = {mid: [o for o in dup if o.marker_id == mid] for mid in ids}
+        fixes = {mid: [self.mono_fix(cam, o, frame_index) for o in copies[mid]] for mid in ids}
+        usable = {mid: [k for k, f in enumerate(fixes[mid])
+                        if f is not None and f.reproj_px <= self.checks.max_reproj_px] for mid in ids}
+
+        def fits(choice: dict[int, int]) -> bool:
+            pos = {**ref, **{mid: (fixes[mid][k].p_marker_body_m, fixes[mid][k].cov_body_m2)
+                             for mid, k in choice.items()}}
+            if len(pos) < 2:
+                return False
+            failed, conflict = check_map(pos, centres, self.checks)
+            return not failed and not conflict
+
+        n_choices = math.prod(len(usable[mid]) + 1 for mid in ids)
+        kept_k: dict[int, int | None] = {}
+        if n_choices <= MAX_DUPLICATE_CHOICES:
+            best: list[dict[int, int]] = []
+            for combo in itertools.product(*[[None] + usable[mid] for mid in ids]):
+                choice = {mid: k for mid, k in zip(ids, combo, strict=True) if k is not None}
+                if not choice or (best and len(choice) < len(best[0])) or not fits(choice):
                     continue
-                failed, conflict = check_map({**ref, mid: (f.p_marker_body_m, f.cov_body_m2)},
-                                             centres, self.checks)
-                if mid not in failed and mid not in conflict:
-                    fits.append(o)
-            kept = fits[0] if len(fits) == 1 else None
-            if kept is not None:
-                keep.append(replace(kept, duplicate=False))
+                if best and len(choice) > len(best[0]):
+                    best = []
+                best.append(choice)
+            for mid in ids:
+                picks = {c.get(mid) for c in best}
+                kept_k[mid] = picks.pop() if len(picks) == 1 else None
+        for mid in ids:
+            if kept_k.get(mid) is None:  # one id at a time against the markers seen once
+                ok = [k for k in usable[mid] if ref and fits({mid: k})]
+                kept_k[mid] = ok[0] if len(ok) == 1 else None
+        for mid in ids:
+            k_kept = kept_k[mid]
+            if k_kept is not None:
+                # the real copy now: its edge noise is smoothed on its track like any marker's
+                # (unsmoothed, a kept copy's fixes were overconfident: rehearsal NEES 6.4 aided)
+                keep += self.smooth_edge_noise([replace(copies[mid][k_kept], duplicate=False)])
                 self.stats.duplicates_resolved += 1
-            why = (f"duplicate: id {mid} seen {len(copies)} times in the {cam.name} image; "
-                   + ("this copy does not fit the map with the other markers" if kept is not None
-                      else "no other marker in view tells the copies apart" if not ref
+            alone = not ref and len(ids) == 1
+            why = (f"duplicate: id {mid} seen {len(copies[mid])} times in the {cam.name} image; "
+                   + ("this copy does not fit the map with the other markers" if k_kept is not None
+                      else "no other marker in view tells the copies apart" if alone
                       else "not exactly one copy fits the map"))
-            for o, f in zip(copies, fixes, strict=True):
-                if o is kept:
+            for k, f in enumerate(fixes[mid]):
+                if k == k_kept:
                     continue
                 self.stats.duplicates_dropped += 1
                 if f is not None:
