@@ -401,10 +401,10 @@ class FixMaker:
         none) per duplicated id is checked against the map with the markers seen once, and
         of the choices that fit with the most ids, a copy is kept where they all agree on it;
         an id they leave open is then tried alone, as before. One id at a time, the copies
-        of the others were no reference: a phantom copy as far
-        from the one marker seen once as the real one cannot be told from it by distance
-        (held-out rehearsal: phantom 4 and a wrong-size 3 beside the sample's 3, 4, 5).
-        At most ``MAX_DUPLICATE_CHOICES`` choices are tried; beyond that, one id at a time."""
+        of the others were no reference: a phantom copy as far from the one marker seen once
+        as the real one cannot be told from it by distance (held-out rehearsal: a phantom 4
+        and a wrong-size 3 beside the sample's 3, 4, 5). At most ``MAX_DUPLICATE_CHOICES``
+        choices are tried; beyond that, one id at a time."""
         dup = [o for o in obs if o.duplicate]
         if not dup:
             return obs
