@@ -15,7 +15,8 @@ here to a recording with ground truth (the independent sample, shared/data):
   error, beyond the held-out kinds: it shows what a wrong capture stamp does).
 * :func:`paste_marker`: a flat ArUco square drawn into both images where a marker of the
   given id, size and pose on the quay would appear (its corners projected through the
-  rig and the true pose, the square warped by their homography, with a white quiet zone):
+  rig and the true pose, the square warped by their homography, with a white quiet zone,
+  blurred as the optics blur and with the image's own noise):
   a phantom copy of a mapped id, an unmapped id, a mapped id of the wrong size.
 * :func:`yaw_mount`: the camera turned ``yaw_deg`` in the body. The camera's pose in the dock
   stays what the images show; the body frame turns the other way under it, so the config's
@@ -56,6 +57,7 @@ from vispos.simulator.recording import write_csv_table
 from vispos.sources import ATTITUDE_COLUMNS, FRAMES_COLUMNS, TRUTH_COLUMNS, read_truth
 
 MIN_DEPTH_M = 0.3  # a pasted marker with a corner nearer the camera than this is not drawn
+PASTE_BLUR_PX = 0.8  # Gaussian blur (px) of a pasted marker, about the sample's optics
 
 
 def copy_recording(src: str | Path, dst: str | Path) -> Path:
@@ -140,11 +142,14 @@ def marker_patch(dictionary: str, marker_id: int, module_px: int = 20) -> tuple[
 
 
 def paste_marker(rec: Path, cfg: Config, marker_id: int, size_m: float, center_ned_m, facing_deg: float,
-                 dictionary: str | None = None, black: float = 30.0, white: float = 205.0) -> int:
+                 dictionary: str | None = None, black: float = 30.0, white: float = 205.0,
+                 blur_px: float = PASTE_BLUR_PX, seed: int = 0) -> int:
     """Draw a square marker (``marker_id`` of ``dictionary``, default the config's; black square
     ``size_m``; centre and facing on the quay as in the config's ``markers``) into every image
-    of the recording where it is in front of the camera, as the true pose shows it. Returns
-    the number of images drawn into."""
+    of the recording where it is in front of the camera, as the true pose shows it: blurred
+    by ``blur_px`` (Gaussian sigma, px) and with noise of the image's own level (a robust
+    estimate from its high-pass), seeded by ``seed`` and the id. Returns the number of
+    images drawn into."""
     rec = Path(rec)
     rig = Rig.from_config(cfg)
     truth = Truth(read_truth(Path(rec) / "truth.csv"))
@@ -153,6 +158,7 @@ def paste_marker(rec: Path, cfg: Config, marker_id: int, size_m: float, center_n
     # the quiet zone and the black square map through one homography per image
     level = (black + (white - black) * patch.astype(np.float32) / 255.0)
     rows = read_frames(rec)
+    rng = np.random.default_rng([seed, marker_id])
     drawn = 0
     for r in rows:
         for side, cam in (("left", rig.left), ("right", rig.right)):
@@ -173,6 +179,16 @@ def paste_marker(rec: Path, cfg: Config, marker_id: int, size_m: float, center_n
             h, w = img.shape[:2]
             warped = cv2.warpPerspective(level, H, (w, h), flags=cv2.INTER_LINEAR)
             mask = cv2.warpPerspective(np.ones_like(level), H, (w, h), flags=cv2.INTER_LINEAR)
+            if blur_px > 0.0:  # the optics' blur, as the rendered markers have it
+                warped = cv2.GaussianBlur(warped, (0, 0), blur_px)
+                mask = cv2.GaussianBlur(mask, (0, 0), blur_px)
+                warped = np.where(mask > 1e-3, warped / np.maximum(mask, 1e-3), 0.0).astype(np.float32)
+            # and the image's own noise (a noiseless square's edge scatter would vouch for
+            # corners far better than the image allows)
+            gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+            hp = gray.astype(np.float32) - cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 2.0)
+            noise = 1.4826 * float(np.median(np.abs(hp - np.median(hp))))
+            warped = warped + noise * rng.standard_normal(warped.shape).astype(np.float32)
             if mask.max() <= 0.0:
                 continue
             if img.ndim == 3:
