@@ -31,7 +31,7 @@ from vispos.sources import read_truth
 @pytest.mark.parametrize("mode", ["unaided", "aided"])
 def test_every_held_out_kind_at_once_meets_the_targets(sample_quay, tmp_path, mode):
     """Written (2026-12-14): unaided availability 0.944, medians 0.4 / 1.2 / 3.8 cm, NEES
-    1.02; aided 0.944, 0.4 / 0.9 / 2.1 cm, NEES 1.65; no output > 50 cm off. (With more
+    0.91; aided 0.944, 0.3 / 0.9 / 2.1 cm, NEES 1.59; no output > 50 cm off. (With more
     frames dropped, gaps of 1.5 s at 2 fps, the aided run once refused the earlier right
     images as out of order, the autopilot's samples having carried the filter past them,
     and a phantom among three mono fixes then put outputs 2 m off at a 1.5 cm sigma: those

@@ -177,23 +177,36 @@ def paste_marker(rec: Path, cfg: Config, marker_id: int, size_m: float, center_n
             path = rec / r[side]
             img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
             h, w = img.shape[:2]
-            warped = cv2.warpPerspective(level, H, (w, h), flags=cv2.INTER_LINEAR)
-            mask = cv2.warpPerspective(np.ones_like(level), H, (w, h), flags=cv2.INTER_LINEAR)
+            # the patch's footprint in the image, with room for the blur: work there only
+            ph, pw = level.shape
+            outline = cv2.perspectiveTransform(
+                np.array([[[0, 0], [pw, 0], [pw, ph], [0, ph]]], np.float32), H)[0]
+            pad = int(math.ceil(4.0 * blur_px)) + 2
+            x0, y0 = (int(max(math.floor(v) - pad, 0)) for v in outline.min(axis=0))
+            x1, y1 = int(min(math.ceil(outline[:, 0].max()) + pad, w)), int(min(math.ceil(outline[:, 1].max()) + pad, h))
+            if x1 <= x0 or y1 <= y0:
+                continue
+            Hr = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ H
+            size = (x1 - x0, y1 - y0)
+            warped = cv2.warpPerspective(level, Hr, size, flags=cv2.INTER_LINEAR)
+            mask = cv2.warpPerspective(np.ones_like(level), Hr, size, flags=cv2.INTER_LINEAR)
+            if mask.max() <= 0.0:
+                continue
             if blur_px > 0.0:  # the optics' blur, as the rendered markers have it
                 warped = cv2.GaussianBlur(warped, (0, 0), blur_px)
                 mask = cv2.GaussianBlur(mask, (0, 0), blur_px)
                 warped = np.where(mask > 1e-3, warped / np.maximum(mask, 1e-3), 0.0).astype(np.float32)
-            # and the image's own noise (a noiseless square's edge scatter would vouch for
-            # corners far better than the image allows)
-            gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-            hp = gray.astype(np.float32) - cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 2.0)
+            # and the image's own noise, estimated around the spot (a noiseless square's edge
+            # scatter would vouch for corners far better than the image allows)
+            roi = img[y0:y1, x0:x1]
+            gray = (roi if roi.ndim == 2 else cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY)).astype(np.float32)
+            hp = gray - cv2.GaussianBlur(gray, (0, 0), 2.0)
             noise = 1.4826 * float(np.median(np.abs(hp - np.median(hp))))
             warped = warped + noise * rng.standard_normal(warped.shape).astype(np.float32)
-            if mask.max() <= 0.0:
-                continue
             if img.ndim == 3:
                 warped, mask = warped[..., None], mask[..., None]
-            out = img.astype(np.float32) * (1.0 - mask) + warped * mask
+            out = img.astype(np.float32)
+            out[y0:y1, x0:x1] = roi.astype(np.float32) * (1.0 - mask) + warped * mask
             new = path.with_suffix(".png")
             cv2.imwrite(str(new), np.clip(out + 0.5, 0, 255).astype(np.uint8))
             r[side] = str(new.relative_to(rec))
