@@ -410,6 +410,7 @@ class NavFilter:
             lin0 = _Linearisation(x0)
             batch: list[tuple[Fix, GateResult]] = []
             nis_centre: list[float] = []  # per fused fix, per dof, without a fused yaw
+            centres: list[tuple] = []  # per fused fix: (y, H, R) of its marker centre (or pose)
             for i in idxs:
                 f = fixes[i]
                 if f.method not in self._priority:
@@ -441,8 +442,9 @@ class NavFilter:
                 batch.append((f, g))
                 # a stereo fix with its marker yaw: the centre's NIS alone
                 nis_centre.append(nis(y[:3], S[:3, :3]) / 3.0 if len(z) == 4 else g.nis / len(z))
+                centres.append((y[:3], H[:3], R[:3, :3]) if len(z) == 4 else (y, H, R))
             if len(batch) > 1:
-                dropped = self._inconsistent([f for f, _ in batch], lin0, P0)
+                dropped = self._inconsistent(centres, P0)
                 for k, why in dropped.items():
                     f, g = batch[k]
                     gates.append(self._record(f, False, g.nis, g.threshold, why))
@@ -480,9 +482,11 @@ class NavFilter:
             status = "coasting"
         return gates, self._estimate(t_s, status)
 
-    def _inconsistent(self, fixes: list[Fix], lin: _Linearisation, P0: np.ndarray) -> dict[int, str]:
+    def _inconsistent(self, centres: list[tuple], P0: np.ndarray) -> dict[int, str]:
         """The fixes of one capture time that passed their gates one by one, checked together:
-        {index: reason} of those to keep out.
+        {index: reason} of those to keep out. ``centres``: per fix, the innovation ``y``,
+        Jacobian ``H`` and noise ``R`` of its marker centre (a multi fix: its pose) at the
+        prior, as the gating computed them.
 
         Each fix is gated against the prior alone; under a wide prior (a track just
         restarted, its velocity unknown) fixes that disagree with one another can each pass,
@@ -499,12 +503,7 @@ class NavFilter:
         median NEES is a fifth of its mean) and correlated between markers in a blurred
         frame, so at the quantile itself good fixes went (unaided hard turn: 34 kept out,
         NEES 2.5 -> 65); the phantom's joint NIS was 2.4 million on 9 dof."""
-        ys, Hs, Rs = [], [], []
-        for f in fixes:
-            z, H, h, R = self._fix_model(f, lin, with_yaw=False)
-            ys.append(_residual(z, h, f.method))
-            Hs.append(H)
-            Rs.append(R)
+        ys, Hs, Rs = (list(c) for c in zip(*centres, strict=True))
         p = self.cfg.gate_probability
         P_wide = P0 * JOINT_PRIOR_INFLATION
 
@@ -516,7 +515,7 @@ class NavFilter:
         def limit(m: int) -> float:
             return JOINT_MARGIN * chi2_threshold(m, p)
 
-        keep = list(range(len(fixes)))
+        keep = list(range(len(centres)))
         d2, m = joint(keep)
         out: dict[int, str] = {}
         while len(keep) > 1 and d2 > limit(m):
