@@ -14,10 +14,12 @@ exactly as the evaluation would: ``vispos run --recording ... --config ...`` the
              own stamp; that previous pair taken out): the pairing must refuse it
     stamp60  every 3rd right image stamped 60 ms late, the images simultaneous: a timestamp
              error, beyond the held-out kinds (not in "all")
-    decoys   drawn into both images: a phantom copy of mapped id 4, an unmapped id, mapped
-             id 3 at the wrong size (0.40 m)
+    decoys   drawn into both images (blurred, with the image's noise): a phantom copy of
+             mapped id 4, an unmapped id, mapped id 3 at the wrong size (0.40 m)
     yawed    the camera turned 20 deg in the body (config mount and truth rewritten)
-    all      every one of them
+    all      every held-out kind at once (all of the above but stamp60)
+
+A variant may also join kinds with '+' (``--variants decoys+skew``).
 
 each unaided and aided (an attitude.csv from the truth with AHRS errors: 0.2 deg white and
 0.3 deg slow tilt noise, gyro biases 0.05-0.1 deg/s, a compass 5 deg off). Per row: frames
@@ -25,7 +27,7 @@ processed, ok outputs, availability (ok outputs / frames; the issue: >= 0.90), m
 horizontal error per range bin (cm; aided targets 2 / 4 / 15, unaided 1.25 x the slice's:
 3.75 / 10 / 31.25), mean horizontal NEES (2 = consistent; held-out aided target [1, 6]),
 outputs > 50 cm off and (in brackets) outside their own 99.9 % ellipse (must be 0),
-fixes rejected with a reason naming a check or the gate, and resets. Nothing is asserted
+the last reset_counter, and the fixes kept out before the filter, per check. Nothing is asserted
 here (tests/test_heldout_rehearsal.py asserts the targets on the ``all`` variant). The
 sample has 24 frames at 2 fps: its medians rest on a few outputs per bin.
 """
