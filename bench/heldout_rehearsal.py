@@ -12,12 +12,14 @@ exactly as the evaluation would: ``vispos run --recording ... --config ...`` the
     dropped  frames 6, 13, 17 taken out (index gaps: 1 s at 2 fps)
     skew     pairs 3, 10, 21: the right image is the previous trigger's (0.5 s earlier, with its
              own stamp; that previous pair taken out): the pairing must refuse it
+    skewlie  the same pairs skewed, but stamped as if simultaneous (a driver that stamps the
+             pair once): only the images show it, beyond the held-out kinds (not in "all")
     stamp60  every 3rd right image stamped 60 ms late, the images simultaneous: a timestamp
              error, beyond the held-out kinds (not in "all")
     decoys   drawn into both images (blurred, with the image's noise): a phantom copy of
              mapped id 4, an unmapped id, mapped id 3 at the wrong size (0.40 m)
     yawed    the camera turned 20 deg in the body (config mount and truth rewritten)
-    all      every held-out kind at once (all of the above but stamp60)
+    all      every held-out kind at once (all of the above but skewlie and stamp60)
 
 A variant may also join kinds with '+' (``--variants decoys+skew``).
 

@@ -83,6 +83,12 @@ _RANK = {"attitude": 0, "frame": 1}
 LOCKOUT_AGREE_M = 0.5  # consecutive lock-out candidates agree within this ...
 LOCKOUT_MAX_SPEED_MPS = 3.0  # ... plus this speed times their time apart
 INIT_MIN_FIXES = 2  # fused capture times after (re)initialisation before status "ok"
+# after a stale coast (> 2 x coast_after_s without a fix), the fixes continue the track, with no
+# restart, when they lie within RESUME_MAX_JUMP_M of the prediction and inside its
+# RESUME_PROBABILITY region: the autopilot is told of a restart (reset_counter + 1) when the
+# position moves on by more than a few dropped frames' drift, or turns more than the coast allows
+RESUME_PROBABILITY = 0.99
+RESUME_MAX_JUMP_M = 1.0
 MULTI_DECIDE_D2 = 9.0  # attitude decides an ambiguous multi fix when it favours one by this much
 ADAPT_ALPHA = 0.1  # weight of the newest frame in the running NIS for adaptive noise
 ATTITUDE_FRESH_S = 0.5  # an autopilot sample younger than this counts as "aided"
@@ -382,7 +388,9 @@ class NavFilter:
                     gates.append(self._record(f, False, None, None, "lost: filter reset"))
                 self._reset()
                 return gates, est
-            self._restart_if_stale(t_s, [fixes[i] for i in order])
+            resumed = self._restart_if_stale(t_s, [fixes[i] for i in order])
+        else:
+            resumed = False
         if fixes:
             self.t_last_fixes = t_s if self.t_last_fixes is None else max(self.t_last_fixes, t_s)
 
@@ -452,15 +460,16 @@ class NavFilter:
                 nis_centre = [v for k, v in enumerate(nis_centre) if k not in dropped]
             if batch:
                 gap = None if self.t_last_accept is None else t_g - self.t_last_accept
-                if gap is not None and gap > 2.0 * self.cfg.coast_after_s:
-                    # re-acquired after a long coast: the prior is stale (a stall, a teleport),
-                    # so confirm again over INIT_MIN_FIXES capture times before vouching "ok",
-                    # and tell the autopilot the track restarts (reset_counter + 1): the new
-                    # position need not continue the old one
-                    self.accepted_since_init = 0
-                    self.n_inits += 1
-                    self.events.append(f"t={t_g:.2f} s: re-acquired after {gap:.2f} s without an "
-                                       f"accepted fix (reset_counter {self.reset_counter})")
+                if gap is not None and gap > 2.0 * self.cfg.coast_after_s and not resumed:
+                    if self._coast_continues(centres, nis_centre):
+                        self.events.append(f"t={t_g:.2f} s: re-acquired after {gap:.2f} s without an "
+                                           "accepted fix: the fixes continue the coasted track")
+                    else:
+                        # the prior is stale (a stall, a teleport), so confirm again over
+                        # INIT_MIN_FIXES capture times before vouching "ok", and tell the
+                        # autopilot the track restarts (reset_counter + 1): the new position
+                        # need not continue the old one
+                        self._restart_track(t_g, gap)
                 self._adapt_noise(nis_centre)
                 self._batch_update([f for f, _ in batch], lin0=lin0)
                 self._adapt_heave()
@@ -652,7 +661,36 @@ class NavFilter:
         by = self.cfg.gate_probability_by_method
         return by.get("mono" if method.startswith("mono") else method, self.cfg.gate_probability)
 
-    def _restart_if_stale(self, t_s: float, fixes: list[Fix]) -> None:
+    def _restart_track(self, t_s: float, gap: float) -> None:
+        self.accepted_since_init = 0
+        self.n_inits += 1
+        self.events.append(f"t={t_s:.2f} s: re-acquired after {gap:.2f} s without an "
+                           f"accepted fix (reset_counter {self.reset_counter})")
+
+    def _coast_continues(self, centres: list[tuple], nis_centre: list[float]) -> bool:
+        """After a stale coast without a fix to start from, whether the fixes just gated in
+        continue the track, so that no restart (no ``init``, no reset_counter + 1) is needed:
+        every fused fix's centre within RESUME_MAX_JUMP_M of its prediction and inside its
+        RESUME_PROBABILITY region (per dof). Two frames dropped at 2 fps (a 1.5 s gap) were
+        each a restart."""
+        limit = chi2_threshold(3, RESUME_PROBABILITY) / 3.0
+        return all(np.linalg.norm(y[:3]) <= RESUME_MAX_JUMP_M and v <= limit
+                   for (y, _, _), v in zip(centres, nis_centre, strict=True))
+
+    def _candidate_continues(self, cand: Fix) -> bool:
+        """Whether the multi fix ``cand``, after a stale coast, continues the coasted track:
+        within RESUME_MAX_JUMP_M (horizontal) of where the coast puts the vessel, and its
+        north, east and yaw inside the prediction's RESUME_PROBABILITY region (a teleport
+        moves the vessel or turns it beyond where its motion could have)."""
+        x, P = self._ekf.x, self._ekf.P
+        idx = [N, E, YAW]
+        y = np.array([cand.p_ned_m[0] - x[N], cand.p_ned_m[1] - x[E],
+                      wrap_angle(cand.rpy_rad[2] - x[YAW])])
+        S = P[np.ix_(idx, idx)] + np.asarray(cand.cov_pose)[np.ix_([0, 1, 5], [0, 1, 5])]
+        return (np.linalg.norm(y[:2]) <= RESUME_MAX_JUMP_M
+                and nis(y, S) <= chi2_threshold(3, RESUME_PROBABILITY))
+
+    def _restart_if_stale(self, t_s: float, fixes: list[Fix]) -> bool:
         """After more than ``2 x coast_after_s`` without any fix, accepted or not (a stall, a
         long occlusion), the coasted state is stale: the vessel may be anywhere its motion allows,
         or somewhere else entirely (a teleport). When the frame has a fix fit to start a
@@ -662,19 +700,26 @@ class NavFilter:
         than gating the new fixes against the stale prediction, which can take in one
         loosely gated fix and then lock out the rest (teleport recovery 0.6 -> 0.4 s at
         5 fps). Without such a fix the coasted state is kept and the first fused fixes
-        restart the track (the "re-acquired" path of :meth:`process_frame`)."""
+        restart the track (the "re-acquired" path of :meth:`process_frame`). A fix that
+        continues the coasted track (:meth:`_candidate_continues`: a few dropped frames, not a
+        teleport) restarts nothing; returns True then."""
         stale = 2.0 * self.cfg.coast_after_s
         if (self.t_last_accept is None or t_s - self.t_last_accept <= stale
                 or self.t_last_fixes is None or t_s - self.t_last_fixes <= stale):
-            return  # fixes kept coming and were gated away: the lock-out detector's case
+            return False  # fixes kept coming and were gated away: the lock-out detector's case
         cand = self._init_candidate(fixes)
         if cand is None:
-            return
+            return False
         gap = t_s - self.t_last_accept
+        if self._candidate_continues(cand):
+            self.events.append(f"t={t_s:.2f} s: re-acquired after {gap:.2f} s without an accepted fix: "
+                               f"the multi fix continues the coasted track (no restart)")
+            return True
         self._initialise(t_s, cand)
         self._lockout = []
         self.events.append(f"t={t_s:.2f} s: re-acquired after {gap:.2f} s without an accepted fix: "
                            f"re-initialised from the multi fix (reset_counter {self.reset_counter})")
+        return False
 
     def _check_lockout(self, t_s: float, fixes: list[Fix], gates: list[GateRecord]) -> None:
         """Re-initialise when every fix is gated away frame after frame while the fixes

@@ -315,19 +315,45 @@ def test_adaptive_noise_scales_up_only_when_the_fused_fixes_say_so():
     assert scale_after(3.0, adaptive=False) == 1.0
 
 
-def test_reacquisition_after_a_long_coast_restarts_the_track():
-    """1.6 s without fixes (longer than 2 x coast_after_s, shorter than lost_after_s): the
-    first fixes after it are fused, but the track restarts: reset_counter + 1, an event,
-    and status init until confirmed again."""
+def test_reacquisition_away_from_the_coasted_track_restarts_it():
+    """1.6 s without fixes (longer than 2 x coast_after_s, shorter than lost_after_s), then a
+    multi fix 2 m east of the truth (1.5 m from where the coast puts the vessel, more than
+    RESUME_MAX_JUMP_M: somewhere else, a teleport): the track restarts from it: reset_counter + 1, an event, and status init until
+    confirmed again."""
     rng = np.random.default_rng(9)
     f = NavFilter(MARKERS, FilterConfig())
     run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng)])
     assert f.reset_counter == 0
-    gates, est = f.process_frame(4.6, [multi_fix(4.6, rng)])
+    gates, est = f.process_frame(4.6, [multi_fix(4.6, rng, offset=(0.0, 2.0, 0.0))])
     assert gates[0].accepted and est.reset_counter == 1 and est.status == "init"
     assert any("re-acquired after 1.8" in e and "reset_counter 1" in e for e in f.events)
-    res = run(f, [4.8, 5.0], lambda t: [multi_fix(t, rng)])
+    res = run(f, [4.8, 5.0], lambda t: [multi_fix(t, rng, offset=(0.0, 2.0, 0.0))])
     assert res[-1][2].status == "ok" and res[-1][2].reset_counter == 1
+
+
+@pytest.mark.parametrize("kind", ["multi", "stereo"])
+def test_fixes_that_continue_the_coasted_track_restart_nothing(kind):
+    """The same 1.6 s gap (a few dropped frames), then fixes where the coast puts the vessel:
+    the track goes on, status ok at once and the same reset_counter (each such gap was a
+    restart, and at 2 fps two dropped frames cost an output each). Both paths: a multi fix
+    fit to start from, and marker fixes only."""
+    rng = np.random.default_rng(9)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng)])
+
+    def make(t):
+        return [multi_fix(t, rng)] if kind == "multi" else [marker_fix(t, 1, rng), marker_fix(t, 2, rng)]
+    gates, est = f.process_frame(4.6, make(4.6))
+    assert all(g.accepted for g in gates)
+    assert est.status == "ok" and est.reset_counter == 0
+    assert any("re-acquired after 1.8" in e and "continue" in e for e in f.events)
+    # turned by 30 degrees (5.5 coasted sigma), where it should be: a restart
+    g = NavFilter(MARKERS, FilterConfig())
+    run(g, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng)])
+    c = multi_fix(4.6, rng)
+    c = dataclasses.replace(c, yaw_rad=c.yaw_rad + 0.5, rpy_rad=c.rpy_rad + [0.0, 0.0, 0.5])
+    _, est = g.process_frame(4.6, [c])
+    assert est.reset_counter == 1 and est.status == "init"
 
 
 def _pitched_low_multi(t, pitch_err_rad, down_err_m, sd_pitch, sd_down):

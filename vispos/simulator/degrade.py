@@ -110,18 +110,19 @@ def restamp_right(rec: Path, every: int, skew_s: float, first: int = 1) -> list[
     return changed
 
 
-def skew_right(rec: Path, indices) -> int:
+def skew_right(rec: Path, indices, honest_stamp: bool = True) -> int:
     """The right image of each pair in ``indices`` (frame indices) replaced by the previous
-    pair's right image with its own stamp, that previous pair taken out (so no image is seen
-    twice): a right camera that missed a trigger and delivered its last frame. Returns the
-    number of pairs skewed."""
+    pair's right image with its own stamp (``honest_stamp``; else stamped as the pair's left),
+    that previous pair taken out (so no image is seen twice): a right camera that missed a
+    trigger and delivered its last frame. Returns the number of pairs skewed."""
     want = {int(i) for i in indices}
     rows = read_frames(rec)
     out, n = [], 0
     for k, r in enumerate(rows):
         if int(r["index"]) in want and k > 0 and rows[k - 1]["right"]:
             prev = out.pop()  # the previous pair goes; its right image stays, in this pair
-            r = {**r, "right": prev["right"], "t_right_s": prev["t_right_s"]}
+            r = {**r, "right": prev["right"],
+                 "t_right_s": prev["t_right_s"] if honest_stamp else r["t_right_s"]}
             n += 1
         out.append(r)
     write_frames(rec, out)
@@ -281,8 +282,8 @@ SAMPLE_SKEWED = (3, 10, 21)  # pairs whose right image is the previous trigger's
 STAMP_ERROR_S = 0.060  # variant stamp60: every 3rd right image stamped this late
 STAMP_EVERY = 3
 MOUNT_YAW_DEG = 20.0
-# "all" joins the faults the held-out scenes have (not stamp60: their stamps are right)
-VARIANTS = ("clean", "dropped", "skew", "decoys", "yawed", "stamp60", "all")
+# "all" joins the faults the held-out scenes have (not skewlie, stamp60: their stamps are right)
+VARIANTS = ("clean", "dropped", "skew", "skewlie", "decoys", "yawed", "stamp60", "all")
 HELD_OUT_KINDS = ("dropped", "skew", "decoys", "yawed")
 
 
@@ -306,6 +307,8 @@ def build_variant(name: str, src: str | Path, dst: str | Path, cfg_data: dict, s
         cfg_data = yaw_mount(rec, cfg_data, MOUNT_YAW_DEG)
     if "skew" in faults:
         skew_right(rec, SAMPLE_SKEWED)
+    if "skewlie" in faults:
+        skew_right(rec, SAMPLE_SKEWED, honest_stamp=False)
     if "dropped" in faults:
         drop_frames(rec, SAMPLE_DROPPED)
     if "stamp60" in faults:

@@ -205,7 +205,7 @@ class Occluder(Window):
         return self
 
 
-TIMING_KINDS = ("drop", "drop_right", "skew", "duplicate", "swap", "stamp_jump")
+TIMING_KINDS = ("drop", "drop_right", "skew", "skew_unstamped", "duplicate", "swap", "stamp_jump")
 
 
 class TimingEvent(Window):
@@ -216,21 +216,23 @@ class TimingEvent(Window):
     * ``drop_right``: the right image is missing (a mono frame).
     * ``skew``: the right image is captured ``offset_s`` after the left (a free-running or
       dropped trigger); its timestamp says so (frames.csv holds true capture times).
+    * ``skew_unstamped``: the same skew, but the right image is stamped with the left's time (a
+      driver that stamps the pair once): only the images show it.
     * ``duplicate``: the frame is delivered twice (same images, same timestamps).
     * ``swap``: the frame is delivered after the next one (non-monotonic timestamps).
     * ``stamp_jump``: both timestamps are off by ``offset_s`` (a clock glitch); the images are
       of the true capture time.
     """
 
-    kind: Literal["drop", "drop_right", "skew", "duplicate", "swap", "stamp_jump"]
+    kind: Literal["drop", "drop_right", "skew", "skew_unstamped", "duplicate", "swap", "stamp_jump"]
     every: int = Field(1, ge=1, le=1000)
     offset_s: float = Field(0.0, ge=-100.0, le=100.0)
 
     @model_validator(mode="after")
     def _offset(self):
-        if self.kind in ("skew", "stamp_jump") and self.offset_s == 0.0:
+        if self.kind in ("skew", "skew_unstamped", "stamp_jump") and self.offset_s == 0.0:
             raise ValueError(f"offset_s: a {self.kind} needs a non-zero offset_s")
-        if self.kind == "skew" and abs(self.offset_s) > 1.0:
+        if self.kind in ("skew", "skew_unstamped") and abs(self.offset_s) > 1.0:
             raise ValueError("offset_s: a skew must be within +-1 s")
         return self
 

@@ -45,6 +45,7 @@ def frame_schedule(scenario: Scenario, stereo: bool = True) -> list[FrameSpec]:
         dropped = False
         right = stereo
         skew = base
+        stamped_skew = True
         jump = 0.0
         tags: list[str] = []
         dup = swap = False
@@ -61,6 +62,8 @@ def frame_schedule(scenario: Scenario, stereo: bool = True) -> list[FrameSpec]:
                 right = False
             elif ev.kind == "skew":
                 skew = ev.offset_s
+            elif ev.kind == "skew_unstamped":
+                skew, stamped_skew = ev.offset_s, False
             elif ev.kind == "stamp_jump":
                 jump += ev.offset_s
             elif ev.kind == "duplicate":
@@ -70,7 +73,8 @@ def frame_schedule(scenario: Scenario, stereo: bool = True) -> list[FrameSpec]:
         if dropped:
             continue
         t_r = t_l + skew if right else None
-        spec = FrameSpec(i, t_l, t_r, t_l + jump, None if t_r is None else t_r + jump, tuple(tags))
+        t_r_stamp = None if t_r is None else (t_r if stamped_skew else t_l + base) + jump
+        spec = FrameSpec(i, t_l, t_r, t_l + jump, t_r_stamp, tuple(tags))
         if swap:
             swaps.append(len(out))
         if dup:
