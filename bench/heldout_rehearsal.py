@@ -10,6 +10,7 @@ exactly as the evaluation would: ``vispos run --recording ... --config ...`` the
 
     clean    the recording as it is
     dropped  frames 6, 13, 17 taken out (index gaps: 1 s at 2 fps)
+    dropped2 frames 6, 7, 13, 14, 17, 18 taken out (two at a time: 1.5 s gaps)
     skew     pairs 3, 10, 21: the right image is the previous trigger's (0.5 s earlier, with its
              own stamp; that previous pair taken out): the pairing must refuse it
     skewlie  the same pairs skewed, but stamped as if simultaneous (a driver that stamps the

@@ -89,6 +89,7 @@ INIT_MIN_FIXES = 2  # fused capture times after (re)initialisation before status
 # position moves on by more than a few dropped frames' drift, or turns more than the coast allows
 RESUME_PROBABILITY = 0.99
 RESUME_MAX_JUMP_M = 1.0
+UNSYNC_DECIDE_D2 = 9.0  # an unsynchronised pair: one camera's fixes fit the prediction this much better
 MULTI_DECIDE_D2 = 9.0  # attitude decides an ambiguous multi fix when it favours one by this much
 ADAPT_ALPHA = 0.1  # weight of the newest frame in the running NIS for adaptive noise
 ATTITUDE_FRESH_S = 0.5  # an autopilot sample younger than this counts as "aided"
@@ -388,9 +389,18 @@ class NavFilter:
                     gates.append(self._record(f, False, None, None, "lost: filter reset"))
                 self._reset()
                 return gates, est
+            fixes = self._one_camera_of_unsynchronised(fixes, gates)
+            order = sorted(range(len(fixes)), key=lambda i: (self._priority.get(fixes[i].method, 9), i))
             resumed = self._restart_if_stale(t_s, [fixes[i] for i in order])
         else:
             resumed = False
+            if any(f.extra.get("unsynchronised") for f in fixes):
+                for f in fixes:
+                    if f.extra.get("unsynchronised"):
+                        gates.append(self._record(f, False, None, None, "unsynchronised pair: no "
+                                                  "prediction yet to tell which camera is right"))
+                fixes = [f for f in fixes if not f.extra.get("unsynchronised")]
+                order = sorted(range(len(fixes)), key=lambda i: (self._priority.get(fixes[i].method, 9), i))
         if fixes:
             self.t_last_fixes = t_s if self.t_last_fixes is None else max(self.t_last_fixes, t_s)
 
@@ -660,6 +670,53 @@ class NavFilter:
     def _gate_probability(self, method: str) -> float:
         by = self.cfg.gate_probability_by_method
         return by.get("mono" if method.startswith("mono") else method, self.cfg.gate_probability)
+
+    def _one_camera_of_unsynchronised(self, fixes: list[Fix], gates: list[GateRecord]) -> list[Fix]:
+        """Of an unsynchronised pair's fixes (``extra["unsynchronised"]``: the cameras
+        disagree on every marker, vispos.fixes) keep one camera's: the one whose fixes all
+        pass their gate against the prediction while the other camera's do not, or, when
+        both pass, the one whose NIS (less its dof, summed over its fixes) is lower by
+        UNSYNC_DECIDE_D2. Otherwise (neither fits, or the prediction is too loose to tell)
+        keep none. The fixes not kept get a record; the kept ones are gated and fused as
+        usual."""
+        uns = [f for f in fixes if f.extra.get("unsynchronised")]
+        if not uns:
+            return fixes
+        x0, P0 = self._ekf.x.copy(), self._ekf.P.copy()
+        lin0 = _Linearisation(x0)
+
+        def camera(f: Fix) -> str:
+            return (f.method.removeprefix("mono_") if f.method.startswith("mono")
+                    else "+".join(f.extra.get("cameras", ["?"])))
+
+        fits: dict[str, bool] = {}
+        excess: dict[str, float] = {}  # per camera: sum of (NIS - dof) over its fixes
+        for f in uns:
+            if f.method not in self._priority or (f.method != "multi" and f.marker_id not in self.markers):
+                continue
+            g = f if f.method != "multi" else self._resolve_by_prediction(f, x0, P0, lin0)
+            z, H, h, R = self._fix_model(g, lin0)
+            r = gate(_residual(z, h, g.method), H @ P0 @ H.T + R, self._gate_probability(g.method))
+            c = camera(f)
+            fits[c] = fits.get(c, True) and r.accepted
+            excess[c] = excess.get(c, 0.0) + r.nis - len(z)
+        fit = sorted(c for c, ok in fits.items() if ok)
+        keep = None
+        if len(fits) >= 2 and len(fit) == 1:
+            keep = fit[0]
+        elif len(fit) >= 2:
+            # both fit their gates: the better by a clear likelihood margin, else neither
+            best, second = sorted(fit, key=lambda c: excess[c])[:2]
+            if excess[second] - excess[best] >= UNSYNC_DECIDE_D2:
+                keep = best
+        for f in uns:
+            if keep is not None and camera(f) == keep:
+                continue
+            why = ("unsynchronised pair: the prediction does not tell which camera is right"
+                   if keep is None else f"unsynchronised pair: the {camera(f)} camera's fixes do not "
+                   f"fit the prediction (the {keep} camera's do)")
+            gates.append(self._record(f, False, None, None, why))
+        return [f for f in fixes if not f.extra.get("unsynchronised") or camera(f) == keep]
 
     def _restart_track(self, t_s: float, gap: float) -> None:
         self.accepted_since_init = 0

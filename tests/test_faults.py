@@ -597,6 +597,32 @@ def test_unaided_unknown_heading_also_meets_the_targets():
     assert score(run, out).availability >= 0.90
 
 
+def test_skewed_pairs_stamped_as_simultaneous_are_found_by_their_images():
+    """60 ms skew on every third pair, the stamps saying the pairs are simultaneous. Such a
+    pair's stereo triangulates several cm off with a cm-sized covariance: fused, the aided
+    NEES was 6.1 and the raw fixes' 43. The cameras then disagree on every marker: the
+    stereo fixes fail ``check pair``, and the filter takes at most one camera's fixes (the
+    one its prediction favours). The honest-stamp scene never trips the check."""
+    honest = _outcome("fault_skew")
+    assert not any(g.reason.startswith("check pair") for g in honest.gates)
+    run = _run("fault_skew_unstamped")
+    for aided in (True, False):
+        out = _outcome("fault_skew_unstamped", aided)
+        s = score(run, out)
+        assert 1.0 <= s.nees_filtered <= 4.0 and 1.0 <= s.nees_raw <= 4.0, (aided, s)
+        assert s.availability >= 0.90 and s.off_50cm_outside_ellipse == 0
+        assert s.bad_passed == 0
+        gates = match_gates(out.fixes, out.gates)
+        assert all(g is not None and g.reason for g in gates)  # every fix has its record
+        flagged = [(f, g) for f, g in zip(out.fixes, gates, strict=True) if f.extra.get("unsynchronised")]
+        assert len({round(f.t_s, 6) for f, _ in flagged}) >= 8  # about every third of 25 pairs
+        assert sum(g.reason.startswith("check pair") for g in gates) >= 16
+        # what is fused of those frames is one camera's: the left, whose image is of its stamp
+        fused = {(f.method.removeprefix("mono_") if f.method.startswith("mono")
+                  else "+".join(f.extra["cameras"])) for f, g in flagged if g.accepted}
+        assert fused == {"left"}, fused
+
+
 def test_scenes_run_on_the_second_rig():
     """The same scene on rig2 (another dictionary, camera yawed 20 deg, three markers)."""
     sc = with_rig(load_scenario("fault_phantom_short"), str(builtin_config_path("rig2")))

@@ -857,3 +857,41 @@ def test_fixes_that_disagree_together_are_kept_out(seed, monkeypatch):
     assert err < 0.5
     gates_off, err_off = frame(1e12)
     assert all(g.accepted for g in gates_off) and err_off > 3.0
+
+
+def _unsync(f, shift_body_m=(0.0, 0.0, 0.0)):
+    """``f`` flagged as one camera's fix of an unsynchronised pair, its marker seen shifted."""
+    z = f.p_marker_body_m + np.asarray(shift_body_m)
+    return dataclasses.replace(f, p_marker_body_m=z, p_ned_m=f.p_ned_m - (z - f.p_marker_body_m),
+                               extra={"unsynchronised": True})
+
+
+def test_an_unsynchronised_pair_gives_at_most_one_cameras_fixes():
+    """A pair whose cameras disagree on every marker (vispos.fixes flags its mono fixes
+    ``unsynchronised``): the camera whose fixes fit the prediction is fused, the other is
+    kept out with a record; with nothing to tell them apart, neither is fused."""
+    rng = np.random.default_rng(4)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng, sigma_pos=0.01), marker_fix(t, 1, rng),
+                                            marker_fix(t, 2, rng)])
+    t = 3.0
+    left = [_unsync(marker_fix(t, m, rng, method="mono_left", sigma=0.01)) for m in (1, 2)]
+    # the right image 0.6 s old at 0.5 m/s: every marker 30 cm further ahead in the body frame
+    right = [_unsync(marker_fix(t, m, rng, method="mono_right", sigma=0.01), (0.3, 0.0, 0.0))
+             for m in (1, 2)]
+    gates, est = f.process_frame(t, left + right)
+    by = {(g.method, g.marker_id): g for g in gates}
+    assert all(by[("mono_left", m)].accepted for m in (1, 2))
+    assert all(not by[("mono_right", m)].accepted and "right camera's fixes do not fit"
+               in by[("mono_right", m)].reason for m in (1, 2))
+    assert est.status == "ok"
+    # both cameras alike: nothing tells which is of the pair's instant
+    t = 3.2
+    same = [_unsync(marker_fix(t, m, rng, method=meth, sigma=0.01)) for m in (1, 2)
+            for meth in ("mono_left", "mono_right")]
+    gates, _ = f.process_frame(t, same)
+    assert len(gates) == 4 and all(not g.accepted and "does not tell" in g.reason for g in gates)
+    # before initialisation there is no prediction to ask
+    g0 = NavFilter(MARKERS, FilterConfig())
+    gates, est = g0.process_frame(0.0, left + right)
+    assert est is None and all("no prediction yet" in g.reason for g in gates)

@@ -49,6 +49,18 @@ def test_every_held_out_kind_at_once_meets_the_targets(sample_quay, tmp_path, mo
     assert m["check_rejections"].get("duplicate", 0) >= 10
 
 
+@pytest.mark.parametrize("mode", ["unaided", "aided"])
+def test_two_frames_dropped_at_a_time_restart_nothing(sample_quay, tmp_path, mode):
+    """Two frames dropped three times (1.5 s gaps at 2 fps, longer than 2 x coast_after_s):
+    the first fixes after each gap continue the coasted track. Each gap had been a restart
+    (reset_counter + 1, an ``init`` output): availability 0.778, reset_counter 3."""
+    m = rehearse("dropped2", mode == "aided", tmp_path, sample_quay)
+    assert m["frames"] == 18
+    assert m["resets"] == 0
+    assert m["availability"]["fraction"] >= 0.90
+    assert m["outliers_0_5m"]["count"] == 0
+
+
 def test_yawed_mount_leaves_the_cameras_where_the_images_show_them(sample_quay, tmp_path):
     """yaw_mount turns the camera 20 deg in the body and the body under it: each camera's
     pose in the dock frame (what the images show) is unchanged, to rounding."""

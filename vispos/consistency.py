@@ -26,6 +26,11 @@ The checks, in the order they run (names as they appear in the records):
             mutually consistent set pass; markers in none fail; markers in some
             but not all (two markers that disagree, nothing else to ask) are
             marked ``map_conflict``: not failed, but never used to initialise.
+``pair``    (vispos.fixes) a stereo pair whose cameras disagree on every marker
+            triangulated (at least two, each failing ``size`` or ``agree``): its
+            images are not of one instant whatever the stamps say. Its stereo
+            fixes fail; its mono fixes are cleared of those failures and go on
+            flagged ``unsynchronised`` (the filter takes at most one camera's).
 ``precision`` a per-marker fix (stereo or mono) whose own 1-sigma along its line of
             sight (``sqrt(u^T cov_body_m2 u)``, ``u`` the unit vector to the marker
             in the body frame) exceeds ``max_range_sigma_m``. Such a fix may be

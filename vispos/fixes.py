@@ -181,6 +181,7 @@ class FixStats:
     dropped_reproj: int = 0
     dropped_degenerate: int = 0
     skewed_pairs: int = 0
+    unsynchronised_pairs: int = 0  # pairs whose cameras disagree on every marker (FixMaker._unsynchronised)
     duplicates_resolved: int = 0  # ids seen more than once in an image, one copy kept
     duplicates_dropped: int = 0  # copies dropped (phantoms, decoys, undecidable)
 
@@ -323,13 +324,31 @@ class FixMaker:
         per_marker = stereos + monos
         failed: dict[int, str] = {}  # index into per_marker -> reason
         conflict: set[tuple[float, int]] = set()  # (t_s, marker id) in a map conflict
+        unsync = None
         if c.enabled:
             failed = self._check_per_marker(per_marker)
+            unsync = self._unsynchronised(per_marker, failed)
+            if unsync is not None:
+                # the images are not of one instant: no stereo, no two-camera multi; each
+                # camera's fixes go on as an unpaired frame's, flagged so the filter takes
+                # at most one camera (the one its prediction tells is right)
+                self.stats.unsynchronised_pairs += 1
+                paired = False
+                for i, f in enumerate(per_marker):
+                    if f.method == "stereo":
+                        failed[i] = unsync
+                    else:
+                        if failed.get(i, "").startswith(("size", "agree")):
+                            del failed[i]
+                        f.extra["unpaired"] = unsync
+                        f.extra["unsynchronised"] = True
             conflict = self._check_map(per_marker, failed)
         # observations the multi solve may use: not in a failed fix's corners
         bad_obs = set()
         for i, why in failed.items():
             f = per_marker[i]
+            if unsync is not None and why == unsync:
+                continue  # the pair's stereo, not its corners, is wrong
             cams = ("left", "right") if f.method == "stereo" or why.startswith(("size", "map")) \
                 else (f.method.removeprefix("mono_"),)
             bad_obs |= {(cam, f.marker_id) for cam in cams}
@@ -343,6 +362,9 @@ class FixMaker:
             if len({o.marker_id for o in obs}) >= 2:
                 f = self.multi_fix(obs, t, frame_index, skew if paired else None)
                 if f is not None:
+                    if unsync is not None:
+                        f.extra["unpaired"] = unsync
+                        f.extra["unsynchronised"] = True
                     multis.append(f)
         multi_failed: dict[int, str] = {}
         centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
@@ -509,6 +531,24 @@ class FixMaker:
             self._settle_split_monos(fixes, idx, failed)
         return failed
 
+    def _unsynchronised(self, fixes: list[Fix], failed: dict[int, str]) -> str | None:
+        """The reason a stereo pair's images are not of one instant, or None: at least two
+        markers triangulated, and every one of them failed ``size`` or ``agree`` (the two
+        cameras' views of it disagree). A right image from another instant stamped as the
+        left's (a driver that stamps the pair once, a dropped trigger) shifts every marker
+        in it; a phantom or decoy upsets one marker, not all. Such a pair's stereo fixes
+        fail with this reason; its mono fixes (and each camera's multi) go on flagged
+        ``unsynchronised``, and the filter takes at most one camera's."""
+        stereo_ids = {f.marker_id for f in fixes if f.method == "stereo"}
+        if len(stereo_ids) < 2:
+            return None
+        upset = {fixes[i].marker_id for i, why in failed.items()
+                 if fixes[i].marker_id in stereo_ids and why.startswith(("size", "agree"))}
+        if upset != stereo_ids:
+            return None
+        return (f"pair: the cameras disagree on all {len(stereo_ids)} markers seen by both "
+                "(an unsynchronised pair, whatever its stamps say)")
+
     def _settle_split_monos(self, fixes: list[Fix], idx: list[int], failed: dict[int, str]) -> None:
         """Two mono fixes of one marker (one per camera) that disagree fail each other's
         agreement check, though often one camera saw the marker and the other a phantom copy
@@ -547,21 +587,24 @@ class FixMaker:
         """Marker-to-marker distances against the map, per capture time; marks failures in
         ``failed`` and returns the (t_s, id) in conflict."""
         conflict: set[tuple[float, int]] = set()
-        by_t: dict[float, dict[int, Fix]] = {}
+        by_t: dict[tuple[float, str], dict[int, Fix]] = {}
         for i, f in enumerate(fixes):
             if i in failed:
                 continue
-            cur = by_t.setdefault(f.t_s, {}).get(f.marker_id)
+            # an unsynchronised pair's cameras are checked each on its own
+            key = (f.t_s, f.method if f.extra.get("unsynchronised") else "")
+            cur = by_t.setdefault(key, {}).get(f.marker_id)
             # the best fix of the marker represents it: stereo, else the tighter mono
             if cur is None or np.trace(f.cov_body_m2) < np.trace(cur.cov_body_m2):
-                by_t[f.t_s][f.marker_id] = f
+                by_t[key][f.marker_id] = f
         centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
-        for t, reps in by_t.items():
+        for (t, cam), reps in by_t.items():
             bad, conf = check_map({i: (f.p_marker_body_m, f.cov_body_m2) for i, f in reps.items()},
                                   centres, self.checks)
             conflict |= {(t, i) for i in conf}
             for j, g in enumerate(fixes):
-                if abs(g.t_s - t) < 1e-9 and g.marker_id in bad:
+                if (abs(g.t_s - t) < 1e-9 and g.marker_id in bad
+                        and (not cam or g.method == cam)):
                     failed.setdefault(j, bad[g.marker_id])
         return conflict
 

@@ -278,12 +278,13 @@ SAMPLE_DECOYS = (
     (3, 0.40, (0.0, 3.0, -0.9), 180.0, "mapped id 3 at the wrong size (0.40 m), 4.2 m from it"),
 )
 SAMPLE_DROPPED = (6, 13, 17)  # frame indices taken out (at 2 fps: 1 s gaps)
+SAMPLE_DROPPED2 = (6, 7, 13, 14, 17, 18)  # variant dropped2: two at a time (1.5 s gaps)
 SAMPLE_SKEWED = (3, 10, 21)  # pairs whose right image is the previous trigger's
 STAMP_ERROR_S = 0.060  # variant stamp60: every 3rd right image stamped this late
 STAMP_EVERY = 3
 MOUNT_YAW_DEG = 20.0
 # "all" joins the faults the held-out scenes have (not skewlie, stamp60: their stamps are right)
-VARIANTS = ("clean", "dropped", "skew", "skewlie", "decoys", "yawed", "stamp60", "all")
+VARIANTS = ("clean", "dropped", "dropped2", "skew", "skewlie", "decoys", "yawed", "stamp60", "all")
 HELD_OUT_KINDS = ("dropped", "skew", "decoys", "yawed")
 
 
@@ -311,6 +312,8 @@ def build_variant(name: str, src: str | Path, dst: str | Path, cfg_data: dict, s
         skew_right(rec, SAMPLE_SKEWED, honest_stamp=False)
     if "dropped" in faults:
         drop_frames(rec, SAMPLE_DROPPED)
+    if "dropped2" in faults:
+        drop_frames(rec, SAMPLE_DROPPED2)
     if "stamp60" in faults:
         restamp_right(rec, STAMP_EVERY, STAMP_ERROR_S)
     write_attitude(rec, seed)

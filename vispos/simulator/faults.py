@@ -65,7 +65,7 @@ NOT_A_REJECTION = ("redundant", "waiting for initialisation")
 
 # The fault scenes, in table order; each has a ``<name>_short`` variant for the tests.
 FAULT_SCENES = (
-    "fault_phantom", "fault_decoy", "fault_reflections", "fault_skew", "fault_stall",
+    "fault_phantom", "fault_decoy", "fault_reflections", "fault_skew", "fault_skew_unstamped", "fault_stall",
     "fault_timestamps", "fault_occlusion", "fault_glare", "fault_blur", "fault_hard_turn",
     "fault_teleport", "fault_unknown_heading",
 )

@@ -119,6 +119,8 @@ faults:
     # - {kind: drop_right, t_s: 6.0, until_s: 7.0}       # right image missing
     # - {kind: skew, t_s: 0, until_s: 14, every: 3, offset_s: 0.06}  # right captured 60 ms late;
     #                                                    # frames.csv has the true capture times
+    # - {kind: skew_unstamped, t_s: 0, until_s: 14, every: 3, offset_s: 0.06}  # the same, but
+    #                                                    # stamped as the left (only the images show it)
     # - {kind: duplicate, t_s: 1.0, until_s: 2.0}        # delivered twice
     # - {kind: swap, t_s: 3.0, until_s: 3.2}             # delivered after the next frame
     # - {kind: stamp_jump, t_s: 4.0, until_s: 4.2, offset_s: 0.5}  # timestamps off (clock glitch)
