@@ -87,3 +87,56 @@ def test_skewed_pairs_take_the_previous_right_image(sample_quay, tmp_path):
         assert k - 1 not in rows  # no image is seen twice
         assert rows[k]["right"] == orig[k - 1]["right"] and rows[k]["t_right_s"] == orig[k - 1]["t_right_s"]
         assert rows[k]["left"] == orig[k]["left"] and rows[k]["t_left_s"] == orig[k]["t_left_s"]
+
+
+@pytest.mark.parametrize("style", ["in_matrix", "extra_angles"])
+def test_a_yawed_rig_json_is_read_either_way(sample_quay, tmp_path, style):
+    """The held-out recordings carry their own rig.json (shared/data's README: the matrix
+    ``R_body_from_left_cam`` and the mount's ``left_cam_rpy_in_body_deg``). A camera yawed 20
+    deg may come as the matrix holding the yaw, or as the plain straight-ahead matrix with the
+    yaw beside it: both run without --config and meet the unaided targets. (Reading the
+    matrix alone, the second put the track metres off.)"""
+    import io
+    import json
+    from contextlib import redirect_stdout
+
+    from vispos.cli import main
+    from vispos.config import CAMERA_AXES_IN_BODY, load_config
+    from vispos.evaluation import read_filtered_log, read_truth_track
+    from vispos.metrics_cmd import metrics_of
+    from vispos.replay import read_fix_log
+
+    rec, data = build_variant("yawed", sample_quay, tmp_path / "rec", yaml.safe_load(
+        builtin_config_path("sample_quay").read_text()))
+    rig = json.loads((sample_quay / "rig.json").read_text())
+    rig["left_cam_in_body_m"] = data["mount"]["left_cam_in_body_m"]
+    rig["left_cam_rpy_in_body_deg"] = [0.0, 0.0, 20.0]
+    rig["R_body_from_left_cam"] = (data["mount"]["R_body_from_left_cam"] if style == "in_matrix"
+                                   else [list(r) for r in CAMERA_AXES_IN_BODY])
+    (rec / "rig.json").write_text(json.dumps(rig))
+    (rec / "attitude.csv").unlink()
+    out = tmp_path / "out"
+    with redirect_stdout(io.StringIO()):
+        assert main(["run", "--recording", str(rec), "--out", str(out), "--no-mavlink", "--no-nmea",
+                     "--quiet"]) == 0
+    cfg = load_config(rec / "rig.json")
+    assert np.allclose(cfg.mount.R_body_from_left_cam, data["mount"]["R_body_from_left_cam"], atol=1e-9)
+    m = metrics_of(Rig.from_config(cfg), read_truth_track(str(rec / "truth.csv"), cfg.datum),
+                   read_filtered_log(str(out / "filtered.jsonl")), read_fix_log(str(out / "fixes.jsonl")))
+    assert m["availability"]["fraction"] >= 0.90
+    for b, target in zip(("< 4 m", "4-7 m", "7-12 m"), TARGETS_CM["unaided"], strict=True):
+        med = m["filtered_by_range"][b]["horizontal_m"]["median"]
+        assert med is not None and 100.0 * med <= target, (b, med)
+
+
+def test_a_rig_json_whose_matrix_and_angles_disagree_keeps_the_matrix_and_warns(sample_quay):
+    import json
+
+    from vispos.config import config_from_rig_json
+
+    rig = json.loads((sample_quay / "rig.json").read_text())
+    rig["R_body_from_left_cam"] = [[0.0, -0.34202014, 0.93969262], [1.0, 0.0, 0.0], [0.0, 0.93969262, 0.34202014]]
+    rig["left_cam_rpy_in_body_deg"] = [0.0, 0.0, 20.0]  # the matrix is a 20 deg tilt, not a yaw
+    with pytest.warns(UserWarning, match="left_cam_rpy_in_body_deg"):
+        cfg = config_from_rig_json(rig)
+    assert np.allclose(cfg.mount.R_body_from_left_cam, rig["R_body_from_left_cam"])

@@ -12,6 +12,7 @@ A ``rig.json`` as written by ``vispos simulate`` (and as shipped with
 from __future__ import annotations
 
 import json
+import warnings
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
@@ -412,6 +413,42 @@ def rig_json_from_config(cfg: Config) -> dict:
     return out
 
 
+# a camera looking straight ahead, level: its axes (x right, y down, z forward) in body FRD
+CAMERA_AXES_IN_BODY = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+
+
+def _rig_json_mount_rotation(rig: dict, source: str) -> list[list[float]]:
+    """``R_body_from_left_cam`` of a rig.json, with its ``left_cam_rpy_in_body_deg`` (the
+    mount's roll, pitch, yaw; Z-Y-X as in truth.csv: R = Rz Ry Rx CAMERA_AXES_IN_BODY) taken
+    into account. The matrix alone is used when it already holds the angles (the two agree
+    within 0.1 deg) or the angles are zero; a matrix that is the plain straight-ahead camera
+    with non-zero angles beside it gets the angles applied (a writer that gives them as the
+    "extra" mount rotation: a 20 degree mount left out puts every fix metres off); a matrix
+    that is neither is used as it is, with a warning naming both keys."""
+
+    R = np.asarray(rig["R_body_from_left_cam"], float)
+    rpy = rig.get("left_cam_rpy_in_body_deg")
+    if rpy is None:
+        return R.tolist()
+    r, p, y = np.radians(np.asarray(rpy, float).reshape(3))
+    if not np.any([r, p, y]):
+        return R.tolist()
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    R_angles = Rz @ Ry @ Rx @ np.asarray(CAMERA_AXES_IN_BODY)
+    if R.shape == (3, 3) and np.abs(R - R_angles).max() < np.radians(0.1):
+        return R.tolist()
+    if R.shape == (3, 3) and np.abs(R - np.asarray(CAMERA_AXES_IN_BODY)).max() < 1e-6:
+        return R_angles.tolist()
+    warnings.warn(f"{source}: R_body_from_left_cam {R.round(4).tolist()} does not hold "
+                  f"left_cam_rpy_in_body_deg {list(rpy)} (R = Rz(yaw) Ry(pitch) Rx(roll) x the "
+                  "straight-ahead camera) and is not the straight-ahead camera: the matrix is used, "
+                  "the angles are not", stacklevel=3)
+    return R.tolist()
+
+
 def config_from_rig_json(rig: dict, source: str = "rig.json", base: dict | None = None) -> Config:
     """Build a Config from a ``rig.json`` (FORMATS recording rig description).
 
@@ -430,7 +467,7 @@ def config_from_rig_json(rig: dict, source: str = "rig.json", base: dict | None 
             stereo.update({"R": rig["stereo_R"], "T_m": rig["stereo_T"]})
             data["stereo"] = stereo
         data["mount"] = {"left_cam_in_body_m": rig["left_cam_in_body_m"],
-                         "R_body_from_left_cam": rig["R_body_from_left_cam"]}
+                         "R_body_from_left_cam": _rig_json_mount_rotation(rig, source)}
         aruco = dict(data.get("aruco") or {})
         aruco["dictionary"] = rig["dictionary"]
         data["aruco"] = aruco
