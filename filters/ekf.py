@@ -468,6 +468,7 @@ class NavFilter:
                     gates.append(self._record(f, False, g.nis, g.threshold, why))
                 batch = [b for k, b in enumerate(batch) if k not in dropped]
                 nis_centre = [v for k, v in enumerate(nis_centre) if k not in dropped]
+                centres = [c for k, c in enumerate(centres) if k not in dropped]
             if batch:
                 gap = None if self.t_last_accept is None else t_g - self.t_last_accept
                 if gap is not None and gap > 2.0 * self.cfg.coast_after_s and not resumed:

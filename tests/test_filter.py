@@ -895,3 +895,20 @@ def test_an_unsynchronised_pair_gives_at_most_one_cameras_fixes():
     g0 = NavFilter(MARKERS, FilterConfig())
     gates, est = g0.process_frame(0.0, left + right)
     assert est is None and all("no prediction yet" in g.reason for g in gates)
+
+
+def test_a_fix_dropped_by_the_joint_check_after_a_stale_coast_is_not_a_crash():
+    """After 1.6 s without fixes the gates are loose (coasted sigma ~0.7 m): two stereo fixes
+    1 m apart both pass their own gate, the joint check keeps one out, and the re-acquisition
+    test then looks at the fixes kept (it once zipped the kept NIS with every centre and
+    raised, on the rehearsal's dropped2+skew+decoys+yawed variant)."""
+    rng = np.random.default_rng(9)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng), marker_fix(t, 1, rng), marker_fix(t, 2, rng)])
+    good = marker_fix(4.6, 1, rng)
+    bad = marker_fix(4.6, 2, rng)
+    bad = dataclasses.replace(bad, p_marker_body_m=bad.p_marker_body_m + [0.0, 1.0, 0.0])
+    gates, est = f.process_frame(4.6, [good, bad])
+    assert len(gates) == 2 and est is not None
+    assert sum(g.accepted for g in gates) == 1
+    assert any(g.reason.startswith("inconsistent") for g in gates)

@@ -294,7 +294,9 @@ def build_variant(name: str, src: str | Path, dst: str | Path, cfg_data: dict, s
     ``VARIANTS``, ``all`` for every one, or several joined by ``+``) at ``dst``, and the config
     data that describes its rig. The recording always gets an attitude.csv
     (:func:`write_attitude`, seeded), used only when the run is aided."""
-    faults = set(HELD_OUT_KINDS) if name == "all" else set(name.split("+"))
+    faults: set[str] = set()
+    for part in name.split("+"):
+        faults |= set(HELD_OUT_KINDS) if part == "all" else {part}
     unknown = faults - set(VARIANTS)
     if unknown:
         raise ValueError(f"unknown variant {', '.join(sorted(unknown))!r} (have: {', '.join(VARIANTS)}, "
