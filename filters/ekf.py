@@ -69,7 +69,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from vispos.config import FilterConfig
-from vispos.consistency import check_finite
+from vispos.consistency import check_finite, check_shape
 from vispos.filters.gating import GateResult, chi2_threshold, gate, nis
 from vispos.geometry import ned_from_body_rpy, rot_x, rot_y, rot_z, wrap_angle
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate
@@ -370,7 +370,7 @@ class NavFilter:
         # log is checked for non-finite values again here (hostile input never reaches the EKF)
         usable = []
         for f in fixes:
-            why = f.extra.get("check_failed") or check_finite(f)
+            why = f.extra.get("check_failed") or check_shape(f) or check_finite(f)
             if why:
                 gates.append(self._record(f, False, None, None, f"check {why}"))
             else:

@@ -537,3 +537,26 @@ def test_default_mono_gate_is_tighter_than_the_stereo_gate():
     assert filt._gate_probability("mono_left") == filt._gate_probability("mono_right") == 0.999
     assert filt._gate_probability("stereo") == filt._gate_probability("multi") == 0.9999
     assert chi2_threshold(3, 0.999) < 17.0 < chi2_threshold(3, 0.9999)
+
+
+def test_check_shape_names_what_a_fix_lacks():
+    from vispos.consistency import check_shape
+
+    C = np.eye(3) * 1e-4
+    mono = Fix(1.0, 3, "mono_left", np.array([5.0, 0.0, 0.0]), C, None, None, None, None, 5.0, 0.2)
+    assert check_shape(mono) is None
+    assert check_shape(replace(mono, marker_id=(3, 4))) == \
+        "shape: a mono_left fix names (3, 4), not one marker id"
+    assert check_shape(replace(mono, p_ned_m=np.zeros(3))) == \
+        "shape: p_ned_m and cov_ned_m2 come together"
+    assert check_shape(replace(mono, yaw_rad=0.1)) == "shape: yaw_rad and yaw_var_rad2 come together"
+    assert check_shape(replace(mono, cov_body_m2=None)) == "shape: mono_left fix without cov_body_m2"
+    assert check_shape(replace(mono, p_marker_body_m=np.zeros(2))) == \
+        "shape: p_marker_body_m has shape (2,), want (3,)"
+    multi = Fix(1.0, (3, 4), "multi", None, None, np.zeros(3), C, 0.0, 1e-4, 5.0, 0.2,
+                rpy_rad=np.zeros(3), cov_pose=np.eye(6) * 1e-4)
+    assert check_shape(multi) is None
+    assert check_shape(replace(multi, marker_id=(3,))) == \
+        "shape: a multi fix names (3,), not two or more marker ids"
+    assert check_shape(replace(multi, cov_pose=np.eye(3))) == \
+        "shape: cov_pose has shape (3, 3), want (6, 6)"

@@ -6,6 +6,7 @@ import csv
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from vispos.cli import main
@@ -193,3 +194,40 @@ def test_metrics_of_a_run_agree_with_the_table_run_prints(short_rec, short_logs,
     raw = {(r["group"], r["bin"]): r for r in m["raw_fixes_by_range"]}
     assert raw[("stereo", "4-7 m")]["count"] == rep.row("stereo", "4-7 m").count > 0
     assert m["availability"]["frames"] == 15
+
+
+def _damage_multi(field_fn):
+    """Every multi fix line changed by ``field_fn`` (dict -> dict)."""
+    def damage(lines):
+        out = []
+        for x in lines:
+            d = json.loads(x)
+            if d.get("method") == "multi":
+                d = field_fn(d)
+                x = json.dumps(d) + "\n"
+            out.append(x)
+        return out
+    return damage
+
+
+@pytest.mark.parametrize("damage, needle", [
+    (_damage_multi(lambda d: {k: v for k, v in d.items() if k != "cov_pose"}), "multi fix without cov_pose"),
+    (_damage_multi(lambda d: {k: v for k, v in d.items() if k != "rpy_rad"}), "multi fix without rpy_rad"),
+    (_damage_multi(lambda d: {**d, "cov_pose": np.eye(3).tolist()}), "cov_pose has shape (3, 3), want (6, 6)"),
+    (_damage_multi(lambda d: {**d, "rpy_rad": [0.0, 0.0]}), "rpy_rad has shape (2,), want (3,)"),
+    (_damage_multi(lambda d: {**d, "marker_id": []}), "not two or more marker ids"),
+])
+def test_fixes_of_the_wrong_shape_are_kept_out_with_a_record(short_rec, short_logs, tmp_path, damage, needle):
+    """A fix log edited or written elsewhere may hold fixes that parse but lack what the
+    filter needs (each of these raised inside the filter): each is kept out with a
+    ``check shape: ...`` record and the replay goes on."""
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text("".join(damage(_good_lines(short_logs))))
+    out = tmp_path / "f.jsonl"
+    assert main(["replay", str(bad), "--config", str(short_rec / "rig.json"), "--out", str(out),
+                 "--quiet"]) == 0
+    gates = [json.loads(x)["gate"] for x in out.read_text().splitlines() if x.startswith('{"gate"')]
+    multi = [g for g in gates if g["method"] == "multi"]
+    assert multi and all(g["reason"].startswith("check shape: ") and needle in g["reason"] for g in multi)
+    assert all(not g["accepted"] for g in multi)
+    assert any(g["accepted"] for g in gates)  # the other fixes still fused

@@ -7,6 +7,8 @@ filter keeps such a fix out and logs a gate record ``"check <reason>"``.
 
 The checks, in the order they run (names as they appear in the records):
 
+``shape``   the fields the fix's method needs present, every array of its shape
+            (a fix log from elsewhere, edited or corrupt).
 ``finite``  every number of the fix finite, covariances symmetric positive
             definite (a hostile or corrupt fix never reaches the filter).
 ``reproj``  RMS reprojection error at most ``max_reproj_px``.
@@ -78,6 +80,46 @@ class CheckSettings:
 _FINITE_ARRAYS = ("p_marker_body_m", "cov_body_m2", "p_ned_m", "cov_ned_m2", "rpy_rad", "cov_pose")
 _FINITE_SCALARS = ("t_s", "range_m", "reproj_px", "yaw_rad", "yaw_var_rad2")
 _COVARIANCES = ("cov_body_m2", "cov_ned_m2", "cov_pose")
+
+
+# per field: the shape it must have when present
+_SHAPES = {"p_marker_body_m": (3,), "cov_body_m2": (3, 3), "p_ned_m": (3,), "cov_ned_m2": (3, 3),
+           "rpy_rad": (3,), "cov_pose": (6, 6)}
+# per method: the fields the filter reads, which must be present
+_REQUIRED = {"multi": ("p_ned_m", "cov_ned_m2", "rpy_rad", "cov_pose"),
+             "stereo": ("p_marker_body_m", "cov_body_m2"),
+             "mono_left": ("p_marker_body_m", "cov_body_m2"),
+             "mono_right": ("p_marker_body_m", "cov_body_m2")}
+
+
+def check_shape(f: Fix) -> str | None:
+    """Reason the fix lacks a field its method needs or holds an array of the wrong shape
+    (``shape: ...``), else None. The FixMaker never makes such a fix; a fix log from
+    elsewhere, edited or corrupt, can hold one (a multi fix without ``cov_pose``, a 3 x 3
+    ``cov_pose``), and the filter would otherwise fail on it."""
+    if f.method == "multi":
+        if not (isinstance(f.marker_id, tuple) and len(f.marker_id) >= 2):
+            return f"shape: a multi fix names {f.marker_id!r}, not two or more marker ids"
+    elif isinstance(f.marker_id, (tuple, list, bool)) or not isinstance(f.marker_id, (int, np.integer)):
+        return f"shape: a {f.method} fix names {f.marker_id!r}, not one marker id"
+    for name in _REQUIRED.get(f.method, ()):
+        if getattr(f, name) is None:
+            return f"shape: {f.method} fix without {name}"
+    for name, shape in _SHAPES.items():
+        v = getattr(f, name)
+        if v is None:
+            continue
+        try:
+            got = np.shape(np.asarray(v, float))
+        except (TypeError, ValueError):
+            return f"shape: {name} is not an array of numbers"
+        if got != shape:
+            return f"shape: {name} has shape {got}, want {shape}"
+    if (f.p_ned_m is None) != (f.cov_ned_m2 is None):
+        return "shape: p_ned_m and cov_ned_m2 come together"
+    if f.method != "multi" and (f.yaw_rad is None) != (f.yaw_var_rad2 is None):
+        return "shape: yaw_rad and yaw_var_rad2 come together"
+    return None
 
 
 def check_finite(f: Fix) -> str | None:
