@@ -83,6 +83,7 @@ _RANK = {"attitude": 0, "frame": 1}
 LOCKOUT_AGREE_M = 0.5  # consecutive lock-out candidates agree within this ...
 LOCKOUT_MAX_SPEED_MPS = 3.0  # ... plus this speed times their time apart
 INIT_MIN_FIXES = 2  # fused capture times after (re)initialisation before status "ok"
+MAX_FIX_FROM_FRAME_S = 1.0  # a fix stamped further than this from its frame's time is not of it
 # after a stale coast (> 2 x coast_after_s without a fix), the fixes continue the track, with no
 # restart, when they lie within RESUME_MAX_JUMP_M of the prediction and inside its
 # RESUME_PROBABILITY region: the autopilot is told of a restart (reset_counter + 1) when the
@@ -238,10 +239,23 @@ class NavFilter:
         fused first (rewound into place when the filter is already past them, e.g. by the
         autopilot's samples up to ``t_s``); refused as out of order, they were lost.
         """
+        gates: list[GateRecord] = []
+        if any(not abs(f.t_s - t_s) <= MAX_FIX_FROM_FRAME_S for f in fixes):
+            # not of this frame (a corrupt log line, a stamp glitch): fused, a fix stamped
+            # seconds ahead would carry the filter past every later frame
+            keep = []
+            for f in fixes:
+                if abs(f.t_s - t_s) <= MAX_FIX_FROM_FRAME_S:
+                    keep.append(f)
+                else:
+                    gates.append(self._record(f, False, None, None, (
+                        f"check time: stamped {f.t_s - t_s:+.3f} s from its frame's {t_s:.3f} s "
+                        f"(more than {MAX_FIX_FROM_FRAME_S:g} s): not of this frame")))
+            fixes = keep
         early = [f for f in fixes if f.t_s < t_s - TIME_EPS_S]
         if not early:
-            return self._input(t_s, ("frame", fixes))
-        gates: list[GateRecord] = []
+            g, est = self._input(t_s, ("frame", fixes))
+            return gates + g, est
         for t_g in sorted({f.t_s for f in early}):
             gates += self._input(t_g, ("frame", [f for f in early if f.t_s == t_g]))[0]
         g, est = self._input(t_s, ("frame", [f for f in fixes if f.t_s >= t_s - TIME_EPS_S]))

@@ -912,3 +912,22 @@ def test_a_fix_dropped_by_the_joint_check_after_a_stale_coast_is_not_a_crash():
     assert len(gates) == 2 and est is not None
     assert sum(g.accepted for g in gates) == 1
     assert any(g.reason.startswith("inconsistent") for g in gates)
+
+
+@pytest.mark.parametrize("offset_s", [5.0, 1000.0, -1000.0])
+def test_a_fix_stamped_far_from_its_frame_is_not_of_it(offset_s):
+    """One fix stamped seconds from its frame (a corrupt log line, a stamp glitch) is kept
+    out with a record; fused, one stamped ahead carried the filter past every later frame
+    (all out of order, the track lost)."""
+    rng = np.random.default_rng(3)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 2, 0.2), lambda t: [multi_fix(t, rng), marker_fix(t, 1, rng)])
+    odd = dataclasses.replace(marker_fix(2.0, 2, rng), t_s=2.0 + offset_s)
+    gates, est = f.process_frame(2.0, [marker_fix(2.0, 1, rng), odd])
+    why = [g.reason for g in gates if g.marker_id == 2]
+    assert len(why) == 1 and why[0].startswith("check time: stamped") and "not of this frame" in why[0]
+    assert est is not None and est.t_s == pytest.approx(2.0)
+    res = run(f, np.arange(2.2, 3.0, 0.2), lambda t: [multi_fix(t, rng), marker_fix(t, 1, rng)])
+    assert all(e.status == "ok" for _, _, e in res)
+    assert all(any(g.accepted for g in gs) for _, gs, _ in res)
+    assert not any(g.reason.startswith(("out_of_order", "too_late")) for _, gs, _ in res for g in gs)

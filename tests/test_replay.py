@@ -136,6 +136,8 @@ def _good_lines(short_logs):
     (lambda ls: ls[:3] + ['{"t_s": 1.0, "method": "stereo"}\n'] + ls[3:], "missing key(s) marker_id"),
     (lambda ls: [ls[0]] + [x.replace('"method":"stereo"', '"method":"laser"') for x in ls[1:]],
      "unknown method 'laser' (allowed: stereo, mono_left"),
+    (lambda ls: ls[:3] + [json.dumps({**json.loads(ls[3]), "t_s": 1e300}) + "\n"] + ls[4:],
+     "must be a time in seconds within"),
 ])
 def test_bad_lines_name_file_and_line_and_can_be_skipped(short_rec, short_logs, tmp_path, capsys,
                                                          damage, needle):

@@ -106,6 +106,16 @@ def _finite(v, key: str) -> float:
     return float(v)
 
 
+MAX_TIME_S = 1e10  # a capture-clock time beyond this (about 317 years) is not a time
+
+
+def _time(v, key: str) -> float:
+    t = _finite(v, key)
+    if abs(t) > MAX_TIME_S:
+        raise ValueError(f"{key} must be a time in seconds within +-{MAX_TIME_S:g}, got {v!r}")
+    return t
+
+
 def parse_fix_line(d: dict) -> Fix | AttitudeSample | FrameMark:
     """One raw fixes log object -> record; ValueError says what is wrong."""
     if "attitude" in d:
@@ -115,20 +125,21 @@ def parse_fix_line(d: dict) -> Fix | AttitudeSample | FrameMark:
         missing = [c for c in ATTITUDE_COLUMNS if c not in a]
         if missing:
             raise ValueError(f"attitude: missing key(s) {', '.join(missing)}")
+        _time(a["t_s"], "attitude.t_s")
         return AttitudeSample(*(_finite(a[c], f"attitude.{c}") for c in ATTITUDE_COLUMNS))
     if "frame" in d:
         fr = d["frame"]
         if not isinstance(fr, dict) or "t_s" not in fr:
             raise ValueError("frame: missing key t_s")
         idx, nf = fr.get("index"), fr.get("fixes")
-        return FrameMark(_finite(fr["t_s"], "frame.t_s"),
+        return FrameMark(_time(fr["t_s"], "frame.t_s"),
                          None if idx is None else int(idx), None if nf is None else int(nf))
     missing = [k for k in FIX_REQUIRED if k not in d]
     if missing:
         raise ValueError(f"missing key(s) {', '.join(missing)}")
     if d["method"] not in METHODS:
         raise ValueError(f"unknown method {d['method']!r} (allowed: {', '.join(METHODS)})")
-    _finite(d["t_s"], "t_s")
+    _time(d["t_s"], "t_s")
     try:
         return fix_from_dict(d)
     except (TypeError, ValueError, KeyError) as exc:
