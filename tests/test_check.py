@@ -108,7 +108,7 @@ def test_sample_recording_passes_with_autopilot(sample_quay, tmp_path, capsys):
         ap.close()
     assert rc == 0, out
     assert "PROBLEM" not in out
-    for item in ("config", "frames", "images", "rate", "skew", "markers", "reprojection",
+    for item in ("config", "frames", "images", "rate", "skew", "sync", "markers", "reprojection",
                  "stereo/mono", "mavlink"):
         _line(out, "OK", item)
     assert "id 3: 6/6, id 4: 6/6, id 5: 6/6" in out
@@ -116,6 +116,24 @@ def test_sample_recording_passes_with_autopilot(sample_quay, tmp_path, capsys):
     _line(out, "WARN", "attitude")  # the sample has no attitude.csv
     assert out.strip().endswith("vispos check: WARN")
     assert ap.got >= 1  # we announced ourselves
+
+
+def test_pairs_stamped_together_but_not_of_one_instant(sample_quay, tmp_path, capsys):
+    """Every right image the previous trigger's (0.5 s old), stamped as its left's: the
+    stamps look perfect, the images are not of one instant (a broken hardware trigger)."""
+    def edit(rows):
+        rights = [r["right"] for r in rows]
+        for k, r in enumerate(rows[1:], start=1):
+            r["right"] = rights[k - 1]
+        return rows[1:]
+
+    rec = _copy_recording(sample_quay, tmp_path / "rec", N_FRAMES + 1, edit)
+    rc, out = _run(capsys, ["--config", str(_config(tmp_path)), "--recording", str(rec),
+                            "--fps", "2", "--no-link"])
+    assert rc == 1
+    _line(out, "OK", "skew")  # the stamps say nothing is wrong
+    sync = _line(out, "PROBLEM", "sync")
+    assert f"{N_FRAMES} of {N_FRAMES} pairs stamped together but not of one instant" in sync
 
 
 def test_broken_recording(sample_quay, tmp_path, capsys):

@@ -191,6 +191,18 @@ def frame_checks(cfg: Config, st: FrameStats, limits: Limits, has_attitude: bool
             out.append(CheckLine(status, "skew", f"stereo skew max {_ms(float(sk.max()))}"
                                                  f"{' > ' if over else ' <= '}{_ms(lim)}"
                                                  f"{f' in {over} pairs' if over else ''}"))
+    # -- pairs whose images are not of one instant, whatever their stamps say
+    if cfg.stereo is not None and st.skews_s:
+        unsync = sorted({f.frame_index for f in st.fixes if f.extra.get("unsynchronised")})
+        n_pairs = len(st.skews_s)
+        if unsync:
+            status = PROBLEM if len(unsync) > limits.max_skewed_frac * n_pairs else WARN
+            out.append(CheckLine(status, "sync", f"{len(unsync)} of {n_pairs} pairs stamped together but "
+                                                 "not of one instant (the cameras disagree on every "
+                                                 f"marker; first: frame {unsync[0]}): their stereo is "
+                                                 "dropped (check the trigger and the camera stamps)"))
+        elif any(f.method == "stereo" for f in st.fixes):
+            out.append(CheckLine(OK, "sync", "the cameras agree on the markers of every pair"))
     # -- markers visible
     mapped = sorted(m.id for m in cfg.markers)
     if st.frames_with_marker == 0:
