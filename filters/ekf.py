@@ -84,7 +84,6 @@ LOCKOUT_AGREE_M = 0.5  # consecutive lock-out candidates agree within this ...
 LOCKOUT_MAX_SPEED_MPS = 3.0  # ... plus this speed times their time apart
 INIT_MIN_FIXES = 2  # fused capture times after (re)initialisation before status "ok"
 MAX_FIX_FROM_FRAME_S = 1.0  # a fix stamped further than this from its frame's time is not of it
-MAX_ATTITUDE_AHEAD_S = 1.0  # an autopilot sample stamped further ahead of the newest frame is dropped
 # after a stale coast (> 2 x coast_after_s without a fix), the fixes continue the track, with no
 # restart, when they lie within RESUME_MAX_JUMP_M of the prediction and inside its
 # RESUME_PROBABILITY region: the autopilot is told of a restart (reset_counter + 1) when the
@@ -177,8 +176,6 @@ class NavFilter:
         self._lockout: list[Fix] = []
         self.events: list[str] = []  # human-readable filter events; the caller drains it
         self.attitude_rejected = 0
-        self.attitude_ahead = 0  # samples dropped for a stamp far ahead of the newest frame
-        self._newest_frame_s: float | None = None  # input bookkeeping, not state (no snapshot)
         self.attitude_too_late = 0
         self.replays = 0
         # adaptive process noise (covariance matching): Q is scaled by q_scale >= 1, which
@@ -224,15 +221,6 @@ class NavFilter:
         autopilot's estimate lags), and is fused there."""
         if self.attitude_delay_s:
             a = dataclasses.replace(a, t_s=a.t_s - self.attitude_delay_s)
-        if self._newest_frame_s is not None and not a.t_s <= self._newest_frame_s + MAX_ATTITUDE_AHEAD_S:
-            # the pipeline feeds samples up to each frame's time: one stamped seconds ahead
-            # (a corrupt log line, a clock glitch) would carry the filter past every later frame
-            self.attitude_ahead += 1
-            if self.attitude_ahead == 1:
-                self.events.append(f"attitude sample at t={a.t_s:.3f} s is more than {MAX_ATTITUDE_AHEAD_S:g} s "
-                                   f"ahead of the newest frame ({self._newest_frame_s:.3f} s): dropped "
-                                   "(such samples are counted in attitude_ahead)")
-            return
         self._input(a.t_s, ("attitude", a))
 
     def process_frame(self, t_s: float, fixes: list[Fix]) -> tuple[list[GateRecord], NavEstimate | None]:
@@ -251,8 +239,6 @@ class NavFilter:
         fused first (rewound into place when the filter is already past them, e.g. by the
         autopilot's samples up to ``t_s``); refused as out of order, they were lost.
         """
-        if math.isfinite(t_s):
-            self._newest_frame_s = t_s if self._newest_frame_s is None else max(self._newest_frame_s, t_s)
         gates: list[GateRecord] = []
         if any(not abs(f.t_s - t_s) <= MAX_FIX_FROM_FRAME_S for f in fixes):
             # not of this frame (a corrupt log line, a stamp glitch): fused, a fix stamped

@@ -932,24 +932,3 @@ def test_a_fix_stamped_far_from_its_frame_is_not_of_it(offset_s):
     assert all(any(g.accepted for g in gs) for _, gs, _ in res)
     assert not any(g.reason.startswith(("out_of_order", "too_late")) for _, gs, _ in res for g in gs)
 
-
-def test_an_attitude_sample_stamped_far_ahead_is_dropped():
-    """The pipeline feeds the autopilot's samples up to each frame's time; one stamped 5 s
-    ahead (a corrupt log line, a clock glitch) had carried the filter past the next frames
-    (every later fix too late, the track lost). It is dropped, counted and said once."""
-    rng = np.random.default_rng(2)
-    f = NavFilter(MARKERS, FilterConfig())
-
-    def att(t):
-        p, rpy = truth(t)
-        return AttitudeSample(t, rpy[0], rpy[1], rpy[2], 0.0, 0.0, 0.0)
-    for t in np.arange(0, 2, 0.2):
-        f.process_attitude(att(t))
-        f.process_frame(t, [multi_fix(t, rng), marker_fix(t, 1, rng)])
-    f.process_attitude(att(7.0))
-    assert f.attitude_ahead == 1 and any("ahead of the newest frame" in e for e in f.events)
-    for t in np.arange(2.0, 3.0, 0.2):
-        f.process_attitude(att(t))
-        gates, est = f.process_frame(t, [multi_fix(t, rng), marker_fix(t, 1, rng)])
-        assert est.status == "ok" and any(g.accepted for g in gates)
-    assert f.attitude_ahead == 1

@@ -233,3 +233,24 @@ def test_fixes_of_the_wrong_shape_are_kept_out_with_a_record(short_rec, short_lo
     assert multi and all(g["reason"].startswith("check shape: ") and needle in g["reason"] for g in multi)
     assert all(not g["accepted"] for g in multi)
     assert any(g["accepted"] for g in gates)  # the other fixes still fused
+
+
+def test_an_attitude_line_stamped_far_after_its_frame_is_skipped(short_rec, short_logs, tmp_path, capsys):
+    """vispos writes each autopilot sample before the frame it precedes; one stamped 5 s
+    later (a corrupt or edited line), fused, carried the filter past every later frame (all
+    too late). The replay skips it with a warning; the stall case (samples up to the frame
+    after a gap) is not affected."""
+    lines = _good_lines(short_logs)
+    k = next(i for i, x in enumerate(lines) if x.startswith('{"attitude"') and i > len(lines) // 3)
+    d = json.loads(lines[k])
+    d["attitude"]["t_s"] += 5.0
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text("".join(lines[:k] + [json.dumps(d) + "\n"] + lines[k + 1:]))
+    out = tmp_path / "f.jsonl"
+    assert main(["replay", str(bad), "--config", str(short_rec / "rig.json"), "--out", str(out)]) == 0
+    said = capsys.readouterr()
+    assert "more than 1 s after the frame it precedes" in said.out + said.err
+    text = out.read_text()
+    assert "too_late" not in text and "out_of_order" not in text
+    ref = short_logs[2].read_text()
+    assert text.count('"status":"ok"') == ref.count('"status":"ok"')

@@ -106,6 +106,7 @@ def _finite(v, key: str) -> float:
     return float(v)
 
 
+ATTITUDE_AHEAD_S = 1.0  # an attitude line stamped more than this after the frame it precedes is skipped
 MAX_TIME_S = 1e10  # a capture-clock time beyond this (about 317 years) is not a time
 
 
@@ -235,11 +236,29 @@ def replay(cfg: Config, log: FixLog, markers_ned_m: dict | None = None,
         res.warnings.append(f"{log.path}: no frame lines (log from an older vispos): fixes grouped "
                             "per frame, frames without fixes unknown; replay is approximate")
         items = _legacy_frames(items)
+    # vispos writes each autopilot sample before the frame it precedes (stamp minus
+    # filter.attitude_delay_s at most that frame's time); one stamped far past that frame is
+    # not as written (a corrupt or edited line): fused, it would carry the filter past every
+    # later frame (all too late), so it is skipped and counted
+    next_frame = [math.inf] * len(items)
+    t_next = math.inf
+    for k in range(len(items) - 1, -1, -1):
+        if isinstance(items[k], FrameMark):
+            t_next = items[k].t_s
+        next_frame[k] = t_next
+    ahead = 0
     pending: list[Fix] = []
-    for it in items:
+    for k, it in enumerate(items):
         if isinstance(it, Fix):
             pending.append(it)
         elif isinstance(it, AttitudeSample):
+            if it.t_s - cfg.filter.attitude_delay_s > next_frame[k] + ATTITUDE_AHEAD_S:
+                ahead += 1
+                if ahead == 1:
+                    res.warnings.append(f"attitude line at t {it.t_s:.3f} is more than {ATTITUDE_AHEAD_S:g} s "
+                                        f"after the frame it precedes ({next_frame[k]:.3f}): skipped, as "
+                                        "every such line")
+                continue
             filt.process_attitude(it)
         else:
             if it.n_fixes is not None and it.n_fixes != len(pending):
@@ -250,6 +269,8 @@ def replay(cfg: Config, log: FixLog, markers_ned_m: dict | None = None,
             pending = []
             if progress is not None:
                 progress(1)
+    if ahead > 1:
+        res.warnings.append(f"{ahead} attitude lines skipped in all (stamped after their frame)")
     if pending:
         res.warnings.append(f"{len(pending)} fixes after the last frame line (log cut off): "
                             "fused as one more frame")
