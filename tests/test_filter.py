@@ -893,7 +893,7 @@ def test_an_unsynchronised_pair_gives_at_most_one_cameras_fixes():
     assert len(gates) == 4 and all(not g.accepted and "does not tell" in g.reason for g in gates)
     # before initialisation there is no prediction to ask
     g0 = NavFilter(MARKERS, FilterConfig())
-    gates, est = g0.process_frame(0.0, left + right)
+    gates, est = g0.process_frame(3.0, left + right)
     assert est is None and all("no prediction yet" in g.reason for g in gates)
 
 
