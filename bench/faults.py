@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from vispos.config import config_with_overrides, parse_overrides
-    from vispos.errors import ConfigError
+    from vispos.errors import ConfigError, ScenarioError
     from vispos.simulator import load_scenario
     from vispos.simulator.faults import (
         AVAILABILITY_EXEMPT,
@@ -151,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     problems = []
     nees: dict[str, list[tuple[str, float, float]]] = {"aided": [], "unaided": []}
     medians = []
+    skipped: list[str] = []
     t_all = time.perf_counter()
     for base in names:
         name = f"{base}_short" if args.short else base
@@ -159,7 +160,14 @@ def main(argv: list[str] | None = None) -> int:
             sc = load_scenario(name)
             scene = sc.model_copy(update={"attitude": sc.attitude.model_copy(
                 update={"tilt_bias_deg": tilt_bias})})
-        run = render_scene(scene, workers=args.workers, config=args.rig)
+        try:
+            run = render_scene(scene, workers=args.workers, config=args.rig)
+        except (ScenarioError, RuntimeError) as exc:
+            # a scene this rig cannot hold (its phantom copies an id the rig's map lacks)
+            why = str(exc).removeprefix("simulator worker set-up failed: ")
+            print(f"{base:22} cannot run on this rig: {why}", flush=True)
+            skipped.append(base)
+            continue
         cfg = run.cfg or run.scenario.load_rig_config()
         extra = {}
         if args.sea_state == "scene":
@@ -194,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
             if why:
                 problems.append(f"{base} {label}: " + "; ".join(why))
     print("-" * len(head))
-    print(f"{len(names)} scenes in {time.perf_counter() - t_all:.0f} s")
+    print(f"{len(names) - len(skipped)} scenes in {time.perf_counter() - t_all:.0f} s"
+          + (f" ({len(skipped)} cannot run on this rig: {', '.join(skipped)})" if skipped else ""))
     for label, rows in nees.items():
         # mean horizontal NEES against the issue's [1, 4] (2 dof x [0.5, 2])
         for what, k in (("filtered", 1), ("raw", 2)):

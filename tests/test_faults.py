@@ -646,6 +646,22 @@ def test_fault_bench_names_an_unknown_scene_and_the_ones_it_has():
     assert "--scenes: unknown fault_nope" in r.stderr and "fault_glare" in r.stderr
 
 
+def test_fault_bench_goes_on_past_a_scene_the_rig_cannot_hold():
+    """The phantom scene copies id 1, which the sample rig's map lacks: one line says so and
+    the other scenes still run (it was a traceback that ended the table)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "bench" / "faults.py"
+    r = subprocess.run([sys.executable, str(bench), "--short", "--rig", "sample_quay", "--scenes",
+                        "phantom,unknown_heading", "--workers", "1"], capture_output=True, text=True,
+                       timeout=300)
+    assert "Traceback" not in r.stdout + r.stderr
+    assert "fault_phantom          cannot run on this rig" in r.stdout and "required for id 1" in r.stdout
+    assert "fault_unknown_heading" in r.stdout and "(1 cannot run on this rig: fault_phantom)" in r.stdout
+
+
 def test_score_medians_by_range_match_an_independent_count():
     """The fault table's per-range medians: ok outputs binned by the true left camera's
     distance to the nearest mapped marker (< 4, 4-7, 7-12 m), recomputed here from the
