@@ -254,3 +254,33 @@ def test_an_attitude_line_stamped_far_after_its_frame_is_skipped(short_rec, shor
     assert "too_late" not in text and "out_of_order" not in text
     ref = short_logs[2].read_text()
     assert text.count('"status":"ok"') == ref.count('"status":"ok"')
+
+
+def test_a_frame_stamped_far_after_the_next_is_not_fused(short_rec, short_logs, tmp_path, capsys):
+    """One frame (its fixes and its frame line) stamped 1000 s late in a log: fused, it ended
+    the track (every later frame too late). The replay keeps its fixes out with a record
+    each and goes on."""
+    lines = _good_lines(short_logs)
+    frames = [i for i, x in enumerate(lines) if x.startswith('{"frame"')]
+    k0, k1 = frames[4] + 1, frames[5]  # the lines of the sixth frame, its frame line last
+    out_lines = list(lines)
+    n_fixes = 0
+    for i in range(k0, k1 + 1):
+        d = json.loads(lines[i])
+        if "frame" in d:
+            d["frame"]["t_s"] += 1000.0
+        elif "attitude" not in d:
+            d["t_s"] += 1000.0
+            n_fixes += 1
+        out_lines[i] = json.dumps(d) + "\n"
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text("".join(out_lines))
+    out = tmp_path / "f.jsonl"
+    assert main(["replay", str(bad), "--config", str(short_rec / "rig.json"), "--out", str(out)]) == 0
+    said = capsys.readouterr()
+    assert "is stamped more than 1 s after the next frame" in said.out + said.err
+    text = out.read_text()
+    assert "too_late" not in text and "out_of_order" not in text
+    assert n_fixes > 0 and text.count("check time: its frame is stamped") == n_fixes
+    ref = short_logs[2].read_text()
+    assert text.count('"status":"ok"') >= ref.count('"status":"ok"') - 1

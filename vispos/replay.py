@@ -106,6 +106,7 @@ def _finite(v, key: str) -> float:
     return float(v)
 
 
+FRAME_AHEAD_S = 1.0  # a frame line stamped more than this after the frame line after it is skipped
 ATTITUDE_AHEAD_S = 1.0  # an attitude line stamped more than this after the frame it precedes is skipped
 MAX_TIME_S = 1e10  # a capture-clock time beyond this (about 317 years) is not a time
 
@@ -240,10 +241,12 @@ def replay(cfg: Config, log: FixLog, markers_ned_m: dict | None = None,
     # filter.attitude_delay_s at most that frame's time); one stamped far past that frame is
     # not as written (a corrupt or edited line): fused, it would carry the filter past every
     # later frame (all too late), so it is skipped and counted
-    next_frame = [math.inf] * len(items)
+    next_frame = [math.inf] * len(items)  # per item: the time of the next frame line
+    after_frame = [math.inf] * len(items)  # per frame line: the time of the frame line after it
     t_next = math.inf
     for k in range(len(items) - 1, -1, -1):
         if isinstance(items[k], FrameMark):
+            after_frame[k] = t_next
             t_next = items[k].t_s
         next_frame[k] = t_next
     ahead = 0
@@ -261,6 +264,19 @@ def replay(cfg: Config, log: FixLog, markers_ned_m: dict | None = None,
                 continue
             filt.process_attitude(it)
         else:
+            if it.t_s > after_frame[k] + FRAME_AHEAD_S:
+                # a lone frame stamped seconds after the one that follows it (a corrupt or
+                # edited line; vispos writes frames in capture order, stamps repaired):
+                # fused, it would carry the filter past every later frame
+                res.warnings.append(f"frame {it.index} at t {it.t_s:.3f} is stamped more than "
+                                    f"{FRAME_AHEAD_S:g} s after the next frame ({after_frame[k]:.3f}): "
+                                    f"its {len(pending)} fixes not fused")
+                why = f"check time: its frame is stamped {it.t_s - after_frame[k]:.3f} s after the next frame"
+                res.steps.append(([GateRecord(f.t_s, f.marker_id, f.method, False, None, None, why)
+                                   for f in pending], None))
+                res.frames += 1
+                pending = []
+                continue
             if it.n_fixes is not None and it.n_fixes != len(pending):
                 res.warnings.append(f"frame {it.index} at t {it.t_s:.3f}: {len(pending)} fix lines, "
                                     f"the frame line says {it.n_fixes} (lines lost?)")
