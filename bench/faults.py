@@ -2,7 +2,12 @@
 
     python bench/faults.py [--short] [--rig thesis|rig2|FILE] [--scenes a,b] [--workers N]
                            [--sea-state config|scene] [--set KEY=VALUE ...]
-                           [--ahrs-tilt-bias ROLL_DEG,PITCH_DEG]
+                           [--ahrs-tilt-bias ROLL_DEG,PITCH_DEG] [--seed N]
+
+``--seed N`` renders every scene with seed N instead of its own (other image noise and
+wave phases, the same faults): the short scenes' NEES, a mean over ~24 correlated outputs,
+spreads widely from seed to seed (0.6-4.6 over seeds 100-101, 2026-12-20), while
+availability, outliers and rejections hold.
 
 Each scene is rendered once (``--short``: its ``_short`` variant, the one the tests
 run) and processed twice: *aided* (the simulated autopilot's attitude.csv
@@ -103,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="filter hull prior: the config's (default) or each scene's own waves")
     ap.add_argument("--ahrs-tilt-bias", default=None, metavar="ROLL_DEG,PITCH_DEG",
                     help="constant roll/pitch error of the simulated autopilot (degrees)")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="render every scene with this seed instead of its own (noise, waves' phases)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key for every scene (repeatable; value read as YAML)")
     args = ap.parse_args(argv)
@@ -156,10 +163,14 @@ def main(argv: list[str] | None = None) -> int:
     for base in names:
         name = f"{base}_short" if args.short else base
         scene = name
-        if tilt_bias:
+        if tilt_bias or args.seed is not None:
             sc = load_scenario(name)
-            scene = sc.model_copy(update={"attitude": sc.attitude.model_copy(
-                update={"tilt_bias_deg": tilt_bias})})
+            if tilt_bias:
+                sc = sc.model_copy(update={"attitude": sc.attitude.model_copy(
+                    update={"tilt_bias_deg": tilt_bias})})
+            if args.seed is not None:
+                sc = sc.model_copy(update={"seed": args.seed})
+            scene = sc
         try:
             run = render_scene(scene, workers=args.workers, config=args.rig)
         except (ScenarioError, RuntimeError) as exc:

@@ -662,6 +662,22 @@ def test_fault_bench_goes_on_past_a_scene_the_rig_cannot_hold():
     assert "fault_unknown_heading" in r.stdout and "(1 cannot run on this rig: fault_phantom)" in r.stdout
 
 
+def test_fault_bench_renders_another_seed_when_asked():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "bench" / "faults.py"
+
+    def row(*extra):
+        r = subprocess.run([sys.executable, str(bench), "--short", "--scenes", "teleport", "--workers", "1",
+                            *extra], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        return next(x for x in r.stdout.splitlines() if x.startswith("fault_teleport "))
+    own, other = row(), row("--seed", "101")
+    assert own.split("|")[1] != other.split("|")[1]  # other noise: other numbers, same columns
+
+
 def test_score_medians_by_range_match_an_independent_count():
     """The fault table's per-range medians: ok outputs binned by the true left camera's
     distance to the nearest mapped marker (< 4, 4-7, 7-12 m), recomputed here from the
