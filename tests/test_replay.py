@@ -235,6 +235,19 @@ def test_fixes_of_the_wrong_shape_are_kept_out_with_a_record(short_rec, short_lo
     assert any(g["accepted"] for g in gates)  # the other fixes still fused
 
 
+def _replay_lines(lines, short_rec, tmp_path, capsys) -> tuple[str, str]:
+    """Replay these log lines: (what it said on stdout and stderr, the filtered log), after
+    checking that it ran and that no later input was refused as too late or out of order."""
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text("".join(lines))
+    out = tmp_path / "f.jsonl"
+    assert main(["replay", str(bad), "--config", str(short_rec / "rig.json"), "--out", str(out)]) == 0
+    said = capsys.readouterr()
+    text = out.read_text()
+    assert "too_late" not in text and "out_of_order" not in text
+    return said.out + said.err, text
+
+
 def test_an_attitude_line_stamped_far_after_its_frame_is_skipped(short_rec, short_logs, tmp_path, capsys):
     """vispos writes each autopilot sample before the frame it precedes; one stamped 5 s
     later (a corrupt or edited line), fused, carried the filter past every later frame (all
@@ -244,14 +257,8 @@ def test_an_attitude_line_stamped_far_after_its_frame_is_skipped(short_rec, shor
     k = next(i for i, x in enumerate(lines) if x.startswith('{"attitude"') and i > len(lines) // 3)
     d = json.loads(lines[k])
     d["attitude"]["t_s"] += 5.0
-    bad = tmp_path / "bad.jsonl"
-    bad.write_text("".join(lines[:k] + [json.dumps(d) + "\n"] + lines[k + 1:]))
-    out = tmp_path / "f.jsonl"
-    assert main(["replay", str(bad), "--config", str(short_rec / "rig.json"), "--out", str(out)]) == 0
-    said = capsys.readouterr()
-    assert "more than 1 s after the frame it precedes" in said.out + said.err
-    text = out.read_text()
-    assert "too_late" not in text and "out_of_order" not in text
+    said, text = _replay_lines(lines[:k] + [json.dumps(d) + "\n"] + lines[k + 1:], short_rec, tmp_path, capsys)
+    assert "more than 1 s after the frame it precedes" in said
     ref = short_logs[2].read_text()
     assert text.count('"status":"ok"') == ref.count('"status":"ok"')
 
@@ -273,14 +280,8 @@ def test_a_frame_stamped_far_after_the_next_is_not_fused(short_rec, short_logs, 
             d["t_s"] += 1000.0
             n_fixes += 1
         out_lines[i] = json.dumps(d) + "\n"
-    bad = tmp_path / "bad.jsonl"
-    bad.write_text("".join(out_lines))
-    out = tmp_path / "f.jsonl"
-    assert main(["replay", str(bad), "--config", str(short_rec / "rig.json"), "--out", str(out)]) == 0
-    said = capsys.readouterr()
-    assert "is stamped more than 1 s after the next frame" in said.out + said.err
-    text = out.read_text()
-    assert "too_late" not in text and "out_of_order" not in text
+    said, text = _replay_lines(out_lines, short_rec, tmp_path, capsys)
+    assert "is stamped more than 1 s after the next frame" in said
     assert n_fixes > 0 and text.count("check time: its frame is stamped") == n_fixes
     ref = short_logs[2].read_text()
     assert text.count('"status":"ok"') >= ref.count('"status":"ok"') - 1
