@@ -141,6 +141,21 @@ def test_agreement_names_the_odd_one_out():
     assert check_agreement(fixes, [0, 1], s) == {}
 
 
+def test_a_fix_that_agrees_with_two_that_disagree_is_not_vouched_for():
+    """Stereo and mono_left of a marker disagree while a loose mono_right agrees with both
+    (a right image from another instant: its mono is off but its depth sigma is wide). The
+    two fail each other and the third fails too: it shares the image one of them blames
+    (the wrong-instant mono_right had been fused with NEES 530)."""
+    s = CheckSettings()
+    fixes = [_body_fix("stereo", [5.0, 0.0, 0.0], 0.005), _body_fix("mono_left", [5.05, 0, 0], 0.005),
+             _body_fix("mono_right", [5.03, 0.0, 0.0], 0.05)]
+    out = check_agreement(fixes, [0, 1, 2], s)
+    assert sorted(out) == [0, 1, 2]
+    assert "stereo differs from mono_left" in out[0] and "mono_left differs from stereo" in out[1]
+    assert out[2] == ("agree: the stereo and mono_left fixes of marker 1 disagree, and this one "
+                      "cannot tell which is right")
+
+
 def test_multi_pose_must_predict_the_stereo_fixes_of_its_markers():
     """A multi pose on a wrong minimum (blur in a hard turn) is named by the stereo fix it
     fails to predict; the right pose, or one off by less than the noise, passes."""

@@ -22,7 +22,9 @@ The checks, in the order they run (names as they appear in the records):
             agree in the body frame (chi-square 3 dof on the difference with
             the sum of the covariances, which overstates it: the fixes share
             corners, so this errs towards passing). A fix that disagrees with
-            the others while they agree fails; two that disagree both fail.
+            the others while they agree fails; two that disagree both fail, and
+            a third that "agrees" with both (loosely) fails with them: it shares
+            the image one of them blames.
 ``map``     distances between the markers in view against the map (rotation
             free, so no attitude is needed). The markers in every largest
             mutually consistent set pass; markers in none fail; markers in some
@@ -280,6 +282,15 @@ def check_agreement(fixes: list[Fix], idx: list[int], s: CheckSettings) -> dict[
             dist = float(np.linalg.norm(fixes[i].p_marker_body_m - fixes[j].p_marker_body_m))
             out[i] = (f"agree: {fixes[i].method} differs from {fixes[j].method} of marker "
                       f"{fixes[i].marker_id} by {dist:.3f} m (d2 {d2:.1f} > {thr:.1f})")
+    if len(idx) == 3 and len(out) == 2:
+        # two fail against each other while the third "agrees" with both, loosely (a mono's
+        # depth sigma is wide): the fault is in an image it shares with one of them (stereo
+        # against mono_left points at the right image, which mono_right is made of; a right
+        # image from another instant had its mono_right fused, 530 in NEES): it fails too
+        (k,) = set(idx) - set(out)
+        a, b = sorted(out)
+        out[k] = (f"agree: the {fixes[a].method} and {fixes[b].method} fixes of marker "
+                  f"{fixes[k].marker_id} disagree, and this one cannot tell which is right")
     return out
 
 
