@@ -176,6 +176,7 @@ class NavFilter:
         self._lockout: list[Fix] = []
         self.events: list[str] = []  # human-readable filter events; the caller drains it
         self.attitude_rejected = 0
+        self.attitude_bad = 0  # samples dropped for a non-finite value
         self.attitude_too_late = 0
         self.replays = 0
         # adaptive process noise (covariance matching): Q is scaled by q_scale >= 1, which
@@ -219,6 +220,14 @@ class NavFilter:
         time order by rewinding and replaying; an older one is dropped (counted).
         ``attitude_delay_s``: a sample stamped t describes the hull at t - delay (the
         autopilot's estimate lags), and is fused there."""
+        if not all(map(math.isfinite, (a.t_s, a.roll_rad, a.pitch_rad, a.yaw_rad, a.rollspeed_radps,
+                                        a.pitchspeed_radps, a.yawspeed_radps))):
+            # fused, one NaN made the covariance NaN for good (every later fix gated away)
+            self.attitude_bad += 1
+            if self.attitude_bad == 1:
+                self.events.append(f"attitude sample with a non-finite value dropped ({a}); such "
+                                   "samples are counted in attitude_bad")
+            return
         if self.attitude_delay_s:
             a = dataclasses.replace(a, t_s=a.t_s - self.attitude_delay_s)
         self._input(a.t_s, ("attitude", a))
@@ -239,6 +248,10 @@ class NavFilter:
         fused first (rewound into place when the filter is already past them, e.g. by the
         autopilot's samples up to ``t_s``); refused as out of order, they were lost.
         """
+        if not math.isfinite(t_s):
+            # a frame without a time is no frame: nothing of it is fused (the state untouched)
+            return [self._record(f, False, None, None, f"check time: its frame's time is {t_s}")
+                    for f in fixes], None
         gates: list[GateRecord] = []
         if any(not abs(f.t_s - t_s) <= MAX_FIX_FROM_FRAME_S for f in fixes):
             # not of this frame (a corrupt log line, a stamp glitch): fused, a fix stamped

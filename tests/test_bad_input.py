@@ -123,3 +123,23 @@ def test_mavlink_withheld_while_not_ok(sample_quay, tmp_path):
     assert statuses[0] == "init"
     assert res.mavlink_sent == statuses.count("ok")
     assert res.mavlink_suppressed == len(statuses) - statuses.count("ok")
+
+
+def test_unreadable_attitude_rows_are_skipped_with_a_warning(sample_quay, tmp_path, capsys):
+    """One row of attitude.csv with text where a number belongs, one with NaN: the run goes
+    on with the other samples (it stopped with 'bad number in row 3') and says so once."""
+    from vispos.cli import main
+
+    d = _copy(sample_quay, tmp_path)
+    rows = ["t_s,roll_rad,pitch_rad,yaw_rad,rollspeed_radps,pitchspeed_radps,yawspeed_radps"]
+    rows += [f"{7200.0 + 0.1 * k:.1f},0.0,0.0,0.17,0.0,0.0,0.0" for k in range(40)]
+    rows[2] = "7200.1,abc,0.0,0.17,0.0,0.0,0.0"
+    rows[5] = "7200.4,nan,0.0,0.17,0.0,0.0,0.0"
+    (d / "attitude.csv").write_text("\n".join(rows) + "\n")
+    src = RecordingSource(d)
+    assert len(src.attitude()) == 38
+    assert src.attitude_problems == [f"{d / 'attitude.csv'}: 2 row(s) without finite numbers skipped (first: row 3)"]
+    assert main(["run", "--recording", str(d), "--out", str(tmp_path / "out"), "--no-mavlink", "--no-nmea",
+                 "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "vispos: warning:" in err and "2 row(s) without finite numbers skipped (first: row 3)" in err

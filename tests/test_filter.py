@@ -932,3 +932,26 @@ def test_a_fix_stamped_far_from_its_frame_is_not_of_it(offset_s):
     assert all(any(g.accepted for g in gs) for _, gs, _ in res)
     assert not any(g.reason.startswith(("out_of_order", "too_late")) for _, gs, _ in res for g in gs)
 
+
+
+@pytest.mark.parametrize("bad", ["nan_roll", "inf_rate", "nan_time", "nan_frame", "inf_frame"])
+def test_non_finite_autopilot_samples_and_frame_times_are_kept_out(bad):
+    """A NaN roll from the autopilot made the covariance NaN for good (every later fix gated
+    away, status coasting); a NaN time raised IndexError; an infinite frame time lost the
+    track. Each is kept out (a count, an event, or check-time records) and the track goes on."""
+    rng = np.random.default_rng(1)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 2, 0.2), lambda t: [multi_fix(t, rng), marker_fix(t, 1, rng)])
+    nan, inf = float("nan"), float("inf")
+    if bad.endswith("frame"):
+        gates, est = f.process_frame(nan if bad == "nan_frame" else inf, [multi_fix(2.1, rng)])
+        assert est is None and len(gates) == 1 and gates[0].reason.startswith("check time: its frame's time")
+    else:
+        a = {"nan_roll": AttitudeSample(2.05, nan, 0.0, 0.0, 0.0, 0.0, 0.0),
+             "inf_rate": AttitudeSample(2.05, 0.0, 0.0, 0.0, 0.0, 0.0, inf),
+             "nan_time": AttitudeSample(nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)}[bad]
+        f.process_attitude(a)
+        assert f.attitude_bad == 1 and any("non-finite" in e for e in f.events)
+    res = run(f, np.arange(2.2, 3.0, 0.2), lambda t: [multi_fix(t, rng), marker_fix(t, 1, rng)])
+    assert all(e.status == "ok" for _, _, e in res)
+    assert np.isfinite(res[-1][2].cov_ned_m2).all()

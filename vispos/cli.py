@@ -193,6 +193,8 @@ def _cmd_run(args) -> int:
         else:
             raise VisposError(f"{rec_dir} has no rig.json: give --config FILE")
         attitude = source.attitude()
+        for w in source.attitude_problems:
+            print(f"vispos: warning: {w}", file=sys.stderr)
         tp = source.truth_path()
         truth_rows = read_truth(tp) if tp is not None else None
         frames, total, name = source, len(source), rec_dir.resolve().name

@@ -104,25 +104,35 @@ class RecordingSource:
         return img, None
 
     def attitude(self) -> list[AttitudeSample]:
-        """The optional ``attitude.csv`` stream, sorted by time ([] if absent)."""
-        return read_attitude(self.dir / "attitude.csv")
+        """The optional ``attitude.csv`` stream, sorted by time ([] if absent). Rows that
+        cannot be read are skipped; ``attitude_problems`` then says how many and which."""
+        self.attitude_problems: list[str] = []
+        return read_attitude(self.dir / "attitude.csv", self.attitude_problems)
 
     def truth_path(self) -> Path | None:
         p = self.dir / "truth.csv"
         return p if p.is_file() else None
 
 
-def read_attitude(path: Path) -> list[AttitudeSample]:
+def read_attitude(path: Path, problems: list[str] | None = None) -> list[AttitudeSample]:
+    """``attitude.csv`` (FORMATS.md) as samples sorted by time. A row with a value that is
+    not a finite number is skipped (one bad row of an autopilot log does not stop a run);
+    with ``problems`` given, one line there says how many and the first."""
     if not path.is_file():
         return []
     out = []
+    bad: list[int] = []
     for n, row in enumerate(_read_csv(path, ATTITUDE_COLUMNS)):
         try:
             vals = [float(row[c]) for c in ATTITUDE_COLUMNS]
         except (TypeError, ValueError):
-            raise RecordingError(f"{path}: bad number in row {n + 2}") from None
+            vals = [math.nan]
         if all(math.isfinite(v) for v in vals):
             out.append(AttitudeSample(*vals))
+        else:
+            bad.append(n + 2)
+    if bad and problems is not None:
+        problems.append(f"{path}: {len(bad)} row(s) without finite numbers skipped (first: row {bad[0]})")
     out.sort(key=lambda a: a.t_s)
     return out
 
