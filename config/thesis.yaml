@@ -179,7 +179,9 @@ datum:                             # geodetic position of the dock-frame origin
 filter:
   # Process noise (1-sigma spectral densities of white noise driving the motion model).
   accel_noise_mps2: 0.4            # default 0.4; horizontal acceleration (a docking stop is ~0.5 m/s^2)
-  yaw_accel_noise_radps2: 0.05     # default 0.05; yaw acceleration (waves turn the hull)
+  yaw_accel_noise_radps2: 0.05     # default 0.05; yaw acceleration (waves turn the hull); without the
+                                   # autopilot's gyro the filter learns the hull's from the multi fixes'
+                                   # headings and uses it where larger (up to the aided maximum below)
   yaw_accel_noise_aided_radps2: 0.3  # default 0.3; while the autopilot's gyro is fused (an attitude sample in
                                    # the last 0.5 s) the yaw-acceleration noise follows the measured rate:
                                    # the change between two gyro samples, less the gyro noise, over their

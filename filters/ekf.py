@@ -88,6 +88,9 @@ MAX_FIX_FROM_FRAME_S = 1.0  # a fix stamped further than this from its frame's t
 # restart, when they lie within RESUME_MAX_JUMP_M of the prediction and inside its
 # RESUME_PROBABILITY region: the autopilot is told of a restart (reset_counter + 1) when the
 # position moves on by more than a few dropped frames' drift, or turns more than the coast allows
+# the unaided yaw-acceleration noise learned from the multi fixes (NavFilter._learn_yaw_accel)
+YAW_LEARN_MAX_DT_S = 0.75
+YAW_LEARN_GAIN = 0.1
 RESUME_PROBABILITY = 0.99
 RESUME_MAX_JUMP_M = 1.0
 UNSYNC_DECIDE_D2 = 9.0  # an unsynchronised pair: one camera's fixes fit the prediction this much better
@@ -177,6 +180,10 @@ class NavFilter:
         self.events: list[str] = []  # human-readable filter events; the caller drains it
         self.attitude_rejected = 0
         self.attitude_bad = 0  # samples dropped for a non-finite value
+        # the hull's yaw acceleration seen by the fused multi fixes (unaided yaw noise)
+        self._yaw_fixes: list[tuple[float, float, float]] = []  # last two (t, yaw, var)
+        self._q2_yaw_fix = 0.0  # running (rad/s^2)^2, 0 until learned
+        self._q2_yaw_steps = 0
         self.attitude_too_late = 0
         self.replays = 0
         # adaptive process noise (covariance matching): Q is scaled by q_scale >= 1, which
@@ -330,7 +337,8 @@ class NavFilter:
                 self.last_attitude, list(self._lockout), self.attitude_rejected, self.q_scale,
                 self._nis_ewma, self._gyro_prev, self._q_yaw_gyro, self.t_last_fixes, self.att_scale,
                 self._att_steps, self._anchor, self.bias_sigma_rad, list(self._level),
-                self.heave_var_m2, self._heave_steps)
+                self.heave_var_m2, self._heave_steps, list(self._yaw_fixes), self._q2_yaw_fix,
+                self._q2_yaw_steps)
 
     def _restore(self, snap) -> None:
         (x, P, self.t_s, self.initialised, self.n_inits, self.t_last_accept,
@@ -338,7 +346,9 @@ class NavFilter:
          self.attitude_rejected, self.q_scale, self._nis_ewma, self._gyro_prev,
          self._q_yaw_gyro, self.t_last_fixes, self.att_scale,
          self._att_steps, self._anchor, self.bias_sigma_rad, level,
-         self.heave_var_m2, self._heave_steps) = snap
+         self.heave_var_m2, self._heave_steps, yaw_fixes, self._q2_yaw_fix,
+         self._q2_yaw_steps) = snap
+        self._yaw_fixes = list(yaw_fixes)
         self._ekf.x, self._ekf.P = x.copy(), P.copy()
         self._lockout = list(lockout)
         self._level = list(level)
@@ -456,6 +466,7 @@ class NavFilter:
             batch: list[tuple[Fix, GateResult]] = []
             nis_centre: list[float] = []  # per fused fix, per dof, without a fused yaw
             centres: list[tuple] = []  # per fused fix: (y, H, R) of its marker centre (or pose)
+            yaw_multi: Fix | None = None
             for i in idxs:
                 f = fixes[i]
                 if f.method not in self._priority:
@@ -474,6 +485,10 @@ class NavFilter:
                 if f.method == "multi":
                     self._adapt_attitude_noise(f, y, S, p_gate)
                     self._detect_tilt_bias(f, y, S, p_gate)
+                    if yaw_multi is None and not f.extra.get("ambiguous"):
+                        # it passed the checks; not its gate: a heading the prediction lost
+                        # (the case that matters) must still teach the yaw noise
+                        yaw_multi = f
                 if cov & used:
                     gates.append(self._record(
                         f, False, nis(y, S), chi2_threshold(len(z), p_gate),
@@ -488,6 +503,8 @@ class NavFilter:
                 # a stereo fix with its marker yaw: the centre's NIS alone
                 nis_centre.append(nis(y[:3], S[:3, :3]) / 3.0 if len(z) == 4 else g.nis / len(z))
                 centres.append((y[:3], H[:3], R[:3, :3]) if len(z) == 4 else (y, H, R))
+            if yaw_multi is not None:
+                self._learn_yaw_accel(yaw_multi)
             if len(batch) > 1:
                 dropped = self._inconsistent(centres, P0)
                 for k, why in dropped.items():
@@ -745,6 +762,34 @@ class NavFilter:
                    f"fit the prediction (the {keep} camera's do)")
             gates.append(self._record(f, False, None, None, why))
         return [f for f in fixes if not f.extra.get("unsynchronised") or camera(f) == keep]
+
+    def _learn_yaw_accel(self, f: Fix) -> None:
+        """The yaw-acceleration noise the hull shows, from the multi fixes' yaw (one a capture
+        time that passed the consistency checks, fused or not): the
+        second difference of three consecutive yaws (at most YAW_LEARN_MAX_DT_S apart), less
+        its measurement noise, is a sample of (2/3) q^2 / dt for a white yaw acceleration of
+        density q (covariance matching, as the gyro does when aided); a running mean with gain
+        max(YAW_LEARN_GAIN, 1/n). Without the autopilot it raises yaw_accel_noise_radps2 (never
+        lowers it) up to yaw_accel_noise_aided_radps2: in a rough sea (rig2 blur, 10 deg/s yaw
+        swings) 0.05 rad/s^2 let the heading drift 6.7 deg over two frames without fixes and
+        put an output 70 cm off at NEES 40."""
+        cur = (f.t_s, float(f.rpy_rad[2]), float(f.cov_pose[5, 5]))
+        hist = self._yaw_fixes
+        if hist and not 0.0 < cur[0] - hist[-1][0] <= YAW_LEARN_MAX_DT_S:
+            hist.clear()
+        hist.append(cur)
+        if len(hist) < 3:
+            return
+        (t1, y1, v1), (t2, y2, v2), (t3, y3, v3) = hist[-3:]
+        del hist[:-2]
+        d1, d2 = t2 - t1, t3 - t2
+        dt = 0.5 * (d1 + d2)
+        a = (wrap_angle(y3 - y2) / d2 - wrap_angle(y2 - y1) / d1) / dt
+        noise = (v3 / d2 ** 2 + v2 * (1.0 / d1 + 1.0 / d2) ** 2 + v1 / d1 ** 2) / dt ** 2
+        sample = 1.5 * max(a * a - noise, 0.0) * dt
+        self._q2_yaw_steps += 1
+        gain = max(YAW_LEARN_GAIN, 1.0 / self._q2_yaw_steps)
+        self._q2_yaw_fix += gain * (sample - self._q2_yaw_fix)
 
     def _restart_track(self, t_s: float, gap: float) -> None:
         self.accepted_since_init = 0
@@ -1062,6 +1107,9 @@ class NavFilter:
         aided = (cfg.use_attitude and a is not None and self.t_s is not None
                  and self.t_s - a.t_s < ATTITUDE_FRESH_S)
         q_yaw = cfg.yaw_accel_noise_radps2
+        if not aided and self._q2_yaw_fix > q_yaw * q_yaw:
+            # a rough sea turns the hull faster than the configured noise allows
+            q_yaw = min(math.sqrt(self._q2_yaw_fix), cfg.yaw_accel_noise_aided_radps2)
         if aided:
             q_yaw = (self._q_yaw_gyro if self._q_yaw_gyro is not None
                      else cfg.yaw_accel_noise_aided_radps2)

@@ -11,7 +11,7 @@ import pytest
 from vispos.config import FilterConfig
 from vispos.filters.ekf import DIM, PITCH, PITCH_BIAS, ROLL_BIAS, YAW, D, NavFilter, _Linearisation
 from vispos.filters.gating import chi2_threshold, gate
-from vispos.geometry import ned_from_body_rpy
+from vispos.geometry import ned_from_body_rpy, wrap_angle
 from vispos.records import AttitudeSample, Fix
 
 MARKERS = {1: np.array([0.0, -0.4, -1.0]), 2: np.array([0.0, 0.4, -1.0])}
@@ -955,3 +955,46 @@ def test_non_finite_autopilot_samples_and_frame_times_are_kept_out(bad):
     res = run(f, np.arange(2.2, 3.0, 0.2), lambda t: [multi_fix(t, rng), marker_fix(t, 1, rng)])
     assert all(e.status == "ok" for _, _, e in res)
     assert np.isfinite(res[-1][2].cov_ned_m2).all()
+
+
+def _swinging(t, amp_rad):
+    """A hull going north at 0.5 m/s whose heading swings by amp_rad with a 2 s period."""
+    p = np.array([-10.0 + 0.5 * t, 0.2, 0.0])
+    return p, np.array([0.0, 0.0, 0.05 + amp_rad * np.sin(np.pi * t)])
+
+
+@pytest.mark.parametrize("amp_deg", [0.0, 6.0])
+def test_the_unaided_yaw_noise_follows_the_sea(amp_deg):
+    """Without the autopilot the yaw-acceleration noise is learned from the multi fixes'
+    yaw (never below yaw_accel_noise_radps2): a heading swinging 6 deg every 2 s (rough sea,
+    ~0.6 rad/s^2) raises it, and after 0.6 s without fixes the heading is still inside its
+    own 99.9 % bound (with 0.05 rad/s^2 it was 6 deg off at a 0.5 deg sigma: the position
+    then swung 70 cm along the arc about the markers); a steady heading leaves it alone."""
+    rng = np.random.default_rng(11)
+    amp = np.deg2rad(amp_deg)
+    f = NavFilter(MARKERS, FilterConfig())
+
+    def fix(t):
+        p, rpy = _swinging(t, amp)
+        C = np.diag([0.01 ** 2] * 3 + [0.002 ** 2] * 3)
+        z = np.concatenate([p, rpy]) + rng.multivariate_normal(np.zeros(6), C)
+        return Fix(t, (1, 2), "multi", None, None, z[:3], C[:3, :3], float(z[5]), float(C[5, 5]),
+                   8.0, 0.2, rpy_rad=z[3:], cov_pose=C, extra={"cameras": ["left", "right"]})
+    for t in np.arange(0.0, 4.0, 0.2):
+        f.process_frame(t, [fix(t)])
+    learned = np.sqrt(f._q2_yaw_fix)
+    if amp_deg == 0.0:
+        assert learned < FilterConfig().yaw_accel_noise_radps2
+        return
+    assert learned > 4 * FilterConfig().yaw_accel_noise_radps2
+    worst = 0.0
+    for t0 in (4.0, 6.0, 8.0):  # gaps at three phases of the swing
+        for t in np.arange(t0, t0 + 1.4, 0.2):
+            f.process_frame(t, [fix(t)])
+        t = t0 + 2.0  # 0.6 s without fixes, the estimate coasted
+        snap = f._snapshot()
+        f._predict(t)
+        err = wrap_angle(f._ekf.x[YAW] - _swinging(t, amp)[1][2])
+        worst = max(worst, err ** 2 / f._ekf.P[YAW, YAW])
+        f._restore(snap)
+    assert worst < chi2_threshold(1, 0.999), worst
