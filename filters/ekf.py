@@ -786,7 +786,7 @@ class NavFilter:
         dt = 0.5 * (d1 + d2)
         a = (wrap_angle(y3 - y2) / d2 - wrap_angle(y2 - y1) / d1) / dt
         noise = (v3 / d2 ** 2 + v2 * (1.0 / d1 + 1.0 / d2) ** 2 + v1 / d1 ** 2) / dt ** 2
-        sample = 1.5 * max(a * a - noise, 0.0) * dt
+        sample = 1.5 * (a * a - noise) * dt  # unclipped: clipping each sample would bias it up
         self._q2_yaw_steps += 1
         gain = max(YAW_LEARN_GAIN, 1.0 / self._q2_yaw_steps)
         self._q2_yaw_fix += gain * (sample - self._q2_yaw_fix)
@@ -1107,7 +1107,7 @@ class NavFilter:
         aided = (cfg.use_attitude and a is not None and self.t_s is not None
                  and self.t_s - a.t_s < ATTITUDE_FRESH_S)
         q_yaw = cfg.yaw_accel_noise_radps2
-        if not aided and self._q2_yaw_fix > q_yaw * q_yaw:
+        if not aided and self._q2_yaw_fix > q_yaw * q_yaw:  # (a negative running mean: noise only)
             # a rough sea turns the hull faster than the configured noise allows
             q_yaw = min(math.sqrt(self._q2_yaw_fix), cfg.yaw_accel_noise_aided_radps2)
         if aided:

@@ -553,9 +553,9 @@ def test_covariance_honesty_nees(name):
     assert problems == [], f"{name}: " + ", ".join(problems) + f" (want [{low}, 4]; issue: [1, 4])"
 
 
-# Unaided, on the same short scenes (2026-12-14): filtered 0.61-2.56, raw 0.89-3.67 (0.20-2.37
+# Unaided, on the same short scenes (2026-12-20): filtered 0.59-2.57, raw 0.89-3.67 (0.20-2.37
 # before the stereo fixes' marker yaw was fused and the heave prior went 5 -> 3 cm). The low end
-# is conservative by design: on single-marker stretches (occlusion 0.74, phantom 0.61) the
+# is conservative by design: on single-marker stretches (occlusion 0.74, phantom 0.59) the
 # heading rests on one marker's stereo yaw, good to a few degrees at 7-10 m, and on the
 # yaw-acceleration noise that lets the hull turn; without an attitude source the heave prior
 # sets the sigma along the line of sight. Never overconfident is the issue's upper bound.

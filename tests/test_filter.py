@@ -982,7 +982,7 @@ def test_the_unaided_yaw_noise_follows_the_sea(amp_deg):
                    8.0, 0.2, rpy_rad=z[3:], cov_pose=C, extra={"cameras": ["left", "right"]})
     for t in np.arange(0.0, 4.0, 0.2):
         f.process_frame(t, [fix(t)])
-    learned = np.sqrt(f._q2_yaw_fix)
+    learned = np.sqrt(max(f._q2_yaw_fix, 0.0))
     if amp_deg == 0.0:
         assert learned < FilterConfig().yaw_accel_noise_radps2
         return
