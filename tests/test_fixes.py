@@ -481,6 +481,48 @@ def test_stereo_yaw_variance_fits_its_errors(rig, north):
     assert 0.8 < np.mean(nees) < 1.25, np.mean(nees)
 
 
+@pytest.mark.parametrize("north", [-3.0, -6.0])
+def test_stereo_yaw_variance_follows_the_corner_correlation(rig, north, monkeypatch):
+    """The edge fit's corners are correlated within an image (corner_structure): the
+    differences between the two sides of a square, which decide its yaw at range, vary
+    less than independent corners would. On pixel noise drawn with that correlation
+    (c = -0.5), the stereo yaw's mean NEES is 1 (300 draws: +-0.08); the fit's variance
+    with independent corners (fixes._rigid_rotation_cov, used before) puts it well below
+    (on the fault scenes the stereo yaw's mean NEES was 0.56-0.81 with it, 0.70-1.51 now)."""
+    import vispos.fixes as fixes_mod
+
+    c = -0.5
+    fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0,
+                                   corner_end_correlation=c))
+    p = np.array([north, 0.3, 0.02])
+    rpy = np.array([0.02, -0.015, 0.05])
+    clean = _observe(rig, p, rpy, np.random.default_rng(0), sigma=0.0)
+    # the structure at full strength: the markers are large enough in the image
+    S = {(o.camera, o.marker_id): fm.s.corner_correlation([o])[0] for lst in clean.values() for o in lst}
+    assert all(np.abs(v - np.eye(8)).max() > 0.2 for v in S.values())
+    chol = {k: np.linalg.cholesky(v) for k, v in S.items()}
+
+    def mean_nees() -> float:
+        rng = np.random.default_rng(12)
+        nees = []
+        for _ in range(150):
+            obs = {cam: [MarkerObservation(0.0, o.camera, o.marker_id, o.corners_px + SIGMA * (
+                chol[(o.camera, o.marker_id)] @ rng.normal(size=8)).reshape(4, 2)) for o in lst]
+                for cam, lst in clean.items()}
+            pairs = list(zip(obs["left"], obs["right"], strict=True))
+            for f in fm.stereo_fixes(pairs, 0.0, None):
+                e = float(wrap_angle(f.yaw_rad - rpy[2]))
+                nees.append(e * e / f.yaw_var_rad2)
+        assert len(nees) == 300
+        return float(np.mean(nees))
+
+    assert 0.8 < mean_nees() < 1.25  # 0.93-0.94
+    # the same draws, the rotation's variance from independent corners
+    monkeypatch.setattr(fixes_mod, "_rigid_rotation_cov_correlated", lambda X4, Jq, SL, SR:
+                        fixes_mod._rigid_rotation_cov(X4, Jq @ np.swapaxes(Jq, -1, -2)))
+    assert mean_nees() < 0.8  # 0.47-0.62
+
+
 def test_rigid_rotation_covariance_of_a_square():
     """_rigid_rotation_cov against the closed form: a square of side s facing the camera,
     every corner with depth noise sz only, has rotation variance sz^2 / s^2 about both

@@ -20,7 +20,9 @@ Otherwise it is the configured ``corner_sigma_px``.
   corners; centre and orientation out. Covariance from the triangulation
   Jacobian of every corner; the yaw's variance is the rigid fit's
   (:func:`_rigid_rotation_cov`: about sz^2 / side^2 for corners of depth noise
-  sz), and the filter fuses that yaw (``filter.fuse_marker_yaw``).
+  sz; with each image's corners correlated as the edge fit makes them,
+  :func:`_rigid_rotation_cov_correlated`), and the filter fuses that yaw
+  (``filter.fuse_marker_yaw``).
 * ``multi``: all mapped markers of the frame, in every camera of the pair, in
   one maximum-likelihood pose solve (Levenberg-Marquardt on the reprojection
   error over the map's 3-D corners). Full body pose in the dock frame with the
@@ -803,7 +805,10 @@ class FixMaker:
         cov_body = R_bc @ cov_centre @ R_bc.T
         R_nb = np.stack([m.R_ned_from_marker for m in markers]) @ R_lm.transpose(0, 2, 1) @ R_bc.T
         yaw = np.arctan2(R_nb[:, 1, 0], R_nb[:, 0, 0])
-        cov_w = _rigid_rotation_cov(model.reshape(-1, 4, 3), cov4)
+        if c_end != 0.0:
+            cov_w = _rigid_rotation_cov_correlated(model.reshape(-1, 4, 3), Jq, SL, SR)
+        else:
+            cov_w = _rigid_rotation_cov(model.reshape(-1, 4, 3), cov4)
         side_m, side_sigma_m = square_sides(X4, cov4)
         rng_m = np.linalg.norm(centre, axis=1)
         # the body yaw from the square's orientation: R_ned<-body is perturbed by
@@ -1285,6 +1290,28 @@ def _rigid_rotation_cov(X4: np.ndarray, cov4: np.ndarray) -> np.ndarray:
     At = np.swapaxes(A, -1, -2)
     Mi = np.linalg.inv((At @ A).sum(axis=1))
     cw = Mi @ (At @ cov4 @ A).sum(axis=1) @ Mi
+    return 0.5 * (cw + np.swapaxes(cw, -1, -2))
+
+
+def _rigid_rotation_cov_correlated(X4: np.ndarray, Jq: np.ndarray, SL: np.ndarray,
+                                   SR: np.ndarray) -> np.ndarray:
+    """:func:`_rigid_rotation_cov` with each image's corners correlated: the rotation error
+    w = M^-1 sum A_i^T dX_i with dX_i = J_i (du_L, dv_L, du_R, dv_R)_i, so w = G_L e_L +
+    G_R e_R over the 8 pixel coordinates of each image, and cov w = G_L S_L G_L^T + G_R S_R
+    G_R^T. ``Jq`` (K x 4 x 3 x 4): each corner's triangulation Jacobian already scaled by
+    its image's corner sigma; ``SL``, ``SR`` (K x 8 x 8): the corner correlations
+    (:meth:`FixSettings.corner_correlation`)."""
+    r = X4 - X4.mean(axis=1, keepdims=True)
+    A = np.zeros(r.shape[:2] + (3, 3))
+    A[..., 0, 1], A[..., 0, 2] = r[..., 2], -r[..., 1]
+    A[..., 1, 0], A[..., 1, 2] = -r[..., 2], r[..., 0]
+    A[..., 2, 0], A[..., 2, 1] = r[..., 1], -r[..., 0]
+    At = np.swapaxes(A, -1, -2)
+    Mi = np.linalg.inv((At @ A).sum(axis=1))
+    AJ = At @ Jq  # K x 4 x 3 x 4: d (A_i^T dX_i) / d pixels of corner i
+    GL = Mi @ AJ[..., :2].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
+    GR = Mi @ AJ[..., 2:].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
+    cw = GL @ SL @ GL.transpose(0, 2, 1) + GR @ SR @ GR.transpose(0, 2, 1)
     return 0.5 * (cw + np.swapaxes(cw, -1, -2))
 
 
