@@ -64,6 +64,11 @@ aruco:
   edge_contrast_power: 1.5         # default 1.5; how fast that part falls below edge_contrast_ref (1 = as C;
                                    # 1.5 measured on the low-contrast glare scene: corner sigma = real error)
   edge_white_scale: 1.0            # default 1.0; real white-noise corner error / w (glare scenes: 1-1.5)
+  edge_ramp_ref_px: 1.6            # default 1.6 (px); an edge ramp (half-length b, below) wider than this
+                                   # raises w (noise over a gentler gradient) but not the non-white error:
+                                   # that part is scaled by (edge_ramp_ref_px / b)^edge_ramp_power; 0 = off.
+                                   # Sharp edges: b 1.0 (independent sample), 1.25 (our renderer)
+  edge_ramp_power: 1.0             # default 1.0 (blurred corners on the fault scenes: sigma = real error)
   # Motion blur: the edge ramp's half-length b (sqrt(3) x the rms width of the widest side's
   # dark-to-bright gradient, px) beyond blur_onset x the edge fit's search half-window h
   # (0.7 cells, at most 6 px) adds blur_scale * (b - blur_onset * h) in quadrature to the

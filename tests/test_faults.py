@@ -538,10 +538,11 @@ def test_every_raw_fix_updated_the_filter_or_has_a_gate_record(name):
 # of 0.3). ~23 strongly correlated outputs per short scene; the floor was 0.9 (the 1
 # within sampling error) until the learned heave and the marker yaw lifted every scene above 1
 # (blur 0.87 -> 1.86). The upper bound 4 (never overconfident) is the issue's.
-# The short blur scene's raw fixes are conservative (0.89): the blur term, added as
-# independent per corner, overstates the most blurred corners a little (full scene: 1.48).
-NEES_FLOOR: dict[str, float] = {"fault_blur": 0.85}
-NEES_LOW = 1.0  # the bound; aided, measured 1.10-2.34 filtered, 1.04-3.67 raw (2026-12-14)
+# The short blur scene's raw fixes were conservative (0.89, with a floor of 0.85 here) until
+# the non-white corner error stopped growing with a blurred edge's ramp (aruco.edge_ramp_ref_px:
+# 1.74, 2026-12-20).
+NEES_FLOOR: dict[str, float] = {}
+NEES_LOW = 1.0  # the bound; aided, measured 1.11-2.72 filtered, 1.04-3.67 raw (2026-12-20)
 
 
 @pytest.mark.parametrize("name", FAULT_SCENES)

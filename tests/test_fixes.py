@@ -7,6 +7,8 @@ multi pose). A constant or wrong covariance would fail these.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -253,6 +255,30 @@ def test_mono_yaw_variance_matches_central_differences(rig):
             assert f.yaw_var_rad2 == pytest.approx(jy @ cov @ jy, rel=1e-6)
             n_checked += 1
     assert n_checked == 2 * len(rig.markers)
+
+
+def test_adaptive_sigma_does_not_read_a_wider_ramp_as_non_white_error():
+    """A blurred edge (ramp half-length b past edge_ramp_ref_px) raises w without raising
+    the non-white error: that part is scaled by (ref / b) ** power, the white part is not;
+    a sharp ramp (the independent sample's 1.0 px, our renderer's 1.25) and an unknown one
+    change nothing, and edge_ramp_ref_px = 0 turns it off."""
+    from vispos.records import MarkerObservation
+
+    s = FixSettings(edge_noise_scale=5.0, edge_white_scale=1.0, corner_sigma_min_px=0.001,
+                    edge_ramp_ref_px=1.6, edge_ramp_power=1.0, blur_scale=0.0)
+
+    def sig(settings, w, b):
+        return settings.sigma_px(MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), w, edge_contrast=160.0,
+                                                   edge_blur_px=b, edge_window_px=6.0))
+
+    sharp = np.hypot(5 * 0.015, 0.015)
+    for b in (None, 1.0, 1.25, 1.6, float("nan")):
+        assert sig(s, 0.015, b) == pytest.approx(sharp)
+    # a ramp twice the reference doubles w; only the white part follows
+    assert sig(s, 0.03, 3.2) == pytest.approx(np.hypot(5 * 0.03 * 0.5, 0.03))
+    assert sig(s, 0.03, 3.2) < 0.7 * np.hypot(5 * 0.03, 0.03)
+    assert sig(replace(s, edge_ramp_power=2.0), 0.03, 3.2) == pytest.approx(np.hypot(5 * 0.03 * 0.25, 0.03))
+    assert sig(replace(s, edge_ramp_ref_px=0.0), 0.03, 3.2) == pytest.approx(np.hypot(5 * 0.03, 0.03))
 
 
 def test_blur_term_adds_the_ramp_beyond_the_onset_in_quadrature():

@@ -120,6 +120,8 @@ class ArucoConfig(_Model):
     corner_sigma_min_px: float = Field(0.03, gt=0.0, le=10.0)
     edge_contrast_ref: float = Field(90.0, ge=0.0, le=65535.0)
     edge_contrast_power: float = Field(1.5, ge=0.0, le=10.0)
+    edge_ramp_ref_px: float = Field(1.6, ge=0.0, le=100.0)
+    edge_ramp_power: float = Field(1.0, ge=0.0, le=10.0)
     blur_onset: float = Field(0.75, ge=0.0, le=10.0)
     blur_onset_min_px: float = Field(2.5, ge=0.0, le=100.0)
     blur_scale: float = Field(1.0, ge=0.0, le=100.0)

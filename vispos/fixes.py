@@ -88,6 +88,9 @@ class FixSettings:
     edge_contrast_ref: float = 90.0
     edge_white_scale: float = 1.0
     edge_contrast_power: float = 1.5
+    # the systematic part also falls as the edge ramp widens past edge_ramp_ref_px (0 = off)
+    edge_ramp_ref_px: float = 0.0
+    edge_ramp_power: float = 1.0
     # motion blur: the ramp half-length beyond blur_onset x the edge fit's window adds
     # blur_scale x the excess (px) to the corner sigma (0 = off)
     blur_onset: float = 0.75
@@ -109,6 +112,7 @@ class FixSettings:
                    corner_sigma_min_px=a.corner_sigma_min_px,
                    edge_contrast_ref=a.edge_contrast_ref, edge_white_scale=a.edge_white_scale,
                    edge_contrast_power=a.edge_contrast_power,
+                   edge_ramp_ref_px=a.edge_ramp_ref_px, edge_ramp_power=a.edge_ramp_power,
                    blur_onset=a.blur_onset, blur_onset_min_px=a.blur_onset_min_px,
                    blur_scale=a.blur_scale, corner_end_correlation=a.corner_end_correlation,
                    edge_noise_smoothing=a.edge_noise_smoothing)
@@ -122,7 +126,12 @@ class FixSettings:
         not grow when veiling glare or dusk lowers the contrast ``C`` (which raises
         ``w``), so it is ``scale * w * min(1, C / edge_contrast_ref) ** edge_contrast_power``,
         added in quadrature to ``edge_white_scale * w`` and to the observation's own
-        ``corner_sigma_floor_px`` (the learned detector's interpolation error).
+        ``corner_sigma_floor_px`` (the learned detector's interpolation error). Nor does
+        it grow when the edge ramp widens (motion blur, soft optics: the same noise over a
+        gentler gradient raises ``w``): past a ramp half-length ``edge_blur_px`` of
+        ``edge_ramp_ref_px`` it is also scaled by ``(edge_ramp_ref_px / edge_blur_px) **
+        edge_ramp_power`` (true corners of the blurred fault scenes, ramp 2-3.5 px:
+        error / sigma 0.50-0.59 without, 0.80-0.98 with).
         """
         if self.corner_noise == "adaptive" and o.edge_noise_px is not None:
             w = o.edge_noise_px
@@ -130,6 +139,9 @@ class FixSettings:
             if o.edge_contrast is not None and self.edge_contrast_ref > 0:
                 sys *= min(1.0, max(o.edge_contrast, 0.0) / self.edge_contrast_ref) \
                     ** self.edge_contrast_power
+            b = o.edge_blur_px
+            if self.edge_ramp_ref_px > 0 and b is not None and math.isfinite(b) and b > self.edge_ramp_ref_px:
+                sys *= (self.edge_ramp_ref_px / b) ** self.edge_ramp_power
             # hypot(x, 0) == |x|: without a floor or blur the value is the two-term one, bit for bit
             sigma = float(np.hypot(np.hypot(sys, self.edge_white_scale * w), o.corner_sigma_floor_px))
             blur = self.blur_sigma_px(o)
