@@ -37,7 +37,9 @@ mount:                             # measured on the vessel; `vispos calibrate -
                          [0.0, 1.0, 0.0]]
 
 aruco:
-  dictionary: DICT_4X4_50          # OpenCV predefined dictionary name (DICT_4X4_50 ... DICT_APRILTAG_36h11)
+  dictionary: DICT_4X4_50          # OpenCV predefined dictionary: DICT_{4X4,5X5,6X6,7X7}_{50,100,250,1000},
+                                   # DICT_ARUCO_ORIGINAL, DICT_APRILTAG_{16h5,25h9,36h10,36h11},
+                                   # DICT_ARUCO_MIP_36h12; any case, DICT_ prefix optional
   # Corner refinement, chosen by measurement (bench/corners.py, on the independent sample
   # recording: median corner error vs exact projection, px):
   #   edge_fit (default): straight lines fitted to sub-pixel edge points of the four sides

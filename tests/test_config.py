@@ -134,3 +134,20 @@ def test_config_with_overrides_replaces_dotted_keys_and_names_bad_ones():
         config_with_overrides(cfg, {"filter.heave_sigma": 0.02})
     with pytest.raises(ConfigError, match=r"filter\.heave_sigma_m"):
         config_with_overrides(cfg, {"filter.heave_sigma_m": -1.0})
+
+
+@pytest.mark.parametrize("written, canonical", [
+    ("DICT_APRILTAG_36H11", "DICT_APRILTAG_36h11"), ("apriltag_36h11", "DICT_APRILTAG_36h11"),
+    ("4x4_50", "DICT_4X4_50"), (" dict_aruco_mip_36h12 ", "DICT_ARUCO_MIP_36h12"),
+    ("DICT_6X6_250", "DICT_6X6_250")])
+def test_dictionary_names_are_read_in_any_spelling_opencv_or_other_tools_use(written, canonical):
+    from vispos.config import ArucoConfig
+
+    assert ArucoConfig(dictionary=written).dictionary == canonical
+
+
+def test_an_unknown_dictionary_names_the_key_and_the_allowed_values(thesis_dict):
+    d = copy.deepcopy(thesis_dict)
+    d["aruco"]["dictionary"] = "DICT_9X9_10"
+    msg = _err(d)
+    assert "aruco.dictionary" in msg and "DICT_9X9_10" in msg and "DICT_ARUCO_MIP_36h12" in msg

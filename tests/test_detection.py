@@ -406,3 +406,26 @@ def test_median_rows_equals_numpy_median():
         want = np.median(a, axis=1)
         got = np.array(_median_rows(a))
         assert np.array_equal(got, want, equal_nan=True)
+
+
+@pytest.mark.parametrize("name", ["DICT_ARUCO_MIP_36h12", "DICT_APRILTAG_36h11", "DICT_5X5_100"])
+def test_every_configurable_dictionary_is_detected_with_edge_fit_corners(name):
+    """A marker of each kind OpenCV generates (6x6-cell AprilTag 36h11 and ArUco MIP 36h12,
+    another bit count) is found by id with sub-pixel corners: a rig description may name any
+    dictionary in config.ARUCO_DICTIONARIES."""
+    from vispos.config import ARUCO_DICTIONARIES
+
+    assert name in ARUCO_DICTIONARIES
+    d = make_dictionary(name)
+    cells = d.markerSize + 2
+    cell = 16
+    side = cells * cell
+    scale = 8
+    big = np.full((400 * scale, 400 * scale), 255, np.uint8)
+    big[80 * scale:(80 + side) * scale, 90 * scale:(90 + side) * scale] = \
+        cv2.aruco.generateImageMarker(d, 11, side * scale)
+    img = cv2.resize(big, (400, 400), interpolation=cv2.INTER_AREA)
+    exp = np.array([[90, 80], [90 + side, 80], [90 + side, 80 + side], [90, 80 + side]], float) - 0.5
+    (o,) = MarkerDetector(name, [11], "edge_fit").detect(img, 0.0, "left")
+    assert o.marker_id == 11
+    assert np.abs(o.corners_px - exp).max() < 0.1

@@ -34,8 +34,23 @@ ARUCO_DICTIONARIES = (
     "DICT_6X6_50", "DICT_6X6_100", "DICT_6X6_250", "DICT_6X6_1000",
     "DICT_7X7_50", "DICT_7X7_100", "DICT_7X7_250", "DICT_7X7_1000",
     "DICT_ARUCO_ORIGINAL", "DICT_APRILTAG_16h5", "DICT_APRILTAG_25h9",
-    "DICT_APRILTAG_36h10", "DICT_APRILTAG_36h11",
+    "DICT_APRILTAG_36h10", "DICT_APRILTAG_36h11", "DICT_ARUCO_MIP_36h12",
 )
+
+
+def canonical_dictionary(name: object) -> object:
+    """The ARUCO_DICTIONARIES spelling of a dictionary name written another way: any case,
+    with or without the ``DICT_`` prefix (``DICT_APRILTAG_36H11``, ``apriltag_36h11``,
+    ``4x4_50``, as OpenCV's aliases and other tools write them); anything else unchanged
+    (validation then names the allowed values)."""
+    if not isinstance(name, str):
+        return name
+    key = name.strip().upper()
+    key = key if key.startswith("DICT_") else "DICT_" + key
+    for d in ARUCO_DICTIONARIES:
+        if d.upper() == key:
+            return d
+    return name
 
 
 class _Model(BaseModel):
@@ -130,6 +145,11 @@ class ArucoConfig(_Model):
     edge_noise_smoothing: float = Field(0.3, gt=0.0, le=1.0)
     max_reproj_px: float = Field(2.0, gt=0.0)
     min_marker_px: float = Field(12.0, ge=4.0)
+
+    @field_validator("dictionary", mode="before")
+    @classmethod
+    def _dictionary_spelling(cls, v: object) -> object:
+        return canonical_dictionary(v)
 
 
 class ChecksConfig(_Model):

@@ -43,8 +43,10 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 
 def run(args) -> int:
+    from vispos.config import canonical_dictionary
     from vispos.markers import layout, marker_cells, parse_ids, pdf_document, svg_sheet
 
+    args.dictionary = canonical_dictionary(args.dictionary)  # the spelling configs use
     out = Path(args.out)
     kind = out.suffix.lower()
     if kind not in (".pdf", ".svg"):
