@@ -96,6 +96,9 @@ RESUME_MAX_JUMP_M = 1.0
 UNSYNC_DECIDE_D2 = 9.0  # an unsynchronised pair: one camera's fixes fit the prediction this much better
 MULTI_DECIDE_D2 = 9.0  # attitude decides an ambiguous multi fix when it favours one by this much
 ADAPT_ALPHA = 0.1  # weight of the newest frame in the running NIS for adaptive noise
+# a multi fix that fails its gate but fits the motion noise since the last fused fix raised
+# this many times (variance) marks a manoeuvre: that wider prior is used (NavFilter._manoeuvre_prior)
+MANOEUVRE_Q_SCALE = 9.0
 ATTITUDE_FRESH_S = 0.5  # an autopilot sample younger than this counts as "aided"
 # adaptive autopilot tilt noise: the stochastic approximation on the multi fixes' roll NIS
 # takes its n-th step with gain max(ATT_ADAPT_GAIN, 1 / (ATT_ADAPT_N0 + n)) (a running mean at
@@ -463,6 +466,10 @@ class NavFilter:
             self._predict(t_g)
             x0, P0 = self._ekf.x.copy(), self._ekf.P.copy()
             lin0 = _Linearisation(x0)
+            P_m = self._manoeuvre_prior(t_g, [fixes[i] for i in idxs], P0, lin0)
+            if P_m is not None:
+                P0 = P_m
+                self._ekf.P = P_m.copy()
             batch: list[tuple[Fix, GateResult]] = []
             nis_centre: list[float] = []  # per fused fix, per dof, without a fused yaw
             centres: list[tuple] = []  # per fused fix: (y, H, R) of its marker centre (or pose)
@@ -545,6 +552,41 @@ class NavFilter:
             # bad start): do not vouch for it until the lock-out detector has decided
             status = "coasting"
         return gates, self._estimate(t_s, status)
+
+    def _manoeuvre_prior(self, t_g: float, group: list[Fix], P0: np.ndarray,
+                         lin0: _Linearisation) -> np.ndarray | None:
+        """A wider prior for a manoeuvre the motion model did not expect, or None.
+
+        When the track is ``ok`` and fresh (a fix fused within ``coast_after_s``), and the
+        capture time's multi fix (two or more markers, past the consistency checks, not
+        ambiguous) fails its gate against the prediction but passes it with the motion noise
+        since the last fused fix raised MANOEUVRE_Q_SCALE times, that prior is used for this
+        capture time (an event says so). A hard turn's onset outruns a white-acceleration
+        model in a few frames: unaided, every fix of three frames (NIS 30-38 against gates of
+        24-28) was gated away and the track re-initialised with a reset. A teleport or a
+        phantom pose is metres off and still fails; the fixes that pass are fused as usual."""
+        if MANOEUVRE_Q_SCALE <= 1.0 or self.t_last_accept is None or self._status(t_g) != "ok":
+            return None
+        gap = t_g - self.t_last_accept
+        if not 0.0 < gap <= self.cfg.coast_after_s:
+            return None
+        multi = [f for f in group if f.method == "multi" and f.cov_pose is not None
+                 and not any(f.extra.get(k) for k in ("ambiguous", "unsynchronised", "map_conflict"))]
+        if not multi:
+            return None
+        z, H, h, R = self._fix_model(multi[0], lin0)
+        y = _residual(z, h, "multi")
+        thr = chi2_threshold(len(z), self._gate_probability("multi"))
+        d2 = nis(y, H @ P0 @ H.T + R)
+        if d2 <= thr:
+            return None
+        P_m = P0 + (MANOEUVRE_Q_SCALE - 1.0) * self.q_scale * self._motion_q(gap)
+        d2_m = nis(y, H @ P_m @ H.T + R)
+        if d2_m > thr:
+            return None
+        self.events.append(f"t={t_g:.2f} s: manoeuvre: the multi fix {multi[0].marker_id} fits only a "
+                           f"wider motion noise (NIS {d2:.1f} -> {d2_m:.1f}, gate {thr:.1f})")
+        return 0.5 * (P_m + P_m.T)
 
     def _inconsistent(self, centres: list[tuple], P0: np.ndarray) -> dict[int, str]:
         """The fixes of one capture time that passed their gates one by one, checked together:
@@ -1092,14 +1134,11 @@ class NavFilter:
         self.t_first_fix = None
 
     # -- prediction ---------------------------------------------------------------
-    def _predict(self, t_s: float) -> None:
-        dt = t_s - self.t_s
-        if dt <= 0.0:
-            return
+    def _motion_q(self, dt: float) -> np.ndarray:
+        """The horizontal motion's process noise over ``dt`` (s): white acceleration on north
+        and east (``accel_noise_mps2``) and white yaw acceleration, each on its position and
+        rate (before ``q_scale``)."""
         cfg = self.cfg
-        F = np.eye(DIM)
-        F[N, VN] = F[E, VE] = dt
-        F[YAW, YAWRATE] = dt
         Q = np.zeros((DIM, DIM))
         # With the autopilot's gyro fused, the yaw rate is measured, not assumed smooth: the
         # noise follows the measured rate changes (a hard turn is not gated away).
@@ -1119,6 +1158,17 @@ class NavFilter:
             Q[p, p] = q2 * dt ** 3 / 3.0
             Q[p, v] = Q[v, p] = q2 * dt ** 2 / 2.0
             Q[v, v] = q2 * dt
+        return Q
+
+    def _predict(self, t_s: float) -> None:
+        dt = t_s - self.t_s
+        if dt <= 0.0:
+            return
+        cfg = self.cfg
+        F = np.eye(DIM)
+        F[N, VN] = F[E, VE] = dt
+        F[YAW, YAWRATE] = dt
+        Q = self._motion_q(dt)
         # A floating hull does not drift in height, roll or pitch: heave and tilt are
         # mean-reverting (Ornstein-Uhlenbeck) around the waterline and level trim. Without
         # this, two markers at one height leave height and pitch degenerate.

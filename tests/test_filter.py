@@ -998,3 +998,52 @@ def test_the_unaided_yaw_noise_follows_the_sea(amp_deg):
         worst = max(worst, err ** 2 / f._ekf.P[YAW, YAW])
         f._restore(snap)
     assert worst < chi2_threshold(1, 0.999), worst
+
+
+def _turning_multi_fix(t, rng, alpha=0.0, t_turn=4.0, sigma_pos=0.01, sigma_ang=0.003):
+    """multi_fix of a hull that starts turning at ``t_turn`` with yaw acceleration ``alpha``."""
+    p, rpy = truth(t)
+    dt = max(0.0, t - t_turn)
+    rpy = rpy + np.array([0.0, 0.0, 0.5 * alpha * dt * dt])
+    sig = np.array([sigma_pos] * 3 + [sigma_ang] * 3)
+    C = np.diag(sig ** 2)
+    z = np.concatenate([p, rpy]) + rng.normal(0, sig)
+    return Fix(t, (1, 2), "multi", None, None, z[:3], C[:3, :3], float(z[5]), float(C[5, 5]),
+               8.0, 0.2, rpy_rad=z[3:], cov_pose=C, extra={"cameras": ["left", "right"]})
+
+
+@pytest.mark.parametrize("manoeuvre", [True, False])
+def test_a_turn_the_motion_model_did_not_expect_is_followed_without_a_reset(manoeuvre, monkeypatch):
+    """Unaided, a hull that starts a hard turn (yaw acceleration 1 rad/s^2 against a model of
+    0.05) outruns the prediction: without the manoeuvre prior every fix of several frames is
+    gated away and the lock-out detector re-initialises (reset_counter 1). With it, a multi
+    fix that fits the motion noise raised MANOEUVRE_Q_SCALE times is fused, an event says
+    so, nothing is rejected, and the heading follows the turn within its sigma."""
+    import vispos.filters.ekf as ekf
+
+    if not manoeuvre:
+        monkeypatch.setattr(ekf, "MANOEUVRE_Q_SCALE", 1.0)
+    rng = np.random.default_rng(21)
+    f = NavFilter(MARKERS, FilterConfig(use_attitude=False, adaptive_noise=False))
+    res = run(f, np.arange(0, 6.01, 0.2), lambda t: [_turning_multi_fix(t, rng, alpha=1.0)])
+    rejected = [g for _, gates, _ in res for g in gates if not g.accepted]
+    if not manoeuvre:
+        assert len(rejected) >= 2 and f.reset_counter >= 1
+        return
+    assert rejected == [] and f.reset_counter == 0
+    assert any("manoeuvre" in e for e in f.events)
+    t, _, est = res[-1]
+    true_yaw = truth(t)[1][2] + 0.5 * 1.0 * (t - 4.0) ** 2
+    assert est.status == "ok"
+    assert abs(wrap_angle(est.yaw_rad - true_yaw)) < 4.0 * np.sqrt(est.yaw_var_rad2)
+
+
+def test_the_manoeuvre_prior_does_not_open_the_gate_to_a_pose_off_by_half_a_metre():
+    """Steady motion, then one multi fix 0.6 m off (a phantom pose at 3 cm sigma): it fails
+    its gate also against the wider prior; no manoeuvre is declared."""
+    rng = np.random.default_rng(22)
+    f = NavFilter(MARKERS, FilterConfig(use_attitude=False))
+    run(f, np.arange(0, 4.01, 0.2), lambda t: [multi_fix(t, rng, sigma_pos=0.03)])
+    gates, _ = f.process_frame(4.2, [multi_fix(4.2, rng, sigma_pos=0.03, offset=(0.0, 0.6, 0.0))])
+    assert not gates[0].accepted and gates[0].reason.startswith("NIS")
+    assert not any("manoeuvre" in e for e in f.events)
