@@ -261,6 +261,10 @@ filter:
   init_wait_for_multi_s: 2.0       # default 2.0; prefer a multi-marker fix for initialisation for this long
   lockout_frames: 3                # default 3; this many frames of mutually consistent multi-marker fixes,
                                    # all rejected by the gate, re-initialise the filter (reset_counter + 1)
+  unsynchronised_prefer: left      # default left; left | right | none. A pair stamped as simultaneous whose
+                                   # images are not (vispos check's `sync` line) that the prediction cannot
+                                   # decide: fuse this camera's fixes, widened by the other camera's
+                                   # disagreement (honest either way); none: fuse neither
   history_s: 1.0                   # default 1.0; late inputs up to this much older than the newest are fused
                                    # in time order (rewind and replay); older ones get a too_late record
   # Adaptive process noise (covariance matching): when the fused fixes' NIS per degree of freedom

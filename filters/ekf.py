@@ -763,9 +763,12 @@ class NavFilter:
         disagree on every marker, vispos.fixes) keep one camera's: the one whose fixes all
         pass their gate against the prediction while the other camera's do not, or, when
         both pass, the one whose NIS (less its dof, summed over its fixes) is lower by
-        UNSYNC_DECIDE_D2. Otherwise (neither fits, or the prediction is too loose to tell)
-        keep none. The fixes not kept get a record; the kept ones are gated and fused as
-        usual."""
+        UNSYNC_DECIDE_D2; when both pass and neither is clearly better (a prediction coasted
+        over a dropped frame is too loose to tell), the ``unsynchronised_prefer`` camera's
+        (default the left: the pair's reference, whose stamp the frame carries; a dropped
+        or free-running trigger gives right images from another instant). Otherwise
+        (neither fits, or no preference) keep none. The fixes not kept get a record; the
+        kept ones are gated and fused as usual."""
         uns = [f for f in fixes if f.extra.get("unsynchronised")]
         if not uns:
             return fixes
@@ -789,21 +792,34 @@ class NavFilter:
             excess[c] = excess.get(c, 0.0) + r.nis - len(z)
         fit = sorted(c for c, ok in fits.items() if ok)
         keep = None
+        by_preference = False
         if len(fits) >= 2 and len(fit) == 1:
             keep = fit[0]
         elif len(fit) >= 2:
-            # both fit their gates: the better by a clear likelihood margin, else neither
+            # both fit their gates: the better by a clear likelihood margin, else the preferred
+            # camera (the pair's reference, whose stamp the frame carries), else neither
             best, second = sorted(fit, key=lambda c: excess[c])[:2]
             if excess[second] - excess[best] >= UNSYNC_DECIDE_D2:
                 keep = best
+            elif self.cfg.unsynchronised_prefer in fit:
+                keep, by_preference = self.cfg.unsynchronised_prefer, True
         for f in uns:
             if keep is not None and camera(f) == keep:
                 continue
-            why = ("unsynchronised pair: the prediction does not tell which camera is right"
-                   if keep is None else f"unsynchronised pair: the {camera(f)} camera's fixes do not "
-                   f"fit the prediction (the {keep} camera's do)")
+            if keep is None:
+                why = "unsynchronised pair: the prediction does not tell which camera is right"
+            elif by_preference:
+                why = (f"unsynchronised pair: the prediction does not tell which camera is right; "
+                       f"the {keep} camera's fixes are fused (filter.unsynchronised_prefer)")
+            else:
+                why = (f"unsynchronised pair: the {camera(f)} camera's fixes do not fit the "
+                       f"prediction (the {keep} camera's do)")
             gates.append(self._record(f, False, None, None, why))
-        return [f for f in fixes if not f.extra.get("unsynchronised") or camera(f) == keep]
+        kept = [f for f in fixes if not f.extra.get("unsynchronised") or camera(f) == keep]
+        if by_preference:
+            kept = [_widened_by_the_other_camera(f, uns, camera, keep) if f.extra.get("unsynchronised")
+                    else f for f in kept]
+        return kept
 
     def _learn_yaw_accel(self, f: Fix) -> None:
         """The yaw-acceleration noise the hull shows, from the multi fixes' yaw (one a capture
@@ -1359,6 +1375,40 @@ class NavFilter:
     def _record(f: Fix, accepted: bool, d2, thr, reason: str) -> GateRecord:
         return GateRecord(f.t_s, f.marker_id, f.method, accepted,
                           None if d2 is None else float(d2), None if thr is None else float(thr), reason)
+
+
+def _widened_by_the_other_camera(f: Fix, uns: list[Fix], camera, keep: str) -> Fix:
+    """A fix of the camera an undecided unsynchronised pair is fused by preference
+    (``filter.unsynchronised_prefer``), its covariance widened by how far the other
+    camera's fix of the same marker (a multi fix: the other camera's pose) lies from it:
+    cov + d d^T. Were the other camera the one of the pair's instant, the fused position
+    would be off by about d; widened, it is honest either way (the sample with its stale
+    right images, preferring the right camera: NEES 351, outputs 27 cm off at a
+    centimetre sigma, without the widening). A marker the other camera does not see takes
+    the largest of the others' d d^T."""
+    others = [g for g in uns if camera(g) != keep]
+    if f.method == "multi":
+        alt = [g for g in others if g.method == "multi" and g.cov_pose is not None]
+        if not alt:
+            return f
+        d = np.concatenate([f.p_ned_m - alt[0].p_ned_m, wrap_angle(f.rpy_rad - alt[0].rpy_rad)])
+        return dataclasses.replace(f, cov_pose=f.cov_pose + np.outer(d, d),
+                                   cov_ned_m2=f.cov_ned_m2 + np.outer(d[:3], d[:3]))
+    if f.p_marker_body_m is None or f.cov_body_m2 is None:
+        return f
+    diffs = {g.marker_id: f.p_marker_body_m - g.p_marker_body_m if g.marker_id == f.marker_id
+             else None for g in others if g.method != "multi" and g.p_marker_body_m is not None}
+    d = diffs.get(f.marker_id)
+    if d is None:
+        same = [g for g in others if g.method != "multi" and g.p_marker_body_m is not None]
+        mine = {g.marker_id: g for g in uns if camera(g) == keep and g.method != "multi"
+                and g.p_marker_body_m is not None}
+        cands = [mine[g.marker_id].p_marker_body_m - g.p_marker_body_m for g in same if g.marker_id in mine]
+        if not cands:
+            return f
+        d = max(cands, key=lambda v: float(v @ v))
+    return dataclasses.replace(f, cov_body_m2=f.cov_body_m2 + np.outer(d, d),
+                               cov_ned_m2=None if f.cov_ned_m2 is None else f.cov_ned_m2 + np.outer(d, d))
 
 
 def _alternative(f: Fix) -> Fix:

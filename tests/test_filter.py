@@ -885,16 +885,48 @@ def test_an_unsynchronised_pair_gives_at_most_one_cameras_fixes():
     assert all(not by[("mono_right", m)].accepted and "right camera's fixes do not fit"
                in by[("mono_right", m)].reason for m in (1, 2))
     assert est.status == "ok"
-    # both cameras alike: nothing tells which is of the pair's instant
+    # both cameras alike: nothing tells which is of the pair's instant; with
+    # unsynchronised_prefer "none", neither is fused
     t = 3.2
     same = [_unsync(marker_fix(t, m, rng, method=meth, sigma=0.01)) for m in (1, 2)
             for meth in ("mono_left", "mono_right")]
-    gates, _ = f.process_frame(t, same)
+    f_none = NavFilter(MARKERS, FilterConfig(unsynchronised_prefer="none"))
+    f_none._restore(f._snapshot())
+    gates, _ = f_none.process_frame(t, same)
     assert len(gates) == 4 and all(not g.accepted and "does not tell" in g.reason for g in gates)
     # before initialisation there is no prediction to ask
     g0 = NavFilter(MARKERS, FilterConfig())
     gates, est = g0.process_frame(3.0, left + right)
     assert est is None and all("no prediction yet" in g.reason for g in gates)
+
+
+@pytest.mark.parametrize("stale", ["right", "left"])
+def test_an_undecided_unsynchronised_pair_fuses_the_preferred_camera_widened(stale):
+    """After a coast (a dropped frame), both cameras of an unsynchronised pair pass their
+    gates and neither fits clearly better: the preferred camera's fixes (default the left,
+    filter.unsynchronised_prefer) are fused, their covariance widened by the other camera's
+    disagreement, so that the estimate is honest whichever camera was of the pair's
+    instant: the other camera's fixes (20 cm apart) get a record naming the preference."""
+    rng = np.random.default_rng(5)
+    f = NavFilter(MARKERS, FilterConfig())
+    run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng, sigma_pos=0.01), marker_fix(t, 1, rng),
+                                            marker_fix(t, 2, rng)])
+    t = 4.0  # 1 s without fixes: the coasted prediction is too loose to tell 20 cm apart
+    shift = np.array([0.2, 0.0, 0.0])
+    cams = {}
+    for cam in ("left", "right"):
+        cams[cam] = [_unsync(marker_fix(t, m, rng, method=f"mono_{cam}", sigma=0.01),
+                             shift if cam == stale else (0.0, 0.0, 0.0)) for m in (1, 2)]
+    gates, est = f.process_frame(t, cams["left"] + cams["right"])
+    by = {(g.method, g.marker_id): g for g in gates}
+    assert all(by[("mono_left", m)].accepted for m in (1, 2))
+    assert all(not by[("mono_right", m)].accepted and "unsynchronised_prefer" in by[("mono_right", m)].reason
+               for m in (1, 2))
+    p, _ = truth(t)
+    e = est.p_ned_m[:2] - p[:2]
+    # honest whichever camera was stale: the error (about 0 or about 20 cm) inside 3 sigma
+    assert float(e @ np.linalg.solve(est.cov_ned_m2[:2, :2], e)) < 11.8
+    assert np.sqrt(np.linalg.eigvalsh(est.cov_ned_m2[:2, :2]).max()) > 0.05
 
 
 def test_a_fix_dropped_by_the_joint_check_after_a_stale_coast_is_not_a_crash():

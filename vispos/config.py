@@ -238,6 +238,9 @@ class FilterConfig(_Model):
     init_max_pos_sigma_m: float = Field(0.5, gt=0.0)
     init_wait_for_multi_s: float = Field(2.0, ge=0.0)
     lockout_frames: int = Field(3, ge=2, le=100)
+    # an unsynchronised pair (stamped together, not of one instant) that the prediction cannot
+    # decide: fuse this camera's fixes when they pass their gates ("none": neither)
+    unsynchronised_prefer: Literal["left", "right", "none"] = "left"
     history_s: float = Field(1.0, ge=0.0, le=30.0)
     adaptive_noise: bool = True
     adaptive_noise_max: float = Field(30.0, ge=1.0, le=1000.0)
