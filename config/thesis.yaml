@@ -258,7 +258,8 @@ filter:
                                    # redundant of the fixes (motion blur in a hard turn passed 0.9999)
   fix_noise_scale: 1.0             # default 1.0; multiplies every fix covariance (tuning knob)
   init_max_pos_sigma_m: 0.5        # default 0.5; only initialise from a fix whose position sigma is below this
-  init_wait_for_multi_s: 2.0       # default 2.0; prefer a multi-marker fix for initialisation for this long
+  init_wait_for_multi_s: 2.0       # default 2.0; with no multi-marker fix to start from, a single marker's
+                                   # stereo fix starts the track at once, a mono fix only after this long
   lockout_frames: 3                # default 3; this many frames of mutually consistent multi-marker fixes,
                                    # all rejected by the gate, re-initialise the filter (reset_counter + 1)
   unsynchronised_prefer: left      # default left; left | right | none. A pair stamped as simultaneous whose

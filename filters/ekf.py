@@ -1025,12 +1025,15 @@ class NavFilter:
         cand = self._init_candidate(fixes)
         if cand is not None:
             return cand
-        if self.t_first_fix is None or t_s - self.t_first_fix < self.cfg.init_wait_for_multi_s:
-            return None
+        # a single marker's stereo fix (its pose triangulated, unique) may start the track at
+        # once; a mono fix only after init_wait_for_multi_s without a multi fix to start from
+        waited = self.t_first_fix is not None and t_s - self.t_first_fix >= self.cfg.init_wait_for_multi_s
         for f in fixes:
             # a mono heading the checks could not disambiguate (IPPE), or a marker whose
             # distance to another disagrees with the map, never starts a track
             if f.extra.get("ippe") == "ambiguous" or f.extra.get("map_conflict"):
+                continue
+            if f.method != "stereo" and not waited:
                 continue
             if (f.method != "multi" and f.p_ned_m is not None and f.yaw_rad is not None
                     and np.linalg.eigvalsh(f.cov_ned_m2[:2, :2]).max() < limit2):

@@ -112,6 +112,24 @@ def test_per_marker_fixes_alone_give_heading_and_position():
     assert abs(e.yaw_rad - 0.05) < 3.0 * np.sqrt(e.yaw_var_rad2)
 
 
+@pytest.mark.parametrize("method", ["stereo", "mono_left"])
+def test_a_single_stereo_marker_starts_the_track_at_once_a_mono_waits(method):
+    """One marker in view at the start, no multi fix: its stereo fix (a unique pose) starts
+    the track on the first frame ("init", then "ok" on the next); a mono fix (IPPE's
+    two-fold heading) only after init_wait_for_multi_s (2 s) without a multi fix."""
+    rng = np.random.default_rng(6)
+    f = NavFilter(MARKERS, FilterConfig(init_max_pos_sigma_m=2.0))
+    res = run(f, np.arange(0, 3.01, 0.2), lambda t: [
+        _with_yaw(marker_fix(t, 1, rng, method=method), rng)])
+    statuses = [e.status if e is not None else None for _, _, e in res]
+    if method == "stereo":
+        assert statuses[:3] == ["init", "ok", "ok"]
+    else:
+        first = next(k for k, st in enumerate(statuses) if st is not None)
+        assert res[first][0] >= 2.0 - 1e-9 and statuses[first] == "init"
+        assert all(g.reason == "waiting for initialisation" for _, gates, _ in res[:first] for g in gates)
+
+
 def _with_yaw(f: Fix, rng: np.random.Generator) -> Fix:
     # per-marker fixes carry the marker's (poor, 3 deg) yaw: a stereo fix's is fused too
     return Fix(f.t_s, f.marker_id, f.method, f.p_marker_body_m, f.cov_body_m2, f.p_ned_m,
