@@ -1294,15 +1294,21 @@ def _rigid_rotation_cov(X4: np.ndarray, cov4: np.ndarray) -> np.ndarray:
     square of side s whose corners have depth noise sz, the rotations about the square's
     in-plane axes have variance about sz^2 / s^2 (the rough 2 tr(C) / s^2 used before was
     twice that)."""
+    A, At, Mi = _rotation_fit_terms(X4)
+    cw = Mi @ (At @ cov4 @ A).sum(axis=1) @ Mi
+    return 0.5 * (cw + np.swapaxes(cw, -1, -2))
+
+
+def _rotation_fit_terms(X4: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, A^T, M^-1) of :func:`_rigid_rotation_cov` for K x 4 x 3 fitted corners: A_i =
+    -[r_i]x per corner (K x 4 x 3 x 3), M = sum A_i^T A_i."""
     r = X4 - X4.mean(axis=1, keepdims=True)
     A = np.zeros(r.shape[:2] + (3, 3))
     A[..., 0, 1], A[..., 0, 2] = r[..., 2], -r[..., 1]
     A[..., 1, 0], A[..., 1, 2] = -r[..., 2], r[..., 0]
     A[..., 2, 0], A[..., 2, 1] = r[..., 1], -r[..., 0]
     At = np.swapaxes(A, -1, -2)
-    Mi = np.linalg.inv((At @ A).sum(axis=1))
-    cw = Mi @ (At @ cov4 @ A).sum(axis=1) @ Mi
-    return 0.5 * (cw + np.swapaxes(cw, -1, -2))
+    return A, At, np.linalg.inv((At @ A).sum(axis=1))
 
 
 def _rigid_rotation_cov_correlated(X4: np.ndarray, Jq: np.ndarray, SL: np.ndarray,
@@ -1313,13 +1319,7 @@ def _rigid_rotation_cov_correlated(X4: np.ndarray, Jq: np.ndarray, SL: np.ndarra
     G_R^T. ``Jq`` (K x 4 x 3 x 4): each corner's triangulation Jacobian already scaled by
     its image's corner sigma; ``SL``, ``SR`` (K x 8 x 8): the corner correlations
     (:meth:`FixSettings.corner_correlation`)."""
-    r = X4 - X4.mean(axis=1, keepdims=True)
-    A = np.zeros(r.shape[:2] + (3, 3))
-    A[..., 0, 1], A[..., 0, 2] = r[..., 2], -r[..., 1]
-    A[..., 1, 0], A[..., 1, 2] = -r[..., 2], r[..., 0]
-    A[..., 2, 0], A[..., 2, 1] = r[..., 1], -r[..., 0]
-    At = np.swapaxes(A, -1, -2)
-    Mi = np.linalg.inv((At @ A).sum(axis=1))
+    _, At, Mi = _rotation_fit_terms(X4)
     AJ = At @ Jq  # K x 4 x 3 x 4: d (A_i^T dX_i) / d pixels of corner i
     GL = Mi @ AJ[..., :2].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
     GR = Mi @ AJ[..., 2:].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
