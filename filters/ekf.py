@@ -520,6 +520,13 @@ class NavFilter:
                 batch = [b for k, b in enumerate(batch) if k not in dropped]
                 nis_centre = [v for k, v in enumerate(nis_centre) if k not in dropped]
                 centres = [c for k, c in enumerate(centres) if k not in dropped]
+                dropped = self._lone_monos_off_the_rest(batch, centres, x0, P0)
+                for k, why in dropped.items():
+                    f, g = batch[k]
+                    gates.append(self._record(f, False, g.nis, g.threshold, why))
+                batch = [b for k, b in enumerate(batch) if k not in dropped]
+                nis_centre = [v for k, v in enumerate(nis_centre) if k not in dropped]
+                centres = [c for k, c in enumerate(centres) if k not in dropped]
             if batch:
                 gap = None if self.t_last_accept is None else t_g - self.t_last_accept
                 if gap is not None and gap > 2.0 * self.cfg.coast_after_s and not resumed:
@@ -552,6 +559,45 @@ class NavFilter:
             # bad start): do not vouch for it until the lock-out detector has decided
             status = "coasting"
         return gates, self._estimate(t_s, status)
+
+    def _lone_monos_off_the_rest(self, batch: list[tuple[Fix, GateResult]], centres: list[tuple],
+                                 x0: np.ndarray, P0: np.ndarray) -> dict[int, str]:
+        """Mono fixes of a capture time whose marker no other fused fix covers, checked
+        against the state the frame's other fused fixes give (a linear update of the prior
+        with their marker centres): {index: reason} of those whose NIS there exceeds their
+        gate. Gated against the prior alone, such a fix can pass with the prior's width;
+        the other markers' stereo fixes pin the pose much tighter (second rig, seed 101: a
+        mono fix of the small marker 16 cm off, 6.8 of its own sigma, passed at NIS 14.7 <
+        16.3 beside two stereo fixes; the map check's marker-to-marker distances hardly see
+        a range error of a marker beside the others). Only where at least one fused fix that
+        is not a mono remains: monos alone are each other's only reference."""
+        out: dict[int, str] = {}
+        if len(batch) < 2 or not any(not f.method.startswith("mono") for f, _ in batch):
+            return out
+        covered: dict[int, int] = {}
+        for f, _ in batch:
+            for mid in (f.marker_id if isinstance(f.marker_id, tuple) else (f.marker_id,)):
+                covered[mid] = covered.get(mid, 0) + 1
+        for k, (f, g) in enumerate(batch):
+            if not f.method.startswith("mono") or covered.get(f.marker_id, 0) > 1:
+                continue
+            rest = [j for j in range(len(batch)) if j != k and j not in out]
+            if not any(not batch[j][0].method.startswith("mono") for j in rest):
+                continue
+            H = np.vstack([centres[j][1] for j in rest])
+            y = np.concatenate([centres[j][0] for j in rest])
+            R = _block_diag([centres[j][2] for j in rest])
+            K = np.linalg.solve(H @ P0 @ H.T + R, H @ P0).T
+            dx = K @ y
+            P1 = P0 - K @ H @ P0
+            yk, Hk, Rk = centres[k]
+            r = yk - Hk @ dx
+            d2 = nis(r, Hk @ P1 @ Hk.T + Rk)
+            thr = chi2_threshold(len(r), self._gate_probability(f.method))
+            if d2 > thr:
+                out[k] = (f"inconsistent: off the state the frame's other fixes give (NIS {d2:.1f} > "
+                          f"{thr:.1f}; against the prior {g.nis:.1f})")
+        return out
 
     def _manoeuvre_prior(self, t_g: float, group: list[Fix], P0: np.ndarray,
                          lin0: _Linearisation) -> np.ndarray | None:

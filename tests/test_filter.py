@@ -1097,3 +1097,35 @@ def test_the_manoeuvre_prior_does_not_open_the_gate_to_a_pose_off_by_half_a_metr
     gates, _ = f.process_frame(4.2, [multi_fix(4.2, rng, sigma_pos=0.03, offset=(0.0, 0.6, 0.0))])
     assert not gates[0].accepted and gates[0].reason.startswith("NIS")
     assert not any("manoeuvre" in e for e in f.events)
+
+
+def test_a_lone_mono_fix_off_the_frames_stereo_fixes_is_kept_out():
+    """A mono fix of a marker only one camera sees, 12 cm off along the line of sight (6
+    of its own sigma): against the prior alone it passes its gate, but the frame's stereo
+    fixes of two other markers pin the pose, and against that state it does not: kept out
+    with a record. The same fix without the error is fused."""
+    markers = {**MARKERS, 3: np.array([0.0, 1.4, -1.0])}
+
+    def fix(t, mid, rng, method, sigma, off=0.0):
+        p, rpy = truth(t)
+        R = ned_from_body_rpy(*rpy)
+        m = R.T @ (markers[mid] - p)
+        C = np.diag([sigma ** 2, (sigma / 4) ** 2, (sigma / 4) ** 2])
+        z = m + rng.multivariate_normal(np.zeros(3), C) + np.array([off, 0.0, 0.0])
+        return Fix(t, mid, method, z, C, markers[mid] - R @ z, R @ C @ R.T, None, None,
+                   float(np.linalg.norm(m)), 0.2)
+
+    for off, kept_out in ((0.12, True), (0.0, False)):
+        rng = np.random.default_rng(31)
+        f = NavFilter(markers, FilterConfig())
+        run(f, np.arange(0, 3, 0.2), lambda t, rng=rng: [multi_fix(t, rng, sigma_pos=0.05)])
+        t = 3.0
+        gates, _ = f.process_frame(t, [fix(t, 1, rng, "stereo", 0.005), fix(t, 2, rng, "stereo", 0.005),
+                                       fix(t, 3, rng, "mono_left", 0.02, off)])
+        by = {g.marker_id: g for g in gates}
+        assert by[1].accepted and by[2].accepted
+        if kept_out:
+            assert by[3].nis < by[3].threshold  # it passed its gate against the prior
+            assert not by[3].accepted and "other fixes give" in by[3].reason
+        else:
+            assert by[3].accepted
