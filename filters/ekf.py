@@ -809,7 +809,8 @@ class NavFilter:
         disagree on every marker, vispos.fixes) keep one camera's: the one whose fixes all
         pass their gate against the prediction while the other camera's do not, or, when
         both pass, the one whose NIS (less its dof, summed over its fixes) is lower by
-        UNSYNC_DECIDE_D2; when both pass and neither is clearly better (a prediction coasted
+        UNSYNC_DECIDE_D2 (a marker whose fixes fail in both cameras, a phantom copy, does not
+        count either way); when both pass and neither is clearly better (a prediction coasted
         over a dropped frame is too loose to tell), the ``unsynchronised_prefer`` camera's
         (default the left: the pair's reference, whose stamp the frame carries; a dropped
         or free-running trigger gives right images from another instant). Otherwise
@@ -825,17 +826,25 @@ class NavFilter:
             return (f.method.removeprefix("mono_") if f.method.startswith("mono")
                     else "+".join(f.extra.get("cameras", ["?"])))
 
-        fits: dict[str, bool] = {}
-        excess: dict[str, float] = {}  # per camera: sum of (NIS - dof) over its fixes
+        results: list[tuple[str, object, bool, float]] = []  # (camera, marker key, passes, NIS - dof)
         for f in uns:
             if f.method not in self._priority or (f.method != "multi" and f.marker_id not in self.markers):
                 continue
             g = f if f.method != "multi" else self._resolve_by_prediction(f, x0, P0, lin0)
             z, H, h, R = self._fix_model(g, lin0)
             r = gate(_residual(z, h, g.method), H @ P0 @ H.T + R, self._gate_probability(g.method))
-            c = camera(f)
-            fits[c] = fits.get(c, True) and r.accepted
-            excess[c] = excess.get(c, 0.0) + r.nis - len(z)
+            key = ("multi", tuple(f.marker_id)) if f.method == "multi" else f.marker_id
+            results.append((camera(f), key, r.accepted, r.nis - len(z)))
+        # a marker whose fixes fail in every camera (a phantom copy kept, a decoy) tells the
+        # cameras nothing: it would be gated away from either, so it does not decide
+        told = {key for _, key, ok, _ in results if ok}
+        fits: dict[str, bool] = {}
+        excess: dict[str, float] = {}  # per camera: sum of (NIS - dof) over its telling fixes
+        for c, key, ok, ex in results:
+            if key not in told:
+                continue
+            fits[c] = fits.get(c, True) and ok
+            excess[c] = excess.get(c, 0.0) + ex
         fit = sorted(c for c, ok in fits.items() if ok)
         keep = None
         by_preference = False

@@ -947,6 +947,30 @@ def test_an_undecided_unsynchronised_pair_fuses_the_preferred_camera_widened(sta
     assert np.sqrt(np.linalg.eigvalsh(est.cov_ned_m2[:2, :2]).max()) > 0.05
 
 
+def test_a_marker_off_in_both_cameras_does_not_decide_an_unsynchronised_pair():
+    """A phantom copy of marker 2 kept in both images, 1 m off: its fixes fail the gate
+    in either camera and tell the cameras nothing. Marker 1 does: the left camera's fits,
+    the right camera's (30 cm off) does not, so the left's marker 1 is fused; marker 2 is
+    gated away as usual (before, the left camera 'did not fit' for the phantom's sake and
+    neither camera was fused)."""
+    rng = np.random.default_rng(8)
+    f = NavFilter(MARKERS, FilterConfig(unsynchronised_prefer="none"))
+    run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng, sigma_pos=0.01), marker_fix(t, 1, rng),
+                                            marker_fix(t, 2, rng)])
+    t = 3.0
+    phantom = (0.0, 1.0, 0.0)
+    left = [_unsync(marker_fix(t, 1, rng, method="mono_left", sigma=0.01)),
+            _unsync(marker_fix(t, 2, rng, method="mono_left", sigma=0.01), phantom)]
+    right = [_unsync(marker_fix(t, 1, rng, method="mono_right", sigma=0.01), (0.3, 0.0, 0.0)),
+             _unsync(marker_fix(t, 2, rng, method="mono_right", sigma=0.01), phantom)]
+    gates, _ = f.process_frame(t, left + right)
+    by = {(g.method, g.marker_id): g for g in gates}
+    assert by[("mono_left", 1)].accepted
+    assert not by[("mono_left", 2)].accepted and by[("mono_left", 2)].reason.startswith("NIS")
+    assert all(not by[("mono_right", m)].accepted and "right camera's fixes do not fit"
+               in by[("mono_right", m)].reason for m in (1, 2))
+
+
 def test_a_fix_dropped_by_the_joint_check_after_a_stale_coast_is_not_a_crash():
     """After 1.6 s without fixes the gates are loose (coasted sigma ~0.7 m): two stereo fixes
     1 m apart both pass their own gate, the joint check keeps one out, and the re-acquisition
