@@ -218,8 +218,11 @@ def test_tcp_server_drops_a_client_that_stops_reading_without_blocking(caplog):
         for k in range(last + 1, 40000):
             server.write(_sentence(k))
             written += len(_sentence(k))
-            if k % 500 == 0:  # let the reader thread keep up on a loaded machine
-                wait_for(lambda w=written: (server.write(b""), len(received))[1] >= w - 16384,
+            if k % 50 == 0:
+                # let the reader thread keep up on a loaded machine: never more than ~3 KB in
+                # flight, under the 4096 bytes that drop a client (500 sentences / 16 KB in
+                # flight dropped the reader too on a loaded 2-core machine, once)
+                wait_for(lambda w=written: (server.write(b""), len(received))[1] >= w - 1024,
                          "the reader to keep up", timeout_s=30.0)
         wait_for(lambda: (server.write(b""), len(received))[1] >= len(payload), "all data",
                  timeout_s=30.0)
