@@ -99,8 +99,8 @@ aruco:
   # frame to frame on the independent JPEG sample); a w far below the running mean of its
   # camera and marker would claim a precision the corners do not have. w^2 is kept at or above
   # half that running mean (of w^2, this weight on the newest frame; 1 = off). The mean is of w
-  # over the edge gradient (ramp past edge_ramp_ref_px, over the contrast): a blurred frame's
-  # higher w does not lift the next sharp frame's.
+  # over the edge ramp's widening past edge_ramp_ref_px: a blurred frame's higher w does not
+  # lift the next sharp frame's.
   edge_noise_smoothing: 0.3        # default 0.3
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)

@@ -444,11 +444,11 @@ def test_edge_noise_is_kept_from_falling_far_below_its_running_mean(rig):
 
 
 def test_edge_noise_floor_follows_the_image_noise_not_a_blurred_frames_gradient(rig):
-    """The running mean is of w over the edge gradient (ramp past edge_ramp_ref_px, over the
-    contrast): a blurred, lower-contrast frame's high w (the same image noise over a gentler
-    edge) does not lift the next sharp frame's w; the same sharp frame after sharp frames of
-    higher w still is. Second rig's blur scene: a sharp frame after a blurred one was floored
-    from 0.02 to 0.04 px (raw stereo NEES 0.56)."""
+    """The running mean is of w over the edge ramp's widening past edge_ramp_ref_px: a blurred
+    frame's high w (the same image noise over a gentler edge) does not lift the next sharp
+    frame's w; the same sharp frame after a sharp frame of higher w still is. Second rig's
+    blur scene: sharp frames after blurred ones were floored 2x above their own w (raw stereo
+    NEES 0.56)."""
     c = np.zeros((4, 2))
     settings = FixSettings(edge_noise_smoothing=0.3, edge_ramp_ref_px=1.6)
 
@@ -457,12 +457,12 @@ def test_edge_noise_floor_follows_the_image_noise_not_a_blurred_frames_gradient(
                                  edge_contrast=contrast)
 
     fm = FixMaker(rig, settings)
-    fm.smooth_edge_noise([obs(0.0, 0.06, 3.2, 110.0)])  # blurred: 2x the ramp, lower contrast
+    fm.smooth_edge_noise([obs(0.0, 0.06, 3.2, 165.0)])  # blurred: twice the reference ramp
     sharp = fm.smooth_edge_noise([obs(0.2, 0.02, 1.3, 165.0)])[0].edge_noise_px
-    # the image noise (w x contrast / ramp factor): 0.06 * 110 / 2 = 3.3 then 0.02 * 165 = 3.3
+    # w / the ramp's widening: 0.06 / 2 = 0.03, then 0.02: mean 0.7 * 0.03^2 + 0.3 * 0.02^2,
+    # half of it below 0.02^2: nothing to lift (the raw w's mean would lift it to 0.036)
     assert sharp == pytest.approx(0.02)
     raw_mean = 0.7 * 0.06 ** 2 + 0.3 * 0.02 ** 2
-    assert np.sqrt(0.5 * raw_mean) > 0.035  # what the frame's raw w would have been lifted to
     fm = FixMaker(rig, settings)
     fm.smooth_edge_noise([obs(0.0, 0.06, 1.3, 165.0)])  # as sharp, three times the noise
     lifted = fm.smooth_edge_noise([obs(0.2, 0.02, 1.3, 165.0)])[0].edge_noise_px

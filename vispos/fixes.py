@@ -239,12 +239,12 @@ class FixMaker:
         """The observations with ``edge_noise_px`` kept from falling far below the running
         mean (in variance) over the frames of the same camera and marker: w^2 becomes
         max(w^2, ``EDGE_NOISE_FLOOR`` x mean), the mean weighting the newest frame
-        ``edge_noise_smoothing``. The mean is of w over the edge's gradient
-        (:meth:`_gradient_factor`: ramp over contrast), scaled back to the frame's own:
-        a blurred frame's w (the same noise over a gentler gradient) does not raise the
-        next sharp frame's. With the raw w the short blur scene's sharp frames were
-        floored 2x above their own w (second rig: raw stereo NEES 0.56, error / sigma
-        0.15-0.45 on sharp corners; 0.82 with the gradient; 1.01 with no floor at all).
+        ``edge_noise_smoothing``. The mean is of w over the edge ramp's widening
+        (:meth:`_gradient_factor`), scaled back to the frame's own: a blurred frame's w
+        (the same noise over a gentler gradient) does not raise the next sharp frame's.
+        With the raw w the short blur scene's sharp frames were floored 2x above their own
+        w (second rig: raw stereo NEES 0.56, error / sigma 0.15-0.45 on sharp corners;
+        0.74 with the ramp; 1.01 with no floor at all).
 
         One observation's edge-point scatter is a noisy estimate of its image noise: on the
         independent sample renders (JPEG) it varies 5x from frame to frame for one marker
@@ -269,8 +269,8 @@ class FixMaker:
                 continue
             key = (o.camera, o.marker_id)
             prev = self._noise.get(key)
-            # w over the edge gradient (the image noise): a blurred or a low-contrast frame's
-            # gentler gradient raises w, which says nothing about the next, sharper frame
+            # w over the ramp's widening: a blurred frame's gentler gradient raises w, which
+            # says nothing about the next, sharper frame
             k2 = self._gradient_factor(o) ** 2
             w2 = w * w / k2
             if prev is not None and 0.0 <= o.t_s - prev[0] <= EDGE_NOISE_TRACK_GAP_S:
@@ -287,19 +287,18 @@ class FixMaker:
         return out
 
     def _gradient_factor(self, o: MarkerObservation) -> float:
-        """How much gentler than a sharp edge's the observation's edge gradient is, up to a
-        constant factor: the ramp half-length (at least ``edge_ramp_ref_px``, so that the
-        optics' own ramp and its estimation noise do not count) over the border contrast.
-        The edge points' scatter w is the image noise over that gradient, so w / this is
-        the image noise, what the running mean of :meth:`smooth_edge_noise` follows."""
-        k = 1.0
+        """How much wider than ``edge_ramp_ref_px`` the observation's edge ramp is (>= 1; 1
+        where either is unknown or the ramp is sharper, so that the optics' own ramp and its
+        estimation noise do not count). The edge points' scatter w is the image noise over
+        the edge's gradient, so w / this is what the running mean of
+        :meth:`smooth_edge_noise` follows. The contrast is left out: dividing by it too
+        lifted the second rig's short blur scene a little further (raw NEES 0.74 -> 0.82)
+        but made the independent JPEG sample's fixes more conservative (held-out rehearsal
+        "all" unaided 0.90 -> 0.79), whose w is not image noise over a gradient."""
         ref, b = self.s.edge_ramp_ref_px, o.edge_blur_px
         if ref > 0.0 and b is not None and math.isfinite(b) and b > ref:
-            k = b / ref
-        c = o.edge_contrast
-        if c is not None and math.isfinite(c) and c > 1.0:
-            k /= c
-        return k
+            return b / ref
+        return 1.0
 
     # -- public -----------------------------------------------------------------
     def frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
