@@ -102,6 +102,16 @@ aruco:
   # over the edge ramp's widening past edge_ramp_ref_px: a blurred frame's higher w does not
   # lift the next sharp frame's.
   edge_noise_smoothing: 0.3        # default 0.3
+  # The non-white corner error (the edge_noise_scale x w part) learned per camera from its own
+  # fits: a square's 4 corners under a 6-dof mono pose leave 2 dof of residual, and against
+  # exact projections rms corner error / rms mono residual was 1.60 (independent JPEG sample),
+  # 1.46-1.75 (this rig's fault scenes), 1.48-2.04 (second rig), while 5 x w was 0.76-1.42 x
+  # the error over the same scenes (w changes with the view, the error hardly). Learned from
+  # sharp (ramp <= edge_ramp_ref_px), well-contrasted (>= edge_contrast_ref) plain edge-fit
+  # corners, and used for those once residual_min_fixes mono fits of the camera are in; a
+  # blurred or low-contrast corner keeps the larger of it and the w-scaled value.
+  residual_sigma_scale: 1.6        # default 1.6 (0 .. 10; 0 = always from w)
+  residual_min_fixes: 20           # default 20 (mono fits of one camera before it is used)
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)
 

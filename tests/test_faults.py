@@ -591,6 +591,35 @@ def test_unaided_blurred_start_is_not_overconfident():
     assert s.off_50cm_outside_ellipse == 0
 
 
+@pytest.mark.parametrize("name", ["fault_reflections", "fault_unknown_heading"])
+def test_learned_corner_sigma_follows_the_true_corner_error(scene, name):
+    """Where edge_noise_scale x w misjudges the corners (reflections: w low, 5 w 0.76 x the
+    true error; unknown heading: w high, 1.42 x), each camera's sigma learned from its mono
+    residuals is within 20 % of the rms error of its detected corners against the exact
+    projections at the true poses (measured 0.91-1.01 x)."""
+    from vispos.pipeline import Pipeline
+
+    run = scene(name)
+    pipe = Pipeline(run.cfg)
+    res = pipe.run(iter(run.frames), run.attitude)
+    rig, truth = pipe.rig, Truth(run.truth_rows)
+    for cam_name in ("left", "right"):
+        cam = getattr(rig, cam_name)
+        e2 = []
+        for f in res.fixes:
+            if f.method != f"mono_{cam_name}" or truth.at(f.t_s) is None:
+                continue
+            pos, rpy = truth.at(f.t_s)
+            true = cam.project_body((rig.markers[f.marker_id].corners_ned_m - pos)
+                                    @ ned_from_body_rpy(*rpy))
+            e = np.asarray(f.extra["corners_px"]) - true
+            if np.abs(e).max() < 2.0:
+                e2.append(np.mean(e ** 2))
+        err = float(np.sqrt(np.mean(e2)))
+        learned = pipe.fixmaker.residual_sigma_px(cam_name)
+        assert learned is not None and 0.8 <= learned / err <= 1.25, (cam_name, learned, err)
+
+
 def test_unaided_unknown_heading_also_meets_the_targets():
     name = "fault_unknown_heading"
     run, out = _run(name), _outcome(name, aided=False)

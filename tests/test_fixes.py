@@ -469,6 +469,57 @@ def test_edge_noise_floor_follows_the_image_noise_not_a_blurred_frames_gradient(
     assert lifted == pytest.approx(np.sqrt(0.5 * raw_mean))
 
 
+def test_camera_corner_sigma_is_learned_from_sharp_mono_residuals(rig):
+    """Each camera's non-white corner sigma is residual_sigma_scale x the rms of its mono
+    fits' residuals, once residual_min_fixes are in; only sharp, well-contrasted plain
+    edge-fit corners teach it, and a residual far above the running rms is capped."""
+    c = np.zeros((4, 2))
+    fs = FixSettings(residual_sigma_scale=1.6, residual_min_fixes=4, edge_ramp_ref_px=1.6,
+                     edge_contrast_ref=90.0, max_reproj_px=2.0)
+    fm = FixMaker(rig, fs)
+
+    def obs(cam="left", ramp=1.2, contrast=160.0, floor=0.0, dup=False):
+        return MarkerObservation(0.0, cam, 1, c, edge_noise_px=0.02, edge_blur_px=ramp,
+                                 edge_contrast=contrast, corner_sigma_floor_px=floor,
+                                 duplicate=dup)
+
+    for r in (0.04, 0.05, 0.04):
+        fm.learn_residual_sigma(obs(), r)
+    assert fm.residual_sigma_px("left") is None  # 3 < residual_min_fixes
+    # none of these teach it: blurred, low contrast, the learned detector's floor, a
+    # duplicated id, a residual over max_reproj_px
+    for o, r in ((obs(ramp=2.5), 0.3), (obs(contrast=40.0), 0.3), (obs(floor=0.1), 0.3),
+                 (obs(dup=True), 0.3), (obs(), 2.5)):
+        fm.learn_residual_sigma(o, r)
+    assert fm.residual_sigma_px("left") is None
+    fm.learn_residual_sigma(obs(), 0.05)
+    expected = 1.6 * np.sqrt(np.mean(np.square([0.04, 0.05, 0.04, 0.05])))
+    assert fm.residual_sigma_px("left") == pytest.approx(expected)
+    assert fm.residual_sigma_px("right") is None  # per camera
+    mean = np.mean(np.square([0.04, 0.05, 0.04, 0.05]))
+    fm.learn_residual_sigma(obs(), 1.0)  # a wrong copy's fit: capped at 9 x the mean square
+    assert fm.residual_sigma_px("left") == pytest.approx(1.6 * np.sqrt(mean + (9 * mean - mean) / 5))
+    assert FixMaker(rig, FixSettings(residual_sigma_scale=0.0)).residual_sigma_px("left") is None
+
+
+def test_learned_corner_sigma_stands_for_sharp_corners_only(rig):
+    """With a learned sigma the non-white part of a sharp, well-contrasted corner's sigma is
+    that value (not edge_noise_scale x w); a blurred corner keeps the larger of the two."""
+    c = np.zeros((4, 2))
+    fs = FixSettings(edge_noise_scale=5.0, edge_white_scale=1.0, edge_ramp_ref_px=1.6,
+                     edge_contrast_ref=90.0, blur_scale=0.0)
+
+    def obs(w, ramp, learned):
+        return MarkerObservation(0.0, "left", 1, c, edge_noise_px=w, edge_blur_px=ramp,
+                                 edge_contrast=160.0, corner_sigma_sys_px=learned)
+
+    assert fs.sigma_px(obs(0.02, 1.2, 0.07)) == pytest.approx(np.hypot(0.07, 0.02))
+    assert fs.sigma_px(obs(0.02, 1.2, None)) == pytest.approx(np.hypot(0.10, 0.02))
+    # blurred: 5 x 0.13 x 1.6 / 2.0 = 0.52 > 0.07
+    assert fs.sigma_px(obs(0.13, 2.0, 0.07)) == pytest.approx(np.hypot(0.52, 0.13))
+    assert fs.sigma_px(obs(0.02, 2.0, 0.2)) == pytest.approx(np.hypot(0.2, 0.02))
+
+
 def test_corner_modes_bench_splits_shift_scale_and_rotation():
     """bench/corner_modes.py's modes: a pure shift, scale or rotation of the corners lands on
     its own coefficient only (the basis is orthonormal on a square)."""

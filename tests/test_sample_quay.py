@@ -59,6 +59,32 @@ def test_raw_and_filtered_accuracy(run):
         assert 0.5 <= np.mean(z) / 3.0 <= 2.0, (method, np.mean(z) / 3.0)
 
 
+def test_learned_corner_sigma_matches_the_true_corner_error(run):
+    """The independent renderer's corners: each camera's sigma learned from its mono fits'
+    residuals (aruco.residual_sigma_scale) is within 20 % of the rms error of the detected
+    corners against the exact projections of the surveyed markers at the true poses
+    (measured: rms error 0.133 / 0.139 px, learned 0.112 / 0.133: 0.84 / 0.96 x; with 5 x w
+    the mean z^2 of these corners is 1.29)."""
+    p, result, truth, _ = run
+    for cam_name in ("left", "right"):
+        cam = getattr(p.rig, cam_name)
+        e2 = []
+        for f in result.fixes:
+            if f.method != f"mono_{cam_name}":
+                continue
+            pos, rpy = truth.at(f.t_s)
+            m = p.rig.markers[f.marker_id]
+            true = cam.project_body((m.corners_ned_m - pos) @ ned_from_body_rpy(*rpy))
+            e = np.asarray(f.extra["corners_px"]) - true
+            if np.abs(e).max() < 2.0:  # a phantom copy or a decoy is not the marker's corners
+                e2.append(np.mean(e ** 2))
+        assert len(e2) > 50
+        err = float(np.sqrt(np.mean(e2)))
+        learned = p.fixmaker.residual_sigma_px(cam_name)
+        assert learned is not None
+        assert 0.8 <= learned / err <= 1.25, (cam_name, learned, err)
+
+
 def fix_nees(rig, truth, f) -> float:
     """3-dof NEES of a per-marker fix's body-frame marker position against the truth."""
     pos, rpy = truth.at(f.t_s)

@@ -143,6 +143,8 @@ class ArucoConfig(_Model):
     edge_white_scale: float = Field(1.0, ge=0.0, le=100.0)
     corner_end_correlation: float = Field(-0.3, ge=-0.9, le=0.9)
     edge_noise_smoothing: float = Field(0.3, gt=0.0, le=1.0)
+    residual_sigma_scale: float = Field(1.6, ge=0.0, le=10.0)
+    residual_min_fixes: int = Field(20, ge=1, le=100000)
     max_reproj_px: float = Field(2.0, gt=0.0)
     min_marker_px: float = Field(12.0, ge=4.0)
 

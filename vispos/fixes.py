@@ -101,6 +101,10 @@ class FixSettings:
     # weight of the newest frame in the running mean of each (camera, marker)'s squared edge
     # noise (1: each observation's own)
     edge_noise_smoothing: float = 1.0
+    # the non-white corner error from each camera's mono residuals: residual_sigma_scale x
+    # their running rms once residual_min_fixes sharp ones are in (0: from w, always)
+    residual_sigma_scale: float = 0.0
+    residual_min_fixes: int = 20
 
     @classmethod
     def from_config(cls, cfg) -> FixSettings:
@@ -115,7 +119,9 @@ class FixSettings:
                    edge_ramp_ref_px=a.edge_ramp_ref_px, edge_ramp_power=a.edge_ramp_power,
                    blur_onset=a.blur_onset, blur_onset_min_px=a.blur_onset_min_px,
                    blur_scale=a.blur_scale, corner_end_correlation=a.corner_end_correlation,
-                   edge_noise_smoothing=a.edge_noise_smoothing)
+                   edge_noise_smoothing=a.edge_noise_smoothing,
+                   residual_sigma_scale=a.residual_sigma_scale,
+                   residual_min_fixes=a.residual_min_fixes)
 
     def sigma_px(self, o: MarkerObservation) -> float:
         """1-sigma corner noise (px) of one observation.
@@ -142,6 +148,12 @@ class FixSettings:
             b = o.edge_blur_px
             if self.edge_ramp_ref_px > 0 and b is not None and math.isfinite(b) and b > self.edge_ramp_ref_px:
                 sys *= (self.edge_ramp_ref_px / b) ** self.edge_ramp_power
+            if o.corner_sigma_sys_px is not None:
+                # learned from the camera's residuals on sharp, well-contrasted edges
+                # (FixMaker.learn_residual_sigma): it stands for those; a blurred or a
+                # low-contrast edge keeps the larger of the two
+                sys = o.corner_sigma_sys_px if self.residual_speaks_for(o) \
+                    else max(o.corner_sigma_sys_px, sys)
             # hypot(x, 0) == |x|: without a floor or blur the value is the two-term one, bit for bit
             sigma = float(np.hypot(np.hypot(sys, self.edge_white_scale * w), o.corner_sigma_floor_px))
             blur = self.blur_sigma_px(o)
@@ -149,6 +161,19 @@ class FixSettings:
                 sigma = float(np.hypot(sigma, blur))
             return max(self.corner_sigma_min_px, sigma)
         return self.corner_sigma_px
+
+    def residual_speaks_for(self, o: MarkerObservation) -> bool:
+        """Whether a camera's mono residuals speak for this observation's corner error: a
+        plain edge-fit corner (no learned detector floor) on a sharp edge (ramp <=
+        ``edge_ramp_ref_px``) at good contrast (>= ``edge_contrast_ref``); what
+        :meth:`FixMaker.learn_residual_sigma` learns from and where its value stands for
+        the ``w``-scaled part."""
+        if o.edge_noise_px is None or o.corner_sigma_floor_px > 0.0:
+            return False
+        b, c = o.edge_blur_px, o.edge_contrast
+        if b is not None and math.isfinite(b) and self.edge_ramp_ref_px > 0 and b > self.edge_ramp_ref_px:
+            return False
+        return not (c is not None and math.isfinite(c) and c < self.edge_contrast_ref)
 
     def corner_correlation(self, obs: list[MarkerObservation]) -> np.ndarray:
         """k x 8 x 8 correlation of each observation's corner errors (unit corner variance):
@@ -204,6 +229,9 @@ class FixStats:
 # observation's squared edge noise is kept at or above this share of the running mean
 EDGE_NOISE_TRACK_GAP_S = 1.0
 EDGE_NOISE_FLOOR = 0.5
+# a camera's learned corner sigma (FixMaker.learn_residual_sigma) weights its last this many
+# mono fits
+RESIDUAL_WINDOW = 200
 
 
 class FixMaker:
@@ -220,6 +248,9 @@ class FixMaker:
         self._stereo_R: dict[int, np.ndarray] = {}
         self._params = {c.name: projection_params(c.K, c.D) for c in rig.cameras}
         self._noise: dict[tuple[str, int], tuple[float, float]] = {}  # -> (t_s, mean w^2)
+        # camera -> (sharp mono fits seen, running mean of their squared residual, px^2)
+        self._residual: dict[str, tuple[int, float]] = {}
+        self._residual_pending: list[tuple[MarkerObservation, float]] = []
         # id(observation) -> its corner correlation, during frame_fixes only (None outside:
         # an id can be reused once its observation is freed)
         self._corr: dict[int, np.ndarray] | None = None
@@ -300,16 +331,66 @@ class FixMaker:
             return b / ref
         return 1.0
 
+    def residual_sigma_px(self, camera: str) -> float | None:
+        """The camera's learned non-white corner sigma (px; :meth:`learn_residual_sigma`),
+        None until ``residual_min_fixes`` sharp mono fits are in or where it is off."""
+        k = self.s.residual_sigma_scale
+        got = self._residual.get(camera)
+        if k <= 0.0 or got is None or got[0] < self.s.residual_min_fixes:
+            return None
+        return k * math.sqrt(got[1])
+
+    def with_residual_sigma(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
+        """The observations with their camera's learned sigma (``corner_sigma_sys_px``)."""
+        if self.s.residual_sigma_scale <= 0.0:
+            return obs
+        out = []
+        for o in obs:
+            s = self.residual_sigma_px(o.camera) if o.edge_noise_px is not None else None
+            out.append(o if s is None or o.corner_sigma_sys_px is not None
+                       else replace(o, corner_sigma_sys_px=s))
+        return out
+
+    def learn_residual_sigma(self, o: MarkerObservation, reproj_px: float) -> None:
+        """One mono fit's residual into its camera's running mean of squared residuals.
+
+        The corner error the edge-fit scatter w cannot see (rendering, optics, pixel
+        response, compression) shows in the fits: a square's four corners (8 coordinates)
+        under a 6-dof pose leave 2 dof of residual. Against exact projections, rms corner
+        error / rms mono residual (per coordinate) was 1.60 on the independent JPEG sample,
+        1.46-1.75 over the fault scenes on our renderer and 1.48-2.04 on the second rig,
+        while ``edge_noise_scale`` x w was 0.76-1.42 x the error over the same scenes (w
+        varies with the view, the error hardly: w^-0.05). Only fits whose corners the
+        residual speaks for are taken (:meth:`FixSettings.residual_speaks_for`; not a
+        duplicated id), residual <= ``max_reproj_px`` and, once learned, <= 3 x the
+        running rms (a fit on a wrong marker copy). The mean weights the last
+        ``RESIDUAL_WINDOW`` fits."""
+        if self.s.residual_sigma_scale <= 0.0 or o.duplicate or not self.s.residual_speaks_for(o):
+            return
+        if not math.isfinite(reproj_px) or reproj_px > self.s.max_reproj_px:
+            return
+        n, mean = self._residual.get(o.camera, (0, 0.0))
+        x = reproj_px * reproj_px
+        if n >= self.s.residual_min_fixes:
+            x = min(x, 9.0 * mean)
+        n += 1
+        self._residual[o.camera] = (n, mean + (x - mean) / min(n, RESIDUAL_WINDOW))
+
     # -- public -----------------------------------------------------------------
     def frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
                     t_left_s: float, t_right_s: float | None,
                     frame_index: int | None = None) -> list[Fix]:
-        """All fixes of one frame (see :meth:`_frame_fixes`)."""
+        """All fixes of one frame (see :meth:`_frame_fixes`). The frame's mono residuals
+        go into its cameras' learned sigma afterwards (the next frame uses them)."""
         self._corr = {}
+        self._residual_pending = []
         try:
             return self._frame_fixes(obs_left, obs_right, t_left_s, t_right_s, frame_index)
         finally:
             self._corr = None
+            for o, r in self._residual_pending:
+                self.learn_residual_sigma(o, r)
+            self._residual_pending = []
 
     def _frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
                      t_left_s: float, t_right_s: float | None,
@@ -321,8 +402,8 @@ class FixMaker:
         with the reason in ``extra["check_failed"]``: they are logged, never fused.
         """
         c = self.checks
-        obs_left = self.smooth_edge_noise(obs_left)
-        obs_right = self.smooth_edge_noise(obs_right)
+        obs_left = self.with_residual_sigma(self.smooth_edge_noise(obs_left))
+        obs_right = self.with_residual_sigma(self.smooth_edge_noise(obs_right))
         dropped: list[Fix] = []  # phantom / decoy copies, logged with their reason
         if self.rig.left is not None:
             obs_left = self._resolve_duplicates(self.rig.left, obs_left, frame_index, dropped)
@@ -345,6 +426,8 @@ class FixMaker:
                 continue
             for o in obs:
                 f = self.mono_fix(cam, o, frame_index)
+                if f is not None and f.reproj_px is not None:
+                    self._residual_pending.append((o, f.reproj_px))
                 if f is not None:
                     if unpaired_reason is not None:
                         f.extra["unpaired"] = unpaired_reason

@@ -53,6 +53,8 @@ class MarkerObservation:
     ``corner_sigma_floor_px``: a part of the corner noise (px, 1-sigma per coordinate)
     the detector knows of beyond the edge fit's estimate, added in quadrature by the
     adaptive corner noise (the learned detector's interpolation error, 0 for plain ArUco).
+    ``corner_sigma_sys_px``: the camera's systematic corner error as its mono fits'
+    residuals show it (vispos.fixes.FixMaker), which then stands for the ``w``-scaled part.
     """
 
     t_s: float
@@ -69,6 +71,10 @@ class MarkerObservation:
     edge_blur_px: float | None = None
     edge_window_px: float | None = None
     corner_sigma_floor_px: float = 0.0
+    # the camera's systematic corner error (px, 1-sigma per coordinate) learned from its mono
+    # fits' residuals (FixMaker.learn_residual_sigma), None until learned or where off; set
+    # by the FixMaker, never by a detector
+    corner_sigma_sys_px: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
