@@ -119,20 +119,16 @@ def main(argv: list[str] | None = None) -> int:
     from vispos.simulator import load_scenario
     from vispos.simulator.faults import (
         AVAILABILITY_EXEMPT,
-        available_scenes,
         render_scene,
         run_pipeline,
         score,
+        select_scenes,
     )
 
-    names = available_scenes()
-    if args.scenes:
-        # "glare" and "fault_glare" both name fault_glare
-        wanted = [n if n.startswith("fault_") else f"fault_{n}" for n in args.scenes.split(",")]
-        unknown = [n for n in wanted if n not in names]
-        if unknown:
-            ap.error(f"--scenes: unknown {', '.join(unknown)} (have: {', '.join(names)})")
-        names = wanted
+    try:
+        names = select_scenes(args.scenes)
+    except ValueError as exc:
+        ap.error(f"--scenes: {exc}")
     try:
         overrides = parse_overrides(args.set)
     except ConfigError as exc:

@@ -68,15 +68,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     args = ap.parse_args(argv)
 
-    from vispos.simulator.faults import available_scenes
+    from vispos.simulator.faults import select_scenes
 
-    names = available_scenes()
-    if args.scenes:
-        wanted = [n if n.startswith("fault_") else f"fault_{n}" for n in args.scenes.split(",")]
-        unknown = [n for n in wanted if n not in names]
-        if unknown:
-            ap.error(f"--scenes: unknown {', '.join(unknown)} (have: {', '.join(names)})")
-        names = wanted
+    try:
+        names = select_scenes(args.scenes)
+    except ValueError as exc:
+        ap.error(f"--scenes: {exc}")
     try:
         if "," in args.seeds:
             seeds = [int(s) for s in args.seeds.split(",") if s.strip()]

@@ -35,6 +35,7 @@ from vispos.simulator.faults import (
     render_scene,
     run_pipeline,
     score,
+    select_scenes,
     with_rig,
 )
 from vispos.simulator.frames import FrameMaker
@@ -123,6 +124,15 @@ def test_every_fault_scene_and_its_short_variant_load(name):
     assert short.faults == full.faults and short.trajectory == full.trajectory
     assert 15 <= len(frame_schedule(short)) <= 45, "short variants stay a few tens of frames"
     assert short.duration_s < full.duration_s
+
+
+def test_scene_selection_for_the_benches():
+    """bench/faults.py and bench/nees_seeds.py --scenes: short or full names, all by default,
+    an unknown name refused with the names there are."""
+    assert select_scenes(None) == select_scenes("") == [n for n in FAULT_SCENES if n in select_scenes(None)]
+    assert select_scenes("glare,fault_blur") == ["fault_glare", "fault_blur"]
+    with pytest.raises(ValueError, match=r"unknown fault_nope \(have: fault_phantom"):
+        select_scenes("glare,nope")
 
 
 @pytest.mark.parametrize("bad, needle", [

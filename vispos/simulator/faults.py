@@ -81,6 +81,20 @@ def available_scenes() -> list[str]:
     return [n for n in FAULT_SCENES if n in have]
 
 
+def select_scenes(spec: str | None) -> list[str]:
+    """The fault scenes a comma-separated list names ("glare" and "fault_glare" both name
+    fault_glare), all of :func:`available_scenes` for None or ""; ValueError naming the
+    unknown ones and those there are."""
+    names = available_scenes()
+    if not spec:
+        return names
+    wanted = [n if n.startswith("fault_") else f"fault_{n}" for n in spec.split(",") if n.strip()]
+    unknown = [n for n in wanted if n not in names]
+    if unknown:
+        raise ValueError(f"unknown {', '.join(unknown)} (have: {', '.join(names)})")
+    return wanted
+
+
 def with_rig(scenario: Scenario, config: str) -> Scenario:
     """The same scene on another rig (a built-in config name or a path). Scenes that give
     ``trajectory.heading_of: left_camera`` aim that rig's cameras the same way."""
