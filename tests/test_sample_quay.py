@@ -83,6 +83,8 @@ def test_learned_corner_sigma_matches_the_true_corner_error(run):
         learned = p.fixmaker.residual_sigma_px(cam_name)
         assert learned is not None
         assert 0.8 <= learned / err <= 1.25, (cam_name, learned, err)
+        said = [e for e in result.events if f"{cam_name} camera's corner sigma learned" in e]
+        assert len(said) == 1  # said once, when it starts to count
 
 
 def fix_nees(rig, truth, f) -> float:

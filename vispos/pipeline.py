@@ -103,6 +103,7 @@ class Pipeline:
         self.result = RunResult()
         self._last_status: str | None = None
         self._skewed = False  # in a run of skewed pairs (one event per run, not per frame)
+        self._sigma_learned: set[str] = set()  # cameras whose learned corner sigma was logged
         self._recent_t: deque[float] = deque(maxlen=64)  # capture times of recent frames
         self._admit_lock = threading.Lock()
         self._clock = FrameClock(cfg.checks.stamp_tolerance_periods if cfg.checks.enabled else 0.0)
@@ -194,6 +195,14 @@ class Pipeline:
         if unpaired is not None and not self._skewed:
             r.events.append(f"frame {frame.index}: {unpaired} (mono fixes only)")
         self._skewed = unpaired is not None
+        for cam in ("left", "right"):
+            if cam in self._sigma_learned:
+                continue
+            learned = self.fixmaker.residual_sigma_px(cam)
+            if learned is not None:
+                self._sigma_learned.add(cam)
+                r.events.append(f"frame {frame.index}: {cam} camera's corner sigma learned from its "
+                                f"mono residuals: {learned:.3f} px (aruco.residual_sigma_scale)")
         return fixes
 
     def _forget_wrong_copies(self, fixes: list[Fix]) -> None:
