@@ -499,7 +499,11 @@ def test_camera_corner_sigma_is_learned_from_sharp_mono_residuals(rig):
     mean = np.mean(np.square([0.04, 0.05, 0.04, 0.05]))
     fm.learn_residual_sigma(obs(), 1.0)  # a wrong copy's fit: capped at 9 x the mean square
     assert fm.residual_sigma_px("left") == pytest.approx(1.6 * np.sqrt(mean + (9 * mean - mean) / 5))
-    assert FixMaker(rig, FixSettings(residual_sigma_scale=0.0)).residual_sigma_px("left") is None
+    for off in (FixSettings(residual_sigma_scale=0.0, residual_min_fixes=1),
+                FixSettings(residual_sigma_scale=1.6, residual_min_fixes=1, corner_noise="fixed")):
+        fm_off = FixMaker(rig, off)
+        fm_off.learn_residual_sigma(obs(), 0.05)
+        assert fm_off.residual_sigma_px("left") is None
 
 
 def test_learned_corner_sigma_stands_for_sharp_corners_only(rig):

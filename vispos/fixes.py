@@ -333,10 +333,12 @@ class FixMaker:
 
     def residual_sigma_px(self, camera: str) -> float | None:
         """The camera's learned non-white corner sigma (px; :meth:`learn_residual_sigma`),
-        None until ``residual_min_fixes`` sharp mono fits are in or where it is off."""
+        None until ``residual_min_fixes`` sharp mono fits are in, where it is off, or with
+        ``corner_noise: fixed`` (the configured sigma then stands)."""
         k = self.s.residual_sigma_scale
         got = self._residual.get(camera)
-        if k <= 0.0 or got is None or got[0] < self.s.residual_min_fixes:
+        if (k <= 0.0 or self.s.corner_noise != "adaptive" or got is None
+                or got[0] < self.s.residual_min_fixes):
             return None
         return k * math.sqrt(got[1])
 
