@@ -137,7 +137,11 @@ class FixSettings:
         gentler gradient raises ``w``): past a ramp half-length ``edge_blur_px`` of
         ``edge_ramp_ref_px`` it is also scaled by ``(edge_ramp_ref_px / edge_blur_px) **
         edge_ramp_power`` (true corners of the blurred fault scenes, ramp 2-3.5 px:
-        error / sigma 0.50-0.59 without, 0.80-0.98 with).
+        error / sigma 0.50-0.59 without, 0.80-0.98 with). Where the FixMaker has learned
+        the camera's non-white error from its mono residuals (``corner_sigma_sys_px``,
+        :meth:`FixMaker.learn_residual_sigma`), that value replaces ``scale * w`` on the
+        sharp, well-contrasted corners it speaks for (:meth:`residual_speaks_for`), and
+        is a lower bound of it on the others.
         """
         if self.corner_noise == "adaptive" and o.edge_noise_px is not None:
             w = o.edge_noise_px
