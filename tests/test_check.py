@@ -246,6 +246,31 @@ def test_gather_applies_the_configs_consistency_checks(sample_quay):
     assert not any(failed(enabled=False))
 
 
+def test_corner_sigma_line_reports_the_learned_value(sample_quay):
+    """`vispos check` reports each camera's corner sigma learned from its mono residuals:
+    not learned on a few frames, learned on the whole sample (the independent renderer's
+    corners are 0.13-0.14 px off rms), a warning above --max-corner-sigma-px."""
+    from vispos.check import WARN, Limits, frame_checks, gather
+    from vispos.config import load_config
+    from vispos.sources import RecordingSource
+
+    cfg = load_config(sample_quay / "rig.json")
+    few = gather(cfg, RecordingSource(sample_quay), max_frames=3)
+    lines = [ln for ln in frame_checks(cfg, few, Limits(), None) if ln.item == "corners"]
+    assert [ln.status for ln in lines] == ["OK", "OK"]
+    assert all("not learned" in ln.message for ln in lines)
+    st = gather(cfg, RecordingSource(sample_quay))
+    for cam in ("left", "right"):
+        sigma, n = st.corner_sigma[cam]
+        assert n >= 20 and 0.08 <= sigma <= 0.2, (cam, sigma, n)
+    lines = [ln for ln in frame_checks(cfg, st, Limits(), None) if ln.item == "corners"]
+    assert [ln.status for ln in lines] == ["OK", "OK"] and "learned from" in lines[0].message
+    lines = [ln for ln in frame_checks(cfg, st, Limits(max_corner_sigma_px=0.05), None)
+             if ln.item == "corners"]
+    assert [ln.status for ln in lines] == [WARN, WARN]
+    assert "cameras.left.K, D" in lines[0].message
+
+
 def _with_attitude(sample: Path, dst: Path, roll_bias_deg: float, pitch_bias_deg: float) -> Path:
     """The sample recording with an attitude.csv made from its truth (an independent renderer's
     pose) plus a constant roll/pitch error: an autopilot board not levelled to the cameras."""

@@ -46,6 +46,7 @@ class Limits:
     max_bad_frame_frac: float = 0.05
     max_skewed_frac: float = 0.05
     min_marker_frame_frac: float = 0.5     # frames with at least one mapped marker
+    max_corner_sigma_px: float = 0.5       # a camera's learned corner sigma (mono residuals)
 
 
 @dataclass
@@ -63,6 +64,8 @@ class FrameStats:
     unmapped_ids: dict[int, int] = field(default_factory=dict)
     fixes: list[Fix] = field(default_factory=list)
     dropped_reproj: int = 0
+    # per camera: (corner sigma learned from its mono residuals or None, sharp mono fits seen)
+    corner_sigma: dict[str, tuple[float | None, int]] = field(default_factory=dict)
 
 
 def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = None,
@@ -109,7 +112,33 @@ def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = 
         st.fixes.extend(fm.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index))
     st.unmapped_ids = dict(det.stats.unmapped_ids)
     st.dropped_reproj = fm.stats.dropped_reproj
+    st.corner_sigma = {c.name: (fm.residual_sigma_px(c.name), fm.residual_fits(c.name))
+                       for c in rig.cameras}
     return st
+
+
+def _corner_sigma_lines(cfg: Config, st: FrameStats, limits: Limits) -> list[CheckLine]:
+    """One line per camera: the corner sigma the fix maker learned from its mono residuals
+    (``aruco.residual_sigma_scale``; vispos.fixes.FixMaker.learn_residual_sigma). A large one
+    means corners that do not fit a square under any pose: the focus, motion blur during
+    the check, or the intrinsics. Nothing where the sigma is not learned by configuration."""
+    a = cfg.aruco
+    if a.corner_noise != "adaptive" or a.residual_sigma_scale <= 0.0:
+        return []
+    out = []
+    for cam, (sigma, n) in st.corner_sigma.items():
+        if sigma is None:
+            out.append(CheckLine(OK, "corners", f"{cam} corner sigma not learned ({n} sharp mono fits of "
+                                                f"aruco.residual_min_fixes {a.residual_min_fixes}): "
+                                                "the edge-scatter sigma is used"))
+        elif sigma > limits.max_corner_sigma_px:
+            out.append(CheckLine(WARN, "corners", f"{cam} corner sigma {sigma:.3f} px > "
+                                                  f"{limits.max_corner_sigma_px:g} px (from {n} mono fits): "
+                                                  f"focus, motion blur or the intrinsics (cameras.{cam}.K, D)?"))
+        else:
+            out.append(CheckLine(OK, "corners", f"{cam} corner sigma {sigma:.3f} px learned from {n} "
+                                                "mono fits"))
+    return out
 
 
 def _ms(s: float) -> str:
@@ -241,6 +270,8 @@ def frame_checks(cfg: Config, st: FrameStats, limits: Limits, has_attitude: bool
         else:
             out.append(CheckLine(OK, "reprojection", f"median {med:.2f} px over {len(per_marker)} fixes "
                                                      f"({st.dropped_reproj} dropped)"))
+    # -- each camera's corner noise, as its mono fits' residuals show it
+    out.extend(_corner_sigma_lines(cfg, st, limits))
     # -- stereo vs mono
     if cfg.stereo is not None and st.frames_with_marker:
         stereo = {(f.frame_index, f.marker_id): f for f in st.fixes if f.method == "stereo"}

@@ -46,6 +46,8 @@ def add_parser(sub) -> None:
                    help="stereo vs mono marker position, median, in %% of range (default 3)")
     p.add_argument("--max-reproj-px", type=float, default=1.0, metavar="PX",
                    help="median RMS reprojection error of per-marker fixes (default 1.0 px)")
+    p.add_argument("--max-corner-sigma-px", type=float, default=0.5, metavar="PX",
+                   help="a camera's corner sigma learned from its mono residuals (default 0.5 px)")
     p.add_argument("--no-link", action="store_true", help="do not check the MAVLink/NMEA links")
     p.add_argument("--link-timeout-s", type=float, default=3.0, metavar="S",
                    help="how long to wait for the autopilot's HEARTBEAT (default 3 s)")
@@ -121,7 +123,7 @@ def run_checks(args) -> list[CheckLine]:
     lines = [CheckLine(OK, "config", f"{args.config} valid ({'stereo' if cfg.is_stereo else 'mono'} rig, "
                                      f"{len(cfg.markers)} markers, {cfg.aruco.dictionary})")]
     limits = Limits(expected_fps=args.fps, max_disagree_frac=args.max_disagree_pct / 100.0,
-                    max_reproj_px=args.max_reproj_px)
+                    max_reproj_px=args.max_reproj_px, max_corner_sigma_px=args.max_corner_sigma_px)
     has_attitude = None
     frames = None
     total = None

@@ -346,6 +346,10 @@ class FixMaker:
             return None
         return k * math.sqrt(got[1])
 
+    def residual_fits(self, camera: str) -> int:
+        """How many mono fits of the camera its learned sigma has taken in."""
+        return self._residual.get(camera, (0, 0.0))[0]
+
     def with_residual_sigma(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
         """The observations with their camera's learned sigma (``corner_sigma_sys_px``)."""
         if self.s.residual_sigma_scale <= 0.0:
