@@ -372,9 +372,10 @@ class FixMaker:
         while ``edge_noise_scale`` x w was 0.76-1.42 x the error over the same scenes (w
         varies with the view, the error hardly: w^-0.05). Only fits whose corners the
         residual speaks for are taken (:meth:`FixSettings.residual_speaks_for`; not a
-        duplicated id), residual <= ``max_reproj_px`` and, once learned, <= 3 x the
-        running rms (a fit on a wrong marker copy). The mean weights the last
-        ``RESIDUAL_WINDOW`` fits."""
+        duplicated id) with a residual <= ``max_reproj_px``; once learned, a residual is
+        capped at 3 x the running rms (one bad fit moves it little). The mean weights the
+        last ``RESIDUAL_WINDOW`` fits (a change of light or focus shows within ~200 fits:
+        20-40 s with three markers at 5 frames/s)."""
         if self.s.residual_sigma_scale <= 0.0 or o.duplicate or not self.s.residual_speaks_for(o):
             return
         if not math.isfinite(reproj_px) or reproj_px > self.s.max_reproj_px:
