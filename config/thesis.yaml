@@ -119,6 +119,9 @@ aruco:
 # that fails one is logged and kept out of the filter with a gate record "check <name>: ...".
 #   finite:    every value finite, covariances positive definite
 #   reproj:    RMS reprojection error <= aruco.max_reproj_px
+#   epipolar:  a stereo fix's right corners lie on their left corners' epipolar lines (chi2 on 4
+#              dof within 2 x its `probability` quantile): else the images are not of one instant
+#              (heave and pitch moved the marker across the lines) or the stereo calibration is off
 #   size:      the stereo-triangulated square's side matches the marker's mapped size_m (a decoy
 #              printed at another size, a reflection); fails every fix of that marker in the frame
 #   agree:     mono left, mono right and stereo of one marker agree within their covariances, and

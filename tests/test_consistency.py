@@ -15,6 +15,7 @@ from vispos.config import FilterConfig, builtin_config_path, config_from_dict
 from vispos.consistency import (
     CheckSettings,
     check_agreement,
+    check_epipolar,
     check_map,
     check_multi_agreement,
     square_side,
@@ -74,6 +75,31 @@ def test_decoy_of_the_wrong_size_fails_every_fix_of_its_marker(thesis_dict):
     # the measured side is the printed one
     (st,) = _by(fixes, "stereo", 1)
     assert st.extra["side_m"] == pytest.approx(0.8 * m1.size_m, rel=0.02)
+
+
+def test_right_image_off_the_epipolar_lines_fails_the_stereo_fixes_and_marks_the_pair(thesis_dict):
+    """A right image from another instant stamped as the left's: the hull's heave moved every
+    marker 1.5 px down in it (across the epipolar lines), too little for the size and agree
+    checks. The stereo fixes fail ``epipolar`` and the pair is unsynchronised (its monos go on
+    flagged); the same images of one instant pass, their chi2 (4 dof) of the size noise
+    gives (0.1 px corners)."""
+    rig = _rig(thesis_dict)
+    p, rpy = np.array([-4.0, 0.1, 0.0]), np.zeros(3)
+    obs = _observe(rig, p, rpy, np.random.default_rng(3), sigma=0.05)
+    fm = FixMaker(rig, FixSettings())
+    fixes = fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0)
+    stereo = [f for f in fixes if f.method == "stereo"]
+    assert len(stereo) == 2 and all("check_failed" not in f.extra for f in stereo)
+    assert all(f.extra["epipolar_chi2"] < chi2_threshold(4, 0.9999) for f in stereo)
+    moved = [MarkerObservation(o.t_s, o.camera, o.marker_id, o.corners_px + [0.0, 1.5],
+                               edge_noise_px=o.edge_noise_px) for o in obs["right"]]
+    fixes = FixMaker(rig, FixSettings()).frame_fixes(obs["left"], moved, 0.0, 0.0)
+    stereo = [f for f in fixes if f.method == "stereo"]
+    assert len(stereo) == 2
+    assert all(f.extra["check_failed"].startswith(("epipolar", "pair")) for f in stereo)
+    assert any(check_epipolar(f, CheckSettings()) for f in stereo)
+    monos = [f for f in fixes if f.method.startswith("mono")]
+    assert monos and all(f.extra.get("unsynchronised") for f in monos)
 
 
 def test_square_side_sigma_matches_monte_carlo():

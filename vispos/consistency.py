@@ -189,6 +189,31 @@ def check_reproj(f: Fix, max_reproj_px: float) -> str | None:
     return None
 
 
+# the epipolar check fails a stereo fix beyond this multiple of the chi-square quantile: the
+# corner sigmas are the fixes' (correlated corners, a heavy tail); synchronised pairs of the
+# fault scenes reached 0.4 (seed rig) and 0.7 (second rig) of the doubled 0.9999 quantile
+EPIPOLAR_MARGIN = 2.0
+
+
+def check_epipolar(f: Fix, s: CheckSettings) -> str | None:
+    """A stereo fix whose right corners lie off their left corners' epipolar lines
+    (``extra["epipolar_chi2"]``, 4 dof, vispos.fixes.FixMaker._epipolar_chi2) beyond
+    ``EPIPOLAR_MARGIN`` x the chi-square quantile of ``probability``: the two images are
+    not of one instant (a right image from another trigger, stamped as the left's: the
+    hull's heave and pitch moved the marker across the epipolar lines), or the stereo
+    calibration is off. Motion along the epipolar lines does not show here (the ``agree``
+    and ``pair`` checks see what it does to range)."""
+    c2 = f.extra.get("epipolar_chi2") if f.method == "stereo" else None
+    if c2 is None or not math.isfinite(c2):
+        return None
+    limit = EPIPOLAR_MARGIN * chi2_threshold(4, s.probability)
+    if c2 > limit:
+        return (f"epipolar: the right corners lie off the left corners' epipolar lines "
+                f"(chi2 {c2:.1f} > {limit:.1f} on 4 dof): the images are not of one instant, "
+                "or the stereo calibration is off")
+    return None
+
+
 def range_sigma_m(f: Fix) -> float:
     """1-sigma (m) of a per-marker fix along its line of sight: ``sqrt(u^T C u)`` with ``u``
     the unit vector from the body origin to the measured marker centre (body frame) and

@@ -46,6 +46,7 @@ import numpy as np
 from vispos.consistency import (
     CheckSettings,
     check_agreement,
+    check_epipolar,
     check_finite,
     check_map,
     check_multi_agreement,
@@ -641,7 +642,7 @@ class FixMaker:
                         failed.setdefault(j, why)
         for i, f in enumerate(fixes):
             if i not in failed:
-                why = check_reproj(f, c.max_reproj_px)
+                why = check_reproj(f, c.max_reproj_px) or check_epipolar(f, c)
                 if why is not None:
                     failed[i] = why
         # agreement of the fixes of one marker at one capture time
@@ -663,8 +664,8 @@ class FixMaker:
 
     def _unsynchronised(self, fixes: list[Fix], failed: dict[int, str]) -> str | None:
         """The reason a stereo pair's images are not of one instant, or None: at least two
-        markers triangulated, and every one of them failed ``size`` or ``agree`` (the two
-        cameras' views of it disagree). A right image from another instant stamped as the
+        markers triangulated, and every one of them failed ``size``, ``agree`` or
+        ``epipolar`` (the two cameras' views of it disagree). A right image from another instant stamped as the
         left's (a driver that stamps the pair once, a dropped trigger) shifts every marker
         in it; a phantom or decoy upsets one marker, not all. Such a pair's stereo fixes
         fail with this reason; its mono fixes (and each camera's multi) go on flagged
@@ -673,7 +674,7 @@ class FixMaker:
         if len(stereo_ids) < 2:
             return None
         upset = {fixes[i].marker_id for i, why in failed.items()
-                 if fixes[i].marker_id in stereo_ids and why.startswith(("size", "agree"))}
+                 if fixes[i].marker_id in stereo_ids and why.startswith(("size", "agree", "epipolar"))}
         if upset != stereo_ids:
             return None
         return (f"pair: the cameras disagree on all {len(stereo_ids)} markers seen by both "
@@ -938,6 +939,7 @@ class FixMaker:
         else:
             cov_w = _rigid_rotation_cov(model.reshape(-1, 4, 3), cov4)
         side_m, side_sigma_m = square_sides(X4, cov4)
+        epi_chi2 = self._epipolar_chi2(pl.reshape(-1, 4, 2), pr.reshape(-1, 4, 2), sig)
         rng_m = np.linalg.norm(centre, axis=1)
         # the body yaw from the square's orientation: R_ned<-body is perturbed by
         # exp(-[R_bc w]x) on the right, so d yaw = -(E R_bc w)[yaw] (E: euler_rate_matrix)
@@ -951,7 +953,8 @@ class FixMaker:
             extra = {"corners_left_px": ol.corners_px.round(3).tolist(),
                      "corners_right_px": orr.corners_px.round(3).tolist(),
                      "corner_sigma_px": [float(sig[j, 0]), float(sig[j, 1])],
-                     "side_m": float(side_m[j]), "side_sigma_m": float(side_sigma_m[j])}
+                     "side_m": float(side_m[j]), "side_sigma_m": float(side_sigma_m[j]),
+                     "epipolar_chi2": float(epi_chi2[j])}
             f = Fix(t_s=ol.t_s, marker_id=ol.marker_id, method="stereo", p_marker_body_m=p_body[j].copy(),
                     cov_body_m2=cov_body[j].copy(), p_ned_m=None, cov_ned_m2=None,
                     yaw_rad=float(yaw[j]), yaw_var_rad2=float(yaw_var[j]), range_m=float(rng_m[j]),
@@ -960,6 +963,23 @@ class FixMaker:
             self._stereo_R[_key(f)] = R_nb[j]
             out[k] = f
         return out
+
+    def _epipolar_chi2(self, pl: np.ndarray, pr: np.ndarray, sig: np.ndarray) -> np.ndarray:
+        """K pairs' sum over their 4 corners of (distance of the right corner from the left
+        corner's epipolar line, px, over sqrt(sigma_left^2 + sigma_right^2))^2: chi-square
+        on 4 dof when both images are of one instant and the calibration holds (the
+        consistency check ``epipolar``). ``pl``, ``pr``: K x 4 x 2 distorted pixels;
+        ``sig``: K x 2 corner sigmas (px). The distance is measured in the right camera's
+        undistorted normalised image, times its vertical focal length."""
+        L, R = self.rig.left, self.rig.right
+        xl = undistort_normalized(pl.reshape(-1, 2), L.K, L.D)
+        xr = undistort_normalized(pr.reshape(-1, 2), R.K, R.D)
+        T = self.rig.T_right_from_left_m
+        E = np.array([[0.0, -T[2], T[1]], [T[2], 0.0, -T[0]], [-T[1], T[0], 0.0]]) @ self.rig.R_right_from_left
+        lines = np.column_stack([xl, np.ones(len(xl))]) @ E.T
+        d = (np.sum(np.column_stack([xr, np.ones(len(xr))]) * lines, axis=1)
+             / np.linalg.norm(lines[:, :2], axis=1) * R.K[1, 1])
+        return (d.reshape(-1, 4) ** 2).sum(axis=1) / (sig[:, 0] ** 2 + sig[:, 1] ** 2)
 
     def _triangulate(self, pl: np.ndarray, pr: np.ndarray) -> np.ndarray:
         """Left-camera points (Nx3, m) of N distorted pixel pairs (left, right)."""
