@@ -109,7 +109,9 @@ aruco:
   # the error over the same scenes (w changes with the view, the error hardly). Learned from
   # sharp (ramp <= edge_ramp_ref_px), well-contrasted (>= edge_contrast_ref) plain edge-fit
   # corners, and used for those once residual_min_fixes mono fits of the camera are in; a
-  # blurred or low-contrast corner keeps the larger of it and the w-scaled value.
+  # blurred or low-contrast corner keeps the larger of it and the w-scaled value. The learned
+  # value is the whole corner error: what stands for the w-scaled part is its remainder after
+  # the white term (edge_white_scale x w, as on the fits it was learned from).
   residual_sigma_scale: 1.6        # default 1.6 (0 .. 10; 0 = always from w)
   residual_min_fixes: 20           # default 20 (mono fits of one camera before it is used)
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)

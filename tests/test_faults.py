@@ -749,13 +749,61 @@ def test_score_medians_by_range_match_an_independent_count():
             assert math.isnan(medians[k])
 
 
+_RUNS2: dict = {}
+
+
+def _run2(name: str):
+    """The short scene on the second rig, rendered and processed once (aided and unaided);
+    its images are dropped at once. -> (run, {aided: outcome})"""
+    if name not in _RUNS2:
+        run = render_scene(with_rig(load_scenario(f"{name}_short"), "rig2"))
+        outs = {aided: run_pipeline(run, aided=aided) for aided in (True, False)}
+        run.frames = [StereoFrame(f.index, f.t_left_s, None, f.t_right_s, None) for f in run.frames]
+        _RUNS2[name] = (run, outs)
+    return _RUNS2[name]
+
+
+# The second rig's short scenes (2026-12-22): aided filtered NEES 1.08-3.30, raw 0.74-2.82;
+# unaided filtered 0.84-2.51. Conservative raw fixes on two scenes: blur 0.74 (the blurred
+# corners' w-scaled sigma is 1.25 x their true error, and their left / right errors are
+# common, so the stereo depth is 2-3 x too conservative: line-of-sight z^2 0.13) and unknown
+# heading 0.78 (before the camera's sigma is learned, its first 20 mono fits, 40 % of a short
+# scene, keep 5 w: 1.55 x the true error; after, 1.1 x). Over five renders each: raw blur
+# 0.77, unknown heading 1.28 (bench/nees_seeds.py --rig rig2).
+RIG2_RAW_NEES_FLOOR = {"fault_blur": 0.6, "fault_unknown_heading": 0.6}
+
+
+@pytest.mark.parametrize("name", FAULT_SCENES)
+def test_every_scene_meets_the_targets_on_the_second_rig(name):
+    """The issue's acceptance on the second rig (1024 x 768, 0.3 m baseline, cameras yawed
+    20 deg in the body, three markers of two sizes in DICT_5X5_100): no bad fix passes, every
+    fix has its record, no output more than 50 cm off outside its own 99.9 % ellipse,
+    availability >= 0.90 (not the stall), the teleport back within 1 s, and the mean NEES
+    never overconfident (<= 4) and, aided, within the issue's [1, 4] (raw: floors above)."""
+    run, outs = _run2(name)
+    for aided, out in outs.items():
+        s = score(run, out)
+        what = f"{name} on rig2, {'aided' if aided else 'unaided'}"
+        assert s.fixes > 0 and s.unrecorded == 0, what
+        assert all(g is not None and g.reason for g in match_gates(out.fixes, out.gates)), what
+        assert s.bad_passed == 0, (what, s.bad_passed)
+        assert s.off_50cm_outside_ellipse == 0, (what, s.off_50cm, s.max_err_m)
+        if name not in AVAILABILITY_EXEMPT:
+            assert s.availability >= 0.90, (what, s.availability)
+        if run.teleport_times_s:
+            assert s.recovery_s is not None and s.recovery_s <= 1.0, (what, s.recovery_s)
+        low = NEES_LOW if aided else UNAIDED_NEES_LOW
+        assert low <= s.nees_filtered <= 4.0, (what, "filtered", s.nees_filtered)
+        assert RIG2_RAW_NEES_FLOOR.get(name, low) <= s.nees_raw <= 4.0, (what, "raw", s.nees_raw)
+
+
 def test_second_rig_blurred_scene_unaided_is_not_overconfident():
     """The second rig's short blur scene, without attitude: strong yaw waves (3 deg at
     1.7 s) outrun the configured yaw-acceleration noise, and the covariance matching must
     see it in the fused fixes' NIS. Counting the stereo fixes' marker yaw in that NIS (a
     conservative, heavy-tailed measurement) diluted it: NEES 4.63; with only the centre's
     NIS 3.37 (2026-12-14)."""
-    run = render_scene(with_rig(load_scenario("fault_blur_short"), "rig2"))
-    s = score(run, run_pipeline(run, aided=False))
+    run, outs = _run2("fault_blur")
+    s = score(run, outs[False])
     assert s.nees_filtered <= 4.0, s.nees_filtered
     assert s.off_50cm_outside_ellipse == 0

@@ -499,6 +499,12 @@ def test_camera_corner_sigma_is_learned_from_sharp_mono_residuals(rig):
     mean = np.mean(np.square([0.04, 0.05, 0.04, 0.05]))
     fm.learn_residual_sigma(obs(), 1.0)  # a wrong copy's fit: capped at 9 x the mean square
     assert fm.residual_sigma_px("left") == pytest.approx(1.6 * np.sqrt(mean + (9 * mean - mean) / 5))
+    # what the observations carry is the part the white term (edge_white_scale x w, here
+    # 1 x 0.02 on every teaching fit) does not already count: hypot(it, 0.02) == learned
+    nonwhite = fm.residual_nonwhite_px("left")
+    assert nonwhite == pytest.approx(np.sqrt(fm.residual_sigma_px("left") ** 2 - 0.02 ** 2))
+    assert fm.with_residual_sigma([obs()])[0].corner_sigma_sys_px == pytest.approx(nonwhite)
+    assert fs.sigma_px(fm.with_residual_sigma([obs()])[0]) == pytest.approx(fm.residual_sigma_px("left"))
     for off in (FixSettings(residual_sigma_scale=0.0, residual_min_fixes=1),
                 FixSettings(residual_sigma_scale=1.6, residual_min_fixes=1, corner_noise="fixed")):
         fm_off = FixMaker(rig, off)

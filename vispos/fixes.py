@@ -253,8 +253,9 @@ class FixMaker:
         self._stereo_R: dict[int, np.ndarray] = {}
         self._params = {c.name: projection_params(c.K, c.D) for c in rig.cameras}
         self._noise: dict[tuple[str, int], tuple[float, float]] = {}  # -> (t_s, mean w^2)
-        # camera -> (sharp mono fits seen, running mean of their squared residual, px^2)
-        self._residual: dict[str, tuple[int, float]] = {}
+        # camera -> (sharp mono fits seen, running mean of their squared residual, px^2,
+        # running mean of their squared white part (edge_white_scale x w)^2, px^2)
+        self._residual: dict[str, tuple[int, float, float]] = {}
         self._residual_pending: list[tuple[MarkerObservation, float]] = []
         # id(observation) -> its corner correlation, during frame_fixes only (None outside:
         # an id can be reused once its observation is freed)
@@ -347,9 +348,19 @@ class FixMaker:
             return None
         return k * math.sqrt(got[1])
 
+    def residual_nonwhite_px(self, camera: str) -> float | None:
+        """The part of the learned sigma (:meth:`residual_sigma_px`, the whole corner error)
+        that the edge fit's white term ``edge_white_scale`` x w does not already count: the
+        root of the learned variance less the mean white variance of the fits it was
+        learned from (px; None where the learned sigma is)."""
+        total = self.residual_sigma_px(camera)
+        if total is None:
+            return None
+        return math.sqrt(max(total * total - self._residual[camera][2], 0.0))
+
     def residual_fits(self, camera: str) -> int:
         """How many mono fits of the camera its learned sigma has taken in."""
-        return self._residual.get(camera, (0, 0.0))[0]
+        return self._residual.get(camera, (0, 0.0, 0.0))[0]
 
     def with_residual_sigma(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
         """The observations with their camera's learned sigma (``corner_sigma_sys_px``)."""
@@ -357,7 +368,7 @@ class FixMaker:
             return obs
         out = []
         for o in obs:
-            s = self.residual_sigma_px(o.camera) if o.edge_noise_px is not None else None
+            s = self.residual_nonwhite_px(o.camera) if o.edge_noise_px is not None else None
             out.append(o if s is None or o.corner_sigma_sys_px is not None
                        else replace(o, corner_sigma_sys_px=s))
         return out
@@ -376,17 +387,21 @@ class FixMaker:
         duplicated id) with a residual <= ``max_reproj_px``; once learned, a residual is
         capped at 3 x the running rms (one bad fit moves it little). The mean weights the
         last ``RESIDUAL_WINDOW`` fits (a change of light or focus shows within ~200 fits:
-        20-40 s with three markers at 5 frames/s)."""
+        20-40 s with three markers at 5 frames/s). Beside it, the mean of the same fits'
+        squared white term (``edge_white_scale`` x w)^2, which the learned value already
+        holds (:meth:`residual_nonwhite_px`)."""
         if self.s.residual_sigma_scale <= 0.0 or o.duplicate or not self.s.residual_speaks_for(o):
             return
         if not math.isfinite(reproj_px) or reproj_px > self.s.max_reproj_px:
             return
-        n, mean = self._residual.get(o.camera, (0, 0.0))
+        n, mean, white = self._residual.get(o.camera, (0, 0.0, 0.0))
         x = reproj_px * reproj_px
         if n >= self.s.residual_min_fixes:
             x = min(x, 9.0 * mean)
+        w2 = (self.s.edge_white_scale * o.edge_noise_px) ** 2
         n += 1
-        self._residual[o.camera] = (n, mean + (x - mean) / min(n, RESIDUAL_WINDOW))
+        g = 1.0 / min(n, RESIDUAL_WINDOW)
+        self._residual[o.camera] = (n, mean + (x - mean) * g, white + (w2 - white) * g)
 
     # -- public -----------------------------------------------------------------
     def frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],

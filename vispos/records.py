@@ -54,7 +54,8 @@ class MarkerObservation:
     the detector knows of beyond the edge fit's estimate, added in quadrature by the
     adaptive corner noise (the learned detector's interpolation error, 0 for plain ArUco).
     ``corner_sigma_sys_px``: the camera's systematic corner error as its mono fits'
-    residuals show it (vispos.fixes.FixMaker), which then stands for the ``w``-scaled part.
+    residuals show it, less their white part (vispos.fixes.FixMaker.residual_nonwhite_px,
+    px), which then stands for the ``w``-scaled part.
     """
 
     t_s: float
