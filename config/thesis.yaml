@@ -259,7 +259,9 @@ filter:
   # Which fixes the filter fuses when several come from the same corners:
   #   per_marker (default): each marker's stereo fix (mono where there is no stereo), all of one
   #               capture time in one iterated update; the multi fix only initialises.
-  #   multi:      the frame's multi-marker pose (needs two or more markers in view).
+  #   multi:      the frame's multi-marker pose (needs two or more markers in view). Less honest
+  #               at range, where two markers' pitch is loose: the docking's filtered NEES 3.3
+  #               (per_marker: 1.3), 4.9 at 7-12 m.
   fuse: per_marker
   fuse_marker_yaw: true            # default true; a stereo fix also measures the body yaw from its marker's
                                    # orientation (the square fitted to the triangulated corners, with the

@@ -594,13 +594,21 @@ def test_unaided_single_marker_stretch_keeps_its_heading():
 
 
 def test_unaided_blurred_start_is_not_overconfident():
-    """The first blurred frame's multi solve lands a metre low, pitched 10 degrees, with too
-    small a covariance; started from, it made the unaided NEES 16. The start is refused
-    (its pose does not predict the frame's stereo fixes) and the hull prior is fused."""
-    s = score(_run("fault_blur"), _outcome("fault_blur", aided=False))
+    """The first blurred frame's multi solve lands a metre low, pitched 10 degrees. With the
+    Gauss-Newton covariance at the estimate (pitch sigma 1 deg, down 10 cm) it was started
+    from and made the unaided NEES 16; then the start was refused (its pose did not predict
+    the frame's stereo fixes). The covariance over the pose's neighbourhood with the arc
+    term (pitch 2.8 deg, down 30 cm) predicts them: it starts the track, the hull prior is
+    fused into the start, and the first estimate is within its own sigma (2026-12-22:
+    1.3 / 1.5 cm off north / east, NEES 1.99 over the scene)."""
+    run, out = _run("fault_blur"), _outcome("fault_blur", aided=False)
+    s = score(run, out)
     assert s.nees_filtered <= 4.0, s.nees_filtered
-    assert any("not used to start" in e for e in _outcome("fault_blur", aided=False).events)
     assert s.off_50cm_outside_ellipse == 0
+    first = out.estimates[0]
+    p, _ = Truth(run.truth_rows).at(first.t_s)
+    d = first.p_ned_m[:2] - p[:2]
+    assert d @ np.linalg.solve(first.cov_ned_m2[:2, :2], d) < CHI2_2DOF_999, d
 
 
 @pytest.mark.parametrize("name", ["fault_reflections", "fault_unknown_heading"])

@@ -61,13 +61,15 @@ def test_fix_errors_and_nees(rig, north):
                 errs[f.method].append(np.linalg.norm(e))
     for k, dof in (("stereo", 3), ("mono_left", 3), ("mono_right", 3), ("multi", 3)):
         assert len(nees[k]) == 150 * (1 if k == "multi" else 2)
-        if k == "multi" and north < -8:
-            # Two markers 0.8 m apart at 10 m: yaw hangs on the depth difference of the two
-            # markers and the error is no longer Gaussian (NEES ~12 here); the filter's
-            # averaging and gating absorb it. Only check it is not absurd.
-            assert np.median(nees[k]) < 2 * dof
-            continue
         mean = float(np.mean(nees[k]))
+        if k == "multi" and north < -8:
+            # Two markers 0.8 m apart at 10 m: the pitch hangs on the foreshortening of two
+            # small squares, the position swings about the markers with it and the error is
+            # no longer Gaussian. The covariance over the pose's rotational neighbourhood
+            # with the second-order arc (fixes._multi_covariance) keeps it near honest:
+            # 4.25 here, ~10 with the Gauss-Newton covariance at the estimate alone.
+            assert 0.75 * dof < mean < 1.6 * dof, (k, mean)
+            continue
         assert 0.75 * dof < mean < 1.3 * dof, (k, mean)
     # stereo beats mono on the marker's position relative to the vessel
     assert np.median(errs["stereo"]) < np.median(errs["mono_left"])
@@ -143,11 +145,17 @@ def test_multi_pose_is_the_minimum_of_the_cv2_reprojection_cost(rig, north):
     """The multi solve against an independent reference: the whitened reprojection cost
     built on cv2.projectPoints and Euler angles, differentiated numerically. At the returned
     pose the step to its minimum is below 1e-5 of the pose's own sigma (Mahalanobis), the
-    6x6 covariance matches the numeric one, and moving the pose by a fraction of a sigma
-    along any principal direction only raises the cost."""
+    6x6 covariance matches the one built from the numeric Jacobians as documented (the mean
+    of the Gauss-Newton covariances at the six rotations +-sqrt(3) sigma along the
+    rotation's principal axes, the corners' centroid held in the body frame, plus the
+    second-order arc), and moving the pose by a fraction of a sigma along any principal
+    direction only raises the cost."""
     import cv2
+    from scipy.spatial.transform import Rotation
 
     from vispos.consistency import CheckSettings
+    from vispos.fixes import _arc_position_cov
+    from vispos.geometry import rpy_from_ned_from_body
 
     # checks off: the solve then uses every observation, as the reference cost does
     fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0, corner_noise="fixed"),
@@ -177,7 +185,30 @@ def test_multi_pose_is_the_minimum_of_the_cv2_reprojection_cost(rig, north):
         J = np.column_stack([(residual(x + h[k] * np.eye(6)[k]) - residual(x - h[k] * np.eye(6)[k]))
                              / (2 * h[k]) for k in range(6)])
         cov = np.linalg.inv(J.T @ J)
-        np.testing.assert_allclose(f.cov_pose, cov, rtol=1e-4, atol=1e-4 * np.abs(cov).max())
+
+        def jac(v, residual=residual, h=h):
+            return np.column_stack([(residual(v + h[k] * np.eye(6)[k]) - residual(v - h[k] * np.eye(6)[k]))
+                                    / (2 * h[k]) for k in range(6)])
+
+        R = ned_from_body_rpy(*x[3:])
+        centroid = np.concatenate([Xn for _, Xn, _ in pts]).mean(axis=0)
+        q = (centroid - x[:3]) @ R
+        # d rpy / d (body rotation vector), numerically
+        E = np.column_stack([wrap_angle(rpy_from_ned_from_body(
+            R @ Rotation.from_rotvec(1e-7 * np.eye(3)[k]).as_matrix()) - x[3:]) / 1e-7 for k in range(3)])
+        Ei = np.linalg.inv(E)
+        lam, V = np.linalg.eigh(Ei @ cov[3:, 3:] @ Ei.T)
+        covs = []
+        for k in range(3):
+            for sgn in (1, -1):
+                Rk = R @ Rotation.from_rotvec(sgn * np.sqrt(3 * lam[k]) * V[:, k]).as_matrix()
+                Jk = jac(np.concatenate([centroid - Rk @ q, rpy_from_ned_from_body(Rk)]))
+                covs.append(np.linalg.inv(Jk.T @ Jk))
+        ref = np.mean(covs, axis=0)
+        ref[:3, :3] += _arc_position_cov(R, q, Ei @ ref[3:, 3:] @ Ei.T)
+        np.testing.assert_allclose(f.cov_pose, ref, rtol=2e-3, atol=2e-4 * np.abs(ref).max())
+        if north < -8:  # at range the neighbourhood and the arc matter
+            assert not np.allclose(f.cov_pose[:2, :2], cov[:2, :2], rtol=0.05)
         sd = np.sqrt(np.diag(cov))
         cost = lambda v: float(residual(v) @ residual(v))  # noqa: E731
         c0 = cost(x)
@@ -191,6 +222,26 @@ def test_multi_pose_is_the_minimum_of_the_cv2_reprojection_cost(rig, north):
             assert cost(x + step) > c0 and cost(x - step) > c0
         assert f.reproj_px == pytest.approx(np.sqrt(np.mean(np.sum(
             (residual(x) * SIGMA).reshape(-1, 2) ** 2, axis=1))), rel=1e-9)
+
+
+def test_arc_position_covariance_matches_a_monte_carlo_of_the_rotation():
+    """fixes._arc_position_cov against a seeded Monte Carlo of the exact map: the body at
+    centroid - R exp([w]x) q, less its first-order part, for Gaussian rotation errors w."""
+    from scipy.spatial.transform import Rotation
+
+    from vispos.fixes import _arc_position_cov
+
+    rng = np.random.default_rng(11)
+    R = ned_from_body_rpy(0.03, -0.02, 0.7)
+    q = np.array([10.0, 0.6, -0.4])  # markers 10 m ahead of the body
+    C = np.diag([0.01, 0.03, 0.012]) ** 2
+    C[1, 2] = C[2, 1] = 0.5 * 0.03 * 0.012
+    w = rng.multivariate_normal(np.zeros(3), C, size=200_000)
+    second = -(np.einsum("ij,nj->ni", R, Rotation.from_rotvec(w).apply(q) - q - np.cross(w, q)))
+    mc = second.T @ second / len(w)  # covariance + mean squared, as documented
+    ref = _arc_position_cov(R, q, C)
+    np.testing.assert_allclose(ref, mc, rtol=0.03, atol=0.03 * np.abs(mc).max())
+    assert np.sqrt(ref[0, 0] + ref[1, 1]) > 0.002  # 2 mm and more at 10 m and 1.7 deg of pitch
 
 
 def test_stereo_covariance_matches_central_difference_triangulation(rig):

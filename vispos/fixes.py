@@ -1062,15 +1062,15 @@ class FixMaker:
         reproj = float(np.sqrt(np.mean((r * sigmas).reshape(-1, 2) ** 2 @ np.ones(2))))
         if reproj > self.s.max_reproj_px:
             self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
-        cov = _gn_covariance(J, 1.0)
-        if cov is not None and self.s.corner_end_correlation != 0.0:
+        S = None
+        if self.s.corner_end_correlation != 0.0:
             # whitened residuals: each observation's 8 have the unit corner structure
             sel = [o for name in ("left", "right") for o in obs if o.camera == name]
             S = np.zeros((len(r), len(r)))
             blocks = self._correlation(sel)
             for k in range(len(sel)):
                 S[8 * k:8 * k + 8, 8 * k:8 * k + 8] = blocks[k]
-            cov = _sandwich(cov, J, S, 1.0)
+        cov = _multi_covariance(problem, x, J, S)
         if cov is None:
             self.stats.dropped_degenerate += 1
             return None
@@ -1245,6 +1245,85 @@ def _sandwich(cov: np.ndarray, J: np.ndarray, S: np.ndarray, w: float) -> np.nda
     A = cov @ J.T * w
     C = A @ S @ A.T
     return 0.5 * (C + C.T)
+
+
+def _pose_cov(J: np.ndarray, S: np.ndarray | None) -> np.ndarray | None:
+    """Gauss-Newton covariance of a pose solved on whitened residuals with Jacobian ``J``
+    and correlation ``S`` (None: independent residuals)."""
+    cov = _gn_covariance(J, 1.0)
+    if cov is not None and S is not None:
+        cov = _sandwich(cov, J, S, 1.0)
+    return cov
+
+
+def _arc_position_cov(R_nb: np.ndarray, q_body_m: np.ndarray, C_rot: np.ndarray) -> np.ndarray:
+    """3x3 NED covariance (m^2) of a pose's position from its rotation error to second order.
+
+    The body sits at ``centroid - R q`` (``q_body_m``: the corners' centroid in the body
+    frame, ``R_nb``: R_ned_from_body); a body rotation error w (rad, covariance ``C_rot``,
+    R -> R exp([w]x)) moves it by ``-R (w x q)`` to first order, which the linear covariance
+    holds, and by ``-1/2 R (w x (w x q))`` to second: a quadratic form w^T A_i w per axis,
+    of mean tr(A_i C) and covariance 2 tr(A_i C A_j C) for Gaussian w, uncorrelated with the
+    first-order term. Returned as that covariance plus the mean squared (the estimate, the
+    cost's minimum, is not moved), as the filter reports its heading arc."""
+    q = np.asarray(q_body_m, float)
+    # w x (w x q) = (w . q) w - (w . w) q: component i is w^T (sym(q e_i^T) - q_i I) w
+    A = [-0.5 * (0.5 * (np.outer(q, e) + np.outer(e, q)) - q[i] * _EYE3) for i, e in enumerate(_EYE3)]
+    AC = [a @ C_rot for a in A]
+    m = np.array([np.trace(ac) for ac in AC])
+    C = np.array([[2.0 * np.trace(AC[i] @ AC[j]) for j in range(3)] for i in range(3)])
+    C += np.outer(m, m)
+    return R_nb @ C @ R_nb.T
+
+
+# sigma-point turns of the multi pose smaller than this (rad) leave its Jacobian as it is
+MULTI_NEIGHBOURHOOD_MIN_RAD = math.radians(0.25)
+
+
+def _multi_covariance(problem: _PoseProblem, x: np.ndarray, J: np.ndarray,
+                      S: np.ndarray | None) -> np.ndarray | None:
+    """6x6 covariance of the multi pose ``x`` = (p_ned_m, rpy_rad) (m, rad): the Gauss-Newton
+    covariance (``J``: d whitened residual / d x at x; ``S``: the residuals' correlation or
+    None) taken over the pose's rotational neighbourhood, plus the position's second-order
+    rotation term (:func:`_arc_position_cov`).
+
+    At range two markers on a wall fix the pitch of the body to a degree or two (the
+    planar flip's valley); the body position swings about the markers with it, and the
+    Gauss-Newton covariance at the estimate follows the estimate's own pitch: where that is
+    a few degrees low it put the range to the markers to 7 mm when the error was 4 cm.
+    Averaged over the six points at +-sqrt(3) sigma along the rotation's principal axes
+    (the unscented transform's, position held in the local frame) and with the arc term,
+    a simulated 10 m pose with Gaussian corner noise had a horizontal NEES of 3.5 instead
+    of 6.2 (2 is honest; the covariance at the true pose gives 2.2); the thesis docking's
+    multi fixes at 7-12 m 9.7 -> 6.6, and with ``filter.fuse: multi`` its filtered NEES
+    8.2 -> 3.3 (2026-12-22)."""
+    cov = _pose_cov(J, S)
+    if cov is None:
+        return None
+    R, q = problem.local_from_pose(x)
+    Ei = np.linalg.inv(euler_rate_matrix(x[3], x[4]))  # d rpy -> body rotation vector
+    Cw = Ei @ cov[3:, 3:] @ Ei.T
+    lam, V = np.linalg.eigh(0.5 * (Cw + Cw.T))
+    covs = []
+    for k in range(3):
+        if 3.0 * lam[k] < MULTI_NEIGHBOURHOOD_MIN_RAD ** 2:
+            covs += [cov, cov]  # the Jacobian does not change over so small a turn
+            continue
+        for sgn in (1.0, -1.0):
+            Rk = R @ _rotation_from_vector(sgn * math.sqrt(3.0 * max(lam[k], 0.0)) * V[:, k])
+            _, Jl, _ = problem.evaluate(Rk, q)
+            Ck = _pose_cov(problem.pose_jacobian(Jl, Rk, q), S)
+            if Ck is None:  # degenerate beside the estimate: keep the estimate's own
+                covs = [cov]
+                break
+            covs.append(Ck)
+        else:
+            continue
+        break
+    cov = np.mean(covs, axis=0)
+    Cw = Ei @ cov[3:, 3:] @ Ei.T
+    cov[:3, :3] += _arc_position_cov(R, q, 0.5 * (Cw + Cw.T))
+    return 0.5 * (cov + cov.T)
 
 
 def _gn_covariance(J: np.ndarray, sigma_px: float) -> np.ndarray | None:
