@@ -552,7 +552,9 @@ def test_every_raw_fix_updated_the_filter_or_has_a_gate_record(name):
 # the non-white corner error stopped growing with a blurred edge's ramp (aruco.edge_ramp_ref_px:
 # 1.74, 2026-12-20).
 NEES_FLOOR: dict[str, float] = {}
-NEES_LOW = 1.0  # the issue's bound; aided, measured 1.02-2.53 filtered, 1.29-2.69 raw (2026-12-21)
+NEES_LOW = 1.0  # the issue's bound; aided, measured 1.03-2.37 filtered, 1.33-2.72 raw (2026-12-22)
+# The lowest aided filtered mean over five renders is the hard turn's 1.00: the default guess of
+# the autopilot's tilt noise (0.34 deg) against the simulated AHRS's 0.2 deg (README).
 
 
 @pytest.mark.parametrize("name", FAULT_SCENES)
@@ -564,14 +566,14 @@ def test_covariance_honesty_nees(name):
     assert problems == [], f"{name}: " + ", ".join(problems) + f" (want [{low}, 4]; issue: [1, 4])"
 
 
-# Unaided, on the same short scenes (2026-12-21): filtered 0.73-2.63, raw 1.29-2.69 (0.20-2.37
+# Unaided, on the same short scenes (2026-12-22): filtered 0.73-1.99, raw 1.33-2.72 (0.20-2.37
 # before the stereo fixes' marker yaw was fused and the heave prior went 5 -> 3 cm). The low end
-# is conservative by design: on single-marker stretches (occlusion 0.74, phantom 0.59) the
+# is conservative by design: on single-marker stretches (occlusion 0.73, phantom 0.83) the
 # heading rests on one marker's stereo yaw, good to a few degrees at 7-10 m, and on the
 # yaw-acceleration noise that lets the hull turn; without an attitude source the heave prior
 # sets the sigma along the line of sight. Never overconfident is the issue's upper bound.
-# These are one render each: over five renders per scene (bench/nees_seeds.py, 2026-12-21)
-# every unaided filtered mean lies in 1.23-2.55 (occlusion's renders 0.73-2.77).
+# These are one render each: over five renders per scene (bench/nees_seeds.py, 2026-12-22)
+# every unaided filtered mean lies in 1.23-2.39 (occlusion's renders 0.73-2.60).
 UNAIDED_NEES_LOW = 0.5
 
 
