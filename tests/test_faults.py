@@ -554,7 +554,7 @@ def test_every_raw_fix_updated_the_filter_or_has_a_gate_record(name):
 NEES_FLOOR: dict[str, float] = {}
 NEES_LOW = 1.0  # the bound; aided, measured 1.03-2.37 filtered, 1.33-2.72 raw (2026-12-22)
 # The lowest aided filtered mean over five renders is the hard turn's 1.00: the default guess of
-# the autopilot's tilt noise (0.34 deg) against the simulated AHRS's 0.2 deg (README).
+# the autopilot's tilt noise (0.34 deg) against the simulated AHRS's 0.2 deg (docs/faults.md).
 
 
 @pytest.mark.parametrize("name", FAULT_SCENES)
