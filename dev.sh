@@ -2,7 +2,8 @@
 # vispos developer entry point: sets everything up, then runs one job.
 #
 #   ./dev.sh run [ARGS...]    set up, then `vispos run ARGS` (no ARGS: the simulated thesis docking)
-#   ./dev.sh test [ARGS...]   set up (Python venv + the independent decoders), then lint and the test suite
+#   ./dev.sh test [ARGS...]   set up (Python venv + the independent decoders), then lint, the dependency
+#                             check (deptry) and the test suite
 #   ./dev.sh setup            set up only
 #
 # Needs Python 3.11+ (python3.11 or python3) and, for the tests, Node.js >= 18 with npm and
@@ -93,7 +94,12 @@ case "$cmd" in
         setup_decoders
         setup_postgres
         "$VENV/bin/ruff" check vispos filters bridges tests bench tools
-        exec "$VENV/bin/python" -m pytest "$@"
+        # every import declared, every declared dependency used ([tool.deptry] in pyproject.toml);
+        # the import layers are a test (tests/test_architecture.py)
+        "$VENV/bin/deptry" .
+        # the test files spread over every core (pytest-xdist); a file's tests stay together,
+        # so its module fixtures are computed once
+        exec "$VENV/bin/python" -m pytest -n auto --dist loadfile "$@"
         ;;
     setup)
         setup_python

@@ -20,8 +20,8 @@ from setup_sim import quay_config_dict, quay_recording, write_calibration_set  #
 
 from vispos.cli import main  # noqa: E402
 from vispos.config import config_from_dict, load_config  # noqa: E402
+from vispos.io.sources import RecordingSource, read_truth  # noqa: E402
 from vispos.pipeline import Pipeline  # noqa: E402
-from vispos.sources import RecordingSource, read_truth  # noqa: E402
 
 
 class _Factory:

@@ -6,7 +6,7 @@ Against the exact projections of every mapped marker (from truth.csv, or a simul
 scene), each observation's 8 corner errors are split into the marker's modes: common
 shift x and y, scale, rotation and the 4 others (orthonormal, from the square's
 geometry), each divided by the observation's own corner sigma (the adaptive model, with
-the running edge noise of :meth:`vispos.fixes.FixMaker.smooth_edge_noise`). Printed per
+the running edge noise of :meth:`vispos.fixes.maker.FixMaker.smooth_edge_noise`). Printed per
 marker side length (px): the rms of each mode's coefficient (1 = as independent corners
 of that sigma predict) and the end correlation c that the shift, scale and rotation modes
 imply, c = (t - r) / (t + r) with t their mean square shift-and-scale and r rotation
@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_REC = HERE.parent.parent / "shared" / "data" / "vispos_sample_quay"
+DEFAULT_REC = HERE.parent / "data" / "vispos_sample_quay"
 SIDE_BINS_PX = [(0, 20), (20, 40), (40, 80), (80, 1e9)]
 MODES = ("shift x", "shift y", "scale", "rotation", "others")
 
@@ -47,19 +47,19 @@ def mode_coefficients(err_px: np.ndarray, corners_px: np.ndarray) -> np.ndarray:
 def observations(args):
     """(cfg, list of (corners_px, exact_px, observation)) of the chosen source."""
     from vispos.config import Config, load_config
-    from vispos.detection import MarkerDetector
     from vispos.geometry import Rig, ned_from_body_rpy
-    from vispos.metrics import Truth
+    from vispos.offline.metrics import Truth
+    from vispos.vision.detection import MarkerDetector
 
     if args.scene:
-        from vispos.simulator.faults import render_scene
+        from vispos.offline.faults import render_scene
 
         run = render_scene(args.scene, config=args.rig)
         cfg = Config.model_validate(run.cfg.model_dump())
         truth = Truth(run.truth_rows)
         frames = [(f.t_left_s, f.t_right_s, f.left, f.right) for f in run.frames]
     else:
-        from vispos.sources import RecordingSource, read_truth
+        from vispos.io.sources import RecordingSource, read_truth
 
         rec = Path(args.recording)
         cfg = load_config(rec / "rig.json")
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         from vispos.config import builtin_config_path
 
         args.rig = str(builtin_config_path(args.rig)) if not Path(args.rig).exists() else args.rig
-    from vispos.fixes import FixMaker, FixSettings
+    from vispos.fixes.maker import FixMaker, FixSettings
 
     cfg, rig, obs = observations(args)
     fs = FixSettings.from_config(cfg)

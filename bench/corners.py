@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from vispos.config import load_config
-from vispos.detection import REFINEMENTS, MarkerDetector
 from vispos.geometry import Rig, ned_from_body_rpy
-from vispos.metrics import Truth
-from vispos.sources import RecordingSource, read_truth
+from vispos.io.sources import RecordingSource, read_truth
+from vispos.offline.metrics import Truth
+from vispos.vision.detection import REFINEMENTS, MarkerDetector
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_REC = HERE.parent.parent / "shared" / "data" / "vispos_sample_quay"
+DEFAULT_REC = HERE.parent / "data" / "vispos_sample_quay"
 
 
 def main() -> None:

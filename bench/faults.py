@@ -15,7 +15,7 @@ stream is given to the filter) and *unaided* (no attitude). One row per scene,
 aided | unaided side by side:
 
     bad      raw fixes injected bad (error > 5 sigma of their own covariance and > 10 cm;
-             see vispos/simulator/faults.py)
+             see vispos/offline/faults.py)
     rej/pass of those, rejected (gate record accepted=false) / passed into the filter
     goodrej  good fixes rejected (not counting "redundant" and "waiting for initialisation")
     norec    raw fixes with no gate record (must be 0)
@@ -116,14 +116,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from vispos.config import config_with_overrides, parse_overrides
     from vispos.errors import ConfigError, ScenarioError
-    from vispos.simulator import load_scenario
-    from vispos.simulator.faults import (
+    from vispos.offline.faults import (
         AVAILABILITY_EXEMPT,
         render_scene,
         run_pipeline,
         score,
         select_scenes,
     )
+    from vispos.simulator import load_scenario
 
     try:
         names = select_scenes(args.scenes)

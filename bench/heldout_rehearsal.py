@@ -4,7 +4,7 @@
 
 The held-out scenes (another renderer, an unseen rig) are not available here. This runs
 the same kinds of fault, applied to images the project did not render
-(shared/data/vispos_sample_quay; vispos/simulator/degrade.py), through the project's CLI
+(data/vispos_sample_quay; vispos/offline/degrade.py), through the project's CLI
 exactly as the evaluation would: ``vispos run --recording ... --config ...`` then the
 ``vispos metrics`` numbers of its logs against truth.csv. Variants:
 
@@ -45,7 +45,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "vispos_sample_quay"
+SAMPLE = Path(__file__).resolve().parents[1] / "data" / "vispos_sample_quay"
 
 
 def _cm(v) -> str:
@@ -53,7 +53,7 @@ def _cm(v) -> str:
 
 
 def row(variant: str, mode: str, m: dict) -> str:
-    from vispos.simulator.degrade import TARGETS_CM
+    from vispos.offline.degrade import TARGETS_CM
 
     bins = [m["filtered_by_range"][b]["horizontal_m"]["median"] for b in ("< 4 m", "4-7 m", "7-12 m")]
     marks = ["!" if v is not None and 100.0 * v > t else " " for v, t in zip(bins, TARGETS_CM[mode], strict=True)]
@@ -69,12 +69,12 @@ def row(variant: str, mode: str, m: dict) -> str:
 
 
 def main() -> int:
-    from vispos.simulator.degrade import VARIANTS, rehearse
+    from vispos.offline.degrade import VARIANTS, rehearse
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated (default: all)")
     ap.add_argument("--keep", metavar="DIR", help="build the variants and logs here (default: a temp dir)")
-    ap.add_argument("--sample", default=str(SAMPLE), help="the recording (default: shared/data's sample)")
+    ap.add_argument("--sample", default=str(SAMPLE), help="the recording (default: data/vispos_sample_quay)")
     args = ap.parse_args()
     names = [v for v in args.variants.split(",") if v]
     tmp = None if args.keep else tempfile.TemporaryDirectory()
@@ -87,7 +87,7 @@ def main() -> int:
     for v in names:
         for mode in ("unaided", "aided"):
             print(row(v, mode, rehearse(v, mode == "aided", work / v, Path(args.sample))), flush=True)
-    from vispos.simulator.degrade import TARGETS_CM
+    from vispos.offline.degrade import TARGETS_CM
 
     print(f"{len(names)} variants in {time.time() - t0:.0f} s; medians in cm, '!' above the target "
           f"(aided {TARGETS_CM['aided']}, unaided {TARGETS_CM['unaided']})")

@@ -112,7 +112,7 @@ class Sighting:
 
 def judge(obs, source: str, rig, fixmaker, p, R, vis: set, rng_m: float) -> list[Sighting]:
     """The sightings of one image's observations (camera-relative errors, mono poses)."""
-    from vispos.consistency import range_sigma_m
+    from vispos.fixes.checks import range_sigma_m
 
     out = []
     for o in obs:
@@ -182,10 +182,10 @@ def main() -> None:
                          + ",".join(f"{v:g}" for v in SWEEP_M) + ")")
     args = ap.parse_args()
     cv2.setNumThreads(1)
-    from vispos.detection import MarkerDetector
-    from vispos.fixes import FixMaker, FixSettings
+    from vispos.fixes.maker import FixMaker, FixSettings
     from vispos.geometry import Rig
-    from vispos.learned import LearnedDetector, network_input
+    from vispos.vision.detection import MarkerDetector
+    from vispos.vision.learned import LearnedDetector, network_input
 
     cfg = bench_rig()
     if args.corner_end_correlation is not None:

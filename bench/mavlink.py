@@ -29,7 +29,7 @@ from vispos.bridges.transports import MemoryTransport, open_transport
 from vispos.records import NavEstimate
 
 HERE = Path(__file__).resolve().parent
-SAMPLE = HERE.parent.parent / "shared" / "data" / "vispos_sample_quay"
+SAMPLE = HERE.parent / "data" / "vispos_sample_quay"
 DATUM = (-41.2923814, 174.7787463, 12.345)
 FRAME_S = 1.0 / 30.0
 
@@ -80,8 +80,8 @@ def bench_send(n: int) -> None:
 
 def bench_latency(recording: Path) -> None:
     from vispos.config import load_config
+    from vispos.io.sources import RecordingSource
     from vispos.pipeline import Pipeline
-    from vispos.sources import RecordingSource
 
     cfg = load_config(recording / "rig.json")
     clock = ReplayClock()

@@ -36,8 +36,8 @@ def _job(args: tuple[str, int | None, str | None]) -> tuple[str, int | None, lis
     """(scene, seed, rig) -> per mode (aided, unaided): (NEES filtered, NEES raw, bad passed,
     unexplained > 50 cm)."""
     name, seed, rig = args
+    from vispos.offline.faults import render_scene, run_pipeline, score
     from vispos.simulator import load_scenario
-    from vispos.simulator.faults import render_scene, run_pipeline, score
 
     sc = load_scenario(name)
     if seed is not None:
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     args = ap.parse_args(argv)
 
-    from vispos.simulator.faults import select_scenes
+    from vispos.offline.faults import select_scenes
 
     try:
         names = select_scenes(args.scenes)

@@ -28,11 +28,11 @@ from pathlib import Path
 import cv2
 
 from vispos.config import builtin_config_path, load_config
+from vispos.io.sources import RecordingSource
 from vispos.pipeline import Pipeline
-from vispos.sources import RecordingSource
 
 HERE = Path(__file__).resolve().parent
-SAMPLE = HERE.parent.parent / "shared" / "data" / "vispos_sample_quay"
+SAMPLE = HERE.parent / "data" / "vispos_sample_quay"
 STAGES = ("detect", "fixes", "filter")
 
 
@@ -92,7 +92,7 @@ def bench(cfg, frames, label: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--recording", help="a FORMATS recording (default: simulated thesis + sample)")
+    ap.add_argument("--recording", help="a recording (docs/formats.md; default: simulated thesis + sample)")
     ap.add_argument("--config", help="config for --recording (default: its rig.json)")
     ap.add_argument("--frames", type=int, help="simulated frames to use (default: all)")
     ap.add_argument("--step", type=int, default=1,

@@ -3,12 +3,12 @@
     python bench/replay.py [--recording DIR] [--copies N]
 
   process   frames -> fixes (vispos process, --jobs 1), seconds per frame
-  replay    fixes -> filtered log (vispos.replay.replay), seconds per frame, and
+  replay    fixes -> filtered log (vispos.offline.replay.replay), seconds per frame, and
             its ratio to process: what re-running the filter costs once fixes exist
   tune      seconds per trial (replay + scoring both parts)
   jobs      vispos process on N copies of the recording, --jobs 1 vs --jobs N:
             wall-clock speed-up (ideal N on N free cores)
-Default recording: ../shared/data/vispos_sample_quay.
+Default recording: data/vispos_sample_quay (the repository's sample).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SAMPLE = HERE.parent.parent / "shared" / "data" / "vispos_sample_quay"
+SAMPLE = HERE.parent / "data" / "vispos_sample_quay"
 
 
 def main() -> None:
@@ -30,9 +30,9 @@ def main() -> None:
     args = ap.parse_args()
 
     from vispos.config import load_config
-    from vispos.process import process_many
-    from vispos.replay import read_fix_log, replay
-    from vispos.tune import Problem
+    from vispos.offline.process import process_many
+    from vispos.offline.replay import read_fix_log, replay
+    from vispos.offline.tune import Problem
 
     rec = Path(args.recording)
     cfg_path = rec / "rig.json"

@@ -46,7 +46,7 @@ def run() -> None:
             err = np.linalg.norm(np.array(m["center_ned_m"]) - truth[m["id"]])
             print(f"simulated quay: marker {m['id']} error {err * 1000:.1f} mm "
                   f"(1-sigma {m['sigma_m'] * 1000:.1f} mm, {m['views']} views)")
-        sample = ROOT.parent / "shared" / "data" / "vispos_sample_quay"
+        sample = ROOT / "data" / "vispos_sample_quay"
         print("independent sample recording, map of rig.json checked:")
         main(["survey", "--config", str(sample / "rig.json"), "--recording", str(sample), "--check",
               "--tolerance-m", "0.01", "--quiet"])

@@ -29,14 +29,14 @@ import cv2
 import numpy as np
 
 from vispos.config import builtin_config_path, load_config
-from vispos.detection import MarkerDetector
 from vispos.geometry import Rig
+from vispos.io.sources import RecordingSource
 from vispos.pipeline import Pipeline
-from vispos.sources import RecordingSource
-from vispos.tracking import RoiTracker
+from vispos.vision.detection import MarkerDetector
+from vispos.vision.tracking import RoiTracker
 
 HERE = Path(__file__).resolve().parent
-SAMPLE = HERE.parent.parent / "shared" / "data" / "vispos_sample_quay"
+SAMPLE = HERE.parent / "data" / "vispos_sample_quay"
 
 
 def _pairs(frames):
@@ -129,7 +129,7 @@ def report(label: str, r: dict) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--recording", help="a FORMATS recording (default: simulated thesis + sample)")
+    ap.add_argument("--recording", help="a recording (docs/formats.md; default: simulated thesis + sample)")
     ap.add_argument("--config", help="config for --recording (default: its rig.json)")
     ap.add_argument("--fps", type=float, help="simulate the thesis docking at this frame rate")
     ap.add_argument("--seconds", type=float, help="simulate only this much of it (s)")

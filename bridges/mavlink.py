@@ -1,5 +1,10 @@
 """NavEstimate -> MAVLink 2 for an autopilot's external-navigation input.
 
+Why ~850 lines: one MavlinkBridge owns the link's whole conversation (sending estimates
+with their profiles and rate limit, polling what the autopilot sends, the origin and
+TIMESYNC handshakes, health), which share its state; time sync (timesync.py),
+transports (transports.py) and signing keys (mavlink_key.py) are already their own modules.
+
 What ArduPilot EKF3 (``VISO_TYPE=1``) and PX4 EKF2 consume: HEARTBEAT at 1 Hz,
 SET_GPS_GLOBAL_ORIGIN (there is no GPS to give the EKF an origin; resent every
 second until the autopilot reports GPS_GLOBAL_ORIGIN), STATUSTEXT when the

@@ -1,4 +1,4 @@
-# vispos configuration for shared/data/vispos_sample_quay (an independent renderer's rig:
+# vispos configuration for data/vispos_sample_quay (an independent renderer's rig:
 # 1280x1024 stereo, 0.62 m baseline, three 0.2628 m DICT_4X4_50 markers on a wall at north = 0).
 # Values copied from the recording's rig.json. Every key is documented in config/thesis.yaml;
 # keys left out take their defaults.

@@ -115,9 +115,10 @@ aruco:
   residual_sigma_scale: 1.6        # default 1.6 (0 .. 10; 0 = always from w)
   residual_min_fixes: 20           # default 20 (mono fits of one camera before it is used)
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
-  min_marker_px: 12.0              # default 12; markers with a shorter side (px) are ignored (too small to trust)
+  min_marker_px: 8.0               # default 8; markers whose shortest side (px) is shorter are counted and ignored
+                                   # (too small to decode reliably); docs/min_marker_px.md has the table it was chosen by
 
-# Consistency checks on each frame's raw fixes before the filter (vispos/consistency.py). A fix
+# Consistency checks on each frame's raw fixes before the filter (vispos/fixes/checks.py). A fix
 # that fails one is logged and kept out of the filter with a gate record "check <name>: ...".
 #   finite:    every value finite, covariances positive definite
 #   reproj:    RMS reprojection error <= aruco.max_reproj_px
@@ -146,7 +147,7 @@ checks:
   # bench/learned.py --sweep prints false fixes and range recall against it (0.25: 0 false
   # fixes there and the range goals kept; 0.26 and above let a 0.5 m-off dusk fix through).
   max_range_sigma_m: 0.25          # default 0.25 (m, >= 0)
-  # Frame timestamps against the frame counter (FORMATS `index`): a frame stamped more than this
+  # Frame timestamps against the frame counter (frames.csv `index`): a frame stamped more than this
   # many frame periods from where the counter puts it is a clock glitch ("timestamp jump").
   # Dropped frames, late or swapped delivery pass; 3 frames agreeing on a new offset are a new
   # clock (a counter reset), not a glitch. 0 turns the check off.
@@ -154,7 +155,7 @@ checks:
   stamp_repair: true               # default true; re-stamp a glitched frame from the counter (logged as an
                                    # event); false: skip it (counted as a bad frame)
 
-tracking:                          # ROI tracking (vispos/tracking.py, bench/tracking.py): find each marker
+tracking:                          # ROI tracking (vispos/vision/tracking.py, bench/tracking.py): find each marker
                                    # in a region predicted from its last detections instead of the full image
   enabled: true                    # default true (full frame rate: bench/pipeline.py); false = full-frame
                                    # detection on every image
@@ -167,7 +168,7 @@ tracking:                          # ROI tracking (vispos/tracking.py, bench/tra
                                    # (pose of a tracked marker + the marker map), so entering markers are found
   max_track_age_s: 1.0             # default 1.0; a track not updated for this long is dropped
 
-learned_detector:                  # learned proposals + ArUco decoding (vispos/learned.py, bench/learned.py):
+learned_detector:                  # learned proposals + ArUco decoding (vispos/vision/learned.py, bench/learned.py):
                                    # a small CNN says where markers may be; each place is upscaled and
                                    # must decode as a mapped id (the CNN cannot invent markers)
   enabled: false                   # default false; true = run it where plain detection misses markers
@@ -297,6 +298,42 @@ filter:
                                    # the first multi fix that passes the start-up checks when no fix at
                                    # all came meanwhile (a stall), else from the first fused fixes
   lost_after_s: 3.0                # default 3.0; no accepted fix for this long -> "lost": output stops
+  # Decision limits and adaptation rates inside the filter (filters/ekf.py), tuned on the
+  # fault scenes; change them only with bench/faults.py and bench/nees_seeds.py at hand.
+  advanced:
+    lockout_agree_m: 0.5           # default 0.5; lock-out: consecutive rejected multi fixes agree
+    lockout_max_speed_mps: 3.0     # default 3.0;   within lockout_agree_m + this x their time apart
+    init_min_fixes: 2              # default 2; fused capture times after a (re)start before status "ok"
+    resume_probability: 0.99       # default 0.99; after a stale coast the fixes continue the track
+    resume_max_jump_m: 1.0         # default 1.0;   (no restart) inside this region of the prediction
+                                   #   and within this distance of it
+    unsync_decide_d2: 9.0          # default 9.0; an unsynchronised pair: one camera's fixes must fit
+                                   #   the prediction this much better (chi-square) to be taken
+    multi_decide_d2: 9.0           # default 9.0; the autopilot attitude decides an ambiguous multi
+                                   #   fix when it favours one pose by this much (chi-square)
+    adapt_alpha: 0.1               # default 0.1; weight of the newest frame in the running NIS
+                                   #   that adaptive_noise follows
+    manoeuvre_q_scale: 9.0         # default 9.0; a multi fix that fails its gate but fits the motion
+                                   #   noise raised this many times (variance) marks a manoeuvre;
+                                   #   that wider prior is used (1 = off)
+    attitude_fresh_s: 0.5          # default 0.5; an autopilot sample younger than this counts as aiding
+    att_adapt_gain: 0.03           # default 0.03; adaptive tilt noise: tracking gain of the roll-NIS
+    att_adapt_step_max: 1.25       # default 1.25;  stochastic approximation, largest factor per step,
+    att_scale_min: 0.1             # default 0.1;   and the range of the variance scale
+    att_scale_max: 25.0            # default 25.0
+    auto_bias_min_deg: 0.5         # default 0.5; attitude_bias_auto: the cameras' roll off the
+    auto_bias_min_fixes: 8         # default 8;     autopilot's by more than this (and 3 standard
+    auto_bias_sigma_rad: 0.01      # default 0.01;  errors) over this many multi fixes switches the
+                                   #   tilt-bias states on with this prior (the check "level" line)
+    heave_adapt_gain: 0.01         # default 0.01; adaptive_heave: tracking gain of the heave variance,
+    heave_scale_min: 0.25          # default 0.25;  the learned sigma within [min, max] x heave_sigma_m,
+    heave_scale_max: 3.0           # default 3.0
+    heave_observed: 0.5            # default 0.5;   learned only while P_down < this x the prior variance
+    joint_prior_inflation: 100.0   # default 100; the joint check of a frame's fixes: the prior widened
+    joint_margin: 10.0             # default 10;    this much (variance), a fix kept out when the joint
+                                   #   NIS exceeds this many times its quantile (gross disagreement)
+    yaw_learn_gain: 0.1            # default 0.1; unaided yaw-acceleration noise learned from the multi
+    yaw_learn_max_dt_s: 0.75       # default 0.75;  fixes' yaw: gain, and largest spacing of three yaws
 
 outputs:
   mavlink:
@@ -345,11 +382,11 @@ daemon:                            # `vispos daemon` only (the vessel service; `
                                    #              OpenCV built with GStreamer; the pip wheel has none)
                                    #   url:       location = rtsp://, rtsps://, http:// or https:// stream
                                    #   file:      location = video file, played in real time at its frame rate
-                                   #   recording: location = FORMATS recording directory (frames.csv; this
+                                   #   recording: location = a recording directory (docs/formats.md) (frames.csv; this
                                    #              camera plays its column), at its own timestamps
                                    #   genicam:   GenICam/GigE camera (pip install 'vispos[genicam]');
                                    #              location = serial number or "first"; capture times
-                                   #              from the camera's clock (vispos/genicam.py)
+                                   #              from the camera's clock (vispos/io/genicam.py)
       location: 0                  # prefer a stable path such as /dev/v4l/by-id/usb-...-video-index0
                                    # (indices can change between boots)
       loop: false                  # default false; file/recording: start again at the end (else the
@@ -387,7 +424,7 @@ daemon:                            # `vispos daemon` only (the vessel service; `
     max_file_mb: 64.0              # default 64; rotate a log at this size ...
     max_file_age_s: 86400.0        # default 86400 (a day); ... or this age (fixes.<UTC start>.jsonl)
     keep_files: 30                 # default 30; rotated files kept per log (oldest deleted)
-  record:                          # optional frame recording in the FORMATS layout (replay with vispos run)
+  record:                          # optional frame recording in the recording layout of docs/formats.md (replay with vispos run)
     enabled: false                 # default false
     dir: /var/lib/vispos/recordings  # default /var/lib/vispos/recordings; one <UTC start>/ directory per run
     every_n_frames: 1              # default 1; record every n-th frame

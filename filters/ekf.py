@@ -1,5 +1,10 @@
 """Navigation EKF in the dock frame, on filterpy, with gating before every update.
 
+Why one module of ~1560 lines: the filter, its track manager, the online adapters and
+the association logic are still one class (NavFilter). The split (state, measurement
+models, motion, history, adapters, association, track; this module the public API) is
+the next step of issue 23; FilterSnapshot and tests/test_architecture.py guard it.
+
 State (dock NED, body FRD)::
 
     0 north_m   1 east_m   2 down_m
@@ -69,10 +74,10 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from vispos.config import FilterConfig
-from vispos.consistency import check_finite, check_shape
 from vispos.filters.gating import GateResult, chi2_threshold, gate, nis
 from vispos.geometry import ned_from_body_rpy, rot_x, rot_y, rot_z, wrap_angle
-from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate
+from vispos.records import AttitudeSample, Fix, GateReason, GateRecord, NavEstimate
+from vispos.validity import check_finite, check_shape
 
 N, E, D, VN, VE, VD, YAW, YAWRATE, ROLL, PITCH, BIAS, ROLL_BIAS, PITCH_BIAS = range(13)
 DIM = 13
@@ -80,51 +85,15 @@ TILT_BIAS = [ROLL_BIAS, PITCH_BIAS]
 POSE_IDX = [N, E, D, ROLL, PITCH, YAW]
 JACOBIAN_STEP_RAD = 1e-6  # central-difference step of the attitude columns of H
 _RANK = {"attitude": 0, "frame": 1}
-LOCKOUT_AGREE_M = 0.5  # consecutive lock-out candidates agree within this ...
-LOCKOUT_MAX_SPEED_MPS = 3.0  # ... plus this speed times their time apart
-INIT_MIN_FIXES = 2  # fused capture times after (re)initialisation before status "ok"
+# Named constants, not configuration (the decision limits and adaptation rates that are
+# tuning live in the config: filter.advanced, documented in config/thesis.yaml):
 MAX_FIX_FROM_FRAME_S = 1.0  # a fix stamped further than this from its frame's time is not of it
-# after a stale coast (> 2 x coast_after_s without a fix), the fixes continue the track, with no
-# restart, when they lie within RESUME_MAX_JUMP_M of the prediction and inside its
-# RESUME_PROBABILITY region: the autopilot is told of a restart (reset_counter + 1) when the
-# position moves on by more than a few dropped frames' drift, or turns more than the coast allows
-# the unaided yaw-acceleration noise learned from the multi fixes (NavFilter._learn_yaw_accel)
-YAW_LEARN_MAX_DT_S = 0.75
-YAW_LEARN_GAIN = 0.1
-RESUME_PROBABILITY = 0.99
-RESUME_MAX_JUMP_M = 1.0
-UNSYNC_DECIDE_D2 = 9.0  # an unsynchronised pair: one camera's fixes fit the prediction this much better
-MULTI_DECIDE_D2 = 9.0  # attitude decides an ambiguous multi fix when it favours one by this much
-ADAPT_ALPHA = 0.1  # weight of the newest frame in the running NIS for adaptive noise
-# a multi fix that fails its gate but fits the motion noise since the last fused fix raised
-# this many times (variance) marks a manoeuvre: that wider prior is used (NavFilter._manoeuvre_prior)
-MANOEUVRE_Q_SCALE = 9.0
-ATTITUDE_FRESH_S = 0.5  # an autopilot sample younger than this counts as "aided"
-# adaptive autopilot tilt noise: the stochastic approximation on the multi fixes' roll NIS
-# takes its n-th step with gain max(ATT_ADAPT_GAIN, 1 / (ATT_ADAPT_N0 + n)) (a running mean at
-# first, then tracking), each step a factor of at most ATT_ADAPT_STEP_MAX; the variance scale
-# stays within [ATT_SCALE_MIN, ATT_SCALE_MAX]
-ATT_ADAPT_GAIN = 0.03
-ATTITUDE_ADAPT_MAX_DT_S = 0.1  # the autopilot sample compared with a multi fix is at most this old
+# the autopilot sample compared with a multi fix (adaptive tilt noise) is at most this old (s)
+ATTITUDE_ADAPT_MAX_DT_S = 0.1
+# the stochastic approximations' warm-up: the n-th step's gain is at least 1 / (N0 + n), a
+# running mean at first, then the configured tracking gain (filter.advanced.*_gain)
 ATT_ADAPT_N0 = 2
-ATT_ADAPT_STEP_MAX = 1.25
-ATT_SCALE_MIN, ATT_SCALE_MAX = 0.1, 25.0
-# attitude_bias_auto: the cameras' roll off the autopilot's by more than AUTO_BIAS_MIN_RAD (and
-# 3 standard errors) over at least AUTO_BIAS_MIN_FIXES multi fixes switches the tilt-bias states
-# on with the prior AUTO_BIAS_SIGMA_RAD (the vispos check "level" line's threshold)
-AUTO_BIAS_MIN_RAD = np.deg2rad(0.5)
-AUTO_BIAS_MIN_FIXES = 8
-AUTO_BIAS_SIGMA_RAD = 0.01
-# adaptive_heave: the heave variance's n-th step has gain max(HEAVE_ADAPT_GAIN, 1 / (HEAVE_ADAPT_N0
-# + n)); the learned sigma stays within [HEAVE_SCALE_MIN, HEAVE_SCALE_MAX] x heave_sigma_m
-HEAVE_ADAPT_GAIN = 0.01
 HEAVE_ADAPT_N0 = 10
-HEAVE_SCALE_MIN, HEAVE_SCALE_MAX = 0.25, 3.0
-HEAVE_OBSERVED = 0.5  # learn only while P_down < this x the prior's variance
-# the joint check of a frame's fixes (NavFilter._inconsistent): the prior widened this much
-# (variance), and a gross disagreement only: the joint NIS over this many times its quantile
-JOINT_PRIOR_INFLATION = 100.0
-JOINT_MARGIN = 10.0
 TIME_EPS_S = 1e-9  # times closer than this are the same instant (float rounding of sums)
 
 
@@ -160,15 +129,78 @@ def _block_diag(blocks: list[np.ndarray]) -> np.ndarray:
     return out
 
 
+@dataclasses.dataclass(frozen=True, slots=True)
+class FilterSnapshot:
+    """The filter's state before one input, by name: what a rewind restores.
+
+    ``x``, ``P``: the EKF state and covariance; every other field is the NavFilter
+    attribute of the same name (the track, the adaptive terms and their evidence).
+    A new attribute that later inputs change must be added here, or to
+    NavFilter._NOT_REWOUND with its reason: tests/test_filter.py fails otherwise,
+    since a forgotten term breaks the bit-identical replay of late inputs."""
+
+    x: np.ndarray
+    P: np.ndarray
+    t_s: float | None
+    initialised: bool
+    n_inits: int
+    t_last_accept: float | None
+    accepted_since_init: int
+    t_first_fix: float | None
+    last_attitude: AttitudeSample | None
+    _lockout: list
+    attitude_rejected: int
+    q_scale: float
+    _nis_ewma: float
+    _gyro_prev: tuple[float, float] | None
+    _q_yaw_gyro: float | None
+    t_last_fixes: float | None
+    att_scale: float
+    _att_steps: int
+    _anchor: np.ndarray | None
+    bias_sigma_rad: float
+    _level: list
+    heave_var_m2: float
+    _heave_steps: int
+    _yaw_fixes: list
+    _q2_yaw_fix: float
+    _q2_yaw_steps: int
+
+
+_STATE_ATTRS = tuple(f.name for f in dataclasses.fields(FilterSnapshot) if f.name not in ("x", "P"))
+
+
+def _copy_state(v):
+    """A copy of one state attribute that later changes to the original cannot reach."""
+    if isinstance(v, list):
+        return list(v)
+    if isinstance(v, np.ndarray):
+        return v.copy()
+    return v
+
+
 class NavFilter:
     """The dock-frame EKF: feed frames of fixes and attitude samples in time order.
 
     ``markers_ned_m`` maps marker id -> marker centre in the dock frame (m).
     """
 
+    # attributes a rewind leaves as they are, with the reason (the rest: FilterSnapshot)
+    _NOT_REWOUND = {
+        "markers": "the map: configuration", "cfg": "configuration", "_priority": "configuration",
+        "_adv": "configuration (filter.advanced)",
+        "attitude_delay_s": "configuration", "_ekf": "its x and P are in the snapshot",
+        "events": "reported as they happen; a replay raises only what differs (_apply_logged)",
+        "_history": "the inputs a rewind replays",
+        "attitude_bad": "counted on arrival, before the history",
+        "attitude_too_late": "counted on arrival, before the history",
+        "replays": "counts the rewinds themselves",
+    }
+
     def __init__(self, markers_ned_m: dict[int, np.ndarray], settings: FilterConfig):
         self.markers = {int(k): np.asarray(v, float) for k, v in markers_ned_m.items()}
         self.cfg = settings
+        self._adv = settings.advanced  # the decision limits and adaptation rates (filter.advanced)
         self._priority = PRIORITY[settings.fuse]
         self._ekf = ExtendedKalmanFilter(dim_x=DIM, dim_z=3)
         self.initialised = False
@@ -204,11 +236,12 @@ class NavFilter:
         # noise its change implies (rad/s^2), used for the prediction to the next input
         self._gyro_prev: tuple[float, float] | None = None
         self._q_yaw_gyro: float | None = None
-        # ((t_s, rank), ("frame", fixes) | ("attitude", sample), state before it), in order
+        # ((t_s, rank), ("frame", fixes) | ("attitude", sample), FilterSnapshot before it,
+        # the events it raised), in order
         self._history: list = []
         # seconds the autopilot's attitude is late (filter.attitude_delay_s)
         self.attitude_delay_s = settings.attitude_delay_s
-        # the autopilot's tilt-bias prior (rad): attitude_bias_sigma_rad, or AUTO_BIAS_SIGMA_RAD
+        # the autopilot's tilt-bias prior (rad): attitude_bias_sigma_rad, or filter.advanced.auto_bias_sigma_rad
         # once attitude_bias_auto has seen its roll off the cameras'; the evidence so far:
         # sums of w, w d, w d^2 and the count, d = multi-fix roll - autopilot roll, w = 1 / var
         self.bias_sigma_rad = settings.attitude_bias_sigma_rad
@@ -309,8 +342,8 @@ class NavFilter:
         self._restore(later[0][2])
         out = self._apply_logged(key, item)
         last_frame_out = out
-        for k_h, it, _ in later:
-            o = self._apply_logged(k_h, it)
+        for k_h, it, _, reported in later:
+            o = self._apply_logged(k_h, it, reported)
             if it[0] == "frame":
                 last_frame_out = o
         self.replays += 1
@@ -318,11 +351,27 @@ class NavFilter:
             return out[0], last_frame_out[1]
         return None
 
-    def _apply_logged(self, key: tuple[float, int], item):
+    def _apply_logged(self, key: tuple[float, int], item, reported: tuple[str, ...] = ()):
+        """Process one input and keep it in the history with the state before it and the
+        events it raised. ``reported``: the events this input raised when it was processed
+        before a rewind; the caller has them already, so a replay raises only what differs
+        (the same event twice in the run summary and the daemon's events.log was the bug)."""
         snap = self._snapshot()
+        n0 = len(self.events)
         out = self._process_frame(key[0], item[1]) if item[0] == "frame" else \
             self._process_attitude(item[1])
-        self._history.append((key, item, snap))
+        raised = tuple(self.events[n0:])
+        if reported:
+            left = list(reported)
+            fresh = []
+            for e in raised:
+                if e in left:
+                    left.remove(e)
+                else:
+                    fresh.append(e)
+            del self.events[n0:]
+            self.events.extend(fresh)
+        self._history.append((key, item, snap, raised))
         return out
 
     def _trim_history(self) -> None:
@@ -334,27 +383,15 @@ class NavFilter:
         if k:
             del hist[:k]
 
-    def _snapshot(self):
-        return (self._ekf.x.copy(), self._ekf.P.copy(), self.t_s, self.initialised, self.n_inits,
-                self.t_last_accept, self.accepted_since_init, self.t_first_fix,
-                self.last_attitude, list(self._lockout), self.attitude_rejected, self.q_scale,
-                self._nis_ewma, self._gyro_prev, self._q_yaw_gyro, self.t_last_fixes, self.att_scale,
-                self._att_steps, self._anchor, self.bias_sigma_rad, list(self._level),
-                self.heave_var_m2, self._heave_steps, list(self._yaw_fixes), self._q2_yaw_fix,
-                self._q2_yaw_steps)
+    def _snapshot(self) -> FilterSnapshot:
+        """Everything a later input can change, by name (FilterSnapshot), for rewinds."""
+        return FilterSnapshot(x=self._ekf.x.copy(), P=self._ekf.P.copy(),
+                              **{name: _copy_state(getattr(self, name)) for name in _STATE_ATTRS})
 
-    def _restore(self, snap) -> None:
-        (x, P, self.t_s, self.initialised, self.n_inits, self.t_last_accept,
-         self.accepted_since_init, self.t_first_fix, self.last_attitude, lockout,
-         self.attitude_rejected, self.q_scale, self._nis_ewma, self._gyro_prev,
-         self._q_yaw_gyro, self.t_last_fixes, self.att_scale,
-         self._att_steps, self._anchor, self.bias_sigma_rad, level,
-         self.heave_var_m2, self._heave_steps, yaw_fixes, self._q2_yaw_fix,
-         self._q2_yaw_steps) = snap
-        self._yaw_fixes = list(yaw_fixes)
-        self._ekf.x, self._ekf.P = x.copy(), P.copy()
-        self._lockout = list(lockout)
-        self._level = list(level)
+    def _restore(self, snap: FilterSnapshot) -> None:
+        self._ekf.x, self._ekf.P = snap.x.copy(), snap.P.copy()
+        for name in _STATE_ATTRS:
+            setattr(self, name, _copy_state(getattr(snap, name)))
 
     # -- one input, in time order -----------------------------------------------------
     def _process_attitude(self, a: AttitudeSample) -> None:
@@ -389,7 +426,7 @@ class NavFilter:
         ``yaw_accel_noise_radps2`` and ``yaw_accel_noise_aided_radps2``. A steady heading
         then keeps a steady covariance, and a hard turn still never gates the gyro away."""
         prev, self._gyro_prev = self._gyro_prev, (t_s, psi_dot)
-        if prev is None or not 0.0 < t_s - prev[0] < ATTITUDE_FRESH_S:
+        if prev is None or not 0.0 < t_s - prev[0] < self._adv.attitude_fresh_s:
             self._q_yaw_gyro = None
             return
         dt = t_s - prev[0]
@@ -406,7 +443,7 @@ class NavFilter:
                 gates.append(self._record(f, False, None, None,
                                           f"out_of_order: t {f.t_s:.3f} < filter time {self.t_s:.3f}"))
             return gates, None
-        # consistency checks (vispos/consistency.py) were run by the FixMaker; a fix from a
+        # consistency checks (vispos/fixes/checks.py) were run by the FixMaker; a fix from a
         # log is checked for non-finite values again here (hostile input never reaches the EKF)
         usable = []
         for f in fixes:
@@ -535,7 +572,7 @@ class NavFilter:
                                            "accepted fix: the fixes continue the coasted track")
                     else:
                         # the prior is stale (a stall, a teleport), so confirm again over
-                        # INIT_MIN_FIXES capture times before vouching "ok", and tell the
+                        # filter.advanced.init_min_fixes capture times before vouching "ok", and tell the
                         # autopilot the track restarts (reset_counter + 1): the new position
                         # need not continue the old one
                         self._restart_track(t_g, gap)
@@ -606,12 +643,12 @@ class NavFilter:
         When the track is ``ok`` and fresh (a fix fused within ``coast_after_s``), and the
         capture time's multi fix (two or more markers, past the consistency checks, not
         ambiguous) fails its gate against the prediction but passes it with the motion noise
-        since the last fused fix raised MANOEUVRE_Q_SCALE times, that prior is used for this
+        since the last fused fix raised filter.advanced.manoeuvre_q_scale times, that prior is used for this
         capture time (an event says so). A hard turn's onset outruns a white-acceleration
         model in a few frames: unaided, every fix of three frames (NIS 30-38 against gates of
         24-28) was gated away and the track re-initialised with a reset. A teleport or a
         phantom pose is metres off and still fails; the fixes that pass are fused as usual."""
-        if MANOEUVRE_Q_SCALE <= 1.0 or self.t_last_accept is None or self._status(t_g) != "ok":
+        if self._adv.manoeuvre_q_scale <= 1.0 or self.t_last_accept is None or self._status(t_g) != "ok":
             return None
         gap = t_g - self.t_last_accept
         if not 0.0 < gap <= self.cfg.coast_after_s:
@@ -626,7 +663,7 @@ class NavFilter:
         d2 = nis(y, H @ P0 @ H.T + R)
         if d2 <= thr:
             return None
-        P_m = P0 + (MANOEUVRE_Q_SCALE - 1.0) * self.q_scale * self._motion_q(gap)
+        P_m = P0 + (self._adv.manoeuvre_q_scale - 1.0) * self.q_scale * self._motion_q(gap)
         d2_m = nis(y, H @ P_m @ H.T + R)
         if d2_m > thr:
             return None
@@ -646,10 +683,10 @@ class NavFilter:
         the small covariance of all of them (the held-out rehearsal, its right images refused
         as late: a phantom copy among three mono fixes put outputs 2 m off at a 1.5 cm sigma,
         unaided the iterated update ran 134 m off, reported ok). Their marker centres'
-        innovations, stacked, against ``H (JOINT_PRIOR_INFLATION P0) H^T + R`` (the prior
+        innovations, stacked, against ``H (filter.advanced.joint_prior_inflation P0) H^T + R`` (the prior
         widened, so that fixes agreeing with one another but not with a lagging prior, as in
         a hard turn, are not the question), have a chi-square NIS when they agree. While it is
-        over ``JOINT_MARGIN`` times its ``gate_probability`` quantile, the fix whose removal
+        over ``filter.advanced.joint_margin`` times its ``gate_probability`` quantile, the fix whose removal
         lowers it most (relative to its limit) is kept out, until the rest agree or one is
         left. Only a gross disagreement: the fixes' errors are heavy-tailed (a marker yaw's
         median NEES is a fifth of its mean) and correlated between markers in a blurred
@@ -657,7 +694,7 @@ class NavFilter:
         NEES 2.5 -> 65); the phantom's joint NIS was 2.4 million on 9 dof."""
         ys, Hs, Rs = (list(c) for c in zip(*centres, strict=True))
         p = self.cfg.gate_probability
-        P_wide = P0 * JOINT_PRIOR_INFLATION
+        P_wide = P0 * self._adv.joint_prior_inflation
 
         def joint(ix: list[int]) -> tuple[float, int]:
             H = np.vstack([Hs[i] for i in ix])
@@ -665,7 +702,7 @@ class NavFilter:
             return nis(y, H @ P_wide @ H.T + _block_diag([Rs[i] for i in ix])), len(y)
 
         def limit(m: int) -> float:
-            return JOINT_MARGIN * chi2_threshold(m, p)
+            return self._adv.joint_margin * chi2_threshold(m, p)
 
         keep = list(range(len(centres)))
         d2, m = joint(keep)
@@ -691,7 +728,7 @@ class NavFilter:
         if not self.cfg.adaptive_noise:
             return
         r = float(np.mean(nis_per_dof))
-        self._nis_ewma = (1.0 - ADAPT_ALPHA) * self._nis_ewma + ADAPT_ALPHA * r
+        self._nis_ewma = (1.0 - self._adv.adapt_alpha) * self._nis_ewma + self._adv.adapt_alpha * r
         # a dead band (0.5 .. 1) keeps the scale from cycling once the model fits
         e = self._nis_ewma
         step = np.sqrt(e) if e > 1.0 else (np.sqrt(e / 0.5) if e < 0.5 else 1.0)
@@ -707,21 +744,21 @@ class NavFilter:
         NEES along the line of sight ~0.2 per degree of freedom at 5 cm against 2 cm of real
         heave). After each fused frame the variance moves towards
         ``(down - down_mean)^2 + P_down`` (the EM step for a process variance: what the
-        estimate swings plus what it does not know) with gain max(``HEAVE_ADAPT_GAIN``,
+        estimate swings plus what it does not know) with gain max(``filter.advanced.heave_adapt_gain``,
         1 / (``HEAVE_ADAPT_N0`` + n)), a running mean at first, then tracking; it stays within
-        [``HEAVE_SCALE_MIN``, ``HEAVE_SCALE_MAX``] x ``heave_sigma_m`` (the configured value
+        [``filter.advanced.heave_scale_min``, ``filter.advanced.heave_scale_max``] x ``heave_sigma_m`` (the configured value
         is the start). It survives re-initialisations (the water does not change)."""
         if not self.cfg.adaptive_heave:
             return
         x, P = self._ekf.x, self._ekf.P
-        if P[D, D] > HEAVE_OBSERVED * self.heave_var_m2:
+        if P[D, D] > self._adv.heave_observed * self.heave_var_m2:
             return  # the markers do not tell the height from the pitch: nothing to learn
         sample = (x[D] - self.cfg.down_mean_m) ** 2 + P[D, D]
-        gain = max(HEAVE_ADAPT_GAIN, 1.0 / (HEAVE_ADAPT_N0 + self._heave_steps))
+        gain = max(self._adv.heave_adapt_gain, 1.0 / (HEAVE_ADAPT_N0 + self._heave_steps))
         self._heave_steps += 1
         v = (1.0 - gain) * self.heave_var_m2 + gain * sample
         s2 = self.cfg.heave_sigma_m ** 2
-        self.heave_var_m2 = float(np.clip(v, HEAVE_SCALE_MIN ** 2 * s2, HEAVE_SCALE_MAX ** 2 * s2))
+        self.heave_var_m2 = float(np.clip(v, self._adv.heave_scale_min ** 2 * s2, self._adv.heave_scale_max ** 2 * s2))
 
     def _adapt_attitude_noise(self, f: Fix, y: np.ndarray, S: np.ndarray, p_gate: float) -> None:
         """Covariance matching of the autopilot's roll/pitch noise against the vision roll.
@@ -736,9 +773,9 @@ class NavFilter:
         with its roll rate) has the variance ``attitude_tilt_sigma_rad^2 att_scale`` plus
         the fix's own roll variance, so its NIS should average 1. The variance scale
         ``att_scale`` of both roll and pitch noise follows it by stochastic approximation
-        (each step a factor 1 + gain (NIS - 1), at most ``ATT_ADAPT_STEP_MAX``; the gain
-        falls from 1 / ``ATT_ADAPT_N0`` to ``ATT_ADAPT_GAIN``), within [``ATT_SCALE_MIN``,
-        ``ATT_SCALE_MAX``]. Only fixes that pass their gate against the prediction (``y``,
+        (each step a factor 1 + gain (NIS - 1), at most ``filter.advanced.att_adapt_step_max``; the gain
+        falls from 1 / ``ATT_ADAPT_N0`` to ``filter.advanced.att_adapt_gain``), within [``filter.advanced.att_scale_min``,
+        ``filter.advanced.att_scale_max``]. Only fixes that pass their gate against the prediction (``y``,
         ``S``) count (a wrong pose must not teach it), and only while aided."""
         a = self.last_attitude
         if not self.cfg.adaptive_attitude_noise or not self._aided() or f.rpy_rad is None:
@@ -751,18 +788,18 @@ class NavFilter:
         var = (self.cfg.attitude_tilt_sigma_rad ** 2 * self.att_scale + float(f.cov_pose[3, 3])
                + float(P[ROLL_BIAS, ROLL_BIAS]))
         r = d * d / var
-        gain = max(ATT_ADAPT_GAIN, 1.0 / (ATT_ADAPT_N0 + self._att_steps))
+        gain = max(self._adv.att_adapt_gain, 1.0 / (ATT_ADAPT_N0 + self._att_steps))
         self._att_steps += 1
-        step = min(1.0 + gain * (r - 1.0), ATT_ADAPT_STEP_MAX)
-        self.att_scale = float(np.clip(self.att_scale * step, ATT_SCALE_MIN, ATT_SCALE_MAX))
+        step = min(1.0 + gain * (r - 1.0), self._adv.att_adapt_step_max)
+        self.att_scale = float(np.clip(self.att_scale * step, self._adv.att_scale_min, self._adv.att_scale_max))
 
     def _detect_tilt_bias(self, f: Fix, y: np.ndarray, S: np.ndarray, p_gate: float) -> None:
         """``attitude_bias_auto``: switch the autopilot's tilt-bias states on when its roll is
         off the cameras'. Vision resolves roll well (markers side by side), so the weighted
         mean of (multi-fix roll - autopilot roll) over fixes that fit the prediction tells a
         board not levelled to the cameras (the ``level`` line of ``vispos check``); once it is
-        over ``AUTO_BIAS_MIN_RAD`` and 3 standard errors after ``AUTO_BIAS_MIN_FIXES`` fixes,
-        the bias prior becomes ``AUTO_BIAS_SIGMA_RAD`` (an event says so) and the filter
+        over ``filter.advanced.auto_bias_min_deg`` and 3 standard errors after ``filter.advanced.auto_bias_min_fixes`` fixes,
+        the bias prior becomes ``filter.advanced.auto_bias_sigma_rad`` (an event says so) and the filter
         learns roll and pitch bias from then on. Off, or with a bias prior configured, it does
         nothing."""
         a = self.last_attitude
@@ -780,25 +817,25 @@ class NavFilter:
         lv[2] += w * d * d
         lv[3] += 1
         n = lv[3]
-        if n < AUTO_BIAS_MIN_FIXES:
+        if n < self._adv.auto_bias_min_fixes:
             return
         mean = lv[1] / lv[0]
         scatter = max(lv[2] / lv[0] - mean * mean, 0.0) / (n - 1)
         se = max(np.sqrt(scatter), 1.0 / np.sqrt(lv[0]))
-        if abs(mean) > AUTO_BIAS_MIN_RAD and abs(mean) > 3.0 * se:
-            self.bias_sigma_rad = AUTO_BIAS_SIGMA_RAD
-            self._ekf.P[ROLL_BIAS, ROLL_BIAS] = self._ekf.P[PITCH_BIAS, PITCH_BIAS] = AUTO_BIAS_SIGMA_RAD ** 2
+        if abs(mean) > np.deg2rad(self._adv.auto_bias_min_deg) and abs(mean) > 3.0 * se:
+            self.bias_sigma_rad = self._adv.auto_bias_sigma_rad
+            self._ekf.P[ROLL_BIAS, ROLL_BIAS] = self._ekf.P[PITCH_BIAS, PITCH_BIAS] = self._adv.auto_bias_sigma_rad ** 2
             self.events.append(
                 f"t={f.t_s:.2f} s: the cameras' roll reads {np.rad2deg(mean):+.2f} deg "
                 f"(+-{np.rad2deg(se):.2f}) off the autopilot's over {n} multi fixes: its roll/pitch "
-                f"bias is estimated from now on (prior {np.rad2deg(AUTO_BIAS_SIGMA_RAD):.2f} deg; "
+                f"bias is estimated from now on (prior {np.rad2deg(self._adv.auto_bias_sigma_rad):.2f} deg; "
                 "filter.attitude_bias_auto)")
 
     def _aided(self) -> bool:
-        """The autopilot's attitude is being fused (a sample younger than ATTITUDE_FRESH_S)."""
+        """The autopilot's attitude is being fused (a sample younger than filter.advanced.attitude_fresh_s)."""
         a = self.last_attitude
         return (self.cfg.use_attitude and a is not None and self.t_s is not None
-                and self.t_s - a.t_s < ATTITUDE_FRESH_S)
+                and self.t_s - a.t_s < self._adv.attitude_fresh_s)
 
     def _gate_probability(self, method: str) -> float:
         by = self.cfg.gate_probability_by_method
@@ -806,10 +843,10 @@ class NavFilter:
 
     def _one_camera_of_unsynchronised(self, fixes: list[Fix], gates: list[GateRecord]) -> list[Fix]:
         """Of an unsynchronised pair's fixes (``extra["unsynchronised"]``: the cameras
-        disagree on every marker, vispos.fixes) keep one camera's: the one whose fixes all
+        disagree on every marker, vispos.fixes.maker) keep one camera's: the one whose fixes all
         pass their gate against the prediction while the other camera's do not, or, when
         both pass, the one whose NIS (less its dof, summed over its fixes) is lower by
-        UNSYNC_DECIDE_D2 (a marker whose fixes fail in both cameras, a phantom copy, does not
+        filter.advanced.unsync_decide_d2 (a marker whose fixes fail in both cameras, a phantom copy, does not
         count either way); when both pass and neither is clearly better (a prediction coasted
         over a dropped frame is too loose to tell), the ``unsynchronised_prefer`` camera's
         (default the left: the pair's reference, whose stamp the frame carries; a dropped
@@ -854,7 +891,7 @@ class NavFilter:
             # both fit their gates: the better by a clear likelihood margin, else the preferred
             # camera (the pair's reference, whose stamp the frame carries), else neither
             best, second = sorted(fit, key=lambda c: excess[c])[:2]
-            if excess[second] - excess[best] >= UNSYNC_DECIDE_D2:
+            if excess[second] - excess[best] >= self._adv.unsync_decide_d2:
                 keep = best
             elif self.cfg.unsynchronised_prefer in fit:
                 keep, by_preference = self.cfg.unsynchronised_prefer, True
@@ -879,16 +916,16 @@ class NavFilter:
     def _learn_yaw_accel(self, f: Fix) -> None:
         """The yaw-acceleration noise the hull shows, from the multi fixes' yaw (one a capture
         time that passed the consistency checks, fused or not): the
-        second difference of three consecutive yaws (at most YAW_LEARN_MAX_DT_S apart), less
+        second difference of three consecutive yaws (at most filter.advanced.yaw_learn_max_dt_s apart), less
         its measurement noise, is a sample of (2/3) q^2 / dt for a white yaw acceleration of
         density q (covariance matching, as the gyro does when aided); a running mean with gain
-        max(YAW_LEARN_GAIN, 1/n). Without the autopilot it raises yaw_accel_noise_radps2 (never
+        max(filter.advanced.yaw_learn_gain, 1/n). Without the autopilot it raises yaw_accel_noise_radps2 (never
         lowers it) up to yaw_accel_noise_aided_radps2: in a rough sea (rig2 blur, 10 deg/s yaw
         swings) 0.05 rad/s^2 let the heading drift 6.7 deg over two frames without fixes and
         put an output 70 cm off at NEES 40."""
         cur = (f.t_s, float(f.rpy_rad[2]), float(f.cov_pose[5, 5]))
         hist = self._yaw_fixes
-        if hist and not 0.0 < cur[0] - hist[-1][0] <= YAW_LEARN_MAX_DT_S:
+        if hist and not 0.0 < cur[0] - hist[-1][0] <= self._adv.yaw_learn_max_dt_s:
             hist.clear()
         hist.append(cur)
         if len(hist) < 3:
@@ -901,7 +938,7 @@ class NavFilter:
         noise = (v3 / d2 ** 2 + v2 * (1.0 / d1 + 1.0 / d2) ** 2 + v1 / d1 ** 2) / dt ** 2
         sample = 1.5 * (a * a - noise) * dt  # unclipped: clipping each sample would bias it up
         self._q2_yaw_steps += 1
-        gain = max(YAW_LEARN_GAIN, 1.0 / self._q2_yaw_steps)
+        gain = max(self._adv.yaw_learn_gain, 1.0 / self._q2_yaw_steps)
         self._q2_yaw_fix += gain * (sample - self._q2_yaw_fix)
 
     def _restart_track(self, t_s: float, gap: float) -> None:
@@ -913,25 +950,25 @@ class NavFilter:
     def _coast_continues(self, centres: list[tuple], nis_centre: list[float]) -> bool:
         """After a stale coast without a fix to start from, whether the fixes just gated in
         continue the track, so that no restart (no ``init``, no reset_counter + 1) is needed:
-        every fused fix's centre within RESUME_MAX_JUMP_M of its prediction and inside its
-        RESUME_PROBABILITY region (per dof). Two frames dropped at 2 fps (a 1.5 s gap) were
+        every fused fix's centre within filter.advanced.resume_max_jump_m of its prediction and inside its
+        filter.advanced.resume_probability region (per dof). Two frames dropped at 2 fps (a 1.5 s gap) were
         each a restart."""
-        limit = chi2_threshold(3, RESUME_PROBABILITY) / 3.0
-        return all(np.linalg.norm(y[:3]) <= RESUME_MAX_JUMP_M and v <= limit
+        limit = chi2_threshold(3, self._adv.resume_probability) / 3.0
+        return all(np.linalg.norm(y[:3]) <= self._adv.resume_max_jump_m and v <= limit
                    for (y, _, _), v in zip(centres, nis_centre, strict=True))
 
     def _candidate_continues(self, cand: Fix) -> bool:
         """Whether the multi fix ``cand``, after a stale coast, continues the coasted track:
-        within RESUME_MAX_JUMP_M (horizontal) of where the coast puts the vessel, and its
-        north, east and yaw inside the prediction's RESUME_PROBABILITY region (a teleport
+        within filter.advanced.resume_max_jump_m (horizontal) of where the coast puts the vessel, and its
+        north, east and yaw inside the prediction's filter.advanced.resume_probability region (a teleport
         moves the vessel or turns it beyond where its motion could have)."""
         x, P = self._ekf.x, self._ekf.P
         idx = [N, E, YAW]
         y = np.array([cand.p_ned_m[0] - x[N], cand.p_ned_m[1] - x[E],
                       wrap_angle(cand.rpy_rad[2] - x[YAW])])
         S = P[np.ix_(idx, idx)] + np.asarray(cand.cov_pose)[np.ix_([0, 1, 5], [0, 1, 5])]
-        return (np.linalg.norm(y[:2]) <= RESUME_MAX_JUMP_M
-                and nis(y, S) <= chi2_threshold(3, RESUME_PROBABILITY))
+        return (np.linalg.norm(y[:2]) <= self._adv.resume_max_jump_m
+                and nis(y, S) <= chi2_threshold(3, self._adv.resume_probability))
 
     def _restart_if_stale(self, t_s: float, fixes: list[Fix]) -> bool:
         """After more than ``2 x coast_after_s`` without any fix, accepted or not (a stall, a
@@ -969,7 +1006,7 @@ class NavFilter:
         agree with one another: the filter, not the fixes, is wrong (a bad start, a
         teleport after a stall). Increments reset_counter and says so in the events."""
         accepted = any(g.accepted for g in gates)
-        gated = [g for g in gates if not g.accepted and g.reason.startswith("NIS")]
+        gated = [g for g in gates if not g.accepted and g.kind is GateReason.NIS]
         if accepted or not gated:
             self._lockout = []
             return
@@ -980,14 +1017,14 @@ class NavFilter:
         if prev is not None:
             dt = cand.t_s - prev.t_s
             jump = np.linalg.norm(cand.p_ned_m[:2] - prev.p_ned_m[:2])
-            if jump > LOCKOUT_AGREE_M + LOCKOUT_MAX_SPEED_MPS * dt:
+            if jump > self._adv.lockout_agree_m + self._adv.lockout_max_speed_mps * dt:
                 self._lockout = []  # the fixes disagree among themselves: not a lock-out
         self._lockout.append(cand)
         if len(self._lockout) < self.cfg.lockout_frames:
             return
         n = len(self._lockout)
         self._initialise(t_s, cand)
-        self.accepted_since_init = INIT_MIN_FIXES  # confirmed by n agreeing frames
+        self.accepted_since_init = self._adv.init_min_fixes  # confirmed by n agreeing frames
         self._lockout = []
         self.events.append(f"t={t_s:.2f} s: re-initialised (reset_counter {self.reset_counter}): "
                            f"{n} frames of consistent fixes all rejected")
@@ -1054,7 +1091,7 @@ class NavFilter:
         best_d2, _, best = scored[0]
         if best_d2 > limit:
             return None  # neither pose agrees with the autopilot
-        if len(scored) > 1 and scored[1][0] - best_d2 < MULTI_DECIDE_D2:
+        if len(scored) > 1 and scored[1][0] - best_d2 < self._adv.multi_decide_d2:
             return None  # the attitude does not tell the flip apart
         return best
 
@@ -1218,7 +1255,7 @@ class NavFilter:
         # noise follows the measured rate changes (a hard turn is not gated away).
         a = self.last_attitude
         aided = (cfg.use_attitude and a is not None and self.t_s is not None
-                 and self.t_s - a.t_s < ATTITUDE_FRESH_S)
+                 and self.t_s - a.t_s < self._adv.attitude_fresh_s)
         q_yaw = cfg.yaw_accel_noise_radps2
         if not aided and self._q2_yaw_fix > q_yaw * q_yaw:  # (a negative running mean: noise only)
             # a rough sea turns the hull faster than the configured noise allows
@@ -1299,7 +1336,7 @@ class NavFilter:
         """Whether the fix's yaw is fused beside its marker centre (``fuse_marker_yaw``).
 
         Only stereo fixes: their orientation is the rigid square fitted to the triangulated
-        corners, unique, with the fit's variance (vispos/fixes.py _rigid_rotation_cov); the
+        corners, unique, with the fit's variance (vispos/fixes/solver.py rigid_rotation_cov); the
         centre is the corners' mean and the rotation their differences, uncorrelated to
         first order. A mono fix's orientation has the IPPE two-fold ambiguity (the thesis's
         heading flips) and stays out. With one marker in view and no gyro the heading is
@@ -1375,7 +1412,7 @@ class NavFilter:
             return "lost"
         if since > self.cfg.coast_after_s:
             return "coasting"
-        if self.accepted_since_init < INIT_MIN_FIXES:
+        if self.accepted_since_init < self._adv.init_min_fixes:
             return "init"
         return "ok"
 

@@ -6,7 +6,7 @@ range-dependent anisotropic covariance (sigma along the line of sight
 that covariance (seeded), and a fraction of gross outliers (0.4 m off) that
 the gate should reject; the scenario's autopilot attitude stream interleaved
 as the pipeline does (samples up to each frame time first), one frame line
-per frame. Written with vispos.logs's serialisers, so it is a real fixes log.
+per frame. Written with vispos.io.logs's serialisers, so it is a real fixes log.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import yaml
 
 from vispos.config import load_config
 from vispos.geometry import Rig, ned_from_body_rpy
-from vispos.logs import attitude_to_dict, fix_to_dict, frame_to_dict
+from vispos.io.logs import attitude_to_dict, fix_to_dict, frame_to_dict
 from vispos.records import AttitudeSample, Fix
 from vispos.simulator import load_scenario
 from vispos.simulator.autopilot import attitude_rows

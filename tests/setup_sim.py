@@ -2,7 +2,7 @@
 
 * :func:`render_board_pair`: a small independent ray-caster of a chessboard seen by a
   stereo rig of known intrinsics/extrinsics (2x2 supersampled, seeded noise). It does not
-  use vispos.calibrate: each pixel's ray comes from cv2.undistortPoints, is intersected
+  use vispos.setup.calibrate: each pixel's ray comes from cv2.undistortPoints, is intersected
   with the board plane and coloured by the square it lands in.
 * :func:`quay_recording`: one short simulated stereo recording (vispos.simulator) of a
   quay with four markers at known positions, written once per test session.

@@ -11,8 +11,8 @@ import pytest
 from vispos.bridges.transports import MemoryTransport
 from vispos.config import builtin_config_path, load_config
 from vispos.errors import RecordingError
+from vispos.io.sources import RecordingSource
 from vispos.pipeline import Pipeline
-from vispos.sources import RecordingSource
 
 
 def _copy(sample_quay, tmp_path, n=6):

@@ -3,7 +3,7 @@ ChArUco boards, rejection of bad pairs, bad input.
 
 Expected values come from OpenCV's own test (EXPECTED.txt, parsed here), from the rig
 the images were rendered through (tests/setup_sim.py, an independent ray-caster), or
-from first principles; never from vispos.calibrate itself.
+from first principles; never from vispos.setup.calibrate itself.
 """
 
 from __future__ import annotations
@@ -19,7 +19,9 @@ import pytest
 import yaml
 from setup_sim import quay_config_dict, quay_recording, write_calibration_set
 
-from vispos.calibrate import (
+from vispos.cli import main
+from vispos.config import builtin_config_path, config_from_dict, load_config
+from vispos.setup.calibrate import (
     CalibrationError,
     calibrate_mono,
     detect_pairs,
@@ -29,8 +31,6 @@ from vispos.calibrate import (
     pair_key,
     parse_board,
 )
-from vispos.cli import main
-from vispos.config import builtin_config_path, config_from_dict, load_config
 
 
 def _expected(stereo_dir: Path) -> dict:
@@ -48,8 +48,8 @@ def _expected(stereo_dir: Path) -> dict:
 
 
 @pytest.fixture(scope="module")
-def stereo_dir(shared_data) -> Path:
-    return shared_data / "opencv_stereo"
+def stereo_dir(data_dir) -> Path:
+    return data_dir / "opencv_stereo"
 
 
 def test_left_camera_matches_opencv_own_test(stereo_dir):
@@ -154,8 +154,8 @@ def test_simulated_sequence_recovers_the_rig(sim_cal):
 
 
 def test_recording_with_calibrated_config_is_as_accurate(sim_cal, tmp_path_factory):
+    from vispos.io.sources import RecordingSource, read_truth
     from vispos.pipeline import Pipeline
-    from vispos.sources import RecordingSource, read_truth
 
     true_cfg, out, _ = sim_cal
     rec = quay_recording(tmp_path_factory)

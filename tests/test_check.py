@@ -225,9 +225,9 @@ def test_missing_recording(tmp_path, capsys, bad):
 def test_gather_applies_the_configs_consistency_checks(sample_quay):
     """`vispos check` runs the fix maker with the config's `checks:` section, not defaults:
     a precision limit below every fix keeps them all out, checks switched off keep none out."""
-    from vispos.check import gather
     from vispos.config import config_from_dict, load_config
-    from vispos.sources import RecordingSource
+    from vispos.io.sources import RecordingSource
+    from vispos.setup.check import gather
 
     base = load_config(sample_quay / "rig.json").model_dump()
 
@@ -250,9 +250,9 @@ def test_corner_sigma_line_reports_the_learned_value(sample_quay):
     """`vispos check` reports each camera's corner sigma learned from its mono residuals:
     not learned on a few frames, learned on the whole sample (the independent renderer's
     corners are 0.13-0.14 px off rms), a warning above --max-corner-sigma-px."""
-    from vispos.check import WARN, Limits, frame_checks, gather
     from vispos.config import load_config
-    from vispos.sources import RecordingSource
+    from vispos.io.sources import RecordingSource
+    from vispos.setup.check import WARN, Limits, frame_checks, gather
 
     cfg = load_config(sample_quay / "rig.json")
     few = gather(cfg, RecordingSource(sample_quay), max_frames=3)

@@ -12,7 +12,10 @@ import pytest
 import yaml
 
 from vispos.config import FilterConfig, builtin_config_path, config_from_dict
-from vispos.consistency import (
+from vispos.errors import ConfigError
+from vispos.filters.ekf import NavFilter
+from vispos.filters.gating import chi2_threshold
+from vispos.fixes.checks import (
     CheckSettings,
     check_agreement,
     check_epipolar,
@@ -20,10 +23,7 @@ from vispos.consistency import (
     check_multi_agreement,
     square_side,
 )
-from vispos.errors import ConfigError
-from vispos.filters.ekf import NavFilter
-from vispos.filters.gating import chi2_threshold
-from vispos.fixes import FixMaker, FixSettings
+from vispos.fixes.maker import FixMaker, FixSettings
 from vispos.geometry import Rig, marker_corners_local, ned_from_body_rpy, wrap_angle
 from vispos.records import Fix, MarkerObservation, StereoFrame
 
@@ -59,7 +59,7 @@ def _by(fixes, method, mid):
 
 def test_decoy_of_the_wrong_size_fails_every_fix_of_its_marker(thesis_dict):
     rig = _rig(thesis_dict)
-    fm = FixMaker(rig, FixSettings())
+    fm = FixMaker(rig, FixSettings.defaults())
     m1 = rig.markers[1]
     small = m1.center_ned_m + 0.8 * (m1.corners_ned_m - m1.center_ned_m)  # printed at 80 %
     obs = _observe(rig, np.array([-4.0, 0.1, 0.0]), np.zeros(3), np.random.default_rng(1),
@@ -86,18 +86,18 @@ def test_right_image_off_the_epipolar_lines_fails_the_stereo_fixes_and_marks_the
     rig = _rig(thesis_dict)
     p, rpy = np.array([-4.0, 0.1, 0.0]), np.zeros(3)
     obs = _observe(rig, p, rpy, np.random.default_rng(3), sigma=0.05)
-    fm = FixMaker(rig, FixSettings())
+    fm = FixMaker(rig, FixSettings.defaults())
     fixes = fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0)
     stereo = [f for f in fixes if f.method == "stereo"]
     assert len(stereo) == 2 and all("check_failed" not in f.extra for f in stereo)
     assert all(f.extra["epipolar_chi2"] < chi2_threshold(4, 0.9999) for f in stereo)
     moved = [MarkerObservation(o.t_s, o.camera, o.marker_id, o.corners_px + [0.0, 1.5],
                                edge_noise_px=o.edge_noise_px) for o in obs["right"]]
-    fixes = FixMaker(rig, FixSettings()).frame_fixes(obs["left"], moved, 0.0, 0.0)
+    fixes = FixMaker(rig, FixSettings.defaults()).frame_fixes(obs["left"], moved, 0.0, 0.0)
     stereo = [f for f in fixes if f.method == "stereo"]
     assert len(stereo) == 2
     assert all(f.extra["check_failed"].startswith(("epipolar", "pair")) for f in stereo)
-    assert any(check_epipolar(f, CheckSettings()) for f in stereo)
+    assert any(check_epipolar(f, CheckSettings.defaults()) for f in stereo)
     monos = [f for f in fixes if f.method.startswith("mono")]
     assert monos and all(f.extra.get("unsynchronised") for f in monos)
 
@@ -115,7 +115,7 @@ def test_square_side_sigma_matches_monte_carlo():
 def test_phantom_copy_fails_the_map_check_and_the_others_pass(thesis_dict):
     rig = _rig(thesis_dict, [{"id": 3, "size_m": 0.2628, "center_ned_m": [0.0, 1.2, -1.0],
                               "facing_deg": 180.0}])
-    fm = FixMaker(rig, FixSettings())
+    fm = FixMaker(rig, FixSettings.defaults())
     m3 = rig.markers[3]
     phantom = m3.corners_ned_m + np.array([0.0, -2.6, 0.0])  # a copy of id 3 left of marker 1
     obs = _observe(rig, np.array([-6.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.1]),
@@ -133,7 +133,7 @@ def test_phantom_copy_fails_the_map_check_and_the_others_pass(thesis_dict):
 
 def test_two_markers_that_disagree_are_in_conflict_and_never_start_the_filter(thesis_dict):
     rig = _rig(thesis_dict)
-    fm = FixMaker(rig, FixSettings())
+    fm = FixMaker(rig, FixSettings.defaults())
     m2 = rig.markers[2]
     obs = _observe(rig, np.array([-5.0, 0.0, 0.0]), np.zeros(3), np.random.default_rng(3),
                    corners_of={2: m2.corners_ned_m + np.array([0.0, 1.0, 0.0])})
@@ -155,7 +155,7 @@ def _body_fix(method, p, sigma):
 
 
 def test_agreement_names_the_odd_one_out():
-    s = CheckSettings()
+    s = CheckSettings.defaults()
     fixes = [_body_fix("stereo", [5.0, 0.0, 0.0], 0.01), _body_fix("mono_left", [5.01, 0, 0], 0.02),
              _body_fix("mono_right", [5.5, 0.0, 0.0], 0.02)]
     out = check_agreement(fixes, [0, 1, 2], s)
@@ -172,7 +172,7 @@ def test_a_fix_that_agrees_with_two_that_disagree_is_not_vouched_for():
     (a right image from another instant: its mono is off but its depth sigma is wide). The
     two fail each other and the third fails too: it shares the image one of them blames
     (the wrong-instant mono_right had been fused with NEES 530)."""
-    s = CheckSettings()
+    s = CheckSettings.defaults()
     fixes = [_body_fix("stereo", [5.0, 0.0, 0.0], 0.005), _body_fix("mono_left", [5.05, 0, 0], 0.005),
              _body_fix("mono_right", [5.03, 0.0, 0.0], 0.05)]
     out = check_agreement(fixes, [0, 1, 2], s)
@@ -185,7 +185,7 @@ def test_a_fix_that_agrees_with_two_that_disagree_is_not_vouched_for():
 def test_multi_pose_must_predict_the_stereo_fixes_of_its_markers():
     """A multi pose on a wrong minimum (blur in a hard turn) is named by the stereo fix it
     fails to predict; the right pose, or one off by less than the noise, passes."""
-    s = CheckSettings()
+    s = CheckSettings.defaults()
     centres = {1: np.array([0.0, -0.5, -1.0]), 2: np.array([0.0, 0.5, -1.0])}
     p, rpy = np.array([-5.0, 0.2, 0.0]), np.array([0.02, -0.03, 0.3])
     R = ned_from_body_rpy(*rpy)
@@ -206,7 +206,7 @@ def test_multi_pose_must_predict_the_stereo_fixes_of_its_markers():
 
 
 def test_map_check_picks_the_largest_consistent_set():
-    s = CheckSettings()
+    s = CheckSettings.defaults()
     C = np.eye(3) * 1e-4
     centres = {1: np.array([0.0, -1.0, 0.0]), 2: np.array([0.0, 0.0, 0.0]),
                3: np.array([0.0, 1.0, 0.0]), 4: np.array([0.0, 2.0, 0.0])}
@@ -223,7 +223,7 @@ def test_ippe_flip_resolved_by_the_multi_pose_not_the_reprojection_error(thesis_
     """At 11 m with 0.3 px corner noise the lower-reprojection IPPE solution is often the
     flipped one; the chosen solution must agree with the frame's multi (or stereo) pose."""
     rig = _rig(thesis_dict)
-    fm = FixMaker(rig, FixSettings(corner_noise="fixed", corner_sigma_px=0.3))
+    fm = FixMaker(rig, FixSettings.defaults(corner_noise="fixed", corner_sigma_px=0.3))
     rng = np.random.default_rng(11)
     rpy = np.array([0.0, 0.0, 0.35])
     p = np.array([-11.0, -3.0, 0.0])
@@ -345,7 +345,7 @@ def test_phantom_copy_in_the_same_image_is_resolved_by_the_map(thesis_dict):
     """Two copies of id 1 in view (the real one and a phantom 2 m to the east): the copy
     that fits marker 2's distance is kept, the multi pose is the true one."""
     rig = _rig(thesis_dict)
-    fm = FixMaker(rig, FixSettings())
+    fm = FixMaker(rig, FixSettings.defaults())
     p, rpy = np.array([-7.0, 0.3, 0.0]), np.array([0.0, 0.0, 0.05])
     rng = np.random.default_rng(8)
     obs = _observe(rig, p, rpy, rng)
@@ -367,7 +367,7 @@ def test_phantom_copy_in_the_same_image_is_resolved_by_the_map(thesis_dict):
     assert all(f.extra["check_failed"].startswith("duplicate: id 1 seen 2 times") for f in ph)
     assert all(np.linalg.norm(f.p_ned_m[:2] - p[:2]) > 1.0 for f in ph)  # they are the phantom
     # with no other marker in view, neither copy is trusted
-    fm2 = FixMaker(rig, FixSettings())
+    fm2 = FixMaker(rig, FixSettings.defaults())
     only1 = {cam: [o for o in obs[cam] if o.marker_id == 1] for cam in obs}
     out = fm2.frame_fixes(only1["left"], only1["right"], 0.0, 0.0)
     assert len(out) == 4 and all("no other marker in view" in f.extra["check_failed"] for f in out)
@@ -392,7 +392,7 @@ def test_two_duplicated_ids_are_resolved_together(thesis_dict):
     for cam in ("left", "right"):
         obs[cam] = [replace(o, duplicate=o.marker_id in (1, 3)) for o in obs[cam]]
         obs[cam] += [replace(o, duplicate=True) for o in phantom[cam] if o.marker_id in (1, 3)]
-    fm = FixMaker(rig, FixSettings())
+    fm = FixMaker(rig, FixSettings.defaults())
     fixes = fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0)
     assert fm.stats.duplicates_resolved == 4 and fm.stats.duplicates_dropped == 4
     for mid in (1, 3):
@@ -420,7 +420,7 @@ def test_kept_copy_of_a_duplicated_id_has_its_edge_noise_smoothed(thesis_dict):
                        corners_of={1: rig.markers[1].corners_ned_m + [0.0, -4.0, 0.0]})
     stereo_cov = []
     for with_phantom in (False, True):
-        fm = FixMaker(rig, FixSettings(edge_noise_smoothing=0.3))  # the config's default
+        fm = FixMaker(rig, FixSettings.defaults(edge_noise_smoothing=0.3))  # the config's default
         for k, h in enumerate(history):  # an edge scatter of 1 px (above the sigma floor)
             fm.frame_fixes([replace(o, t_s=0.2 * k, edge_noise_px=1.0) for o in h["left"]],
                            [replace(o, t_s=0.2 * k, edge_noise_px=1.0) for o in h["right"]],
@@ -440,7 +440,7 @@ def test_kept_copy_of_a_duplicated_id_has_its_edge_noise_smoothed(thesis_dict):
 
 
 def test_frame_clock_flags_jumps_not_drops_or_swaps():
-    from vispos.consistency import FrameClock
+    from vispos.fixes.checks import FrameClock
 
     clock = FrameClock(0.5)
     period = 0.2
@@ -455,7 +455,7 @@ def test_frame_clock_flags_jumps_not_drops_or_swaps():
 
 
 def test_frame_clock_learns_a_new_clock_after_consistent_frames():
-    from vispos.consistency import FrameClock
+    from vispos.fixes.checks import FrameClock
 
     clock = FrameClock(0.5, settle=3)
     for i in range(6):
@@ -510,7 +510,7 @@ def test_multi_pose_that_disagrees_with_the_autopilot_never_starts_the_filter():
 
 
 def test_rejection_summary_counts_what_was_kept_out():
-    from vispos.metrics import rejection_summary
+    from vispos.offline.metrics import rejection_summary
     from vispos.records import GateRecord
 
     def g(acc, reason):
@@ -523,7 +523,7 @@ def test_rejection_summary_counts_what_was_kept_out():
 
 
 def test_check_finite_symmetry_and_definiteness():
-    from vispos.consistency import check_finite
+    from vispos.validity import check_finite
 
     def fix(cov):
         return Fix(t_s=0.0, marker_id=1, method="stereo", p_marker_body_m=np.zeros(3),
@@ -548,7 +548,7 @@ def test_small_covariance_definiteness_agrees_with_numpy_cholesky():
     """The 3x3 path of check_finite (Python floats) against np.linalg.cholesky on positive
     definite, nearly singular, indefinite and lopsided (upper triangle ignored) matrices of
     1, 2 and 3 rows (exactly singular ones are decided by rounding, in both)."""
-    from vispos.consistency import _cholesky_exists
+    from vispos.validity import _cholesky_exists
 
     rng = np.random.default_rng(12)
     n_pd = n_not = 0
@@ -581,7 +581,7 @@ def test_default_mono_gate_is_tighter_than_the_stereo_gate():
 
 
 def test_check_shape_names_what_a_fix_lacks():
-    from vispos.consistency import check_shape
+    from vispos.validity import check_shape
 
     C = np.eye(3) * 1e-4
     mono = Fix(1.0, 3, "mono_left", np.array([5.0, 0.0, 0.0]), C, None, None, None, None, 5.0, 0.2)

@@ -29,8 +29,8 @@ import pytest
 import yaml
 
 from vispos.config import config_from_rig_json
+from vispos.io.sources import RecordingSource, read_truth
 from vispos.records import StereoFrame
-from vispos.sources import RecordingSource, read_truth
 
 ROOT = Path(__file__).resolve().parents[1]
 VISPOS = [sys.executable, "-m", "vispos.cli"]
@@ -266,7 +266,7 @@ def test_daemon_video_files_mavlink_camera_loss_and_sigterm(tmp_path, short_rec,
     assert "camera right: no video file" in events and "camera right: back" in events
     assert "stopped in" in events.splitlines()[-1]
 
-    # the frame recording is a FORMATS recording `vispos run` can read
+    # the frame recording is a recording (docs/formats.md) that `vispos run` can read
     (recdir,) = list((tmp_path / "rec").iterdir())
     rows = list(RecordingSource(recdir))
     assert rows and all(r.error is None for r in rows)

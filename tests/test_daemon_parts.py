@@ -15,15 +15,15 @@ import numpy as np
 import pytest
 import yaml
 
-from vispos.capture import Backoff, CapturedImage, FrameQueue, PlaybackClock, _Schedule
 from vispos.config import builtin_config_path, config_from_dict
-from vispos.daemon_config import check_daemon_config
-from vispos.daemon_logs import FrameRecorder, RotatingJsonl
+from vispos.daemon.config import check_daemon_config
+from vispos.daemon.health import Rolling, format_status
+from vispos.daemon.logs import FrameRecorder, RotatingJsonl
+from vispos.daemon.sdnotify import Notifier, watchdog_period_s
 from vispos.errors import ConfigError
-from vispos.health import Rolling, format_status
-from vispos.pairing import pair_ready
+from vispos.io.capture import Backoff, CapturedImage, FrameQueue, PlaybackClock, _Schedule
+from vispos.io.pairing import pair_ready
 from vispos.records import StereoFrame
-from vispos.sdnotify import Notifier, watchdog_period_s
 
 ROOT = Path(__file__).resolve().parents[1]
 IMG = np.zeros((4, 4), np.uint8)
@@ -237,7 +237,7 @@ def test_unit_file_is_a_notify_service_for_an_unprivileged_user():
     args = _parser().parse_args(argv[1:])
     assert args.command == "daemon" and args.config
     # the defaults of the daemon section are the directories systemd makes for the service
-    from vispos.daemon_config import DaemonConfig, DaemonLogsConfig
+    from vispos.daemon.config import DaemonConfig, DaemonLogsConfig
 
     assert DaemonConfig.model_fields["status_file"].default.startswith(
         "/run/" + svc["RuntimeDirectory"] + "/")
@@ -270,8 +270,8 @@ class _FakeCap:
 
 
 def test_stream_timestamps_anchor_on_the_smallest_delay_and_fall_back():
-    from vispos.capture import VideoSource
-    from vispos.daemon_config import SourceConfig
+    from vispos.daemon.config import SourceConfig
+    from vispos.io.capture import VideoSource
 
     src = VideoSource("left", SourceConfig(kind="url", location="rtsp://cam/x"), PlaybackClock())
     # pts 0.0, 0.1, 0.2 s arriving with 50, 30, 40 ms of delay after t=1000 s
@@ -291,7 +291,7 @@ def test_stream_timestamps_anchor_on_the_smallest_delay_and_fall_back():
 
 
 def test_recording_attitude_follows_the_frame_schedule_and_loops():
-    from vispos.capture import ScheduledAttitude
+    from vispos.io.capture import ScheduledAttitude
     from vispos.records import AttitudeSample
 
     samples = [AttitudeSample(1000.0 + dt, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0) for dt in (0.0, 0.5, 1.0)]
@@ -307,8 +307,8 @@ def test_recording_attitude_follows_the_frame_schedule_and_loops():
 
 
 def test_unreachable_stream_is_retried_with_backoff():
-    from vispos.capture import CaptureThread, VideoSource
-    from vispos.daemon_config import SourceConfig
+    from vispos.daemon.config import SourceConfig
+    from vispos.io.capture import CaptureThread, VideoSource
 
     events = []
     stop = threading.Event()

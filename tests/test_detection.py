@@ -1,4 +1,4 @@
-"""Detection against OpenCV's own asserted values on real photos (shared/data/opencv_aruco)."""
+"""Detection against OpenCV's own asserted values on real photos (data/opencv_aruco)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from vispos.detection import MarkerDetector, make_dictionary, refine_edge_fit, refine_edge_fit_many
+from vispos.vision.detection import (
+    MarkerDetector,
+    make_dictionary,
+    refine_edge_fit,
+    refine_edge_fit_many,
+)
 
 
 def _expected(path):
@@ -32,8 +37,8 @@ CASES = ["singlemarkersoriginal", "choriginal", "chocclusion_original"]
 
 @pytest.mark.parametrize("case", CASES)
 @pytest.mark.parametrize("refinement", ["none", "edge_fit"])
-def test_opencv_tutorial_photos_ids_and_corners(shared_data, case, refinement):
-    base = shared_data / "opencv_aruco"
+def test_opencv_tutorial_photos_ids_and_corners(data_dir, case, refinement):
+    base = data_dir / "opencv_aruco"
     exp = _expected(base / "EXPECTED_opencv_tests.txt")[case]
     assert exp["dictionary"] == "DICT_6X6_250"
     img = cv2.imread(str(base / exp["image"]), cv2.IMREAD_GRAYSCALE)
@@ -49,8 +54,8 @@ def test_opencv_tutorial_photos_ids_and_corners(shared_data, case, refinement):
         assert np.abs(got[mid] - corners).max() <= tol, (mid, got[mid], corners)
 
 
-def test_unmapped_ids_are_counted_not_returned(shared_data):
-    base = shared_data / "opencv_aruco"
+def test_unmapped_ids_are_counted_not_returned(data_dir):
+    base = data_dir / "opencv_aruco"
     img = cv2.imread(str(base / "aruco_detection/singlemarkersoriginal.jpg"), cv2.IMREAD_GRAYSCALE)
     det = MarkerDetector("DICT_6X6_250", [40, 98], "none", min_marker_px=4)
     obs = det.detect(img, 1.5, "right")
@@ -93,8 +98,8 @@ def test_edge_fit_corners_match_exact_subpixel_positions(shift):
 def _exact_and_detected(sample_quay, refinement):
     from vispos.config import load_config
     from vispos.geometry import Rig, ned_from_body_rpy
-    from vispos.metrics import Truth
-    from vispos.sources import RecordingSource, read_truth
+    from vispos.io.sources import RecordingSource, read_truth
+    from vispos.offline.metrics import Truth
 
     rig = Rig.from_config(load_config(sample_quay / "rig.json"))
     truth = Truth(read_truth(sample_quay / "truth.csv"))
@@ -245,7 +250,7 @@ def test_vectorised_edge_fit_equals_per_side_reference_on_independent_renders(sa
     give the per-side reference's corners and edge noise (to 1e-9 px)."""
     from vispos.config import load_config
     from vispos.geometry import Rig
-    from vispos.sources import RecordingSource
+    from vispos.io.sources import RecordingSource
 
     rig = Rig.from_config(load_config(sample_quay / "rig.json"))
     det = MarkerDetector("DICT_4X4_50", rig.markers.keys(), "none")
@@ -306,7 +311,7 @@ def test_edge_blur_reads_the_half_length_of_a_box_motion_blur(length):
     """A box blur of length L across two sides adds L^2 / 12 to the variance of their edge
     ramp: edge_blur (sqrt(3) x the widest ramp's rms width) becomes
     sqrt(sharp^2 + (L / 2)^2), whatever the sharp ramp was."""
-    from vispos.detection import edge_blur
+    from vispos.vision.detection import edge_blur
 
     img, exp = _render_marker()
     img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
@@ -330,9 +335,9 @@ def test_edge_blur_of_sharp_independent_renders_stays_below_the_onset(sample_qua
     beyond the quiet zone) at every range: the ramp stays well inside the edge fit's
     window, so the motion-blur term never fires (measured: at most 0.39 of the window)."""
     from vispos.config import load_config
-    from vispos.fixes import FixSettings
+    from vispos.fixes.maker import FixSettings
     from vispos.geometry import Rig
-    from vispos.sources import RecordingSource
+    from vispos.io.sources import RecordingSource
 
     rec = sample_quay
     cfg = load_config(rec / "rig.json")
@@ -353,7 +358,7 @@ def test_edge_blur_of_sharp_independent_renders_stays_below_the_onset(sample_qua
 def test_edge_blur_of_many_markers_equals_one_at_a_time():
     """Markers of different sizes in one image (different windows): the vectorised call
     gives each marker what the single call gives it."""
-    from vispos.detection import edge_blur, edge_blur_many
+    from vispos.vision.detection import edge_blur, edge_blur_many
 
     img, exp = _render_marker()
     img = cv2.blur(cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7), (7, 1))
@@ -370,7 +375,7 @@ def test_edge_measures_of_many_markers_equal_the_single_calls_bit_for_bit():
     """Blur and border contrast of several markers in one remap (the pipeline's path) are
     exactly edge_blur's and border_contrast's one marker at a time, for markers of varied
     sizes, orientations and cells (seeded), including ones partly off the image."""
-    from vispos.detection import border_contrast, edge_blur, edge_measures_many
+    from vispos.vision.detection import border_contrast, edge_blur, edge_measures_many
 
     img, exp = _render_marker()
     img = cv2.blur(cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7), (7, 1))
@@ -397,7 +402,7 @@ def test_edge_measures_of_many_markers_equal_the_single_calls_bit_for_bit():
 def test_median_rows_equals_numpy_median():
     """The border contrast's median from one sort equals np.median row by row, with ties
     (grey-level differences are integers), fractions, odd lengths and non-finite rows."""
-    from vispos.detection import _median_rows
+    from vispos.vision.detection import _median_rows
 
     rng = np.random.default_rng(3)
     cases = [rng.integers(-40, 40, (6, 32)).astype(float), rng.normal(0, 30, (5, 32)),
@@ -429,3 +434,70 @@ def test_every_configurable_dictionary_is_detected_with_edge_fit_corners(name):
     (o,) = MarkerDetector(name, [11], "edge_fit").detect(img, 0.0, "left")
     assert o.marker_id == 11
     assert np.abs(o.corners_px - exp).max() < 0.1
+
+
+@pytest.mark.parametrize("spelling, canon", [
+    ("DICT_6X6_250", "DICT_6X6_250"), ("6x6_250", "DICT_6X6_250"),
+    ("dict_5x5_1000", "DICT_5X5_1000"), ("apriltag_36h11", "DICT_APRILTAG_36h11"),
+    ("DICT_APRILTAG_36H11", "DICT_APRILTAG_36h11"), (" aruco_mip_36h12 ", "DICT_ARUCO_MIP_36h12"),
+])
+def test_dictionary_names_are_taken_in_any_spelling(spelling, canon):
+    from vispos.vision.dictionaries import canonical_dictionary, dictionary_size
+
+    assert canonical_dictionary(spelling) == canon
+    # the same OpenCV dictionary as its own constant
+    want = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, canon))
+    assert np.array_equal(make_dictionary(spelling).bytesList, want.bytesList)
+    assert dictionary_size(spelling) == want.bytesList.shape[0]
+
+
+def test_unknown_dictionary_names_the_allowed_values():
+    with pytest.raises(ValueError, match=r"unknown ArUco dictionary 'DICT_9X9_50'.*DICT_4X4_50"):
+        make_dictionary("DICT_9X9_50")
+    with pytest.raises(ValueError, match="unknown ArUco dictionary"):
+        MarkerDetector("tag36h11_typo", [1])
+
+
+def _one_marker_image(dictionary="DICT_4X4_50", mid=7):
+    d = make_dictionary(dictionary)
+    img = np.full((240, 320), 255, np.uint8)
+    img[60:180, 100:220] = cv2.aruco.generateImageMarker(d, mid, 120)
+    return img
+
+
+def test_colour_and_16_bit_images_give_the_gray_result():
+    """A user hands the detector what cv2.imread returns (BGR), a PNG with alpha or a 16-bit
+    camera frame: the same markers and corners as the 8-bit gray image."""
+    gray = _one_marker_image()
+    (want,) = MarkerDetector("DICT_4X4_50", [7]).detect(gray, 0.0, "left")
+    layouts = {
+        "bgr": cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR),
+        "bgra": cv2.cvtColor(gray, cv2.COLOR_GRAY2BGRA),
+        "gray_hw1": gray[:, :, None],
+        "gray16": gray.astype(np.uint16) * 257,
+    }
+    for name, img in layouts.items():
+        (got,) = MarkerDetector("DICT_4X4_50", [7]).detect(img, 0.0, "left")
+        assert got.marker_id == 7, name
+        assert np.abs(got.corners_px - want.corners_px).max() < 1e-9, name
+
+
+@pytest.mark.parametrize("bad", [np.zeros((10, 10), np.float32), np.zeros((10, 10, 2), np.uint8),
+                                 np.zeros((0, 0), np.uint8), np.zeros((10, 10), np.int16)])
+def test_unusable_image_layouts_are_a_clear_error(bad):
+    from vispos.vision.detection import gray8
+
+    with pytest.raises(ValueError, match="image must be 8- or 16-bit gray, BGR or BGRA"):
+        gray8(bad)
+    with pytest.raises(ValueError, match="image must be"):
+        MarkerDetector("DICT_4X4_50", [7]).detect(bad, 0.0, "left")
+
+
+def test_edge_fit_for_a_camera_without_intrinsics_is_an_error():
+    """Intrinsics given for 'left' only: asking for 'right' must not silently fit in pixels."""
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    det = MarkerDetector("DICT_4X4_50", [7], intrinsics={"left": (K, np.zeros(5))})
+    img = _one_marker_image()
+    assert [o.marker_id for o in det.detect(img, 0.0, "left")] == [7]
+    with pytest.raises(ValueError, match=r"no intrinsics for camera 'right' \(have: left\)"):
+        det.detect(img, 0.0, "right")

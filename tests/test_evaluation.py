@@ -10,8 +10,8 @@ import pytest
 
 from vispos.cli import main
 from vispos.config import builtin_config_path, load_config
-from vispos.evaluation import TruthError, read_truth_track
-from vispos.logs import estimate_to_dict, frame_to_dict, gate_to_dict
+from vispos.io.logs import estimate_to_dict, frame_to_dict, gate_to_dict
+from vispos.offline.evaluation import TruthError, read_truth_track
 from vispos.records import GateRecord, NavEstimate
 
 THESIS = builtin_config_path("thesis")
@@ -140,9 +140,9 @@ def test_bad_filtered_line_names_file_and_line(logs, capsys):
 def test_report_writes_plots_that_show_the_data(logs, capsys):
     import matplotlib.image as mpimg
 
-    from vispos.evaluation import read_filtered_log
     from vispos.geometry import Rig
-    from vispos.report import PLOTS, make_report
+    from vispos.offline.evaluation import read_filtered_log
+    from vispos.offline.report import PLOTS, make_report
 
     out = logs / "report"
     assert main(["report", str(logs / "filtered.jsonl"), "--truth", str(logs / "truth.csv"),

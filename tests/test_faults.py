@@ -25,10 +25,7 @@ import pytest
 from vispos.config import builtin_config_path, load_config
 from vispos.errors import ScenarioError
 from vispos.geometry import Rig, ned_from_body_rpy
-from vispos.metrics import CHI2_2DOF_999, Truth
-from vispos.records import StereoFrame
-from vispos.simulator import load_scenario, scenario_from_dict
-from vispos.simulator.faults import (
+from vispos.offline.faults import (
     AVAILABILITY_EXEMPT,
     FAULT_SCENES,
     match_gates,
@@ -38,6 +35,9 @@ from vispos.simulator.faults import (
     select_scenes,
     with_rig,
 )
+from vispos.offline.metrics import CHI2_2DOF_999, Truth
+from vispos.records import StereoFrame
+from vispos.simulator import load_scenario, scenario_from_dict
 from vispos.simulator.frames import FrameMaker
 from vispos.simulator.render import SceneRenderer
 from vispos.simulator.timing import frame_schedule
@@ -215,8 +215,8 @@ def test_teleport_jumps_and_heading_of_left_camera_aims_any_rig():
 
 
 def test_skewed_recording_frames_csv_has_true_capture_times(tmp_path):
+    from vispos.io.sources import RecordingSource
     from vispos.simulator import write_recording
-    from vispos.sources import RecordingSource
 
     d = {"seed": 5, "fps": 5.0, "duration_s": 0.6,
          "trajectory": {"waypoints": [{"t_s": 0.0, "north_m": -5.0, "east_m": 0.0, "yaw_deg": 0.0}]},
@@ -251,7 +251,7 @@ _TRUTH_AT_REST = np.array([[999.0, -5.0, 0.0, 0.0, 0.0, 0.0, 0.0],
 
 
 def test_bad_fix_rule_needs_both_5_sigma_and_10_cm():
-    from vispos.simulator.faults import fix_error, is_bad
+    from vispos.offline.faults import fix_error, is_bad
 
     rig, truth = _seed_rig(), Truth(_TRUTH_AT_REST)
     assert is_bad(fix_error(rig, truth, _fix([0.3, 0.0, 0.0], 0.01)))       # 30 sigma, 30 cm
@@ -270,7 +270,7 @@ def test_gate_records_are_matched_one_to_one():
 
 
 def test_availability_counts_captures_not_deliveries():
-    from vispos.simulator.faults import FrameTruth, PipelineOutcome, SceneRun
+    from vispos.offline.faults import FrameTruth, PipelineOutcome, SceneRun
     from vispos.simulator.timing import FrameSpec
 
     def est(status):
@@ -424,8 +424,8 @@ def test_motion_blur_corner_sigma_is_honest_where_the_ramp_fills_the_edge_window
     error (rms of error/sigma ~0.8, measured); without it, several times too small."""
     from dataclasses import replace
 
-    from vispos.detection import MarkerDetector
-    from vispos.fixes import FixSettings
+    from vispos.fixes.maker import FixSettings
+    from vispos.vision.detection import MarkerDetector
 
     cfg = load_config(builtin_config_path("thesis"))
     rig = Rig.from_config(cfg)
@@ -513,7 +513,7 @@ def test_no_unexplained_output_more_than_50cm_off(name):
 # is refused (it disagrees with the frame's stereo fixes) and the next two frames are blurred
 # past detection. The short teleport scene has 25 frames in view; one at start-up and one
 # after the jump are the track's confirmation (status init). Both are 0.92 since a start is
-# confirmed by one more frame (INIT_MIN_FIXES 2; with 3 they were 0.80 and 0.84).
+# confirmed by one more frame (filter.advanced.init_min_fixes 2; with 3 they were 0.80 and 0.84).
 AVAILABILITY_FLOOR: dict[str, float] = {}
 
 

@@ -142,7 +142,7 @@ def test_status_coasting_lost_and_reset_counter():
     cfg = FilterConfig(coast_after_s=0.5, lost_after_s=2.0)
     f = NavFilter(MARKERS, cfg)
     res = run(f, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng)])
-    # the start is confirmed by the next capture's fixes passing their gates (INIT_MIN_FIXES 2)
+    # the start is confirmed by the next capture's fixes passing their gates (filter.advanced.init_min_fixes 2)
     assert [e.status for _, _, e in res][:3] == ["init", "ok", "ok"]
     assert res[-1][2].status == "ok" and res[-1][2].reset_counter == 0
     # no fixes: ok -> coasting -> one "lost" record -> nothing
@@ -336,7 +336,7 @@ def test_adaptive_noise_scales_up_only_when_the_fused_fixes_say_so():
 def test_reacquisition_away_from_the_coasted_track_restarts_it():
     """1.6 s without fixes (longer than 2 x coast_after_s, shorter than lost_after_s), then a
     multi fix 2 m east of the truth (1.5 m from where the coast puts the vessel, more than
-    RESUME_MAX_JUMP_M: somewhere else, a teleport): the track restarts from it: reset_counter + 1, an event, and status init until
+    filter.advanced.resume_max_jump_m: somewhere else, a teleport): the track restarts from it: reset_counter + 1, an event, and status init until
     confirmed again."""
     rng = np.random.default_rng(9)
     f = NavFilter(MARKERS, FilterConfig())
@@ -599,7 +599,7 @@ def test_stale_prior_restarts_from_the_first_multi_fix_after_a_stall():
     """A 2 s stall (no frames) during which the vessel moved 6 m: the coasted state is stale,
     so the first frame's multi fix (fit to start a track) restarts it at once, as at
     start-up: no fix is gated against the stale prediction, reset_counter + 1, status init
-    for INIT_MIN_FIXES capture times, then ok at the new place. Before, one loosely gated fix
+    for filter.advanced.init_min_fixes capture times, then ok at the new place. Before, one loosely gated fix
     was taken in and the lock-out detector needed three more frames."""
     rng = np.random.default_rng(12)
     f = NavFilter(MARKERS, FilterConfig())
@@ -797,10 +797,10 @@ def test_heave_prior_is_learned_where_the_markers_observe_the_height():
     it stays. Unaided with two markers at one height and range (10 -> 3 m), height and pitch
     cannot be told apart (P_down stays near the prior): nothing is learned (but from the
     multi start's first frame)."""
-    from vispos.filters.ekf import HEAVE_SCALE_MIN
+    from vispos.config import FilterAdvancedConfig
 
     learned = np.sqrt(_heave_run(aided=True).heave_var_m2)
-    assert HEAVE_SCALE_MIN * 0.05 - 1e-12 <= learned < 0.03
+    assert FilterAdvancedConfig().heave_scale_min * 0.05 - 1e-12 <= learned < 0.03
     assert _heave_run(aided=True, adaptive=False).heave_var_m2 == 0.05 ** 2
     unaided = _heave_run(aided=False)
     assert np.sqrt(unaided.heave_var_m2) == pytest.approx(0.05, rel=0.02)
@@ -850,25 +850,25 @@ def _phantom_mono(t, rng, shift_east_m: float) -> Fix:
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_fixes_that_disagree_together_are_kept_out(seed, monkeypatch):
+def test_fixes_that_disagree_together_are_kept_out(seed):
     """A track restarted a second ago (its velocity unknown: the prior spans metres) and a
     frame with three mono fixes at 10 m, one of them from a phantom copy of marker 1, 2.4 m
     aside: each passes its gate against the wide prior; together they disagree (joint NIS
     in the thousands), and the phantom is kept out with a record saying so. Without the
-    joint check (JOINT_MARGIN huge) all three are fused and the state lands 4-13 m off."""
-    import vispos.filters.ekf as ekf_mod
+    joint check (filter.advanced.joint_margin huge) all three are fused and the state lands
+    4-13 m off."""
+    from vispos.config import FilterAdvancedConfig
 
     def frame(margin):
-        monkeypatch.setattr(ekf_mod, "JOINT_MARGIN", margin)
         rng = np.random.default_rng(seed)
-        f = NavFilter(MARKERS, FilterConfig())
+        f = NavFilter(MARKERS, FilterConfig(advanced=FilterAdvancedConfig(joint_margin=margin)))
         f.process_frame(0.0, [multi_fix(0.0, rng)])
         fixes = [marker_fix(1.0, 2, rng, method="mono_right", sigma=0.3), _phantom_mono(1.0, rng, 2.4),
                  marker_fix(1.0, 1, rng, method="mono_right", sigma=0.3)]
         gates, _ = f.process_frame(1.0, fixes)
         return gates, np.linalg.norm(f._ekf.x[:2] - truth(1.0)[0][:2])
 
-    gates, err = frame(ekf_mod.JOINT_MARGIN)
+    gates, err = frame(FilterAdvancedConfig().joint_margin)
     (g,) = [g for g in gates if g.method == "mono_left"]
     assert not g.accepted and g.reason.startswith("inconsistent")
     assert all(g.accepted for g in gates if g.method == "mono_right")
@@ -885,7 +885,7 @@ def _unsync(f, shift_body_m=(0.0, 0.0, 0.0)):
 
 
 def test_an_unsynchronised_pair_gives_at_most_one_cameras_fixes():
-    """A pair whose cameras disagree on every marker (vispos.fixes flags its mono fixes
+    """A pair whose cameras disagree on every marker (vispos.fixes.maker flags its mono fixes
     ``unsynchronised``): the camera whose fixes fit the prediction is fused, the other is
     kept out with a record; with nothing to tell them apart, neither is fused."""
     rng = np.random.default_rng(4)
@@ -1087,18 +1087,17 @@ def _turning_multi_fix(t, rng, alpha=0.0, t_turn=4.0, sigma_pos=0.01, sigma_ang=
 
 
 @pytest.mark.parametrize("manoeuvre", [True, False])
-def test_a_turn_the_motion_model_did_not_expect_is_followed_without_a_reset(manoeuvre, monkeypatch):
+def test_a_turn_the_motion_model_did_not_expect_is_followed_without_a_reset(manoeuvre):
     """Unaided, a hull that starts a hard turn (yaw acceleration 1 rad/s^2 against a model of
     0.05) outruns the prediction: without the manoeuvre prior every fix of several frames is
     gated away and the lock-out detector re-initialises (reset_counter 1). With it, a multi
-    fix that fits the motion noise raised MANOEUVRE_Q_SCALE times is fused, an event says
-    so, nothing is rejected, and the heading follows the turn within its sigma."""
-    import vispos.filters.ekf as ekf
+    fix that fits the motion noise raised filter.advanced.manoeuvre_q_scale times is fused, an
+    event says so, nothing is rejected, and the heading follows the turn within its sigma."""
+    from vispos.config import FilterAdvancedConfig
 
-    if not manoeuvre:
-        monkeypatch.setattr(ekf, "MANOEUVRE_Q_SCALE", 1.0)
+    adv = FilterAdvancedConfig() if manoeuvre else FilterAdvancedConfig(manoeuvre_q_scale=1.0)
     rng = np.random.default_rng(21)
-    f = NavFilter(MARKERS, FilterConfig(use_attitude=False, adaptive_noise=False))
+    f = NavFilter(MARKERS, FilterConfig(use_attitude=False, adaptive_noise=False, advanced=adv))
     res = run(f, np.arange(0, 6.01, 0.2), lambda t: [_turning_multi_fix(t, rng, alpha=1.0)])
     rejected = [g for _, gates, _ in res for g in gates if not g.accepted]
     if not manoeuvre:
@@ -1153,3 +1152,71 @@ def test_a_lone_mono_fix_off_the_frames_stereo_fixes_is_kept_out():
             assert not by[3].accepted and "other fixes give" in by[3].reason
         else:
             assert by[3].accepted
+
+
+def test_every_filter_attribute_is_rewound_or_says_why_not():
+    """A rewind restores every attribute later inputs can change (FilterSnapshot), or the
+    attribute is listed in NavFilter._NOT_REWOUND with its reason: a new adaptive term that
+    is neither would break the bit-identical replay of late inputs without a test noticing."""
+    import dataclasses
+
+    from vispos.filters.ekf import FilterSnapshot
+
+    f = NavFilter(MARKERS, FilterConfig())
+    rng = np.random.default_rng(3)
+    for t in np.arange(0.0, 2.0, 0.2):  # initialised, fusing: every attribute exists
+        f.process_frame(t, [multi_fix(t, rng)])
+    snapshot = {fl.name for fl in dataclasses.fields(FilterSnapshot)} - {"x", "P"}
+    attrs = set(vars(f))
+    assert attrs - snapshot - set(NavFilter._NOT_REWOUND) == set()
+    assert snapshot <= attrs and set(NavFilter._NOT_REWOUND) <= attrs
+
+
+def test_a_rewind_does_not_report_the_replayed_inputs_events_twice():
+    """A late autopilot sample rewinds the filter and replays the later frame: the event that
+    frame raised the first time ("re-acquired after a gap") was reported already and is not
+    reported again; a rewind that changes nothing raises nothing new."""
+    f = NavFilter(MARKERS, FilterConfig(history_s=5.0))
+    rng = np.random.default_rng(5)
+    for t in np.arange(0.0, 1.0, 0.2):
+        f.process_frame(t, [multi_fix(t, rng)])
+    f.events.clear()
+    f.process_frame(3.0, [multi_fix(3.0, rng)])  # after a 2.2 s gap
+    first = list(f.events)
+    assert any("re-acquired after 2.20 s" in e for e in first), first
+    f.events.clear()
+    _, roll_pitch_yaw = truth(2.95)
+    f.process_attitude(AttitudeSample(2.95, *roll_pitch_yaw, 0.0, 0.0, 0.0))  # late: rewinds
+    assert f.replays == 1
+    assert f.events == [], f.events
+
+
+def test_every_documented_gate_reason_has_its_kind():
+    """docs/formats.md lists every reason text the filter writes; each one classifies to the
+    kind its leading words name (GateReason.of), none to OTHER, and the kinds the code
+    decides on are told apart (NIS from "innovation covariance singular", "re-initialised"
+    from "redundant")."""
+    import re
+    from pathlib import Path
+
+    from vispos.records import GateReason, GateRecord
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "formats.md").read_text()
+    table = doc[doc.index("| `reason` | accepted | meaning |"):]
+    rows = re.findall(r"^\| `([^`]+)`(?:, `([^`]+)`)? \| (?:yes|no) \|", table, re.M)
+    texts = [t for row in rows for t in row if t]
+    assert len(texts) >= 15, texts
+    want = {"fused": GateReason.FUSED, "NIS 41.2 > gate 21.1": GateReason.NIS,
+            "innovation covariance singular": GateReason.SINGULAR,
+            "re-initialised: lock-out after N rejected frames": GateReason.REINITIALISED,
+            "redundant: its corners are in a fused fix of this frame": GateReason.REDUNDANT,
+            "check time: ...": GateReason.CHECK, "waiting for initialisation": GateReason.WAITING,
+            "lost: filter reset": GateReason.LOST, "marker not in map": GateReason.UNKNOWN_MARKER}
+    for t in texts:
+        assert GateReason.of(t) is not GateReason.OTHER, t
+        if t in want:
+            assert GateReason.of(t) is want[t], t
+    assert GateReason.of("something a newer version writes") is GateReason.OTHER
+    g = GateRecord(0.0, 1, "stereo", False, None, None, "check size: side 0.21 m vs 0.26 m")
+    assert g.kind is GateReason.CHECK and g.check_name == "size"
+    assert GateRecord(0.0, 1, "stereo", False, 3.0, 2.0, "NIS 3.0 > gate 2.0").check_name is None

@@ -13,11 +13,15 @@ import numpy as np
 import pytest
 
 from vispos.config import builtin_config_path, load_config
-from vispos.fixes import FixMaker, FixSettings
+from vispos.fixes.maker import FixMaker, FixSettings
 from vispos.geometry import Rig, ned_from_body_rpy, wrap_angle
 from vispos.records import MarkerObservation
 
 SIGMA = 0.2
+# The synthetic corner noise of these tests is drawn independently per coordinate
+# (rng.normal), so the model is told so: the shipped aruco.corner_end_correlation (-0.3)
+# describes edge-fit corners, whose two ends of a fitted side err together.
+WHITE = {"corner_end_correlation": 0.0}
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +42,7 @@ def _observe(rig, p, rpy, rng, sigma: float = SIGMA):
 
 @pytest.mark.parametrize("north", [-3.0, -6.0, -10.0])
 def test_fix_errors_and_nees(rig, north):
-    fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0))
+    fm = FixMaker(rig, FixSettings.defaults(**WHITE, corner_sigma_px=SIGMA, max_reproj_px=5.0))
     rng = np.random.default_rng(42)
     p = np.array([north, 0.3, 0.02])
     rpy = np.array([0.02, -0.015, 0.05])
@@ -66,7 +70,7 @@ def test_fix_errors_and_nees(rig, north):
             # Two markers 0.8 m apart at 10 m: the pitch hangs on the foreshortening of two
             # small squares, the position swings about the markers with it and the error is
             # no longer Gaussian. The covariance over the pose's rotational neighbourhood
-            # with the second-order arc (fixes._multi_covariance) keeps it near honest:
+            # with the second-order arc (vispos.fixes.solver.multi_covariance) keeps it near honest:
             # 4.25 here, ~10 with the Gauss-Newton covariance at the estimate alone.
             assert 0.75 * dof < mean < 1.6 * dof, (k, mean)
             continue
@@ -76,7 +80,7 @@ def test_fix_errors_and_nees(rig, north):
 
 
 def test_noise_free_fixes_are_exact(rig):
-    fm = FixMaker(rig, FixSettings())
+    fm = FixMaker(rig, FixSettings.defaults(**WHITE))
     p = np.array([-5.0, -0.2, 0.0])
     rpy = np.array([0.03, 0.01, -0.1])
     obs = _observe(rig, p, rpy, np.random.default_rng(0), sigma=0.0)
@@ -99,7 +103,7 @@ def test_noise_free_fixes_are_exact(rig):
 
 
 def test_skewed_pair_gives_no_stereo(rig):
-    fm = FixMaker(rig, FixSettings(max_skew_s=0.005))
+    fm = FixMaker(rig, FixSettings.defaults(**WHITE, max_skew_s=0.005))
     obs = _observe(rig, np.array([-4.0, 0.0, 0.0]), np.zeros(3), np.random.default_rng(3))
     fixes = fm.frame_fixes(obs["left"], obs["right"], 10.0, 10.02)
     methods = sorted(f.method for f in fixes)
@@ -114,7 +118,7 @@ def test_adaptive_sigma_does_not_read_low_contrast_as_non_white_error():
     same), only the white part grows: the sigma grows like w, not like scale x w."""
     from vispos.records import MarkerObservation
 
-    s = FixSettings(edge_noise_scale=5.0, edge_contrast_ref=90.0, edge_white_scale=1.0,
+    s = FixSettings.defaults(edge_noise_scale=5.0, edge_contrast_ref=90.0, edge_white_scale=1.0,
                     edge_contrast_power=1.0, corner_sigma_min_px=0.001)
 
     def sig(w, c):
@@ -129,14 +133,14 @@ def test_adaptive_sigma_does_not_read_low_contrast_as_non_white_error():
     # no contrast known (another refinement, the learned detector): scale x w as before
     assert sig(0.02, None) == pytest.approx(np.hypot(0.1, 0.02))
     # the default power 1.5: the non-white part falls faster than the contrast
-    s15 = FixSettings(edge_noise_scale=5.0, edge_contrast_ref=90.0, edge_white_scale=1.0,
+    s15 = FixSettings.defaults(edge_noise_scale=5.0, edge_contrast_ref=90.0, edge_white_scale=1.0,
                       corner_sigma_min_px=0.001)
     assert s15.sigma_px(MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), 0.06, edge_contrast=40.0)) \
         == pytest.approx(np.hypot(5 * 0.06 * (40 / 90) ** 1.5, 0.06))
     # above the reference contrast the power does not matter
     assert s15.sigma_px(MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), 0.015, edge_contrast=160.0)) \
         == pytest.approx(clear)
-    assert FixSettings(edge_contrast_ref=0.0, edge_white_scale=0.0).sigma_px(
+    assert FixSettings.defaults(edge_contrast_ref=0.0, edge_white_scale=0.0).sigma_px(
         MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), 0.02, edge_contrast=10.0)) == \
         pytest.approx(0.1)
 
@@ -153,13 +157,13 @@ def test_multi_pose_is_the_minimum_of_the_cv2_reprojection_cost(rig, north):
     import cv2
     from scipy.spatial.transform import Rotation
 
-    from vispos.consistency import CheckSettings
-    from vispos.fixes import _arc_position_cov
+    from vispos.fixes.checks import CheckSettings
+    from vispos.fixes.solver import arc_position_cov
     from vispos.geometry import rpy_from_ned_from_body
 
     # checks off: the solve then uses every observation, as the reference cost does
-    fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0, corner_noise="fixed"),
-                  CheckSettings(enabled=False))
+    fm = FixMaker(rig, FixSettings.defaults(**WHITE, corner_sigma_px=SIGMA, max_reproj_px=5.0, corner_noise="fixed"),
+                  CheckSettings.defaults(enabled=False))
     rng = np.random.default_rng(5)
     p = np.array([north, 0.4, 0.05])
     rpy = np.array([0.03, -0.02, 0.3])
@@ -205,7 +209,7 @@ def test_multi_pose_is_the_minimum_of_the_cv2_reprojection_cost(rig, north):
                 Jk = jac(np.concatenate([centroid - Rk @ q, rpy_from_ned_from_body(Rk)]))
                 covs.append(np.linalg.inv(Jk.T @ Jk))
         ref = np.mean(covs, axis=0)
-        ref[:3, :3] += _arc_position_cov(R, q, Ei @ ref[3:, 3:] @ Ei.T)
+        ref[:3, :3] += arc_position_cov(R, q, Ei @ ref[3:, 3:] @ Ei.T)
         np.testing.assert_allclose(f.cov_pose, ref, rtol=2e-3, atol=2e-4 * np.abs(ref).max())
         if north < -8:  # at range the neighbourhood and the arc matter
             assert not np.allclose(f.cov_pose[:2, :2], cov[:2, :2], rtol=0.05)
@@ -225,11 +229,11 @@ def test_multi_pose_is_the_minimum_of_the_cv2_reprojection_cost(rig, north):
 
 
 def test_arc_position_covariance_matches_a_monte_carlo_of_the_rotation():
-    """fixes._arc_position_cov against a seeded Monte Carlo of the exact map: the body at
+    """vispos.fixes.solver.arc_position_cov against a seeded Monte Carlo of the exact map: the body at
     centroid - R exp([w]x) q, less its first-order part, for Gaussian rotation errors w."""
     from scipy.spatial.transform import Rotation
 
-    from vispos.fixes import _arc_position_cov
+    from vispos.fixes.solver import arc_position_cov
 
     rng = np.random.default_rng(11)
     R = ned_from_body_rpy(0.03, -0.02, 0.7)
@@ -239,7 +243,7 @@ def test_arc_position_covariance_matches_a_monte_carlo_of_the_rotation():
     w = rng.multivariate_normal(np.zeros(3), C, size=200_000)
     second = -(np.einsum("ij,nj->ni", R, Rotation.from_rotvec(w).apply(q) - q - np.cross(w, q)))
     mc = second.T @ second / len(w)  # covariance + mean squared, as documented
-    ref = _arc_position_cov(R, q, C)
+    ref = arc_position_cov(R, q, C)
     np.testing.assert_allclose(ref, mc, rtol=0.03, atol=0.03 * np.abs(mc).max())
     assert np.sqrt(ref[0, 0] + ref[1, 1]) > 0.002  # 2 mm and more at 10 m and 1.7 deg of pitch
 
@@ -248,7 +252,7 @@ def test_stereo_covariance_matches_central_difference_triangulation(rig):
     """The stereo fix's covariance (analytic triangulation Jacobian through the
     undistortion) against one built from central differences of the triangulation of
     the corner pixels; the fixes of a frame, solved together, equal those solved one by one."""
-    fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0))
+    fm = FixMaker(rig, FixSettings.defaults(**WHITE, corner_sigma_px=SIGMA, max_reproj_px=5.0))
     obs = _observe(rig, np.array([-6.0, 0.3, 0.02]), np.array([0.02, -0.015, 0.05]),
                    np.random.default_rng(8), sigma=1.0)
     pairs = list(zip(obs["left"], obs["right"], strict=True))
@@ -280,7 +284,7 @@ def test_mono_yaw_variance_matches_central_differences(rig):
 
     from vispos.geometry import marker_corners_local, rpy_from_ned_from_body
 
-    fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0))
+    fm = FixMaker(rig, FixSettings.defaults(**WHITE, corner_sigma_px=SIGMA, max_reproj_px=5.0))
     obs = _observe(rig, np.array([-5.0, 0.3, 0.02]), np.array([0.02, -0.015, 0.4]),
                    np.random.default_rng(4))
     n_checked = 0
@@ -315,7 +319,7 @@ def test_adaptive_sigma_does_not_read_a_wider_ramp_as_non_white_error():
     change nothing, and edge_ramp_ref_px = 0 turns it off."""
     from vispos.records import MarkerObservation
 
-    s = FixSettings(edge_noise_scale=5.0, edge_white_scale=1.0, corner_sigma_min_px=0.001,
+    s = FixSettings.defaults(edge_noise_scale=5.0, edge_white_scale=1.0, corner_sigma_min_px=0.001,
                     edge_ramp_ref_px=1.6, edge_ramp_power=1.0, blur_scale=0.0)
 
     def sig(settings, w, b):
@@ -338,8 +342,9 @@ def test_blur_term_adds_the_ramp_beyond_the_onset_in_quadrature():
     the onset, or no blur measurement, adds nothing."""
     from vispos.records import MarkerObservation
 
-    s = FixSettings(edge_noise_scale=5.0, edge_white_scale=1.0, corner_sigma_min_px=0.001,
-                    blur_onset=0.75, blur_scale=1.0)
+    # the ramp's scaling of the systematic part off (edge_ramp_ref_px 0): the blur term alone
+    s = FixSettings.defaults(edge_noise_scale=5.0, edge_white_scale=1.0, corner_sigma_min_px=0.001,
+                             blur_onset=0.75, blur_scale=1.0, edge_ramp_ref_px=0.0)
     base = np.hypot(5 * 0.02, 0.02)
 
     def obs(blur, window=6.0):
@@ -355,16 +360,16 @@ def test_blur_term_adds_the_ramp_beyond_the_onset_in_quadrature():
     # a small marker's small window: the onset is at least blur_onset_min_px (2.5 px)
     assert s.blur_sigma_px(obs(2.4, window=2.0)) == 0.0
     assert s.blur_sigma_px(obs(3.0, window=2.0)) == pytest.approx(0.5)
-    assert FixSettings(blur_onset_min_px=0.0).blur_sigma_px(obs(3.0, window=2.0)) == \
+    assert FixSettings.defaults(blur_onset_min_px=0.0).blur_sigma_px(obs(3.0, window=2.0)) == \
         pytest.approx(1.5)
-    assert FixSettings(blur_scale=0.0).blur_sigma_px(obs(5.5)) == 0.0
+    assert FixSettings.defaults(blur_scale=0.0).blur_sigma_px(obs(5.5)) == 0.0
     assert s.blur_sigma_px(obs(float("nan"))) == 0.0
 
 
 def _line_fit_corners(px: np.ndarray, sigma_pt: float, n: int, rng) -> np.ndarray:
     """Corners as an edge fit makes them: on each side (corner j to j+1) n edge points with
     white noise sigma_pt along its normal, a least-squares line through them, and each
-    corner where its two fitted sides meet (simulated, independent of vispos.fixes)."""
+    corner where its two fitted sides meet (simulated, independent of vispos.fixes.maker)."""
     s = np.linspace(0.0, 1.0, n)
     A = np.stack([np.ones(n), s - 0.5], axis=1)
     lines = []
@@ -397,7 +402,7 @@ def test_correlated_corner_noise_of_line_fits_is_propagated(rig):
     R_nb = ned_from_body_rpy(*rpy)
     means = {}
     for c in (-0.5, 0.0):
-        fm = FixMaker(rig, FixSettings(corner_sigma_px=sigma_end, max_reproj_px=5.0,
+        fm = FixMaker(rig, FixSettings.defaults(corner_sigma_px=sigma_end, max_reproj_px=5.0,
                                        corner_end_correlation=c))
         rng = np.random.default_rng(17)
         nees = {"stereo": [], "mono": [], "multi": []}
@@ -425,7 +430,7 @@ def test_correlated_corner_noise_of_line_fits_is_propagated(rig):
 def test_corner_structure_modes_and_identity():
     """The structure of a square's corners: unit variance per coordinate, translation and
     scale modes 1 + c, rotation 1 - c; c = 0 is the identity."""
-    from vispos.fixes import corner_structure
+    from vispos.fixes.noise import corner_structure
 
     sq = np.array([[100.0, 100.0], [140.0, 100.0], [140.0, 140.0], [100.0, 140.0]])
     np.testing.assert_allclose(corner_structure(sq, 0.0), np.eye(8), atol=1e-12)
@@ -447,9 +452,9 @@ def test_corner_structure_modes_and_identity():
 def test_the_corner_correlation_fades_on_small_markers():
     """Full at >= 40 px sides, none at <= 20 px, linear between; the learned floor's share
     is independent."""
-    from vispos.fixes import corner_structure
+    from vispos.fixes.noise import corner_structure
 
-    fs = FixSettings(corner_end_correlation=-0.5)
+    fs = FixSettings.defaults(corner_end_correlation=-0.5)
 
     def obs(side, floor=0.0):
         c = np.array([[0.0, 0.0], [side, 0.0], [side, side], [0.0, side]]) + 100.0
@@ -471,7 +476,7 @@ def test_edge_noise_is_kept_from_falling_far_below_its_running_mean(rig):
     on the newest frame): a fluke of small scatter is lifted, a worse frame keeps its own w,
     a frame older than the track's newest does not change it, a gap restarts it, a
     duplicated id keeps its own, and smoothing 1 leaves everything as it came."""
-    fm = FixMaker(rig, FixSettings(edge_noise_smoothing=0.3))
+    fm = FixMaker(rig, FixSettings.defaults(**WHITE, edge_noise_smoothing=0.3))
     c = np.zeros((4, 2))
 
     def w(t, value, mid=1, cam="left", dup=False):
@@ -488,7 +493,7 @@ def test_edge_noise_is_kept_from_falling_far_below_its_running_mean(rig):
     assert w(3.0, 0.001) == pytest.approx(0.001)  # after a gap: a new track
     assert w(3.2, 0.0001, dup=True) == pytest.approx(0.0001)
     assert w(3.2, 0.0001, cam="right") == pytest.approx(0.0001)  # another camera's track
-    off = FixMaker(rig, FixSettings(edge_noise_smoothing=1.0))
+    off = FixMaker(rig, FixSettings.defaults(**WHITE, edge_noise_smoothing=1.0))
     o = MarkerObservation(0.0, "left", 1, c, edge_noise_px=0.02)
     o2 = MarkerObservation(0.2, "left", 1, c, edge_noise_px=0.001)
     assert off.smooth_edge_noise([o])[0] is o and off.smooth_edge_noise([o2])[0] is o2
@@ -501,7 +506,7 @@ def test_edge_noise_floor_follows_the_image_noise_not_a_blurred_frames_gradient(
     blur scene: sharp frames after blurred ones were floored 2x above their own w (raw stereo
     NEES 0.56)."""
     c = np.zeros((4, 2))
-    settings = FixSettings(edge_noise_smoothing=0.3, edge_ramp_ref_px=1.6)
+    settings = FixSettings.defaults(**WHITE, edge_noise_smoothing=0.3, edge_ramp_ref_px=1.6)
 
     def obs(t, w, ramp, contrast):
         return MarkerObservation(t, "left", 1, c, edge_noise_px=w, edge_blur_px=ramp,
@@ -525,7 +530,7 @@ def test_camera_corner_sigma_is_learned_from_sharp_mono_residuals(rig):
     fits' residuals, once residual_min_fixes are in; only sharp, well-contrasted plain
     edge-fit corners teach it, and a residual far above the running rms is capped."""
     c = np.zeros((4, 2))
-    fs = FixSettings(residual_sigma_scale=1.6, residual_min_fixes=4, edge_ramp_ref_px=1.6,
+    fs = FixSettings.defaults(residual_sigma_scale=1.6, residual_min_fixes=4, edge_ramp_ref_px=1.6,
                      edge_contrast_ref=90.0, max_reproj_px=2.0)
     fm = FixMaker(rig, fs)
 
@@ -556,8 +561,8 @@ def test_camera_corner_sigma_is_learned_from_sharp_mono_residuals(rig):
     assert nonwhite == pytest.approx(np.sqrt(fm.residual_sigma_px("left") ** 2 - 0.02 ** 2))
     assert fm.with_residual_sigma([obs()])[0].corner_sigma_sys_px == pytest.approx(nonwhite)
     assert fs.sigma_px(fm.with_residual_sigma([obs()])[0]) == pytest.approx(fm.residual_sigma_px("left"))
-    for off in (FixSettings(residual_sigma_scale=0.0, residual_min_fixes=1),
-                FixSettings(residual_sigma_scale=1.6, residual_min_fixes=1, corner_noise="fixed")):
+    for off in (FixSettings.defaults(**WHITE, residual_sigma_scale=0.0, residual_min_fixes=1),
+                FixSettings.defaults(**WHITE, residual_sigma_scale=1.6, residual_min_fixes=1, corner_noise="fixed")):
         fm_off = FixMaker(rig, off)
         fm_off.learn_residual_sigma(obs(), 0.05)
         assert fm_off.residual_sigma_px("left") is None
@@ -567,7 +572,7 @@ def test_learned_corner_sigma_stands_for_sharp_corners_only(rig):
     """With a learned sigma the non-white part of a sharp, well-contrasted corner's sigma is
     that value (not edge_noise_scale x w); a blurred corner keeps the larger of the two."""
     c = np.zeros((4, 2))
-    fs = FixSettings(edge_noise_scale=5.0, edge_white_scale=1.0, edge_ramp_ref_px=1.6,
+    fs = FixSettings.defaults(edge_noise_scale=5.0, edge_white_scale=1.0, edge_ramp_ref_px=1.6,
                      edge_contrast_ref=90.0, blur_scale=0.0)
 
     def obs(w, ramp, learned):
@@ -607,7 +612,7 @@ def test_a_mono_pair_split_by_a_phantom_keeps_the_one_that_fits_the_map(rig):
     the copy fails the map check. With nothing else in view both stay out."""
     from dataclasses import replace as dc_replace
 
-    fm = FixMaker(rig, FixSettings(corner_sigma_px=0.2, max_reproj_px=5.0))
+    fm = FixMaker(rig, FixSettings.defaults(**WHITE, corner_sigma_px=0.2, max_reproj_px=5.0))
     p, rpy = np.array([-5.0, 0.2, 0.0]), np.array([0.0, 0.0, 0.05])
     R_nb = ned_from_body_rpy(*rpy)
     fixes = []
@@ -626,11 +631,11 @@ def test_a_mono_pair_split_by_a_phantom_keeps_the_one_that_fits_the_map(rig):
 @pytest.mark.parametrize("north", [-3.0, -6.0])
 def test_stereo_yaw_variance_fits_its_errors(rig, north):
     """A stereo fix's yaw (the rigid square fitted to the triangulated corners) with its
-    variance from the fit (fixes._rigid_rotation_cov): on pixel noise drawn from the
+    variance from the fit (vispos.fixes.solver.rigid_rotation_cov): on pixel noise drawn from the
     configured sigma, the mean NEES of the yaw against the truth is 1 (300 draws: +-0.08).
     The rough 2 tr(C) / side^2 it replaced gave about 0.5 (twice the variance), and the
     filter fuses this yaw (filter.fuse_marker_yaw)."""
-    fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0))
+    fm = FixMaker(rig, FixSettings.defaults(**WHITE, corner_sigma_px=SIGMA, max_reproj_px=5.0))
     rng = np.random.default_rng(11)
     p = np.array([north, 0.3, 0.02])
     rpy = np.array([0.02, -0.015, 0.05])
@@ -651,12 +656,12 @@ def test_stereo_yaw_variance_follows_the_corner_correlation(rig, north, monkeypa
     differences between the two sides of a square, which decide its yaw at range, vary
     less than independent corners would. On pixel noise drawn with that correlation
     (c = -0.5), the stereo yaw's mean NEES is 1 (300 draws: +-0.08); the fit's variance
-    with independent corners (fixes._rigid_rotation_cov, used before) puts it well below
+    with independent corners (vispos.fixes.solver.rigid_rotation_cov, used before) puts it well below
     (on the fault scenes the stereo yaw's mean NEES was 0.56-0.81 with it, 0.70-1.51 now)."""
-    import vispos.fixes as fixes_mod
+    import vispos.fixes.maker as fixes_mod
 
     c = -0.5
-    fm = FixMaker(rig, FixSettings(corner_sigma_px=SIGMA, max_reproj_px=5.0,
+    fm = FixMaker(rig, FixSettings.defaults(corner_sigma_px=SIGMA, max_reproj_px=5.0,
                                    corner_end_correlation=c))
     p = np.array([north, 0.3, 0.02])
     rpy = np.array([0.02, -0.015, 0.05])
@@ -682,24 +687,24 @@ def test_stereo_yaw_variance_follows_the_corner_correlation(rig, north, monkeypa
 
     assert 0.8 < mean_nees() < 1.25  # 0.93-0.94
     # the same draws, the rotation's variance from independent corners
-    monkeypatch.setattr(fixes_mod, "_rigid_rotation_cov_correlated", lambda X4, Jq, SL, SR:
-                        fixes_mod._rigid_rotation_cov(X4, Jq @ np.swapaxes(Jq, -1, -2)))
+    monkeypatch.setattr(fixes_mod, "rigid_rotation_cov_correlated", lambda X4, Jq, SL, SR:
+                        fixes_mod.rigid_rotation_cov(X4, Jq @ np.swapaxes(Jq, -1, -2)))
     assert mean_nees() < 0.8  # 0.47-0.62
 
 
 def test_rigid_rotation_covariance_of_a_square():
-    """_rigid_rotation_cov against the closed form: a square of side s facing the camera,
+    """rigid_rotation_cov against the closed form: a square of side s facing the camera,
     every corner with depth noise sz only, has rotation variance sz^2 / s^2 about both
     in-plane axes and none about the optical axis; and against a Monte Carlo of
     geometry.rigid_fits (in-plane noise too)."""
-    from vispos.fixes import _rigid_rotation_cov
+    from vispos.fixes.solver import rigid_rotation_cov
     from vispos.geometry import rigid_fits
 
     s, sz = 0.3, 0.01
     X = np.array([[-s / 2, -s / 2, 5.0], [s / 2, -s / 2, 5.0], [s / 2, s / 2, 5.0], [-s / 2, s / 2, 5.0]])
     C = np.zeros((4, 3, 3))
     C[:, 2, 2] = sz ** 2
-    cw = _rigid_rotation_cov(X[None], C[None])[0]
+    cw = rigid_rotation_cov(X[None], C[None])[0]
     np.testing.assert_allclose(np.diag(cw), [sz ** 2 / s ** 2, sz ** 2 / s ** 2, 0.0], atol=1e-12)
     # anisotropic noise, a tilted square: the least-squares fit's scatter
     rng = np.random.default_rng(5)
@@ -709,7 +714,7 @@ def test_rigid_rotation_covariance_of_a_square():
     Rt = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
     obj = X - X.mean(axis=0)
     Xt = obj @ Rt.T + X.mean(axis=0)
-    cw = _rigid_rotation_cov(Xt[None], C[None])[0]
+    cw = rigid_rotation_cov(Xt[None], C[None])[0]
     n = 4000
     noisy = Xt[None] + rng.normal(size=(n, 4, 3)) @ L.T
     R, _ = rigid_fits(np.repeat(obj[None], n, axis=0), noisy)

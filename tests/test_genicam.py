@@ -11,10 +11,10 @@ import types
 import numpy as np
 import pytest
 
-from vispos.capture import CaptureError, PlaybackClock, make_source
-from vispos.daemon_config import SourceConfig
+from vispos.daemon.config import SourceConfig
 from vispos.errors import ConfigError
-from vispos.genicam import DeviceClockMap
+from vispos.io.capture import CaptureError, PlaybackClock, make_source
+from vispos.io.genicam import DeviceClockMap
 
 
 class _Node:

@@ -1,9 +1,9 @@
 """Issue 3's held-out kinds of fault on images the project did not render.
 
-The independent renderer's sample (shared/data/vispos_sample_quay) with dropped frames,
+The independent renderer's sample (data/vispos_sample_quay) with dropped frames,
 right images from an earlier trigger, a phantom copy of a mapped id, an unmapped id and a
 mapped id of the wrong size drawn into both images, and the camera turned 20 degrees in the
-body (vispos/simulator/degrade.py), run through the CLI as the held-out evaluation would
+body (vispos/offline/degrade.py), run through the CLI as the held-out evaluation would
 (bench/heldout_rehearsal.py prints the table for every variant).
 """
 
@@ -17,7 +17,8 @@ import yaml
 
 from vispos.config import Config, builtin_config_path
 from vispos.geometry import Rig, ned_from_body_rpy
-from vispos.simulator.degrade import (
+from vispos.io.sources import read_truth
+from vispos.offline.degrade import (
     SAMPLE_SKEWED,
     TARGETS_CM,
     build_variant,
@@ -25,7 +26,6 @@ from vispos.simulator.degrade import (
     rehearse,
     yaw_mount,
 )
-from vispos.sources import read_truth
 
 
 @pytest.mark.parametrize("mode", ["unaided", "aided"])
@@ -91,7 +91,7 @@ def test_skewed_pairs_take_the_previous_right_image(sample_quay, tmp_path):
 
 @pytest.mark.parametrize("style", ["in_matrix", "extra_angles"])
 def test_a_yawed_rig_json_is_read_either_way(sample_quay, tmp_path, style):
-    """The held-out recordings carry their own rig.json (shared/data's README: the matrix
+    """The held-out recordings carry their own rig.json (the sample's data/vispos_sample_quay/README.md: the matrix
     ``R_body_from_left_cam`` and the mount's ``left_cam_rpy_in_body_deg``). A camera yawed 20
     deg may come as the matrix holding the yaw, or as the plain straight-ahead matrix with the
     yaw beside it: both run without --config and meet the unaided targets. (Reading the
@@ -101,10 +101,10 @@ def test_a_yawed_rig_json_is_read_either_way(sample_quay, tmp_path, style):
     from contextlib import redirect_stdout
 
     from vispos.cli import main
+    from vispos.cli.metrics import metrics_of
     from vispos.config import CAMERA_AXES_IN_BODY, load_config
-    from vispos.evaluation import read_filtered_log, read_truth_track
-    from vispos.metrics_cmd import metrics_of
-    from vispos.replay import read_fix_log
+    from vispos.offline.evaluation import read_filtered_log, read_truth_track
+    from vispos.offline.replay import read_fix_log
 
     rec, data = build_variant("yawed", sample_quay, tmp_path / "rec", yaml.safe_load(
         builtin_config_path("sample_quay").read_text()))
@@ -140,3 +140,15 @@ def test_a_rig_json_whose_matrix_and_angles_disagree_keeps_the_matrix_and_warns(
     with pytest.warns(UserWarning, match="left_cam_rpy_in_body_deg"):
         cfg = config_from_rig_json(rig)
     assert np.allclose(cfg.mount.R_body_from_left_cam, rig["R_body_from_left_cam"])
+
+
+@pytest.mark.parametrize("bad", [[0.0, 20.0], "twenty", [0.0, 0.0, "x"]])
+def test_a_rig_json_with_malformed_mount_angles_is_one_clear_error(sample_quay, bad):
+    import json
+
+    from vispos.config import ConfigError, config_from_rig_json
+
+    rig = json.loads((sample_quay / "rig.json").read_text())
+    rig["left_cam_rpy_in_body_deg"] = bad
+    with pytest.raises(ConfigError, match=r"rig.json: left_cam_rpy_in_body_deg must be \[roll, pitch, yaw\]"):
+        config_from_rig_json(rig)

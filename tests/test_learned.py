@@ -1,4 +1,4 @@
-"""The learned detector (vispos/learned.py): the shipped ONNX model, decoding, no invented ids,
+"""The learned detector (vispos/vision/learned.py): the shipped ONNX model, decoding, no invented ids,
 scheduling, and the pipeline with it switched on, off or without its model."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from vispos.config import builtin_config_path, load_config
-from vispos.detection import MarkerDetector, make_dictionary
 from vispos.geometry import Rig, ned_from_body_rpy
-from vispos.learned import (
+from vispos.vision.detection import MarkerDetector, make_dictionary
+from vispos.vision.learned import (
     LearnedAssist,
     LearnedDetector,
     Proposal,
@@ -78,7 +78,7 @@ def _small_marker(mid=1, cell=2.4, at=(300.3, 200.7), scale=10, seed=0):
 
 
 def test_decoding_maps_upscaled_corners_back_exactly(learned):
-    """A 14 px marker (too small for plain detection's 12 px side limit once blurred):
+    """A 14 px marker, blurred (which plain detection misses):
     decoded from a rough proposal, its corners land on the exact ones."""
     img, exp = _small_marker()
     c = exp.mean(axis=0)
@@ -110,7 +110,9 @@ def test_a_proposal_without_a_marker_decodes_nothing(learned):
 
 @pytest.fixture(scope="module")
 def far_frame():
-    """The thesis rig 16.5 m from its markers, a render seed the model was not trained on."""
+    """The thesis rig 19 m from its markers (~10 px sides, at OpenCV's own 9.6 px floor: its
+    detector decodes nothing there; at 16.5 m plain detection now keeps both, since
+    aruco.min_marker_px is 8), a render seed the model was not trained on."""
     from vispos.simulator import scenario_from_dict
     from vispos.simulator.render import SceneRenderer
 
@@ -118,7 +120,7 @@ def far_frame():
                              "trajectory": {"waypoints": [
                                  {"t_s": 0.0, "north_m": -5.0, "east_m": 0.0, "yaw_deg": 0.0}]}})
     r = SceneRenderer(sc)
-    p = np.array([-16.5, 0.15, 0.0])
+    p = np.array([-19.0, 0.15, 0.0])
     R = ned_from_body_rpy(0.01, -0.01, 0.03)
     return r.render(0, p, R, 1000.0, 0), p, R
 
@@ -153,25 +155,28 @@ class _FakeBase:
         return [MarkerObservation(t_s, camera, m, np.zeros((4, 2))) for m in self.seq.pop(0)]
 
 
+_IMG = np.zeros((8, 8), np.uint8)  # the fakes never look at it
+
+
 def test_learned_runs_on_schedule_and_when_a_marker_goes_missing():
     fake = _FakeLearned()
     a = LearnedAssist(_FakeBase([[1], [1], [1], [], [1], [1], [1]]), fake, every_frames=3,
                       recent_s=1.0)
     for k in range(7):
-        a.detect(None, float(k) * 0.1, "left")
+        a.detect(_IMG, float(k) * 0.1, "left")
     # scheduled: images 0, 3, 6; missing marker 1: image 3 (already scheduled)
     assert [t for t, _ in fake.calls] == [0.0, pytest.approx(0.3), pytest.approx(0.6)]
     fake2 = _FakeLearned()
     b = LearnedAssist(_FakeBase([[1], [], [], [1]]), fake2, every_frames=0, recent_s=0.15)
     for k in range(4):
-        b.detect(None, float(k) * 0.1, "left")
+        b.detect(_IMG, float(k) * 0.1, "left")
     # only on the loss: image 1 (seen 0.1 s ago) and image 2 (0.2 s > recent_s: no)
     assert [t for t, _ in fake2.calls] == [pytest.approx(0.1)]
 
 
 def test_pipeline_with_learned_on_off_and_without_its_model(sample_quay, tmp_path):
+    from vispos.io.sources import RecordingSource
     from vispos.pipeline import Pipeline
-    from vispos.sources import RecordingSource
 
     base = load_config(builtin_config_path("sample_quay"))
 
@@ -197,7 +202,7 @@ def test_pipeline_with_learned_on_off_and_without_its_model(sample_quay, tmp_pat
 def test_decode_quad_orders_corners_like_aruco_and_rejects_texture():
     """The cell-model decoder: any start corner gives the marker's top-left first; random
     quads on texture (no black border, no white ring, no exact code) decode nothing."""
-    from vispos.learned import decode_quad
+    from vispos.vision.learned import decode_quad
 
     d = make_dictionary("DICT_4X4_50")
     for mid in (1, 2, 7):

@@ -1,4 +1,4 @@
-"""The learned detector's fast paths (vispos/learned.py): proposals from the logits, the cached
+"""The learned detector's fast paths (vispos/vision/learned.py): proposals from the logits, the cached
 cell-model solve of decode_quad and the ArUco limits on the upscaled crop, each checked against
 a plain reference written here or against markers drawn with known corners."""
 
@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from vispos.detection import MarkerDetector, make_dictionary
-from vispos.learned import LearnedDetector, Proposal, cell_fit, proposals_from_maps
+from vispos.vision.detection import MarkerDetector, make_dictionary
+from vispos.vision.learned import LearnedDetector, Proposal, cell_fit, proposals_from_maps
 
 
 def _reference_proposals(heat_logit, log_side, threshold, max_proposals):

@@ -508,9 +508,9 @@ def test_pipeline_sends_exactly_its_ok_estimates(node_decoder, tmp_path, sample_
     """Run the real pipeline on the sample recording; the decoded VISION_POSITION_ESTIMATEs
     are the filter's `ok` outputs of filtered.jsonl: time, position, attitude, covariance."""
     from vispos.config import builtin_config_path, load_config
-    from vispos.logs import read_jsonl
+    from vispos.io.logs import read_jsonl
+    from vispos.io.sources import RecordingSource
     from vispos.pipeline import Pipeline
-    from vispos.sources import RecordingSource
 
     cfg = load_config(builtin_config_path("sample_quay"))
     transport = MemoryTransport()

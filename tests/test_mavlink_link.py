@@ -805,9 +805,9 @@ def test_pipeline_fuses_link_attitude_through_the_hook(tmp_path, sample_quay):
     """Attitude samples pulled from the bridge each frame reach the filter and the
     fixes log, before the frame (only those up to its capture time)."""
     from vispos.config import builtin_config_path, load_config
-    from vispos.logs import read_jsonl
+    from vispos.io.logs import read_jsonl
+    from vispos.io.sources import RecordingSource
     from vispos.pipeline import Pipeline
-    from vispos.sources import RecordingSource
 
     mav2 = _mav2()
     ap = mav2.MAVLink(None, srcSystem=1, srcComponent=1)

@@ -474,8 +474,8 @@ def test_pipeline_sends_nmea_for_exactly_its_tracked_estimates(tmp_path, sample_
     GGA per ok/coasting estimate at its position, none for init/lost."""
     from vispos.bridges.mavlink import MavlinkBridge
     from vispos.config import builtin_config_path, load_config
+    from vispos.io.sources import RecordingSource
     from vispos.pipeline import Pipeline
-    from vispos.sources import RecordingSource
 
     cfg = load_config(builtin_config_path("sample_quay"))
     datum = Datum(cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m)

@@ -14,10 +14,10 @@ import pytest
 import yaml
 
 from vispos.config import FilterConfig, builtin_config_path, config_from_dict, load_config
-from vispos.consistency import CheckSettings, check_precision, range_sigma_m
 from vispos.errors import ConfigError
 from vispos.filters.ekf import NavFilter
-from vispos.fixes import FixMaker, FixSettings
+from vispos.fixes.checks import CheckSettings, check_precision, range_sigma_m
+from vispos.fixes.maker import FixMaker, FixSettings
 from vispos.geometry import Rig, ned_from_body_rpy
 from vispos.records import Fix, MarkerObservation
 
@@ -65,8 +65,8 @@ def _frame_fixes(rig, fm, range_m: float, seed: int = 1) -> list[Fix]:
 
 
 def test_fixmaker_keeps_imprecise_far_monos_out_and_the_filter_records_the_check(thesis_rig):
-    fm = FixMaker(thesis_rig, FixSettings(corner_noise="fixed", corner_sigma_px=0.3),
-                  CheckSettings(max_range_sigma_m=0.25))
+    fm = FixMaker(thesis_rig, FixSettings.defaults(corner_noise="fixed", corner_sigma_px=0.3),
+                  CheckSettings.defaults(max_range_sigma_m=0.25))
     near = _frame_fixes(thesis_rig, fm, 6.0)
     far = _frame_fixes(thesis_rig, fm, 16.0)
     # near: every fix precise (mono range sigma ~0.05 m), none failed
@@ -82,8 +82,8 @@ def test_fixmaker_keeps_imprecise_far_monos_out_and_the_filter_records_the_check
             assert "check_failed" not in f.extra, (f.method, f.extra.get("check_failed"))
     assert {f.method for f in far} == {"multi", "stereo", "mono_left", "mono_right"}
     # with the check off the same far monos pass
-    off = FixMaker(thesis_rig, FixSettings(corner_noise="fixed", corner_sigma_px=0.3),
-                   CheckSettings(max_range_sigma_m=0.0))
+    off = FixMaker(thesis_rig, FixSettings.defaults(corner_noise="fixed", corner_sigma_px=0.3),
+                   CheckSettings.defaults(max_range_sigma_m=0.0))
     assert all("check_failed" not in f.extra for f in _frame_fixes(thesis_rig, off, 16.0))
     # the filter keeps them out with a gate record naming the check
     filt = NavFilter({i: m.center_ned_m for i, m in thesis_rig.markers.items()}, FilterConfig())
@@ -130,12 +130,12 @@ def _learned_range_z(condition: str, frames: int = 16, seed: int = 5) -> np.ndar
     """(error along the line of sight) / (own predicted range 1-sigma) of the mono fixes of
     every marker the learned detector decodes (every proposal) in ``frames`` renders at
     12-14 m, with the thesis config's noise model and learned_detector defaults."""
-    from vispos.detection import MarkerDetector
-    from vispos.learned import load_learned
     from vispos.simulator import scenario_from_dict
     from vispos.simulator.effects import veiling_glare
     from vispos.simulator.render import SceneRenderer
     from vispos.simulator.scenario import PhotometricConfig
+    from vispos.vision.detection import MarkerDetector
+    from vispos.vision.learned import load_learned
 
     cv2.setNumThreads(1)
     data = load_config(builtin_config_path("thesis")).model_dump()

@@ -11,7 +11,7 @@ import pytest
 
 from vispos.cli import main
 from vispos.config import builtin_config_path
-from vispos.replay import LogError, read_fix_log
+from vispos.offline.replay import LogError, read_fix_log
 
 SAMPLE_FRAMES = 10  # frames of the sample quay recording used (speed)
 
@@ -27,7 +27,7 @@ def short_rec(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def quay_subset(sample_quay, tmp_path_factory):
-    """The first SAMPLE_FRAMES frames of the shared sample recording (images not copied)."""
+    """The first SAMPLE_FRAMES frames of the sample recording (data/vispos_sample_quay) (images not copied)."""
     rec = tmp_path_factory.mktemp("quay") / "quay"
     rec.mkdir()
     with (sample_quay / "frames.csv").open(newline="") as fh:
@@ -164,7 +164,7 @@ def test_old_logs_without_frame_lines_still_replay(short_logs, tmp_path):
     old = tmp_path / "old.jsonl"
     old.write_text("".join(lines))
     from vispos.config import load_config
-    from vispos.replay import replay
+    from vispos.offline.replay import replay
 
     res = replay(load_config(builtin_config_path("thesis")), read_fix_log(old))
     assert res.warnings and "approximate" in res.warnings[0]
@@ -173,17 +173,17 @@ def test_old_logs_without_frame_lines_still_replay(short_logs, tmp_path):
 
 def test_metrics_of_a_run_agree_with_the_table_run_prints(short_rec, short_logs, capsys):
     """`vispos metrics` on a run's logs (read back from disk, through the CLI) gives the
-    numbers vispos.metrics.evaluate, the table `vispos run` prints, computes."""
+    numbers vispos.offline.metrics.evaluate, the table `vispos run` prints, computes."""
     from vispos.geometry import Rig
-    from vispos.metrics import Truth, evaluate
-    from vispos.sources import read_truth
+    from vispos.io.sources import read_truth
+    from vispos.offline.metrics import Truth, evaluate
 
     run, fixes, _ = short_logs
     assert main(["metrics", str(run / "filtered.jsonl"), "--truth", str(short_rec / "truth.csv"),
                  "--config", str(short_rec / "rig.json"), "--fixes", str(fixes), "--json"]) == 0
     m = json.loads(capsys.readouterr().out)
     from vispos.config import load_config
-    from vispos.evaluation import read_filtered_log
+    from vispos.offline.evaluation import read_filtered_log
 
     filt = read_filtered_log(run / "filtered.jsonl")
     rep = evaluate(Rig.from_config(load_config(short_rec / "rig.json")),

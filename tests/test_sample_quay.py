@@ -1,7 +1,7 @@
-"""The independent renderer's recording (shared/data/vispos_sample_quay): the whole pipeline.
+"""The independent renderer's recording (data/vispos_sample_quay): the whole pipeline.
 
 Issue targets: raw fix median <= 5 cm (marker relative to the vessel), filtered
-median <= 4 cm (dock frame). Scored by vispos.metrics, whose conventions are
+median <= 4 cm (dock frame). Scored by vispos.offline.metrics, whose conventions are
 checked here against a direct computation too.
 """
 
@@ -12,10 +12,10 @@ import pytest
 
 from vispos.config import builtin_config_path, load_config
 from vispos.geometry import ned_from_body_rpy
-from vispos.logs import read_jsonl
-from vispos.metrics import Truth, evaluate
+from vispos.io.logs import read_jsonl
+from vispos.io.sources import RecordingSource, read_truth
+from vispos.offline.metrics import Truth, evaluate
 from vispos.pipeline import Pipeline
-from vispos.sources import RecordingSource, read_truth
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 """The default job: `vispos run` with no arguments simulates the thesis experiment.
 
 Runs the real CLI once (module fixture) and scores its logs against the
-simulator's truth here, independently of vispos.metrics. Issue targets:
+simulator's truth here, independently of vispos.offline.metrics. Issue targets:
 filtered median <= 3 / 8 / 25 cm (< 4, 4-7, 7-12 m from the nearest marker),
 raw mono below 4 m median <= 6.5 cm (marker relative to the vessel), no
 filtered output more than 50 cm off unless inside its own 99.9 % ellipse.

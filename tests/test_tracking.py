@@ -1,4 +1,4 @@
-"""ROI tracking (vispos/tracking.py): ROIs scaled about their centres at every range and at
+"""ROI tracking (vispos/vision/tracking.py): ROIs scaled about their centres at every range and at
 the image borders, recall and corners equal to full-frame detection, fallbacks."""
 
 from __future__ import annotations
@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from vispos.config import builtin_config_path, config_from_dict, load_config
-from vispos.detection import MarkerDetector, make_dictionary
 from vispos.errors import ConfigError
 from vispos.geometry import Rig, ned_from_body_rpy
-from vispos.sources import RecordingSource
-from vispos.tracking import RoiTracker, marker_finder, merge_boxes, roi_about_centre
+from vispos.io.sources import RecordingSource
+from vispos.vision.detection import MarkerDetector, make_dictionary
+from vispos.vision.tracking import RoiTracker, marker_finder, merge_boxes, roi_about_centre
 
 THESIS = load_config(builtin_config_path("thesis"))
 RIG = Rig.from_config(THESIS)
@@ -279,7 +279,7 @@ def test_tracking_config_is_validated():
 def test_track_helpers_equal_the_numpy_reductions_bit_for_bit():
     """The tracker's small-array helpers give exactly (==) the numbers of the numpy calls they
     stand for, so ROI boxes (floor/ceil of them) are those of the plain formulas."""
-    from vispos.tracking import _centre_px, _median_velocity, _size_px
+    from vispos.vision.tracking import _centre_px, _median_velocity, _size_px
 
     rng = np.random.default_rng(8)
     for _ in range(200):

@@ -17,7 +17,7 @@ from fixsim import approach_scenario, write_synthetic_log
 
 from vispos.cli import main
 from vispos.config import builtin_config_path, load_config
-from vispos.tune import Problem, objective_from_metrics, params_to_filter
+from vispos.offline.tune import Problem, objective_from_metrics, params_to_filter
 
 TRIALS = 10
 

@@ -14,7 +14,7 @@ vispos.simulator.effects (veiling glare, motion blur). Targets, on the network's
 log of its side length.
 
 Network (``MarkerHeatNet``): input the image at half resolution scaled by its 99th
-percentile (vispos.learned.network_input), conv3x3/2 (8) - conv3x3/2 (16) -
+percentile (vispos.vision.learned.network_input), conv3x3/2 (8) - conv3x3/2 (16) -
 conv3x3 (16) - conv3x3 dilated 2 (16) - conv1x1 (2: centre logit, log side / 8 px);
 about 6 k weights. Trained on 128 x 128 crops of the half-resolution images.
 
@@ -124,7 +124,7 @@ def targets(boxes, out_hw, cell=8):
 
 
 def build_dataset(cfg_path: Path, seed: int, n_scenes: int, per_scene: int, log=print):
-    from vispos.learned import network_input
+    from vispos.vision.learned import network_input
 
     rng = np.random.default_rng(seed)
     X, T, B = [], [], []
@@ -231,8 +231,8 @@ def evaluate(model_path: Path, cfg_path: Path, seed: int, n: int, log=print) -> 
     """Proposal recall on fresh renders (another seed): a marker counts as proposed when
     a proposal lies within 8 px of its centre."""
     from vispos.config import load_config
-    from vispos.detection import MarkerDetector
-    from vispos.learned import LearnedDetector
+    from vispos.vision.detection import MarkerDetector
+    from vispos.vision.learned import LearnedDetector
 
     rng = np.random.default_rng(seed)
     cfg = load_config(cfg_path)

@@ -5,7 +5,7 @@ fails at load with a :class:`~vispos.errors.ConfigError` that names the key's
 path and what is allowed. Every option is documented in ``config/thesis.yaml``.
 
 A ``rig.json`` as written by ``vispos simulate`` (and as shipped with
-``shared/data/vispos_sample_quay``) can be turned into a Config with
+``data/vispos_sample_quay``) can be turned into a Config with
 :func:`config_from_rig_json`.
 """
 
@@ -22,36 +22,12 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from vispos.daemon_config import DaemonConfig
+from vispos.daemon.config import DaemonConfig
 from vispos.errors import ConfigError
+from vispos.vision.dictionaries import ARUCO_DICTIONARIES, canonical_dictionary, dictionary_size
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Mat3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
-
-ARUCO_DICTIONARIES = (
-    "DICT_4X4_50", "DICT_4X4_100", "DICT_4X4_250", "DICT_4X4_1000",
-    "DICT_5X5_50", "DICT_5X5_100", "DICT_5X5_250", "DICT_5X5_1000",
-    "DICT_6X6_50", "DICT_6X6_100", "DICT_6X6_250", "DICT_6X6_1000",
-    "DICT_7X7_50", "DICT_7X7_100", "DICT_7X7_250", "DICT_7X7_1000",
-    "DICT_ARUCO_ORIGINAL", "DICT_APRILTAG_16h5", "DICT_APRILTAG_25h9",
-    "DICT_APRILTAG_36h10", "DICT_APRILTAG_36h11", "DICT_ARUCO_MIP_36h12",
-)
-
-
-def canonical_dictionary(name: object) -> object:
-    """The ARUCO_DICTIONARIES spelling of a dictionary name written another way: any case,
-    with or without the ``DICT_`` prefix (``DICT_APRILTAG_36H11``, ``apriltag_36h11``,
-    ``4x4_50``, as OpenCV's aliases and other tools write them); anything else unchanged
-    (validation then names the allowed values)."""
-    if not isinstance(name, str):
-        return name
-    key = name.strip().upper()
-    key = key if key.startswith("DICT_") else "DICT_" + key
-    for d in ARUCO_DICTIONARIES:
-        if d.upper() == key:
-            return d
-    return name
-
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -63,6 +39,16 @@ def _check_rotation(R: list[list[float]], name: str) -> list[list[float]]:
     if err > 1e-3 or np.linalg.det(m) < 0:
         raise ValueError(f"{name} must be a proper rotation matrix (R R^T = I within 1e-3, det +1)")
     return R
+
+
+CAMERA_MATRIX_FORM = "K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0"
+
+
+def camera_matrix_problem(K: np.ndarray) -> str | None:
+    """Why a 3x3 array is not a pinhole camera matrix (CAMERA_MATRIX_FORM, px), or None."""
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-9 or np.any(K[2, :2] != 0):
+        return CAMERA_MATRIX_FORM
+    return None
 
 
 class CameraConfig(_Model):
@@ -82,9 +68,8 @@ class CameraConfig(_Model):
     @field_validator("K")
     @classmethod
     def _k_shape(cls, v: list[list[float]]) -> list[list[float]]:
-        k = np.asarray(v)
-        if k[0, 0] <= 0 or k[1, 1] <= 0 or abs(k[2, 2] - 1) > 1e-9 or np.any(k[2, :2] != 0):
-            raise ValueError("K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
+        if (why := camera_matrix_problem(np.asarray(v))) is not None:
+            raise ValueError(why)
         return v
 
     @cached_property
@@ -146,7 +131,13 @@ class ArucoConfig(_Model):
     residual_sigma_scale: float = Field(1.6, ge=0.0, le=10.0)
     residual_min_fixes: int = Field(20, ge=1, le=100000)
     max_reproj_px: float = Field(2.0, gt=0.0)
-    min_marker_px: float = Field(12.0, ge=4.0)
+    # Shortest marker side (px) a decoded marker may have to be used. 8 px is about the
+    # decoding floor of the 4x4 and 5x5 dictionaries (1.1-1.3 px per cell); on 1024-1280 px
+    # wide images OpenCV's own perimeter limit (3 % of the longer side) already sits at
+    # 7.7-9.6 px. Chosen by recall and false fixes per marker size on long-range scenes of
+    # two rigs (docs/min_marker_px.md, bench/min_marker_px.py): 12 px cut availability
+    # from 0.66 to 0.56 and raised the filtered outputs outside their own 99.9 % ellipse.
+    min_marker_px: float = Field(8.0, ge=4.0)
 
     @field_validator("dictionary", mode="before")
     @classmethod
@@ -155,7 +146,7 @@ class ArucoConfig(_Model):
 
 
 class ChecksConfig(_Model):
-    """Consistency checks on the raw fixes of each frame, before the filter (vispos/consistency.py)."""
+    """Consistency checks on the raw fixes of each frame, before the filter (vispos/fixes/checks.py)."""
 
     enabled: bool = True
     probability: float = Field(0.9999, gt=0.5, lt=1.0)
@@ -168,7 +159,7 @@ class ChecksConfig(_Model):
 
 
 class TrackingConfig(_Model):
-    """ROI tracking (vispos/tracking.py): detect in predicted regions, full frame as fallback."""
+    """ROI tracking (vispos/vision/tracking.py): detect in predicted regions, full frame as fallback."""
 
     enabled: bool = True
     roi_scale: float = Field(2.0, ge=1.2, le=10.0)
@@ -180,7 +171,7 @@ class TrackingConfig(_Model):
 
 
 class LearnedDetectorConfig(_Model):
-    """Learned marker proposals decoded by ArUco (vispos/learned.py), for range and dusk."""
+    """Learned marker proposals decoded by ArUco (vispos/vision/learned.py), for range and dusk."""
 
     enabled: bool = False
     model: str = ""  # ONNX file; empty = the packaged vispos/models/marker_heatmap.onnx
@@ -204,6 +195,37 @@ class DatumConfig(_Model):
     lat_deg: float = Field(ge=-90.0, le=90.0)
     lon_deg: float = Field(ge=-180.0, le=180.0)
     alt_m: float = 0.0
+
+
+class FilterAdvancedConfig(_Model):
+    """The filter's internal decision limits and adaptation rates (filters/ekf.py): tuned on
+    the fault scenes, rarely changed; documented in config/thesis.yaml (filter.advanced)."""
+
+    lockout_agree_m: float = Field(0.5, gt=0.0)
+    lockout_max_speed_mps: float = Field(3.0, ge=0.0)
+    init_min_fixes: int = Field(2, ge=1, le=100)
+    resume_probability: float = Field(0.99, gt=0.5, lt=1.0)
+    resume_max_jump_m: float = Field(1.0, gt=0.0)
+    unsync_decide_d2: float = Field(9.0, gt=0.0)
+    multi_decide_d2: float = Field(9.0, gt=0.0)
+    adapt_alpha: float = Field(0.1, gt=0.0, le=1.0)
+    manoeuvre_q_scale: float = Field(9.0, ge=1.0, le=1000.0)
+    attitude_fresh_s: float = Field(0.5, gt=0.0, le=10.0)
+    att_adapt_gain: float = Field(0.03, gt=0.0, le=1.0)
+    att_adapt_step_max: float = Field(1.25, gt=1.0, le=10.0)
+    att_scale_min: float = Field(0.1, gt=0.0, le=1.0)
+    att_scale_max: float = Field(25.0, ge=1.0, le=1000.0)
+    auto_bias_min_deg: float = Field(0.5, ge=0.0, le=10.0)
+    auto_bias_min_fixes: int = Field(8, ge=1, le=10000)
+    auto_bias_sigma_rad: float = Field(0.01, gt=0.0, le=0.5)
+    heave_adapt_gain: float = Field(0.01, gt=0.0, le=1.0)
+    heave_scale_min: float = Field(0.25, gt=0.0, le=1.0)
+    heave_scale_max: float = Field(3.0, ge=1.0, le=100.0)
+    heave_observed: float = Field(0.5, gt=0.0, le=1.0)
+    joint_prior_inflation: float = Field(100.0, ge=1.0)
+    joint_margin: float = Field(10.0, ge=1.0)
+    yaw_learn_gain: float = Field(0.1, gt=0.0, le=1.0)
+    yaw_learn_max_dt_s: float = Field(0.75, gt=0.0, le=10.0)
 
 
 class FilterConfig(_Model):
@@ -248,6 +270,7 @@ class FilterConfig(_Model):
     adaptive_noise_max: float = Field(30.0, ge=1.0, le=1000.0)
     coast_after_s: float = Field(0.5, gt=0.0)
     lost_after_s: float = Field(3.0, gt=0.0)
+    advanced: FilterAdvancedConfig = Field(default_factory=FilterAdvancedConfig)
 
     @model_validator(mode="after")
     def _timeouts(self) -> FilterConfig:
@@ -310,7 +333,7 @@ class Config(_Model):
         ids = [m.id for m in self.markers]
         if len(set(ids)) != len(ids):
             raise ValueError(f"markers: ids must be unique, got {ids}")
-        n_dict = _dictionary_size(self.aruco.dictionary)
+        n_dict = dictionary_size(self.aruco.dictionary)
         outside = [i for i in ids if not 0 <= i < n_dict]
         if outside:
             raise ValueError(f"markers: ids {outside} are outside aruco.dictionary "
@@ -322,14 +345,6 @@ class Config(_Model):
     @property
     def is_stereo(self) -> bool:
         return self.cameras.right is not None
-
-
-def _dictionary_size(name: str) -> int:
-    """Number of ids in an OpenCV predefined ArUco dictionary."""
-    import cv2
-
-    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
-    return int(d.bytesList.shape[0])
 
 
 def format_validation_error(err: ValidationError, what: str, source: str) -> str:
@@ -457,7 +472,11 @@ def _rig_json_mount_rotation(rig: dict, source: str) -> list[list[float]]:
     rpy = rig.get("left_cam_rpy_in_body_deg")
     if rpy is None:
         return R.tolist()
-    r, p, y = np.radians(np.asarray(rpy, float).reshape(3))
+    try:
+        r, p, y = np.radians(np.asarray(rpy, float).reshape(3))
+    except (TypeError, ValueError):
+        raise ConfigError(f"invalid rig description {source}: left_cam_rpy_in_body_deg must be "
+                          f"[roll, pitch, yaw] in degrees (3 numbers), got {rpy!r}") from None
     if not np.any([r, p, y]):
         return R.tolist()
     cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
@@ -477,7 +496,7 @@ def _rig_json_mount_rotation(rig: dict, source: str) -> list[list[float]]:
 
 
 def config_from_rig_json(rig: dict, source: str = "rig.json", base: dict | None = None) -> Config:
-    """Build a Config from a ``rig.json`` (FORMATS recording rig description).
+    """Build a Config from a ``rig.json`` (the rig description of a recording, docs/formats.md).
 
     Settings the rig does not describe (filter, detection, outputs) come from
     ``base`` (a config mapping) or the defaults.

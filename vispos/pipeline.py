@@ -15,11 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from vispos.config import Config
-from vispos.consistency import CheckSettings, FrameClock
-from vispos.detection import MarkerDetector
-from vispos.fixes import FixMaker, FixSettings
+from vispos.fixes.checks import CheckSettings, FrameClock
+from vispos.fixes.maker import FixMaker, FixSettings
 from vispos.geometry import Rig
-from vispos.logs import (
+from vispos.io.logs import (
     JsonlWriter,
     attitude_to_dict,
     estimate_to_dict,
@@ -28,7 +27,8 @@ from vispos.logs import (
     gate_to_dict,
 )
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate, StereoFrame
-from vispos.tracking import marker_finder
+from vispos.vision.detection import MarkerDetector
+from vispos.vision.tracking import marker_finder
 
 
 @dataclass
@@ -208,7 +208,7 @@ class Pipeline:
     def _forget_wrong_copies(self, fixes: list[Fix]) -> None:
         """A marker whose fix failed the size or map check was a copy of its id (a decoy
         printed at another size, a phantom elsewhere): the ROI tracker stops following it
-        in that camera (:meth:`vispos.tracking.RoiTracker.forget`)."""
+        in that camera (:meth:`vispos.vision.tracking.RoiTracker.forget`)."""
         forget = getattr(self.finder, "forget", None)
         if forget is None:
             return

@@ -11,6 +11,7 @@ are seconds on the capture clock.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,7 +55,7 @@ class MarkerObservation:
     the detector knows of beyond the edge fit's estimate, added in quadrature by the
     adaptive corner noise (the learned detector's interpolation error, 0 for plain ArUco).
     ``corner_sigma_sys_px``: the camera's systematic corner error as its mono fits'
-    residuals show it, less their white part (vispos.fixes.FixMaker.residual_nonwhite_px,
+    residuals show it, less their white part (vispos.fixes.maker.FixMaker.residual_nonwhite_px,
     px), which then stands for the ``w``-scaled part.
     """
 
@@ -88,7 +89,7 @@ class Pose:
 
 @dataclass(frozen=True, slots=True)
 class Fix:
-    """One raw fix (FORMATS.md section 2).
+    """One raw fix (docs/formats.md, fixes.jsonl).
 
     For per-marker methods the measurement the filter fuses is
     ``p_marker_body_m`` (marker centre in body FRD, metres) with
@@ -118,7 +119,7 @@ class Fix:
 
 @dataclass(frozen=True, slots=True)
 class AttitudeSample:
-    """Autopilot ATTITUDE on the capture clock (FORMATS.md ``attitude.csv``)."""
+    """Autopilot ATTITUDE on the capture clock (docs/formats.md ``attitude.csv``)."""
 
     t_s: float
     roll_rad: float
@@ -129,9 +130,42 @@ class AttitudeSample:
     yawspeed_radps: float
 
 
+class GateReason(enum.Enum):
+    """The kind of a gate record's verdict: what code decides on, where people read the
+    ``reason`` text (docs/formats.md, filtered.jsonl, every reason listed). The value is the
+    text's leading words; :meth:`of` classifies a reason text, also one read from a log."""
+
+    FUSED = "fused"
+    REINITIALISED = "re-initialised"  # the fix a lock-out restarted from (accepted)
+    NIS = "NIS"  # rejected by its gate
+    SINGULAR = "innovation covariance singular"
+    REDUNDANT = "redundant"
+    CHECK = "check"  # a consistency check: the fix's check_failed, or the filter's own
+    WAITING = "waiting for initialisation"
+    TOO_LATE = "too_late"
+    OUT_OF_ORDER = "out_of_order"
+    INCONSISTENT = "inconsistent"
+    UNSYNCHRONISED = "unsynchronised pair"
+    LOST = "lost"
+    UNKNOWN_MARKER = "marker not in map"
+    UNKNOWN_METHOD = "unknown method"
+    OTHER = ""  # a reason this version does not know (a log from a newer one)
+
+    @classmethod
+    def of(cls, reason: str) -> GateReason:
+        """The kind of a reason text: the member whose value the text starts with (the
+        longest such), OTHER if none."""
+        best = cls.OTHER
+        for k in cls:
+            if k.value and reason.startswith(k.value) and len(k.value) > len(best.value):
+                best = k
+        return best
+
+
 @dataclass(frozen=True, slots=True)
 class GateRecord:
-    """The filter's verdict on one fix (FORMATS.md section 3)."""
+    """The filter's verdict on one fix (docs/formats.md, filtered.jsonl). ``reason`` is for
+    people (and the log); decide on :attr:`kind`."""
 
     t_s: float
     marker_id: int | tuple[int, ...]
@@ -141,10 +175,22 @@ class GateRecord:
     threshold: float | None
     reason: str
 
+    @property
+    def kind(self) -> GateReason:
+        """What kind of verdict this is (:class:`GateReason`), from the reason's leading words."""
+        return GateReason.of(self.reason)
+
+    @property
+    def check_name(self) -> str | None:
+        """For a CHECK verdict the check's name (``size``, ``time``, ...), else None."""
+        if self.kind is not GateReason.CHECK:
+            return None
+        return self.reason.split()[1].rstrip(":") if len(self.reason.split()) > 1 else None
+
 
 @dataclass(frozen=True, slots=True)
 class NavEstimate:
-    """One filter output (FORMATS.md section 3).
+    """One filter output (docs/formats.md, filtered.jsonl).
 
     ``cov_pose`` is the 6x6 covariance of (north, east, down, roll, pitch, yaw)
     in m^2, m*rad, rad^2: what VISION_POSITION_ESTIMATE's 21-value upper

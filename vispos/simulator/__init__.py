@@ -3,7 +3,7 @@ rolling vessel, with exact ground truth and an autopilot attitude stream.
 
 Data flow: scenario (YAML) -> trajectory (truth pose at any time) -> render
 (one camera image) -> frames (in order, process pool) -> recording directory
-(FORMATS.md section 1) or an in-memory frame source.
+(docs/formats.md, recording) or an in-memory frame source.
 """
 
 from vispos.simulator.recording import write_recording

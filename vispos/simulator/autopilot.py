@@ -1,6 +1,6 @@
 """The autopilot's ATTITUDE stream as the simulated vessel would report it.
 
-Errors modelled (FORMATS.md ``attitude.csv``): white noise and a constant bias
+Errors modelled (docs/formats.md ``attitude.csv``): white noise and a constant bias
 (``tilt_bias_deg``, default none: a board not levelled to the cameras) on roll/pitch; body
 rates from the true motion plus white noise plus a constant gyro bias; a
 compass yaw with a constant offset (steel quay) plus white noise, wrapped to

@@ -1,4 +1,4 @@
-"""Write a scenario as a FORMATS.md section 1 stereo recording.
+"""Write a scenario as a stereo recording (docs/formats.md).
 
 Layout::
 
@@ -6,7 +6,7 @@ Layout::
     left/000000.png right/000000.png   (8-bit gray, fast PNG compression)
     truth.csv       t_s,north_m,east_m,down_m,roll_rad,pitch_rad,yaw_rad
                     (every frame time and a 50 Hz grid, yaw unwrapped)
-    attitude.csv    FORMATS columns (when the scenario's attitude is enabled)
+    attitude.csv    docs/formats.md columns (when the scenario's attitude is enabled)
     rig.json        the rig (vispos.config.rig_json_from_config, sample-quay layout)
     scenario.yaml   the scenario (config made absolute where it is a path)
 """
@@ -22,12 +22,12 @@ import yaml
 
 from vispos.config import Config, rig_json_from_config
 from vispos.geometry import rpy_from_ned_from_body
+from vispos.io.sources import ATTITUDE_COLUMNS, TRUTH_COLUMNS
 from vispos.simulator.autopilot import attitude_rows
 from vispos.simulator.frames import FrameMaker, _write_task, frame_names, ordered_map, write_pair
 from vispos.simulator.scenario import Scenario
 from vispos.simulator.timing import frame_schedule
 from vispos.simulator.trajectory import Trajectory, truth_rows
-from vispos.sources import ATTITUDE_COLUMNS, TRUTH_COLUMNS
 
 # camera x right, y down, z forward -> body FRD, for a camera looking straight ahead
 _R_BODY_FROM_FORWARD_CAM = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -37,7 +37,7 @@ CSV_DECIMALS = 9
 
 
 def write_csv_table(path: Path, columns, rows: np.ndarray, decimals: int = CSV_DECIMALS) -> None:
-    """A FORMATS CSV (truth.csv, attitude.csv) with fixed decimals."""
+    """A docs/formats.md CSV (truth.csv, attitude.csv) with fixed decimals."""
     fmt = f"{{:.{decimals}f}}"
     with Path(path).open("w") as fh:
         fh.write(",".join(columns) + "\n")

@@ -9,7 +9,7 @@ duplicated, swapped (non-monotonic) and mis-stamped (jumping) frames.
 Each delivered frame is a :class:`FrameSpec`: the true capture times (what the
 images show) and the timestamps the recording carries. They differ only for a
 ``stamp_jump``; a skewed right image is stamped with its true capture time, as
-FORMATS.md requires of ``frames.csv``.
+docs/formats.md requires of ``frames.csv``.
 """
 
 from __future__ import annotations

@@ -86,7 +86,7 @@ stereo:
   right_time_offset_s: 0.0       # default 0; capture time of the right image minus the left (stereo skew)
 
 attitude:
-  # The autopilot's ATTITUDE stream written as attitude.csv (FORMATS.md), with its own errors.
+  # The autopilot's ATTITUDE stream written as attitude.csv (docs/formats.md), with its own errors.
   enabled: true                  # default true
   rate_hz: 20.0                  # default 20
   tilt_noise_deg: 0.2            # default 0.2; roll/pitch white noise, 1 sigma

@@ -1,0 +1,620 @@
+"""``vispos daemon --config FILE``: cameras in, positions out, unattended.
+
+Threads and what flows between them (each queue bounded; a full queue drops
+its oldest item and counts it)::
+
+    capture-left  --FrameQueue--\\
+                                 pair --vision queue--> vision-0..N --(in order)--> filter --> output
+    capture-right --FrameQueue--/   \\--> recorder (optional)
+
+* capture (capture.py): one per camera, reopened with backoff when it fails;
+* pair (pairing.py): stereo pairs by capture time, mono frames when a camera
+  is down or a partner is missing;
+* vision: ``Pipeline.vision`` (detection + fixes), ``daemon.vision_threads``
+  of them on successive frames;
+* filter: ``Pipeline.fuse`` in frame order; writes fixes.jsonl and
+  filtered.jsonl (docs/formats.md, rotated);
+* output: MAVLink / NMEA bridges; an estimate older than
+  ``daemon.max_output_latency_s`` is withheld, never sent late;
+* main thread: signals (SIGTERM/SIGINT stop within 2 s, SIGHUP reopens the
+  logs), the status file, systemd readiness and watchdog pings, stall
+  detection.
+
+The capture clock is UNIX time (s): live timestamps are the driver's, files and
+recordings are scheduled on it (capture.py). Capture -> message latency is
+``time.time()`` after the bridge wrote the message minus the frame's capture time.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+from vispos import __version__
+from vispos.daemon.config import DaemonConfig
+from vispos.daemon.health import Rolling, write_status
+from vispos.daemon.logs import FrameRecorder, RotatingJsonl, event_logger
+from vispos.daemon.sdnotify import Notifier
+from vispos.errors import VisposError
+from vispos.io.capture import (
+    Backoff,
+    CaptureThread,
+    FrameQueue,
+    PlaybackClock,
+    make_source,
+    recording_attitude,
+)
+from vispos.io.logs import (
+    attitude_to_dict,
+    estimate_to_dict,
+    fix_to_dict,
+    frame_to_dict,
+    gate_to_dict,
+)
+from vispos.io.pairing import Pair, pair_ready
+
+STOP_BUDGET_S = 1.5  # joins at shutdown share this (SIGTERM -> exit well within 2 s)
+
+
+class _Worker(threading.Thread):
+    """A thread that runs ``body`` until stop and keeps a heartbeat for the watchdog."""
+
+    def __init__(self, name: str, body, stop: threading.Event, on_crash):
+        super().__init__(name=name, daemon=True)
+        self.body = body
+        self.stop = stop
+        self.on_crash = on_crash
+        self.beat_s = time.monotonic()
+
+    def run(self) -> None:
+        try:
+            self.body(self)
+        except Exception as exc:  # a bug: report it; the watchdog restarts the service
+            self.on_crash(f"thread {self.name} died: {type(exc).__name__}: {exc}")
+
+
+class Daemon:
+    """The running service; :meth:`run` returns the exit status."""
+
+    def __init__(self, cfg, d: DaemonConfig, outputs: list[tuple[object, str, str]],
+                 log=None, stderr_log: bool = True, config_path: str = ""):
+        from vispos.pipeline import Pipeline
+
+        self.cfg = cfg
+        self.d = d
+        self.config_path = config_path
+        self.stop_event = threading.Event()
+        self.started_s = time.time()
+        self.log_dir = Path(d.logs.dir)
+        try:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            Path(d.status_file).parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise VisposError(f"daemon.logs.dir / daemon.status_file: cannot create "
+                              f"{exc.filename}: {exc.strerror}") from None
+        max_bytes = int(d.logs.max_file_mb * 1e6)
+        self.log, self._log_handlers = event_logger(self.log_dir, max_bytes, d.logs.keep_files,
+                                                    stderr=stderr_log)
+        self.fix_log = RotatingJsonl(self.log_dir / "fixes.jsonl", max_bytes,
+                                     d.logs.max_file_age_s, d.logs.keep_files)
+        self.nav_log = RotatingJsonl(self.log_dir / "filtered.jsonl", max_bytes,
+                                     d.logs.max_file_age_s, d.logs.keep_files)
+        self.events: collections.deque[str] = collections.deque(maxlen=20)
+        self.last_error: str | None = None
+
+        # the filter's pipeline, and one per vision thread (detectors are not shared)
+        self.pipeline = Pipeline(cfg, None)
+        self.vision_pipelines = [Pipeline(cfg, None) for _ in range(d.vision_threads)]
+        self.outputs = outputs  # (bridge, name, url)
+
+        clock = self.clock = PlaybackClock()
+        self.cond = threading.Condition()
+        self.queues: dict[str, FrameQueue] = {}
+        self.cameras: dict[str, CaptureThread] = {}
+        sizes = {"left": cfg.cameras.left.size_px,
+                 "right": cfg.cameras.right.size_px if cfg.cameras.right else None}
+        for name in ("left", "right"):
+            scfg = getattr(d.sources, name)
+            if scfg is None:
+                continue
+            src = make_source(name, scfg, clock, tuple(sizes[name]) if sizes[name] else None)
+            q = FrameQueue(scfg.queue_frames, self.cond)
+            self.queues[name] = q
+            self.cameras[name] = CaptureThread(
+                src, q, self.stop_event, Backoff(d.reconnect_first_s, d.reconnect_max_s),
+                on_event=self.event)
+        self.max_skew_s = cfg.stereo.max_skew_s if cfg.stereo else 0.0
+        # a recording's attitude.csv is played with its frames (live: the autopilot's)
+        self.attitude = (recording_attitude(d.sources.left, clock)
+                         if d.sources.left.kind == "recording" else None)
+        self.attitude_samples = 0
+        self.attitude_source = "recording attitude.csv" if self.attitude is not None else None
+
+        # pair -> vision
+        self.vcond = threading.Condition()
+        self.vqueue: collections.deque = collections.deque()
+        self.next_seq = 0
+        self.dropped_overload = 0
+        # frames the filter processed, by kind; "paired" counts what the pairing emitted
+        self.frame_counts = {"stereo": 0, "mono_left": 0, "mono_right": 0, "bad": 0}
+        self.paired = 0
+        self.markers_in_view: dict[str, list[int]] = {"left": [], "right": []}
+        self.last_frame_s: float | None = None
+        self._pair_times: collections.deque[float] = collections.deque(maxlen=64)
+        # vision -> filter (reordered by seq)
+        self.fcond = threading.Condition()
+        self.results: dict[int, tuple] = {}
+        self.filter_seq = 0
+        # filter -> output
+        self.ocond = threading.Condition()
+        self.oqueue: collections.deque = collections.deque(maxlen=64)
+        self.output_dropped = 0
+
+        self.sent = {name: 0 for _, name, _ in outputs}
+        self.withheld = {name: 0 for _, name, _ in outputs}
+        self.withheld_reasons: dict[str, dict[str, int]] = {name: {} for _, name, _ in outputs}
+        self.estimates = 0
+        self.last_estimate = None
+        self.last_accepted_fix_s: float | None = None
+        self.stages = {k: Rolling(1000) for k in ("capture", "pair_wait", "vision", "filter",
+                                                  "output")}
+        self.latency = Rolling(2000)
+        self.stalled = False
+        self.recorder: FrameRecorder | None = None
+        if d.record.enabled:
+            from vispos.config import rig_json_from_config
+
+            self.recorder = FrameRecorder(Path(d.record.dir), rig_json_from_config(cfg),
+                                          d.record.min_free_mb, d.record.every_n_frames,
+                                          d.record.queue_frames, on_event=self.event)
+        self.notifier = Notifier()
+        self._reopen = False
+        self._stale = False
+        self._workers: list[_Worker] = []
+        self.run_started_s = time.time()
+
+    # -- events -------------------------------------------------------------------------
+
+    def event(self, msg: str, level: str = "info") -> None:
+        self.events.append(f"{time.time():.3f} {msg}")
+        getattr(self.log, level)(msg)
+        if level in ("warning", "error"):
+            self.last_error = msg
+
+    def _crash(self, msg: str) -> None:
+        self.event(msg, "error")
+
+    # -- threads --------------------------------------------------------------------------
+
+    def _pair_loop(self, w: _Worker) -> None:
+        left = self.queues["left"]
+        right = self.queues.get("right")
+        cams = self.cameras
+        while not self.stop_event.is_set():
+            w.beat_s = time.monotonic()
+            with self.cond:
+                pairs = []
+                for attempt in range(2):  # what is ready now, else after a wake-up
+                    pairs = pair_ready(
+                        left, right, time.time(), self.max_skew_s, self.d.pair_wait_s,
+                        left_live=cams["left"].state == "streaming",
+                        right_live="right" in cams and cams["right"].state == "streaming")
+                    if pairs or attempt:
+                        break
+                    self.cond.wait(0.02)  # a put or 20 ms (a partner's wait running out)
+            for p in pairs:
+                self._dispatch(p)
+
+    def _dispatch(self, p: Pair) -> None:
+        now = time.time()
+        self.paired += 1
+        self.last_frame_s = now
+        self._pair_times.append(now)
+        # the frame's wait for its partner, from the later image's arrival
+        self.stages["pair_wait"].add(now - max(i.t_arrival_s for i in (p.left, p.right) if i))
+        for img in (p.left, p.right):
+            if img is not None:
+                self.stages["capture"].add(img.read_s)
+        with self.vcond:
+            if len(self.vqueue) >= self.d.vision_threads:
+                self.vqueue.popleft()
+                self.dropped_overload += 1
+            self.vqueue.append(p)
+            self.vcond.notify()
+
+    def _vision_loop(self, w: _Worker, k: int) -> None:
+        pipe = self.vision_pipelines[k]
+        while not self.stop_event.is_set():
+            w.beat_s = time.monotonic()
+            with self.vcond:
+                if not self.vqueue:
+                    self.vcond.wait(0.2)
+                    continue
+                p = self.vqueue.popleft()
+                seq = self.next_seq
+                self.next_seq += 1
+            frame = p.frame(seq)
+            t0 = time.perf_counter()
+            try:
+                admitted = pipe.admit(frame)
+                fixes = None if admitted is None else pipe.vision(admitted)
+                frame = admitted or frame
+            except Exception as exc:  # never lose the sequence number: the filter waits for it
+                self.event(f"vision failed on frame {seq}: {type(exc).__name__}: {exc}", "warning")
+                fixes = None
+            pipe.result.events.clear()
+            self.stages["vision"].add(time.perf_counter() - t0)
+            if fixes is not None:
+                seen = {"mono_left": set(), "mono_right": set()}
+                for f in fixes:
+                    if f.method in seen:
+                        seen[f.method].add(int(f.marker_id))
+                if p.left is not None:
+                    self.markers_in_view["left"] = sorted(seen["mono_left"])
+                if p.right is not None:
+                    self.markers_in_view["right"] = sorted(seen["mono_right"])
+            if self.recorder is not None:
+                self.recorder.put(frame)
+            with self.fcond:
+                self.results[seq] = (frame, fixes)
+                self.fcond.notify_all()
+
+    def _filter_loop(self, w: _Worker) -> None:
+        pipe = self.pipeline
+        r = pipe.result
+        while not self.stop_event.is_set():
+            w.beat_s = time.monotonic()
+            with self.fcond:
+                item = self.results.pop(self.filter_seq, None)
+                if item is None:
+                    self.fcond.wait(0.2)
+                    continue
+                self.filter_seq += 1
+            frame, fixes = item
+            t0 = time.perf_counter()
+            if fixes is None:
+                self.frame_counts["bad"] += 1
+                continue
+            kind = ("stereo" if frame.left is not None and frame.right is not None
+                    else "mono_left" if frame.left is not None else "mono_right")
+            self.frame_counts[kind] += 1
+            att_lines = []
+            if self.attitude is not None:
+                samples = list(self.attitude.until(frame.t_s, self.cfg.filter.history_s / 2))
+            else:
+                # live: the autopilot's ATTITUDE from the MAVLink link, already on the capture
+                # clock (the bridge maps its boot time through TIMESYNC / SYSTEM_TIME)
+                samples = [a for bridge, _, _ in self.outputs
+                           if self.cfg.filter.use_attitude and hasattr(bridge, "attitude_samples")
+                           for a in bridge.attitude_samples(frame.t_s)]
+                if samples:
+                    self.attitude_source = "mavlink ATTITUDE"
+            for a in samples:
+                pipe.filter.process_attitude(a)
+                att_lines.append(attitude_to_dict(a))
+            self.attitude_samples += len(att_lines)
+            est = pipe.fuse(frame, fixes)
+            # as vispos run writes it: attitude, the frame's fixes, then its frame line, so
+            # `vispos replay` reproduces the daemon's filtered log
+            fix_lines = att_lines + [fix_to_dict(f) for f in r.fixes] + [
+                frame_to_dict(frame.t_s, frame.index, len(r.fixes))]
+            nav_lines = [gate_to_dict(g) for g in r.gates]
+            if any(g.accepted for g in r.gates):
+                self.last_accepted_fix_s = max(g.t_s for g in r.gates if g.accepted)
+            if est is not None:
+                nav_lines.append(estimate_to_dict(est))
+            events = list(r.events)
+            # a daemon runs for weeks: keep nothing per frame in memory
+            r.fixes.clear()
+            r.gates.clear()
+            r.estimates.clear()
+            r.events.clear()
+            try:
+                self.fix_log.write_many(fix_lines)
+                self.nav_log.write_many(nav_lines)
+            except OSError as exc:
+                self.event(f"log write failed: {exc.strerror or exc}", "warning")
+            for ev in events:
+                self.event(f"filter: {ev}")
+            self.stages["filter"].add(time.perf_counter() - t0)
+            if est is not None:
+                self.estimates += 1
+                self.last_estimate = est
+                with self.ocond:
+                    if len(self.oqueue) == self.oqueue.maxlen:
+                        self.output_dropped += 1
+                    self.oqueue.append(est)
+                    self.ocond.notify()
+
+    def _output_loop(self, w: _Worker) -> None:
+        next_tick = 0.0
+        while not self.stop_event.is_set():
+            w.beat_s = time.monotonic()
+            with self.ocond:
+                if not self.oqueue:
+                    self.ocond.wait(0.05)
+                ests = list(self.oqueue)
+                self.oqueue.clear()
+            now = time.time()
+            if now >= next_tick or ests:
+                for bridge, _, _ in self.outputs:
+                    try:
+                        bridge.tick(now)
+                    except OSError as exc:
+                        self.event(f"output tick failed: {exc}", "warning")
+                next_tick = now + 0.1
+            for est in ests:
+                self._send(est)
+
+    def _send(self, est) -> None:
+        t0 = time.perf_counter()
+        age = time.time() - est.t_s
+        stale = age > self.d.max_output_latency_s
+        any_sent = False
+        for bridge, name, _ in self.outputs:
+            if stale:
+                ok, reason = False, "stale"
+            else:
+                try:
+                    ok = bridge.send_estimate(est)
+                except OSError as exc:
+                    ok = False
+                    self.event(f"output {name}: {exc}", "warning")
+                reason = None if ok else (getattr(bridge, "last_suppressed_reason", None)
+                                          or f"status {est.status}")
+            if ok:
+                self.sent[name] += 1
+                any_sent = True
+            else:
+                self.withheld[name] += 1
+                rs = self.withheld_reasons[name]
+                rs[reason or "error"] = rs.get(reason or "error", 0) + 1
+        if stale != self._stale and self.outputs:  # log the start and end of a run, not each
+            self._stale = stale
+            if stale:
+                self.event(f"estimates withheld: {age:.2f} s old > {self.d.max_output_latency_s} s"
+                           f" (daemon.max_output_latency_s): the pipeline is behind", "warning")
+            else:
+                self.event("estimates fresh again: sending")
+        if any_sent:
+            self.latency.add(time.time() - est.t_s)
+        self.stages["output"].add(time.perf_counter() - t0)
+
+    # -- status ------------------------------------------------------------------------
+
+    def status(self, state: str = "running") -> dict:
+        now = time.time()
+        cams = {}
+        for name, c in self.cameras.items():
+            src = c.source
+            cams[name] = {
+                "state": c.state, "source": src.describe(), "fps": round(c.fps, 2),
+                "frames": c.frames, "dropped": self.queues[name].dropped,
+                "skipped_late": getattr(src, "skipped_late", 0), "corrupt": c.corrupt,
+                "reconnects": c.reconnects, "attempts": c.attempts,
+                "last_error": c.last_error,
+                "last_frame_age_s": None if c.last_frame_s is None else now - c.last_frame_s,
+                "next_retry_in_s": (max(0.0, c.next_retry_s - now)
+                                    if c.state == "reconnecting" and c.next_retry_s else None),
+                "timestamps": src.cfg.timestamps if src.cfg.kind in ("device", "gstreamer", "url")
+                else "schedule",
+                "timestamp_fallbacks": getattr(src, "timestamp_fallbacks", 0),
+                "markers_in_view": (self.markers_in_view.get(name, [])
+                                    if c.state == "streaming" else []),
+            }
+        pt = [t for t in self._pair_times if t > now - 5.0]
+        fps = (len(pt) - 1) / (pt[-1] - pt[0]) if len(pt) >= 2 and pt[-1] > pt[0] else 0.0
+        est = self.last_estimate
+        outs = {}
+        for bridge, name, url in self.outputs:
+            o = {"url": url, "sent": self.sent[name], "withheld": self.withheld[name],
+                 "withheld_reasons": dict(self.withheld_reasons[name])}
+            if name == "mavlink":
+                hb = getattr(bridge, "autopilot_heartbeat_s", None)
+                o["autopilot_heartbeat_age_s"] = None if hb is None else now - hb
+                o["attitude_age_s"] = bridge.attitude_age_s(now)
+                o["heartbeats_sent"] = bridge.heartbeats_sent
+                o["profile"] = bridge.profile
+            outs[name] = o
+        problems = []
+        for name, c in cams.items():
+            if c["state"] == "reconnecting":
+                nxt = c["next_retry_in_s"]
+                problems.append(f"camera {name} down: {c['last_error']} (attempt {c['attempts']}"
+                                + (f", next try in {nxt:.1f} s)" if nxt is not None else ")"))
+            elif c["state"] == "ended":
+                problems.append(f"camera {name}: its source ended")
+        if self.stalled:
+            age = now - (self.last_frame_s or self.run_started_s)
+            problems.append(f"stalled: no frame for {age:.2f} s > {self.d.stall_timeout_s} s "
+                            f"(daemon.stall_timeout_s): no output")
+        if est is not None and est.status != "ok":
+            problems.append(f"filter {est.status}: positions withheld")
+        health = "stalled" if self.stalled else (
+            "ok" if not problems and est is not None else "degraded")
+        last_fix_age = None if self.last_accepted_fix_s is None else now - self.last_accepted_fix_s
+        return {
+            "version": 1, "vispos": __version__, "pid": os.getpid(), "state": state,
+            "health": health, "config": self.config_path,
+            "started_unix_s": self.started_s, "updated_unix_s": now,
+            "uptime_s": now - self.started_s,
+            "cameras": cams,
+            "frames": {**self.frame_counts, "paired": self.paired,
+                       "dropped_overload": self.dropped_overload,
+                       "fps": round(fps, 2), "in_vision": len(self.vqueue),
+                       "last_frame_age_s": None if self.last_frame_s is None
+                       else now - self.last_frame_s},
+            "filter": {"status": None if est is None else est.status,
+                       "reset_counter": None if est is None else est.reset_counter,
+                       "estimates": self.estimates, "last_accepted_fix_age_s": last_fix_age,
+                       "p_ned_m": None if est is None else [float(v) for v in est.p_ned_m]},
+            "outputs": outs,
+            "attitude": {"source": self.attitude_source, "samples": self.attitude_samples},
+            "latency_s": {"capture_to_message": self.latency.summary()},
+            "stages_s": {k: v.summary() for k, v in self.stages.items()},
+            "recording": self._recording_status(),
+            "logs": {"dir": str(self.log_dir), "fixes_lines": self.fix_log.lines,
+                     "filtered_lines": self.nav_log.lines,
+                     "rotations": self.fix_log.rotations + self.nav_log.rotations},
+            "watchdog": {"systemd": self.notifier.enabled, "period_s": self.notifier.watchdog_s},
+            "last_error": self.last_error,
+            "problems": problems,
+            "events": list(self.events)[-10:],
+        }
+
+    def _recording_status(self) -> dict:
+        r = self.recorder
+        if r is None:
+            return {"enabled": False}
+        return {"enabled": True, "state": r.state, "dir": str(r.dir), "frames": r.frames,
+                "dropped": r.dropped, "stopped_reason": r.stopped_reason}
+
+    # -- main ---------------------------------------------------------------------------
+
+    def _threads_healthy(self) -> bool:
+        now = time.monotonic()
+        threads = list(self.cameras.values()) + self._workers
+        if self.recorder is not None:
+            threads.append(self.recorder)
+        for t in threads:
+            if isinstance(t, CaptureThread) and t.state == "ended":
+                continue
+            if not t.is_alive() or now - t.beat_s > self.d.hung_thread_s:
+                return False
+        return True
+
+    def _all_ended(self) -> bool:
+        if not all(c.state == "ended" for c in self.cameras.values()):
+            return False
+        with self.cond:
+            queued = sum(len(q) for q in self.queues.values())
+        return (queued == 0 and not self.vqueue and not self.results
+                and self.filter_seq == self.next_seq and not self.oqueue)
+
+    def run(self) -> int:
+        self._install_signals()
+        # files and recordings start playing now, not when the (slow) set-up began
+        self.clock.epoch_s = time.time() + 0.1
+        self.run_started_s = time.time()
+        workers = [_Worker("pair", self._pair_loop, self.stop_event, self._crash)]
+        for k in range(self.d.vision_threads):
+            workers.append(_Worker(f"vision-{k}", lambda w, k=k: self._vision_loop(w, k),
+                                   self.stop_event, self._crash))
+        workers.append(_Worker("filter", self._filter_loop, self.stop_event, self._crash))
+        workers.append(_Worker("output", self._output_loop, self.stop_event, self._crash))
+        self._workers = workers
+        for t in workers:
+            t.start()
+        if self.recorder is not None:
+            self.recorder.start()
+        for c in self.cameras.values():
+            c.start()
+        cams = ", ".join(f"{n}: {c.source.describe()}" for n, c in self.cameras.items())
+        outs = ", ".join(f"{n} {u}" for _, n, u in self.outputs) or "none"
+        self.event(f"started vispos {__version__} pid {os.getpid()}: {cams}; outputs {outs}; "
+                   f"logs in {self.log_dir}")
+        self.notifier.notify("READY=1\nSTATUS=starting")
+        next_status = 0.0
+        next_ping = 0.0
+        ping_period = (self.notifier.watchdog_s or 0.0) / 3.0
+        rc = 0
+        while not self.stop_event.is_set():
+            self.stop_event.wait(0.05)
+            now = time.time()
+            if self._reopen:
+                self._reopen = False
+                self._reopen_logs()
+            self._check_stall(now)
+            if self._all_ended():
+                self.event("all sources ended: stopping")
+                break
+            if now >= next_status:
+                next_status = now + self.d.status_period_s
+                s = self.status()
+                try:
+                    write_status(self.d.status_file, s)
+                except OSError as exc:
+                    self.last_error = f"cannot write status file: {exc.strerror}"
+                self.notifier.notify(f"STATUS={self._status_line(s)}")
+            if ping_period and time.monotonic() >= next_ping:
+                if self._threads_healthy():
+                    self.notifier.notify("WATCHDOG=1")
+                    next_ping = time.monotonic() + ping_period
+        self._shutdown()
+        return rc
+
+    def _status_line(self, s: dict) -> str:
+        lat = s["latency_s"]["capture_to_message"]["median"]
+        lat_txt = "-" if lat is None else f"{1000 * lat:.0f} ms"
+        return (f"{s['health']}: {s['frames']['fps']:.1f} fps, filter {s['filter']['status']}, "
+                f"latency {lat_txt}")
+
+    def _check_stall(self, now: float) -> None:
+        last = self.last_frame_s or self.run_started_s
+        if not self.stalled and now - last > self.d.stall_timeout_s:
+            self.stalled = True
+            self.event(f"stalled: no frame for {now - last:.2f} s > {self.d.stall_timeout_s} s "
+                       f"(daemon.stall_timeout_s): no output until frames return", "warning")
+        elif self.stalled and now - last <= self.d.stall_timeout_s:
+            self.stalled = False
+            self.event("frames again: stall over")
+
+    def _install_signals(self) -> None:
+        def stop(signum, frame):
+            self.stop_event.set()
+
+        def hup(signum, frame):
+            self._reopen = True
+
+        signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGINT, stop)
+        signal.signal(signal.SIGHUP, hup)
+
+    def _reopen_logs(self) -> None:
+        self.notifier.notify("RELOADING=1")
+        self.fix_log.reopen()
+        self.nav_log.reopen()
+        for h in self._log_handlers:
+            if hasattr(h, "reopen"):
+                h.reopen()
+        self.event("SIGHUP: logs reopened")
+        self.notifier.notify("READY=1")
+
+    def _shutdown(self) -> None:
+        t_stop = time.monotonic()
+        self.notifier.notify("STOPPING=1")
+        self.stop_event.set()
+        with self.cond:
+            self.cond.notify_all()
+        deadline = t_stop + STOP_BUDGET_S
+        for t in [*self.cameras.values(), *self._workers]:
+            t.join(max(0.0, deadline - time.monotonic()))
+        if self.recorder is not None:
+            self.recorder.stop()
+            self.recorder.join(max(0.05, deadline - time.monotonic()))
+        for c in self.cameras.values():
+            if not c.is_alive():
+                c.source.close()
+        for bridge, _, _ in self.outputs:
+            try:
+                bridge.transport.close()
+            except (OSError, AttributeError):
+                pass
+        s = self.status("stopped")
+        try:
+            write_status(self.d.status_file, s)
+        except OSError:
+            pass
+        self.event(f"stopped in {time.monotonic() - t_stop:.2f} s: "
+                   f"{sum(self.frame_counts.values())} frames, {self.estimates} estimates, "
+                   f"{sum(self.sent.values())} messages sent")
+        self.fix_log.close()
+        self.nav_log.close()
+        for h in self._log_handlers:
+            h.flush()
+            h.close()
+        self.notifier.close()

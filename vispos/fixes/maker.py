@@ -1,0 +1,1067 @@
+"""Raw fixes: MarkerObservations of one frame -> mono, stereo and multi Fixes.
+
+Why ~1060 lines: one FixMaker makes every fix of a frame and runs the frame's checks and
+duplicate-id resolution on them; the noise model (noise.py) and the solver (solver.py)
+are split out, the frame logic (checks, duplicates) is the next part to go (fixes/frame.py).
+
+Every fix carries a covariance propagated from the corner noise (1-sigma per
+pixel coordinate) through the solve, so near and far, stereo and mono are
+weighed correctly. The corner noise of each observation is, with
+``corner_noise = "adaptive"`` (default, needs ``edge_fit`` corners),
+``edge_noise_scale`` times the edge-fit's own noise estimate, floored at
+``corner_sigma_min_px``: it follows image quality (sensor noise, blur, JPEG);
+``FixSettings.sigma_px`` (vispos/fixes/noise.py) has the model (border contrast, motion blur).
+Otherwise it is the configured ``corner_sigma_px``. The pose solver and the covariance
+algebra are in vispos/fixes/solver.py; this module orchestrates a frame and makes each fix.
+
+* ``mono_left`` / ``mono_right``: IPPE (``SOLVEPNP_IPPE_SQUARE``, both
+  solutions kept) per camera per marker. The measurement is the marker centre
+  in the body frame, with the Gauss-Newton covariance of the PnP translation
+  (long along the line of sight). The PnP rotation is poor at range (BRIEF), so
+  it only gives an informational yaw with a large variance (not fused: the
+  IPPE two-fold ambiguity).
+* ``stereo``: undistorted corners triangulated (left and right paired by
+  capture time, skew limited), the known square fitted rigidly to the four 3-D
+  corners; centre and orientation out. Covariance from the triangulation
+  Jacobian of every corner; the yaw's variance is the rigid fit's
+  (:func:`vispos.fixes.solver.rigid_rotation_cov`: about sz^2 / side^2 for corners of depth noise
+  sz; with each image's corners correlated as the edge fit makes them,
+  :func:`rigid_rotation_cov_correlated`), and the filter fuses that yaw
+  (``filter.fuse_marker_yaw``).
+* ``multi``: all mapped markers of the frame, in every camera of the pair, in
+  one maximum-likelihood pose solve (Levenberg-Marquardt on the reprojection
+  error over the map's 3-D corners). Full body pose in the dock frame with the
+  6x6 covariance sigma^2 (J^T J)^-1; needs two or more distinct markers.
+
+``p_ned_m`` (body origin in the dock frame implied by a per-marker fix, for
+people and plots) uses the attitude of the frame's multi fix when there is one,
+otherwise the fix's own marker orientation; its covariance includes the
+heading term.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from vispos.fixes.checks import (
+    CheckSettings,
+    check_agreement,
+    check_epipolar,
+    check_map,
+    check_multi_agreement,
+    check_precision,
+    check_reproj,
+    check_size,
+    square_sides,
+)
+from vispos.fixes.noise import FixSettings
+from vispos.fixes.solver import (
+    PoseProblem,
+    euler_rate_matrix,
+    gn_covariance,
+    levenberg_marquardt,
+    multi_covariance,
+    rigid_rotation_cov,
+    rigid_rotation_cov_correlated,
+    sandwich,
+)
+from vispos.geometry import (
+    CameraGeometry,
+    Rig,
+    marker_corners_local,
+    ned_from_body_rpy,
+    projection_params,
+    rigid_fits,
+    rpy_from_ned_from_body,
+    triangulate_normalized_jacobian,
+    undistort_jacobian,
+    undistort_normalized,
+    wrap_angle,
+)
+from vispos.records import Fix, MarkerObservation
+from vispos.validity import check_finite
+
+# Two minima of the multi pose whose costs (chi-square, whitened) differ by less than this
+# are ambiguous: a likelihood ratio of e^(16/2) ~ 3000 decides a flip.
+MULTI_AMBIGUITY_DELTA = 16.0
+MAX_DUPLICATE_CHOICES = 256  # joint choices of duplicated ids' copies tried per image
+
+
+@dataclass
+class FixStats:
+    dropped_reproj: int = 0
+    dropped_degenerate: int = 0
+    skewed_pairs: int = 0
+    unsynchronised_pairs: int = 0  # pairs whose cameras disagree on every marker (FixMaker._unsynchronised)
+    duplicates_resolved: int = 0  # ids seen more than once in an image, one copy kept
+    duplicates_dropped: int = 0  # copies dropped (phantoms, decoys, undecidable)
+
+
+# a (camera, marker)'s running edge noise restarts after this long without it; an
+# observation's squared edge noise is kept at or above this share of the running mean
+EDGE_NOISE_TRACK_GAP_S = 1.0
+EDGE_NOISE_FLOOR = 0.5
+# a camera's learned corner sigma (FixMaker.learn_residual_sigma) weights its last this many
+# mono fits
+RESIDUAL_WINDOW = 200
+
+
+class FixMaker:
+    """Turns one frame's observations into Fixes (pure maths; keeps counters and each
+    (camera, marker)'s running edge noise, see :meth:`smooth_edge_noise`)."""
+
+    def __init__(self, rig: Rig, settings: FixSettings, checks: CheckSettings | None = None):
+        self.rig = rig
+        self.s = settings
+        self.checks = checks if checks is not None else CheckSettings.defaults(
+            max_reproj_px=settings.max_reproj_px)
+        self.stats = FixStats()
+        self._ippe: dict[int, tuple] = {}
+        self._stereo_R: dict[int, np.ndarray] = {}
+        self._params = {c.name: projection_params(c.K, c.D) for c in rig.cameras}
+        self._noise: dict[tuple[str, int], tuple[float, float]] = {}  # -> (t_s, mean w^2)
+        # camera -> (sharp mono fits seen, running mean of their squared residual, px^2,
+        # running mean of their squared white part (edge_white_scale x w)^2, px^2)
+        self._residual: dict[str, tuple[int, float, float]] = {}
+        self._residual_pending: list[tuple[MarkerObservation, float]] = []
+        # id(observation) -> its corner correlation, during frame_fixes only (None outside:
+        # an id can be reused once its observation is freed)
+        self._corr: dict[int, np.ndarray] | None = None
+
+    def _correlation(self, obs: list[MarkerObservation]) -> np.ndarray:
+        """k x 8 x 8 corner correlations (FixSettings.corner_correlation) of observations,
+        from the frame's cache (computed for all its observations at once) where present."""
+        if self._corr is None:
+            return self.s.corner_correlation(obs)
+        missing = [o for o in obs if id(o) not in self._corr]
+        if missing:
+            for o, S in zip(missing, self.s.corner_correlation(missing), strict=True):
+                self._corr[id(o)] = S
+        return np.stack([self._corr[id(o)] for o in obs])
+
+    def smooth_edge_noise(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
+        """The observations with ``edge_noise_px`` kept from falling far below the running
+        mean (in variance) over the frames of the same camera and marker: w^2 becomes
+        max(w^2, ``EDGE_NOISE_FLOOR`` x mean), the mean weighting the newest frame
+        ``edge_noise_smoothing``. The mean is of w over the edge ramp's widening
+        (:meth:`_gradient_factor`), scaled back to the frame's own: a blurred frame's w
+        (the same noise over a gentler gradient) does not raise the next sharp frame's.
+        With the raw w the short blur scene's sharp frames were floored 2x above their own
+        w (second rig: raw stereo NEES 0.56, error / sigma 0.15-0.45 on sharp corners;
+        0.74 with the ramp; 1.01 with no floor at all).
+
+        One observation's edge-point scatter is a noisy estimate of its image noise: on the
+        independent sample renders (JPEG) it varies 5x from frame to frame for one marker
+        (std of log w 0.37, against 0.11 on our renderer), and a sigma proportional to it
+        made the fixes whose scatter happened to be small overconfident: the mean NEES
+        follows E[1 / w^2], 1.15-3.0 x 1 / median(w)^2 there. Only the low side is cut:
+        a frame that is really worse (motion blur, a longer exposure) keeps its own w at
+        once, and one that is really better comes down within a few frames. A track
+        restarts after ``EDGE_NOISE_TRACK_GAP_S`` without it; a frame older than its
+        track's newest (out of order) uses the track without changing it; the copies of a
+        duplicated id (a phantom) keep their own, until one is kept as the real one
+        (:meth:`_resolve_duplicates` smooths it then)."""
+        a = self.s.edge_noise_smoothing
+        if a >= 1.0:
+            return obs
+        dup = {o.marker_id for o in obs if o.duplicate}
+        out = []
+        for o in obs:
+            w = o.edge_noise_px
+            if w is None or not math.isfinite(w) or o.marker_id in dup:
+                out.append(o)
+                continue
+            key = (o.camera, o.marker_id)
+            prev = self._noise.get(key)
+            # w over the ramp's widening: a blurred frame's gentler gradient raises w, which
+            # says nothing about the next, sharper frame
+            k2 = self._gradient_factor(o) ** 2
+            w2 = w * w / k2
+            if prev is not None and 0.0 <= o.t_s - prev[0] <= EDGE_NOISE_TRACK_GAP_S:
+                mean = (1.0 - a) * prev[1] + a * w2
+                self._noise[key] = (o.t_s, mean)
+            elif prev is not None and -EDGE_NOISE_TRACK_GAP_S <= o.t_s - prev[0] < 0.0:
+                mean = (1.0 - a) * prev[1] + a * w2  # out of order: not stored
+            else:
+                mean = w2
+                self._noise[key] = (o.t_s, mean)
+            if w2 < EDGE_NOISE_FLOOR * mean:
+                o = replace(o, edge_noise_px=math.sqrt(EDGE_NOISE_FLOOR * mean * k2))
+            out.append(o)
+        return out
+
+    def _gradient_factor(self, o: MarkerObservation) -> float:
+        """How much wider than ``edge_ramp_ref_px`` the observation's edge ramp is (>= 1; 1
+        where either is unknown or the ramp is sharper, so that the optics' own ramp and its
+        estimation noise do not count). The edge points' scatter w is the image noise over
+        the edge's gradient, so w / this is what the running mean of
+        :meth:`smooth_edge_noise` follows. The contrast is left out: dividing by it too
+        lifted the second rig's short blur scene a little further (raw NEES 0.74 -> 0.82)
+        but made the independent JPEG sample's fixes more conservative (held-out rehearsal
+        "all" unaided 0.90 -> 0.79), whose w is not image noise over a gradient."""
+        ref, b = self.s.edge_ramp_ref_px, o.edge_blur_px
+        if ref > 0.0 and b is not None and math.isfinite(b) and b > ref:
+            return b / ref
+        return 1.0
+
+    def residual_sigma_px(self, camera: str) -> float | None:
+        """The camera's learned non-white corner sigma (px; :meth:`learn_residual_sigma`),
+        None until ``residual_min_fixes`` sharp mono fits are in, where it is off, or with
+        ``corner_noise: fixed`` (the configured sigma then stands)."""
+        k = self.s.residual_sigma_scale
+        got = self._residual.get(camera)
+        if (k <= 0.0 or self.s.corner_noise != "adaptive" or got is None
+                or got[0] < self.s.residual_min_fixes):
+            return None
+        return k * math.sqrt(got[1])
+
+    def residual_nonwhite_px(self, camera: str) -> float | None:
+        """The part of the learned sigma (:meth:`residual_sigma_px`, the whole corner error)
+        that the edge fit's white term ``edge_white_scale`` x w does not already count: the
+        root of the learned variance less the mean white variance of the fits it was
+        learned from (px; None where the learned sigma is)."""
+        total = self.residual_sigma_px(camera)
+        if total is None:
+            return None
+        return math.sqrt(max(total * total - self._residual[camera][2], 0.0))
+
+    def residual_fits(self, camera: str) -> int:
+        """How many mono fits of the camera its learned sigma has taken in."""
+        return self._residual.get(camera, (0, 0.0, 0.0))[0]
+
+    def with_residual_sigma(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
+        """The observations with their camera's learned sigma (``corner_sigma_sys_px``)."""
+        if self.s.residual_sigma_scale <= 0.0:
+            return obs
+        out = []
+        for o in obs:
+            s = self.residual_nonwhite_px(o.camera) if o.edge_noise_px is not None else None
+            out.append(o if s is None or o.corner_sigma_sys_px is not None
+                       else replace(o, corner_sigma_sys_px=s))
+        return out
+
+    def learn_residual_sigma(self, o: MarkerObservation, reproj_px: float) -> None:
+        """One mono fit's residual into its camera's running mean of squared residuals.
+
+        The corner error the edge-fit scatter w cannot see (rendering, optics, pixel
+        response, compression) shows in the fits: a square's four corners (8 coordinates)
+        under a 6-dof pose leave 2 dof of residual. Against exact projections, rms corner
+        error / rms mono residual (per coordinate) was 1.60 on the independent JPEG sample,
+        1.46-1.75 over the fault scenes on our renderer and 1.48-2.04 on the second rig,
+        while ``edge_noise_scale`` x w was 0.76-1.42 x the error over the same scenes (w
+        varies with the view, the error hardly: w^-0.05). Only fits whose corners the
+        residual speaks for are taken (:meth:`FixSettings.residual_speaks_for`; not a
+        duplicated id) with a residual <= ``max_reproj_px``; once learned, a residual is
+        capped at 3 x the running rms (one bad fit moves it little). The mean weights the
+        last ``RESIDUAL_WINDOW`` fits (a change of light or focus shows within ~200 fits:
+        20-40 s with three markers at 5 frames/s). Beside it, the mean of the same fits'
+        squared white term (``edge_white_scale`` x w)^2, which the learned value already
+        holds (:meth:`residual_nonwhite_px`)."""
+        if self.s.residual_sigma_scale <= 0.0 or o.duplicate or not self.s.residual_speaks_for(o):
+            return
+        if not math.isfinite(reproj_px) or reproj_px > self.s.max_reproj_px:
+            return
+        n, mean, white = self._residual.get(o.camera, (0, 0.0, 0.0))
+        x = reproj_px * reproj_px
+        if n >= self.s.residual_min_fixes:
+            x = min(x, 9.0 * mean)
+        w2 = (self.s.edge_white_scale * o.edge_noise_px) ** 2
+        n += 1
+        g = 1.0 / min(n, RESIDUAL_WINDOW)
+        self._residual[o.camera] = (n, mean + (x - mean) * g, white + (w2 - white) * g)
+
+    # -- public -----------------------------------------------------------------
+    def frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
+                    t_left_s: float, t_right_s: float | None,
+                    frame_index: int | None = None) -> list[Fix]:
+        """All fixes of one frame (see :meth:`_frame_fixes`). The frame's mono residuals
+        go into its cameras' learned sigma afterwards (the next frame uses them)."""
+        self._corr = {}
+        self._residual_pending = []
+        try:
+            return self._frame_fixes(obs_left, obs_right, t_left_s, t_right_s, frame_index)
+        finally:
+            self._corr = None
+            for o, r in self._residual_pending:
+                self.learn_residual_sigma(o, r)
+            self._residual_pending = []
+
+    def _frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
+                     t_left_s: float, t_right_s: float | None,
+                     frame_index: int | None = None) -> list[Fix]:
+        """All fixes of one frame: dropped duplicate copies, multi (if >= 2 markers), stereo,
+        mono, in that order.
+
+        Fixes that fail a consistency check (vispos/fixes/checks.py) are returned too,
+        with the reason in ``extra["check_failed"]``: they are logged, never fused.
+        """
+        c = self.checks
+        obs_left = self.with_residual_sigma(self.smooth_edge_noise(obs_left))
+        obs_right = self.with_residual_sigma(self.smooth_edge_noise(obs_right))
+        dropped: list[Fix] = []  # phantom / decoy copies, logged with their reason
+        if self.rig.left is not None:
+            obs_left = self._resolve_duplicates(self.rig.left, obs_left, frame_index, dropped)
+        if self.rig.right is not None:
+            obs_right = self._resolve_duplicates(self.rig.right, obs_right, frame_index, dropped)
+        if self.s.corner_end_correlation != 0.0 and (obs_left or obs_right):
+            self._correlation(obs_left + obs_right)  # one pass for the whole frame
+        skew = None if t_right_s is None else float(t_right_s - t_left_s)
+        paired = skew is not None and abs(skew) <= self.s.max_skew_s
+        unpaired_reason = None
+        if skew is not None and not paired and obs_right:
+            self.stats.skewed_pairs += 1
+            unpaired_reason = (f"stereo skew {abs(skew) * 1e3:.1f} ms > "
+                               f"{self.s.max_skew_s * 1e3:.1f} ms: pair not triangulated")
+
+        self._ippe: dict[int, tuple] = {}
+        monos: list[Fix] = []
+        for cam, obs in ((self.rig.left, obs_left), (self.rig.right, obs_right)):
+            if cam is None:
+                continue
+            for o in obs:
+                f = self.mono_fix(cam, o, frame_index)
+                if f is not None and f.reproj_px is not None:
+                    self._residual_pending.append((o, f.reproj_px))
+                if f is not None:
+                    if unpaired_reason is not None:
+                        f.extra["unpaired"] = unpaired_reason
+                    monos.append(f)
+
+        stereos: list[Fix] = []
+        self._stereo_R: dict[int, np.ndarray] = {}
+        if paired and self.rig.right is not None:
+            right_by_id = {o.marker_id: o for o in obs_right}
+            pairs = [(o, right_by_id[o.marker_id]) for o in obs_left if o.marker_id in right_by_id]
+            stereos = [f for f in self.stereo_fixes(pairs, skew, frame_index) if f is not None]
+
+        per_marker = stereos + monos
+        failed: dict[int, str] = {}  # index into per_marker -> reason
+        conflict: set[tuple[float, int]] = set()  # (t_s, marker id) in a map conflict
+        unsync = None
+        if c.enabled:
+            failed = self._check_per_marker(per_marker)
+            unsync = self._unsynchronised(per_marker, failed)
+            if unsync is not None:
+                # the images are not of one instant: no stereo, no two-camera multi; each
+                # camera's fixes go on as an unpaired frame's, flagged so the filter takes
+                # at most one camera (the one its prediction tells is right)
+                self.stats.unsynchronised_pairs += 1
+                paired = False
+                for i, f in enumerate(per_marker):
+                    if f.method == "stereo":
+                        failed[i] = unsync
+                    else:
+                        if failed.get(i, "").startswith(("size", "agree")):
+                            del failed[i]
+                        f.extra["unpaired"] = unsync
+                        f.extra["unsynchronised"] = True
+            conflict = self._check_map(per_marker, failed)
+        # observations the multi solve may use: not in a failed fix's corners
+        bad_obs = set()
+        for i, why in failed.items():
+            f = per_marker[i]
+            if unsync is not None and why == unsync:
+                continue  # the pair's stereo, not its corners, is wrong
+            cams = ("left", "right") if f.method == "stereo" or why.startswith(("size", "map")) \
+                else (f.method.removeprefix("mono_"),)
+            bad_obs |= {(cam, f.marker_id) for cam in cams}
+        bad_obs |= {(cam, mid) for _, mid in conflict for cam in ("left", "right")}
+
+        multis: list[Fix] = []
+        groups = [(obs_left + obs_right, t_left_s)] if paired else \
+            [(obs_left, t_left_s), (obs_right, t_right_s)]
+        for obs, t in groups:
+            obs = [o for o in obs if (o.camera, o.marker_id) not in bad_obs]
+            if len({o.marker_id for o in obs}) >= 2:
+                f = self.multi_fix(obs, t, frame_index, skew if paired else None)
+                if f is not None:
+                    if unsync is not None:
+                        f.extra["unpaired"] = unsync
+                        f.extra["unsynchronised"] = True
+                    multis.append(f)
+        multi_failed: dict[int, str] = {}
+        centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
+        if c.enabled:
+            for k, f in enumerate(multis):
+                why = (check_finite(f) or check_reproj(f, c.max_reproj_px)
+                       or check_multi_agreement(f, [g for i, g in enumerate(stereos)
+                                                    if i not in failed], centres, c))
+                if why is not None:
+                    multi_failed[k] = why
+
+        # Per-marker p_ned_m uses the multi attitude when there is one.
+        good_multi = [f for k, f in enumerate(multis)
+                      if k not in multi_failed and not f.extra.get("ambiguous")]
+        if good_multi:
+            R_nb = ned_from_body_rpy(*good_multi[0].rpy_rad)
+            yaw_var = float(good_multi[0].cov_pose[5, 5])
+            per_marker = [self._with_ned(f, R_nb, yaw_var) for f in per_marker]
+        n_st = len(stereos)
+        # the multi attitudes as references, with their largest attitude sigma (once a frame)
+        multi_refs = [(m.t_s, ned_from_body_rpy(*m.rpy_rad),
+                       float(np.sqrt(np.linalg.eigvalsh(m.cov_pose[3:, 3:]).max())))
+                      for m in good_multi]
+        monos = [self._disambiguate(f, good_multi, per_marker[:n_st], monos_all=per_marker[n_st:],
+                                    multi_refs=multi_refs)
+                 for f in per_marker[n_st:]]
+        per_marker = per_marker[:n_st] + monos
+        for i, f in enumerate(per_marker):
+            if (f.t_s, f.marker_id) in conflict:
+                f.extra["map_conflict"] = True
+            if i in failed:
+                f.extra["check_failed"] = failed[i]
+            elif c.enabled:
+                # last, on the fixes every other check passed: an imprecise fix is kept out
+                # of the filter, its corners still served the checks and the multi solve
+                why = check_precision(f, c.max_range_sigma_m)
+                if why is not None:
+                    f.extra["check_failed"] = why
+        for k, why in multi_failed.items():
+            multis[k].extra["check_failed"] = why
+        # the dropped copies first: the filter writes check records before the others, so a
+        # copy and the kept fix of the same id keep their order in both logs
+        return dropped + multis + per_marker
+
+    # -- duplicate ids: phantoms and decoys -------------------------------------------
+    def _resolve_duplicates(self, cam: CameraGeometry, obs: list[MarkerObservation],
+                            frame_index: int | None, dropped: list[Fix]
+                            ) -> list[MarkerObservation]:
+        """Of several copies of one id in an image keep the one whose position fits the map
+        with the other markers in view (the ``map`` check); keep none when no copy or more
+        than one fits, or when no other marker is in view to tell them apart. The mono fix
+        of every copy not kept goes to ``dropped`` with ``check_failed = "duplicate: ..."``
+        (logged, never fused).
+
+        Several ids duplicated at once are resolved together: every choice of one copy (or
+        none) per duplicated id is checked against the map with the markers seen once, and
+        of the choices that fit with the most ids, a copy is kept where they all agree on it;
+        an id they leave open is then tried alone, as before. One id at a time, the copies
+        of the others were no reference: a phantom copy as far from the one marker seen once
+        as the real one cannot be told from it by distance (held-out rehearsal: a phantom 4
+        and a wrong-size 3 beside the sample's 3, 4, 5). At most ``MAX_DUPLICATE_CHOICES``
+        choices are tried; beyond that, one id at a time."""
+        dup = [o for o in obs if o.duplicate]
+        if not dup:
+            return obs
+        keep = [o for o in obs if not o.duplicate]
+        ref = {}
+        for o in keep:
+            f = self.mono_fix(cam, o, None)
+            if f is not None and f.reproj_px <= self.checks.max_reproj_px:
+                ref[o.marker_id] = (f.p_marker_body_m, f.cov_body_m2)
+        centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
+        ids = sorted({o.marker_id for o in dup})
+        copies = {mid: [o for o in dup if o.marker_id == mid] for mid in ids}
+        fixes = {mid: [self.mono_fix(cam, o, frame_index) for o in copies[mid]] for mid in ids}
+        usable = {mid: [k for k, f in enumerate(fixes[mid])
+                        if f is not None and f.reproj_px <= self.checks.max_reproj_px] for mid in ids}
+
+        def fits(choice: dict[int, int]) -> bool:
+            pos = {**ref, **{mid: (fixes[mid][k].p_marker_body_m, fixes[mid][k].cov_body_m2)
+                             for mid, k in choice.items()}}
+            if len(pos) < 2:
+                return False
+            failed, conflict = check_map(pos, centres, self.checks)
+            return not failed and not conflict
+
+        n_choices = math.prod(len(usable[mid]) + 1 for mid in ids)
+        kept_k: dict[int, int | None] = {}
+        if n_choices <= MAX_DUPLICATE_CHOICES:
+            best: list[dict[int, int]] = []
+            for combo in itertools.product(*[[None] + usable[mid] for mid in ids]):
+                choice = {mid: k for mid, k in zip(ids, combo, strict=True) if k is not None}
+                if not choice or (best and len(choice) < len(best[0])) or not fits(choice):
+                    continue
+                if best and len(choice) > len(best[0]):
+                    best = []
+                best.append(choice)
+            for mid in ids:
+                picks = {c.get(mid) for c in best}
+                kept_k[mid] = picks.pop() if len(picks) == 1 else None
+        for mid in ids:
+            if kept_k.get(mid) is None:  # one id at a time against the markers seen once
+                ok = [k for k in usable[mid] if ref and fits({mid: k})]
+                kept_k[mid] = ok[0] if len(ok) == 1 else None
+        for mid in ids:
+            k_kept = kept_k[mid]
+            if k_kept is not None:
+                # the real copy now: its edge noise is smoothed on its track like any marker's
+                # (unsmoothed, a kept copy's fixes were overconfident: rehearsal NEES 6.4 aided)
+                keep += self.smooth_edge_noise([replace(copies[mid][k_kept], duplicate=False)])
+                self.stats.duplicates_resolved += 1
+            alone = not ref and len(ids) == 1
+            why = (f"duplicate: id {mid} seen {len(copies[mid])} times in the {cam.name} image; "
+                   + ("this copy does not fit the map with the other markers" if k_kept is not None
+                      else "no other marker in view tells the copies apart" if alone
+                      else "not exactly one copy fits the map"))
+            for k, f in enumerate(fixes[mid]):
+                if k == k_kept:
+                    continue
+                self.stats.duplicates_dropped += 1
+                if f is not None:
+                    f.extra["check_failed"] = why
+                    dropped.append(f)
+        return keep
+
+    # -- consistency checks ---------------------------------------------------------
+    def _check_per_marker(self, fixes: list[Fix]) -> dict[int, str]:
+        c = self.checks
+        failed: dict[int, str] = {}
+        for i, f in enumerate(fixes):
+            why = check_finite(f)
+            if why is not None:
+                failed[i] = why
+        # size first: a stereo square of the wrong size fails every fix of its marker and
+        # time (the mono fixes assume the mapped size, so they fit their corners and are wrong)
+        for i, f in enumerate(fixes):
+            if f.method != "stereo" or i in failed:
+                continue
+            why = check_size(f.extra["side_m"], f.extra["side_sigma_m"],
+                             self.rig.markers[f.marker_id].size_m, c)
+            if why is not None:
+                for j, g in enumerate(fixes):
+                    if g.marker_id == f.marker_id and abs(g.t_s - f.t_s) < 1e-9:
+                        failed.setdefault(j, why)
+        for i, f in enumerate(fixes):
+            if i not in failed:
+                why = check_reproj(f, c.max_reproj_px) or check_epipolar(f, c)
+                if why is not None:
+                    failed[i] = why
+        # agreement of the fixes of one marker at one capture time
+        by_key: dict[tuple[float, int], list[int]] = {}
+        for i, f in enumerate(fixes):
+            if i not in failed:
+                by_key.setdefault((f.t_s, f.marker_id), []).append(i)
+        split: list[list[int]] = []
+        for idx in by_key.values():
+            if len(idx) >= 2:
+                out = check_agreement(fixes, idx, c)
+                for i, why in out.items():
+                    failed.setdefault(i, why)
+                if len(idx) == 2 and set(out) == set(idx) and all(fixes[i].method.startswith("mono") for i in idx):
+                    split.append(idx)
+        for idx in split:
+            self._settle_split_monos(fixes, idx, failed)
+        return failed
+
+    def _unsynchronised(self, fixes: list[Fix], failed: dict[int, str]) -> str | None:
+        """The reason a stereo pair's images are not of one instant, or None: at least two
+        markers triangulated, and every one of them failed ``size``, ``agree`` or
+        ``epipolar`` (the two cameras' views of it disagree). A right image from another instant stamped as the
+        left's (a driver that stamps the pair once, a dropped trigger) shifts every marker
+        in it; a phantom or decoy upsets one marker, not all. Such a pair's stereo fixes
+        fail with this reason; its mono fixes (and each camera's multi) go on flagged
+        ``unsynchronised``, and the filter takes at most one camera's."""
+        stereo_ids = {f.marker_id for f in fixes if f.method == "stereo"}
+        if len(stereo_ids) < 2:
+            return None
+        upset = {fixes[i].marker_id for i, why in failed.items()
+                 if fixes[i].marker_id in stereo_ids and why.startswith(("size", "agree", "epipolar"))}
+        if upset != stereo_ids:
+            return None
+        return (f"pair: the cameras disagree on all {len(stereo_ids)} markers seen by both "
+                "(an unsynchronised pair, whatever its stamps say)")
+
+    def _settle_split_monos(self, fixes: list[Fix], idx: list[int], failed: dict[int, str]) -> None:
+        """Two mono fixes of one marker (one per camera) that disagree fail each other's
+        agreement check, though often one camera saw the marker and the other a phantom copy
+        of its id. Each is held against the other markers' fixes of the same time that
+        passed their checks (marker-to-marker distance against the map,
+        :func:`check_map`): when exactly one fits, it is kept, and the other fails the map
+        check. Phantom scene: 13 good mono fixes had been kept out this way."""
+        t = fixes[idx[0]].t_s
+        mid = fixes[idx[0]].marker_id
+        others: dict[int, Fix] = {}
+        for j, g in enumerate(fixes):
+            if j in failed or g.marker_id == mid or abs(g.t_s - t) > 1e-9 or g.p_marker_body_m is None:
+                continue
+            cur = others.get(g.marker_id)
+            if cur is None or np.trace(g.cov_body_m2) < np.trace(cur.cov_body_m2):
+                others[g.marker_id] = g
+        if not others:
+            return
+        centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
+        fits = {}
+        for i in idx:
+            pos = {k: (g.p_marker_body_m, g.cov_body_m2) for k, g in others.items()}
+            pos[mid] = (fixes[i].p_marker_body_m, fixes[i].cov_body_m2)
+            bad, conflict = check_map(pos, centres, self.checks)
+            fits[i] = (mid not in bad and mid not in conflict, bad.get(mid))
+        good = [i for i in idx if fits[i][0]]
+        if len(good) == 1:
+            keep = good[0]
+            drop = next(i for i in idx if i != keep)
+            del failed[keep]
+            why = fits[drop][1] or (f"map: {fixes[drop].method} of marker {mid} does not fit the "
+                                    f"other markers (its other camera's fix does)")
+            failed[drop] = why
+
+    def _check_map(self, fixes: list[Fix], failed: dict[int, str]) -> set[tuple[float, int]]:
+        """Marker-to-marker distances against the map, per capture time; marks failures in
+        ``failed`` and returns the (t_s, id) in conflict."""
+        conflict: set[tuple[float, int]] = set()
+        by_t: dict[tuple[float, str], dict[int, Fix]] = {}
+        for i, f in enumerate(fixes):
+            if i in failed:
+                continue
+            # an unsynchronised pair's cameras are checked each on its own
+            key = (f.t_s, f.method if f.extra.get("unsynchronised") else "")
+            cur = by_t.setdefault(key, {}).get(f.marker_id)
+            # the best fix of the marker represents it: stereo, else the tighter mono
+            if cur is None or np.trace(f.cov_body_m2) < np.trace(cur.cov_body_m2):
+                by_t[key][f.marker_id] = f
+        centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
+        for (t, cam), reps in by_t.items():
+            bad, conf = check_map({i: (f.p_marker_body_m, f.cov_body_m2) for i, f in reps.items()},
+                                  centres, self.checks)
+            conflict |= {(t, i) for i in conf}
+            for j, g in enumerate(fixes):
+                if (abs(g.t_s - t) < 1e-9 and g.marker_id in bad
+                        and (not cam or g.method == cam)):
+                    failed.setdefault(j, bad[g.marker_id])
+        return conflict
+
+    # -- IPPE ambiguity -------------------------------------------------------------
+    def _disambiguate(self, f: Fix, multis: list[Fix], stereos: list[Fix],
+                      monos_all: list[Fix], multi_refs: list | None = None) -> Fix:
+        """Pick the IPPE solution that agrees with the multi pose, the stereo pose or the
+        other camera; never by the lower reprojection error alone (BRIEF: heading flips)."""
+        sols = self._ippe.get(_key(f))
+        if sols is None:
+            return f
+        cam, o, R_sols, pnp = sols
+        if len(R_sols) < 2:
+            f.extra["ippe"] = "unique"
+            return f
+        ref, how = None, None
+        # a reference decides only where it tells the two solutions apart well beyond its own
+        # uncertainty (a stereo orientation at 10 m is too poor to pick a flip)
+        if multi_refs is None:
+            multi_refs = [(m.t_s, ned_from_body_rpy(*m.rpy_rad),
+                           float(np.sqrt(np.linalg.eigvalsh(m.cov_pose[3:, 3:]).max())))
+                          for m in multis]
+        refs = [(R_m, sigma_m, "multi") for t_m, R_m, sigma_m in multi_refs if abs(t_m - f.t_s) < 1e-9]
+        refs += [(self._stereo_R[_key(s_)], float(np.sqrt(s_.yaw_var_rad2)), "stereo") for s_ in stereos
+                 if s_.marker_id == f.marker_id and _key(s_) in self._stereo_R
+                 and abs(s_.t_s - f.t_s) < 1e-9]
+        for R_ref, sigma_ref, name in refs:
+            a0, a1 = _angle(R_sols[0], R_ref), _angle(R_sols[1], R_ref)
+            if abs(a0 - a1) > 3.0 * sigma_ref + np.deg2rad(1.0):
+                ref, how = R_ref, name
+                break
+        if ref is None:
+            other = [g for g in monos_all if g is not f and g.marker_id == f.marker_id
+                     and abs(g.t_s - f.t_s) < 1e-9 and _key(g) in self._ippe]
+            if other:
+                R_other = self._ippe[_key(other[0])][2]
+                # the solution pair that agrees best picks this camera's solution
+                angs = [[_angle(Ra, Rb) for Rb in R_other] for Ra in R_sols]
+                k = int(np.argmin([min(a) for a in angs]))
+                best, second = sorted(min(a) for a in angs)[:2]
+                if second > 2.0 * best + np.deg2rad(2.0):
+                    how, ref = "other_camera", R_sols[k]
+        if ref is None:
+            spread = _angle(R_sols[0], R_sols[1])
+            f.extra["ippe"] = "ambiguous" if spread > np.deg2rad(5.0) else "unique"
+            return f
+        k = int(np.argmin([_angle(R, ref) for R in R_sols]))
+        if k == 0:
+            f.extra["ippe"] = how
+            return f
+        g = self._mono_from_solution(cam, o, pnp, f.frame_index, 1)
+        if g is None:
+            f.extra["ippe"] = "ambiguous"
+            return f
+        g.extra.update({k_: v for k_, v in f.extra.items() if k_ not in g.extra})
+        g.extra["ippe"] = how
+        g.extra["ippe_flipped"] = True
+        if multis:
+            g = self._with_ned(g, ned_from_body_rpy(*multis[0].rpy_rad), float(multis[0].cov_pose[5, 5]))
+        return g
+
+    # -- mono -------------------------------------------------------------------
+    def mono_fix(self, cam: CameraGeometry, o: MarkerObservation,
+                 frame_index: int | None, solution: int = 0) -> Fix | None:
+        """IPPE fix of one observation; ``solution`` picks which of the two poses (0: the
+        lower reprojection error). A large reprojection error is left to the checks."""
+        pnp = self._ippe_solve(cam, o)
+        if pnp is None:
+            self.stats.dropped_degenerate += 1
+            return None
+        return self._mono_from_solution(cam, o, pnp, frame_index, solution)
+
+    def marker_pose_in_camera(self, cam: CameraGeometry, o: MarkerObservation,
+                              solution: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+        """(rvec, tvec m) of the marker in the camera frame (OpenCV axes) as the mono fix
+        of ``solution`` solves it (0: the lower reprojection error), or None; for drawing."""
+        pnp = self._ippe_solve(cam, o)
+        if pnp is None:
+            return None
+        k = min(solution, len(pnp.rvecs) - 1)
+        return pnp.rvecs[k], pnp.tvecs[k]
+
+    def _ippe_solve(self, cam: CameraGeometry, o: MarkerObservation) -> _Ippe | None:
+        """Both IPPE poses of one observation with their body attitudes, or None."""
+        m = self.rig.markers[o.marker_id]
+        obj = marker_corners_local(m.size_m)
+        img = o.corners_px.reshape(-1, 1, 2).astype(np.float64)
+        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
+            obj, img, cam.K, cam.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        if n == 0:
+            return None
+        rvecs = [rv.ravel() for rv in rvecs[:n]]
+        # R_ned_from_body = R_ned_from_marker R_cam_from_marker^T R_body_from_cam^T, and
+        # d R_cam_from_marker / d rvec (3 x 9, row-major) for the yaw variance
+        rod = [cv2.Rodrigues(rv) for rv in rvecs]
+        R_nb = [m.R_ned_from_marker @ R_cm.T @ cam.R_body_from_cam.T for R_cm, _ in rod]
+        return _Ippe(obj, rvecs, [tv.ravel() for tv in tvecs[:n]],
+                     [float(e) for e in np.asarray(errs).ravel()[:n]], R_nb, [J for _, J in rod])
+
+    def _mono_from_solution(self, cam: CameraGeometry, o: MarkerObservation, pnp: _Ippe,
+                            frame_index: int | None, solution: int) -> Fix | None:
+        m = self.rig.markers[o.marker_id]
+        n = len(pnp.rvecs)
+        solution = min(solution, n - 1)
+        rvec, tvec = pnp.rvecs[solution], pnp.tvecs[solution]
+        reproj = pnp.errs[solution]
+        if not math.isfinite(reproj) or tvec[2] <= 0:
+            self.stats.dropped_degenerate += 1
+            return None
+        if reproj > self.s.max_reproj_px:
+            self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
+        _, J = cv2.projectPoints(pnp.obj, rvec, tvec, cam.K, cam.D)
+        sigma = self.s.sigma_px(o)
+        cov6 = gn_covariance(J[:, :6], sigma)
+        if cov6 is not None and self.s.corner_end_correlation != 0.0:
+            cov6 = sandwich(cov6, J[:, :6], self._correlation([o])[0], 1.0 / sigma)
+        if cov6 is None:
+            self.stats.dropped_degenerate += 1
+            return None
+        p_body = cam.body_from_cam(tvec)
+        cov_body = cam.R_body_from_cam @ cov6[3:, 3:] @ cam.R_body_from_cam.T
+        R_nb = pnp.R_nb[solution]
+        yaw = _yaw(R_nb)
+        # yaw variance through d yaw / d rvec: yaw = atan2(R_nb[1, 0], R_nb[0, 0]) with
+        # R_nb[r, 0] = R_body_from_cam[0] . R_cam_from_marker R_ned_from_marker[r]
+        r00, r10 = R_nb[0, 0], R_nb[1, 0]
+        A = m.R_ned_from_marker
+        w = np.outer(cam.R_body_from_cam[0], r00 * A[1] - r10 * A[0]).ravel()
+        jy = (pnp.dR_cm[solution] @ w) / (r00 * r00 + r10 * r10)
+        yaw_var = float(jy @ cov6[:3, :3] @ jy)
+        extra = {"camera": cam.name, "corners_px": o.corners_px.round(3).tolist(),
+                 "corner_sigma_px": sigma}
+        if n > 1:
+            alt = 1 - solution
+            extra["ippe_alt_yaw_rad"] = _yaw(pnp.R_nb[alt])
+            extra["ippe_alt_reproj_px"] = pnp.errs[alt]
+        f = Fix(t_s=o.t_s, marker_id=o.marker_id, method=f"mono_{cam.name}",
+                p_marker_body_m=p_body, cov_body_m2=cov_body, p_ned_m=None, cov_ned_m2=None,
+                yaw_rad=yaw, yaw_var_rad2=yaw_var, range_m=float(np.linalg.norm(tvec)),
+                reproj_px=reproj, frame_index=frame_index, extra=extra)
+        f = self._with_ned(f, R_nb, yaw_var)
+        self._ippe[_key(f)] = (cam, o, pnp.R_nb, pnp)
+        return f
+
+    # -- stereo -----------------------------------------------------------------
+    def stereo_fix(self, ol: MarkerObservation, orr: MarkerObservation, skew_s: float,
+                   frame_index: int | None) -> Fix | None:
+        """Stereo fix of one marker seen in both images (see :meth:`stereo_fixes`)."""
+        return self.stereo_fixes([(ol, orr)], skew_s, frame_index)[0]
+
+    def stereo_fixes(self, pairs: list[tuple[MarkerObservation, MarkerObservation]],
+                     skew_s: float, frame_index: int | None) -> list[Fix | None]:
+        """Stereo fixes of (left, right) observation pairs of one marker each, in one pass:
+        every corner of every pair undistorted, triangulated and differentiated at once.
+        None for a pair whose triangulation is degenerate."""
+        if not pairs:
+            return []
+        rig = self.rig
+        L, R = rig.left, rig.right
+        pl = np.concatenate([ol.corners_px for ol, _ in pairs]).astype(np.float64)
+        pr = np.concatenate([orr.corners_px for _, orr in pairs]).astype(np.float64)
+        X_all, Jc_all = self._triangulate_with_jacobian(pl, pr)
+        X4 = X_all.reshape(-1, 4, 3)
+        ok = np.isfinite(X4).all(axis=(1, 2)) & (X4[:, :, 2] > 0).all(axis=1)
+        out: list[Fix | None] = [None] * len(pairs)
+        self.stats.dropped_degenerate += int(len(pairs) - ok.sum())
+        if not ok.any():
+            return out
+        sel = np.flatnonzero(ok)
+        if len(sel) < len(pairs):
+            X4 = X4[sel]
+            Jc_all = Jc_all.reshape(-1, 4, 3, 4)[sel].reshape(-1, 3, 4)
+            pl = pl.reshape(-1, 4, 2)[sel].reshape(-1, 2)
+            pr = pr.reshape(-1, 4, 2)[sel].reshape(-1, 2)
+        kept = [pairs[k] for k in sel]
+        markers = [rig.markers[ol.marker_id] for ol, _ in kept]
+        # corner covariances from the triangulation Jacobian (d X_i / d [ul vl ur vr]_i)
+        sig = np.array([(self.s.sigma_px(ol), self.s.sigma_px(orr)) for ol, orr in kept])
+        Jc_all[:, :, :2] *= np.repeat(sig[:, 0], 4)[:, None, None]
+        Jc_all[:, :, 2:] *= np.repeat(sig[:, 1], 4)[:, None, None]
+        cov4 = (Jc_all @ Jc_all.transpose(0, 2, 1)).reshape(-1, 4, 3, 3)
+        # the known square fitted rigidly to the four corners; its reprojection
+        obj = np.stack([marker_corners_local(m.size_m) for m in markers])
+        R_lm, t_lm = rigid_fits(obj, X4)
+        model = (obj @ R_lm.transpose(0, 2, 1) + t_lm[:, None]).reshape(-1, 3)
+        e2 = (np.sum((_project(model, L.K, L.D) - pl) ** 2, axis=1)
+              + np.sum((_project(model @ rig.R_right_from_left.T + rig.T_right_from_left_m,
+                                 R.K, R.D) - pr) ** 2, axis=1))
+        reproj = np.sqrt(e2.reshape(-1, 4).sum(axis=1) / 8.0)
+        self.stats.dropped_reproj += int((reproj > self.s.max_reproj_px).sum())  # kept, and failed by the reproj check
+        centre = X4.mean(axis=1)
+        c_end = self.s.corner_end_correlation
+        if c_end != 0.0:
+            # the centre through every corner's pixels, with the corners' correlations in
+            # each image (d centre / d the 8 pixel coordinates of one image is 3 x 8)
+            Jq = Jc_all.reshape(-1, 4, 3, 4)
+            GL = Jq[:, :, :, :2].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
+            GR = Jq[:, :, :, 2:].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
+            SL = self._correlation([ol for ol, _ in kept])
+            SR = self._correlation([orr for _, orr in kept])
+            cov_centre = (GL @ SL @ GL.transpose(0, 2, 1) + GR @ SR @ GR.transpose(0, 2, 1)) / 16.0
+        else:
+            cov_centre = cov4.sum(axis=1) / 16.0
+        R_bc = L.R_body_from_cam
+        p_body = centre @ R_bc.T + L.t_body_cam_m
+        cov_body = R_bc @ cov_centre @ R_bc.T
+        R_nb = np.stack([m.R_ned_from_marker for m in markers]) @ R_lm.transpose(0, 2, 1) @ R_bc.T
+        yaw = np.arctan2(R_nb[:, 1, 0], R_nb[:, 0, 0])
+        if c_end != 0.0:
+            cov_w = rigid_rotation_cov_correlated(model.reshape(-1, 4, 3), Jq, SL, SR)
+        else:
+            cov_w = rigid_rotation_cov(model.reshape(-1, 4, 3), cov4)
+        side_m, side_sigma_m = square_sides(X4, cov4)
+        epi_chi2 = self._epipolar_chi2(pl.reshape(-1, 4, 2), pr.reshape(-1, 4, 2), sig)
+        rng_m = np.linalg.norm(centre, axis=1)
+        # the body yaw from the square's orientation: R_ned<-body is perturbed by
+        # exp(-[R_bc w]x) on the right, so d yaw = -(E R_bc w)[yaw] (E: euler_rate_matrix)
+        yaw_var = np.empty(len(sel))
+        for j in range(len(sel)):
+            rpy = rpy_from_ned_from_body(R_nb[j])
+            g = euler_rate_matrix(rpy[0], rpy[1])[2] @ R_bc
+            yaw_var[j] = g @ cov_w[j] @ g
+        for j, k in enumerate(sel):
+            ol, orr = kept[j]
+            extra = {"corners_left_px": ol.corners_px.round(3).tolist(),
+                     "corners_right_px": orr.corners_px.round(3).tolist(),
+                     "corner_sigma_px": [float(sig[j, 0]), float(sig[j, 1])],
+                     "side_m": float(side_m[j]), "side_sigma_m": float(side_sigma_m[j]),
+                     "epipolar_chi2": float(epi_chi2[j])}
+            f = Fix(t_s=ol.t_s, marker_id=ol.marker_id, method="stereo", p_marker_body_m=p_body[j].copy(),
+                    cov_body_m2=cov_body[j].copy(), p_ned_m=None, cov_ned_m2=None,
+                    yaw_rad=float(yaw[j]), yaw_var_rad2=float(yaw_var[j]), range_m=float(rng_m[j]),
+                    reproj_px=float(reproj[j]), frame_index=frame_index, skew_s=skew_s, extra=extra)
+            f = self._with_ned(f, R_nb[j], float(yaw_var[j]))
+            self._stereo_R[_key(f)] = R_nb[j]
+            out[k] = f
+        return out
+
+    def _epipolar_chi2(self, pl: np.ndarray, pr: np.ndarray, sig: np.ndarray) -> np.ndarray:
+        """K pairs' sum over their 4 corners of (distance of the right corner from the left
+        corner's epipolar line, px, over sqrt(sigma_left^2 + sigma_right^2))^2: chi-square
+        on 4 dof when both images are of one instant and the calibration holds (the
+        consistency check ``epipolar``). ``pl``, ``pr``: K x 4 x 2 distorted pixels;
+        ``sig``: K x 2 corner sigmas (px). The distance is measured in the right camera's
+        undistorted normalised image, times its vertical focal length."""
+        L, R = self.rig.left, self.rig.right
+        xl = undistort_normalized(pl.reshape(-1, 2), L.K, L.D)
+        xr = undistort_normalized(pr.reshape(-1, 2), R.K, R.D)
+        T = self.rig.T_right_from_left_m
+        E = np.array([[0.0, -T[2], T[1]], [T[2], 0.0, -T[0]], [-T[1], T[0], 0.0]]) @ self.rig.R_right_from_left
+        lines = np.column_stack([xl, np.ones(len(xl))]) @ E.T
+        d = (np.sum(np.column_stack([xr, np.ones(len(xr))]) * lines, axis=1)
+             / np.linalg.norm(lines[:, :2], axis=1) * R.K[1, 1])
+        return (d.reshape(-1, 4) ** 2).sum(axis=1) / (sig[:, 0] ** 2 + sig[:, 1] ** 2)
+
+    def _triangulate(self, pl: np.ndarray, pr: np.ndarray) -> np.ndarray:
+        """Left-camera points (Nx3, m) of N distorted pixel pairs (left, right)."""
+        return self._triangulate_with_jacobian(pl, pr, jacobian=False)[0]
+
+    def _triangulate_with_jacobian(self, pl: np.ndarray, pr: np.ndarray, jacobian: bool = True
+                                   ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Left-camera points (Nx3, m) of N distorted pixel pairs and, with ``jacobian``,
+        d X / d (u_left, v_left, u_right, v_right) (N x 3 x 4, m/px): the DLT's exact
+        Jacobian through the inverse of each camera's distortion (implicit function
+        theorem on the forward projection, see geometry.undistort_jacobian)."""
+        L, R = self.rig.left, self.rig.right
+        xl = undistort_normalized(pl, L.K, L.D)
+        xr = undistort_normalized(pr, R.K, R.D)
+        X, Jn = triangulate_normalized_jacobian(xl, xr, self.rig.R_right_from_left,
+                                                self.rig.T_right_from_left_m, jacobian)
+        if not jacobian:
+            return X, None
+        J = np.empty((len(X), 3, 4))
+        J[:, :, :2] = Jn[:, :, :2] @ undistort_jacobian(xl, None, None, self._params["left"])
+        J[:, :, 2:] = Jn[:, :, 2:] @ undistort_jacobian(xr, None, None, self._params["right"])
+        return X, J
+
+    # -- multi ------------------------------------------------------------------
+    def multi_fix(self, obs: list[MarkerObservation], t_s: float, frame_index: int | None,
+                  skew_s: float | None) -> Fix | None:
+        rig = self.rig
+        cams = {"left": rig.left, "right": rig.right}
+        groups: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        for name in ("left", "right"):
+            sel = [o for o in obs if o.camera == name]
+            if sel:
+                groups[name] = (np.concatenate([rig.markers[o.marker_id].corners_ned_m for o in sel]),
+                                np.concatenate([o.corners_px for o in sel]),
+                                np.repeat([self.s.sigma_px(o) for o in sel], 8))
+        starts = self._multi_init(obs, cams)
+        if not starts:
+            self.stats.dropped_degenerate += 1
+            return None
+
+        sigmas = np.concatenate([g[2] for g in groups.values()])
+        problem = PoseProblem([(cams[name], Xn, px, sig[::2]) for name, (Xn, px, sig) in groups.items()])
+
+        sols = []
+        tried: list[np.ndarray] = []
+        for x0 in starts:
+            # a start next to one already solved from (or a minimum found) converges to
+            # the same minimum: skip the solve
+            if any(np.abs(wrap_angle(x0[3:] - y[3:])).max() < np.deg2rad(2.0)
+                   and np.linalg.norm(x0[:3] - y[:3]) < 0.1 for y in tried + [t[1] for t in sols]):
+                continue
+            tried.append(x0)
+            x, J, r = levenberg_marquardt(problem, x0)
+            if x is not None:
+                sols.append((float(r @ r), x, J, r))
+        if not sols:
+            self.stats.dropped_degenerate += 1
+            return None
+        sols.sort(key=lambda t: t[0])
+        cost, x, J, r = sols[0]
+        # a second, distinct minimum that fits nearly as well: the flip is not decided by
+        # these corners (the filter decides with its prediction or the autopilot attitude)
+        alt = next((t for t in sols[1:] if np.abs(wrap_angle(t[1][3:] - x[3:])).max() > np.deg2rad(2.0)),
+                   None)
+        reproj = float(np.sqrt(np.mean((r * sigmas).reshape(-1, 2) ** 2 @ np.ones(2))))
+        if reproj > self.s.max_reproj_px:
+            self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
+        S = None
+        if self.s.corner_end_correlation != 0.0:
+            # whitened residuals: each observation's 8 have the unit corner structure
+            sel = [o for name in ("left", "right") for o in obs if o.camera == name]
+            S = np.zeros((len(r), len(r)))
+            blocks = self._correlation(sel)
+            for k in range(len(sel)):
+                S[8 * k:8 * k + 8, 8 * k:8 * k + 8] = blocks[k]
+        cov = multi_covariance(problem, x, J, S)
+        if cov is None:
+            self.stats.dropped_degenerate += 1
+            return None
+        ids = tuple(sorted({o.marker_id for o in obs}))
+        rng = min(np.linalg.norm(rig.markers[i].center_ned_m - x[:3]) for i in ids)
+        x[5] = float(wrap_angle(x[5]))
+        return Fix(t_s=t_s, marker_id=ids, method="multi", p_marker_body_m=None, cov_body_m2=None,
+                   p_ned_m=x[:3].copy(), cov_ned_m2=cov[:3, :3].copy(), yaw_rad=float(x[5]),
+                   yaw_var_rad2=float(cov[5, 5]), range_m=float(rng), reproj_px=reproj,
+                   frame_index=frame_index, rpy_rad=x[3:].copy(), cov_pose=cov, skew_s=skew_s,
+                   extra=self._multi_extra(groups, sigmas, cost, alt))
+
+    @staticmethod
+    def _multi_extra(groups, sigmas, cost: float, alt) -> dict:
+        extra = {"cameras": sorted(groups), "corner_sigma_px": float(np.sqrt(np.mean(sigmas ** 2)))}
+        if alt is not None:
+            delta = alt[0] - cost
+            extra["alt_cost_delta"] = float(delta)
+            if delta < MULTI_AMBIGUITY_DELTA:
+                extra["ambiguous"] = True
+                extra["alt_p_ned_m"] = alt[1][:3].tolist()
+                extra["alt_rpy_rad"] = [float(v) for v in wrap_angle(alt[1][3:])]
+        return extra
+
+    def _multi_init(self, obs, cams) -> list[np.ndarray]:
+        """Initial body poses for the multi solve: PnP in the camera seeing most markers.
+
+        Markers on one wall are coplanar, so the pose has the planar two-fold ambiguity
+        (BRIEF: heading flips at range): both planar PnP solutions are returned and the
+        solve starts from each."""
+        by_cam: dict[str, list[MarkerObservation]] = {}
+        for o in obs:
+            by_cam.setdefault(o.camera, []).append(o)
+        name, sel = max(by_cam.items(), key=lambda kv: len(kv[1]))
+        cam = cams[name]
+        starts: list[tuple[np.ndarray, np.ndarray]] = []  # (R_cam_ned, t_cam_ned)
+        if len(sel) >= 2:
+            Xn = np.concatenate([self.rig.markers[o.marker_id].corners_ned_m for o in sel])
+            px = np.concatenate([o.corners_px for o in sel])
+            ok, rvec, tvec = cv2.solvePnP(Xn, px, cam.K, cam.D, flags=cv2.SOLVEPNP_SQPNP)
+            if ok:
+                starts.append((cv2.Rodrigues(rvec)[0], tvec.ravel()))
+            centred = Xn - Xn.mean(axis=0)
+            if np.linalg.svd(centred, compute_uv=False)[-1] < 1e-6 * max(np.abs(centred).max(), 1e-9):
+                n, rvecs, tvecs, _ = cv2.solvePnPGeneric(Xn, px, cam.K, cam.D, flags=cv2.SOLVEPNP_IPPE)
+                starts += [(cv2.Rodrigues(rvecs[k])[0], tvecs[k].ravel()) for k in range(n)]
+        else:
+            o = sel[0]
+            m = self.rig.markers[o.marker_id]
+            n, rvecs, tvecs, _ = cv2.solvePnPGeneric(marker_corners_local(m.size_m), o.corners_px,
+                                                     cam.K, cam.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            for k in range(n):
+                R_cam_marker = cv2.Rodrigues(rvecs[k])[0]
+                R_cam_ned = R_cam_marker @ m.R_ned_from_marker.T
+                starts.append((R_cam_ned, tvecs[k].ravel() - R_cam_ned @ m.center_ned_m))
+        out = []
+        for R_cam_ned, t_cam_ned in starts:
+            # camera pose in NED -> body pose in NED
+            R_ned_cam = R_cam_ned.T
+            c_ned = -R_ned_cam @ t_cam_ned
+            R_nb = R_ned_cam @ cam.R_body_from_cam.T
+            p_ned = c_ned - R_nb @ cam.t_body_cam_m
+            out.append(np.concatenate([p_ned, rpy_from_ned_from_body(R_nb)]))
+        return out
+
+    # -- helpers ----------------------------------------------------------------
+    def _with_ned(self, f: Fix, R_nb: np.ndarray, yaw_var: float) -> Fix:
+        """Fill p_ned_m / cov_ned_m2 of a per-marker fix through attitude R_nb."""
+        c = self.rig.markers[f.marker_id].center_ned_m
+        m_ned = R_nb @ f.p_marker_body_m
+        p_ned = c - m_ned
+        # heading term: d p / d yaw = -dRz/dyaw m = -[-m_e, m_n, 0]
+        j = np.array([m_ned[1], -m_ned[0], 0.0])
+        cov = R_nb @ f.cov_body_m2 @ R_nb.T + yaw_var * np.outer(j, j)
+        return Fix(f.t_s, f.marker_id, f.method, f.p_marker_body_m, f.cov_body_m2, p_ned, cov,
+                   f.yaw_rad, f.yaw_var_rad2, f.range_m, f.reproj_px, f.frame_index, f.rpy_rad,
+                   f.cov_pose, f.skew_s, f.extra)
+
+
+@dataclass(frozen=True, slots=True)
+class _Ippe:
+    """The IPPE poses of one observation: marker corners (4x3, marker frame, m), per
+    solution its rotation vector and translation (camera frame), RMS reprojection
+    error (px), body attitude R_ned_from_body and d R_cam_from_marker / d rvec (3x9)."""
+
+    obj: np.ndarray
+    rvecs: list[np.ndarray]
+    tvecs: list[np.ndarray]
+    errs: list[float]
+    R_nb: list[np.ndarray]
+    dR_cm: list[np.ndarray]
+
+
+def _yaw(R_nb: np.ndarray) -> float:
+    """Yaw (rad) of R_ned_from_body, as rpy_from_ned_from_body gives it."""
+    return float(np.arctan2(R_nb[1, 0], R_nb[0, 0]))
+
+
+def _key(f: Fix) -> tuple:
+    return (f.method, f.marker_id, f.t_s)
+
+
+def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Angle (rad) of the rotation between two rotation matrices."""
+    c = (float(np.vdot(Ra, Rb)) - 1.0) / 2.0  # trace(Ra^T Rb)
+    return math.acos(min(1.0, max(-1.0, c)))
+
+
+def _project(p_cam: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    img, _ = cv2.projectPoints(np.ascontiguousarray(p_cam.reshape(-1, 1, 3)), np.zeros(3),
+                               np.zeros(3), K, D)
+    return img.reshape(-1, 2)

@@ -1,0 +1,231 @@
+"""The corner-noise model: how uncertain one marker's refined corners are.
+
+:class:`FixSettings` turns what the detector measured on each marker (edge-fit noise
+``w``, border contrast, edge blur, a learned detector's floor) and what the FixMaker
+learned per camera (its mono residuals) into the 1-sigma corner noise every fix's
+covariance starts from (:meth:`FixSettings.sigma_px`), and the correlation of one
+marker's 8 corner coordinates (:meth:`FixSettings.corner_correlation`,
+:func:`corner_structure`). The parameters are the config's ``aruco`` keys.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from vispos.config import ArucoConfig, StereoConfig
+from vispos.records import MarkerObservation
+
+
+@dataclass(frozen=True, slots=True)
+class FixSettings:
+    """The fix maker's corner-noise model and limits, built from the config
+    (:meth:`from_config`; :meth:`defaults` for the shipped values): the keys of
+    ``aruco`` (vispos/config.py, documented in config/thesis.yaml) and
+    ``stereo.max_skew_s``. No defaults of its own: a parameter lives once, in the
+    config model."""
+
+    corner_sigma_px: float
+    max_reproj_px: float
+    max_skew_s: float
+    corner_noise: str  # "adaptive" | "fixed"
+    edge_noise_scale: float
+    corner_sigma_min_px: float
+    edge_contrast_ref: float
+    edge_white_scale: float
+    edge_contrast_power: float
+    # the systematic part also falls as the edge ramp widens past edge_ramp_ref_px (0 = off)
+    edge_ramp_ref_px: float
+    edge_ramp_power: float
+    # motion blur: the ramp half-length beyond blur_onset x the edge fit's window adds
+    # blur_scale x the excess (px) to the corner sigma (0 = off)
+    blur_onset: float
+    blur_onset_min_px: float
+    blur_scale: float
+    # correlation of the two end points of one fitted side (0: independent corners)
+    corner_end_correlation: float
+    # weight of the newest frame in the running mean of each (camera, marker)'s squared edge
+    # noise (1: each observation's own)
+    edge_noise_smoothing: float
+    # the non-white corner error from each camera's mono residuals: residual_sigma_scale x
+    # their running rms once residual_min_fixes sharp ones are in (0: from w, always)
+    residual_sigma_scale: float
+    residual_min_fixes: int
+
+    @classmethod
+    def from_config(cls, cfg) -> FixSettings:
+        """The settings of a validated VisposConfig (its ``aruco`` and ``stereo`` sections)."""
+        return cls.from_aruco(cfg.aruco, cfg.stereo.max_skew_s if cfg.stereo else 0.0)
+
+    @classmethod
+    def defaults(cls, **overrides) -> FixSettings:
+        """The shipped settings (the config model's defaults), ``overrides`` replaced: for
+        tests and tools that build a FixMaker without a config file."""
+        return replace(cls.from_aruco(ArucoConfig(), StereoConfig.model_fields["max_skew_s"].default),
+                       **overrides)
+
+    @classmethod
+    def from_aruco(cls, a, max_skew_s: float = 0.0) -> FixSettings:
+        """The settings of a validated ``aruco`` config section (an ArucoConfig) and the
+        stereo pair's ``max_skew_s`` (s; 0 for a mono rig)."""
+        return cls(corner_sigma_px=a.corner_sigma_px, max_reproj_px=a.max_reproj_px,
+                   max_skew_s=max_skew_s,
+                   corner_noise=a.corner_noise, edge_noise_scale=a.edge_noise_scale,
+                   corner_sigma_min_px=a.corner_sigma_min_px,
+                   edge_contrast_ref=a.edge_contrast_ref, edge_white_scale=a.edge_white_scale,
+                   edge_contrast_power=a.edge_contrast_power,
+                   edge_ramp_ref_px=a.edge_ramp_ref_px, edge_ramp_power=a.edge_ramp_power,
+                   blur_onset=a.blur_onset, blur_onset_min_px=a.blur_onset_min_px,
+                   blur_scale=a.blur_scale, corner_end_correlation=a.corner_end_correlation,
+                   edge_noise_smoothing=a.edge_noise_smoothing,
+                   residual_sigma_scale=a.residual_sigma_scale,
+                   residual_min_fixes=a.residual_min_fixes)
+
+    def sigma_px(self, o: MarkerObservation) -> float:
+        """1-sigma corner noise (px) of one observation.
+
+        Adaptive: the edge-fit noise ``w`` (px) is the white-noise part of the corner
+        error; the measured error is mostly not white (rendering, optics, pixel
+        response) and ``edge_noise_scale`` times ``w`` at good contrast. That part does
+        not grow when veiling glare or dusk lowers the contrast ``C`` (which raises
+        ``w``), so it is ``scale * w * min(1, C / edge_contrast_ref) ** edge_contrast_power``,
+        added in quadrature to ``edge_white_scale * w`` and to the observation's own
+        ``corner_sigma_floor_px`` (the learned detector's interpolation error). Nor does
+        it grow when the edge ramp widens (motion blur, soft optics: the same noise over a
+        gentler gradient raises ``w``): past a ramp half-length ``edge_blur_px`` of
+        ``edge_ramp_ref_px`` it is also scaled by ``(edge_ramp_ref_px / edge_blur_px) **
+        edge_ramp_power`` (true corners of the blurred fault scenes, ramp 2-3.5 px:
+        error / sigma 0.50-0.59 without, 0.80-0.98 with). Where the FixMaker has learned
+        the camera's non-white error from its mono residuals (``corner_sigma_sys_px``,
+        :meth:`FixMaker.learn_residual_sigma`), that value replaces ``scale * w`` on the
+        sharp, well-contrasted corners it speaks for (:meth:`residual_speaks_for`), and
+        is a lower bound of it on the others.
+        """
+        if self.corner_noise == "adaptive" and o.edge_noise_px is not None:
+            w = o.edge_noise_px
+            sys = self.edge_noise_scale * w
+            if o.edge_contrast is not None and self.edge_contrast_ref > 0:
+                sys *= min(1.0, max(o.edge_contrast, 0.0) / self.edge_contrast_ref) \
+                    ** self.edge_contrast_power
+            b = o.edge_blur_px
+            if self.edge_ramp_ref_px > 0 and b is not None and math.isfinite(b) and b > self.edge_ramp_ref_px:
+                sys *= (self.edge_ramp_ref_px / b) ** self.edge_ramp_power
+            if o.corner_sigma_sys_px is not None:
+                # learned from the camera's residuals on sharp, well-contrasted edges
+                # (FixMaker.learn_residual_sigma): it stands for those; a blurred or a
+                # low-contrast edge keeps the larger of the two
+                sys = o.corner_sigma_sys_px if self.residual_speaks_for(o) \
+                    else max(o.corner_sigma_sys_px, sys)
+            # hypot(x, 0) == |x|: without a floor or blur the value is the two-term one, bit for bit
+            sigma = float(np.hypot(np.hypot(sys, self.edge_white_scale * w), o.corner_sigma_floor_px))
+            blur = self.blur_sigma_px(o)
+            if blur > 0.0:
+                sigma = float(np.hypot(sigma, blur))
+            return max(self.corner_sigma_min_px, sigma)
+        return self.corner_sigma_px
+
+    def residual_speaks_for(self, o: MarkerObservation) -> bool:
+        """Whether a camera's mono residuals speak for this observation's corner error: a
+        plain edge-fit corner (no learned detector floor) on a sharp edge (ramp <=
+        ``edge_ramp_ref_px``) at good contrast (>= ``edge_contrast_ref``); what
+        :meth:`FixMaker.learn_residual_sigma` learns from and where its value stands for
+        the ``w``-scaled part."""
+        if o.edge_noise_px is None or o.corner_sigma_floor_px > 0.0:
+            return False
+        b, c = o.edge_blur_px, o.edge_contrast
+        if b is not None and math.isfinite(b) and self.edge_ramp_ref_px > 0 and b > self.edge_ramp_ref_px:
+            return False
+        return not (c is not None and math.isfinite(c) and c < self.edge_contrast_ref)
+
+    def corner_correlation(self, obs: list[MarkerObservation]) -> np.ndarray:
+        """k x 8 x 8 correlation of each observation's corner errors (unit corner variance):
+        the edge fit's line structure (:func:`corner_structure`, ``corner_end_correlation``)
+        for the part of its corner sigma the edge fit makes, independent corners for the
+        part it does not (the learned detector's interpolation floor, motion blur).
+
+        The structure needs many edge points with independent errors along each side; on
+        a small marker (few points, an edge window and an optical blur that span much of
+        the side) errors common to a side take over: the correlation fades from the full
+        value at ``STRUCTURE_FULL_PX`` mean side length to none at ``STRUCTURE_NONE_PX``.
+        Measured (bench/learned.py, plain ArUco mono range, 16-32 px markers at 6-12 m):
+        rms(error / own sigma) 1.25-1.34 with -0.5 everywhere, 1.04-1.14 independent."""
+        C = np.stack([o.corners_px for o in obs])
+        side = np.linalg.norm(C[:, _NEXT_CORNER] - C, axis=2).mean(axis=1)
+        ramp = np.clip((side - STRUCTURE_NONE_PX) / (STRUCTURE_FULL_PX - STRUCTURE_NONE_PX), 0.0, 1.0)
+        S = corner_structure(C, self.corner_end_correlation * ramp)
+        for k, o in enumerate(obs):
+            extra = o.corner_sigma_floor_px ** 2 + self.blur_sigma_px(o) ** 2
+            if extra > 0.0:
+                beta = min(1.0, extra / self.sigma_px(o) ** 2)
+                S[k] = (1.0 - beta) * S[k] + beta * np.eye(8)
+        return S
+
+    def blur_sigma_px(self, o: MarkerObservation) -> float:
+        """The motion-blur part of the corner sigma (px): ``blur_scale`` times how far the
+        edge ramp's half-length reaches beyond ``blur_onset`` of the edge fit's search
+        half-window. A ramp that fills the window pulls the fitted edge towards the
+        window's centre (the rough contour corner), and the edge points' scatter ``w``
+        does not show it: on the blur and hard-turn scenes corners with a ramp past 0.75
+        of the window were 0.4-1.5 px off while ``w`` put them at 0.17-0.27 px. The onset
+        is at least ``blur_onset_min_px``: the symmetric ramp of the optics alone (1-2 px
+        half-length, more at dusk) fills much of a small marker's window without pulling
+        its edges (bench/learned.py: far dusk fixes stayed honest without the term)."""
+        if (self.blur_scale <= 0.0 or o.edge_blur_px is None or o.edge_window_px is None
+                or not math.isfinite(o.edge_blur_px)):
+            return 0.0
+        onset = max(self.blur_onset * o.edge_window_px, self.blur_onset_min_px)
+        return self.blur_scale * max(0.0, o.edge_blur_px - onset)
+
+
+def corner_structure(corners_px: np.ndarray, c: float) -> np.ndarray:
+    """Correlation structure of edge-fit corners: 8x8 (u, v per corner, TL TR BR BL) for
+    one marker's 4x2 corners, or k x 8 x 8 for k x 4 x 2, in units of the corner sigma.
+
+    Each corner is where two fitted sides meet, so it moves with the two sides' normal
+    offsets at that end; the two ends of one side have unit variance and correlation
+    ``c`` (a least-squares line through points spread evenly along a whole side: -0.5;
+    the offset and slope errors move the ends together and apart), and different sides
+    are independent. Corners sharing a side are then correlated along its normal: the
+    marker's translation and scale modes have variance 1 + c, its rotation 1 - c, per
+    unit corner variance (``c`` = 0: independent corners, the identity for a square).
+    ``c``: one value, or one per marker.
+    Measured on our renderer (bench/corners.py): translation 0.68-0.75, scale 0.71,
+    rotation 1.21, other modes 1.11 sigma, which is c = -0.5 (0.71, 0.71, 1.22, 1.12).
+    """
+    C = np.asarray(corners_px, dtype=np.float64)
+    one = C.ndim == 2
+    C = C.reshape(-1, 4, 2)
+    d = C[:, _NEXT_CORNER] - C  # side j runs from corner j to corner j+1
+    n = np.stack([-d[..., 1], d[..., 0]], axis=-1)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    k = len(C)
+    # corner i = A_i^-1 (end offset of side i-1, start offset of side i), A_i's rows the two
+    # sides' normals: a_i, b_i are A_i^-1's columns
+    npv, ncu = n[:, _PREV_CORNER], n
+    det = npv[..., 0] * ncu[..., 1] - npv[..., 1] * ncu[..., 0]
+    det = np.where(np.abs(det) < 1e-9, 1e-9, det)[..., None]
+    a = np.stack([ncu[..., 1], -ncu[..., 0]], axis=-1) / det
+    b = np.stack([-npv[..., 1], npv[..., 0]], axis=-1) / det
+    cs = np.broadcast_to(np.asarray(c, dtype=np.float64), (k,))
+    # different sides are independent; the two ends of side i (corner i's b, corner i+1's a)
+    # have correlation c
+    diag = a[..., :, None] * a[..., None, :] + b[..., :, None] * b[..., None, :]
+    off = cs[:, None, None, None] * (b[..., :, None] * a[:, _NEXT_CORNER][..., None, :])
+    S5 = np.zeros((k, 4, 2, 4, 2))
+    for i in range(4):
+        j = (i + 1) % 4
+        S5[:, i, :, i, :] = diag[:, i]
+        S5[:, i, :, j, :] = off[:, i]
+        S5[:, j, :, i, :] = off[:, i].transpose(0, 2, 1)
+    S = S5.reshape(k, 8, 8)
+    return S[0] if one else S
+
+
+_NEXT_CORNER = np.array([1, 2, 3, 0])
+_PREV_CORNER = np.array([3, 0, 1, 2])
+# the corners' correlation is full on markers with sides of at least STRUCTURE_FULL_PX and
+# none below STRUCTURE_NONE_PX (FixSettings.corner_correlation)
+STRUCTURE_FULL_PX = 40.0
+STRUCTURE_NONE_PX = 20.0

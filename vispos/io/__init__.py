@@ -1,0 +1,1 @@
+"""Runtime input and output: recordings, live capture, stereo pairing, JSON Lines logs."""

@@ -1,0 +1,1 @@
+"""Setting up a vessel: camera calibration, marker sheets, quay survey, pre-departure check, single-image detection."""

@@ -1,0 +1,1 @@
+"""Vision: markers in camera images (detection, ROI tracking, the learned assist)."""
