@@ -292,12 +292,37 @@ filter:
   # stays above 1 (the motion model is smoother than the sea: waves turning the hull), all process
   # noises are scaled up until it does not; never below the values above.
   adaptive_noise: true             # default true
+  adaptive_gyro_yaw_noise: true    # default true; aided: the yaw-acceleration noise follows the autopilot's
+                                   # measured yaw-rate changes (false: always yaw_accel_noise_aided_radps2)
+  adaptive_yaw_accel: true         # default true; unaided: raise yaw_accel_noise_radps2 (up to the aided
+                                   # value) to what the multi fixes' yaw second differences show
   adaptive_noise_max: 30.0         # default 30; largest scale of the process noise
   coast_after_s: 0.5               # default 0.5; no accepted fix for this long -> status "coasting";
                                    # after twice this long the track restarts (reset_counter + 1): from
                                    # the first multi fix that passes the start-up checks when no fix at
                                    # all came meanwhile (a stall), else from the first fused fixes
   lost_after_s: 3.0                # default 3.0; no accepted fix for this long -> "lost": output stops
+  # The frame's named decision steps (filters/steps.py), each handling one fault; all on is the
+  # product. Switch one off only to measure what it does (bench/ablation.py prints the table).
+  steps:
+    unsynchronised: true           # default true; an unsynchronised pair: keep the camera the
+                                   # prediction believes (off: gate both cameras' fixes as usual)
+    stale_restart: true            # default true; after a stale coast, restart from a multi fix that
+                                   # passes the start-up checks instead of gating against the stale state
+    manoeuvre: true                # default true; a multi fix that fits only a wider motion noise
+                                   # (a hard turn's onset) widens the prior for its capture time
+    joint_consistency: true        # default true; fixes that pass one by one but disagree together:
+                                   # the worst is kept out (a phantom copy under a wide prior)
+    lone_monos: true               # default true; a lone mono fix off the state the other fixes give
+                                   # is kept out
+    reacquire: true                # default true; the first fixes after a stale coast restart the track
+                                   # (confirmation again, reset_counter + 1) unless they continue it
+    lockout: true                  # default true; lockout_frames of consistent fixes all rejected:
+                                   # re-initialise from them (and withhold "ok" meanwhile)
+    start_checks: true             # default true; a multi fix starts a track only with a plausible
+                                   # height and tilt and agreeing with the frame's stereo fixes
+    arc_covariance: true           # default true; report the position's second-order heading term
+                                   # (the arc a heading error swings the position along)
   # Decision limits and adaptation rates inside the filter (filters/ekf.py), tuned on the
   # fault scenes; change them only with bench/faults.py and bench/nees_seeds.py at hand.
   advanced:

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from vispos.config import FilterConfig
-from vispos.filters.ekf import DIM, PITCH, PITCH_BIAS, ROLL_BIAS, YAW, D, NavFilter, _Linearisation
+from vispos.filters.ekf import NavFilter
 from vispos.filters.gating import chi2_threshold, gate
+from vispos.filters.measurement import Linearisation
+from vispos.filters.state import DIM, PITCH, PITCH_BIAS, ROLL_BIAS, YAW, D
 from vispos.geometry import ned_from_body_rpy, wrap_angle
 from vispos.records import AttitudeSample, Fix
 
@@ -286,6 +288,24 @@ def test_lockout_reinitialises_after_a_teleport():
     assert any("re-initialised" in e for e in f.events)
 
 
+def test_the_lockout_step_switched_off_leaves_the_teleported_track_to_coast():
+    """filter.steps.lockout off (bench/ablation.py): the same teleport is never
+    re-initialised by the lock-out detector (with it on, reset_counter 1 within 1 s: above)."""
+    from vispos.config import FilterStepsConfig
+
+    rng = np.random.default_rng(8)
+    cfg = FilterConfig(lockout_frames=3, coast_after_s=2.0, lost_after_s=10.0,
+                       steps=FilterStepsConfig(lockout=False))
+    f = NavFilter(MARKERS, cfg)
+    run(f, np.arange(0, 4, 0.2), lambda t: [multi_fix(t, rng)])
+    jump = np.array([0.0, 4.0, 0.0])
+    for t in np.arange(4.0, 6.0, 0.2):
+        gates, est = f.process_frame(t, [multi_fix(t, rng, offset=jump)])
+        assert est.reset_counter == 0
+        assert not any(g.reason.startswith("re-initialised") for g in gates)
+    assert not any("re-initialised" in e for e in f.events)
+
+
 def test_no_lockout_when_the_rejected_fixes_disagree():
     """Wild outliers that jump around are rejected one by one; they never re-initialise."""
     rng = np.random.default_rng(9)
@@ -471,14 +491,13 @@ def test_marker_body_linearisation_matches_the_plain_formula():
     """The shared per-state linearisation gives each fix the h and H of the one-fix formula
     (the attitude columns to within central-difference rounding, and they are the true
     derivatives)."""
-    from vispos.filters.ekf import _Linearisation
 
     rng = np.random.default_rng(21)
     for _ in range(50):
         x = rng.normal(0.0, 0.5, DIM)
         x[:3] *= 20.0
         c = rng.normal(0.0, 5.0, 3)
-        h, H = _Linearisation(x).marker_body(c)
+        h, H = Linearisation(x).marker_body(c)
         h_ref, H_ref = _reference_marker_body(x, c)
         np.testing.assert_allclose(h, h_ref, rtol=0, atol=1e-12)
         np.testing.assert_allclose(H, H_ref, rtol=0, atol=1e-8)
@@ -562,15 +581,15 @@ def test_aided_yaw_noise_follows_the_measured_rate_changes():
 
     for k in range(20):  # steady: only gyro noise between samples
         f.process_attitude(att(0.05 * k, 0.02 + rng.normal(0, 0.003)))
-    assert f._q_yaw_gyro == pytest.approx(0.05)
+    assert f.gyro.q == pytest.approx(0.05)
     f.process_attitude(att(0.97, 0.02))
     f.process_attitude(att(1.0, 0.05))  # 1 rad/s^2 over 30 ms
     expect = np.sqrt((0.03 ** 2 - 2 * 0.003 ** 2) / 0.03)
-    assert f._q_yaw_gyro == pytest.approx(expect)
+    assert f.gyro.q == pytest.approx(expect)
     f.process_attitude(att(1.05, 0.5))  # a jump beyond any boat: capped
-    assert f._q_yaw_gyro == pytest.approx(0.3)
+    assert f.gyro.q == pytest.approx(0.3)
     f.process_attitude(att(2.0, 0.5))  # a gap: no difference, the aided maximum is used
-    assert f._q_yaw_gyro is None
+    assert f.gyro.q is None
 
 
 def test_steady_gyro_keeps_the_heading_covariance_smaller_than_a_shaking_one():
@@ -660,6 +679,8 @@ def test_reported_covariance_covers_the_heading_arc():
     P = f._ekf.P.copy()
     P[YAW, YAW] = np.deg2rad(0.3) ** 2
     assert np.abs(f._arc_covariance(x, P)).max() < 1e-7  # 0.2 mm at 10 m
+    f.cfg = f.cfg.model_copy(update={"steps": f.cfg.steps.model_copy(update={"arc_covariance": False})})
+    assert np.all(f._arc_covariance(x, f._ekf.P) == 0.0)  # filter.steps.arc_covariance off
 
 
 def _biased_autopilot_run(bias_sigma_rad: float, seed: int = 21, auto: bool = False):
@@ -767,8 +788,8 @@ def test_stereo_fixes_also_fuse_the_marker_yaw():
     assert all(g.threshold == pytest.approx(chi2_threshold(3, 0.9999)) for g in g_off)
     mono = dataclasses.replace(marker_fix(5.0, 1, np.random.default_rng(1), method="mono_left"),
                                yaw_rad=0.05, yaw_var_rad2=1e-4)
-    assert not f_on._fuses_yaw(mono)
-    assert f_on._fix_model(mono, _Linearisation(f_on._ekf.x))[0].shape == (3,)
+    assert not f_on.model.fuses_yaw(mono)
+    assert f_on.model.model(mono, Linearisation(f_on._ekf.x))[0].shape == (3,)
 
 
 def _heave_run(aided: bool, adaptive: bool = True, seconds: float = 14.0):
@@ -1056,7 +1077,7 @@ def test_the_unaided_yaw_noise_follows_the_sea(amp_deg):
                    8.0, 0.2, rpy_rad=z[3:], cov_pose=C, extra={"cameras": ["left", "right"]})
     for t in np.arange(0.0, 4.0, 0.2):
         f.process_frame(t, [fix(t)])
-    learned = np.sqrt(max(f._q2_yaw_fix, 0.0))
+    learned = np.sqrt(max(f.yaw_accel.q2, 0.0))
     if amp_deg == 0.0:
         assert learned < FilterConfig().yaw_accel_noise_radps2
         return
@@ -1086,7 +1107,7 @@ def _turning_multi_fix(t, rng, alpha=0.0, t_turn=4.0, sigma_pos=0.01, sigma_ang=
                8.0, 0.2, rpy_rad=z[3:], cov_pose=C, extra={"cameras": ["left", "right"]})
 
 
-@pytest.mark.parametrize("manoeuvre", [True, False])
+@pytest.mark.parametrize("manoeuvre", [True, False, "step off"])
 def test_a_turn_the_motion_model_did_not_expect_is_followed_without_a_reset(manoeuvre):
     """Unaided, a hull that starts a hard turn (yaw acceleration 1 rad/s^2 against a model of
     0.05) outruns the prediction: without the manoeuvre prior every fix of several frames is
@@ -1095,9 +1116,15 @@ def test_a_turn_the_motion_model_did_not_expect_is_followed_without_a_reset(mano
     event says so, nothing is rejected, and the heading follows the turn within its sigma."""
     from vispos.config import FilterAdvancedConfig
 
+    from vispos.config import FilterStepsConfig
+
     adv = FilterAdvancedConfig() if manoeuvre else FilterAdvancedConfig(manoeuvre_q_scale=1.0)
+    steps = FilterStepsConfig(manoeuvre=manoeuvre != "step off")
+    if manoeuvre == "step off":  # the switch (filter.steps.manoeuvre) does what the scale of 1 does
+        adv, manoeuvre = FilterAdvancedConfig(), False
     rng = np.random.default_rng(21)
-    f = NavFilter(MARKERS, FilterConfig(use_attitude=False, adaptive_noise=False, advanced=adv))
+    f = NavFilter(MARKERS, FilterConfig(use_attitude=False, adaptive_noise=False, advanced=adv,
+                                        steps=steps))
     res = run(f, np.arange(0, 6.01, 0.2), lambda t: [_turning_multi_fix(t, rng, alpha=1.0)])
     rejected = [g for _, gates, _ in res for g in gates if not g.accepted]
     if not manoeuvre:
@@ -1155,21 +1182,38 @@ def test_a_lone_mono_fix_off_the_frames_stereo_fixes_is_kept_out():
 
 
 def test_every_filter_attribute_is_rewound_or_says_why_not():
-    """A rewind restores every attribute later inputs can change (FilterSnapshot), or the
-    attribute is listed in NavFilter._NOT_REWOUND with its reason: a new adaptive term that
-    is neither would break the bit-identical replay of late inputs without a test noticing."""
-    import dataclasses
-
-    from vispos.filters.ekf import FilterSnapshot
+    """A rewind restores every attribute later inputs can change: the filter's own
+    (NavFilter._OWN_STATE) and every part's (a Rewindable's state() holds all its
+    attributes but its CONFIG), or the attribute is listed in NavFilter._NOT_REWOUND with
+    its reason: a new adaptive term that is neither would break the bit-identical replay of
+    late inputs without a test noticing. And a snapshot put back gives every part's state
+    as it was, after inputs that changed them."""
+    from vispos.filters.state import Rewindable
 
     f = NavFilter(MARKERS, FilterConfig())
     rng = np.random.default_rng(3)
     for t in np.arange(0.0, 2.0, 0.2):  # initialised, fusing: every attribute exists
         f.process_frame(t, [multi_fix(t, rng)])
-    snapshot = {fl.name for fl in dataclasses.fields(FilterSnapshot)} - {"x", "P"}
+        f.process_attitude(AttitudeSample(t + 0.1, *truth(t + 0.1)[1], 0.0, 0.0, 0.01))
+    parts = {k: v for k, v in vars(f).items() if isinstance(v, Rewindable)}
+    assert {"track", "noise", "heave", "tilt_noise", "tilt_bias", "gyro", "yaw_accel"} <= set(parts)
     attrs = set(vars(f))
-    assert attrs - snapshot - set(NavFilter._NOT_REWOUND) == set()
-    assert snapshot <= attrs and set(NavFilter._NOT_REWOUND) <= attrs
+    assert attrs - set(parts) - set(f._OWN_STATE) - set(NavFilter._NOT_REWOUND) == set()
+    assert set(NavFilter._NOT_REWOUND) <= attrs and set(f._OWN_STATE) <= attrs
+    for name, p in parts.items():
+        assert set(p.state()) == set(vars(p)) - set(p.CONFIG), name
+
+    def everything():
+        return repr((f._ekf.x.tolist(), f._ekf.P.tolist(), [getattr(f, k) for k in f._OWN_STATE],
+                     {k: p.state() for k, p in parts.items()}))
+
+    snap, before = f._snapshot(), everything()
+    for t in np.arange(2.0, 3.0, 0.2):
+        f.process_frame(t, [multi_fix(t, rng)])
+        f.process_attitude(AttitudeSample(t + 0.1, *truth(t + 0.1)[1], 0.0, 0.0, 0.02))
+    assert everything() != before
+    f._restore(snap)
+    assert everything() == before
 
 
 def test_a_rewind_does_not_report_the_replayed_inputs_events_twice():

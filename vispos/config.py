@@ -228,6 +228,22 @@ class FilterAdvancedConfig(_Model):
     yaw_learn_max_dt_s: float = Field(0.75, gt=0.0, le=10.0)
 
 
+class FilterStepsConfig(_Model):
+    """The frame's named decision steps (filters/steps.py), each one switchable: all on is
+    the product; off, a step's fault goes unhandled (bench/ablation.py measures what each
+    one does). Documented in config/thesis.yaml (filter.steps)."""
+
+    unsynchronised: bool = True
+    stale_restart: bool = True
+    manoeuvre: bool = True
+    joint_consistency: bool = True
+    lone_monos: bool = True
+    reacquire: bool = True
+    lockout: bool = True
+    start_checks: bool = True
+    arc_covariance: bool = True
+
+
 class FilterConfig(_Model):
     """EKF noises (1-sigma densities) and gates; see filters/ekf.py."""
 
@@ -267,9 +283,12 @@ class FilterConfig(_Model):
     unsynchronised_prefer: Literal["left", "right", "none"] = "left"
     history_s: float = Field(1.0, ge=0.0, le=30.0)
     adaptive_noise: bool = True
+    adaptive_gyro_yaw_noise: bool = True
+    adaptive_yaw_accel: bool = True
     adaptive_noise_max: float = Field(30.0, ge=1.0, le=1000.0)
     coast_after_s: float = Field(0.5, gt=0.0)
     lost_after_s: float = Field(3.0, gt=0.0)
+    steps: FilterStepsConfig = Field(default_factory=FilterStepsConfig)
     advanced: FilterAdvancedConfig = Field(default_factory=FilterAdvancedConfig)
 
     @model_validator(mode="after")

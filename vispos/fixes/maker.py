@@ -129,9 +129,13 @@ class FixMaker:
         # running mean of their squared white part (edge_white_scale x w)^2, px^2)
         self._residual: dict[str, tuple[int, float, float]] = {}
         self._residual_pending: list[tuple[MarkerObservation, float]] = []
-        # id(observation) -> its corner correlation, during frame_fixes only (None outside:
-        # an id can be reused once its observation is freed)
-        self._corr: dict[int, np.ndarray] | None = None
+        # id(observation) -> (the observation, its corner correlation), during frame_fixes
+        # only (None outside). The entry holds the observation itself: an id is reused once
+        # its object is freed, and a frame's temporary copies (replace()) are freed within
+        # it, so a later observation could find a freed one's correlation (its fixes then
+        # depended on the heap: the fault_phantom and fault_decoy logs changed with unrelated
+        # allocations elsewhere in the process)
+        self._corr: dict[int, tuple[MarkerObservation, np.ndarray]] | None = None
 
     def _correlation(self, obs: list[MarkerObservation]) -> np.ndarray:
         """k x 8 x 8 corner correlations (FixSettings.corner_correlation) of observations,
@@ -141,8 +145,8 @@ class FixMaker:
         missing = [o for o in obs if id(o) not in self._corr]
         if missing:
             for o, S in zip(missing, self.s.corner_correlation(missing), strict=True):
-                self._corr[id(o)] = S
-        return np.stack([self._corr[id(o)] for o in obs])
+                self._corr[id(o)] = (o, S)
+        return np.stack([self._corr[id(o)][1] for o in obs])
 
     def smooth_edge_noise(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
         """The observations with ``edge_noise_px`` kept from falling far below the running

@@ -1,0 +1,299 @@
+"""The online adapters: noise terms the filter learns while it runs.
+
+Each is a :class:`~vispos.filters.state.Rewindable` part of the filter (a rewind
+restores it), has one switch in the config, and learns one thing:
+
+=======================  ==============================  =====================================
+adapter                  switch (filter.)                learns
+=======================  ==============================  =====================================
+:class:`ProcessNoise`    ``adaptive_noise``              a scale of the process noise Q
+:class:`Heave`           ``adaptive_heave``              the sea state's heave variance
+:class:`TiltNoise`       ``adaptive_attitude_noise``     a scale of the autopilot's tilt noise
+:class:`TiltBias`        ``attitude_bias_auto``          whether the autopilot's tilt is biased
+:class:`GyroYawNoise`    ``adaptive_gyro_yaw_noise``     the yaw-acceleration noise (aided)
+:class:`YawAccel`        ``adaptive_yaw_accel``          the yaw-acceleration noise (unaided)
+=======================  ==============================  =====================================
+
+Who may touch this: vispos.filters.ekf calls them at the points named in their
+docstrings; they read the state (x, P) they are handed, and only :class:`TiltBias`
+writes into P (its bias block, when it switches the bias on).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from vispos.config import FilterConfig
+from vispos.filters.gating import chi2_threshold, nis
+from vispos.filters.state import PITCH_BIAS, ROLL_BIAS, D, Rewindable
+from vispos.geometry import wrap_angle
+from vispos.records import AttitudeSample, Fix
+
+# the autopilot sample compared with a multi fix (adaptive tilt noise) is at most this old (s)
+ATTITUDE_ADAPT_MAX_DT_S = 0.1
+# the stochastic approximations' warm-up: the n-th step's gain is at least 1 / (N0 + n), a
+# running mean at first, then the configured tracking gain (filter.advanced.*_gain)
+ATT_ADAPT_N0 = 2
+HEAVE_ADAPT_N0 = 10
+
+
+class ProcessNoise(Rewindable):
+    """Covariance matching of the process noise: Q is scaled by ``q_scale >= 1``, which
+    follows the running NIS per degree of freedom of the fused fixes."""
+
+    CONFIG = {"cfg": "configuration"}
+
+    def __init__(self, cfg: FilterConfig):
+        self.cfg = cfg
+        self.q_scale = 1.0
+        self.nis_ewma = 1.0
+
+    def update(self, nis_per_dof: list[float]) -> None:
+        """After each fused capture time. A motion model too smooth for the sea state (waves
+        turning the hull faster than ``yaw_accel_noise_radps2`` allows) shows as fused fixes
+        whose NIS per degree of freedom stays above 1. The process noise is then scaled up
+        until it does not, never below the configured noise nor above
+        ``adaptive_noise_max``. ``nis_per_dof``: the frame's fused fixes' NIS per degree of
+        freedom, a stereo fix's without its marker yaw (that yaw is conservative and
+        heavy-tailed: counted in, it diluted the evidence, and the unaided blurred
+        second-rig scene turned overconfident, NEES 3.3 -> 4.6)."""
+        if not self.cfg.adaptive_noise:
+            return
+        alpha = self.cfg.advanced.adapt_alpha
+        r = float(np.mean(nis_per_dof))
+        self.nis_ewma = (1.0 - alpha) * self.nis_ewma + alpha * r
+        # a dead band (0.5 .. 1) keeps the scale from cycling once the model fits
+        e = self.nis_ewma
+        step = np.sqrt(e) if e > 1.0 else (np.sqrt(e / 0.5) if e < 0.5 else 1.0)
+        self.q_scale = float(np.clip(self.q_scale * step, 1.0, self.cfg.adaptive_noise_max))
+
+
+class Heave(Rewindable):
+    """The sea state's heave, learned from the estimates (``adaptive_heave``): the heave
+    prior's variance ``var_m2`` (m^2), starting at ``heave_sigma_m^2``. It survives
+    re-initialisations (the water does not change)."""
+
+    CONFIG = {"cfg": "configuration"}
+
+    def __init__(self, cfg: FilterConfig):
+        self.cfg = cfg
+        self.var_m2 = cfg.heave_sigma_m ** 2
+        self.steps = 0
+
+    def update(self, x: np.ndarray, P: np.ndarray) -> None:
+        """After each fused capture time, with the updated state.
+
+        The heave prior (an Ornstein-Uhlenbeck process about ``down_mean_m``) also holds the
+        pitch where the markers leave it confounded with the height (a row at one height),
+        and through the pitch the position along the line of sight: a prior looser than the
+        water makes that covariance conservative (unaided NEES along the line of sight ~0.2
+        per degree of freedom at 5 cm against 2 cm of real heave). The variance moves
+        towards ``(down - down_mean)^2 + P_down`` (the EM step for a process variance: what
+        the estimate swings plus what it does not know) with gain
+        max(``filter.advanced.heave_adapt_gain``, 1 / (``HEAVE_ADAPT_N0`` + n)), a running
+        mean at first, then tracking; it stays within [``heave_scale_min``,
+        ``heave_scale_max``] x ``heave_sigma_m`` (filter.advanced)."""
+        if not self.cfg.adaptive_heave:
+            return
+        adv = self.cfg.advanced
+        if P[D, D] > adv.heave_observed * self.var_m2:
+            return  # the markers do not tell the height from the pitch: nothing to learn
+        sample = (x[D] - self.cfg.down_mean_m) ** 2 + P[D, D]
+        gain = max(adv.heave_adapt_gain, 1.0 / (HEAVE_ADAPT_N0 + self.steps))
+        self.steps += 1
+        v = (1.0 - gain) * self.var_m2 + gain * sample
+        s2 = self.cfg.heave_sigma_m ** 2
+        self.var_m2 = float(np.clip(v, adv.heave_scale_min ** 2 * s2, adv.heave_scale_max ** 2 * s2))
+
+
+class TiltNoise(Rewindable):
+    """Covariance matching of the autopilot's roll/pitch noise against the vision roll
+    (``adaptive_attitude_noise``): the variance of ``attitude_tilt_sigma_rad`` is scaled by
+    ``scale``."""
+
+    CONFIG = {"cfg": "configuration"}
+
+    def __init__(self, cfg: FilterConfig):
+        self.cfg = cfg
+        self.scale = 1.0
+        self.steps = 0
+
+    def update(self, f: Fix, y: np.ndarray, S: np.ndarray, p_gate: float, a: AttitudeSample | None,
+               aided: bool, x: np.ndarray, P: np.ndarray) -> None:
+        """With each multi fix of a capture time, before the gates (``y``, ``S``: its
+        innovation against the prediction ``x``, ``P``; ``a`` the newest autopilot sample).
+
+        Along the line of sight the body origin's position rests on the pitch (it swings
+        fore and aft by its height below the markers times the pitch error), and pitch is
+        what vision resolves worst (confounded with heave when the markers stand in a row);
+        while aided it comes from the autopilot, whose real accuracy
+        ``attitude_tilt_sigma_rad`` only guesses (white noise, a slowly varying error, a
+        mounting misalignment). Roll is what vision resolves best (markers side by side):
+        the difference between a multi fix's roll and the autopilot's (its newest sample,
+        carried to the fix time with its roll rate) has the variance
+        ``attitude_tilt_sigma_rad^2 scale`` plus the fix's own roll variance, so its NIS
+        should average 1. ``scale`` (roll and pitch) follows it by stochastic approximation
+        (each step a factor 1 + gain (NIS - 1), at most ``att_adapt_step_max``; the gain falls
+        from 1 / ``ATT_ADAPT_N0`` to ``att_adapt_gain``), within [``att_scale_min``,
+        ``att_scale_max``] (filter.advanced). Only fixes that pass their gate against the
+        prediction count (a wrong pose must not teach it), and only while aided."""
+        if not self.cfg.adaptive_attitude_noise or not aided or f.rpy_rad is None:
+            return
+        adv = self.cfg.advanced
+        dt = f.t_s - a.t_s
+        if abs(dt) > ATTITUDE_ADAPT_MAX_DT_S or nis(y, S) > chi2_threshold(len(y), p_gate):
+            return
+        d = float(wrap_angle(f.rpy_rad[0] - (a.roll_rad - x[ROLL_BIAS] + a.rollspeed_radps * dt)))
+        var = (self.cfg.attitude_tilt_sigma_rad ** 2 * self.scale + float(f.cov_pose[3, 3])
+               + float(P[ROLL_BIAS, ROLL_BIAS]))
+        r = d * d / var
+        gain = max(adv.att_adapt_gain, 1.0 / (ATT_ADAPT_N0 + self.steps))
+        self.steps += 1
+        step = min(1.0 + gain * (r - 1.0), adv.att_adapt_step_max)
+        self.scale = float(np.clip(self.scale * step, adv.att_scale_min, adv.att_scale_max))
+
+
+class TiltBias(Rewindable):
+    """``attitude_bias_auto``: switch the autopilot's tilt-bias states on when its roll is
+    off the cameras'. ``sigma_rad``: the bias prior (rad), ``attitude_bias_sigma_rad`` until
+    switched on, then ``filter.advanced.auto_bias_sigma_rad``; ``level``: the evidence,
+    sums of w, w d, w d^2 and the count (d = multi-fix roll - autopilot roll, w = 1 / var)."""
+
+    CONFIG = {"cfg": "configuration"}
+
+    def __init__(self, cfg: FilterConfig):
+        self.cfg = cfg
+        self.sigma_rad = cfg.attitude_bias_sigma_rad
+        self.level = [0.0, 0.0, 0.0, 0]
+
+    def update(self, f: Fix, y: np.ndarray, S: np.ndarray, p_gate: float, a: AttitudeSample | None,
+               aided: bool, P: np.ndarray) -> str | None:
+        """With each multi fix of a capture time, before the gates; returns the event to
+        raise when it switches the bias on (and then widens P's bias block in place).
+
+        Vision resolves roll well (markers side by side), so the weighted mean of
+        (multi-fix roll - autopilot roll) over fixes that fit the prediction tells a board
+        not levelled to the cameras (the ``level`` line of ``vispos check``); once it is
+        over ``auto_bias_min_deg`` and 3 standard errors after ``auto_bias_min_fixes`` fixes
+        (filter.advanced), the bias prior becomes ``auto_bias_sigma_rad`` and the filter
+        learns roll and pitch bias from then on. Off, or with a bias prior configured, it
+        does nothing."""
+        if (not self.cfg.attitude_bias_auto or self.sigma_rad > 0.0 or not aided
+                or f.rpy_rad is None or f.cov_pose is None or f.extra.get("ambiguous")):
+            return None
+        adv = self.cfg.advanced
+        dt = f.t_s - a.t_s
+        if abs(dt) > ATTITUDE_ADAPT_MAX_DT_S or nis(y, S) > chi2_threshold(len(y), p_gate):
+            return None
+        d = float(wrap_angle(f.rpy_rad[0] - (a.roll_rad + a.rollspeed_radps * dt)))
+        w = 1.0 / (float(f.cov_pose[3, 3]) + self.cfg.attitude_tilt_sigma_rad ** 2)
+        lv = self.level
+        lv[0] += w
+        lv[1] += w * d
+        lv[2] += w * d * d
+        lv[3] += 1
+        n = lv[3]
+        if n < adv.auto_bias_min_fixes:
+            return None
+        mean = lv[1] / lv[0]
+        scatter = max(lv[2] / lv[0] - mean * mean, 0.0) / (n - 1)
+        se = max(np.sqrt(scatter), 1.0 / np.sqrt(lv[0]))
+        if not (abs(mean) > np.deg2rad(adv.auto_bias_min_deg) and abs(mean) > 3.0 * se):
+            return None
+        self.sigma_rad = adv.auto_bias_sigma_rad
+        P[ROLL_BIAS, ROLL_BIAS] = P[PITCH_BIAS, PITCH_BIAS] = adv.auto_bias_sigma_rad ** 2
+        return (f"t={f.t_s:.2f} s: the cameras' roll reads {np.rad2deg(mean):+.2f} deg "
+                f"(+-{np.rad2deg(se):.2f}) off the autopilot's over {n} multi fixes: its roll/pitch "
+                f"bias is estimated from now on (prior {np.rad2deg(adv.auto_bias_sigma_rad):.2f} deg; "
+                "filter.attitude_bias_auto)")
+
+
+class GyroYawNoise(Rewindable):
+    """Aided: the yaw-acceleration noise for the prediction to the next input, from the
+    autopilot's Euler yaw rate (``adaptive_gyro_yaw_noise``). ``prev``: the previous
+    sample's (t_s, rad/s); ``q``: the noise it implies (rad/s^2), None when unknown."""
+
+    CONFIG = {"cfg": "configuration"}
+
+    def __init__(self, cfg: FilterConfig):
+        self.cfg = cfg
+        self.prev: tuple[float, float] | None = None
+        self.q: float | None = None
+
+    def update(self, t_s: float, psi_dot: float) -> None:
+        """With each autopilot sample (its Euler yaw rate ``psi_dot``, rad/s, at ``t_s``):
+        the change of the measured yaw rate since the previous sample, less the gyro's own
+        noise, over the interval (covariance matching on one difference), between
+        ``yaw_accel_noise_radps2`` and ``yaw_accel_noise_aided_radps2``. A steady heading
+        then keeps a steady covariance, and a hard turn still never gates the gyro away."""
+        prev, self.prev = self.prev, (t_s, psi_dot)
+        if (not self.cfg.adaptive_gyro_yaw_noise or prev is None
+                or not 0.0 < t_s - prev[0] < self.cfg.advanced.attitude_fresh_s):
+            self.q = None
+            return
+        dt = t_s - prev[0]
+        d2 = (psi_dot - prev[1]) ** 2 - 2.0 * self.cfg.gyro_noise_radps ** 2
+        q = np.sqrt(max(d2, 0.0) / dt)
+        self.q = float(np.clip(q, self.cfg.yaw_accel_noise_radps2, self.cfg.yaw_accel_noise_aided_radps2))
+
+
+class YawAccel(Rewindable):
+    """Unaided: the yaw-acceleration noise the hull shows, from the multi fixes' yaw
+    (``adaptive_yaw_accel``). ``fixes``: the last two (t_s, yaw, var); ``q2``: the running
+    mean of (rad/s^2)^2, 0 until learned; ``steps``: its count."""
+
+    CONFIG = {"cfg": "configuration"}
+
+    def __init__(self, cfg: FilterConfig):
+        self.cfg = cfg
+        self.fixes: list[tuple[float, float, float]] = []
+        self.q2 = 0.0
+        self.steps = 0
+
+    def learn(self, f: Fix) -> None:
+        """With one multi fix a capture time that passed the consistency checks, fused or
+        not (a heading the prediction lost, the case that matters, must still teach it):
+        the second difference of three consecutive yaws (at most
+        ``filter.advanced.yaw_learn_max_dt_s`` apart), less its measurement noise, is a
+        sample of (2/3) q^2 / dt for a white yaw acceleration of density q (covariance
+        matching, as the gyro does when aided); a running mean with gain
+        max(``yaw_learn_gain``, 1/n). In a rough sea (rig2 blur, 10 deg/s yaw swings) 0.05
+        rad/s^2 let the heading drift 6.7 deg over two frames without fixes and put an
+        output 70 cm off at NEES 40."""
+        if not self.cfg.adaptive_yaw_accel:
+            return
+        adv = self.cfg.advanced
+        cur = (f.t_s, float(f.rpy_rad[2]), float(f.cov_pose[5, 5]))
+        hist = self.fixes
+        if hist and not 0.0 < cur[0] - hist[-1][0] <= adv.yaw_learn_max_dt_s:
+            hist.clear()
+        hist.append(cur)
+        if len(hist) < 3:
+            return
+        (t1, y1, v1), (t2, y2, v2), (t3, y3, v3) = hist[-3:]
+        del hist[:-2]
+        d1, d2 = t2 - t1, t3 - t2
+        dt = 0.5 * (d1 + d2)
+        a = (wrap_angle(y3 - y2) / d2 - wrap_angle(y2 - y1) / d1) / dt
+        noise = (v3 / d2 ** 2 + v2 * (1.0 / d1 + 1.0 / d2) ** 2 + v1 / d1 ** 2) / dt ** 2
+        sample = 1.5 * (a * a - noise) * dt  # unclipped: clipping each sample would bias it up
+        self.steps += 1
+        gain = max(adv.yaw_learn_gain, 1.0 / self.steps)
+        self.q2 += gain * (sample - self.q2)
+
+
+def yaw_accel_density(cfg: FilterConfig, aided: bool, gyro: GyroYawNoise, learned: YawAccel) -> float:
+    """The white yaw-acceleration density (rad/s^2) of the next prediction. Aided, the yaw
+    rate is measured, not assumed smooth: the gyro's (:class:`GyroYawNoise`), else
+    ``yaw_accel_noise_aided_radps2`` (a hard turn is not gated away). Unaided,
+    ``yaw_accel_noise_radps2``, raised (never lowered) to what the multi fixes' yaw shows
+    (:class:`YawAccel`), at most the aided value."""
+    q_yaw = cfg.yaw_accel_noise_radps2
+    if not aided and learned.q2 > q_yaw * q_yaw:  # (a negative running mean: noise only)
+        # a rough sea turns the hull faster than the configured noise allows
+        q_yaw = min(math.sqrt(learned.q2), cfg.yaw_accel_noise_aided_radps2)
+    if aided:
+        q_yaw = gyro.q if gyro.q is not None else cfg.yaw_accel_noise_aided_radps2
+    return q_yaw
