@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ablation over {len(runs)} {'full' if args.full else 'short'} fault scenes "
           f"(rendered in {time.perf_counter() - t0:.0f} s); rig: {args.rig or 'each scene own'}")
     cols = ("pass", "goodrej", ">50cm", "avail", "NEES", "worst", "med")
-    width = (5, 8, 8, 6, 6, 28, 5)
+    width = (5, 8, 8, 6, 8, 30, 6)
     head = f"{'variant':<32}|" + "".join(c.rjust(w) for c, w in zip(cols, width, strict=True)) + " |" \
         + "".join(c.rjust(w) for c, w in zip(cols, width, strict=True))
     print(" " * 32 + "|" + "aided".center(sum(width)) + " |" + "unaided".center(sum(width)))
@@ -113,7 +113,7 @@ def _cells(scores) -> list[str]:
             f"{sum(s.off_50cm for _, s in scores)}({sum(s.off_50cm_outside_ellipse for _, s in scores)})",
             _mean([s.availability for _, s in scores], ".3f"),
             f"{statistics.mean(v for v, _ in nees):.2f}" if nees else "-",
-            f"{worst[0]:.2f} {worst[1][:22]}",
+            f"{worst[0]:.2f} {worst[1][:20]}",
             f"{100 * statistics.median(meds):.1f}" if meds else "-"]
 
 

@@ -174,3 +174,25 @@ def test_the_contract_fails_when_broken(graph, src, target, why):
     broken[src].add(target)
     found = [v for v in violations(broken, known) if v.startswith(f"{src} imports {target}:")]
     assert found and why in found[0], found
+
+
+def test_no_fix_is_changed_after_it_is_made():
+    """A Fix is frozen, and its ``extra`` flags are set when it is made (a copy with more
+    flags: vispos.fixes.maker._flagged), never written into afterwards: the filter, the logs
+    and the ROI tracker may hold the same record. No ``<x>.extra[...] = ...``,
+    ``<x>.extra.update(...)`` or ``.setdefault``/``.pop`` on an attribute ``extra``."""
+    found = []
+    for root in SOURCES.values():
+        for path in root.rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                targets = node.targets if isinstance(node, ast.Assign) else \
+                    [node.target] if isinstance(node, ast.AugAssign) else []
+                for t in targets:
+                    if (isinstance(t, ast.Subscript) and isinstance(t.value, ast.Attribute)
+                            and t.value.attr == "extra"):
+                        found.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+                if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                        and node.func.attr in ("update", "setdefault", "pop", "clear")
+                        and isinstance(node.func.value, ast.Attribute) and node.func.value.attr == "extra"):
+                    found.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert found == []

@@ -1114,9 +1114,7 @@ def test_a_turn_the_motion_model_did_not_expect_is_followed_without_a_reset(mano
     gated away and the lock-out detector re-initialises (reset_counter 1). With it, a multi
     fix that fits the motion noise raised filter.advanced.manoeuvre_q_scale times is fused, an
     event says so, nothing is rejected, and the heading follows the turn within its sigma."""
-    from vispos.config import FilterAdvancedConfig
-
-    from vispos.config import FilterStepsConfig
+    from vispos.config import FilterAdvancedConfig, FilterStepsConfig
 
     adv = FilterAdvancedConfig() if manoeuvre else FilterAdvancedConfig(manoeuvre_q_scale=1.0)
     steps = FilterStepsConfig(manoeuvre=manoeuvre != "step off")

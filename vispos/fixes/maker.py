@@ -111,6 +111,12 @@ EDGE_NOISE_FLOOR = 0.5
 RESIDUAL_WINDOW = 200
 
 
+def _flagged(f: Fix, **flags) -> Fix:
+    """A copy of ``f`` with ``flags`` added to (or replaced in) its ``extra``: a Fix is
+    never changed once made (the filter, the logs and the ROI tracker may hold it)."""
+    return replace(f, extra={**f.extra, **flags})
+
+
 class FixMaker:
     """Turns one frame's observations into Fixes (pure maths; keeps counters and each
     (camera, marker)'s running edge noise, see :meth:`smooth_edge_noise`)."""
@@ -333,7 +339,7 @@ class FixMaker:
                     self._residual_pending.append((o, f.reproj_px))
                 if f is not None:
                     if unpaired_reason is not None:
-                        f.extra["unpaired"] = unpaired_reason
+                        f = _flagged(f, unpaired=unpaired_reason)
                     monos.append(f)
 
         stereos: list[Fix] = []
@@ -362,8 +368,7 @@ class FixMaker:
                     else:
                         if failed.get(i, "").startswith(("size", "agree")):
                             del failed[i]
-                        f.extra["unpaired"] = unsync
-                        f.extra["unsynchronised"] = True
+                        per_marker[i] = _flagged(f, unpaired=unsync, unsynchronised=True)
             conflict = self._check_map(per_marker, failed)
         # observations the multi solve may use: not in a failed fix's corners
         bad_obs = set()
@@ -385,8 +390,7 @@ class FixMaker:
                 f = self.multi_fix(obs, t, frame_index, skew if paired else None)
                 if f is not None:
                     if unsync is not None:
-                        f.extra["unpaired"] = unsync
-                        f.extra["unsynchronised"] = True
+                        f = _flagged(f, unpaired=unsync, unsynchronised=True)
                     multis.append(f)
         multi_failed: dict[int, str] = {}
         centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
@@ -415,18 +419,21 @@ class FixMaker:
                  for f in per_marker[n_st:]]
         per_marker = per_marker[:n_st] + monos
         for i, f in enumerate(per_marker):
+            flags = {}
             if (f.t_s, f.marker_id) in conflict:
-                f.extra["map_conflict"] = True
+                flags["map_conflict"] = True
             if i in failed:
-                f.extra["check_failed"] = failed[i]
+                flags["check_failed"] = failed[i]
             elif c.enabled:
                 # last, on the fixes every other check passed: an imprecise fix is kept out
                 # of the filter, its corners still served the checks and the multi solve
                 why = check_precision(f, c.max_range_sigma_m)
                 if why is not None:
-                    f.extra["check_failed"] = why
+                    flags["check_failed"] = why
+            if flags:
+                per_marker[i] = _flagged(f, **flags)
         for k, why in multi_failed.items():
-            multis[k].extra["check_failed"] = why
+            multis[k] = _flagged(multis[k], check_failed=why)
         # the dropped copies first: the filter writes check records before the others, so a
         # copy and the kept fix of the same id keep their order in both logs
         return dropped + multis + per_marker
@@ -508,8 +515,7 @@ class FixMaker:
                     continue
                 self.stats.duplicates_dropped += 1
                 if f is not None:
-                    f.extra["check_failed"] = why
-                    dropped.append(f)
+                    dropped.append(_flagged(f, check_failed=why))
         return keep
 
     # -- consistency checks ---------------------------------------------------------
@@ -640,8 +646,7 @@ class FixMaker:
             return f
         cam, o, R_sols, pnp = sols
         if len(R_sols) < 2:
-            f.extra["ippe"] = "unique"
-            return f
+            return _flagged(f, ippe="unique")
         ref, how = None, None
         # a reference decides only where it tells the two solutions apart well beyond its own
         # uncertainty (a stereo orientation at 10 m is too poor to pick a flip)
@@ -671,19 +676,15 @@ class FixMaker:
                     how, ref = "other_camera", R_sols[k]
         if ref is None:
             spread = _angle(R_sols[0], R_sols[1])
-            f.extra["ippe"] = "ambiguous" if spread > np.deg2rad(5.0) else "unique"
-            return f
+            return _flagged(f, ippe="ambiguous" if spread > np.deg2rad(5.0) else "unique")
         k = int(np.argmin([_angle(R, ref) for R in R_sols]))
         if k == 0:
-            f.extra["ippe"] = how
-            return f
+            return _flagged(f, ippe=how)
         g = self._mono_from_solution(cam, o, pnp, f.frame_index, 1)
         if g is None:
-            f.extra["ippe"] = "ambiguous"
-            return f
-        g.extra.update({k_: v for k_, v in f.extra.items() if k_ not in g.extra})
-        g.extra["ippe"] = how
-        g.extra["ippe_flipped"] = True
+            return _flagged(f, ippe="ambiguous")
+        g = _flagged(g, **{k_: v for k_, v in f.extra.items() if k_ not in g.extra}, ippe=how,
+                     ippe_flipped=True)
         if multis:
             g = self._with_ned(g, ned_from_body_rpy(*multis[0].rpy_rad), float(multis[0].cov_pose[5, 5]))
         return g
