@@ -1,5 +1,9 @@
 """Byte transports for the bridges: anything that moves bytes to a peer.
 
+Why ~700 lines: the five transports (memory, UDP, UDP listen, TCP server and client,
+serial) share one interface, one backoff and one way of counting failures; split one
+per file they would restate those. A sixth transport is the point to split.
+
 A transport has ``write(data) -> None``, ``read(max_bytes) -> bytes``
 (non-blocking, ``b""`` when nothing has arrived) and ``close()``. Encoders such
 as :class:`vispos.bridges.mavlink.MavlinkBridge` only see this interface, so a

@@ -1,5 +1,8 @@
 """``vispos daemon --config FILE``: cameras in, positions out, unattended.
 
+Why ~620 lines: the Daemon owns the threads below and their shutdown order; the parts
+that are not that (config, logs, health, sd_notify) are their own modules already.
+
 Threads and what flows between them (each queue bounded; a full queue drops
 its oldest item and counts it)::
 

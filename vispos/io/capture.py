@@ -1,5 +1,9 @@
 """Live frame sources for the daemon: one camera each, one capture thread each.
 
+Why ~630 lines: the sources, their schedule and the capture thread that reopens them
+share the CapturedImage record and the capture clock; the GenICam source is its own
+module (genicam.py). The next source kind is the point to split sources from the thread.
+
 Every source turns its frames into :class:`CapturedImage` records on one
 clock, the *capture clock* of the daemon: UNIX seconds (``time.time()``).
 
