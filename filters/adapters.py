@@ -26,7 +26,6 @@ import math
 import numpy as np
 
 from vispos.config import FilterConfig
-from vispos.filters.gating import chi2_threshold, nis
 from vispos.filters.state import PITCH_BIAS, ROLL_BIAS, D, Rewindable
 from vispos.geometry import wrap_angle
 from vispos.records import AttitudeSample, Fix
@@ -120,10 +119,10 @@ class TiltNoise(Rewindable):
         self.scale = 1.0
         self.steps = 0
 
-    def update(self, f: Fix, y: np.ndarray, S: np.ndarray, p_gate: float, a: AttitudeSample | None,
-               aided: bool, x: np.ndarray, P: np.ndarray) -> None:
-        """With each multi fix of a capture time, before the gates (``y``, ``S``: its
-        innovation against the prediction ``x``, ``P``; ``a`` the newest autopilot sample).
+    def update(self, f: Fix, fits: bool, a: AttitudeSample | None, aided: bool, x: np.ndarray,
+               P: np.ndarray) -> None:
+        """With each multi fix of a capture time (``fits``: it passes its gate against the
+        prediction ``x``, ``P``; ``a`` the newest autopilot sample).
 
         Along the line of sight the body origin's position rests on the pitch (it swings
         fore and aft by its height below the markers times the pitch error), and pitch is
@@ -143,7 +142,7 @@ class TiltNoise(Rewindable):
             return
         adv = self.cfg.advanced
         dt = f.t_s - a.t_s
-        if abs(dt) > ATTITUDE_ADAPT_MAX_DT_S or nis(y, S) > chi2_threshold(len(y), p_gate):
+        if abs(dt) > ATTITUDE_ADAPT_MAX_DT_S or not fits:
             return
         d = float(wrap_angle(f.rpy_rad[0] - (a.roll_rad - x[ROLL_BIAS] + a.rollspeed_radps * dt)))
         var = (self.cfg.attitude_tilt_sigma_rad ** 2 * self.scale + float(f.cov_pose[3, 3])
@@ -168,10 +167,11 @@ class TiltBias(Rewindable):
         self.sigma_rad = cfg.attitude_bias_sigma_rad
         self.level = [0.0, 0.0, 0.0, 0]
 
-    def update(self, f: Fix, y: np.ndarray, S: np.ndarray, p_gate: float, a: AttitudeSample | None,
-               aided: bool, P: np.ndarray) -> str | None:
-        """With each multi fix of a capture time, before the gates; returns the event to
-        raise when it switches the bias on (and then widens P's bias block in place).
+    def update(self, f: Fix, fits: bool, a: AttitudeSample | None, aided: bool,
+               P: np.ndarray) -> str | None:
+        """With each multi fix of a capture time (``fits``: it passes its gate against the
+        prediction); returns the event to raise when it switches the bias on (and then widens
+        P's bias block in place).
 
         Vision resolves roll well (markers side by side), so the weighted mean of
         (multi-fix roll - autopilot roll) over fixes that fit the prediction tells a board
@@ -185,7 +185,7 @@ class TiltBias(Rewindable):
             return None
         adv = self.cfg.advanced
         dt = f.t_s - a.t_s
-        if abs(dt) > ATTITUDE_ADAPT_MAX_DT_S or nis(y, S) > chi2_threshold(len(y), p_gate):
+        if abs(dt) > ATTITUDE_ADAPT_MAX_DT_S or not fits:
             return None
         d = float(wrap_angle(f.rpy_rad[0] - (a.roll_rad + a.rollspeed_radps * dt)))
         w = 1.0 / (float(f.cov_pose[3, 3]) + self.cfg.attitude_tilt_sigma_rad ** 2)

@@ -90,7 +90,7 @@ from vispos.filters.track import Starts, Track, marker_start_state, multi_start_
 from vispos.geometry import wrap_angle
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate
 
-__all__ = ["DIM", "D", "E", "N", "PITCH", "ROLL", "YAW", "FilterSnapshot", "Linearisation", "NavFilter"]
+__all__ = ["FilterSnapshot", "NavFilter"]
 
 # a fix stamped further than this from its frame's time is not of it (s)
 MAX_FIX_FROM_FRAME_S = 1.0

@@ -144,7 +144,7 @@ def unsynchronised(nf: NavFilter, fr: Frame) -> None:
     if not nf.cfg.steps.unsynchronised:
         return
     if nf.track.initialised:
-        kept, refused = one_camera_of_unsynchronised(fr.fixes, nf._ekf.x.copy(), nf._ekf.P.copy(),
+        kept, refused = one_camera_of_unsynchronised(fr.fixes, nf._ekf.x, nf._ekf.P,
                                                      nf.model, nf.cfg, nf._priority,
                                                      nf._gate_probability)
         for f, why in refused:
@@ -240,9 +240,9 @@ def lockout(nf: NavFilter, fr: Frame) -> None:
     (``filter.steps.lockout``.)"""
     if not nf.cfg.steps.lockout:
         return
-    tr, adv, gates = nf.track, nf.cfg.advanced, fr.gates
-    accepted = any(g.accepted for g in gates)
-    gated = [g for g in gates if not g.accepted and g.kind is GateReason.NIS]
+    tr, adv, records = nf.track, nf.cfg.advanced, fr.gates
+    accepted = any(g.accepted for g in records)
+    gated = [g for g in records if not g.accepted and g.kind is GateReason.NIS]
     if accepted or not gated:
         tr.lockout = []
         return
@@ -264,9 +264,9 @@ def lockout(nf: NavFilter, fr: Frame) -> None:
     tr.lockout = []
     nf.events.append(f"t={fr.t_s:.2f} s: re-initialised (reset_counter {tr.reset_counter}): "
                      f"{n} frames of consistent fixes all rejected")
-    for k, g in enumerate(gates):
+    for k, g in enumerate(records):
         if g.t_s == cand.t_s and g.method == cand.method and g.marker_id == cand.marker_id:
-            gates[k] = record(cand, True, g.nis, g.threshold,
+            records[k] = record(cand, True, g.nis, g.threshold,
                               f"re-initialised: lock-out after {n} rejected frames")
 
 
@@ -321,7 +321,8 @@ def gates(nf: NavFilter, fr: Frame, ct: CaptureTime, used: set) -> None:
     twice, the covariance would lie: ``redundant``), or when its NIS exceeds the gate of
     its method (``gate_probability``, ``gate_probability_by_method``). An ambiguous multi
     fix takes the pose minimum that fits the prediction. The multi fix also teaches the
-    tilt-noise and tilt-bias adapters (before its gate) and the yaw-acceleration one."""
+    tilt-noise and tilt-bias adapters (whether or not it is fused: what counts there is
+    that it fits the prediction) and the yaw-acceleration one."""
     for f in ct.fixes:
         if f.method not in nf._priority:
             fr.refuse(f, f"unknown method {f.method!r}")
@@ -332,9 +333,11 @@ def gates(nf: NavFilter, fr: Frame, ct: CaptureTime, used: set) -> None:
         if f.method == "multi":
             f = resolve_by_prediction(f, ct.x0, ct.P0, nf.model, ct.lin0)
         m = nf.model.measure(f, ct.lin0, ct.P0, nf._gate_probability(f.method))
+        m.gate = gate(m.y, m.S, m.p_gate)  # its NIS against the prior, whatever becomes of it
         if f.method == "multi":
-            nf.tilt_noise.update(f, m.y, m.S, m.p_gate, nf.last_attitude, nf._aided(), nf._ekf.x, nf._ekf.P)
-            event = nf.tilt_bias.update(f, m.y, m.S, m.p_gate, nf.last_attitude, nf._aided(), nf._ekf.P)
+            aided = nf._aided()
+            nf.tilt_noise.update(f, m.gate.accepted, nf.last_attitude, aided, nf._ekf.x, nf._ekf.P)
+            event = nf.tilt_bias.update(f, m.gate.accepted, nf.last_attitude, aided, nf._ekf.P)
             if event:
                 nf.events.append(event)
             if ct.yaw_multi is None and not f.extra.get("ambiguous"):
@@ -343,9 +346,8 @@ def gates(nf: NavFilter, fr: Frame, ct: CaptureTime, used: set) -> None:
                 ct.yaw_multi = f
         if m.cover & used:
             m.verdict = "redundant: its corners are in a fused fix of this frame"
-            fr.gates.append(record(f, False, nis(m.y, m.S), chi2_threshold(len(m.z), m.p_gate), m.verdict))
+            fr.gates.append(record(f, False, m.gate.nis, m.gate.threshold, m.verdict))
             continue
-        m.gate = gate(m.y, m.S, m.p_gate)
         if not m.gate.accepted:
             m.verdict = m.gate.reason
             fr.gates.append(record(f, False, m.gate.nis, m.gate.threshold, m.gate.reason))
