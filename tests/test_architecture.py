@@ -9,7 +9,7 @@ The layers, top to bottom (a module may import its own package and anything belo
     vispos.geometry                               rigs, cameras, rotations (pure maths)
     vispos.config                                 the validated configuration (pydantic)
     vispos.validity                               is a Fix record well-formed
-    vispos.records  vispos.errors  vispos.progress  vispos.models   records, errors, utilities
+    vispos.records  vispos.errors  vispos.progress  vispos.files  vispos.models   records, errors, utilities
 
 Within the middle layer the stages follow the data and may not reach sideways except
 as ALLOWED lists; on top of that the rules the design states (FORBIDDEN): the filter
@@ -42,7 +42,7 @@ LAYERS: list[set[str]] = [
     {"vispos.geometry"},
     {"vispos.config"},
     {"vispos.validity"},
-    {"vispos.records", "vispos.errors", "vispos.progress", "vispos.models", "vispos"},
+    {"vispos.records", "vispos.errors", "vispos.progress", "vispos.files", "vispos.models", "vispos"},
 ]
 
 # Sideways or upward imports that are part of the design, each with its reason.

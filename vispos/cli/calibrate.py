@@ -12,11 +12,11 @@ corners fell) and ``<out>_report.json`` (every pair's errors and verdict).
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from vispos.errors import VisposError
+from vispos.files import write_atomic
 
 if TYPE_CHECKING:
     from vispos.setup.calibrate import StereoCalibration
@@ -167,12 +167,6 @@ def merged_config_text(base_path: str, cal: StereoCalibration, mount: dict | Non
     return text
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
 
 def report_dict(cal: StereoCalibration) -> dict:
     from vispos.setup.calibrate import coverage_fraction
@@ -237,9 +231,9 @@ def run(args) -> int:
     ok, png = cv2.imencode(".png", coverage_image(cal))
     if not ok:
         raise CalibrationError("cannot encode the coverage image")
-    _write_atomic(out, text.encode())
-    _write_atomic(cov_path, png.tobytes())
-    _write_atomic(rep_path, (json.dumps(report_dict(cal), indent=1) + "\n").encode())
+    write_atomic(out, text.encode())
+    write_atomic(cov_path, png.tobytes())
+    write_atomic(rep_path, (json.dumps(report_dict(cal), indent=1) + "\n").encode())
 
     print(f"vispos calibrate: {spec.describe()}, image size {size[0]}x{size[1]}")
     print(f"{'pair':>10} {'left px':>8} {'right px':>9} {'stereo px':>10}  verdict")

@@ -8,11 +8,11 @@ A PDF holds one page per marker; an SVG holds one sheet, so several ids give
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
 from vispos.errors import VisposError
+from vispos.files import write_atomic
 
 
 def add_parser(sub) -> None:
@@ -34,12 +34,6 @@ def add_parser(sub) -> None:
                    help="white quiet zone around the marker, in marker cells (default 1, min 0.25)")
     p.set_defaults(handler=run)
 
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def run(args) -> int:
@@ -66,7 +60,7 @@ def run(args) -> int:
         files = {out.with_name(f"{out.stem}_id{i}.svg"): svg_sheet(args.dictionary, i, s).encode()
                  for i, s in zip(ids, sheets, strict=True)}
     for path, data in files.items():
-        _write_atomic(path, data)
+        write_atomic(path, data)
     s = sheets[0]
     print(f"vispos markers: {len(ids)} x {args.dictionary} (ids {', '.join(map(str, ids))}), black square "
           f"{s.marker_mm:g} mm, quiet zone {s.quiet_mm:.1f} mm, on {s.page_name} "

@@ -26,7 +26,8 @@ def run(args) -> int:
     import time
 
     from vispos.config import load_config
-    from vispos.offline.replay import read_fix_log, replay, write_lines_atomic
+    from vispos.files import write_lines_atomic
+    from vispos.offline.replay import read_fix_log, replay
     from vispos.progress import Progress
 
     t0 = time.perf_counter()

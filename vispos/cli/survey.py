@@ -12,11 +12,11 @@ survey are its ``markers`` (sizes; positions only for the origin) plus ``--ids``
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from vispos.errors import VisposError
+from vispos.files import write_atomic
 
 if TYPE_CHECKING:
     from vispos.setup.survey import SurveyResult
@@ -63,12 +63,6 @@ def _floats(text: str, n: int, what: str) -> list[float]:
         raise VisposError(f"{what} must be {n} comma-separated numbers, got {text!r}")
     return v
 
-
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def format_markers(res: SurveyResult) -> str:
@@ -176,9 +170,9 @@ def run(args) -> int:
                             "facing_deg": round(m.facing_deg, 3)} for m in res.markers.values()]
         config_from_dict(data, source=f"{args.config} + survey")
         full = yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
-    _write_atomic(Path(args.out), text)
+    write_atomic(Path(args.out), text)
     report = Path(args.out).with_suffix(".json")
-    _write_atomic(report, json.dumps({
+    write_atomic(report, json.dumps({
         "origin_id": res.origin_id, "frames_used": res.frames_used, "rms_px": res.rms_px,
         "surveyed_residuals_m": {str(k): v for k, v in res.surveyed_residuals_m.items()},
         "markers": [{"id": m.marker_id, "size_m": m.size_m, "center_ned_m": m.center_ned_m.tolist(),
@@ -186,7 +180,7 @@ def run(args) -> int:
                      "sigma_m": m.sigma_m, "fixed": m.fixed} for m in res.markers.values()]},
         indent=1) + "\n")
     if full is not None:
-        _write_atomic(Path(args.config_out), full)
+        write_atomic(Path(args.config_out), full)
     print(f"vispos survey: {len(res.markers)} markers from {res.frames_used} frames, corner RMS "
           f"{res.rms_px:.3f} px, origin marker {res.origin_id}")
     for m in res.markers.values():

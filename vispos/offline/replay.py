@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -294,18 +293,3 @@ def replay(cfg: Config, log: FixLog, markers_ned_m: dict | None = None,
         res.frames += 1
     return res
 
-
-def write_lines_atomic(path: str | Path, lines: Iterable[str]) -> Path:
-    """Write text lines to ``path`` via a temporary name and a rename: never half-written."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    try:
-        with tmp.open("w", encoding="utf-8") as fh:
-            for line in lines:
-                fh.write(line + "\n")
-        os.replace(tmp, p)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return p

@@ -40,6 +40,7 @@ from pathlib import Path
 
 from vispos.config import Config, FilterConfig
 from vispos.errors import VisposError
+from vispos.files import write_atomic
 
 SEARCH_SPACE: dict[str, tuple[float, float, bool]] = {
     # name: (low, high, log scale)
@@ -336,11 +337,7 @@ def write_outputs(r: TuneResult, study, out_dir: Path, source: str) -> tuple[Pat
     out_dir.mkdir(parents=True, exist_ok=True)
 
     def put(name: str, text: str) -> Path:
-        p = out_dir / name
-        tmp = out_dir / f".{name}.tmp{os.getpid()}"
-        tmp.write_text(text)
-        os.replace(tmp, p)
-        return p
+        return write_atomic(out_dir / name, text)
 
     header = (f"# vispos tune: best of {r.n_trials} trials (trial #{r.best_number}) of study "
               f"{study.study_name!r}, from {source}\n"
