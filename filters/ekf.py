@@ -86,7 +86,7 @@ from vispos.filters.state import (
     copy_value,
     residual,
 )
-from vispos.filters.track import Starts, Track, marker_start_state, multi_start_state
+from vispos.filters.track import Starts, Track, marker_start_state, multi_start_state, start_scale
 from vispos.geometry import wrap_angle
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate
 
@@ -366,13 +366,15 @@ class NavFilter:
         return by.get("mono" if method.startswith("mono") else method, self.cfg.gate_probability)
 
     # -- starts ---------------------------------------------------------------------
-    def _initialise(self, t_s: float, f: Fix) -> None:
-        """Start a track at ``t_s`` from fix ``f`` (a multi fix or one marker's fix)."""
+    def _initialise(self, t_s: float, f: Fix, fused_next: bool = True) -> None:
+        """Start a track at ``t_s`` from fix ``f`` (a multi fix or one marker's fix);
+        ``fused_next``: the frame's fixes are fused into it next (track.start_scale)."""
+        scale = start_scale(self.cfg, fused_next)
         if f.method == "multi":
-            x, P = multi_start_state(f, self.cfg, self.last_attitude, self._tilt_bias())
+            x, P = multi_start_state(f, self.cfg, self.last_attitude, self._tilt_bias(), scale)
         else:
             x, P = marker_start_state(f, self.markers[f.marker_id], self.cfg, self.last_attitude,
-                                      self._tilt_bias())
+                                      self._tilt_bias(), scale)
         P[VN, VN] = P[VE, VE] = 1.0 ** 2
         P[VD, VD] = 0.0
         P[YAWRATE, YAWRATE] = np.deg2rad(10.0) ** 2

@@ -259,7 +259,7 @@ def lockout(nf: NavFilter, fr: Frame) -> None:
     if len(tr.lockout) < nf.cfg.lockout_frames:
         return
     n = len(tr.lockout)
-    nf._initialise(fr.t_s, cand)
+    nf._initialise(fr.t_s, cand, fused_next=False)  # the frame was gated already
     tr.accepted_since_init = adv.init_min_fixes  # confirmed by n agreeing frames
     tr.lockout = []
     nf.events.append(f"t={fr.t_s:.2f} s: re-initialised (reset_counter {tr.reset_counter}): "

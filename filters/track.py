@@ -113,16 +113,17 @@ def hull_prior(cfg: FilterConfig) -> tuple[list[int], np.ndarray, np.ndarray]:
 
 
 def multi_start_state(f: Fix, cfg: FilterConfig, attitude: AttitudeSample | None,
-                      tilt_bias: BiasEstimate) -> tuple[np.ndarray, np.ndarray]:
+                      tilt_bias: BiasEstimate, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """(x, P) of a start from a multi fix: its pose and covariance, fused with the hull
     prior (height and tilt revert to the waterline and level trim, what the motion
     model pulls towards; roll and pitch from the autopilot when it gives them). Fused
     now, the prior resolves the direction two markers at one height leave weak (pitch
-    against height) at the start, not seconds later."""
+    against height) at the start, not seconds later. ``scale``: the fix's covariance is
+    widened by it first (:func:`start_scale`)."""
     x = np.zeros(DIM)
     P = np.zeros((DIM, DIM))
     x[POSE_IDX] = np.concatenate([f.p_ned_m, f.rpy_rad])
-    P[np.ix_(POSE_IDX, POSE_IDX)] = f.cov_pose * cfg.fix_noise_scale
+    P[np.ix_(POSE_IDX, POSE_IDX)] = f.cov_pose * cfg.fix_noise_scale * scale
     h_idx, mean, C = hull_prior(cfg)
     if attitude is not None and cfg.use_attitude:
         # the autopilot's roll and pitch (less their bias), fused next anyway, are better
@@ -140,12 +141,13 @@ def multi_start_state(f: Fix, cfg: FilterConfig, attitude: AttitudeSample | None
 
 
 def marker_start_state(f: Fix, c_ned_m: np.ndarray, cfg: FilterConfig, attitude: AttitudeSample | None,
-                       tilt_bias: BiasEstimate) -> tuple[np.ndarray, np.ndarray]:
+                       tilt_bias: BiasEstimate, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """(x, P) of the pose part of a start from one marker's fix (marker centre ``c_ned_m``,
     dock NED, m): p = c - R_nb(roll, pitch, yaw) m_body. The position error is tied to the
     heading error (range x yaw): that correlation is kept, or the next fix of the same
     marker looks like an outlier. Roll and pitch from the autopilot when it gives them,
-    else level within 3 degrees."""
+    else level within 3 degrees. ``scale``: the pose covariance is widened by it
+    (:func:`start_scale`)."""
     x = np.zeros(DIM)
     P = np.zeros((DIM, DIM))
     x[YAW] = f.yaw_rad
@@ -170,8 +172,24 @@ def marker_start_state(f: Fix, c_ned_m: np.ndarray, cfg: FilterConfig, attitude:
     Jfull = np.zeros((6, 6))
     Jfull[:3] = J
     Jfull[3:, 3:] = np.eye(3)
-    P[np.ix_(idx, idx)] = Jfull @ C_in @ Jfull.T
+    P[np.ix_(idx, idx)] = Jfull @ C_in @ Jfull.T * scale
     return x, P
+
+
+def start_scale(cfg: FilterConfig, fused_next: bool) -> float:
+    """How much the start fix's covariance is widened in the start state.
+
+    A track started at the top of a frame (``fused_next``) has the frame's fixes fused into
+    it at once, and the fix it started from shares its corners with them (the multi fix is
+    every marker's corners; a stereo start is itself one of them): at full weight the frame
+    is counted twice, and the start claims twice the information it has. Where the pose is
+    weakly determined (two markers at 16 m: the heading rests on their depth difference)
+    the start's heading was 5x too certain (a multi fix at 15.8 m: 2.9 deg off at a claimed
+    0.54 deg, carried on by the autopilot's gyro). ``filter.advanced.start_prior_scale``
+    widens it (100: the start is a linearisation point and its frame's fixes give the
+    covariance). A start after the frame was gated (the lock-out detector's) adds what the
+    frame did not: at full weight."""
+    return cfg.advanced.start_prior_scale if fused_next else 1.0
 
 
 class Starts:

@@ -1262,3 +1262,30 @@ def test_every_documented_gate_reason_has_its_kind():
     g = GateRecord(0.0, 1, "stereo", False, None, None, "check size: side 0.21 m vs 0.26 m")
     assert g.kind is GateReason.CHECK and g.check_name == "size"
     assert GateRecord(0.0, 1, "stereo", False, 3.0, 2.0, "NIS 3.0 > gate 2.0").check_name is None
+
+
+def test_a_start_at_the_top_of_a_frame_can_count_that_frame_once():
+    """filter.advanced.start_prior_scale: a track started from a frame's multi fix has that
+    frame's fixes fused into it at once, and they share the multi fix's corners. Widened
+    100x, the start leaves the covariance to them: after the first frame the heading and
+    position variance are those of the frame's fixes, not half of them (the default 1 keeps
+    the start at full weight). A start after the frame was gated (the lock-out detector's)
+    is never widened."""
+    from vispos.config import FilterAdvancedConfig
+
+    def first_frame(scale):
+        rng = np.random.default_rng(12)
+        f = NavFilter(MARKERS, FilterConfig(use_attitude=False, fuse="multi",
+                                            advanced=FilterAdvancedConfig(start_prior_scale=scale)))
+        f.process_frame(0.0, [multi_fix(0.0, rng)])  # the multi fix starts the track and is fused
+        return f._ekf.P.copy(), f
+
+    P1, _ = first_frame(1.0)
+    P100, f = first_frame(100.0)
+    # the multi fix's own yaw variance is 0.01^2: at full weight and fused again, the start
+    # claims half of it; widened, the fix is counted once (within the 1 % the prior adds)
+    assert P1[YAW, YAW] == pytest.approx(0.5 * 0.01 ** 2, rel=0.02)
+    assert P100[YAW, YAW] == pytest.approx(0.01 ** 2, rel=0.02)
+    rng = np.random.default_rng(3)
+    f._initialise(1.0, multi_fix(1.0, rng), fused_next=False)
+    assert f._ekf.P[YAW, YAW] == pytest.approx(0.01 ** 2, rel=1e-6)  # full weight: nothing fused after
