@@ -86,7 +86,8 @@ def _row(name: str, fixes: str, left: list[str], right: list[str]) -> str:
 
 
 # issue 3's held-out medians (m) per range bin: aided, and 1.25 x the slice's (unaided)
-MEDIAN_TARGET_M = {"aided": (0.02, 0.04, 0.15), "unaided": (0.0375, 0.10, 0.3125)}
+# and issue 24's 12-20 m: vision-only median <= 20 cm (the fault scenes do not reach it)
+MEDIAN_TARGET_M = {"aided": (0.02, 0.04, 0.15, 0.20), "unaided": (0.0375, 0.10, 0.3125, 0.20)}
 
 
 def _median_cells(s, targets: tuple[float, ...]) -> list[str]:

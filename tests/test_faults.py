@@ -732,13 +732,13 @@ def test_fault_bench_renders_another_seed_when_asked():
 
 def test_score_medians_by_range_match_an_independent_count():
     """The fault table's per-range medians: ok outputs binned by the true left camera's
-    distance to the nearest mapped marker (< 4, 4-7, 7-12 m), recomputed here from the
+    distance to the nearest mapped marker (< 4, 4-7, 7-12, 12-20 m), recomputed here from the
     truth rows with plain numpy."""
     name = "fault_phantom"
     run, out = _run(name), _outcome(name)
     rig = Rig.from_config(run.cfg)
     rows = np.asarray(run.truth_rows, float)
-    bins: dict[str, list[float]] = {"< 4 m": [], "4-7 m": [], "7-12 m": []}
+    bins: dict[str, list[float]] = {"< 4 m": [], "4-7 m": [], "7-12 m": [], "12-20 m": []}
     for est in out.estimates:
         if est.status != "ok" or not rows[0, 0] <= est.t_s <= rows[-1, 0]:
             continue
@@ -746,7 +746,8 @@ def test_score_medians_by_range_match_an_independent_count():
         cam = np.array(v[:3]) + ned_from_body_rpy(*v[3:]) @ rig.left.t_body_cam_m
         r = min(np.linalg.norm(m.center_ned_m - cam) for m in rig.markers.values())
         err = math.hypot(est.p_ned_m[0] - v[0], est.p_ned_m[1] - v[1])
-        key = "< 4 m" if r < 4 else "4-7 m" if r < 7 else "7-12 m" if r < 12 else None
+        key = ("< 4 m" if r < 4 else "4-7 m" if r < 7 else "7-12 m" if r < 12
+               else "12-20 m" if r < 20 else None)
         if key:
             bins[key].append(err)
     medians = score(run, out).median_by_range_m

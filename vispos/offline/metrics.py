@@ -22,7 +22,8 @@ import numpy as np
 from vispos.geometry import Rig, ned_from_body_rpy
 from vispos.records import Fix, GateReason, NavEstimate
 
-BINS_M = ((0.0, 4.0, "< 4 m"), (4.0, 7.0, "4-7 m"), (7.0, 12.0, "7-12 m"))
+# range bins (m): the thesis's three, and beyond it 12-20 m (issue 24: starts and docking from afar)
+BINS_M = ((0.0, 4.0, "< 4 m"), (4.0, 7.0, "4-7 m"), (7.0, 12.0, "7-12 m"), (12.0, 20.0, "12-20 m"))
 CHI2_2DOF_999 = 13.815510557964274  # chi-square 99.9 % quantile, 2 dof
 
 # The thesis's figures (raw, lidar ground truth +-5 cm; BRIEF table) and our first targets.
@@ -36,6 +37,9 @@ THESIS = {
     ("filtered", "< 4 m"): "target median <= 3 cm",
     ("filtered", "4-7 m"): "target median <= 8 cm",
     ("filtered", "7-12 m"): "target median <= 25 cm",
+    ("mono", "12-20 m"): "beyond the thesis",
+    ("stereo", "12-20 m"): "beyond the thesis",
+    ("filtered", "12-20 m"): "target median <= 20 cm (vision only)",
 }
 
 
@@ -81,7 +85,7 @@ class Report:
 
 
 def range_bin(r: float) -> str | None:
-    """The BINS_M label of a range (m), None outside 0-12 m."""
+    """The BINS_M label of a range (m), None outside 0-20 m."""
     for lo, hi, label in BINS_M:
         if lo <= r < hi:
             return label
