@@ -1,0 +1,142 @@
+"""Honest at range (issue 24): the long-range scenes on both rigs, several seeds, aided and not.
+
+    python bench/long_range.py [--seeds 2401,2402,2403] [--rigs thesis,rig2]
+                               [--scenes long_range,long_range_dusk] [--no-learned]
+                               [--workers N] [--set KEY=VALUE ...] [--variant NAME:KEY=VALUE,...]
+
+Each scene (built-in ``long_range``: 18.5 -> 9.3 m in daylight; ``long_range_dusk``: 20.5 ->
+10.3 m at dusk with veiling glare) is rendered once per rig and seed and run through the
+pipeline aided (the simulated autopilot's attitude) and unaided, with the learned detector on
+(``--no-learned``: off), once per variant (default one, the config as it is; ``--variant``
+adds one, repeatable, e.g. ``--variant wide:filter.advanced.start_prior_scale=100``). One row
+per variant and mode, pooled over the scenes:
+
+    ok       ok outputs, and availability (ok outputs / frames)
+    first    mean range (m) of each run's first ok output
+    >50cm    ok outputs more than 50 cm off (horizontal), and (in brackets) those outside
+             their own 99.9 % ellipse (chi-square 2 dof 13.82): the issue wants 0 of those
+    7-12 / 12-20 m
+             median horizontal error (cm) and mean horizontal NEES (2 dof: 2 = consistent) of
+             the ok outputs in the bin (left camera to the nearest marker, true pose)
+    yawz     rms of (heading error / claimed heading sigma) over the ok outputs beyond 12 m
+             (1 = honest; the issue: the claimed heading sigma is several times too small)
+
+and then the same per scene, rig and seed for the first variant. Nothing is asserted; the
+issue's targets are 0 outputs > 50 cm outside their ellipse, NEES within [1, 4], vision-only
+12-20 m median <= 20 cm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+CHI2_2DOF_999 = 13.815510557964274
+
+
+def _scored(run, out, cfg) -> dict:
+    from vispos.geometry import Rig, ned_from_body_rpy, wrap_angle
+    from vispos.offline.metrics import Truth
+
+    rig, truth = Rig.from_config(cfg), Truth(run.truth_rows)
+    rows = []
+    for est in out.estimates:
+        if est.status != "ok" or truth.at(est.t_s) is None:
+            continue
+        p, rpy = truth.at(est.t_s)
+        e = est.p_ned_m - p
+        cam = p + ned_from_body_rpy(*rpy) @ rig.left.t_body_cam_m
+        rng = min(np.linalg.norm(m.center_ned_m - cam) for m in rig.markers.values())
+        nees = float(e[:2] @ np.linalg.solve(est.cov_ned_m2[:2, :2], e[:2]))
+        yz = float(wrap_angle(est.yaw_rad - rpy[2])) / math.sqrt(est.yaw_var_rad2)
+        rows.append((rng, float(np.linalg.norm(e[:2])), nees, yz))
+    return {"rows": rows, "frames": len(run.frames)}
+
+
+def _cells(results: list[dict]) -> str:
+    rows = [r for res in results for r in res["rows"]]
+    frames = sum(res["frames"] for res in results)
+    firsts = [res["rows"][0][0] for res in results if res["rows"]]
+    off = [r for r in rows if r[1] > 0.5]
+    out = [f"{len(rows):4d} {len(rows) / max(frames, 1):5.2f}",
+           f"{np.mean(firsts):6.1f}" if firsts else "     -",
+           f"{len(off):4d}({sum(r[2] > CHI2_2DOF_999 for r in off):3d})"]
+    for lo, hi in ((7.0, 12.0), (12.0, 20.0)):
+        b = [r for r in rows if lo <= r[0] < hi]
+        out.append(f"{100 * np.median([r[1] for r in b]):6.1f} {np.mean([r[2] for r in b]):6.2f}"
+                   if b else "     -      -")
+    far = [r[3] for r in rows if r[0] >= 12.0]
+    out.append(f"{math.sqrt(np.mean(np.square(far))):5.2f}" if far else "    -")
+    return "  ".join(out)
+
+
+HEAD = "  ok avail   first   >50cm   7-12 m NEES  12-20 m NEES   yawz"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="2401,2402,2403")
+    ap.add_argument("--rigs", default="thesis,rig2")
+    ap.add_argument("--scenes", default="long_range,long_range_dusk")
+    ap.add_argument("--no-learned", action="store_true", help="without the learned detector")
+    ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key in every variant (repeatable; value read as YAML)")
+    ap.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VALUE,...",
+                    help="one more variant with these overrides (repeatable)")
+    args = ap.parse_args(argv)
+
+    from vispos.config import config_with_overrides, parse_overrides
+    from vispos.errors import ConfigError
+    from vispos.offline.faults import render_scene, run_pipeline, with_rig
+    from vispos.simulator import load_scenario
+
+    try:
+        base = parse_overrides(args.set)
+        variants = {"config": base}
+        for v in args.variant:
+            name, _, spec = v.partition(":")
+            variants[name] = {**base, **parse_overrides([s for s in spec.split(",") if s])}
+    except ConfigError as exc:
+        ap.error(str(exc))
+    for v in variants.values():
+        v.setdefault("learned_detector.enabled", not args.no_learned)
+
+    t0 = time.perf_counter()
+    runs = []
+    for scene in args.scenes.split(","):
+        for rig in args.rigs.split(","):
+            for seed in (int(s) for s in args.seeds.split(",")):
+                sc = load_scenario(scene).model_copy(update={"seed": seed})
+                runs.append((f"{scene}@{rig} seed {seed}", render_scene(with_rig(sc, rig),
+                                                                        workers=args.workers)))
+    print(f"{len(runs)} long-range runs rendered in {time.perf_counter() - t0:.0f} s; learned detector "
+          f"{'off' if args.no_learned else 'on'}")
+    print(f"{'variant':24}{'mode':9}{HEAD}")
+    per_run: dict[str, list] = {}
+    for vname, over in variants.items():
+        for aided in (True, False):
+            results = []
+            for name, run in runs:
+                cfg = config_with_overrides(run.scenario.load_rig_config(), over, "bench/long_range.py")
+                res = _scored(run, run_pipeline(run, aided, cfg), cfg)
+                results.append(res)
+                if vname == "config":
+                    per_run.setdefault(name, []).append(res)
+            print(f"{vname:24}{'aided' if aided else 'unaided':9}{_cells(results)}", flush=True)
+    print(f"\nper run, variant 'config' (aided | unaided):\n{'run':32}{HEAD} |{HEAD}")
+    for name, (a, u) in per_run.items():
+        print(f"{name:32}{_cells([a])} |{_cells([u])}")
+    print(f"({time.perf_counter() - t0:.0f} s in all)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
