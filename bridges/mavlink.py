@@ -57,6 +57,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from vispos.errors import VisposError  # noqa: E402
+from vispos.files import write_atomic  # noqa: E402
 from vispos.records import AttitudeSample, NavEstimate  # noqa: E402
 
 from .timesync import ClockSync, LatencyStats  # noqa: E402
@@ -185,6 +186,15 @@ SIGNING_KEY_BYTES = 32
 _SIGNING_EPOCH_UNIX_S = 1420070400.0  # 2015-01-01T00:00:00Z; timestamps count 10 us from it
 
 
+# MAVLink 2 signing, "accepting signed packets": a stream (link id, system, component) not seen
+# before is accepted only if its timestamp is at most this much (10 us units: one minute) older
+# than the receiver's own signing timestamp
+NEW_STREAM_MAX_AGE = 60 * 100_000
+# the highest signing timestamp (ours or any accepted input's) is written to
+# signing_timestamp_file at most this often (s, wall clock), so that it never goes back
+SIGNING_TIMESTAMP_SAVE_S = 10.0
+
+
 def signing_timestamp(unix_s: float) -> int:
     """MAVLink 2 signature timestamp: units of 10 us since 2015-01-01 UTC."""
     return max(0, int((unix_s - _SIGNING_EPOCH_UNIX_S) * 1e5))
@@ -210,6 +220,24 @@ def write_signing_key(path: Path, key: bytes) -> None:
     with os.fdopen(fd, "w") as f:
         f.write(key.hex() + "\n")
     os.chmod(path, 0o600)  # also when the file existed with wider permissions
+
+
+def _read_signing_timestamp(path: str | Path | None) -> int:
+    """The signing timestamp saved in ``path`` (MavlinkBridge.save_signing_timestamp), 0
+    when there is none; an unreadable or malformed file is logged and counts as none."""
+    if path is None:
+        return 0
+    try:
+        text = Path(path).read_text().strip()
+    except FileNotFoundError:
+        return 0
+    except OSError as exc:
+        log.warning("MAVLink signing: cannot read the saved signing timestamp %s: %s", path, exc)
+        return 0
+    if not text.isdigit() or int(text) >= 2 ** 48:
+        log.warning("MAVLink signing: %s does not hold a signing timestamp (%r): ignored", path, text[:40])
+        return 0
+    return int(text)
 
 
 def load_signing_key(path: str | Path) -> bytes:
@@ -313,6 +341,7 @@ class MavlinkBridge:
         signing_link_id: int = 0,
         wall_clock: Callable[[], float] = time.time,
         timesync_wait_s: float = 0.01,
+        signing_timestamp_file: str | Path | None = None,
     ) -> None:
         if profile not in PROFILES:
             raise ValueError(f"MAVLink profile {profile!r}: one of {sorted(PROFILES)}")
@@ -363,7 +392,10 @@ class MavlinkBridge:
             self._mav.signing.secret_key = bytes(signing_key)
             self._mav.signing.sign_outgoing = True
             self._mav.signing.link_id = signing_link_id
-            self._mav.signing.timestamp = signing_timestamp(wall_clock())
+            self._mav.signing.timestamp = max(signing_timestamp(wall_clock()),
+                                              _read_signing_timestamp(signing_timestamp_file))
+        self.signing_timestamp_file = None if signing_timestamp_file is None else Path(signing_timestamp_file)
+        self._timestamp_saved_s: float | None = None
 
         self.sent = 0
         self.suppressed = 0
@@ -422,10 +454,29 @@ class MavlinkBridge:
         return self.clock_sync.to_autopilot_s(capture_s)
 
     def _refresh_signing(self) -> None:
-        """Signature timestamps: never below wall-clock time, always increasing."""
+        """Signature timestamps: never below wall-clock time, always increasing; the highest
+        one is saved to ``signing_timestamp_file`` every ``SIGNING_TIMESTAMP_SAVE_S``."""
         if self.signing_key is not None:
             signing = self._mav.signing
-            signing.timestamp = max(signing.timestamp, signing_timestamp(self._wall_clock()))
+            now = self._wall_clock()
+            signing.timestamp = max(signing.timestamp, signing_timestamp(now))
+            if self.signing_timestamp_file is not None and (
+                    self._timestamp_saved_s is None or not 0.0 <= now - self._timestamp_saved_s
+                    < SIGNING_TIMESTAMP_SAVE_S):
+                self.save_signing_timestamp()
+                self._timestamp_saved_s = now
+
+    def save_signing_timestamp(self) -> None:
+        """Write the highest signing timestamp to ``signing_timestamp_file`` (if set): the
+        next start never accepts a packet recorded before it (see :meth:`_signing_verdict`).
+        A failed write is logged, not raised: the link goes on."""
+        if self.signing_key is None or self.signing_timestamp_file is None:
+            return
+        try:
+            write_atomic(self.signing_timestamp_file, f"{self._mav.signing.timestamp}\n")
+        except OSError as exc:
+            log.warning("MAVLink signing: cannot save the signing timestamp to %s: %s",
+                        self.signing_timestamp_file, exc)
 
     # -- periodic messages -------------------------------------------------
 
@@ -537,7 +588,16 @@ class MavlinkBridge:
             self._rejecting = reason
 
     def _signing_verdict(self, msg) -> str | None:
-        """None if ``msg`` passes signing, else why not (signing off: always None)."""
+        """None if ``msg`` passes signing, else why not (signing off: always None).
+
+        The MAVLink 2 rules for accepting signed packets: the signature must verify; a
+        stream (link id, system, component) seen before must have a higher timestamp than
+        its last; a stream not seen before (as every stream is after a restart) must not be
+        more than a minute (``NEW_STREAM_MAX_AGE``) older than our own signing timestamp,
+        which is the wall clock, the highest timestamp accepted so far, and (with
+        ``signing_timestamp_file``) the highest one saved before a restart. Without that
+        last rule a packet signed an hour ago, recorded by anyone on the link and replayed
+        to a freshly started daemon, was taken as the autopilot's."""
         if self.signing_key is None:
             return None
         packet = bytes(msg.get_msgbuf())
@@ -547,9 +607,14 @@ class MavlinkBridge:
             return "bad signature"
         stream = (packet[-13], msg.get_srcSystem(), msg.get_srcComponent())
         stamp = int.from_bytes(packet[-12:-6], "little")
-        if stamp <= self._stream_timestamps.get(stream, -1):
+        last = self._stream_timestamps.get(stream)
+        if last is not None and stamp <= last:
             return "replayed signature timestamp"
+        local = self._mav.signing.timestamp
+        if last is None and stamp < local - NEW_STREAM_MAX_AGE:
+            return "stale signature timestamp on a new stream"
         self._stream_timestamps[stream] = stamp
+        self._mav.signing.timestamp = max(local, stamp)
         return None
 
     def _handle(self, msg, now_s: float) -> int:

@@ -388,6 +388,10 @@ outputs:
     accept_unsigned: true          # default true; with signing on, false refuses unsigned packets
                                    # from the link (badly signed ones are always refused)
     signing_link_id: 0             # default 0; link id in our signatures (0..255)
+    signing_timestamp_file: null   # default null; with signing on, where the highest signing timestamp
+                                   # is kept across restarts (written every 10 s, e.g.
+                                   # /var/lib/vispos/signing.timestamp): a packet recorded before a restart
+                                   # and replayed after it is refused even where the clock is wrong
   nmea:                            # NMEA 0183 GPS sentences (ArduPilot GPS_TYPE=5, gpsd, chart plotters)
     enabled: false                 # default false
     url: udp:127.0.0.1:10110       # default udp:127.0.0.1:10110; also udp-broadcast:ADDR:PORT,

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import test_mavlink as tm  # the sibling test module: its decoder and estimates
 
-from vispos.bridges.mavlink import MavlinkBridge, load_signing_key
+from vispos.bridges.mavlink import MavlinkBridge, load_signing_key, signing_timestamp
 from vispos.bridges.timesync import ClockSync, LatencyStats, ReplayClock
 from vispos.bridges.transports import MemoryTransport, UdpListenTransport, open_transport
 from vispos.errors import VisposError
@@ -717,7 +717,10 @@ def test_signed_session_decodes_and_verifies_independently(node_decoder, tmp_pat
     assert rc == 1 and any(m.get("error") == "bad_signature" for m in wrong)
 
 
-def _signed_autopilot(key: bytes, timestamp: int = 10**12):
+WALL_S = 1.7e9  # the bridges' wall clock in the signing tests (UNIX s)
+
+
+def _signed_autopilot(key: bytes, timestamp: int = signing_timestamp(WALL_S)):
     mav2 = _mav2()
     ap = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
     ap.signing.secret_key = key
@@ -739,7 +742,7 @@ def test_signing_refuses_bad_and_optionally_unsigned_input(caplog):
         caplog.clear()
         transport = MemoryTransport()
         bridge = MavlinkBridge(transport, **DATUM, signing_key=KEY,
-                               accept_unsigned=accept_unsigned)
+                               accept_unsigned=accept_unsigned, wall_clock=lambda: WALL_S)
         transport.feed(origin(wrong_ap))
         transport.feed(origin(wrong_ap))
         bridge.tick(0.0)
@@ -758,6 +761,72 @@ def test_signing_refuses_bad_and_optionally_unsigned_input(caplog):
         refusals = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
         assert refusals[0].count("bad signature") == 1
         assert len(refusals) == (3 if not accept_unsigned else 2)  # once per burst
+
+
+def test_a_signed_packet_recorded_before_a_restart_is_refused_after_it(tmp_path):
+    """The replay hole (issue 25): a HEARTBEAT the autopilot signed an hour ago, captured by
+    anyone on the link and replayed to a freshly started daemon. Its stream is new to the
+    new bridge, so the per-stream rule cannot refuse it; the MAVLink 2 rule for new streams
+    does (more than a minute older than our own signing timestamp: the wall clock). Where
+    the clock cannot be trusted (it came up at the epoch, or behind), the timestamp saved in
+    signing_timestamp_file before the restart refuses it; without that file it would pass.
+    A fresh packet of the real autopilot passes in every case, and the stream rule still
+    refuses its own replay."""
+    mav2 = _mav2()
+    hour_ago = WALL_S - 3600.0
+    _, old_ap = _signed_autopilot(KEY, timestamp=signing_timestamp(hour_ago))
+    captured = old_ap.heartbeat_encode(mav2.MAV_TYPE_SURFACE_BOAT, mav2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                       0, 0, mav2.MAV_STATE_ACTIVE).pack(old_ap)
+
+    def started(wall_s: float, stamp_file=None):
+        transport = MemoryTransport()
+        bridge = MavlinkBridge(transport, **DATUM, signing_key=KEY, wall_clock=lambda: wall_s,
+                               signing_timestamp_file=stamp_file)
+        return transport, bridge
+
+    # the clock is right: an hour-old packet on a new stream is refused
+    transport, bridge = started(WALL_S)
+    transport.feed(captured)
+    bridge.tick(0.0)
+    assert bridge.autopilot_heartbeat_s is None
+    assert bridge.rejected_by_reason == {"stale signature timestamp on a new stream": 1}
+
+    # the clock came up wrong (the epoch) and there is no saved timestamp: nothing to refuse by
+    transport, bridge = started(1420070400.0)
+    transport.feed(captured)
+    bridge.tick(0.0)
+    assert bridge.autopilot_heartbeat_s == 0.0
+
+    # the daemon ran with the right clock and saved its timestamp; restarted with a wrong one
+    stamp_file = tmp_path / "signing.timestamp"
+    transport, bridge = started(WALL_S, stamp_file)
+    bridge.tick(0.0)
+    assert int(stamp_file.read_text()) == signing_timestamp(WALL_S)
+    transport, bridge = started(1420070400.0, stamp_file)
+    transport.feed(captured)
+    bridge.tick(0.0)
+    assert bridge.autopilot_heartbeat_s is None
+    assert bridge.rejected_by_reason == {"stale signature timestamp on a new stream": 1}
+    # the real autopilot, signing with its current timestamp, is taken; its replay is not
+    _, ap = _signed_autopilot(KEY, timestamp=signing_timestamp(WALL_S) + 10)
+    fresh = ap.heartbeat_encode(mav2.MAV_TYPE_SURFACE_BOAT, mav2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                0, 0, mav2.MAV_STATE_ACTIVE).pack(ap)
+    transport.feed(fresh)
+    bridge.tick(1.0)
+    assert bridge.autopilot_heartbeat_s == 1.0
+    transport.feed(fresh)
+    bridge.tick(2.0)
+    assert bridge.autopilot_heartbeat_s == 1.0
+    assert bridge.rejected_by_reason["replayed signature timestamp"] == 1
+
+
+def test_a_bad_saved_signing_timestamp_is_ignored_with_a_warning(tmp_path, caplog):
+    caplog.set_level(logging.WARNING, logger=MAVLINK_LOG)
+    bad = tmp_path / "signing.timestamp"
+    bad.write_text("not a number\n")
+    MavlinkBridge(MemoryTransport(), **DATUM, signing_key=KEY, wall_clock=lambda: WALL_S,
+                  signing_timestamp_file=bad)
+    assert any("does not hold a signing timestamp" in r.getMessage() for r in caplog.records)
 
 
 def test_signing_key_file_round_trip_and_errors(tmp_path):

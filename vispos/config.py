@@ -311,6 +311,7 @@ class MavlinkOutput(_Model):
     signing_key_file: str | None = None
     accept_unsigned: bool = True
     signing_link_id: int = Field(0, ge=0, le=255)
+    signing_timestamp_file: str | None = None
 
 
 NmeaSentence = Literal["GGA", "RMC", "VTG", "HDT", "GST", "ZDA"]

@@ -139,7 +139,8 @@ def _make_mavlink(cfg, args, clock=None):
                          target_system=m.target_system, profile=m.profile, rate_hz=m.rate_hz,
                          clock=clock, timesync=m.timesync, signing_key=key,
                          accept_unsigned=m.accept_unsigned,
-                         signing_link_id=m.signing_link_id), url
+                         signing_link_id=m.signing_link_id,
+                         signing_timestamp_file=m.signing_timestamp_file), url
 
 
 def _make_nmea(cfg, args):
