@@ -489,7 +489,11 @@ def _rig_json_mount_rotation(rig: dict, source: str) -> list[list[float]]:
     "extra" mount rotation: a 20 degree mount left out puts every fix metres off); a matrix
     that is neither is used as it is, with a warning naming both keys."""
 
-    R = np.asarray(rig["R_body_from_left_cam"], float)
+    try:
+        R = np.asarray(rig["R_body_from_left_cam"], float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"invalid rig description {source}: R_body_from_left_cam must be a 3x3 "
+                          f"rotation matrix of numbers, got {rig['R_body_from_left_cam']!r}") from None
     rpy = rig.get("left_cam_rpy_in_body_deg")
     if rpy is None:
         return R.tolist()

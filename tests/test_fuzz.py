@@ -1,0 +1,283 @@
+"""Property-based fuzzing of the inputs we parse (issue 25): each parser, given mutated or
+random input, either returns or raises our one-line error (VisposError); never another
+exception (a Python traceback for the user). Seeded (``derandomize``): the same inputs on
+every run; bench/fuzz.py runs the same properties for longer.
+
+Each property starts from a valid input of the repository (data/vispos_sample_quay) and
+mutates it the way a damaged file or a hostile sender would: keys deleted, values replaced
+by other JSON types, numbers by NaN / inf / huge ones, lists truncated or nested, text
+lines cut and garbled, bytes split at random boundaries.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from vispos.errors import VisposError
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "data" / "vispos_sample_quay"
+RIG = json.loads((SAMPLE / "rig.json").read_text())
+# bench/fuzz.py sets these to run the same properties longer, with fresh random inputs
+EXAMPLES = int(os.environ.get("VISPOS_FUZZ_EXAMPLES", "150"))
+FUZZ = settings(derandomize=os.environ.get("VISPOS_FUZZ_RANDOM") != "1", max_examples=EXAMPLES,
+                deadline=int(os.environ["VISPOS_FUZZ_DEADLINE_MS"]) if "VISPOS_FUZZ_DEADLINE_MS" in os.environ
+                else None, database=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+
+# JSON values a mutation may put anywhere
+LEAF = st.one_of(st.none(), st.booleans(), st.integers(-10**12, 10**12),
+                 st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=8),
+                 st.sampled_from([float("nan"), float("inf"), -1e308, 1e308, 0, -1, "", "NaN"]))
+VALUE = st.recursive(LEAF, lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c,
+                                                                               max_size=3), max_leaves=8)
+
+
+def _paths(node, prefix=()):
+    """Every path (tuple of keys / indices) into a JSON tree."""
+    yield prefix
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _paths(v, (*prefix, k))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _paths(v, (*prefix, i))
+
+
+@st.composite
+def mutated(draw, base):
+    """``base`` with 1-4 mutations: a value replaced, a key deleted, a list cut."""
+    doc = copy.deepcopy(base)
+    for _ in range(draw(st.integers(1, 4))):
+        paths = [p for p in _paths(doc) if p]
+        if not paths:
+            break
+        path = draw(st.sampled_from(paths))
+        parent = doc
+        for k in path[:-1]:
+            parent = parent[k]
+        how = draw(st.sampled_from(["replace", "delete", "cut"]))
+        if how == "delete" or (how == "cut" and not isinstance(parent[path[-1]], list)):
+            if isinstance(parent, dict):
+                del parent[path[-1]]
+            else:
+                parent[path[-1]] = draw(VALUE)
+        elif how == "cut":
+            parent[path[-1]] = parent[path[-1]][:draw(st.integers(0, 2))]
+        else:
+            parent[path[-1]] = draw(VALUE)
+    return doc
+
+
+@FUZZ
+@given(mutated(RIG))
+def test_a_mutated_rig_json_gives_a_config_or_our_error(rig):
+    from vispos.config import config_from_rig_json
+
+    try:
+        config_from_rig_json(rig, "rig.json")
+    except VisposError:
+        pass
+
+
+@FUZZ
+@given(st.one_of(VALUE, st.lists(VALUE, max_size=3)))
+def test_a_rig_json_of_any_shape_gives_a_config_or_our_error(doc):
+    from vispos.config import config_from_rig_json
+
+    try:
+        config_from_rig_json(doc, "rig.json")
+    except VisposError:
+        pass
+
+
+def _config_doc() -> dict:
+    import yaml
+
+    return yaml.safe_load((ROOT / "config" / "sample_quay.yaml").read_text())
+
+
+@FUZZ
+@given(mutated(_config_doc()))
+def test_a_mutated_config_gives_a_config_or_our_error(doc):
+    from vispos.config import config_from_dict
+
+    try:
+        config_from_dict(doc, "config.yaml")
+    except VisposError:
+        pass
+
+
+@FUZZ
+@given(st.text(max_size=400))
+def test_config_yaml_text_of_any_kind_gives_a_config_or_our_error(tmp_path_factory, text):
+    from vispos.config import load_config
+
+    p = tmp_path_factory.mktemp("cfg") / "c.yaml"
+    p.write_text(text)
+    try:
+        load_config(p)
+    except VisposError:
+        pass
+
+
+def _garbled_lines(base: list[str]):
+    line = st.one_of(st.sampled_from(base), st.text(max_size=60),
+                     st.builds(lambda s, k: s[:k], st.sampled_from(base), st.integers(0, 40)),
+                     st.builds(lambda s: s.replace("7200", "nan"), st.sampled_from(base)))
+    return st.lists(line, max_size=12)
+
+
+FRAMES = (SAMPLE / "frames.csv").read_text().splitlines()
+TRUTH = (SAMPLE / "truth.csv").read_text().splitlines()
+
+
+@FUZZ
+@given(st.booleans(), _garbled_lines(FRAMES[1:6]))
+def test_a_garbled_frames_csv_gives_frames_or_our_error(tmp_path_factory, keep_header, rows):
+    from vispos.io.sources import RecordingSource
+
+    d = tmp_path_factory.mktemp("rec")
+    (d / "frames.csv").write_text("\n".join(([FRAMES[0]] if keep_header else []) + rows) + "\n")
+    try:
+        src = RecordingSource(d)
+    except VisposError:
+        return
+    for frame in src:  # a bad row is an error frame, counted; images missing: error frames too
+        assert frame is not None
+
+
+@FUZZ
+@given(_garbled_lines(["1.0,0.01,0.02,0.5,0.0,0.0,0.01", "1.05,0.01,0.02,0.5,0.0,0.0,0.01"]))
+def test_a_garbled_attitude_csv_gives_finite_samples(tmp_path_factory, rows):
+    from vispos.io.sources import ATTITUDE_COLUMNS, read_attitude
+
+    p = tmp_path_factory.mktemp("att") / "attitude.csv"
+    p.write_text("\n".join([",".join(ATTITUDE_COLUMNS)] + rows) + "\n")
+    try:
+        samples = read_attitude(p, [])
+    except VisposError:
+        return
+    assert all(math.isfinite(a.t_s) and math.isfinite(a.yaw_rad) for a in samples)
+
+
+@FUZZ
+@given(_garbled_lines(TRUTH[1:6]))
+def test_a_garbled_truth_csv_gives_rows_or_our_error(tmp_path_factory, rows):
+    from vispos.io.sources import read_truth
+
+    p = tmp_path_factory.mktemp("truth") / "truth.csv"
+    p.write_text("\n".join([TRUTH[0]] + rows) + "\n")
+    try:
+        t = read_truth(p)
+    except VisposError:
+        return
+    assert np.asarray(t).ndim == 2
+
+
+def _fix_lines() -> list[str]:
+    from vispos.io.logs import fix_to_dict
+    from vispos.records import Fix
+
+    f = Fix(1.0, 3, "stereo", np.array([5.0, 0.1, 0.2]), np.eye(3) * 1e-4, np.array([-5.0, 0.0, 0.0]),
+            np.eye(3) * 1e-4, 0.01, 1e-4, 5.0, 0.2, frame_index=0)
+    return [json.dumps(fix_to_dict(f)), '{"frame": {"t_s": 1.0, "index": 0, "fixes": 1}}']
+
+
+@FUZZ
+@given(st.lists(st.one_of(mutated(json.loads(_fix_lines()[0])).map(json.dumps),
+                          st.sampled_from(_fix_lines()), st.text(max_size=40)), max_size=8),
+       st.booleans())
+def test_a_mutated_fixes_log_gives_records_or_our_error(tmp_path_factory, lines, skip_bad):
+    from vispos.offline.replay import read_fix_log
+
+    p = tmp_path_factory.mktemp("log") / "fixes.jsonl"
+    p.write_text("\n".join(lines) + "\n")
+    try:
+        read_fix_log(p, skip_bad=skip_bad)
+    except VisposError:
+        pass
+
+
+def _mavlink_stream() -> bytes:
+    from pymavlink.dialects.v20 import common as mav2
+
+    ap = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    return b"".join([
+        ap.heartbeat_encode(mav2.MAV_TYPE_SURFACE_BOAT, mav2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
+                            mav2.MAV_STATE_ACTIVE).pack(ap),
+        ap.attitude_encode(1000, 0.01, 0.02, 0.5, 0.0, 0.0, 0.01).pack(ap),
+        ap.timesync_encode(0, 123456789).pack(ap),
+        ap.gps_global_origin_encode(634305000, 103951000, 0).pack(ap),
+    ])
+
+
+@FUZZ
+@given(st.lists(st.one_of(st.just(_mavlink_stream()), st.binary(max_size=64),
+                          st.builds(lambda b, k: b[:k] + bytes([b[k] ^ 0x5A]) + b[k + 1:],
+                                    st.just(_mavlink_stream()), st.integers(0, 60))), max_size=6),
+       st.lists(st.integers(1, 40), min_size=1, max_size=8), st.booleans())
+def test_the_mavlink_input_stream_never_raises(chunks, cuts, signed):
+    """Valid packets, garbage and bit-flipped packets, delivered in pieces split at random
+    byte boundaries, signed bridge or not: the bridge reads them all without raising."""
+    from vispos.bridges.mavlink import MavlinkBridge
+    from vispos.bridges.transports import MemoryTransport
+
+    data = b"".join(chunks)
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, 63.43, 10.39, 0.0, signing_key=bytes(range(32)) if signed else None,
+                           wall_clock=lambda: 1.7e9)
+    k, t = 0, 0.0
+    while k < len(data):
+        n = cuts[int(t * 10) % len(cuts)]
+        transport.feed(data[k:k + n])
+        bridge.tick(t)
+        k += n
+        t += 0.1
+    bridge.tick(t)
+    assert bridge.bad_packets >= 0
+
+
+JPEG = (SAMPLE / "left" / "000000.jpg").read_bytes()
+
+
+@FUZZ
+@given(st.one_of(st.binary(max_size=200),
+                 st.builds(lambda k: JPEG[:k], st.integers(0, len(JPEG))),
+                 st.builds(lambda k, b: JPEG[:k] + bytes([JPEG[k] ^ b]) + JPEG[k + 1:],
+                           st.integers(0, len(JPEG) - 1), st.integers(1, 255))))
+def test_a_damaged_image_in_a_recording_is_an_error_frame(tmp_path_factory, image):
+    """Truncated, bit-flipped or random image files: the recording yields the frame (an
+    error frame, counted and skipped by the pipeline, or a decoded image), never raises."""
+    from vispos.io.sources import RecordingSource
+
+    d = tmp_path_factory.mktemp("img")
+    (d / "left").mkdir()
+    (d / "right").mkdir()
+    (d / "left" / "000000.jpg").write_bytes(image)
+    (d / "right" / "000000.jpg").write_bytes(JPEG)
+    (d / "frames.csv").write_text(FRAMES[0] + "\n" + FRAMES[1] + "\n")
+    frames = list(RecordingSource(d))
+    assert len(frames) == 1
+
+
+def test_regression_a_rig_json_rotation_with_a_null_row_is_our_error():
+    """Found by the rig.json property (the traceback an outsider's mutation hit): a
+    R_body_from_left_cam that numpy cannot make a float matrix of raised ValueError."""
+    import pytest
+
+    from vispos.config import config_from_rig_json
+    from vispos.errors import ConfigError
+
+    rig = copy.deepcopy(RIG)
+    rig["R_body_from_left_cam"][0] = None
+    with pytest.raises(ConfigError, match="R_body_from_left_cam"):
+        config_from_rig_json(rig, "rig.json")
