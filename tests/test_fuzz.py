@@ -108,12 +108,31 @@ def _config_doc() -> dict:
 @FUZZ
 @given(mutated(_config_doc()))
 def test_a_mutated_config_gives_a_config_or_our_error(doc):
+    """And a config that loads describes a rig with finite numbers (a NaN rotation or
+    camera matrix once passed validation and made every fix NaN)."""
     from vispos.config import config_from_dict
+    from vispos.geometry import Rig
 
     try:
-        config_from_dict(doc, "config.yaml")
+        cfg = config_from_dict(doc, "config.yaml")
     except VisposError:
-        pass
+        return
+    rig = Rig.from_config(cfg)
+    for cam in rig.cameras:
+        assert np.all(np.isfinite(cam.K)) and np.all(np.isfinite(cam.R_body_from_cam))
+    assert all(np.all(np.isfinite(m.center_ned_m)) for m in rig.markers.values())
+
+
+def test_regression_a_nan_in_a_config_is_refused_naming_its_key():
+    import pytest
+
+    from vispos.config import config_from_dict
+    from vispos.errors import ConfigError
+
+    doc = _config_doc()
+    doc["stereo"]["R"][1][1] = float("nan")
+    with pytest.raises(ConfigError, match=r"stereo\.R\.1\.1: Input should be a finite number"):
+        config_from_dict(doc, "config.yaml")
 
 
 @FUZZ

@@ -30,13 +30,17 @@ Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Mat3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan: a NaN or inf in a config is a typo or a damaged file, never a setting
+    # (a NaN rotation or camera matrix passed every other check and made every fix NaN)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 def _check_rotation(R: list[list[float]], name: str) -> list[list[float]]:
     m = np.asarray(R, dtype=float)
-    err = np.abs(m @ m.T - np.eye(3)).max()
-    if err > 1e-3 or np.linalg.det(m) < 0:
+    with np.errstate(over="ignore", invalid="ignore"):  # 1e308 entries: not a rotation, no warning
+        err = np.abs(m @ m.T - np.eye(3)).max()
+        det = np.linalg.det(m) if np.isfinite(err) else -1.0
+    if not err <= 1e-3 or det < 0:
         raise ValueError(f"{name} must be a proper rotation matrix (R R^T = I within 1e-3, det +1)")
     return R
 

@@ -27,7 +27,9 @@ from vispos.errors import ConfigError, ScenarioError
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan: a NaN or inf in a config is a typo or a damaged file, never a setting
+    # (a NaN rotation or camera matrix passed every other check and made every fix NaN)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Waypoint(_Model):
