@@ -349,3 +349,23 @@ def test_serial_missing_at_start_is_retried_not_fatal(tmp_path):
     t.write(b"x")
     assert not t.is_open and t.errors == 1 and "nothing" in t.last_error
     t.close()
+
+
+def test_the_default_outputs_listen_on_localhost_only():
+    """README "Who may talk to it": the default MAVLink and NMEA URLs open UDP sockets bound
+    on 127.0.0.1 (nothing reachable from another host), connected to their one peer; a
+    non-local udp: URL is what binds every interface."""
+    from vispos.bridges.transports import open_transport
+    from vispos.config import MavlinkOutput, NmeaOutput
+
+    for url in (MavlinkOutput().url, NmeaOutput().url):
+        t = open_transport(url)
+        try:
+            assert t.local_address[0] == "127.0.0.1", url
+        finally:
+            t.close()
+    t = open_transport("udp:192.0.2.1:14550")  # TEST-NET-1: never answers
+    try:
+        assert t.local_address[0] == "0.0.0.0"
+    finally:
+        t.close()
