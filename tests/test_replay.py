@@ -131,7 +131,6 @@ def _good_lines(short_logs):
 
 
 @pytest.mark.parametrize("damage, needle", [
-    (lambda ls: ls[:-1] + [ls[-1][: len(ls[-1]) // 2]], "truncated last line"),
     (lambda ls: ls[:3] + ["this is not json\n"] + ls[3:], "not JSON"),
     (lambda ls: ls[:3] + ['{"t_s": 1.0, "method": "stereo"}\n'] + ls[3:], "missing key(s) marker_id"),
     (lambda ls: [ls[0]] + [x.replace('"method":"stereo"', '"method":"laser"') for x in ls[1:]],
@@ -157,6 +156,37 @@ def test_bad_lines_name_file_and_line_and_can_be_skipped(short_rec, short_logs, 
     assert main(["replay", str(bad), "--config", str(short_rec / "rig.json"), "--out", str(out),
                  "--quiet", "--skip-bad-lines"]) == 0
     assert "skipped" in capsys.readouterr().out and out.stat().st_size > 0
+
+
+def test_a_last_line_cut_off_mid_write_is_left_out_and_said_once(short_rec, short_logs, tmp_path,
+                                                                  capsys):
+    """A pulled plug or kill -9 leaves the last line of a log half-written (issue 25): replay
+    and metrics go on without --skip-bad-lines, lose only that line and say so in one line;
+    the result is that of the log without it. A bad line elsewhere still stops them (the
+    parametrised test above)."""
+    lines = _good_lines(short_logs)
+    cut = tmp_path / "cut.jsonl"
+    cut.write_text("".join(lines[:-1]) + lines[-1][: len(lines[-1]) // 2])
+    whole = tmp_path / "whole.jsonl"
+    whole.write_text("".join(lines[:-1]))
+    outs = []
+    for log in (cut, whole):
+        out = tmp_path / f"f_{log.stem}.jsonl"
+        assert main(["replay", str(log), "--config", str(short_rec / "rig.json"), "--out", str(out),
+                     "--quiet"]) == 0
+        outs.append(out.read_text())
+        said = [ln for ln in capsys.readouterr().out.splitlines() if "cut off mid-write" in ln]
+        assert len(said) == (1 if log is cut else 0) and (not said or f"{cut}:{len(lines)}:" in said[0])
+    assert outs[0] == outs[1]
+    assert read_fix_log(cut).cut_off is not None and read_fix_log(whole).cut_off is None
+    from vispos.offline.evaluation import read_filtered_log
+
+    fl = short_logs[2].read_text()  # the replayed filtered log, cut 20 bytes into its last line
+    fcut = tmp_path / "fcut.jsonl"
+    fcut.write_text(fl[: fl.rstrip().rfind("\n") + 20])
+    assert read_filtered_log(fcut).cut_off is not None
+    assert len(read_filtered_log(fcut).estimates) + len(read_filtered_log(fcut).gates) == \
+        len(fl.splitlines()) - 1
 
 
 def test_old_logs_without_frame_lines_still_replay(short_logs, tmp_path):
@@ -285,3 +315,38 @@ def test_a_frame_stamped_far_after_the_next_is_not_fused(short_rec, short_logs, 
     assert n_fixes > 0 and text.count("check time: its frame is stamped") == n_fixes
     ref = short_logs[2].read_text()
     assert text.count('"status":"ok"') >= ref.count('"status":"ok"') - 1
+
+
+def test_kill_9_mid_run_leaves_logs_that_replay(tmp_path):
+    """The pulled plug, repeated (issue 25): ``vispos run`` killed with SIGKILL at three
+    moments while it writes its logs. Each time both logs read back without
+    --skip-bad-lines, losing at most a last line cut off mid-write (and saying so), and the
+    fixes log replays."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from vispos.offline.evaluation import read_filtered_log
+
+    exe = [sys.executable, "-m", "vispos.cli", "run", "--scenario", "short", "--no-mavlink",
+           "--quiet", "--workers", "1"]
+    for k, delay_s in enumerate((0.05, 0.4, 1.1)):
+        out = tmp_path / f"run{k}"
+        p = subprocess.Popen([*exe, "--out", str(out)], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+        fixes = out / "fixes.jsonl"
+        t0 = time.monotonic()
+        while not (fixes.is_file() and fixes.stat().st_size > 0) and time.monotonic() - t0 < 120:
+            time.sleep(0.01)
+        time.sleep(delay_s)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        assert fixes.stat().st_size > 0
+        log = read_fix_log(fixes)  # no skip_bad: only a cut-off last line may be left out
+        assert log.fixes and (log.cut_off is None or "cut off mid-write" in log.cut_off)
+        read_filtered_log(out / "filtered.jsonl")
+        res = main(["replay", str(fixes), "--config", str(builtin_config_path("thesis")), "--out",
+                    str(out / "replayed.jsonl"), "--quiet"])
+        assert res == 0

@@ -47,6 +47,8 @@ def metrics_of(rig, truth, filt, fixlog) -> dict:
                         frame_times_s=[f.t_s for f in fixlog.frames] if fixlog else None)
     m["bad_lines_skipped"] = {"filtered": filt.bad_lines,
                               "fixes": fixlog.bad_lines if fixlog else 0}
+    # a last line cut off mid-write (a pulled plug) and left out, per log, or null
+    m["cut_off_last_line"] = {"filtered": filt.cut_off, "fixes": fixlog.cut_off if fixlog else None}
     return m
 
 
@@ -63,4 +65,7 @@ def run(args) -> int:
         if skipped["filtered"] or skipped["fixes"]:
             print(f"bad lines skipped: {skipped['filtered']} in the filtered log, "
                   f"{skipped['fixes']} in the fixes log")
+        for cut in m["cut_off_last_line"].values():
+            if cut:
+                print(cut)
     return 0

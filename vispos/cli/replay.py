@@ -45,6 +45,8 @@ def run(args) -> int:
           f"-> {args.out}")
     if log.bad_lines:
         print(f"  skipped {log.bad_lines} bad line(s), e.g. {log.bad_examples[0]}")
+    if log.cut_off:
+        print(f"  {log.cut_off}")
     for w in res.warnings[:10]:
         print(f"  warning: {w}", file=sys.stderr)
     return 0

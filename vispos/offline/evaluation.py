@@ -159,6 +159,7 @@ class FilteredLog:
     gates: list[GateRecord]
     bad_lines: int = 0
     bad_examples: list[str] = field(default_factory=list)
+    cut_off: str | None = None  # the last line, cut off mid-write and left out (iter_json_lines)
 
 
 def read_filtered_log(path: str | Path, skip_bad: bool = False) -> FilteredLog:
@@ -166,7 +167,8 @@ def read_filtered_log(path: str | Path, skip_bad: bool = False) -> FilteredLog:
     bad: list[str] = []
     ests: list[NavEstimate] = []
     gates: list[GateRecord] = []
-    for n, d in iter_json_lines(path, skip_bad, bad):
+    cut: list[str] = []
+    for n, d in iter_json_lines(path, skip_bad, bad, cut):
         try:
             if "gate" in d:
                 gates.append(gate_from_dict(d["gate"]))
@@ -181,7 +183,7 @@ def read_filtered_log(path: str | Path, skip_bad: bool = False) -> FilteredLog:
         if not skip_bad:
             raise LogError(msg + "; --skip-bad-lines skips such lines")
         bad.append(msg)
-    return FilteredLog(Path(path), ests, gates, len(bad), bad[:5])
+    return FilteredLog(Path(path), ests, gates, len(bad), bad[:5], cut[0] if cut else None)
 
 
 def _stats(v) -> dict:

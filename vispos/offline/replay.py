@@ -59,6 +59,7 @@ class FixLog:
     items: list = field(default_factory=list)
     bad_lines: int = 0
     bad_examples: list[str] = field(default_factory=list)
+    cut_off: str | None = None  # the last line, cut off mid-write and left out (iter_json_lines)
 
     @property
     def fixes(self) -> list[Fix]:
@@ -73,8 +74,13 @@ class FixLog:
         return [i for i in self.items if isinstance(i, AttitudeSample)]
 
 
-def iter_json_lines(path: str | Path, skip_bad: bool, bad: list[str]) -> Iterable[tuple[int, dict]]:
-    """(line number, object) for each non-blank line; bad lines raise LogError or go to ``bad``."""
+def iter_json_lines(path: str | Path, skip_bad: bool, bad: list[str],
+                    cut: list[str] | None = None) -> Iterable[tuple[int, dict]]:
+    """(line number, object) for each non-blank line; bad lines raise LogError or go to ``bad``.
+
+    With ``cut`` given, a last line that ends without a newline and is not JSON (the mark of a
+    writer stopped mid-line: a pulled plug, ``kill -9``, a full disk) is left out whatever
+    ``skip_bad`` says, and ``cut`` gets one line that says so: at most that line is lost."""
     p = Path(path)
     try:
         fh = p.open(encoding="utf-8", newline="")
@@ -89,6 +95,10 @@ def iter_json_lines(path: str | Path, skip_bad: bool, bad: list[str]) -> Iterabl
                 if not isinstance(obj, dict):
                     raise ValueError(f"expected a JSON object, got {type(obj).__name__}")
             except ValueError as exc:
+                if cut is not None and not line.endswith("\n"):
+                    cut.append(f"{p}:{n}: the last line was cut off mid-write (no newline, "
+                               f"{len(line)} bytes): left out")
+                    continue
                 what = ("truncated last line (no newline; the writer was cut off?)"
                         if not line.endswith("\n") else f"not JSON ({exc})")
                 msg = f"{p}:{n}: {what}"
@@ -151,7 +161,8 @@ def read_fix_log(path: str | Path, skip_bad: bool = False) -> FixLog:
     """Parse a raw fixes log (docs/formats.md, fixes.jsonl plus the tagged lines)."""
     log = FixLog(Path(path))
     bad: list[str] = []
-    for n, d in iter_json_lines(path, skip_bad, bad):
+    cut: list[str] = []
+    for n, d in iter_json_lines(path, skip_bad, bad, cut):
         try:
             log.items.append(parse_fix_line(d))
         except ValueError as exc:
@@ -161,6 +172,7 @@ def read_fix_log(path: str | Path, skip_bad: bool = False) -> FixLog:
             bad.append(msg)
     log.bad_lines = len(bad)
     log.bad_examples = bad[:5]
+    log.cut_off = cut[0] if cut else None
     return log
 
 
