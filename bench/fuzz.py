@@ -28,7 +28,8 @@ TESTS = ROOT / "tests" / "test_fuzz.py"
 
 def properties() -> list[str]:
     tree = ast.parse(TESTS.read_text())
-    return [n.name for n in tree.body if isinstance(n, ast.FunctionDef) and n.name.startswith("test_")]
+    return [n.name for n in tree.body if isinstance(n, ast.FunctionDef) and n.name.startswith("test_")
+            and not n.name.startswith("test_regression")]  # fixed inputs, not properties
 
 
 def main(argv: list[str] | None = None) -> int:

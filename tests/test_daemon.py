@@ -339,6 +339,41 @@ def test_daemon_recording_corrupt_frame_stall_sighup_disk_guard(tmp_path, short_
     assert not list((tmp_path / "out").glob("*/left/*.png"))
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="/dev/full (Linux) stands for a full disk")
+def test_daemon_with_a_full_disk_keeps_sending_positions(tmp_path, short_rec):
+    """Issue 25: the log directory's disk is full (fixes.jsonl is /dev/full: every write
+    fails with ENOSPC). The daemon runs to the end of the recording, MAVLink estimates keep
+    going out, the status says the logs are not written and how many frames were lost, and
+    events.log says so once, not once per frame."""
+    port = _free_udp_port()
+    rx = _mavlink_receiver(port)  # started
+    cfg = _write_config(short_rec, tmp_path / "daemon.yaml", {
+        "sources": {"left": {"kind": "recording", "location": str(short_rec)},
+                    "right": {"kind": "recording", "location": str(short_rec)}},
+        "logs": {"dir": "logs"}, "status_file": "status.json", "status_period_s": 0.2,
+    }, mavlink_url=f"udp:127.0.0.1:{port}")
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / "fixes.jsonl").symlink_to("/dev/full")
+    out = tmp_path / "daemon.out"
+    with out.open("w") as fh:
+        proc = subprocess.Popen([*VISPOS, "daemon", "--config", str(cfg)], stdout=fh,
+                                stderr=subprocess.STDOUT, env=ENV, cwd=tmp_path)
+    try:
+        rc = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        rx.running = False
+    assert rc == 0, out.read_text()[-2000:]
+    final = _status(tmp_path / "status.json")
+    assert final["logs"]["writing"] is False and final["logs"]["frames_lost"] >= 5
+    assert final["logs"]["fixes_lines"] == 0
+    vpe = [m for _, m in rx.items if m.get_type() == "VISION_POSITION_ESTIMATE"]
+    assert len(vpe) >= 5  # positions went out all along
+    events = (tmp_path / "logs" / "events.log").read_text()
+    assert events.count("log write failed") == 1, events
+
+
 def test_daemon_config_errors_are_one_line(tmp_path, short_rec, capsys):
     from vispos.cli import main
 

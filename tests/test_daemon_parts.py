@@ -324,3 +324,56 @@ def test_unreachable_stream_is_retried_with_backoff():
     assert not t.is_alive() and t.state == "stopped" and t.frames == 0
     assert "cannot open url rtsp://127.0.0.1:1/none" in t.last_error
     assert len([e for e in events if "retrying with backoff" in e]) == 1  # logged once, not per try
+
+
+class _FullDisk:
+    """A file handle on a disk that fills up: after ``room`` bytes a write puts what fits on
+    disk and raises ENOSPC (as a real full disk does to a buffered writer), until ``room``
+    is raised again."""
+
+    def __init__(self, fh, room: int):
+        self.fh, self.room = fh, room
+        self.closed = False
+
+    def write(self, text: str) -> int:
+        if len(text) > self.room:
+            self.fh.write(text[: max(self.room, 0)])
+            self.fh.flush()
+            self.room = 0
+            raise OSError(28, "No space left on device")
+        self.room -= len(text)
+        return self.fh.write(text)
+
+    def flush(self):
+        self.fh.flush()
+
+    def close(self):
+        self.closed = True
+        self.fh.close()
+
+    def tell(self):
+        return self.fh.tell()
+
+    def fileno(self):
+        return self.fh.fileno()
+
+
+def test_a_full_disk_loses_whole_batches_only_and_the_log_replays(tmp_path):
+    """Issue 25: the disk fills mid-write. The batch that did not fit raises (the daemon
+    counts it and goes on) and leaves no half line behind; once there is room again the
+    next batches follow whole lines, and the file reads back line by line."""
+    import errno
+    import json
+
+    w = RotatingJsonl(tmp_path / "fixes.jsonl", 10**6, 1e9, 3)
+    w.write_many([{"t_s": 1.0, "k": "a" * 20}])
+    w._fh = _FullDisk(w._fh, room=30)
+    with pytest.raises(OSError) as exc:
+        w.write_many([{"t_s": 2.0, "k": "b" * 40}, {"t_s": 2.1, "k": "c"}])
+    assert exc.value.errno == errno.ENOSPC and w.failed_writes == 1
+    w.write_many([{"t_s": 3.0, "k": "d"}])  # space again (the handle was reopened)
+    w.close()
+    lines = (tmp_path / "fixes.jsonl").read_text().splitlines(keepends=True)
+    assert all(ln.endswith("\n") for ln in lines)
+    assert [json.loads(ln)["t_s"] for ln in lines] == [1.0, 3.0]
+    assert w.lines == 2

@@ -50,6 +50,8 @@ class RotatingJsonl:
         self.clock = clock
         self.lines = 0
         self.rotations = 0
+        self.failed_writes = 0  # batches not written (disk full, I/O error), lines not kept
+        self.close_error: str | None = None
         self._lock = threading.Lock()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._open()
@@ -65,7 +67,12 @@ class RotatingJsonl:
             self._opened_s = self.clock()
 
     def write_many(self, objs: list[dict]) -> None:
-        """Append the lines and flush them (one flush per batch, e.g. per frame)."""
+        """Append the lines and flush them (one flush per batch, e.g. per frame).
+
+        A write that fails (a full disk: OSError) raises, after the file is cut back to its
+        last whole batch: a batch is in the log whole or not at all, so the lines written
+        once there is space again follow whole lines and the log replays (at most a last
+        line cut off by a pulled plug is lost, never one in the middle)."""
         if not objs:
             return
         text = "".join(json.dumps(o, separators=(",", ":"), allow_nan=False) + "\n" for o in objs)
@@ -73,10 +80,28 @@ class RotatingJsonl:
             if self._size and (self._size + len(text) > self.max_bytes
                                or self.clock() - self._opened_s >= self.max_age_s):
                 self._rotate()
-            self._fh.write(text)
-            self._fh.flush()
+            try:
+                self._fh.write(text)
+                self._fh.flush()
+            except OSError:
+                self.failed_writes += 1
+                self._cut_back()
+                raise
             self._size += len(text.encode("utf-8"))
             self.lines += len(objs)
+
+    def _cut_back(self) -> None:
+        """After a failed write: drop what the handle still buffers, cut the file back to
+        the bytes of the whole batches written (``_size``) and reopen it for appending."""
+        try:
+            self._fh.close()  # flushes once more; on a full disk that fails too: the handle is closed
+        except OSError:
+            pass
+        try:
+            os.truncate(self.path, self._size)
+        except OSError:
+            pass  # the reader then finds one bad line where the disk ran out
+        self._fh = self.path.open("a", encoding="utf-8")
 
     def _rotate(self) -> None:
         self._fh.close()
@@ -108,11 +133,22 @@ class RotatingJsonl:
             self._open()
 
     def close(self) -> None:
+        """Flush, fsync and close; on a full or failing disk (flush or fsync raising) the file
+        is closed anyway and the error kept in ``close_error``: a shutdown never fails on it
+        (what was written whole stays; write_many cut any half batch back)."""
         with self._lock:
-            if not self._fh.closed:
+            if self._fh.closed:
+                return
+            try:
                 self._fh.flush()
                 os.fsync(self._fh.fileno())
-                self._fh.close()
+            except OSError as exc:
+                self.close_error = f"{self.path}: {exc.strerror or exc}"
+            finally:
+                try:
+                    self._fh.close()
+                except OSError:
+                    pass
 
 
 class _ReopenableRotatingHandler(logging.handlers.RotatingFileHandler):

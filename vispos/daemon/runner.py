@@ -161,6 +161,8 @@ class Daemon:
         self.withheld = {name: 0 for _, name, _ in outputs}
         self.withheld_reasons: dict[str, dict[str, int]] = {name: {} for _, name, _ in outputs}
         self.estimates = 0
+        self.log_frames_lost = 0  # frames whose log lines could not be written (disk full)
+        self._logs_failing = False
         self.last_estimate = None
         self.last_accepted_fix_s: float | None = None
         self.stages = {k: Rolling(1000) for k in ("capture", "pair_wait", "vision", "filter",
@@ -320,7 +322,16 @@ class Daemon:
                 self.fix_log.write_many(fix_lines)
                 self.nav_log.write_many(nav_lines)
             except OSError as exc:
-                self.event(f"log write failed: {exc.strerror or exc}", "warning")
+                # the outputs go on; the frame's log lines are lost (counted), said once
+                self.log_frames_lost += 1
+                if not self._logs_failing:
+                    self.event(f"log write failed: {exc.strerror or exc}; positions are still sent, "
+                               "log lines are lost (counted) until writing works again", "warning")
+                self._logs_failing = True
+            else:
+                if self._logs_failing:
+                    self.event(f"logs written again after {self.log_frames_lost} frame(s) lost")
+                self._logs_failing = False
             for ev in events:
                 self.event(f"filter: {ev}")
             self.stages["filter"].add(time.perf_counter() - t0)
@@ -462,7 +473,8 @@ class Daemon:
             "recording": self._recording_status(),
             "logs": {"dir": str(self.log_dir), "fixes_lines": self.fix_log.lines,
                      "filtered_lines": self.nav_log.lines,
-                     "rotations": self.fix_log.rotations + self.nav_log.rotations},
+                     "rotations": self.fix_log.rotations + self.nav_log.rotations,
+                     "frames_lost": self.log_frames_lost, "writing": not self._logs_failing},
             "watchdog": {"systemd": self.notifier.enabled, "period_s": self.notifier.watchdog_s},
             "last_error": self.last_error,
             "problems": problems,
