@@ -1000,3 +1000,63 @@ def test_vispos_run_prints_latency_and_the_delay_to_set(sample_quay, tmp_path, c
     assert int(line.split("= ")[1].split()[0]) >= 0
     assert "withheld: 1 x status init" in out  # the start, until the next frame confirms it
     assert {"TIMESYNC", "VISION_POSITION_ESTIMATE", "HEARTBEAT"} <= kinds
+
+
+def test_a_flood_of_garbage_and_attitude_does_not_hold_back_the_estimates():
+    """Issue 25's flood, in small: over one second 9 000 garbage datagrams and 1 000 valid
+    ATTITUDE (50x the 20 Hz an autopilot sends) reach the bridge's UDP link while it ticks
+    at 20 Hz and sends an estimate each tick. Every estimate is sent (nothing trusted lost),
+    the garbage is counted, attitude gets through, each tick reads a bounded number of
+    datagrams (a flood cannot starve vision or the outputs: the rest the kernel drops) and
+    the attitude queue stays bounded (memory)."""
+    import threading
+
+    mav2 = _mav2()
+    ap_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ap_sock.bind(("127.0.0.1", 0))
+    transport = open_transport(f"udp:127.0.0.1:{ap_sock.getsockname()[1]}")
+    bridge = MavlinkBridge(transport, **DATUM, rate_hz=50.0)
+    bridge.tick(0.0)  # the first packet out: the bridge's address is known to the autopilot
+    address = transport.local_address
+    reads = []  # datagrams read, per tick
+    real_read = transport.read
+
+    def counted_read(max_bytes=65535):
+        data = real_read(max_bytes)
+        if data:
+            reads[-1] += 1
+        return data
+
+    transport.read = counted_read
+    ap = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    rng = np.random.default_rng(25)
+    garbage = [rng.integers(0, 256, int(rng.integers(1, 200)), dtype=np.uint8).tobytes()
+               for _ in range(9000)]
+    attitude = [ap.attitude_encode(k, 0.01, 0.02, 0.5, 0.0, 0.0, 0.01).pack(ap) for k in range(1000)]
+    done = threading.Event()
+
+    def flood():
+        for k in range(10_000):
+            ap_sock.sendto(attitude[k // 10] if k % 10 == 0 else garbage[k - k // 10 - 1], address)
+            if k % 100 == 0:
+                time.sleep(0.01)  # ~10 000 datagrams a second
+        done.set()
+
+    flooder = threading.Thread(target=flood, daemon=True)
+    flooder.start()
+    ticks = 0
+    while not done.is_set() or ticks < 20:
+        ticks += 1
+        t = 0.05 * ticks
+        reads.append(0)
+        bridge.tick(t)
+        bridge.send_estimate(estimate(t_s=t, reset_counter=0))
+        assert len(bridge._attitude_queue) <= 1000
+        time.sleep(0.05)
+        if ticks > 400:
+            break
+    flooder.join(timeout=5)
+    ap_sock.close()
+    assert bridge.sent == ticks  # every estimate out, none held back by the flood
+    assert bridge.bad_packets > 0 and bridge.attitude is not None
+    assert max(reads) <= 64 and sum(reads) > 64  # bounded work per tick (poll's max_reads)
