@@ -38,6 +38,8 @@ def raw_images(rec: Path, work: Path) -> Path:
         return out
     out.mkdir(parents=True)
     (out / "rig.json").write_text((rec / "rig.json").read_text())
+    if (rec / "attitude.csv").is_file():
+        (out / "attitude.csv").write_text((rec / "attitude.csv").read_text())
     with (rec / "frames.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     for r in rows:
@@ -70,10 +72,23 @@ def retimed(rec: Path, fps: float, work: Path) -> Path:
         (out / name).write_text((rec / name).read_text())
     with (rec / "frames.csv").open() as fh:
         rows = list(csv.DictReader(fh))
+    t0 = float(rows[0]["t_left_s"])
+    dt = (float(rows[-1]["t_left_s"]) - t0) / max(len(rows) - 1, 1)
     for i, r in enumerate(rows):
         r["t_left_s"] = f"{i / fps:.6f}"
         r["t_right_s"] = f"{i / fps:.6f}" if r["t_right_s"] else ""
     _write_rows(out / "frames.csv", rows)
+    if (rec / "attitude.csv").is_file() and dt > 0:
+        # the autopilot's samples on the same new clock (time stretched like the frames',
+        # rates scaled to match)
+        k = 1.0 / (fps * dt)
+        with (rec / "attitude.csv").open() as fh:
+            att = list(csv.DictReader(fh))
+        for a in att:
+            a["t_s"] = f"{(float(a['t_s']) - t0) * k:.6f}"
+            for c in ("rollspeed_radps", "pitchspeed_radps", "yawspeed_radps"):
+                a[c] = f"{float(a[c]) / k:.9g}"
+        _write_rows(out / "attitude.csv", att)
     return out
 
 
@@ -87,7 +102,8 @@ def rss_mb(pid: int) -> float:
 class DaemonRun:
     """``vispos daemon`` on ``rec`` (both sides, looping), MAVLink to a local sink."""
 
-    def __init__(self, rec: Path, work: Path, vision_threads: int = 1):
+    def __init__(self, rec: Path, work: Path, vision_threads: int = 1, daemon_extra: dict | None = None,
+                 nmea: bool = False):
         from vispos.config import config_from_rig_json
 
         self.work = work
@@ -99,9 +115,17 @@ class DaemonRun:
                          "right": {"kind": "recording", "location": str(rec), "loop": True}},
              "vision_threads": vision_threads,
              "logs": {"dir": str(work / "logs")}, "status_file": str(work / "status.json")}
+        for k, v in (daemon_extra or {}).items():
+            d[k] = {**d[k], **v} if isinstance(v, dict) and isinstance(d.get(k), dict) else v
+        outputs: dict = {"mavlink": {"url": f"udp:127.0.0.1:{port}"}}
+        if nmea:  # a second sink: NMEA sentences as a GPS would send them
+            self.nmea_sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.nmea_sink.bind(("127.0.0.1", 0))
+            self.nmea_sink.setblocking(False)
+            outputs["nmea"] = {"enabled": True,
+                               "url": f"udp:127.0.0.1:{self.nmea_sink.getsockname()[1]}"}
         cfg = config_from_rig_json(json.loads((rec / "rig.json").read_text()),
-                                   base={"daemon": d,
-                                         "outputs": {"mavlink": {"url": f"udp:127.0.0.1:{port}"}}})
+                                   base={"daemon": d, "outputs": outputs})
         self.cfg_path = work / "daemon.yaml"
         self.cfg_path.write_text(yaml.safe_dump(cfg.model_dump(mode="json", exclude_none=True)))
         self.out = (work / "daemon.out").open("w")
@@ -115,6 +139,13 @@ class DaemonRun:
             try:
                 self.sink.recv(65535)
                 self.messages += 1
+            except BlockingIOError:
+                break
+        sink = getattr(self, "nmea_sink", None)
+        while sink is not None:
+            try:
+                sink.recv(65535)
+                self.nmea_datagrams = getattr(self, "nmea_datagrams", 0) + 1
             except BlockingIOError:
                 return
 
