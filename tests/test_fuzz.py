@@ -300,3 +300,29 @@ def test_regression_a_rig_json_rotation_with_a_null_row_is_our_error():
     rig["R_body_from_left_cam"][0] = None
     with pytest.raises(ConfigError, match="R_body_from_left_cam"):
         config_from_rig_json(rig, "rig.json")
+
+
+def test_regression_an_infinite_marker_id_or_count_in_a_log_is_our_error(tmp_path):
+    """Found by bench/fuzz.py (80 000 inputs): ``"marker_id": Infinity`` (and an infinite
+    frame index, or a filtered log's reset_counter) raised OverflowError from int()."""
+    import pytest
+
+    from vispos.offline.evaluation import read_filtered_log
+    from vispos.offline.replay import LogError, read_fix_log
+
+    fix = json.loads(_fix_lines()[0])
+    for line in (json.dumps({**fix, "marker_id": float("inf")}),
+                 '{"frame": {"t_s": 1.0, "index": Infinity, "fixes": 1}}'):
+        p = tmp_path / "fixes.jsonl"
+        p.write_text(line + "\n")
+        with pytest.raises(LogError):
+            read_fix_log(p)
+    est = {"t_s": 1.0, "p_ned_m": [0, 0, 0], "v_ned_mps": [0, 0, 0], "roll_rad": 0, "pitch_rad": 0,
+           "yaw_rad": 0, "cov_ned_m2": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "yaw_var_rad2": 1,
+           "status": "ok", "reset_counter": float("inf")}
+    p = tmp_path / "filtered.jsonl"
+    p.write_text(json.dumps(est) + "\n")
+    try:
+        read_filtered_log(p)
+    except VisposError:
+        pass

@@ -176,7 +176,7 @@ def read_filtered_log(path: str | Path, skip_bad: bool = False) -> FilteredLog:
                 ests.append(estimate_from_dict(d))
         except KeyError as exc:
             msg = f"{path}:{n}: missing key {exc.args[0]!r}"
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: int(inf)
             msg = f"{path}:{n}: {exc}"
         else:
             continue

@@ -143,8 +143,11 @@ def parse_fix_line(d: dict) -> Fix | AttitudeSample | FrameMark:
         if not isinstance(fr, dict) or "t_s" not in fr:
             raise ValueError("frame: missing key t_s")
         idx, nf = fr.get("index"), fr.get("fixes")
-        return FrameMark(_time(fr["t_s"], "frame.t_s"),
-                         None if idx is None else int(idx), None if nf is None else int(nf))
+        try:
+            return FrameMark(_time(fr["t_s"], "frame.t_s"),
+                             None if idx is None else int(idx), None if nf is None else int(nf))
+        except (TypeError, OverflowError) as exc:  # int("x"), int(inf): not a count
+            raise ValueError(f"frame: index and fixes must be whole numbers ({exc})") from None
     missing = [k for k in FIX_REQUIRED if k not in d]
     if missing:
         raise ValueError(f"missing key(s) {', '.join(missing)}")
@@ -153,7 +156,7 @@ def parse_fix_line(d: dict) -> Fix | AttitudeSample | FrameMark:
     _time(d["t_s"], "t_s")
     try:
         return fix_from_dict(d)
-    except (TypeError, ValueError, KeyError) as exc:
+    except (TypeError, ValueError, KeyError, OverflowError) as exc:  # OverflowError: int(inf)
         raise ValueError(f"bad fix: {exc}") from None
 
 
