@@ -326,3 +326,243 @@ def test_regression_an_infinite_marker_id_or_count_in_a_log_is_our_error(tmp_pat
         read_filtered_log(p)
     except VisposError:
         pass
+
+
+# ---------------------------------------------------------------- calibration image sets
+#
+# `vispos calibrate` reads a folder of chessboard stereo pairs (vispos/setup/calibrate.py).
+# The base set: five of OpenCV's real pairs (data/opencv_stereo) at half size (320x240, left
+# as PNG, right as JPEG), all five boards found, so one calibration takes ~0.1 s. The set is
+# then damaged the way a copied SD card or a careless folder is: files truncated, bit-flipped,
+# replaced by random bytes or text, resized (mismatched sizes, down to 1x1), re-encoded at
+# another depth, deleted (a missing partner), swapped (a mismatched pair), extra files and
+# folders with image names, a PNG header claiming huge dimensions. The in-suite run is kept
+# to a few examples (calibration is slow); bench/fuzz.py runs it for longer.
+
+CALIB_EXAMPLES = EXAMPLES if "VISPOS_FUZZ_EXAMPLES" in os.environ else 12
+STEREO = ROOT / "data" / "opencv_stereo"
+
+
+def _calibration_set() -> dict[str, bytes]:
+    import cv2
+
+    files = {}
+    for i in (1, 3, 4, 5, 6):
+        for side, ext in (("left", ".png"), ("right", ".jpg")):
+            g = cv2.imread(str(STEREO / f"{side}{i:02d}.jpg"), cv2.IMREAD_GRAYSCALE)
+            g = cv2.resize(g, (320, 240), interpolation=cv2.INTER_AREA)
+            files[f"{side}/{side}{i:02d}{ext}"] = cv2.imencode(ext, g)[1].tobytes()
+    return files
+
+
+CAL_SET = _calibration_set()
+CAL_NAMES = sorted(CAL_SET)
+
+
+def _png_header(w: int, h: int) -> bytes:
+    """A PNG signature and IHDR claiming w x h pixels, and no image data."""
+    import struct
+    import zlib
+
+    ihdr = b"IHDR" + struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + ihdr + struct.pack(">I", zlib.crc32(ihdr))
+
+
+def _reencoded(data: bytes, name: str, how: str, w: int, h: int) -> bytes:
+    """``data`` decoded and written back resized to w x h, or at another depth."""
+    import cv2
+
+    g = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if g is None:
+        return data
+    ext = Path(name).suffix
+    if how == "resize":
+        g = cv2.resize(g, (w, h), interpolation=cv2.INTER_AREA)
+    elif how == "16bit":
+        g, ext = g.astype(np.uint16) * 257, ".png"
+    elif how == "colour":
+        g = cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
+    elif how == "alpha":
+        g, ext = cv2.cvtColor(g, cv2.COLOR_GRAY2BGRA), ".png"
+    return cv2.imencode(ext, g)[1].tobytes()
+
+
+EXTRA_NAMES = ["left/left07.png", "right/right07.jpg", "left/left_03.png", "right/R03.jpg",
+               "left/notes.txt", "right/left01.jpg", "left/Thumbs.db", "left/left.png",
+               "right/right.png", "right/right99.tif", "left/left08.bmp"]
+
+
+KINDS_OF_DAMAGE = ["truncate", "flip", "random", "resize", "16bit", "colour", "alpha", "delete",
+                   "swap", "extra", "folder", "huge"]
+# what an "extra" file holds: random bytes, text, or another pair's image (an index)
+EXTRA_CONTENT = st.one_of(st.binary(max_size=200), st.just(b"not an image\n"),
+                          st.integers(0, len(CAL_NAMES) - 1))
+SIDE = st.one_of(st.integers(1, 40), st.integers(41, 400))
+
+
+@st.composite
+def damage(draw):
+    """1-3 kinds of damage to the base calibration set, as (kind, file, parameters)
+    tuples (short to print; :func:`_damaged` applies them)."""
+    ops = []
+    for _ in range(draw(st.integers(1, 3))):
+        how = draw(st.sampled_from(KINDS_OF_DAMAGE))
+        name = draw(st.sampled_from(CAL_NAMES))
+        if how == "truncate":
+            arg = draw(st.floats(0.0, 1.0, exclude_max=True))
+        elif how == "flip":
+            arg = (draw(st.floats(0.0, 1.0, exclude_max=True)), draw(st.integers(1, 255)))
+        elif how == "random":
+            arg = draw(st.binary(max_size=300))
+        elif how in ("resize", "16bit", "colour", "alpha"):
+            arg = (draw(SIDE), draw(SIDE))
+        elif how == "swap":
+            arg = draw(st.sampled_from(CAL_NAMES))
+        elif how == "extra":
+            name = draw(st.sampled_from(EXTRA_NAMES))
+            arg = draw(EXTRA_CONTENT)
+        elif how == "folder":
+            name, arg = draw(st.sampled_from(EXTRA_NAMES)), None
+        elif how == "huge":
+            arg = (draw(st.sampled_from([1, 2**15, 2**16, 2**31 - 1])),
+                   draw(st.sampled_from([1, 2**15, 2**16, 2**31 - 1])))
+        else:
+            arg = None
+        ops.append((how, name, arg))
+    return ops
+
+
+def _damaged(ops) -> dict[str, bytes | None]:
+    """The base calibration set with ``ops`` applied: name -> bytes (None: a folder)."""
+    files: dict[str, bytes | None] = dict(CAL_SET)
+    for how, name, arg in ops:
+        data = files.get(name) or CAL_SET.get(name) or CAL_SET[CAL_NAMES[0]]
+        if how == "truncate":
+            files[name] = data[:int(arg * len(data))]
+        elif how == "flip":
+            k = int(arg[0] * len(data))
+            files[name] = data[:k] + bytes([data[k] ^ arg[1]]) + data[k + 1:]
+        elif how == "random":
+            files[name] = arg
+        elif how in ("resize", "16bit", "colour", "alpha"):
+            files[name] = _reencoded(data, name, how, *arg)
+        elif how == "delete":
+            files.pop(name, None)
+        elif how == "swap":
+            files[name], files[arg] = files.get(arg) or CAL_SET[arg], data
+        elif how == "extra":
+            files[name] = CAL_SET[CAL_NAMES[arg]] if isinstance(arg, int) else arg
+        elif how == "folder":
+            files[name] = None
+        else:
+            files[name] = _png_header(*arg)
+    return files
+
+
+def _calibrate(files: dict[str, bytes | None], d: Path, board: str = "chessboard:9x6:0.025"):
+    """``vispos calibrate`` on the set written under d: (exit status, stdout, stderr)."""
+    import contextlib
+    import io
+
+    from vispos.cli import main
+
+    for side in ("left", "right"):
+        (d / side).mkdir(parents=True, exist_ok=True)
+    for name, data in files.items():
+        if data is None:
+            (d / name).mkdir(exist_ok=True)
+        else:
+            (d / name).write_bytes(data)
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(["calibrate", "--left", str(d / "left"), "--right", str(d / "right"),
+                   "--board", board, "--out", str(d / "out" / "cal.yaml"), "--quiet"])
+    return rc, out.getvalue(), err.getvalue()
+
+
+def _assert_calibrated_or_our_error(rc: int, out: str, err: str, d: Path) -> None:
+    """Exit 0 with every pair used or rejected with its reason (the count printed), or
+    exit 2 with one line ``vispos: error: ...``. Anything else raised fails the property."""
+    if rc == 2:
+        assert err.startswith("vispos: error: ") and err.count("\n") == 1, err
+        return
+    assert rc == 0, (rc, err)
+    rep = json.loads((d / "out" / "cal_report.json").read_text())
+    pairs = rep["pairs"]
+    used = [p for p in pairs if p["rejected"] is None]
+    assert all(isinstance(p["rejected"], str) and p["rejected"] for p in pairs if p not in used)
+    assert len(used) >= 3
+    assert f"{len(used)} of {len(pairs)} pairs used" in out
+    assert np.all(np.isfinite(rep["left"]["K"])) and np.all(np.isfinite(rep["T_m"]))
+
+
+@settings(FUZZ, max_examples=CALIB_EXAMPLES)
+@given(damage())
+def test_a_damaged_calibration_set_gives_a_calibration_or_our_error(tmp_path_factory, ops):
+    d = tmp_path_factory.mktemp("cal")
+    _assert_calibrated_or_our_error(*_calibrate(_damaged(ops), d), d)
+
+
+COUNT = st.one_of(st.integers(0, 12), st.sampled_from([100, 101, 10**6, 10**12]))
+
+
+@FUZZ
+@given(st.one_of(
+    st.text(max_size=40),
+    st.builds(lambda c, r, s: f"chessboard:{c}x{r}:{s}", COUNT, COUNT,
+              st.sampled_from(["0.025", "1", "0", "-1", "inf", "nan", "1e308", "1e-300", "x"])),
+    st.builds(lambda c, r, s, m, dic: f"charuco:{c}x{r}:{s}:{m}:{dic}", COUNT, COUNT,
+              st.sampled_from(["0.04", "inf", "1e308", "1e-300", "0", "10"]),
+              st.sampled_from(["0.03", "1e-301", "0.05", "nan"]),
+              st.sampled_from(["DICT_4X4_50", "DICT_6X6_250", "DICT_APRILTAG_36h11", "DICT_X",
+                               "ArucoDetector"]))))
+def test_a_board_spec_gives_a_board_that_searches_an_image_or_our_error(spec):
+    """Any --board text: our error, or a board whose search on an image (tiny or not)
+    returns found / not found; never an OpenCV exception."""
+    from vispos.setup.calibrate import BoardDetector, CalibrationError, parse_board
+
+    try:
+        board = parse_board(spec)
+    except CalibrationError:
+        return
+    det = BoardDetector(board)
+    for shape in ((240, 320), (12, 12), (1, 1)):
+        view, reason = det.detect(np.full(shape, 128, np.uint8))
+        assert view is None and reason
+    assert np.all(np.isfinite(board.object_points_m()))
+
+
+def test_regression_board_specs_opencv_cannot_take_are_our_error():
+    """Found by the board-spec property: a chessboard of 2 inner corners one way
+    (findChessboardCorners raised cv2.error), sizes of inf / 1e308 (the board's points
+    inf) and a ChArUco marker of 1e-100 m (CharucoBoard raised SystemError) passed
+    parse_board and gave tracebacks."""
+    import pytest
+
+    from vispos.setup.calibrate import CalibrationError, parse_board
+
+    for spec, words in (("chessboard:3x2:0.025", "at least 3x3 inner corners"),
+                        ("chessboard:9x6:inf", "in metres"), ("chessboard:9x6:1e308", "in metres"),
+                        ("charuco:3x3:1:1e-100:DICT_4X4_50", "in metres"),
+                        ("chessboard:1000000x6:0.025", "at most 100 per side")):
+        with pytest.raises(CalibrationError, match=words):
+            parse_board(spec)
+    assert parse_board("chessboard:4x3:0.025").n_corners == 12
+
+
+def test_regression_a_tiny_image_in_a_calibration_set_is_a_rejected_pair(tmp_path):
+    """Found by the calibration-set property: an image under ~15 px made OpenCV's chessboard
+    search raise (adaptiveThreshold's block size) through `vispos calibrate`. Now the pair is
+    rejected with the reason: with the other images larger that is our 'different sizes'
+    error, with every image tiny it is 'no usable pairs', the reason given."""
+    from vispos.setup.calibrate import BoardDetector, parse_board
+
+    view, reason = BoardDetector(parse_board("chessboard:9x6:0.025")).detect(
+        np.full((10, 12), 128, np.uint8))
+    assert view is None and "board search failed on this 12x10 px image" in reason
+    rc, _, err = _calibrate(_damaged([("resize", "left/left01.png", (10, 10))]), tmp_path / "a")
+    assert rc == 2 and "images of different sizes" in err and err.count("\n") == 1
+    tiny = [("resize", n, (12, 9)) for n in CAL_NAMES]
+    rc, _, err = _calibrate(_damaged(tiny), tmp_path / "b")
+    assert rc == 2 and "0 usable image pairs" in err and "board search failed" in err
+    assert err.count("\n") == 1

@@ -34,6 +34,8 @@ import numpy as np
 from vispos.errors import VisposError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
+MIN_SQUARE_M, MAX_SQUARE_M = 1e-4, 10.0  # board square / marker sides parse_board accepts
+MAX_BOARD_COUNT = 100  # inner corners (chessboard) or squares (ChArUco) per side
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.1)
 
 
@@ -99,11 +101,18 @@ def parse_board(spec: str) -> BoardSpec:
         marker = float(parts[3]) if kind == "charuco" else None
     except ValueError:
         raise CalibrationError(f"board square/marker size must be a number in metres, got {spec!r}") from None
-    if not square > 0 or (marker is not None and not 0 < marker < square):
-        raise CalibrationError(f"board sizes must satisfy 0 < marker_m < square_m, got {spec!r}")
+    # in metres: 0.1 mm to 10 m (inf, NaN or 1e308 made the board's points inf; a marker
+    # of 1e-100 m made OpenCV's CharucoBoard raise SystemError)
+    lo, hi = MIN_SQUARE_M, MAX_SQUARE_M
+    if not lo <= square <= hi or (marker is not None and not lo <= marker < square):
+        raise CalibrationError(f"board sizes must be in metres, {lo:g} <= marker_m < square_m "
+                               f"<= {hi:g}, got {spec!r}")
+    if max(cols, rows) > MAX_BOARD_COUNT:
+        raise CalibrationError(f"board size {parts[1]}: at most {MAX_BOARD_COUNT} per side")
     if kind == "chessboard":
-        if cols < 2 or rows < 2 or cols == rows:
-            raise CalibrationError("chessboard needs at least 2x2 inner corners and cols != rows "
+        # OpenCV's findChessboardCorners needs more than 2 inner corners each way
+        if cols < 3 or rows < 3 or cols == rows:
+            raise CalibrationError("chessboard needs at least 3x3 inner corners and cols != rows "
                                    f"(else its orientation is ambiguous), got {parts[1]}")
         return BoardSpec(kind, cols, rows, square)
     if cols < 3 or rows < 3:
@@ -136,6 +145,15 @@ class BoardDetector:
             self._det = cv2.aruco.CharucoDetector(self._board)
 
     def detect(self, gray: np.ndarray) -> tuple[BoardView | None, str | None]:
+        try:
+            return self._detect(gray)
+        except cv2.error as exc:
+            # an image OpenCV cannot search (a chessboard in one under ~15 px raised from
+            # adaptiveThreshold): the pair is rejected with the reason, never a traceback
+            h, w = gray.shape[:2]
+            return None, f"board search failed on this {w}x{h} px image: {exc.err}"
+
+    def _detect(self, gray: np.ndarray) -> tuple[BoardView | None, str | None]:
         s = self.spec
         if s.kind == "chessboard":
             flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
