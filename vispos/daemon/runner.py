@@ -4,7 +4,7 @@ Why ~620 lines: the Daemon owns the threads below and their shutdown order; the 
 that are not that (config, logs, health, sd_notify) are their own modules already.
 
 Threads and what flows between them (each queue bounded; a full queue drops
-its oldest item and counts it)::
+its oldest item and counts it, so the newest frame is the one processed)::
 
     capture-left  --FrameQueue--\\
                                  pair --vision queue--> vision-0..N --(in order)--> filter --> output
@@ -14,7 +14,11 @@ its oldest item and counts it)::
 * pair (pairing.py): stereo pairs by capture time, mono frames when a camera
   is down or a partner is missing;
 * vision: ``Pipeline.vision`` (detection + fixes), ``daemon.vision_threads``
-  of them on successive frames;
+  of them on successive frames. The vision queue holds one frame per vision thread:
+  frames arriving faster than vision takes them replace the waiting one (counted,
+  ``frames.dropped_overload``); a vision thread takes a frame only while fewer than
+  two per vision thread wait for the filter, so a filter that falls behind (a slow
+  disk) drops frames there too instead of piling up images;
 * filter: ``Pipeline.fuse`` in frame order; writes fixes.jsonl and
   filtered.jsonl (docs/formats.md, rotated);
 * output: MAVLink / NMEA bridges; an estimate older than
@@ -26,6 +30,10 @@ its oldest item and counts it)::
 The capture clock is UNIX time (s): live timestamps are the driver's, files and
 recordings are scheduled on it (capture.py). Capture -> message latency is
 ``time.time()`` after the bridge wrote the message minus the frame's capture time.
+A frame's index is its camera's frame counter (the left one's; the right one's for a
+right-only frame), gaps where frames were dropped, so the frame-time check
+(``checks.stamp_tolerance_periods``) predicts from the frames the camera delivered, not
+from the ones processed.
 """
 
 from __future__ import annotations
@@ -142,6 +150,10 @@ class Daemon:
         self.vqueue: collections.deque = collections.deque()
         self.next_seq = 0
         self.dropped_overload = 0
+        # frames a vision thread may hold or have waiting for the filter (taken before a
+        # frame, given back when the filter takes its result): bounds self.results
+        self.filter_slots = 2 * d.vision_threads
+        self._slots = threading.Semaphore(self.filter_slots)
         # frames the filter processed, by kind; "paired" counts what the pairing emitted
         self.frame_counts = {"stereo": 0, "mono_left": 0, "mono_right": 0, "bad": 0}
         self.paired = 0
@@ -235,14 +247,18 @@ class Daemon:
         pipe = self.vision_pipelines[k]
         while not self.stop_event.is_set():
             w.beat_s = time.monotonic()
+            if not self._slots.acquire(timeout=0.2):
+                continue  # the filter is behind: the waiting frame is replaced by newer ones
             with self.vcond:
                 if not self.vqueue:
                     self.vcond.wait(0.2)
+                    self._slots.release()
                     continue
                 p = self.vqueue.popleft()
                 seq = self.next_seq
                 self.next_seq += 1
-            frame = p.frame(seq)
+            # the camera's frame counter, not seq: frames dropped before vision leave gaps
+            frame = p.frame((p.left or p.right).seq)
             t0 = time.perf_counter()
             try:
                 admitted = pipe.admit(frame)
@@ -279,6 +295,7 @@ class Daemon:
                     self.fcond.wait(0.2)
                     continue
                 self.filter_seq += 1
+            self._slots.release()
             frame, fixes = item
             t0 = time.perf_counter()
             if fixes is None:
@@ -459,12 +476,15 @@ class Daemon:
             "cameras": cams,
             "frames": {**self.frame_counts, "paired": self.paired,
                        "dropped_overload": self.dropped_overload,
+                       "restamped": sum(p.result.restamped for p in self.vision_pipelines),
                        "fps": round(fps, 2), "in_vision": len(self.vqueue),
+                       "in_filter": len(self.results),
                        "last_frame_age_s": None if self.last_frame_s is None
                        else now - self.last_frame_s},
             "filter": {"status": None if est is None else est.status,
                        "reset_counter": None if est is None else est.reset_counter,
                        "estimates": self.estimates, "last_accepted_fix_age_s": last_fix_age,
+                       "estimates_dropped": self.output_dropped,
                        "p_ned_m": None if est is None else [float(v) for v in est.p_ned_m]},
             "outputs": outs,
             "attitude": {"source": self.attitude_source, "samples": self.attitude_samples},

@@ -58,7 +58,9 @@ class CapturedImage:
 
     ``t_capture_s``: when it was exposed (driver or schedule), UNIX seconds;
     ``t_arrival_s``: when the capture thread had it. ``image``: 8-bit gray
-    (H x W), or None with ``error`` set for a corrupt frame.
+    (H x W), or None with ``error`` set for a corrupt frame. ``seq``: the camera's frame
+    counter (1, 2, ...; a file or recording played late counts the frames it skipped), the
+    frame's index in the pipeline.
     """
 
     camera: str
@@ -244,6 +246,7 @@ class VideoSource(Source):
             self.cap.grab()
             s.k += 1
             self.skipped_late += 1
+        self.seq += skip  # the frame counter counts the frames the "camera" exposed
         t_capture = s.due_s()
         s.k += 1
         ok, img = self.cap.read()
@@ -358,6 +361,7 @@ class RecordingSide(Source):
             return None
         s.k += skip
         self.skipped_late += skip
+        self.seq += skip  # the frame counter counts the frames the "camera" exposed
         t_capture = s.due_s()
         rel = self._rows[s.k][1]
         s.k += 1
