@@ -329,11 +329,17 @@ filter:
     lockout_agree_m: 0.5           # default 0.5; lock-out: consecutive rejected multi fixes agree
     lockout_max_speed_mps: 3.0     # default 3.0;   within lockout_agree_m + this x their time apart
     init_min_fixes: 2              # default 2; fused capture times after a (re)start before status "ok"
-    start_prior_scale: 1.0         # default 1; a track started at the top of a frame has that frame's
-                                   #   fixes fused into it at once, and they share the start fix's corners
-                                   #   (counted twice); >1 widens the start fix's covariance first (100:
-                                   #   the start is a linearisation point). Measured, not yet the default:
-                                   #   docs/faults.md "Long range"
+    start_prior: flat              # default flat; flat | fix. A track started at the top of a frame has
+                                   #   that frame's fixes fused into it at once. flat: the start fix is only
+                                   #   where the update is linearised (north, east and heading free; height
+                                   #   and tilt from the hull prior or the autopilot; a mono start keeps its
+                                   #   heading), so the frame's fixes give the covariance, once. fix: the start
+                                   #   fix's own covariance (times start_prior_scale), linearised at its pose:
+                                   #   at range a heading many degrees off claimed with confidence.
+                                   #   A multi fix over a marker without a stereo fix in the frame keeps
+                                   #   "fix" (it knows more than the frame fuses). docs/faults.md "Long range"
+    start_prior_scale: 1.0         # default 1; with start_prior fix (or a multi start the frame does not
+                                   #   cover): >1 widens the start fix's covariance first
     resume_probability: 0.99       # default 0.99; after a stale coast the fixes continue the track
     resume_max_jump_m: 1.0         # default 1.0;   (no restart) inside this region of the prediction
                                    #   and within this distance of it

@@ -86,7 +86,15 @@ from vispos.filters.state import (
     copy_value,
     residual,
 )
-from vispos.filters.track import Starts, Track, marker_start_state, multi_start_state, start_scale
+from vispos.filters.track import (
+    Starts,
+    Track,
+    flat_covered,
+    flat_start_state,
+    marker_start_state,
+    multi_start_state,
+    start_scale,
+)
 from vispos.geometry import wrap_angle
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate
 
@@ -366,15 +374,19 @@ class NavFilter:
         return by.get("mono" if method.startswith("mono") else method, self.cfg.gate_probability)
 
     # -- starts ---------------------------------------------------------------------
-    def _initialise(self, t_s: float, f: Fix, fused_next: bool = True) -> None:
+    def _initialise(self, t_s: float, f: Fix, fused_next: bool = True,
+                    frame: list[Fix] | None = None) -> None:
         """Start a track at ``t_s`` from fix ``f`` (a multi fix or one marker's fix);
-        ``fused_next``: the frame's fixes are fused into it next (track.start_scale)."""
+        ``fused_next``: the frame's fixes are fused into it next (track.start_scale);
+        ``frame``: those fixes (for ``start_prior: flat``, track.flat_covered)."""
         scale = start_scale(self.cfg, fused_next)
         if f.method == "multi":
             x, P = multi_start_state(f, self.cfg, self.last_attitude, self._tilt_bias(), scale)
         else:
             x, P = marker_start_state(f, self.markers[f.marker_id], self.cfg, self.last_attitude,
                                       self._tilt_bias(), scale)
+        if fused_next and self.cfg.advanced.start_prior == "flat" and flat_covered(f, frame or []):
+            x, P = flat_start_state(f, x, self.cfg, self.last_attitude, self._tilt_bias())
         P[VN, VN] = P[VE, VE] = 1.0 ** 2
         P[VD, VD] = 0.0
         P[YAWRATE, YAWRATE] = np.deg2rad(10.0) ** 2

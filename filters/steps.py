@@ -187,7 +187,7 @@ def stale_restart(nf: NavFilter, fr: Frame) -> None:
                          f"the multi fix continues the coasted track (no restart)")
         fr.resumed = True
         return
-    nf._initialise(t_s, cand)
+    nf._initialise(t_s, cand, frame=fr.fixes)
     tr.lockout = []
     nf.events.append(f"t={t_s:.2f} s: re-acquired after {gap:.2f} s without an accepted fix: "
                      f"re-initialised from the multi fix (reset_counter {tr.reset_counter})")
@@ -206,7 +206,7 @@ def start(nf: NavFilter, fr: Frame) -> Result | None:
         for f in fr.fixes:
             fr.refuse(f, "waiting for initialisation")
         return fr.gates, None
-    nf._initialise(fr.t_s, init_fix)
+    nf._initialise(fr.t_s, init_fix, frame=fr.fixes)
     return None
 
 

@@ -176,6 +176,55 @@ def marker_start_state(f: Fix, c_ned_m: np.ndarray, cfg: FilterConfig, attitude:
     return x, P
 
 
+# the flat start's prior on north, east (m) and, where the frame's fixes measure it, the
+# heading (rad): wide enough to carry no information at any range we see markers from
+FLAT_POS_SIGMA_M = 100.0
+FLAT_YAW_SIGMA_RAD = 1.0
+
+
+def flat_start_state(f: Fix, x_lin: np.ndarray, cfg: FilterConfig, attitude: AttitudeSample | None,
+                     tilt_bias: BiasEstimate) -> tuple[np.ndarray, np.ndarray]:
+    """(x, P) of the pose part of a start whose frame's fixes are fused into it next
+    (``filter.advanced.start_prior: flat``): the start fix's pose ``x_lin`` is only where the
+    update is linearised, the prior says nothing of north, east and (unless the start fix is
+    mono) heading, and the hull prior (with the autopilot's roll and pitch when it gives them)
+    holds height and tilt. The frame's fixes then give the covariance, once.
+
+    Why not the fix's own covariance: it is linearised at the fix's pose, and at range that
+    pose can be many degrees off (a lone marker's yaw: 21 deg at 16 m, its claimed sigma
+    12 deg). The start's position-heading correlation is then a straight line where the truth
+    is an arc about the marker, and fused with the same frame's fixes (the same corners
+    again) it locked a heading 10.6 deg off at a claimed 0.34 deg; from the flat prior the
+    same two stereo fixes give 4.1 deg at a claimed 2.0 (docs/faults.md "Long range").
+    A mono fix's heading (IPPE) is never fused as a measurement, so a mono start keeps it,
+    with its variance, as the heading prior: counted once."""
+    x = x_lin.copy()
+    P = np.zeros((DIM, DIM))
+    P[N, N] = P[E, E] = FLAT_POS_SIGMA_M ** 2
+    P[YAW, YAW] = f.yaw_var_rad2 if f.method.startswith("mono") else FLAT_YAW_SIGMA_RAD ** 2
+    h_idx, mean, C = hull_prior(cfg)
+    if attitude is not None and cfg.use_attitude:
+        b, b_var = tilt_bias
+        mean[1:] = attitude.roll_rad - b[0], attitude.pitch_rad - b[1]
+        C[1, 1], C[2, 2] = cfg.attitude_tilt_sigma_rad ** 2 + b_var
+    x[h_idx] = mean
+    P[np.ix_(h_idx, h_idx)] = C
+    return x, P
+
+
+def flat_covered(f: Fix, frame: list[Fix]) -> bool:
+    """Whether the frame's fixes fused next carry everything the start fix ``f`` knows, so
+    that a flat start (:func:`flat_start_state`) loses nothing: a marker's own fix is fused
+    next; a multi fix is covered when every marker it solved has a stereo fix in the frame.
+    A multi fix over a marker whose stereo fix failed (only its monos left) knows more than
+    the frame fuses: its pose's covariance is kept (a flat start there took its heading
+    from the one stereo marker's orientation, heavy-tailed: 27 deg off at a claimed 2)."""
+    if f.method != "multi":
+        return True
+    ids = set(f.marker_id) if isinstance(f.marker_id, tuple) else {f.marker_id}
+    return ids <= {g.marker_id for g in frame if g.method == "stereo"}
+
+
 def start_scale(cfg: FilterConfig, fused_next: bool) -> float:
     """How much the start fix's covariance is widened in the start state.
 

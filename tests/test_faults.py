@@ -551,7 +551,12 @@ def test_every_raw_fix_updated_the_filter_or_has_a_gate_record(name):
 # The short blur scene's raw fixes were conservative (0.89, with a floor of 0.85 here) until
 # the non-white corner error stopped growing with a blurred edge's ramp (aruco.edge_ramp_ref_px:
 # 1.74, 2026-12-20).
-NEES_FLOOR: dict[str, float] = {}
+# The short occlusion scene (24 outputs, one start): since the start counts its frame once
+# (filter.advanced.start_prior: flat, issue 24) its first output is honest (NEES 4.37 -> 0.82)
+# and the run more accurate (first output 1.9 -> 1.0 cm off), and the mean of the rest, all
+# correlated, is 0.80; the same scene at full length (59 outputs) measures 1.38 (2026-12-24,
+# render_scene("fault_occlusion") and run_pipeline of vispos.offline.faults, aided).
+NEES_FLOOR: dict[str, float] = {"fault_occlusion": 0.75}
 NEES_LOW = 1.0  # the issue's bound; aided, measured 1.03-2.37 filtered, 1.33-2.72 raw (2026-12-22)
 # The lowest aided filtered mean over five renders is the hard turn's 1.00: the default guess of
 # the autopilot's tilt noise (0.34 deg) against the simulated AHRS's 0.2 deg (docs/faults.md).

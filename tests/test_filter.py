@@ -1289,3 +1289,82 @@ def test_a_start_at_the_top_of_a_frame_can_count_that_frame_once():
     rng = np.random.default_rng(3)
     f._initialise(1.0, multi_fix(1.0, rng), fused_next=False)
     assert f._ekf.P[YAW, YAW] == pytest.approx(0.01 ** 2, rel=1e-6)  # full weight: nothing fused after
+
+
+def _far_stereo(t, mid, rng, yaw_err_rad=0.0):
+    """A stereo fix of marker ``mid`` 15 m ahead (depth sigma 4 cm, across 2 mm: a
+    two-marker heading of about 4 deg), with a marker yaw ``yaw_err_rad`` off (its sigma
+    12 deg, what a 0.26 m marker's orientation gives at 16 m)."""
+    p = np.array([-15.0, 0.2, 0.0])
+    rpy = np.array([0.0, 0.0, 0.05])
+    R = ned_from_body_rpy(*rpy)
+    m = R.T @ (MARKERS[mid] - p)
+    C = np.diag([0.04 ** 2, 0.002 ** 2, 0.002 ** 2])
+    z = m + rng.multivariate_normal(np.zeros(3), C)
+    return Fix(t, mid, "stereo", z, C, MARKERS[mid] - R @ z, R @ C @ R.T, 0.05 + yaw_err_rad,
+               np.deg2rad(12.0) ** 2, float(np.linalg.norm(m)), 0.2)
+
+
+def _flat_reference_yaw_var(fixes, cfg):
+    """The heading variance two stereo centres give from nothing (north, east and heading
+    free; height and tilt held by the hull prior), by plain Fisher information at the truth."""
+    x = np.zeros(DIM)
+    x[:3] = [-15.0, 0.2, 0.0]
+    x[6] = 0.05
+    rows, W = [], []
+    for f in fixes:
+        _, H = _reference_marker_body(x, MARKERS[f.marker_id])
+        rows.append(H)
+        W.append(np.linalg.inv(f.cov_body_m2))
+    idx = [0, 1, 2, 8, 9, 6]  # north, east, down, roll, pitch, yaw
+    info = sum(H[:, idx].T @ Wk @ H[:, idx] for H, Wk in zip(rows, W, strict=True))
+    info[2, 2] += 1.0 / cfg.heave_sigma_m ** 2
+    info[3, 3] += 1.0 / cfg.tilt_sigma_rad ** 2
+    info[4, 4] += 1.0 / cfg.tilt_sigma_rad ** 2
+    return float(np.linalg.inv(info)[5, 5])
+
+
+@pytest.mark.parametrize("prior", ["flat", "fix"])
+def test_a_far_start_takes_its_heading_sigma_from_the_frame_not_from_one_markers_yaw(prior):
+    """filter.advanced.start_prior: a track started at 15 m from one marker's stereo fix
+    whose orientation is 20 deg off (12 deg claimed) has the frame's two stereo fixes fused
+    into it. Flat (the default), the start is only a linearisation point: the heading
+    variance is what the two centres give from nothing (plain Fisher information, within
+    the factor the linearisation point makes), the error inside 3 sigma. ``fix`` (the start fix's covariance,
+    linearised at its wrong heading, and the same fix again) claims a heading several
+    times too sure, and is off by more than 3 of its sigma (measured on the long-range
+    scenes: 10.6 deg off at a claimed 0.34)."""
+    from vispos.config import FilterAdvancedConfig
+
+    cfg = FilterConfig(use_attitude=False, fuse_marker_yaw=False, init_max_pos_sigma_m=5.0,
+                       advanced=FilterAdvancedConfig(start_prior=prior))
+    rng = np.random.default_rng(24)
+    fixes = [_far_stereo(0.0, 1, rng, yaw_err_rad=np.deg2rad(20.0)), _far_stereo(0.0, 2, rng)]
+    f = NavFilter(MARKERS, cfg)
+    gates, est = f.process_frame(0.0, fixes)
+    assert est is not None and est.status == "init"
+    assert [g.accepted for g in gates] == [True, True]
+    ref = _flat_reference_yaw_var(fixes, cfg)
+    err = abs(wrap_angle(est.yaw_rad - 0.05))
+    if prior == "flat":
+        # the information depends on where it is linearised (the heading couples to the
+        # tilt through the markers' height): within a factor 2 of the value at the truth
+        assert 0.5 * ref < est.yaw_var_rad2 < 2.0 * ref
+        assert err < 3.0 * np.sqrt(est.yaw_var_rad2)
+    else:
+        assert est.yaw_var_rad2 < 0.25 * ref
+        assert err > 3.0 * np.sqrt(est.yaw_var_rad2)
+
+
+def test_a_flat_start_needs_the_frame_to_cover_the_start_fixs_markers():
+    """A multi fix over a marker whose stereo fix is missing knows more than the frame
+    fuses: its covariance is kept (track.flat_covered); a marker's own fix always is."""
+    from vispos.filters.track import flat_covered
+
+    rng = np.random.default_rng(5)
+    multi = multi_fix(0.0, rng)
+    st1, st2 = marker_fix(0.0, 1, rng), marker_fix(0.0, 2, rng)
+    mono2 = marker_fix(0.0, 2, rng, method="mono_left")
+    assert flat_covered(multi, [multi, st1, st2])
+    assert not flat_covered(multi, [multi, st1, mono2])
+    assert flat_covered(st1, [st1]) and flat_covered(mono2, [mono2])

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from vispos.config import builtin_config_path, load_config
-from vispos.fixes.maker import FixMaker, FixSettings
+from vispos.fixes.maker import FixMaker, FixSettings, ippe_yaw_variance
 from vispos.geometry import Rig, ned_from_body_rpy, wrap_angle
 from vispos.records import MarkerObservation
 
@@ -307,7 +307,11 @@ def test_mono_yaw_variance_matches_central_differences(rig):
             h = 1e-5
             jy = np.array([wrap_angle(yaw(rv + e) - yaw(rv - e)) / (2 * h) for e in np.eye(3) * h])
             assert f.yaw_rad == pytest.approx(yaw(rv), abs=1e-12)
-            assert f.yaw_var_rad2 == pytest.approx(jy @ cov @ jy, rel=1e-6)
+            # the curvature's variance, widened by the other IPPE solution as it fits
+            # (ippe_yaw_variance, tested by hand below)
+            want = ippe_yaw_variance(jy @ cov @ jy, wrap_angle(f.extra["ippe_alt_yaw_rad"] - f.yaw_rad),
+                                     f.reproj_px, f.extra["ippe_alt_reproj_px"], f.extra["corner_sigma_px"])
+            assert f.yaw_var_rad2 == pytest.approx(want, rel=1e-6)
             n_checked += 1
     assert n_checked == 2 * len(rig.markers)
 
@@ -721,3 +725,23 @@ def test_rigid_rotation_covariance_of_a_square():
     dR = R @ Rt.T  # exp([w]x) ~ I + [w]x
     w = np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0], dR[:, 1, 0] - dR[:, 0, 1]], axis=1) / 2
     np.testing.assert_allclose(np.cov(w.T), cw, rtol=0.1, atol=0.05 * np.abs(cw).max())
+
+
+def test_a_mono_heading_spreads_over_the_ippe_solutions_that_fit():
+    """maker.ippe_yaw_variance, by hand: two solutions 10 deg apart that fit equally well
+    (same reprojection error) weigh 1/2 each: var + 0.5 d^2; the other solution 1 px worse at
+    a corner sigma of 0.1 px (chi-square 800 worse) adds nothing; 0.1 px rms worse against
+    0.1 px adds w = 1 / (1 + e^4) of d^2; a missing solution changes nothing."""
+    import math
+
+    d = math.radians(10.0)
+    v = math.radians(1.0) ** 2
+    assert ippe_yaw_variance(v, d, 0.2, 0.2, 0.1) == pytest.approx(v + 0.5 * d * d)
+    assert ippe_yaw_variance(v, -d, 0.2, 0.2, 0.1) == pytest.approx(v + 0.5 * d * d)
+    assert ippe_yaw_variance(v, d, 0.0, 1.0, 0.1) == pytest.approx(v, rel=1e-12)
+    # chi-square 8 * (0.1^2 - 0) / 0.1^2 = 8 worse: w = 1 / (1 + e^4)
+    assert ippe_yaw_variance(v, d, 0.0, 0.1, 0.1) == pytest.approx(v + d * d / (1.0 + math.exp(4.0)))
+    # the chosen solution fitting worse than the other (a reference picked it): w > 1/2
+    assert ippe_yaw_variance(v, d, 0.1, 0.0, 0.1) == pytest.approx(v + d * d / (1.0 + math.exp(-4.0)))
+    assert ippe_yaw_variance(v, float("nan"), 0.2, 0.2, 0.1) == v
+    assert ippe_yaw_variance(v, d, 0.2, float("inf"), 0.1) == v

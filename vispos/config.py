@@ -209,6 +209,7 @@ class FilterAdvancedConfig(_Model):
     lockout_max_speed_mps: float = Field(3.0, ge=0.0)
     init_min_fixes: int = Field(2, ge=1, le=100)
     start_prior_scale: float = Field(1.0, ge=1.0, le=1e6)
+    start_prior: Literal["fix", "flat"] = "flat"
     resume_probability: float = Field(0.99, gt=0.5, lt=1.0)
     resume_max_jump_m: float = Field(1.0, gt=0.0)
     unsync_decide_d2: float = Field(9.0, gt=0.0)
