@@ -93,6 +93,46 @@ def test_schedule_joins_live_position_and_skips_when_late():
     assert (s.pass_n, s.k) == (3, 0)
 
 
+def test_a_recording_source_counts_frames_like_a_camera_that_kept_running(tmp_path):
+    """The frame counter (the pipeline's frame index) of a played recording is the frame's
+    number in the looping playback: frames skipped by a late read, and those missed while
+    the source reopened at a loop's end, leave gaps, so the frame-time check still
+    predicts every frame's time (with a count of frames read it saw clock jumps)."""
+    import cv2
+
+    from vispos.daemon.config import SourceConfig
+    from vispos.io.capture import RecordingSide
+
+    (tmp_path / "left").mkdir()
+    rows = ["index,t_left_s,t_right_s,left,right"]
+    for k in range(5):  # 5 frames 0.2 s apart: a pass is 1 s
+        cv2.imwrite(str(tmp_path / "left" / f"{k}.png"), IMG)
+        rows.append(f"{k},{10 + 0.2 * k:.1f},,left/{k}.png,")
+    (tmp_path / "frames.csv").write_text("\n".join(rows) + "\n")
+    now = [102.25]
+
+    class Stop:  # waiting moves the fake clock on
+        def wait(self, d):
+            now[0] += d
+
+        def is_set(self):
+            return False
+
+    src = RecordingSide("left", SourceConfig(kind="recording", location=str(tmp_path), loop=True),
+                        PlaybackClock(epoch_s=100.0, clock=lambda: now[0]))
+    src.open()  # joins pass 2 at frame 2 (due 102.4)
+    first = src.read(Stop())
+    now[0] = 102.85  # late: frames 3 (102.6) and 4 (102.8) are due; the newest is read
+    late = src.read(Stop())
+    assert src.read(Stop()) is None  # the pass ends; reopened late, it joins pass 3 at frame 2
+    now[0] = 103.3
+    src.open()
+    again = src.read(Stop())
+    assert [i.seq for i in (first, late, again)] == [2 * 5 + 3, 2 * 5 + 5, 3 * 5 + 3]
+    assert [i.t_capture_s for i in (first, late, again)] == pytest.approx([102.4, 102.8, 103.4])
+    assert src.skipped_late == 1
+
+
 def test_backoff_doubles_to_its_limit_and_resets():
     b = Backoff(0.5, 3.0)
     assert [b.failed() for _ in range(5)] == [0.5, 1.0, 2.0, 3.0, 3.0]

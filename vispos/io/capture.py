@@ -59,8 +59,9 @@ class CapturedImage:
     ``t_capture_s``: when it was exposed (driver or schedule), UNIX seconds;
     ``t_arrival_s``: when the capture thread had it. ``image``: 8-bit gray
     (H x W), or None with ``error`` set for a corrupt frame. ``seq``: the camera's frame
-    counter (1, 2, ...; a file or recording played late counts the frames it skipped), the
-    frame's index in the pipeline.
+    counter (1, 2, ...; for a file or recording the frame's number in its looping playback,
+    so frames skipped or missed while reopening are counted), the frame's index in the
+    pipeline.
     """
 
     camera: str
@@ -142,6 +143,11 @@ class _Schedule:
     def due_s(self, k: int | None = None) -> float:
         k = self.k if k is None else k
         return self.clock.epoch_s + self.pass_n * self.duration_s + self.t_rel_s[k]
+
+    def counter(self) -> int:
+        """Frame k's number since the epoch (1, 2, ...): what the frame counter of a camera
+        that kept running would read, across loops, late reads and reopens alike."""
+        return self.pass_n * len(self.t_rel_s) + self.k + 1
 
     def wait_and_skip(self, stop: threading.Event) -> int:
         """Sleep until frame k is due; return how many frames to skip because the
@@ -246,17 +252,17 @@ class VideoSource(Source):
             self.cap.grab()
             s.k += 1
             self.skipped_late += 1
-        self.seq += skip  # the frame counter counts the frames the "camera" exposed
         t_capture = s.due_s()
+        seq = s.counter()
         s.k += 1
         ok, img = self.cap.read()
         if not ok:
             return None  # end of the file (or it was cut short)
-        return self._record(ok, img, t_capture, time.time(), time.perf_counter() - t0)
+        return self._record(ok, img, t_capture, time.time(), time.perf_counter() - t0, seq)
 
     def _record(self, ok: bool, img, t_capture: float, t_arrival: float,
-                read_s: float) -> CapturedImage:
-        self.seq += 1
+                read_s: float, seq: int | None = None) -> CapturedImage:
+        self.seq = self.seq + 1 if seq is None else seq
         error = None
         gray = None
         if not ok or img is None or img.size == 0:
@@ -361,14 +367,13 @@ class RecordingSide(Source):
             return None
         s.k += skip
         self.skipped_late += skip
-        self.seq += skip  # the frame counter counts the frames the "camera" exposed
         t_capture = s.due_s()
+        self.seq = s.counter()
         rel = self._rows[s.k][1]
         s.k += 1
         t0 = time.perf_counter()
         img = cv2.imread(str(self.dir / rel), cv2.IMREAD_GRAYSCALE)
         read_s = time.perf_counter() - t0
-        self.seq += 1
         if img is None or img.size == 0:
             if not (self.dir / "frames.csv").is_file():
                 raise CaptureError(f"recording {self.dir} vanished")
