@@ -13,6 +13,7 @@ per variant and mode, pooled over the scenes:
 
     ok       ok outputs, and availability (ok outputs / frames)
     first    mean range (m) of each run's first ok output
+    wait     mean seconds from a run's first frame with a usable fix to its first ok output
     >50cm    ok outputs more than 50 cm off (horizontal), and (in brackets) those outside
              their own 99.9 % ellipse (chi-square 2 dof 13.82): the issue wants 0 of those
     7-12 / 12-20 m
@@ -56,8 +57,11 @@ def _scored(run, out, cfg) -> dict:
         rng = min(np.linalg.norm(m.center_ned_m - cam) for m in rig.markers.values())
         nees = float(e[:2] @ np.linalg.solve(est.cov_ned_m2[:2, :2], e[:2]))
         yz = float(wrap_angle(est.yaw_rad - rpy[2])) / math.sqrt(est.yaw_var_rad2)
-        rows.append((rng, float(np.linalg.norm(e[:2])), nees, yz))
-    return {"rows": rows, "frames": len(run.frames)}
+        rows.append((rng, float(np.linalg.norm(e[:2])), nees, yz, est.t_s))
+    seen = [f.t_s for f in out.fixes if not f.extra.get("check_failed")]
+    # seconds from the first frame with a usable fix to the first ok output
+    wait = rows[0][4] - min(seen) if rows and seen else None
+    return {"rows": rows, "frames": len(run.frames), "wait": wait}
 
 
 def _cells(results: list[dict]) -> str:
@@ -65,8 +69,10 @@ def _cells(results: list[dict]) -> str:
     frames = sum(res["frames"] for res in results)
     firsts = [res["rows"][0][0] for res in results if res["rows"]]
     off = [r for r in rows if r[1] > 0.5]
+    waits = [res["wait"] for res in results if res["wait"] is not None]
     out = [f"{len(rows):4d} {len(rows) / max(frames, 1):5.2f}",
            f"{np.mean(firsts):6.1f}" if firsts else "     -",
+           f"{np.mean(waits):5.1f}" if waits else "    -",
            f"{len(off):4d}({sum(r[2] > CHI2_2DOF_999 for r in off):3d})"]
     for lo, hi in ((7.0, 12.0), (12.0, 20.0)):
         b = [r for r in rows if lo <= r[0] < hi]
@@ -77,7 +83,7 @@ def _cells(results: list[dict]) -> str:
     return "  ".join(out)
 
 
-HEAD = "  ok avail   first   >50cm   7-12 m NEES  12-20 m NEES   yawz"
+HEAD = "  ok avail   first  wait   >50cm   7-12 m NEES  12-20 m NEES   yawz"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -114,6 +114,18 @@ aruco:
   # the white term (edge_white_scale x w, as on the fits it was learned from).
   residual_sigma_scale: 1.6        # default 1.6 (0 .. 10; 0 = always from w)
   residual_min_fixes: 20           # default 20 (mono fits of one camera before it is used)
+  # Each marker's own fits, in each camera: their residual chi-square per dof (4 x rms^2 /
+  # sigma^2, 2 dof) has a mean of 1 when the corner sigma is right, and the running mean over
+  # its last residual_track_fits fits (5 fits of 1 to start from, less 2 standard errors)
+  # scales that marker's corner variance, never below 1 nor above residual_track_max. Small
+  # and dusk markers, whose edge fit has few points, are where the sigma above falls short
+  # (long-range scenes: corner z^2 1.4-4.1 at 10-20 px, their residuals 1.05-2.6; with 20 the
+  # dusk corners' z rms 1.96 -> 1.74 and 1.64 -> 1.33). Off by default: over 28 long-range
+  # runs it lowered the aided NEES (10.4 -> 7.7) but not the outputs outside their ellipse
+  # (80 -> 79 aided, 59 -> 68 unaided), and the near docking's NEES 1.26 -> 1.18
+  # (docs/faults.md "Long range").
+  residual_track_fits: 0           # default 0 (off; 20 = the last 20 fits)
+  residual_track_max: 9.0          # default 9 (variance scale; 3 x the sigma at most)
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 8.0               # default 8; markers whose shortest side (px) is shorter are counted and ignored
                                    # (too small to decode reliably); docs/min_marker_px.md has the table it was chosen by

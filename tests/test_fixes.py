@@ -210,6 +210,18 @@ def test_multi_pose_is_the_minimum_of_the_cv2_reprojection_cost(rig, north):
                 covs.append(np.linalg.inv(Jk.T @ Jk))
         ref = np.mean(covs, axis=0)
         ref[:3, :3] += arc_position_cov(R, q, Ei @ ref[3:, 3:] @ Ei.T)
+        # widened by the residual beyond 2 standard errors of its reduced chi-square (none
+        # at honest noise but in ~2 % of fits), and spread over the other minimum by how
+        # well it fits (maker.minima_spread; its pose and weight are in the fix)
+        r0 = residual(x)
+        dof = len(r0) - 6
+        k = max(1.0, float(r0 @ r0) / dof - 2.0 * np.sqrt(2.0 / dof))
+        assert f.extra.get("fit_scale", 1.0) == pytest.approx(k, rel=1e-3)
+        ref = ref * k
+        if "spread_w" in f.extra:
+            d = np.asarray(f.extra["spread_pose"]) - x
+            d[3:] = wrap_angle(d[3:])
+            ref = ref + f.extra["spread_w"] * np.outer(d, d)
         np.testing.assert_allclose(f.cov_pose, ref, rtol=2e-3, atol=2e-4 * np.abs(ref).max())
         if north < -8:  # at range the neighbourhood and the arc matter
             assert not np.allclose(f.cov_pose[:2, :2], cov[:2, :2], rtol=0.05)
@@ -745,3 +757,72 @@ def test_a_mono_heading_spreads_over_the_ippe_solutions_that_fit():
     assert ippe_yaw_variance(v, d, 0.1, 0.0, 0.1) == pytest.approx(v + d * d / (1.0 + math.exp(-4.0)))
     assert ippe_yaw_variance(v, float("nan"), 0.2, 0.2, 0.1) == v
     assert ippe_yaw_variance(v, d, 0.2, float("inf"), 0.1) == v
+
+
+def test_a_fit_is_widened_only_by_a_residual_beyond_its_noise():
+    """maker.fit_scale by hand: a reduced chi-square of 4 at 50 dof widens by 4 - 2 sqrt(2/50)
+    = 3.6; 1.3 at 50 dof (within 2 standard errors, 0.4) and 1 keep the covariance."""
+    import math
+
+    from vispos.fixes.maker import fit_scale
+
+    assert fit_scale(200.0, 50) == pytest.approx(4.0 - 2.0 * math.sqrt(2.0 / 50))
+    assert fit_scale(65.0, 50) == 1.0
+    assert fit_scale(50.0, 50) == 1.0
+    assert fit_scale(10.0, 0) == 1.0 and fit_scale(float("nan"), 10) == 1.0
+
+
+def test_a_multi_covariance_spreads_over_the_other_minimum_as_it_fits():
+    """maker.minima_spread by hand: a minimum as good (delta 0) adds half its offset's outer
+    product; 8 worse adds 1 / (1 + e^4) of it (angles wrapped); 100 worse nothing."""
+    import math
+
+    from vispos.fixes.maker import minima_spread
+
+    C = np.eye(6) * 1e-4
+    x = np.array([1.0, 2.0, 0.0, 0.0, 0.0, 3.1])
+    x_alt = np.array([1.3, 2.0, 0.0, 0.0, 0.0, -3.1])  # yaw 0.083 rad the other way round
+    d = np.array([0.3, 0.0, 0.0, 0.0, 0.0, 2 * math.pi - 6.2])
+    cov, w = minima_spread(C, x, x_alt, 0.0)
+    assert w == pytest.approx(0.5) and np.allclose(cov, C + 0.5 * np.outer(d, d))
+    cov, w = minima_spread(C, x, x_alt, 8.0)
+    assert w == pytest.approx(1.0 / (1.0 + math.exp(4.0)))
+    assert np.allclose(cov, C + w * np.outer(d, d))
+    cov, w = minima_spread(C, x, x_alt, 100.0)
+    assert w == 0.0 and np.array_equal(cov, C)
+
+
+def test_a_markers_own_residuals_scale_its_corner_variance(rig):
+    """FixMaker.learn_fit_scale / fit_scale: 20 fits of one marker whose residual
+    chi-square per dof is 4 (4 reproj^2 / sigma^2) scale its corner variance by the mean
+    with 5 fits of 1, less 2 standard errors: (5 + 80) / 25 - 2 / 5 = 3.0, and its next
+    observation's sigma by sqrt(3); honest residuals (1) leave 1; another marker, another
+    camera and a gap over a second start from nothing (aruco.residual_track_fits 20; the
+    default 0 leaves every scale 1)."""
+    import math
+
+    from vispos.records import MarkerObservation
+
+    fm = FixMaker(rig, FixSettings.defaults(corner_noise="adaptive", residual_track_fits=20))
+    corners = np.array([[600.0, 400.0], [620.0, 400.0], [620.0, 420.0], [600.0, 420.0]])
+
+    def obs(t, mid=1, cam="left"):
+        return MarkerObservation(t, cam, mid, corners, edge_noise_px=0.03, edge_contrast=200.0)
+
+    sigma = fm.s.sigma_px(obs(0.0))
+    for k in range(20):
+        fm.learn_fit_scale(obs(0.1 * k), sigma)  # 4 sigma^2 / sigma^2 = 4 per dof
+        fm.learn_fit_scale(obs(0.1 * k, mid=2), 0.5 * sigma)  # 1 per dof
+    assert fm.fit_scale("left", 1, 2.0) == pytest.approx(3.0)
+    assert fm.fit_scale("left", 2, 2.0) == 1.0
+    assert fm.fit_scale("right", 1, 2.0) == 1.0
+    assert fm.fit_scale("left", 1, 3.5) == 1.0  # 1.6 s after its newest fit
+    (o,) = fm.with_fit_scale([obs(2.0)])
+    assert o.corner_sigma_fit_scale == pytest.approx(3.0)
+    assert fm.s.sigma_px(o) == pytest.approx(sigma * math.sqrt(3.0))
+    # learning from the widened observation divides its scale out again
+    fm.learn_fit_scale(o, sigma)
+    assert fm.fit_scale("left", 1, 2.0) == pytest.approx(3.0)
+    off = FixMaker(rig, FixSettings.defaults(corner_noise="adaptive"))
+    off.learn_fit_scale(obs(0.0), sigma)
+    assert off.fit_scale("left", 1, 0.0) == 1.0 and off.with_fit_scale([o])[0] is o

@@ -134,6 +134,8 @@ class ArucoConfig(_Model):
     edge_noise_smoothing: float = Field(0.3, gt=0.0, le=1.0)
     residual_sigma_scale: float = Field(1.6, ge=0.0, le=10.0)
     residual_min_fixes: int = Field(20, ge=1, le=100000)
+    residual_track_fits: int = Field(0, ge=0, le=100000)
+    residual_track_max: float = Field(9.0, ge=1.0, le=100.0)
     max_reproj_px: float = Field(2.0, gt=0.0)
     # Shortest marker side (px) a decoded marker may have to be used. 8 px is about the
     # decoding floor of the 4x4 and 5x5 dictionaries (1.1-1.3 px per cell); on 1024-1280 px

@@ -77,6 +77,9 @@ class MarkerObservation:
     # fits' residuals (FixMaker.learn_residual_sigma), None until learned or where off; set
     # by the FixMaker, never by a detector
     corner_sigma_sys_px: float | None = None
+    # the variance scale (>= 1) this marker's own recent mono fits' residuals call for in this
+    # camera (FixMaker.learn_fit_scale): set by the FixMaker, never by a detector
+    corner_sigma_fit_scale: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -109,6 +109,10 @@ EDGE_NOISE_FLOOR = 0.5
 # a camera's learned corner sigma (FixMaker.learn_residual_sigma) weights its last this many
 # mono fits
 RESIDUAL_WINDOW = 200
+# the per-marker fit scale starts from this many fits of 1 (FixMaker.fit_scale)
+FIT_SCALE_PRIOR = 5.0
+# and scales only beyond this many standard errors of its mean (one-sided 2.3 %)
+FIT_SCALE_Z = 2.0
 
 
 def _flagged(f: Fix, **flags) -> Fix:
@@ -139,6 +143,39 @@ def ippe_yaw_variance(yaw_var: float, d_yaw_rad: float, reproj_px: float, alt_re
     return yaw_var + w * d_yaw_rad * d_yaw_rad
 
 
+def fit_scale(chi2: float, dof: int, z: float = 2.0) -> float:
+    """How much a fit's covariance is widened for a residual larger than its corner noise
+    explains: the reduced chi-square ``chi2 / dof`` less ``z`` of its standard errors
+    (``sqrt(2 / dof)``), at least 1. An honest fit (reduced chi-square about 1) keeps its
+    covariance in all but 2.3 % of fits; one whose corners are worse than their sigma
+    (a marker seen by one camera at dusk, its corners pulled by glare) is widened by what
+    its own residual shows (the Birge ratio, one-sided)."""
+    if dof <= 0 or not math.isfinite(chi2):
+        return 1.0
+    return max(1.0, chi2 / dof - z * math.sqrt(2.0 / dof))
+
+
+def minima_spread(cov: np.ndarray, x: np.ndarray, x_alt: np.ndarray,
+                  delta_chi2: float) -> tuple[np.ndarray, float]:
+    """(covariance, w): a multi pose's 6x6 covariance (north, east, down, roll, pitch, yaw) widened by the
+    solve's other minimum ``x_alt`` in proportion to how well it fits: ``cov + w d d^T``, ``d``
+    the difference (angles wrapped), ``w = 1 / (1 + exp(delta_chi2 / 2))`` with
+    ``delta_chi2`` its cost above the chosen one's (whitened residuals). The same reasoning
+    as :func:`ippe_yaw_variance`: at range the markers' planar poses leave two minima with a
+    flat valley between, and the curvature at one claims too much (multi headings at
+    12-16 m were 2.5x their own sigma over the long-range scenes, one 11 deg off at a claimed
+    0.84). A minimum that fits far worse (``delta_chi2`` of tens) adds nothing."""
+    if not (math.isfinite(delta_chi2) and np.all(np.isfinite(x_alt))):
+        return cov, 0.0
+    half = 0.5 * delta_chi2
+    w = 1.0 / (1.0 + math.exp(min(half, 700.0))) if half > -700.0 else 1.0
+    if w < 1e-12:
+        return cov, 0.0
+    d = np.asarray(x_alt, float) - np.asarray(x, float)
+    d[3:] = wrap_angle(d[3:])
+    return cov + w * np.outer(d, d), w
+
+
 class FixMaker:
     """Turns one frame's observations into Fixes (pure maths; keeps counters and each
     (camera, marker)'s running edge noise, see :meth:`smooth_edge_noise`)."""
@@ -157,6 +194,9 @@ class FixMaker:
         # running mean of their squared white part (edge_white_scale x w)^2, px^2)
         self._residual: dict[str, tuple[int, float, float]] = {}
         self._residual_pending: list[tuple[MarkerObservation, float]] = []
+        # (camera, marker id) -> (t_s of its newest fit, fits in the mean, running mean of
+        # their residual chi-square per dof): learn_fit_scale
+        self._fit: dict[tuple[str, int], tuple[float, int, float]] = {}
         # id(observation) -> (the observation, its corner correlation), during frame_fixes
         # only (None outside). The entry holds the observation itself: an id is reused once
         # its object is freed, and a frame's temporary copies (replace()) are freed within
@@ -307,6 +347,66 @@ class FixMaker:
         g = 1.0 / min(n, RESIDUAL_WINDOW)
         self._residual[o.camera] = (n, mean + (x - mean) * g, white + (w2 - white) * g)
 
+    def fit_scale(self, camera: str, marker_id: int, t_s: float) -> float:
+        """The corner-variance scale marker ``marker_id``'s own recent fits in ``camera`` call
+        for at ``t_s`` (:meth:`learn_fit_scale`): 1 without them (or older than
+        ``EDGE_NOISE_TRACK_GAP_S``), else their running mean with ``FIT_SCALE_PRIOR`` fits
+        of 1, within [1, ``residual_track_max``]."""
+        got = self._fit.get((camera, marker_id))
+        if self.s.residual_track_fits <= 0 or got is None or not 0.0 <= t_s - got[0] <= EDGE_NOISE_TRACK_GAP_S:
+            return 1.0
+        _, n, mean = got
+        m = FIT_SCALE_PRIOR + n
+        # the mean's lower bound at FIT_SCALE_Z standard errors (chi-square 2 dof per dof: a
+        # standard deviation of 1 per fit): no scale where the residuals are within what
+        # honest corners give (short range: the model is calibrated there)
+        scale = (FIT_SCALE_PRIOR + n * mean) / m - FIT_SCALE_Z / math.sqrt(m)
+        return float(min(max(scale, 1.0), self.s.residual_track_max))
+
+    def with_fit_scale(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
+        """The observations with their marker's learned corner-variance scale
+        (``corner_sigma_fit_scale``, :meth:`fit_scale`; a duplicated id keeps 1)."""
+        if self.s.residual_track_fits <= 0 or self.s.corner_noise != "adaptive":
+            return obs
+        out = []
+        for o in obs:
+            k = 1.0 if o.duplicate else self.fit_scale(o.camera, o.marker_id, o.t_s)
+            out.append(o if k == 1.0 else replace(o, corner_sigma_fit_scale=k))
+        return out
+
+    def learn_fit_scale(self, o: MarkerObservation, reproj_px: float) -> None:
+        """One mono fit's residual into its marker's running mean (per camera) of the
+        residual chi-square per degree of freedom, ``4 reproj^2 / sigma^2``: the 8 corner
+        coordinates under a 6-dof pose leave 2 dof, ``reproj_px`` is OpenCV's rms over the 8
+        and ``sigma`` the corner sigma before this scale. Its mean is 1 when the sigma is
+        right (the two residual modes are neither the translation nor the scale of the
+        square, whose correlation the edge-fit structure changes: within 10 % of 1 for it).
+
+        Why per marker: the corner-noise model is calibrated on markers of tens of pixels;
+        on the long-range scenes (two rigs, day and dusk) 10-20 px markers' corners were off
+        by 1.2-2.0 times their sigma (z^2 1.4-4.1) and their residuals showed it
+        (chi-square per dof 1.05-2.6, 0.83-0.95 on 20-25 px day markers): the stereo fixes'
+        heading at 15 m was 1.4-1.9 times too sure. A marker's own fits follow its size and
+        light as it comes closer (the mean weights the last ``residual_track_fits``). A
+        residual over ``max_reproj_px`` (a fix the reproj check fails) or of a duplicated id
+        is not taken; once learned, one fit counts at most 9 x the mean."""
+        if (self.s.residual_track_fits <= 0 or self.s.corner_noise != "adaptive" or o.duplicate
+                or not math.isfinite(reproj_px) or reproj_px > self.s.max_reproj_px):
+            return
+        sigma = self.s.sigma_px(o) / math.sqrt(o.corner_sigma_fit_scale)
+        if not sigma > 0.0:
+            return
+        x = 4.0 * reproj_px * reproj_px / (sigma * sigma)
+        key = (o.camera, o.marker_id)
+        got = self._fit.get(key)
+        if got is None or not 0.0 <= o.t_s - got[0] <= EDGE_NOISE_TRACK_GAP_S:
+            n, mean = 0, 0.0
+        else:
+            _, n, mean = got
+            x = min(x, 9.0 * max(mean, 1.0))
+        n = min(n + 1, self.s.residual_track_fits)
+        self._fit[key] = (o.t_s, n, mean + (x - mean) / n)
+
     # -- public -----------------------------------------------------------------
     def frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
                     t_left_s: float, t_right_s: float | None,
@@ -321,6 +421,7 @@ class FixMaker:
             self._corr = None
             for o, r in self._residual_pending:
                 self.learn_residual_sigma(o, r)
+                self.learn_fit_scale(o, r)
             self._residual_pending = []
 
     def _frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
@@ -333,8 +434,8 @@ class FixMaker:
         with the reason in ``extra["check_failed"]``: they are logged, never fused.
         """
         c = self.checks
-        obs_left = self.with_residual_sigma(self.smooth_edge_noise(obs_left))
-        obs_right = self.with_residual_sigma(self.smooth_edge_noise(obs_right))
+        obs_left = self.with_fit_scale(self.with_residual_sigma(self.smooth_edge_noise(obs_left)))
+        obs_right = self.with_fit_scale(self.with_residual_sigma(self.smooth_edge_noise(obs_right)))
         dropped: list[Fix] = []  # phantom / decoy copies, logged with their reason
         if self.rig.left is not None:
             obs_left = self._resolve_duplicates(self.rig.left, obs_left, frame_index, dropped)
@@ -985,6 +1086,11 @@ class FixMaker:
         if cov is None:
             self.stats.dropped_degenerate += 1
             return None
+        k_fit = fit_scale(cost, len(r) - 6)
+        cov = cov * k_fit
+        w_alt = 0.0
+        if alt is not None:
+            cov, w_alt = minima_spread(cov, x, alt[1], alt[0] - cost)
         ids = tuple(sorted({o.marker_id for o in obs}))
         rng = min(np.linalg.norm(rig.markers[i].center_ned_m - x[:3]) for i in ids)
         x[5] = float(wrap_angle(x[5]))
@@ -992,11 +1098,17 @@ class FixMaker:
                    p_ned_m=x[:3].copy(), cov_ned_m2=cov[:3, :3].copy(), yaw_rad=float(x[5]),
                    yaw_var_rad2=float(cov[5, 5]), range_m=float(rng), reproj_px=reproj,
                    frame_index=frame_index, rpy_rad=x[3:].copy(), cov_pose=cov, skew_s=skew_s,
-                   extra=self._multi_extra(groups, sigmas, cost, alt))
+                   extra=self._multi_extra(groups, sigmas, cost, alt, k_fit, w_alt))
 
     @staticmethod
-    def _multi_extra(groups, sigmas, cost: float, alt) -> dict:
+    def _multi_extra(groups, sigmas, cost: float, alt, k_fit: float = 1.0, w_alt: float = 0.0) -> dict:
         extra = {"cameras": sorted(groups), "corner_sigma_px": float(np.sqrt(np.mean(sigmas ** 2)))}
+        if k_fit > 1.0:
+            extra["fit_scale"] = float(k_fit)  # the covariance's widening by the residual (fit_scale)
+        if w_alt > 0.0:
+            # the other minimum the covariance spreads over (minima_spread), and its weight
+            extra["spread_w"] = float(w_alt)
+            extra["spread_pose"] = [float(v) for v in np.concatenate([alt[1][:3], wrap_angle(alt[1][3:])])]
         if alt is not None:
             delta = alt[0] - cost
             extra["alt_cost_delta"] = float(delta)

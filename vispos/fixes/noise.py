@@ -53,6 +53,10 @@ class FixSettings:
     # their running rms once residual_min_fixes sharp ones are in (0: from w, always)
     residual_sigma_scale: float
     residual_min_fixes: int
+    # each marker's own mono residuals scale its corner variance (FixMaker.learn_fit_scale):
+    # the running mean over this many fits (0: off), at most residual_track_max
+    residual_track_fits: int
+    residual_track_max: float
 
     @classmethod
     def from_config(cls, cfg) -> FixSettings:
@@ -81,7 +85,9 @@ class FixSettings:
                    blur_scale=a.blur_scale, corner_end_correlation=a.corner_end_correlation,
                    edge_noise_smoothing=a.edge_noise_smoothing,
                    residual_sigma_scale=a.residual_sigma_scale,
-                   residual_min_fixes=a.residual_min_fixes)
+                   residual_min_fixes=a.residual_min_fixes,
+                   residual_track_fits=a.residual_track_fits,
+                   residual_track_max=a.residual_track_max)
 
     def sigma_px(self, o: MarkerObservation) -> float:
         """1-sigma corner noise (px) of one observation.
@@ -101,7 +107,9 @@ class FixSettings:
         the camera's non-white error from its mono residuals (``corner_sigma_sys_px``,
         :meth:`FixMaker.learn_residual_sigma`), that value replaces ``scale * w`` on the
         sharp, well-contrasted corners it speaks for (:meth:`residual_speaks_for`), and
-        is a lower bound of it on the others.
+        is a lower bound of it on the others. Last, the variance is scaled by what the
+        marker's own recent fits' residuals call for (``corner_sigma_fit_scale``,
+        :meth:`FixMaker.learn_fit_scale`).
         """
         if self.corner_noise == "adaptive" and o.edge_noise_px is not None:
             w = o.edge_noise_px
@@ -123,7 +131,11 @@ class FixSettings:
             blur = self.blur_sigma_px(o)
             if blur > 0.0:
                 sigma = float(np.hypot(sigma, blur))
-            return max(self.corner_sigma_min_px, sigma)
+            sigma = max(self.corner_sigma_min_px, sigma)
+            if o.corner_sigma_fit_scale != 1.0:
+                # what this marker's own fits' residuals show (FixMaker.learn_fit_scale)
+                sigma *= math.sqrt(o.corner_sigma_fit_scale)
+            return sigma
         return self.corner_sigma_px
 
     def residual_speaks_for(self, o: MarkerObservation) -> bool:
