@@ -335,6 +335,10 @@ filter:
                                    # height and tilt and agreeing with the frame's stereo fixes
     arc_covariance: true           # default true; report the position's second-order heading term
                                    # (the arc a heading error swings the position along)
+    start_confirmation: true       # default true; a new track is "init" (not sent) until the frames after its
+                                   #   start confirm its heading, each from its own fixes alone: refuted (a
+                                   #   chi-square at confirm_probability) it restarts; confirmed once they rule
+                                   #   out a heading confirm_offset_m off at their range, or after confirm_frames
   # Decision limits and adaptation rates inside the filter (filters/ekf.py), tuned on the
   # fault scenes; change them only with bench/faults.py and bench/nees_seeds.py at hand.
   advanced:
@@ -352,6 +356,11 @@ filter:
                                    #   "fix" (it knows more than the frame fuses). docs/faults.md "Long range"
     start_prior_scale: 1.0         # default 1; with start_prior fix (or a multi start the frame does not
                                    #   cover): >1 widens the start fix's covariance first
+    confirm_frames: 3              # default 3; fused frames after a start that must confirm its heading
+    confirm_probability: 0.99      # default 0.99; the confirmation's chi-square quantile (1 % false alarms)
+                                   #   and its early test's bounds (1 % either way)
+    confirm_offset_m: 0.5          # default 0.5 (m); confirmed early once the frames rule out a heading
+                                   #   error that would put the position this far off across the line of sight
     resume_probability: 0.99       # default 0.99; after a stale coast the fixes continue the track
     resume_max_jump_m: 1.0         # default 1.0;   (no restart) inside this region of the prediction
                                    #   and within this distance of it

@@ -21,6 +21,7 @@ NavFilter they are handed (its EKF, track, adapters, events) and nothing else.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -32,8 +33,9 @@ from vispos.filters.association import (
     resolve_by_prediction,
 )
 from vispos.filters.gating import chi2_threshold, gate, nis
-from vispos.filters.measurement import Linearisation, Measurement
+from vispos.filters.measurement import Linearisation, Measurement, batch_update
 from vispos.filters.state import TIME_EPS_S, YAW, E, N, residual
+from vispos.filters.track import flat_start_state
 from vispos.geometry import wrap_angle
 from vispos.records import Fix, GateReason, GateRecord, NavEstimate
 from vispos.validity import check_finite, check_shape
@@ -42,6 +44,14 @@ if TYPE_CHECKING:
     from vispos.filters.ekf import NavFilter
 
 Result = tuple[list[GateRecord], NavEstimate | None]
+
+# a frame whose own heading (from its fixes alone) is poorer than this tests no start
+# (steps.confirm_start): one marker's mono fixes, whose heading is free
+CONFIRM_MAX_YAW_SIGMA_RAD = np.deg2rad(30.0)
+# a start is confirmed at once where this many of its own heading sigma move the position
+# less than filter.advanced.confirm_offset_m across the line of sight: the long-range
+# scenes' bad starts were 3.4-4 of their claimed sigma off (steps.confirm_start)
+CONFIRM_START_SIGMAS = 4.0
 
 
 def record(f: Fix, accepted: bool, d2, thr, reason: str) -> GateRecord:
@@ -261,6 +271,7 @@ def lockout(nf: NavFilter, fr: Frame) -> None:
     n = len(tr.lockout)
     nf._initialise(fr.t_s, cand, fused_next=False)  # the frame was gated already
     tr.accepted_since_init = adv.init_min_fixes  # confirmed by n agreeing frames
+    tr.confirmed = True
     tr.lockout = []
     nf.events.append(f"t={fr.t_s:.2f} s: re-initialised (reset_counter {tr.reset_counter}): "
                      f"{n} frames of consistent fixes all rejected")
@@ -374,12 +385,81 @@ def lone_monos(nf: NavFilter, fr: Frame, ct: CaptureTime, used: set) -> None:
         ct.drop(fr, lone_monos_off_the_rest(ct.batch, ct.P0, nf._gate_probability))
 
 
-CAPTURE_STEPS = (manoeuvre, gates, joint_consistency, lone_monos)
+def confirm_start(nf: NavFilter, fr: Frame, ct: CaptureTime, used: set) -> None:
+    """A new track is not vouched ``ok`` until the frames after its start confirm its
+    heading: a start rests on one frame, and at range one frame's heading rests on two
+    markers' depth difference, heavy-tailed (long-range scenes: a frame 3.4 of its sigma off
+    started a track 5.9 deg off at a claimed 1.5, carried for seconds by the gyro).
+
+    Each fused capture time after the start gives its own heading from nothing (its fixes
+    alone, from a flat prior: track.flat_start_state), independent of the track's:
+    ``dpsi = psi_frame - psi_track``, ``s^2 = var_frame + var_track``. Two questions:
+
+    * refuted: the squared distances ``dpsi^2 / s^2`` summed over the frames tested exceed
+      the chi-square quantile ``confirm_probability`` (1 % false alarms): the track restarts
+      from this frame (reset_counter + 1; it was never ``ok``);
+    * confirmed early: a sequential probability ratio test of "the heading is right"
+      against "it is off by ``delta`` either way", ``delta`` the heading error that would put
+      the position ``confirm_offset_m`` off across the line of sight at the frame's range,
+      reaches its lower bound (``ln(0.01 / 0.99)`` at 0.99): near the markers one frame does it
+      (a 0.5 deg heading at 5 m against 5.7 deg), far away it takes several;
+    * else confirmed after ``confirm_frames`` frames without a refutation.
+
+    A start precise enough that ``CONFIRM_START_SIGMAS`` of its heading sigma stay under
+    ``confirm_offset_m`` at its range is confirmed at once (near the markers: no delay).
+
+    A frame whose own heading is poorer than ``CONFIRM_MAX_YAW_SIGMA_RAD`` (one mono marker)
+    tests nothing but counts. (``filter.steps.start_confirmation``.)"""
+    tr = nf.track
+    if tr.confirmed or not ct.batch or tr.accepted_since_init == 0:
+        return  # confirmed, nothing to fuse, or the start's own frame
+    adv = nf.cfg.advanced
+    fixes = [m.fix for m in ct.batch]
+    rng = _nearest_range_m(fixes)
+    x_f, P_f = flat_start_state(None, ct.x0, nf.cfg, nf.last_attitude, nf._tilt_bias())
+    x_f, P_f = batch_update(x_f, P_f, fixes, nf.model)
+    tr.confirm_frames += 1
+    if P_f[YAW, YAW] <= CONFIRM_MAX_YAW_SIGMA_RAD ** 2:
+        dpsi = float(wrap_angle(x_f[YAW] - ct.x0[YAW]))
+        s2 = float(P_f[YAW, YAW] + ct.P0[YAW, YAW])
+        tr.confirm_d2 += dpsi * dpsi / s2
+        tr.confirm_n += 1
+        limit = chi2_threshold(tr.confirm_n, adv.confirm_probability)
+        if tr.confirm_d2 > limit:
+            nf.events.append(
+                f"t={ct.t_g:.2f} s: start not confirmed: the heading of the {tr.confirm_n} frames "
+                f"after it disagrees (sum d^2 {tr.confirm_d2:.1f} > {limit:.1f}; this frame's "
+                f"{np.rad2deg(x_f[YAW]):.1f} deg against the track's {np.rad2deg(ct.x0[YAW]):.1f}): "
+                f"restarted from this frame")
+            nf._initialise(ct.t_g, fixes[0], frame=fixes)
+            ct.x0, ct.P0 = nf._ekf.x.copy(), nf._ekf.P.copy()
+            ct.lin0 = Linearisation(ct.x0)
+            return
+        if rng is not None:
+            delta = adv.confirm_offset_m / rng
+            # ln of [N(dpsi; +-delta, s^2) / 2 + ...] / N(dpsi; 0, s^2), two-sided
+            a = delta * dpsi / s2
+            tr.confirm_llr += -0.5 * delta * delta / s2 + abs(a) + math.log1p(math.exp(-2.0 * abs(a))) - math.log(2.0)
+            p = adv.confirm_probability
+            if tr.confirm_llr <= math.log((1.0 - p) / p):
+                tr.confirmed = True
+                return
+    if tr.confirm_frames >= adv.confirm_frames:
+        tr.confirmed = True
+
+
+CAPTURE_STEPS = (manoeuvre, gates, joint_consistency, lone_monos, confirm_start)
+
+
+def _nearest_range_m(fixes: list[Fix]) -> float | None:
+    ranges = [f.range_m for f in fixes if f.range_m is not None and f.range_m > 0.0]
+    return min(ranges) if ranges else None
 
 
 def fuse(nf: NavFilter, fr: Frame, ct: CaptureTime) -> None:
     """Fuse the capture time's remaining fixes in one iterated update (after
-    :func:`reacquire`), then the adapters that learn from the fused state."""
+    :func:`reacquire`), then the adapters that learn from the fused state. After a start's
+    own frame: the start confirmed at once where it is precise enough (:func:`confirm_start`)."""
     if not ct.batch:
         return
     reacquire(nf, fr, ct)
@@ -389,6 +469,15 @@ def fuse(nf: NavFilter, fr: Frame, ct: CaptureTime) -> None:
     nf._anchor = nf._marker_centroid([m.fix for m in ct.batch])
     nf.track.t_last_accept = ct.t_g
     nf.track.accepted_since_init += 1  # fused capture times, not fixes
+    tr = nf.track
+    if not tr.confirmed and tr.accepted_since_init == 1:
+        rng = _nearest_range_m([m.fix for m in ct.batch])
+        # the start itself rules out the offset: even CONFIRM_START_SIGMAS of its heading
+        # sigma put the position less than confirm_offset_m off at this range (near the
+        # markers, where the fixes are precise and honest)
+        if rng is not None and CONFIRM_START_SIGMAS * math.sqrt(nf._ekf.P[YAW, YAW]) * rng \
+                <= nf.cfg.advanced.confirm_offset_m:
+            tr.confirmed = True
     for m in ct.batch:
         fr.gates.append(record(m.fix, True, m.gate.nis, m.gate.threshold, m.gate.reason))
 

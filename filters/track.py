@@ -2,7 +2,8 @@
 
 States, reported as the estimate's ``status`` (docs/formats.md)::
 
-    (none) --a fix fit to start from--> init --init_min_fixes fused capture times--> ok
+    (none) --a fix fit to start from--> init --init_min_fixes fused capture times and
+                                               the start confirmed--> ok
     ok --no fused fix for coast_after_s--> coasting --lost_after_s--> lost --> (none)
     coasting --a fused fix--> ok (or init again: a restart, reset_counter + 1)
     any --the lock-out detector: consistent fixes all rejected--> ok (a restart)
@@ -67,6 +68,13 @@ class Track(Rewindable):
         self.accepted_since_init = 0
         self.t_first_fix: float | None = None
         self.lockout: list[Fix] = []
+        # the start's confirmation (steps.confirm_start): frames fused since the start, and
+        # the heading test's sum of squared distances over the frames it could test
+        self.confirmed = True
+        self.confirm_frames = 0
+        self.confirm_d2 = 0.0
+        self.confirm_n = 0
+        self.confirm_llr = 0.0
 
     @property
     def reset_counter(self) -> int:
@@ -80,16 +88,22 @@ class Track(Rewindable):
             return "lost"
         if since > self.cfg.coast_after_s:
             return "coasting"
-        if self.accepted_since_init < self.cfg.advanced.init_min_fixes:
+        if self.accepted_since_init < self.cfg.advanced.init_min_fixes or not self.confirmed:
             return "init"
         return "ok"
 
     def started(self, t_s: float) -> None:
-        """A new start at ``t_s`` (its state set by the caller)."""
+        """A new start at ``t_s`` (its state set by the caller): to be confirmed
+        (``filter.steps.start_confirmation``)."""
         self.initialised = True
         self.n_inits += 1
         self.accepted_since_init = 0
         self.t_last_accept = t_s
+        self.confirmed = not self.cfg.steps.start_confirmation
+        self.confirm_frames = 0
+        self.confirm_d2 = 0.0
+        self.confirm_n = 0
+        self.confirm_llr = 0.0
 
     def restarted(self, t_s: float, gap: float) -> str:
         """The fixes after a stale coast restart the track where it is (confirmation
@@ -182,7 +196,7 @@ FLAT_POS_SIGMA_M = 100.0
 FLAT_YAW_SIGMA_RAD = 1.0
 
 
-def flat_start_state(f: Fix, x_lin: np.ndarray, cfg: FilterConfig, attitude: AttitudeSample | None,
+def flat_start_state(f: Fix | None, x_lin: np.ndarray, cfg: FilterConfig, attitude: AttitudeSample | None,
                      tilt_bias: BiasEstimate) -> tuple[np.ndarray, np.ndarray]:
     """(x, P) of the pose part of a start whose frame's fixes are fused into it next
     (``filter.advanced.start_prior: flat``): the start fix's pose ``x_lin`` is only where the
@@ -197,11 +211,12 @@ def flat_start_state(f: Fix, x_lin: np.ndarray, cfg: FilterConfig, attitude: Att
     again) it locked a heading 10.6 deg off at a claimed 0.34 deg; from the flat prior the
     same two stereo fixes give 4.1 deg at a claimed 2.0 (docs/faults.md "Long range").
     A mono fix's heading (IPPE) is never fused as a measurement, so a mono start keeps it,
-    with its variance, as the heading prior: counted once."""
+    with its variance, as the heading prior: counted once. ``f`` None: the heading free
+    too (a frame's own heading, steps.confirm_start)."""
     x = x_lin.copy()
     P = np.zeros((DIM, DIM))
     P[N, N] = P[E, E] = FLAT_POS_SIGMA_M ** 2
-    P[YAW, YAW] = f.yaw_var_rad2 if f.method.startswith("mono") else FLAT_YAW_SIGMA_RAD ** 2
+    P[YAW, YAW] = f.yaw_var_rad2 if f is not None and f.method.startswith("mono") else FLAT_YAW_SIGMA_RAD ** 2
     h_idx, mean, C = hull_prior(cfg)
     if attitude is not None and cfg.use_attitude:
         b, b_var = tilt_bias

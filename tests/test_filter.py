@@ -117,15 +117,17 @@ def test_per_marker_fixes_alone_give_heading_and_position():
 @pytest.mark.parametrize("method", ["stereo", "mono_left"])
 def test_a_single_stereo_marker_starts_the_track_at_once_a_mono_waits(method):
     """One marker in view at the start, no multi fix: its stereo fix (a unique pose) starts
-    the track on the first frame ("init", then "ok" on the next); a mono fix (IPPE's
-    two-fold heading) only after init_wait_for_multi_s (2 s) without a multi fix."""
+    the track on the first frame; its heading (the marker's orientation, 3 deg at 10 m) too
+    poor to confirm the start at once, it is "ok" on the confirm_frames-th (3rd) frame that
+    follows (steps.confirm_start); a mono fix (IPPE's two-fold heading) only after
+    init_wait_for_multi_s (2 s) without a multi fix."""
     rng = np.random.default_rng(6)
     f = NavFilter(MARKERS, FilterConfig(init_max_pos_sigma_m=2.0))
     res = run(f, np.arange(0, 3.01, 0.2), lambda t: [
         _with_yaw(marker_fix(t, 1, rng, method=method), rng)])
     statuses = [e.status if e is not None else None for _, _, e in res]
     if method == "stereo":
-        assert statuses[:3] == ["init", "ok", "ok"]
+        assert statuses[:5] == ["init", "init", "init", "ok", "ok"]
     else:
         first = next(k for k, st in enumerate(statuses) if st is not None)
         assert res[first][0] >= 2.0 - 1e-9 and statuses[first] == "init"
@@ -1368,3 +1370,56 @@ def test_a_flat_start_needs_the_frame_to_cover_the_start_fixs_markers():
     assert flat_covered(multi, [multi, st1, st2])
     assert not flat_covered(multi, [multi, st1, mono2])
     assert flat_covered(st1, [st1]) and flat_covered(mono2, [mono2])
+
+
+def _far_frame(t, rng):
+    """Two stereo fixes 15 m ahead (depth sigma 4 cm: a heading of about 1.5 deg)."""
+    return [_far_stereo(t, 1, rng), _far_stereo(t, 2, rng)]
+
+
+def test_a_far_start_believing_a_wrong_heading_is_refuted_by_the_next_frames_and_restarts():
+    """steps.confirm_start: a track started at 15 m that believes a heading 10 deg off at its
+    claimed sigma (the start frame's heavy tail, set here into the state after it) is "init"
+    while the next frames, each with its own heading from nothing, disagree; their
+    chi-square refutes it and the track restarts from that frame (reset_counter 1, an event
+    says why), "ok" only once confirmed and then within 3 sigma of its heading. With the
+    step off the wrong start is vouched "ok" on the second frame."""
+    from vispos.config import FilterStepsConfig
+
+    def run_it(on):
+        rng = np.random.default_rng(31)
+        cfg = FilterConfig(use_attitude=False, init_max_pos_sigma_m=5.0,
+                           steps=FilterStepsConfig(start_confirmation=on))
+        f = NavFilter(MARKERS, cfg)
+        out = [f.process_frame(0.0, _far_frame(0.0, rng))[1]]
+        f._ekf.x[YAW] += np.deg2rad(10.0)  # the start's heading, wrong at its own sigma
+        for k in range(1, 8):
+            out.append(f.process_frame(0.2 * k, _far_frame(0.2 * k, rng))[1])
+        return f, out
+
+    f, out = run_it(True)
+    assert [e.status for e in out[:2]] == ["init", "init"]
+    assert any("start not confirmed" in e for e in f.events)
+    assert f.n_inits == 2 and out[-1].reset_counter == 1
+    first_ok = next(k for k, e in enumerate(out) if e.status == "ok")
+    for e in out[first_ok:]:
+        assert abs(wrap_angle(e.yaw_rad - 0.05)) < 3.0 * np.sqrt(e.yaw_var_rad2)
+    f_off, out_off = run_it(False)
+    assert out_off[1].status == "ok" and f_off.n_inits == 1
+    assert not any("start not confirmed" in e for e in f_off.events)
+
+
+def test_a_far_start_that_the_next_frames_agree_with_is_confirmed_after_them():
+    """At 15 m a right start is "init" until the confirm_frames-th (3rd) frame after it
+    (its 1.5-deg heading leaves a 0.5 m offset possible at 4 sigma), then "ok", with no
+    restart; near the markers (10 m, stereo depths of 3 mm) the start's own heading rules
+    the offset out and it is "ok" on the next frame."""
+    rng = np.random.default_rng(7)
+    f = NavFilter(MARKERS, FilterConfig(use_attitude=False, init_max_pos_sigma_m=5.0))
+    statuses = [f.process_frame(0.2 * k, _far_frame(0.2 * k, rng))[1].status for k in range(6)]
+    assert statuses == ["init", "init", "init", "ok", "ok", "ok"] and f.n_inits == 1
+    rng = np.random.default_rng(7)
+    near = NavFilter(MARKERS, FilterConfig(use_attitude=False))
+    res = run(near, np.arange(0, 1.0, 0.2), lambda t: [
+        _with_yaw(marker_fix(t, 1, rng, sigma=0.003), rng), _with_yaw(marker_fix(t, 2, rng, sigma=0.003), rng)])
+    assert [e.status for _, _, e in res][:2] == ["init", "ok"]

@@ -212,6 +212,9 @@ class FilterAdvancedConfig(_Model):
     init_min_fixes: int = Field(2, ge=1, le=100)
     start_prior_scale: float = Field(1.0, ge=1.0, le=1e6)
     start_prior: Literal["fix", "flat"] = "flat"
+    confirm_frames: int = Field(3, ge=1, le=100)
+    confirm_probability: float = Field(0.99, gt=0.5, lt=1.0)
+    confirm_offset_m: float = Field(0.5, gt=0.0, le=100.0)
     resume_probability: float = Field(0.99, gt=0.5, lt=1.0)
     resume_max_jump_m: float = Field(1.0, gt=0.0)
     unsync_decide_d2: float = Field(9.0, gt=0.0)
@@ -250,6 +253,7 @@ class FilterStepsConfig(_Model):
     lockout: bool = True
     start_checks: bool = True
     arc_covariance: bool = True
+    start_confirmation: bool = True
 
 
 class FilterConfig(_Model):
