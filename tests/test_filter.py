@@ -118,7 +118,7 @@ def test_per_marker_fixes_alone_give_heading_and_position():
 def test_a_single_stereo_marker_starts_the_track_at_once_a_mono_waits(method):
     """One marker in view at the start, no multi fix: its stereo fix (a unique pose) starts
     the track on the first frame; its heading (the marker's orientation, 3 deg at 10 m) too
-    poor to confirm the start at once, it is "ok" on the confirm_frames-th (3rd) frame that
+    poor to confirm the start at once, it is "ok" on the confirm_frames-th frame that
     follows (steps.confirm_start); a mono fix (IPPE's two-fold heading) only after
     init_wait_for_multi_s (2 s) without a multi fix."""
     rng = np.random.default_rng(6)
@@ -127,7 +127,8 @@ def test_a_single_stereo_marker_starts_the_track_at_once_a_mono_waits(method):
         _with_yaw(marker_fix(t, 1, rng, method=method), rng)])
     statuses = [e.status if e is not None else None for _, _, e in res]
     if method == "stereo":
-        assert statuses[:5] == ["init", "init", "init", "ok", "ok"]
+        n = FilterConfig().advanced.confirm_frames
+        assert statuses[:n + 2] == ["init"] * n + ["ok", "ok"]
     else:
         first = next(k for k, st in enumerate(statuses) if st is not None)
         assert res[first][0] >= 2.0 - 1e-9 and statuses[first] == "init"
@@ -1410,14 +1411,15 @@ def test_a_far_start_believing_a_wrong_heading_is_refuted_by_the_next_frames_and
 
 
 def test_a_far_start_that_the_next_frames_agree_with_is_confirmed_after_them():
-    """At 15 m a right start is "init" until the confirm_frames-th (3rd) frame after it
-    (its 1.5-deg heading leaves a 0.5 m offset possible at 4 sigma), then "ok", with no
+    """At 15 m a right start is "init" until the confirm_frames-th frame after it (its
+    1.5-deg heading leaves a 0.5 m offset possible at 4 sigma), then "ok", with no
     restart; near the markers (10 m, stereo depths of 3 mm) the start's own heading rules
     the offset out and it is "ok" on the next frame."""
     rng = np.random.default_rng(7)
     f = NavFilter(MARKERS, FilterConfig(use_attitude=False, init_max_pos_sigma_m=5.0))
-    statuses = [f.process_frame(0.2 * k, _far_frame(0.2 * k, rng))[1].status for k in range(6)]
-    assert statuses == ["init", "init", "init", "ok", "ok", "ok"] and f.n_inits == 1
+    n = f.cfg.advanced.confirm_frames
+    statuses = [f.process_frame(0.2 * k, _far_frame(0.2 * k, rng))[1].status for k in range(n + 3)]
+    assert statuses == ["init"] * n + ["ok"] * 3 and f.n_inits == 1
     rng = np.random.default_rng(7)
     near = NavFilter(MARKERS, FilterConfig(use_attitude=False))
     res = run(near, np.arange(0, 1.0, 0.2), lambda t: [
