@@ -308,6 +308,10 @@ class TcpServerTransport:
     whole, in-order writes. A client that disconnects, even mid-sentence, is
     closed and logged once. ``port=0`` takes an ephemeral port (see
     :attr:`local_address`). Bytes clients send are returned by :meth:`read`.
+
+    Counters for health: ``clients_accepted``, ``clients_dropped`` (a client that
+    stopped reading or went away), ``last_dropped`` (``"<client>: <why>"`` of the
+    last one), :attr:`client_count` and :attr:`pending_bytes`.
     """
 
     def __init__(self, host: str, port: int, max_pending_bytes: int = 65536,
@@ -319,6 +323,7 @@ class TcpServerTransport:
         self.last_error: str | None = None
         self.clients_accepted = 0
         self.clients_dropped = 0
+        self.last_dropped: str | None = None
         self.max_pending_bytes = max_pending_bytes
         self.max_clients = max_clients
         self._clients: list[_Client] = []
@@ -341,6 +346,11 @@ class TcpServerTransport:
     def client_count(self) -> int:
         return len(self._clients)
 
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes written but not yet taken by a client's socket, all clients together."""
+        return sum(len(c.pending) for c in list(self._clients))
+
     def _accept(self) -> None:
         while True:
             try:
@@ -358,8 +368,11 @@ class TcpServerTransport:
                 continue
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            # a small kernel buffer: a client that falls behind is dropped within
-            # ~100 kB rather than fed positions that are seconds old
+            # a small send buffer: once a client's own receive buffer is full, it is
+            # dropped within ~100 kB more rather than fed positions that are seconds old.
+            # That receive buffer is the client's kernel's: Linux grows one that is never
+            # read (to net.ipv4.tcp_rmem's maximum), so a reader that stalls with the
+            # defaults may hold minutes of sentences first (bench/overload.py --nmea-stalled)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 32768)
             self._clients.append(_Client(sock, name))
             self.clients_accepted += 1
@@ -388,6 +401,7 @@ class TcpServerTransport:
     def _drop(self, client: _Client, why: str) -> None:
         self.clients_dropped += 1
         self.last_error = f"client {client.name}: {why}"
+        self.last_dropped = f"{client.name}: {why}"
         log.warning("TCP server %s:%s: dropped client %s: %s", self.host, self.port,
                     client.name, why)
         client.sock.close()

@@ -99,6 +99,11 @@ def format_status(s: dict, now_s: float) -> str:
         if "autopilot_heartbeat_age_s" in o:
             extra = (f", autopilot heartbeat {_age(o['autopilot_heartbeat_age_s'])}, "
                      f"attitude {_age(o.get('attitude_age_s'))}")
+        if "clients" in o:
+            extra += (f", {o['clients']} clients connected ({o.get('clients_accepted', 0)} "
+                      f"accepted, {o.get('clients_dropped', 0)} dropped"
+                      + (f"; last: {o['last_client_dropped']}" if o.get("last_client_dropped")
+                         else "") + ")")
         lines.append(f"  output {name:6} {o.get('url')}: {o.get('sent', 0)} sent, "
                      f"{o.get('withheld', 0)} withheld{extra}")
     lat = s.get("latency_s", {}).get("capture_to_message", {})

@@ -450,6 +450,12 @@ class Daemon:
                 o["attitude_age_s"] = bridge.attitude_age_s(now)
                 o["heartbeats_sent"] = bridge.heartbeats_sent
                 o["profile"] = bridge.profile
+            link = getattr(bridge, "transport", None)
+            if hasattr(link, "clients_dropped"):  # a TCP server: its readers
+                o["clients"] = link.client_count
+                o["clients_accepted"] = link.clients_accepted
+                o["clients_dropped"] = link.clients_dropped
+                o["last_client_dropped"] = link.last_dropped
             outs[name] = o
         problems = []
         for name, c in cams.items():
