@@ -6,6 +6,7 @@ from __future__ import annotations
 import configparser
 import copy
 import json
+import logging
 import shlex
 import socket
 import threading
@@ -18,7 +19,7 @@ import yaml
 from vispos.config import builtin_config_path, config_from_dict
 from vispos.daemon.config import check_daemon_config
 from vispos.daemon.health import Rolling, format_status
-from vispos.daemon.logs import FrameRecorder, RotatingJsonl
+from vispos.daemon.logs import FrameRecorder, RotatingJsonl, event_logger
 from vispos.daemon.sdnotify import Notifier, watchdog_period_s
 from vispos.errors import ConfigError
 from vispos.io.capture import Backoff, CapturedImage, FrameQueue, PlaybackClock, _Schedule
@@ -168,6 +169,30 @@ def test_rotating_jsonl_reopen_after_external_rename(tmp_path):
     w.close()
     assert (tmp_path / "f.old").read_text() == '{"a":1}\n'
     assert (tmp_path / "f.jsonl").read_text() == '{"a":2}\n'
+
+
+def test_a_second_daemon_logger_takes_the_first_ones_handlers_off_the_bridges(tmp_path):
+    """The bridges' warnings (a TCP client dropped) go to the events.log of the daemon that
+    runs now, not also to an earlier one's in the same process (they piled up: tests)."""
+    bridges = logging.getLogger("vispos.bridges.transports")
+    before = list(logging.getLogger("vispos.bridges").handlers)
+    logs = []
+    for k in range(2):
+        (tmp_path / str(k)).mkdir()
+        logs.append(event_logger(tmp_path / str(k), 10**6, 2, stderr=False))
+    try:
+        bridges.warning("TCP server: dropped client x")
+        for _, handlers in logs:
+            for h in handlers:
+                h.flush()
+        assert "dropped client" not in (tmp_path / "0" / "events.log").read_text()
+        assert "dropped client" in (tmp_path / "1" / "events.log").read_text()
+        own = logs[1][1]
+        assert [h for h in logging.getLogger("vispos.bridges").handlers if h not in before] == own
+    finally:
+        for h in logs[1][1]:
+            logging.getLogger("vispos.bridges").removeHandler(h)
+            h.close()
 
 
 @pytest.mark.parametrize("abstract", [False, True])

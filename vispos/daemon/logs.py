@@ -186,11 +186,18 @@ def event_logger(log_dir: Path, max_bytes: int, keep_files: int,
         handlers.append(sh)
     for h in handlers:
         log.addHandler(h)
-    # the bridges' own warnings (undecodable MAVLink input, ...) go to the same places
+    # the bridges' own warnings (undecodable MAVLink input, a TCP client dropped, ...) go
+    # to the same places, and only there: an earlier daemon's handlers in this process
+    # (tests) are taken off, as they are off the daemon's own logger above
     for name in ("vispos.bridges",):
         other = logging.getLogger(name)
         other.setLevel(logging.INFO)
+        for h in list(other.handlers):
+            if getattr(h, "vispos_daemon", False):
+                other.removeHandler(h)
+                h.close()
         for h in handlers:
+            h.vispos_daemon = True
             other.addHandler(h)
     return log, handlers
 
