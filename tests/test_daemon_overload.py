@@ -14,17 +14,24 @@ from __future__ import annotations
 import json
 import random
 import signal
+import socket
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
+from vispos.bridges.mavlink import MavlinkBridge
+from vispos.bridges.nmea import Datum, NmeaBridge, NmeaSettings
+from vispos.bridges.transports import MemoryTransport, TcpServerTransport
 from vispos.config import builtin_config_path, config_from_dict
 from vispos.daemon.config import check_daemon_config
+from vispos.daemon.health import format_status
 from vispos.daemon.runner import Daemon
 from vispos.io.capture import CapturedImage, Source
+from vispos.records import NavEstimate
 
 PERIOD_S = 0.1  # the fake camera's frame period (its stamps; nothing waits for it)
 STEP_WAITS = 1000  # x 5 ms: a stage stuck waiting for another fails the checks, never hangs
@@ -197,3 +204,178 @@ def test_frames_faster_than_the_pipeline_drop_the_oldest_counted_and_bounded(tmp
     assert depth["results"] <= 2 * vision_threads
     assert depth["camera_queue"] <= daemon.d.sources.left.queue_frames
     assert fr["in_vision"] == 0 and fr["in_filter"] == 0
+
+
+# -- a NMEA TCP reader that never reads ----------------------------------------------------
+
+
+class _CountingServer(TcpServerTransport):
+    """The NMEA TCP server, noting every byte written (the stream each client should get)."""
+
+    def __init__(self):
+        super().__init__("127.0.0.1", 0, max_pending_bytes=4096)
+        self.stream = bytearray()
+
+    def write(self, data: bytes) -> None:
+        self.stream += data
+        super().write(data)
+
+
+class PacedCamera(Source):
+    """Frames stamped k x PERIOD_S from the first one's wall time, each next one once
+    ``ready()`` (the last one is through the outputs), until ``enough()``."""
+
+    finite = True
+
+    def __init__(self, cfg, size_px: tuple[int, int], ready, enough):
+        self.name = "left"
+        self.cfg = cfg
+        self.image = np.zeros((size_px[1], size_px[0]), np.uint8)
+        self.ready, self.enough = ready, enough
+        self.k = 0
+        self.t0: float | None = None
+
+    def open(self) -> None:
+        pass
+
+    def describe(self) -> str:
+        return "paced camera"
+
+    def read(self, stop: threading.Event) -> CapturedImage | None:
+        _until(self.ready, stop)
+        if stop.is_set() or self.enough():
+            return None
+        now = time.time()
+        self.t0 = self.t0 or now
+        self.k += 1
+        return CapturedImage("left", self.k, self.t0 + (self.k - 1) * PERIOD_S, now, self.image)
+
+
+def _connect(port: int, rcvbuf: int | None = None) -> socket.socket:
+    c = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    if rcvbuf:
+        c.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    c.settimeout(5.0)
+    c.connect(("127.0.0.1", port))
+    return c
+
+
+def test_a_stalled_nmea_tcp_reader_is_dropped_and_counted_while_mavlink_and_the_other_go_on(
+        tmp_path):
+    """NMEA on a TCP server with two clients, one never reading; MAVLink beside it. Each
+    frame goes once the one before is through both outputs and the reading client has all
+    of it. The stalled client is dropped (its kernel buffers, then the server's 4 kB,
+    full), counted in the status and logged once; until then and after it the reading
+    client gets every sentence in order and MAVLink every estimate."""
+    doc = yaml.safe_load(builtin_config_path("thesis").read_text())
+    doc["outputs"] = {"mavlink": {"enabled": False}}
+    doc["daemon"] = {"sources": {"left": {"kind": "recording", "location": str(tmp_path / "none")}},
+                     "stall_timeout_s": 60, "max_output_latency_s": 10,
+                     "logs": {"dir": str(tmp_path / "logs")},
+                     "status_file": str(tmp_path / "status.json")}
+    cfg = config_from_dict(doc)
+    server = _CountingServer()
+    stalled = _connect(server.port, rcvbuf=4096)
+    reader = _connect(server.port)
+    for _ in range(STEP_WAITS):  # both accepted before the first sentence
+        server.write(b"")
+        if server.client_count == 2:
+            break
+        threading.Event().wait(0.005)
+    assert server.client_count == 2
+
+    mav_link = MemoryTransport()
+    during_stall = []  # per MAVLink write: bytes the server held for the stalled client
+    plain_write = mav_link.write
+    mav_link.write = lambda data: (during_stall.append(server.pending_bytes), plain_write(data))
+    mav = MavlinkBridge(mav_link, cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m)
+    datum = Datum(cfg.datum.lat_deg, cfg.datum.lon_deg, cfg.datum.alt_m)
+    nmea = NmeaBridge(server, datum, NmeaSettings(), rate_hz=10.0)
+    daemon = Daemon(cfg, check_daemon_config(cfg), [(mav, "mavlink", "memory"),
+                                                    (nmea, "nmea", "tcp-server:test")],
+                    stderr_log=False)
+
+    got = bytearray()
+    stop_reading = threading.Event()
+
+    def read_all():
+        reader.settimeout(0.05)
+        while not stop_reading.is_set():
+            try:
+                chunk = reader.recv(65536)
+            except TimeoutError:
+                continue
+            if not chunk:
+                return
+            got.extend(chunk)
+
+    thread = threading.Thread(target=read_all, daemon=True)
+    after_drop = {"frames": 0}
+    cap = 5000
+
+    def ready():  # the frame before is through both outputs, the reader has all of it
+        through = daemon.sent["mavlink"] + daemon.withheld["mavlink"] == cam.k
+        return through and daemon.sent["nmea"] + daemon.withheld["nmea"] == cam.k \
+            and len(got) == len(server.stream)
+
+    running = {}
+
+    def enough():
+        if server.clients_dropped:
+            after_drop["frames"] += 1
+        if after_drop["frames"] > 20:
+            running.update(daemon.status())  # the last frame through: as `vispos status` sees it
+            return True
+        return cam.k >= cap
+
+    rng = np.random.default_rng(25)
+
+    def fuse(frame, fixes):  # a filter that always has a fresh, good estimate
+        p = rng.normal(0.0, 5.0, 3)
+        return NavEstimate(frame.t_s, p, rng.normal(0.0, 0.3, 3), 0.0, 0.0, float(rng.uniform(-3, 3)),
+                           np.eye(3) * 0.01, 1e-3, np.eye(6) * 1e-3, "ok", 0)
+
+    cam = PacedCamera(daemon.d.sources.left, tuple(cfg.cameras.left.size_px), ready, enough)
+    daemon.cameras["left"].source = cam
+    for p in daemon.vision_pipelines:
+        p.admit = lambda frame: frame
+        p.vision = lambda frame: []
+    daemon.pipeline.fuse = fuse
+    thread.start()
+    try:
+        _run(daemon)
+        stalled_got = bytearray()
+        while chunk := stalled.recv(65536):  # what it had been sent, then the server's close
+            stalled_got.extend(chunk)
+    finally:
+        stop_reading.set()
+        thread.join(2.0)
+        reader.close()
+        stalled.close()
+
+    n = cam.k
+    assert cam.k < cap, "the stalled client was never dropped"
+    # dropped, counted, logged once; the reading client still connected (until the stop)
+    o = running["outputs"]["nmea"]
+    assert (o["clients"], o["clients_accepted"], o["clients_dropped"]) == (1, 2, 1)
+    assert "not reading" in o["last_client_dropped"]
+    text = format_status(running, running["updated_unix_s"])
+    assert "1 clients connected (2 accepted, 1 dropped; last: " in text
+    events = (tmp_path / "logs" / "events.log").read_text()
+    assert events.count("dropped client") == 1 and "not reading" in events
+    status = json.loads((tmp_path / "status.json").read_text())  # at the stop
+    o = status["outputs"]
+    assert (o["nmea"]["clients"], o["nmea"]["clients_dropped"]) == (0, 1)
+    # every estimate went out as MAVLink and NMEA; the reader got the whole stream in order
+    assert status["filter"]["estimates"] == n
+    assert (o["mavlink"]["sent"], o["mavlink"]["withheld"]) == (n, 0)
+    assert (o["nmea"]["sent"], o["nmea"]["withheld"]) == (n, 0)
+    assert bytes(got) == bytes(server.stream)
+    lines = bytes(got).split(b"\r\n")
+    assert lines[-1] == b"" and len(lines) - 1 == 5 * n
+    assert sum(line.startswith(b"$GPGGA,") for line in lines) == n
+    # the stalled client got a prefix of the same stream, then the close
+    assert 0 < len(stalled_got) < len(got) and bytes(got).startswith(bytes(stalled_got))
+    # MAVLink went on while the server held bytes for the stalled client, and after the drop
+    assert sum(1 for b in during_stall if b > 0) >= 10
+    assert mav.sent == n and after_drop["frames"] > 20
