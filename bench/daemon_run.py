@@ -103,7 +103,7 @@ class DaemonRun:
     """``vispos daemon`` on ``rec`` (both sides, looping), MAVLink to a local sink."""
 
     def __init__(self, rec: Path, work: Path, vision_threads: int = 1, daemon_extra: dict | None = None,
-                 nmea: bool = False):
+                 nmea: bool = False, nmea_url: str | None = None):
         from vispos.config import config_from_rig_json
 
         self.work = work
@@ -124,6 +124,8 @@ class DaemonRun:
             self.nmea_sink.setblocking(False)
             outputs["nmea"] = {"enabled": True,
                                "url": f"udp:127.0.0.1:{self.nmea_sink.getsockname()[1]}"}
+        elif nmea_url:  # NMEA to a URL the caller reads (a tcp-server: its clients)
+            outputs["nmea"] = {"enabled": True, "url": nmea_url}
         cfg = config_from_rig_json(json.loads((rec / "rig.json").read_text()),
                                    base={"daemon": d, "outputs": outputs})
         self.cfg_path = work / "daemon.yaml"
