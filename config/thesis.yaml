@@ -126,6 +126,13 @@ aruco:
   # (docs/faults.md "Long range").
   residual_track_fits: 0           # default 0 (off; 20 = the last 20 fits)
   residual_track_max: 9.0          # default 9 (variance scale; 3 x the sigma at most)
+  # Small markers: under small_marker_px (mean side) the corner sigma above is multiplied by
+  # (small_marker_px / side) ** small_marker_power. A side of few pixels has few edge samples and
+  # the fit's window and the optics' blur span much of it, so the scatter w misses what the
+  # corners share; against exact corners at 10-20 px (long-range scenes, two rigs) the error was
+  # 1.2-1.5 x the sigma without it, 1.0-1.1 with it (docs/faults.md "Long range").
+  small_marker_px: 20.0            # default 20 (px; 0 = off)
+  small_marker_power: 0.6          # default 0.6
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 8.0               # default 8; markers whose shortest side (px) is shorter are counted and ignored
                                    # (too small to decode reliably); docs/min_marker_px.md has the table it was chosen by

@@ -826,3 +826,23 @@ def test_a_markers_own_residuals_scale_its_corner_variance(rig):
     off = FixMaker(rig, FixSettings.defaults(corner_noise="adaptive"))
     off.learn_fit_scale(obs(0.0), sigma)
     assert off.fit_scale("left", 1, 0.0) == 1.0 and off.with_fit_scale([o])[0] is o
+
+
+def test_a_small_markers_corner_sigma_grows_as_its_side_shrinks():
+    """FixSettings.small_marker_factor by hand: a 10 px square under small_marker_px 20 and
+    power 0.6 has its sigma multiplied by 2 ** 0.6; 20 px and larger, a degenerate outline
+    and small_marker_px 0 keep it."""
+    from vispos.records import MarkerObservation
+
+    s = FixSettings.defaults(small_marker_px=20.0, small_marker_power=0.6)
+
+    def square(side):
+        return MarkerObservation(0.0, "left", 1, np.array([[0.0, 0.0], [side, 0.0], [side, side], [0.0, side]]),
+                                 edge_noise_px=0.02, edge_contrast=200.0)
+
+    base = replace(s, small_marker_px=0.0)
+    assert s.small_marker_factor(square(10.0)) == pytest.approx(2.0 ** 0.6)
+    assert s.sigma_px(square(10.0)) == pytest.approx(base.sigma_px(square(10.0)) * 2.0 ** 0.6)
+    assert s.small_marker_factor(square(20.0)) == 1.0 and s.small_marker_factor(square(40.0)) == 1.0
+    assert s.small_marker_factor(MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), 0.02)) == 1.0
+    assert base.small_marker_factor(square(10.0)) == 1.0

@@ -57,6 +57,10 @@ class FixSettings:
     # the running mean over this many fits (0: off), at most residual_track_max
     residual_track_fits: int
     residual_track_max: float
+    # markers whose mean side is under small_marker_px (0: off) have their corner sigma
+    # multiplied by (small_marker_px / side) ** small_marker_power (small_marker_factor)
+    small_marker_px: float
+    small_marker_power: float
 
     @classmethod
     def from_config(cls, cfg) -> FixSettings:
@@ -87,7 +91,8 @@ class FixSettings:
                    residual_sigma_scale=a.residual_sigma_scale,
                    residual_min_fixes=a.residual_min_fixes,
                    residual_track_fits=a.residual_track_fits,
-                   residual_track_max=a.residual_track_max)
+                   residual_track_max=a.residual_track_max,
+                   small_marker_px=a.small_marker_px, small_marker_power=a.small_marker_power)
 
     def sigma_px(self, o: MarkerObservation) -> float:
         """1-sigma corner noise (px) of one observation.
@@ -131,12 +136,34 @@ class FixSettings:
             blur = self.blur_sigma_px(o)
             if blur > 0.0:
                 sigma = float(np.hypot(sigma, blur))
-            sigma = max(self.corner_sigma_min_px, sigma)
+            sigma = max(self.corner_sigma_min_px, sigma) * self.small_marker_factor(o)
             if o.corner_sigma_fit_scale != 1.0:
                 # what this marker's own fits' residuals show (FixMaker.learn_fit_scale)
                 sigma *= math.sqrt(o.corner_sigma_fit_scale)
             return sigma
         return self.corner_sigma_px
+
+    def small_marker_factor(self, o: MarkerObservation) -> float:
+        """How much more uncertain a small marker's corners are than the edge fit's model
+        says: ``(small_marker_px / side) ** small_marker_power`` for a mean side (px) under
+        ``small_marker_px``, else 1 (also for a degenerate outline).
+
+        Under about 20 px (STRUCTURE_NONE_PX, where the corner structure is already gone)
+        a side has few edge samples and the fit's search window and the optical blur span
+        much of it; the scatter w then misses what the corners share. Against exact corners
+        on the long-range scenes (two rigs, learned detector on and off): rms error / sigma
+        1.32-1.51 at 10-15 px and 1.20 at 15-20 px in daylight, 0.91 at 20-25 px; with the
+        factor (20 px, 0.6) 1.00 and 1.09, and over 28 runs the outputs outside their own
+        99.9 % ellipse 38 -> 22 aided and 44 -> 27 unaided (12-20 m NEES 7.7 -> 5.6 and 5.7 ->
+        3.6; the 12-20 m medians 18.2 -> 21.9 and 24.7 -> 29.1 cm: far fixes weigh less). Dusk corners stay 1.5 times
+        their sigma (docs/faults.md "Long range")."""
+        if self.small_marker_px <= 0.0 or self.small_marker_power <= 0.0:
+            return 1.0
+        c = np.asarray(o.corners_px, dtype=np.float64)
+        side = float(np.mean(np.linalg.norm(c[_NEXT_CORNER] - c, axis=1)))
+        if not (math.isfinite(side) and side > 0.5) or side >= self.small_marker_px:
+            return 1.0
+        return (self.small_marker_px / side) ** self.small_marker_power
 
     def residual_speaks_for(self, o: MarkerObservation) -> bool:
         """Whether a camera's mono residuals speak for this observation's corner error: a
