@@ -29,7 +29,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from vispos.bridges.mavlink import key_from_passphrase, new_signing_key, write_signing_key
+    from vispos.bridges.signing import key_from_passphrase, new_signing_key, write_signing_key
 
     out = Path(args.out)
     if out.exists() and not args.force:

@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 import test_mavlink as tm  # the sibling test module: its decoder and estimates
 
-from vispos.bridges.mavlink import MavlinkBridge, load_signing_key, signing_timestamp
+from vispos.bridges.mavlink import MavlinkBridge
+from vispos.bridges.signing import load_signing_key, signing_timestamp
 from vispos.bridges.timesync import ClockSync, LatencyStats, ReplayClock
 from vispos.bridges.transports import MemoryTransport, UdpListenTransport, open_transport
 from vispos.errors import VisposError

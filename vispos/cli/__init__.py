@@ -124,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
 def _make_mavlink(cfg, args, clock=None):
     if args.no_mavlink or (not cfg.outputs.mavlink.enabled and not args.mavlink):
         return None
-    from vispos.bridges.mavlink import MavlinkBridge, load_signing_key
+    from vispos.bridges.mavlink import MavlinkBridge
+    from vispos.bridges.signing import load_signing_key
     from vispos.bridges.transports import open_transport
 
     m = cfg.outputs.mavlink
