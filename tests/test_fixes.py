@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from vispos.config import builtin_config_path, load_config
-from vispos.fixes.maker import FixMaker, FixSettings, ippe_yaw_variance
+from vispos.fixes.maker import FixMaker, FixSettings
+from vispos.fixes.solver import ippe_yaw_variance
 from vispos.geometry import Rig, ned_from_body_rpy, wrap_angle
 from vispos.records import MarkerObservation
 
@@ -212,7 +213,7 @@ def test_multi_pose_is_the_minimum_of_the_cv2_reprojection_cost(rig, north):
         ref[:3, :3] += arc_position_cov(R, q, Ei @ ref[3:, 3:] @ Ei.T)
         # widened by the residual beyond 2 standard errors of its reduced chi-square (none
         # at honest noise but in ~2 % of fits), and spread over the other minimum by how
-        # well it fits (maker.minima_spread; its pose and weight are in the fix)
+        # well it fits (solver.minima_spread; its pose and weight are in the fix)
         r0 = residual(x)
         dof = len(r0) - 6
         k = max(1.0, float(r0 @ r0) / dof - 2.0 * np.sqrt(2.0 / dof))
@@ -740,7 +741,7 @@ def test_rigid_rotation_covariance_of_a_square():
 
 
 def test_a_mono_heading_spreads_over_the_ippe_solutions_that_fit():
-    """maker.ippe_yaw_variance, by hand: two solutions 10 deg apart that fit equally well
+    """solver.ippe_yaw_variance, by hand: two solutions 10 deg apart that fit equally well
     (same reprojection error) weigh 1/2 each: var + 0.5 d^2; the other solution 1 px worse at
     a corner sigma of 0.1 px (chi-square 800 worse) adds nothing; 0.1 px rms worse against
     0.1 px adds w = 1 / (1 + e^4) of d^2; a missing solution changes nothing."""
@@ -760,11 +761,11 @@ def test_a_mono_heading_spreads_over_the_ippe_solutions_that_fit():
 
 
 def test_a_fit_is_widened_only_by_a_residual_beyond_its_noise():
-    """maker.fit_scale by hand: a reduced chi-square of 4 at 50 dof widens by 4 - 2 sqrt(2/50)
+    """solver.fit_scale by hand: a reduced chi-square of 4 at 50 dof widens by 4 - 2 sqrt(2/50)
     = 3.6; 1.3 at 50 dof (within 2 standard errors, 0.4) and 1 keep the covariance."""
     import math
 
-    from vispos.fixes.maker import fit_scale
+    from vispos.fixes.solver import fit_scale
 
     assert fit_scale(200.0, 50) == pytest.approx(4.0 - 2.0 * math.sqrt(2.0 / 50))
     assert fit_scale(65.0, 50) == 1.0
@@ -773,11 +774,11 @@ def test_a_fit_is_widened_only_by_a_residual_beyond_its_noise():
 
 
 def test_a_multi_covariance_spreads_over_the_other_minimum_as_it_fits():
-    """maker.minima_spread by hand: a minimum as good (delta 0) adds half its offset's outer
+    """solver.minima_spread by hand: a minimum as good (delta 0) adds half its offset's outer
     product; 8 worse adds 1 / (1 + e^4) of it (angles wrapped); 100 worse nothing."""
     import math
 
-    from vispos.fixes.maker import minima_spread
+    from vispos.fixes.solver import minima_spread
 
     C = np.eye(6) * 1e-4
     x = np.array([1.0, 2.0, 0.0, 0.0, 0.0, 3.1])

@@ -59,7 +59,7 @@ def test_a_far_mono_heading_is_as_uncertain_as_it_claims(far_fixes, name, rig_na
     """Mono fixes beyond 8 m: heading error / claimed sigma has an rms under 1.75 (1 is
     honest). From the curvature of one IPPE solution it was 2.4-2.9 over these scenes
     (15-25 % beyond 3 sigma); spread over the two solutions as they fit
-    (maker.ippe_yaw_variance), 0.57-1.49 over 28 runs (2 scenes, 2 rigs, 7 seeds)."""
+    (solver.ippe_yaw_variance), 0.57-1.49 over 28 runs (2 scenes, 2 rigs, 7 seeds)."""
     from vispos.geometry import wrap_angle
     from vispos.offline.metrics import Truth
 

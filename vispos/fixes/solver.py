@@ -7,7 +7,10 @@ neighbourhood), :func:`gn_covariance` a Gauss-Newton covariance, :func:`pose_cov
 :func:`sandwich` their propagation, :func:`arc_position_cov` the position error that
 an attitude error causes at a lever arm, :func:`rigid_rotation_cov` (and the
 correlated-corner form) the rotation covariance of a rigid square fitted to four
-triangulated corners, :func:`euler_rate_matrix` body rates -> Euler-angle rates.
+triangulated corners, :func:`euler_rate_matrix` body rates -> Euler-angle rates;
+where the cost is far from quadratic, a fix's covariance widened by what its own fit shows:
+:func:`fit_scale` (its residual), :func:`minima_spread` (the solve's other minimum),
+:func:`ippe_yaw_variance` (a mono heading over IPPE's two solutions).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from vispos.geometry import (
     project_points,
     projection_params,
     rpy_from_ned_from_body,
+    wrap_angle,
 )
 
 
@@ -353,3 +357,58 @@ def euler_rate_matrix(roll_rad: float, pitch_rad: float) -> np.ndarray:
     cp = max(math.cos(pitch_rad), 1e-6)
     tp = math.sin(pitch_rad) / cp
     return np.array([[1.0, sr * tp, cr * tp], [0.0, cr, -sr], [0.0, sr / cp, cr / cp]])
+
+
+def ippe_yaw_variance(yaw_var: float, d_yaw_rad: float, reproj_px: float, alt_reproj_px: float,
+                      sigma_px: float) -> float:
+    """The heading variance (rad^2) of a mono fix: its own solution's curvature
+    ``yaw_var`` widened by the other IPPE solution ``d_yaw_rad`` away, in proportion to how
+    well that one fits too: ``yaw_var + w d^2`` with ``w = 1 / (1 + exp(chi2_alt / 2 -
+    chi2 / 2))``, each solution's chi-square ``8 reproj^2 / sigma^2`` (OpenCV's reprojection
+    error is the rms over the 8 corner coordinates; ``sigma_px`` the corner noise).
+
+    A marker far away (tens of pixels) sees its two planar poses nearly equally well and
+    the cost between them is a flat valley, not a parabola: measured on the long-range
+    scenes (12 runs, 2 rigs), mono headings at 8-20 m were off by 2.4-2.9 times their own
+    sigma (15-25 % beyond 3 sigma), also where the other camera or a multi fix had picked
+    the solution; with the spread of the two solutions, 0.5-0.9 (under 1.1 % beyond 3).
+    The mean stays the chosen solution. Near, the other solution fits far worse (w -> 0)
+    and nothing changes."""
+    if not (math.isfinite(d_yaw_rad) and math.isfinite(alt_reproj_px) and sigma_px > 0.0):
+        return yaw_var
+    half_d2 = 4.0 * (alt_reproj_px ** 2 - reproj_px ** 2) / sigma_px ** 2
+    w = 1.0 / (1.0 + math.exp(min(half_d2, 700.0))) if half_d2 > -700.0 else 1.0
+    return yaw_var + w * d_yaw_rad * d_yaw_rad
+
+
+def fit_scale(chi2: float, dof: int, z: float = 2.0) -> float:
+    """How much a fit's covariance is widened for a residual larger than its corner noise
+    explains: the reduced chi-square ``chi2 / dof`` less ``z`` of its standard errors
+    (``sqrt(2 / dof)``), at least 1. An honest fit (reduced chi-square about 1) keeps its
+    covariance in all but 2.3 % of fits; one whose corners are worse than their sigma
+    (a marker seen by one camera at dusk, its corners pulled by glare) is widened by what
+    its own residual shows (the Birge ratio, one-sided)."""
+    if dof <= 0 or not math.isfinite(chi2):
+        return 1.0
+    return max(1.0, chi2 / dof - z * math.sqrt(2.0 / dof))
+
+
+def minima_spread(cov: np.ndarray, x: np.ndarray, x_alt: np.ndarray,
+                  delta_chi2: float) -> tuple[np.ndarray, float]:
+    """(covariance, w): a multi pose's 6x6 covariance (north, east, down, roll, pitch, yaw) widened by the
+    solve's other minimum ``x_alt`` in proportion to how well it fits: ``cov + w d d^T``, ``d``
+    the difference (angles wrapped), ``w = 1 / (1 + exp(delta_chi2 / 2))`` with
+    ``delta_chi2`` its cost above the chosen one's (whitened residuals). The same reasoning
+    as :func:`ippe_yaw_variance`: at range the markers' planar poses leave two minima with a
+    flat valley between, and the curvature at one claims too much (multi headings at
+    12-16 m were 2.5x their own sigma over the long-range scenes, one 11 deg off at a claimed
+    0.84). A minimum that fits far worse (``delta_chi2`` of tens) adds nothing."""
+    if not (math.isfinite(delta_chi2) and np.all(np.isfinite(x_alt))):
+        return cov, 0.0
+    half = 0.5 * delta_chi2
+    w = 1.0 / (1.0 + math.exp(min(half, 700.0))) if half > -700.0 else 1.0
+    if w < 1e-12:
+        return cov, 0.0
+    d = np.asarray(x_alt, float) - np.asarray(x, float)
+    d[3:] = wrap_angle(d[3:])
+    return cov + w * np.outer(d, d), w
