@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from sockreader import SocketReader
 
 from vispos.bridges.mavlink import MavlinkBridge
 from vispos.bridges.nmea import Datum, NmeaBridge, NmeaSettings
@@ -295,21 +296,8 @@ def test_a_stalled_nmea_tcp_reader_is_dropped_and_counted_while_mavlink_and_the_
                                                     (nmea, "nmea", "tcp-server:test")],
                     stderr_log=False)
 
-    got = bytearray()
-    stop_reading = threading.Event()
-
-    def read_all():
-        reader.settimeout(0.05)
-        while not stop_reading.is_set():
-            try:
-                chunk = reader.recv(65536)
-            except TimeoutError:
-                continue
-            if not chunk:
-                return
-            got.extend(chunk)
-
-    thread = threading.Thread(target=read_all, daemon=True)
+    reading = SocketReader(reader, poll_s=0.05)
+    got = reading.data
     after_drop = {"frames": 0}
     cap = 5000
 
@@ -341,15 +329,14 @@ def test_a_stalled_nmea_tcp_reader_is_dropped_and_counted_while_mavlink_and_the_
         p.admit = lambda frame: frame
         p.vision = lambda frame: []
     daemon.pipeline.fuse = fuse
-    thread.start()
+    reading.start()
     try:
         _run(daemon)
         stalled_got = bytearray()
         while chunk := stalled.recv(65536):  # what it had been sent, then the server's close
             stalled_got.extend(chunk)
     finally:
-        stop_reading.set()
-        thread.join(2.0)
+        reading.stop(2.0)
         reader.close()
         stalled.close()
 

@@ -12,10 +12,10 @@ from __future__ import annotations
 import logging
 import os
 import socket
-import threading
 import time
 
 import pytest
+from sockreader import SocketReader
 
 from vispos.bridges.transports import (
     SerialTransport,
@@ -189,24 +189,11 @@ def test_tcp_server_drops_a_client_that_stops_reading_without_blocking(caplog):
     stalled = _client(server.port)
     stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     reader = _client(server.port)
-    received = bytearray()
-    stop = threading.Event()
-
-    def read_all():
-        reader.settimeout(0.2)
-        while not stop.is_set():
-            try:
-                chunk = reader.recv(65536)
-            except TimeoutError:
-                continue
-            if not chunk:
-                return
-            received.extend(chunk)
-
-    thread = threading.Thread(target=read_all, daemon=True)
+    reading = SocketReader(reader, poll_s=0.2)
+    received = reading.data
     try:
         wait_for(lambda: (server.write(b""), server.client_count)[1] == 2, "2 clients")
-        thread.start()
+        reading.start()
         payload = b"".join(_sentence(k) for k in range(40000))  # ~1.6 MB
         for k in range(40000):
             server.write(_sentence(k))
@@ -229,8 +216,7 @@ def test_tcp_server_drops_a_client_that_stops_reading_without_blocking(caplog):
         assert bytes(received) == payload  # the reader lost nothing, in order
         assert len(warnings_of(caplog)) == 1 and "not reading" in warnings_of(caplog)[0]
     finally:
-        stop.set()
-        thread.join(timeout=5)
+        reading.stop()
         stalled.close()
         reader.close()
         server.close()
