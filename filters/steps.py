@@ -406,7 +406,8 @@ def confirm_start(nf: NavFilter, fr: Frame, ct: CaptureTime, used: set) -> None:
     * else confirmed after ``confirm_frames`` frames without a refutation.
 
     A start precise enough that ``CONFIRM_START_SIGMAS`` of its heading sigma stay under
-    ``confirm_offset_m`` at its range is confirmed at once (near the markers: no delay).
+    ``confirm_offset_m`` at its range is confirmed at once (:func:`confirm_at_once`: near the
+    markers, no delay).
 
     A frame whose own heading is poorer than ``CONFIRM_MAX_YAW_SIGMA_RAD`` (one mono marker)
     tests nothing but counts. (``filter.steps.start_confirmation``.)"""
@@ -448,6 +449,18 @@ def confirm_start(nf: NavFilter, fr: Frame, ct: CaptureTime, used: set) -> None:
         tr.confirmed = True
 
 
+def confirm_at_once(nf: NavFilter, ct: CaptureTime) -> None:
+    """After a start's own frame is fused (from :func:`fuse`): the start is confirmed at
+    once where it rules out the offset itself, ``CONFIRM_START_SIGMAS`` of its heading
+    sigma putting the position less than ``confirm_offset_m`` off at this range (near the
+    markers, where the fixes are precise and honest). Else :func:`confirm_start` tests it."""
+    tr = nf.track
+    rng = _nearest_range_m([m.fix for m in ct.batch])
+    if not tr.confirmed and rng is not None and \
+            CONFIRM_START_SIGMAS * math.sqrt(nf._ekf.P[YAW, YAW]) * rng <= nf.cfg.advanced.confirm_offset_m:
+        tr.confirmed = True
+
+
 CAPTURE_STEPS = (manoeuvre, gates, joint_consistency, lone_monos, confirm_start)
 
 
@@ -459,7 +472,7 @@ def _nearest_range_m(fixes: list[Fix]) -> float | None:
 def fuse(nf: NavFilter, fr: Frame, ct: CaptureTime) -> None:
     """Fuse the capture time's remaining fixes in one iterated update (after
     :func:`reacquire`), then the adapters that learn from the fused state. After a start's
-    own frame: the start confirmed at once where it is precise enough (:func:`confirm_start`)."""
+    own frame: :func:`confirm_at_once`."""
     if not ct.batch:
         return
     reacquire(nf, fr, ct)
@@ -469,15 +482,8 @@ def fuse(nf: NavFilter, fr: Frame, ct: CaptureTime) -> None:
     nf._anchor = nf._marker_centroid([m.fix for m in ct.batch])
     nf.track.t_last_accept = ct.t_g
     nf.track.accepted_since_init += 1  # fused capture times, not fixes
-    tr = nf.track
-    if not tr.confirmed and tr.accepted_since_init == 1:
-        rng = _nearest_range_m([m.fix for m in ct.batch])
-        # the start itself rules out the offset: even CONFIRM_START_SIGMAS of its heading
-        # sigma put the position less than confirm_offset_m off at this range (near the
-        # markers, where the fixes are precise and honest)
-        if rng is not None and CONFIRM_START_SIGMAS * math.sqrt(nf._ekf.P[YAW, YAW]) * rng \
-                <= nf.cfg.advanced.confirm_offset_m:
-            tr.confirmed = True
+    if nf.track.accepted_since_init == 1:
+        confirm_at_once(nf, ct)
     for m in ct.batch:
         fr.gates.append(record(m.fix, True, m.gate.nis, m.gate.threshold, m.gate.reason))
 

@@ -126,6 +126,19 @@ def hull_prior(cfg: FilterConfig) -> tuple[list[int], np.ndarray, np.ndarray]:
             np.diag([cfg.heave_sigma_m ** 2, cfg.tilt_sigma_rad ** 2, cfg.tilt_sigma_rad ** 2]))
 
 
+def start_prior(cfg: FilterConfig, attitude: AttitudeSample | None,
+                tilt_bias: BiasEstimate) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """The prior a start holds height and tilt to: the hull prior (:func:`hull_prior`),
+    with the autopilot's roll and pitch (less their bias) when it gives them, which are
+    better than level trim and fused next anyway."""
+    h_idx, mean, C = hull_prior(cfg)
+    if attitude is not None and cfg.use_attitude:
+        b, b_var = tilt_bias
+        mean[1:] = attitude.roll_rad - b[0], attitude.pitch_rad - b[1]
+        C[1, 1], C[2, 2] = cfg.attitude_tilt_sigma_rad ** 2 + b_var
+    return h_idx, mean, C
+
+
 def multi_start_state(f: Fix, cfg: FilterConfig, attitude: AttitudeSample | None,
                       tilt_bias: BiasEstimate, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """(x, P) of a start from a multi fix: its pose and covariance, fused with the hull
@@ -138,13 +151,7 @@ def multi_start_state(f: Fix, cfg: FilterConfig, attitude: AttitudeSample | None
     P = np.zeros((DIM, DIM))
     x[POSE_IDX] = np.concatenate([f.p_ned_m, f.rpy_rad])
     P[np.ix_(POSE_IDX, POSE_IDX)] = f.cov_pose * cfg.fix_noise_scale * scale
-    h_idx, mean, C = hull_prior(cfg)
-    if attitude is not None and cfg.use_attitude:
-        # the autopilot's roll and pitch (less their bias), fused next anyway, are better
-        # than level trim
-        b, b_var = tilt_bias
-        mean[1:] = attitude.roll_rad - b[0], attitude.pitch_rad - b[1]
-        C[1, 1], C[2, 2] = cfg.attitude_tilt_sigma_rad ** 2 + b_var
+    h_idx, mean, C = start_prior(cfg, attitude, tilt_bias)
     H = np.zeros((3, DIM))
     H[[0, 1, 2], h_idx] = 1.0
     K = np.linalg.solve(H @ P @ H.T + C, H @ P).T
@@ -217,11 +224,7 @@ def flat_start_state(f: Fix | None, x_lin: np.ndarray, cfg: FilterConfig, attitu
     P = np.zeros((DIM, DIM))
     P[N, N] = P[E, E] = FLAT_POS_SIGMA_M ** 2
     P[YAW, YAW] = f.yaw_var_rad2 if f is not None and f.method.startswith("mono") else FLAT_YAW_SIGMA_RAD ** 2
-    h_idx, mean, C = hull_prior(cfg)
-    if attitude is not None and cfg.use_attitude:
-        b, b_var = tilt_bias
-        mean[1:] = attitude.roll_rad - b[0], attitude.pitch_rad - b[1]
-        C[1, 1], C[2, 2] = cfg.attitude_tilt_sigma_rad ** 2 + b_var
+    h_idx, mean, C = start_prior(cfg, attitude, tilt_bias)
     x[h_idx] = mean
     P[np.ix_(h_idx, h_idx)] = C
     return x, P
