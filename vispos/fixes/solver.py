@@ -359,6 +359,14 @@ def euler_rate_matrix(roll_rad: float, pitch_rad: float) -> np.ndarray:
     return np.array([[1.0, sr * tp, cr * tp], [0.0, cr, -sr], [0.0, sr / cp, cr / cp]])
 
 
+def other_minimum_weight(delta_chi2: float) -> float:
+    """The weight of a fit's other minimum whose chi-square is ``delta_chi2`` above the
+    chosen one's, the two taken as equally likely beforehand: ``1 / (1 + exp(delta / 2))``
+    (1/2 for an equal fit, 0 for a far worse one; overflow-safe)."""
+    half = 0.5 * delta_chi2
+    return 1.0 / (1.0 + math.exp(min(half, 700.0))) if half > -700.0 else 1.0
+
+
 def ippe_yaw_variance(yaw_var: float, d_yaw_rad: float, reproj_px: float, alt_reproj_px: float,
                       sigma_px: float) -> float:
     """The heading variance (rad^2) of a mono fix: its own solution's curvature
@@ -376,8 +384,8 @@ def ippe_yaw_variance(yaw_var: float, d_yaw_rad: float, reproj_px: float, alt_re
     and nothing changes."""
     if not (math.isfinite(d_yaw_rad) and math.isfinite(alt_reproj_px) and sigma_px > 0.0):
         return yaw_var
-    half_d2 = 4.0 * (alt_reproj_px ** 2 - reproj_px ** 2) / sigma_px ** 2
-    w = 1.0 / (1.0 + math.exp(min(half_d2, 700.0))) if half_d2 > -700.0 else 1.0
+    # chi-square 8 reproj^2 / sigma^2 per solution
+    w = other_minimum_weight(8.0 * (alt_reproj_px ** 2 - reproj_px ** 2) / sigma_px ** 2)
     return yaw_var + w * d_yaw_rad * d_yaw_rad
 
 
@@ -405,8 +413,7 @@ def minima_spread(cov: np.ndarray, x: np.ndarray, x_alt: np.ndarray,
     0.84). A minimum that fits far worse (``delta_chi2`` of tens) adds nothing."""
     if not (math.isfinite(delta_chi2) and np.all(np.isfinite(x_alt))):
         return cov, 0.0
-    half = 0.5 * delta_chi2
-    w = 1.0 / (1.0 + math.exp(min(half, 700.0))) if half > -700.0 else 1.0
+    w = other_minimum_weight(delta_chi2)
     if w < 1e-12:
         return cov, 0.0
     d = np.asarray(x_alt, float) - np.asarray(x, float)
