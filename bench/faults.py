@@ -2,12 +2,18 @@
 
     python bench/faults.py [--short] [--rig thesis|rig2|FILE] [--scenes a,b] [--workers N]
                            [--sea-state config|scene] [--set KEY=VALUE ...]
-                           [--ahrs-tilt-bias ROLL_DEG,PITCH_DEG] [--seed N]
+                           [--ahrs-tilt-bias ROLL_DEG,PITCH_DEG] [--seed N] [--start-range M]
 
 ``--seed N`` renders every scene with seed N instead of its own (other image noise and
 wave phases, the same faults): the short scenes' NEES, a mean over ~24 correlated outputs,
 spreads widely from seed to seed (0.6-4.6 over seeds 100-101, 2026-12-20), while
 availability, outliers and rejections hold.
+
+``--start-range M`` starts every scene M metres from the nearest marker (left camera to its
+centre) instead of where the scene starts, approaching along the scene's first heading and
+closing a fifth of the range over the scene's duration (vispos.offline.faults.starting_at),
+with the scene's light, waves and faults: the fault suite from 15, 20 or 25 m (issue 24). The
+time-windowed faults keep their times; a teleport's target is replaced by the straight path.
 
 Each scene is rendered once (``--short``: its ``_short`` variant, the one the tests
 run) and processed twice: *aided* (the simulated autopilot's attitude.csv
@@ -113,7 +119,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="render every scene with this seed instead of its own (noise, waves' phases)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key for every scene (repeatable; value read as YAML)")
+    ap.add_argument("--start-range", type=float, default=None, metavar="M",
+                    help="start every scene this far (m) from the nearest marker")
     args = ap.parse_args(argv)
+    if args.start_range is not None and not 1.0 <= args.start_range <= 100.0:
+        ap.error(f"--start-range {args.start_range:g}: metres from the nearest marker, 1 to 100")
 
     from vispos.config import config_with_overrides, parse_overrides
     from vispos.errors import ConfigError, ScenarioError
@@ -123,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
         run_pipeline,
         score,
         select_scenes,
+        starting_at,
+        with_rig,
     )
     from vispos.simulator import load_scenario
 
@@ -146,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"fault scenes ({'short' if args.short else 'full'}) on rig: {rig}"
           + ("; filter sea state: each scene's waves" if args.sea_state == "scene" else "")
           + "".join(f"; {k} = {v}" for k, v in overrides.items())
-          + (f"; autopilot tilt bias {tilt_bias} deg" if tilt_bias else ""))
+          + (f"; autopilot tilt bias {tilt_bias} deg" if tilt_bias else "")
+          + (f"; every scene from {args.start_range:g} m" if args.start_range is not None else ""))
     head = _row("scene", "fixes", HEAD, HEAD)
     print(" " * 28 + "|" + "aided (attitude.csv)".center(sum(WIDTH)) + " |"
           + "unaided (no attitude)".center(sum(WIDTH)))
@@ -160,16 +173,21 @@ def main(argv: list[str] | None = None) -> int:
     for base in names:
         name = f"{base}_short" if args.short else base
         scene = name
-        if tilt_bias or args.seed is not None:
+        rig_arg = args.rig
+        if tilt_bias or args.seed is not None or args.start_range is not None:
             sc = load_scenario(name)
             if tilt_bias:
                 sc = sc.model_copy(update={"attitude": sc.attitude.model_copy(
                     update={"tilt_bias_deg": tilt_bias})})
             if args.seed is not None:
                 sc = sc.model_copy(update={"seed": args.seed})
+            if args.start_range is not None:
+                sc = starting_at(with_rig(sc, args.rig) if args.rig else sc, args.start_range,
+                                 duration_s=sc.duration_s)
+                rig_arg = None
             scene = sc
         try:
-            run = render_scene(scene, workers=args.workers, config=args.rig)
+            run = render_scene(scene, workers=args.workers, config=rig_arg)
         except (ScenarioError, RuntimeError) as exc:
             # a scene this rig cannot hold (its phantom copies an id the rig's map lacks)
             why = str(exc).removeprefix("simulator worker set-up failed: ")

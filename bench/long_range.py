@@ -3,6 +3,7 @@
     python bench/long_range.py [--seeds 2401,2402,2403] [--rigs thesis,rig2]
                                [--scenes long_range,long_range_dusk] [--no-learned]
                                [--workers N] [--set KEY=VALUE ...] [--variant NAME:KEY=VALUE,...]
+                               [--starts 5,10,15,20,25]
 
 Each scene (built-in ``long_range``: 18.5 -> 9.3 m in daylight; ``long_range_dusk``: 20.5 ->
 10.3 m at dusk with veiling glare) is rendered once per rig and seed and run through the
@@ -22,7 +23,12 @@ per variant and mode, pooled over the scenes:
     yawz     rms of (heading error / claimed heading sigma) over the ok outputs beyond 12 m
              (1 = honest; the issue: the claimed heading sigma is several times too small)
 
-and then the same per scene, rig and seed for the first variant. Nothing is asserted; the
+and then the same per scene, rig and seed for the first variant. ``--starts R,...`` runs, instead
+of the whole approaches, each scene's light, waves and rig from a start R m from the nearest
+marker (vispos.offline.faults.starting_at: 8 s closing a fifth of the range), one row per start
+range: ``wait`` is then the cost of the start (track confirmation included) at that range, and
+``silent`` counts the runs that never gave an ``ok`` output (an honest refusal where the markers
+are too small to trust). Nothing is asserted; the
 issue's targets are 0 outputs > 50 cm outside their ellipse, NEES within [1, 4], vision-only
 12-20 m median <= 20 cm.
 """
@@ -66,6 +72,7 @@ def _scored(run, out, cfg) -> dict:
 
 def _cells(results: list[dict]) -> str:
     rows = [r for res in results for r in res["rows"]]
+    silent = sum(not res["rows"] for res in results)
     frames = sum(res["frames"] for res in results)
     firsts = [res["rows"][0][0] for res in results if res["rows"]]
     off = [r for r in rows if r[1] > 0.5]
@@ -73,6 +80,7 @@ def _cells(results: list[dict]) -> str:
     out = [f"{len(rows):4d} {len(rows) / max(frames, 1):5.2f}",
            f"{np.mean(firsts):6.1f}" if firsts else "     -",
            f"{np.mean(waits):5.1f}" if waits else "    -",
+           f"{silent:3d}/{len(results):<3d}",
            f"{len(off):4d}({sum(r[2] > CHI2_2DOF_999 for r in off):3d})"]
     for lo, hi in ((7.0, 12.0), (12.0, 20.0)):
         b = [r for r in rows if lo <= r[0] < hi]
@@ -83,7 +91,7 @@ def _cells(results: list[dict]) -> str:
     return "  ".join(out)
 
 
-HEAD = "  ok avail   first  wait   >50cm   7-12 m NEES  12-20 m NEES   yawz"
+HEAD = "  ok avail   first  wait silent   >50cm   7-12 m NEES  12-20 m NEES   yawz"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rigs", default="thesis,rig2")
     ap.add_argument("--scenes", default="long_range,long_range_dusk")
     ap.add_argument("--no-learned", action="store_true", help="without the learned detector")
+    ap.add_argument("--starts", default="", metavar="R,...",
+                    help="start each scene this far (m) from the nearest marker instead (8 s runs)")
     ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key in every variant (repeatable; value read as YAML)")
@@ -101,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from vispos.config import config_with_overrides, parse_overrides
     from vispos.errors import ConfigError
-    from vispos.offline.faults import render_scene, run_pipeline, with_rig
+    from vispos.offline.faults import render_scene, run_pipeline, starting_at, with_rig
     from vispos.simulator import load_scenario
 
     try:
@@ -115,31 +125,41 @@ def main(argv: list[str] | None = None) -> int:
     for v in variants.values():
         v.setdefault("learned_detector.enabled", not args.no_learned)
 
+    try:
+        starts = [float(r) for r in args.starts.split(",") if r.strip()]
+    except ValueError:
+        ap.error(f"--starts: comma-separated ranges in metres, got {args.starts!r}")
     t0 = time.perf_counter()
-    runs = []
-    for scene in args.scenes.split(","):
-        for rig in args.rigs.split(","):
-            for seed in (int(s) for s in args.seeds.split(",")):
-                sc = load_scenario(scene).model_copy(update={"seed": seed})
-                runs.append((f"{scene}@{rig} seed {seed}", render_scene(with_rig(sc, rig),
-                                                                        workers=args.workers)))
+    runs = []  # (group, name, run)
+    for start in starts or [None]:
+        for scene in args.scenes.split(","):
+            for rig in args.rigs.split(","):
+                for seed in (int(s) for s in args.seeds.split(",")):
+                    sc = with_rig(load_scenario(scene).model_copy(update={"seed": seed}), rig)
+                    group = "approach" if start is None else f"from {start:g} m"
+                    if start is not None:
+                        sc = starting_at(sc, start)
+                    runs.append((group, f"{scene}@{rig} seed {seed} {group}",
+                                 render_scene(sc, workers=args.workers)))
     print(f"{len(runs)} long-range runs rendered in {time.perf_counter() - t0:.0f} s; learned detector "
           f"{'off' if args.no_learned else 'on'}")
-    print(f"{'variant':24}{'mode':9}{HEAD}")
+    print(f"{'variant':24}{'mode':9}{'runs':11}{HEAD}")
     per_run: dict[str, list] = {}
     for vname, over in variants.items():
         for aided in (True, False):
-            results = []
-            for name, run in runs:
+            by_group: dict[str, list] = {}
+            for group, name, run in runs:
                 cfg = config_with_overrides(run.scenario.load_rig_config(), over, "bench/long_range.py")
                 res = _scored(run, run_pipeline(run, aided, cfg), cfg)
-                results.append(res)
+                by_group.setdefault(group, []).append(res)
                 if vname == "config":
                     per_run.setdefault(name, []).append(res)
-            print(f"{vname:24}{'aided' if aided else 'unaided':9}{_cells(results)}", flush=True)
-    print(f"\nper run, variant 'config' (aided | unaided):\n{'run':32}{HEAD} |{HEAD}")
+            for group, results in by_group.items():
+                print(f"{vname:24}{'aided' if aided else 'unaided':9}{group:11}{_cells(results)}",
+                      flush=True)
+    print(f"\nper run, variant 'config' (aided | unaided):\n{'run':44}{HEAD} |{HEAD}")
     for name, (a, u) in per_run.items():
-        print(f"{name:32}{_cells([a])} |{_cells([u])}")
+        print(f"{name:44}{_cells([a])} |{_cells([u])}")
     print(f"({time.perf_counter() - t0:.0f} s in all)")
     return 0
 

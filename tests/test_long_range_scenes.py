@@ -1,7 +1,9 @@
 """The long-range scenes (issue 24) are what they say, on both rigs: the approach starts
 beyond 18 m (20 m at dusk) and ends inside 12 m, with every mapped marker (two on the seed
-rig, three on the second) in view of both cameras throughout and 8-14 px on the seed rig at the start. Checked from the scenario's
-trajectory and the rig's geometry alone (no rendering)."""
+rig, three on the second) in view of both cameras throughout and 8-14 px on the seed rig at
+the start (checked from the scenario's trajectory and the rig's geometry alone, no rendering);
+far mono fixes claim an honest heading; and a start from 10 or 25 m (vispos.offline.faults.
+starting_at) is confirmed quickly or stays silent, without an output it should not believe."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import pytest
 
 from vispos.geometry import Rig
 from vispos.offline.faults import frame_truths, with_rig
+from vispos.offline.metrics import CHI2_2DOF_999
 from vispos.simulator import load_scenario
 from vispos.simulator.trajectory import Trajectory
 
@@ -73,3 +76,87 @@ def test_a_far_mono_heading_is_as_uncertain_as_it_claims(far_fixes, name, rig_na
             z.append(float(wrap_angle(f.yaw_rad - tr[1][2])) / np.sqrt(f.yaw_var_rad2))
     assert len(z) > 100
     assert np.sqrt(np.mean(np.square(z))) < 1.75
+
+
+def _ok_outputs(run, out, cfg) -> tuple[list[tuple[float, float, float]], float | None]:
+    """Each ok output as (range m, horizontal error m, horizontal NEES), and the seconds from
+    the first frame with a usable fix to the first ok output (None: no ok output)."""
+    from vispos.geometry import ned_from_body_rpy
+    from vispos.offline.metrics import Truth
+
+    rig, truth = Rig.from_config(cfg), Truth(run.truth_rows)
+    rows, t_first = [], None
+    for est in out.estimates:
+        if est.status != "ok" or truth.at(est.t_s) is None:
+            continue
+        p, rpy = truth.at(est.t_s)
+        e = est.p_ned_m[:2] - p[:2]
+        cam = p + ned_from_body_rpy(*rpy) @ rig.left.t_body_cam_m
+        rng = min(np.linalg.norm(m.center_ned_m - cam) for m in rig.markers.values())
+        rows.append((float(rng), float(np.linalg.norm(e)), float(e @ np.linalg.solve(est.cov_ned_m2[:2, :2], e))))
+        t_first = est.t_s if t_first is None else t_first
+    seen = [f.t_s for f in out.fixes if not f.extra.get("check_failed")]
+    return rows, (t_first - min(seen) if t_first is not None and seen else None)
+
+
+# (scene, start range m, seed): each on both rigs, aided and unaided, learned detector on. Seeds
+# other than bench/long_range.py's (2401-2407), so these runs are not the ones it was tuned on.
+FAR_STARTS = [("long_range_dusk", 10.0, 2411), ("long_range", 10.0, 2412),
+              ("long_range", 25.0, 2413), ("long_range_dusk", 25.0, 2414)]
+
+
+@pytest.fixture(scope="module")
+def far_starts():
+    """{(scene, range, seed, rig, aided): (ok outputs, wait s)} for FAR_STARTS (8 s each)."""
+    from vispos.config import config_with_overrides
+    from vispos.offline.faults import render_scene, run_pipeline, starting_at
+
+    out = {}
+    for name, start_m, seed in FAR_STARTS:
+        for rig_name in ("thesis", "rig2"):
+            sc = with_rig(load_scenario(name).model_copy(update={"seed": seed}), rig_name)
+            run = render_scene(starting_at(sc, start_m))
+            cfg = config_with_overrides(run.scenario.load_rig_config(), {"learned_detector.enabled": True},
+                                        "test")
+            for aided in (True, False):
+                out[(name, start_m, seed, rig_name, aided)] = _ok_outputs(run, run_pipeline(run, aided, cfg), cfg)
+    return out
+
+
+def test_a_start_places_the_vessel_at_its_range_on_any_rig():
+    from vispos.offline.faults import nearest_marker_range_m, starting_at
+
+    for rig_name in ("thesis", "rig2"):
+        for start_m in (5.0, 15.0, 25.0):
+            sc = starting_at(with_rig(load_scenario("long_range"), rig_name), start_m)
+            rig = Rig.from_config(sc.load_rig_config())
+            assert nearest_marker_range_m(sc, rig, 0.0) == pytest.approx(start_m, abs=0.02)
+            # closing a fifth of the range over the run: it stays in its range band
+            assert nearest_marker_range_m(sc, rig, sc.duration_s) == pytest.approx(0.8 * start_m, abs=0.1)
+
+
+@pytest.mark.parametrize("aided", [True, False], ids=["aided", "unaided"])
+@pytest.mark.parametrize("rig_name", ["thesis", "rig2"])
+def test_a_start_at_10_m_is_confirmed_within_a_second_and_believable(far_starts, rig_name, aided):
+    """Track confirmation costs at most a second at 10 m (confirm_frames = 3 at 5 fps: 0.2-0.6 s
+    measured, day and dusk), and no ok output is more than 50 cm off outside its own 99.9 %
+    ellipse (chi-square 2 dof: 13.82)."""
+    for name, start_m, seed in FAR_STARTS:
+        if start_m != 10.0:
+            continue
+        rows, wait = far_starts[(name, start_m, seed, rig_name, aided)]
+        assert wait is not None and wait <= 1.0, (name, wait)
+        assert len(rows) >= 30  # of 40 frames
+        assert not [r for r in rows if r[1] > 0.5 and r[2] > CHI2_2DOF_999], name
+
+
+@pytest.mark.parametrize("aided", [True, False], ids=["aided", "unaided"])
+@pytest.mark.parametrize("rig_name", ["thesis", "rig2"])
+def test_a_start_at_25_m_gives_no_output_it_should_not_believe(far_starts, rig_name, aided):
+    """At 25 -> 20 m the seed rig's 0.26 m markers are 7-9 px: the track may start or stay
+    silent, but no ok output is more than 50 cm off outside its own 99.9 % ellipse."""
+    for name, start_m, seed in FAR_STARTS:
+        if start_m != 25.0:
+            continue
+        rows, _ = far_starts[(name, start_m, seed, rig_name, aided)]
+        assert not [r for r in rows if r[1] > 0.5 and r[2] > CHI2_2DOF_999], name

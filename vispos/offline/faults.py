@@ -104,6 +104,47 @@ def with_rig(scenario: Scenario, config: str) -> Scenario:
     return sc
 
 
+def nearest_marker_range_m(scenario: Scenario, rig: Rig, t_rel_s: float) -> float:
+    """Distance (m) from the left camera to the nearest mapped marker's centre at the true pose
+    ``t_rel_s`` seconds into the scene (the range the tables bin by)."""
+    p, R = Trajectory(scenario).pose(scenario.t0_s + t_rel_s)
+    cam = p + R @ rig.left.t_body_cam_m
+    return float(min(np.linalg.norm(m.center_ned_m - cam) for m in rig.markers.values()))
+
+
+def starting_at(scenario: Scenario, range_m: float, duration_s: float = 8.0,
+                closing: float = 0.2) -> Scenario:
+    """The scene's light, waves and rig, but a start ``range_m`` from the nearest marker (left
+    camera to its centre, true pose): the vessel approaches straight along its first waypoint's
+    heading for ``duration_s``, closing a ``closing`` fraction of the range (0.2: 25 -> 20 m,
+    5 -> 4 m; it stays in its range band). For the cost of a start at each range (issue 24:
+    time to the first ``ok`` output, and whether that output is honest)."""
+    speed_mps = closing * range_m / duration_s
+    rig = Rig.from_config(scenario.load_rig_config())
+    w0 = scenario.trajectory.waypoints[0]
+    yaw = np.radians(w0.yaw_deg)
+    ahead = np.array([np.cos(yaw), np.sin(yaw)])
+    # the markers' mean position minus the range along the heading, then corrected for the
+    # camera's offset and the markers' spread (range is nearly linear in the along-track offset)
+    centre = np.mean([m.center_ned_m[:2] for m in rig.markers.values()], axis=0)
+    back = range_m
+    for _ in range(6):
+        start = centre - back * ahead + np.array([0.0, w0.east_m - centre[1]])
+        wps = [w0.model_copy(update={"t_s": 0.0, "north_m": float(start[0]), "east_m": float(start[1])}),
+               w0.model_copy(update={"t_s": duration_s, "north_m": float(start[0] + speed_mps * duration_s
+                                                                         * ahead[0]),
+                                     "east_m": float(start[1] + speed_mps * duration_s * ahead[1])})]
+        traj = scenario.trajectory.model_copy(update={"waypoints": wps})
+        sc = scenario.model_copy(update={"trajectory": traj, "duration_s": duration_s})
+        sc._base_dir = scenario._base_dir
+        err = nearest_marker_range_m(sc, rig, 0.0) - range_m
+        if abs(err) < 0.01:
+            break
+        back -= err
+    sc._source = f"{scenario.source} from {range_m:g} m"
+    return sc
+
+
 # ----------------------------------------------------------------- visibility
 def markers_in_view(rig: Rig, scenario: Scenario, p_ned_m: np.ndarray, R_ned_from_body: np.ndarray,
                     t_s: float, camera_index: int, min_px: float) -> set[int]:
