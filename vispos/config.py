@@ -343,9 +343,36 @@ class NmeaOutput(_Model):
     utc_offset_s: float = 0.0
 
 
+class ImageStreamConfig(_Model):
+    """Camera images in a file for people (``--mcap``, ``--ros2-bag``): JPEG, every n-th
+    processed frame, the longer side capped (pixel annotations scaled alike)."""
+
+    enabled: bool = True
+    every_n_frames: int = Field(5, ge=1, le=100000)
+    max_side_px: int = Field(640, ge=32, le=16384)
+    jpeg_quality: int = Field(75, ge=1, le=100)
+
+
+class McapOutput(_Model):
+    """What ``--mcap FILE`` (vispos run, vispos replay) writes: docs/foxglove.md."""
+
+    images: ImageStreamConfig = ImageStreamConfig()
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
+
+
+class Ros2BagOutput(_Model):
+    """What ``--ros2-bag DIR`` (vispos run, vispos replay) writes: docs/foxglove.md."""
+
+    images: ImageStreamConfig = ImageStreamConfig()
+    map_frame: str = Field("map", pattern=r"^[A-Za-z_][A-Za-z0-9_/]*$")
+    base_frame: str = Field("base_link", pattern=r"^[A-Za-z_][A-Za-z0-9_/]*$")
+
+
 class OutputsConfig(_Model):
     mavlink: MavlinkOutput = MavlinkOutput()
     nmea: NmeaOutput = NmeaOutput()
+    mcap: McapOutput = McapOutput()
+    ros2_bag: Ros2BagOutput = Ros2BagOutput()
 
 
 class Config(_Model):

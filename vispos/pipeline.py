@@ -69,12 +69,16 @@ class Pipeline:
     (e.g. ``MavlinkBridge.attitude_samples``), fused before the frame's fixes.
     ``fuse=False``: vision only (``vispos process``): no filter, no
     ``filtered.jsonl``; ``fixes.jsonl`` is byte-identical to a fused run's.
+    ``recorders``: files for people (vispos.io.mcap_out.McapRecorder,
+    vispos.io.rosbag_out.Ros2BagRecorder), each with ``record(t_s, fixes, gates, est,
+    frame=, index=)`` called once per processed frame and ``close()``, called by
+    :meth:`close`.
     """
 
     def __init__(self, cfg: Config, out_dir: Path | None = None, mavlink=None,
                  outputs: Iterable = (),
                  attitude_source: Callable[[float], Iterable[AttitudeSample]] | None = None,
-                 fuse: bool = True):
+                 fuse: bool = True, recorders: Iterable = ()):
         # filterpy's import is slow (scipy.stats): keep it off the CLI's start-up path
         from vispos.filters.ekf import NavFilter
 
@@ -94,6 +98,7 @@ class Pipeline:
         self.outputs = [(o, "mavlink" if o is mavlink else getattr(o, "name", type(o).__name__))
                         for o in (mavlink, *outputs) if o is not None]
         self.out_dir = out_dir
+        self.recorders = list(recorders)
         self._fix_log = self._nav_log = None
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -243,6 +248,8 @@ class Pipeline:
                 self._nav_log.write(gate_to_dict(g))
             if est is not None:
                 self._nav_log.write(estimate_to_dict(est))
+        for rec in self.recorders:
+            rec.record(frame.t_s, fixes, gates, est, frame=frame, index=frame.index)
         if est is not None:
             r.estimates.append(est)
             if est.status != self._last_status:
@@ -283,3 +290,6 @@ class Pipeline:
             if log is not None:
                 log.close()
         self._fix_log = self._nav_log = None
+        for rec in self.recorders:
+            rec.close()
+        self.recorders = []

@@ -54,6 +54,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="send NMEA 0183 to URL (enables outputs.nmea; e.g. tcp-server:127.0.0.1:10110, "
                         "serial:/dev/ttyUSB0:38400)")
     r.add_argument("--no-nmea", action="store_true", help="do not send NMEA")
+    add_recording_arguments(r)
     r.add_argument("--workers", type=int, default=None,
                    help="simulator render processes (default: all cores)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -119,6 +120,27 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
     return 1
+
+
+def add_recording_arguments(p) -> None:
+    """``--mcap FILE`` and ``--ros2-bag DIR`` (vispos run, vispos replay; docs/foxglove.md)."""
+    p.add_argument("--mcap", metavar="FILE",
+                   help="also write the run as MCAP for Foxglove / Lichtblick (images, overlays, "
+                        "rig, poses; settings outputs.mcap; docs/foxglove.md)")
+
+
+def make_recorders(cfg, args) -> list:
+    """The recorders ``--mcap`` / ``--ros2-bag`` ask for (vispos.pipeline.Pipeline recorders)."""
+    out = []
+    if getattr(args, "ros2_bag", None):
+        from vispos.io.rosbag_out import Ros2BagRecorder
+
+        out.append(Ros2BagRecorder(args.ros2_bag, cfg))
+    if getattr(args, "mcap", None):
+        from vispos.io.mcap_out import McapRecorder
+
+        out.append(McapRecorder(args.mcap, cfg))
+    return out
 
 
 def _make_mavlink(cfg, args, clock=None):
@@ -234,7 +256,8 @@ def _cmd_run(args) -> int:
     nmea = _make_nmea(cfg, args)
     nmea_bridge, nmea_url = nmea if nmea else (None, None)
     pipeline = Pipeline(cfg, out_dir, mavlink=bridge,
-                        outputs=[nmea_bridge] if nmea_bridge is not None else [])
+                        outputs=[nmea_bridge] if nmea_bridge is not None else [],
+                        recorders=make_recorders(cfg, args))
     with _Progress(f"vispos run {name}", total, args.quiet) as prog:
         result = pipeline.run(frames, attitude, progress=prog.advance)
     if truth_rows is not None and args.recording is None:
@@ -273,6 +296,9 @@ def _cmd_run(args) -> int:
               f"{nmea_bridge.sent_invalid} no-fix sets, {nmea_bridge.suppressed} not sent "
               f"(rate limit or no fix)")
     print(f"logs: {out_dir / 'fixes.jsonl'}, {out_dir / 'filtered.jsonl'}")
+    for what, path in (("MCAP", args.mcap), ("ROS 2 bag", getattr(args, "ros2_bag", None))):
+        if path:
+            print(f"{what}: {path}")
     if truth_rows is not None:
         from vispos.offline.metrics import Truth, evaluate, format_report
 

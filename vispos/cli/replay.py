@@ -19,12 +19,16 @@ def add_parser(sub) -> None:
     p.add_argument("--skip-bad-lines", action="store_true",
                    help="skip lines that are not valid log lines (counted) instead of stopping")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    from vispos.cli import add_recording_arguments
+
+    add_recording_arguments(p)
     p.set_defaults(handler=run)
 
 
 def run(args) -> int:
     import time
 
+    from vispos.cli import make_recorders
     from vispos.config import load_config
     from vispos.files import write_lines_atomic
     from vispos.offline.replay import read_fix_log, replay
@@ -33,9 +37,14 @@ def run(args) -> int:
     t0 = time.perf_counter()
     cfg = load_config(args.config)
     log = read_fix_log(args.fixes, skip_bad=args.skip_bad_lines)
-    with Progress(f"vispos replay {Path(args.fixes).name}", len(log.frames) or None,
-                  args.quiet) as prog:
-        res = replay(cfg, log, progress=prog.advance)
+    recorders = make_recorders(cfg, args)
+    try:
+        with Progress(f"vispos replay {Path(args.fixes).name}", len(log.frames) or None,
+                      args.quiet) as prog:
+            res = replay(cfg, log, progress=prog.advance, recorders=recorders)
+    finally:
+        for rec in recorders:
+            rec.close()
     write_lines_atomic(args.out, res.lines())
     gates = res.gates
     ok = sum(1 for e in res.estimates if e.status == "ok")

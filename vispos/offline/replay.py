@@ -235,10 +235,12 @@ def _legacy_frames(items: list) -> list:
 
 
 def replay(cfg: Config, log: FixLog, markers_ned_m: dict | None = None,
-           progress=None) -> ReplayResult:
+           progress=None, recorders=()) -> ReplayResult:
     """Run the log's inputs through a fresh NavFilter configured by ``cfg.filter``.
 
-    ``progress(n)`` is called once per frame stepped."""
+    ``progress(n)`` is called once per frame stepped. ``recorders`` (as
+    vispos.pipeline.Pipeline's, without images: the log has none) get each step's
+    ``record(t_s, fixes, gates, est, index=)``; they are not closed here."""
     from vispos.filters.ekf import NavFilter
     from vispos.geometry import Rig
 
@@ -288,6 +290,8 @@ def replay(cfg: Config, log: FixLog, markers_ned_m: dict | None = None,
                 why = f"check time: its frame is stamped {it.t_s - after_frame[k]:.3f} s after the next frame"
                 res.steps.append(([GateRecord(f.t_s, f.marker_id, f.method, False, None, None, why)
                                    for f in pending], None))
+                for rec in recorders:
+                    rec.record(it.t_s, pending, *res.steps[-1], index=it.index)
                 res.frames += 1
                 pending = []
                 continue
@@ -295,6 +299,8 @@ def replay(cfg: Config, log: FixLog, markers_ned_m: dict | None = None,
                 res.warnings.append(f"frame {it.index} at t {it.t_s:.3f}: {len(pending)} fix lines, "
                                     f"the frame line says {it.n_fixes} (lines lost?)")
             res.steps.append(filt.process_frame(it.t_s, pending))
+            for rec in recorders:
+                rec.record(it.t_s, pending, *res.steps[-1], index=it.index)
             res.frames += 1
             pending = []
             if progress is not None:
@@ -304,7 +310,10 @@ def replay(cfg: Config, log: FixLog, markers_ned_m: dict | None = None,
     if pending:
         res.warnings.append(f"{len(pending)} fixes after the last frame line (log cut off): "
                             "fused as one more frame")
-        res.steps.append(filt.process_frame(min(f.t_s for f in pending), pending))
+        t_last = min(f.t_s for f in pending)
+        res.steps.append(filt.process_frame(t_last, pending))
+        for rec in recorders:
+            rec.record(t_last, pending, *res.steps[-1])
         res.frames += 1
     return res
 
