@@ -43,9 +43,10 @@ def read_mcap(path: str | Path) -> McapContents:
     """Everything in an MCAP file, decoded: protobuf, ROS 2 CDR, or JSON."""
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
+    from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
     out = McapContents()
-    factories = [ProtobufDecoders()]
+    factories = [ProtobufDecoders(), Ros2Decoders()]
     decoders: dict[int, object] = {}
     with open(path, "rb") as fh:
         reader = make_reader(fh)

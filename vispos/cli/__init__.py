@@ -127,6 +127,10 @@ def add_recording_arguments(p) -> None:
     p.add_argument("--mcap", metavar="FILE",
                    help="also write the run as MCAP for Foxglove / Lichtblick (images, overlays, "
                         "rig, poses; settings outputs.mcap; docs/foxglove.md)")
+    p.add_argument("--ros2-bag", metavar="DIR",
+                   help="also write a ROS 2 bag (rosbag2, MCAP storage) with nav_msgs/Odometry, "
+                        "PoseWithCovarianceStamped and CompressedImage (settings outputs.ros2_bag; "
+                        "DIR must not exist)")
 
 
 def make_recorders(cfg, args) -> list:
@@ -296,7 +300,7 @@ def _cmd_run(args) -> int:
               f"{nmea_bridge.sent_invalid} no-fix sets, {nmea_bridge.suppressed} not sent "
               f"(rate limit or no fix)")
     print(f"logs: {out_dir / 'fixes.jsonl'}, {out_dir / 'filtered.jsonl'}")
-    for what, path in (("MCAP", args.mcap), ("ROS 2 bag", getattr(args, "ros2_bag", None))):
+    for what, path in (("MCAP", args.mcap), ("ROS 2 bag", args.ros2_bag)):
         if path:
             print(f"{what}: {path}")
     if truth_rows is not None:
