@@ -242,3 +242,35 @@ def test_an_unwritable_mcap_path_is_one_error_line(tmp_path, sample_quay, capsys
                  "--no-mavlink", "--quiet", "--mcap", str(tmp_path / "dir.mcap")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("vispos: error: --mcap ") and "cannot write" in err
+
+
+def test_the_layout_shows_only_topics_the_file_has(quay_run):
+    """docs/foxglove_layout.json: every topic a panel names is one the MCAP writes."""
+    from pathlib import Path
+
+    layout = json.loads((Path(__file__).resolve().parents[1] / "docs" /
+                         "foxglove_layout.json").read_text())
+    named = set()
+
+    def walk(node):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                if k in ("imageTopic", "topicPath", "followTopic") and isinstance(v, str):
+                    named.add(v)
+                elif k in ("annotations", "topics") and isinstance(v, dict):
+                    named.update(v)
+                elif k == "value" and isinstance(v, str):
+                    named.add(v.split(".")[0])
+                walk(v)
+        elif isinstance(node, list):
+            for v in node:
+                walk(v)
+
+    walk(layout["configById"])
+    assert named and named <= set(quay_run["mcap"].schemas), named - set(quay_run["mcap"].schemas)
+    panels = set(layout["configById"])
+
+    def leaves(node):
+        return {node} if isinstance(node, str) else leaves(node["first"]) | leaves(node["second"])
+
+    assert leaves(layout["layout"]) == panels

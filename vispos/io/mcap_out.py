@@ -117,6 +117,10 @@ class McapRecorder:
         self._filtered = self._json_channel("/vispos/filtered", "vispos.Filtered", FILTERED_SCHEMA)
         self._status = self._json_channel("/vispos/status", "vispos.Status", STATUS_SCHEMA)
         self._markers = self._marker_entity_parts()
+        # what does not change from frame to frame, built once: the rig's transforms
+        self._static_tf = [("map", "dock", *self._vq(ENU_FROM_NED, np.zeros(3)))] + [
+            ("body", f"camera_{cam.name}", *self._vq(cam.R_body_from_cam, cam.t_body_cam_m))
+            for cam in self.rig.cameras]
         self.frames = 0
 
     def _json_channel(self, topic: str, name: str, schema: dict):
@@ -143,9 +147,13 @@ class McapRecorder:
         return (Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2])),
                 Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
 
-    def _pose_msg(self, R: np.ndarray, t: np.ndarray):
-        from foxglove.messages import Pose
+    def _pose_msg(self, R: np.ndarray | None, t: np.ndarray):
+        """A Pose message; ``R`` None: no rotation."""
+        from foxglove.messages import Pose, Quaternion, Vector3
 
+        if R is None:
+            return Pose(position=Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2])),
+                        orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
         v, q = self._vq(R, t)
         return Pose(position=v, orientation=q)
 
@@ -172,7 +180,7 @@ class McapRecorder:
             cubes.append(CubePrimitive(pose=pose, size=Vector3(x=m.size_m, y=m.size_m, z=0.01),
                                        color=self._colour((0.95, 0.95, 0.95, 1.0))))
             above = m.center_ned_m + np.array([0.0, 0.0, -0.6 * m.size_m - 0.1])
-            texts.append(TextPrimitive(pose=self._pose_msg(np.eye(3), above), billboard=True,
+            texts.append(TextPrimitive(pose=self._pose_msg(None, above), billboard=True,
                                        font_size=14.0, scale_invariant=True,
                                        color=self._colour((1.0, 1.0, 1.0, 1.0)),
                                        text=f"marker {mid}"))
@@ -203,14 +211,14 @@ class McapRecorder:
                                  scale_invariant=True, color=colour,
                                  points=[Point3(x=float(p[0] + dn), y=float(p[1] + de), z=float(p[2]))
                                          for dn, de in ring])
-            dot = SpherePrimitive(pose=self._pose_msg(np.eye(3), p),
+            dot = SpherePrimitive(pose=self._pose_msg(None, p),
                                   size=Vector3(x=0.08, y=0.08, z=0.08), color=colour)
             entities.append(SceneEntity(timestamp=stamp, frame_id="dock", id="estimate",
                                         lines=[line], spheres=[dot]))
         else:
             deletions.append(SceneEntityDeletion(timestamp=stamp, id="estimate"))
         accepted = {(g.t_s, g.marker_id, g.method) for g in gates if g.accepted}
-        spheres = [SpherePrimitive(pose=self._pose_msg(np.eye(3), np.asarray(f.p_ned_m, float)),
+        spheres = [SpherePrimitive(pose=self._pose_msg(None, np.asarray(f.p_ned_m, float)),
                                    size=Vector3(x=0.05, y=0.05, z=0.05),
                                    color=self._colour(METHOD_COLOURS.get(f.method, (1, 1, 1, 0.9))))
                    for f in fixes if f.p_ned_m is not None
@@ -261,13 +269,14 @@ class McapRecorder:
         t_ns = ns(t_s)
         stamp = self._stamp(t_ns)
         self.frames += 1
-        tfs = [self._transform(stamp, "map", "dock", ENU_FROM_NED, np.zeros(3))]
+        from foxglove.messages import FrameTransform
+
+        tfs = [FrameTransform(timestamp=stamp, parent_frame_id=parent, child_frame_id=child,
+                              translation=v, rotation=q) for parent, child, v, q in self._static_tf]
+        R_ned_body = None
         if est is not None:
-            R = ned_from_body_rpy(est.roll_rad, est.pitch_rad, est.yaw_rad)
-            tfs.append(self._transform(stamp, "dock", "body", R, est.p_ned_m))
-        for cam in self.rig.cameras:
-            tfs.append(self._transform(stamp, "body", f"camera_{cam.name}", cam.R_body_from_cam,
-                                       cam.t_body_cam_m))
+            R_ned_body = ned_from_body_rpy(est.roll_rad, est.pitch_rad, est.yaw_rad)
+            tfs.insert(1, self._transform(stamp, "dock", "body", R_ned_body, est.p_ned_m))
         self._tf.log(FrameTransforms(transforms=tfs), log_time=t_ns)
 
         if frame is not None and self.images.due():
@@ -287,9 +296,9 @@ class McapRecorder:
         for g in gates:
             self._gates.log(gate_to_dict(g)["gate"], log_time=t_ns)
         if est is not None:
-            self._pose.log(PoseInFrame(timestamp=stamp, frame_id="dock", pose=self._pose_msg(
-                ned_from_body_rpy(est.roll_rad, est.pitch_rad, est.yaw_rad), est.p_ned_m)),
-                log_time=t_ns)
+            self._pose.log(PoseInFrame(timestamp=stamp, frame_id="dock",
+                                       pose=self._pose_msg(R_ned_body, est.p_ned_m)),
+                           log_time=t_ns)
             lat, lon, alt = geodetic(est.p_ned_m, self.cfg.datum)
             cov = cov_enu_from_ned(est.cov_ned_m2)
             self._location.log(LocationFix(timestamp=stamp, frame_id="body", latitude=lat,

@@ -26,6 +26,7 @@ FRD_FROM_FLU = np.diag([1.0, -1.0, -1.0])
 POSE_ROS_FROM_NED = np.zeros((6, 6))
 POSE_ROS_FROM_NED[:3, :3] = ENU_FROM_NED
 POSE_ROS_FROM_NED[3:, 3:] = np.diag([1.0, -1.0, -1.0])
+_I3 = np.eye(3)
 
 
 def enu_from_ned(p_ned_m) -> np.ndarray:
@@ -56,7 +57,12 @@ def quat_xyzw_from_R(R) -> np.ndarray:
     """Unit quaternion [x, y, z, w] (w >= 0) of a proper rotation matrix (Shepperd's method,
     stable near 180 degrees). ValueError for a matrix that is not a rotation."""
     m = np.asarray(R, dtype=float)
-    if m.shape != (3, 3) or not np.allclose(m @ m.T, np.eye(3), atol=1e-6) or np.linalg.det(m) < 0:
+    # the determinant written out (np.linalg.det and np.cross cost more than the rest; this
+    # runs a few times per frame)
+    if m.shape != (3, 3) or not float(np.abs(m @ m.T - _I3).max()) <= 1e-6 or (
+            m[0, 0] * (m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1])
+            - m[0, 1] * (m[1, 0] * m[2, 2] - m[1, 2] * m[2, 0])
+            + m[0, 2] * (m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0])) < 0:
         raise ValueError("R must be a 3x3 proper rotation (R R^T = I within 1e-6, det +1)")
     tr = np.trace(m)
     k = int(np.argmax([tr, m[0, 0], m[1, 1], m[2, 2]]))

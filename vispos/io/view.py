@@ -153,7 +153,7 @@ def marker_views(fixes: list[Fix], gates: list[GateRecord], camera: str) -> list
     return out
 
 
-def ellipse_ne_m(cov_ne_m2, n_points: int = 48, chi2: float = CHI2_2DOF_95) -> np.ndarray:
+def ellipse_ne_m(cov_ne_m2, n_points: int = 36, chi2: float = CHI2_2DOF_95) -> np.ndarray:
     """Points (n_points x 2, [north, east] offsets in m) on the ellipse x^T C^-1 x = chi2 of a
     2x2 horizontal covariance (m^2): the 95 % region by default."""
     C = np.asarray(cov_ne_m2, dtype=float)[:2, :2]
