@@ -439,6 +439,23 @@ outputs:
                                    # invalid = GGA/RMC/VTG with the time, no position, "no fix"
     utc_offset_s: 0.0              # default 0 (the capture clock is UNIX time); UTC minus capture
                                    # clock in s, e.g. for a recording whose clock starts at 0
+  mcap:                            # what --mcap FILE (vispos run, vispos replay) writes for Foxglove /
+                                   # Lichtblick (docs/foxglove.md); the file itself is given on the command line
+    images:
+      enabled: true                # default true; camera images (JPEG) with marker overlays
+      every_n_frames: 5            # default 5 (1..100000); every n-th processed frame, the first included
+      max_side_px: 640             # default 640 (32..16384); longer side cap, larger images shrunk
+                                   # (overlays scaled alike); 16384 = full size
+      jpeg_quality: 75             # default 75 (1..100)
+    compression: zstd              # default zstd; chunk compression: zstd | lz4 | none
+  ros2_bag:                        # what --ros2-bag DIR writes: a rosbag2 (MCAP storage) without ROS
+    images:                        # the bag's sensor_msgs/CompressedImage; same keys and defaults as mcap.images
+      enabled: true
+      every_n_frames: 5
+      max_side_px: 640
+      jpeg_quality: 75
+    map_frame: map                 # default map; frame id of the poses (ENU, REP-103/105)
+    base_frame: base_link          # default base_link; the vessel's frame id (FLU)
 
 daemon:                            # `vispos daemon` only (the vessel service; `vispos run` ignores it).
                                    # Relative paths are relative to this file's directory.
