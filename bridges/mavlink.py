@@ -8,8 +8,10 @@ key command (mavlink_key.py) are their own modules.
 
 What ArduPilot EKF3 (``VISO_TYPE=1``) and PX4 EKF2 consume: HEARTBEAT at 1 Hz,
 SET_GPS_GLOBAL_ORIGIN (there is no GPS to give the EKF an origin; resent every
-second until the autopilot reports GPS_GLOBAL_ORIGIN), STATUSTEXT when the
-status changes, and for every healthy estimate the profile's messages:
+second until the autopilot reports GPS_GLOBAL_ORIGIN, and again after the autopilot
+was silent for :data:`ORIGIN_REARM_S`, a reboot), STATUSTEXT on state changes (rate-limited
+per kind, :mod:`vispos.bridges.statustext`), and for every healthy estimate the
+profile's messages:
 
 * ``ardupilot``: VISION_POSITION_ESTIMATE + VISION_SPEED_ESTIMATE;
 * ``px4``: ODOMETRY (frame MAV_FRAME_LOCAL_FRD, child MAV_FRAME_BODY_FRD,
@@ -27,7 +29,21 @@ SYSTEM_TIME, TIMESYNC (and answers its requests) and GPS_GLOBAL_ORIGIN;
 garbage on the link is counted and logged once per burst.
 
 Rates: at most ``rate_hz`` estimates per second of capture time are sent
-(:data:`PROFILE_RATE_HZ`); the rest are withheld as ``rate limit``.
+(:data:`PROFILE_RATE_HZ`); the rest are withheld as ``rate limit``. Time only goes
+forward: an estimate not newer than the last one sent, or (with ``clock``) stamped after
+"now", is withheld and counted, never sent twice or from the future.
+
+The origin altitude: ArduPilot truncates SET_GPS_GLOBAL_ORIGIN's millimetres to whole
+centimetres, and with ``BARO_FIELD_ELV`` = 0 its barometer takes the field elevation from
+the EKF origin every second for as long as that reads exactly 0 (``AP_Baro::
+update_field_elevation``: "Field Elevation Set: 0m" and a height-datum reset each second).
+A datum within 1 cm of 0 m is therefore sent as 10 mm (logged once); positions are local
+to the origin, so only the autopilot's idea of its altitude above MSL moves, by < 2 cm.
+
+Threads: :meth:`MavlinkBridge.tick`, :meth:`~MavlinkBridge.send_estimate`,
+:meth:`~MavlinkBridge.poll` and :meth:`~MavlinkBridge.receive` may be called from different
+threads (the daemon reads the link on a thread of its own, so that a TIMESYNC request is
+answered when it arrives, not at the next tick); one lock keeps them apart.
 Latency (capture -> send, per estimate) is kept in :attr:`MavlinkBridge.latency`;
 :meth:`MavlinkBridge.delay_advice` says what to set the autopilot's delay
 parameter to. MAVLink 2 signing (:func:`load_signing_key`) signs every packet
@@ -38,9 +54,11 @@ MAVLink 2 only: MAVLink 1 has no ``covariance`` or ``reset_counter``.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -58,6 +76,16 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 from vispos.files import write_atomic  # noqa: E402
 from vispos.records import AttitudeSample, NavEstimate  # noqa: E402
 
+from .mavlink_fields import (  # noqa: E402
+    UNKNOWN_COVARIANCE_9,
+    UNKNOWN_COVARIANCE_21,
+    body_from_ned,
+    odometry_velocity_covariance,
+    pose_covariance_upper_triangle,
+    quaternion_wxyz_from_euler,
+    velocity_covariance,
+)
+from .mavlink_time import LinkTime, due, next_due  # noqa: E402
 from .signing import (  # noqa: E402
     NEW_STREAM_MAX_AGE,
     SIGNING_KEY_BYTES,
@@ -66,7 +94,8 @@ from .signing import (  # noqa: E402
     signature_valid,
     signing_timestamp,
 )
-from .timesync import ClockSync, LatencyStats  # noqa: E402
+from .statustext import TextLimiter  # noqa: E402
+from .timesync import ClockSync, DelayAdvice, LatencyStats  # noqa: E402
 from .transports import Transport  # noqa: E402
 
 if mavlink2.WIRE_PROTOCOL_VERSION != "2.0":  # an assert would vanish under python -O
@@ -79,7 +108,13 @@ log = logging.getLogger(__name__)
 
 HEARTBEAT_PERIOD_S = 1.0
 ORIGIN_PERIOD_S = 1.0
-TIMESYNC_PERIOD_S = 1.0
+# The autopilot silent this long (no HEARTBEAT): it may have rebooted without an origin.
+ORIGIN_REARM_S = 5.0
+# |origin altitude| below this is sent as this (mm): ArduPilot's whole centimetre must not be 0.
+ORIGIN_MIN_ABS_ALT_MM = 10
+# An estimate stamped more than this after the clock's now is "in the future" (s).
+FUTURE_TOLERANCE_S = 0.001
+NOT_NEWER = "not newer than the last sent"
 
 # What each autopilot's external-navigation input takes, sent per healthy estimate.
 PROFILES = {
@@ -94,8 +129,6 @@ PROFILE_MIN_RATE_HZ = {"ardupilot": 4.0, "px4": 15.0}
 # The autopilot parameter that compensates the capture -> arrival delay.
 DELAY_PARAMETER = {"ardupilot": "VISO_DELAY_MS", "px4": "EKF2_EV_DELAY"}
 
-UNKNOWN_COVARIANCE_9 = [float("nan")] + [0.0] * 8
-UNKNOWN_COVARIANCE_21 = [float("nan")] + [0.0] * 20
 
 # Our status -> (MAV_SEVERITY, STATUSTEXT) when it changes; at most 50 characters.
 STATUS_TEXT = {
@@ -114,62 +147,6 @@ SYSTEM_STATUS_FOR = {
     "lost": mavlink2.MAV_STATE_CRITICAL,
 }
 
-_UPPER_ROWS, _UPPER_COLS = np.triu_indices(6)
-
-
-def pose_covariance_upper_triangle(cov6: np.ndarray) -> list[float]:
-    """The 21 values MAVLink's pose ``covariance`` fields carry.
-
-    ``cov6`` is 6x6 over (north, east, down, roll, pitch, yaw): m^2, m*rad,
-    rad^2. Returns the upper triangle, row-major: (0,0), (0,1) ... (0,5),
-    (1,1) ... (1,5), (2,2) ... (5,5). So index 0 is var(north), 6 var(east),
-    11 var(down), 15 var(roll), 18 var(pitch), 20 var(yaw). The lower triangle
-    is ignored (not checked for symmetry).
-    """
-    cov6 = np.asarray(cov6, dtype=float)
-    if cov6.shape != (6, 6):
-        raise ValueError(f"pose covariance must be 6x6, got shape {cov6.shape}")
-    return [float(v) for v in cov6[_UPPER_ROWS, _UPPER_COLS]]
-
-
-def pose_covariance_from_upper_triangle(values: list[float]) -> np.ndarray:
-    """Inverse of :func:`pose_covariance_upper_triangle`: 21 values -> symmetric 6x6."""
-    values = np.asarray(values, dtype=float)
-    if values.shape != (21,):
-        raise ValueError(f"need 21 upper-triangle values, got shape {values.shape}")
-    cov6 = np.zeros((6, 6))
-    cov6[_UPPER_ROWS, _UPPER_COLS] = values
-    cov6[_UPPER_COLS, _UPPER_ROWS] = values
-    return cov6
-
-
-def quaternion_wxyz_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> list[float]:
-    """Z-Y-X Euler angles (rad) of body FRD in NED -> unit quaternion (w, x, y, z).
-
-    The quaternion rotates body-frame vectors into the local (NED) frame, as
-    MAVLink's ODOMETRY ``q`` and ATTITUDE_QUATERNION define it.
-    """
-    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
-    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
-    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
-    return [cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy]
-
-
-def body_from_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """3x3 rotation taking NED vectors into body FRD (Z-Y-X Euler, rad)."""
-    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
-    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
-    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
-    ned_from_body = np.array([
-        [cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
-        [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
-        [-sp, sr * cp, cr * cp],
-    ])
-    return ned_from_body.T
-
 
 @dataclass(frozen=True, slots=True)
 class LinkAttitude:
@@ -186,6 +163,15 @@ class LinkAttitude:
     yawspeed_radps: float
 
 
+def _locked(method):
+    """Run ``method`` under the bridge's lock (see the module docstring, Threads)."""
+    @functools.wraps(method)
+    def run(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+    return run
+
+
 class _TransportFile:
     """The file-like pymavlink writes packets to."""
 
@@ -196,7 +182,7 @@ class _TransportFile:
         self._transport.write(bytes(data))
 
 
-class MavlinkBridge:
+class MavlinkBridge(LinkTime):
     """Sends heartbeats, the EKF origin and vision position estimates.
 
     ``datum_*`` is the dock frame's origin: WGS84 degrees and metres above
@@ -219,6 +205,11 @@ class MavlinkBridge:
     requests from the autopilot are always answered, on the same clock as ``usec``.
     ``timesync_wait_s``: after each request, read for at most this long (wall
     time, only with ``clock``) so that a fast answer is timed when it arrives.
+
+    ``text_interval_s``: STATUSTEXT at most once per this many seconds per kind
+    (:class:`~vispos.bridges.statustext.TextLimiter`).
+    ``delay_advice_samples``: sends before the delay advice is settled and told once as
+    STATUSTEXT (:func:`~vispos.bridges.timesync.delay_advice`).
 
     ``signing_key`` (32 bytes): sign every packet (MAVLink 2 signing, link
     ``signing_link_id``, timestamps from ``wall_clock``, UNIX seconds). Incoming
@@ -259,6 +250,8 @@ class MavlinkBridge:
         wall_clock: Callable[[], float] = time.time,
         timesync_wait_s: float = 0.01,
         signing_timestamp_file: str | Path | None = None,
+        text_interval_s: float = 5.0,
+        delay_advice_samples: int = 100,
     ) -> None:
         if profile not in PROFILES:
             raise ValueError(f"MAVLink profile {profile!r}: one of {sorted(PROFILES)}")
@@ -285,6 +278,13 @@ class MavlinkBridge:
         self.datum_lat_degE7 = round(datum_lat_deg * 1e7)
         self.datum_lon_degE7 = round(datum_lon_deg * 1e7)
         self.datum_alt_mm = round(datum_alt_m * 1000.0)
+        self.origin_alt_mm = self.datum_alt_mm  # what SET_GPS_GLOBAL_ORIGIN carries
+        if abs(self.datum_alt_mm) < ORIGIN_MIN_ABS_ALT_MM:
+            self.origin_alt_mm = ORIGIN_MIN_ABS_ALT_MM if self.datum_alt_mm >= 0 \
+                else -ORIGIN_MIN_ABS_ALT_MM
+            log.info("origin altitude %d mm sent as %d mm: ArduPilot truncates it to whole cm "
+                     "and re-sets its field elevation every second while that is 0",
+                     self.datum_alt_mm, self.origin_alt_mm)
         self.target_system = target_system
         self.origin_send_count = origin_send_count
         self.profile = profile
@@ -322,6 +322,15 @@ class MavlinkBridge:
         self.origins_sent = 0
         self.origin_confirmed = False
         self.status_texts_sent = 0
+        self.texts = TextLimiter(text_interval_s)
+        self.delay_advice_samples = int(delay_advice_samples)
+        self.delay_told: DelayAdvice | None = None  # the advice sent as STATUSTEXT
+        self.origin_rearms = 0
+        self.texts_told_clock = False  # "no clock sync" is said only after a sync was lost
+        self._lock = threading.RLock()
+        self._last_sent_t_s: float | None = None
+        self._last_sent_usec: int | None = None
+        self._last_sent_jumps = 0
         self.bad_packets = 0
         self.autopilot_heartbeat_s: float | None = None
         self.autopilot_type: int | None = None
@@ -355,21 +364,6 @@ class MavlinkBridge:
         rx.robust_parsing = True  # garbage in -> BAD_DATA messages, not exceptions
         return rx
 
-    # -- clocks ----------------------------------------------------------------
-
-    def _now(self) -> float:
-        """Capture-clock now (s): ``clock()``, else the last tick's ``now_s``."""
-        if self.clock is not None:
-            return float(self.clock())
-        return 0.0 if self._tick_now_s is None else self._tick_now_s
-
-    def link_time_s(self, capture_s: float) -> float:
-        """What a capture-clock time is sent as: the autopilot's clock once the
-        offset is known and ``timesync`` is on, else unchanged (seconds)."""
-        if not self.timesync_enabled:
-            return capture_s
-        return self.clock_sync.to_autopilot_s(capture_s)
-
     def _refresh_signing(self) -> None:
         """Signature timestamps: never below wall-clock time, always increasing; the highest
         one is saved to ``signing_timestamp_file`` every ``SIGNING_TIMESTAMP_SAVE_S``."""
@@ -397,17 +391,22 @@ class MavlinkBridge:
 
     # -- periodic messages -------------------------------------------------
 
+    @_locked
     def tick(self, now_s: float) -> None:
         """Send whatever is due at capture-clock time ``now_s`` (seconds).
 
         First reads what the autopilot sent (:meth:`poll`). Then HEARTBEAT once
         per second; SET_GPS_GLOBAL_ORIGIN once per second while
-        :meth:`origin_wanted`. Call it at least a few times a second.
+        :meth:`origin_wanted`; held-back and new STATUSTEXTs (the delay advice once
+        settled, clock sync changes). Call it at least a few times a second.
         """
         self._tick_now_s = now_s
         self.poll(now_s)
         self._refresh_signing()
-        if _due(now_s, self._next_heartbeat_s, HEARTBEAT_PERIOD_S):
+        self._tell_link_state(now_s)
+        for item in self.texts.due(now_s):
+            self._send_text(item.severity, item.text)
+        if due(now_s, self._next_heartbeat_s, HEARTBEAT_PERIOD_S):
             self._mav.heartbeat_send(
                 mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
                 mavlink2.MAV_AUTOPILOT_INVALID,
@@ -416,43 +415,18 @@ class MavlinkBridge:
                 SYSTEM_STATUS_FOR[self.last_status],
             )
             self.heartbeats_sent += 1
-            self._next_heartbeat_s = _next_due(now_s, self._next_heartbeat_s, HEARTBEAT_PERIOD_S)
-        if self.origin_wanted() and _due(now_s, self._next_origin_s, ORIGIN_PERIOD_S):
+            self._next_heartbeat_s = next_due(now_s, self._next_heartbeat_s, HEARTBEAT_PERIOD_S)
+        if self.origin_wanted() and due(now_s, self._next_origin_s, ORIGIN_PERIOD_S):
             self._mav.set_gps_global_origin_send(
                 self.target_system,
                 self.datum_lat_degE7,
                 self.datum_lon_degE7,
-                self.datum_alt_mm,
+                self.origin_alt_mm,
                 time_usec=max(0, round(now_s * 1e6)),
             )
             self.origins_sent += 1
-            self._next_origin_s = _next_due(now_s, self._next_origin_s, ORIGIN_PERIOD_S)
-        if self.timesync_enabled and _due(now_s, self._next_timesync_s, TIMESYNC_PERIOD_S):
-            sent_s = self._now()
-            ts1 = round(sent_s * 1e9)
-            if len(self._timesync_pending) >= 8:  # unanswered: forget the oldest
-                self._timesync_pending.pop(next(iter(self._timesync_pending)))
-            self._timesync_pending[ts1] = sent_s
-            self._mav.timesync_send(0, ts1)
-            self.timesync_requests_sent += 1
-            self._next_timesync_s = _next_due(now_s, self._next_timesync_s, TIMESYNC_PERIOD_S)
-            self._await_timesync(ts1, now_s)
-
-    def _await_timesync(self, ts1: int, now_s: float) -> None:
-        """Read for at most ``timesync_wait_s`` (wall time) for the answer to ``ts1``.
-
-        The answer's receive time is when it is *read*: read at the next tick, a
-        frame later, its round trip is a frame period and the offset is off by
-        up to half of it. A short bounded wait once per second catches fast
-        answers (a local link answers in well under a millisecond); slow ones
-        are read later and left out by the fastest-third filter.
-        """
-        if self.clock is None or self.timesync_wait_s <= 0.0:
-            return  # test/replay time does not move while we wait
-        deadline = time.monotonic() + self.timesync_wait_s
-        while ts1 in self._timesync_pending and time.monotonic() < deadline:
-            if not self.poll(now_s, max_reads=8):
-                time.sleep(0.0002)
+            self._next_origin_s = next_due(now_s, self._next_origin_s, ORIGIN_PERIOD_S)
+        self._request_timesync(now_s)
 
     def origin_wanted(self) -> bool:
         """Whether the origin still needs sending: until the autopilot reports
@@ -467,6 +441,7 @@ class MavlinkBridge:
 
     # -- input from the autopilot ----------------------------------------------
 
+    @_locked
     def poll(self, now_s: float, max_reads: int = 64) -> int:
         """Read and handle what the autopilot sent; returns the messages handled.
 
@@ -554,6 +529,15 @@ class MavlinkBridge:
         if kind == "HEARTBEAT" and msg.get_srcComponent() != self.component_id:
             if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
                 return 0  # a GCS or another companion, not the autopilot
+            last = self.autopilot_heartbeat_s
+            if self.origin_confirmed and last is not None and now_s - last > ORIGIN_REARM_S:
+                # silent that long, it may have rebooted without an origin: send ours until
+                # it reports one again (a set origin ignores ours: no harm if it did not)
+                log.warning("autopilot heartbeat back after %.1f s: sending the origin again "
+                            "until the autopilot reports it", now_s - last)
+                self.origin_confirmed = False
+                self.origins_sent = 0
+                self.origin_rearms += 1
             self.autopilot_heartbeat_s = now_s
             self.autopilot_type = msg.autopilot
         elif kind == "ATTITUDE":
@@ -566,24 +550,16 @@ class MavlinkBridge:
                 now_s if t_s is None else min(t_s, now_s), msg.roll, msg.pitch, msg.yaw,
                 msg.rollspeed, msg.pitchspeed, msg.yawspeed))
         elif kind == "TIMESYNC":
-            if msg.tc1 == 0:  # the autopilot asks for our time: answer on the usec clock
-                # (tc1 = 0 would read as a request: never send it as an answer)
-                tc1 = max(1, round(self.link_time_s(self._now()) * 1e9))
-                self._mav.timesync_send(tc1, msg.ts1)
-                self.timesync_requests_answered += 1
-            else:
-                sent_s = self._timesync_pending.pop(msg.ts1, None)
-                if sent_s is None:
-                    return 0  # an answer to someone else (a GCS on the same link)
-                self.clock_sync.add_timesync(sent_s, msg.tc1 / 1e9, now_s)
+            return self._handle_timesync(msg, now_s)
         elif kind == "SYSTEM_TIME":
-            self.system_times_read += 1
-            if msg.time_boot_ms > 0:
-                self.clock_sync.add_system_time(msg.time_boot_ms, now_s)
+            self._handle_system_time(msg, now_s)
         elif kind == "GPS_GLOBAL_ORIGIN":
             self.autopilot_origin = (msg.latitude, msg.longitude, msg.altitude)
-            ours = (self.datum_lat_degE7, self.datum_lon_degE7, self.datum_alt_mm)
-            if not self.origin_confirmed and self.autopilot_origin != ours:
+            ours = (self.datum_lat_degE7, self.datum_lon_degE7, self.origin_alt_mm)
+            # ArduPilot keeps whole centimetres of what we sent: mm within 10 are ours
+            same = (ours[:2] == self.autopilot_origin[:2]
+                    and abs(msg.altitude - self.origin_alt_mm) < 10)
+            if not self.origin_confirmed and not same:
                 log.warning("autopilot's EKF origin %s differs from our datum %s (degE7, mm): "
                             "its global positions are offset from the dock survey",
                             self.autopilot_origin, ours)
@@ -612,64 +588,10 @@ class MavlinkBridge:
             out.append(self._attitude_queue.popleft())
         return out
 
-    # -- latency and rate ------------------------------------------------------------
-
-    def _send_due(self, t_s: float) -> bool:
-        """Rate limit: a send slot every 1/rate_hz s of capture time. A frame up to a
-        quarter period early takes its slot (camera jitter must not drop frames at
-        rate_hz); the clock going back (replay restart) opens one."""
-        period = 1.0 / self.rate_hz
-        next_s = self._next_send_s
-        return next_s is None or t_s >= next_s - 0.25 * period or t_s < next_s - 2.0 * period
-
-    def _next_send_after(self, t_s: float) -> float:
-        period = 1.0 / self.rate_hz
-        next_s = self._next_send_s
-        if next_s is None or t_s - next_s >= period or t_s < next_s - 2.0 * period:
-            return t_s + period  # first send, after a gap, or after a clock jump
-        return next_s + period  # keep the cadence: the long-run rate stays <= rate_hz
-
-    @property
-    def latency_median_s(self) -> float | None:
-        """Median capture -> send latency of the sent estimates (s), or None."""
-        return self.latency.median_s
-
-    @property
-    def latency_p99_s(self) -> float | None:
-        """99th percentile capture -> send latency (s), or None."""
-        return self.latency.p99_s
-
-    def delay_advice(self) -> tuple[str, int] | None:
-        """(parameter, milliseconds) to set on the autopilot, or None before any send.
-
-        ArduPilot re-times every vision message to its own clock by its jitter
-        correction, which follows the fastest arrivals: the delay left to
-        compensate is the least capture -> send latency (link transfer time is
-        estimated by ArduPilot itself), so ``VISO_DELAY_MS`` = min latency.
-        PX4 uses ``usec`` itself once *it* has synchronised with us by TIMESYNC
-        (it asks, we answer): then ``EKF2_EV_DELAY`` = 0; until then it stamps
-        messages on arrival and the delay is the median latency.
-        """
-        if self.latency.count == 0:
-            return None
-        if self.profile == "px4":
-            seconds = 0.0 if self.timesync_requests_answered >= 5 else self.latency.median_s
-        else:
-            seconds = self.latency.min_s
-        return self.delay_parameter, max(0, round(seconds * 1000.0))
-
-    @property
-    def achieved_rate_hz(self) -> float | None:
-        """Estimates sent per second of capture time over the last 100 sends, or None."""
-        if len(self._sent_times_s) < 2:
-            return None
-        span = self._sent_times_s[-1] - self._sent_times_s[0]
-        return (len(self._sent_times_s) - 1) / span if span > 0 else None
-
     def health(self) -> dict:
         """What a daemon reports about this link: counters, rate, latency (s), the
         delay parameter to set, clock sync and the transport's errors; JSON-ready."""
-        advice = self.delay_advice()
+        advice = self.delay_report()
         sync = self.clock_sync
         return {
             "profile": self.profile,
@@ -679,12 +601,22 @@ class MavlinkBridge:
             "max_rate_hz": self.rate_hz,
             "latency_median_s": self.latency_median_s,
             "latency_p99_s": self.latency_p99_s,
-            "delay_parameter": None if advice is None else {advice[0]: advice[1]},
+            "delay_parameter": None if advice is None else {advice.parameter: advice.ms},
+            "delay_advice": None if advice is None else {
+                "parameter": advice.parameter, "ms": advice.ms, "basis": advice.basis,
+                "samples": advice.samples, "settled": advice.settled},
             "heartbeats_sent": self.heartbeats_sent,
+            "origin": {"confirmed": self.origin_confirmed, "sent": self.origins_sent,
+                       "alt_mm_sent": self.origin_alt_mm, "rearms": self.origin_rearms,
+                       "autopilot_reports": None if self.autopilot_origin is None
+                       else list(self.autopilot_origin)},
             "origin_confirmed": self.origin_confirmed,
             "autopilot_heartbeat_s": self.autopilot_heartbeat_s,
-            "clock_sync": {"source": sync.source, "offset_s": sync.offset_s,
-                           "rtt_s": sync.rtt_s, "jumps": sync.jumps},
+            "clock_sync": {"enabled": self.timesync_enabled, "source": sync.source,
+                           "offset_s": sync.offset_s, "rtt_s": sync.rtt_s, "jumps": sync.jumps,
+                           "timesync_samples": sync.timesync_samples,
+                           "requests_answered": self.timesync_requests_answered},
+            "status_texts_sent": self.status_texts_sent,
             "signed": self.signing_key is not None,
             "bad_packets": self.bad_packets,
             "rejected_by_reason": dict(self.rejected_by_reason),
@@ -694,25 +626,31 @@ class MavlinkBridge:
 
     # -- status ------------------------------------------------------------------
 
+    def _send_text(self, severity: int, text: str) -> None:
+        self._refresh_signing()
+        self._mav.statustext_send(severity, text.encode("ascii", "replace")[:50])
+        self.status_texts_sent += 1
+
+    def _offer_text(self, kind: str, severity: int, text: str, now_s: float) -> None:
+        for item in self.texts.offer(kind, severity, text, now_s):
+            self._send_text(item.severity, item.text)
+
     def _announce(self, est: NavEstimate) -> None:
-        """STATUSTEXT when the status or the reset counter changes."""
-        changed = est.status != self.last_status
+        """STATUSTEXT when the status or the reset counter changes (rate-limited per kind)."""
         reset = (self._last_reset_counter is not None
                  and est.reset_counter != self._last_reset_counter)
         self._last_reset_counter = est.reset_counter
         if reset:
-            severity, text = (mavlink2.MAV_SEVERITY_NOTICE,
-                              f"vispos: re-initialised, reset_counter {est.reset_counter}")
-        elif changed and est.status in STATUS_TEXT:
+            self._offer_text("reset", mavlink2.MAV_SEVERITY_NOTICE,
+                             f"vispos: re-initialised, reset_counter {est.reset_counter}",
+                             est.t_s)
+        elif est.status in STATUS_TEXT and est.status != self.last_status:
             severity, text = STATUS_TEXT[est.status]
-        else:
-            return
-        self._refresh_signing()
-        self._mav.statustext_send(severity, text.encode("ascii")[:50])
-        self.status_texts_sent += 1
+            self._offer_text("status", severity, text, est.t_s)
 
     # -- estimates ---------------------------------------------------------
 
+    @_locked
     def send_estimate(self, est: NavEstimate) -> bool:
         """Send ``est`` as the profile's messages; True if they were sent.
 
@@ -720,7 +658,10 @@ class MavlinkBridge:
         ``est.status == "ok"`` and every value is finite as float32: the
         autopilot must see the output stop, not a stale or invalid pose. Past
         ``rate_hz`` the estimate is withheld as ``rate limit`` (unless its
-        ``reset_counter`` changed).
+        ``reset_counter`` changed). An estimate not newer than the last one sent
+        (``t_s``, and ``usec`` while the autopilot's clock has not jumped) is withheld as
+        ``not newer than the last sent``, and with ``clock`` one stamped after now as
+        ``stamped in the future``: the autopilot never gets a time twice or one to come.
         ``usec`` is ``round(link_time_s(t_s) * 1e6)`` (the capture time, on
         the autopilot's clock when mapped); ``reset_counter`` is sent modulo
         256. A status change is announced with STATUSTEXT first. The capture ->
@@ -729,6 +670,11 @@ class MavlinkBridge:
         self._announce(est)
         self.last_status = est.status
         reason = _suppress_reason(est)
+        if reason is None and self._last_sent_t_s is not None and est.t_s <= self._last_sent_t_s:
+            reason = NOT_NEWER
+        if (reason is None and self.clock is not None
+                and est.t_s > self._now() + FUTURE_TOLERANCE_S):
+            reason = "stamped in the future"
         if (reason is None and est.reset_counter == self._last_sent_reset
                 and not self._send_due(est.t_s)):
             reason = "rate limit"  # a reset is never held back: the autopilot must see it
@@ -737,6 +683,9 @@ class MavlinkBridge:
             usec = round(self.link_time_s(est.t_s) * 1e6)
             if usec < 0:
                 reason = "time before the autopilot's clock starts"
+            elif (self._last_sent_usec is not None and usec <= self._last_sent_usec
+                  and self.clock_sync.jumps == self._last_sent_jumps):
+                reason = NOT_NEWER  # the clock offset moved back by more than the frame gap
         if reason is not None:
             self.suppressed += 1
             self.suppressed_by_reason[reason] = self.suppressed_by_reason.get(reason, 0) + 1
@@ -744,6 +693,9 @@ class MavlinkBridge:
             return False
         self._next_send_s = self._next_send_after(est.t_s)
         self._last_sent_reset = est.reset_counter
+        self._last_sent_t_s = est.t_s
+        self._last_sent_usec = usec
+        self._last_sent_jumps = self.clock_sync.jumps
         self._refresh_signing()
         x, y, z = (float(v) for v in est.p_ned_m)
         roll, pitch, yaw = float(est.roll_rad), float(est.pitch_rad), float(est.yaw_rad)
@@ -752,7 +704,7 @@ class MavlinkBridge:
         if "VISION_POSITION_ESTIMATE" in self.messages:
             self._mav.vision_position_estimate_send(
                 usec, x, y, z, roll, pitch, yaw, covariance=covariance, reset_counter=reset)
-        cov_v = _velocity_covariance(est)
+        cov_v = velocity_covariance(est)
         if "VISION_SPEED_ESTIMATE" in self.messages:
             vn, ve, vd = (float(v) for v in est.v_ned_mps)
             self._mav.vision_speed_estimate_send(
@@ -780,30 +732,6 @@ class MavlinkBridge:
         return True
 
 
-def odometry_velocity_covariance(cov_v_body: np.ndarray) -> list[float]:
-    """ODOMETRY ``velocity_covariance``: 21-value upper triangle over (vx, vy, vz,
-    rollspeed, pitchspeed, yawspeed) in the child (body FRD) frame, from the 3x3
-    body-frame velocity covariance ((m/s)^2). The body rates are not estimated:
-    their variances are NaN and their cross terms 0."""
-    cov6 = np.zeros((6, 6))
-    cov6[:3, :3] = cov_v_body
-    cov6[3, 3] = cov6[4, 4] = cov6[5, 5] = float("nan")
-    return pose_covariance_upper_triangle(cov6)
-
-
-def _velocity_covariance(est: NavEstimate) -> np.ndarray | None:
-    """The estimate's 3x3 NED velocity covariance ((m/s)^2) if it carries a finite
-    one (``cov_v_ned_m2ps2``), else None (sent as "unknown")."""
-    cov = getattr(est, "cov_v_ned_m2ps2", None)
-    if cov is None:
-        return None
-    cov = np.asarray(cov, dtype=float)
-    with np.errstate(over="ignore", invalid="ignore"):
-        finite32 = np.all(np.isfinite(cov.astype(np.float32)))
-    if cov.shape != (3, 3) or not finite32:
-        return None
-    return cov
-
 
 def _link_epoch(transport) -> int:
     """Changes when a stream transport (re)connects or reopens (TCP client, serial)."""
@@ -827,15 +755,3 @@ def _suppress_reason(est: NavEstimate) -> str | None:
     if not np.all(np.isfinite(values)):
         return "non-finite value"
     return None
-
-
-def _due(now_s: float, next_s: float | None, period_s: float) -> bool:
-    """First call, time reached, or the clock went back past the last send (replay restart)."""
-    return next_s is None or now_s >= next_s or now_s < next_s - period_s
-
-
-def _next_due(now_s: float, next_s: float | None, period_s: float) -> float:
-    """Keep a fixed cadence (no drift with jittery ticks), without bursting to catch up."""
-    if next_s is None or not 0.0 <= now_s - next_s < period_s:
-        return now_s + period_s
-    return next_s + period_s

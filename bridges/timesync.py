@@ -20,6 +20,9 @@ Clock offset (``offset_s`` = autopilot clock minus capture clock, seconds):
   largest over a window is used (error: the fastest delivery's latency,
   plus up to 1 ms of truncation).
 * Neither: offset unknown, callers keep the capture clock.
+
+Delay advice (:func:`delay_advice`): what to set the autopilot's delay parameter to, from
+the capture -> send latencies of the estimates sent (:class:`LatencyStats`).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -139,10 +143,19 @@ class ClockSync:
         return None if offset is None else autopilot_s - offset
 
 
+# ArduPilot re-times vision messages by the least (arrival - usec) of each block of messages
+# (AP_RTC/JitterCorrection.cpp); the advice mirrors that over blocks of this many sends.
+ADVICE_BLOCK = 100
+# The advice is "settled" (told to the operator) after this many sends.
+ADVICE_SETTLED_SAMPLES = 100
+# PX4 has synchronised with us once it asked this many TIMESYNC questions.
+PX4_SYNCED_REQUESTS = 5
+
+
 class LatencyStats:
     """Capture -> send latency samples (seconds), the last ``keep`` of them."""
 
-    def __init__(self, keep: int = 10000) -> None:
+    def __init__(self, keep: int = 2000) -> None:
         self._samples: deque[float] = deque(maxlen=keep)
         self.count = 0
 
@@ -166,8 +179,76 @@ class LatencyStats:
         return self.quantile_s(0.99)
 
     @property
+    def kept(self) -> int:
+        """How many samples the window holds now."""
+        return len(self._samples)
+
+    @property
     def min_s(self) -> float | None:
         return min(self._samples) if self._samples else None
+
+    def block_minimum_median_s(self, block: int = ADVICE_BLOCK) -> float | None:
+        """The median, over the kept samples cut into blocks of ``block`` (newest last,
+        an incomplete oldest block left out), of each block's least latency (s); with
+        fewer than ``block`` samples, their least. None without samples.
+
+        One sample far below the rest (a frame stamped late by its driver) moves the plain
+        minimum for good; here it moves one block of many."""
+        a = np.fromiter(self._samples, float)
+        if a.size == 0:
+            return None
+        if a.size < block:
+            return float(a.min())
+        full = a[a.size % block:].reshape(-1, block)
+        return float(np.median(full.min(axis=1)))
+
+
+@dataclass(frozen=True, slots=True)
+class DelayAdvice:
+    """What to set the autopilot's delay parameter to.
+
+    ``parameter``: ``VISO_DELAY_MS`` (ArduPilot) or ``EKF2_EV_DELAY`` (PX4); ``ms``: its
+    value (integer milliseconds); ``basis``: how it was found, for people; ``samples``:
+    latencies it rests on; ``settled``: enough of them (:data:`ADVICE_SETTLED_SAMPLES`) to
+    tell the operator."""
+
+    parameter: str
+    ms: int
+    basis: str
+    samples: int
+    settled: bool
+
+
+def delay_advice(latency: LatencyStats, profile: str, timesync_requests_answered: int,
+                 settled_samples: int = ADVICE_SETTLED_SAMPLES) -> DelayAdvice | None:
+    """The delay parameter for ``profile`` (``ardupilot`` or ``px4``), or None before any send.
+
+    * ArduPilot (``VISO_DELAY_MS``) re-times every vision message by its jitter correction:
+      ``usec`` plus the least (arrival - usec) of the last block of messages, so a message
+      is placed at its capture time plus the *least* latency, whatever its own latency and
+      whatever our clock offset. The delay left to compensate is that least latency: the
+      median over blocks of :data:`ADVICE_BLOCK` sends of each block's minimum
+      (:meth:`LatencyStats.block_minimum_median_s`), robust where the plain minimum swung
+      with single fast frames.
+    * PX4 (``EKF2_EV_DELAY``) takes ``usec`` as the capture time once *it* has synchronised
+      with us by TIMESYNC (it asks, we answer): then 0. Until then it stamps messages on
+      arrival, and the delay is the median latency.
+    """
+    if latency.count == 0:
+        return None
+    n = latency.kept
+    settled = latency.count >= settled_samples
+    if profile == "px4":
+        if timesync_requests_answered >= PX4_SYNCED_REQUESTS:
+            return DelayAdvice("EKF2_EV_DELAY", 0, "PX4 synchronised by TIMESYNC: usec is "
+                               "the capture time", n, settled)
+        return DelayAdvice("EKF2_EV_DELAY", max(0, round(latency.median_s * 1000.0)),
+                           "median capture -> send latency (PX4 not synchronised: it stamps "
+                           "on arrival)", n, settled)
+    seconds = latency.block_minimum_median_s()
+    return DelayAdvice("VISO_DELAY_MS", max(0, round(seconds * 1000.0)),
+                       f"median of the least capture -> send latency per {ADVICE_BLOCK} sends "
+                       f"(what ArduPilot's jitter correction leaves)", n, settled)
 
 
 class ReplayClock:

@@ -21,8 +21,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from vispos.bridges.mavlink import (
-    MavlinkBridge,
+from vispos.bridges.mavlink import MavlinkBridge
+from vispos.bridges.mavlink_fields import (
     pose_covariance_from_upper_triangle,
     pose_covariance_upper_triangle,
 )
@@ -35,6 +35,8 @@ SETUP_HINT = "run the test setup: npm ci --prefix tests/decoders"
 
 # A southern/eastern datum so sign errors show; altitude with millimetres.
 DATUM = dict(datum_lat_deg=-41.2923814, datum_lon_deg=174.7787463, datum_alt_m=12.345)
+# the fixed session's texts come faster than the operator's rate limit (tested on its own)
+UNLIMITED_TEXTS = dict(text_interval_s=1e-9)
 
 # MAVLink enum values, from the MAVLink XML (not from pymavlink).
 MAV_TYPE_ONBOARD_CONTROLLER = 18
@@ -204,7 +206,7 @@ def check_session(messages: list[dict], sent: list[NavEstimate]) -> None:
 
 def test_session_decodes_independently(node_decoder, tmp_path):
     transport = MemoryTransport()
-    bridge = MavlinkBridge(transport, **DATUM)
+    bridge = MavlinkBridge(transport, **DATUM, **UNLIMITED_TEXTS)
     sent = drive(bridge)
     check_session(decode_ok(node_decoder, transport.data, tmp_path), sent)
     assert (bridge.sent, bridge.heartbeats_sent, bridge.origins_sent) == (3, 2, 2)
@@ -219,7 +221,7 @@ def test_session_over_real_udp(node_decoder, tmp_path):
     port = receiver.getsockname()[1]
     transport = open_transport(f"udp:127.0.0.1:{port}")
     try:
-        sent = drive(MavlinkBridge(transport, **DATUM))
+        sent = drive(MavlinkBridge(transport, **DATUM, **UNLIMITED_TEXTS))
         datagrams = [receiver.recv(65535) for _ in range(13)]
     finally:
         transport.close()
@@ -229,7 +231,7 @@ def test_session_over_real_udp(node_decoder, tmp_path):
 
     # Same inputs through memory: identical bytes, one packet per datagram.
     memory = MemoryTransport()
-    drive(MavlinkBridge(memory, **DATUM))
+    drive(MavlinkBridge(memory, **DATUM, **UNLIMITED_TEXTS))
     assert datagrams == memory.written
 
 
@@ -237,7 +239,7 @@ def test_decoder_reports_bad_crc(node_decoder, tmp_path):
     transport = MemoryTransport()
     bridge = MavlinkBridge(transport, **DATUM)
     bridge.send_estimate(estimate())
-    bridge.send_estimate(estimate(reset_counter=4))
+    bridge.send_estimate(estimate(t_s=1234.6, reset_counter=4))
     first, second = [p for p in transport.written if msgid(p) == VISION_POSITION_ESTIMATE_MSGID]
     corrupted = bytearray(second)
     corrupted[20] ^= 0x01  # one bit of the payload
@@ -571,15 +573,22 @@ def test_unknown_profile_is_rejected():
         MavlinkBridge(MemoryTransport(), **DATUM, profile="inav")
 
 
+def _texts(node_decoder, data: bytes, tmp_path) -> list[tuple[int, str]]:
+    return [(m["fields"]["severity"], m["fields"]["text"])
+            for m in decode_ok(node_decoder, data, tmp_path) if m["name"] == "STATUSTEXT"]
+
+
+STATUS_SEQUENCE = [("init", 0), ("init", 0), ("ok", 0), ("ok", 0), ("coasting", 0), ("lost", 0),
+                   ("init", 1), ("ok", 1)]
+
+
 def test_status_changes_are_announced(node_decoder, tmp_path):
+    """One second apart and a rate limit under a second: every change is told."""
     transport = MemoryTransport()
-    bridge = MavlinkBridge(transport, **DATUM)
-    sequence = [("init", 0), ("init", 0), ("ok", 0), ("ok", 0), ("coasting", 0), ("lost", 0),
-                ("init", 1), ("ok", 1)]
-    for k, (status, reset) in enumerate(sequence):
+    bridge = MavlinkBridge(transport, **DATUM, text_interval_s=0.5)
+    for k, (status, reset) in enumerate(STATUS_SEQUENCE):
         bridge.send_estimate(estimate(t_s=100.0 + k, status=status, reset_counter=reset))
-    texts = [(m["fields"]["severity"], m["fields"]["text"])
-             for m in decode_ok(node_decoder, transport.data, tmp_path) if m["name"] == "STATUSTEXT"]
+    texts = _texts(node_decoder, transport.data, tmp_path)
     assert texts == [
         (MAV_SEVERITY_NOTICE, "vispos: initialising, output withheld"),
         (MAV_SEVERITY_INFO, "vispos: tracking, sending vision position"),
@@ -589,6 +598,34 @@ def test_status_changes_are_announced(node_decoder, tmp_path):
         (MAV_SEVERITY_INFO, "vispos: tracking, sending vision position"),
     ]
     assert all(len(t) <= 50 for _, t in texts)
+
+
+def test_status_texts_are_rate_limited_per_kind_and_the_last_state_told(node_decoder, tmp_path):
+    """The same changes with the default 5 s per kind: the status kind says init (100 s),
+    then lost (105 s, the interval over; ok and coasting between were held back and
+    replaced), the reset kind its own text at once (106 s); ok (107 s) waits until 110 s
+    and goes out at the first tick then; a flapping filter costs no more texts."""
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM)
+    for k, (status, reset) in enumerate(STATUS_SEQUENCE):
+        bridge.send_estimate(estimate(t_s=100.0 + k, status=status, reset_counter=reset))
+    before_tick = _texts(node_decoder, transport.data, tmp_path)
+    assert before_tick == [
+        (MAV_SEVERITY_NOTICE, "vispos: initialising, output withheld"),
+        (MAV_SEVERITY_CRITICAL, "vispos: lost, output stopped"),
+        (MAV_SEVERITY_NOTICE, "vispos: re-initialised, reset_counter 1"),
+    ]
+    bridge.tick(109.9)
+    assert len(_texts(node_decoder, transport.data, tmp_path)) == 3  # still inside 5 s
+    bridge.tick(110.0)
+    assert _texts(node_decoder, transport.data, tmp_path)[3:] == [
+        (MAV_SEVERITY_INFO, "vispos: tracking, sending vision position")]
+    for k in range(40):  # ok / coasting every 0.1 s for 4 s: nothing new before 115 s
+        bridge.send_estimate(estimate(t_s=110.1 + 0.1 * k, status=("coasting", "ok")[k % 2],
+                                      reset_counter=1))
+    assert len(_texts(node_decoder, transport.data, tmp_path)) == 4
+    bridge.tick(116.0)  # ended ok, as last told: nothing to say
+    assert len(_texts(node_decoder, transport.data, tmp_path)) == 4
 
 
 def _autopilot():

@@ -542,6 +542,7 @@ def test_bridge_uses_system_time_and_answers_the_autopilots_timesync(node_decode
     bridge.tick(1000.0)
     assert bridge.clock_sync.source == "system_time"
     assert bridge.clock_sync.offset_s == pytest.approx(60.0 - 1000.0)
+    clock.now_s = 1000.5  # sent when it was captured (not before: that is the future)
     assert bridge.send_estimate(estimate(t_s=1000.5))
     msgs = decode_ok(node_decoder, transport.data, tmp_path)
     answers = [(m["fields"]["tc1"], m["fields"]["ts1"]) for m in msgs
@@ -584,8 +585,9 @@ def test_latency_median_p99_and_the_delay_to_configure():
         assert bridge.latency_median_s == pytest.approx(np.median(latencies))
         assert bridge.latency_p99_s == pytest.approx(np.quantile(latencies, 0.99))
         name, ms = bridge.delay_advice()
-        if profile == "ardupilot":
-            assert (name, ms) == ("VISO_DELAY_MS", round(latencies.min() * 1000))
+        if profile == "ardupilot":  # each 100 sends' least latency, their median
+            block_minima = latencies.reshape(2, 100).min(axis=1)
+            assert (name, ms) == ("VISO_DELAY_MS", round(np.median(block_minima) * 1000))
         else:  # PX4 has not synchronised with us: it stamps on arrival
             assert (name, ms) == ("EKF2_EV_DELAY", round(np.median(latencies) * 1000))
 
