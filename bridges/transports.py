@@ -39,7 +39,9 @@ import errno
 import ipaddress
 import logging
 import os
+import select
 import socket
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -67,6 +69,21 @@ class Transport(Protocol):
 
     def close(self) -> None: ...
 
+    # optional: block until ``read`` may return bytes or ``timeout_s`` (s) passed
+    # def wait_readable(self, timeout_s: float) -> None: ...
+
+
+def _wait_for(objs: list, timeout_s: float) -> None:
+    """Block until one of ``objs`` (sockets, file descriptors) is readable or ``timeout_s``
+    (s) passed; a closed one (the link being shut down) just ends the wait early."""
+    if not objs:
+        time.sleep(timeout_s)
+        return
+    try:
+        select.select(objs, [], [], timeout_s)
+    except (OSError, ValueError):  # closed under us: the caller's read says what happened
+        time.sleep(min(timeout_s, 0.01))
+
 
 class MemoryTransport:
     """Collects written bytes in ``written`` (one entry per write); for tests.
@@ -81,6 +98,7 @@ class MemoryTransport:
         self.last_error: str | None = None
         self.closed = False
         self._incoming: deque[bytes] = deque()
+        self._fed = threading.Event()
 
     @property
     def data(self) -> bytes:
@@ -97,6 +115,13 @@ class MemoryTransport:
     def feed(self, data: bytes) -> None:
         """Queue bytes for :meth:`read` (what the peer would send back)."""
         self._incoming.append(bytes(data))
+        self._fed.set()
+
+    def wait_readable(self, timeout_s: float) -> None:
+        """Until bytes are fed or ``timeout_s`` (s) passed."""
+        if not self._incoming:
+            self._fed.wait(timeout_s)
+        self._fed.clear()
 
     def read(self, max_bytes: int = 65535) -> bytes:
         if not self._incoming:
@@ -149,6 +174,9 @@ class UdpTransport:
     def local_address(self) -> tuple[str, int]:
         """(host, port) this socket sends from."""
         return self._sock.getsockname()
+
+    def wait_readable(self, timeout_s: float) -> None:
+        _wait_for([self._sock], timeout_s)
 
     def write(self, data: bytes) -> None:
         try:
@@ -224,6 +252,9 @@ class UdpListenTransport:
     def local_address(self) -> tuple[str, int]:
         """(host, port) this socket listens on."""
         return self._sock.getsockname()
+
+    def wait_readable(self, timeout_s: float) -> None:
+        _wait_for([self._sock], timeout_s)
 
     def write(self, data: bytes) -> None:
         if self.peer is None:
@@ -407,6 +438,10 @@ class TcpServerTransport:
         client.sock.close()
         self._clients.remove(client)
 
+    def wait_readable(self, timeout_s: float) -> None:
+        """Until a client sends, one connects, or ``timeout_s`` (s) passed."""
+        _wait_for([self._listener] + [c.sock for c in list(self._clients)], timeout_s)
+
     def read(self, max_bytes: int = 65535) -> bytes:
         self._accept()
         chunks = []
@@ -534,6 +569,11 @@ class TcpClientTransport:
         except OSError as exc:
             self._down(f"send: {exc}")
 
+    def wait_readable(self, timeout_s: float) -> None:
+        """Until the peer sends or ``timeout_s`` (s) passed (not connected: the timeout)."""
+        sock = self._sock
+        _wait_for([sock] if self.connected and sock is not None else [], timeout_s)
+
     def read(self, max_bytes: int = 65535) -> bytes:
         if not self.connected:
             return b""
@@ -637,6 +677,15 @@ class SerialTransport:
             self.last_error = f"serial {self.device}: output buffer full"
         except (serial.SerialException, OSError) as exc:
             self._lost(f"write: {exc}")
+
+    def wait_readable(self, timeout_s: float) -> None:
+        """Until the port has bytes or ``timeout_s`` (s) passed (closed: the timeout)."""
+        port = self._port
+        try:
+            fds = [port.fileno()] if port is not None else []
+        except (AttributeError, OSError, ValueError):  # a port without a descriptor
+            fds = []
+        _wait_for(fds, timeout_s)
 
     def read(self, max_bytes: int = 65535) -> bytes:
         import serial

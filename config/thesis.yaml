@@ -426,6 +426,13 @@ outputs:
                                    # is kept across restarts (written every 10 s, e.g.
                                    # /var/lib/vispos/signing.timestamp): a packet recorded before a restart
                                    # and replayed after it is refused even where the clock is wrong
+    statustext_interval_s: 5.0     # default 5; STATUSTEXT to the operator: state changes only (status,
+                                   # reset, clock sync, delay advice), at most one per this many seconds
+                                   # per kind; a change held back goes out when the interval is over
+    delay_advice_samples: 100      # default 100 (1..2000); sends measured before the delay to set
+                                   # (VISO_DELAY_MS / EKF2_EV_DELAY) counts as settled: then it is told
+                                   # once as STATUSTEXT and in the daemon's event log (always in
+                                   # `vispos status`, marked "still measuring" before)
   nmea:                            # NMEA 0183 GPS sentences (ArduPilot GPS_TYPE=5, gpsd, chart plotters)
     enabled: false                 # default false
     url: udp:127.0.0.1:10110       # default udp:127.0.0.1:10110; also udp-broadcast:ADDR:PORT,

@@ -121,7 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     return 1
 
 
-def _make_mavlink(cfg, args, clock=None):
+def _make_mavlink(cfg, args, clock=None, receive_thread: bool = False):
+    """The MAVLink bridge of ``outputs.mavlink`` (or None): ``clock`` the capture clock's
+    now (None: the caller's tick times); ``receive_thread``: a thread of the caller reads
+    the link as bytes arrive (then a TIMESYNC answer is timed there, not waited for)."""
     if args.no_mavlink or (not cfg.outputs.mavlink.enabled and not args.mavlink):
         return None
     from vispos.bridges.mavlink import MavlinkBridge
@@ -141,7 +144,10 @@ def _make_mavlink(cfg, args, clock=None):
                          clock=clock, timesync=m.timesync, signing_key=key,
                          accept_unsigned=m.accept_unsigned,
                          signing_link_id=m.signing_link_id,
-                         signing_timestamp_file=m.signing_timestamp_file), url
+                         signing_timestamp_file=m.signing_timestamp_file,
+                         text_interval_s=m.statustext_interval_s,
+                         delay_advice_samples=m.delay_advice_samples,
+                         **({"timesync_wait_s": 0.0} if receive_thread else {})), url
 
 
 def _make_nmea(cfg, args):

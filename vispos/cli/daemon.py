@@ -6,6 +6,7 @@ Kept apart so that building the CLI parser does not import OpenCV and the filter
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
 
@@ -44,7 +45,8 @@ def run_daemon(args: argparse.Namespace) -> int:
     if upd:
         d = d.model_copy(update=upd)
     outputs = []
-    mav = _make_mavlink(cfg, args)
+    # the capture clock is UNIX time: latency, TIMESYNC and receive times on it, to the us
+    mav = _make_mavlink(cfg, args, clock=time.time, receive_thread=True)
     if mav:
         outputs.append((mav[0], "mavlink", mav[1]))
     nmea = _make_nmea(cfg, args)

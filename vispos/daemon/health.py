@@ -12,9 +12,12 @@ import collections
 import json
 import os
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
+
+from vispos import __version__
 
 STATUS_VERSION = 1
 
@@ -74,6 +77,27 @@ def _age(v) -> str:
     return "never" if v is None else f"{v:.1f} s ago"
 
 
+def _link_lines(o: dict) -> list[str]:
+    """A MAVLink output's delay advice, clock sync and origin, for a person."""
+    lines = []
+    a = o.get("delay_advice")
+    if a is not None:
+        lines.append(f"  set on the autopilot: {a['parameter']} = {a['ms']} ms ({a['basis']}; "
+                     f"{a['samples']} sends" + ("" if a["settled"] else ", still measuring")
+                     + ")")
+    c = o.get("clock_sync")
+    if c is not None and c.get("enabled"):
+        rtt = "" if c.get("rtt_s") is None else f", round trip {1000.0 * c['rtt_s']:.2f} ms"
+        off = "" if c.get("offset_s") is None else f", offset {c['offset_s']:+.6f} s"
+        lines.append(f"  clock sync   {c['source']}{off}{rtt}, {c.get('jumps', 0)} jumps, "
+                     f"{c.get('requests_answered', 0)} autopilot TIMESYNC requests answered")
+    g = o.get("origin")
+    if g is not None:
+        state = "confirmed by GPS_GLOBAL_ORIGIN" if g["confirmed"] else "not confirmed yet"
+        lines.append(f"  origin       {state}, sent {g['sent']} x (alt {g['alt_mm_sent']} mm)")
+    return lines
+
+
 def format_status(s: dict, now_s: float) -> str:
     """The status for a person: one line per camera, filter, output; problems last."""
     age = now_s - s.get("updated_unix_s", 0.0)
@@ -106,6 +130,7 @@ def format_status(s: dict, now_s: float) -> str:
                          else "") + ")")
         lines.append(f"  output {name:6} {o.get('url')}: {o.get('sent', 0)} sent, "
                      f"{o.get('withheld', 0)} withheld{extra}")
+        lines.extend(_link_lines(o))
     lat = s.get("latency_s", {}).get("capture_to_message", {})
     lines.append(f"  latency      capture -> message median {_ms(lat.get('median'))}, "
                  f"p99 {_ms(lat.get('p99'))} ({lat.get('n', 0)} messages)")
@@ -123,3 +148,108 @@ def format_status(s: dict, now_s: float) -> str:
     for p in s.get("problems", []):
         lines.append(f"  ! {p}")
     return "\n".join(lines)
+
+
+def daemon_status(daemon, state: str = "running") -> dict:
+    """The status of the running :class:`~vispos.daemon.runner.Daemon` ``daemon`` as one
+    JSON-ready dict (keys: README, "vispos status"); ``state`` running or stopped."""
+    now = time.time()
+    cams = {}
+    for name, c in daemon.cameras.items():
+        src = c.source
+        cams[name] = {
+            "state": c.state, "source": src.describe(), "fps": round(c.fps, 2),
+            "frames": c.frames, "dropped": daemon.queues[name].dropped,
+            "skipped_late": getattr(src, "skipped_late", 0), "corrupt": c.corrupt,
+            "reconnects": c.reconnects, "attempts": c.attempts,
+            "last_error": c.last_error,
+            "last_frame_age_s": None if c.last_frame_s is None else now - c.last_frame_s,
+            "next_retry_in_s": (max(0.0, c.next_retry_s - now)
+                                if c.state == "reconnecting" and c.next_retry_s else None),
+            "timestamps": src.cfg.timestamps if src.cfg.kind in ("device", "gstreamer", "url")
+            else "schedule",
+            "timestamp_fallbacks": getattr(src, "timestamp_fallbacks", 0),
+            "markers_in_view": (daemon.markers_in_view.get(name, [])
+                                if c.state == "streaming" else []),
+        }
+    pt = [t for t in daemon._pair_times if t > now - 5.0]
+    fps = (len(pt) - 1) / (pt[-1] - pt[0]) if len(pt) >= 2 and pt[-1] > pt[0] else 0.0
+    est = daemon.last_estimate
+    outs = {}
+    for bridge, name, url in daemon.outputs:
+        o = {"url": url, "sent": daemon.sent[name], "withheld": daemon.withheld[name],
+             "withheld_reasons": dict(daemon.withheld_reasons[name])}
+        if name == "mavlink":
+            hb = getattr(bridge, "autopilot_heartbeat_s", None)
+            o["autopilot_heartbeat_age_s"] = None if hb is None else now - hb
+            o["attitude_age_s"] = bridge.attitude_age_s(now)
+            o["heartbeats_sent"] = bridge.heartbeats_sent
+            o["profile"] = bridge.profile
+            link = bridge.health()
+            # what the integrator sets and checks: the delay parameter, clock sync, origin
+            for key in ("delay_advice", "clock_sync", "origin", "latency_median_s",
+                        "latency_p99_s", "rate_hz", "withheld_by_reason", "status_texts_sent"):
+                o[key] = link[key]
+        link = getattr(bridge, "transport", None)
+        if hasattr(link, "clients_dropped"):  # a TCP server: its readers
+            o["clients"] = link.client_count
+            o["clients_accepted"] = link.clients_accepted
+            o["clients_dropped"] = link.clients_dropped
+            o["last_client_dropped"] = link.last_dropped
+        outs[name] = o
+    problems = []
+    for name, c in cams.items():
+        if c["state"] == "reconnecting":
+            nxt = c["next_retry_in_s"]
+            problems.append(f"camera {name} down: {c['last_error']} (attempt {c['attempts']}"
+                            + (f", next try in {nxt:.1f} s)" if nxt is not None else ")"))
+        elif c["state"] == "ended":
+            problems.append(f"camera {name}: its source ended")
+    if daemon.stalled:
+        age = now - (daemon.last_frame_s or daemon.run_started_s)
+        problems.append(f"stalled: no frame for {age:.2f} s > {daemon.d.stall_timeout_s} s "
+                        f"(daemon.stall_timeout_s): no output")
+    if est is not None and est.status != "ok":
+        problems.append(f"filter {est.status}: positions withheld")
+    health = "stalled" if daemon.stalled else (
+        "ok" if not problems and est is not None else "degraded")
+    last_fix_age = None if daemon.last_accepted_fix_s is None else now - daemon.last_accepted_fix_s
+    return {
+        "version": 1, "vispos": __version__, "pid": os.getpid(), "state": state,
+        "health": health, "config": daemon.config_path,
+        "started_unix_s": daemon.started_s, "updated_unix_s": now,
+        "uptime_s": now - daemon.started_s,
+        "cameras": cams,
+        "frames": {**daemon.frame_counts, "paired": daemon.paired,
+                   "dropped_overload": daemon.dropped_overload,
+                   "restamped": sum(p.result.restamped for p in daemon.vision_pipelines),
+                   "fps": round(fps, 2), "in_vision": len(daemon.vqueue),
+                   "in_filter": len(daemon.results),
+                   "last_frame_age_s": None if daemon.last_frame_s is None
+                   else now - daemon.last_frame_s},
+        "filter": {"status": None if est is None else est.status,
+                   "reset_counter": None if est is None else est.reset_counter,
+                   "estimates": daemon.estimates, "last_accepted_fix_age_s": last_fix_age,
+                   "estimates_dropped": daemon.output_dropped,
+                   "p_ned_m": None if est is None else [float(v) for v in est.p_ned_m]},
+        "outputs": outs,
+        "attitude": {"source": daemon.attitude_source, "samples": daemon.attitude_samples},
+        "latency_s": {"capture_to_message": daemon.latency.summary()},
+        "stages_s": {k: v.summary() for k, v in daemon.stages.items()},
+        "recording": _recording_status(daemon),
+        "logs": {"dir": str(daemon.log_dir), "fixes_lines": daemon.fix_log.lines,
+                 "filtered_lines": daemon.nav_log.lines,
+                 "rotations": daemon.fix_log.rotations + daemon.nav_log.rotations,
+                 "frames_lost": daemon.log_frames_lost, "writing": not daemon._logs_failing},
+        "watchdog": {"systemd": daemon.notifier.enabled, "period_s": daemon.notifier.watchdog_s},
+        "last_error": daemon.last_error,
+        "problems": problems,
+        "events": list(daemon.events)[-10:],
+    }
+
+def _recording_status(daemon) -> dict:
+    r = daemon.recorder
+    if r is None:
+        return {"enabled": False}
+    return {"enabled": True, "state": r.state, "dir": str(r.dir), "frames": r.frames,
+            "dropped": r.dropped, "stopped_reason": r.stopped_reason}

@@ -47,7 +47,7 @@ from pathlib import Path
 
 from vispos import __version__
 from vispos.daemon.config import DaemonConfig
-from vispos.daemon.health import Rolling, write_status
+from vispos.daemon.health import Rolling, daemon_status, write_status
 from vispos.daemon.logs import FrameRecorder, RotatingJsonl, event_logger
 from vispos.daemon.sdnotify import Notifier
 from vispos.errors import VisposError
@@ -189,6 +189,7 @@ class Daemon:
                                           d.record.min_free_mb, d.record.every_n_frames,
                                           d.record.queue_frames, on_event=self.event)
         self.notifier = Notifier()
+        self._link_seen: dict[str, dict] = {}
         self._reopen = False
         self._stale = False
         self._workers: list[_Worker] = []
@@ -381,6 +382,47 @@ class Daemon:
             for est in ests:
                 self._send(est)
 
+    def _receive_loop(self, w: _Worker, bridge, name: str) -> None:
+        """Read the autopilot as its bytes arrive: a TIMESYNC request is answered now, not
+        at the next output tick (up to 0.1 s later, which made PX4's clock sync coarse)."""
+        while not self.stop_event.is_set():
+            w.beat_s = time.monotonic()
+            try:
+                bridge.receive(0.05)
+            except OSError as exc:
+                self.event(f"output {name}: reading the link failed: {exc}", "warning")
+                self.stop_event.wait(0.5)
+
+    def _link_events(self) -> None:
+        """Log what an integrator needs from each MAVLink output when it changes: the delay
+        to set (once settled), the clock sync source, the origin's confirmation."""
+        for bridge, name, _ in self.outputs:
+            if not hasattr(bridge, "delay_report"):
+                continue
+            seen = self._link_seen.setdefault(name, {})
+            advice = bridge.delay_report()
+            if advice is not None and advice.settled and "advice" not in seen:
+                seen["advice"] = advice
+                self.event(f"output {name}: set {advice.parameter} = {advice.ms} ms on the "
+                           f"autopilot ({advice.basis}; capture -> send median "
+                           f"{1000.0 * bridge.latency_median_s:.1f} ms, p99 "
+                           f"{1000.0 * bridge.latency_p99_s:.1f} ms over {advice.samples} sends)")
+            sync = bridge.clock_sync
+            state = (sync.source, sync.jumps) if bridge.timesync_enabled else None
+            if state is not None and state != seen.get("clock", ("none", 0)):
+                rtt = "" if sync.rtt_s is None else f", round trip {1000.0 * sync.rtt_s:.2f} ms"
+                off = "" if sync.offset_s is None else f", offset {sync.offset_s:+.6f} s"
+                self.event(f"output {name}: clock sync {sync.source}{off}{rtt}"
+                           + (f", {sync.jumps} autopilot clock jump(s)" if sync.jumps else ""))
+            seen["clock"] = state
+            if bridge.origin_confirmed != seen.get("origin", False):
+                self.event(f"output {name}: " + (
+                    f"origin confirmed by the autopilot (GPS_GLOBAL_ORIGIN "
+                    f"{bridge.autopilot_origin}, sent {bridge.origins_sent} x)"
+                    if bridge.origin_confirmed else
+                    "origin no longer confirmed (the autopilot was silent): sending it again"))
+            seen["origin"] = bridge.origin_confirmed
+
     def _send(self, est) -> None:
         t0 = time.perf_counter()
         age = time.time() - est.t_s
@@ -418,101 +460,8 @@ class Daemon:
     # -- status ------------------------------------------------------------------------
 
     def status(self, state: str = "running") -> dict:
-        now = time.time()
-        cams = {}
-        for name, c in self.cameras.items():
-            src = c.source
-            cams[name] = {
-                "state": c.state, "source": src.describe(), "fps": round(c.fps, 2),
-                "frames": c.frames, "dropped": self.queues[name].dropped,
-                "skipped_late": getattr(src, "skipped_late", 0), "corrupt": c.corrupt,
-                "reconnects": c.reconnects, "attempts": c.attempts,
-                "last_error": c.last_error,
-                "last_frame_age_s": None if c.last_frame_s is None else now - c.last_frame_s,
-                "next_retry_in_s": (max(0.0, c.next_retry_s - now)
-                                    if c.state == "reconnecting" and c.next_retry_s else None),
-                "timestamps": src.cfg.timestamps if src.cfg.kind in ("device", "gstreamer", "url")
-                else "schedule",
-                "timestamp_fallbacks": getattr(src, "timestamp_fallbacks", 0),
-                "markers_in_view": (self.markers_in_view.get(name, [])
-                                    if c.state == "streaming" else []),
-            }
-        pt = [t for t in self._pair_times if t > now - 5.0]
-        fps = (len(pt) - 1) / (pt[-1] - pt[0]) if len(pt) >= 2 and pt[-1] > pt[0] else 0.0
-        est = self.last_estimate
-        outs = {}
-        for bridge, name, url in self.outputs:
-            o = {"url": url, "sent": self.sent[name], "withheld": self.withheld[name],
-                 "withheld_reasons": dict(self.withheld_reasons[name])}
-            if name == "mavlink":
-                hb = getattr(bridge, "autopilot_heartbeat_s", None)
-                o["autopilot_heartbeat_age_s"] = None if hb is None else now - hb
-                o["attitude_age_s"] = bridge.attitude_age_s(now)
-                o["heartbeats_sent"] = bridge.heartbeats_sent
-                o["profile"] = bridge.profile
-            link = getattr(bridge, "transport", None)
-            if hasattr(link, "clients_dropped"):  # a TCP server: its readers
-                o["clients"] = link.client_count
-                o["clients_accepted"] = link.clients_accepted
-                o["clients_dropped"] = link.clients_dropped
-                o["last_client_dropped"] = link.last_dropped
-            outs[name] = o
-        problems = []
-        for name, c in cams.items():
-            if c["state"] == "reconnecting":
-                nxt = c["next_retry_in_s"]
-                problems.append(f"camera {name} down: {c['last_error']} (attempt {c['attempts']}"
-                                + (f", next try in {nxt:.1f} s)" if nxt is not None else ")"))
-            elif c["state"] == "ended":
-                problems.append(f"camera {name}: its source ended")
-        if self.stalled:
-            age = now - (self.last_frame_s or self.run_started_s)
-            problems.append(f"stalled: no frame for {age:.2f} s > {self.d.stall_timeout_s} s "
-                            f"(daemon.stall_timeout_s): no output")
-        if est is not None and est.status != "ok":
-            problems.append(f"filter {est.status}: positions withheld")
-        health = "stalled" if self.stalled else (
-            "ok" if not problems and est is not None else "degraded")
-        last_fix_age = None if self.last_accepted_fix_s is None else now - self.last_accepted_fix_s
-        return {
-            "version": 1, "vispos": __version__, "pid": os.getpid(), "state": state,
-            "health": health, "config": self.config_path,
-            "started_unix_s": self.started_s, "updated_unix_s": now,
-            "uptime_s": now - self.started_s,
-            "cameras": cams,
-            "frames": {**self.frame_counts, "paired": self.paired,
-                       "dropped_overload": self.dropped_overload,
-                       "restamped": sum(p.result.restamped for p in self.vision_pipelines),
-                       "fps": round(fps, 2), "in_vision": len(self.vqueue),
-                       "in_filter": len(self.results),
-                       "last_frame_age_s": None if self.last_frame_s is None
-                       else now - self.last_frame_s},
-            "filter": {"status": None if est is None else est.status,
-                       "reset_counter": None if est is None else est.reset_counter,
-                       "estimates": self.estimates, "last_accepted_fix_age_s": last_fix_age,
-                       "estimates_dropped": self.output_dropped,
-                       "p_ned_m": None if est is None else [float(v) for v in est.p_ned_m]},
-            "outputs": outs,
-            "attitude": {"source": self.attitude_source, "samples": self.attitude_samples},
-            "latency_s": {"capture_to_message": self.latency.summary()},
-            "stages_s": {k: v.summary() for k, v in self.stages.items()},
-            "recording": self._recording_status(),
-            "logs": {"dir": str(self.log_dir), "fixes_lines": self.fix_log.lines,
-                     "filtered_lines": self.nav_log.lines,
-                     "rotations": self.fix_log.rotations + self.nav_log.rotations,
-                     "frames_lost": self.log_frames_lost, "writing": not self._logs_failing},
-            "watchdog": {"systemd": self.notifier.enabled, "period_s": self.notifier.watchdog_s},
-            "last_error": self.last_error,
-            "problems": problems,
-            "events": list(self.events)[-10:],
-        }
-
-    def _recording_status(self) -> dict:
-        r = self.recorder
-        if r is None:
-            return {"enabled": False}
-        return {"enabled": True, "state": r.state, "dir": str(r.dir), "frames": r.frames,
-                "dropped": r.dropped, "stopped_reason": r.stopped_reason}
+        """What the status file says now (:func:`vispos.daemon.health.daemon_status`)."""
+        return daemon_status(self, state)
 
     # -- main ---------------------------------------------------------------------------
 
@@ -547,6 +496,10 @@ class Daemon:
                                    self.stop_event, self._crash))
         workers.append(_Worker("filter", self._filter_loop, self.stop_event, self._crash))
         workers.append(_Worker("output", self._output_loop, self.stop_event, self._crash))
+        for bridge, name, _ in self.outputs:  # the link's input, read as it arrives
+            if hasattr(bridge, "receive") and getattr(bridge, "clock", None) is not None:
+                workers.append(_Worker(f"{name}-receive", lambda w, b=bridge, n=name:
+                                       self._receive_loop(w, b, n), self.stop_event, self._crash))
         self._workers = workers
         for t in workers:
             t.start()
@@ -575,6 +528,7 @@ class Daemon:
                 break
             if now >= next_status:
                 next_status = now + self.d.status_period_s
+                self._link_events()
                 s = self.status()
                 try:
                     write_status(self.d.status_file, s)
