@@ -251,7 +251,7 @@ class MavlinkBridge(LinkTime):
         timesync_wait_s: float = 0.01,
         signing_timestamp_file: str | Path | None = None,
         text_interval_s: float = 5.0,
-        delay_advice_samples: int = 100,
+        delay_advice_samples: int = 300,
     ) -> None:
         if profile not in PROFILES:
             raise ValueError(f"MAVLink profile {profile!r}: one of {sorted(PROFILES)}")

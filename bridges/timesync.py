@@ -147,7 +147,7 @@ class ClockSync:
 # (AP_RTC/JitterCorrection.cpp); the advice mirrors that over blocks of this many sends.
 ADVICE_BLOCK = 100
 # The advice is "settled" (told to the operator) after this many sends.
-ADVICE_SETTLED_SAMPLES = 100
+ADVICE_SETTLED_SAMPLES = 300  # three blocks: their median
 # PX4 has synchronised with us once it asked this many TIMESYNC questions.
 PX4_SYNCED_REQUESTS = 5
 

@@ -429,8 +429,8 @@ outputs:
     statustext_interval_s: 5.0     # default 5; STATUSTEXT to the operator: state changes only (status,
                                    # reset, clock sync, delay advice), at most one per this many seconds
                                    # per kind; a change held back goes out when the interval is over
-    delay_advice_samples: 100      # default 100 (1..2000); sends measured before the delay to set
-                                   # (VISO_DELAY_MS / EKF2_EV_DELAY) counts as settled: then it is told
+    delay_advice_samples: 300      # default 300 (1..2000); sends measured before the delay to set
+                                   # (VISO_DELAY_MS / EKF2_EV_DELAY, from 3 blocks of 100) is settled: told
                                    # once as STATUSTEXT and in the daemon's event log (always in
                                    # `vispos status`, marked "still measuring" before)
   nmea:                            # NMEA 0183 GPS sentences (ArduPilot GPS_TYPE=5, gpsd, chart plotters)

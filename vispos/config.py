@@ -326,7 +326,7 @@ class MavlinkOutput(_Model):
     signing_link_id: int = Field(0, ge=0, le=255)
     signing_timestamp_file: str | None = None
     statustext_interval_s: float = Field(5.0, gt=0.0, le=3600.0)
-    delay_advice_samples: int = Field(100, ge=1, le=2000)
+    delay_advice_samples: int = Field(300, ge=1, le=2000)
 
 
 NmeaSentence = Literal["GGA", "RMC", "VTG", "HDT", "GST", "ZDA"]

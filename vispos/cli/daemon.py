@@ -17,8 +17,17 @@ def add_parser(sub) -> None:
                      "daemon.sources through the pipeline to the outputs, with rotating logs, a "
                      "status file for `vispos status`, systemd notify and watchdog. Stops "
                      "cleanly on SIGTERM; SIGHUP reopens the logs."))
-    p.add_argument("--config", metavar="FILE", required=True,
-                   help="YAML config with a daemon section (see config/thesis.yaml)")
+    p.add_argument("--config", metavar="FILE",
+                   help="YAML config with a daemon section (see config/thesis.yaml); with "
+                        "--recording the daemon section may be left out (default then: the "
+                        "recording's rig.json)")
+    p.add_argument("--recording", metavar="DIR",
+                   help="play this recording (docs/formats.md) at its capture times, paced on "
+                        "the wall clock, instead of daemon.sources: a bench test against an "
+                        "autopilot or SITL")
+    p.add_argument("--loop", action="store_true",
+                   help="with --recording: play it again at the end, as a new stretch of time "
+                        "(times keep increasing)")
     p.add_argument("--log-dir", metavar="DIR", help="override daemon.logs.dir")
     p.add_argument("--status-file", metavar="FILE", help="override daemon.status_file")
     p.add_argument("--mavlink", metavar="URL", help="override outputs.mavlink.url")
@@ -28,15 +37,46 @@ def add_parser(sub) -> None:
     p.set_defaults(handler=run_daemon)
 
 
+def _config_and_daemon(args: argparse.Namespace):
+    """The config and its daemon section, the recording's sources put in with --recording."""
+    from vispos.config import load_config
+    from vispos.daemon.config import (
+        DaemonConfig,
+        check_daemon_config,
+        recording_sources,
+        resolve_paths,
+    )
+    from vispos.errors import ConfigError
+
+    if args.loop and not args.recording:
+        raise ConfigError("--loop: only with --recording DIR")
+    if args.recording is None:
+        if args.config is None:
+            raise ConfigError("give --config FILE (with a daemon section), or --recording DIR")
+        cfg = load_config(args.config)
+        d = check_daemon_config(cfg, args.config)
+        return cfg, resolve_paths(d, Path(args.config).resolve().parent), args.config
+    rec = Path(args.recording).resolve()
+    source = args.config or rec / "rig.json"
+    if args.config is None and not (rec / "rig.json").is_file():
+        raise ConfigError(f"--recording {args.recording}: no rig.json there; give --config FILE")
+    cfg = load_config(source)
+    sources = recording_sources(rec, cfg.is_stereo, args.loop)
+    if cfg.daemon is None:
+        d = DaemonConfig(sources=sources)
+    else:
+        d = cfg.daemon.model_copy(update={"sources": sources})
+        cfg = cfg.model_copy(update={"daemon": d})
+        d = check_daemon_config(cfg, str(source))
+    return cfg, resolve_paths(d, Path(source).resolve().parent), str(source)
+
+
 def run_daemon(args: argparse.Namespace) -> int:
     from vispos.cli import _make_mavlink, _make_nmea
-    from vispos.config import load_config
-    from vispos.daemon.config import check_daemon_config, resolve_paths
+    from vispos.daemon.config import usable_paths
     from vispos.daemon.runner import Daemon
 
-    cfg = load_config(args.config)
-    d = check_daemon_config(cfg, args.config)
-    d = resolve_paths(d, Path(args.config).resolve().parent)
+    cfg, d, config_path = _config_and_daemon(args)
     upd = {}
     if args.log_dir:
         upd["logs"] = d.logs.model_copy(update={"dir": str(Path(args.log_dir).resolve())})
@@ -44,6 +84,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         upd["status_file"] = str(Path(args.status_file).resolve())
     if upd:
         d = d.model_copy(update=upd)
+    d, notes = usable_paths(d)  # the service's default paths need root (or systemd)
     outputs = []
     # the capture clock is UNIX time: latency, TIMESYNC and receive times on it, to the us
     mav = _make_mavlink(cfg, args, clock=time.time, receive_thread=True)
@@ -52,5 +93,7 @@ def run_daemon(args: argparse.Namespace) -> int:
     nmea = _make_nmea(cfg, args)
     if nmea:
         outputs.append((nmea[0], "nmea", nmea[1]))
-    daemon = Daemon(cfg, d, outputs, config_path=str(Path(args.config).resolve()))
+    daemon = Daemon(cfg, d, outputs, config_path=str(Path(config_path).resolve()))
+    for note in notes:
+        daemon.event(note)
     return daemon.run()

@@ -1,7 +1,10 @@
 """``vispos status [--json]``: the running daemon's health, from its status file.
 
 The file is ``daemon.status_file`` of the config (``--config``), or ``--file``,
-or the service default ``/run/vispos/status.json``. Exit status: 0 when the
+or where a daemon with the default writes it: the service's ``/run/vispos/status.json``,
+or, for a daemon run by a user who cannot write there, that user's
+``$XDG_RUNTIME_DIR/vispos/status.json`` (else ``~/.local/state/vispos/status.json``); the
+newer of the two when both exist. Exit status: 0 when the
 daemon is running and its status is fresh, 1 when it is not running (no file,
 its process gone, or the file older than three status periods plus 2 s), 3 when
 it runs but reports a problem (health not ``ok``).
@@ -16,7 +19,7 @@ from pathlib import Path
 
 from vispos.errors import VisposError
 
-DEFAULT_STATUS_FILE = "/run/vispos/status.json"
+DEFAULT_STATUS_FILE = "/run/vispos/status.json"  # == vispos.daemon.config.SERVICE_STATUS_FILE
 
 
 def add_parser(sub) -> None:
@@ -25,7 +28,8 @@ def add_parser(sub) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--config", metavar="FILE", help="the daemon's config (for daemon.status_file)")
     src.add_argument("--file", metavar="FILE",
-                     help=f"the status file (default {DEFAULT_STATUS_FILE})")
+                     help=f"the status file (default {DEFAULT_STATUS_FILE}, or the user's "
+                          f"$XDG_RUNTIME_DIR/vispos/status.json)")
     p.add_argument("--json", action="store_true", help="print the status as JSON")
     p.set_defaults(handler=run_status)
 
@@ -35,12 +39,29 @@ def _status_path(args) -> Path:
         return Path(args.file)
     if args.config:
         from vispos.config import load_config
-        from vispos.daemon.config import check_daemon_config, resolve_paths
+        from vispos.daemon.config import check_daemon_config, resolve_paths, usable_paths
 
         cfg = load_config(args.config)
         d = resolve_paths(check_daemon_config(cfg, args.config), Path(args.config).resolve().parent)
-        return Path(d.status_file)
-    return Path(DEFAULT_STATUS_FILE)
+        return Path(usable_paths(d)[0].status_file)
+    return default_status_file()
+
+
+def default_status_file() -> Path:
+    """The status file of a daemon with the default ``daemon.status_file``: the existing
+    candidate written last, else the one a daemon of this user would write."""
+    from vispos.daemon.config import can_create, status_file_candidates
+
+    found = []
+    for p in status_file_candidates():
+        try:
+            found.append((p.stat().st_mtime, p))
+        except OSError:
+            continue
+    if found:
+        return max(found)[1]
+    service, user = status_file_candidates()
+    return service if can_create(service.parent) else user
 
 
 def run_status(args) -> int:

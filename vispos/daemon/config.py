@@ -3,6 +3,14 @@
 Documented key by key in ``config/thesis.yaml``. Only ``vispos daemon`` reads
 it; ``vispos run`` ignores it. Checks that need the rest of the config (a
 right source on a mono rig) are in :func:`check_daemon_config`.
+
+The default paths are the service's (``/run/vispos``, ``/var/log/vispos``,
+``/var/lib/vispos``: systemd creates them for the service user, systemd/vispos.service).
+Run by hand, as a user who cannot create them, :func:`usable_paths` puts them under
+``$XDG_RUNTIME_DIR/vispos`` (the status file) and ``$XDG_STATE_HOME/vispos``
+(default ``~/.local/state/vispos``: logs, recordings) and says so; a path given in the
+config or on the command line is used as it is. ``vispos status`` looks where the daemon
+would write (:func:`status_file_candidates`).
 """
 
 from __future__ import annotations
@@ -74,8 +82,13 @@ class SourcesConfig(_Model):
     right: SourceConfig | None = None
 
 
+SERVICE_STATUS_FILE = "/run/vispos/status.json"
+SERVICE_LOG_DIR = "/var/log/vispos"
+SERVICE_RECORD_DIR = "/var/lib/vispos/recordings"
+
+
 class DaemonLogsConfig(_Model):
-    dir: str = "/var/log/vispos"
+    dir: str = SERVICE_LOG_DIR
     max_file_mb: float = Field(64.0, gt=0.0)
     max_file_age_s: float = Field(86400.0, gt=0.0)
     keep_files: int = Field(30, ge=1, le=100000)
@@ -83,7 +96,7 @@ class DaemonLogsConfig(_Model):
 
 class RecordConfig(_Model):
     enabled: bool = False
-    dir: str = "/var/lib/vispos/recordings"
+    dir: str = SERVICE_RECORD_DIR
     every_n_frames: int = Field(1, ge=1)
     min_free_mb: float = Field(1024.0, ge=0.0)
     queue_frames: int = Field(8, ge=1, le=256)
@@ -97,7 +110,7 @@ class DaemonConfig(_Model):
     max_output_latency_s: float = Field(0.5, gt=0.0, le=10.0)
     reconnect_first_s: float = Field(0.5, gt=0.0, le=60.0)
     reconnect_max_s: float = Field(8.0, gt=0.0, le=600.0)
-    status_file: str = "/run/vispos/status.json"
+    status_file: str = SERVICE_STATUS_FILE
     status_period_s: float = Field(1.0, gt=0.0, le=60.0)
     hung_thread_s: float = Field(10.0, gt=0.0, le=600.0)
     logs: DaemonLogsConfig = DaemonLogsConfig()
@@ -139,3 +152,82 @@ def resolve_paths(d: DaemonConfig, base: Path) -> DaemonConfig:
         "record": d.record.model_copy(update={"dir": rel(d.record.dir)}),
         "status_file": rel(d.status_file),
     })
+
+
+def recording_sources(rec_dir: Path, stereo: bool, loop: bool) -> SourcesConfig:
+    """``daemon.sources`` playing the recording ``rec_dir`` (docs/formats.md) in real time:
+    its left column, and its right one on a stereo rig (``stereo``) when it has right
+    images; ``loop`` plays it again from the start at the end, as a new stretch of time
+    (frame k of pass n at ``start + n * duration + t_k``, vispos/io/capture.py).
+    ConfigError when it is not a recording."""
+    from vispos.errors import RecordingError
+    from vispos.io.sources import RecordingSource
+
+    try:
+        rows = RecordingSource(rec_dir).rows
+    except RecordingError as exc:
+        raise ConfigError(f"--recording: {exc}") from None
+    left = SourceConfig(kind="recording", location=str(rec_dir), loop=loop)
+    has_right = any(row.get("right") for row in rows)
+    right = left.model_copy() if stereo and has_right else None
+    return SourcesConfig(left=left, right=right)
+
+
+def user_state_dir() -> Path:
+    """Where a user's vispos keeps logs and recordings: ``$XDG_STATE_HOME/vispos``
+    (default ``~/.local/state/vispos``)."""
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(base) / "vispos"
+
+
+def user_status_file() -> Path:
+    """A user's status file: ``$XDG_RUNTIME_DIR/vispos/status.json`` (the per-login tmpfs
+    systemd makes), else under :func:`user_state_dir`."""
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime and can_create(Path(runtime) / "vispos"):
+        return Path(runtime) / "vispos" / "status.json"
+    return user_state_dir() / "status.json"
+
+
+def can_create(directory: Path) -> bool:
+    """Whether this process may create (or write in) ``directory``: the nearest existing
+    ancestor is a writable directory."""
+    p = Path(directory)
+    while not p.exists():
+        if p.parent == p:
+            return False
+        p = p.parent
+    return p.is_dir() and os.access(p, os.W_OK | os.X_OK)
+
+
+def usable_paths(d: DaemonConfig) -> tuple[DaemonConfig, list[str]]:
+    """``d`` with each service default path (status file, logs, recordings) this process
+    cannot create replaced by the user's (module docstring); and one note per replacement,
+    for the event log."""
+    upd: dict = {}
+    notes: list[str] = []
+
+    def moved(key: str, old: str, new: Path) -> None:
+        notes.append(f"daemon.{key}: {old} is not writable here (it is the service's, "
+                     f"made by systemd; not root?): using {new}")
+
+    if d.status_file == SERVICE_STATUS_FILE and not can_create(Path(d.status_file).parent):
+        upd["status_file"] = str(user_status_file())
+        moved("status_file", d.status_file, upd["status_file"])
+    if d.logs.dir == SERVICE_LOG_DIR and not can_create(Path(d.logs.dir)):
+        new = user_state_dir() / "log"
+        upd["logs"] = d.logs.model_copy(update={"dir": str(new)})
+        moved("logs.dir", d.logs.dir, new)
+    if d.record.dir == SERVICE_RECORD_DIR and not can_create(Path(d.record.dir)):
+        new = user_state_dir() / "recordings"
+        upd["record"] = d.record.model_copy(update={"dir": str(new)})
+        if d.record.enabled:
+            moved("record.dir", d.record.dir, new)
+    return (d.model_copy(update=upd) if upd else d), notes
+
+
+def status_file_candidates() -> list[Path]:
+    """Where a daemon run with the default ``status_file`` writes it: the service's path,
+    then this user's (:func:`usable_paths`)."""
+    return [Path(SERVICE_STATUS_FILE), user_status_file()]
+

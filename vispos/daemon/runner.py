@@ -41,6 +41,7 @@ from __future__ import annotations
 import collections
 import os
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -68,7 +69,8 @@ from vispos.io.logs import (
 )
 from vispos.io.pairing import Pair, pair_ready
 
-STOP_BUDGET_S = 1.5  # joins at shutdown share this (SIGTERM -> exit well within 2 s)
+STOP_BUDGET_S = 1.5
+SWITCH_INTERVAL_S = 0.0005  # Python's thread switch interval while the daemon runs (s)  # joins at shutdown share this (SIGTERM -> exit well within 2 s)
 
 
 class _Worker(threading.Thread):
@@ -487,6 +489,10 @@ class Daemon:
 
     def run(self) -> int:
         self._install_signals()
+        # a thread holding the GIL (the filter's numpy) keeps a woken one waiting up to the
+        # switch interval (5 ms by default): the link's reader must answer TIMESYNC within
+        # a millisecond of arrival
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         # files and recordings start playing now, not when the (slow) set-up began
         self.clock.epoch_s = time.time() + 0.1
         self.run_started_s = time.time()
@@ -510,7 +516,7 @@ class Daemon:
         cams = ", ".join(f"{n}: {c.source.describe()}" for n, c in self.cameras.items())
         outs = ", ".join(f"{n} {u}" for _, n, u in self.outputs) or "none"
         self.event(f"started vispos {__version__} pid {os.getpid()}: {cams}; outputs {outs}; "
-                   f"logs in {self.log_dir}")
+                   f"logs in {self.log_dir}; status in {self.d.status_file}")
         self.notifier.notify("READY=1\nSTATUS=starting")
         next_status = 0.0
         next_ping = 0.0

@@ -1,0 +1,87 @@
+"""`vispos daemon --recording DIR [--loop]` and the default paths a user can write.
+
+The service's paths (/run/vispos, /var/log/vispos, /var/lib/vispos) are made writable
+by ``can_create`` being patched to refuse them, as for a user who is not root; the user's
+paths go to a temporary XDG_RUNTIME_DIR / XDG_STATE_HOME.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+import vispos.daemon.config as dc
+from vispos.cli import main
+from vispos.cli.daemon import _config_and_daemon
+from vispos.cli.status import default_status_file
+
+
+@pytest.fixture
+def not_root(tmp_path, monkeypatch):
+    real = dc.can_create
+    monkeypatch.setattr(dc, "can_create", lambda p: not str(p).startswith(("/run", "/var"))
+                        and real(p))
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    (tmp_path / "run").mkdir()
+    return tmp_path
+
+
+def _daemon_config(**kw) -> dc.DaemonConfig:
+    return dc.DaemonConfig(sources={"left": {"kind": "device", "location": 0}}, **kw)
+
+
+def test_service_defaults_move_to_the_users_paths_and_say_so(not_root):
+    d, notes = dc.usable_paths(_daemon_config(record={"enabled": True}))
+    assert d.status_file == str(not_root / "run" / "vispos" / "status.json")
+    assert d.logs.dir == str(not_root / "state" / "vispos" / "log")
+    assert d.record.dir == str(not_root / "state" / "vispos" / "recordings")
+    assert len(notes) == 3
+    assert notes[0].startswith("daemon.status_file: /run/vispos/status.json is not writable")
+    assert notes[0].endswith(f"using {d.status_file}")
+
+
+def test_paths_given_are_kept_even_where_they_cannot_be_written(not_root):
+    given = _daemon_config(status_file="/run/other/status.json", logs={"dir": "/var/log/x"})
+    d, notes = dc.usable_paths(given)
+    assert (d.status_file, d.logs.dir, notes) == ("/run/other/status.json", "/var/log/x", [])
+
+
+def test_a_writable_service_path_is_kept(tmp_path, monkeypatch):
+    monkeypatch.setattr(dc, "can_create", lambda p: True)
+    d, notes = dc.usable_paths(_daemon_config())
+    assert (d.status_file, d.logs.dir, notes) == (dc.SERVICE_STATUS_FILE, dc.SERVICE_LOG_DIR, [])
+
+
+def test_vispos_status_finds_the_users_status_file(not_root, capsys):
+    user = not_root / "run" / "vispos" / "status.json"
+    assert default_status_file() == user  # nothing written yet: where this user's would be
+    user.parent.mkdir(parents=True)
+    user.write_text(json.dumps({"state": "stopped", "pid": 1, "updated_unix_s": 0.0}))
+    assert default_status_file() == user
+    assert main(["status", "--json"]) == 1  # found, and stopped
+    assert json.loads(capsys.readouterr().out)["status_file"] == str(user)
+
+
+def test_recording_replaces_the_sources_and_loop_needs_it(tmp_path, sample_quay):
+    from types import SimpleNamespace
+
+    args = SimpleNamespace(recording=str(sample_quay), loop=True, config=None)
+    cfg, d, source = _config_and_daemon(args)
+    assert source == str(Path(sample_quay).resolve() / "rig.json")
+    for side in (d.sources.left, d.sources.right):
+        assert (side.kind, side.location, side.loop) == ("recording",
+                                                         str(Path(sample_quay).resolve()), True)
+    assert main(["daemon", "--config", str(tmp_path / "x.yaml"), "--loop"]) == 2
+    assert main(["daemon", "--recording", str(tmp_path)]) == 2  # no rig.json, no --config
+
+
+def test_a_directory_that_is_not_a_recording_is_one_error_line(tmp_path, sample_quay, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["daemon", "--recording", str(empty), "--config",
+                 str(Path(sample_quay) / "rig.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("vispos: error: --recording:")
