@@ -11,11 +11,16 @@ import json
 from pathlib import Path
 
 import pytest
+import test_daemon  # its fixture: a simulated short recording
+import test_mavlink as tm  # the independent decoder (node-mavlink)
 
 import vispos.daemon.config as dc
 from vispos.cli import main
 from vispos.cli.daemon import _config_and_daemon
 from vispos.cli.status import default_status_file
+
+node_decoder = tm.node_decoder  # the fixtures, shared
+short_rec = test_daemon.short_rec
 
 
 @pytest.fixture
@@ -85,3 +90,60 @@ def test_a_directory_that_is_not_a_recording_is_one_error_line(tmp_path, sample_
                  str(Path(sample_quay) / "rig.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("vispos: error: --recording:")
+
+
+def test_a_looping_recording_is_a_new_stretch_of_time_on_the_wire(tmp_path, short_rec,
+                                                                  node_decoder):
+    """`vispos daemon --recording --loop` into a UDP socket, through two loop restarts
+    (the filter re-initialises: reset_counter 2): every VISION_POSITION_ESTIMATE, decoded
+    by node-mavlink, is later than the one before and not later than its arrival (usec is
+    UNIX time here: no TIMESYNC answers). A causal check, not a timing one."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(0.2)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1",
+           "XDG_RUNTIME_DIR": str(tmp_path), "XDG_STATE_HOME": str(tmp_path / "state")}
+    log = tmp_path / "daemon.out"
+    with log.open("w") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "vispos.cli", "daemon", "--recording",
+                                 str(short_rec), "--loop", "--mavlink",
+                                 f"udp:127.0.0.1:{rx.getsockname()[1]}",
+                                 "--log-dir", str(tmp_path / "log"),
+                                 "--status-file", str(tmp_path / "status.json")],
+                                stdout=out, stderr=subprocess.STDOUT, env=env)
+    got: list[tuple[float, bytes]] = []
+    try:
+        end = time.time() + 120.0
+        while time.time() < end and proc.poll() is None:
+            try:
+                data = rx.recv(65535)
+            except TimeoutError:
+                continue
+            got.append((time.time(), data))
+            if len(got) % 20 == 0:
+                vpe = [m for m in tm.decode_ok(node_decoder, data, tmp_path)
+                       if m["name"] == "VISION_POSITION_ESTIMATE"]
+                if vpe and vpe[-1]["fields"]["reset_counter"] >= 2:
+                    break
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(20)
+        rx.close()
+    assert proc.returncode == 0, log.read_text()[-2000:]
+    vpes = []
+    for arrival_s, data in got:  # one packet per datagram
+        for m in tm.decode_ok(node_decoder, data, tmp_path):
+            if m["name"] == "VISION_POSITION_ESTIMATE":
+                vpes.append((m["fields"]["usec"], m["fields"]["reset_counter"], arrival_s))
+    assert max(r for _, r, _ in vpes) >= 2, log.read_text()[-2000:]
+    usecs = [u for u, _, _ in vpes]
+    assert all(b > a for a, b in zip(usecs, usecs[1:], strict=False))
+    assert all(u / 1e6 <= arrival_s + 0.001 for u, _, arrival_s in vpes)
+    assert (tmp_path / "status.json").is_file()
