@@ -60,7 +60,13 @@ def test_a_writable_service_path_is_kept(tmp_path, monkeypatch):
     assert (d.status_file, d.logs.dir, notes) == (dc.SERVICE_STATUS_FILE, dc.SERVICE_LOG_DIR, [])
 
 
-def test_vispos_status_finds_the_users_status_file(not_root, capsys):
+def test_vispos_status_finds_the_users_status_file(not_root, capsys, monkeypatch):
+    # the machine's own /run/vispos (a service running here, or run before) is not this test's:
+    # the service's candidate is a path that is not there and cannot be made
+    service = not_root / "service" / "vispos" / "status.json"
+    real = dc.can_create
+    monkeypatch.setattr(dc, "status_file_candidates", lambda: [service, dc.user_status_file()])
+    monkeypatch.setattr(dc, "can_create", lambda p: not str(p).startswith(str(service.parent)) and real(p))
     user = not_root / "run" / "vispos" / "status.json"
     assert default_status_file() == user  # nothing written yet: where this user's would be
     user.parent.mkdir(parents=True)

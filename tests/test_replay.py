@@ -338,7 +338,9 @@ def test_kill_9_mid_run_leaves_logs_that_replay(tmp_path):
                              stderr=subprocess.DEVNULL)
         fixes = out / "fixes.jsonl"
         t0 = time.monotonic()
-        while not (fixes.is_file() and fixes.stat().st_size > 0) and time.monotonic() - t0 < 120:
+        # until a fix is written (the attitude samples come first; on a loaded machine the
+        # first frame's fixes can be seconds later)
+        while not (fixes.is_file() and b'"method"' in fixes.read_bytes()) and time.monotonic() - t0 < 120:
             time.sleep(0.01)
         time.sleep(delay_s)
         os.kill(p.pid, signal.SIGKILL)
