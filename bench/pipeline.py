@@ -1,6 +1,7 @@
 """Per-stereo-frame cost of the whole pipeline, as a ratio to bare ArUco detection.
 
     python bench/pipeline.py [--recording DIR] [--frames N] [--step S]
+    python bench/pipeline.py --markers 1,3,10,30 [--frames N]
 
 Runs on the same frames, one core, images already in memory:
   bare      cv2.aruco ArucoDetector.detectMarkers(left) + detectMarkers(right)
@@ -15,6 +16,12 @@ Default frames: the simulated thesis docking, every frame at its 5 fps (12 m -> 
 12 m; ``--frames N --step S``: the first N of every S-th frame; with S > 1 tracking
 predicts S / 5 s ahead and loses more, beyond ``max_track_age_s`` it never tracks),
 and the independent sample recording (2 fps).
+
+``--markers 1,3,10,30``: the cost against the markers in view instead. Per count N, a scene
+of N mapped markers on the thesis quay wall (a grid 0.6 m apart about the cameras' axis,
+:func:`wall_scene`), the vessel 5.5 -> 4.5 m off the wall with the thesis waves, every
+marker in both images; the same table (ROI tracking on) with the markers seen per image
+and the pipeline's ms per marker seen.
 """
 
 from __future__ import annotations
@@ -22,10 +29,12 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import tempfile
 import time
 from pathlib import Path
 
 import cv2
+import yaml
 
 from vispos.config import builtin_config_path, load_config
 from vispos.io.sources import RecordingSource
@@ -62,8 +71,12 @@ def run_pipeline(cfg, frames) -> tuple[list[float], dict[str, float]]:
     return per_frame, acc
 
 
-def bench(cfg, frames, label: str) -> None:
+def bench(cfg, frames, label: str, variants: tuple[str, ...] = ("config", "other")
+          ) -> tuple[float, float]:
+    """Print a row per variant (the config's tracking, and the other); returns the median
+    seconds per frame of bare detection and of the first variant's pipeline."""
     frames = [f for f in frames if f.error is None]
+    result = None
     det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(
         getattr(cv2.aruco, cfg.aruco.dictionary)), cv2.aruco.DetectorParameters())
     bare = []
@@ -74,11 +87,11 @@ def bench(cfg, frames, label: str) -> None:
             det.detectMarkers(f.right)
         bare.append(time.perf_counter() - t0)
     b = statistics.median(bare)
-    variants = [("config" + (" (on)" if cfg.tracking.enabled else " (off)"), cfg)]
+    runs = [("config" + (" (on)" if cfg.tracking.enabled else " (off)"), cfg)]
     other = not cfg.tracking.enabled
-    variants.append(("on" if other else "off", cfg.model_copy(update={
+    runs.append(("on" if other else "off", cfg.model_copy(update={
         "tracking": cfg.tracking.model_copy(update={"enabled": other})})))
-    for name, c in variants:
+    for name, c in [r for r, v in zip(runs, ("config", "other"), strict=True) if v in variants]:
         per_frame, acc = run_pipeline(c, frames)
         w = statistics.median(per_frame)
         total = sum(per_frame)
@@ -88,6 +101,81 @@ def bench(cfg, frames, label: str) -> None:
         other = 100.0 - sum(shares)
         print(f"{label:28}{name:>12}{len(frames):>7}{1000 * b:>10.1f}{1000 * w:>13.1f}{w / b:>7.2f}"
               f"{1 / w:>8.1f}{1000 * total / len(frames):>10.1f}{stages}{other:>7.0f}%")
+        result = result or (b, w)
+    return result
+
+
+# the markers of the --markers scenes: a grid on the quay wall (north = 0, facing south),
+# columns this far apart (m) east, rows at these downs (m); the nearest to the cameras' axis first
+GRID_STEP_M = 0.6
+GRID_DOWNS_M = (-1.0, -1.6, -0.4)
+GRID_COLUMNS = 10
+
+
+def wall_markers(n: int, size_m: float) -> list[dict]:
+    """``n`` (<= 30) marker map entries (the config's ``markers``) on the wall: the grid
+    points nearest (east 0, down -1.0 m) first, ids 1..n (DICT_4X4_50)."""
+    if not 1 <= n <= GRID_COLUMNS * len(GRID_DOWNS_M):
+        raise ValueError(f"1 <= markers <= {GRID_COLUMNS * len(GRID_DOWNS_M)}, got {n}")
+    cols = [GRID_STEP_M * (k - (GRID_COLUMNS - 1) / 2) for k in range(GRID_COLUMNS)]
+    pts = sorted(((e, d) for d in GRID_DOWNS_M for e in cols),
+                 key=lambda p: (abs(p[0]) + abs(p[1] - GRID_DOWNS_M[0]), p[1], p[0]))
+    return [{"id": i + 1, "size_m": size_m, "center_ned_m": [0.0, round(e, 3), d], "facing_deg": 180.0}
+            for i, (e, d) in enumerate(pts[:n])]
+
+
+def wall_scene(n: int, tmp: Path):
+    """(scenario, config) of the thesis rig and scene with ``n`` markers on the wall
+    (:func:`wall_markers`, centred between the cameras), the vessel from 5.5 to 4.5 m off
+    the wall in 4 s, bow to the wall; the config is written to ``tmp``."""
+    from vispos.simulator import load_scenario
+    from vispos.simulator.scenario import TrajectoryConfig
+
+    base = load_scenario("thesis")
+    data = yaml.safe_load(base.config_path().read_text())
+    size = data["markers"][0]["size_m"]
+    # body east of the midpoint between the cameras (left camera + half the baseline)
+    east0 = data["mount"]["left_cam_in_body_m"][1] - data["stereo"]["T_m"][0] / 2.0
+    data["markers"] = wall_markers(n, size)
+    path = tmp / f"wall_{n}.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    traj = TrajectoryConfig(waypoints=[{"t_s": 0.0, "north_m": -5.5, "east_m": -east0, "yaw_deg": 0.0},
+                                       {"t_s": 4.0, "north_m": -4.5, "east_m": -east0, "yaw_deg": 0.0}])
+    sc = base.model_copy(update={"config": str(path), "trajectory": traj, "duration_s": 4.0})
+    return sc, load_config(path)
+
+
+def bench_markers(counts: list[int], n_frames: int | None) -> None:
+    """The table of :func:`bench` (ROI tracking on) per scene of ``counts`` markers on the
+    wall, then the pipeline's median ms per marker seen (growth against the markers)."""
+    from vispos.simulator.frames import FrameMaker
+    from vispos.simulator.source import render_frame
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in counts:
+            sc, cfg = wall_scene(n, Path(tmp))
+            maker = FrameMaker(sc)
+            frames = [render_frame(sc, i, maker) for i in range(sc.n_frames)][:n_frames]
+            cfg = cfg.model_copy(update={"tracking": cfg.tracking.model_copy(update={"enabled": True})})
+            seen = _markers_seen(cfg, frames)
+            rows.append((n, seen, bench(cfg, frames, f"{n} markers ({seen:.1f} seen)", ("config",))))
+    print(f"{'markers':>8}{'seen':>7}{'pipeline ms':>13}{'ms / marker':>13}{'ratio':>7}")
+    for n, seen, (b, w) in rows:
+        print(f"{n:>8}{seen:>7.1f}{1000 * w:>13.2f}{1000 * w / max(seen, 1e-9):>13.2f}{w / b:>7.2f}")
+
+
+def _markers_seen(cfg, frames) -> float:
+    """Mean markers detected per image (left and right) of the frames."""
+    from vispos.geometry import Rig
+    from vispos.vision.detection import MarkerDetector
+
+    rig = Rig.from_config(cfg)
+    det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(), cfg.aruco.corner_refinement,
+                         cfg.aruco.min_marker_px, intrinsics={c.name: (c.K, c.D) for c in rig.cameras})
+    n = [len(det.detect(img, f.t_left_s, cam)) for f in frames
+         for img, cam in ((f.left, "left"), (f.right, "right"))]
+    return statistics.mean(n)
 
 
 def main() -> None:
@@ -97,6 +185,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, help="simulated frames to use (default: all)")
     ap.add_argument("--step", type=int, default=1,
                     help="use every STEP-th simulated frame (default 1: all, at 5 fps)")
+    ap.add_argument("--markers", help="comma-separated marker counts (1..30): cost against markers "
+                                       "in view on scenes of that many markers on the wall")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     print(f"one core (cv2 threads 1), {os.cpu_count()} cores on this machine; per stereo frame: "
@@ -104,6 +194,9 @@ def main() -> None:
     print(f"{'frames':28}{'tracking':>12}{'count':>7}{'bare ms':>10}{'pipeline ms':>13}"
           f"{'ratio':>7}{'fps':>8}{'mean ms':>10}{'detect':>12}{'fixes':>12}{'filter':>12}"
           f"{'other':>8}")
+    if args.markers:
+        bench_markers([int(v) for v in args.markers.split(",")], args.frames)
+        return
     if args.recording:
         rec = Path(args.recording)
         bench(load_config(args.config or rec / "rig.json"), list(RecordingSource(rec)), rec.name)

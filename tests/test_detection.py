@@ -501,3 +501,26 @@ def test_edge_fit_for_a_camera_without_intrinsics_is_an_error():
     assert [o.marker_id for o in det.detect(img, 0.0, "left")] == [7]
     with pytest.raises(ValueError, match=r"no intrinsics for camera 'right' \(have: left\)"):
         det.detect(img, 0.0, "right")
+
+
+def test_sampling_a_point_list_longer_than_opencv_maps_allow():
+    # 30 markers' edge points in one flat list are > SHRT_MAX points: cv2.remap refused the
+    # one-row map ("dst.cols < SHRT_MAX"); sampled in rows, every point is the bilinear value
+    from vispos.vision.detection import _sample
+
+    rng = np.random.default_rng(7)
+    image = rng.integers(0, 256, (64, 80), dtype=np.uint8)
+    n = 40_000
+    px = rng.uniform(0.0, 79.0, n).astype(np.float32)
+    py = rng.uniform(0.0, 63.0, n).astype(np.float32)
+    got = _sample(image, px, py)
+    x0, y0 = np.floor(px).astype(int), np.floor(py).astype(int)
+    fx, fy = px - x0, py - y0
+    im = image.astype(float)
+    x1, y1 = np.minimum(x0 + 1, 79), np.minimum(y0 + 1, 63)
+    want = ((1 - fy) * ((1 - fx) * im[y0, x0] + fx * im[y0, x1])
+            + fy * ((1 - fx) * im[y1, x0] + fx * im[y1, x1]))
+    assert got.shape == (n,)
+    assert np.abs(got - want).max() < 0.02 * 255  # OpenCV's 5-bit interpolation weights
+    # the first points as one short row give the same numbers as in the long list
+    np.testing.assert_array_equal(_sample(image, px[:100], py[:100]), got[:100])

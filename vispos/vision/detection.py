@@ -231,8 +231,21 @@ _ZERO3 = np.zeros(3)
 _REMAP_MAX_ROWS = 32000  # cv2.remap wants maps below SHRT_MAX rows
 
 
+_REMAP_ROW = 4096  # points per map row where _sample is given flat point lists
+
+
 def _sample(image: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``image`` at float32 maps (px, py), as float64 (border replicated)."""
+    """Bilinear samples of ``image`` at float32 maps (px, py), as float64 (border replicated).
+    Flat (1-D) maps of any length are sampled in rows of ``_REMAP_ROW`` points (cv2.remap
+    wants maps below SHRT_MAX columns too: one row of 30 markers' edge points is longer)
+    and come back flat."""
+    if px.ndim == 1:
+        n = len(px)
+        pad = -n % _REMAP_ROW if n > _REMAP_ROW else 0
+        if pad:
+            px, py = np.concatenate([px, px[:pad]]), np.concatenate([py, py[:pad]])
+        w = min(n, _REMAP_ROW) or 1
+        return _sample(image, px.reshape(-1, w), py.reshape(-1, w)).ravel()[:n]
     parts = [cv2.remap(image, px[k:k + _REMAP_MAX_ROWS], py[k:k + _REMAP_MAX_ROWS],
                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
              for k in range(0, len(px), _REMAP_MAX_ROWS)]
@@ -358,8 +371,7 @@ def edge_measures_many(image: np.ndarray, corners_px: list[np.ndarray], cells_px
     if contrast:
         bp = _border_points_many(C, cells_px)
         px, py = np.concatenate([px, bp[..., 0].ravel()]), np.concatenate([py, bp[..., 1].ravel()])
-    v = _sample(image, px.astype(np.float32).reshape(1, -1),
-                py.astype(np.float32).reshape(1, -1)).ravel()
+    v = _sample(image, px.astype(np.float32), py.astype(np.float32))
     contrasts: list[float] = []
     if contrast:
         vb = v[n_blur:].reshape(k, 2, -1)
