@@ -847,3 +847,47 @@ def test_a_small_markers_corner_sigma_grows_as_its_side_shrinks():
     assert s.small_marker_factor(square(20.0)) == 1.0 and s.small_marker_factor(square(40.0)) == 1.0
     assert s.small_marker_factor(MarkerObservation(0.0, "left", 1, np.zeros((4, 2)), 0.02)) == 1.0
     assert base.small_marker_factor(square(10.0)) == 1.0
+
+
+def _problem(rig, north, rng):
+    """A PoseProblem of both cameras on the thesis map at a pose ``north`` m off the wall."""
+    from vispos.fixes.solver import PoseProblem
+
+    p, rpy = np.array([north, 0.4, 0.05]), np.array([0.03, -0.02, 0.1])
+    obs = _observe(rig, p, rpy, rng)
+    parts = [(cam, np.concatenate([rig.markers[o.marker_id].corners_ned_m for o in obs[cam.name]]),
+              np.concatenate([o.corners_px for o in obs[cam.name]]), np.full(4 * len(obs[cam.name]), SIGMA))
+             for cam in rig.cameras]
+    return PoseProblem(parts), np.concatenate([p, rpy])
+
+
+def test_a_solve_that_reaches_a_minimum_already_found_stops_there(rig):
+    """levenberg_marquardt(minima=...): from a start whose descent enters a found minimum's
+    bowl (half a sigma, 2 deg) it stops, in fewer evaluations than the full solve, and
+    returns nothing new; a minimum elsewhere (3 deg off in yaw, or a pose 2 sigma away) is
+    not joined, and the solve then ends where it would without it."""
+    from vispos.fixes.solver import joins_minimum, levenberg_marquardt
+
+    problem, truth = _problem(rig, -8.0, np.random.default_rng(11))
+    calls = []
+    evaluate = problem.evaluate
+    problem.evaluate = lambda *a, **k: calls.append(1) or evaluate(*a, **k)
+    x0 = truth + np.array([0.3, -0.2, 0.1, 0.02, 0.03, -0.05])
+    x, J, r = levenberg_marquardt(problem, x0)
+    full = len(calls)
+    known = [(x, J, float(r @ r))]
+    calls.clear()
+    assert levenberg_marquardt(problem, x0, minima=known) == (None, None, None)
+    assert len(calls) < full
+    # the bowl's edges: 2 sigma along the weakest direction, 3 deg of yaw, a cost far above
+    lam, V = np.linalg.eigh(J.T @ J)
+    cost = float(r @ r)
+    assert joins_minimum(x + 0.3 * V[:, 0] / np.sqrt(lam[0]), cost + 0.1, known)
+    assert not joins_minimum(x + 2.0 * V[:, 0] / np.sqrt(lam[0]), cost + 4.0, known)
+    assert not joins_minimum(x + np.r_[0, 0, 0, 0, 0, np.deg2rad(3.0)], cost, known)
+    assert not joins_minimum(x + 0.3 * V[:, 0] / np.sqrt(lam[0]), cost + 5.0, known)
+    # a minimum elsewhere does not stop the solve: the same result, bit for bit
+    elsewhere = [(x + np.r_[0, 0, 0, 0, 0, np.deg2rad(30.0)], J, cost)]
+    x2, J2, r2 = levenberg_marquardt(problem, x0, minima=elsewhere)
+    np.testing.assert_array_equal(x2, x)
+    np.testing.assert_array_equal(J2, J)

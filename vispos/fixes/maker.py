@@ -801,7 +801,7 @@ class FixMaker(CornerNoiseLearning):
                    and np.linalg.norm(x0[:3] - y[:3]) < 0.1 for y in tried + [t[1] for t in sols]):
                 continue
             tried.append(x0)
-            x, J, r = levenberg_marquardt(problem, x0)
+            x, J, r = levenberg_marquardt(problem, x0, minima=[(t[1], t[2], t[0]) for t in sols])
             if x is not None:
                 sols.append((float(r @ r), x, J, r))
         if not sols:

@@ -247,8 +247,35 @@ def rotation_from_vector(w: np.ndarray) -> np.ndarray:
     return _EYE3 + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / (th * th)) * (K @ K)
 
 
+# a solve whose iterate comes within this many standard deviations of a minimum already
+# found (and within MINIMUM_SAME_RAD of it in every angle, as close as two minima the multi
+# fix counts as one) goes on to that minimum: levenberg_marquardt stops there
+MINIMUM_JOIN_SIGMA = 0.5
+MINIMUM_SAME_RAD = math.radians(2.0)
+
+
+def joins_minimum(x: np.ndarray, cost: float,
+                  minima: list[tuple[np.ndarray, np.ndarray, float]]) -> bool:
+    """Whether pose ``x`` = (p_ned_m, rpy_rad) of whitened cost ``cost`` lies in the quadratic
+    bowl of one of ``minima`` (pose, d residual / d pose there, its cost): within
+    ``MINIMUM_JOIN_SIGMA`` standard deviations (the Mahalanobis length of the difference in
+    J^T J, angles wrapped) and ``MINIMUM_SAME_RAD`` in each angle, and no more than
+    ``MINIMUM_JOIN_SIGMA^2 + 1`` above its cost (the bowl's own prediction is <=
+    ``MINIMUM_JOIN_SIGMA^2``: a cost far above it is not that bowl). A descent from there
+    ends at that minimum, to within the solve's tolerance."""
+    for x_m, J_m, cost_m in minima:
+        d = x - x_m
+        d[3:] = wrap_angle(d[3:])
+        if (np.abs(d[3:]).max() < MINIMUM_SAME_RAD and cost <= cost_m + MINIMUM_JOIN_SIGMA ** 2 + 1.0):
+            Jd = J_m @ d
+            if Jd @ Jd < MINIMUM_JOIN_SIGMA ** 2:
+                return True
+    return False
+
+
 def levenberg_marquardt(problem: PoseProblem, x0: np.ndarray, iters: int = 50,
-                         step_tol_sigma: float = 1e-6):
+                         step_tol_sigma: float = 1e-6,
+                         minima: list[tuple[np.ndarray, np.ndarray, float]] = ()):
     """Damped Newton (Levenberg-Marquardt) on the pose's whitened reprojection residuals.
 
     Starts at x0 = (p_ned_m, rpy_rad); steps on the problem's local parametrisation with
@@ -257,7 +284,10 @@ def levenberg_marquardt(problem: PoseProblem, x0: np.ndarray, iters: int = 50,
     between the two flip minima). Converged when the next (nearly undamped) step
     is below ``step_tol_sigma`` standard deviations of the solution (its Mahalanobis length
     in J^T J), or when no smaller cost is found (damping above 1e6). Returns (x, J, r) with
-    J = d r / d x at the solution, or (None, None, None) for a singular or non-finite solve."""
+    J = d r / d x at the solution, or (None, None, None) for a singular or non-finite solve,
+    and for one that joins one of ``minima`` (minima already found from other starts, as
+    (pose, J, cost): :func:`joins_minimum`): the rest of its descent would find that minimum
+    again (the multi fix solves from both planar PnP poses; most frames have one minimum)."""
     R, q = problem.local_from_pose(np.asarray(x0, dtype=float))
     r, J, S = problem.evaluate(R, q)
     cost = r @ r
@@ -288,6 +318,8 @@ def levenberg_marquardt(problem: PoseProblem, x0: np.ndarray, iters: int = 50,
         if cn < cost:
             R, q, r, J, S, cost = Rn, qn, rn, Jn, Sn, cn
             lam = max(lam / 10, 1e-9)
+            if minima and joins_minimum(problem.pose_from_local(R, q), cost, minima):
+                return None, None, None
         else:
             lam *= 10
             if lam > 1e6:
