@@ -891,3 +891,22 @@ def test_a_solve_that_reaches_a_minimum_already_found_stops_there(rig):
     x2, J2, r2 = levenberg_marquardt(problem, x0, minima=elsewhere)
     np.testing.assert_array_equal(x2, x)
     np.testing.assert_array_equal(J2, J)
+
+
+def test_a_sandwich_over_diagonal_blocks_is_the_one_over_their_matrix():
+    """solver.sandwich with S as k diagonal blocks (the multi solve's markers, linear in the
+    residuals) gives the covariance of the full block-diagonal S to rounding."""
+    from scipy.linalg import block_diag
+
+    from vispos.fixes.solver import sandwich
+
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(40, 6))
+    cov = np.linalg.inv(J.T @ J)
+    blocks = []
+    for _ in range(5):
+        a = rng.normal(size=(8, 8))
+        blocks.append(a @ a.T / 8 + np.eye(8))
+    dense = sandwich(cov, J, block_diag(*blocks), 0.7)
+    np.testing.assert_allclose(sandwich(cov, J, np.stack(blocks), 0.7), dense, rtol=1e-12, atol=0)
+    assert not np.allclose(dense, cov * 0.49)  # the correlation matters here

@@ -818,12 +818,9 @@ class FixMaker(CornerNoiseLearning):
             self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
         S = None
         if self.s.corner_end_correlation != 0.0:
-            # whitened residuals: each observation's 8 have the unit corner structure
-            sel = [o for name in ("left", "right") for o in obs if o.camera == name]
-            S = np.zeros((len(r), len(r)))
-            blocks = self._correlation(sel)
-            for k in range(len(sel)):
-                S[8 * k:8 * k + 8, 8 * k:8 * k + 8] = blocks[k]
+            # whitened residuals: each observation's 8 have the unit corner structure (the
+            # diagonal blocks of their correlation, in the order of the problem's rows)
+            S = self._correlation([o for name in ("left", "right") for o in obs if o.camera == name])
         cov = multi_covariance(problem, x, J, S)
         if cov is None:
             self.stats.dropped_degenerate += 1

@@ -34,15 +34,24 @@ def sandwich(cov: np.ndarray, J: np.ndarray, S: np.ndarray, w: float) -> np.ndar
     """Covariance of a least-squares estimate (Jacobian ``J`` of the residuals it was solved
     on) whose covariance assuming independent residuals was ``cov``, when the residuals
     divided by ``w`` (1 / their sigma; 1 for whitened ones) have the correlation ``S``:
-    ``w^2 cov J^T S J cov`` (``S`` = identity gives ``cov`` back)."""
+    ``w^2 cov J^T S J cov`` (``S`` = identity gives ``cov`` back). ``S`` may also be its
+    diagonal blocks (k x b x b, the residuals in k consecutive groups of b, independent
+    between groups: a multi solve's markers): the sum over the blocks, in time linear in
+    the residuals, not quadratic."""
     A = cov @ J.T * w
-    C = A @ S @ A.T
+    if S.ndim == 3:
+        k, b, _ = S.shape
+        Ab = A.reshape(len(A), k, b).transpose(1, 0, 2)  # k x n x b
+        C = (Ab @ S @ Ab.transpose(0, 2, 1)).sum(axis=0)
+    else:
+        C = A @ S @ A.T
     return 0.5 * (C + C.T)
 
 
 def pose_cov(J: np.ndarray, S: np.ndarray | None) -> np.ndarray | None:
     """Gauss-Newton covariance of a pose solved on whitened residuals with Jacobian ``J``
-    and correlation ``S`` (None: independent residuals)."""
+    and correlation ``S`` (None: independent residuals; or its diagonal blocks, as
+    :func:`sandwich` takes them)."""
     cov = gn_covariance(J, 1.0)
     if cov is not None and S is not None:
         cov = sandwich(cov, J, S, 1.0)
@@ -76,9 +85,9 @@ MULTI_NEIGHBOURHOOD_MIN_RAD = math.radians(0.25)
 def multi_covariance(problem: PoseProblem, x: np.ndarray, J: np.ndarray,
                       S: np.ndarray | None) -> np.ndarray | None:
     """6x6 covariance of the multi pose ``x`` = (p_ned_m, rpy_rad) (m, rad): the Gauss-Newton
-    covariance (``J``: d whitened residual / d x at x; ``S``: the residuals' correlation or
-    None) taken over the pose's rotational neighbourhood, plus the position's second-order
-    rotation term (:func:`arc_position_cov`).
+    covariance (``J``: d whitened residual / d x at x; ``S``: the residuals' correlation, its
+    diagonal blocks as :func:`sandwich` takes them, or None) taken over the pose's rotational
+    neighbourhood, plus the position's second-order rotation term (:func:`arc_position_cov`).
 
     At range two markers on a wall fix the pitch of the body to a degree or two (the
     planar flip's valley); the body position swings about the markers with it, and the
