@@ -193,6 +193,13 @@ class Measurement:
         return self.gate.nis / len(self.z)
 
 
+# measurement rows of one capture time above which batch_update takes its gain through the
+# information form (solves of the state's size: time linear in the rows) rather than the
+# innovation covariance (an m x m solve: cubic; 30 markers in view are ~300 rows). The same
+# gain to rounding; a frame of two or three markers (< 30 rows) keeps the innovation form
+LARGE_BATCH_ROWS = 4 * DIM
+
+
 def batch_update(x0: np.ndarray, P0: np.ndarray, fixes: list[Fix], model: FixModel,
                  lin0: Linearisation | None = None, max_iter: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """One iterated-EKF update with all accepted fixes of a capture time: (x, P) after it.
@@ -200,10 +207,19 @@ def batch_update(x0: np.ndarray, P0: np.ndarray, fixes: list[Fix], model: FixMod
     Relinearising around the updated state matters at range, where the prior's heading
     uncertainty times the range is much larger than the measurement noise (a single
     linearisation would be biased). The covariance in Joseph form. ``lin0``: the
-    linearisation at ``x0`` when the caller has it (gating)."""
+    linearisation at ``x0`` when the caller has it (gating). Over ``LARGE_BATCH_ROWS``
+    rows the gain is ``(I + P H^T R^-1 H)^-1 P H^T R^-1`` (R block-diagonal, one block per
+    fix), which is ``P H^T (H P H^T + R)^-1``."""
     xi = x0
     lin = lin0 if lin0 is not None and np.array_equal(lin0.x, x0) else Linearisation(x0)
-    R = block_diag([model.noise(f) for f in fixes])
+    noises = [model.noise(f) for f in fixes]
+    rows = [0]
+    for Rf in noises:
+        rows.append(rows[-1] + len(Rf))
+    blocks = [slice(a, b) for a, b in zip(rows, rows[1:], strict=False)]
+    large = rows[-1] > LARGE_BATCH_ROWS
+    R_inv = [np.linalg.inv(Rf) for Rf in noises] if large else None
+    R = None if large else block_diag(noises)
     for _ in range(max_iter):
         Hs, ys = [], []
         dx = x0 - xi
@@ -213,9 +229,15 @@ def batch_update(x0: np.ndarray, P0: np.ndarray, fixes: list[Fix], model: FixMod
             Hs.append(H)
         H = np.vstack(Hs)
         y = np.concatenate(ys)
-        HP = H @ P0
-        S = HP @ H.T + R
-        K = np.linalg.solve(S, HP).T
+        if large:
+            Hr = np.empty_like(H)  # R^-1 H, block by block
+            for sl, Ri in zip(blocks, R_inv, strict=True):
+                Hr[sl] = Ri @ H[sl]
+            K = np.linalg.solve(np.eye(DIM) + P0 @ (H.T @ Hr), P0 @ Hr.T)
+        else:
+            HP = H @ P0
+            S = HP @ H.T + R
+            K = np.linalg.solve(S, HP).T
         x_new = x0 + K @ y
         x_new[YAW] = wrap_angle(x_new[YAW])
         done = np.abs(x_new - xi).max() < 1e-10
@@ -224,5 +246,11 @@ def batch_update(x0: np.ndarray, P0: np.ndarray, fixes: list[Fix], model: FixMod
             break
         lin = Linearisation(xi)
     I_KH = np.eye(DIM) - K @ H
-    P = I_KH @ P0 @ I_KH.T + K @ R @ K.T
+    if large:
+        KR = np.empty_like(K)
+        for sl, Rf in zip(blocks, noises, strict=True):
+            KR[:, sl] = K[:, sl] @ Rf
+        P = I_KH @ P0 @ I_KH.T + KR @ K.T
+    else:
+        P = I_KH @ P0 @ I_KH.T + K @ R @ K.T
     return xi, 0.5 * (P + P.T)

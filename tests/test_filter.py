@@ -546,8 +546,9 @@ def _reference_iekf(x0, P0, fixes, scale=1.0, max_iter=5):
     return xi, 0.5 * (P + P.T)
 
 
-@pytest.mark.parametrize("kind", ["stereo", "multi", "mixed"])
+@pytest.mark.parametrize("kind", ["stereo", "multi", "mixed", "many"])
 def test_batch_update_equals_the_plain_iterated_ekf(kind):
+    # "many": 20 fixes of 3 rows (> measurement.LARGE_BATCH_ROWS: the information form)
     rng = np.random.default_rng(17)
     f = NavFilter(MARKERS, FilterConfig(fix_noise_scale=1.5))
     run(f, np.arange(0.0, 2.0, 0.2), lambda t: [multi_fix(t, rng)])
@@ -558,7 +559,9 @@ def test_batch_update_equals_the_plain_iterated_ekf(kind):
     f._ekf.P[6, 6] += 0.05 ** 2
     fixes = {"stereo": [marker_fix(t, 1, rng), marker_fix(t, 2, rng, method="mono_left")],
              "multi": [multi_fix(t, rng)],
-             "mixed": [marker_fix(t, 2, rng), multi_fix(t, rng)]}[kind]
+             "mixed": [marker_fix(t, 2, rng), multi_fix(t, rng)],
+             "many": [marker_fix(t, 1 + k % 2, rng, method=("stereo", "mono_left", "mono_right")[k % 3])
+                      for k in range(19)] + [multi_fix(t, rng)]}[kind]
     x0, P0 = f._ekf.x.copy(), f._ekf.P.copy()
     x_ref, P_ref = _reference_iekf(x0, P0, fixes, scale=1.5)
     f._batch_update(fixes)
