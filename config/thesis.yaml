@@ -133,6 +133,17 @@ aruco:
   # 1.2-1.5 x the sigma without it, 1.0-1.1 with it (docs/faults.md "Long range").
   small_marker_px: 20.0            # default 20 (px; 0 = off)
   small_marker_power: 0.6          # default 0.6
+  # Pixel locking: a sub-pixel corner's error is partly a function of where it falls on the
+  # pixel grid, the same function in two cameras of one make. One corner's errors in the two
+  # images then correlate by pixel_locking x cos(2 pi (x_left - x_right)) per coordinate: a far
+  # marker on a row-aligned rig falls on the same rows in both images and its height does not
+  # average out over the two cameras. Measured on our renderer (15 300 corners against exact
+  # projections, both rigs): +0.6 at the same phase, -0.5 half a pixel apart (0.65 cos). On
+  # the long-range scenes 0.65 brought the 12-20 m medians from 25.4 / 27.1 to 18.5 / 23.7 cm
+  # (aided / unaided) without changing how many outputs fall outside their ellipse (16 / 15
+  # -> 16 / 14); the docking's NEES 1.14 -> 1.40. Off by default: its size is the camera's and
+  # the corner finder's (docs/faults.md "Long range").
+  pixel_locking: 0.0               # default 0 (0 .. 0.95; 0 = the two images independent)
   max_reproj_px: 2.0               # default 2.0; a fix whose RMS reprojection error is larger is dropped (counted)
   min_marker_px: 8.0               # default 8; markers whose shortest side (px) is shorter are counted and ignored
                                    # (too small to decode reliably); docs/min_marker_px.md has the table it was chosen by

@@ -704,7 +704,7 @@ def test_stereo_yaw_variance_follows_the_corner_correlation(rig, north, monkeypa
 
     assert 0.8 < mean_nees() < 1.25  # 0.93-0.94
     # the same draws, the rotation's variance from independent corners
-    monkeypatch.setattr(fixes_mod, "rigid_rotation_cov_correlated", lambda X4, Jq, SL, SR:
+    monkeypatch.setattr(fixes_mod, "rigid_rotation_cov_correlated", lambda X4, Jq, SL, SR, C_lr=None:
                         fixes_mod.rigid_rotation_cov(X4, Jq @ np.swapaxes(Jq, -1, -2)))
     assert mean_nees() < 0.8  # 0.47-0.62
 
@@ -910,3 +910,67 @@ def test_a_sandwich_over_diagonal_blocks_is_the_one_over_their_matrix():
     dense = sandwich(cov, J, block_diag(*blocks), 0.7)
     np.testing.assert_allclose(sandwich(cov, J, np.stack(blocks), 0.7), dense, rtol=1e-12, atol=0)
     assert not np.allclose(dense, cov * 0.49)  # the correlation matters here
+
+
+def test_pixel_locking_correlates_the_two_images_of_a_corner_by_their_phase():
+    """FixSettings.phase_correlation: pixel_locking x cos(2 pi (x_L - x_R)) per coordinate
+    (hand values: same phase +A, a quarter pixel apart 0, half a pixel apart -A); 0 = off."""
+    s = FixSettings.defaults(pixel_locking=0.6)
+    pl = np.array([[100.25, 50.0], [10.0, 20.5]])
+    pr = np.array([[90.25, 49.75], [3.5, 20.0]])
+    np.testing.assert_allclose(s.phase_correlation(pl, pr), [[0.6, 0.0], [-0.6, -0.6]], atol=1e-12)
+    assert not FixSettings.defaults(pixel_locking=0.0).phase_correlation(pl, pr).any()
+
+
+def test_pixel_locking_makes_a_far_stereo_centre_honest_under_correlated_noise(rig):
+    """A far marker falls on the same rows in both images of a row-aligned rig. Corners drawn
+    with their two images' errors correlated by rho = A cos(2 pi (x_L - x_R)) (what pixel
+    locking does): the stereo centre's bearing across the rows has z^2 (error / claimed sigma)
+    about 1 with ``pixel_locking: A``, and well above 1 from independent cameras, which halve
+    the variance the two images share. The error is against the exact projection's fix."""
+    p, rpy = np.array([-15.0, 0.3, 0.02]), np.array([0.01, -0.01, 0.0])
+    clean = _observe(rig, p, rpy, np.random.default_rng(3), sigma=0.0)
+    A, sigma = 0.6, 0.05
+    rng = np.random.default_rng(11)
+    cam = rig.left
+
+    def v_bearing(f):  # y / z of the centre in the left camera, and its variance
+        R = cam.R_body_from_cam
+        x = R.T @ (f.p_marker_body_m - cam.t_body_cam_m)
+        g = np.array([0.0, 1.0 / x[2], -x[1] / x[2] ** 2])
+        return x[1] / x[2], g @ (R.T @ f.cov_body_m2 @ R) @ g
+
+    makers = {a: FixMaker(rig, FixSettings.defaults(**WHITE, corner_sigma_px=sigma, corner_noise="fixed",
+                                                    max_reproj_px=5.0, pixel_locking=a)) for a in (0.0, A)}
+    pairs0 = list(zip(clean["left"], clean["right"], strict=True))
+    truth = [v_bearing(f)[0] for f in makers[A].stereo_fixes(pairs0, 0.0, None)]
+    z2 = {a: [] for a in makers}
+    for _ in range(300):
+        pairs = []
+        for ol, orr in pairs0:
+            rho = A * np.cos(2 * np.pi * (ol.corners_px - orr.corners_px))  # 4 x 2, per coordinate
+            e1, e2 = rng.normal(0.0, sigma, (2, 4, 2))
+            eR = rho * e1 + np.sqrt(1.0 - rho ** 2) * e2  # correlated rho with e1, same sigma
+            pairs.append((replace(ol, corners_px=ol.corners_px + e1),
+                          replace(orr, corners_px=orr.corners_px + eR)))
+        for a, fm in makers.items():
+            for f, t in zip(fm.stereo_fixes(pairs, 0.0, None), truth, strict=True):
+                b, var = v_bearing(f)
+                z2[a].append((b - t) ** 2 / var)
+    assert 0.8 < np.mean(z2[A]) < 1.2  # 0.99
+    assert np.mean(z2[0.0]) > 1.25  # 1.40
+
+
+def test_the_epipolar_chi_square_takes_the_images_correlation_along_the_line_normal(rig):
+    """Correlated errors (rho in u and v alike, so along any normal) leave the distance from
+    the epipolar line a variance sigma_L^2 + sigma_R^2 - 2 rho sigma_L sigma_R: with equal
+    sigmas and rho = 0.5 the chi-square is twice the independent one (hand formula)."""
+    fm = FixMaker(rig, FixSettings.defaults(**WHITE))
+    obs = _observe(rig, np.array([-6.0, 0.3, 0.02]), np.zeros(3), np.random.default_rng(5), sigma=0.3)
+    pl = np.stack([o.corners_px for o in obs["left"]])
+    pr = np.stack([o.corners_px for o in obs["right"]])
+    sig = np.full((len(pl), 2), 0.3)
+    independent = fm._epipolar_chi2(pl, pr, sig)
+    correlated = fm._epipolar_chi2(pl, pr, sig, np.full((pl.shape[0] * 4, 2), 0.5))
+    assert independent.min() > 0.0
+    np.testing.assert_allclose(correlated, 2.0 * independent, rtol=1e-12)

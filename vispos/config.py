@@ -137,6 +137,7 @@ class ArucoConfig(_Model):
     residual_track_fits: int = Field(0, ge=0, le=100000)
     small_marker_px: float = Field(20.0, ge=0.0, le=1000.0)
     small_marker_power: float = Field(0.6, ge=0.0, le=3.0)
+    pixel_locking: float = Field(0.0, ge=0.0, le=0.95)
     residual_track_max: float = Field(9.0, ge=1.0, le=100.0)
     max_reproj_px: float = Field(2.0, gt=0.0)
     # Shortest marker side (px) a decoded marker may have to be used. 8 px is about the

@@ -675,7 +675,14 @@ class FixMaker(CornerNoiseLearning):
         sig = np.array([(self.s.sigma_px(ol), self.s.sigma_px(orr)) for ol, orr in kept])
         Jc_all[:, :, :2] *= np.repeat(sig[:, 0], 4)[:, None, None]
         Jc_all[:, :, 2:] *= np.repeat(sig[:, 1], 4)[:, None, None]
-        cov4 = (Jc_all @ Jc_all.transpose(0, 2, 1)).reshape(-1, 4, 3, 3)
+        cov4 = Jc_all @ Jc_all.transpose(0, 2, 1)
+        # one corner's errors in the two images correlate where they fall alike on the pixel
+        # grid (FixSettings.phase_correlation; None: independent cameras)
+        rho = self.s.phase_correlation(pl, pr) if self.s.pixel_locking > 0.0 else None
+        if rho is not None:
+            x = (Jc_all[:, :, :2] * rho[:, None, :]) @ Jc_all[:, :, 2:].transpose(0, 2, 1)
+            cov4 += x + x.transpose(0, 2, 1)
+        cov4 = cov4.reshape(-1, 4, 3, 3)
         # the known square fitted rigidly to the four corners; its reprojection
         obj = np.stack([marker_corners_local(m.size_m) for m in markers])
         R_lm, t_lm = rigid_fits(obj, X4)
@@ -695,7 +702,12 @@ class FixMaker(CornerNoiseLearning):
             GR = Jq[:, :, :, 2:].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
             SL = self._correlation([ol for ol, _ in kept])
             SR = self._correlation([orr for _, orr in kept])
-            cov_centre = (GL @ SL @ GL.transpose(0, 2, 1) + GR @ SR @ GR.transpose(0, 2, 1)) / 16.0
+            cov_centre = GL @ SL @ GL.transpose(0, 2, 1) + GR @ SR @ GR.transpose(0, 2, 1)
+            C_lr = None if rho is None else rho.reshape(-1, 8)
+            if C_lr is not None:
+                x = (GL * C_lr[:, None, :]) @ GR.transpose(0, 2, 1)
+                cov_centre += x + x.transpose(0, 2, 1)
+            cov_centre /= 16.0
         else:
             cov_centre = cov4.sum(axis=1) / 16.0
         R_bc = L.R_body_from_cam
@@ -704,11 +716,11 @@ class FixMaker(CornerNoiseLearning):
         R_nb = np.stack([m.R_ned_from_marker for m in markers]) @ R_lm.transpose(0, 2, 1) @ R_bc.T
         yaw = np.arctan2(R_nb[:, 1, 0], R_nb[:, 0, 0])
         if c_end != 0.0:
-            cov_w = rigid_rotation_cov_correlated(model.reshape(-1, 4, 3), Jq, SL, SR)
+            cov_w = rigid_rotation_cov_correlated(model.reshape(-1, 4, 3), Jq, SL, SR, C_lr)
         else:
             cov_w = rigid_rotation_cov(model.reshape(-1, 4, 3), cov4)
         side_m, side_sigma_m = square_sides(X4, cov4)
-        epi_chi2 = self._epipolar_chi2(pl.reshape(-1, 4, 2), pr.reshape(-1, 4, 2), sig)
+        epi_chi2 = self._epipolar_chi2(pl.reshape(-1, 4, 2), pr.reshape(-1, 4, 2), sig, rho)
         rng_m = np.linalg.norm(centre, axis=1)
         # the body yaw from the square's orientation: R_ned<-body is perturbed by
         # exp(-[R_bc w]x) on the right, so d yaw = -(E R_bc w)[yaw] (E: euler_rate_matrix)
@@ -733,22 +745,31 @@ class FixMaker(CornerNoiseLearning):
             out[k] = f
         return out
 
-    def _epipolar_chi2(self, pl: np.ndarray, pr: np.ndarray, sig: np.ndarray) -> np.ndarray:
+    def _epipolar_chi2(self, pl: np.ndarray, pr: np.ndarray, sig: np.ndarray,
+                       rho: np.ndarray | None = None) -> np.ndarray:
         """K pairs' sum over their 4 corners of (distance of the right corner from the left
-        corner's epipolar line, px, over sqrt(sigma_left^2 + sigma_right^2))^2: chi-square
-        on 4 dof when both images are of one instant and the calibration holds (the
-        consistency check ``epipolar``). ``pl``, ``pr``: K x 4 x 2 distorted pixels;
-        ``sig``: K x 2 corner sigmas (px). The distance is measured in the right camera's
-        undistorted normalised image, times its vertical focal length."""
+        corner's epipolar line, px, over its sigma)^2: chi-square on 4 dof when both images
+        are of one instant and the calibration holds (the consistency check ``epipolar``).
+        ``pl``, ``pr``: K x 4 x 2 distorted pixels; ``sig``: K x 2 corner sigmas (px); ``rho``
+        (4K x 2 or None): the two images' error correlation per corner and coordinate
+        (FixSettings.phase_correlation), taken along the epipolar line's normal: the
+        variance is ``sigma_L^2 + sigma_R^2 - 2 rho sigma_L sigma_R``. The distance is
+        measured in the right camera's undistorted normalised image, times its vertical
+        focal length."""
         L, R = self.rig.left, self.rig.right
         xl = undistort_normalized(pl.reshape(-1, 2), L.K, L.D)
         xr = undistort_normalized(pr.reshape(-1, 2), R.K, R.D)
         T = self.rig.T_right_from_left_m
         E = np.array([[0.0, -T[2], T[1]], [T[2], 0.0, -T[0]], [-T[1], T[0], 0.0]]) @ self.rig.R_right_from_left
         lines = np.column_stack([xl, np.ones(len(xl))]) @ E.T
-        d = (np.sum(np.column_stack([xr, np.ones(len(xr))]) * lines, axis=1)
-             / np.linalg.norm(lines[:, :2], axis=1) * R.K[1, 1])
-        return (d.reshape(-1, 4) ** 2).sum(axis=1) / (sig[:, 0] ** 2 + sig[:, 1] ** 2)
+        nrm = np.linalg.norm(lines[:, :2], axis=1)
+        d = np.sum(np.column_stack([xr, np.ones(len(xr))]) * lines, axis=1) / nrm * R.K[1, 1]
+        sl, sr = np.repeat(sig[:, 0], 4), np.repeat(sig[:, 1], 4)
+        var = sl ** 2 + sr ** 2
+        if rho is not None:
+            n2 = (lines[:, :2] / nrm[:, None]) ** 2  # the normal's share of u and of v
+            var = var - 2.0 * (n2 * rho).sum(axis=1) * sl * sr
+        return (d ** 2 / var).reshape(-1, 4).sum(axis=1)
 
     def _triangulate(self, pl: np.ndarray, pr: np.ndarray) -> np.ndarray:
         """Left-camera points (Nx3, m) of N distorted pixel pairs (left, right)."""

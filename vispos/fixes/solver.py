@@ -376,18 +376,23 @@ def rotation_fit_terms(X4: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
 
 def rigid_rotation_cov_correlated(X4: np.ndarray, Jq: np.ndarray, SL: np.ndarray,
-                                   SR: np.ndarray) -> np.ndarray:
+                                   SR: np.ndarray, C_lr: np.ndarray | None = None) -> np.ndarray:
     """:func:`rigid_rotation_cov` with each image's corners correlated: the rotation error
     w = M^-1 sum A_i^T dX_i with dX_i = J_i (du_L, dv_L, du_R, dv_R)_i, so w = G_L e_L +
     G_R e_R over the 8 pixel coordinates of each image, and cov w = G_L S_L G_L^T + G_R S_R
     G_R^T. ``Jq`` (K x 4 x 3 x 4): each corner's triangulation Jacobian already scaled by
     its image's corner sigma; ``SL``, ``SR`` (K x 8 x 8): the corner correlations
-    (:meth:`FixSettings.corner_correlation`)."""
+    (:meth:`FixSettings.corner_correlation`); ``C_lr`` (K x 8, or None): the correlation of
+    each left pixel coordinate with the same coordinate of the same corner in the right image
+    (:meth:`FixSettings.phase_correlation`), adding ``G_L C G_R^T + G_R C G_L^T``."""
     _, At, Mi = rotation_fit_terms(X4)
     AJ = At @ Jq  # K x 4 x 3 x 4: d (A_i^T dX_i) / d pixels of corner i
     GL = Mi @ AJ[..., :2].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
     GR = Mi @ AJ[..., 2:].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
     cw = GL @ SL @ GL.transpose(0, 2, 1) + GR @ SR @ GR.transpose(0, 2, 1)
+    if C_lr is not None:
+        x = (GL * C_lr[:, None, :]) @ GR.transpose(0, 2, 1)
+        cw += x + x.transpose(0, 2, 1)
     return 0.5 * (cw + np.swapaxes(cw, -1, -2))
 
 
