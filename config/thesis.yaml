@@ -456,6 +456,26 @@ outputs:
       jpeg_quality: 75
     map_frame: map                 # default map; frame id of the poses (ENU, REP-103/105)
     base_frame: base_link          # default base_link; the vessel's frame id (FLU)
+  live_view:                       # vispos run --live-view: the MCAP's channels served live to Foxglove /
+                                   # Lichtblick over WebSocket (docs/foxglove.md); `vispos replay` ignores it
+    enabled: false                 # default false; --live-view or --live-port N turn it on
+    host: 127.0.0.1                # default 127.0.0.1 (this machine only); an IP address or host name.
+                                   # 0.0.0.0 serves every network the vessel is on, with no password:
+                                   # anyone who reaches the port sees the cameras and the position
+    port: 8765                     # default 8765 (Foxglove's); 0 .. 65535, 0: any free port (printed);
+                                   # --live-port N. A port in use stops the run before its first frame
+    images:                        # same keys and defaults as mcap.images
+      enabled: true
+      every_n_frames: 5
+      max_side_px: 640
+      jpeg_quality: 75
+    max_image_rate_hz: 5.0         # default 5.0 (> 0, <= 1000); images at most this often (wall clock),
+                                   # JPEG-encoded off the vision thread; one that finds the encoder busy
+                                   # replaces the waiting one (counted as dropped in the run's summary)
+    backlog_messages: 256          # default 256 (16 .. 100000); messages queued per viewer: a viewer
+                                   # that does not read loses its oldest, the run never waits for it
+    wait_for_viewer_s: 0.0         # default 0 (0 .. 3600 s); hold the first frame until a viewer has
+                                   # subscribed, at most this long (watch a recording from its start)
 
 daemon:                            # `vispos daemon` only (the vessel service; `vispos run` ignores it).
                                    # Relative paths are relative to this file's directory.

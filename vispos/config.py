@@ -368,11 +368,44 @@ class Ros2BagOutput(_Model):
     base_frame: str = Field("base_link", pattern=r"^[A-Za-z_][A-Za-z0-9_/]*$")
 
 
+class LiveViewOutput(_Model):
+    """The Foxglove WebSocket server of ``vispos run --live-view`` (the MCAP's channels, live):
+    docs/foxglove.md. Images: every ``images.every_n_frames``-th frame, at most
+    ``max_image_rate_hz`` per second (wall clock), encoded off the vision thread; one
+    that finds the encoder busy replaces the waiting one (counted as dropped)."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"  # 0.0.0.0: every interface
+    port: int = Field(8765, ge=0, le=65535)  # 0: any free port (printed at start)
+    images: ImageStreamConfig = ImageStreamConfig()
+    max_image_rate_hz: float = Field(5.0, gt=0.0, le=1000.0)
+    backlog_messages: int = Field(256, ge=16, le=100000)  # per viewer; oldest dropped beyond
+    wait_for_viewer_s: float = Field(0.0, ge=0.0, le=3600.0)  # hold the first frame (s)
+
+    @field_validator("host")
+    @classmethod
+    def _host(cls, v: str) -> str:
+        import ipaddress
+        import re
+
+        try:
+            ipaddress.ip_address(v)
+            return v
+        except ValueError:
+            pass
+        label = r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+        if not re.fullmatch(rf"{label}(\.{label})*", v):
+            raise ValueError(f"must be an IP address (127.0.0.1: this machine only, 0.0.0.0: every "
+                             f"interface, ::1) or a host name, got {v!r}")
+        return v
+
+
 class OutputsConfig(_Model):
     mavlink: MavlinkOutput = MavlinkOutput()
     nmea: NmeaOutput = NmeaOutput()
     mcap: McapOutput = McapOutput()
     ros2_bag: Ros2BagOutput = Ros2BagOutput()
+    live_view: LiveViewOutput = LiveViewOutput()
 
 
 class Config(_Model):

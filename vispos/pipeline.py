@@ -69,8 +69,8 @@ class Pipeline:
     (e.g. ``MavlinkBridge.attitude_samples``), fused before the frame's fixes.
     ``fuse=False``: vision only (``vispos process``): no filter, no
     ``filtered.jsonl``; ``fixes.jsonl`` is byte-identical to a fused run's.
-    ``recorders``: files for people (vispos.io.mcap_out.McapRecorder,
-    vispos.io.rosbag_out.Ros2BagRecorder), each with ``record(t_s, fixes, gates, est,
+    ``recorders``: views for people (vispos.io.mcap_out.FoxgloveRecorder: an MCAP file
+    and/or the live view; vispos.io.rosbag_out.Ros2BagRecorder), each with ``record(t_s, fixes, gates, est,
     frame=, index=)`` called once per processed frame and ``close()``, called by
     :meth:`close`.
     """

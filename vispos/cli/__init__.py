@@ -55,6 +55,12 @@ def _parser() -> argparse.ArgumentParser:
                         "serial:/dev/ttyUSB0:38400)")
     r.add_argument("--no-nmea", action="store_true", help="do not send NMEA")
     add_recording_arguments(r)
+    r.add_argument("--live-view", action="store_true",
+                   help="serve the run live to Foxglove / Lichtblick (the MCAP's channels, "
+                        "WebSocket on outputs.live_view.host, default 127.0.0.1:8765; "
+                        "docs/foxglove.md)")
+    r.add_argument("--live-port", type=int, metavar="N",
+                   help="the live view's port (implies --live-view; 0: any free port)")
     r.add_argument("--workers", type=int, default=None,
                    help="simulator render processes (default: all cores)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -133,18 +139,58 @@ def add_recording_arguments(p) -> None:
                         "DIR must not exist)")
 
 
-def make_recorders(cfg, args) -> list:
-    """The recorders ``--mcap`` / ``--ros2-bag`` ask for (vispos.pipeline.Pipeline recorders)."""
+def make_recorders(cfg, args, live: bool = False) -> list:
+    """The recorders ``--mcap`` / ``--ros2-bag`` and, with ``live``, the live view ask for
+    (vispos.pipeline.Pipeline recorders). The live view's server starts first: a port in
+    use stops here, before a file or a bag directory is made."""
     out = []
+    if getattr(args, "mcap", None) or live:
+        from vispos.io.mcap_out import FoxgloveRecorder
+
+        out.append(FoxgloveRecorder(cfg, mcap=getattr(args, "mcap", None), live=live))
     if getattr(args, "ros2_bag", None):
         from vispos.io.rosbag_out import Ros2BagRecorder
 
-        out.append(Ros2BagRecorder(args.ros2_bag, cfg))
-    if getattr(args, "mcap", None):
-        from vispos.io.mcap_out import McapRecorder
-
-        out.append(McapRecorder(args.mcap, cfg))
+        try:
+            out.append(Ros2BagRecorder(args.ros2_bag, cfg))
+        except VisposError:
+            for rec in out:
+                rec.close()
+            raise
     return out
+
+
+def live_view_config(cfg, args):
+    """``cfg`` with ``--live-view`` / ``--live-port`` applied (outputs.live_view.enabled,
+    .port), validated like the config file (a bad port names the key)."""
+    overrides: dict[str, object] = {}
+    if args.live_view or args.live_port is not None:
+        overrides["outputs.live_view.enabled"] = True
+    if args.live_port is not None:
+        overrides["outputs.live_view.port"] = args.live_port
+    if not overrides:
+        return cfg
+    from vispos.config import config_with_overrides
+
+    return config_with_overrides(cfg, overrides, "--live-view / --live-port")
+
+
+def start_live_view(recorders: list, settings) -> None:
+    """Say where the live view is, and hold the first frame until a viewer subscribes when
+    ``outputs.live_view.wait_for_viewer_s`` > 0 (say when none came)."""
+    live = next((r.live for r in recorders if getattr(r, "live", None) is not None), None)
+    if live is None:
+        return
+    print(f"live view: {live.url} (Foxglove / Lichtblick: Open connection -> Foxglove "
+          "WebSocket)", flush=True)
+    if settings.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"vispos: warning: outputs.live_view.host {settings.host}: anyone who can reach "
+              "this machine can watch (no authentication; docs/foxglove.md)", file=sys.stderr)
+    if settings.wait_for_viewer_s > 0:
+        print(f"live view: waiting up to {settings.wait_for_viewer_s:g} s for a viewer "
+              "(outputs.live_view.wait_for_viewer_s)", flush=True)
+        if not live.wait_for_viewer(settings.wait_for_viewer_s):
+            print("live view: no viewer came, running without one", flush=True)
 
 
 def _make_mavlink(cfg, args, clock=None):
@@ -247,6 +293,7 @@ def _cmd_run(args) -> int:
         from vispos.config import config_with_overrides, parse_overrides
 
         cfg = config_with_overrides(cfg, parse_overrides(args.set), "--set")
+    cfg = live_view_config(cfg, args)
     out_dir = Path(args.out) if args.out else Path("vispos_out") / name
     from vispos.bridges.timesync import ReplayClock
 
@@ -259,9 +306,11 @@ def _cmd_run(args) -> int:
 
     nmea = _make_nmea(cfg, args)
     nmea_bridge, nmea_url = nmea if nmea else (None, None)
+    recorders = make_recorders(cfg, args, live=cfg.outputs.live_view.enabled)
     pipeline = Pipeline(cfg, out_dir, mavlink=bridge,
                         outputs=[nmea_bridge] if nmea_bridge is not None else [],
-                        recorders=make_recorders(cfg, args))
+                        recorders=recorders)
+    start_live_view(recorders, cfg.outputs.live_view)
     with _Progress(f"vispos run {name}", total, args.quiet) as prog:
         result = pipeline.run(frames, attitude, progress=prog.advance)
     if truth_rows is not None and args.recording is None:
@@ -303,6 +352,8 @@ def _cmd_run(args) -> int:
     for what, path in (("MCAP", args.mcap), ("ROS 2 bag", args.ros2_bag)):
         if path:
             print(f"{what}: {path}")
+    for line in filter(None, (getattr(r, "live_summary", lambda: None)() for r in recorders)):
+        print(line)
     if truth_rows is not None:
         from vispos.offline.metrics import Truth, evaluate, format_report
 

@@ -78,57 +78,89 @@ def frame_status(t_s: float, index: int | None, fixes: list[Fix], gates: list[Ga
             "rejected": len(gates) - int(fused) - redundant}
 
 
-class McapRecorder:
-    """Writes the frames of a run to ``path`` (replaced if there); :meth:`record` per frame,
-    :meth:`close` at the end (the file is complete only then). ``cfg.outputs.mcap`` says
-    what goes in; the rig, the map and the datum come from ``cfg``."""
+class _Channels:
+    """The channels of one sink (a foxglove.Context: an MCAP file or the live server), each
+    topic above, built the same way for every sink."""
 
-    def __init__(self, path: str | Path, cfg: Config):
-        import foxglove
+    def __init__(self, ctx, cams: list[str]):
         from foxglove import channels as ch
+
+        self.ctx = ctx
+        self.tf = ch.FrameTransformsChannel("/tf", context=ctx)
+        self.image = {n: ch.CompressedImageChannel(f"/camera/{n}/image", context=ctx) for n in cams}
+        self.ann = {n: ch.ImageAnnotationsChannel(f"/camera/{n}/annotations", context=ctx)
+                    for n in cams}
+        self.scene = ch.SceneUpdateChannel("/scene", context=ctx)
+        self.pose = ch.PoseInFrameChannel("/pose", context=ctx)
+        self.location = ch.LocationFixChannel("/location", context=ctx)
+        self.gates = self._json("/vispos/gates", "vispos.Gate", GATE_SCHEMA)
+        self.filtered = self._json("/vispos/filtered", "vispos.Filtered", FILTERED_SCHEMA)
+        self.status = self._json("/vispos/status", "vispos.Status", STATUS_SCHEMA)
+
+    def _json(self, topic: str, name: str, schema: dict):
+        import foxglove
+
+        return foxglove.Channel(topic, context=self.ctx, message_encoding="json",
+                                schema=foxglove.Schema(name=name, encoding="jsonschema",
+                                                       data=json.dumps(schema).encode()))
+
+
+class FoxgloveRecorder:
+    """The frames of a run on Foxglove's channels, logged to an MCAP file (``mcap``: its path,
+    replaced if there; complete after :meth:`close`), to the live view's WebSocket server
+    (``live``: ``cfg.outputs.live_view``, started here, before the file is opened), or both;
+    :meth:`record` per frame. Each sink has its own channels (the same topics and schemas)
+    and its own image throttle: ``cfg.outputs.mcap.images`` for the file, on the calling
+    thread; ``cfg.outputs.live_view`` for the live view, encoded by an
+    :class:`~vispos.io.live_view.ImageHandoff` so the pipeline never waits for it. A message
+    no sink wants (a live view nobody subscribed to) is not built. The rig, the map and the
+    datum come from ``cfg``."""
+
+    def __init__(self, cfg: Config, mcap: str | Path | None = None, live: bool = False):
+        import foxglove
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
-        self.path = Path(path)
+        from vispos.io.live_view import ImageHandoff, LiveServer, RateLimit
+
+        if mcap is None and not live:
+            raise ValueError("FoxgloveRecorder: give an MCAP path, live=True or both")
+        self.path = None if mcap is None else Path(mcap)
         self.cfg = cfg
         self.rig = Rig.from_config(cfg)
-        self.images = ImageThrottle(cfg.outputs.mcap.images)
-        comp = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4,
-                "none": None}[cfg.outputs.mcap.compression]
-        self._ctx = foxglove.Context()
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            # compression_threads=0: compress on the calling thread, never on every core
-            self._writer = foxglove.open_mcap(
-                self.path, allow_overwrite=True, context=self._ctx,
-                writer_options=MCAPWriteOptions(compression=comp, compression_threads=0,
-                                                profile=""))
-        except Exception as exc:  # the SDK raises its own FoxgloveError (and OSError)
-            raise VisposError(f"--mcap {self.path}: cannot write ({exc})") from None
-        c = self._ctx
-        self._tf = ch.FrameTransformsChannel("/tf", context=c)
         cams = [cam.name for cam in self.rig.cameras]
-        self._image = {n: ch.CompressedImageChannel(f"/camera/{n}/image", context=c) for n in cams}
-        self._ann = {n: ch.ImageAnnotationsChannel(f"/camera/{n}/annotations", context=c)
-                     for n in cams}
-        self._scene = ch.SceneUpdateChannel("/scene", context=c)
-        self._pose = ch.PoseInFrameChannel("/pose", context=c)
-        self._location = ch.LocationFixChannel("/location", context=c)
-        self._gates = self._json_channel("/vispos/gates", "vispos.Gate", GATE_SCHEMA)
-        self._filtered = self._json_channel("/vispos/filtered", "vispos.Filtered", FILTERED_SCHEMA)
-        self._status = self._json_channel("/vispos/status", "vispos.Status", STATUS_SCHEMA)
+        self.live = self._live = self._writer = self._handoff = None
+        self._sinks: list[_Channels] = []
+        if live:  # first: a port in use stops the run before a file is written
+            self._live = _Channels(foxglove.Context(), cams)
+            self.live = LiveServer(cfg.outputs.live_view, self._live.ctx)
+            self.live_images = ImageThrottle(cfg.outputs.live_view.images)
+            self.live_rate = RateLimit(cfg.outputs.live_view.max_image_rate_hz)
+            self.live_rate_skipped = 0  # images due that the rate limit held back
+            self._handoff = ImageHandoff(self._live_images)
+            self._sinks.append(self._live)
+        if self.path is not None:
+            self.images = ImageThrottle(cfg.outputs.mcap.images)
+            comp = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4,
+                    "none": None}[cfg.outputs.mcap.compression]
+            ctx = foxglove.Context()
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                # compression_threads=0: compress on the calling thread, never on every core
+                self._writer = foxglove.open_mcap(
+                    self.path, allow_overwrite=True, context=ctx,
+                    writer_options=MCAPWriteOptions(compression=comp, compression_threads=0,
+                                                    profile=""))
+            except Exception as exc:  # the SDK raises its own FoxgloveError (and OSError)
+                self.close()
+                raise VisposError(f"--mcap {self.path}: cannot write ({exc})") from None
+            self._file = _Channels(ctx, cams)
+            self._sinks.append(self._file)
         self._markers = self._marker_entity_parts()
         # what does not change from frame to frame, built once: the rig's transforms
         self._static_tf = [("map", "dock", *self._vq(ENU_FROM_NED, np.zeros(3)))] + [
             ("body", f"camera_{cam.name}", *self._vq(cam.R_body_from_cam, cam.t_body_cam_m))
             for cam in self.rig.cameras]
         self.frames = 0
-
-    def _json_channel(self, topic: str, name: str, schema: dict):
-        import foxglove
-
-        return foxglove.Channel(topic, context=self._ctx, message_encoding="json",
-                                schema=foxglove.Schema(name=name, encoding="jsonschema",
-                                                       data=json.dumps(schema).encode()))
 
     # --- message builders ------------------------------------------------------------------
 
@@ -258,58 +290,126 @@ class McapRecorder:
 
     # --- per frame ---------------------------------------------------------------------------
 
+    def _log(self, channel: str, build, t_ns: int) -> None:
+        """Log ``build()`` on the ``channel`` attribute of every sink that wants it (built
+        once, only when one does: the live view's channels want nothing until subscribed)."""
+        chans = [getattr(s, channel) for s in self._sinks]
+        chans = [c for c in chans if c.has_sinks()]
+        if chans:
+            msg = build()
+            for c in chans:
+                c.log(msg, log_time=t_ns)
+
+    def _camera_images(self, frame: StereoFrame):
+        """(camera, image, capture time s) of each image of ``frame`` this rig has."""
+        return [(name, img, t_img) for name, img, t_img in
+                (("left", frame.left, frame.t_left_s), ("right", frame.right, frame.t_right_s))
+                if img is not None and t_img is not None and name in self._sinks[0].image]
+
+    def _log_images(self, chans: _Channels, throttle: ImageThrottle, t_ns: int, images,
+                    fixes: list[Fix], gates: list[GateRecord], est: NavEstimate | None) -> None:
+        """Encode each image (JPEG, ``throttle``'s size and quality) and log it with its overlay."""
+        from foxglove.messages import CompressedImage
+
+        for name, img, t_img in images:
+            data, scale = throttle.encode(img)
+            img_stamp = self._stamp(ns(t_img))
+            chans.image[name].log(CompressedImage(timestamp=img_stamp, frame_id=f"camera_{name}",
+                                                  data=data, format="jpeg"), log_time=t_ns)
+            chans.ann[name].log(self._annotations_msg(img_stamp, name, scale, fixes, gates, est),
+                                log_time=t_ns)
+
+    def _live_images(self, item) -> None:
+        """The live view's image worker (ImageHandoff): encode and log one frame's images."""
+        self._log_images(self._live, self.live_images, *item)
+
+    def _offer_live_images(self, t_ns: int, frame: StereoFrame, fixes: list[Fix],
+                           gates: list[GateRecord], est: NavEstimate | None) -> None:
+        """Hand the frame's images to the live view's worker when due: every n-th frame, within
+        the rate limit, and only if a viewer subscribed to an image channel."""
+        wanted = any(self._live.image[n].has_sinks() or self._live.ann[n].has_sinks()
+                     for n in self._live.image)
+        if not (self.live_images.due() and wanted):
+            return
+        if not self.live_rate.allow():
+            self.live_rate_skipped += 1
+            return
+        # copies: a camera driver may reuse its buffers while the worker encodes
+        images = [(n, img.copy(), t) for n, img, t in self._camera_images(frame)]
+        self._handoff.offer((t_ns, images, list(fixes), list(gates), est))
+
     def record(self, t_s: float, fixes: list[Fix], gates: list[GateRecord],
                est: NavEstimate | None, frame: StereoFrame | None = None,
                index: int | None = None) -> None:
         """One processed frame at capture time ``t_s`` (s): its fixes, the filter's gate
         records and output (None: none), and its images when ``frame`` carries them."""
-        from foxglove.messages import CompressedImage, FrameTransforms, LocationFix, PoseInFrame
+        from foxglove.messages import FrameTransform, FrameTransforms, LocationFix, PoseInFrame
         from foxglove.messages import LocationFixPositionCovarianceType as CovType
 
         t_ns = ns(t_s)
         stamp = self._stamp(t_ns)
         self.frames += 1
-        from foxglove.messages import FrameTransform
+        R_ned_body = None if est is None else ned_from_body_rpy(est.roll_rad, est.pitch_rad,
+                                                                 est.yaw_rad)
 
-        tfs = [FrameTransform(timestamp=stamp, parent_frame_id=parent, child_frame_id=child,
-                              translation=v, rotation=q) for parent, child, v, q in self._static_tf]
-        R_ned_body = None
-        if est is not None:
-            R_ned_body = ned_from_body_rpy(est.roll_rad, est.pitch_rad, est.yaw_rad)
-            tfs.insert(1, self._transform(stamp, "dock", "body", R_ned_body, est.p_ned_m))
-        self._tf.log(FrameTransforms(transforms=tfs), log_time=t_ns)
+        def tf():
+            tfs = [FrameTransform(timestamp=stamp, parent_frame_id=parent, child_frame_id=child,
+                                  translation=v, rotation=q)
+                   for parent, child, v, q in self._static_tf]
+            if est is not None:
+                tfs.insert(1, self._transform(stamp, "dock", "body", R_ned_body, est.p_ned_m))
+            return FrameTransforms(transforms=tfs)
 
-        if frame is not None and self.images.due():
-            for name, img, t_img in (("left", frame.left, frame.t_left_s),
-                                     ("right", frame.right, frame.t_right_s)):
-                if img is None or name not in self._image or t_img is None:
-                    continue
-                data, scale = self.images.encode(img)
-                img_stamp = self._stamp(ns(t_img))
-                self._image[name].log(CompressedImage(timestamp=img_stamp,
-                                                      frame_id=f"camera_{name}",
-                                                      data=data, format="jpeg"), log_time=t_ns)
-                self._ann[name].log(self._annotations_msg(img_stamp, name, scale, fixes, gates,
-                                                          est), log_time=t_ns)
-
-        self._scene.log(self._scene_msg(stamp, fixes, gates, est), log_time=t_ns)
+        self._log("tf", tf, t_ns)
+        if frame is not None:
+            if self._writer is not None and self.images.due():
+                self._log_images(self._file, self.images, t_ns, self._camera_images(frame),
+                                 fixes, gates, est)
+            if self._handoff is not None:
+                self._offer_live_images(t_ns, frame, fixes, gates, est)
+        self._log("scene", lambda: self._scene_msg(stamp, fixes, gates, est), t_ns)
         for g in gates:
-            self._gates.log(gate_to_dict(g)["gate"], log_time=t_ns)
+            self._log("gates", lambda g=g: gate_to_dict(g)["gate"], t_ns)
         if est is not None:
-            self._pose.log(PoseInFrame(timestamp=stamp, frame_id="dock",
-                                       pose=self._pose_msg(R_ned_body, est.p_ned_m)),
-                           log_time=t_ns)
-            lat, lon, alt = geodetic(est.p_ned_m, self.cfg.datum)
-            cov = cov_enu_from_ned(est.cov_ned_m2)
-            self._location.log(LocationFix(timestamp=stamp, frame_id="body", latitude=lat,
-                                           longitude=lon, altitude=alt,
-                                           position_covariance=[float(v) for v in cov.ravel()],
-                                           position_covariance_type=CovType.Known),
-                               log_time=t_ns)
-            self._filtered.log(estimate_to_dict(est), log_time=t_ns)
-        self._status.log(frame_status(t_s, index, fixes, gates, est), log_time=t_ns)
+            self._log("pose", lambda: PoseInFrame(timestamp=stamp, frame_id="dock",
+                                                  pose=self._pose_msg(R_ned_body, est.p_ned_m)),
+                      t_ns)
+
+            def location():
+                lat, lon, alt = geodetic(est.p_ned_m, self.cfg.datum)
+                cov = cov_enu_from_ned(est.cov_ned_m2)
+                return LocationFix(timestamp=stamp, frame_id="body", latitude=lat,
+                                   longitude=lon, altitude=alt,
+                                   position_covariance=[float(v) for v in cov.ravel()],
+                                   position_covariance_type=CovType.Known)
+
+            self._log("location", location, t_ns)
+            self._log("filtered", lambda: estimate_to_dict(est), t_ns)
+        self._log("status", lambda: frame_status(t_s, index, fixes, gates, est), t_ns)
+
+    def live_summary(self) -> str | None:
+        """One line on what the live view did (None: no live view)."""
+        if self.live is None:
+            return None
+        h = self._handoff
+        text = (f"live view {self.live.url}: {self.live.viewers} viewer(s); images of "
+                f"{h.done} frames sent, {h.dropped} dropped (encoder busy), "
+                f"{self.live_rate_skipped} held back by outputs.live_view.max_image_rate_hz")
+        if h.failed:
+            text += f", {h.failed} failed ({h.last_error})"
+        return text
 
     def close(self) -> None:
+        """Finish the live images waiting, stop the server, complete the MCAP file."""
+        if self._handoff is not None:
+            self._handoff.close()
+        if self.live is not None:
+            self.live.stop()
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+
+
+def McapRecorder(path: str | Path, cfg: Config) -> FoxgloveRecorder:
+    """A FoxgloveRecorder writing only the MCAP file ``path`` (``--mcap FILE``)."""
+    return FoxgloveRecorder(cfg, mcap=path)
