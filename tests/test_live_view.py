@@ -269,3 +269,28 @@ def test_rate_limit_admits_one_per_period():
     assert got == [True, False, False, True, False, False, True, False, False, True]
     with pytest.raises(ValueError, match="rate_hz must be > 0"):
         RateLimit(0.0)
+
+
+def test_a_shutdown_held_by_a_viewer_is_not_waited_for_and_is_said():
+    """foxglove-sdk's stop waits for a viewer that does not read (bench/live_view.py): the
+    live view waits for it ``wait_s`` at most, and says so in the run's summary."""
+    from vispos.io.live_view import LiveServer
+
+    release = threading.Event()
+
+    class HeldServer:
+        def stop(self):
+            release.wait()
+
+    live = LiveServer.__new__(LiveServer)
+    live._server, live.stop_pending = HeldServer(), False
+    assert live.stop(wait_s=0.01) is False and live.stop_pending
+    release.set()
+    cfg = config_with_overrides(load_config(builtin_config_path("thesis")),
+                                {"outputs.live_view.port": 0})
+    rec = FoxgloveRecorder(cfg, live=True)
+    rec.close()
+    assert rec.live.stop_pending is False and "holds the server" not in rec.live_summary()
+    rec.live.stop_pending = True
+    assert rec.live_summary().endswith("a viewer that does not read holds the server's "
+                                       "shutdown (left to finish in the background)")

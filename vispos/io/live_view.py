@@ -142,6 +142,7 @@ class LiveServer:
             raise VisposError(f"outputs.live_view.host {settings.host!r}, port {settings.port}: "
                               f"cannot listen ({why}); nothing was processed") from None
         self.port = int(self._server.port)
+        self.stop_pending = False
 
     @property
     def url(self) -> str:
@@ -157,7 +158,17 @@ class LiveServer:
         """Block until a viewer subscribed to a channel, at most ``timeout_s`` s: whether one did."""
         return self._listener.subscribed.wait(timeout_s)
 
-    def stop(self) -> None:
-        if self._server is not None:
-            self._server.stop()
-            self._server = None
+    def stop(self, wait_s: float = 2.0) -> bool:
+        """Stop the server (its viewers are disconnected); whether it finished. foxglove-sdk's
+        stop waits for each connection to close, which a viewer that does not read holds
+        for tens of seconds (49 s on the sample recording, bench/live_view.py): it runs on
+        a thread of its own, waited for at most ``wait_s`` s; one still running then goes
+        on in the background (``stop_pending``; the process ending ends it)."""
+        server, self._server = self._server, None
+        if server is None:
+            return not self.stop_pending
+        t = threading.Thread(target=server.stop, name="vispos-live-stop", daemon=True)
+        t.start()
+        t.join(wait_s)
+        self.stop_pending = t.is_alive()
+        return not self.stop_pending

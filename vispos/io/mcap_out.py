@@ -397,6 +397,9 @@ class FoxgloveRecorder:
                 f"{self.live_rate_skipped} held back by outputs.live_view.max_image_rate_hz")
         if h.failed:
             text += f", {h.failed} failed ({h.last_error})"
+        if self.live.stop_pending:
+            text += ("; a viewer that does not read holds the server's shutdown (left to "
+                     "finish in the background)")
         return text
 
     def close(self) -> None:
