@@ -87,6 +87,7 @@ def watched(tmp_path_factory):
 
 def test_the_live_channels_are_the_mcaps(watched):
     assert watched["subprotocol"] == "foxglove.sdk.v1"  # foxglove.websocket.v1 renamed
+    assert watched["got"].server_info["capabilities"] == []  # viewers cannot send anything
     ch = watched["got"].channels
     assert {t: c["schemaName"] for t, c in ch.items()} == TOPICS
     assert {t for t, c in ch.items() if c["encoding"] == "json"} == {
@@ -212,11 +213,17 @@ def test_no_viewer_no_images_encoded(tmp_path, sample_quay):
     assert "0 viewer(s); images of 0 frames sent, 0 dropped" in rec.live_summary()
 
 
-def test_waiting_for_a_viewer_that_does_not_come_says_so(tmp_path, capsys):
+def test_waiting_for_a_viewer_that_does_not_come_says_so_and_all_interfaces_warn(tmp_path,
+                                                                                capsys):
     assert main(["run", "--scenario", "short", "--no-mavlink", "--quiet", "--workers", "1",
                  "--out", str(tmp_path), "--live-port", "0",
+                 "--set", "outputs.live_view.host=0.0.0.0",
                  "--set", "outputs.live_view.wait_for_viewer_s=0.01"]) == 0
-    assert "live view: no viewer came, running without one" in capsys.readouterr().out
+    out, err = capsys.readouterr()
+    assert re.search(r"^live view: ws://0\.0\.0\.0:\d+ ", out, re.M)
+    assert "live view: no viewer came, running without one" in out
+    assert ("vispos: warning: outputs.live_view.host 0.0.0.0: anyone who can reach this "
+            "machine can watch") in err
 
 
 def test_handoff_never_waits_replaces_the_waiting_item_and_counts_it():
