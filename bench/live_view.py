@@ -1,6 +1,6 @@
 """Frame rate of a run with the live view: no viewer, a viewer that reads, one that never reads.
 
-    python bench/live_view.py [--recording DIR --config FILE] [--repeats N]
+    python bench/live_view.py [--recording DIR --config FILE | --scenario NAME] [--repeats N]
 
 The recording's frames are read into memory once, then the whole pipeline (vision, filter,
 the two jsonl logs, no MAVLink) runs over them in each setting in turn, interleaved over N
@@ -15,7 +15,9 @@ setting: the median frames per second of wall clock (first frame to last, the re
 close not included) and CPU ms per frame (process time, all threads), their ratios to the
 run without the live view, the seconds from the last frame to the end of the close,
 and from the last repeat the images the live view sent and dropped and what the reading
-viewer got. Default recording: data/vispos_sample_quay with config/sample_quay.yaml.
+viewer got. Default recording: data/vispos_sample_quay with config/sample_quay.yaml;
+``--scenario thesis`` (175 frames, what ``./dev.sh run`` processes) is simulated once into
+a temporary recording, read from disk in every run, with the scenario's config.
 """
 
 from __future__ import annotations
@@ -100,6 +102,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recording", default=str(SAMPLE))
     ap.add_argument("--config", default=str(SAMPLE_CONFIG))
+    ap.add_argument("--scenario", default=None, help="simulate this scenario instead")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--viewer", choices=("read", "stall"), help=argparse.SUPPRESS)
     ap.add_argument("--url", help=argparse.SUPPRESS)
@@ -111,12 +114,23 @@ def main() -> None:
     from vispos.config import config_with_overrides, load_config
     from vispos.io.sources import RecordingSource
 
-    base = config_with_overrides(load_config(args.config), {"outputs.live_view.port": 0})
+    keep = tempfile.TemporaryDirectory()
+    if args.scenario:
+        from vispos.simulator import load_scenario, write_recording
+
+        scenario = load_scenario(args.scenario)
+        args.recording = str(Path(keep.name) / "rec")
+        write_recording(scenario, Path(args.recording), progress=None, workers=None)
+        loaded = scenario.load_rig_config()
+    else:
+        loaded = load_config(args.config)
+    base = config_with_overrides(loaded, {"outputs.live_view.port": 0})
     heavy = config_with_overrides(base, {"outputs.live_view.images.every_n_frames": 1,
                                          "outputs.live_view.images.max_side_px": 16384,
                                          "outputs.live_view.max_image_rate_hz": 1000.0})
     source = RecordingSource(args.recording)
-    frames = list(source)
+    # a scenario's rendered frames do not fit in memory: read from disk in every run
+    frames = source if args.scenario else list(source)
     attitude = source.attitude()
     settings = {"no live view": (base, False, None)}
     for label, cfg in (("default images", base), ("full-size images, every frame", heavy)):
@@ -139,7 +153,7 @@ def main() -> None:
                 got = "" if counts is None or viewer != "read" else (
                     "; the viewer got " + ", ".join(f"{counts.get(t, 0)} {t}" for t in TOPICS))
                 notes[k] = summary.split(": ", 1)[-1] + got
-    n = len(frames)
+    n = len(source)
     off_fps = n / statistics.median(wall["no live view"])
     off_cpu = statistics.median(cpu["no live view"]) / n
     print(f"{n} frames of {args.recording}, median of {args.repeats} runs each")
@@ -154,6 +168,7 @@ def main() -> None:
     for k, note in notes.items():
         if note:
             print(f"{k}: {note}")
+    keep.cleanup()
 
 
 if __name__ == "__main__":
