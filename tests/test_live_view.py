@@ -127,7 +127,9 @@ def test_the_viewer_receives_images_with_their_overlays(watched):
             pixels = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_UNCHANGED)
             assert pixels is not None and max(pixels.shape[:2]) <= 640
             assert t_ns in frames or t_ns < min(frames)
-    assert re.search(r"1 viewer\(s\); images of [1-9]\d* frames sent", watched["stdout"])
+    # the run's count is what the viewer got: each image handed to the encoder arrived
+    sent = re.search(r"1 viewer\(s\); images of (\d+) frames sent", watched["stdout"])
+    assert sent and int(sent.group(1)) == len(watched["got"].on("/camera/left/image")) > 1
 
 
 def test_a_viewer_that_never_reads_neither_stops_nor_changes_the_run(tmp_path, watched):

@@ -1,4 +1,6 @@
-"""A run as MCAP for Foxglove / Lichtblick (``--mcap FILE``): images, overlays, the rig, poses.
+"""A run on Foxglove's channels: an MCAP file (``--mcap FILE``), the live view
+(``vispos run --live-view``, the same channels on a WebSocket server: vispos/io/live_view.py)
+or both, from one recorder (:class:`FoxgloveRecorder`): images, overlays, the rig, poses.
 
 One timeline on the capture clock: every message's log time and header stamp is the
 frame's capture time (ns). Written with foxglove-sdk's MCAP writer and Foxglove's own
