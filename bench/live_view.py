@@ -55,7 +55,6 @@ def viewer_main(url: str, mode: str) -> None:
     v = Viewer(url, set(TOPICS), rcvbuf_bytes=4096, max_queue=1)
     print("{}", flush=True)
     sys.stdin.read()  # until the bench closes our stdin: never a recv()
-    v.ws.close_timeout = 1.0
     v.close()
 
 

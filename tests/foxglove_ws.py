@@ -112,5 +112,7 @@ class Viewer:
             pass
         return self.got
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = 1.0) -> None:
+        """Close, waiting ``timeout_s`` s at most for the server's answer (a stopped one has none)."""
+        self.ws.close_timeout = timeout_s
         self.ws.close()

@@ -303,3 +303,38 @@ def test_a_shutdown_held_by_a_viewer_is_not_waited_for_and_is_said():
     rec.live.stop_pending = True
     assert rec.live_summary().endswith("a viewer that does not read holds the server's "
                                        "shutdown (left to finish in the background)")
+
+
+def test_a_stalled_viewer_under_heavy_images_never_blocks_the_recorder(tmp_path):
+    """In-process, far more image data than the sockets can buffer (seeded noise frames,
+    full size, quality 100, every frame, a backlog of 16) for a viewer that never reads:
+    every record() returns, the close returns, and the summary says whether the SDK's stop
+    was left to finish in the background."""
+    from vispos.records import StereoFrame
+
+    cfg = config_with_overrides(load_config(builtin_config_path("thesis")), {
+        "outputs.live_view.port": 0, "outputs.live_view.backlog_messages": 16,
+        "outputs.live_view.images.every_n_frames": 1,
+        "outputs.live_view.images.max_side_px": 16384,
+        "outputs.live_view.images.jpeg_quality": 100,
+        "outputs.live_view.max_image_rate_hz": 1000.0})
+    w, h = cfg.cameras.left.size_px
+    rng = np.random.default_rng(27)
+    rec = FoxgloveRecorder(cfg, live=True)
+    stalled = Viewer(rec.live.url, set(TOPICS), rcvbuf_bytes=4096, max_queue=1)
+    try:
+        assert rec.live.wait_for_viewer(30)
+        for i in range(40):
+            left = rng.integers(0, 256, (h, w), dtype=np.uint8)
+            frame = StereoFrame(t_left_s=100.0 + 0.1 * i, t_right_s=100.0 + 0.1 * i,
+                                left=left, right=left[::-1].copy(), index=i)
+            rec.record(frame.t_s, [], [], None, frame=frame, index=i)
+        rec.close()
+        h_ = rec._handoff
+        assert rec.frames == 40 and h_.done + h_.dropped + h_.failed == h_.offered > 0
+        assert h_.failed == 0
+        held = "a viewer that does not read holds the server's shutdown" in rec.live_summary()
+        assert held == rec.live.stop_pending
+        print(f"stalled viewer: {rec.live_summary()}")
+    finally:
+        stalled.close()
