@@ -338,3 +338,16 @@ def test_a_stalled_viewer_under_heavy_images_never_blocks_the_recorder(tmp_path)
         print(f"stalled viewer: {rec.live_summary()}")
     finally:
         stalled.close()
+
+
+def test_ctrl_c_while_waiting_for_a_viewer_still_completes_the_mcap(tmp_path):
+    import signal
+
+    proc, _ = _start(tmp_path, "--mcap", str(tmp_path / "run.mcap"))
+    while "waiting up to" not in proc.stdout.readline():
+        pass
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    assert "vispos: interrupted" in proc.stderr.read()
+    m = read_mcap(tmp_path / "run.mcap")  # complete: it has its summary (asserted there)
+    assert m.messages == []  # no frame was processed

@@ -310,7 +310,11 @@ def _cmd_run(args) -> int:
     pipeline = Pipeline(cfg, out_dir, mavlink=bridge,
                         outputs=[nmea_bridge] if nmea_bridge is not None else [],
                         recorders=recorders)
-    start_live_view(recorders, cfg.outputs.live_view)
+    try:
+        start_live_view(recorders, cfg.outputs.live_view)
+    except BaseException:  # Ctrl-C while waiting for a viewer: the MCAP is still completed
+        pipeline.close()
+        raise
     with _Progress(f"vispos run {name}", total, args.quiet) as prog:
         result = pipeline.run(frames, attitude, progress=prog.advance)
     if truth_rows is not None and args.recording is None:
