@@ -45,6 +45,23 @@ class CornerNoiseLearning:
         # (camera, marker id) -> (t_s of its newest fit, fits in the mean, running mean of
         # their residual chi-square per dof): learn_fit_scale
         self._fit: dict[tuple[str, int], tuple[float, int, float]] = {}
+        # id(observation) -> (the observation, its corner sigma px) while a frame is made
+        # (FixMaker.frame_fixes; None outside): each observation's sigma serves its mono,
+        # stereo and multi fixes, its correlation and what is learned from it. The entry
+        # holds the observation, so its id cannot be reused by another within the frame
+        self._sig: dict[int, tuple[MarkerObservation, float]] | None = None
+
+    def _sigma(self, o: MarkerObservation) -> float:
+        """``FixSettings.sigma_px`` of an observation (px), from the frame's cache while one
+        is made (an observation never changes, nor does the value)."""
+        if self._sig is None:
+            return self.s.sigma_px(o)
+        hit = self._sig.get(id(o))
+        if hit is None:
+            sigma = self.s.sigma_px(o)
+            self._sig[id(o)] = (o, sigma)
+            return sigma
+        return hit[1]
 
     def smooth_edge_noise(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
         """The observations with ``edge_noise_px`` kept from falling far below the running
@@ -223,7 +240,7 @@ class CornerNoiseLearning:
         if (self.s.residual_track_fits <= 0 or self.s.corner_noise != "adaptive" or o.duplicate
                 or not math.isfinite(reproj_px) or reproj_px > self.s.max_reproj_px):
             return
-        sigma = self.s.sigma_px(o) / math.sqrt(o.corner_sigma_fit_scale)
+        sigma = self._sigma(o) / math.sqrt(o.corner_sigma_fit_scale)
         if not sigma > 0.0:
             return
         x = 4.0 * reproj_px * reproj_px / (sigma * sigma)

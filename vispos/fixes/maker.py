@@ -142,10 +142,11 @@ class FixMaker(CornerNoiseLearning):
         """k x 8 x 8 corner correlations (FixSettings.corner_correlation) of observations,
         from the frame's cache (computed for all its observations at once) where present."""
         if self._corr is None:
-            return self.s.corner_correlation(obs)
+            return self.s.corner_correlation(obs, [self._sigma(o) for o in obs])
         missing = [o for o in obs if id(o) not in self._corr]
         if missing:
-            for o, S in zip(missing, self.s.corner_correlation(missing), strict=True):
+            sigmas = [self._sigma(o) for o in missing]
+            for o, S in zip(missing, self.s.corner_correlation(missing, sigmas), strict=True):
                 self._corr[id(o)] = (o, S)
         return np.stack([self._corr[id(o)][1] for o in obs])
 
@@ -156,6 +157,7 @@ class FixMaker(CornerNoiseLearning):
         """All fixes of one frame (see :meth:`_frame_fixes`). The frame's mono residuals
         go into its cameras' learned sigma afterwards (the next frame uses them)."""
         self._corr = {}
+        self._sig = {}
         self._residual_pending = []
         try:
             return self._frame_fixes(obs_left, obs_right, t_left_s, t_right_s, frame_index)
@@ -165,6 +167,7 @@ class FixMaker(CornerNoiseLearning):
                 self.learn_residual_sigma(o, r)
                 self.learn_fit_scale(o, r)
             self._residual_pending = []
+            self._sig = None
 
     def _frame_fixes(self, obs_left: list[MarkerObservation], obs_right: list[MarkerObservation],
                      t_left_s: float, t_right_s: float | None,
@@ -605,7 +608,7 @@ class FixMaker(CornerNoiseLearning):
         if reproj > self.s.max_reproj_px:
             self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
         _, J = cv2.projectPoints(pnp.obj, rvec, tvec, cam.K, cam.D)
-        sigma = self.s.sigma_px(o)
+        sigma = self._sigma(o)
         cov6 = gn_covariance(J[:, :6], sigma)
         if cov6 is not None and self.s.corner_end_correlation != 0.0:
             cov6 = sandwich(cov6, J[:, :6], self._correlation([o])[0], 1.0 / sigma)
@@ -672,7 +675,7 @@ class FixMaker(CornerNoiseLearning):
         kept = [pairs[k] for k in sel]
         markers = [rig.markers[ol.marker_id] for ol, _ in kept]
         # corner covariances from the triangulation Jacobian (d X_i / d [ul vl ur vr]_i)
-        sig = np.array([(self.s.sigma_px(ol), self.s.sigma_px(orr)) for ol, orr in kept])
+        sig = np.array([(self._sigma(ol), self._sigma(orr)) for ol, orr in kept])
         Jc_all[:, :, :2] *= np.repeat(sig[:, 0], 4)[:, None, None]
         Jc_all[:, :, 2:] *= np.repeat(sig[:, 1], 4)[:, None, None]
         cov4 = (Jc_all @ Jc_all.transpose(0, 2, 1)).reshape(-1, 4, 3, 3)
@@ -783,7 +786,7 @@ class FixMaker(CornerNoiseLearning):
             if sel:
                 groups[name] = (np.concatenate([rig.markers[o.marker_id].corners_ned_m for o in sel]),
                                 np.concatenate([o.corners_px for o in sel]),
-                                np.repeat([self.s.sigma_px(o) for o in sel], 8))
+                                np.repeat([self._sigma(o) for o in sel], 8))
         starts = self._multi_init(obs, cams)
         if not starts:
             self.stats.dropped_degenerate += 1

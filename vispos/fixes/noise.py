@@ -178,7 +178,8 @@ class FixSettings:
             return False
         return not (c is not None and math.isfinite(c) and c < self.edge_contrast_ref)
 
-    def corner_correlation(self, obs: list[MarkerObservation]) -> np.ndarray:
+    def corner_correlation(self, obs: list[MarkerObservation],
+                           sigmas_px: list[float] | None = None) -> np.ndarray:
         """k x 8 x 8 correlation of each observation's corner errors (unit corner variance):
         the edge fit's line structure (:func:`corner_structure`, ``corner_end_correlation``)
         for the part of its corner sigma the edge fit makes, independent corners for the
@@ -189,7 +190,8 @@ class FixSettings:
         the side) errors common to a side take over: the correlation fades from the full
         value at ``STRUCTURE_FULL_PX`` mean side length to none at ``STRUCTURE_NONE_PX``.
         Measured (bench/learned.py, plain ArUco mono range, 16-32 px markers at 6-12 m):
-        rms(error / own sigma) 1.25-1.34 with -0.5 everywhere, 1.04-1.14 independent."""
+        rms(error / own sigma) 1.25-1.34 with -0.5 everywhere, 1.04-1.14 independent.
+        ``sigmas_px``: the observations' :meth:`sigma_px` where the caller has them (px)."""
         C = np.stack([o.corners_px for o in obs])
         side = np.linalg.norm(C[:, _NEXT_CORNER] - C, axis=2).mean(axis=1)
         ramp = np.clip((side - STRUCTURE_NONE_PX) / (STRUCTURE_FULL_PX - STRUCTURE_NONE_PX), 0.0, 1.0)
@@ -197,7 +199,8 @@ class FixSettings:
         for k, o in enumerate(obs):
             extra = o.corner_sigma_floor_px ** 2 + self.blur_sigma_px(o) ** 2
             if extra > 0.0:
-                beta = min(1.0, extra / self.sigma_px(o) ** 2)
+                sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
+                beta = min(1.0, extra / sigma ** 2)
                 S[k] = (1.0 - beta) * S[k] + beta * np.eye(8)
         return S
 

@@ -106,22 +106,19 @@ def multi_covariance(problem: PoseProblem, x: np.ndarray, J: np.ndarray,
     Ei = np.linalg.inv(euler_rate_matrix(x[3], x[4]))  # d rpy -> body rotation vector
     Cw = Ei @ cov[3:, 3:] @ Ei.T
     lam, V = np.linalg.eigh(0.5 * (Cw + Cw.T))
-    covs = []
-    for k in range(3):
-        if 3.0 * lam[k] < MULTI_NEIGHBOURHOOD_MIN_RAD ** 2:
-            covs += [cov, cov]  # the Jacobian does not change over so small a turn
-            continue
-        for sgn in (1.0, -1.0):
-            Rk = R @ rotation_from_vector(sgn * math.sqrt(3.0 * max(lam[k], 0.0)) * V[:, k])
-            _, Jl, _ = problem.evaluate(Rk, q)
-            Ck = pose_cov(problem.pose_jacobian(Jl, Rk, q), S)
-            if Ck is None:  # degenerate beside the estimate: keep the estimate's own
-                covs = [cov]
-                break
-            covs.append(Ck)
+    # the sigma points along the axes whose turn is large enough to change the Jacobian,
+    # all in one evaluation (the others stand for the estimate's own covariance, twice)
+    axes = [k for k in range(3) if not 3.0 * lam[k] < MULTI_NEIGHBOURHOOD_MIN_RAD ** 2]
+    Rs = [R @ rotation_from_vector(sgn * math.sqrt(3.0 * max(lam[k], 0.0)) * V[:, k])
+          for k in axes for sgn in (1.0, -1.0)]
+    covs = [cov] * 6
+    if Rs:
+        Cs = pose_cov_many(problem.pose_jacobians(problem.local_jacobians(Rs, q), Rs, q), S)
+        if Cs is None:  # degenerate beside the estimate: keep the estimate's own
+            covs = [cov]
         else:
-            continue
-        break
+            for i, k in enumerate(axes):
+                covs[2 * k], covs[2 * k + 1] = Cs[2 * i], Cs[2 * i + 1]
     cov = np.mean(covs, axis=0)
     Cw = Ei @ cov[3:, 3:] @ Ei.T
     cov[:3, :3] += arc_position_cov(R, q, 0.5 * (Cw + Cw.T))
@@ -140,6 +137,42 @@ def gn_covariance(J: np.ndarray, sigma_px: float) -> np.ndarray | None:
     # symmetric to the last bit: inv() of an ill-conditioned J^T J (multi pose at range) is
     # not, by more than the finite check's 1e-6 relative tolerance
     return sigma_px ** 2 * (0.5 * (C + C.T))
+
+
+def gn_covariance_many(J: np.ndarray, sigma_px: float) -> np.ndarray | None:
+    """:func:`gn_covariance` of m Jacobians at once (m x n x p -> m x p x p), or None if any
+    of them is degenerate (one stacked eigvalsh and inverse: the same per-matrix LAPACK
+    calls as one at a time)."""
+    JtJ = J.transpose(0, 2, 1) @ J
+    if not np.all(np.isfinite(JtJ)):
+        return None
+    ev = np.abs(np.linalg.eigvalsh(JtJ))
+    if not np.all(ev.min(axis=1) * 1e12 >= ev.max(axis=1)):
+        return None
+    C = np.linalg.inv(JtJ)
+    return sigma_px ** 2 * (0.5 * (C + C.transpose(0, 2, 1)))
+
+
+def sandwich_many(cov: np.ndarray, J: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """:func:`sandwich` (``w`` = 1) of m covariances and Jacobians at once (m x p x p,
+    m x n x p); ``S`` one correlation for all (n x n) or its k diagonal blocks (k x b x b)."""
+    A = cov @ J.transpose(0, 2, 1)  # m x p x n
+    if S.ndim == 3:
+        k, b, _ = S.shape
+        Ab = A.reshape(A.shape[0], A.shape[1], k, b).transpose(0, 2, 1, 3)  # m x k x p x b
+        C = (Ab @ S @ Ab.transpose(0, 1, 3, 2)).sum(axis=1)
+    else:
+        C = A @ S @ A.transpose(0, 2, 1)
+    return 0.5 * (C + C.transpose(0, 2, 1))
+
+
+def pose_cov_many(J: np.ndarray, S: np.ndarray | None) -> np.ndarray | None:
+    """:func:`pose_cov` of m Jacobians at once (m x n x 6 -> m x 6 x 6), or None if any is
+    degenerate."""
+    cov = gn_covariance_many(J, 1.0)
+    if cov is not None and S is not None:
+        cov = sandwich_many(cov, J, S)
+    return cov
 
 
 class PoseProblem:
@@ -228,6 +261,37 @@ class PoseProblem:
 
     def pose_jacobian(self, J_local: np.ndarray, R: np.ndarray, q: np.ndarray) -> np.ndarray:
         """d residual / d (p_ned_m, rpy_rad) from the local Jacobian (chain rule, exact)."""
+        return J_local @ self._pose_from_local_T(R, q)
+
+    def local_jacobians(self, Rs: list[np.ndarray], q: np.ndarray) -> np.ndarray:
+        """The Jacobian of :meth:`evaluate` (d r / d (body rotation vector, q_body_m)) at m
+        rotations ``Rs`` and one ``q``, in one pass over all m x N points (m x 2N x 6)."""
+        m, n = len(Rs), len(self.rel)
+        a = np.matmul(self.rel, np.stack(Rs))  # m x N x 3
+        pb = a + q
+        pc = np.empty_like(pb)
+        for sl, R_bc, t_bc in self.cams:
+            np.matmul(pb[:, sl] - t_bc, R_bc, out=pc[:, sl])
+        params = tuple(v if np.ndim(v) == 0 else np.tile(v, m) for v in self.params)
+        _, Jc = project_points(pc.reshape(-1, 3), params, True)
+        Jc = Jc.reshape(m, n, 2, 3)
+        Jc *= self.w_col3
+        Jb = Jc @ self.R_bc_t
+        J = np.empty((m, n, 2, 6))
+        J[..., 3:] = Jb
+        v0, v1, v2 = Jb[..., 0], Jb[..., 1], Jb[..., 2]
+        a0, a1, a2 = a[..., 0:1], a[..., 1:2], a[..., 2:3]
+        J[..., 0] = v1 * a2 - v2 * a1
+        J[..., 1] = v2 * a0 - v0 * a2
+        J[..., 2] = v0 * a1 - v1 * a0
+        return J.reshape(m, 2 * n, 6)
+
+    def pose_jacobians(self, J_local: np.ndarray, Rs: list[np.ndarray], q: np.ndarray) -> np.ndarray:
+        """:meth:`pose_jacobian` of m local Jacobians (m x 2N x 6) at rotations ``Rs``."""
+        return J_local @ np.stack([self._pose_from_local_T(R, q) for R in Rs])
+
+    def _pose_from_local_T(self, R: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """d local / d (p_ned_m, rpy_rad) at (R, q): :meth:`pose_jacobian`'s J_local factor."""
         x = self.pose_from_local(R, q)
         _, dR = ned_from_body_rpy_derivatives(x[3], x[4], x[5])
         T = np.zeros((6, 6))
@@ -237,7 +301,7 @@ class PoseProblem:
             T[:3, 3 + k] = (W[2, 1], W[0, 2], W[1, 0])
             T[3:, 3 + k] = d @ dR[k]
         T[3:, :3] = -R.T
-        return J_local @ T
+        return T
 
 
 # constants of the multi solve's inner loop (built once, not per evaluation)

@@ -1,0 +1,127 @@
+"""The fixes' batched and cached paths (issue 26, round 2) against their one-at-a-time
+definitions: the same numbers, to rounding."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vispos.config import builtin_config_path, load_config
+from vispos.fixes.maker import FixMaker, FixSettings
+from vispos.fixes.solver import (
+    MULTI_NEIGHBOURHOOD_MIN_RAD,
+    PoseProblem,
+    arc_position_cov,
+    euler_rate_matrix,
+    levenberg_marquardt,
+    multi_covariance,
+    pose_cov,
+    rotation_from_vector,
+)
+from vispos.geometry import Rig, ned_from_body_rpy
+from vispos.records import MarkerObservation
+
+SIGMA = 0.2
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return Rig.from_config(load_config(builtin_config_path("thesis")))
+
+
+def _observe(rig, p, rpy, rng, sigma: float = SIGMA, **fields):
+    R_nb = ned_from_body_rpy(*rpy)
+    out = {"left": [], "right": []}
+    for cam in rig.cameras:
+        for mid, m in rig.markers.items():
+            px = cam.project_body((m.corners_ned_m - p) @ R_nb)
+            out[cam.name].append(MarkerObservation(0.0, cam.name, mid,
+                                                   px + rng.normal(0, sigma, px.shape), **fields))
+    return out
+
+
+def _multi_covariance_one_at_a_time(problem, x, J, S):
+    """multi_covariance as it was written before the sigma points were stacked: one
+    evaluate, pose_jacobian and pose_cov per sigma point."""
+    cov = pose_cov(J, S)
+    R, q = problem.local_from_pose(x)
+    Ei = np.linalg.inv(euler_rate_matrix(x[3], x[4]))
+    Cw = Ei @ cov[3:, 3:] @ Ei.T
+    lam, V = np.linalg.eigh(0.5 * (Cw + Cw.T))
+    covs = []
+    for k in range(3):
+        if 3.0 * lam[k] < MULTI_NEIGHBOURHOOD_MIN_RAD ** 2:
+            covs += [cov, cov]
+            continue
+        for sgn in (1.0, -1.0):
+            Rk = R @ rotation_from_vector(sgn * math.sqrt(3.0 * max(lam[k], 0.0)) * V[:, k])
+            _, Jl, _ = problem.evaluate(Rk, q)
+            covs.append(pose_cov(problem.pose_jacobian(Jl, Rk, q), S))
+    cov = np.mean(covs, axis=0)
+    Cw = Ei @ cov[3:, 3:] @ Ei.T
+    cov[:3, :3] += arc_position_cov(R, q, 0.5 * (Cw + Cw.T))
+    return 0.5 * (cov + cov.T)
+
+
+@pytest.mark.parametrize("north", [-4.0, -11.0])
+@pytest.mark.parametrize("correlated", [False, True])
+def test_the_multi_covariances_stacked_sigma_points_give_the_one_at_a_time_result(rig, north, correlated):
+    """multi_covariance evaluates its six sigma points in one stacked pass
+    (PoseProblem.local_jacobians, pose_jacobians, pose_cov_many): the covariance is the one
+    of a pass per point, with and without the corners' correlation blocks, near and far
+    (at 11 m every axis turns far enough to be evaluated)."""
+    from vispos.fixes.noise import corner_structure
+
+    rng = np.random.default_rng(5)
+    p, rpy = np.array([north, 0.4, 0.05]), np.array([0.03, -0.02, 0.1])
+    obs = _observe(rig, p, rpy, rng)
+    parts = [(cam, np.concatenate([rig.markers[o.marker_id].corners_ned_m for o in obs[cam.name]]),
+              np.concatenate([o.corners_px for o in obs[cam.name]]),
+              np.full(4 * len(obs[cam.name]), SIGMA)) for cam in rig.cameras]
+    problem = PoseProblem(parts)
+    x, J, _ = levenberg_marquardt(problem, np.concatenate([p, rpy]))
+    S = None
+    if correlated:
+        S = corner_structure(np.stack([o.corners_px for c in ("left", "right") for o in obs[c]]), -0.4)
+    got = multi_covariance(problem, x, J, S)
+    want = _multi_covariance_one_at_a_time(problem, x, J, S)
+    np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-300)
+    # the stacked local Jacobians are evaluate's, point by point
+    R, q = problem.local_from_pose(x)
+    Rs = [R @ rotation_from_vector(np.array([0.01, -0.02, 0.005]) * s) for s in (1.0, -1.0, 3.0)]
+    stacked = problem.local_jacobians(Rs, q)
+    for Rk, Jk in zip(Rs, stacked, strict=True):
+        np.testing.assert_allclose(Jk, problem.evaluate(Rk, q)[1], rtol=1e-12, atol=1e-300)
+
+
+def test_an_observations_corner_sigma_is_computed_once_a_frame(rig, monkeypatch):
+    """FixMaker keeps each observation's corner sigma for the frame (its mono, stereo and
+    multi fixes, its correlation and the residual learning read it): sigma_px runs once per
+    observation a frame, every fix carries the value sigma_px gives, and the next frame
+    computes its own (the cache is the frame's only)."""
+    s = FixSettings.defaults()
+    fm = FixMaker(rig, s)
+    rng = np.random.default_rng(8)
+    calls, given = [], {}
+    orig = FixSettings.sigma_px
+
+    def counted(self, o):
+        calls.append(id(o))
+        given[(o.camera, o.marker_id)] = orig(self, o)
+        return given[(o.camera, o.marker_id)]
+
+    monkeypatch.setattr(FixSettings, "sigma_px", counted)
+    for frame in range(2):
+        calls.clear()
+        obs = _observe(rig, np.array([-6.0, 0.3, 0.02]), np.array([0.02, -0.015, 0.05]), rng,
+                       edge_noise_px=0.03, edge_contrast=150.0, edge_blur_px=3.5, edge_window_px=3.0)
+        # the FixMaker replaces the observations (learned noise) before its fixes use them
+        fixes = fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0, frame)
+        assert len(calls) == len(set(calls)) == len(obs["left"]) + len(obs["right"])
+        assert fm._sig is None
+        monos = [f for f in fixes if f.method.startswith("mono")]
+        assert len(monos) == len(calls)
+        for f in monos:
+            assert f.extra["corner_sigma_px"] == given[(f.extra["camera"], f.marker_id)]
