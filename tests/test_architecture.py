@@ -178,7 +178,7 @@ def test_the_contract_fails_when_broken(graph, src, target, why):
 
 def test_no_fix_is_changed_after_it_is_made():
     """A Fix is frozen, and its ``extra`` flags are set when it is made (a copy with more
-    flags: vispos.fixes.maker._flagged), never written into afterwards: the filter, the logs
+    flags: vispos.fixes.frame.flagged), never written into afterwards: the filter, the logs
     and the ROI tracker may hold the same record. No ``<x>.extra[...] = ...``,
     ``<x>.extra.update(...)`` or ``.setdefault``/``.pop`` on an attribute ``extra``."""
     found = []

@@ -125,3 +125,38 @@ def test_an_observations_corner_sigma_is_computed_once_a_frame(rig, monkeypatch)
         assert len(monos) == len(calls)
         for f in monos:
             assert f.extra["corner_sigma_px"] == given[(f.extra["camera"], f.marker_id)]
+
+
+def test_stacked_mono_fixes_are_the_one_at_a_time_ones(rig):
+    """FixMaker.mono_fixes solves the covariances of all of a camera's observations in one
+    stacked pass: each fix's body covariance is sigma^2 (J^T J)^-1 of its own PnP Jacobian
+    (cv2.projectPoints) through its corners' correlation, as solved alone; a degenerate
+    observation in the batch (all four corners on one point) gives None and leaves the
+    others as they are."""
+    import cv2
+
+    from vispos.fixes.solver import gn_covariance, sandwich
+
+    fm = FixMaker(rig, FixSettings.defaults())
+    assert fm.s.corner_end_correlation != 0.0
+    rng = np.random.default_rng(3)
+    obs = _observe(rig, np.array([-7.0, 0.2, 0.02]), np.array([0.02, -0.015, 0.05]), rng,
+                   edge_noise_px=0.04, edge_contrast=150.0)
+    cam = rig.left
+    good = obs["left"]
+    bad = MarkerObservation(0.0, "left", good[0].marker_id, np.tile(good[0].corners_px[:1], (4, 1)),
+                            edge_noise_px=0.04, edge_contrast=150.0)
+    batch = fm.mono_fixes(cam, [good[0], bad] + good[1:], 3)
+    assert batch[1] is None and all(f is not None for k, f in enumerate(batch) if k != 1)
+    for o, f in zip(good, [batch[0]] + batch[2:], strict=True):
+        alone = fm.mono_fix(cam, o, 3)
+        pnp = fm._ippe_solve(cam, o)
+        J = cv2.projectPoints(pnp.obj, pnp.rvecs[0], pnp.tvecs[0], cam.K, cam.D)[1][:, :6]
+        sigma = fm.s.sigma_px(o)
+        cov = sandwich(gn_covariance(J, sigma), J, fm.s.corner_correlation([o])[0], 1.0 / sigma)
+        want = cam.R_body_from_cam @ cov[3:, 3:] @ cam.R_body_from_cam.T
+        for g in (f, alone):
+            np.testing.assert_allclose(g.cov_body_m2, want, rtol=1e-10, atol=1e-300)
+            np.testing.assert_array_equal(g.p_marker_body_m, alone.p_marker_body_m)
+        assert f.yaw_var_rad2 == pytest.approx(alone.yaw_var_rad2, rel=1e-10)
+        np.testing.assert_allclose(f.cov_ned_m2, alone.cov_ned_m2, rtol=1e-10, atol=1e-300)

@@ -1,11 +1,10 @@
 """Raw fixes: MarkerObservations of one frame -> mono, stereo and multi Fixes.
 
-Why ~950 lines: one FixMaker makes every fix of a frame and runs the frame's checks and
-duplicate-id resolution on them, sharing the frame's IPPE solutions, stereo rotations and
-corner correlations between the mono, stereo and multi fixes; the noise model (noise.py),
-what it learns of the noise (learning.py) and the solver with the covariance shaping
-(solver.py) are split out, the frame logic (checks, duplicates) is the next part to go
-(fixes/frame.py).
+Why ~780 lines: one FixMaker makes every fix of a frame, sharing the frame's IPPE
+solutions, stereo rotations, corner sigmas and correlations between the mono, stereo and
+multi fixes; the noise model (noise.py), what it learns of the noise (learning.py), the
+frame's checks and duplicate-id resolution (frame.py) and the solver with the covariance
+shaping (solver.py) are split out.
 
 Every fix carries a covariance propagated from the corner noise (1-sigma per
 pixel coordinate) through the solve, so near and far, stereo and mono are
@@ -44,38 +43,34 @@ heading term.
 
 from __future__ import annotations
 
-import itertools
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from vispos.fixes.checks import (
     CheckSettings,
-    check_agreement,
-    check_epipolar,
-    check_map,
     check_multi_agreement,
     check_precision,
     check_reproj,
-    check_size,
     square_sides,
 )
+from vispos.fixes.frame import FrameChecks, flagged
 from vispos.fixes.learning import CornerNoiseLearning
 from vispos.fixes.noise import FixSettings
 from vispos.fixes.solver import (
     PoseProblem,
     euler_rate_matrix,
     fit_scale,
-    gn_covariance,
+    gn_covariance_many,
     ippe_yaw_variance,
     levenberg_marquardt,
     minima_spread,
     multi_covariance,
     rigid_rotation_cov,
     rigid_rotation_cov_correlated,
-    sandwich,
+    sandwich_each,
 )
 from vispos.geometry import (
     CameraGeometry,
@@ -96,7 +91,6 @@ from vispos.validity import check_finite
 # Two minima of the multi pose whose costs (chi-square, whitened) differ by less than this
 # are ambiguous: a likelihood ratio of e^(16/2) ~ 3000 decides a flip.
 MULTI_AMBIGUITY_DELTA = 16.0
-MAX_DUPLICATE_CHOICES = 256  # joint choices of duplicated ids' copies tried per image
 
 
 @dataclass
@@ -109,13 +103,7 @@ class FixStats:
     duplicates_dropped: int = 0  # copies dropped (phantoms, decoys, undecidable)
 
 
-def _flagged(f: Fix, **flags) -> Fix:
-    """A copy of ``f`` with ``flags`` added to (or replaced in) its ``extra``: a Fix is
-    never changed once made (the filter, the logs and the ROI tracker may hold it)."""
-    return replace(f, extra={**f.extra, **flags})
-
-
-class FixMaker(CornerNoiseLearning):
+class FixMaker(FrameChecks, CornerNoiseLearning):
     """Turns one frame's observations into Fixes (pure maths; keeps counters, and what it
     learns of the corner noise from its own observations and fits: vispos/fixes/learning.py)."""
 
@@ -201,13 +189,12 @@ class FixMaker(CornerNoiseLearning):
         for cam, obs in ((self.rig.left, obs_left), (self.rig.right, obs_right)):
             if cam is None:
                 continue
-            for o in obs:
-                f = self.mono_fix(cam, o, frame_index)
+            for o, f in zip(obs, self.mono_fixes(cam, obs, frame_index), strict=True):
                 if f is not None and f.reproj_px is not None:
                     self._residual_pending.append((o, f.reproj_px))
                 if f is not None:
                     if unpaired_reason is not None:
-                        f = _flagged(f, unpaired=unpaired_reason)
+                        f = flagged(f, unpaired=unpaired_reason)
                     monos.append(f)
 
         stereos: list[Fix] = []
@@ -236,7 +223,7 @@ class FixMaker(CornerNoiseLearning):
                     else:
                         if failed.get(i, "").startswith(("size", "agree")):
                             del failed[i]
-                        per_marker[i] = _flagged(f, unpaired=unsync, unsynchronised=True)
+                        per_marker[i] = flagged(f, unpaired=unsync, unsynchronised=True)
             conflict = self._check_map(per_marker, failed)
         # observations the multi solve may use: not in a failed fix's corners
         bad_obs = set()
@@ -258,7 +245,7 @@ class FixMaker(CornerNoiseLearning):
                 f = self.multi_fix(obs, t, frame_index, skew if paired else None)
                 if f is not None:
                     if unsync is not None:
-                        f = _flagged(f, unpaired=unsync, unsynchronised=True)
+                        f = flagged(f, unpaired=unsync, unsynchronised=True)
                     multis.append(f)
         multi_failed: dict[int, str] = {}
         centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
@@ -299,210 +286,12 @@ class FixMaker(CornerNoiseLearning):
                 if why is not None:
                     flags["check_failed"] = why
             if flags:
-                per_marker[i] = _flagged(f, **flags)
+                per_marker[i] = flagged(f, **flags)
         for k, why in multi_failed.items():
-            multis[k] = _flagged(multis[k], check_failed=why)
+            multis[k] = flagged(multis[k], check_failed=why)
         # the dropped copies first: the filter writes check records before the others, so a
         # copy and the kept fix of the same id keep their order in both logs
         return dropped + multis + per_marker
-
-    # -- duplicate ids: phantoms and decoys -------------------------------------------
-    def _resolve_duplicates(self, cam: CameraGeometry, obs: list[MarkerObservation],
-                            frame_index: int | None, dropped: list[Fix]
-                            ) -> list[MarkerObservation]:
-        """Of several copies of one id in an image keep the one whose position fits the map
-        with the other markers in view (the ``map`` check); keep none when no copy or more
-        than one fits, or when no other marker is in view to tell them apart. The mono fix
-        of every copy not kept goes to ``dropped`` with ``check_failed = "duplicate: ..."``
-        (logged, never fused).
-
-        Several ids duplicated at once are resolved together: every choice of one copy (or
-        none) per duplicated id is checked against the map with the markers seen once, and
-        of the choices that fit with the most ids, a copy is kept where they all agree on it;
-        an id they leave open is then tried alone, as before. One id at a time, the copies
-        of the others were no reference: a phantom copy as far from the one marker seen once
-        as the real one cannot be told from it by distance (held-out rehearsal: a phantom 4
-        and a wrong-size 3 beside the sample's 3, 4, 5). At most ``MAX_DUPLICATE_CHOICES``
-        choices are tried; beyond that, one id at a time."""
-        dup = [o for o in obs if o.duplicate]
-        if not dup:
-            return obs
-        keep = [o for o in obs if not o.duplicate]
-        ref = {}
-        for o in keep:
-            f = self.mono_fix(cam, o, None)
-            if f is not None and f.reproj_px <= self.checks.max_reproj_px:
-                ref[o.marker_id] = (f.p_marker_body_m, f.cov_body_m2)
-        centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
-        ids = sorted({o.marker_id for o in dup})
-        copies = {mid: [o for o in dup if o.marker_id == mid] for mid in ids}
-        fixes = {mid: [self.mono_fix(cam, o, frame_index) for o in copies[mid]] for mid in ids}
-        usable = {mid: [k for k, f in enumerate(fixes[mid])
-                        if f is not None and f.reproj_px <= self.checks.max_reproj_px] for mid in ids}
-
-        def fits(choice: dict[int, int]) -> bool:
-            pos = {**ref, **{mid: (fixes[mid][k].p_marker_body_m, fixes[mid][k].cov_body_m2)
-                             for mid, k in choice.items()}}
-            if len(pos) < 2:
-                return False
-            failed, conflict = check_map(pos, centres, self.checks)
-            return not failed and not conflict
-
-        n_choices = math.prod(len(usable[mid]) + 1 for mid in ids)
-        kept_k: dict[int, int | None] = {}
-        if n_choices <= MAX_DUPLICATE_CHOICES:
-            best: list[dict[int, int]] = []
-            for combo in itertools.product(*[[None] + usable[mid] for mid in ids]):
-                choice = {mid: k for mid, k in zip(ids, combo, strict=True) if k is not None}
-                if not choice or (best and len(choice) < len(best[0])) or not fits(choice):
-                    continue
-                if best and len(choice) > len(best[0]):
-                    best = []
-                best.append(choice)
-            for mid in ids:
-                picks = {c.get(mid) for c in best}
-                kept_k[mid] = picks.pop() if len(picks) == 1 else None
-        for mid in ids:
-            if kept_k.get(mid) is None:  # one id at a time against the markers seen once
-                ok = [k for k in usable[mid] if ref and fits({mid: k})]
-                kept_k[mid] = ok[0] if len(ok) == 1 else None
-        for mid in ids:
-            k_kept = kept_k[mid]
-            if k_kept is not None:
-                # the real copy now: its edge noise is smoothed on its track like any marker's
-                # (unsmoothed, a kept copy's fixes were overconfident: rehearsal NEES 6.4 aided)
-                keep += self.smooth_edge_noise([replace(copies[mid][k_kept], duplicate=False)])
-                self.stats.duplicates_resolved += 1
-            alone = not ref and len(ids) == 1
-            why = (f"duplicate: id {mid} seen {len(copies[mid])} times in the {cam.name} image; "
-                   + ("this copy does not fit the map with the other markers" if k_kept is not None
-                      else "no other marker in view tells the copies apart" if alone
-                      else "not exactly one copy fits the map"))
-            for k, f in enumerate(fixes[mid]):
-                if k == k_kept:
-                    continue
-                self.stats.duplicates_dropped += 1
-                if f is not None:
-                    dropped.append(_flagged(f, check_failed=why))
-        return keep
-
-    # -- consistency checks ---------------------------------------------------------
-    def _check_per_marker(self, fixes: list[Fix]) -> dict[int, str]:
-        c = self.checks
-        failed: dict[int, str] = {}
-        for i, f in enumerate(fixes):
-            why = check_finite(f)
-            if why is not None:
-                failed[i] = why
-        # size first: a stereo square of the wrong size fails every fix of its marker and
-        # time (the mono fixes assume the mapped size, so they fit their corners and are wrong)
-        for i, f in enumerate(fixes):
-            if f.method != "stereo" or i in failed:
-                continue
-            why = check_size(f.extra["side_m"], f.extra["side_sigma_m"],
-                             self.rig.markers[f.marker_id].size_m, c)
-            if why is not None:
-                for j, g in enumerate(fixes):
-                    if g.marker_id == f.marker_id and abs(g.t_s - f.t_s) < 1e-9:
-                        failed.setdefault(j, why)
-        for i, f in enumerate(fixes):
-            if i not in failed:
-                why = check_reproj(f, c.max_reproj_px) or check_epipolar(f, c)
-                if why is not None:
-                    failed[i] = why
-        # agreement of the fixes of one marker at one capture time
-        by_key: dict[tuple[float, int], list[int]] = {}
-        for i, f in enumerate(fixes):
-            if i not in failed:
-                by_key.setdefault((f.t_s, f.marker_id), []).append(i)
-        split: list[list[int]] = []
-        for idx in by_key.values():
-            if len(idx) >= 2:
-                out = check_agreement(fixes, idx, c)
-                for i, why in out.items():
-                    failed.setdefault(i, why)
-                if len(idx) == 2 and set(out) == set(idx) and all(fixes[i].method.startswith("mono") for i in idx):
-                    split.append(idx)
-        for idx in split:
-            self._settle_split_monos(fixes, idx, failed)
-        return failed
-
-    def _unsynchronised(self, fixes: list[Fix], failed: dict[int, str]) -> str | None:
-        """The reason a stereo pair's images are not of one instant, or None: at least two
-        markers triangulated, and every one of them failed ``size``, ``agree`` or
-        ``epipolar`` (the two cameras' views of it disagree). A right image from another instant stamped as the
-        left's (a driver that stamps the pair once, a dropped trigger) shifts every marker
-        in it; a phantom or decoy upsets one marker, not all. Such a pair's stereo fixes
-        fail with this reason; its mono fixes (and each camera's multi) go on flagged
-        ``unsynchronised``, and the filter takes at most one camera's."""
-        stereo_ids = {f.marker_id for f in fixes if f.method == "stereo"}
-        if len(stereo_ids) < 2:
-            return None
-        upset = {fixes[i].marker_id for i, why in failed.items()
-                 if fixes[i].marker_id in stereo_ids and why.startswith(("size", "agree", "epipolar"))}
-        if upset != stereo_ids:
-            return None
-        return (f"pair: the cameras disagree on all {len(stereo_ids)} markers seen by both "
-                "(an unsynchronised pair, whatever its stamps say)")
-
-    def _settle_split_monos(self, fixes: list[Fix], idx: list[int], failed: dict[int, str]) -> None:
-        """Two mono fixes of one marker (one per camera) that disagree fail each other's
-        agreement check, though often one camera saw the marker and the other a phantom copy
-        of its id. Each is held against the other markers' fixes of the same time that
-        passed their checks (marker-to-marker distance against the map,
-        :func:`check_map`): when exactly one fits, it is kept, and the other fails the map
-        check. Phantom scene: 13 good mono fixes had been kept out this way."""
-        t = fixes[idx[0]].t_s
-        mid = fixes[idx[0]].marker_id
-        others: dict[int, Fix] = {}
-        for j, g in enumerate(fixes):
-            if j in failed or g.marker_id == mid or abs(g.t_s - t) > 1e-9 or g.p_marker_body_m is None:
-                continue
-            cur = others.get(g.marker_id)
-            if cur is None or np.trace(g.cov_body_m2) < np.trace(cur.cov_body_m2):
-                others[g.marker_id] = g
-        if not others:
-            return
-        centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
-        fits = {}
-        for i in idx:
-            pos = {k: (g.p_marker_body_m, g.cov_body_m2) for k, g in others.items()}
-            pos[mid] = (fixes[i].p_marker_body_m, fixes[i].cov_body_m2)
-            bad, conflict = check_map(pos, centres, self.checks)
-            fits[i] = (mid not in bad and mid not in conflict, bad.get(mid))
-        good = [i for i in idx if fits[i][0]]
-        if len(good) == 1:
-            keep = good[0]
-            drop = next(i for i in idx if i != keep)
-            del failed[keep]
-            why = fits[drop][1] or (f"map: {fixes[drop].method} of marker {mid} does not fit the "
-                                    f"other markers (its other camera's fix does)")
-            failed[drop] = why
-
-    def _check_map(self, fixes: list[Fix], failed: dict[int, str]) -> set[tuple[float, int]]:
-        """Marker-to-marker distances against the map, per capture time; marks failures in
-        ``failed`` and returns the (t_s, id) in conflict."""
-        conflict: set[tuple[float, int]] = set()
-        by_t: dict[tuple[float, str], dict[int, Fix]] = {}
-        for i, f in enumerate(fixes):
-            if i in failed:
-                continue
-            # an unsynchronised pair's cameras are checked each on its own
-            key = (f.t_s, f.method if f.extra.get("unsynchronised") else "")
-            cur = by_t.setdefault(key, {}).get(f.marker_id)
-            # the best fix of the marker represents it: stereo, else the tighter mono
-            if cur is None or np.trace(f.cov_body_m2) < np.trace(cur.cov_body_m2):
-                by_t[key][f.marker_id] = f
-        centres = {i: m.center_ned_m for i, m in self.rig.markers.items()}
-        for (t, cam), reps in by_t.items():
-            bad, conf = check_map({i: (f.p_marker_body_m, f.cov_body_m2) for i, f in reps.items()},
-                                  centres, self.checks)
-            conflict |= {(t, i) for i in conf}
-            for j, g in enumerate(fixes):
-                if (abs(g.t_s - t) < 1e-9 and g.marker_id in bad
-                        and (not cam or g.method == cam)):
-                    failed.setdefault(j, bad[g.marker_id])
-        return conflict
 
     # -- IPPE ambiguity -------------------------------------------------------------
     def _disambiguate(self, f: Fix, multis: list[Fix], stereos: list[Fix],
@@ -514,7 +303,7 @@ class FixMaker(CornerNoiseLearning):
             return f
         cam, o, R_sols, pnp = sols
         if len(R_sols) < 2:
-            return _flagged(f, ippe="unique")
+            return flagged(f, ippe="unique")
         ref, how = None, None
         # a reference decides only where it tells the two solutions apart well beyond its own
         # uncertainty (a stereo orientation at 10 m is too poor to pick a flip)
@@ -544,14 +333,14 @@ class FixMaker(CornerNoiseLearning):
                     how, ref = "other_camera", R_sols[k]
         if ref is None:
             spread = _angle(R_sols[0], R_sols[1])
-            return _flagged(f, ippe="ambiguous" if spread > np.deg2rad(5.0) else "unique")
+            return flagged(f, ippe="ambiguous" if spread > np.deg2rad(5.0) else "unique")
         k = int(np.argmin([_angle(R, ref) for R in R_sols]))
         if k == 0:
-            return _flagged(f, ippe=how)
+            return flagged(f, ippe=how)
         g = self._mono_from_solution(cam, o, pnp, f.frame_index, 1)
         if g is None:
-            return _flagged(f, ippe="ambiguous")
-        g = _flagged(g, **{k_: v for k_, v in f.extra.items() if k_ not in g.extra}, ippe=how,
+            return flagged(f, ippe="ambiguous")
+        g = flagged(g, **{k_: v for k_, v in f.extra.items() if k_ not in g.extra}, ippe=how,
                      ippe_flipped=True)
         if multis:
             g = self._with_ned(g, ned_from_body_rpy(*multis[0].rpy_rad), float(multis[0].cov_pose[5, 5]))
@@ -562,11 +351,20 @@ class FixMaker(CornerNoiseLearning):
                  frame_index: int | None, solution: int = 0) -> Fix | None:
         """IPPE fix of one observation; ``solution`` picks which of the two poses (0: the
         lower reprojection error). A large reprojection error is left to the checks."""
-        pnp = self._ippe_solve(cam, o)
-        if pnp is None:
-            self.stats.dropped_degenerate += 1
-            return None
-        return self._mono_from_solution(cam, o, pnp, frame_index, solution)
+        return self.mono_fixes(cam, [o], frame_index, solution)[0]
+
+    def mono_fixes(self, cam: CameraGeometry, obs: list[MarkerObservation],
+                   frame_index: int | None, solution: int = 0) -> list[Fix | None]:
+        """:meth:`mono_fix` of several observations of one camera, their covariances in one
+        stacked pass (the same numbers as one at a time, to rounding)."""
+        items = []
+        for o in obs:
+            pnp = self._ippe_solve(cam, o)
+            if pnp is None:
+                self.stats.dropped_degenerate += 1
+            items.append(None if pnp is None else (o, pnp, solution))
+        done = iter(self._monos_from_solutions(cam, [i for i in items if i is not None], frame_index))
+        return [None if i is None else next(done) for i in items]
 
     def marker_pose_in_camera(self, cam: CameraGeometry, o: MarkerObservation,
                               solution: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
@@ -597,26 +395,51 @@ class FixMaker(CornerNoiseLearning):
 
     def _mono_from_solution(self, cam: CameraGeometry, o: MarkerObservation, pnp: _Ippe,
                             frame_index: int | None, solution: int) -> Fix | None:
+        return self._monos_from_solutions(cam, [(o, pnp, solution)], frame_index)[0]
+
+    def _monos_from_solutions(self, cam: CameraGeometry, items: list[tuple[MarkerObservation, _Ippe, int]],
+                              frame_index: int | None) -> list[Fix | None]:
+        """The mono fixes of (observation, its IPPE poses, which solution) of one camera: the
+        Gauss-Newton covariances of all their PnP solves, with the corners' correlations,
+        stacked (solver.gn_covariance_many, sandwich_each); None for a degenerate one."""
+        out: list[Fix | None] = [None] * len(items)
+        live, J6 = [], []
+        for k, (_, pnp, solution) in enumerate(items):
+            solution = min(solution, len(pnp.rvecs) - 1)
+            tvec, reproj = pnp.tvecs[solution], pnp.errs[solution]
+            if not math.isfinite(reproj) or tvec[2] <= 0:
+                self.stats.dropped_degenerate += 1
+                continue
+            if reproj > self.s.max_reproj_px:
+                self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
+            J6.append(cv2.projectPoints(pnp.obj, pnp.rvecs[solution], tvec, cam.K, cam.D)[1][:, :6])
+            live.append((k, solution))
+        if not live:
+            return out
+        J6 = np.stack(J6)
+        sig = np.array([self._sigma(items[k][0]) for k, _ in live])
+        cov6, ok = gn_covariance_many(J6, sig)
+        if self.s.corner_end_correlation != 0.0 and ok.any():
+            S = self._correlation([items[k][0] for (k, _), good in zip(live, ok, strict=True) if good])
+            cov6[ok] = sandwich_each(cov6[ok], J6[ok], S, 1.0 / sig[ok])
+        self.stats.dropped_degenerate += int(len(live) - ok.sum())
+        R_bc = cam.R_body_from_cam
+        cov_body = R_bc @ cov6[:, 3:, 3:] @ R_bc.T
+        for j, (k, solution) in enumerate(live):
+            if ok[j]:
+                o, pnp, _ = items[k]
+                out[k] = self._mono(cam, o, pnp, solution, cov6[j], cov_body[j], float(sig[j]),
+                                    frame_index)
+        return out
+
+    def _mono(self, cam: CameraGeometry, o: MarkerObservation, pnp: _Ippe, solution: int,
+              cov6: np.ndarray, cov_body: np.ndarray, sigma: float, frame_index: int | None) -> Fix:
+        """The mono fix of one IPPE solution from its 6x6 (rvec, tvec m) covariance and the
+        3x3 body-frame one of its translation (m^2); ``sigma``: its corner sigma (px)."""
         m = self.rig.markers[o.marker_id]
         n = len(pnp.rvecs)
-        solution = min(solution, n - 1)
-        rvec, tvec = pnp.rvecs[solution], pnp.tvecs[solution]
-        reproj = pnp.errs[solution]
-        if not math.isfinite(reproj) or tvec[2] <= 0:
-            self.stats.dropped_degenerate += 1
-            return None
-        if reproj > self.s.max_reproj_px:
-            self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
-        _, J = cv2.projectPoints(pnp.obj, rvec, tvec, cam.K, cam.D)
-        sigma = self._sigma(o)
-        cov6 = gn_covariance(J[:, :6], sigma)
-        if cov6 is not None and self.s.corner_end_correlation != 0.0:
-            cov6 = sandwich(cov6, J[:, :6], self._correlation([o])[0], 1.0 / sigma)
-        if cov6 is None:
-            self.stats.dropped_degenerate += 1
-            return None
+        tvec, reproj = pnp.tvecs[solution], pnp.errs[solution]
         p_body = cam.body_from_cam(tvec)
-        cov_body = cam.R_body_from_cam @ cov6[3:, 3:] @ cam.R_body_from_cam.T
         R_nb = pnp.R_nb[solution]
         yaw = _yaw(R_nb)
         # yaw variance through d yaw / d rvec: yaw = atan2(R_nb[1, 0], R_nb[0, 0]) with

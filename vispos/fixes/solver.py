@@ -139,18 +139,31 @@ def gn_covariance(J: np.ndarray, sigma_px: float) -> np.ndarray | None:
     return sigma_px ** 2 * (0.5 * (C + C.T))
 
 
-def gn_covariance_many(J: np.ndarray, sigma_px: float) -> np.ndarray | None:
-    """:func:`gn_covariance` of m Jacobians at once (m x n x p -> m x p x p), or None if any
-    of them is degenerate (one stacked eigvalsh and inverse: the same per-matrix LAPACK
-    calls as one at a time)."""
+def gn_covariance_many(J: np.ndarray, sigma_px: float | np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gn_covariance` of m Jacobians at once (m x n x p): (m x p x p covariances,
+    m bools: not degenerate; a degenerate one's covariance is left zero). ``sigma_px``: one
+    corner sigma (px) for all, or one each. One stacked eigvalsh and inverse: the same
+    per-matrix LAPACK calls as one at a time."""
     JtJ = J.transpose(0, 2, 1) @ J
-    if not np.all(np.isfinite(JtJ)):
-        return None
-    ev = np.abs(np.linalg.eigvalsh(JtJ))
-    if not np.all(ev.min(axis=1) * 1e12 >= ev.max(axis=1)):
-        return None
-    C = np.linalg.inv(JtJ)
-    return sigma_px ** 2 * (0.5 * (C + C.transpose(0, 2, 1)))
+    ok = np.isfinite(JtJ).all(axis=(1, 2))
+    C = np.zeros_like(JtJ)
+    if ok.any():
+        ev = np.abs(np.linalg.eigvalsh(JtJ[ok]))
+        ok[ok] = ev.min(axis=1) * 1e12 >= ev.max(axis=1)
+    if ok.any():
+        Ci = np.linalg.inv(JtJ[ok])
+        s2 = np.broadcast_to(np.asarray(sigma_px, float) ** 2, ok.shape)[ok]
+        C[ok] = s2[:, None, None] * (0.5 * (Ci + Ci.transpose(0, 2, 1)))
+    return C, ok
+
+
+def sandwich_each(cov: np.ndarray, J: np.ndarray, S: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """:func:`sandwich` of m estimates at once, each with its own covariance, Jacobian,
+    correlation and ``w`` (m x p x p, m x n x p, m x n x n, m)."""
+    A = cov @ J.transpose(0, 2, 1) * np.asarray(w, float)[:, None, None]
+    C = A @ S @ A.transpose(0, 2, 1)
+    return 0.5 * (C + C.transpose(0, 2, 1))
 
 
 def sandwich_many(cov: np.ndarray, J: np.ndarray, S: np.ndarray) -> np.ndarray:
@@ -169,10 +182,10 @@ def sandwich_many(cov: np.ndarray, J: np.ndarray, S: np.ndarray) -> np.ndarray:
 def pose_cov_many(J: np.ndarray, S: np.ndarray | None) -> np.ndarray | None:
     """:func:`pose_cov` of m Jacobians at once (m x n x 6 -> m x 6 x 6), or None if any is
     degenerate."""
-    cov = gn_covariance_many(J, 1.0)
-    if cov is not None and S is not None:
-        cov = sandwich_many(cov, J, S)
-    return cov
+    cov, ok = gn_covariance_many(J, 1.0)
+    if not ok.all():
+        return None
+    return cov if S is None else sandwich_many(cov, J, S)
 
 
 class PoseProblem:
