@@ -67,3 +67,20 @@ def read_mcap(path: str | Path) -> McapContents:
                 decoded = decoders[ch.id](msg.data)
             out.messages.append((ch.topic, msg.log_time, decoded))
     return out
+
+
+# the channels (topic -> schema name) a run with images writes (docs/foxglove.md): what the MCAP
+# and the live-view tests expect, written down once
+FOXGLOVE_TOPICS = {
+    "/tf": "foxglove.FrameTransforms",
+    "/camera/left/image": "foxglove.CompressedImage",
+    "/camera/left/annotations": "foxglove.ImageAnnotations",
+    "/camera/right/image": "foxglove.CompressedImage",
+    "/camera/right/annotations": "foxglove.ImageAnnotations",
+    "/scene": "foxglove.SceneUpdate",
+    "/pose": "foxglove.PoseInFrame",
+    "/location": "foxglove.LocationFix",
+    "/vispos/gates": "vispos.Gate",
+    "/vispos/filtered": "vispos.Filtered",
+    "/vispos/status": "vispos.Status",
+}

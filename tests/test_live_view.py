@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import pytest
 from foxglove_ws import Viewer
-from mcapread import read_mcap
+from mcapread import FOXGLOVE_TOPICS, read_mcap
 from scipy.spatial.transform import Rotation
 
 from vispos.cli import main
@@ -28,19 +28,7 @@ from vispos.errors import ConfigError
 from vispos.io.live_view import ImageHandoff, RateLimit
 from vispos.io.mcap_out import FoxgloveRecorder
 
-TOPICS = {
-    "/tf": "foxglove.FrameTransforms",
-    "/camera/left/image": "foxglove.CompressedImage",
-    "/camera/left/annotations": "foxglove.ImageAnnotations",
-    "/camera/right/image": "foxglove.CompressedImage",
-    "/camera/right/annotations": "foxglove.ImageAnnotations",
-    "/scene": "foxglove.SceneUpdate",
-    "/pose": "foxglove.PoseInFrame",
-    "/location": "foxglove.LocationFix",
-    "/vispos/gates": "vispos.Gate",
-    "/vispos/filtered": "vispos.Filtered",
-    "/vispos/status": "vispos.Status",
-}
+TOPICS = FOXGLOVE_TOPICS
 # images on every frame, unthrottled by the clock, so a short run has several
 RUN = ["run", "--scenario", "short", "--no-mavlink", "--quiet", "--workers", "1",
        "--live-port", "0", "--set", "outputs.live_view.wait_for_viewer_s=120",

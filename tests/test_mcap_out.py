@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pymap3d
 import pytest
-from mcapread import read_mcap
+from mcapread import FOXGLOVE_TOPICS, read_mcap
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
@@ -22,19 +22,7 @@ from vispos.io.mcap_out import COLOURS, McapRecorder
 from vispos.io.view import Verdict, ellipse_ne_m, marker_views
 from vispos.records import Fix, GateRecord, NavEstimate, StereoFrame
 
-TOPICS = {
-    "/tf": "foxglove.FrameTransforms",
-    "/camera/left/image": "foxglove.CompressedImage",
-    "/camera/left/annotations": "foxglove.ImageAnnotations",
-    "/camera/right/image": "foxglove.CompressedImage",
-    "/camera/right/annotations": "foxglove.ImageAnnotations",
-    "/scene": "foxglove.SceneUpdate",
-    "/pose": "foxglove.PoseInFrame",
-    "/location": "foxglove.LocationFix",
-    "/vispos/gates": "vispos.Gate",
-    "/vispos/filtered": "vispos.Filtered",
-    "/vispos/status": "vispos.Status",
-}
+TOPICS = FOXGLOVE_TOPICS
 
 
 @pytest.fixture(scope="module")
