@@ -307,6 +307,16 @@ filter:
                                    # cameras): a mono fix rests on one camera's four corners, the least
                                    # redundant of the fixes (motion blur in a hard turn passed 0.9999)
   fix_noise_scale: 1.0             # default 1.0; multiplies every fix covariance (tuning knob)
+  # The map's own uncertainty: each mapped marker centre's 1-sigma per axis (m), added to every
+  # per-marker fix's covariance (a survey is not the truth: a total station gives 1-2 mm, a tape
+  # a centimetre; a print or mount that is not flat adds to it). At range the markers' centres
+  # across the line of sight are known to a millimetre and, through a hull tilted by the
+  # waves, tell the heading: 0.001 took the long-range scenes' outputs outside their own 99.9 %
+  # ellipse from 16 / 15 to 12 / 7 (aided / unaided) and their 12-20 m NEES from 5.4 / 3.1 to
+  # 3.8 / 2.0, and made the short fault scenes (4-7 m, an exact simulated map) underconfident
+  # (NEES 0.6-0.98). Added per frame: it bounds one frame's say, it does not stop the filter
+  # averaging a constant map error over many frames.
+  map_sigma_m: 0.0                 # default 0 (m; 0 = the map exact); at sea: your survey's precision
   init_max_pos_sigma_m: 0.5        # default 0.5; only initialise from a fix whose position sigma is below this
   init_wait_for_multi_s: 2.0       # default 2.0; with no multi-marker fix to start from, a single marker's
                                    # stereo fix starts the track at once, a mono fix only after this long

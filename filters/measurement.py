@@ -8,7 +8,9 @@ a capture time's fixes together.
 * ``multi`` fixes: the full body pose (north, east, down, roll, pitch, yaw; m, rad).
 
 A fix's R is its own covariance (vispos/fixes: the corner-noise model propagated through
-the solve) times ``filter.fix_noise_scale``; nothing here changes it.
+the solve) times ``filter.fix_noise_scale``, and for a per-marker fix plus the map's own
+uncertainty, ``filter.map_sigma_m`` squared on each axis of the marker centre
+(:meth:`FixModel.centre_noise`).
 
 Who may touch this: vispos.filters.ekf (and the association and track helpers) build
 :class:`Measurement` records with it; it knows the map, not the track.
@@ -118,7 +120,24 @@ class FixModel:
         if with_yaw and self.fuses_yaw(f):
             return (np.append(f.p_marker_body_m, f.yaw_rad), np.vstack([H, YAW_H]),
                     np.append(h, lin.x[YAW]), self.noise(f))
-        return f.p_marker_body_m, H, h, f.cov_body_m2 * scale
+        return f.p_marker_body_m, H, h, self.centre_noise(f)
+
+    def centre_noise(self, f: Fix) -> np.ndarray:
+        """R of a per-marker fix's marker centre (body FRD, m^2): its own covariance times
+        ``fix_noise_scale``, plus ``map_sigma_m`` squared on each axis: the map is a survey,
+        not the truth (a marker centre known to a millimetre or a few, its print and mount
+        not perfectly flat). The map error is the same in every frame; added per frame it does
+        not stop the filter averaging it over many frames, but it bounds what one frame's
+        millimetre bearings can say. That matters at range, where the markers' centres across
+        the line of sight are known to a millimetre and, through a hull tilted by the waves,
+        tell the heading (docs/faults.md "Long range"): 0.001 m took the long-range scenes'
+        outputs outside their own 99.9 % ellipse from 16 / 15 to 12 / 7 (aided / unaided,
+        12 runs) and their 12-20 m NEES from 5.4 / 3.1 to 3.8 / 2.0, and made the short fault
+        scenes at 4-7 m, whose simulated map is exact, underconfident (NEES 0.6-0.98): off (0)
+        by default; set it to the survey's precision at sea."""
+        R = f.cov_body_m2 * self.cfg.fix_noise_scale
+        s = self.cfg.map_sigma_m
+        return R + (s * s) * np.eye(3) if s > 0.0 else R
 
     def noise(self, f: Fix) -> np.ndarray:
         """The measurement noise R of :meth:`model` (it does not depend on the state)."""
@@ -127,10 +146,10 @@ class FixModel:
             return f.cov_pose * scale
         if self.fuses_yaw(f):
             R = np.zeros((4, 4))
-            R[:3, :3] = f.cov_body_m2 * scale
+            R[:3, :3] = self.centre_noise(f)
             R[3, 3] = f.yaw_var_rad2 * scale
             return R
-        return f.cov_body_m2 * scale
+        return self.centre_noise(f)
 
     def fuses_yaw(self, f: Fix) -> bool:
         """Whether the fix's yaw is fused beside its marker centre (``fuse_marker_yaw``).

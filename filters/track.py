@@ -188,7 +188,8 @@ def marker_start_state(f: Fix, c_ned_m: np.ndarray, cfg: FilterConfig, attitude:
         xm[idx] -= 1e-6
         J[:, 3 + k] = -(ned_from_body_rpy(xp[ROLL], xp[PITCH], xp[YAW]) -
                         ned_from_body_rpy(xm[ROLL], xm[PITCH], xm[YAW])) @ f.p_marker_body_m / 2e-6
-    C_in = block_diag([f.cov_body_m2, np.diag([tilt_var, tilt_var, f.yaw_var_rad2])])
+    C_in = block_diag([f.cov_body_m2 + cfg.map_sigma_m ** 2 * np.eye(3),  # the map is a survey too
+                       np.diag([tilt_var, tilt_var, f.yaw_var_rad2])])
     idx = [N, E, D, ROLL, PITCH, YAW]
     Jfull = np.zeros((6, 6))
     Jfull[:3] = J

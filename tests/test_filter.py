@@ -1428,3 +1428,29 @@ def test_a_far_start_that_the_next_frames_agree_with_is_confirmed_after_them():
     res = run(near, np.arange(0, 1.0, 0.2), lambda t: [
         _with_yaw(marker_fix(t, 1, rng, sigma=0.003), rng), _with_yaw(marker_fix(t, 2, rng, sigma=0.003), rng)])
     assert [e.status for _, _, e in res][:2] == ["init", "ok"]
+
+
+def test_the_map_sigma_widens_a_per_marker_fix_and_not_a_multi_fix():
+    """filter.map_sigma_m: the marker centre's R is the fix's own covariance (times
+    fix_noise_scale) plus map_sigma_m^2 on each axis (hand values); with the stereo yaw fused
+    the yaw's variance is untouched; a multi fix's pose covariance is its own."""
+    from vispos.config import FilterConfig
+    from vispos.filters.measurement import FixModel
+
+    cov = np.diag([4e-6, 1e-6, 9e-6])
+    f = Fix(t_s=0.0, marker_id=1, method="stereo", p_marker_body_m=np.array([10.0, 0.2, 0.5]),
+            cov_body_m2=cov, p_ned_m=None, cov_ned_m2=None, yaw_rad=0.1, yaw_var_rad2=0.01,
+            range_m=10.0, reproj_px=0.1)
+    off = FixModel({1: np.zeros(3)}, FilterConfig(fuse_marker_yaw=True))
+    on = FixModel({1: np.zeros(3)}, FilterConfig(fuse_marker_yaw=True, map_sigma_m=0.002,
+                                                 fix_noise_scale=2.0))
+    np.testing.assert_allclose(off.noise(f)[:3, :3], cov)
+    np.testing.assert_allclose(on.noise(f)[:3, :3], 2.0 * cov + 4e-6 * np.eye(3))
+    assert on.noise(f)[3, 3] == pytest.approx(2.0 * 0.01)
+    mono = dataclasses.replace(f, method="mono_left")
+    np.testing.assert_allclose(on.noise(mono), 2.0 * cov + 4e-6 * np.eye(3))
+    multi = Fix(t_s=0.0, marker_id=(1, 2), method="multi", p_marker_body_m=None, cov_body_m2=None,
+                p_ned_m=np.zeros(3), cov_ned_m2=np.eye(3), yaw_rad=0.0, yaw_var_rad2=1e-4,
+                rpy_rad=np.zeros(3), cov_pose=np.eye(6) * 1e-4,
+                range_m=10.0, reproj_px=0.1)
+    np.testing.assert_allclose(on.noise(multi), 2.0 * np.eye(6) * 1e-4)

@@ -290,6 +290,7 @@ class FilterConfig(_Model):
     gate_probability_by_method: dict[Literal["stereo", "mono", "multi"],
                                      Annotated[float, Field(gt=0.5, lt=1.0)]] = {"mono": 0.999}
     fix_noise_scale: float = Field(1.0, gt=0.0)
+    map_sigma_m: float = Field(0.0, ge=0.0, le=1.0)
     init_max_pos_sigma_m: float = Field(0.5, gt=0.0)
     init_wait_for_multi_s: float = Field(2.0, ge=0.0)
     lockout_frames: int = Field(3, ge=2, le=100)
