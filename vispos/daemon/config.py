@@ -102,6 +102,21 @@ class RecordConfig(_Model):
     queue_frames: int = Field(8, ge=1, le=256)
 
 
+class RotatedViewConfig(_Model):
+    """A file for viewers the daemon writes beside its logs (``daemon.mcap``: an MCAP for
+    Foxglove / Lichtblick; ``daemon.ros2_bag``: a rosbag2 directory), rotated like the logs:
+    finished (complete, indexed) and renamed ``<name>.<UTC start>`` when it passes
+    ``max_file_mb`` (MB, as written to disk: up to one chunk, about 1 MB, later) or
+    ``max_file_age_s`` (s, wall clock), at most ``keep_files`` finished ones kept (oldest
+    deleted). What goes in it is ``outputs.mcap`` / ``outputs.ros2_bag``
+    (vispos/daemon/viewers.py)."""
+
+    enabled: bool = False
+    max_file_mb: float = Field(256.0, gt=0.0, le=1e6)
+    max_file_age_s: float = Field(3600.0, gt=0.0, le=30 * 86400.0)
+    keep_files: int = Field(16, ge=1, le=100000)
+
+
 class DaemonConfig(_Model):
     sources: SourcesConfig
     vision_threads: int = Field(1, ge=1, le=16)
@@ -115,6 +130,11 @@ class DaemonConfig(_Model):
     hung_thread_s: float = Field(10.0, gt=0.0, le=600.0)
     logs: DaemonLogsConfig = DaemonLogsConfig()
     record: RecordConfig = RecordConfig()
+    # for people watching (vispos/daemon/viewers.py): files beside the logs, the live view
+    # (outputs.live_view), each fed from its own thread through a queue of this many frames
+    mcap: RotatedViewConfig = RotatedViewConfig()
+    ros2_bag: RotatedViewConfig = RotatedViewConfig()
+    viewer_queue_frames: int = Field(8, ge=1, le=256)
 
     @model_validator(mode="after")
     def _backoff(self) -> DaemonConfig:

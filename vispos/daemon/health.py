@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from vispos import __version__
+from vispos.daemon.viewers import status_lines as viewer_status_lines
 
 STATUS_VERSION = 1
 
@@ -142,6 +143,7 @@ def format_status(s: dict, now_s: float) -> str:
         lines.append(f"  recording    {rec.get('state')}: {rec.get('frames', 0)} frames to "
                      f"{rec.get('dir')}, {rec.get('dropped', 0)} dropped"
                      + (f" ({rec['stopped_reason']})" if rec.get("stopped_reason") else ""))
+    lines.extend(viewer_status_lines(s.get("viewers", {})))
     lines.append(f"  logs         {s.get('logs', {}).get('dir')}")
     if s.get("last_error"):
         lines.append(f"  last error   {s['last_error']}")
@@ -237,6 +239,7 @@ def daemon_status(daemon, state: str = "running") -> dict:
         "latency_s": {"capture_to_message": daemon.latency.summary()},
         "stages_s": {k: v.summary() for k, v in daemon.stages.items()},
         "recording": _recording_status(daemon),
+        "viewers": daemon.viewers.status(),
         "logs": {"dir": str(daemon.log_dir), "fixes_lines": daemon.fix_log.lines,
                  "filtered_lines": daemon.nav_log.lines,
                  "rotations": daemon.fix_log.rotations + daemon.nav_log.rotations,

@@ -51,6 +51,7 @@ from vispos.daemon.config import DaemonConfig
 from vispos.daemon.health import Rolling, daemon_status, write_status
 from vispos.daemon.logs import FrameRecorder, RotatingJsonl, event_logger
 from vispos.daemon.sdnotify import Notifier
+from vispos.daemon.viewers import Viewers
 from vispos.errors import VisposError
 from vispos.io.capture import (
     Backoff,
@@ -119,8 +120,11 @@ class Daemon:
         self.events: collections.deque[str] = collections.deque(maxlen=20)
         self.last_error: str | None = None
 
+        # MCAP / ROS 2 bag beside the logs and the live view, each on a thread of its own
+        # (the live view's port is taken here: in use, the daemon stops before it starts)
+        self.viewers = Viewers(cfg, d, self.log_dir, on_event=self.event)
         # the filter's pipeline, and one per vision thread (detectors are not shared)
-        self.pipeline = Pipeline(cfg, None)
+        self.pipeline = Pipeline(cfg, None, recorders=self.viewers.recorders)
         self.vision_pipelines = [Pipeline(cfg, None) for _ in range(d.vision_threads)]
         self.outputs = outputs  # (bridge, name, url)
 
@@ -511,6 +515,7 @@ class Daemon:
             t.start()
         if self.recorder is not None:
             self.recorder.start()
+        self.viewers.start()
         for c in self.cameras.values():
             c.start()
         cams = ", ".join(f"{n}: {c.source.describe()}" for n, c in self.cameras.items())
@@ -597,6 +602,8 @@ class Daemon:
         if self.recorder is not None:
             self.recorder.stop()
             self.recorder.join(max(0.05, deadline - time.monotonic()))
+        for problem in self.viewers.stop(max(deadline, time.monotonic() + 0.5)):
+            self.event(problem, "warning")
         for c in self.cameras.values():
             if not c.is_alive():
                 c.source.close()
