@@ -34,6 +34,12 @@ def add_parser(sub) -> None:
     p.add_argument("--no-mavlink", action="store_true", help="do not send MAVLink")
     p.add_argument("--nmea", metavar="URL", help="send NMEA 0183 to URL (enables outputs.nmea)")
     p.add_argument("--no-nmea", action="store_true", help="do not send NMEA")
+    p.add_argument("--live-view", action="store_true",
+                   help="serve the live view to Foxglove / Lichtblick (outputs.live_view; "
+                        "docs/foxglove.md)")
+    p.add_argument("--live-port", type=int, metavar="N",
+                   help="the live view's port (implies --live-view; 0: any free port, in the "
+                        "event log and status.json)")
     p.set_defaults(handler=run_daemon)
 
 
@@ -72,11 +78,12 @@ def _config_and_daemon(args: argparse.Namespace):
 
 
 def run_daemon(args: argparse.Namespace) -> int:
-    from vispos.cli import _make_mavlink, _make_nmea
+    from vispos.cli import _make_mavlink, _make_nmea, live_view_config
     from vispos.daemon.config import usable_paths
     from vispos.daemon.runner import Daemon
 
     cfg, d, config_path = _config_and_daemon(args)
+    cfg = live_view_config(cfg, args)
     upd = {}
     if args.log_dir:
         upd["logs"] = d.logs.model_copy(update={"dir": str(Path(args.log_dir).resolve())})

@@ -5,8 +5,9 @@ live view, each fed from a thread of its own so vision never waits for a disk or
   ``outputs.mcap``); ``daemon.ros2_bag``: ``<logs.dir>/ros2_bag/`` (vispos/io/rosbag_out.py,
   settings ``outputs.ros2_bag``). :class:`RotatingRecorder` finishes one (an MCAP's summary
   and index, a bag's metadata.yaml) and renames it ``vispos.<UTC start>.mcap`` /
-  ``ros2_bag.<UTC start>`` when it passes ``max_file_mb`` or ``max_file_age_s``, and at
-  shutdown (SIGTERM included): every renamed one is complete. The unrenamed name exists only
+  ``ros2_bag.<UTC start>`` (``20261224T061612.345Z``: sorted by name is sorted by time)
+  when it passes ``max_file_mb`` or ``max_file_age_s``, and at shutdown (SIGTERM
+  included): every renamed one is complete. The unrenamed name exists only
   while the daemon writes it, or after a crash: the next start sets it aside as
   ``<name>.<UTC time>-unfinished`` (``mcap recover`` repairs an MCAP) and says so.
 * the live view: ``outputs.live_view`` (enabled, host, port, images, rate, backlog: one place
@@ -39,7 +40,9 @@ CLOSE_EXTRA_S = 1.0  # at shutdown, a writer gets this long (s) past the stop bu
 
 
 def _stamp(t_s: float) -> str:
-    return datetime.fromtimestamp(t_s, UTC).strftime("%Y%m%dT%H%M%SZ")
+    """UTC to the millisecond (files rotated within a second keep their order by name)."""
+    t = datetime.fromtimestamp(t_s, UTC)
+    return t.strftime("%Y%m%dT%H%M%S") + f".{t.microsecond // 1000:03d}Z"
 
 
 def disk_bytes(path: Path) -> int:
@@ -88,7 +91,8 @@ class RotatingRecorder:
         target = self.path.with_name(base + self.path.suffix)
         n = 1
         while target.exists():
-            target = self.path.with_name(f"{base}-{n}{self.path.suffix}")
+            # "_" sorts after "." and ".mcap": a second file of the same millisecond after it
+            target = self.path.with_name(f"{base}_{n}{self.path.suffix}")
             n += 1
         return target
 
@@ -107,14 +111,9 @@ class RotatingRecorder:
                       "warning")
 
     def rotated_files(self) -> list[Path]:
-        """The finished (and set-aside) files beside ``path``, oldest first."""
-        found = []
-        for p in self.path.parent.glob(f"{self.path.stem}.*{self.path.suffix}"):
-            try:
-                found.append((p.stat().st_mtime, p.name, p))
-            except OSError:
-                continue
-        return [p for _, _, p in sorted(found)]
+        """The finished (and set-aside) files beside ``path``, oldest first (by name: the
+        UTC start time)."""
+        return sorted(self.path.parent.glob(f"{self.path.stem}.*{self.path.suffix}"))
 
     @property
     def bytes(self) -> int:
