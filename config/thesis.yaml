@@ -458,7 +458,7 @@ outputs:
     utc_offset_s: 0.0              # default 0 (the capture clock is UNIX time); UTC minus capture
                                    # clock in s, e.g. for a recording whose clock starts at 0
   mcap:                            # what --mcap FILE (vispos run, vispos replay) writes for Foxglove /
-                                   # Lichtblick (docs/foxglove.md); the file itself is given on the command line
+                                   # Lichtblick (docs/foxglove.md); the file: --mcap FILE, or daemon.mcap
     images:
       enabled: true                # default true; camera images (JPEG) with marker overlays
       every_n_frames: 5            # default 5 (1..100000); every n-th processed frame, the first included
@@ -475,7 +475,8 @@ outputs:
     map_frame: map                 # default map; frame id of the poses (ENU, REP-103/105)
     base_frame: base_link          # default base_link; the vessel's frame id (FLU)
   live_view:                       # vispos run --live-view: the MCAP's channels served live to Foxglove /
-                                   # Lichtblick over WebSocket (docs/foxglove.md); `vispos replay` ignores it
+                                   # Lichtblick over WebSocket (docs/foxglove.md); `vispos replay` ignores it.
+                                   # The daemon serves it too when enabled (or vispos daemon --live-view)
     enabled: false                 # default false; --live-view or --live-port N turn it on
     host: 127.0.0.1                # default 127.0.0.1 (this machine only); an IP address or host name.
                                    # 0.0.0.0 serves every network the vessel is on, with no password:
@@ -493,7 +494,8 @@ outputs:
     backlog_messages: 256          # default 256 (16 .. 100000); messages queued per viewer: a viewer
                                    # that does not read loses its oldest, the run never waits for it
     wait_for_viewer_s: 0.0         # default 0 (0 .. 3600 s); hold the first frame until a viewer has
-                                   # subscribed, at most this long (watch a recording from its start)
+                                   # subscribed, at most this long (watch a recording from its start);
+                                   # vispos run only: the daemon does not hold its cameras (ignored, said)
 
 daemon:                            # `vispos daemon` only (the vessel service; `vispos run` ignores it).
                                    # Relative paths are relative to this file's directory.
@@ -553,3 +555,28 @@ daemon:                            # `vispos daemon` only (the vessel service; `
     every_n_frames: 1              # default 1; record every n-th frame
     min_free_mb: 1024.0            # default 1024; below this much free disk recording stops (the daemon goes on)
     queue_frames: 8                # default 8; frames waiting to be written; when full the oldest is dropped
+  mcap:                            # MCAP for Foxglove / Lichtblick beside the logs: <logs.dir>/vispos.mcap while
+                                   # written, finished (summary + index) and renamed vispos.<UTC start>.mcap
+                                   # (e.g. vispos.20261224T061612.345Z.mcap) on rotation and at shutdown
+                                   # (SIGTERM too); a vispos.mcap found at start was left by a crash: set aside
+                                   # as vispos.<UTC time>-unfinished.mcap (mcap recover repairs it). What goes
+                                   # in (channels, images, compression): outputs.mcap; docs/foxglove.md
+    enabled: false                 # default false
+    max_file_mb: 256.0             # default 256 (> 0); rotate at this size on disk (checked per frame;
+                                   # the writer flushes in ~1 MB chunks, so up to one chunk later) ...
+    max_file_age_s: 3600.0         # default 3600 (> 0, <= 30 days); ... or this age (wall clock)
+    keep_files: 16                 # default 16 (>= 1); finished files kept (oldest deleted): the disk holds at
+                                   # most about (keep_files + 1) x max_file_mb
+  ros2_bag:                        # a rosbag2 (MCAP storage) beside the logs: <logs.dir>/ros2_bag/ while written,
+                                   # ros2_bag.<UTC start>/ when finished (metadata.yaml written); what goes in:
+                                   # outputs.ros2_bag. Same keys and defaults as mcap
+    enabled: false
+    max_file_mb: 256.0
+    max_file_age_s: 3600.0
+    keep_files: 16
+  viewer_queue_frames: 8           # default 8 (1 .. 256); the MCAP writer, the bag writer and the live view
+                                   # (outputs.live_view.enabled, or --live-view) each run on a thread of their
+                                   # own, fed through a queue of this many frames: when full the oldest is
+                                   # dropped and counted (status.json viewers, vispos status), so vision never
+                                   # waits for a slow disk or viewer. Only every images.every_n_frames-th
+                                   # frame holds its images in the queue
