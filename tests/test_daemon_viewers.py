@@ -274,6 +274,19 @@ def test_a_failing_write_finishes_the_file_and_retries_later(tmp_path):
     assert [p.read_text() for p in r.rotated_files()][-1] == "4\nEND\n"
 
 
+def test_a_file_whose_close_fails_is_not_named_finished(tmp_path):
+    class _FailingClose(_FakeRecorder):
+        def close(self):
+            raise OSError(28, "No space left on device")
+
+    r = RotatingRecorder(tmp_path / "vispos.mcap", _FailingClose, _settings(), "daemon.mcap")
+    r.record(0.0, [], [], None, index=0)
+    with pytest.raises(OSError):
+        r.close()
+    (left,) = r.rotated_files()
+    assert left.name.endswith("-unfinished.mcap") and r.rotations == 0 and not r.finished
+
+
 class _Blocking:
     """A sink stuck in its first write until released (a hung disk)."""
 

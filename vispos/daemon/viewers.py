@@ -149,18 +149,22 @@ class RotatingRecorder:
             raise
 
     def _finish(self) -> None:
-        """Close the recorder (its file complete) and rename it to its start time."""
+        """Close the recorder (its file complete) and rename it to its start time; a close
+        that fails (a full disk as the summary is written) renames it ``-unfinished``."""
         rec, self._rec = self._rec, None
         if rec is None:
             return
+        complete = False
         try:
             rec.close()
+            complete = True
         finally:
             if self.path.exists():
-                target = self._target(self._opened_s)
+                target = self._target(self._opened_s, "" if complete else "-unfinished")
                 os.replace(self.path, target)
-                self.finished.append(target)
-                self.rotations += 1
+                if complete:
+                    self.finished.append(target)
+                    self.rotations += 1
                 self._prune()
 
     def _prune(self) -> None:
