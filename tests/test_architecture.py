@@ -3,7 +3,8 @@
 The layers, top to bottom (a module may import its own package and anything below):
 
     vispos.cli                                    argument parsing, one module per command
-    vispos.daemon  vispos.offline  vispos.setup   the shells: on the vessel, on logs, before leaving
+    vispos.daemon  vispos.offline  vispos.setup   the shells: on the vessel, on logs, before leaving,
+    vispos.sitl                                   in the loop with an autopilot
     vispos.pipeline                               frames -> observations -> fixes -> filter
     vispos.vision  vispos.fixes  vispos.filters  vispos.bridges  vispos.io  vispos.simulator
     vispos.geometry                               rigs, cameras, rotations (pure maths)
@@ -35,7 +36,7 @@ SOURCES = {"vispos": ROOT / "vispos", "vispos.filters": ROOT / "filters",
 
 LAYERS: list[set[str]] = [
     {"vispos.cli"},
-    {"vispos.daemon", "vispos.offline", "vispos.setup"},
+    {"vispos.daemon", "vispos.offline", "vispos.setup", "vispos.sitl"},
     {"vispos.pipeline"},
     {"vispos.vision", "vispos.fixes", "vispos.filters", "vispos.bridges", "vispos.io",
      "vispos.simulator"},

@@ -1,0 +1,51 @@
+# Closed-loop docking from 15 m (vispos sitl run dock_15m; docs/closed_loop.md).
+# Every key with its default; positions: body origin in the dock frame (NED m from the
+# config's datum, which is also the autopilot's EKF origin); headings deg clockwise from north.
+scenario: thesis                 # default thesis; the scene (rig, quay, markers, waves, lighting):
+                                 # a built-in scenario or a path relative to this file; its
+                                 # trajectory is not used, the autopilot moves the boat
+waves: true                      # default true; false: calm water (--calm)
+use_autopilot_attitude: true     # default true; fuse the autopilot's ATTITUDE (plus the waves,
+                                 # which SITL's physics lacks); false: vision only (--no-attitude)
+fps: 5.0                         # default 5; camera frames per second of autopilot time
+start:                           # where the boat starts (SITL: vispos sitl home dock_15m -> --home)
+  north_m: -15.0
+  east_m: 0.0                    # default 0
+  yaw_deg: 0.0                   # default 0 (facing the quay)
+legs:                            # GUIDED targets, one after another
+  - name: approach
+    phase: approach              # approach | hold | leave: what is scored (results.py)
+    north_m: -2.0                # 2 m off the quay: the berth
+    east_m: 0.0
+    speed_mps: 0.5               # default 0.5; MAV_CMD_DO_CHANGE_SPEED
+    arrive_radius_m: 0.15        # default 0.15; reached when the autopilot's position is this close
+    hold_s: 0.0                  # default 0
+    timeout_s: 90.0              # default 120; move on after this long (reported)
+  - name: berth
+    phase: hold
+    north_m: -2.0
+    east_m: 0.0
+    speed_mps: 0.2
+    arrive_radius_m: 0.10
+    hold_s: 30.0                 # hold 30 s at the berth
+    timeout_s: 60.0
+  - name: leave
+    phase: leave
+    north_m: -8.0
+    east_m: 0.0
+    speed_mps: 0.5
+    reverse: true                # default false; back out (MAV_CMD_DO_SET_REVERSE): the cameras stay on the quay
+    arrive_radius_m: 0.5
+    timeout_s: 40.0
+render:                          # the loop's render cost; null keeps the scenario's scene keys
+  marker_supersample: null       # default null (thesis: 4); 2 is ~15 % cheaper per pair
+  background_scale: null         # default null (thesis: 1.0); 0.5 is ~15 % cheaper per pair
+link:
+  truth: simstate                # default simstate | sim_state | local_position (not truth: see mission.py)
+  stream_rate_hz: 25.0           # default 25; SIMSTATE, ATTITUDE, LOCAL_POSITION_NED, SYSTEM_TIME rate
+  target_period_s: 1.0           # default 1; the current GUIDED target is resent this often
+  gcs_system_id: 255             # default 255; the harness's mission commands come from this system
+  start_timeout_s: 30.0          # default 30; wall seconds to hear the autopilot's truth
+  arm: true                      # default true; ask GUIDED + arm once our status is ok for 2 s
+  guided_mode: 15                # default 15 (ArduPilot Rover GUIDED)
+tail_s: 2.0                      # default 2; the run goes on this long after the last leg

@@ -1,0 +1,13 @@
+# Closed-loop docking from 25 m: as dock_15m (every key documented there), starting farther
+# out. At 25 m a 0.26 m marker is ~8 px on the thesis rig: the filter may stay in `init` or
+# refuse until the boat is nearer; the approach leg's timeout lets the run report that.
+scenario: thesis
+fps: 5.0
+start: {north_m: -25.0, east_m: 0.0, yaw_deg: 0.0}
+legs:
+  - {name: approach, phase: approach, north_m: -2.0, east_m: 0.0, speed_mps: 0.5,
+     arrive_radius_m: 0.15, timeout_s: 120.0}
+  - {name: berth, phase: hold, north_m: -2.0, east_m: 0.0, speed_mps: 0.2,
+     arrive_radius_m: 0.10, hold_s: 30.0, timeout_s: 60.0}
+  - {name: leave, phase: leave, north_m: -8.0, east_m: 0.0, speed_mps: 0.5, reverse: true,
+     arrive_radius_m: 0.5, timeout_s: 40.0}
