@@ -4,7 +4,7 @@
     vispos simulate [--scenario NAME|FILE] OUT_DIR
 
 The other commands (process, replay, metrics, report, tune, calibrate, markers, detect,
-check, survey, daemon, status, mavlink-key) live in their own modules of this package (``vispos/cli/<command>.py``),
+check, survey, daemon, status, mavlink-key, sitl) live in their own modules of this package (``vispos/cli/<command>.py``),
 listed in ``_COMMAND_MODULES``; ``vispos --help`` lists them all.
 
 Errors the user can fix (bad config, bad recording, bad scenario) are printed
@@ -95,6 +95,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "vispos.cli.survey",
     "vispos.cli.daemon",
     "vispos.cli.status",
+    "vispos.cli.sitl",
 )
 
 

@@ -1,0 +1,177 @@
+"""The closed-loop harness against a fake autopilot (tests/fake_boat.py) over real UDP.
+
+The fake boat moves on its own clock (half wall speed: pacing must follow it, not the
+wall); what it receives is decoded by node-mavlink (tests/decoders), not pymavlink. Small
+renders (marker supersampling 2, background at half resolution), a few seconds of the
+boat's time. Missions and the pure parts (progress, results) are tested on their own.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from fake_boat import FakeBoat
+from test_mavlink import decode_ok, node_decoder  # noqa: F401 - the fixture
+
+from vispos.bridges.transports import open_transport
+from vispos.sitl.geo import dock2geodetic, geodetic2dock, home_argument
+from vispos.sitl.harness import ClosedLoop
+from vispos.sitl.mission import MissionError, builtin_missions, load_mission, mission_from_dict
+from vispos.sitl.progress import MissionProgress
+from vispos.sitl.results import cross_track_m, ok_gaps_s
+
+DATUM = (63.4305, 10.3951, 0.0)  # the thesis config's datum
+
+SHORT = {
+    "scenario": "thesis", "fps": 5, "start": {"north_m": -5.0},
+    "render": {"marker_supersample": 2, "background_scale": 0.5},
+    "legs": [
+        {"name": "approach", "phase": "approach", "north_m": -4.3, "east_m": 0.0,
+         "speed_mps": 0.5, "arrive_radius_m": 0.1},
+        {"name": "berth", "phase": "hold", "north_m": -4.3, "east_m": 0.0, "hold_s": 1.0,
+         "arrive_radius_m": 0.1},
+        {"name": "leave", "phase": "leave", "north_m": -4.8, "east_m": 0.0, "reverse": True,
+         "timeout_s": 1.0}],
+    "tail_s": 0.4,
+}
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """One closed-loop run of SHORT against the fake boat at half speed."""
+    out = tmp_path_factory.mktemp("closed_loop")
+    boat = FakeBoat(DATUM, -5.0, 0.0, speedup=0.5).start()
+    try:
+        loop = ClosedLoop(mission_from_dict(SHORT), open_transport(f"udp:127.0.0.1:{boat.port}"),
+                          out, max_s=25.0)
+        summary = loop.run()
+    finally:
+        boat.stop()
+    return loop, boat, summary, out
+
+
+def test_frames_are_rendered_from_the_boats_own_poses(run):
+    loop, boat, summary, _ = run
+    rows = loop.rows
+    assert len(rows) >= 30
+    for r in rows:
+        # SIMSTATE's degE7 quantise the truth to ~1 cm; the stamp is the SYSTEM_TIME before it
+        np.testing.assert_allclose([r["truth_n_m"], r["truth_e_m"]], boat.truth_at(r["t_s"]),
+                                   atol=0.012)
+    n = [r["truth_n_m"] for r in rows]
+    assert n[0] < -4.95 and max(n) > -4.45  # the boat did move along its path to the berth
+
+
+def test_the_estimate_follows_the_path_with_an_honest_covariance(run):
+    loop, _, summary, _ = run
+    ok = [r for r in loop.rows if r["est_status"] == "ok"]
+    assert len(ok) >= 0.8 * len(loop.rows)
+    for r in ok:
+        err = np.hypot(r["est_n_m"] - r["truth_n_m"], r["est_e_m"] - r["truth_e_m"])
+        sigma = np.hypot(r["est_sigma_n_m"], r["est_sigma_e_m"])
+        assert err < 0.05 and err < 5 * sigma + 0.005, r
+    assert 0.2 < summary["nees_2d_mean"] < 6.0
+
+
+def test_the_mission_runs_through_its_legs(run):
+    loop, boat, summary, _ = run
+    assert summary["mission_finished"] and summary["legs"]["berth"]["frames"] >= 3
+    assert summary["berth_error_m"]["n"] >= 3 and summary["berth_error_m"]["max"] < 0.15
+    assert summary["cross_track_m"]["max"] < 0.05  # the fake boat goes straight
+    assert boat.armed and boat.mode == 15 and boat.speed == 0.5
+    assert np.allclose(boat.target, [-4.8, 0.0])  # the leave leg's target went out
+    assert 164 in boat.intervals  # SIMSTATE was asked for
+
+
+def test_pacing_is_on_the_autopilots_clock(run):
+    loop, boat, summary, _ = run
+    t = np.array([r["t_s"] for r in loop.rows])
+    # the boat's clock starts at 100 s and runs at half the wall's speed: frames 0.2 s apart
+    # of *its* time (one SIMSTATE period, 0.04 s, of jitter), never 0.2 s of the wall's
+    assert t[0] >= 100.0 and t[-1] <= boat.t_s
+    dt = np.diff(t)
+    assert abs(np.median(dt) - 0.2) < 0.021 and dt.min() > 0.15
+    assert summary["frames_skipped"] == 0 or dt.max() <= 0.45
+
+
+def test_what_the_autopilot_received_decodes_independently(run, node_decoder, tmp_path):  # noqa: F811
+    loop, boat, summary, _ = run
+    msgs = decode_ok(node_decoder, b"".join(boat.received), tmp_path)
+    vpe = [m["fields"] for m in msgs if m["name"] == "VISION_POSITION_ESTIMATE"]
+    sent = [r for r in loop.rows if r["est_sent"]]
+    assert len(vpe) == len(sent) == summary["estimates_sent"] > 20
+    for v, r in zip(vpe, sent, strict=True):
+        assert int(v["usec"]) == round(r["t_s"] * 1e6)  # capture time on the boat's clock
+        np.testing.assert_allclose([v["x"], v["y"]], [r["est_n_m"], r["est_e_m"]], atol=1e-5)
+    # capture before arrival on the boat's clock; no gap over 0.3 s while ok
+    for (usec, _, _, arrived_s) in boat.vision:
+        assert usec / 1e6 <= arrived_s
+    usec = np.array([int(v["usec"]) for v in vpe]) / 1e6
+    assert np.diff(usec).max() <= 0.3 and summary["ok_gap_s"]["over_0.3_s"] == 0
+    assert any(m["name"] == "SET_GPS_GLOBAL_ORIGIN" for m in msgs) and summary["origin_confirmed"]
+    assert any(m["name"] == "SET_POSITION_TARGET_LOCAL_NED" and m["header"]["sysid"] == 255
+               for m in msgs)
+
+
+def test_the_run_writes_what_a_user_looks_at(run):
+    loop, _, summary, out = run
+    lines = (out / "closed_loop.jsonl").read_text().splitlines()
+    assert len(lines) == len(loop.rows) and json.loads(lines[0])["index"] == 0
+    csv = (out / "closed_loop.csv").read_text().splitlines()
+    assert csv[0].startswith("t_s,index,leg") and len(csv) == len(loop.rows) + 1
+    assert json.loads((out / "summary.json").read_text())["frames"] == len(loop.rows)
+    assert (out / "filtered.jsonl").stat().st_size > 0
+
+
+# -- the parts on their own ---------------------------------------------------------
+
+
+def test_builtin_missions_load_and_name_bad_keys(tmp_path):
+    assert {"dock_15m", "dock_25m"} <= set(builtin_missions())
+    m = load_mission("dock_15m")
+    assert m.start.north_m == -15.0 and m.berth().hold_s == 30.0 and m.legs[-1].reverse
+    assert load_mission("dock_25m", {"waves": False}).waves is False
+    bad = {**SHORT, "legs": [{**SHORT["legs"][0], "speed_mps": -1}]}
+    with pytest.raises(MissionError, match=r"legs\.0\.speed_mps"):
+        mission_from_dict(bad)
+    with pytest.raises(MissionError, match="fpz: unknown key"):
+        mission_from_dict({**SHORT, "fpz": 3})
+    with pytest.raises(MissionError, match="no built-in mission named 'nope'"):
+        load_mission("nope")
+
+
+def test_geodetic_round_trip_and_home():
+    from vispos.config import DatumConfig
+
+    d = DatumConfig(lat_deg=DATUM[0], lon_deg=DATUM[1], alt_m=0.0)
+    for p in ([-15.0, 0.0, 0.0], [-2.0, 3.5, 0.0], [40.0, -25.0, 0.0]):
+        np.testing.assert_allclose(geodetic2dock(*dock2geodetic(p, d), d), p, atol=1e-6)
+    lat, lon, alt, hdg = (float(x) for x in home_argument(-15.0, 0.0, 0.0, d).split(","))
+    assert lat < DATUM[0] and abs((DATUM[0] - lat) * 111_000 - 15.0) < 0.2 and hdg == 0.0
+    with pytest.raises(ValueError, match="latitude"):
+        geodetic2dock(91.0, 0.0, 0.0, d)
+
+
+def test_progress_reaches_holds_and_times_out():
+    p = MissionProgress(mission_from_dict(SHORT))
+    p.start(10.0)
+    assert p.leg.name == "approach" and p.update(10.5, -4.6, 0.0) is None
+    ch = p.update(11.0, -4.35, 0.02)
+    assert ch.leg.name == "berth" and p.leg_from["berth"] == (-4.3, 0.0)
+    assert p.update(11.2, -4.3, 0.0) is None and p.holding
+    assert p.update(12.1, -4.3, 0.0) is None
+    assert p.update(12.2, -4.3, 0.0).leg.name == "leave"
+    end = p.update(13.3, -4.4, 0.0)
+    assert end.leg is None and "not reached within 1 s" in end.why and p.finished_s == 13.3
+
+
+def test_cross_track_and_gaps_by_hand():
+    assert cross_track_m([-10.0, 0.3], [-15.0, 0.0], [-2.0, 0.0]) == pytest.approx(0.3)
+    assert cross_track_m([-1.0, 0.0], [-15.0, 0.0], [-2.0, 0.0]) == pytest.approx(1.0)
+    rows = [{"t_s": t, "est_status": s, "est_sent": s == "ok" and t != 0.4}
+            for t, s in ((0.0, "ok"), (0.2, "ok"), (0.4, "ok"), (0.6, "ok"), (0.8, "coasting"),
+                         (1.4, "ok"), (1.6, "ok"))]
+    gaps, not_ok = ok_gaps_s(rows)
+    assert gaps == pytest.approx([0.2, 0.4, 0.2]) and not_ok == pytest.approx(0.6)
