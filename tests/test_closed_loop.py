@@ -119,6 +119,9 @@ def test_the_run_writes_what_a_user_looks_at(run):
     loop, _, summary, out = run
     lines = (out / "closed_loop.jsonl").read_text().splitlines()
     assert len(lines) == len(loop.rows) and json.loads(lines[0])["index"] == 0
+    index = [r["index"] for r in loop.rows]  # the camera's counter: one per period since frame 0
+    assert all(b > a for a, b in zip(index, index[1:], strict=False))
+    assert not [e for e in summary["events"] if "re-stamped" in e]
     csv = (out / "closed_loop.csv").read_text().splitlines()
     assert csv[0].startswith("t_s,index,leg") and len(csv) == len(loop.rows) + 1
     assert json.loads((out / "summary.json").read_text())["frames"] == len(loop.rows)

@@ -172,7 +172,13 @@ class ClosedLoop:
                 self._done = True
 
     def _step(self, tr: TruthSample) -> None:
-        k = len(self.rows)
+        # the frame counter of a camera triggered every period since the first frame: a
+        # skipped frame is an index gap, as a dropped frame is (the pipeline's frame clock
+        # learns the period from index and time; numbering the frames 0, 1, 2 across gaps
+        # made it learn SITL's first 1 Hz truth as the period and re-stamp every frame)
+        k = round((tr.t_s - self._first_t) * self.mission.fps)
+        if self.rows and k <= self.rows[-1]["index"]:
+            k = self.rows[-1]["index"] + 1
         w0 = self.clock()
         try:
             frame, pose = self.camera.frame(tr, k)

@@ -70,7 +70,7 @@ def ok_gaps_s(rows: list[dict]) -> tuple[list[float], float]:
     """Gaps (s) between consecutive sent estimates inside stretches of ``ok`` status, and
     the total time (s) not ``ok`` (from a non-ok frame to the next frame)."""
     gaps, not_ok, last_sent = [], 0.0, None
-    for prev, row in zip([None, *rows[:-1]], rows, strict=True):
+    for prev, row in zip([None, *rows], rows, strict=False):
         if prev is not None and prev.get("est_status") != "ok":
             not_ok += row["t_s"] - prev["t_s"]
         if row.get("est_status") != "ok":
