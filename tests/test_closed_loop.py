@@ -1,6 +1,6 @@
 """The closed-loop harness against a fake autopilot (tests/fake_boat.py) over real UDP.
 
-The fake boat moves on its own clock (half wall speed: pacing must follow it, not the
+The fake boat moves on its own clock (0.4 x wall speed: pacing must follow it, not the
 wall); what it receives is decoded by node-mavlink (tests/decoders), not pymavlink. Small
 renders (marker supersampling 2, background at half resolution), a few seconds of the
 boat's time. Missions and the pure parts (progress, results) are tested on their own.
@@ -40,9 +40,9 @@ SHORT = {
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    """One closed-loop run of SHORT against the fake boat at half speed."""
+    """One closed-loop run of SHORT against the fake boat at 0.4 x wall speed."""
     out = tmp_path_factory.mktemp("closed_loop")
-    boat = FakeBoat(DATUM, -5.0, 0.0, speedup=0.5).start()
+    boat = FakeBoat(DATUM, -5.0, 0.0, speedup=0.4).start()
     try:
         loop = ClosedLoop(mission_from_dict(SHORT), open_transport(f"udp:127.0.0.1:{boat.port}"),
                           out, max_s=25.0)
@@ -88,11 +88,12 @@ def test_the_mission_runs_through_its_legs(run):
 def test_pacing_is_on_the_autopilots_clock(run):
     loop, boat, summary, _ = run
     t = np.array([r["t_s"] for r in loop.rows])
-    # the boat's clock starts at 100 s and runs at half the wall's speed: frames 0.2 s apart
+    # the boat's clock starts at 100 s and runs at 0.4 x the wall's speed: frames 0.2 s apart
     # of *its* time (one SIMSTATE period, 0.04 s, of jitter), never 0.2 s of the wall's
     assert t[0] >= 100.0 and t[-1] <= boat.t_s
     dt = np.diff(t)
-    assert abs(np.median(dt) - 0.2) < 0.021 and dt.min() > 0.15
+    # captured on the grid 0.2 s apart (truth interpolated to it); a skipped frame is 0.4 s
+    assert np.allclose(dt / 0.2, np.round(dt / 0.2), atol=1e-3) and dt.min() > 0.19
     assert summary["frames_skipped"] == 0 or dt.max() <= 0.45
 
 

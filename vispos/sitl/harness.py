@@ -38,7 +38,7 @@ from vispos.errors import VisposError
 from vispos.io.logs import JsonlWriter
 from vispos.pipeline import Pipeline
 from vispos.simulator.scenario import Scenario, load_scenario
-from vispos.sitl.link import AutopilotLink, TruthSample
+from vispos.sitl.link import AutopilotLink, TruthSample, interpolate_truth
 from vispos.sitl.mission import Leg, Mission
 from vispos.sitl.progress import MissionProgress
 from vispos.sitl.results import CSV_COLUMNS, finite_or_none, flat_row, summarise
@@ -160,23 +160,30 @@ class ClosedLoop:
                 self._last_truth_t = tr.t_s
                 continue
             self._last_truth_t = tr.t_s
-            self._step(tr)
-            self._next_t += period
-            if self._next_t <= tr.t_s:
-                skipped = int((tr.t_s - self._next_t) // period) + 1
-                self.frames_skipped += skipped
-                self._next_t += skipped * period
+            # the frame is captured on the grid t_first + k / fps: the latest grid time the
+            # truth has passed, the truth interpolated to it from the sample before (a
+            # camera's counter and its times agree; frames the loop was too slow for are gaps)
+            k = int((tr.t_s - self._first_t) * self.mission.fps + 1e-6)
+            t_k = self._first_t + k * period
+            skipped = max(0, round((t_k - self._next_t) * self.mission.fps))
+            prev = link.previous_truth
+            if prev is not None and prev.t_s <= t_k < tr.t_s:
+                tr = interpolate_truth(prev, tr, t_k)
+            elif tr.t_s - t_k > 1e-6:  # no sample before t_k: the truth itself, its own time
+                k = round((tr.t_s - self._first_t) * self.mission.fps)
+            self.frames_skipped += skipped
+            self._step(tr, k)
+            self._next_t = self._first_t + (k + 1) * period
             self._mission_step(link.t_s if link.t_s is not None else tr.t_s)
             if self.max_s is not None and tr.t_s - self._first_t >= self.max_s:
                 self._event(tr.t_s, f"stopped after --max-s {self.max_s:g} s")
                 self._done = True
 
-    def _step(self, tr: TruthSample) -> None:
-        # the frame counter of a camera triggered every period since the first frame: a
+    def _step(self, tr: TruthSample, k: int) -> None:
+        # k: the frame counter of a camera triggered every period since the first frame; a
         # skipped frame is an index gap, as a dropped frame is (the pipeline's frame clock
         # learns the period from index and time; numbering the frames 0, 1, 2 across gaps
         # made it learn SITL's first 1 Hz truth as the period and re-stamp every frame)
-        k = round((tr.t_s - self._first_t) * self.mission.fps)
         if self.rows and k <= self.rows[-1]["index"]:
             k = self.rows[-1]["index"] + 1
         w0 = self.clock()

@@ -60,6 +60,18 @@ class TruthSample:
     source: str
 
 
+def interpolate_truth(a: TruthSample, b: TruthSample, t_s: float) -> TruthSample:
+    """The truth at ``t_s`` between samples ``a`` and ``b`` (``a.t_s <= t_s <= b.t_s``):
+    linear in position and in the angles (yaw through the shorter way round)."""
+    if not a.t_s <= t_s <= b.t_s or b.t_s <= a.t_s:
+        raise ValueError(f"interpolation needs {a.t_s} <= t_s {t_s} <= {b.t_s}, a before b")
+    w = (t_s - a.t_s) / (b.t_s - a.t_s)
+    dyaw = (b.yaw_rad - a.yaw_rad + np.pi) % (2 * np.pi) - np.pi
+    return TruthSample(t_s, (1 - w) * np.asarray(a.p_ned_m) + w * np.asarray(b.p_ned_m),
+                       (1 - w) * a.roll_rad + w * b.roll_rad, (1 - w) * a.pitch_rad + w * b.pitch_rad,
+                       a.yaw_rad + w * dyaw, b.source)
+
+
 @dataclass(frozen=True, slots=True)
 class AutopilotPosition:
     """LOCAL_POSITION_NED: the autopilot's EKF position (dock NED, m) and velocity (m/s)."""
@@ -130,6 +142,7 @@ class AutopilotLink:
                                MAV_COMP_ID_MISSIONPLANNER)
         self.t_s: float | None = None  # the autopilot's latest time (s since boot)
         self.truth: TruthSample | None = None
+        self.previous_truth: TruthSample | None = None  # the one before ``truth``
         self.truth_count = 0
         self.position: AutopilotPosition | None = None
         self.ekf: EkfStatus | None = None
@@ -214,6 +227,8 @@ class AutopilotLink:
         return 1
 
     def _set_truth(self, s: TruthSample) -> None:
+        if self.truth is not None and s.t_s > self.truth.t_s:
+            self.previous_truth = self.truth
         self.truth = s
         self.truth_count += 1
 
