@@ -481,8 +481,13 @@ daemon:                            # `vispos daemon` only (the vessel service; `
                                    #              from the camera's clock (vispos/io/genicam.py)
       location: 0                  # prefer a stable path such as /dev/v4l/by-id/usb-...-video-index0
                                    # (indices can change between boots)
-      loop: false                  # default false; file/recording: start again at the end (else the
+      loop: false                  # default false; file/recording: play again at the end (else the
                                    # camera ends; when every camera has ended the daemon exits 0)
+      loop_mode: bounce            # default bounce; recording with loop: bounce plays it backward, then
+                                   # forward again (the vessel's path stays continuous: no jump the filter
+                                   # must reject, no hole in what the autopilot gets); restart plays it
+                                   # from the start (a jump: the filter re-initialises, reset_counter + 1).
+                                   # A video file always restarts (vispos/io/playback.py)
       fps: null                    # default null; device: frame rate to request; file: override the file's
       fourcc: null                 # default null; device: pixel format to request, e.g. GREY, Y800, MJPG
       timestamps: driver           # default driver: capture time from the driver (V4L2 buffer time,

@@ -119,7 +119,8 @@ def test_a_recording_source_counts_frames_like_a_camera_that_kept_running(tmp_pa
         def is_set(self):
             return False
 
-    src = RecordingSide("left", SourceConfig(kind="recording", location=str(tmp_path), loop=True),
+    src = RecordingSide("left", SourceConfig(kind="recording", location=str(tmp_path), loop=True,
+                                             loop_mode="restart"),
                         PlaybackClock(epoch_s=100.0, clock=lambda: now[0]))
     src.open()  # joins pass 2 at frame 2 (due 102.4)
     first = src.read(Stop())

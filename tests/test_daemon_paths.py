@@ -73,7 +73,7 @@ def test_vispos_status_finds_the_users_status_file(not_root, capsys):
 def test_recording_replaces_the_sources_and_loop_needs_it(tmp_path, sample_quay):
     from types import SimpleNamespace
 
-    args = SimpleNamespace(recording=str(sample_quay), loop=True, config=None)
+    args = SimpleNamespace(recording=str(sample_quay), loop="bounce", config=None)
     cfg, d, source = _config_and_daemon(args)
     assert source == str(Path(sample_quay).resolve() / "rig.json")
     for side in (d.sources.left, d.sources.right):
@@ -94,7 +94,7 @@ def test_a_directory_that_is_not_a_recording_is_one_error_line(tmp_path, sample_
 
 def test_a_looping_recording_is_a_new_stretch_of_time_on_the_wire(tmp_path, short_rec,
                                                                   node_decoder):
-    """`vispos daemon --recording --loop` into a UDP socket, through two loop restarts
+    """`vispos daemon --recording --loop restart` into a UDP socket, through two loop restarts
     (the filter re-initialises: reset_counter 2): every VISION_POSITION_ESTIMATE, decoded
     by node-mavlink, is later than the one before and not later than its arrival (usec is
     UNIX time here: no TIMESYNC answers). A causal check, not a timing one."""
@@ -113,7 +113,7 @@ def test_a_looping_recording_is_a_new_stretch_of_time_on_the_wire(tmp_path, shor
     log = tmp_path / "daemon.out"
     with log.open("w") as out:
         proc = subprocess.Popen([sys.executable, "-m", "vispos.cli", "daemon", "--recording",
-                                 str(short_rec), "--loop", "--mavlink",
+                                 str(short_rec), "--loop", "restart", "--mavlink",
                                  f"udp:127.0.0.1:{rx.getsockname()[1]}",
                                  "--log-dir", str(tmp_path / "log"),
                                  "--status-file", str(tmp_path / "status.json")],

@@ -25,9 +25,12 @@ def add_parser(sub) -> None:
                    help="play this recording (docs/formats.md) at its capture times, paced on "
                         "the wall clock, instead of daemon.sources: a bench test against an "
                         "autopilot or SITL")
-    p.add_argument("--loop", action="store_true",
+    p.add_argument("--loop", nargs="?", const="bounce", choices=("bounce", "restart"),
+                   metavar="MODE",
                    help="with --recording: play it again at the end, as a new stretch of time "
-                        "(times keep increasing)")
+                        "(times keep increasing); MODE bounce (default: backward, then forward "
+                        "again, so the vessel's path has no jump and the autopilot no hole) or "
+                        "restart (from the start: a jump, the filter re-initialises)")
     p.add_argument("--log-dir", metavar="DIR", help="override daemon.logs.dir")
     p.add_argument("--status-file", metavar="FILE", help="override daemon.status_file")
     p.add_argument("--mavlink", metavar="URL", help="override outputs.mavlink.url")
@@ -48,7 +51,7 @@ def _config_and_daemon(args: argparse.Namespace):
     )
     from vispos.errors import ConfigError
 
-    if args.loop and not args.recording:
+    if args.loop is not None and not args.recording:
         raise ConfigError("--loop: only with --recording DIR")
     if args.recording is None:
         if args.config is None:
@@ -61,7 +64,8 @@ def _config_and_daemon(args: argparse.Namespace):
     if args.config is None and not (rec / "rig.json").is_file():
         raise ConfigError(f"--recording {args.recording}: no rig.json there; give --config FILE")
     cfg = load_config(source)
-    sources = recording_sources(rec, cfg.is_stereo, args.loop)
+    sources = recording_sources(rec, cfg.is_stereo, args.loop is not None,
+                                args.loop or "bounce")
     if cfg.daemon is None:
         d = DaemonConfig(sources=sources)
     else:

@@ -41,6 +41,10 @@ class SourceConfig(_Model):
     # url: rtsp/http URL; file: video file; recording: a recording directory (docs/formats.md)
     location: int | str
     loop: bool = False
+    # how a looping recording plays again: bounce (forward, then backward: the vessel's path
+    # stays continuous) or restart (from the start: a jump, the filter re-initialises);
+    # a video file always restarts (vispos/io/playback.py)
+    loop_mode: Literal["bounce", "restart"] = "bounce"
     fps: float | None = Field(None, gt=0.0, le=1000.0)
     fourcc: str | None = Field(None, pattern=r"^[A-Za-z0-9 ]{4}$")
     timestamps: Literal["driver", "arrival"] = "driver"
@@ -154,11 +158,13 @@ def resolve_paths(d: DaemonConfig, base: Path) -> DaemonConfig:
     })
 
 
-def recording_sources(rec_dir: Path, stereo: bool, loop: bool) -> SourcesConfig:
+def recording_sources(rec_dir: Path, stereo: bool, loop: bool,
+                      loop_mode: str = "bounce") -> SourcesConfig:
     """``daemon.sources`` playing the recording ``rec_dir`` (docs/formats.md) in real time:
     its left column, and its right one on a stereo rig (``stereo``) when it has right
-    images; ``loop`` plays it again from the start at the end, as a new stretch of time
-    (frame k of pass n at ``start + n * duration + t_k``, vispos/io/capture.py).
+    images; ``loop`` plays it again at the end, as a new stretch of time, ``loop_mode``
+    ``bounce`` (backward, then forward again: a continuous path) or ``restart`` (from the
+    start: frame k of pass n at ``start + n * duration + t_k``; vispos/io/playback.py).
     ConfigError when it is not a recording."""
     from vispos.errors import RecordingError
     from vispos.io.sources import RecordingSource
@@ -167,7 +173,7 @@ def recording_sources(rec_dir: Path, stereo: bool, loop: bool) -> SourcesConfig:
         rows = RecordingSource(rec_dir).rows
     except RecordingError as exc:
         raise ConfigError(f"--recording: {exc}") from None
-    left = SourceConfig(kind="recording", location=str(rec_dir), loop=loop)
+    left = SourceConfig(kind="recording", location=str(rec_dir), loop=loop, loop_mode=loop_mode)
     has_right = any(row.get("right") for row in rows)
     right = left.model_copy() if stereo and has_right else None
     return SourcesConfig(left=left, right=right)

@@ -43,6 +43,7 @@ import numpy as np
 
 from vispos.daemon.config import SourceConfig
 from vispos.errors import ConfigError, RecordingError
+from vispos.io.playback import attitude_cycle, frame_cycle
 
 STREAM_OPEN_TIMEOUT_MS = 5000
 STREAM_READ_TIMEOUT_MS = 2000
@@ -116,16 +117,19 @@ class Source:
 
 
 class _Schedule:
-    """Real-time playback of frames at relative times ``t_rel_s`` (sorted),
-    looping every ``duration_s``, joined at the clock's current position."""
+    """Real-time playback of frames at relative times ``t_rel_s`` (sorted), looping every
+    cycle (``mode``, :func:`vispos.io.playback.frame_cycle`: ``restart`` or ``bounce``),
+    joined at the clock's current position. ``k`` is the position in the cycle,
+    ``order[k]`` the frame played there."""
 
-    def __init__(self, t_rel_s: list[float], clock: PlaybackClock):
-        self.t_rel_s = t_rel_s
+    def __init__(self, t_rel_s: list[float], clock: PlaybackClock, mode: str = "restart"):
         gaps = np.diff(t_rel_s) if len(t_rel_s) > 1 else np.array([0.1])
         self.period_s = float(np.median(gaps)) if len(gaps) else 0.1
         if not self.period_s > 0:
             self.period_s = 0.1
-        self.duration_s = t_rel_s[-1] + self.period_s
+        self.order, self.t_rel_s, self.duration_s = frame_cycle(list(t_rel_s), self.period_s,
+                                                                mode)
+        self.turn_s = t_rel_s[-1] if len(self.order) > len(t_rel_s) else None
         self.clock = clock
         self.pass_n = 0
         self.k = 0
@@ -135,7 +139,8 @@ class _Schedule:
         rel = self.clock.now() - self.clock.epoch_s
         self.pass_n = max(0, math.floor(rel / self.duration_s))
         within = rel - self.pass_n * self.duration_s
-        self.k = int(np.searchsorted(self.t_rel_s, within, side="left")) if rel > 0 else 0
+        # a frame due exactly now was read before the reopen (its due time passed): the next
+        self.k = int(np.searchsorted(self.t_rel_s, within, side="right")) if rel > 0 else 0
         if self.k >= len(self.t_rel_s):
             self.pass_n += 1
             self.k = 0
@@ -353,14 +358,15 @@ class RecordingSide(Source):
             raise CaptureError(f"{self.dir} has no {self.name} images")
         rows.sort(key=lambda r: r[0])
         self._rows = rows
-        self._schedule = _Schedule([t - t0 for t, _ in rows], self.clock)
+        self._schedule = _Schedule([t - t0 for t, _ in rows], self.clock,
+                                   self.cfg.loop_mode if self.cfg.loop else "restart")
         self._schedule.join()
 
     def read(self, stop: threading.Event) -> CapturedImage | None:
         s = self._schedule
         if s is None:
             raise CaptureError("not open")
-        if s.k >= len(self._rows):
+        if s.k >= len(s.order):
             return None
         skip = s.wait_and_skip(stop)
         if stop.is_set():
@@ -369,7 +375,7 @@ class RecordingSide(Source):
         self.skipped_late += skip
         t_capture = s.due_s()
         self.seq = s.counter()
-        rel = self._rows[s.k][1]
+        rel = self._rows[s.order[s.k]][1]
         s.k += 1
         t0 = time.perf_counter()
         img = cv2.imread(str(self.dir / rel), cv2.IMREAD_GRAYSCALE)
@@ -395,8 +401,11 @@ class ScheduledAttitude:
     """
 
     def __init__(self, samples: list, t0_s: float, duration_s: float, clock: PlaybackClock,
-                 loop: bool):
-        self.samples = samples
+                 loop: bool, turn_s: float | None = None):
+        # (time in the cycle, sample) in play order; ``turn_s``: played bounce, mirrored
+        # about the last frame at turn_s (s after t0_s), vispos.io.playback.attitude_cycle
+        self.cycle = attitude_cycle(samples, t0_s, turn_s if loop else None)
+        self.samples = [a for _, a in self.cycle]
         self.t0_s = t0_s
         self.duration_s = duration_s
         self.clock = clock
@@ -405,7 +414,7 @@ class ScheduledAttitude:
         self._k: int | None = None
 
     def _mapped(self, k: int, n: int) -> float:
-        return self.clock.epoch_s + n * self.duration_s + (self.samples[k].t_s - self.t0_s)
+        return self.clock.epoch_s + n * self.duration_s + self.cycle[k][0]
 
     def until(self, t_s: float, history_s: float = 0.5) -> list:
         from dataclasses import replace
@@ -451,8 +460,9 @@ def recording_attitude(cfg: SourceConfig, clock: PlaybackClock) -> ScheduledAtti
     times = sorted(t for t in times if math.isfinite(t))
     if not samples or not times:
         return None
-    sched = _Schedule([t - times[0] for t in times], clock)
-    return ScheduledAttitude(samples, times[0], sched.duration_s, clock, cfg.loop)
+    sched = _Schedule([t - times[0] for t in times], clock,
+                      cfg.loop_mode if cfg.loop else "restart")
+    return ScheduledAttitude(samples, times[0], sched.duration_s, clock, cfg.loop, sched.turn_s)
 
 
 def make_source(name: str, cfg: SourceConfig, clock: PlaybackClock,
