@@ -16,7 +16,8 @@ At the end it prints (and writes with ``--json``):
   "answered within a millisecond of arrival" comes to;
 * vision messages: how many, ``usec`` going back or repeated (must be 0), ``usec`` later
   than our clock on arrival ("from the future", must be 0; the clocks mapped by TIMESYNC);
-  the gaps between them (median, max, share over ArduPilot's 300 ms health limit);
+  the gaps between them (median, max, how many over ArduPilot's 300 ms health limit and
+  when, a histogram);
 * SET_GPS_GLOBAL_ORIGIN received (1-2 expected: sent until our answer arrives) and
   STATUSTEXTs received, by text.
 
@@ -37,6 +38,16 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mav2  # noqa: E402
 
+GAP_EDGES_S = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0, float("inf"))
+
+
+def gap_histogram(gaps_s: list[float]) -> dict[str, int]:
+    """Gaps (s, rounded to the microsecond usec carries) counted per bin ``lo-hi`` (lo < g <= hi)."""
+    out = {}
+    for lo, hi in zip(GAP_EDGES_S, GAP_EDGES_S[1:], strict=False):
+        out[f"{lo:g}-{hi:g}"] = sum(1 for g in gaps_s if lo < round(g, 6) <= hi)
+    return out
+
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -50,7 +61,9 @@ def main() -> int:
     sock.settimeout(0.005)
     # the kernel's arrival time of each datagram: our own scheduling after it arrived is
     # then not counted in the daemon's answer time
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_TIMESTAMPNS, 1)
+    # (Python < 3.13 lacks the constant; Linux's value is 35)
+    so_timestampns = getattr(socket, "SO_TIMESTAMPNS", 35)
+    sock.setsockopt(socket.SOL_SOCKET, so_timestampns, 1)
     mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
     rx = mav2.MAVLink(None)
     rx.robust_parsing = True
@@ -90,7 +103,7 @@ def main() -> int:
             continue
         kernel_wall_s = None
         for level, kind, raw in anc:
-            if level == socket.SOL_SOCKET and kind == socket.SO_TIMESTAMPNS:
+            if level == socket.SOL_SOCKET and kind == so_timestampns:
                 sec, nsec = struct.unpack("qq", raw[:16])
                 kernel_wall_s = sec + nsec * 1e-9
         # monotonic time the datagram arrived (the kernel stamps on the wall clock)
@@ -135,7 +148,12 @@ def main() -> int:
                    "usec_in_future": sum(1 for u, a in usecs if u > a),
                    "usec_age_on_arrival_ms_median": q([(a - u) / 1e3 for u, a in usecs], 0.5),
                    "gap_median_s": q(gaps_s, 0.5), "gap_max_s": q(gaps_s, 1.0),
-                   "gaps_over_0.3_s": sum(1 for g in gaps_s if g > 0.3)},
+                   "gaps_over_0.3_s": sum(1 for g in gaps_s if g > 0.3),
+                   "gap_histogram_s": gap_histogram(gaps_s),
+                   # (seconds since the first estimate arrived, gap s) of each gap over 0.3 s
+                   "gaps_over_0.3_s_at": [
+                       (round((usecs[i + 1][1] - usecs[0][1]) / 1e6, 2), round(g, 3))
+                       for i, g in enumerate(gaps_s) if g > 0.3]},
         "set_gps_global_origin_received": origins,
         "statustext": dict(texts),
     }
