@@ -115,6 +115,9 @@ ORIGIN_MIN_ABS_ALT_MM = 10
 # An estimate stamped more than this after the clock's now is "in the future" (s).
 FUTURE_TOLERANCE_S = 0.001
 NOT_NEWER = "not newer than the last sent"
+# An estimate no fix was fused into (the filter's prediction): the autopilot's EKF predicts
+# as well, and fusing ours as a measurement would count the earlier fixes twice.
+PREDICTION = "prediction, no fix fused"
 
 # What each autopilot's external-navigation input takes, sent per healthy estimate.
 PROFILES = {
@@ -655,7 +658,8 @@ class MavlinkBridge(LinkTime):
         """Send ``est`` as the profile's messages; True if they were sent.
 
         Nothing is sent (False, counted under a reason) unless
-        ``est.status == "ok"`` and every value is finite as float32: the
+        ``est.status == "ok"``, a fix was fused at ``est.t_s`` (``est.fused``; else
+        ``prediction, no fix fused``) and every value is finite as float32: the
         autopilot must see the output stop, not a stale or invalid pose. Past
         ``rate_hz`` the estimate is withheld as ``rate limit`` (unless its
         ``reset_counter`` changed). An estimate not newer than the last one sent
@@ -742,6 +746,8 @@ def _suppress_reason(est: NavEstimate) -> str | None:
     """Why ``est`` must not be sent, or None."""
     if est.status != "ok":
         return f"status {est.status}"
+    if not est.fused:
+        return PREDICTION
     if not math.isfinite(est.t_s) or est.t_s < 0.0:
         return "time not finite or negative"
     with np.errstate(over="ignore", invalid="ignore"):  # 1e39 -> inf is what we test for

@@ -361,7 +361,9 @@ class NavFilter:
             # this frame's consistent fixes all disagree with the estimate (a teleport, a
             # bad start): do not vouch for it until the lock-out detector has decided
             status = "coasting"
-        return fr.gates, self._estimate(t_s, status)
+        # fused at t_s, or a prediction from earlier fixes only (NavEstimate.fused)
+        fused = bool(self.track.t_last_accept is not None and self.track.t_last_accept >= t_s)
+        return fr.gates, self._estimate(t_s, status, fused)
 
     def _aided(self) -> bool:
         """The autopilot's attitude is being fused (a sample younger than filter.advanced.attitude_fresh_s)."""
@@ -488,7 +490,7 @@ class NavFilter:
         u = d / np.sqrt(r2)
         return 0.75 * r2 * float(P[YAW, YAW]) ** 2 * np.outer(u, u)
 
-    def _estimate(self, t_s: float, status: str) -> NavEstimate:
+    def _estimate(self, t_s: float, status: str, fused: bool = True) -> NavEstimate:
         x, P = self._ekf.x, self._ekf.P
         P = P.copy()
         P[:2, :2] += self._arc_covariance(x, P)
@@ -497,7 +499,7 @@ class NavFilter:
                            roll_rad=float(x[ROLL]), pitch_rad=float(x[PITCH]), yaw_rad=float(x[YAW]),
                            cov_ned_m2=P[:3, :3].copy(), yaw_var_rad2=float(P[YAW, YAW]),
                            cov_pose=cov_pose, status=status, reset_counter=self.reset_counter,
-                           cov_v_ned_m2ps2=self._velocity_cov(P))
+                           cov_v_ned_m2ps2=self._velocity_cov(P), fused=fused)
 
     def _velocity_cov(self, P: np.ndarray) -> np.ndarray:
         """3x3 NED velocity covariance; the vertical velocity is not a state (reported 0), so

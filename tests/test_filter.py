@@ -1425,3 +1425,19 @@ def test_a_far_start_that_the_next_frames_agree_with_is_confirmed_after_them():
     res = run(near, np.arange(0, 1.0, 0.2), lambda t: [
         _with_yaw(marker_fix(t, 1, rng, sigma=0.003), rng), _with_yaw(marker_fix(t, 2, rng, sigma=0.003), rng)])
     assert [e.status for _, _, e in res][:2] == ["init", "ok"]
+
+
+def test_an_estimate_says_whether_a_fix_was_fused_at_its_time():
+    """A frame whose fixes are all gated away (or that has none) within coast_after_s is
+    still reported ``ok``, but as a prediction (``fused`` False): the bridges must not send
+    it to an autopilot as a new measurement."""
+    rng = np.random.default_rng(5)
+    f = NavFilter(MARKERS, FilterConfig(coast_after_s=0.5, lost_after_s=2.0))
+    res = run(f, np.arange(0, 1.0, 0.2), lambda t: [multi_fix(t, rng)])
+    assert [e.fused for _, _, e in res] == [True] * 5 and res[-1][2].status == "ok"
+    _, none = f.process_frame(1.0, [])
+    gates, far = f.process_frame(1.2, [multi_fix(1.2, rng, offset=(3.0, 0.0, 0.0))])
+    assert not any(g.accepted for g in gates)
+    assert (none.status, none.fused) == ("ok", False) and far.fused is False
+    _, back = f.process_frame(1.4, [multi_fix(1.4, rng)])
+    assert back.fused is True

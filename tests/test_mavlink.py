@@ -729,3 +729,21 @@ def test_garbage_and_other_systems_on_the_input_are_ignored():
     bridge.tick(0.0)
     assert bridge.bad_packets >= 1
     assert bridge.origin_confirmed and bridge.autopilot_origin == (1, 2, 3)
+
+
+@pytest.mark.parametrize("profile", ["ardupilot", "px4"])
+def test_a_prediction_is_never_sent_as_a_measurement(node_decoder, tmp_path, profile):
+    """An ``ok`` estimate no fix was fused into (``fused`` False, the filter's prediction) is
+    withheld with its reason; the fused ones before and after it go out."""
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM, profile=profile, rate_hz=100.0)
+    assert bridge.send_estimate(estimate(t_s=1234.0))
+    assert not bridge.send_estimate(estimate(t_s=1234.2, fused=False))
+    assert bridge.last_suppressed_reason == "prediction, no fix fused"
+    assert bridge.send_estimate(estimate(t_s=1234.4))
+    name = "VISION_POSITION_ESTIMATE" if profile == "ardupilot" else "ODOMETRY"
+    field = "usec" if profile == "ardupilot" else "time_usec"
+    got = [m["fields"][field] for m in decode_ok(node_decoder, b"".join(transport.written), tmp_path)
+           if m.get("name") == name]
+    assert got == [1234000000, 1234400000]
+    assert bridge.suppressed_by_reason == {"prediction, no fix fused": 1}

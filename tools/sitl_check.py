@@ -20,8 +20,9 @@ EKF3 estimated are seen side by side. At the end it prints (and writes with ``--
   median / p95 / max (m), and the same for down;
 * the vision sensor's health in SYS_STATUS (``MAV_SYS_STATUS_SENSOR_VISION_POSITION``, which
   ArduPilot sets from ``AP_VisualOdom::healthy()``: a message within 300 ms), counted while
-  vispos' HEARTBEAT said ACTIVE (its track ``ok``) and otherwise; "VisOdom" pre-arm failures,
-  "stopped aiding" and "lane switch" STATUSTEXTs;
+  vispos' HEARTBEAT said ACTIVE (its track ``ok``) and otherwise, up to vispos' last message;
+  "VisOdom" pre-arm failures (all, and those between vispos' first estimate and its last
+  message), "stopped aiding" and "lane switch" STATUSTEXTs;
 * GPS_GLOBAL_ORIGIN (degE7, degE7, mm) and the number of "Field Elevation Set" messages;
 * the gaps between vispos' estimates as they arrived here (over 0.3 s: how many).
 
@@ -93,8 +94,8 @@ def main() -> int:
     flags_n = abs_n = 0
     last_flags = None
     pos_ratio_max = 0.0
-    health = {"vispos_ok": [0, 0], "vispos_not_ok": [0, 0]}  # [healthy, unhealthy]
-    unhealthy_ok_at = []  # monotonic times of an unhealthy vision sensor while vispos was ok
+    sys_status = []  # (monotonic s, vispos' heartbeat said ACTIVE, vision sensor healthy)
+    last_vispos_s = None  # the last message from vispos (component 197) arrived
     prearm_visodom_at = []  # monotonic times of "PreArm: VisOdom" failures
     vispos_state = None
     vispos_state_s = None
@@ -114,6 +115,8 @@ def main() -> int:
             continue
         kind = m.get_type()
         comp = m.get_srcComponent()
+        if comp == VISPOS_COMPONENT:
+            last_vispos_s = now
         if kind == "STATUSTEXT":
             texts[m.text] += 1
             if "VisOdom" in m.text:
@@ -136,10 +139,7 @@ def main() -> int:
         elif kind == "SYS_STATUS" and m.onboard_control_sensors_enabled & VISION_BIT:
             ok = (vispos_state == MAV_STATE_ACTIVE and vispos_state_s is not None
                   and now - vispos_state_s < 1.5)
-            healthy = bool(m.onboard_control_sensors_health & VISION_BIT)
-            health["vispos_ok" if ok else "vispos_not_ok"][0 if healthy else 1] += 1
-            if ok and not healthy:
-                unhealthy_ok_at.append(now)
+            sys_status.append((now, ok, bool(m.onboard_control_sensors_health & VISION_BIT)))
         elif kind == "GPS_GLOBAL_ORIGIN":
             origin = (m.latitude, m.longitude, m.altitude)
 
@@ -154,6 +154,18 @@ def main() -> int:
                 diffs_d.append(abs(z - v[2]))
     gaps = [b - a for a, b in zip(vpe_t, vpe_t[1:], strict=False)]
     t_first = vpe_arrival[0] if vpe_arrival else None
+    # after vispos stopped (its last message), its last HEARTBEAT still reads ACTIVE for up
+    # to 1.5 s here: the autopilot's verdicts from then on are not about a running vispos
+    health = {"vispos_ok": [0, 0], "vispos_not_ok": [0, 0]}  # [healthy, unhealthy]
+    unhealthy_ok_at = []
+    for t, ok, healthy in sys_status:
+        if last_vispos_s is not None and t > last_vispos_s:
+            continue
+        health["vispos_ok" if ok else "vispos_not_ok"][0 if healthy else 1] += 1
+        if ok and not healthy:
+            unhealthy_ok_at.append(t)
+    prearm_running = [t for t in prearm_visodom_at if t_first is not None and t_first <= t
+                      and last_vispos_s is not None and t <= last_vispos_s]
 
     def since_first(times: list[float]) -> list[float]:
         """Seconds after the first vispos estimate arrived (negative: before it)."""
@@ -181,6 +193,7 @@ def main() -> int:
             "unhealthy_while_vispos_ok_at_s": since_first(unhealthy_ok_at)},
         "visodom_prearm_failures": len(prearm_visodom_at),
         "visodom_prearm_failures_at_s": since_first(prearm_visodom_at),
+        "visodom_prearm_failures_while_vispos_sent": len(prearm_running),
         "stopped_aiding": sum(n for t, n in texts.items() if "stopped aiding" in t),
         "lane_switches": sum(n for t, n in texts.items() if "lane switch" in t.lower()),
         "gps_global_origin": origin,

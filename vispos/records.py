@@ -213,3 +213,7 @@ class NavEstimate:
     reset_counter: int
     # 3x3 covariance of v_ned_mps ((m/s)^2), None where the producer has none
     cov_v_ned_m2ps2: np.ndarray | None = None
+    # a fix was fused at t_s; False: the filter's prediction from earlier fixes only (a
+    # frame whose fixes were all rejected, or that had none), which an autopilot must not be
+    # sent as a new measurement: it would count the same information twice
+    fused: bool = True
