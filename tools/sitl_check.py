@@ -12,8 +12,9 @@ EKF3 estimated are seen side by side. At the end it prints (and writes with ``--
 
 * when EKF3 first said "EKF3 IMUn is using external nav data" (s after the first vispos
   estimate arrived; other times below are counted from it too, negative: before it);
-* EKF_STATUS_REPORT: the last flags, the share of reports with horizontal position (absolute)
-  and the largest position test ratio;
+* EKF_STATUS_REPORT from 1 s after vispos' first estimate to its last message: the flags seen
+  (how often each), the share with horizontal position (absolute), the position test ratio
+  (median, max);
 * LOCAL_POSITION_NED against vispos' VISION_POSITION_ESTIMATE at the same autopilot time
   (``usec`` is on the autopilot's clock once TIMESYNC maps it; interpolated between the two
   estimates around each LOCAL_POSITION_NED, none further than 0.5 s): horizontal difference
@@ -91,9 +92,7 @@ def main() -> int:
     first_ext_nav_s = None
     vpe_t, vpe_xyz, vpe_arrival = [], [], []
     lpn = []  # (autopilot s, x, y, z)
-    flags_n = abs_n = 0
-    last_flags = None
-    pos_ratio_max = 0.0
+    ekf_reports = []  # (monotonic s, flags, position test ratio)
     sys_status = []  # (monotonic s, vispos' heartbeat said ACTIVE, vision sensor healthy)
     last_vispos_s = None  # the last message from vispos (component 197) arrived
     prearm_visodom_at = []  # monotonic times of "PreArm: VisOdom" failures
@@ -132,10 +131,8 @@ def main() -> int:
         elif kind == "LOCAL_POSITION_NED" and comp != VISPOS_COMPONENT:
             lpn.append((m.time_boot_ms / 1000.0, m.x, m.y, m.z))
         elif kind == "EKF_STATUS_REPORT":
-            flags_n += 1
-            last_flags = m.flags
-            abs_n += bool(m.flags & EKF_POS_HORIZ_ABS)
-            pos_ratio_max = max(pos_ratio_max, m.pos_horiz_variance)
+            # pos_horiz_variance: ArduPilot sends the position innovation test ratio there
+            ekf_reports.append((now, m.flags, m.pos_horiz_variance))
         elif kind == "SYS_STATUS" and m.onboard_control_sensors_enabled & VISION_BIT:
             ok = (vispos_state == MAV_STATE_ACTIVE and vispos_state_s is not None
                   and now - vispos_state_s < 1.5)
@@ -166,6 +163,10 @@ def main() -> int:
             unhealthy_ok_at.append(t)
     prearm_running = [t for t in prearm_visodom_at if t_first is not None and t_first <= t
                       and last_vispos_s is not None and t <= last_vispos_s]
+    # EKF3's verdicts from 1 s after vispos' first estimate (time to switch) to its last message
+    sending = [(f, r) for t, f, r in ekf_reports
+               if t_first is not None and t_first + 1.0 <= t <= last_vispos_s]
+    flags_seen = collections.Counter(hex(f) for f, _ in sending)
 
     def since_first(times: list[float]) -> list[float]:
         """Seconds after the first vispos estimate arrived (negative: before it)."""
@@ -175,10 +176,12 @@ def main() -> int:
         "vispos_estimates_seen": len(vpe_t),
         "ext_nav_after_first_estimate_s": None if first_ext_nav_s is None or not vpe_arrival
         else round(first_ext_nav_s - vpe_arrival[0], 3),
-        "ekf_status": {"reports": flags_n, "last_flags": None if last_flags is None
-                       else hex(last_flags),
-                       "share_pos_horiz_abs": round(abs_n / flags_n, 4) if flags_n else None,
-                       "pos_horiz_test_ratio_max": round(pos_ratio_max, 4)},
+        "ekf_status_while_vispos_sent": {
+            "reports": len(sending), "flags": dict(flags_seen),
+            "share_pos_horiz_abs": round(sum(1 for f, _ in sending if f & EKF_POS_HORIZ_ABS)
+                                         / len(sending), 4) if sending else None,
+            "pos_horiz_test_ratio_median": quantile([r for _, r in sending], 0.5),
+            "pos_horiz_test_ratio_max": round(max((r for _, r in sending), default=0.0), 4)},
         "local_position_vs_vispos": {
             "clock": "autopilot (TIMESYNC)" if mapped else "not mapped: no comparison",
             "n": len(diffs_h), "horiz_median_m": quantile(diffs_h, 0.5),
