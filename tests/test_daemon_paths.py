@@ -60,7 +60,10 @@ def test_a_writable_service_path_is_kept(tmp_path, monkeypatch):
     assert (d.status_file, d.logs.dir, notes) == (dc.SERVICE_STATUS_FILE, dc.SERVICE_LOG_DIR, [])
 
 
-def test_vispos_status_finds_the_users_status_file(not_root, capsys):
+def test_vispos_status_finds_the_users_status_file(not_root, capsys, monkeypatch):
+    # the service's path as on a machine where no service ever ran (a real /run/vispos left
+    # by another run here would be "the one written last")
+    monkeypatch.setattr(dc, "SERVICE_STATUS_FILE", "/run/vispos-no-service-here/status.json")
     user = not_root / "run" / "vispos" / "status.json"
     assert default_status_file() == user  # nothing written yet: where this user's would be
     user.parent.mkdir(parents=True)
