@@ -22,8 +22,9 @@ from vispos.daemon.health import Rolling, format_status
 from vispos.daemon.logs import FrameRecorder, RotatingJsonl, event_logger
 from vispos.daemon.sdnotify import Notifier, watchdog_period_s
 from vispos.errors import ConfigError
-from vispos.io.capture import Backoff, CapturedImage, FrameQueue, PlaybackClock, _Schedule
+from vispos.io.capture import Backoff, CapturedImage, FrameQueue, PlaybackClock
 from vispos.io.pairing import pair_ready
+from vispos.io.playback import Schedule
 from vispos.records import StereoFrame
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,7 +83,7 @@ def test_corrupt_images_are_skipped_and_queue_drops_oldest():
 def test_schedule_joins_live_position_and_skips_when_late():
     now = [100.0]
     clock = PlaybackClock(epoch_s=100.0, clock=lambda: now[0])
-    s = _Schedule([0.0, 0.2, 0.4, 0.6, 0.8], clock)
+    s = Schedule([0.0, 0.2, 0.4, 0.6, 0.8], clock)
     assert s.duration_s == pytest.approx(1.0)
     now[0] = 102.45  # pass 2, between frames 2 and 3
     s.join()
@@ -357,7 +358,7 @@ def test_stream_timestamps_anchor_on_the_smallest_delay_and_fall_back():
 
 
 def test_recording_attitude_follows_the_frame_schedule_and_loops():
-    from vispos.io.capture import ScheduledAttitude
+    from vispos.io.playback import ScheduledAttitude
     from vispos.records import AttitudeSample
 
     samples = [AttitudeSample(1000.0 + dt, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0) for dt in (0.0, 0.5, 1.0)]

@@ -11,8 +11,14 @@ import test_daemon  # its fixture: a simulated short recording
 import test_mavlink as tm  # the independent decoder (node-mavlink)
 
 from vispos.daemon.config import SourceConfig
-from vispos.io.capture import PlaybackClock, RecordingSide, ScheduledAttitude, _Schedule
-from vispos.io.playback import attitude_cycle, frame_cycle, played_cycles
+from vispos.io.capture import PlaybackClock, RecordingSide
+from vispos.io.playback import (
+    Schedule,
+    ScheduledAttitude,
+    attitude_cycle,
+    frame_cycle,
+    played_cycles,
+)
 from vispos.records import AttitudeSample
 
 node_decoder = tm.node_decoder
@@ -85,7 +91,7 @@ def test_a_bounced_recording_plays_its_images_back_and_forth_at_increasing_times
 
 def test_the_schedule_joins_a_bounce_on_its_way_back():
     now = [0.0]
-    s = _Schedule([0.0, 0.2, 0.4, 0.6], PlaybackClock(epoch_s=100.0, clock=lambda: now[0]),
+    s = Schedule([0.0, 0.2, 0.4, 0.6], PlaybackClock(epoch_s=100.0, clock=lambda: now[0]),
                   "bounce")
     now[0] = 100.85  # on the way back: frame 2 played at 100.8, frame 1 is due at 101.0
     s.join()

@@ -58,7 +58,6 @@ from vispos.io.capture import (
     FrameQueue,
     PlaybackClock,
     make_source,
-    recording_attitude,
 )
 from vispos.io.logs import (
     attitude_to_dict,
@@ -68,6 +67,7 @@ from vispos.io.logs import (
     gate_to_dict,
 )
 from vispos.io.pairing import Pair, pair_ready
+from vispos.io.playback import recording_attitude
 
 STOP_BUDGET_S = 1.5
 SWITCH_INTERVAL_S = 0.0005  # Python's thread switch interval while the daemon runs (s)  # joins at shutdown share this (SIGTERM -> exit well within 2 s)

@@ -1,8 +1,9 @@
 """Live frame sources for the daemon: one camera each, one capture thread each.
 
-Why ~630 lines: the sources, their schedule and the capture thread that reopens them
-share the CapturedImage record and the capture clock; the GenICam source is its own
-module (genicam.py). The next source kind is the point to split sources from the thread.
+Why ~530 lines: the sources and the capture thread that reopens them share the
+CapturedImage record and the capture clock; the GenICam source is its own module
+(genicam.py), the schedule files and recordings are played on is playback.py. The next
+source kind is the point to split sources from the thread.
 
 Every source turns its frames into :class:`CapturedImage` records on one
 clock, the *capture clock* of the daemon: UNIX seconds (``time.time()``).
@@ -17,9 +18,10 @@ clock, the *capture clock* of the daemon: UNIX seconds (``time.time()``).
   back to the arrival time and is counted.
 * ``file`` (a video file) and ``recording`` (a recording directory, docs/formats.md,
   one side each): played in real time at their own timestamps as if live,
-  frame k of pass n due at ``epoch + n * duration + t_k``; a source that
-  (re)opens joins at the current position, one that falls behind skips frames
-  (counted), so both behave like a camera that keeps running.
+  cycle after cycle when looping (playback.py: a recording bounces back and forth by
+  default, ``loop_mode``); a source that (re)opens joins at the current position, one
+  that falls behind skips frames (counted), so both behave like a camera that keeps
+  running.
 
 :class:`CaptureThread` opens a source, reads it into a bounded
 :class:`FrameQueue` (the oldest frame is dropped and counted when the consumer
@@ -43,7 +45,7 @@ import numpy as np
 
 from vispos.daemon.config import SourceConfig
 from vispos.errors import ConfigError, RecordingError
-from vispos.io.playback import attitude_cycle, frame_cycle
+from vispos.io.playback import Schedule
 
 STREAM_OPEN_TIMEOUT_MS = 5000
 STREAM_READ_TIMEOUT_MS = 2000
@@ -116,58 +118,6 @@ class Source:
         raise NotImplementedError
 
 
-class _Schedule:
-    """Real-time playback of frames at relative times ``t_rel_s`` (sorted), looping every
-    cycle (``mode``, :func:`vispos.io.playback.frame_cycle`: ``restart`` or ``bounce``),
-    joined at the clock's current position. ``k`` is the position in the cycle,
-    ``order[k]`` the frame played there."""
-
-    def __init__(self, t_rel_s: list[float], clock: PlaybackClock, mode: str = "restart"):
-        gaps = np.diff(t_rel_s) if len(t_rel_s) > 1 else np.array([0.1])
-        self.period_s = float(np.median(gaps)) if len(gaps) else 0.1
-        if not self.period_s > 0:
-            self.period_s = 0.1
-        self.order, self.t_rel_s, self.duration_s = frame_cycle(list(t_rel_s), self.period_s,
-                                                                mode)
-        self.turn_s = t_rel_s[-1] if len(self.order) > len(t_rel_s) else None
-        self.clock = clock
-        self.pass_n = 0
-        self.k = 0
-
-    def join(self) -> None:
-        """Position at the first frame not yet due."""
-        rel = self.clock.now() - self.clock.epoch_s
-        self.pass_n = max(0, math.floor(rel / self.duration_s))
-        within = rel - self.pass_n * self.duration_s
-        # a frame due exactly now was read before the reopen (its due time passed): the next
-        self.k = int(np.searchsorted(self.t_rel_s, within, side="right")) if rel > 0 else 0
-        if self.k >= len(self.t_rel_s):
-            self.pass_n += 1
-            self.k = 0
-
-    def due_s(self, k: int | None = None) -> float:
-        k = self.k if k is None else k
-        return self.clock.epoch_s + self.pass_n * self.duration_s + self.t_rel_s[k]
-
-    def counter(self) -> int:
-        """Frame k's number since the epoch (1, 2, ...): what the frame counter of a camera
-        that kept running would read, across loops, late reads and reopens alike."""
-        return self.pass_n * len(self.t_rel_s) + self.k + 1
-
-    def wait_and_skip(self, stop: threading.Event) -> int:
-        """Sleep until frame k is due; return how many frames to skip because the
-        reader is more than one period late (the newest due frame is read)."""
-        delay = self.due_s() - self.clock.now()
-        if delay > 0:
-            stop.wait(delay)
-            return 0
-        skip = 0
-        while (self.k + skip + 1 < len(self.t_rel_s)
-               and self.due_s(self.k + skip + 1) <= self.clock.now()):
-            skip += 1
-        return skip
-
-
 class VideoSource(Source):
     """``device``, ``gstreamer``, ``url`` and ``file`` sources through cv2.VideoCapture."""
 
@@ -185,7 +135,7 @@ class VideoSource(Source):
         self.skipped_late = 0
         self._offset_s: float | None = None  # stream pts -> capture clock
         self._last_t: float = -math.inf
-        self._schedule: _Schedule | None = None
+        self._schedule: Schedule | None = None
 
     def describe(self) -> str:
         return f"{self.cfg.kind} {self.cfg.location}"
@@ -224,7 +174,7 @@ class VideoSource(Source):
                 cap.release()
                 raise CaptureError(f"{cfg.location}: no frame rate or frame count "
                                    f"(set daemon.sources.{self.name}.fps)")
-            self._schedule = _Schedule([k / fps for k in range(n)], self.clock)
+            self._schedule = Schedule([k / fps for k in range(n)], self.clock)
             self._schedule.join()
             if self._schedule.k:
                 cap.set(cv2.CAP_PROP_POS_FRAMES, self._schedule.k)
@@ -330,7 +280,7 @@ class RecordingSide(Source):
         self.skipped_late = 0
         self.timestamp_fallbacks = 0
         self._rows: list[tuple[float, str]] = []
-        self._schedule: _Schedule | None = None
+        self._schedule: Schedule | None = None
 
     def describe(self) -> str:
         return f"recording {self.dir} ({self.name})"
@@ -358,7 +308,7 @@ class RecordingSide(Source):
             raise CaptureError(f"{self.dir} has no {self.name} images")
         rows.sort(key=lambda r: r[0])
         self._rows = rows
-        self._schedule = _Schedule([t - t0 for t, _ in rows], self.clock,
+        self._schedule = Schedule([t - t0 for t, _ in rows], self.clock,
                                    self.cfg.loop_mode if self.cfg.loop else "restart")
         self._schedule.join()
 
@@ -390,79 +340,6 @@ class RecordingSide(Source):
                                  f"corrupt frame: size {img.shape[1]}x{img.shape[0]} px != "
                                  f"configured {self.size_px[0]}x{self.size_px[1]}", read_s)
         return CapturedImage(self.name, self.seq, t_capture, time.time(), img, None, read_s)
-
-
-class ScheduledAttitude:
-    """A recording's ``attitude.csv`` played on the same schedule as its frames
-    (what the autopilot would have sent alongside them), looping with them.
-
-    :meth:`until` returns the samples due up to a capture time, each once, in
-    time order, with ``t_s`` mapped onto the capture clock.
-    """
-
-    def __init__(self, samples: list, t0_s: float, duration_s: float, clock: PlaybackClock,
-                 loop: bool, turn_s: float | None = None):
-        # (time in the cycle, sample) in play order; ``turn_s``: played bounce, mirrored
-        # about the last frame at turn_s (s after t0_s), vispos.io.playback.attitude_cycle
-        self.cycle = attitude_cycle(samples, t0_s, turn_s if loop else None)
-        self.samples = [a for _, a in self.cycle]
-        self.t0_s = t0_s
-        self.duration_s = duration_s
-        self.clock = clock
-        self.loop = loop
-        self._pass = 0
-        self._k: int | None = None
-
-    def _mapped(self, k: int, n: int) -> float:
-        return self.clock.epoch_s + n * self.duration_s + self.cycle[k][0]
-
-    def until(self, t_s: float, history_s: float = 0.5) -> list:
-        from dataclasses import replace
-
-        out: list = []
-        if not self.samples:
-            return out
-        if self._k is None:  # join: nothing older than history_s before the first frame
-            self._pass = max(0, math.floor((t_s - history_s - self.clock.epoch_s)
-                                           / self.duration_s))
-            self._k = 0
-            while (self._k < len(self.samples)
-                   and self._mapped(self._k, self._pass) < t_s - history_s):
-                self._k += 1
-        while True:
-            if self._k >= len(self.samples):
-                if not self.loop:
-                    return out
-                self._pass += 1
-                self._k = 0
-            t = self._mapped(self._k, self._pass)
-            if t > t_s:
-                return out
-            out.append(replace(self.samples[self._k], t_s=t))
-            self._k += 1
-
-
-def recording_attitude(cfg: SourceConfig, clock: PlaybackClock) -> ScheduledAttitude | None:
-    """The attitude stream of a ``recording`` source, or None (no attitude.csv, unreadable)."""
-    from vispos.io.sources import RecordingSource
-
-    try:
-        rec = RecordingSource(str(cfg.location))
-        samples = rec.attitude()
-    except RecordingError:
-        return None
-    times = []
-    for row in rec.rows:
-        try:
-            times.append(float(row["t_left_s"]))
-        except (TypeError, ValueError):
-            continue
-    times = sorted(t for t in times if math.isfinite(t))
-    if not samples or not times:
-        return None
-    sched = _Schedule([t - times[0] for t in times], clock,
-                      cfg.loop_mode if cfg.loop else "restart")
-    return ScheduledAttitude(samples, times[0], sched.duration_s, clock, cfg.loop, sched.turn_s)
 
 
 def make_source(name: str, cfg: SourceConfig, clock: PlaybackClock,
