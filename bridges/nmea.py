@@ -21,7 +21,8 @@ Conventions:
   error ellipse and per-axis standard deviations in metres.
 * The satellites field is ``00``: no satellites are used, and we do not pretend.
 * Status (u-blox's convention): ``ok`` -> GGA quality 1, RMC status A, mode A;
-  ``coasting`` (the filter dead-reckons) -> quality 6, status A, mode E;
+  ``coasting`` (the filter dead-reckons), and an ``ok`` estimate no fix was fused into
+  (``NavEstimate.fused`` False, the filter's prediction) -> quality 6, status A, mode E;
   ``init`` and ``lost`` -> per ``lost_policy``: ``silent`` sends nothing,
   ``invalid`` sends GGA/RMC/VTG with the time but empty position, quality 0,
   status V, mode N (and ZDA when enabled). A position is never marked valid
@@ -252,7 +253,9 @@ def nmea_sentences(est: NavEstimate, datum: Datum, settings: NmeaSettings = Nmea
     lat, lon, alt = geodetic_from_ned(est.p_ned_m, datum)
     lat_s, ns = format_lat(lat)
     lon_s, ew = format_lon(lon)
-    coasting = est.status == "coasting"
+    # the filter's prediction (no fix fused at this time: NavEstimate.fused False) is dead
+    # reckoning too, said as a receiver says its own: never a measured fix
+    coasting = est.status == "coasting" or not est.fused
     quality, mode = (6, "E") if coasting else (1, "A")
     err = horizontal_error(est.cov_ned_m2)
     vn, ve = float(est.v_ned_mps[0]), float(est.v_ned_mps[1])

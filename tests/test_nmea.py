@@ -183,11 +183,15 @@ def test_sentences_selection_and_order():
         NmeaSettings(talker="gps")
 
 
-def test_coasting_is_dead_reckoning():
-    msgs = parse_all(nmea_sentences(estimate(status="coasting"), DATUM, ALL))
+@pytest.mark.parametrize("kind", ["coasting", "prediction"])
+def test_coasting_is_dead_reckoning(kind):
+    """So is an ``ok`` estimate no fix was fused into (the filter's prediction)."""
+    est = estimate(status="coasting") if kind == "coasting" else estimate(fused=False)
+    msgs = parse_all(nmea_sentences(est, DATUM, ALL))
     assert msgs["GGA"].gps_qual == 6
     assert (msgs["RMC"].status, msgs["RMC"].mode_indicator) == ("A", "E")
     assert msgs["VTG"].faa_mode == "E"
+    assert parse_all(nmea_sentences(estimate(), DATUM, ALL))["GGA"].gps_qual == 1
 
 
 @pytest.mark.parametrize("status", ["init", "lost"])
