@@ -167,3 +167,20 @@ def test_loop_takes_a_mode_and_bounces_by_default(short_rec):
 
     args = _parser().parse_args(["daemon", "--recording", str(short_rec), "--loop"])
     assert args.loop == "bounce"
+
+
+def test_a_recordings_attitude_bounces_with_its_frames(short_rec):
+    """The daemon's attitude stream follows the frames' loop mode: bounced, the samples
+    of the way back are there, mirrored, their rates negated; restarted, each sample once."""
+    from vispos.io.playback import recording_attitude
+
+    clock = PlaybackClock(epoch_s=100.0, clock=lambda: 0.0)
+    cfg = SourceConfig(kind="recording", location=str(short_rec), loop=True)
+    bounce = recording_attitude(cfg, clock)
+    restart = recording_attitude(cfg.model_copy(update={"loop_mode": "restart"}), clock)
+    assert len(bounce.samples) > len(restart.samples) and bounce.duration_s > restart.duration_s
+    times = [t for t, _ in bounce.cycle]
+    assert all(b > a for a, b in zip(times, times[1:], strict=False))  # one way through time
+    back = bounce.cycle[-1][1]
+    orig = min(restart.samples, key=lambda a: abs(a.t_s - back.t_s))
+    assert back.t_s == orig.t_s and back.yawspeed_radps == -orig.yawspeed_radps
