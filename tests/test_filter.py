@@ -1454,3 +1454,17 @@ def test_the_map_sigma_widens_a_per_marker_fix_and_not_a_multi_fix():
                 rpy_rad=np.zeros(3), cov_pose=np.eye(6) * 1e-4,
                 range_m=10.0, reproj_px=0.1)
     np.testing.assert_allclose(on.noise(multi), 2.0 * np.eye(6) * 1e-4)
+def test_an_estimate_says_whether_a_fix_was_fused_at_its_time():
+    """A frame whose fixes are all gated away (or that has none) within coast_after_s is
+    still reported ``ok``, but as a prediction (``fused`` False): the bridges must not send
+    it to an autopilot as a new measurement."""
+    rng = np.random.default_rng(5)
+    f = NavFilter(MARKERS, FilterConfig(coast_after_s=0.5, lost_after_s=2.0))
+    res = run(f, np.arange(0, 1.0, 0.2), lambda t: [multi_fix(t, rng)])
+    assert [e.fused for _, _, e in res] == [True] * 5 and res[-1][2].status == "ok"
+    _, none = f.process_frame(1.0, [])
+    gates, far = f.process_frame(1.2, [multi_fix(1.2, rng, offset=(3.0, 0.0, 0.0))])
+    assert not any(g.accepted for g in gates)
+    assert (none.status, none.fused) == ("ok", False) and far.fused is False
+    _, back = f.process_frame(1.4, [multi_fix(1.4, rng)])
+    assert back.fused is True
