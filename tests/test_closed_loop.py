@@ -77,6 +77,8 @@ def test_the_estimate_follows_the_path_with_an_honest_covariance(run):
 
 def test_the_mission_runs_through_its_legs(run):
     loop, boat, summary, _ = run
+    # every leg's speed reached the boat after its target (Rover ignores it before one)
+    assert boat.speed_ignored == 0 and boat.speed == SHORT["legs"][-1].get("speed_mps", 0.5)
     assert summary["mission_finished"] and summary["legs"]["berth"]["frames"] >= 3
     assert summary["berth_error_m"]["n"] >= 3 and summary["berth_error_m"]["max"] < 0.15
     assert summary["cross_track_m"]["max"] < 0.05  # the fake boat goes straight
@@ -169,6 +171,9 @@ def test_progress_reaches_holds_and_times_out():
     assert p.update(12.2, -4.3, 0.0).leg.name == "leave"
     end = p.update(13.3, -4.4, 0.0)
     assert end.leg is None and "not reached within 1 s" in end.why and p.finished_s == 13.3
+    # the approach line starts where the boat is when the mission starts, not where it was put
+    q = MissionProgress(mission_from_dict(SHORT))
+    assert q.start(1.0, (-5.6, 0.2)).leg.name == "approach" and q.leg_from["approach"] == (-5.6, 0.2)
 
 
 def test_cross_track_and_gaps_by_hand():

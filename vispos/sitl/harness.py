@@ -252,6 +252,7 @@ class ClosedLoop:
         leg = prog.leg
         if leg is not None and t_s - self._target_sent >= self.mission.link.target_period_s:
             link.send_target(leg.north_m, leg.east_m)
+            link.change_speed(leg.speed_mps)  # a target reached puts Rover in loiter; the next drives
             self._target_sent = t_s
 
     def _arm_step(self, t_s: float) -> None:
@@ -259,7 +260,8 @@ class ClosedLoop:
         if self._ok_since is None or t_s - self._ok_since < OK_BEFORE_ARM_S:
             return
         if not self.mission.link.arm or (link.armed and link.guided):
-            change = self.progress.start(t_s)
+            tr = link.truth
+            change = self.progress.start(t_s, None if tr is None else tuple(tr.p_ned_m[:2]))
             self._event(t_s, change.why + f": {change.leg.name}")
             self._start_leg(t_s, change.leg)
             return
@@ -278,9 +280,12 @@ class ClosedLoop:
             self._arm_last = t_s
 
     def _start_leg(self, t_s: float, leg: Leg) -> None:
+        # the target first: ArduPilot Rover applies DO_CHANGE_SPEED to the GUIDED submode it
+        # is in, and until a position target arrives that is loiter (SITL drove the first leg
+        # at WP_SPEED, 5 m/s in motorboat.parm, with the speed sent before the target)
+        self.link.send_target(leg.north_m, leg.east_m)
         self.link.change_speed(leg.speed_mps)
         self.link.set_reverse(leg.reverse)
-        self.link.send_target(leg.north_m, leg.east_m)
         self._target_sent = t_s
 
     def _no_truth_message(self) -> str:

@@ -46,7 +46,11 @@ class MissionProgress:
         """Arrived at the current leg's target and counting its hold time."""
         return self.arrived_s is not None
 
-    def start(self, t_s: float) -> LegChange:
+    def start(self, t_s: float, from_ne_m: tuple[float, float] | None = None) -> LegChange:
+        """The first leg begins; ``from_ne_m``: where the boat truly is then (its approach
+        line starts there: SITL's boat drifts while it waits disarmed), else the mission's start."""
+        if from_ne_m is not None:
+            self.from_ne_m = (float(from_ne_m[0]), float(from_ne_m[1]))
         self.index = 0
         self.leg_start_s = t_s
         self.leg_from[self.mission.legs[0].name] = self.from_ne_m
