@@ -59,6 +59,7 @@ class FakeBoat:
         # loiter submode and applies it to the loiter, not to the next target (SITL drove the
         # first leg at WP_SPEED): counted, not applied
         self.speed_ignored = 0
+        self.targets_at: list[float] = []  # the boat's time of every position target
         self.target: np.ndarray | None = None
         self.armed = False
         self.mode = 0
@@ -163,6 +164,7 @@ class FakeBoat:
             self.last_vision = (m.x, m.y)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self.target = np.array([m.x, m.y], float)
+            self.targets_at.append(t)
         elif kind == "COMMAND_LONG":
             self.commands.append(m.command)
             if m.command == apm.MAV_CMD_SET_MESSAGE_INTERVAL:

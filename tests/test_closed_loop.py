@@ -30,7 +30,7 @@ SHORT = {
     "legs": [
         {"name": "approach", "phase": "approach", "north_m": -4.3, "east_m": 0.0,
          "speed_mps": 0.5, "arrive_radius_m": 0.1},
-        {"name": "berth", "phase": "hold", "north_m": -4.3, "east_m": 0.0, "hold_s": 1.0,
+        {"name": "berth", "phase": "hold", "north_m": -4.3, "east_m": 0.0, "hold_s": 2.5,
          "arrive_radius_m": 0.1},
         {"name": "leave", "phase": "leave", "north_m": -4.8, "east_m": 0.0, "reverse": True,
          "timeout_s": 1.0}],
@@ -79,6 +79,11 @@ def test_the_mission_runs_through_its_legs(run):
     loop, boat, summary, _ = run
     # every leg's speed reached the boat after its target (Rover ignores it before one)
     assert boat.speed_ignored == 0 and boat.speed == SHORT["legs"][-1].get("speed_mps", 0.5)
+    # no target while holding: the autopilot keeps station itself (a resent one restarts
+    # Rover's waypoint controller, which cannot go astern)
+    held = [r["t_s"] for r in loop.rows if r["leg"] == "berth" and r["holding"]]
+    assert held[-1] - held[0] > 1.5
+    assert not [t for t in boat.targets_at if held[0] + 0.05 < t < held[-1]]
     assert summary["mission_finished"] and summary["legs"]["berth"]["frames"] >= 3
     assert summary["berth_error_m"]["n"] >= 3 and summary["berth_error_m"]["max"] < 0.15
     assert summary["cross_track_m"]["max"] < 0.05  # the fake boat goes straight
@@ -167,10 +172,10 @@ def test_progress_reaches_holds_and_times_out():
     ch = p.update(11.0, -4.35, 0.02)
     assert ch.leg.name == "berth" and p.leg_from["berth"] == (-4.3, 0.0)
     assert p.update(11.2, -4.3, 0.0) is None and p.holding
-    assert p.update(12.1, -4.3, 0.0) is None
-    assert p.update(12.2, -4.3, 0.0).leg.name == "leave"
-    end = p.update(13.3, -4.4, 0.0)
-    assert end.leg is None and "not reached within 1 s" in end.why and p.finished_s == 13.3
+    assert p.update(13.6, -4.3, 0.0) is None
+    assert p.update(13.7, -4.3, 0.0).leg.name == "leave"
+    end = p.update(14.8, -4.4, 0.0)
+    assert end.leg is None and "not reached within 1 s" in end.why and p.finished_s == 14.8
     # the approach line starts where the boat is when the mission starts, not where it was put
     q = MissionProgress(mission_from_dict(SHORT))
     assert q.start(1.0, (-5.6, 0.2)).leg.name == "approach" and q.leg_from["approach"] == (-5.6, 0.2)

@@ -250,9 +250,12 @@ class ClosedLoop:
                 self._start_leg(t_s, change.leg)
             return
         leg = prog.leg
-        if leg is not None and t_s - self._target_sent >= self.mission.link.target_period_s:
+        # once a hold is reached the autopilot keeps station on its own (Rover: LOITER inside
+        # GUIDED, forward or astern); a target resent then restarts its waypoint controller,
+        # which cannot go astern: in SITL the boat crept past the berth towards the wall
+        if leg is not None and not (prog.holding and leg.hold_s > 0) \
+                and t_s - self._target_sent >= self.mission.link.target_period_s:
             link.send_target(leg.north_m, leg.east_m)
-            link.change_speed(leg.speed_mps)  # a target reached puts Rover in loiter; the next drives
             self._target_sent = t_s
 
     def _arm_step(self, t_s: float) -> None:
