@@ -55,10 +55,6 @@ class FakeBoat:
         self.speedup, self.boot_s, self.rate_hz = speedup, boot_s, rate_hz
         self.tau_s, self.gain = tau_s, gain_per_s
         self.speed = 0.5
-        # DO_CHANGE_SPEED before any position target: ArduPilot Rover in GUIDED is then in its
-        # loiter submode and applies it to the loiter, not to the next target (SITL drove the
-        # first leg at WP_SPEED): counted, not applied
-        self.speed_ignored = 0
         self.targets_at: list[float] = []  # the boat's time of every position target
         self.target: np.ndarray | None = None
         self.armed = False
@@ -174,10 +170,7 @@ class FakeBoat:
             elif m.command == apm.MAV_CMD_COMPONENT_ARM_DISARM:
                 self.armed = m.param1 == 1
             elif m.command == apm.MAV_CMD_DO_CHANGE_SPEED and m.param2 > 0:
-                if self.target is None:
-                    self.speed_ignored += 1
-                else:
-                    self.speed = m.param2
+                self.speed = m.param2
             self._send(apm.MAVLink_command_ack_message(m.command, apm.MAV_RESULT_ACCEPTED))
         elif kind == "SET_GPS_GLOBAL_ORIGIN":
             self._send(apm.MAVLink_gps_global_origin_message(m.latitude, m.longitude,

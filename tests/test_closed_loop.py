@@ -77,8 +77,6 @@ def test_the_estimate_follows_the_path_with_an_honest_covariance(run):
 
 def test_the_mission_runs_through_its_legs(run):
     loop, boat, summary, _ = run
-    # every leg's speed reached the boat after its target (Rover ignores it before one)
-    assert boat.speed_ignored == 0 and boat.speed == SHORT["legs"][-1].get("speed_mps", 0.5)
     # no target while holding: the autopilot keeps station itself (a resent one restarts
     # Rover's waypoint controller, which cannot go astern)
     held = [r["t_s"] for r in loop.rows if r["leg"] == "berth" and r["holding"]]

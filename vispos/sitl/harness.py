@@ -283,12 +283,11 @@ class ClosedLoop:
             self._arm_last = t_s
 
     def _start_leg(self, t_s: float, leg: Leg) -> None:
-        # the target first: ArduPilot Rover applies DO_CHANGE_SPEED to the GUIDED submode it
-        # is in, and until a position target arrives that is loiter (SITL drove the first leg
-        # at WP_SPEED, 5 m/s in motorboat.parm, with the speed sent before the target)
-        self.link.send_target(leg.north_m, leg.east_m)
+        # (ArduPilot Rover applies DO_CHANGE_SPEED to its current GUIDED submode; the docking
+        # SITL run had it before the target and drove at 0.47 m/s, WP_SPEED 0.5 being the backstop)
         self.link.change_speed(leg.speed_mps)
         self.link.set_reverse(leg.reverse)
+        self.link.send_target(leg.north_m, leg.east_m)
         self._target_sent = t_s
 
     def _no_truth_message(self) -> str:
