@@ -55,6 +55,7 @@ class FakeBoat:
         self.speedup, self.boot_s, self.rate_hz = speedup, boot_s, rate_hz
         self.tau_s, self.gain = tau_s, gain_per_s
         self.speed = 0.5
+        self.targets_at: list[float] = []  # the boat's time of every position target
         self.target: np.ndarray | None = None
         self.armed = False
         self.mode = 0
@@ -159,6 +160,7 @@ class FakeBoat:
             self.last_vision = (m.x, m.y)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self.target = np.array([m.x, m.y], float)
+            self.targets_at.append(t)
         elif kind == "COMMAND_LONG":
             self.commands.append(m.command)
             if m.command == apm.MAV_CMD_SET_MESSAGE_INTERVAL:

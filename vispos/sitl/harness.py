@@ -250,7 +250,11 @@ class ClosedLoop:
                 self._start_leg(t_s, change.leg)
             return
         leg = prog.leg
-        if leg is not None and t_s - self._target_sent >= self.mission.link.target_period_s:
+        # once a hold is reached the autopilot keeps station on its own (Rover: LOITER inside
+        # GUIDED, forward or astern); a target resent then restarts its waypoint controller,
+        # which cannot go astern: in SITL the boat crept past the berth towards the wall
+        if leg is not None and not (prog.holding and leg.hold_s > 0) \
+                and t_s - self._target_sent >= self.mission.link.target_period_s:
             link.send_target(leg.north_m, leg.east_m)
             self._target_sent = t_s
 
@@ -259,7 +263,8 @@ class ClosedLoop:
         if self._ok_since is None or t_s - self._ok_since < OK_BEFORE_ARM_S:
             return
         if not self.mission.link.arm or (link.armed and link.guided):
-            change = self.progress.start(t_s)
+            tr = link.truth
+            change = self.progress.start(t_s, None if tr is None else tuple(tr.p_ned_m[:2]))
             self._event(t_s, change.why + f": {change.leg.name}")
             self._start_leg(t_s, change.leg)
             return
@@ -278,6 +283,8 @@ class ClosedLoop:
             self._arm_last = t_s
 
     def _start_leg(self, t_s: float, leg: Leg) -> None:
+        # (ArduPilot Rover applies DO_CHANGE_SPEED to its current GUIDED submode; the docking
+        # SITL run had it before the target and drove at 0.47 m/s, WP_SPEED 0.5 being the backstop)
         self.link.change_speed(leg.speed_mps)
         self.link.set_reverse(leg.reverse)
         self.link.send_target(leg.north_m, leg.east_m)
