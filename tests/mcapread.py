@@ -13,6 +13,9 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+from scipy.spatial.transform import Rotation
+
 
 @dataclass
 class McapContents:
@@ -84,3 +87,14 @@ FOXGLOVE_TOPICS = {
     "/vispos/filtered": "vispos.Filtered",
     "/vispos/status": "vispos.Status",
 }
+
+
+def assert_pose_is(pose, e: dict) -> None:
+    """A decoded foxglove.PoseInFrame is the filtered.jsonl output ``e``: dock frame, the
+    NED position value for value, the orientation's Z-Y-X angles its yaw, pitch, roll."""
+    assert pose.frame_id == "dock"
+    p = pose.pose.position
+    assert [p.x, p.y, p.z] == e["p_ned_m"]
+    q = pose.pose.orientation
+    ypr = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_euler("ZYX")
+    assert np.allclose(ypr, [e["yaw_rad"], e["pitch_rad"], e["roll_rad"]], atol=1e-9)

@@ -19,8 +19,7 @@ import numpy as np
 import pytest
 import yaml
 from foxglove_ws import Viewer
-from mcapread import read_mcap
-from scipy.spatial.transform import Rotation
+from mcapread import FOXGLOVE_TOPICS, assert_pose_is, read_mcap
 from test_daemon import ENV, VISPOS, _status, _wait, _write_config, short_rec  # noqa: F401
 
 from vispos.config import builtin_config_path, config_from_dict, load_config
@@ -29,29 +28,7 @@ from vispos.daemon.viewers import RotatingRecorder, ViewerThread
 from vispos.errors import ConfigError, VisposError
 from vispos.records import StereoFrame
 
-TOPICS = {
-    "/tf": "foxglove.FrameTransforms",
-    "/camera/left/image": "foxglove.CompressedImage",
-    "/camera/left/annotations": "foxglove.ImageAnnotations",
-    "/camera/right/image": "foxglove.CompressedImage",
-    "/camera/right/annotations": "foxglove.ImageAnnotations",
-    "/scene": "foxglove.SceneUpdate",
-    "/pose": "foxglove.PoseInFrame",
-    "/location": "foxglove.LocationFix",
-    "/vispos/gates": "vispos.Gate",
-    "/vispos/filtered": "vispos.Filtered",
-    "/vispos/status": "vispos.Status",
-}
-
-
-def _pose_matches(pose, e: dict) -> None:
-    """A foxglove.PoseInFrame is the filtered.jsonl output ``e`` (NED dock frame)."""
-    assert pose.frame_id == "dock"
-    p = pose.pose.position
-    assert [p.x, p.y, p.z] == e["p_ned_m"]
-    q = pose.pose.orientation
-    ypr = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_euler("ZYX")
-    assert np.allclose(ypr, [e["yaw_rad"], e["pitch_rad"], e["roll_rad"]], atol=1e-9)
+TOPICS = FOXGLOVE_TOPICS
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +117,7 @@ def test_the_mcap_poses_are_the_daemons_filtered_log(watched_daemon):
         c = read_mcap(p)
         for t_ns, msgs in c.by_time("/pose").items():
             (pose,) = msgs
-            _pose_matches(pose, est[t_ns])
+            assert_pose_is(pose, est[t_ns])
             poses += 1
         for t_ns, msgs in c.by_time("/vispos/filtered").items():
             assert msgs == [est[t_ns]]  # the filtered.jsonl line, value for value
@@ -182,7 +159,7 @@ def test_a_live_viewer_receives_the_daemons_poses(watched_daemon):
     poses = got.on("/pose")
     assert len(poses) >= 3
     for t_ns, pose in poses:
-        _pose_matches(pose, est[t_ns])
+        assert_pose_is(pose, est[t_ns])
     assert all(d == est[t] for t, d in got.on("/vispos/filtered"))
     assert got.on("/camera/left/image")  # images every frame, no rate limit to speak of
     lv = watched_daemon["status"]["viewers"]["live_view"]

@@ -19,8 +19,7 @@ import cv2
 import numpy as np
 import pytest
 from foxglove_ws import Viewer
-from mcapread import FOXGLOVE_TOPICS, read_mcap
-from scipy.spatial.transform import Rotation
+from mcapread import FOXGLOVE_TOPICS, assert_pose_is, read_mcap
 
 from vispos.cli import main
 from vispos.config import builtin_config_path, config_with_overrides, load_config
@@ -92,13 +91,8 @@ def test_the_viewer_receives_the_runs_poses(watched):
     assert len(poses) >= len(est) - 1 > 5
     for t_ns, pose in poses:
         e = est[t_ns]
-        assert pose.frame_id == "dock"
         assert pose.timestamp.seconds * 10**9 + pose.timestamp.nanos == t_ns
-        p = pose.pose.position
-        assert [p.x, p.y, p.z] == e["p_ned_m"]
-        q = pose.pose.orientation
-        ypr = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_euler("ZYX")
-        assert np.allclose(ypr, [e["yaw_rad"], e["pitch_rad"], e["roll_rad"]], atol=1e-9)
+        assert_pose_is(pose, e)
     filtered = watched["got"].on("/vispos/filtered")
     assert len(filtered) >= len(est) - 1
     assert all(d == est[t] for t, d in filtered)

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pymap3d
 import pytest
-from mcapread import FOXGLOVE_TOPICS, read_mcap
+from mcapread import FOXGLOVE_TOPICS, assert_pose_is, read_mcap
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
@@ -78,12 +78,7 @@ def test_pose_and_covariance_equal_the_filtered_log(quay_run):
     assert m.on("/vispos/filtered") == est  # the filtered.jsonl lines, value for value
     datum = quay_run["cfg"].datum
     for e, pose, loc in zip(est, m.on("/pose"), m.on("/location"), strict=True):
-        assert pose.frame_id == "dock"
-        p = pose.pose.position
-        assert [p.x, p.y, p.z] == e["p_ned_m"]
-        q = pose.pose.orientation
-        ypr = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_euler("ZYX")
-        assert np.allclose(ypr, [e["yaw_rad"], e["pitch_rad"], e["roll_rad"]], atol=1e-9)
+        assert_pose_is(pose, e)
         lat, lon, alt = pymap3d.ned2geodetic(*e["p_ned_m"], datum.lat_deg, datum.lon_deg, datum.alt_m)
         assert (loc.latitude, loc.longitude, loc.altitude) == pytest.approx((lat, lon, alt), abs=1e-9)
         # ENU, row-major: east-east is our east-east, east-north our east-north, up = -down
