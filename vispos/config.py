@@ -461,14 +461,22 @@ def format_validation_error(err: ValidationError, what: str, source: str) -> str
     return f"invalid {what} {source}: " + "; ".join(lines)
 
 
+def validate_mapping(model: type[BaseModel], data: object, what: str, source: str,
+                     error: type[Exception]):
+    """``model`` validated from a plain mapping (a loaded YAML or JSON document), raising
+    ``error`` with one line naming the source and, for a bad value, the key's path and what is
+    allowed (:func:`format_validation_error`). For the config, scenarios and missions."""
+    if not isinstance(data, dict):
+        raise error(f"invalid {what} {source}: expected a mapping at the top level")
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise error(format_validation_error(exc, what, source)) from None
+
+
 def config_from_dict(data: object, source: str = "<dict>") -> Config:
     """Validate a plain mapping into a Config, raising ConfigError."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"invalid config {source}: expected a mapping at the top level")
-    try:
-        return Config.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(format_validation_error(exc, "config", source)) from None
+    return validate_mapping(Config, data, "config", source, ConfigError)
 
 
 def parse_overrides(items: list[str]) -> dict[str, object]:

@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
-from vispos.config import Config, builtin_config_path, format_validation_error, load_config
+from vispos.config import Config, builtin_config_path, load_config, validate_mapping
 from vispos.errors import ConfigError, ScenarioError
 
 
@@ -325,12 +325,7 @@ def _is_builtin_name(s: str) -> bool:
 
 def scenario_from_dict(data: object, source: str = "<dict>", base_dir: Path | None = None) -> Scenario:
     """Validate a plain mapping into a Scenario, raising ScenarioError."""
-    if not isinstance(data, dict):
-        raise ScenarioError(f"invalid scenario {source}: expected a mapping at the top level")
-    try:
-        sc = Scenario.model_validate(data)
-    except ValidationError as exc:
-        raise ScenarioError(format_validation_error(exc, "scenario", source)) from None
+    sc = validate_mapping(Scenario, data, "scenario", source, ScenarioError)
     sc._base_dir = base_dir
     sc._source = source
     return sc

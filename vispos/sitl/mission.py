@@ -22,9 +22,9 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
-from vispos.config import format_validation_error
+from vispos.config import validate_mapping
 from vispos.errors import VisposError
 
 
@@ -139,12 +139,7 @@ class Mission(_Model):
 
 def mission_from_dict(data: object, source: str = "<dict>", base_dir: Path | None = None) -> Mission:
     """Validate a plain mapping into a Mission, raising MissionError naming the key."""
-    if not isinstance(data, dict):
-        raise MissionError(f"invalid mission {source}: expected a mapping at the top level")
-    try:
-        m = Mission.model_validate(data)
-    except ValidationError as exc:
-        raise MissionError(format_validation_error(exc, "mission", source)) from None
+    m = validate_mapping(Mission, data, "mission", source, MissionError)
     m._base_dir = base_dir
     m._source = source
     return m
