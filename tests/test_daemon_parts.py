@@ -100,37 +100,26 @@ def test_a_recording_source_counts_frames_like_a_camera_that_kept_running(tmp_pa
     number in the looping playback: frames skipped by a late read, and those missed while
     the source reopened at a loop's end, leave gaps, so the frame-time check still
     predicts every frame's time (with a count of frames read it saw clock jumps)."""
-    import cv2
+    from fakerec import ClockStop, left_recording
 
     from vispos.daemon.config import SourceConfig
     from vispos.io.capture import RecordingSide
 
-    (tmp_path / "left").mkdir()
-    rows = ["index,t_left_s,t_right_s,left,right"]
-    for k in range(5):  # 5 frames 0.2 s apart: a pass is 1 s
-        cv2.imwrite(str(tmp_path / "left" / f"{k}.png"), IMG)
-        rows.append(f"{k},{10 + 0.2 * k:.1f},,left/{k}.png,")
-    (tmp_path / "frames.csv").write_text("\n".join(rows) + "\n")
+    left_recording(tmp_path, [IMG] * 5)  # 5 frames 0.2 s apart: a pass is 1 s
     now = [102.25]
-
-    class Stop:  # waiting moves the fake clock on
-        def wait(self, d):
-            now[0] += d
-
-        def is_set(self):
-            return False
+    stop = ClockStop(now)  # waiting moves the fake clock on
 
     src = RecordingSide("left", SourceConfig(kind="recording", location=str(tmp_path), loop=True,
                                              loop_mode="restart"),
                         PlaybackClock(epoch_s=100.0, clock=lambda: now[0]))
     src.open()  # joins pass 2 at frame 2 (due 102.4)
-    first = src.read(Stop())
+    first = src.read(stop)
     now[0] = 102.85  # late: frames 3 (102.6) and 4 (102.8) are due; the newest is read
-    late = src.read(Stop())
-    assert src.read(Stop()) is None  # the pass ends; reopened late, it joins pass 3 at frame 2
+    late = src.read(stop)
+    assert src.read(stop) is None  # the pass ends; reopened late, it joins pass 3 at frame 2
     now[0] = 103.3
     src.open()
-    again = src.read(Stop())
+    again = src.read(stop)
     assert [i.seq for i in (first, late, again)] == [2 * 5 + 3, 2 * 5 + 5, 3 * 5 + 3]
     assert [i.t_capture_s for i in (first, late, again)] == pytest.approx([102.4, 102.8, 103.4])
     assert src.skipped_late == 1

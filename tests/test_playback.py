@@ -4,11 +4,11 @@ the short drift played both ways (filter and MAVLink bridge, decoded by node-mav
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 import test_daemon  # its fixture: a simulated short recording
 import test_mavlink as tm  # the independent decoder (node-mavlink)
+from fakerec import ClockStop, left_recording
 
 from vispos.daemon.config import SourceConfig
 from vispos.io.capture import PlaybackClock, RecordingSide
@@ -56,27 +56,17 @@ def test_bounce_mirrors_the_attitude_and_reverses_its_rates():
 
 
 def test_a_bounced_recording_plays_its_images_back_and_forth_at_increasing_times(tmp_path):
-    (tmp_path / "left").mkdir()
-    rows = ["index,t_left_s,t_right_s,left,right"]
-    for k in range(4):  # 4 frames 0.2 s apart, image k filled with k
-        cv2.imwrite(str(tmp_path / "left" / f"{k}.png"), np.full((4, 4), k, np.uint8))
-        rows.append(f"{k},{10 + 0.2 * k:.1f},,left/{k}.png,")
-    (tmp_path / "frames.csv").write_text("\n".join(rows) + "\n")
+    # 4 frames 0.2 s apart, image k filled with k
+    left_recording(tmp_path, [np.full((4, 4), k, np.uint8) for k in range(4)])
     now = [100.0]
-
-    class Stop:  # waiting moves the fake clock on
-        def wait(self, d):
-            now[0] += d
-
-        def is_set(self):
-            return False
+    stop = ClockStop(now)  # waiting moves the fake clock on
 
     src = RecordingSide("left", SourceConfig(kind="recording", location=str(tmp_path), loop=True),
                         PlaybackClock(epoch_s=100.0, clock=lambda: now[0]))
     seen = []
     for _ in range(3):  # the capture thread reopens the source at each cycle's end
         src.open()
-        while (img := src.read(Stop())) is not None:
+        while (img := src.read(stop)) is not None:
             seen.append((int(img.image[0, 0]), img.t_capture_s, img.seq))
     assert [k for k, _, _ in seen] == [0, 1, 2, 3, 2, 1] * 3
     assert np.diff([t for _, t, _ in seen]) == pytest.approx([0.2] * 17)
@@ -85,8 +75,8 @@ def test_a_bounced_recording_plays_its_images_back_and_forth_at_increasing_times
                                                  loop=True, loop_mode="restart"),
                             PlaybackClock(epoch_s=now[0], clock=lambda: now[0]))
     restart.open()
-    assert [restart.read(Stop()).image[0, 0] for _ in range(4)] == [0, 1, 2, 3]
-    assert restart.read(Stop()) is None  # and from frame 0 again
+    assert [restart.read(stop).image[0, 0] for _ in range(4)] == [0, 1, 2, 3]
+    assert restart.read(stop) is None  # and from frame 0 again
 
 
 def test_the_schedule_joins_a_bounce_on_its_way_back():
