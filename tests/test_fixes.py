@@ -30,14 +30,16 @@ def rig():
     return Rig.from_config(load_config(builtin_config_path("thesis")))
 
 
-def _observe(rig, p, rpy, rng, sigma: float = SIGMA):
+def _observe(rig, p, rpy, rng, sigma: float = SIGMA, **fields):
+    """Every mapped marker's corners seen from the body pose (p, rpy), per camera, with
+    Gaussian pixel noise ``sigma`` (px); ``fields``: further MarkerObservation fields."""
     R_nb = ned_from_body_rpy(*rpy)
     out = {"left": [], "right": []}
     for cam in rig.cameras:
         for mid, m in rig.markers.items():
             px = cam.project_body((m.corners_ned_m - p) @ R_nb)
             out[cam.name].append(MarkerObservation(0.0, cam.name, mid,
-                                                   px + rng.normal(0, sigma, px.shape)))
+                                                   px + rng.normal(0, sigma, px.shape), **fields))
     return out
 
 

@@ -7,6 +7,10 @@ import math
 
 import numpy as np
 import pytest
+from test_fixes import (
+    SIGMA,  # the corner noise the observations are drawn with (px)
+    _observe,  # every mapped marker's noisy corners from a pose
+)
 
 from vispos.config import builtin_config_path, load_config
 from vispos.fixes.maker import FixMaker, FixSettings
@@ -20,26 +24,13 @@ from vispos.fixes.solver import (
     pose_cov,
     rotation_from_vector,
 )
-from vispos.geometry import Rig, ned_from_body_rpy
+from vispos.geometry import Rig
 from vispos.records import MarkerObservation
-
-SIGMA = 0.2
 
 
 @pytest.fixture(scope="module")
 def rig():
     return Rig.from_config(load_config(builtin_config_path("thesis")))
-
-
-def _observe(rig, p, rpy, rng, sigma: float = SIGMA, **fields):
-    R_nb = ned_from_body_rpy(*rpy)
-    out = {"left": [], "right": []}
-    for cam in rig.cameras:
-        for mid, m in rig.markers.items():
-            px = cam.project_body((m.corners_ned_m - p) @ R_nb)
-            out[cam.name].append(MarkerObservation(0.0, cam.name, mid,
-                                                   px + rng.normal(0, sigma, px.shape), **fields))
-    return out
 
 
 def _multi_covariance_one_at_a_time(problem, x, J, S):
