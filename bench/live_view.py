@@ -31,9 +31,8 @@ import tempfile
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-SAMPLE = HERE.parent / "data" / "vispos_sample_quay"
-SAMPLE_CONFIG = HERE.parent / "config" / "sample_quay.yaml"
+from bench_inputs import HERE, SAMPLE, SAMPLE_CONFIG, recording_and_config
+
 TOPICS = ("/tf", "/pose", "/camera/left/image")
 
 
@@ -110,19 +109,12 @@ def main() -> None:
         viewer_main(args.url, args.viewer)
         return
 
-    from vispos.config import config_with_overrides, load_config
+    from vispos.config import config_with_overrides
     from vispos.io.sources import RecordingSource
 
     keep = tempfile.TemporaryDirectory()
-    if args.scenario:
-        from vispos.simulator import load_scenario, write_recording
-
-        scenario = load_scenario(args.scenario)
-        args.recording = str(Path(keep.name) / "rec")
-        write_recording(scenario, Path(args.recording), progress=None, workers=None)
-        loaded = scenario.load_rig_config()
-    else:
-        loaded = load_config(args.config)
+    args.recording, loaded = recording_and_config(args.recording, args.config, args.scenario,
+                                                  keep.name)
     base = config_with_overrides(loaded, {"outputs.live_view.port": 0})
     heavy = config_with_overrides(base, {"outputs.live_view.images.every_n_frames": 1,
                                          "outputs.live_view.images.max_side_px": 16384,

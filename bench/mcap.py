@@ -23,9 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-SAMPLE = HERE.parent / "data" / "vispos_sample_quay"
-SAMPLE_CONFIG = HERE.parent / "config" / "sample_quay.yaml"
+from bench_inputs import SAMPLE, SAMPLE_CONFIG, recording_and_config
 
 
 def main() -> None:
@@ -36,28 +34,18 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
 
-    from vispos.config import config_with_overrides, load_config
+    from vispos.config import config_with_overrides
     from vispos.io.mcap_out import McapRecorder
     from vispos.io.rosbag_out import Ros2BagRecorder
     from vispos.io.sources import RecordingSource
     from vispos.pipeline import Pipeline
 
     keep = tempfile.TemporaryDirectory()
-    if args.scenario:
-        from vispos.simulator import load_scenario, write_recording
-
-        scenario = load_scenario(args.scenario)
-        args.recording = str(Path(keep.name) / "rec")
-        write_recording(scenario, Path(args.recording), progress=None, workers=None)
-        base = scenario.load_rig_config()
-        source = RecordingSource(args.recording)
-        frames = source  # read from disk in every run: rendered frames do not fit in memory
-        n_frames = len(source)
-    else:
-        base = load_config(args.config)
-        source = RecordingSource(args.recording)
-        frames = list(source)
-        n_frames = len(frames)
+    args.recording, base = recording_and_config(args.recording, args.config, args.scenario, keep.name)
+    source = RecordingSource(args.recording)
+    # a scenario's rendered frames do not fit in memory: read from disk in every run
+    frames = source if args.scenario else list(source)
+    n_frames = len(source)
     attitude = source.attitude()
     settings = {
         "off": (base, None),
