@@ -49,21 +49,16 @@ CHI2_2DOF_999 = 13.815510557964274
 
 
 def _scored(run, out, cfg) -> dict:
-    from vispos.geometry import Rig, ned_from_body_rpy, wrap_angle
-    from vispos.offline.metrics import Truth
+    from vispos.geometry import Rig, wrap_angle
+    from vispos.offline.metrics import Truth, score_estimates
 
     rig, truth = Rig.from_config(cfg), Truth(run.truth_rows)
+    ok = [e for e in out.estimates if e.status == "ok"]
     rows = []
-    for est in out.estimates:
-        if est.status != "ok" or truth.at(est.t_s) is None:
-            continue
-        p, rpy = truth.at(est.t_s)
-        e = est.p_ned_m - p
-        cam = p + ned_from_body_rpy(*rpy) @ rig.left.t_body_cam_m
-        rng = min(np.linalg.norm(m.center_ned_m - cam) for m in rig.markers.values())
-        nees = float(e[:2] @ np.linalg.solve(est.cov_ned_m2[:2, :2], e[:2]))
-        yz = float(wrap_angle(est.yaw_rad - rpy[2])) / math.sqrt(est.yaw_var_rad2)
-        rows.append((rng, float(np.linalg.norm(e[:2])), nees, yz, est.t_s))
+    for s, est in zip(score_estimates(rig, truth, ok), (e for e in ok if truth.at(e.t_s) is not None),
+                      strict=True):
+        yz = float(wrap_angle(est.yaw_rad - truth.at(est.t_s)[1][2])) / math.sqrt(est.yaw_var_rad2)
+        rows.append((s.range_m, s.horizontal_m, s.nees_horizontal, yz, est.t_s))
     seen = [f.t_s for f in out.fixes if not f.extra.get("check_failed")]
     # seconds from the first frame with a usable fix to the first ok output
     wait = rows[0][4] - min(seen) if rows and seen else None

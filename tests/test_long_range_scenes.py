@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 from vispos.geometry import Rig
-from vispos.offline.faults import frame_truths, with_rig
+from vispos.offline.faults import frame_truths, nearest_marker_range_m, with_rig
 from vispos.offline.metrics import CHI2_2DOF_999
 from vispos.simulator import load_scenario
-from vispos.simulator.trajectory import Trajectory
 
 
 @pytest.mark.parametrize("name, start_m", [("long_range", 18.0), ("long_range_dusk", 20.0)])
@@ -23,12 +22,9 @@ def test_a_long_range_scene_starts_far_and_keeps_the_markers_in_view(name, start
     sc = with_rig(load_scenario(name), rig_name)
     cfg = sc.load_rig_config()
     rig = Rig.from_config(cfg)
-    traj = Trajectory(sc)
 
     def range_m(t_rel):
-        p, R = traj.pose(sc.t0_s + t_rel)
-        cam = p + R @ rig.left.t_body_cam_m
-        return min(np.linalg.norm(m.center_ned_m - cam) for m in rig.markers.values())
+        return nearest_marker_range_m(sc, rig, t_rel)
 
     assert range_m(0.0) > start_m and range_m(sc.duration_s) < 12.0
     views = frame_truths(sc, rig, min_px=4.0)
@@ -81,22 +77,12 @@ def test_a_far_mono_heading_is_as_uncertain_as_it_claims(far_fixes, name, rig_na
 def _ok_outputs(run, out, cfg) -> tuple[list[tuple[float, float, float]], float | None]:
     """Each ok output as (range m, horizontal error m, horizontal NEES), and the seconds from
     the first frame with a usable fix to the first ok output (None: no ok output)."""
-    from vispos.geometry import ned_from_body_rpy
-    from vispos.offline.metrics import Truth
+    from vispos.offline.metrics import Truth, score_estimates
 
-    rig, truth = Rig.from_config(cfg), Truth(run.truth_rows)
-    rows, t_first = [], None
-    for est in out.estimates:
-        if est.status != "ok" or truth.at(est.t_s) is None:
-            continue
-        p, rpy = truth.at(est.t_s)
-        e = est.p_ned_m[:2] - p[:2]
-        cam = p + ned_from_body_rpy(*rpy) @ rig.left.t_body_cam_m
-        rng = min(np.linalg.norm(m.center_ned_m - cam) for m in rig.markers.values())
-        rows.append((float(rng), float(np.linalg.norm(e)), float(e @ np.linalg.solve(est.cov_ned_m2[:2, :2], e))))
-        t_first = est.t_s if t_first is None else t_first
+    scored = score_estimates(Rig.from_config(cfg), Truth(run.truth_rows), out.estimates)
+    rows = [(s.range_m, s.horizontal_m, s.nees_horizontal) for s in scored]
     seen = [f.t_s for f in out.fixes if not f.extra.get("check_failed")]
-    return rows, (t_first - min(seen) if t_first is not None and seen else None)
+    return rows, (scored[0].t_s - min(seen) if scored and seen else None)
 
 
 # (scene, start range m, seed): each on both rigs, aided and unaided, learned detector on. Seeds
@@ -124,7 +110,7 @@ def far_starts():
 
 
 def test_a_start_places_the_vessel_at_its_range_on_any_rig():
-    from vispos.offline.faults import nearest_marker_range_m, starting_at
+    from vispos.offline.faults import starting_at
 
     for rig_name in ("thesis", "rig2"):
         for start_m in (5.0, 15.0, 25.0):

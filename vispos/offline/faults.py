@@ -51,7 +51,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vispos.geometry import Rig, ned_from_body_rpy, project_cam
-from vispos.offline.metrics import BINS_M, CHI2_2DOF_999, Truth, range_bin, score_estimates
+from vispos.offline.metrics import (
+    BINS_M,
+    CHI2_2DOF_999,
+    Truth,
+    camera_range_m,
+    range_bin,
+    score_estimates,
+)
 from vispos.records import Fix, GateReason, GateRecord, NavEstimate, StereoFrame
 from vispos.simulator.scenario import Scenario, load_scenario
 from vispos.simulator.timing import FrameSpec, frame_schedule
@@ -107,9 +114,7 @@ def with_rig(scenario: Scenario, config: str) -> Scenario:
 def nearest_marker_range_m(scenario: Scenario, rig: Rig, t_rel_s: float) -> float:
     """Distance (m) from the left camera to the nearest mapped marker's centre at the true pose
     ``t_rel_s`` seconds into the scene (the range the tables bin by)."""
-    p, R = Trajectory(scenario).pose(scenario.t0_s + t_rel_s)
-    cam = p + R @ rig.left.t_body_cam_m
-    return float(min(np.linalg.norm(m.center_ned_m - cam) for m in rig.markers.values()))
+    return camera_range_m(rig, *Trajectory(scenario).pose(scenario.t0_s + t_rel_s))
 
 
 def starting_at(scenario: Scenario, range_m: float, duration_s: float = 8.0,

@@ -92,6 +92,13 @@ def range_bin(r: float) -> str | None:
     return None
 
 
+def camera_range_m(rig: Rig, p_ned_m: np.ndarray, R_ned_from_body: np.ndarray) -> float:
+    """Distance (m) from the left camera to the nearest mapped marker's centre with the body
+    at ``p_ned_m`` (dock NED) turned by ``R_ned_from_body``: the range the tables bin by."""
+    cam_ned = p_ned_m + R_ned_from_body @ rig.left.t_body_cam_m
+    return float(min(np.linalg.norm(m.center_ned_m - cam_ned) for m in rig.markers.values()))
+
+
 def _horizontal_nees(e: np.ndarray, C: np.ndarray) -> float:
     try:
         return float(e[:2] @ np.linalg.solve(C[:2, :2], e[:2]))
@@ -123,9 +130,8 @@ def score_estimates(rig: Rig, truth: Truth, estimates: list[NavEstimate],
             continue
         p, rpy = tr
         e = est.p_ned_m - p
-        cam_ned = p + ned_from_body_rpy(*rpy) @ rig.left.t_body_cam_m
-        rng = min(np.linalg.norm(m.center_ned_m - cam_ned) for m in rig.markers.values())
-        out.append(ScoredEstimate(float(est.t_s), float(rng), e, float(np.linalg.norm(e[:2])),
+        rng = camera_range_m(rig, p, ned_from_body_rpy(*rpy))
+        out.append(ScoredEstimate(float(est.t_s), rng, e, float(np.linalg.norm(e[:2])),
                                   float(abs(e[2])), _horizontal_nees(e, est.cov_ned_m2)))
     return out
 
