@@ -28,7 +28,8 @@ of the whole approaches, each scene's light, waves and rig from a start R m from
 marker (vispos.offline.faults.starting_at: 8 s closing a fifth of the range), one row per start
 range: ``wait`` is then the cost of the start (track confirmation included) at that range, and
 ``silent`` counts the runs that never gave an ``ok`` output (an honest refusal where the markers
-are too small to trust). Nothing is asserted; the
+are too small to trust). ``--lone-marker SIZE_M`` replaces each rig's map by one marker of that
+size at the map's centre (issue 24's lone far marker). Nothing is asserted; the
 issue's targets are 0 outputs > 50 cm outside their ellipse, NEES within [1, 4], vision-only
 12-20 m median <= 20 cm.
 """
@@ -38,6 +39,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -97,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-learned", action="store_true", help="without the learned detector")
     ap.add_argument("--starts", default="", metavar="R,...",
                     help="start each scene this far (m) from the nearest marker instead (8 s runs)")
+    ap.add_argument("--lone-marker", type=float, default=None, metavar="SIZE_M",
+                    help="replace each rig's map by one marker this size (m) at its centre")
     ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key in every variant (repeatable; value read as YAML)")
@@ -106,7 +110,13 @@ def main(argv: list[str] | None = None) -> int:
 
     from vispos.config import config_with_overrides, parse_overrides
     from vispos.errors import ConfigError
-    from vispos.offline.faults import render_scene, run_pipeline, starting_at, with_rig
+    from vispos.offline.faults import (
+        render_scene,
+        run_pipeline,
+        starting_at,
+        with_lone_marker,
+        with_rig,
+    )
     from vispos.simulator import load_scenario
 
     try:
@@ -125,12 +135,15 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         ap.error(f"--starts: comma-separated ranges in metres, got {args.starts!r}")
     t0 = time.perf_counter()
+    tmp = tempfile.TemporaryDirectory(prefix="vispos-long-range-")
     runs = []  # (group, name, run)
     for start in starts or [None]:
         for scene in args.scenes.split(","):
             for rig in args.rigs.split(","):
                 for seed in (int(s) for s in args.seeds.split(",")):
                     sc = with_rig(load_scenario(scene).model_copy(update={"seed": seed}), rig)
+                    if args.lone_marker is not None:
+                        sc = with_lone_marker(sc, args.lone_marker, tmp.name)
                     group = "approach" if start is None else f"from {start:g} m"
                     if start is not None:
                         sc = starting_at(sc, start)

@@ -367,6 +367,12 @@ filter:
                                    #   start confirm its heading, each from its own fixes alone: refuted (a
                                    #   chi-square at confirm_probability) it restarts; confirmed once they rule
                                    #   out a heading confirm_offset_m off at their range, or after confirm_frames
+    heading_budget: true           # default true; the heading variance never below what the fused frames' own
+                                   #   headings (each from its fixes alone) support, their variances scaled by
+                                   #   how much consecutive frames scatter beyond their claims (a factor >= 1
+                                   #   that also scales every fix's noise): at 11-16 m the joint update took
+                                   #   heading from the markers' heights through roll and pitch, 3-10 deg off
+                                   #   at a claimed 1-2 (docs/faults.md "The heading budget")
   # Decision limits and adaptation rates inside the filter (filters/ekf.py), tuned on the
   # fault scenes; change them only with bench/faults.py and bench/nees_seeds.py at hand.
   advanced:

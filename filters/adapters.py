@@ -12,6 +12,7 @@ adapter                  switch (filter.)                learns
 :class:`TiltBias`        ``attitude_bias_auto``          whether the autopilot's tilt is biased
 :class:`GyroYawNoise`    ``adaptive_gyro_yaw_noise``     the yaw-acceleration noise (aided)
 :class:`YawAccel`        ``adaptive_yaw_accel``          the yaw-acceleration noise (unaided)
+:class:`HeadingScatter`  ``steps.heading_budget``        how honest the frames' own headings are
 =======================  ==============================  =====================================
 
 Who may touch this: vispos.filters.ekf calls them at the points named in their
@@ -282,6 +283,118 @@ class YawAccel(Rewindable):
         self.steps += 1
         gain = max(adv.yaw_learn_gain, 1.0 / self.steps)
         self.q2 += gain * (sample - self.q2)
+
+
+class HeadingScatter(Rewindable):
+    """How honest the fused frames' own headings are, from their scatter
+    (``filter.steps.heading_budget``): their variances' scale and how long their errors last.
+
+    The frame heading ``psi_f`` (a capture time's fixes alone, a flat prior) of two fused
+    capture times ``lag`` apart differ by the heading's change, which the track's predictions
+    between them say (their heading steps summed, not the updates', which follow the frames),
+    plus the two frames' errors: ``d = psi_f(k) - psi_f(k - lag) - sum of the predicted
+    steps``, variance ``v_k + v_(k-lag) + q`` (``q`` the predictions' growth of the heading
+    variance) if the claims are honest and independent. The means of ``d^2 / variance`` over
+    the last :data:`HEADING_SCATTER_WINDOW` pairs at lag 1 (``m1``) and at lag
+    :data:`HEADING_SCATTER_LAG` (``mL``), each shrunk towards 1 with weight
+    :data:`HEADING_SCATTER_N0`, are a variogram of the frames' errors: white errors give
+    ``m1 = mL`` = how much their variance exceeds the claims; errors that last (the same
+    corners a frame later: the markers move a fraction of a pixel) give ``m1 < mL``. For
+    errors correlated by ``rho`` from one frame to the next, ``m1 / mL = (1 - rho) / (1 -
+    rho^L)``; the variance scale is ``sill = mL / (1 - rho^L)`` (>= 1) and each frame's
+    information is worth ``(1 - rho) / (1 + rho)`` of an independent one's (the long-run
+    variance of the mean of an AR(1) series; ``rho`` 0 until both windows hold
+    :data:`HEADING_SCATTER_MIN_PAIRS`). A pair across which the predicted heading moved more
+    than the two frames' own sigma is left out: in a turn it would measure the motion model
+    (a hard turn's gyro-integrated heading), not the frames. On the long-range scenes at 11-16 m the frame
+    headings' error / sigma had an rms of 1.4, 5 % beyond 3 sigma; a lone 0.6 m marker's
+    frame headings at 10 m ran 2.4-7.8 deg off at a claimed 3, one sign for five frames.
+
+    ``history``: the current track's (psi_f, v, summed predicted heading, summed predicted
+    variance) per fused capture time with a frame heading; ``z1``, ``zL``: the windows
+    (kept across starts: they describe the cameras and the range, not the track);
+    ``pred_psi``, ``pred_q``: the sums of the track's predicted heading steps (rad) and
+    heading-variance growth (rad^2)."""
+
+    def __init__(self):
+        self.history: list[tuple[float, float, float, float]] = []
+        self.z1: list[float] = []
+        self.zL: list[float] = []
+        self.pred_psi = 0.0
+        self.pred_q = 0.0
+
+    def predicted(self, d_psi: float, d_var: float) -> None:
+        """One prediction of the track: its heading step (rad) and heading-variance growth (rad^2)."""
+        self.pred_psi += d_psi
+        self.pred_q += max(d_var, 0.0)
+
+    def observe(self, psi_f: float, v: float, continues: bool) -> None:
+        """One fused capture time's frame heading ``psi_f`` (rad) and its variance ``v`` (rad^2);
+        ``continues``: the previous fused capture time was of the same track (else the pairs
+        start again)."""
+        if not continues:
+            self.history.clear()
+        self.history.append((psi_f, v, self.pred_psi, self.pred_q))
+        del self.history[:-(HEADING_SCATTER_LAG + 1)]
+        for lag, window in ((1, self.z1), (HEADING_SCATTER_LAG, self.zL)):
+            if len(self.history) > lag:
+                (p0, v0, s0, q0), (p1, v1, s1, q1) = self.history[-1 - lag], self.history[-1]
+                if abs(s1 - s0) > math.sqrt(v0 + v1):
+                    continue  # the heading moved more than the frames' noise: the pair would test the motion model
+                d = float(wrap_angle(p1 - p0 - (s1 - s0)))
+                window.append(d * d / (v0 + v1 + (q1 - q0)))
+                del window[:-HEADING_SCATTER_WINDOW]
+
+    def forget_last(self) -> None:
+        """A capture time without a usable frame heading: the pairs start again."""
+        self.history.clear()
+
+    @staticmethod
+    def _mean(window: list[float]) -> float:
+        n0 = HEADING_SCATTER_N0
+        return (n0 + sum(window)) / (n0 + len(window))
+
+    def rho(self) -> float:
+        """The frames' heading errors' correlation from one frame to the next (0 .. 0.95)."""
+        if min(len(self.z1), len(self.zL)) < HEADING_SCATTER_MIN_PAIRS:
+            return 0.0  # a ratio of two means of a few pairs each is noise
+        m1, mL = self._mean(self.z1), self._mean(self.zL)
+        ratio = m1 / mL
+        if ratio >= 1.0:
+            return 0.0
+        lag = HEADING_SCATTER_LAG
+        lo, hi = 0.0, HEADING_SCATTER_MAX_RHO  # (1 - rho) / (1 - rho^lag) falls from 1 / lag... 1
+        if (1.0 - hi) / (1.0 - hi ** lag) >= ratio:
+            return hi
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if (1.0 - mid) / (1.0 - mid ** lag) > ratio:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+
+    @property
+    def scale(self) -> float:
+        """The factor (>= 1) on the frames' heading variances and every fix's noise: the
+        variogram's sill over the claims."""
+        rho = self.rho()
+        return max(1.0, self._mean(self.zL) / (1.0 - rho ** HEADING_SCATTER_LAG), self._mean(self.z1))
+
+    @property
+    def information_factor(self) -> float:
+        """What one frame's heading information is worth against an independent frame's."""
+        rho = self.rho()
+        return (1.0 - rho) / (1.0 + rho)
+
+
+# HeadingScatter: the windows (pairs per lag), the long lag (fused capture times), the prior's
+# weight (pairs at scale 1) and the largest correlation it believes.
+HEADING_SCATTER_WINDOW = 20
+HEADING_SCATTER_LAG = 5
+HEADING_SCATTER_N0 = 2.0
+HEADING_SCATTER_MAX_RHO = 0.95
+HEADING_SCATTER_MIN_PAIRS = 5
 
 
 def yaw_accel_density(cfg: FilterConfig, aided: bool, gyro: GyroYawNoise, learned: YawAccel) -> float:

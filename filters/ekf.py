@@ -54,6 +54,7 @@ from vispos.config import FilterConfig
 from vispos.filters import steps
 from vispos.filters.adapters import (
     GyroYawNoise,
+    HeadingScatter,
     Heave,
     ProcessNoise,
     TiltBias,
@@ -162,6 +163,7 @@ class NavFilter:
         self.tilt_bias = TiltBias(settings)
         self.gyro = GyroYawNoise(settings)
         self.yaw_accel = YawAccel(settings)
+        self.heading_scatter = HeadingScatter()
         self.starts = Starts(settings, self.model, self.events, lambda: self.last_attitude,
                              self._tilt_bias, self._gate_probability)
         self.history = History(settings.history_s, self._apply, self._snapshot, self._restore)
@@ -428,7 +430,14 @@ class NavFilter:
                                self.tilt_bias.sigma_rad)
         self._ekf.F = F
         self._ekf.Q = Q
+        psi, p_yaw = self._ekf.x[YAW], self._ekf.P[YAW, YAW]
         self._ekf.predict()
+        # steps.heading_budget: the heading's process noise grows the budget, and the
+        # predicted heading steps say how the heading moved between frames (HeadingScatter)
+        d_var = float(self._ekf.P[YAW, YAW] - p_yaw)
+        if self.track.heading_var_budget is not None:
+            self.track.heading_var_budget += max(d_var, 0.0)
+        self.heading_scatter.predicted(float(wrap_angle(self._ekf.x[YAW] - psi)), d_var)
         self._ekf.x[D] += (1.0 - a_d) * self.cfg.down_mean_m
         self._ekf.x[YAW] = wrap_angle(self._ekf.x[YAW])
         self.t_s = t_s

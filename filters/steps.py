@@ -233,6 +233,8 @@ def capture_times(nf: NavFilter, fr: Frame) -> None:
                 fr.refuse(f, f"out_of_order: t {t_g:.3f} < filter time {nf.t_s:.3f}")
             continue
         nf._predict(t_g)
+        # the fixes' noise scale the frames' heading scatter shows (steps.heading_budget)
+        nf.model.scatter_scale = nf.heading_scatter.scale if nf.cfg.steps.heading_budget else 1.0
         x0, P0 = nf._ekf.x.copy(), nf._ekf.P.copy()
         ct = CaptureTime(t_g, fixes, x0, P0, Linearisation(x0))
         for step in CAPTURE_STEPS:
@@ -484,8 +486,56 @@ def fuse(nf: NavFilter, fr: Frame, ct: CaptureTime) -> None:
     nf.track.accepted_since_init += 1  # fused capture times, not fixes
     if nf.track.accepted_since_init == 1:
         confirm_at_once(nf, ct)
+    if nf.cfg.steps.heading_budget:
+        heading_budget(nf, ct)
     for m in ct.batch:
         fr.gates.append(record(m.fix, True, m.gate.nis, m.gate.threshold, m.gate.reason))
+
+
+# the states widened along the heading (steps.heading_budget): position and heading; the rates
+# and biases keep theirs (widening the gyro bias let it soak up heading noise: aided NEES 6.1)
+HEADING_BUDGET_IDX = [N, E, YAW]
+
+
+
+def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
+    """The track's heading variance is never smaller than what the fused frames' own
+    headings support. Each fused capture time's fixes alone (a flat prior:
+    track.flat_start_state, linearised at the fused state) give a heading ``psi_f`` and its
+    variance ``v_f``, scaled by how honest such variances have been
+    (adapters.HeadingScatter); the budget (track.heading_var_budget) is their information
+    sum, grown by the heading's process noise between frames (NavFilter._predict): a scalar
+    filter of the frames' headings. Where the joint update claims a smaller variance, the
+    heading knowledge came from cross-terms that are not a measurement of heading (the
+    markers' heights through roll and pitch; two thin east-heading valleys intersected at a
+    slightly wrong slope): at 11-14 m they carried tracks 5-10 deg off at a claimed 1-2 deg.
+    The covariance is then widened along the pose's regression on heading, ``P += (budget -
+    P_yy) g g^T``, ``g = P[i, yaw] / P_yy`` for north, east and heading: the position grows
+    across the line of sight as range x heading; the estimate stays.
+    (``filter.steps.heading_budget``.)"""
+    tr = nf.track
+    x = nf._ekf.x
+    x_f, P_f = flat_start_state(None, x, nf.cfg, nf.last_attitude, nf._tilt_bias())
+    scale, nf.model.scatter_scale = nf.model.scatter_scale, 1.0  # the scatter of the claims as made
+    x_f, P_f = batch_update(x_f, P_f, [m.fix for m in ct.batch], nf.model, max_iter=1)
+    nf.model.scatter_scale = scale
+    v_f = float(P_f[YAW, YAW])
+    hs = nf.heading_scatter
+    if v_f < CONFIRM_MAX_YAW_SIGMA_RAD ** 2:
+        hs.observe(float(x_f[YAW]), v_f, continues=tr.accepted_since_init > 1)
+    else:  # one mono marker: its heading is the IPPE spread, no frame heading to speak of
+        hs.forget_last()
+    v_eff = v_f * hs.scale / hs.information_factor
+    P = nf._ekf.P
+    if tr.heading_var_budget is None:  # the start's own frame
+        tr.heading_var_budget = max(float(P[YAW, YAW]), v_f * hs.scale)
+    else:
+        tr.heading_var_budget = 1.0 / (1.0 / tr.heading_var_budget + 1.0 / v_eff)
+    pyy = float(P[YAW, YAW])
+    if pyy < tr.heading_var_budget:
+        g = np.zeros(len(P))
+        g[HEADING_BUDGET_IDX] = P[HEADING_BUDGET_IDX, YAW] / pyy
+        nf._ekf.P = P + (tr.heading_var_budget - pyy) * np.outer(g, g)
 
 
 def reacquire(nf: NavFilter, fr: Frame, ct: CaptureTime) -> None:

@@ -75,6 +75,9 @@ class Track(Rewindable):
         self.confirm_d2 = 0.0
         self.confirm_n = 0
         self.confirm_llr = 0.0
+        # the heading variance (rad^2) the fused frames' own headings support
+        # (steps.heading_budget); None before a track's first fused frame
+        self.heading_var_budget: float | None = None
 
     @property
     def reset_counter(self) -> int:
@@ -104,6 +107,7 @@ class Track(Rewindable):
         self.confirm_d2 = 0.0
         self.confirm_n = 0
         self.confirm_llr = 0.0
+        self.heading_var_budget = None
 
     def restarted(self, t_s: float, gap: float) -> str:
         """The fixes after a stale coast restart the track where it is (confirmation

@@ -1276,13 +1276,15 @@ def test_a_start_at_the_top_of_a_frame_can_count_that_frame_once():
     100x, the start leaves the covariance to them: after the first frame the heading and
     position variance are those of the frame's fixes, not half of them (the default 1 keeps
     the start at full weight). A start after the frame was gated (the lock-out detector's)
-    is never widened."""
-    from vispos.config import FilterAdvancedConfig
+    is never widened. With the heading budget on (the default), the start at full weight
+    claims no less heading variance than the frame alone gives either."""
+    from vispos.config import FilterAdvancedConfig, FilterStepsConfig
 
-    def first_frame(scale):
+    def first_frame(scale, budget=False):
         rng = np.random.default_rng(12)
         f = NavFilter(MARKERS, FilterConfig(use_attitude=False, fuse="multi",
-                                            advanced=FilterAdvancedConfig(start_prior_scale=scale)))
+                                            advanced=FilterAdvancedConfig(start_prior_scale=scale),
+                                            steps=FilterStepsConfig(heading_budget=budget)))
         f.process_frame(0.0, [multi_fix(0.0, rng)])  # the multi fix starts the track and is fused
         return f._ekf.P.copy(), f
 
@@ -1292,6 +1294,8 @@ def test_a_start_at_the_top_of_a_frame_can_count_that_frame_once():
     # claims half of it; widened, the fix is counted once (within the 1 % the prior adds)
     assert P1[YAW, YAW] == pytest.approx(0.5 * 0.01 ** 2, rel=0.02)
     assert P100[YAW, YAW] == pytest.approx(0.01 ** 2, rel=0.02)
+    P1_budget, _ = first_frame(1.0, budget=True)
+    assert P1_budget[YAW, YAW] == pytest.approx(0.01 ** 2, rel=0.02)
     rng = np.random.default_rng(3)
     f._initialise(1.0, multi_fix(1.0, rng), fused_next=False)
     assert f._ekf.P[YAW, YAW] == pytest.approx(0.01 ** 2, rel=1e-6)  # full weight: nothing fused after
@@ -1468,3 +1472,81 @@ def test_an_estimate_says_whether_a_fix_was_fused_at_its_time():
     assert (none.status, none.fused) == ("ok", False) and far.fused is False
     _, back = f.process_frame(1.4, [multi_fix(1.4, rng)])
     assert back.fused is True
+
+
+def test_the_heading_scatter_learns_how_far_the_frames_headings_scatter_beyond_their_claims():
+    """adapters.HeadingScatter: consecutive frame headings of a heading that stands still.
+    Claims honest: the scale stays near 1 and the frames count as independent; errors 1.5
+    times their claimed sigma (variance 2.25 x): the scale comes near 2.25 (the window's mean
+    shrunk towards 1 by HEADING_SCATTER_N0), each over 20 seeds; errors that last (AR(1),
+    0.8 from frame to frame) make each frame's information worth less than an independent
+    one's; a capture time that does not continue the track forms no pair, nor does one
+    across which the prediction turned the heading by more than the frames' noise."""
+    from vispos.filters.adapters import HEADING_SCATTER_N0, HEADING_SCATTER_WINDOW, HeadingScatter
+
+    v = np.deg2rad(3.0) ** 2
+
+    def scatter(factor, n=HEADING_SCATTER_WINDOW + 6, seed=3, rho=0.0):
+        rng = np.random.default_rng(seed)
+        s = HeadingScatter()
+        e = float(rng.normal(0.0, factor * np.sqrt(v)))
+        for k in range(n):
+            s.predicted(0.0, 0.0)
+            s.observe(e, v, continues=k > 0)
+            e = rho * e + float(rng.normal(0.0, factor * np.sqrt(v * (1.0 - rho * rho))))
+        return s
+
+    assert len(scatter(1.0).z1) == HEADING_SCATTER_WINDOW
+    honest = [scatter(1.0, seed=k) for k in range(20)]
+    assert min(h.scale for h in honest) >= 1.0 and np.mean([h.scale for h in honest]) < 1.3
+    assert np.mean([h.information_factor for h in honest]) > 0.8
+    wide = np.mean([scatter(1.5, seed=k).scale for k in range(20)])
+    expected = (HEADING_SCATTER_N0 + 2.25 * HEADING_SCATTER_WINDOW) / (HEADING_SCATTER_N0 + HEADING_SCATTER_WINDOW)
+    assert 0.8 * expected < wide < 1.2 * expected
+    lasting = [scatter(1.0, seed=k, rho=0.8) for k in range(20)]
+    assert np.mean([s.information_factor for s in lasting]) < 0.5
+    s = HeadingScatter()
+    s.observe(0.1, 1e-4, continues=False)
+    s.observe(-0.1, 1e-4, continues=False)
+    assert s.z1 == [] and s.scale == 1.0
+    s.forget_last()
+    s.observe(0.2, 1e-4, continues=True)
+    assert s.z1 == []
+    s.predicted(0.05, 0.0)  # a turn of 3 deg between frames of 0.6 deg: the pair tests the model
+    s.observe(0.25, 1e-4, continues=True)
+    assert s.z1 == []
+
+
+def test_the_heading_budget_widens_a_heading_the_frames_do_not_support():
+    """steps.heading_budget: at 15 m two stereo centres give a heading of about 4 deg a
+    frame. A track that claims 20 times less heading variance than that (the cross-terms'
+    overconfidence, set here into its covariance with its correlations kept) has it widened
+    back, along the pose's regression on heading, to what the frames' own headings support
+    (their information sum, grown by the heading's process noise): the position's variance
+    across the line of sight grows with it. With the step off it stays under half of that."""
+    from vispos.config import FilterStepsConfig
+    from vispos.filters.state import E
+
+    def run_it(on):
+        rng = np.random.default_rng(12)
+        cfg = FilterConfig(use_attitude=False, init_max_pos_sigma_m=5.0,
+                           steps=FilterStepsConfig(heading_budget=on))
+        f = NavFilter(MARKERS, cfg)
+        for k in range(4):
+            f.process_frame(0.2 * k, _far_frame(0.2 * k, rng))
+        P = f._ekf.P
+        s = np.ones(DIM)
+        s[[0, 1, YAW]] = 1.0 / np.sqrt(20.0)  # north, east and heading 20 x too sure together
+        f._ekf.P = P * np.outer(s, s)
+        claimed = f._ekf.P[YAW, YAW]
+        f.process_frame(0.8, _far_frame(0.8, rng))
+        return f, claimed
+
+    on, claimed = run_it(True)
+    off, _ = run_it(False)
+    budget = on.track.heading_var_budget
+    assert budget is not None and on._ekf.P[YAW, YAW] >= budget * (1 - 1e-9)
+    assert on._ekf.P[YAW, YAW] > 2.0 * off._ekf.P[YAW, YAW]
+    assert off._ekf.P[YAW, YAW] < 0.5 * budget and claimed < 0.5 * budget
+    assert on._ekf.P[E, E] > 2.0 * off._ekf.P[E, E]
+    assert off.track.heading_var_budget is None

@@ -146,3 +146,54 @@ def test_a_start_at_25_m_gives_no_output_it_should_not_believe(far_starts, rig_n
             continue
         rows, _ = far_starts[(name, start_m, seed, rig_name, aided)]
         assert not [r for r in rows if r[1] > 0.5 and r[2] > CHI2_2DOF_999], name
+
+
+# (scene, seed): one 0.6 m marker alone from 16 m to 10.4 m over 12 s (faults.with_lone_marker):
+# beyond ~12 m its own orientation is too poor to start a track on
+LONE_STARTS = [("long_range", 2415), ("long_range_dusk", 2416)]
+
+
+@pytest.fixture(scope="module")
+def lone_starts(tmp_path_factory):
+    """{(scene, seed, rig, aided): (ok outputs, wait s)} for LONE_STARTS."""
+    from vispos.config import config_with_overrides
+    from vispos.offline.faults import render_scene, run_pipeline, starting_at, with_lone_marker
+
+    tmp = tmp_path_factory.mktemp("lone")
+    out = {}
+    for name, seed in LONE_STARTS:
+        rig_name = "thesis"  # the second rig: see the test below
+        sc = with_lone_marker(with_rig(load_scenario(name).model_copy(update={"seed": seed}), rig_name),
+                              0.6, tmp)
+        run = render_scene(starting_at(sc, 16.0, duration_s=12.0, closing=0.35))
+        cfg = config_with_overrides(run.scenario.load_rig_config(), {"learned_detector.enabled": True},
+                                    "test")
+        for aided in (True, False):
+            out[(name, seed, rig_name, aided)] = _ok_outputs(run, run_pipeline(run, aided, cfg), cfg)
+    return out
+
+
+def test_a_lone_marker_map_is_one_large_marker_at_the_maps_centre(tmp_path):
+    from vispos.offline.faults import with_lone_marker
+
+    for rig_name in ("thesis", "rig2"):
+        sc = with_rig(load_scenario("long_range"), rig_name)
+        before = sc.load_rig_config().markers
+        after = with_lone_marker(sc, 0.6, tmp_path).load_rig_config().markers
+        assert len(after) == 1 and after[0].size_m == 0.6 and after[0].id == before[0].id
+        np.testing.assert_allclose(after[0].center_ned_m, np.mean([m.center_ned_m for m in before], axis=0))
+
+
+@pytest.mark.parametrize("aided", [True, False], ids=["aided", "unaided"])
+def test_a_lone_far_marker_gives_no_output_it_should_not_believe(lone_starts, aided):
+    """One 0.6 m marker from 16 to 10.4 m on the seed rig (issue 24's lone far marker: its
+    heading is its own orientation, 3-4 deg a frame at 10-12 m): a track starts at 11-12 m
+    and no ok output is more than 50 cm off outside its own 99.9 % ellipse. Not yet on the
+    second rig: unaided (seed 2415) one output at 10.4 m is 1.1 m off at NEES 24, where four
+    frames in a row had their heading 2.4-7.8 deg off one way at a claimed 3.1 (their errors
+    are white over the run, lag-1 correlation -0.07: a run of luck the track's 1.9 deg took
+    in; docs/faults.md "The heading budget")."""
+    for name, seed in LONE_STARTS:
+        rows, _ = lone_starts[(name, seed, "thesis", aided)]
+        assert rows, name  # it does start
+        assert not [r for r in rows if r[1] > 0.5 and r[2] > CHI2_2DOF_999], name

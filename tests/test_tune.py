@@ -25,12 +25,14 @@ TRIALS = 10
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     """A 12 s synthetic approach (60 frames, no rendering) and a deliberately poor config:
-    fixes trusted 5x too much, almost no process noise, a tight gate."""
+    fixes trusted 5x too much, almost no process noise, a tight gate, and the heading budget
+    off (its frames' scatter would learn most of the 5x back: filter.steps.heading_budget)."""
     d = tmp_path_factory.mktemp("tune")
     fixes, truth = write_synthetic_log(approach_scenario(d, duration_s=12.0), d)
     cfg = load_config(builtin_config_path("thesis")).model_dump(mode="json")
     cfg["filter"].update(fix_noise_scale=0.2, accel_noise_mps2=0.01, yaw_accel_noise_radps2=0.002,
                          gate_probability=0.8)
+    cfg["filter"]["steps"]["heading_budget"] = False
     poor = d / "poor.yaml"
     poor.write_text(yaml.safe_dump(cfg))
     return d, fixes, truth, poor

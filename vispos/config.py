@@ -257,6 +257,7 @@ class FilterStepsConfig(_Model):
     start_checks: bool = True
     arc_covariance: bool = True
     start_confirmation: bool = True
+    heading_budget: bool = True
 
 
 class FilterConfig(_Model):

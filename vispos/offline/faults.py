@@ -47,6 +47,7 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -108,6 +109,27 @@ def with_rig(scenario: Scenario, config: str) -> Scenario:
     sc = scenario.model_copy(update={"config": config})
     sc._base_dir = scenario._base_dir
     sc._source = f"{scenario.source} on {config}"
+    return sc
+
+
+def with_lone_marker(scenario: Scenario, size_m: float, directory: str | Path) -> Scenario:
+    """The same scene, rig and light with the rig's map replaced by one marker ``size_m`` (m)
+    on a side, at the map's mean centre and facing (issue 24's lone far marker: at 15-20 m
+    often only a large marker is seen). Its id is the map's first, so the detector's
+    dictionary holds it. The derived rig config is written into ``directory``."""
+    import yaml
+
+    cfg = scenario.load_rig_config()
+    markers = list(cfg.markers)
+    centre = np.mean([m.center_ned_m for m in markers], axis=0)
+    data = cfg.model_dump(mode="json", warnings=False)
+    data["markers"] = [{"id": markers[0].id, "size_m": float(size_m),
+                        "center_ned_m": [float(v) for v in centre],
+                        "facing_deg": float(markers[0].facing_deg)}]
+    path = Path(directory) / f"lone_{size_m:g}m_{Path(str(scenario.config_path())).stem}.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    sc = with_rig(scenario, str(path))
+    sc._source = f"{scenario.source}, one {size_m:g} m marker"
     return sc
 
 
