@@ -104,7 +104,7 @@ class DaemonRun:
 
     def __init__(self, rec: Path, work: Path, vision_threads: int = 1, daemon_extra: dict | None = None,
                  nmea: bool = False, nmea_url: str | None = None):
-        from vispos.config import config_from_rig_json
+        from vispos.rig_json import config_from_rig_json
 
         self.work = work
         self.sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -8,6 +8,7 @@ The layers, top to bottom (a module may import its own package and anything belo
     vispos.pipeline                               frames -> observations -> fixes -> filter
     vispos.vision  vispos.fixes  vispos.filters  vispos.bridges  vispos.io  vispos.simulator
     vispos.geometry                               rigs, cameras, rotations (pure maths)
+    vispos.rig_json                               a recording's rig.json <-> the configuration
     vispos.config                                 the validated configuration (pydantic)
     vispos.validity                               is a Fix record well-formed
     vispos.records  vispos.errors  vispos.progress  vispos.files  vispos.models   records, errors, utilities
@@ -41,6 +42,7 @@ LAYERS: list[set[str]] = [
     {"vispos.vision", "vispos.fixes", "vispos.filters", "vispos.bridges", "vispos.io",
      "vispos.simulator"},
     {"vispos.geometry"},
+    {"vispos.rig_json"},
     {"vispos.config"},
     {"vispos.validity"},
     {"vispos.records", "vispos.errors", "vispos.progress", "vispos.files", "vispos.models", "vispos"},
@@ -54,6 +56,8 @@ ALLOWED: dict[tuple[str, str], str] = {
         "a live source is built from its config section, which the daemon section holds",
     ("vispos.config", "vispos.daemon.config"):
         "the daemon's section of the one config model (pure pydantic)",
+    ("vispos.config", "vispos.rig_json"):
+        "load_config reads a rig.json as well as a YAML file (one entry point for a config path)",
     ("vispos.config", "vispos.vision.dictionaries"):
         "the ArUco dictionary names the config validates against (pure data)",
     ("vispos.simulator", "vispos.io"):

@@ -10,12 +10,11 @@ import yaml
 from vispos.config import (
     builtin_config_path,
     config_from_dict,
-    config_from_rig_json,
     config_with_overrides,
     load_config,
-    rig_json_from_config,
 )
 from vispos.errors import ConfigError
+from vispos.rig_json import config_from_rig_json, rig_json_from_config
 
 
 @pytest.fixture(scope="module")

@@ -28,9 +28,9 @@ import numpy as np
 import pytest
 import yaml
 
-from vispos.config import config_from_rig_json
 from vispos.io.sources import RecordingSource, read_truth
 from vispos.records import StereoFrame
+from vispos.rig_json import config_from_rig_json
 
 ROOT = Path(__file__).resolve().parents[1]
 VISPOS = [sys.executable, "-m", "vispos.cli"]

@@ -80,7 +80,7 @@ def mutated(draw, base):
 @FUZZ
 @given(mutated(RIG))
 def test_a_mutated_rig_json_gives_a_config_or_our_error(rig):
-    from vispos.config import config_from_rig_json
+    from vispos.rig_json import config_from_rig_json
 
     try:
         config_from_rig_json(rig, "rig.json")
@@ -91,7 +91,7 @@ def test_a_mutated_rig_json_gives_a_config_or_our_error(rig):
 @FUZZ
 @given(st.one_of(VALUE, st.lists(VALUE, max_size=3)))
 def test_a_rig_json_of_any_shape_gives_a_config_or_our_error(doc):
-    from vispos.config import config_from_rig_json
+    from vispos.rig_json import config_from_rig_json
 
     try:
         config_from_rig_json(doc, "rig.json")
@@ -293,8 +293,8 @@ def test_regression_a_rig_json_rotation_with_a_null_row_is_our_error():
     R_body_from_left_cam that numpy cannot make a float matrix of raised ValueError."""
     import pytest
 
-    from vispos.config import config_from_rig_json
     from vispos.errors import ConfigError
+    from vispos.rig_json import config_from_rig_json
 
     rig = copy.deepcopy(RIG)
     rig["R_body_from_left_cam"][0] = None

@@ -102,9 +102,10 @@ def test_a_yawed_rig_json_is_read_either_way(sample_quay, tmp_path, style):
 
     from vispos.cli import main
     from vispos.cli.metrics import metrics_of
-    from vispos.config import CAMERA_AXES_IN_BODY, load_config
+    from vispos.config import load_config
     from vispos.offline.evaluation import read_filtered_log, read_truth_track
     from vispos.offline.replay import read_fix_log
+    from vispos.rig_json import CAMERA_AXES_IN_BODY
 
     rec, data = build_variant("yawed", sample_quay, tmp_path / "rec", yaml.safe_load(
         builtin_config_path("sample_quay").read_text()))
@@ -132,7 +133,7 @@ def test_a_yawed_rig_json_is_read_either_way(sample_quay, tmp_path, style):
 def test_a_rig_json_whose_matrix_and_angles_disagree_keeps_the_matrix_and_warns(sample_quay):
     import json
 
-    from vispos.config import config_from_rig_json
+    from vispos.rig_json import config_from_rig_json
 
     rig = json.loads((sample_quay / "rig.json").read_text())
     rig["R_body_from_left_cam"] = [[0.0, -0.34202014, 0.93969262], [1.0, 0.0, 0.0], [0.0, 0.93969262, 0.34202014]]
@@ -146,7 +147,8 @@ def test_a_rig_json_whose_matrix_and_angles_disagree_keeps_the_matrix_and_warns(
 def test_a_rig_json_with_malformed_mount_angles_is_one_clear_error(sample_quay, bad):
     import json
 
-    from vispos.config import ConfigError, config_from_rig_json
+    from vispos.errors import ConfigError
+    from vispos.rig_json import config_from_rig_json
 
     rig = json.loads((sample_quay / "rig.json").read_text())
     rig["left_cam_rpy_in_body_deg"] = bad

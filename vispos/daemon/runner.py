@@ -189,7 +189,7 @@ class Daemon:
         self.stalled = False
         self.recorder: FrameRecorder | None = None
         if d.record.enabled:
-            from vispos.config import rig_json_from_config
+            from vispos.rig_json import rig_json_from_config
 
             self.recorder = FrameRecorder(Path(d.record.dir), rig_json_from_config(cfg),
                                           d.record.min_free_mb, d.record.every_n_frames,

@@ -7,7 +7,7 @@ Layout::
     truth.csv       t_s,north_m,east_m,down_m,roll_rad,pitch_rad,yaw_rad
                     (every frame time and a 50 Hz grid, yaw unwrapped)
     attitude.csv    docs/formats.md columns (when the scenario's attitude is enabled)
-    rig.json        the rig (vispos.config.rig_json_from_config, sample-quay layout)
+    rig.json        the rig (vispos.rig_json.rig_json_from_config, sample-quay layout)
     scenario.yaml   the scenario (config made absolute where it is a path)
 """
 
@@ -20,9 +20,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from vispos.config import Config, rig_json_from_config
+from vispos.config import Config
 from vispos.geometry import rpy_from_ned_from_body
 from vispos.io.sources import ATTITUDE_COLUMNS, TRUTH_COLUMNS
+from vispos.rig_json import rig_json_from_config
 from vispos.simulator.autopilot import attitude_rows
 from vispos.simulator.frames import FrameMaker, _write_task, frame_names, ordered_map, write_pair
 from vispos.simulator.scenario import Scenario
@@ -54,7 +55,7 @@ def as_written(rows: np.ndarray, decimals: int = CSV_DECIMALS) -> np.ndarray:
 
 
 def rig_json(cfg: Config) -> dict:
-    """``rig.json`` in the sample-quay layout: :func:`vispos.config.rig_json_from_config` plus
+    """``rig.json`` in the sample-quay layout: :func:`vispos.rig_json.rig_json_from_config` plus
     ``left_cam_rpy_in_body_deg`` (the mount's extra roll/pitch/yaw relative to a camera
     looking straight forward, Z-Y-X), which the sample recording also carries."""
     rig = rig_json_from_config(cfg)
