@@ -1,15 +1,19 @@
 """NavEstimate -> MAVLink 2 for an autopilot's external-navigation input.
 
-Why ~840 lines: one MavlinkBridge owns the link's whole conversation (sending estimates
-with their profiles and rate limit, polling what the autopilot sends, the origin and
-TIMESYNC handshakes, the signing verdicts, health), which share its state; time sync
-(timesync.py), transports (transports.py), signing keys and timestamps (signing.py) and the
-key command (mavlink_key.py) are their own modules.
+One MavlinkBridge owns the link's whole conversation, which shares its state and lock:
+here the bridge itself (its construction, the transport and the parser, HEARTBEAT and the
+origin, STATUSTEXT, health) and the encoding of each estimate as the profile's messages
+(:meth:`MavlinkBridge.send_estimate`). Its other sides are modules of their own:
+what the autopilot sends and what it becomes (mavlink_input.py, a mixin), time on the link
+(mavlink_time.py, a mixin; the bookkeeping in timesync.py), the profiles, status tables and
+withheld reasons (mavlink_profiles.py), each field's value (mavlink_fields.py), signing keys
+and timestamps (signing.py), STATUSTEXT rate limits (statustext.py), the byte transports
+(transports/) and the key command (mavlink_key.py).
 
 What ArduPilot EKF3 (``VISO_TYPE=1``) and PX4 EKF2 consume: HEARTBEAT at 1 Hz,
 SET_GPS_GLOBAL_ORIGIN (there is no GPS to give the EKF an origin; resent every
 second until the autopilot reports GPS_GLOBAL_ORIGIN, and again after the autopilot
-was silent for :data:`ORIGIN_REARM_S`, a reboot), STATUSTEXT on state changes (rate-limited
+was silent for :data:`~vispos.bridges.mavlink_input.ORIGIN_REARM_S`, a reboot), STATUSTEXT on state changes (rate-limited
 per kind, :mod:`vispos.bridges.statustext`), and for every healthy estimate the
 profile's messages:
 
@@ -29,7 +33,7 @@ SYSTEM_TIME, TIMESYNC (and answers its requests) and GPS_GLOBAL_ORIGIN;
 garbage on the link is counted and logged once per burst.
 
 Rates: at most ``rate_hz`` estimates per second of capture time are sent
-(:data:`PROFILE_RATE_HZ`); the rest are withheld as ``rate limit``. Time only goes
+(:data:`~vispos.bridges.mavlink_profiles.PROFILE_RATE_HZ`); the rest are withheld as ``rate limit``. Time only goes
 forward: an estimate not newer than the last one sent, or (with ``clock``) stamped after
 "now", is withheld and counted, never sent twice or from the future.
 
@@ -62,7 +66,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -85,13 +88,23 @@ from .mavlink_fields import (  # noqa: E402
     quaternion_wxyz_from_euler,
     velocity_covariance,
 )
+from .mavlink_input import LinkAttitude, LinkInput  # noqa: E402
+from .mavlink_profiles import (  # noqa: E402
+    DELAY_PARAMETER,
+    FUTURE_TOLERANCE_S,
+    NOT_NEWER,
+    PROFILE_MIN_RATE_HZ,
+    PROFILE_RATE_HZ,
+    PROFILES,
+    STATUS_TEXT,
+    SYSTEM_STATUS_FOR,
+    _suppress_reason,
+)
 from .mavlink_time import LinkTime, due, next_due  # noqa: E402
 from .signing import (  # noqa: E402
-    NEW_STREAM_MAX_AGE,
     SIGNING_KEY_BYTES,
     SIGNING_TIMESTAMP_SAVE_S,
     read_signing_timestamp,
-    signature_valid,
     signing_timestamp,
 )
 from .statustext import TextLimiter  # noqa: E402
@@ -108,62 +121,8 @@ log = logging.getLogger(__name__)
 
 HEARTBEAT_PERIOD_S = 1.0
 ORIGIN_PERIOD_S = 1.0
-# The autopilot silent this long (no HEARTBEAT): it may have rebooted without an origin.
-ORIGIN_REARM_S = 5.0
 # |origin altitude| below this is sent as this (mm): ArduPilot's whole centimetre must not be 0.
 ORIGIN_MIN_ABS_ALT_MM = 10
-# An estimate stamped more than this after the clock's now is "in the future" (s).
-FUTURE_TOLERANCE_S = 0.001
-NOT_NEWER = "not newer than the last sent"
-# An estimate no fix was fused into (the filter's prediction): the autopilot's EKF predicts
-# as well, and fusing ours as a measurement would count the earlier fixes twice.
-PREDICTION = "prediction, no fix fused"
-
-# What each autopilot's external-navigation input takes, sent per healthy estimate.
-PROFILES = {
-    "ardupilot": ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE"),
-    "px4": ("ODOMETRY",),
-}
-# Per profile: default maximum send rate (Hz) and the least rate the autopilot
-# needs to fuse it. ArduPilot's EKF3 wants external navigation at >= 4 Hz;
-# PX4's EKF2 is tuned for about 30 Hz vision input.
-PROFILE_RATE_HZ = {"ardupilot": 20.0, "px4": 30.0}
-PROFILE_MIN_RATE_HZ = {"ardupilot": 4.0, "px4": 15.0}
-# The autopilot parameter that compensates the capture -> arrival delay.
-DELAY_PARAMETER = {"ardupilot": "VISO_DELAY_MS", "px4": "EKF2_EV_DELAY"}
-
-
-# Our status -> (MAV_SEVERITY, STATUSTEXT) when it changes; at most 50 characters.
-STATUS_TEXT = {
-    "init": (mavlink2.MAV_SEVERITY_NOTICE, "vispos: initialising, output withheld"),
-    "ok": (mavlink2.MAV_SEVERITY_INFO, "vispos: tracking, sending vision position"),
-    "coasting": (mavlink2.MAV_SEVERITY_WARNING, "vispos: coasting, no marker fix, withheld"),
-    "lost": (mavlink2.MAV_SEVERITY_CRITICAL, "vispos: lost, output stopped"),
-}
-
-# Our status -> MAV_STATE in HEARTBEAT.system_status.
-SYSTEM_STATUS_FOR = {
-    None: mavlink2.MAV_STATE_BOOT,  # no estimate seen yet
-    "init": mavlink2.MAV_STATE_STANDBY,
-    "ok": mavlink2.MAV_STATE_ACTIVE,
-    "coasting": mavlink2.MAV_STATE_CRITICAL,  # degraded, output stopped
-    "lost": mavlink2.MAV_STATE_CRITICAL,
-}
-
-
-@dataclass(frozen=True, slots=True)
-class LinkAttitude:
-    """The autopilot's latest ATTITUDE: angles (rad), rates (rad/s), its boot time
-    (ms), and ``received_s``, the capture-clock time of the tick that read it."""
-
-    received_s: float
-    time_boot_ms: int
-    roll_rad: float
-    pitch_rad: float
-    yaw_rad: float
-    rollspeed_radps: float
-    pitchspeed_radps: float
-    yawspeed_radps: float
 
 
 def _locked(method):
@@ -185,7 +144,7 @@ class _TransportFile:
         self._transport.write(bytes(data))
 
 
-class MavlinkBridge(LinkTime):
+class MavlinkBridge(LinkInput, LinkTime):
     """Sends heartbeats, the EKF origin and vision position estimates.
 
     ``datum_*`` is the dock frame's origin: WGS84 degrees and metres above
@@ -194,11 +153,11 @@ class MavlinkBridge(LinkTime):
     ``target_system`` is the autopilot's system id. The caller drives time: ``now_s`` and
     ``NavEstimate.t_s`` are capture-clock seconds, so output is deterministic.
 
-    ``profile`` (:data:`PROFILES`) picks the messages sent per estimate.
+    ``profile`` (:data:`~vispos.bridges.mavlink_profiles.PROFILES`) picks the messages sent per estimate.
     ``origin_send_count``: give up on the origin after this many sends (None:
     resend until the autopilot reports GPS_GLOBAL_ORIGIN).
     ``rate_hz``: at most this many estimates per second of capture time
-    (None: the profile's :data:`PROFILE_RATE_HZ`).
+    (None: the profile's :data:`~vispos.bridges.mavlink_profiles.PROFILE_RATE_HZ`).
 
     ``clock``: the capture clock's "now" (seconds, same clock as
     ``NavEstimate.t_s``), used for latency, TIMESYNC and receive times; None:
@@ -224,7 +183,7 @@ class MavlinkBridge(LinkTime):
     ``status_texts_sent``, ``bad_packets``. From the autopilot:
     ``autopilot_heartbeat_s`` (capture-clock time of the tick that last read
     one), ``autopilot_type`` (MAV_AUTOPILOT), ``attitude``
-    (:class:`LinkAttitude`), ``autopilot_origin`` (lat degE7, lon degE7, alt mm),
+    (:class:`~vispos.bridges.mavlink_input.LinkAttitude`), ``autopilot_origin`` (lat degE7, lon degE7, alt mm),
     ``clock_sync`` (:class:`~vispos.bridges.timesync.ClockSync`),
     ``timesync_requests_answered``, ``rejected_packets``.
     Latency: ``latency`` (:class:`~vispos.bridges.timesync.LatencyStats`),
@@ -472,125 +431,6 @@ class MavlinkBridge(LinkTime):
                 handled += self._handle(msg, recv_s)
         return handled
 
-    def _reject(self, msg, reason: str) -> None:
-        """Signing said no: count it, log once per burst of the same reason."""
-        self.rejected_packets += 1
-        self.rejected_by_reason[reason] = self.rejected_by_reason.get(reason, 0) + 1
-        if self._rejecting != reason:
-            log.warning("MAVLink input: refused %s from system %d (%s); counted, not logged "
-                        "again until an accepted packet arrives", msg.get_type(),
-                        msg.get_srcSystem(), reason)
-            self._rejecting = reason
-
-    def _signing_verdict(self, msg) -> str | None:
-        """None if ``msg`` passes signing, else why not (signing off: always None).
-
-        The MAVLink 2 rules for accepting signed packets: the signature must verify; a
-        stream (link id, system, component) seen before must have a higher timestamp than
-        its last; a stream not seen before (as every stream is after a restart) must not be
-        more than a minute (``NEW_STREAM_MAX_AGE``) older than our own signing timestamp,
-        which is the wall clock, the highest timestamp accepted so far, and (with
-        ``signing_timestamp_file``) the highest one saved before a restart. Without that
-        last rule a packet signed an hour ago, recorded by anyone on the link and replayed
-        to a freshly started daemon, was taken as the autopilot's."""
-        if self.signing_key is None:
-            return None
-        packet = bytes(msg.get_msgbuf())
-        if not msg.get_header().incompat_flags & mavlink2.MAVLINK_IFLAG_SIGNED:
-            return None if self.accept_unsigned else "unsigned"
-        if not signature_valid(packet, self.signing_key):
-            return "bad signature"
-        stream = (packet[-13], msg.get_srcSystem(), msg.get_srcComponent())
-        stamp = int.from_bytes(packet[-12:-6], "little")
-        last = self._stream_timestamps.get(stream)
-        if last is not None and stamp <= last:
-            return "replayed signature timestamp"
-        local = self._mav.signing.timestamp
-        if last is None and stamp < local - NEW_STREAM_MAX_AGE:
-            return "stale signature timestamp on a new stream"
-        self._stream_timestamps[stream] = stamp
-        self._mav.signing.timestamp = max(local, stamp)
-        return None
-
-    def _handle(self, msg, now_s: float) -> int:
-        kind = msg.get_type()
-        if kind in ("BAD_DATA", "UNKNOWN"):
-            self.bad_packets += 1
-            if not self._in_garbage:
-                log.warning("MAVLink input: undecodable bytes (%s); counted, not logged "
-                            "again until a good packet arrives", getattr(msg, "reason", kind))
-                self._in_garbage = True
-            return 0
-        self._in_garbage = False
-        verdict = self._signing_verdict(msg)
-        if verdict is not None:
-            self._reject(msg, verdict)
-            return 0
-        self._rejecting = None
-        if msg.get_srcSystem() != self.target_system:
-            return 0
-        if kind == "HEARTBEAT" and msg.get_srcComponent() != self.component_id:
-            if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
-                return 0  # a GCS or another companion, not the autopilot
-            last = self.autopilot_heartbeat_s
-            if self.origin_confirmed and last is not None and now_s - last > ORIGIN_REARM_S:
-                # silent that long, it may have rebooted without an origin: send ours until
-                # it reports one again (a set origin ignores ours: no harm if it did not)
-                log.warning("autopilot heartbeat back after %.1f s: sending the origin again "
-                            "until the autopilot reports it", now_s - last)
-                self.origin_confirmed = False
-                self.origins_sent = 0
-                self.origin_rearms += 1
-            self.autopilot_heartbeat_s = now_s
-            self.autopilot_type = msg.autopilot
-        elif kind == "ATTITUDE":
-            self.attitude = LinkAttitude(now_s, msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw,
-                                         msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-            # its time on the capture clock: from its boot time when the clocks are
-            # mapped, else when we read it
-            t_s = self.clock_sync.to_capture_s(msg.time_boot_ms / 1000.0)
-            self._attitude_queue.append(AttitudeSample(
-                now_s if t_s is None else min(t_s, now_s), msg.roll, msg.pitch, msg.yaw,
-                msg.rollspeed, msg.pitchspeed, msg.yawspeed))
-        elif kind == "TIMESYNC":
-            return self._handle_timesync(msg, now_s)
-        elif kind == "SYSTEM_TIME":
-            self._handle_system_time(msg, now_s)
-        elif kind == "GPS_GLOBAL_ORIGIN":
-            self.autopilot_origin = (msg.latitude, msg.longitude, msg.altitude)
-            ours = (self.datum_lat_degE7, self.datum_lon_degE7, self.origin_alt_mm)
-            # ArduPilot keeps whole centimetres of what we sent: mm within 10 are ours
-            same = (ours[:2] == self.autopilot_origin[:2]
-                    and abs(msg.altitude - self.origin_alt_mm) < 10)
-            if not self.origin_confirmed and not same:
-                log.warning("autopilot's EKF origin %s differs from our datum %s (degE7, mm): "
-                            "its global positions are offset from the dock survey",
-                            self.autopilot_origin, ours)
-            self.confirm_origin()
-        else:
-            return 0
-        return 1
-
-    def attitude_age_s(self, now_s: float) -> float | None:
-        """Seconds (capture clock) since the last ATTITUDE was read, or None."""
-        return None if self.attitude is None else now_s - self.attitude.received_s
-
-    def attitude_samples(self, up_to_s: float | None = None) -> list[AttitudeSample]:
-        """The ATTITUDE messages read since the last call, as filter input.
-
-        Each is an :class:`~vispos.records.AttitudeSample` on the capture clock:
-        the autopilot's ``time_boot_ms`` mapped through :attr:`clock_sync` when an
-        offset is known (never later than when it was read), else the time it was
-        read (so its age is at least the link latency). Only samples with
-        ``t_s <= up_to_s`` are returned (None: all); later ones stay queued.
-        At most the last 1000 are kept between calls.
-        """
-        out = []
-        while self._attitude_queue and (up_to_s is None
-                                        or self._attitude_queue[0].t_s <= up_to_s):
-            out.append(self._attitude_queue.popleft())
-        return out
-
     def health(self) -> dict:
         """What a daemon reports about this link: counters, rate, latency (s), the
         delay parameter to set, clock sync and the transport's errors; JSON-ready."""
@@ -740,24 +580,3 @@ class MavlinkBridge(LinkTime):
 def _link_epoch(transport) -> int:
     """Changes when a stream transport (re)connects or reopens (TCP client, serial)."""
     return getattr(transport, "connects", 0) + getattr(transport, "opens", 0)
-
-
-def _suppress_reason(est: NavEstimate) -> str | None:
-    """Why ``est`` must not be sent, or None."""
-    if est.status != "ok":
-        return f"status {est.status}"
-    if not est.fused:
-        return PREDICTION
-    if not math.isfinite(est.t_s) or est.t_s < 0.0:
-        return "time not finite or negative"
-    with np.errstate(over="ignore", invalid="ignore"):  # 1e39 -> inf is what we test for
-        values = np.concatenate(
-            [
-                np.asarray(est.p_ned_m, dtype=np.float32).ravel(),
-                np.asarray([est.roll_rad, est.pitch_rad, est.yaw_rad], dtype=np.float32),
-                np.asarray(est.cov_pose, dtype=np.float32).ravel(),
-            ]
-        )
-    if not np.all(np.isfinite(values)):
-        return "non-finite value"
-    return None
