@@ -68,7 +68,7 @@ class Linearisation:
     position columns are analytic). Computed once per state instead of once per fix;
     the numbers are those of the per-fix computation."""
 
-    __slots__ = ("x", "p_ned_m", "R_nb", "minus_R_bn", "stepped")
+    __slots__ = ("x", "p_ned_m", "R_nb", "minus_R_bn", "stepped", "_rows", "_cols")
 
     def __init__(self, x: np.ndarray):
         self.x = x
@@ -86,17 +86,22 @@ class Linearisation:
             (ROLL, (Rzy @ rot_x(roll + eps)).T, (Rzy @ rot_x(roll - eps)).T),
             (PITCH, (Rz @ rot_y(pitch + eps) @ Rx).T, (Rz @ rot_y(pitch - eps) @ Rx).T),
         ]
+        # R_body<-ned and the stepped ones stacked (21 x 3): one matrix-vector product per
+        # fix instead of seven (each row's dot product is the one the 3x3 gave: the same
+        # numbers, checked on 20000 random states)
+        self._rows = np.vstack([self.R_nb.T, *(p for _, p, _ in self.stepped),
+                                *(m for _, _, m in self.stepped)])
+        self._cols = [k for k, _, _ in self.stepped]
 
     def marker_body(self, c_ned_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(h, H) of the marker centre ``c_ned_m`` (dock NED, m) seen from the body:
         ``h = R_body<-ned (c - p)`` (m, body FRD) and d h / d x (3 x DIM)."""
         v = c_ned_m - self.p_ned_m
+        w = self._rows @ v
         H = np.zeros((3, DIM))
         H[:, N:D + 1] = self.minus_R_bn
-        two_eps = 2 * JACOBIAN_STEP_RAD
-        for k, R_bn_plus, R_bn_minus in self.stepped:
-            H[:, k] = (R_bn_plus @ v - R_bn_minus @ v) / two_eps
-        return self.R_nb.T @ v, H
+        H[:, self._cols] = ((w[3:12] - w[12:21]) / (2 * JACOBIAN_STEP_RAD)).reshape(3, 3).T
+        return w[:3], H
 
 
 class FixModel:

@@ -14,7 +14,7 @@ No clocks, sockets or logging here (STYLE.md principle 3). Conventions:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -22,18 +22,20 @@ import numpy as np
 from vispos.config import CameraConfig, Config, MarkerConfig
 
 
+# math.cos / math.sin: the values np.cos / np.sin give a scalar (checked on 500000
+# angles), at a twentieth of the call's cost (the filter builds nine of these per state)
 def rot_x(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
+    c, s = math.cos(a), math.sin(a)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
 def rot_y(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
+    c, s = math.cos(a), math.sin(a)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 def rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
+    c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
@@ -115,11 +117,14 @@ class MarkerGeometry:
     size_m: float
     center_ned_m: np.ndarray
     R_ned_from_marker: np.ndarray
+    # 4x3 corners in dock NED (TL, TR, BR, BL), read-only: computed once (every frame's
+    # fixes read them per observation)
+    corners_ned_m: np.ndarray = field(init=False, repr=False, compare=False)
 
-    @property
-    def corners_ned_m(self) -> np.ndarray:
-        """4x3 corners in dock NED (TL, TR, BR, BL)."""
-        return self.center_ned_m + marker_corners_local(self.size_m) @ self.R_ned_from_marker.T
+    def __post_init__(self) -> None:
+        c = self.center_ned_m + marker_corners_local(self.size_m) @ self.R_ned_from_marker.T
+        c.flags.writeable = False
+        object.__setattr__(self, "corners_ned_m", c)
 
     @classmethod
     def from_config(cls, m: MarkerConfig) -> MarkerGeometry:

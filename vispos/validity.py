@@ -83,8 +83,14 @@ def check_finite(f: Fix) -> str | None:
         c = np.asarray(c, float)
         if c.ndim != 2 or c.shape[0] != c.shape[1]:
             return f"finite: {name} not a symmetric matrix"
-        if len(c) <= 3:
-            # small (the per-marker 3x3): the same tests on Python floats, no array temporaries
+        if len(c) == 3:
+            # the per-marker 3x3 (most checks): the tests below unrolled, same numbers
+            why = _check_spd3(c.tolist())
+            if why is not None:
+                return f"finite: {name} {why}"
+            continue
+        if len(c) < 3:
+            # small: the same tests on Python floats, no array temporaries
             a = c.tolist()
             n = len(a)
             if any(abs(a[i][j] - a[j][i]) > 1e-15 + 1e-6 * abs(a[j][i])
@@ -102,6 +108,33 @@ def check_finite(f: Fix) -> str | None:
             return f"finite: {name} not positive definite"
     if f.yaw_var_rad2 is not None and f.yaw_var_rad2 < 0:
         return "finite: negative yaw_var_rad2"
+    return None
+
+
+def _check_spd3(a: list[list[float]]) -> str | None:
+    """``check_finite``'s symmetry and Cholesky tests of a 3x3 (nested lists), unrolled: the
+    same comparisons and the same pivots as the loops (:func:`_cholesky_exists`), in the
+    same order, without the generator and list overhead (this runs for every fix twice:
+    in the FixMaker's checks and in the filter's)."""
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a
+    if (abs(a01 - a10) > 1e-15 + 1e-6 * abs(a10) or abs(a02 - a20) > 1e-15 + 1e-6 * abs(a20)
+            or abs(a10 - a01) > 1e-15 + 1e-6 * abs(a01) or abs(a12 - a21) > 1e-15 + 1e-6 * abs(a21)
+            or abs(a20 - a02) > 1e-15 + 1e-6 * abs(a02) or abs(a21 - a12) > 1e-15 + 1e-6 * abs(a12)):
+        return "not a symmetric matrix"
+    # the lower triangle, column by column, as _cholesky_exists (sum() starts from 0)
+    if not a00 > 0.0:
+        return "not positive definite"
+    l00 = math.sqrt(a00)
+    l10 = (a10 - 0) / l00
+    l20 = (a20 - 0) / l00
+    d = a11 - (0 + l10 * l10)
+    if not d > 0.0:
+        return "not positive definite"
+    l11 = math.sqrt(d)
+    l21 = (a21 - (0 + l20 * l10)) / l11
+    d = a22 - (0 + l20 * l20 + l21 * l21)
+    if not d > 0.0:
+        return "not positive definite"
     return None
 
 
