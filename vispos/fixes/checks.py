@@ -271,23 +271,34 @@ def check_map(positions: dict[int, tuple[np.ndarray, np.ndarray]],
     if len(ids) < 2:
         return {}, set()
     thr = chi2_threshold(1, s.probability)
-    ok_pair: dict[tuple[int, int], bool] = {}
-    detail: dict[tuple[int, int], str] = {}
-    for a, b in itertools.combinations(ids, 2):
-        pa, ca = positions[a]
-        pb, cb = positions[b]
-        d = pa - pb
-        dist = float(np.linalg.norm(d))
-        u = d / max(dist, 1e-12)
-        var = float(u @ (ca + cb) @ u)
-        ref = float(np.linalg.norm(centres_ned_m[a] - centres_ned_m[b]))
-        err = dist - ref
-        good = abs(err) <= s.map_min_error_m or err * err / max(var, 1e-18) <= thr
-        ok_pair[(a, b)] = ok_pair[(b, a)] = good
-        detail[(a, b)] = detail[(b, a)] = (f"{dist:.2f} m from marker {{other}}, map "
-                                           f"{ref:.2f} m ({abs(err) / np.sqrt(max(var, 1e-18)):.1f} sigma)")
-    if all(ok_pair.values()):
+    # every pair at once (itertools.combinations' order), element by element the numbers
+    # the per-pair loop computed (norm over a row, the same matrix products: checked on
+    # random pairs): 30 markers in view are 435 pairs a frame
+    ia, ib = np.triu_indices(len(ids), 1)
+    P = np.array([positions[i][0] for i in ids], dtype=float)
+    C = np.array([positions[i][1] for i in ids], dtype=float)
+    Z = np.array([centres_ned_m[i] for i in ids], dtype=float)
+    d = P[ia] - P[ib]
+    dist = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(dist, 1e-12)[:, None]
+    var = (u[:, None, :] @ (C[ia] + C[ib]) @ u[:, :, None])[:, 0, 0]
+    ref = np.linalg.norm(Z[ia] - Z[ib], axis=1)
+    err = dist - ref
+    good = (np.abs(err) <= s.map_min_error_m) | (err * err / np.maximum(var, 1e-18) <= thr)
+    if good.all():
         return {}, set()
+    ok_pair: dict[tuple[int, int], bool] = {}
+    pair_index: dict[tuple[int, int], int] = {}
+    for k, (i, j) in enumerate(zip(ia.tolist(), ib.tolist(), strict=True)):
+        a, b = ids[i], ids[j]
+        ok_pair[(a, b)] = ok_pair[(b, a)] = bool(good[k])
+        pair_index[(a, b)] = pair_index[(b, a)] = k
+
+    def detail(a: int, b: int) -> str:
+        k = pair_index[(a, b)]
+        return (f"{dist[k]:.2f} m from marker {b}, map {ref[k]:.2f} m "
+                f"({abs(err[k]) / np.sqrt(max(var[k], 1e-18)):.1f} sigma)")
+
     best: list[tuple[int, ...]] = []
     for k in range(len(ids), 0, -1):
         best = [c for c in itertools.combinations(ids, k)
@@ -301,7 +312,7 @@ def check_map(positions: dict[int, tuple[np.ndarray, np.ndarray]],
         if i in in_some:
             continue
         other = next(j for j in best[0] if not ok_pair[(i, j)])
-        failed[i] = f"map: marker {i} is " + detail[(i, other)].format(other=other)
+        failed[i] = f"map: marker {i} is " + detail(i, other)
     return failed, in_some - in_all
 
 
