@@ -1,4 +1,4 @@
-"""Navigation EKF in the dock frame, on filterpy, with gating before every update: the
+"""Navigation EKF in the dock frame, with gating before every update: the
 public API (:class:`NavFilter`) and the orchestration of its parts.
 
 The parts, one concept each (read them in this order)::
@@ -13,11 +13,13 @@ The parts, one concept each (read them in this order)::
     steps.py        one frame as an ordered table of named steps
     history.py      late inputs: rewind and replay
     gating.py       chi-square gates
+    kalman.py       x and P, the prediction and the autopilot's update
 
-filterpy holds x and P and does the prediction and the autopilot's (linear, gated)
-updates; the fixes' update is our own iterated batch update (measurement.batch_update):
-filterpy's ExtendedKalmanFilter relinearises once, and at range the prior's heading
-uncertainty times the range dwarfs the measurement noise.
+kalman.Kalman holds x and P and does the prediction and the autopilot's (linear, gated)
+updates, with filterpy's arithmetic (it was filterpy's ExtendedKalmanFilter, whose import
+cost the daemon 0.55 s of start-up); the fixes' update is our own iterated batch update
+(measurement.batch_update): an EKF update relinearises once, and at range the prior's
+heading uncertainty times the range dwarfs the measurement noise.
 
 Measurements:
 
@@ -48,7 +50,6 @@ import dataclasses
 import math
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
 from vispos.config import FilterConfig
 from vispos.filters import steps
@@ -63,6 +64,7 @@ from vispos.filters.adapters import (
 )
 from vispos.filters.gating import gate
 from vispos.filters.history import RANK, History
+from vispos.filters.kalman import Kalman
 from vispos.filters.measurement import PRIORITY, FixModel, Linearisation, batch_update
 from vispos.filters.motion import motion_q, transition
 from vispos.filters.state import (
@@ -141,7 +143,7 @@ class NavFilter:
         self.markers = {int(k): np.asarray(v, float) for k, v in markers_ned_m.items()}
         self.cfg = settings
         self._priority = PRIORITY[settings.fuse]
-        self._ekf = ExtendedKalmanFilter(dim_x=DIM, dim_z=3)
+        self._ekf = Kalman(DIM)
         self.model = FixModel(self.markers, settings)
         self.t_s: float | None = None  # the filter's time: the newest input fused (s)
         self.last_attitude: AttitudeSample | None = None
@@ -441,7 +443,7 @@ class NavFilter:
                                                 lin0=lin0, max_iter=max_iter)
 
     def _update(self, z, H, hx, R, probability, method: str = ""):
-        """A gated filterpy update for autopilot inputs (not fixes: they have no gate record)."""
+        """A gated EKF update for autopilot inputs (not fixes: they have no gate record)."""
         x = self._ekf.x
         y = residual(z, hx(x), method)
         S = H @ self._ekf.P @ H.T + R
@@ -449,8 +451,7 @@ class NavFilter:
         if not g.accepted:
             self.attitude_rejected += 1
             return g
-        self._ekf.update(z, HJacobian=lambda _x: H, Hx=hx, R=R,
-                         residual=lambda a, b: residual(a, b, method))
+        self._ekf.update(z, H, hx, R, lambda a, b: residual(a, b, method))
         self._ekf.x[YAW] = wrap_angle(self._ekf.x[YAW])
         self._ekf.P = 0.5 * (self._ekf.P + self._ekf.P.T)
         return g

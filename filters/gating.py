@@ -20,9 +20,12 @@ def chi2_threshold(dof: int, probability: float) -> float:
         raise ValueError(f"dof must be >= 1, got {dof}")
     if not 0.0 < probability < 1.0:
         raise ValueError(f"0 < probability < 1, got {probability}")
-    from scipy.stats import chi2  # scipy comes with filterpy; imported lazily (slow import)
+    # scipy.stats.chi2.ppf is 2 gammaincinv(dof / 2, p) (its _ppf, times scale 1 plus loc
+    # 0): the same number from scipy.special alone, without importing scipy.stats (0.5 s of
+    # the daemon's start-up); imported when first needed
+    from scipy.special import gammaincinv
 
-    return float(chi2.ppf(probability, dof))
+    return float(2 * gammaincinv(dof / 2, probability))
 
 
 def nis(y: np.ndarray, S: np.ndarray) -> float:

@@ -1,5 +1,5 @@
 """Start fast: what each command imports (``python -X importtime`` names every module a
-process loaded). The daemon needs OpenCV, numpy and the filter (filterpy, scipy); it must
+process loaded). The daemon needs OpenCV, numpy and the filter (scipy); it must
 not pay for the optional writers and the learned detector it does not use, and the
 commands people type to look (``vispos --help``, ``vispos status``) load no OpenCV, scipy
 or filter at all. Times are measured by bench/startup.py, not asserted here."""

@@ -79,7 +79,7 @@ class Pipeline:
                  outputs: Iterable = (),
                  attitude_source: Callable[[float], Iterable[AttitudeSample]] | None = None,
                  fuse: bool = True, recorders: Iterable = ()):
-        # filterpy's import is slow (scipy.stats): keep it off the CLI's start-up path
+        # the filter's import is slow (scipy.linalg): keep it off the CLI's start-up path
         from vispos.filters.ekf import NavFilter
 
         self.cfg = cfg
