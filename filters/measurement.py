@@ -61,6 +61,10 @@ def coverage(f: Fix) -> set[tuple[str, int]]:
     return {(f.method.removeprefix("mono_"), f.marker_id)}
 
 
+# the state columns of the stepped angles, in Linearisation._rows' order
+_STEPPED = [YAW, ROLL, PITCH]
+
+
 class Linearisation:
     """The attitude terms of the marker-in-body model at one state ``x``, shared by every
     fix linearised there: ``R_ned<-body`` and the rotations at the angles stepped by
@@ -68,7 +72,7 @@ class Linearisation:
     position columns are analytic). Computed once per state instead of once per fix;
     the numbers are those of the per-fix computation."""
 
-    __slots__ = ("x", "p_ned_m", "R_nb", "minus_R_bn", "stepped", "_rows", "_cols")
+    __slots__ = ("x", "p_ned_m", "R_nb", "minus_R_bn", "_rows")
 
     def __init__(self, x: np.ndarray):
         self.x = x
@@ -81,17 +85,17 @@ class Linearisation:
         Rzy = Rz @ Ry
         self.R_nb = Rzy @ Rx
         self.minus_R_bn = -self.R_nb.T
-        self.stepped = [
-            (YAW, (rot_z(yaw + eps) @ Ry @ Rx).T, (rot_z(yaw - eps) @ Ry @ Rx).T),
-            (ROLL, (Rzy @ rot_x(roll + eps)).T, (Rzy @ rot_x(roll - eps)).T),
-            (PITCH, (Rz @ rot_y(pitch + eps) @ Rx).T, (Rz @ rot_y(pitch - eps) @ Rx).T),
-        ]
-        # R_body<-ned and the stepped ones stacked (21 x 3): one matrix-vector product per
-        # fix instead of seven (each row's dot product is the one the 3x3 gave: the same
-        # numbers, checked on 20000 random states)
-        self._rows = np.vstack([self.R_nb.T, *(p for _, p, _ in self.stepped),
-                                *(m for _, _, m in self.stepped)])
-        self._cols = [k for k, _, _ in self.stepped]
+        # R_body<-ned, then R_body<-ned at yaw, roll, pitch + eps, then at - eps, stacked
+        # (21 x 3): one matrix-vector product per fix instead of seven 3x3 ones. Column-major
+        # like the transposed 3x3s it replaces, so BLAS takes the same path and each row's
+        # dot product is the one the 3x3 gave (a row-major stack differs in the last bit
+        # in most states): the same numbers, checked against the 3x3s on 20000 states
+        self._rows = rows = np.empty((21, 3), order="F")
+        rows[0:3] = self.R_nb.T
+        for i, sgn in ((3, 1.0), (12, -1.0)):
+            rows[i:i + 3] = (rot_z(yaw + sgn * eps) @ Ry @ Rx).T
+            rows[i + 3:i + 6] = (Rzy @ rot_x(roll + sgn * eps)).T
+            rows[i + 6:i + 9] = (Rz @ rot_y(pitch + sgn * eps) @ Rx).T
 
     def marker_body(self, c_ned_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(h, H) of the marker centre ``c_ned_m`` (dock NED, m) seen from the body:
@@ -100,7 +104,7 @@ class Linearisation:
         w = self._rows @ v
         H = np.zeros((3, DIM))
         H[:, N:D + 1] = self.minus_R_bn
-        H[:, self._cols] = ((w[3:12] - w[12:21]) / (2 * JACOBIAN_STEP_RAD)).reshape(3, 3).T
+        H[:, _STEPPED] = ((w[3:12] - w[12:21]) / (2 * JACOBIAN_STEP_RAD)).reshape(3, 3).T
         return w[:3], H
 
 
