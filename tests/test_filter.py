@@ -1550,4 +1550,3 @@ def test_the_heading_budget_widens_a_heading_the_frames_do_not_support():
     assert off._ekf.P[YAW, YAW] < 0.5 * budget and claimed < 0.5 * budget
     assert on._ekf.P[E, E] > 2.0 * off._ekf.P[E, E]
     assert off.track.heading_var_budget is None
-
