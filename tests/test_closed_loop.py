@@ -187,3 +187,102 @@ def test_cross_track_and_gaps_by_hand():
                          (1.4, "ok"), (1.6, "ok"))]
     gaps, not_ok = ok_gaps_s(rows)
     assert gaps == pytest.approx([0.2, 0.4, 0.2]) and not_ok == pytest.approx(0.6)
+
+
+# -- the berth's marker map, refusals, interrupts -----------------------------------
+
+BERTH = [{"id": 1, "size_m": 0.2628, "center_ned_m": [0.0, -0.4, -1.0], "facing_deg": 180.0},
+         {"id": 2, "size_m": 0.2628, "center_ned_m": [0.0, 0.4, -1.0], "facing_deg": 180.0},
+         {"id": 3, "size_m": 0.8, "center_ned_m": [0.0, -2.5, -1.2], "facing_deg": 180.0}]
+
+
+def _seen_ids(camera, north_m: float) -> set[int]:
+    import cv2
+
+    from vispos.sitl.link import TruthSample
+
+    frame, _ = camera.frame(TruthSample(1.0, np.array([north_m, 0.0, 0.0]), 0.0, 0.0, 0.0,
+                                        "simstate"), 0)
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    _, ids, _ = det.detectMarkers(frame.left)
+    return set() if ids is None else {int(i) for i in ids.ravel()}
+
+
+def test_the_missions_markers_are_rendered_and_given_to_the_pipeline():
+    from vispos.simulator.scenario import load_scenario
+    from vispos.sitl.harness import with_mission_markers
+    from vispos.sitl.scene import PoseCamera
+
+    m = mission_from_dict({**SHORT, "waves": False, "markers": BERTH})
+    rig = load_scenario("thesis").load_rig_config()
+    world = with_mission_markers(rig, m)
+    assert [k.id for k in world.markers] == [1, 2, 3] and world.markers[2].size_m == 0.8
+    assert with_mission_markers(rig, mission_from_dict(SHORT)) is rig  # no map: the rig's
+    small = m.render
+    assert _seen_ids(PoseCamera(load_scenario("thesis"), False, small, world), -8.0) == {1, 2, 3}
+    assert _seen_ids(PoseCamera(load_scenario("thesis"), False, small), -8.0) == {1, 2}
+    with pytest.raises(MissionError, match=r"markers\.0\.size_m"):
+        mission_from_dict({**SHORT, "markers": [{**BERTH[0], "size_m": -1}]})
+
+
+def test_builtin_missions_carry_the_berth_and_refuse_settings():
+    for name in ("dock_15m", "dock_25m"):
+        m = load_mission(name)
+        assert {k.id for k in m.markers} == {1, 2, 3, 4}
+        assert m.refuse.wait_ok_s == 60.0 and m.refuse.not_ok_s == 2.0 and m.refuse.hold_mode == 4
+
+
+def _short_run(tmp_path, mission: dict, north_m: float = -5.0, wall_clock=None):
+    boat = FakeBoat(DATUM, north_m, 0.0, speedup=0.4).start()
+    try:
+        kw = {} if wall_clock is None else {"wall_clock": wall_clock}
+        loop = ClosedLoop(mission_from_dict(mission), open_transport(f"udp:127.0.0.1:{boat.port}"),
+                          tmp_path, max_s=25.0, **kw)
+        summary = loop.run()
+    finally:
+        boat.stop()
+    return loop, boat, summary
+
+
+def test_no_ok_track_in_time_refuses_without_arming(tmp_path):
+    # ok for 2 s is needed before arming: within 1 s it cannot be, so the harness refuses
+    loop, boat, summary = _short_run(tmp_path, {**SHORT, "refuse": {"wait_ok_s": 1.0}})
+    assert summary["refused"].startswith("our status was not ok for 2 s within 1 s")
+    assert not boat.armed and boat.target is None and not summary["mission_finished"]
+    assert loop.rows[-1]["t_s"] - loop.rows[0]["t_s"] < 1.6
+    assert json.loads((tmp_path / "summary.json").read_text())["refused"] == summary["refused"]
+
+
+def test_a_track_lost_under_way_puts_the_autopilot_in_hold(tmp_path):
+    # a leg that takes the markers out of the view: coasting, then lost; 2 s not ok -> HOLD
+    side = {**SHORT, "legs": [{"name": "sidestep", "phase": "approach", "north_m": -5.0,
+                               "east_m": 8.0, "speed_mps": 2.0, "timeout_s": 30.0}]}
+    loop, boat, summary = _short_run(tmp_path, side)
+    assert "not ok for" in summary["refused"] and "on leg sidestep: HOLD" in summary["refused"]
+    assert boat.mode == 4 and apm_hold_commanded(boat)
+    last_ok = max(r["t_s"] for r in loop.rows if r["est_status"] == "ok")
+    # the refusal came 2 s (one frame of slack) after the last ok frame, not later
+    assert 2.0 <= loop.rows[-1]["t_s"] - last_ok <= 2.0 + 0.45
+    assert not summary["mission_finished"]
+
+
+def apm_hold_commanded(boat) -> bool:
+    from fake_boat import apm
+
+    return apm.MAV_CMD_DO_SET_MODE in boat.commands
+
+
+def test_an_interrupt_ends_the_run_with_its_summary(tmp_path):
+    import time
+
+    calls = {"n": 0}
+
+    def clock():  # interrupts once the loop has run a while (by call count, not by time)
+        calls["n"] += 1
+        if calls["n"] == 400:
+            raise KeyboardInterrupt
+        return time.monotonic()
+
+    loop, boat, summary = _short_run(tmp_path, SHORT, wall_clock=clock)
+    assert summary["interrupted"] and any("interrupted" in e for e in summary["events"])
+    assert json.loads((tmp_path / "summary.json").read_text())["interrupted"]

@@ -46,8 +46,13 @@ def _mission_and_config(args, overrides=None):
     return mission, cfg
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def run(args) -> int:
     import json
+    import signal
     from pathlib import Path
 
     from vispos.bridges.transports import open_transport
@@ -69,8 +74,12 @@ def run(args) -> int:
         raise VisposError(f"--mavlink: {exc}") from None
     loop = ClosedLoop(mission, transport, out, cfg=cfg, max_s=args.max_s,
                       log=lambda s: print(f"vispos sitl: {s}", flush=True))
+    # SIGTERM (a script stopping the run; a background job ignores SIGINT) ends the run as
+    # Ctrl-C does: with its summary written
+    signal.signal(signal.SIGTERM, _interrupt)
     summary = loop.run()
-    keys = ("frames", "frames_skipped", "mission_finished", "berth_error_m", "cross_track_m",
+    keys = ("frames", "frames_skipped", "mission_finished", "refused", "interrupted",
+            "berth_error_m", "cross_track_m",
             "ok_gap_s", "not_ok_s", "nees_2d_mean", "ekf_pos_ratio_max", "failsafe_texts",
             "viso_delay_ms_advice", "renders_ms", "vision_ms")
     print(json.dumps({k: summary[k] for k in keys}, indent=1))

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from vispos.bridges.mavlink import MavlinkBridge
-from vispos.config import Config
+from vispos.config import Config, config_with_overrides
 from vispos.errors import VisposError
 from vispos.io.logs import JsonlWriter
 from vispos.pipeline import Pipeline
@@ -55,6 +55,14 @@ class HarnessError(VisposError):
     says what to check."""
 
 
+def with_mission_markers(cfg: Config, mission: Mission) -> Config:
+    """``cfg`` with the mission's marker map (``markers``) in place of its own, if it has one."""
+    if mission.markers is None:
+        return cfg
+    return config_with_overrides(cfg, {"markers": [m.model_dump() for m in mission.markers]},
+                                 source=f"{mission.source}: markers")
+
+
 def mission_scenario(mission: Mission) -> Scenario:
     """The mission's scenario: a built-in name, or a path relative to the mission file."""
     s = mission.scenario
@@ -69,8 +77,10 @@ class ClosedLoop:
     ``closed_loop.jsonl``, ``closed_loop.csv``, ``summary.json`` and the pipeline's
     ``fixes.jsonl`` / ``filtered.jsonl`` to ``out_dir``.
 
-    ``cfg``: the rig config (default: the scenario's). ``max_s``: stop after this many
-    autopilot seconds from the first frame (None: when the mission and its tail end).
+    ``cfg``: the rig config the pipeline runs with (default: the scenario's); the scene is
+    rendered with the scenario's; the mission's ``markers`` replace both maps. ``max_s``:
+    stop after this many autopilot seconds from the first frame (None: when the mission and
+    its tail end, or the harness refuses, ``mission.refuse``).
     ``wall_clock``: monotonic seconds, only for time-outs and cost measurements.
     """
 
@@ -80,8 +90,9 @@ class ClosedLoop:
                  log: Callable[[str], None] | None = None) -> None:
         self.mission = mission
         scenario = mission_scenario(mission)
-        self.cfg = cfg if cfg is not None else scenario.load_rig_config()
-        self.camera = PoseCamera(scenario, mission.waves, mission.render)
+        world = with_mission_markers(scenario.load_rig_config(), mission)
+        self.cfg = world if cfg is None else with_mission_markers(cfg, mission)
+        self.camera = PoseCamera(scenario, mission.waves, mission.render, world)
         m = self.cfg.outputs.mavlink
         self.link = AutopilotLink(transport, self.cfg.datum, mission.link, m.target_system)
         self.bridge = MavlinkBridge(self.link.bridge_transport, self.cfg.datum.lat_deg,
@@ -105,6 +116,9 @@ class ClosedLoop:
         self._first_t: float | None = None
         self._last_truth_t: float | None = None
         self._ok_since: float | None = None
+        self._not_ok_since: float | None = None
+        self.refused: str | None = None
+        self.interrupted = False
         self._arm_first: float | None = None
         self._arm_last: float | None = None
         self._target_sent: float | None = None
@@ -121,9 +135,14 @@ class ClosedLoop:
 
     # -- the loop -----------------------------------------------------------------------
     def run(self) -> dict:
-        """Run until the mission ends (or ``max_s``); returns the summary."""
+        """Run until the mission ends (or ``max_s``, or a refusal); returns the summary.
+        An interrupt (Ctrl-C; the command turns SIGTERM into one) ends the run with its
+        summary written and ``interrupted`` in it."""
         try:
             self._loop()
+        except KeyboardInterrupt:
+            self.interrupted = True
+            self._event(self.link.t_s, "interrupted: the run ends here")
         finally:
             summary = self._finish()
         return summary
@@ -226,21 +245,34 @@ class ClosedLoop:
         }
         self.rows.append(row)
         self._rows_out.write(row)
-        if est is not None:
-            if est.status == "ok":
-                self._ok_since = tr.t_s if self._ok_since is None else self._ok_since
-            else:
-                self._ok_since = None
+        if est is not None and est.status == "ok":
+            self._ok_since = tr.t_s if self._ok_since is None else self._ok_since
+            self._not_ok_since = None
+        else:  # no estimate at all counts as not ok
+            self._ok_since = None
+            self._not_ok_since = tr.t_s if self._not_ok_since is None else self._not_ok_since
 
     # -- the mission ----------------------------------------------------------------------
     def _mission_step(self, t_s: float) -> None:
-        link, prog = self.link, self.progress
+        link, prog, refuse = self.link, self.progress, self.mission.refuse
         if prog.index is None:
+            if self._first_t is not None and t_s - self._first_t > refuse.wait_ok_s:
+                self._refuse(t_s, f"our status was not ok for {OK_BEFORE_ARM_S:g} s within "
+                                  f"{refuse.wait_ok_s:g} s of the first frame: not armed, no "
+                                  f"target sent", hold=False)
+                return
             self._arm_step(t_s)
             return
         if prog.finished_s is not None:
             if t_s - prog.finished_s >= self.mission.tail_s:
                 self._done = True
+            return
+        if refuse.not_ok_s is not None and self._not_ok_since is not None \
+                and t_s - self._not_ok_since >= refuse.not_ok_s:
+            leg = prog.leg
+            self._refuse(t_s, f"our status not ok for {t_s - self._not_ok_since:.1f} s "
+                              f"(>= {refuse.not_ok_s:g} s) on leg {leg.name}: HOLD "
+                              f"(mode {refuse.hold_mode}), the run ends", hold=True)
             return
         ap = link.position
         change = prog.update(t_s, *(ap.p_ned_m[:2] if ap is not None else (None, None)))
@@ -282,6 +314,15 @@ class ClosedLoop:
                 link.arm()
             self._arm_last = t_s
 
+    def _refuse(self, t_s: float, why: str, hold: bool) -> None:
+        """Stop the run honestly: the autopilot held (``hold``) rather than driven on a track
+        we do not believe; the summary's ``refused`` says why."""
+        if hold:
+            self.link.set_mode(self.mission.refuse.hold_mode)
+        self.refused = why
+        self._event(t_s, f"refused: {why}")
+        self._done = True
+
     def _start_leg(self, t_s: float, leg: Leg) -> None:
         # (ArduPilot Rover applies DO_CHANGE_SPEED to its current GUIDED submode; the docking
         # SITL run had it before the target and drove at 0.47 m/s, WP_SPEED 0.5 being the backstop)
@@ -314,6 +355,7 @@ class ClosedLoop:
             "use_autopilot_attitude": self.mission.use_autopilot_attitude,
             "fps": self.mission.fps, "frames_skipped": self.frames_skipped,
             "mission_finished": self.progress.finished_s is not None,
+            "refused": self.refused, "interrupted": self.interrupted,
             "leg_timeouts": self.progress.timeouts,
             "leg_from": {k: list(v) for k, v in self.progress.leg_from.items()},
             "events": self.events + self.pipeline.result.events[:200],

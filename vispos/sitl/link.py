@@ -262,8 +262,11 @@ class AutopilotLink:
         self._tx.heartbeat_send(apm.MAV_TYPE_GCS, apm.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
     def set_guided(self) -> None:
-        self._command(apm.MAV_CMD_DO_SET_MODE, apm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                      self.settings.guided_mode)
+        self.set_mode(self.settings.guided_mode)
+
+    def set_mode(self, custom_mode: int) -> None:
+        """MAV_CMD_DO_SET_MODE with an autopilot custom mode (ArduPilot Rover: 15 GUIDED, 4 HOLD)."""
+        self._command(apm.MAV_CMD_DO_SET_MODE, apm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode)
 
     def arm(self) -> None:
         self._command(apm.MAV_CMD_COMPONENT_ARM_DISARM, 1)

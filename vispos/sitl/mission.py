@@ -24,7 +24,7 @@ from typing import Annotated, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
-from vispos.config import validate_mapping
+from vispos.config import MarkerConfig, validate_mapping
 from vispos.errors import VisposError
 
 
@@ -90,6 +90,20 @@ class LinkSettings(_Model):
     guided_mode: int = Field(15, ge=0, le=255)  # HEARTBEAT custom_mode of GUIDED (ArduPilot Rover: 15)
 
 
+class RefuseSettings(_Model):
+    """When the harness stops instead of letting the autopilot drive on a track we do not
+    believe (the honest end of a run from too far out, or after vision is lost)."""
+
+    # autopilot seconds from the first frame for our status to be ok for 2 s (then GUIDED +
+    # arm); past it the run ends "refused", never armed
+    wait_ok_s: float = Field(60.0, gt=0.0, le=3600.0)
+    # once under way, our status not ok (coasting, lost, no estimate) this long (autopilot s):
+    # the autopilot is put in ``hold_mode`` and the run ends "refused" (EKF3 would otherwise
+    # dead-reckon on and the autopilot drive on a frozen position); null: drive on
+    not_ok_s: float | None = Field(2.0, gt=0.0, le=600.0)
+    hold_mode: int = Field(4, ge=0, le=255)  # HEARTBEAT custom_mode of HOLD (ArduPilot Rover: 4)
+
+
 class Mission(_Model):
     """A complete closed-loop run."""
 
@@ -101,8 +115,12 @@ class Mission(_Model):
     fps: float = Field(5.0, ge=1.0, le=30.0)  # camera frames per second of autopilot time
     start: StartPose
     legs: Annotated[list[Leg], Field(min_length=1)]
+    # the berth's surveyed marker map (config ``markers`` keys): replaces the scenario's rig
+    # config's map, in the scene rendered and in the pipeline's config alike; null: the rig's
+    markers: list[MarkerConfig] | None = Field(None, min_length=1)
     render: RenderSettings = RenderSettings()
     link: LinkSettings = LinkSettings()
+    refuse: RefuseSettings = RefuseSettings()
     # after the last leg ends, the run goes on this long (s), then stops
     tail_s: float = Field(2.0, ge=0.0, le=600.0)
 

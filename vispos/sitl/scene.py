@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vispos.config import Config
 from vispos.geometry import ned_from_body_rpy
 from vispos.records import AttitudeSample, StereoFrame
 from vispos.simulator.render import SceneRenderer
@@ -57,9 +58,11 @@ class PoseCamera:
     autopilot's attitude."""
 
     def __init__(self, scenario: Scenario, waves: bool = True,
-                 render: RenderSettings | None = None) -> None:
+                 render: RenderSettings | None = None, world: Config | None = None) -> None:
+        """``world``: the rig and marker map the scene is rendered with (default: the
+        scenario's config)."""
         self.scenario = loop_scenario(scenario, waves, render or RenderSettings())
-        self.renderer = SceneRenderer(self.scenario)
+        self.renderer = SceneRenderer(self.scenario, world)
         self._waves = Trajectory(self.scenario)
         self.stereo = len(self.renderer.cameras) > 1
 

@@ -37,6 +37,17 @@ legs:                            # GUIDED targets, one after another
     reverse: true                # default false; back out (MAV_CMD_DO_SET_REVERSE): the cameras stay on the quay
     arrive_radius_m: 0.5
     timeout_s: 40.0
+markers:                         # default null (the scenario's rig config's map); the berth's surveyed
+                                 # markers, rendered and used by the pipeline alike (config `markers` keys).
+                                 # The thesis pair (0.26 m, 0.8 m apart) at the berth, and two 0.8 m
+                                 # approach boards 5 m apart on the same wall for 10-25 m, where the
+                                 # pair alone is 8-17 px and its 0.8 m span gives the heading to a few
+                                 # degrees (docs/closed_loop.md "The berth"); the boards leave the view
+                                 # inside ~3.7 m, the pair stays in it to the berth
+  - {id: 1, size_m: 0.2628, center_ned_m: [0.0, -0.4, -1.0], facing_deg: 180.0}
+  - {id: 2, size_m: 0.2628, center_ned_m: [0.0, 0.4, -1.0], facing_deg: 180.0}
+  - {id: 3, size_m: 0.8, center_ned_m: [0.0, -2.5, -1.2], facing_deg: 180.0}
+  - {id: 4, size_m: 0.8, center_ned_m: [0.0, 2.5, -1.2], facing_deg: 180.0}
 render:                          # the loop's render cost; null keeps the scenario's scene keys
   marker_supersample: null       # default null (thesis: 4); 2 is ~15 % cheaper per pair
   background_scale: null         # default null (thesis: 1.0); 0.5 is ~15 % cheaper per pair
@@ -49,3 +60,9 @@ link:
   arm: true                      # default true; ask GUIDED + arm once our status is ok for 2 s
   guided_mode: 15                # default 15 (ArduPilot Rover GUIDED)
 tail_s: 2.0                      # default 2; the run goes on this long after the last leg
+refuse:                          # when the harness stops rather than drive on a track it does not believe
+  wait_ok_s: 60.0                # default 60; autopilot s from the first frame for our status to be ok
+                                 # for 2 s (then GUIDED + arm); else the run ends "refused", never armed
+  not_ok_s: 2.0                  # default 2; under way, not ok (coasting, lost, none) this long: the
+                                 # autopilot is put in HOLD and the run ends "refused"; null: drive on
+  hold_mode: 4                   # default 4 (ArduPilot Rover HOLD)
