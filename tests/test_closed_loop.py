@@ -286,3 +286,41 @@ def test_an_interrupt_ends_the_run_with_its_summary(tmp_path):
     loop, boat, summary = _short_run(tmp_path, SHORT, wall_clock=clock)
     assert summary["interrupted"] and any("interrupted" in e for e in summary["events"])
     assert json.loads((tmp_path / "summary.json").read_text())["interrupted"]
+
+
+def test_the_summary_keeps_each_ekf_test_ratios_worst():
+    from vispos.sitl.results import summarise
+
+    rows = [{"t_s": t, "leg": None, "truth_n_m": None, "render_ms": 1.0, "vision_ms": 1.0,
+             "ekf_pos_ratio": p, "ekf_vel_ratio": v, "ekf_yaw_ratio": y}
+            for t, p, v, y in ((0.0, 0.1, 0.3, None), (0.2, 0.6, 0.2, 0.05), (0.4, None, 0.1, 0.9))]
+    s = summarise(rows, {}, ["EKF3 IMU0 is using external nav data", "EKF failsafe"], "simstate")
+    assert (s["ekf_pos_ratio_max"], s["ekf_vel_ratio_max"], s["ekf_yaw_ratio_max"]) == (0.6, 0.3, 0.9)
+    assert s["failsafe_texts"] == ["EKF failsafe"]
+
+
+def test_the_fix_error_tool_scores_a_fix_against_the_harness_truth(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "sitl_fix_errors.py"
+    spec = importlib.util.spec_from_file_location("sitl_fix_errors", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    # boat 10 m off the wall, 0.5 m east, heading 10 deg; marker 1 at the wall
+    yaw = np.radians(10.0)
+    true_b = tool.marker_in_body_m([0.0, -0.4, -1.0], [-10.0, 0.5, 0.0], yaw)
+    d = np.array([10.0, -0.9])  # the marker from the boat, NED
+    assert true_b[0] == pytest.approx(np.cos(yaw) * d[0] + np.sin(yaw) * d[1])
+    assert true_b[1] == pytest.approx(-np.sin(yaw) * d[0] + np.cos(yaw) * d[1])
+    row = {"t_s": 3.2, "truth_n_m": -10.0, "truth_e_m": 0.5, "truth_d_m": 0.0, "truth_yaw_rad": yaw}
+    (tmp_path / "closed_loop.jsonl").write_text(json.dumps(row) + "\n")
+    fix = {"t_s": 3.2, "marker_id": 1, "method": "stereo",
+           "p_marker_body_m": list(true_b + [0.03, -0.01, 0.0]),
+           "cov_body_m2": np.diag([0.01 ** 2, 0.002 ** 2, 1e-4]).tolist()}
+    multi = {"t_s": 3.2, "marker_id": [1, 2], "method": "multi", "p_marker_body_m": None}
+    (tmp_path / "fixes.jsonl").write_text(json.dumps(multi) + "\n" + json.dumps(fix) + "\n")
+    (out,) = tool.fix_errors(tmp_path, {1: [0.0, -0.4, -1.0]})
+    assert out["err_x_m"] == pytest.approx(0.03) and out["err_y_m"] == pytest.approx(-0.01)
+    assert out["sigma_x_m"] == pytest.approx(0.01) and out["sigma_y_m"] == pytest.approx(0.002)
+    assert out["range_m"] == pytest.approx(np.linalg.norm(true_b))

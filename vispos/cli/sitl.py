@@ -80,7 +80,8 @@ def run(args) -> int:
     summary = loop.run()
     keys = ("frames", "frames_skipped", "mission_finished", "refused", "interrupted",
             "berth_error_m", "cross_track_m",
-            "ok_gap_s", "not_ok_s", "nees_2d_mean", "ekf_pos_ratio_max", "failsafe_texts",
+            "ok_gap_s", "not_ok_s", "nees_2d_mean", "ekf_pos_ratio_max", "ekf_vel_ratio_max",
+            "ekf_yaw_ratio_max", "failsafe_texts",
             "viso_delay_ms_advice", "renders_ms", "vision_ms")
     print(json.dumps({k: summary[k] for k in keys}, indent=1))
     print(f"vispos sitl: {out / 'summary.json'}, closed_loop.csv; plots: vispos sitl plot {out}")

@@ -239,6 +239,8 @@ class ClosedLoop:
             "ap_e_m": None if ap is None else float(ap.p_ned_m[1]),
             "ekf_flags": None if ekf is None else ekf.flags,
             "ekf_pos_ratio": None if ekf is None else finite_or_none(ekf.pos_horiz_ratio),
+            "ekf_vel_ratio": None if ekf is None else finite_or_none(ekf.velocity_ratio),
+            "ekf_yaw_ratio": None if ekf is None else finite_or_none(ekf.compass_ratio),
             "render_ms": round(1000 * (w1 - w0), 2), "vision_ms": round(1000 * (w2 - w1), 2),
             "lag_s": (round(self.link.t_s - tr.t_s, 4)
                       if sent and self.link.t_s is not None else None),

@@ -19,8 +19,9 @@ The summary (``summary.json``, :func:`summarise`):
   not ``ok`` is a refusal and ends the count; it is reported as ``not_ok_s``);
 * honesty: the mean 2-D NEES of ``ok`` estimates against the truth (2 when the covariance
   is right);
-* the EKF: its worst horizontal position test ratio, frames it had no horizontal position
-  while armed, and every STATUSTEXT that says failsafe.
+* the EKF: its worst horizontal position, velocity and yaw (EKF_STATUS_REPORT
+  ``compass_variance``: the external-nav yaw's) innovation test ratios (1 = its gate), and
+  every STATUSTEXT that says failsafe or "not healthy".
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ CSV_COLUMNS = (
     "t_s", "index", "leg", "phase", "holding", "target_n_m", "target_e_m",
     "truth_n_m", "truth_e_m", "truth_d_m", "truth_yaw_rad",
     "est_status", "est_n_m", "est_e_m", "est_sigma_n_m", "est_sigma_e_m", "est_sent",
-    "ap_n_m", "ap_e_m", "ekf_flags", "ekf_pos_ratio", "render_ms", "vision_ms", "lag_s",
+    "ap_n_m", "ap_e_m", "ekf_flags", "ekf_pos_ratio", "ekf_vel_ratio", "ekf_yaw_ratio",
+    "render_ms", "vision_ms", "lag_s",
 )
 
 
@@ -113,7 +115,10 @@ def summarise(rows: list[dict], leg_from: dict[str, tuple[float, float]],
             nees.append(dn * dn + de * de)
     gaps, not_ok = ok_gaps_s(rows)
     frame_dt = [b["t_s"] - a["t_s"] for a, b in zip(rows, rows[1:], strict=False)]
-    ratios = [r["ekf_pos_ratio"] for r in rows if r.get("ekf_pos_ratio") is not None]
+    def ekf_max(key: str) -> float | None:
+        v = [r[key] for r in rows if r.get(key) is not None]
+        return None if not v else round(float(max(v)), 3)
+
     lags = [r["lag_s"] for r in rows if r.get("lag_s") is not None]
     failsafes = [t for t in texts if "failsafe" in t.lower() or "not healthy" in t.lower()]
     return {
@@ -127,7 +132,9 @@ def summarise(rows: list[dict], leg_from: dict[str, tuple[float, float]],
         "ok_gap_s": {**_stats(gaps), f"over_{GAP_LIMIT_S:g}_s": sum(g > GAP_LIMIT_S for g in gaps)},
         "not_ok_s": round(not_ok, 3),
         "nees_2d_mean": None if not nees else round(float(np.mean(nees)), 3),
-        "ekf_pos_ratio_max": None if not ratios else round(float(max(ratios)), 3),
+        "ekf_pos_ratio_max": ekf_max("ekf_pos_ratio"),
+        "ekf_vel_ratio_max": ekf_max("ekf_vel_ratio"),
+        "ekf_yaw_ratio_max": ekf_max("ekf_yaw_ratio"),
         "lag_s": _stats(lags),
         "viso_delay_ms_advice": None if not lags else int(round(1000 * float(np.median(lags)))),
         "legs": by_leg,
