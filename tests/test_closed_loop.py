@@ -322,5 +322,9 @@ def test_the_fix_error_tool_scores_a_fix_against_the_harness_truth(tmp_path):
     (tmp_path / "fixes.jsonl").write_text(json.dumps(multi) + "\n" + json.dumps(fix) + "\n")
     (out,) = tool.fix_errors(tmp_path, {1: [0.0, -0.4, -1.0]})
     assert out["err_x_m"] == pytest.approx(0.03) and out["err_y_m"] == pytest.approx(-0.01)
-    assert out["sigma_x_m"] == pytest.approx(0.01) and out["sigma_y_m"] == pytest.approx(0.002)
+    # the fix's sigma with the truth's degE7 step (uniform: step^2 / 12) rotated into the body
+    qn, qe = (1.1132e-2) ** 2 / 12, (1.1132e-2 * np.cos(np.radians(63.43))) ** 2 / 12
+    c, s = np.cos(yaw), np.sin(yaw)
+    assert out["sigma_x_m"] == pytest.approx(np.sqrt(0.01 ** 2 + c * c * qn + s * s * qe))
+    assert out["sigma_y_m"] == pytest.approx(np.sqrt(0.002 ** 2 + s * s * qn + c * c * qe))
     assert out["range_m"] == pytest.approx(np.linalg.norm(true_b))

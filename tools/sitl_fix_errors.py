@@ -7,7 +7,8 @@ came from (``closed_loop.jsonl``: body origin in dock NED, yaw; roll and pitch a
 so use it on ``--calm`` runs, where SITL's boat is level) and the marker's surveyed centre
 (the mission's ``markers``), and prints the marker's true position in the body frame
 against the fix's ``p_marker_body_m``: the error along body x (range, forward) and y
-(lateral), each with the fix's own 1-sigma (``cov_body_m2``) and z = error / sigma. Then a
+(lateral), each with the fix's own 1-sigma (``cov_body_m2``, plus the truth's own degE7 step:
+~3 mm rms north, which dominates the z of fixes nearer than ~6 m) and z = error / sigma. Then a
 table per method and range bin: rms z of x and y (1 when the sigma is right), the largest
 |error|, the median claimed sigma. Fixes of the filter's own fused estimate are not
 scored here (``filtered.jsonl`` is, by vispos sitl's summary).
@@ -30,8 +31,12 @@ def marker_in_body_m(marker_ned_m, p_ned_m, yaw_rad: float) -> np.ndarray:
     return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
 
 
-def fix_errors(run_dir: Path, markers: dict[int, list[float]]) -> list[dict]:
-    """One row per single-marker fix: t_s, method, marker, range_m, err_x/y_m, sigma_x/y_m."""
+M_PER_DEG = 111_320.0  # metres per degree of latitude (and of longitude at the equator)
+
+
+def fix_errors(run_dir: Path, markers: dict[int, list[float]], lat_deg: float = 63.43) -> list[dict]:
+    """One row per single-marker fix: t_s, method, marker, range_m, err_x/y_m (body x
+    forward, y right), sigma_x/y_m (the fix's own, with the truth's degE7 step added)."""
     truth = {}
     for line in (run_dir / "closed_loop.jsonl").read_text().splitlines():
         r = json.loads(line)
@@ -47,7 +52,15 @@ def fix_errors(run_dir: Path, markers: dict[int, list[float]]) -> list[dict]:
         p = [r["truth_n_m"], r["truth_e_m"], r["truth_d_m"]]
         true_b = marker_in_body_m(markers[f["marker_id"]], p, r["truth_yaw_rad"])
         err = np.asarray(f["p_marker_body_m"]) - true_b
-        cov = np.asarray(f["cov_body_m2"])
+        # the truth's own step: SIMSTATE's lat/lng are degE7 (1.1 cm north, 0.5 cm east at
+        # 63 deg N), a uniform error of step^2 / 12 added to the fix's variance (level boat:
+        # rotated into body x, y by the yaw)
+        q_ned = np.diag([(1e-7 * M_PER_DEG) ** 2,
+                         (1e-7 * M_PER_DEG * math.cos(math.radians(lat_deg))) ** 2]) / 12.0
+        c, s = math.cos(r["truth_yaw_rad"]), math.sin(r["truth_yaw_rad"])
+        rot = np.array([[c, s], [-s, c]])
+        cov = np.asarray(f["cov_body_m2"], float).copy()
+        cov[:2, :2] += rot @ q_ned @ rot.T
         out.append({"t_s": f["t_s"], "method": f["method"], "marker": f["marker_id"],
                     "range_m": float(np.linalg.norm(true_b)), "err_x_m": float(err[0]),
                     "err_y_m": float(err[1]), "sigma_x_m": float(math.sqrt(cov[0, 0])),
@@ -69,7 +82,8 @@ def main(argv=None) -> int:
     name = a.mission or json.loads((a.run_dir / "summary.json").read_text())["mission"]
     m = load_mission(name)
     cfg = with_mission_markers(mission_scenario(m).load_rig_config(), m)
-    rows = [x for x in fix_errors(a.run_dir, {k.id: k.center_ned_m for k in cfg.markers})
+    rows = [x for x in fix_errors(a.run_dir, {k.id: k.center_ned_m for k in cfg.markers},
+                                  cfg.datum.lat_deg)
             if a.from_s <= x["t_s"] <= a.to_s]
     if a.rows:
         for x in rows:
