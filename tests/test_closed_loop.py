@@ -328,3 +328,12 @@ def test_the_fix_error_tool_scores_a_fix_against_the_harness_truth(tmp_path):
     assert out["sigma_x_m"] == pytest.approx(np.sqrt(0.01 ** 2 + c * c * qn + s * s * qe))
     assert out["sigma_y_m"] == pytest.approx(np.sqrt(0.002 ** 2 + s * s * qn + c * c * qe))
     assert out["range_m"] == pytest.approx(np.linalg.norm(true_b))
+
+
+def test_plots_are_written_for_a_run(run, tmp_path):
+    from vispos.sitl.plot import plot_run
+
+    _, _, _, out = run
+    paths = plot_run(out, tmp_path)
+    assert [p.name for p in paths] == ["track.png", "errors.png"]
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000 for p in paths)

@@ -55,7 +55,7 @@ def plot_run(run_dir: Path, out_dir: Path | None = None) -> list[Path]:
     fig.savefig(track, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
-    fig, axs = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    fig, axs = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
     err = np.hypot(en - tn, ee - te)
     sig = np.hypot(_col(rows, "est_sigma_n_m"), _col(rows, "est_sigma_e_m"))
     axs[0].plot(t, np.where(ok, err, np.nan), label="|estimate - truth|")
@@ -76,8 +76,14 @@ def plot_run(run_dir: Path, out_dir: Path | None = None) -> list[Path]:
         axs[2].step(sent_t[1:], np.diff(sent_t), where="post", label="time between estimates sent")
     axs[2].axhline(GAP_LIMIT_S, color="r", ls=":", label=f"{GAP_LIMIT_S} s (EKF3 health)")
     axs[2].set_ylabel("gap (s)")
-    axs[2].set_xlabel("time since the first frame (s, autopilot clock)")
     axs[2].legend(fontsize=8)
+    for key, label in (("ekf_pos_ratio", "horizontal position"), ("ekf_vel_ratio", "velocity"),
+                       ("ekf_yaw_ratio", "yaw (compass_variance)")):
+        axs[3].plot(t, _col(rows, key), label=label)
+    axs[3].axhline(1.0, color="r", ls=":", label="1: the gate")
+    axs[3].set_ylabel("EKF3 test ratio")
+    axs[3].set_xlabel("time since the first frame (s, autopilot clock)")
+    axs[3].legend(fontsize=8)
     errors = out_dir / "errors.png"
     fig.savefig(errors, dpi=110, bbox_inches="tight")
     plt.close(fig)
