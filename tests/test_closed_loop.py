@@ -337,3 +337,22 @@ def test_plots_are_written_for_a_run(run, tmp_path):
     paths = plot_run(out, tmp_path)
     assert [p.name for p in paths] == ["track.png", "errors.png"]
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000 for p in paths)
+
+
+def test_the_truth_at_a_grid_time_comes_from_the_samples_around_it():
+    # under load several SIMSTATEs arrive in one pump: the one before the latest may already
+    # be past the frame's grid time; the kept history still brackets it
+    from vispos.config import DatumConfig
+    from vispos.sitl.link import AutopilotLink, TruthSample
+    from vispos.sitl.mission import LinkSettings
+
+    link = AutopilotLink(None, DatumConfig(lat_deg=DATUM[0], lon_deg=DATUM[1]), LinkSettings())
+    for t, n in ((10.00, -15.0), (10.04, -14.98), (10.08, -14.96), (10.12, -14.94)):
+        link._set_truth(TruthSample(t, np.array([n, 0.1, 0.0]), 0.0, 0.0, 0.2, "simstate"))
+    assert link.previous_truth.t_s == pytest.approx(10.08)  # after the grid time 10.02
+    at = link.truth_at(10.02)
+    assert at.t_s == 10.02 and at.p_ned_m[0] == pytest.approx(-14.99) and at.yaw_rad == 0.2
+    assert link.truth_at(10.04).p_ned_m[0] == -14.98
+    assert link.truth_at(9.99) is None and link.truth_at(10.13) is None
+    link._set_truth(TruthSample(10.12, np.array([0.0, 0.0, 0.0]), 0.0, 0.0, 0.0, "simstate"))
+    assert len(link.truth_history) == 4  # a repeated time is not kept twice

@@ -38,7 +38,7 @@ from vispos.errors import VisposError
 from vispos.io.logs import JsonlWriter
 from vispos.pipeline import Pipeline
 from vispos.simulator.scenario import Scenario, load_scenario
-from vispos.sitl.link import AutopilotLink, TruthSample, interpolate_truth
+from vispos.sitl.link import AutopilotLink, TruthSample
 from vispos.sitl.mission import Leg, Mission
 from vispos.sitl.progress import MissionProgress
 from vispos.sitl.results import CSV_COLUMNS, finite_or_none, flat_row, summarise
@@ -182,15 +182,17 @@ class ClosedLoop:
             # the frame is captured on the grid t_first + k / fps: the latest grid time the
             # truth has passed, the truth interpolated to it from the sample before (a
             # camera's counter and its times agree; frames the loop was too slow for are gaps)
+            # (from the samples kept: under load several arrive in one pump, and the one
+            # before the latest may already be past t_k)
             k = int((tr.t_s - self._first_t) * self.mission.fps + 1e-6)
             t_k = self._first_t + k * period
-            skipped = max(0, round((t_k - self._next_t) * self.mission.fps))
-            prev = link.previous_truth
-            if prev is not None and prev.t_s <= t_k < tr.t_s:
-                tr = interpolate_truth(prev, tr, t_k)
+            at = link.truth_at(t_k)
+            if at is not None:
+                tr = at
             elif tr.t_s - t_k > 1e-6:  # no sample before t_k: the truth itself, its own time
                 k = round((tr.t_s - self._first_t) * self.mission.fps)
-            self.frames_skipped += skipped
+            # the frames between the one due and this one were not rendered
+            self.frames_skipped += max(0, k - round((self._next_t - self._first_t) * self.mission.fps))
             self._step(tr, k)
             self._next_t = self._first_t + (k + 1) * period
             self._mission_step(link.t_s if link.t_s is not None else tr.t_s)

@@ -43,6 +43,7 @@ STREAMS = {"SYSTEM_TIME": None, "ATTITUDE": None, "LOCAL_POSITION_NED": None,
 STREAM_REQUEST_PERIOD_S = 5.0  # wall seconds: asked again (a rebooted SITL forgets them)
 # SET_POSITION_TARGET_LOCAL_NED type_mask: position only (ignore velocity, acceleration, yaw)
 POSITION_ONLY_MASK = 0b0000_1101_1111_1000
+TRUTH_HISTORY = 50  # truth samples kept for interpolation (2 s at link.stream_rate_hz 25)
 
 
 @dataclass(frozen=True, slots=True)
@@ -143,6 +144,9 @@ class AutopilotLink:
         self.t_s: float | None = None  # the autopilot's latest time (s since boot)
         self.truth: TruthSample | None = None
         self.previous_truth: TruthSample | None = None  # the one before ``truth``
+        # the latest samples, oldest first (TRUTH_HISTORY: ~2 s at 25 Hz): a loop that fell
+        # behind still finds the two around a frame's grid time
+        self.truth_history: deque[TruthSample] = deque(maxlen=TRUTH_HISTORY)
         self.truth_count = 0
         self.position: AutopilotPosition | None = None
         self.ekf: EkfStatus | None = None
@@ -229,8 +233,21 @@ class AutopilotLink:
     def _set_truth(self, s: TruthSample) -> None:
         if self.truth is not None and s.t_s > self.truth.t_s:
             self.previous_truth = self.truth
+        if not self.truth_history or s.t_s > self.truth_history[-1].t_s:
+            self.truth_history.append(s)
         self.truth = s
         self.truth_count += 1
+
+    def truth_at(self, t_s: float) -> TruthSample | None:
+        """The truth at ``t_s`` interpolated between the two kept samples around it (a
+        sample exactly at ``t_s`` as it is); None when ``t_s`` is outside the history."""
+        h = self.truth_history
+        if not h or not h[0].t_s <= t_s <= h[-1].t_s:
+            return None
+        for a, b in zip(h, list(h)[1:], strict=False):
+            if a.t_s <= t_s <= b.t_s:
+                return a if t_s == a.t_s else interpolate_truth(a, b, t_s)
+        return h[-1]  # t_s == the only sample's time
 
     def attitude_samples(self, up_to_s: float | None = None) -> list[AttitudeSample]:
         """ATTITUDE samples read since the last call with ``t_s <= up_to_s`` (autopilot

@@ -43,7 +43,7 @@ markers:                         # default null (the scenario's rig config's map
                                  # approach boards 5 m apart on the same wall for 10-25 m, where the
                                  # pair alone is 8-17 px and its 0.8 m span gives the heading to a few
                                  # degrees (docs/closed_loop.md "The berth"); the boards leave the view
-                                 # inside ~3.7 m, the pair stays in it to the berth
+                                 # nearer than ~4.2 m, the pair stays in it to the berth
   - {id: 1, size_m: 0.2628, center_ned_m: [0.0, -0.4, -1.0], facing_deg: 180.0}
   - {id: 2, size_m: 0.2628, center_ned_m: [0.0, 0.4, -1.0], facing_deg: 180.0}
   - {id: 3, size_m: 0.8, center_ned_m: [0.0, -2.5, -1.2], facing_deg: 180.0}
