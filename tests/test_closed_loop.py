@@ -128,6 +128,10 @@ def test_the_run_writes_what_a_user_looks_at(run):
     index = [r["index"] for r in loop.rows]  # the camera's counter: one per period since frame 0
     assert all(b > a for a, b in zip(index, index[1:], strict=False))
     assert not [e for e in summary["events"] if "re-stamped" in e]
+    # an estimate not sent says why (the bridge's reason), one sent has no reason
+    unsent = [r for r in loop.rows if not r["est_sent"] and r["est_status"] is not None]
+    assert unsent and all(isinstance(r["est_withheld"], str) and r["est_withheld"] for r in unsent)
+    assert all(r["est_withheld"] is None for r in loop.rows if r["est_sent"])
     csv = (out / "closed_loop.csv").read_text().splitlines()
     assert csv[0].startswith("t_s,index,leg") and len(csv) == len(loop.rows) + 1
     assert json.loads((out / "summary.json").read_text())["frames"] == len(loop.rows)

@@ -237,6 +237,8 @@ class ClosedLoop:
             "est_sigma_n_m": None if est is None else float(np.sqrt(est.cov_ned_m2[0, 0])),
             "est_sigma_e_m": None if est is None else float(np.sqrt(est.cov_ned_m2[1, 1])),
             "est_sent": sent,
+            # why the bridge held it back (e.g. "prediction, no fix fused": every fix refused)
+            "est_withheld": None if sent or est is None else self.bridge.last_suppressed_reason,
             "ap_n_m": None if ap is None else float(ap.p_ned_m[0]),
             "ap_e_m": None if ap is None else float(ap.p_ned_m[1]),
             "ekf_flags": None if ekf is None else ekf.flags,

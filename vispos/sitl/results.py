@@ -4,8 +4,9 @@ One row per rendered frame (``closed_loop.jsonl``, the same columns flattened in
 ``closed_loop.csv``): autopilot time ``t_s`` (s since its boot), the mission's leg and
 phase, whether the leg's target was reached (``holding``), the target, the truth the frame
 was rendered from (dock NED m; yaw rad), our estimate (status, position, 1-sigma north/east
-m, whether the bridge sent it), the autopilot's own position (LOCAL_POSITION_NED), its EKF
-flags and horizontal position test ratio, and the loop's costs: render and pipeline wall
+m, whether the bridge sent it and if not why: ``est_withheld``), the autopilot's own
+position (LOCAL_POSITION_NED), its EKF flags and position, velocity and yaw test ratios,
+and the loop's costs: render and pipeline wall
 milliseconds, ``lag_s`` (autopilot time between capture and the estimate going out).
 
 The summary (``summary.json``, :func:`summarise`):
@@ -35,7 +36,7 @@ GAP_LIMIT_S = 0.3  # ArduPilot's external-nav health limit
 CSV_COLUMNS = (
     "t_s", "index", "leg", "phase", "holding", "target_n_m", "target_e_m",
     "truth_n_m", "truth_e_m", "truth_d_m", "truth_yaw_rad",
-    "est_status", "est_n_m", "est_e_m", "est_sigma_n_m", "est_sigma_e_m", "est_sent",
+    "est_status", "est_n_m", "est_e_m", "est_sigma_n_m", "est_sigma_e_m", "est_sent", "est_withheld",
     "ap_n_m", "ap_e_m", "ekf_flags", "ekf_pos_ratio", "ekf_vel_ratio", "ekf_yaw_ratio",
     "render_ms", "vision_ms", "lag_s",
 )
