@@ -132,6 +132,7 @@ def test_the_run_writes_what_a_user_looks_at(run):
     unsent = [r for r in loop.rows if not r["est_sent"] and r["est_status"] is not None]
     assert unsent and all(isinstance(r["est_withheld"], str) and r["est_withheld"] for r in unsent)
     assert all(r["est_withheld"] is None for r in loop.rows if r["est_sent"])
+    assert {r["ap_yaw_rad"] for r in loop.rows[5:]} == {0.0}  # the fake boat's ATTITUDE yaw
     csv = (out / "closed_loop.csv").read_text().splitlines()
     assert csv[0].startswith("t_s,index,leg") and len(csv) == len(loop.rows) + 1
     assert json.loads((out / "summary.json").read_text())["frames"] == len(loop.rows)

@@ -241,6 +241,7 @@ class ClosedLoop:
             "est_withheld": None if sent or est is None else self.bridge.last_suppressed_reason,
             "ap_n_m": None if ap is None else float(ap.p_ned_m[0]),
             "ap_e_m": None if ap is None else float(ap.p_ned_m[1]),
+            "ap_yaw_rad": None if self.link.attitude is None else float(self.link.attitude.yaw_rad),
             "ekf_flags": None if ekf is None else ekf.flags,
             "ekf_pos_ratio": None if ekf is None else finite_or_none(ekf.pos_horiz_ratio),
             "ekf_vel_ratio": None if ekf is None else finite_or_none(ekf.velocity_ratio),

@@ -249,6 +249,11 @@ class AutopilotLink:
                 return a if t_s == a.t_s else interpolate_truth(a, b, t_s)
         return h[-1]  # t_s == the only sample's time
 
+    @property
+    def attitude(self) -> AttitudeSample | None:
+        """The latest ATTITUDE (the autopilot's own attitude estimate: EKF3's)."""
+        return self._last_att
+
     def attitude_samples(self, up_to_s: float | None = None) -> list[AttitudeSample]:
         """ATTITUDE samples read since the last call with ``t_s <= up_to_s`` (autopilot
         clock); later ones stay queued."""

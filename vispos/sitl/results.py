@@ -5,9 +5,9 @@ One row per rendered frame (``closed_loop.jsonl``, the same columns flattened in
 phase, whether the leg's target was reached (``holding``), the target, the truth the frame
 was rendered from (dock NED m; yaw rad), our estimate (status, position, 1-sigma north/east
 m, whether the bridge sent it and if not why: ``est_withheld``), the autopilot's own
-position (LOCAL_POSITION_NED), its EKF flags and position, velocity and yaw test ratios,
-and the loop's costs: render and pipeline wall
-milliseconds, ``lag_s`` (autopilot time between capture and the estimate going out).
+position (LOCAL_POSITION_NED) and heading (ATTITUDE), its EKF flags and position, velocity
+and yaw test ratios, and the loop's costs: render and pipeline wall milliseconds,
+``lag_s`` (autopilot time between capture and the estimate going out).
 
 The summary (``summary.json``, :func:`summarise`):
 
@@ -37,7 +37,7 @@ CSV_COLUMNS = (
     "t_s", "index", "leg", "phase", "holding", "target_n_m", "target_e_m",
     "truth_n_m", "truth_e_m", "truth_d_m", "truth_yaw_rad",
     "est_status", "est_n_m", "est_e_m", "est_sigma_n_m", "est_sigma_e_m", "est_sent", "est_withheld",
-    "ap_n_m", "ap_e_m", "ekf_flags", "ekf_pos_ratio", "ekf_vel_ratio", "ekf_yaw_ratio",
+    "ap_n_m", "ap_e_m", "ap_yaw_rad", "ekf_flags", "ekf_pos_ratio", "ekf_vel_ratio", "ekf_yaw_ratio",
     "render_ms", "vision_ms", "lag_s",
 )
 
