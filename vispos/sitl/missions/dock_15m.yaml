@@ -40,14 +40,14 @@ legs:                            # GUIDED targets, one after another
 markers:                         # default null (the scenario's rig config's map); the berth's surveyed
                                  # markers, rendered and used by the pipeline alike (config `markers` keys).
                                  # The thesis pair (0.26 m, 0.8 m apart) at the berth, and two 0.8 m
-                                 # approach boards 5 m apart on the same wall for 10-25 m, where the
-                                 # pair alone is 8-17 px and its 0.8 m span gives the heading to a few
-                                 # degrees (docs/closed_loop.md "The berth"); the boards leave the view
-                                 # nearer than ~4.2 m, the pair stays in it to the berth
+                                 # approach boards 10 m apart (the berth's ends) on the same wall for
+                                 # 6-25 m, where the pair alone is 8-17 px and its 0.8 m span gives the
+                                 # heading to a few degrees (docs/closed_loop.md "The berth"); the
+                                 # boards leave the view nearer than ~6 m, the pair stays in it to the berth
   - {id: 1, size_m: 0.2628, center_ned_m: [0.0, -0.4, -1.0], facing_deg: 180.0}
   - {id: 2, size_m: 0.2628, center_ned_m: [0.0, 0.4, -1.0], facing_deg: 180.0}
-  - {id: 3, size_m: 0.8, center_ned_m: [0.0, -2.5, -1.2], facing_deg: 180.0}
-  - {id: 4, size_m: 0.8, center_ned_m: [0.0, 2.5, -1.2], facing_deg: 180.0}
+  - {id: 3, size_m: 0.8, center_ned_m: [0.0, -5.0, -1.2], facing_deg: 180.0}
+  - {id: 4, size_m: 0.8, center_ned_m: [0.0, 5.0, -1.2], facing_deg: 180.0}
 render:                          # the loop's render cost; null keeps the scenario's scene keys
   marker_supersample: null       # default null (thesis: 4); 2 is ~15 % cheaper per pair
   background_scale: null         # default null (thesis: 1.0); 0.5 is ~15 % cheaper per pair

@@ -7,8 +7,8 @@ start: {north_m: -25.0, east_m: 0.0, yaw_deg: 0.0}
 markers:                         # the berth of dock_15m (documented there)
   - {id: 1, size_m: 0.2628, center_ned_m: [0.0, -0.4, -1.0], facing_deg: 180.0}
   - {id: 2, size_m: 0.2628, center_ned_m: [0.0, 0.4, -1.0], facing_deg: 180.0}
-  - {id: 3, size_m: 0.8, center_ned_m: [0.0, -2.5, -1.2], facing_deg: 180.0}
-  - {id: 4, size_m: 0.8, center_ned_m: [0.0, 2.5, -1.2], facing_deg: 180.0}
+  - {id: 3, size_m: 0.8, center_ned_m: [0.0, -5.0, -1.2], facing_deg: 180.0}
+  - {id: 4, size_m: 0.8, center_ned_m: [0.0, 5.0, -1.2], facing_deg: 180.0}
 legs:
   - {name: approach, phase: approach, north_m: -2.0, east_m: 0.0, speed_mps: 0.5,
      arrive_radius_m: 0.15, timeout_s: 120.0}
