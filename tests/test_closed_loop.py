@@ -361,3 +361,18 @@ def test_the_truth_at_a_grid_time_comes_from_the_samples_around_it():
     assert link.truth_at(9.99) is None and link.truth_at(10.13) is None
     link._set_truth(TruthSample(10.12, np.array([0.0, 0.0, 0.0]), 0.0, 0.0, 0.0, "simstate"))
     assert len(link.truth_history) == 4  # a repeated time is not kept twice
+
+
+def test_the_commands_flags_become_mission_keys_validated_with_it():
+    import argparse
+
+    from vispos.cli.sitl import mission_overrides
+
+    args = argparse.Namespace(calm=True, no_attitude=True, fps=7.0)
+    over = mission_overrides(args)
+    assert over == {"waves": False, "use_autopilot_attitude": False, "fps": 7.0}
+    m = load_mission("dock_15m", over)
+    assert (m.waves, m.use_autopilot_attitude, m.fps) == (False, False, 7.0)
+    assert mission_overrides(argparse.Namespace(calm=False, no_attitude=False, fps=None)) == {}
+    with pytest.raises(MissionError, match="fps"):
+        load_mission("dock_15m", {"fps": 100.0})

@@ -1,6 +1,7 @@
 """``vispos sitl``: the closed loop with an autopilot (the harness is vispos/sitl/harness.py).
 
-    vispos sitl run MISSION --mavlink URL [--out DIR] [--calm] [--no-attitude] [--max-s S]
+    vispos sitl run MISSION --mavlink URL [--out DIR] [--calm] [--no-attitude] [--fps HZ]
+                                         [--max-s S]
     vispos sitl home MISSION          the --home argument for ArduPilot SITL
     vispos sitl plot RUN_DIR          track.png and errors.png
 """
@@ -24,6 +25,8 @@ def add_parser(sub) -> None:
     r.add_argument("--calm", action="store_true", help="no waves (mission key waves: false)")
     r.add_argument("--no-attitude", action="store_true",
                    help="vision only (mission key use_autopilot_attitude: false)")
+    r.add_argument("--fps", type=float, metavar="HZ",
+                   help="camera frames per second of autopilot time (mission key fps)")
     r.add_argument("--max-s", type=float, metavar="S", help="stop after S autopilot seconds")
     r.set_defaults(handler=run)
     h = s.add_parser("home", help="print ArduPilot SITL's --home LAT,LON,ALT,HEADING for a mission")
@@ -46,6 +49,18 @@ def _mission_and_config(args, overrides=None):
     return mission, cfg
 
 
+def mission_overrides(args) -> dict:
+    """The mission keys the command line sets (validated with the mission)."""
+    overrides: dict = {}
+    if args.calm:
+        overrides["waves"] = False
+    if args.no_attitude:
+        overrides["use_autopilot_attitude"] = False
+    if args.fps is not None:
+        overrides["fps"] = args.fps
+    return overrides
+
+
 def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
@@ -59,14 +74,9 @@ def run(args) -> int:
     from vispos.errors import VisposError
     from vispos.sitl.harness import ClosedLoop
 
-    overrides = {}
-    if args.calm:
-        overrides["waves"] = False
-    if args.no_attitude:
-        overrides["use_autopilot_attitude"] = False
-    mission, cfg = _mission_and_config(args, overrides)
+    mission, cfg = _mission_and_config(args, mission_overrides(args))
     name = Path(mission.source).stem + ("_calm" if args.calm else "") + \
-        ("_noatt" if args.no_attitude else "")
+        ("_noatt" if args.no_attitude else "") + (f"_{args.fps:g}fps" if args.fps else "")
     out = Path(args.out) if args.out else Path("vispos_out") / f"sitl_{name}"
     try:
         transport = open_transport(args.mavlink)
