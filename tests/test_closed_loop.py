@@ -234,7 +234,7 @@ def test_builtin_missions_carry_the_berth_and_refuse_settings():
     for name in ("dock_15m", "dock_25m"):
         m = load_mission(name)
         assert {k.id for k in m.markers} == {1, 2, 3, 4}
-        assert m.refuse.wait_ok_s == 60.0 and m.refuse.not_ok_s == 2.0 and m.refuse.hold_mode == 4
+        assert m.refuse.wait_ok_s == 60.0 and m.refuse.silent_s == 1.0 and m.refuse.hold_mode == 4
 
 
 def _short_run(tmp_path, mission: dict, north_m: float = -5.0, wall_clock=None):
@@ -259,15 +259,17 @@ def test_no_ok_track_in_time_refuses_without_arming(tmp_path):
 
 
 def test_a_track_lost_under_way_puts_the_autopilot_in_hold(tmp_path):
-    # a leg that takes the markers out of the view: coasting, then lost; 2 s not ok -> HOLD
+    # a leg that takes the markers out of the view: coasting, then lost; 1 s with no
+    # estimate sent -> HOLD
     side = {**SHORT, "legs": [{"name": "sidestep", "phase": "approach", "north_m": -5.0,
                                "east_m": 8.0, "speed_mps": 2.0, "timeout_s": 30.0}]}
     loop, boat, summary = _short_run(tmp_path, side)
-    assert "not ok for" in summary["refused"] and "on leg sidestep: HOLD" in summary["refused"]
+    assert "no estimate sent for" in summary["refused"] and "on leg sidestep: HOLD" in summary["refused"]
     assert boat.mode == 4 and apm_hold_commanded(boat)
-    last_ok = max(r["t_s"] for r in loop.rows if r["est_status"] == "ok")
-    # the refusal came 2 s (one frame of slack) after the last ok frame, not later
-    assert 2.0 <= loop.rows[-1]["t_s"] - last_ok <= 2.0 + 0.45
+    last_sent = max(r["t_s"] for r in loop.rows if r["est_sent"])
+    # the refusal came 1 s (a skipped frame of slack) after the last estimate sent, not later
+    assert 1.0 - 1e-6 <= loop.rows[-1]["t_s"] - last_sent <= 1.0 + 0.21
+    assert not loop.rows[-1]["est_sent"] and loop.rows[-2]["t_s"] - last_sent < 1.0
     assert not summary["mission_finished"]
 
 

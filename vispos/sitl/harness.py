@@ -116,7 +116,7 @@ class ClosedLoop:
         self._first_t: float | None = None
         self._last_truth_t: float | None = None
         self._ok_since: float | None = None
-        self._not_ok_since: float | None = None
+        self._last_sent_t: float | None = None  # capture time of the last estimate sent
         self.refused: str | None = None
         self.interrupted = False
         self._arm_first: float | None = None
@@ -252,12 +252,12 @@ class ClosedLoop:
         }
         self.rows.append(row)
         self._rows_out.write(row)
+        if sent:
+            self._last_sent_t = tr.t_s
         if est is not None and est.status == "ok":
             self._ok_since = tr.t_s if self._ok_since is None else self._ok_since
-            self._not_ok_since = None
         else:  # no estimate at all counts as not ok
             self._ok_since = None
-            self._not_ok_since = tr.t_s if self._not_ok_since is None else self._not_ok_since
 
     # -- the mission ----------------------------------------------------------------------
     def _mission_step(self, t_s: float) -> None:
@@ -274,12 +274,13 @@ class ClosedLoop:
             if t_s - prog.finished_s >= self.mission.tail_s:
                 self._done = True
             return
-        if refuse.not_ok_s is not None and self._not_ok_since is not None \
-                and t_s - self._not_ok_since >= refuse.not_ok_s:
-            leg = prog.leg
-            self._refuse(t_s, f"our status not ok for {t_s - self._not_ok_since:.1f} s "
-                              f"(>= {refuse.not_ok_s:g} s) on leg {leg.name}: HOLD "
-                              f"(mode {refuse.hold_mode}), the run ends", hold=True)
+        frame = self.rows[-1] if self.rows else None
+        if refuse.silent_s is not None and frame is not None and self._last_sent_t is not None \
+                and frame["t_s"] - self._last_sent_t >= refuse.silent_s - 1e-6:
+            why = frame["est_withheld"] or f"status {frame['est_status']}"
+            self._refuse(t_s, f"no estimate sent for {frame['t_s'] - self._last_sent_t:.1f} s "
+                              f"(>= {refuse.silent_s:g} s; {why}) on leg {prog.leg.name}: "
+                              f"HOLD (mode {refuse.hold_mode}), the run ends", hold=True)
             return
         ap = link.position
         change = prog.update(t_s, *(ap.p_ned_m[:2] if ap is not None else (None, None)))

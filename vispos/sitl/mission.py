@@ -97,10 +97,12 @@ class RefuseSettings(_Model):
     # autopilot seconds from the first frame for our status to be ok for 2 s (then GUIDED +
     # arm); past it the run ends "refused", never armed
     wait_ok_s: float = Field(60.0, gt=0.0, le=3600.0)
-    # once under way, our status not ok (coasting, lost, no estimate) this long (autopilot s):
-    # the autopilot is put in ``hold_mode`` and the run ends "refused" (EKF3 would otherwise
-    # dead-reckon on and the autopilot drive on a frozen position); null: drive on
-    not_ok_s: float | None = Field(2.0, gt=0.0, le=600.0)
+    # once under way, no estimate sent to the autopilot this long (autopilot s of capture
+    # time: our status not ok, or ok but every fix of the frames refused, a prediction the
+    # bridge withholds): the autopilot is put in ``hold_mode`` and the run ends "refused"
+    # (EKF3 would otherwise dead-reckon on and the autopilot drive on a frozen position, in
+    # SITL up to 2.5 m/s within 2 s); null: drive on
+    silent_s: float | None = Field(1.0, gt=0.0, le=600.0)
     hold_mode: int = Field(4, ge=0, le=255)  # HEARTBEAT custom_mode of HOLD (ArduPilot Rover: 4)
 
 

@@ -63,6 +63,7 @@ tail_s: 2.0                      # default 2; the run goes on this long after th
 refuse:                          # when the harness stops rather than drive on a track it does not believe
   wait_ok_s: 60.0                # default 60; autopilot s from the first frame for our status to be ok
                                  # for 2 s (then GUIDED + arm); else the run ends "refused", never armed
-  not_ok_s: 2.0                  # default 2; under way, not ok (coasting, lost, none) this long: the
-                                 # autopilot is put in HOLD and the run ends "refused"; null: drive on
+  silent_s: 1.0                  # default 1; under way, no estimate sent this long (not ok, or every
+                                 # fix refused): the autopilot is put in HOLD, the run ends "refused";
+                                 # null: drive on
   hold_mode: 4                   # default 4 (ArduPilot Rover HOLD)
