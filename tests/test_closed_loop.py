@@ -378,3 +378,38 @@ def test_the_commands_flags_become_mission_keys_validated_with_it():
     assert mission_overrides(argparse.Namespace(calm=False, no_attitude=False, fps=None)) == {}
     with pytest.raises(MissionError, match="fps"):
         load_mission("dock_15m", {"fps": 100.0})
+
+
+def test_arming_waits_for_the_autopilots_ekf_position():
+    from vispos.sitl.harness import not_ready_to_arm
+    from vispos.sitl.link import EkfStatus
+
+    assert not_ready_to_arm(None) == "no EKF_STATUS_REPORT yet"
+    assert "no horizontal position yet (flags 0x8)" in not_ready_to_arm(EkfStatus(1.0, 8, 0, 0, 0, 0))
+    assert not_ready_to_arm(EkfStatus(1.0, 831, 0.1, 0.1, 0.1, 0.1)) is None  # SITL's, using vision
+
+
+def test_the_autopilot_leaving_guided_ends_the_run(tmp_path):
+    # the boat drops out of GUIDED on its own once under way (as Rover does on an EKF
+    # failsafe): the harness says so and stops, it does not score a mission nobody flies
+    import threading
+
+    boat = FakeBoat(DATUM, -5.0, 0.0, speedup=0.4).start()
+
+    def drop_out():
+        while not (boat.armed and boat.targets_at) and not stop.is_set():
+            stop.wait(0.01)
+        boat.mode = 4
+
+    stop = threading.Event()
+    th = threading.Thread(target=drop_out, daemon=True)
+    th.start()
+    try:
+        loop = ClosedLoop(mission_from_dict(SHORT), open_transport(f"udp:127.0.0.1:{boat.port}"),
+                          tmp_path, max_s=25.0)
+        summary = loop.run()
+    finally:
+        stop.set()
+        boat.stop()
+    assert summary["refused"].startswith("the autopilot left GUIDED (mode 4) on leg approach")
+    assert not summary["mission_finished"]

@@ -50,6 +50,18 @@ ARM_TIMEOUT_S = 60.0  # autopilot seconds from the first request to giving up
 TRUTH_STALL_S = 5.0  # wall seconds without a new truth sample: the autopilot stopped
 
 
+def not_ready_to_arm(ekf) -> str | None:
+    """Why the autopilot should not be armed yet (None: ready): its EKF must report a
+    horizontal position (EKF_STATUS_REPORT flags 8 and 16) first. With ARMING_CHECK 0 (SITL)
+    Rover arms at once; armed before EKF3 used our data, it failed safe to HOLD (FS_EKF_ACTION)
+    and stayed there while the harness believed it in GUIDED."""
+    if ekf is None:
+        return "no EKF_STATUS_REPORT yet"
+    if not ekf.horiz_pos_ok:
+        return f"the EKF has no horizontal position yet (flags 0x{ekf.flags:x})"
+    return None
+
+
 class HarnessError(VisposError):
     """The closed loop cannot go on (no autopilot, no truth, arming refused); the message
     says what to check."""
@@ -274,6 +286,13 @@ class ClosedLoop:
             if t_s - prog.finished_s >= self.mission.tail_s:
                 self._done = True
             return
+        if self.mission.link.arm and link.custom_mode is not None and not link.guided:
+            # the autopilot left GUIDED on its own (a failsafe, a pilot): our targets are
+            # ignored from here on, and the run would score a mission nobody flies
+            texts = "; ".join(x.text for x in link.texts[-3:]) or "none"
+            self._refuse(t_s, f"the autopilot left GUIDED (mode {link.custom_mode}) on leg "
+                              f"{prog.leg.name}; its last STATUSTEXTs: {texts}", hold=False)
+            return
         frame = self.rows[-1] if self.rows else None
         if refuse.silent_s is not None and frame is not None and self._last_sent_t is not None \
                 and frame["t_s"] - self._last_sent_t >= refuse.silent_s - 1e-6:
@@ -301,6 +320,8 @@ class ClosedLoop:
     def _arm_step(self, t_s: float) -> None:
         link = self.link
         if self._ok_since is None or t_s - self._ok_since < OK_BEFORE_ARM_S:
+            return
+        if self.mission.link.arm and not_ready_to_arm(link.ekf) is not None:
             return
         if not self.mission.link.arm or (link.armed and link.guided):
             tr = link.truth
