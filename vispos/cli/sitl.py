@@ -1,6 +1,7 @@
 """``vispos sitl``: the closed loop with an autopilot (the harness is vispos/sitl/harness.py).
 
-    vispos sitl run MISSION --mavlink URL [--out DIR] [--calm] [--no-attitude] [--max-s S]
+    vispos sitl run MISSION --mavlink URL [--out DIR] [--calm] [--no-attitude] [--fps HZ]
+                                         [--max-s S]
     vispos sitl home MISSION          the --home argument for ArduPilot SITL
     vispos sitl plot RUN_DIR          track.png and errors.png
 """
@@ -24,6 +25,8 @@ def add_parser(sub) -> None:
     r.add_argument("--calm", action="store_true", help="no waves (mission key waves: false)")
     r.add_argument("--no-attitude", action="store_true",
                    help="vision only (mission key use_autopilot_attitude: false)")
+    r.add_argument("--fps", type=float, metavar="HZ",
+                   help="camera frames per second of autopilot time (mission key fps)")
     r.add_argument("--max-s", type=float, metavar="S", help="stop after S autopilot seconds")
     r.set_defaults(handler=run)
     h = s.add_parser("home", help="print ArduPilot SITL's --home LAT,LON,ALT,HEADING for a mission")
@@ -46,22 +49,34 @@ def _mission_and_config(args, overrides=None):
     return mission, cfg
 
 
+def mission_overrides(args) -> dict:
+    """The mission keys the command line sets (validated with the mission)."""
+    overrides: dict = {}
+    if args.calm:
+        overrides["waves"] = False
+    if args.no_attitude:
+        overrides["use_autopilot_attitude"] = False
+    if args.fps is not None:
+        overrides["fps"] = args.fps
+    return overrides
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def run(args) -> int:
     import json
+    import signal
     from pathlib import Path
 
     from vispos.bridges.transports import open_transport
     from vispos.errors import VisposError
     from vispos.sitl.harness import ClosedLoop
 
-    overrides = {}
-    if args.calm:
-        overrides["waves"] = False
-    if args.no_attitude:
-        overrides["use_autopilot_attitude"] = False
-    mission, cfg = _mission_and_config(args, overrides)
+    mission, cfg = _mission_and_config(args, mission_overrides(args))
     name = Path(mission.source).stem + ("_calm" if args.calm else "") + \
-        ("_noatt" if args.no_attitude else "")
+        ("_noatt" if args.no_attitude else "") + (f"_{args.fps:g}fps" if args.fps else "")
     out = Path(args.out) if args.out else Path("vispos_out") / f"sitl_{name}"
     try:
         transport = open_transport(args.mavlink)
@@ -69,9 +84,14 @@ def run(args) -> int:
         raise VisposError(f"--mavlink: {exc}") from None
     loop = ClosedLoop(mission, transport, out, cfg=cfg, max_s=args.max_s,
                       log=lambda s: print(f"vispos sitl: {s}", flush=True))
+    # SIGTERM (a script stopping the run; a background job ignores SIGINT) ends the run as
+    # Ctrl-C does: with its summary written
+    signal.signal(signal.SIGTERM, _interrupt)
     summary = loop.run()
-    keys = ("frames", "frames_skipped", "mission_finished", "berth_error_m", "cross_track_m",
-            "ok_gap_s", "not_ok_s", "nees_2d_mean", "ekf_pos_ratio_max", "failsafe_texts",
+    keys = ("frames", "frames_skipped", "mission_finished", "refused", "interrupted",
+            "berth_error_m", "cross_track_m",
+            "ok_gap_s", "not_ok_s", "nees_2d_mean", "ekf_pos_ratio_max", "ekf_vel_ratio_max",
+            "ekf_yaw_ratio_max", "failsafe_texts",
             "viso_delay_ms_advice", "renders_ms", "vision_ms")
     print(json.dumps({k: summary[k] for k in keys}, indent=1))
     print(f"vispos sitl: {out / 'summary.json'}, closed_loop.csv; plots: vispos sitl plot {out}")

@@ -33,12 +33,12 @@ from pathlib import Path
 import numpy as np
 
 from vispos.bridges.mavlink import MavlinkBridge
-from vispos.config import Config
+from vispos.config import Config, config_with_overrides
 from vispos.errors import VisposError
 from vispos.io.logs import JsonlWriter
 from vispos.pipeline import Pipeline
 from vispos.simulator.scenario import Scenario, load_scenario
-from vispos.sitl.link import AutopilotLink, TruthSample, interpolate_truth
+from vispos.sitl.link import AutopilotLink, TruthSample
 from vispos.sitl.mission import Leg, Mission
 from vispos.sitl.progress import MissionProgress
 from vispos.sitl.results import CSV_COLUMNS, finite_or_none, flat_row, summarise
@@ -50,9 +50,29 @@ ARM_TIMEOUT_S = 60.0  # autopilot seconds from the first request to giving up
 TRUTH_STALL_S = 5.0  # wall seconds without a new truth sample: the autopilot stopped
 
 
+def not_ready_to_arm(ekf) -> str | None:
+    """Why the autopilot should not be armed yet (None: ready): its EKF must report a
+    horizontal position (EKF_STATUS_REPORT flags 8 and 16) first. With ARMING_CHECK 0 (SITL)
+    Rover arms at once; armed before EKF3 used our data, it failed safe to HOLD (FS_EKF_ACTION)
+    and stayed there while the harness believed it in GUIDED."""
+    if ekf is None:
+        return "no EKF_STATUS_REPORT yet"
+    if not ekf.horiz_pos_ok:
+        return f"the EKF has no horizontal position yet (flags 0x{ekf.flags:x})"
+    return None
+
+
 class HarnessError(VisposError):
     """The closed loop cannot go on (no autopilot, no truth, arming refused); the message
     says what to check."""
+
+
+def with_mission_markers(cfg: Config, mission: Mission) -> Config:
+    """``cfg`` with the mission's marker map (``markers``) in place of its own, if it has one."""
+    if mission.markers is None:
+        return cfg
+    return config_with_overrides(cfg, {"markers": [m.model_dump() for m in mission.markers]},
+                                 source=f"{mission.source}: markers")
 
 
 def mission_scenario(mission: Mission) -> Scenario:
@@ -69,8 +89,10 @@ class ClosedLoop:
     ``closed_loop.jsonl``, ``closed_loop.csv``, ``summary.json`` and the pipeline's
     ``fixes.jsonl`` / ``filtered.jsonl`` to ``out_dir``.
 
-    ``cfg``: the rig config (default: the scenario's). ``max_s``: stop after this many
-    autopilot seconds from the first frame (None: when the mission and its tail end).
+    ``cfg``: the rig config the pipeline runs with (default: the scenario's); the scene is
+    rendered with the scenario's; the mission's ``markers`` replace both maps. ``max_s``:
+    stop after this many autopilot seconds from the first frame (None: when the mission and
+    its tail end, or the harness refuses, ``mission.refuse``).
     ``wall_clock``: monotonic seconds, only for time-outs and cost measurements.
     """
 
@@ -80,8 +102,9 @@ class ClosedLoop:
                  log: Callable[[str], None] | None = None) -> None:
         self.mission = mission
         scenario = mission_scenario(mission)
-        self.cfg = cfg if cfg is not None else scenario.load_rig_config()
-        self.camera = PoseCamera(scenario, mission.waves, mission.render)
+        world = with_mission_markers(scenario.load_rig_config(), mission)
+        self.cfg = world if cfg is None else with_mission_markers(cfg, mission)
+        self.camera = PoseCamera(scenario, mission.waves, mission.render, world)
         m = self.cfg.outputs.mavlink
         self.link = AutopilotLink(transport, self.cfg.datum, mission.link, m.target_system)
         self.bridge = MavlinkBridge(self.link.bridge_transport, self.cfg.datum.lat_deg,
@@ -105,6 +128,9 @@ class ClosedLoop:
         self._first_t: float | None = None
         self._last_truth_t: float | None = None
         self._ok_since: float | None = None
+        self._last_sent_t: float | None = None  # capture time of the last estimate sent
+        self.refused: str | None = None
+        self.interrupted = False
         self._arm_first: float | None = None
         self._arm_last: float | None = None
         self._target_sent: float | None = None
@@ -121,9 +147,14 @@ class ClosedLoop:
 
     # -- the loop -----------------------------------------------------------------------
     def run(self) -> dict:
-        """Run until the mission ends (or ``max_s``); returns the summary."""
+        """Run until the mission ends (or ``max_s``, or a refusal); returns the summary.
+        An interrupt (Ctrl-C; the command turns SIGTERM into one) ends the run with its
+        summary written and ``interrupted`` in it."""
         try:
             self._loop()
+        except KeyboardInterrupt:
+            self.interrupted = True
+            self._event(self.link.t_s, "interrupted: the run ends here")
         finally:
             summary = self._finish()
         return summary
@@ -163,15 +194,17 @@ class ClosedLoop:
             # the frame is captured on the grid t_first + k / fps: the latest grid time the
             # truth has passed, the truth interpolated to it from the sample before (a
             # camera's counter and its times agree; frames the loop was too slow for are gaps)
+            # (from the samples kept: under load several arrive in one pump, and the one
+            # before the latest may already be past t_k)
             k = int((tr.t_s - self._first_t) * self.mission.fps + 1e-6)
             t_k = self._first_t + k * period
-            skipped = max(0, round((t_k - self._next_t) * self.mission.fps))
-            prev = link.previous_truth
-            if prev is not None and prev.t_s <= t_k < tr.t_s:
-                tr = interpolate_truth(prev, tr, t_k)
+            at = link.truth_at(t_k)
+            if at is not None:
+                tr = at
             elif tr.t_s - t_k > 1e-6:  # no sample before t_k: the truth itself, its own time
                 k = round((tr.t_s - self._first_t) * self.mission.fps)
-            self.frames_skipped += skipped
+            # the frames between the one due and this one were not rendered
+            self.frames_skipped += max(0, k - round((self._next_t - self._first_t) * self.mission.fps))
             self._step(tr, k)
             self._next_t = self._first_t + (k + 1) * period
             self._mission_step(link.t_s if link.t_s is not None else tr.t_s)
@@ -216,31 +249,57 @@ class ClosedLoop:
             "est_sigma_n_m": None if est is None else float(np.sqrt(est.cov_ned_m2[0, 0])),
             "est_sigma_e_m": None if est is None else float(np.sqrt(est.cov_ned_m2[1, 1])),
             "est_sent": sent,
+            # why the bridge held it back (e.g. "prediction, no fix fused": every fix refused)
+            "est_withheld": None if sent or est is None else self.bridge.last_suppressed_reason,
             "ap_n_m": None if ap is None else float(ap.p_ned_m[0]),
             "ap_e_m": None if ap is None else float(ap.p_ned_m[1]),
+            "ap_yaw_rad": None if self.link.attitude is None else float(self.link.attitude.yaw_rad),
             "ekf_flags": None if ekf is None else ekf.flags,
             "ekf_pos_ratio": None if ekf is None else finite_or_none(ekf.pos_horiz_ratio),
+            "ekf_vel_ratio": None if ekf is None else finite_or_none(ekf.velocity_ratio),
+            "ekf_yaw_ratio": None if ekf is None else finite_or_none(ekf.compass_ratio),
             "render_ms": round(1000 * (w1 - w0), 2), "vision_ms": round(1000 * (w2 - w1), 2),
             "lag_s": (round(self.link.t_s - tr.t_s, 4)
                       if sent and self.link.t_s is not None else None),
         }
         self.rows.append(row)
         self._rows_out.write(row)
-        if est is not None:
-            if est.status == "ok":
-                self._ok_since = tr.t_s if self._ok_since is None else self._ok_since
-            else:
-                self._ok_since = None
+        if sent:
+            self._last_sent_t = tr.t_s
+        if est is not None and est.status == "ok":
+            self._ok_since = tr.t_s if self._ok_since is None else self._ok_since
+        else:  # no estimate at all counts as not ok
+            self._ok_since = None
 
     # -- the mission ----------------------------------------------------------------------
     def _mission_step(self, t_s: float) -> None:
-        link, prog = self.link, self.progress
+        link, prog, refuse = self.link, self.progress, self.mission.refuse
         if prog.index is None:
+            if self._first_t is not None and t_s - self._first_t > refuse.wait_ok_s:
+                self._refuse(t_s, f"our status was not ok for {OK_BEFORE_ARM_S:g} s within "
+                                  f"{refuse.wait_ok_s:g} s of the first frame: not armed, no "
+                                  f"target sent", hold=False)
+                return
             self._arm_step(t_s)
             return
         if prog.finished_s is not None:
             if t_s - prog.finished_s >= self.mission.tail_s:
                 self._done = True
+            return
+        if self.mission.link.arm and link.custom_mode is not None and not link.guided:
+            # the autopilot left GUIDED on its own (a failsafe, a pilot): our targets are
+            # ignored from here on, and the run would score a mission nobody flies
+            texts = "; ".join(x.text for x in link.texts[-3:]) or "none"
+            self._refuse(t_s, f"the autopilot left GUIDED (mode {link.custom_mode}) on leg "
+                              f"{prog.leg.name}; its last STATUSTEXTs: {texts}", hold=False)
+            return
+        frame = self.rows[-1] if self.rows else None
+        if refuse.silent_s is not None and frame is not None and self._last_sent_t is not None \
+                and frame["t_s"] - self._last_sent_t >= refuse.silent_s - 1e-6:
+            why = frame["est_withheld"] or f"status {frame['est_status']}"
+            self._refuse(t_s, f"no estimate sent for {frame['t_s'] - self._last_sent_t:.1f} s "
+                              f"(>= {refuse.silent_s:g} s; {why}) on leg {prog.leg.name}: "
+                              f"HOLD (mode {refuse.hold_mode}), the run ends", hold=True)
             return
         ap = link.position
         change = prog.update(t_s, *(ap.p_ned_m[:2] if ap is not None else (None, None)))
@@ -262,6 +321,8 @@ class ClosedLoop:
         link = self.link
         if self._ok_since is None or t_s - self._ok_since < OK_BEFORE_ARM_S:
             return
+        if self.mission.link.arm and not_ready_to_arm(link.ekf) is not None:
+            return
         if not self.mission.link.arm or (link.armed and link.guided):
             tr = link.truth
             change = self.progress.start(t_s, None if tr is None else tuple(tr.p_ned_m[:2]))
@@ -281,6 +342,15 @@ class ClosedLoop:
             if not link.armed:
                 link.arm()
             self._arm_last = t_s
+
+    def _refuse(self, t_s: float, why: str, hold: bool) -> None:
+        """Stop the run honestly: the autopilot held (``hold``) rather than driven on a track
+        we do not believe; the summary's ``refused`` says why."""
+        if hold:
+            self.link.set_mode(self.mission.refuse.hold_mode)
+        self.refused = why
+        self._event(t_s, f"refused: {why}")
+        self._done = True
 
     def _start_leg(self, t_s: float, leg: Leg) -> None:
         # (ArduPilot Rover applies DO_CHANGE_SPEED to its current GUIDED submode; the docking
@@ -314,6 +384,7 @@ class ClosedLoop:
             "use_autopilot_attitude": self.mission.use_autopilot_attitude,
             "fps": self.mission.fps, "frames_skipped": self.frames_skipped,
             "mission_finished": self.progress.finished_s is not None,
+            "refused": self.refused, "interrupted": self.interrupted,
             "leg_timeouts": self.progress.timeouts,
             "leg_from": {k: list(v) for k, v in self.progress.leg_from.items()},
             "events": self.events + self.pipeline.result.events[:200],

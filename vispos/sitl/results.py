@@ -4,9 +4,10 @@ One row per rendered frame (``closed_loop.jsonl``, the same columns flattened in
 ``closed_loop.csv``): autopilot time ``t_s`` (s since its boot), the mission's leg and
 phase, whether the leg's target was reached (``holding``), the target, the truth the frame
 was rendered from (dock NED m; yaw rad), our estimate (status, position, 1-sigma north/east
-m, whether the bridge sent it), the autopilot's own position (LOCAL_POSITION_NED), its EKF
-flags and horizontal position test ratio, and the loop's costs: render and pipeline wall
-milliseconds, ``lag_s`` (autopilot time between capture and the estimate going out).
+m, whether the bridge sent it and if not why: ``est_withheld``), the autopilot's own
+position (LOCAL_POSITION_NED) and heading (ATTITUDE), its EKF flags and position, velocity
+and yaw test ratios, and the loop's costs: render and pipeline wall milliseconds,
+``lag_s`` (autopilot time between capture and the estimate going out).
 
 The summary (``summary.json``, :func:`summarise`):
 
@@ -19,8 +20,9 @@ The summary (``summary.json``, :func:`summarise`):
   not ``ok`` is a refusal and ends the count; it is reported as ``not_ok_s``);
 * honesty: the mean 2-D NEES of ``ok`` estimates against the truth (2 when the covariance
   is right);
-* the EKF: its worst horizontal position test ratio, frames it had no horizontal position
-  while armed, and every STATUSTEXT that says failsafe.
+* the EKF: its worst horizontal position, velocity and yaw (EKF_STATUS_REPORT
+  ``compass_variance``: the external-nav yaw's) innovation test ratios (1 = its gate), and
+  every STATUSTEXT that says failsafe or "not healthy".
 """
 
 from __future__ import annotations
@@ -34,8 +36,9 @@ GAP_LIMIT_S = 0.3  # ArduPilot's external-nav health limit
 CSV_COLUMNS = (
     "t_s", "index", "leg", "phase", "holding", "target_n_m", "target_e_m",
     "truth_n_m", "truth_e_m", "truth_d_m", "truth_yaw_rad",
-    "est_status", "est_n_m", "est_e_m", "est_sigma_n_m", "est_sigma_e_m", "est_sent",
-    "ap_n_m", "ap_e_m", "ekf_flags", "ekf_pos_ratio", "render_ms", "vision_ms", "lag_s",
+    "est_status", "est_n_m", "est_e_m", "est_sigma_n_m", "est_sigma_e_m", "est_sent", "est_withheld",
+    "ap_n_m", "ap_e_m", "ap_yaw_rad", "ekf_flags", "ekf_pos_ratio", "ekf_vel_ratio", "ekf_yaw_ratio",
+    "render_ms", "vision_ms", "lag_s",
 )
 
 
@@ -113,7 +116,10 @@ def summarise(rows: list[dict], leg_from: dict[str, tuple[float, float]],
             nees.append(dn * dn + de * de)
     gaps, not_ok = ok_gaps_s(rows)
     frame_dt = [b["t_s"] - a["t_s"] for a, b in zip(rows, rows[1:], strict=False)]
-    ratios = [r["ekf_pos_ratio"] for r in rows if r.get("ekf_pos_ratio") is not None]
+    def ekf_max(key: str) -> float | None:
+        v = [r[key] for r in rows if r.get(key) is not None]
+        return None if not v else round(float(max(v)), 3)
+
     lags = [r["lag_s"] for r in rows if r.get("lag_s") is not None]
     failsafes = [t for t in texts if "failsafe" in t.lower() or "not healthy" in t.lower()]
     return {
@@ -127,7 +133,9 @@ def summarise(rows: list[dict], leg_from: dict[str, tuple[float, float]],
         "ok_gap_s": {**_stats(gaps), f"over_{GAP_LIMIT_S:g}_s": sum(g > GAP_LIMIT_S for g in gaps)},
         "not_ok_s": round(not_ok, 3),
         "nees_2d_mean": None if not nees else round(float(np.mean(nees)), 3),
-        "ekf_pos_ratio_max": None if not ratios else round(float(max(ratios)), 3),
+        "ekf_pos_ratio_max": ekf_max("ekf_pos_ratio"),
+        "ekf_vel_ratio_max": ekf_max("ekf_vel_ratio"),
+        "ekf_yaw_ratio_max": ekf_max("ekf_yaw_ratio"),
         "lag_s": _stats(lags),
         "viso_delay_ms_advice": None if not lags else int(round(1000 * float(np.median(lags)))),
         "legs": by_leg,
