@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-import vispos.bridges.mavlink as mavlink_module
+import vispos.bridges.mavlink_time as mavlink_time
 from vispos.bridges.mavlink import MavlinkBridge
 from vispos.bridges.timesync import ReplayClock
 from vispos.bridges.transports import MemoryTransport, open_transport
@@ -119,8 +119,8 @@ def bench_timesync(seconds: float = 2.0) -> None:
 
     thread = threading.Thread(target=autopilot, daemon=True)
     thread.start()
-    period = mavlink_module.TIMESYNC_PERIOD_S
-    mavlink_module.TIMESYNC_PERIOD_S = 0.05  # 20 requests a second, for the bench only
+    period = mavlink_time.TIMESYNC_PERIOD_S
+    mavlink_time.TIMESYNC_PERIOD_S = 0.05  # 20 requests a second, for the bench only
     transport = open_transport(f"udp:127.0.0.1:{ap_sock.getsockname()[1]}")
     try:
         bridge = MavlinkBridge(transport, *DATUM, clock=time.monotonic, timesync=True)
@@ -133,7 +133,7 @@ def bench_timesync(seconds: float = 2.0) -> None:
               f"{(sync.offset_s - offset_s) * 1e6:+.1f} us, fastest round trip "
               f"{sync.rtt_s * 1e6:.0f} us")
     finally:
-        mavlink_module.TIMESYNC_PERIOD_S = period
+        mavlink_time.TIMESYNC_PERIOD_S = period
         stop.set()
         thread.join()
         transport.close()
