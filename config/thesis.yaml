@@ -373,6 +373,10 @@ filter:
                                    #   that also scales every fix's noise): at 11-16 m the joint update took
                                    #   heading from the markers' heights through roll and pitch, 3-10 deg off
                                    #   at a claimed 1-2 (docs/faults.md "The heading budget")
+    view_repeats: true             # default true; a marker seen again from the same view (its corners within
+                                   #   a quarter pixel of its last fused fix: the same pixel-grid errors) counts
+                                   #   less each time (the k-th repeat's noise x (1 + k)): a boat parked 12 m
+                                   #   out in calm water averaged one view for 8 s into NEES 50-290
   # Decision limits and adaptation rates inside the filter (filters/ekf.py), tuned on the
   # fault scenes; change them only with bench/faults.py and bench/nees_seeds.py at hand.
   advanced:

@@ -13,6 +13,7 @@ adapter                  switch (filter.)                learns
 :class:`GyroYawNoise`    ``adaptive_gyro_yaw_noise``     the yaw-acceleration noise (aided)
 :class:`YawAccel`        ``adaptive_yaw_accel``          the yaw-acceleration noise (unaided)
 :class:`HeadingScatter`  ``steps.heading_budget``        how honest the frames' own headings are
+:class:`ViewRepeats`     ``steps.view_repeats``          how often a marker was seen from the same view
 =======================  ==============================  =====================================
 
 Who may touch this: vispos.filters.ekf calls them at the points named in their
@@ -395,6 +396,64 @@ HEADING_SCATTER_LAG = 5
 HEADING_SCATTER_N0 = 2.0
 HEADING_SCATTER_MAX_RHO = 0.95
 HEADING_SCATTER_MIN_PAIRS = 5
+
+
+class ViewRepeats(Rewindable):
+    """How many fused capture times in a row saw each marker from the same view
+    (``filter.steps.view_repeats``): a per-marker fix (stereo, mono) whose corners lie within
+    :data:`VIEW_SAME_PX` (mean, per image) of that marker's last fused fix of the same method
+    repeats its view. The same view has the same errors: a corner's sub-pixel error is a
+    function of where it falls on the pixel grid (pixel locking: two images' errors
+    correlate by 0.65 cos(2 pi dx), measured on our renderer), zero correlation a quarter
+    pixel apart, and what the optics and the corner finder add the same way frame after
+    frame. A boat parked 12 m out in calm water repeated one view for 8 s and its track,
+    averaging the copies, claimed a heading 6 times too sure (outputs 0.6-1 m off at NEES
+    50-290). The k-th repeat's noise is scaled by ``1 + k``: n copies of one view then weigh
+    ``1 + 1/2 + ... + 1/n`` (about ln n) frames instead of n. ``last``: (marker, method) ->
+    (corners, repeats) of the last fused fix (replaced, never changed in place: a rewind
+    keeps the old mapping)."""
+
+    def __init__(self):
+        self.last: dict[tuple, tuple[np.ndarray, int]] = {}
+
+    @staticmethod
+    def _key(f: Fix) -> tuple | None:
+        return (f.marker_id, f.method) if f.method != "multi" else None
+
+    @staticmethod
+    def _corners(f: Fix) -> np.ndarray | None:
+        ex = f.extra or {}
+        if f.method == "stereo" and "corners_left_px" in ex and "corners_right_px" in ex:
+            return np.concatenate([np.asarray(ex["corners_left_px"], float).reshape(-1, 2),
+                                   np.asarray(ex["corners_right_px"], float).reshape(-1, 2)])
+        if "corners_px" in ex:
+            return np.asarray(ex["corners_px"], float).reshape(-1, 2)
+        return None
+
+    def repeats(self, f: Fix) -> int:
+        """How many fused capture times before this one saw ``f``'s marker from ``f``'s view
+        (0: a new view)."""
+        key, c = self._key(f), self._corners(f)
+        if key is None or c is None or key not in self.last:
+            return 0
+        c0, k = self.last[key]
+        if c0.shape != c.shape or float(np.mean(np.linalg.norm(c - c0, axis=1))) >= VIEW_SAME_PX:
+            return 0
+        return k + 1
+
+    def fused(self, fixes: list[Fix]) -> None:
+        """The fixes of a fused capture time: their views are the markers' last."""
+        last = dict(self.last)
+        for f in fixes:
+            key, c = self._key(f), self._corners(f)
+            if key is not None and c is not None:
+                last[key] = (c, self.repeats(f))
+        self.last = last
+
+
+# ViewRepeats: corners closer than this (px, mean) to the marker's last fused ones are its
+# view again: a quarter pixel, where the pixel-locking correlation cos(2 pi dx) passes 0
+VIEW_SAME_PX = 0.25
 
 
 def yaw_accel_density(cfg: FilterConfig, aided: bool, gyro: GyroYawNoise, learned: YawAccel) -> float:

@@ -60,6 +60,7 @@ from vispos.filters.adapters import (
     ProcessNoise,
     TiltBias,
     TiltNoise,
+    ViewRepeats,
     YawAccel,
     yaw_accel_density,
 )
@@ -166,6 +167,7 @@ class NavFilter:
         self.gyro = GyroYawNoise(settings)
         self.yaw_accel = YawAccel(settings)
         self.heading_scatter = HeadingScatter()
+        self.view_repeats = ViewRepeats()
         self.starts = Starts(settings, self.model, self.events, lambda: self.last_attitude,
                              self._tilt_bias, self._gate_probability)
         self.history = History(settings.history_s, self._apply, self._snapshot, self._restore)

@@ -118,13 +118,16 @@ class FixModel:
         # the factor the frames' heading scatter puts on every fix's noise, set per capture
         # time by the filter (steps.heading_budget, adapters.HeadingScatter; 1: off)
         self.scatter_scale = 1.0
+        # per-fix factors on the noise for one capture time (id(fix) -> factor): the view
+        # repeats of steps.view_repeats (adapters.ViewRepeats); empty: none
+        self.fix_scale: dict[int, float] = {}
 
     def model(self, f: Fix, lin: Linearisation, with_yaw: bool = True):
         """(z, H, h, R) of a fix: measurement, Jacobian and predicted measurement h(x) at
         the state ``lin.x``, and the measurement noise. A stereo fix measures the marker
         centre in the body and, with ``fuse_marker_yaw`` (and ``with_yaw``), the body yaw
         from the marker's orientation (:meth:`fuses_yaw`)."""
-        scale = self.cfg.fix_noise_scale * self.scatter_scale
+        scale = self.cfg.fix_noise_scale * self.scatter_scale * self.fix_scale.get(id(f), 1.0)
         if f.method == "multi":
             z = np.concatenate([f.p_ned_m, f.rpy_rad])
             return z, POSE_H, lin.x[POSE_IDX], f.cov_pose * scale
@@ -147,13 +150,13 @@ class FixModel:
         12 runs) and their 12-20 m NEES from 5.4 / 3.1 to 3.8 / 2.0, and made the short fault
         scenes at 4-7 m, whose simulated map is exact, underconfident (NEES 0.6-0.98): off (0)
         by default; set it to the survey's precision at sea."""
-        R = f.cov_body_m2 * self.cfg.fix_noise_scale * self.scatter_scale
+        R = f.cov_body_m2 * self.cfg.fix_noise_scale * self.scatter_scale * self.fix_scale.get(id(f), 1.0)
         s = self.cfg.map_sigma_m
         return R + (s * s) * np.eye(3) if s > 0.0 else R
 
     def noise(self, f: Fix) -> np.ndarray:
         """The measurement noise R of :meth:`model` (it does not depend on the state)."""
-        scale = self.cfg.fix_noise_scale * self.scatter_scale
+        scale = self.cfg.fix_noise_scale * self.scatter_scale * self.fix_scale.get(id(f), 1.0)
         if f.method == "multi":
             return f.cov_pose * scale
         if self.fuses_yaw(f):

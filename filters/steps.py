@@ -235,6 +235,9 @@ def capture_times(nf: NavFilter, fr: Frame) -> None:
         nf._predict(t_g)
         # the fixes' noise scale the frames' heading scatter shows (steps.heading_budget)
         nf.model.scatter_scale = nf.heading_scatter.scale if nf.cfg.steps.heading_budget else 1.0
+        # the view repeats' factor on each fix's noise (steps.view_repeats)
+        nf.model.fix_scale = {id(f): 1.0 + nf.view_repeats.repeats(f) for f in fixes} \
+            if nf.cfg.steps.view_repeats and nf.track.initialised else {}
         x0, P0 = nf._ekf.x.copy(), nf._ekf.P.copy()
         ct = CaptureTime(t_g, fixes, x0, P0, Linearisation(x0))
         for step in CAPTURE_STEPS:
@@ -480,6 +483,8 @@ def fuse(nf: NavFilter, fr: Frame, ct: CaptureTime) -> None:
     reacquire(nf, fr, ct)
     nf.noise.update([m.nis_centre for m in ct.batch])
     nf._batch_update([m.fix for m in ct.batch], lin0=ct.lin0)
+    if nf.cfg.steps.view_repeats:
+        nf.view_repeats.fused([m.fix for m in ct.batch])
     nf.heave.update(nf._ekf.x, nf._ekf.P)
     nf._anchor = nf._marker_centroid([m.fix for m in ct.batch])
     nf.track.t_last_accept = ct.t_g

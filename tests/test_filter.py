@@ -1550,3 +1550,45 @@ def test_the_heading_budget_widens_a_heading_the_frames_do_not_support():
     assert off._ekf.P[YAW, YAW] < 0.5 * budget and claimed < 0.5 * budget
     assert on._ekf.P[E, E] > 2.0 * off._ekf.P[E, E]
     assert off.track.heading_var_budget is None
+
+
+def test_a_view_seen_again_counts_less_each_time():
+    """adapters.ViewRepeats (filter.steps.view_repeats): a stereo fix whose corners lie within
+    a quarter pixel of its marker's last fused fix repeats that view (the same pixel-grid
+    errors); moved further, or another method, it is a new view. A parked boat's track, fed
+    the same view 20 times, keeps a position variance several times what averaging the
+    copies as independent frames claims."""
+    from vispos.config import FilterStepsConfig
+    from vispos.filters.adapters import VIEW_SAME_PX, ViewRepeats
+    from vispos.filters.state import E
+
+    corners = np.array([[100.0, 200.0], [120.0, 200.0], [120.0, 220.0], [100.0, 220.0]])
+
+    def with_corners(f, shift):
+        return dataclasses.replace(f, extra={"corners_left_px": (corners + shift).tolist(),
+                                             "corners_right_px": (corners - [30.0, 0.0] + shift).tolist()})
+
+    rng = np.random.default_rng(2)
+    v = ViewRepeats()
+    f0 = with_corners(marker_fix(0.0, 1, rng), 0.0)
+    assert v.repeats(f0) == 0
+    v.fused([f0])
+    assert v.repeats(with_corners(f0, 0.1 * VIEW_SAME_PX)) == 1
+    v.fused([with_corners(f0, 0.1 * VIEW_SAME_PX)])
+    assert v.repeats(with_corners(f0, 0.2 * VIEW_SAME_PX)) == 2
+    assert v.repeats(with_corners(f0, 2.0 * VIEW_SAME_PX)) == 0
+    assert v.repeats(dataclasses.replace(f0, method="mono_left", extra={"corners_px": corners.tolist()})) == 0
+
+    def parked(on):
+        rng = np.random.default_rng(4)
+        f = NavFilter(MARKERS, FilterConfig(use_attitude=False,
+                                            steps=FilterStepsConfig(view_repeats=on)))
+        p, rpy = truth(0.0)
+        for k in range(21):
+            t = 0.2 * k
+            fixes = [with_corners(dataclasses.replace(marker_fix(0.0, m, rng), t_s=t), 0.01 * k)
+                     for m in (1, 2)]
+            f.process_frame(t, [dataclasses.replace(multi_fix(0.0, rng), t_s=t)] + fixes)
+        return f._ekf.P[E, E]
+
+    assert parked(True) > 3.0 * parked(False)

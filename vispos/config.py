@@ -257,6 +257,7 @@ class FilterStepsConfig(_Model):
     arc_covariance: bool = True
     start_confirmation: bool = True
     heading_budget: bool = True
+    view_repeats: bool = True
 
 
 class FilterConfig(_Model):
