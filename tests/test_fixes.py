@@ -677,7 +677,7 @@ def test_stereo_yaw_variance_follows_the_corner_correlation(rig, north, monkeypa
     (c = -0.5), the stereo yaw's mean NEES is 1 (300 draws: +-0.08); the fit's variance
     with independent corners (vispos.fixes.solver.rigid_rotation_cov, used before) puts it well below
     (on the fault scenes the stereo yaw's mean NEES was 0.56-0.81 with it, 0.70-1.51 now)."""
-    import vispos.fixes.maker as fixes_mod
+    import vispos.fixes.stereo as fixes_mod
 
     c = -0.5
     fm = FixMaker(rig, FixSettings.defaults(corner_sigma_px=SIGMA, max_reproj_px=5.0,

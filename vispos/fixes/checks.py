@@ -106,7 +106,7 @@ EPIPOLAR_MARGIN = 2.0
 
 def check_epipolar(f: Fix, s: CheckSettings) -> str | None:
     """A stereo fix whose right corners lie off their left corners' epipolar lines
-    (``extra["epipolar_chi2"]``, 4 dof, vispos.fixes.maker.FixMaker._epipolar_chi2) beyond
+    (``extra["epipolar_chi2"]``, 4 dof, vispos.fixes.stereo.StereoFixes._epipolar_chi2) beyond
     ``EPIPOLAR_MARGIN`` x the chi-square quantile of ``probability``: the two images are
     not of one instant (a right image from another trigger, stamped as the left's: the
     hull's heave and pitch moved the marker across the epipolar lines), or the stereo

@@ -4,7 +4,8 @@ a marker's fixes, the map's marker-to-marker distances, an unsynchronised pair).
 
 Who may touch this: vispos.fixes.maker.FixMaker (a mixin of it, as
 vispos/fixes/learning.py is: it reads ``self.rig``, ``self.checks``, ``self.stats`` and
-makes mono fixes with ``self.mono_fixes``); the single checks are in vispos/fixes/checks.py.
+makes mono fixes with ``self.mono_fixes``, vispos/fixes/mono.py); the single checks are in
+vispos/fixes/checks.py.
 """
 
 from __future__ import annotations
@@ -33,6 +34,11 @@ def flagged(f: Fix, **flags) -> Fix:
     """A copy of ``f`` with ``flags`` added to (or replaced in) its ``extra``: a Fix is
     never changed once made (the filter, the logs and the ROI tracker may hold it)."""
     return replace(f, extra={**f.extra, **flags})
+
+
+def _key(f: Fix) -> tuple:
+    """A frame's per-marker fix as the mono and stereo fixes key their poses by it."""
+    return (f.method, f.marker_id, f.t_s)
 
 
 

@@ -1,10 +1,13 @@
 """Raw fixes: MarkerObservations of one frame -> mono, stereo and multi Fixes.
 
-Why ~780 lines: one FixMaker makes every fix of a frame, sharing the frame's IPPE
-solutions, stereo rotations, corner sigmas and correlations between the mono, stereo and
-multi fixes; the noise model (noise.py), what it learns of the noise (learning.py), the
-frame's checks and duplicate-id resolution (frame.py) and the solver with the covariance
-shaping (solver.py) are split out.
+One FixMaker makes every fix of a frame, sharing the frame's IPPE solutions, stereo
+rotations, corner sigmas and correlations between the mono, stereo and multi fixes. This
+module orchestrates a frame (:meth:`FixMaker.frame_fixes`) and makes the multi-marker
+fix; the FixMaker composes the rest as mixins: the mono fixes and the IPPE choice
+(vispos/fixes/mono.py), the stereo fixes (vispos/fixes/stereo.py), the frame's checks and
+duplicate-id resolution (vispos/fixes/frame.py) and what it learns of the corner noise
+(vispos/fixes/learning.py). The noise model is vispos/fixes/noise.py, the solver with the
+covariance shaping vispos/fixes/solver.py.
 
 Every fix carries a covariance propagated from the corner noise (1-sigma per
 pixel coordinate) through the solve, so near and far, stereo and mono are
@@ -13,23 +16,12 @@ weighed correctly. The corner noise of each observation is, with
 ``edge_noise_scale`` times the edge-fit's own noise estimate, floored at
 ``corner_sigma_min_px``: it follows image quality (sensor noise, blur, JPEG);
 ``FixSettings.sigma_px`` (vispos/fixes/noise.py) has the model (border contrast, motion blur).
-Otherwise it is the configured ``corner_sigma_px``. The pose solver and the covariance
-algebra are in vispos/fixes/solver.py; this module orchestrates a frame and makes each fix.
+Otherwise it is the configured ``corner_sigma_px``.
 
-* ``mono_left`` / ``mono_right``: IPPE (``SOLVEPNP_IPPE_SQUARE``, both
-  solutions kept) per camera per marker. The measurement is the marker centre
-  in the body frame, with the Gauss-Newton covariance of the PnP translation
-  (long along the line of sight). The PnP rotation is poor at range (BRIEF), so
-  it only gives an informational yaw with a large variance (not fused: the
-  IPPE two-fold ambiguity).
-* ``stereo``: undistorted corners triangulated (left and right paired by
-  capture time, skew limited), the known square fitted rigidly to the four 3-D
-  corners; centre and orientation out. Covariance from the triangulation
-  Jacobian of every corner; the yaw's variance is the rigid fit's
-  (:func:`vispos.fixes.solver.rigid_rotation_cov`: about sz^2 / side^2 for corners of depth noise
-  sz; with each image's corners correlated as the edge fit makes them,
-  :func:`rigid_rotation_cov_correlated`), and the filter fuses that yaw
-  (``filter.fuse_marker_yaw``).
+* ``mono_left`` / ``mono_right``: IPPE per camera per marker, the marker centre in the
+  body frame with the PnP translation's covariance (vispos/fixes/mono.py).
+* ``stereo``: corners triangulated, the known square fitted rigidly; centre and
+  orientation out, the filter fuses its yaw (vispos/fixes/stereo.py).
 * ``multi``: all mapped markers of the frame, in every camera of the pair, in
   one maximum-likelihood pose solve (Levenberg-Marquardt on the reprojection
   error over the map's 3-D corners). Full body pose in the dock frame with the
@@ -39,11 +31,17 @@ algebra are in vispos/fixes/solver.py; this module orchestrates a frame and make
 people and plots) uses the attitude of the frame's multi fix when there is one,
 otherwise the fix's own marker orientation; its covariance includes the
 heading term.
+
+Records: in, one frame's MarkerObservations of the left and right camera with their
+capture times; out, its Fix records (dropped duplicate copies, multi, stereo, mono), a
+failed check's reason in ``extra["check_failed"]``.
+
+Who may touch this: vispos.pipeline (and the setup tools, tests and bench) make a FixMaker
+and call ``frame_fixes``; a change to one kind of fix belongs in that kind's module.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import cv2
@@ -54,35 +52,25 @@ from vispos.fixes.checks import (
     check_multi_agreement,
     check_precision,
     check_reproj,
-    square_sides,
 )
 from vispos.fixes.frame import FrameChecks, flagged
 from vispos.fixes.learning import CornerNoiseLearning
+from vispos.fixes.mono import MonoFixes
 from vispos.fixes.noise import FixSettings
 from vispos.fixes.solver import (
     PoseProblem,
-    euler_rate_matrix,
     fit_scale,
-    gn_covariance_many,
-    ippe_yaw_variance,
     levenberg_marquardt,
     minima_spread,
     multi_covariance,
-    rigid_rotation_cov,
-    rigid_rotation_cov_correlated,
-    sandwich_each,
 )
+from vispos.fixes.stereo import StereoFixes
 from vispos.geometry import (
-    CameraGeometry,
     Rig,
     marker_corners_local,
     ned_from_body_rpy,
     projection_params,
-    rigid_fits,
     rpy_from_ned_from_body,
-    triangulate_normalized_jacobian,
-    undistort_jacobian,
-    undistort_normalized,
     wrap_angle,
 )
 from vispos.records import Fix, MarkerObservation
@@ -103,9 +91,10 @@ class FixStats:
     duplicates_dropped: int = 0  # copies dropped (phantoms, decoys, undecidable)
 
 
-class FixMaker(FrameChecks, CornerNoiseLearning):
+class FixMaker(FrameChecks, CornerNoiseLearning, MonoFixes, StereoFixes):
     """Turns one frame's observations into Fixes (pure maths; keeps counters, and what it
-    learns of the corner noise from its own observations and fits: vispos/fixes/learning.py)."""
+    learns of the corner noise from its own observations and fits: vispos/fixes/learning.py;
+    the mono and stereo fixes: vispos/fixes/mono.py, vispos/fixes/stereo.py)."""
 
     def __init__(self, rig: Rig, settings: FixSettings, checks: CheckSettings | None = None):
         self.rig = rig
@@ -293,332 +282,6 @@ class FixMaker(FrameChecks, CornerNoiseLearning):
         # copy and the kept fix of the same id keep their order in both logs
         return dropped + multis + per_marker
 
-    # -- IPPE ambiguity -------------------------------------------------------------
-    def _disambiguate(self, f: Fix, multis: list[Fix], stereos: list[Fix],
-                      monos_all: list[Fix], multi_refs: list | None = None) -> Fix:
-        """Pick the IPPE solution that agrees with the multi pose, the stereo pose or the
-        other camera; never by the lower reprojection error alone (BRIEF: heading flips)."""
-        sols = self._ippe.get(_key(f))
-        if sols is None:
-            return f
-        cam, o, R_sols, pnp = sols
-        if len(R_sols) < 2:
-            return flagged(f, ippe="unique")
-        ref, how = None, None
-        # a reference decides only where it tells the two solutions apart well beyond its own
-        # uncertainty (a stereo orientation at 10 m is too poor to pick a flip)
-        if multi_refs is None:
-            multi_refs = [(m.t_s, ned_from_body_rpy(*m.rpy_rad),
-                           float(np.sqrt(np.linalg.eigvalsh(m.cov_pose[3:, 3:]).max())))
-                          for m in multis]
-        refs = [(R_m, sigma_m, "multi") for t_m, R_m, sigma_m in multi_refs if abs(t_m - f.t_s) < 1e-9]
-        refs += [(self._stereo_R[_key(s_)], float(np.sqrt(s_.yaw_var_rad2)), "stereo") for s_ in stereos
-                 if s_.marker_id == f.marker_id and _key(s_) in self._stereo_R
-                 and abs(s_.t_s - f.t_s) < 1e-9]
-        for R_ref, sigma_ref, name in refs:
-            a0, a1 = _angle(R_sols[0], R_ref), _angle(R_sols[1], R_ref)
-            if abs(a0 - a1) > 3.0 * sigma_ref + np.deg2rad(1.0):
-                ref, how = R_ref, name
-                break
-        if ref is None:
-            other = [g for g in monos_all if g is not f and g.marker_id == f.marker_id
-                     and abs(g.t_s - f.t_s) < 1e-9 and _key(g) in self._ippe]
-            if other:
-                R_other = self._ippe[_key(other[0])][2]
-                # the solution pair that agrees best picks this camera's solution
-                angs = [[_angle(Ra, Rb) for Rb in R_other] for Ra in R_sols]
-                k = int(np.argmin([min(a) for a in angs]))
-                best, second = sorted(min(a) for a in angs)[:2]
-                if second > 2.0 * best + np.deg2rad(2.0):
-                    how, ref = "other_camera", R_sols[k]
-        if ref is None:
-            spread = _angle(R_sols[0], R_sols[1])
-            return flagged(f, ippe="ambiguous" if spread > np.deg2rad(5.0) else "unique")
-        k = int(np.argmin([_angle(R, ref) for R in R_sols]))
-        if k == 0:
-            return flagged(f, ippe=how)
-        g = self._mono_from_solution(cam, o, pnp, f.frame_index, 1)
-        if g is None:
-            return flagged(f, ippe="ambiguous")
-        g = flagged(g, **{k_: v for k_, v in f.extra.items() if k_ not in g.extra}, ippe=how,
-                     ippe_flipped=True)
-        if multis:
-            g = self._with_ned(g, ned_from_body_rpy(*multis[0].rpy_rad), float(multis[0].cov_pose[5, 5]))
-        return g
-
-    # -- mono -------------------------------------------------------------------
-    def mono_fix(self, cam: CameraGeometry, o: MarkerObservation,
-                 frame_index: int | None, solution: int = 0) -> Fix | None:
-        """IPPE fix of one observation; ``solution`` picks which of the two poses (0: the
-        lower reprojection error). A large reprojection error is left to the checks."""
-        return self.mono_fixes(cam, [o], frame_index, solution)[0]
-
-    def mono_fixes(self, cam: CameraGeometry, obs: list[MarkerObservation],
-                   frame_index: int | None, solution: int = 0) -> list[Fix | None]:
-        """:meth:`mono_fix` of several observations of one camera, their covariances in one
-        stacked pass (the same numbers as one at a time, to rounding)."""
-        items = []
-        for o in obs:
-            pnp = self._ippe_solve(cam, o)
-            if pnp is None:
-                self.stats.dropped_degenerate += 1
-            items.append(None if pnp is None else (o, pnp, solution))
-        done = iter(self._monos_from_solutions(cam, [i for i in items if i is not None], frame_index))
-        return [None if i is None else next(done) for i in items]
-
-    def marker_pose_in_camera(self, cam: CameraGeometry, o: MarkerObservation,
-                              solution: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
-        """(rvec, tvec m) of the marker in the camera frame (OpenCV axes) as the mono fix
-        of ``solution`` solves it (0: the lower reprojection error), or None; for drawing."""
-        pnp = self._ippe_solve(cam, o)
-        if pnp is None:
-            return None
-        k = min(solution, len(pnp.rvecs) - 1)
-        return pnp.rvecs[k], pnp.tvecs[k]
-
-    def _ippe_solve(self, cam: CameraGeometry, o: MarkerObservation) -> _Ippe | None:
-        """Both IPPE poses of one observation with their body attitudes, or None."""
-        m = self.rig.markers[o.marker_id]
-        obj = marker_corners_local(m.size_m)
-        img = o.corners_px.reshape(-1, 1, 2).astype(np.float64)
-        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
-            obj, img, cam.K, cam.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
-        if n == 0:
-            return None
-        rvecs = [rv.ravel() for rv in rvecs[:n]]
-        # R_ned_from_body = R_ned_from_marker R_cam_from_marker^T R_body_from_cam^T, and
-        # d R_cam_from_marker / d rvec (3 x 9, row-major) for the yaw variance
-        rod = [cv2.Rodrigues(rv) for rv in rvecs]
-        R_nb = [m.R_ned_from_marker @ R_cm.T @ cam.R_body_from_cam.T for R_cm, _ in rod]
-        return _Ippe(obj, rvecs, [tv.ravel() for tv in tvecs[:n]],
-                     [float(e) for e in np.asarray(errs).ravel()[:n]], R_nb, [J for _, J in rod])
-
-    def _mono_from_solution(self, cam: CameraGeometry, o: MarkerObservation, pnp: _Ippe,
-                            frame_index: int | None, solution: int) -> Fix | None:
-        return self._monos_from_solutions(cam, [(o, pnp, solution)], frame_index)[0]
-
-    def _monos_from_solutions(self, cam: CameraGeometry, items: list[tuple[MarkerObservation, _Ippe, int]],
-                              frame_index: int | None) -> list[Fix | None]:
-        """The mono fixes of (observation, its IPPE poses, which solution) of one camera: the
-        Gauss-Newton covariances of all their PnP solves, with the corners' correlations,
-        stacked (solver.gn_covariance_many, sandwich_each); None for a degenerate one."""
-        out: list[Fix | None] = [None] * len(items)
-        live, J6 = [], []
-        for k, (_, pnp, solution) in enumerate(items):
-            solution = min(solution, len(pnp.rvecs) - 1)
-            tvec, reproj = pnp.tvecs[solution], pnp.errs[solution]
-            if not math.isfinite(reproj) or tvec[2] <= 0:
-                self.stats.dropped_degenerate += 1
-                continue
-            if reproj > self.s.max_reproj_px:
-                self.stats.dropped_reproj += 1  # kept, and failed by the reproj check
-            J6.append(cv2.projectPoints(pnp.obj, pnp.rvecs[solution], tvec, cam.K, cam.D)[1][:, :6])
-            live.append((k, solution))
-        if not live:
-            return out
-        J6 = np.stack(J6)
-        sig = np.array([self._sigma(items[k][0]) for k, _ in live])
-        cov6, ok = gn_covariance_many(J6, sig)
-        if self.s.corner_end_correlation != 0.0 and ok.any():
-            S = self._correlation([items[k][0] for (k, _), good in zip(live, ok, strict=True) if good])
-            cov6[ok] = sandwich_each(cov6[ok], J6[ok], S, 1.0 / sig[ok])
-        self.stats.dropped_degenerate += int(len(live) - ok.sum())
-        R_bc = cam.R_body_from_cam
-        cov_body = R_bc @ cov6[:, 3:, 3:] @ R_bc.T
-        for j, (k, solution) in enumerate(live):
-            if ok[j]:
-                o, pnp, _ = items[k]
-                out[k] = self._mono(cam, o, pnp, solution, cov6[j], cov_body[j], float(sig[j]),
-                                    frame_index)
-        return out
-
-    def _mono(self, cam: CameraGeometry, o: MarkerObservation, pnp: _Ippe, solution: int,
-              cov6: np.ndarray, cov_body: np.ndarray, sigma: float, frame_index: int | None) -> Fix:
-        """The mono fix of one IPPE solution from its 6x6 (rvec, tvec m) covariance and the
-        3x3 body-frame one of its translation (m^2); ``sigma``: its corner sigma (px)."""
-        m = self.rig.markers[o.marker_id]
-        n = len(pnp.rvecs)
-        tvec, reproj = pnp.tvecs[solution], pnp.errs[solution]
-        p_body = cam.body_from_cam(tvec)
-        R_nb = pnp.R_nb[solution]
-        yaw = _yaw(R_nb)
-        # yaw variance through d yaw / d rvec: yaw = atan2(R_nb[1, 0], R_nb[0, 0]) with
-        # R_nb[r, 0] = R_body_from_cam[0] . R_cam_from_marker R_ned_from_marker[r]
-        r00, r10 = R_nb[0, 0], R_nb[1, 0]
-        A = m.R_ned_from_marker
-        w = np.outer(cam.R_body_from_cam[0], r00 * A[1] - r10 * A[0]).ravel()
-        jy = (pnp.dR_cm[solution] @ w) / (r00 * r00 + r10 * r10)
-        yaw_var = float(jy @ cov6[:3, :3] @ jy)
-        extra = {"camera": cam.name, "corners_px": o.corners_px.round(3).tolist(),
-                 "corner_sigma_px": sigma}
-        if n > 1:
-            alt = 1 - solution
-            extra["ippe_alt_yaw_rad"] = _yaw(pnp.R_nb[alt])
-            extra["ippe_alt_reproj_px"] = pnp.errs[alt]
-            yaw_var = ippe_yaw_variance(yaw_var, wrap_angle(extra["ippe_alt_yaw_rad"] - yaw),
-                                        reproj, pnp.errs[alt], sigma)
-        f = Fix(t_s=o.t_s, marker_id=o.marker_id, method=f"mono_{cam.name}",
-                p_marker_body_m=p_body, cov_body_m2=cov_body, p_ned_m=None, cov_ned_m2=None,
-                yaw_rad=yaw, yaw_var_rad2=yaw_var, range_m=float(np.linalg.norm(tvec)),
-                reproj_px=reproj, frame_index=frame_index, extra=extra)
-        f = self._with_ned(f, R_nb, yaw_var)
-        self._ippe[_key(f)] = (cam, o, pnp.R_nb, pnp)
-        return f
-
-    # -- stereo -----------------------------------------------------------------
-    def stereo_fix(self, ol: MarkerObservation, orr: MarkerObservation, skew_s: float,
-                   frame_index: int | None) -> Fix | None:
-        """Stereo fix of one marker seen in both images (see :meth:`stereo_fixes`)."""
-        return self.stereo_fixes([(ol, orr)], skew_s, frame_index)[0]
-
-    def stereo_fixes(self, pairs: list[tuple[MarkerObservation, MarkerObservation]],
-                     skew_s: float, frame_index: int | None) -> list[Fix | None]:
-        """Stereo fixes of (left, right) observation pairs of one marker each, in one pass:
-        every corner of every pair undistorted, triangulated and differentiated at once.
-        None for a pair whose triangulation is degenerate."""
-        if not pairs:
-            return []
-        rig = self.rig
-        L, R = rig.left, rig.right
-        pl = np.concatenate([ol.corners_px for ol, _ in pairs]).astype(np.float64)
-        pr = np.concatenate([orr.corners_px for _, orr in pairs]).astype(np.float64)
-        X_all, Jc_all = self._triangulate_with_jacobian(pl, pr)
-        X4 = X_all.reshape(-1, 4, 3)
-        ok = np.isfinite(X4).all(axis=(1, 2)) & (X4[:, :, 2] > 0).all(axis=1)
-        out: list[Fix | None] = [None] * len(pairs)
-        self.stats.dropped_degenerate += int(len(pairs) - ok.sum())
-        if not ok.any():
-            return out
-        sel = np.flatnonzero(ok)
-        if len(sel) < len(pairs):
-            X4 = X4[sel]
-            Jc_all = Jc_all.reshape(-1, 4, 3, 4)[sel].reshape(-1, 3, 4)
-            pl = pl.reshape(-1, 4, 2)[sel].reshape(-1, 2)
-            pr = pr.reshape(-1, 4, 2)[sel].reshape(-1, 2)
-        kept = [pairs[k] for k in sel]
-        markers = [rig.markers[ol.marker_id] for ol, _ in kept]
-        # corner covariances from the triangulation Jacobian (d X_i / d [ul vl ur vr]_i)
-        sig = np.array([(self._sigma(ol), self._sigma(orr)) for ol, orr in kept])
-        Jc_all[:, :, :2] *= np.repeat(sig[:, 0], 4)[:, None, None]
-        Jc_all[:, :, 2:] *= np.repeat(sig[:, 1], 4)[:, None, None]
-        cov4 = Jc_all @ Jc_all.transpose(0, 2, 1)
-        # one corner's errors in the two images correlate where they fall alike on the pixel
-        # grid (FixSettings.phase_correlation; None: independent cameras)
-        rho = self.s.phase_correlation(pl, pr) if self.s.pixel_locking > 0.0 else None
-        if rho is not None:
-            x = (Jc_all[:, :, :2] * rho[:, None, :]) @ Jc_all[:, :, 2:].transpose(0, 2, 1)
-            cov4 += x + x.transpose(0, 2, 1)
-        cov4 = cov4.reshape(-1, 4, 3, 3)
-        # the known square fitted rigidly to the four corners; its reprojection
-        obj = np.stack([marker_corners_local(m.size_m) for m in markers])
-        R_lm, t_lm = rigid_fits(obj, X4)
-        model = (obj @ R_lm.transpose(0, 2, 1) + t_lm[:, None]).reshape(-1, 3)
-        e2 = (np.sum((_project(model, L.K, L.D) - pl) ** 2, axis=1)
-              + np.sum((_project(model @ rig.R_right_from_left.T + rig.T_right_from_left_m,
-                                 R.K, R.D) - pr) ** 2, axis=1))
-        reproj = np.sqrt(e2.reshape(-1, 4).sum(axis=1) / 8.0)
-        self.stats.dropped_reproj += int((reproj > self.s.max_reproj_px).sum())  # kept, and failed by the reproj check
-        centre = X4.mean(axis=1)
-        c_end = self.s.corner_end_correlation
-        if c_end != 0.0:
-            # the centre through every corner's pixels, with the corners' correlations in
-            # each image (d centre / d the 8 pixel coordinates of one image is 3 x 8)
-            Jq = Jc_all.reshape(-1, 4, 3, 4)
-            GL = Jq[:, :, :, :2].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
-            GR = Jq[:, :, :, 2:].transpose(0, 2, 1, 3).reshape(-1, 3, 8)
-            SL = self._correlation([ol for ol, _ in kept])
-            SR = self._correlation([orr for _, orr in kept])
-            cov_centre = GL @ SL @ GL.transpose(0, 2, 1) + GR @ SR @ GR.transpose(0, 2, 1)
-            C_lr = None if rho is None else rho.reshape(-1, 8)
-            if C_lr is not None:
-                x = (GL * C_lr[:, None, :]) @ GR.transpose(0, 2, 1)
-                cov_centre += x + x.transpose(0, 2, 1)
-            cov_centre /= 16.0
-        else:
-            cov_centre = cov4.sum(axis=1) / 16.0
-        R_bc = L.R_body_from_cam
-        p_body = centre @ R_bc.T + L.t_body_cam_m
-        cov_body = R_bc @ cov_centre @ R_bc.T
-        R_nb = np.stack([m.R_ned_from_marker for m in markers]) @ R_lm.transpose(0, 2, 1) @ R_bc.T
-        yaw = np.arctan2(R_nb[:, 1, 0], R_nb[:, 0, 0])
-        if c_end != 0.0:
-            cov_w = rigid_rotation_cov_correlated(model.reshape(-1, 4, 3), Jq, SL, SR, C_lr)
-        else:
-            cov_w = rigid_rotation_cov(model.reshape(-1, 4, 3), cov4)
-        side_m, side_sigma_m = square_sides(X4, cov4)
-        epi_chi2 = self._epipolar_chi2(pl.reshape(-1, 4, 2), pr.reshape(-1, 4, 2), sig, rho)
-        rng_m = np.linalg.norm(centre, axis=1)
-        # the body yaw from the square's orientation: R_ned<-body is perturbed by
-        # exp(-[R_bc w]x) on the right, so d yaw = -(E R_bc w)[yaw] (E: euler_rate_matrix)
-        yaw_var = np.empty(len(sel))
-        for j in range(len(sel)):
-            rpy = rpy_from_ned_from_body(R_nb[j])
-            g = euler_rate_matrix(rpy[0], rpy[1])[2] @ R_bc
-            yaw_var[j] = g @ cov_w[j] @ g
-        for j, k in enumerate(sel):
-            ol, orr = kept[j]
-            extra = {"corners_left_px": ol.corners_px.round(3).tolist(),
-                     "corners_right_px": orr.corners_px.round(3).tolist(),
-                     "corner_sigma_px": [float(sig[j, 0]), float(sig[j, 1])],
-                     "side_m": float(side_m[j]), "side_sigma_m": float(side_sigma_m[j]),
-                     "epipolar_chi2": float(epi_chi2[j])}
-            f = Fix(t_s=ol.t_s, marker_id=ol.marker_id, method="stereo", p_marker_body_m=p_body[j].copy(),
-                    cov_body_m2=cov_body[j].copy(), p_ned_m=None, cov_ned_m2=None,
-                    yaw_rad=float(yaw[j]), yaw_var_rad2=float(yaw_var[j]), range_m=float(rng_m[j]),
-                    reproj_px=float(reproj[j]), frame_index=frame_index, skew_s=skew_s, extra=extra)
-            f = self._with_ned(f, R_nb[j], float(yaw_var[j]))
-            self._stereo_R[_key(f)] = R_nb[j]
-            out[k] = f
-        return out
-
-    def _epipolar_chi2(self, pl: np.ndarray, pr: np.ndarray, sig: np.ndarray,
-                       rho: np.ndarray | None = None) -> np.ndarray:
-        """K pairs' sum over their 4 corners of (distance of the right corner from the left
-        corner's epipolar line, px, over its sigma)^2: chi-square on 4 dof when both images
-        are of one instant and the calibration holds (the consistency check ``epipolar``).
-        ``pl``, ``pr``: K x 4 x 2 distorted pixels; ``sig``: K x 2 corner sigmas (px); ``rho``
-        (4K x 2 or None): the two images' error correlation per corner and coordinate
-        (FixSettings.phase_correlation), taken along the epipolar line's normal: the
-        variance is ``sigma_L^2 + sigma_R^2 - 2 rho sigma_L sigma_R``. The distance is
-        measured in the right camera's undistorted normalised image, times its vertical
-        focal length."""
-        L, R = self.rig.left, self.rig.right
-        xl = undistort_normalized(pl.reshape(-1, 2), L.K, L.D)
-        xr = undistort_normalized(pr.reshape(-1, 2), R.K, R.D)
-        T = self.rig.T_right_from_left_m
-        E = np.array([[0.0, -T[2], T[1]], [T[2], 0.0, -T[0]], [-T[1], T[0], 0.0]]) @ self.rig.R_right_from_left
-        lines = np.column_stack([xl, np.ones(len(xl))]) @ E.T
-        nrm = np.linalg.norm(lines[:, :2], axis=1)
-        d = np.sum(np.column_stack([xr, np.ones(len(xr))]) * lines, axis=1) / nrm * R.K[1, 1]
-        sl, sr = np.repeat(sig[:, 0], 4), np.repeat(sig[:, 1], 4)
-        var = sl ** 2 + sr ** 2
-        if rho is not None:
-            n2 = (lines[:, :2] / nrm[:, None]) ** 2  # the normal's share of u and of v
-            var = var - 2.0 * (n2 * rho).sum(axis=1) * sl * sr
-        return (d ** 2 / var).reshape(-1, 4).sum(axis=1)
-
-    def _triangulate(self, pl: np.ndarray, pr: np.ndarray) -> np.ndarray:
-        """Left-camera points (Nx3, m) of N distorted pixel pairs (left, right)."""
-        return self._triangulate_with_jacobian(pl, pr, jacobian=False)[0]
-
-    def _triangulate_with_jacobian(self, pl: np.ndarray, pr: np.ndarray, jacobian: bool = True
-                                   ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Left-camera points (Nx3, m) of N distorted pixel pairs and, with ``jacobian``,
-        d X / d (u_left, v_left, u_right, v_right) (N x 3 x 4, m/px): the DLT's exact
-        Jacobian through the inverse of each camera's distortion (implicit function
-        theorem on the forward projection, see geometry.undistort_jacobian)."""
-        L, R = self.rig.left, self.rig.right
-        xl = undistort_normalized(pl, L.K, L.D)
-        xr = undistort_normalized(pr, R.K, R.D)
-        X, Jn = triangulate_normalized_jacobian(xl, xr, self.rig.R_right_from_left,
-                                                self.rig.T_right_from_left_m, jacobian)
-        if not jacobian:
-            return X, None
-        J = np.empty((len(X), 3, 4))
-        J[:, :, :2] = Jn[:, :, :2] @ undistort_jacobian(xl, None, None, self._params["left"])
-        J[:, :, 2:] = Jn[:, :, 2:] @ undistort_jacobian(xr, None, None, self._params["right"])
-        return X, J
-
     # -- multi ------------------------------------------------------------------
     def multi_fix(self, obs: list[MarkerObservation], t_s: float, frame_index: int | None,
                   skew_s: float | None) -> Fix | None:
@@ -757,38 +420,3 @@ class FixMaker(FrameChecks, CornerNoiseLearning):
         return Fix(f.t_s, f.marker_id, f.method, f.p_marker_body_m, f.cov_body_m2, p_ned, cov,
                    f.yaw_rad, f.yaw_var_rad2, f.range_m, f.reproj_px, f.frame_index, f.rpy_rad,
                    f.cov_pose, f.skew_s, f.extra)
-
-
-@dataclass(frozen=True, slots=True)
-class _Ippe:
-    """The IPPE poses of one observation: marker corners (4x3, marker frame, m), per
-    solution its rotation vector and translation (camera frame), RMS reprojection
-    error (px), body attitude R_ned_from_body and d R_cam_from_marker / d rvec (3x9)."""
-
-    obj: np.ndarray
-    rvecs: list[np.ndarray]
-    tvecs: list[np.ndarray]
-    errs: list[float]
-    R_nb: list[np.ndarray]
-    dR_cm: list[np.ndarray]
-
-
-def _yaw(R_nb: np.ndarray) -> float:
-    """Yaw (rad) of R_ned_from_body, as rpy_from_ned_from_body gives it."""
-    return float(np.arctan2(R_nb[1, 0], R_nb[0, 0]))
-
-
-def _key(f: Fix) -> tuple:
-    return (f.method, f.marker_id, f.t_s)
-
-
-def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    """Angle (rad) of the rotation between two rotation matrices."""
-    c = (float(np.vdot(Ra, Rb)) - 1.0) / 2.0  # trace(Ra^T Rb)
-    return math.acos(min(1.0, max(-1.0, c)))
-
-
-def _project(p_cam: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
-    img, _ = cv2.projectPoints(np.ascontiguousarray(p_cam.reshape(-1, 1, 3)), np.zeros(3),
-                               np.zeros(3), K, D)
-    return img.reshape(-1, 2)
