@@ -14,7 +14,26 @@ import socket
 from .base import _wait_for, log
 
 
-class UdpTransport:
+class _UdpSocket:
+    """What both UDP transports share: their socket's close and the error record (``errors``,
+    ``last_error``, ``_logged_error``: the kind last logged, None once data flows again)."""
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def _record(self, what: str, exc: OSError) -> None:
+        self.errors += 1
+        self.last_error = f"{what}: {exc}"
+        # UDP never says when a peer is back (a refused send is followed by a
+        # successful one), so log each distinct error once, not per datagram;
+        # a refusal reported on send or on receive is the same event
+        kind = exc.errno if exc.errno is not None else str(exc)
+        if kind != self._logged_error:
+            log.warning("UDP %s (repeats are counted, not logged)", self.last_error)
+            self._logged_error = kind
+
+
+class UdpTransport(_UdpSocket):
     """Datagrams to ``host:port`` from a socket bound on ``bind_host:bind_port``.
 
     ``bind_port=0`` takes an ephemeral port. The socket is connected to the
@@ -79,22 +98,8 @@ class UdpTransport:
             self._logged_error = None
         return data
 
-    def close(self) -> None:
-        self._sock.close()
 
-    def _record(self, what: str, exc: OSError) -> None:
-        self.errors += 1
-        self.last_error = f"{what}: {exc}"
-        # UDP never says when a peer is back (a refused send is followed by a
-        # successful one), so log each distinct error once, not per datagram;
-        # a refusal reported on send or on receive is the same event
-        kind = exc.errno if exc.errno is not None else str(exc)
-        if kind != self._logged_error:
-            log.warning("UDP %s (repeats are counted, not logged)", self.last_error)
-            self._logged_error = kind
-
-
-class UdpListenTransport:
+class UdpListenTransport(_UdpSocket):
     """Listens on ``host:port`` and sends to whoever sent the last datagram.
 
     MAVProxy's ``udpin`` and ArduPilot/PX4 UDP clients work this way: the
@@ -164,14 +169,3 @@ class UdpListenTransport:
             self.peer = address
             self._logged_error = None
         return data
-
-    def close(self) -> None:
-        self._sock.close()
-
-    def _record(self, what: str, exc: OSError) -> None:
-        self.errors += 1
-        self.last_error = f"{what}: {exc}"
-        kind = exc.errno if exc.errno is not None else str(exc)
-        if kind != self._logged_error:
-            log.warning("UDP %s (repeats are counted, not logged)", self.last_error)
-            self._logged_error = kind
