@@ -441,13 +441,14 @@ class ViewRepeats(Rewindable):
             return 0
         return k + 1
 
-    def fused(self, fixes: list[Fix]) -> None:
-        """The fixes of a fused capture time: their views are the markers' last."""
+    def fused(self, fixes: list[Fix], repeats: dict[int, int]) -> None:
+        """The fixes of a fused capture time, with their :meth:`repeats` counted at its start
+        (``repeats``: id(fix) -> count): their views are the markers' last."""
         last = dict(self.last)
         for f in fixes:
             key, c = self._key(f), self._corners(f)
             if key is not None and c is not None:
-                last[key] = (c, self.repeats(f))
+                last[key] = (c, repeats[id(f)] if id(f) in repeats else self.repeats(f))
         self.last = last
 
 

@@ -84,7 +84,8 @@ class Frame:
 class CaptureTime:
     """One capture time's fixes (priority order) against the prior ``x0``, ``P0`` at its
     time ``t_g`` (``lin0``: the linearisation there); ``batch``: the measurements that
-    passed their gates so far; ``yaw_multi``: the multi fix that teaches the yaw noise."""
+    passed their gates so far; ``yaw_multi``: the multi fix that teaches the yaw noise;
+    ``repeats``: each fix's view repeats at the start of the capture time (steps.view_repeats)."""
 
     t_g: float
     fixes: list[Fix]
@@ -93,6 +94,7 @@ class CaptureTime:
     lin0: Linearisation
     batch: list[Measurement] = dataclasses.field(default_factory=list)
     yaw_multi: Fix | None = None
+    repeats: dict[int, int] = dataclasses.field(default_factory=dict)  # id(fix) -> ViewRepeats.repeats
 
     def drop(self, fr: Frame, dropped: dict[int, str]) -> None:
         """Keep the batch's ``dropped`` {index: reason} out, with their records."""
@@ -236,10 +238,11 @@ def capture_times(nf: NavFilter, fr: Frame) -> None:
         # the fixes' noise scale the frames' heading scatter shows (steps.heading_budget)
         nf.model.scatter_scale = nf.heading_scatter.scale if nf.cfg.steps.heading_budget else 1.0
         # the view repeats' factor on each fix's noise (steps.view_repeats)
-        nf.model.fix_scale = {id(f): 1.0 + nf.view_repeats.repeats(f) for f in fixes} \
+        repeats = {id(f): nf.view_repeats.repeats(f) for f in fixes} \
             if nf.cfg.steps.view_repeats and nf.track.initialised else {}
+        nf.model.fix_scale = {k: 1.0 + n for k, n in repeats.items()}
         x0, P0 = nf._ekf.x.copy(), nf._ekf.P.copy()
-        ct = CaptureTime(t_g, fixes, x0, P0, Linearisation(x0))
+        ct = CaptureTime(t_g, fixes, x0, P0, Linearisation(x0), repeats=repeats)
         for step in CAPTURE_STEPS:
             step(nf, fr, ct, used)
         fuse(nf, fr, ct)
@@ -484,7 +487,7 @@ def fuse(nf: NavFilter, fr: Frame, ct: CaptureTime) -> None:
     nf.noise.update([m.nis_centre for m in ct.batch])
     nf._batch_update([m.fix for m in ct.batch], lin0=ct.lin0)
     if nf.cfg.steps.view_repeats:
-        nf.view_repeats.fused([m.fix for m in ct.batch])
+        nf.view_repeats.fused([m.fix for m in ct.batch], ct.repeats)
     nf.heave.update(nf._ekf.x, nf._ekf.P)
     nf._anchor = nf._marker_centroid([m.fix for m in ct.batch])
     nf.track.t_last_accept = ct.t_g

@@ -1572,9 +1572,9 @@ def test_a_view_seen_again_counts_less_each_time():
     v = ViewRepeats()
     f0 = with_corners(marker_fix(0.0, 1, rng), 0.0)
     assert v.repeats(f0) == 0
-    v.fused([f0])
+    v.fused([f0], {})
     assert v.repeats(with_corners(f0, 0.1 * VIEW_SAME_PX)) == 1
-    v.fused([with_corners(f0, 0.1 * VIEW_SAME_PX)])
+    v.fused([with_corners(f0, 0.1 * VIEW_SAME_PX)], {})
     assert v.repeats(with_corners(f0, 0.2 * VIEW_SAME_PX)) == 2
     assert v.repeats(with_corners(f0, 2.0 * VIEW_SAME_PX)) == 0
     assert v.repeats(dataclasses.replace(f0, method="mono_left", extra={"corners_px": corners.tolist()})) == 0
