@@ -372,7 +372,9 @@ filter:
                                    #   how much consecutive frames scatter beyond their claims (a factor >= 1
                                    #   that also scales every fix's noise): at 11-16 m the joint update took
                                    #   heading from the markers' heights through roll and pitch, 3-10 deg off
-                                   #   at a claimed 1-2 (docs/faults.md "The heading budget")
+                                   #   at a claimed 1-2 (docs/faults.md "The heading budget"); no one frame is
+                                   #   believed alone: the sharpest must agree with the others (99 %), else the
+                                   #   heading is what the others support ("No frame believed alone")
     view_repeats: true             # default true; a marker seen again from the same view (its corners within
                                    #   a quarter pixel of its last fused fix: the same pixel-grid errors) counts
                                    #   less each time (the k-th repeat's noise x (1 + k)): a boat parked 12 m

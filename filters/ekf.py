@@ -439,9 +439,9 @@ class NavFilter:
         # steps.heading_budget: the heading's process noise grows the budget, and the
         # predicted heading steps say how the heading moved between frames (HeadingScatter)
         d_var = float(self._ekf.P[YAW, YAW] - p_yaw)
-        if self.track.heading_var_budget is not None:
-            self.track.heading_var_budget += max(d_var, 0.0)
-        self.heading_scatter.predicted(float(wrap_angle(self._ekf.x[YAW] - psi)), d_var)
+        d_psi = float(wrap_angle(self._ekf.x[YAW] - psi))
+        self.track.heading_predicted(d_psi, d_var)
+        self.heading_scatter.predicted(d_psi, d_var)
         self._ekf.x[D] += (1.0 - a_d) * self.cfg.down_mean_m
         self._ekf.x[YAW] = wrap_angle(self._ekf.x[YAW])
         self.t_s = t_s

@@ -503,17 +503,25 @@ def fuse(nf: NavFilter, fr: Frame, ct: CaptureTime) -> None:
 # the states widened along the heading (steps.heading_budget): position and heading; the rates
 # and biases keep theirs (widening the gyro bias let it soak up heading noise: aided NEES 6.1)
 HEADING_BUDGET_IDX = [N, E, YAW]
+# a frame that brings most of the budget's information is confirmed by the others where its
+# heading lies in their 99 % region (a 1 % false alarm per test: the budget then widens to
+# what the others support, Track.heading_var_supported)
+HEADING_CONFIRM_PROBABILITY = 0.99
 
 
 
 def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     """The track's heading variance is never smaller than what the fused frames' own
     headings support. Each fused capture time's fixes alone (a flat prior:
-    track.flat_start_state, linearised at the fused state) give a heading ``psi_f`` and its
+    track.flat_start_state) give a heading ``psi_f`` and its
     variance ``v_f``, scaled by how honest such variances have been
     (adapters.HeadingScatter); the budget (track.heading_var_budget) is their information
     sum, grown by the heading's process noise between frames (NavFilter._predict): a scalar
-    filter of the frames' headings. Where the joint update claims a smaller variance, the
+    filter of the frames' headings. The frame is linearised at the prediction before its
+    own update (at the update, its one-step heading followed the track: a wrong frame
+    confirmed itself). No one frame is believed alone (Track.heading_var_supported): the
+    most informative one must be confirmed by the rest, else the budget is what the rest
+    support. Where the joint update claims a smaller variance, the
     heading knowledge came from cross-terms that are not a measurement of heading (the
     markers' heights through roll and pitch; two thin east-heading valleys intersected at a
     slightly wrong slope): at 11-14 m they carried tracks 5-10 deg off at a claimed 1-2 deg.
@@ -522,7 +530,7 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     across the line of sight as range x heading; the estimate stays.
     (``filter.steps.heading_budget``.)"""
     tr = nf.track
-    x = nf._ekf.x
+    x = ct.x0  # the prediction: linearised after its own update, a frame's heading followed it
     x_f, P_f = flat_start_state(None, x, nf.cfg, nf.last_attitude, nf._tilt_bias())
     scale, nf.model.scatter_scale = nf.model.scatter_scale, 1.0  # the scatter of the claims as made
     x_f, P_f = batch_update(x_f, P_f, [m.fix for m in ct.batch], nf.model, max_iter=1)
@@ -533,17 +541,17 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
         hs.observe(float(x_f[YAW]), v_f, continues=tr.accepted_since_init > 1)
     else:  # one mono marker: its heading is the IPPE spread, no frame heading to speak of
         hs.forget_last()
-    v_eff = v_f * hs.scale / hs.information_factor
     P = nf._ekf.P
     if tr.heading_var_budget is None:  # the start's own frame
-        tr.heading_var_budget = max(float(P[YAW, YAW]), v_f * hs.scale)
+        tr.heading_frame(float(x_f[YAW]), max(float(P[YAW, YAW]), v_f * hs.scale))
     else:
-        tr.heading_var_budget = 1.0 / (1.0 / tr.heading_var_budget + 1.0 / v_eff)
+        tr.heading_frame(float(x_f[YAW]), v_f * hs.scale / hs.information_factor)
+    target = tr.heading_var_supported(HEADING_CONFIRM_PROBABILITY)
     pyy = float(P[YAW, YAW])
-    if pyy < tr.heading_var_budget:
+    if pyy < target:
         g = np.zeros(len(P))
         g[HEADING_BUDGET_IDX] = P[HEADING_BUDGET_IDX, YAW] / pyy
-        nf._ekf.P = P + (tr.heading_var_budget - pyy) * np.outer(g, g)
+        nf._ekf.P = P + (target - pyy) * np.outer(g, g)
 
 
 def reacquire(nf: NavFilter, fr: Frame, ct: CaptureTime) -> None:

@@ -78,6 +78,12 @@ class Track(Rewindable):
         # the heading variance (rad^2) the fused frames' own headings support
         # (steps.heading_budget); None before a track's first fused frame
         self.heading_var_budget: float | None = None
+        # that budget's frames in two groups, each (information 1/rad^2, heading rad), both
+        # carried by the predictions: the most informative frame since the start, and the
+        # rest (the start's own frame among them); steps.heading_budget tests one on the other
+        self.heading_max: tuple[float, float] = (0.0, 0.0)
+        self.heading_rest: tuple[float, float] = (0.0, 0.0)
+        self.heading_q_step = 0.0  # the last prediction's heading-variance growth (rad^2)
 
     @property
     def reset_counter(self) -> int:
@@ -108,6 +114,61 @@ class Track(Rewindable):
         self.confirm_n = 0
         self.confirm_llr = 0.0
         self.heading_var_budget = None
+        self.heading_max = self.heading_rest = (0.0, 0.0)
+
+    # -- the heading budget (steps.heading_budget) ---------------------------------
+    def heading_predicted(self, d_psi: float, d_var: float) -> None:
+        """One prediction: the budget grows by the heading's process noise ``d_var``
+        (rad^2); both frame groups turn by the predicted heading step ``d_psi`` (rad) and
+        keep their shares of the budget's information."""
+        if self.heading_var_budget is None:
+            return
+        self.heading_q_step = max(d_var, 0.0)
+        grown = self.heading_var_budget + max(d_var, 0.0)
+        keep = self.heading_var_budget / grown
+        self.heading_var_budget = grown
+        self.heading_max = (self.heading_max[0] * keep, self.heading_max[1] + d_psi)
+        self.heading_rest = (self.heading_rest[0] * keep, self.heading_rest[1] + d_psi)
+
+    def heading_frame(self, psi: float, var: float) -> None:
+        """One fused frame's own heading ``psi`` (rad) at its effective variance ``var``
+        (rad^2, scatter and correlation included) joins the budget; the start's frame
+        (the budget still None) opens it, in the rest."""
+        if self.heading_var_budget is None:
+            self.heading_var_budget = var
+            self.heading_max, self.heading_rest = (0.0, psi), (1.0 / var, psi)
+            return
+        self.heading_var_budget = 1.0 / (1.0 / self.heading_var_budget + 1.0 / var)
+        new = (1.0 / var, psi)
+        if new[0] > self.heading_max[0]:
+            self.heading_rest = _pooled(self.heading_rest, self.heading_max)
+            self.heading_max = new
+        else:
+            self.heading_rest = _pooled(self.heading_rest, new)
+
+    def heading_var_supported(self, probability: float) -> float:
+        """The heading variance (rad^2) the fused frames support without trusting any one
+        frame alone. The most informative frame since the start is tested by the rest:
+        where they know the heading as well as it does (or as well as
+        :data:`HEADING_TEST_STEPS` predictions allow) and their headings are apart within
+        the ``probability`` region of both variances, the budget stands. Otherwise the
+        frames support what the rest support alone, and never less than the two groups'
+        spread (their means apart, weighted by their information); at most
+        :data:`HEADING_SUPPORT_MAX_VAR`. At 12-16 m one frame heading in 30-100 was more
+        than 4 of its own sigma off (two markers 0.8 m apart), and a young track rested on
+        it: the first outputs 1-2 m off, heading 5-9 deg off at a claimed 1-2 deg."""
+        budget = self.heading_var_budget
+        (i_max, psi_max), (i_rest, psi_rest) = self.heading_max, self.heading_rest
+        if budget is None or i_max <= 0.0:
+            return 0.0 if budget is None else budget
+        d = float(wrap_angle(psi_max - psi_rest))
+        tested = i_rest * max(1.0 / i_max, HEADING_TEST_STEPS * self.heading_q_step) >= 1.0
+        if tested and d * d <= chi2_threshold(1, probability) * (1.0 / i_max + 1.0 / i_rest):
+            return budget
+        total = i_max + i_rest
+        spread = budget + i_max * i_rest / (total * total) * d * d
+        alone = 1.0 / i_rest if i_rest > 0.0 else np.inf
+        return max(budget, min(max(alone, spread), HEADING_SUPPORT_MAX_VAR))
 
     def restarted(self, t_s: float, gap: float) -> str:
         """The fixes after a stale coast restart the track where it is (confirmation
@@ -121,6 +182,25 @@ class Track(Rewindable):
         """The track is lost: wait for a new start."""
         self.initialised = False
         self.t_first_fix = None
+
+
+def _pooled(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, float]:
+    """Two groups of frame headings (information 1/rad^2, heading rad) as one."""
+    total = a[0] + b[0]
+    if total <= 0.0:
+        return (0.0, a[1])
+    return (total, float(wrap_angle(a[1] + b[0] / total * wrap_angle(b[1] - a[1]))))
+
+
+# the widest heading variance the budget's support asks for (rad^2): the start's flat
+# heading (steps.CONFIRM_MAX_YAW_SIGMA_RAD, 30 deg), beyond which a frame has no heading
+HEADING_SUPPORT_MAX_VAR = float(np.deg2rad(30.0)) ** 2
+# the rest test the most informative frame where they know the heading as well as it does,
+# or as well as the motion allows: within this many predictions' heading-variance growth
+# (where each frame is more precise than one prediction, unaided near the markers, the
+# rest are the prediction and the gate already tests the frame against it; requiring more
+# widened every near frame: docking NEES 1.13 -> 0.81 unaided)
+HEADING_TEST_STEPS = 2.0
 
 
 def hull_prior(cfg: FilterConfig) -> tuple[list[int], np.ndarray, np.ndarray]:

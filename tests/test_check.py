@@ -321,17 +321,20 @@ def _lagged_recording(tmp_path: Path, lag_s: float) -> Path:
 def test_attitude_delay_setting_takes_a_late_autopilot_out(tmp_path, capsys):
     """A 40 ms late attitude in a hard turn (50 deg/s: 2 degrees of heading, as the gyro's
     rate is integrated): filter.attitude_delay_s fuses each sample at its stamp minus the
-    delay and brings the filtered NEES back from ~8."""
+    delay. The filtered outputs' 95th percentile error halves with it, and their NEES falls
+    (before the heading budget tested each frame against the rest, the late attitude took
+    the NEES to ~8; since, the frames' disagreement widens the heading: 1.39 against 0.92)."""
     cfg = builtin_config_path("thesis")
     rec = _lagged_recording(tmp_path, 0.04)
     capsys.readouterr()
-    nees = {}
+    nees, p95 = {}, {}
     for d in (0.0, 0.04):
         assert main(["run", "--recording", str(rec), "--config", str(cfg), "--no-mavlink", "--quiet",
                      "--out", str(tmp_path / f"o{d}"), "--set", f"filter.attitude_delay_s={d}"]) == 0
         o = capsys.readouterr().out
         nees[d] = float(o.split("mean horizontal NEES ")[1].split(",")[0])
-    assert nees[0.0] > 4.0 and nees[0.04] < 2.5, nees
+        p95[d] = float(_line(o, "filtered", "4-7").split()[5])
+    assert p95[0.0] > 2.0 * p95[0.04] and nees[0.0] > nees[0.04] + 0.2, (p95, nees)
 
 
 def test_facing_check_finds_a_marker_facing_off_its_map(sample_quay, tmp_path, capsys):

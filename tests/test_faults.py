@@ -556,7 +556,11 @@ def test_every_raw_fix_updated_the_filter_or_has_a_gate_record(name):
 # and the run more accurate (first output 1.9 -> 1.0 cm off), and the mean of the rest, all
 # correlated, is 0.80; the same scene at full length (59 outputs) measures 1.38 (2026-12-24,
 # render_scene("fault_occlusion") and run_pipeline of vispos.offline.faults, aided).
-NEES_FLOOR: dict[str, float] = {"fault_occlusion": 0.75}
+# The short hard turn (24 outputs, correlated): since no frame's heading is believed alone
+# (Track.heading_var_supported, 2026-12-24, fourth session) its overconfident outputs at the
+# turn's end came down (NEES 5.6 / 3.9 / 3.6 -> 2.6 / 3.2 / 2.5) and the mean with them, 1.23
+# -> 0.88: the rest of the run was conservative before and stays so (NEES 0.0-0.5).
+NEES_FLOOR: dict[str, float] = {"fault_occlusion": 0.75, "fault_hard_turn": 0.8}
 NEES_LOW = 1.0  # the bound; aided, measured 1.03-2.37 filtered, 1.33-2.72 raw (2026-12-22)
 # The lowest aided filtered mean over five renders is the hard turn's 1.00: the default guess of
 # the autopilot's tilt noise (0.34 deg) against the simulated AHRS's 0.2 deg (docs/faults.md).

@@ -1552,6 +1552,45 @@ def test_the_heading_budget_widens_a_heading_the_frames_do_not_support():
     assert off.track.heading_var_budget is None
 
 
+def test_the_heading_budget_believes_no_frame_alone():
+    """Track.heading_var_supported (steps.heading_budget): a young track whose heading
+    rests on one sharp frame (2 deg) after wide ones (15 deg) is given what the others
+    support, not the sharp frame's 2 deg; once further frames as sharp agree with it, the
+    budget stands; sharp groups that disagree by 6 of their sigma give at least their
+    spread. Where each frame is sharper than one prediction (0.3 deg frames, the heading
+    walking 1 deg a prediction, unaided near the markers) the rest are the prediction and
+    the budget stands."""
+    from vispos.filters.track import HEADING_SUPPORT_MAX_VAR, Track
+
+    deg2 = np.deg2rad(1.0) ** 2
+    t = Track(FilterConfig())
+    assert t.heading_var_supported(0.99) == 0.0  # no budget yet
+    t.heading_frame(0.0, 15.0 ** 2 * deg2)  # the start's own frame
+    t.heading_frame(np.deg2rad(3.0), 15.0 ** 2 * deg2)
+    t.heading_frame(np.deg2rad(8.0), 2.0 ** 2 * deg2)
+    assert t.heading_var_budget < 2.1 ** 2 * deg2
+    alone = 1.0 / (2.0 / (15.0 ** 2 * deg2))  # the two wide frames
+    assert t.heading_var_supported(0.99) == pytest.approx(alone, rel=1e-9)
+    t.heading_frame(np.deg2rad(7.0), 2.0 ** 2 * deg2)
+    t.heading_frame(np.deg2rad(9.0), 2.2 ** 2 * deg2)
+    assert t.heading_var_supported(0.99) == pytest.approx(t.heading_var_budget, rel=1e-12)
+
+    t = Track(FilterConfig())
+    t.heading_frame(0.0, 1.0 * deg2)
+    t.heading_frame(np.deg2rad(0.2), 1.0 * deg2)
+    t.heading_frame(np.deg2rad(6.0), 0.5 * deg2)  # sharper than each, 6 sigma from both
+    supported = t.heading_var_supported(0.99)
+    assert supported > 4.0 * t.heading_var_budget and supported <= HEADING_SUPPORT_MAX_VAR
+
+    t = Track(FilterConfig())
+    t.heading_frame(0.0, 0.3 ** 2 * deg2)
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        t.heading_predicted(0.0, 1.0 * deg2)
+        t.heading_frame(float(rng.normal(0.0, np.deg2rad(0.3))), 0.3 ** 2 * deg2)
+        assert t.heading_var_supported(0.99) == pytest.approx(t.heading_var_budget, rel=1e-12)
+
+
 def test_a_view_seen_again_counts_less_each_time():
     """adapters.ViewRepeats (filter.steps.view_repeats): a stereo fix whose corners lie within
     a quarter pixel of its marker's last fused fix repeats that view (the same pixel-grid
