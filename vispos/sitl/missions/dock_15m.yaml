@@ -7,7 +7,9 @@ scenario: thesis                 # default thesis; the scene (rig, quay, markers
 waves: true                      # default true; false: calm water (--calm)
 use_autopilot_attitude: true     # default true; fuse the autopilot's ATTITUDE (plus the waves,
                                  # which SITL's physics lacks); false: vision only (--no-attitude)
-fps: 5.0                         # default 5; camera frames per second of autopilot time
+fps: 7.0                         # default 5; camera frames per second of autopilot time: at 5 one
+                                 # frame without a fused fix is a 0.4 s gap between estimates, over
+                                 # ArduPilot's 0.3 s vision health limit (docs/closed_loop.md); at 7, 0.29 s
 start:                           # where the boat starts (SITL: vispos sitl home dock_15m -> --home)
   north_m: -15.0
   east_m: 0.0                    # default 0

@@ -2,7 +2,7 @@
 # out. At 25 m a 0.26 m marker is ~8 px on the thesis rig: the filter may stay in `init` or
 # refuse until the boat is nearer; the approach leg's timeout lets the run report that.
 scenario: thesis
-fps: 5.0
+fps: 7.0
 start: {north_m: -25.0, east_m: 0.0, yaw_deg: 0.0}
 markers:                         # the berth of dock_15m (documented there)
   - {id: 1, size_m: 0.2628, center_ned_m: [0.0, -0.4, -1.0], facing_deg: 180.0}
