@@ -374,7 +374,8 @@ filter:
                                    #   heading from the markers' heights through roll and pitch, 3-10 deg off
                                    #   at a claimed 1-2 (docs/faults.md "The heading budget"); no one frame is
                                    #   believed alone: the sharpest must agree with the others (99 %), else the
-                                   #   heading is what the others support ("No frame believed alone")
+                                   #   heading is what the others support ("No frame believed alone"), and the
+                                   #   track's heading variance is at least budget + (its heading less theirs)^2
     view_repeats: true             # default true; a marker seen again from the same view (its corners within
                                    #   a quarter pixel of its last fused fix: the same pixel-grid errors) counts
                                    #   less each time (the k-th repeat's noise x (1 + k)): a boat parked 12 m

@@ -521,7 +521,10 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     own update (at the update, its one-step heading followed the track: a wrong frame
     confirmed itself). No one frame is believed alone (Track.heading_var_supported): the
     most informative one must be confirmed by the rest, else the budget is what the rest
-    support. Where the joint update claims a smaller variance, the
+    support. And the track's heading variance is at least its mean squared error under the
+    frames' own heading (Track.heading_frames_mean): budget + d^2, d the track's heading
+    less theirs; a start at 13.4 m whose joint update put the heading 4.9 deg off while its
+    frames said 1.3 +- 1.9 claimed 1.9 deg (1.15 m off). Where the joint update claims a smaller variance, the
     heading knowledge came from cross-terms that are not a measurement of heading (the
     markers' heights through roll and pitch; two thin east-heading valleys intersected at a
     slightly wrong slope): at 11-14 m they carried tracks 5-10 deg off at a claimed 1-2 deg.
@@ -547,6 +550,11 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     else:
         tr.heading_frame(float(x_f[YAW]), v_f * hs.scale / hs.information_factor)
     target = tr.heading_var_supported(HEADING_CONFIRM_PROBABILITY)
+    if tr.heading_max[0] > 0.0:  # after the start's own frame (the start rules set that one)
+        # the track's heading off the frames' own by d: its squared error under what the
+        # frames support is budget + d^2 (the joint update can walk where no frame put it)
+        d = float(wrap_angle(nf._ekf.x[YAW] - tr.heading_frames_mean()))
+        target = max(target, tr.heading_var_budget + d * d)
     pyy = float(P[YAW, YAW])
     if pyy < target:
         g = np.zeros(len(P))

@@ -146,6 +146,13 @@ class Track(Rewindable):
         else:
             self.heading_rest = _pooled(self.heading_rest, new)
 
+    def heading_frames_mean(self) -> float | None:
+        """The fused frames' own heading (rad): both groups pooled, carried by the
+        predictions; None before a track's first fused frame."""
+        if self.heading_var_budget is None:
+            return None
+        return _pooled(self.heading_rest, self.heading_max)[1]
+
     def heading_var_supported(self, probability: float) -> float:
         """The heading variance (rad^2) the fused frames support without trusting any one
         frame alone. The most informative frame since the start is tested by the rest:

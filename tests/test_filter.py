@@ -1582,13 +1582,49 @@ def test_the_heading_budget_believes_no_frame_alone():
     supported = t.heading_var_supported(0.99)
     assert supported > 4.0 * t.heading_var_budget and supported <= HEADING_SUPPORT_MAX_VAR
 
+    # the frames' own heading: both groups pooled by their information
+    assert t.heading_frames_mean() == pytest.approx(np.deg2rad((0.0 + 0.2 + 6.0 * 2.0) / 4.0), abs=1e-9)
+
     t = Track(FilterConfig())
+    assert t.heading_frames_mean() is None
     t.heading_frame(0.0, 0.3 ** 2 * deg2)
     rng = np.random.default_rng(5)
     for _ in range(10):
         t.heading_predicted(0.0, 1.0 * deg2)
         t.heading_frame(float(rng.normal(0.0, np.deg2rad(0.3))), 0.3 ** 2 * deg2)
         assert t.heading_var_supported(0.99) == pytest.approx(t.heading_var_budget, rel=1e-12)
+
+
+def test_a_track_heading_off_its_frames_own_is_widened_by_the_offset():
+    """steps.heading_budget: a track whose heading the joint update put 5 deg off what its
+    frames' own headings say (15 m out, frames of about 4 deg each; set here into its state
+    by turning it about the markers, the covariance kept) is given at
+    least the offset's square on its heading variance (its squared error under the frames),
+    along the pose's regression on heading; a track on its frames' heading is not."""
+    from vispos.filters.track import Track  # noqa: F401  (the budget's record)
+
+    def run_it(offset_deg):
+        rng = np.random.default_rng(12)
+        f = NavFilter(MARKERS, FilterConfig(use_attitude=False, init_max_pos_sigma_m=5.0))
+        for k in range(5):
+            f.process_frame(0.2 * k, _far_frame(0.2 * k, rng))
+        # turned about the markers' centroid: the fixes' centres barely see it, their geometry does
+        c = np.mean([m for m in MARKERS.values()], axis=0)
+        a = np.deg2rad(offset_deg)
+        Rz = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        x = f._ekf.x
+        x[:2] = c[:2] + Rz @ (x[:2] - c[:2])  # north, east
+        x[YAW] += a
+        _, est = f.process_frame(1.0, _far_frame(1.0, rng))
+        assert est.fused
+        d = float(wrap_angle(f._ekf.x[YAW] - f.track.heading_frames_mean()))
+        return f, d
+
+    off, d = run_it(5.0)
+    assert abs(d) > np.deg2rad(1.0)  # the update did not take it all back
+    assert off._ekf.P[YAW, YAW] >= off.track.heading_var_budget + d * d - 1e-12
+    on, d0 = run_it(0.0)
+    assert on._ekf.P[YAW, YAW] < off._ekf.P[YAW, YAW] and abs(d0) < abs(d)
 
 
 def test_a_view_seen_again_counts_less_each_time():
