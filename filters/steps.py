@@ -35,7 +35,7 @@ from vispos.filters.association import (
 from vispos.filters.gating import chi2_threshold, gate, nis
 from vispos.filters.measurement import Linearisation, Measurement, batch_update
 from vispos.filters.state import TIME_EPS_S, YAW, E, N, residual
-from vispos.filters.track import flat_start_state
+from vispos.filters.track import CONFIRM_MAX_YAW_SIGMA_RAD, flat_start_state
 from vispos.geometry import wrap_angle
 from vispos.records import Fix, GateReason, GateRecord, NavEstimate
 from vispos.validity import check_finite, check_shape
@@ -45,9 +45,6 @@ if TYPE_CHECKING:
 
 Result = tuple[list[GateRecord], NavEstimate | None]
 
-# a frame whose own heading (from its fixes alone) is poorer than this tests no start
-# (steps.confirm_start): one marker's mono fixes, whose heading is free
-CONFIRM_MAX_YAW_SIGMA_RAD = np.deg2rad(30.0)
 # a start is confirmed at once where this many of its own heading sigma move the position
 # less than filter.advanced.confirm_offset_m across the line of sight: the long-range
 # scenes' bad starts were 3.4-4 of their claimed sigma off (steps.confirm_start)
@@ -524,8 +521,8 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     support. And the track's heading variance is at least its mean squared error under the
     frames' own heading (Track.heading_frames_mean): budget + d^2, d the track's heading
     less theirs; a start at 13.4 m whose joint update put the heading 4.9 deg off while its
-    frames said 1.3 +- 1.9 claimed 1.9 deg (1.15 m off). Where the joint update claims a smaller variance, the
-    heading knowledge came from cross-terms that are not a measurement of heading (the
+    frames said 1.3 +- 1.9 claimed 1.9 deg (1.15 m off). Where the joint update claims a
+    smaller variance, the heading knowledge came from cross-terms that are not a measurement of heading (the
     markers' heights through roll and pitch; two thin east-heading valleys intersected at a
     slightly wrong slope): at 11-14 m they carried tracks 5-10 deg off at a claimed 1-2 deg.
     The covariance is then widened along the pose's regression on heading, ``P += (budget -

@@ -124,7 +124,7 @@ class Track(Rewindable):
         if self.heading_var_budget is None:
             return
         self.heading_q_step = max(d_var, 0.0)
-        grown = self.heading_var_budget + max(d_var, 0.0)
+        grown = self.heading_var_budget + self.heading_q_step
         keep = self.heading_var_budget / grown
         self.heading_var_budget = grown
         self.heading_max = (self.heading_max[0] * keep, self.heading_max[1] + d_psi)
@@ -199,9 +199,13 @@ def _pooled(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, floa
     return (total, float(wrap_angle(a[1] + b[0] / total * wrap_angle(b[1] - a[1]))))
 
 
-# the widest heading variance the budget's support asks for (rad^2): the start's flat
-# heading (steps.CONFIRM_MAX_YAW_SIGMA_RAD, 30 deg), beyond which a frame has no heading
-HEADING_SUPPORT_MAX_VAR = float(np.deg2rad(30.0)) ** 2
+# a frame whose own heading (from its fixes alone) is poorer than this tests no start
+# (steps.confirm_start) and is no frame heading (steps.heading_budget): one marker's mono
+# fixes, whose heading is free
+CONFIRM_MAX_YAW_SIGMA_RAD = float(np.deg2rad(30.0))
+# the widest heading variance the budget's support asks for (rad^2): beyond it a frame has no
+# heading
+HEADING_SUPPORT_MAX_VAR = CONFIRM_MAX_YAW_SIGMA_RAD ** 2
 # the rest test the most informative frame where they know the heading as well as it does,
 # or as well as the motion allows: within this many predictions' heading-variance growth
 # (where each frame is more precise than one prediction, unaided near the markers, the
