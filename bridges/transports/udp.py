@@ -15,8 +15,32 @@ from .base import _wait_for, log
 
 
 class _UdpSocket:
-    """What both UDP transports share: their socket's close and the error record (``errors``,
-    ``last_error``, ``_logged_error``: the kind last logged, None once data flows again)."""
+    """What both UDP transports share: their non-blocking socket, bound on ``bind_host:
+    bind_port`` (closed again if that fails), its close and wait, and the error record
+    (``errors``, ``last_error``, ``_logged_error``: the kind last logged, None once data
+    flows again)."""
+
+    def _open(self, bind_host: str, bind_port: int, broadcast: bool = False) -> None:
+        self.errors = 0
+        self.last_error: str | None = None
+        self._logged_error: int | str | None = None
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.setblocking(False)
+            if broadcast:
+                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            self._sock.bind((bind_host, bind_port))
+        except OSError:
+            self._sock.close()
+            raise
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """(host, port) this socket is bound on: it sends from and listens on it."""
+        return self._sock.getsockname()
+
+    def wait_readable(self, timeout_s: float) -> None:
+        _wait_for([self._sock], timeout_s)
 
     def close(self) -> None:
         self._sock.close()
@@ -53,27 +77,8 @@ class UdpTransport(_UdpSocket):
             raise ValueError(f"UDP port {port} outside 1 <= port <= 65535")
         self.host = host
         self.port = port
-        self.errors = 0
-        self.last_error: str | None = None
         self._connected = False
-        self._logged_error: int | str | None = None
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self._sock.setblocking(False)
-            if broadcast:
-                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
-            self._sock.bind((bind_host, bind_port))
-        except OSError:
-            self._sock.close()
-            raise
-
-    @property
-    def local_address(self) -> tuple[str, int]:
-        """(host, port) this socket sends from."""
-        return self._sock.getsockname()
-
-    def wait_readable(self, timeout_s: float) -> None:
-        _wait_for([self._sock], timeout_s)
+        self._open(bind_host, bind_port, broadcast)
 
     def write(self, data: bytes) -> None:
         try:
@@ -115,29 +120,12 @@ class UdpListenTransport(_UdpSocket):
         if not 0 <= port <= 65535:
             raise ValueError(f"UDP port {port} outside 0 <= port <= 65535")
         self.host = host
-        self.errors = 0
-        self.last_error: str | None = None
         self.dropped_writes = 0
         self.peer: tuple[str, int] | None = None
         self.peer_changes = 0
-        self._logged_error: int | str | None = None
         self._no_peer_logged = False
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self._sock.setblocking(False)
-            self._sock.bind((host, port))
-        except OSError:
-            self._sock.close()
-            raise
+        self._open(host, port)
         self.port = self._sock.getsockname()[1]
-
-    @property
-    def local_address(self) -> tuple[str, int]:
-        """(host, port) this socket listens on."""
-        return self._sock.getsockname()
-
-    def wait_readable(self, timeout_s: float) -> None:
-        _wait_for([self._sock], timeout_s)
 
     def write(self, data: bytes) -> None:
         if self.peer is None:
