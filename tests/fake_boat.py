@@ -87,8 +87,20 @@ class FakeBoat:
         return self
 
     def stop(self) -> None:
+        """Stop the boat, after reading what is still queued on its socket.
+
+        The loop reads one datagram per turn; one sent just before ``stop`` may still be
+        queued, and a test comparing what was sent with what was received must see it.
+        """
         self._stop.set()
         self._thread.join(5.0)
+        self.sock.settimeout(0.05)
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (TimeoutError, OSError):
+                break
+            self._receive(data, addr)
         self.sock.close()
 
     def truth_at(self, t_s: float) -> np.ndarray:
@@ -147,10 +159,13 @@ class FakeBoat:
                 data, addr = self.sock.recvfrom(65535)
             except (TimeoutError, OSError):
                 continue
-            self.peer = addr
-            self.received.append(data)
-            for m in self.rx.parse_buffer(data) or []:
-                self._handle(m)
+            self._receive(data, addr)
+
+    def _receive(self, data: bytes, addr) -> None:
+        self.peer = addr
+        self.received.append(data)
+        for m in self.rx.parse_buffer(data) or []:
+            self._handle(m)
 
     def _handle(self, m) -> None:
         kind = m.get_type()
