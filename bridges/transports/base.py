@@ -2,7 +2,8 @@
 
 In: nothing (no bytes pass here). Out: :class:`Transport`, the interface a bridge sees;
 ``_wait_for`` (block until a socket or descriptor is readable); ``_Backoff`` (when a lost
-TCP connection or serial port is tried again: 0.5 s doubling to 8 s); ``log``, the one
+TCP connection or serial port is tried again: 0.5 s doubling to 8 s, and the outage's
+one warning and its end); ``log``, the one
 logger of every transport. A newcomer may touch the backoff's timing here (every
 reconnecting transport uses it) and add to the interface only what every transport can do.
 """
@@ -50,7 +51,9 @@ def _wait_for(objs: list, timeout_s: float) -> None:
 
 
 class _Backoff:
-    """When to retry a lost link: doubling from ``first_s`` up to ``max_s``."""
+    """When to retry a lost link (doubling from ``first_s`` up to ``max_s``), and the
+    outage's log: its first error a warning, the rest of it silent (:meth:`lost`), until
+    the link is up again (:meth:`up`)."""
 
     def __init__(self, clock: Callable[[], float], first_s: float = 0.5, max_s: float = 8.0):
         self._clock = clock
@@ -58,6 +61,22 @@ class _Backoff:
         self.max_s = max_s
         self.delay_s = first_s
         self.next_try_s = float("-inf")
+        self.down = False  # an outage is on (its first error was logged)
+
+    def lost(self, message: str) -> str:
+        """The link failed with ``message`` (logged if it is the outage's first): the next
+        try waits; returns ``message`` (the transport's ``last_error``)."""
+        if not self.down:
+            log.warning("%s (retrying with backoff, further errors not logged)", message)
+            self.down = True
+        self.failed()
+        return message
+
+    def up(self) -> bool:
+        """The link is up: the next loss retries at once again. Whether an outage ended."""
+        was_down, self.down = self.down, False
+        self.reset()
+        return was_down
 
     def due(self) -> bool:
         return self._clock() >= self.next_try_s

@@ -36,7 +36,6 @@ class SerialTransport:
         self.opens = 0
         self._backoff = _Backoff(clock)
         self._port = None
-        self._down_logged = False
         self._closed = False
         if open_now:
             self._open()
@@ -56,26 +55,19 @@ class SerialTransport:
             self._lost(f"open: {exc}")
             return False
         self.opens += 1
-        self._backoff.reset()
-        if self._down_logged:
+        if self._backoff.up():
             log.info("serial %s: open again", self.device)
-        self._down_logged = False
         return True
 
     def _lost(self, why: str) -> None:
         self.errors += 1
-        self.last_error = f"serial {self.device}: {why}"
-        if not self._down_logged:
-            log.warning("%s (retrying with backoff, further errors not logged)",
-                        self.last_error)
-            self._down_logged = True
+        self.last_error = self._backoff.lost(f"serial {self.device}: {why}")
         if self._port is not None:
             try:
                 self._port.close()
             except Exception:  # noqa: BLE001 - closing a vanished device may fail any way
                 pass
         self._port = None
-        self._backoff.failed()
 
     def write(self, data: bytes) -> None:
         import serial

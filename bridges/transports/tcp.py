@@ -194,7 +194,6 @@ class TcpClientTransport:
         self._up = False
         self._pending = bytearray()
         self._closed = False
-        self._down_logged = False
 
     @property
     def connected(self) -> bool:
@@ -227,25 +226,19 @@ class TcpClientTransport:
             self._connecting = False
             self._up = True
             self.connects += 1
-            self._backoff.reset()
-            self._down_logged = False
+            self._backoff.up()
             log.info("TCP %s:%s: connected", self.host, self.port)
         elif rc != errno.EINPROGRESS:
             self._down(f"connect: {_strerror(rc)}")
 
     def _down(self, why: str) -> None:
         self.errors += 1
-        self.last_error = f"TCP {self.host}:{self.port}: {why}"
-        if not self._down_logged:
-            log.warning("%s (retrying with backoff, further errors not logged)",
-                        self.last_error)
-            self._down_logged = True
+        self.last_error = self._backoff.lost(f"TCP {self.host}:{self.port}: {why}")
         if self._sock is not None:
             self._sock.close()
         self._sock = None
         self._connecting = self._up = False
         self._pending.clear()
-        self._backoff.failed()
 
     def write(self, data: bytes) -> None:
         if self._sock is None:
