@@ -288,7 +288,7 @@ class YawAccel(Rewindable):
 
 class HeadingScatter(Rewindable):
     """How honest the fused frames' own headings are, from their scatter
-    (``filter.steps.heading_budget``): their variances' scale and how long their errors last.
+    (``filter.heading.heading_budget``): their variances' scale and how long their errors last.
 
     The frame heading ``psi_f`` (a capture time's fixes alone, a flat prior) of two fused
     capture times ``lag`` apart differ by the heading's change, which the track's predictions

@@ -436,7 +436,7 @@ class NavFilter:
         self._ekf.Q = Q
         psi, p_yaw = self._ekf.x[YAW], self._ekf.P[YAW, YAW]
         self._ekf.predict()
-        # steps.heading_budget: the heading's process noise grows the budget, and the
+        # heading.heading_budget: the heading's process noise grows the budget, and the
         # predicted heading steps say how the heading moved between frames (HeadingScatter)
         d_var = float(self._ekf.P[YAW, YAW] - p_yaw)
         d_psi = float(wrap_angle(self._ekf.x[YAW] - psi))

@@ -116,7 +116,7 @@ class FixModel:
         self.markers = markers
         self.cfg = cfg
         # the factor the frames' heading scatter puts on every fix's noise, set per capture
-        # time by the filter (steps.heading_budget, adapters.HeadingScatter; 1: off)
+        # time by the filter (heading.heading_budget, adapters.HeadingScatter; 1: off)
         self.scatter_scale = 1.0
         # per-fix factors on the noise for one capture time (id(fix) -> factor): the view
         # repeats of steps.view_repeats (adapters.ViewRepeats); empty: none

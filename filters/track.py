@@ -76,11 +76,11 @@ class Track(Rewindable):
         self.confirm_n = 0
         self.confirm_llr = 0.0
         # the heading variance (rad^2) the fused frames' own headings support
-        # (steps.heading_budget); None before a track's first fused frame
+        # (heading.heading_budget); None before a track's first fused frame
         self.heading_var_budget: float | None = None
         # that budget's frames in two groups, each (information 1/rad^2, heading rad), both
         # carried by the predictions: the most informative frame since the start, and the
-        # rest (the start's own frame among them); steps.heading_budget tests one on the other
+        # rest (the start's own frame among them); heading.heading_budget tests one on the other
         self.heading_max: tuple[float, float] = (0.0, 0.0)
         self.heading_rest: tuple[float, float] = (0.0, 0.0)
         self.heading_q_step = 0.0  # the last prediction's heading-variance growth (rad^2)
@@ -116,7 +116,7 @@ class Track(Rewindable):
         self.heading_var_budget = None
         self.heading_max = self.heading_rest = (0.0, 0.0)
 
-    # -- the heading budget (steps.heading_budget) ---------------------------------
+    # -- the heading budget (heading.heading_budget) ---------------------------------
     def heading_predicted(self, d_psi: float, d_var: float) -> None:
         """One prediction: the budget grows by the heading's process noise ``d_var``
         (rad^2); both frame groups turn by the predicted heading step ``d_psi`` (rad) and
@@ -200,7 +200,7 @@ def _pooled(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, floa
 
 
 # a frame whose own heading (from its fixes alone) is poorer than this tests no start
-# (steps.confirm_start) and is no frame heading (steps.heading_budget): one marker's mono
+# (steps.confirm_start) and is no frame heading (heading.heading_budget): one marker's mono
 # fixes, whose heading is free
 CONFIRM_MAX_YAW_SIGMA_RAD = float(np.deg2rad(30.0))
 # the widest heading variance the budget's support asks for (rad^2): beyond it a frame has no
