@@ -306,6 +306,29 @@ def test_the_summary_keeps_each_ekf_test_ratios_worst():
     assert s["failsafe_texts"] == ["EKF failsafe"]
 
 
+def test_the_berth_error_is_scored_once_the_hold_has_settled():
+    """Leg.settle_s: the hold opens at the arrive radius (the first frame that far off by
+    construction); the berth error counts from settle_s after it, the entry apart."""
+    from vispos.sitl.results import summarise
+
+    # by hand: the hold opens at t = 10.0 s, 0.10 m out, closing to 0.02 m by 11.0 s
+    dist = {10.0: 0.10, 10.5: 0.06, 11.0: 0.02, 11.5: 0.03, 12.0: 0.01, 12.5: 0.02}
+    rows = [{"t_s": 9.5, "leg": "berth", "phase": "hold", "holding": False, "truth_n_m": -2.2,
+             "truth_e_m": 0.0, "target_n_m": -2.0, "target_e_m": 0.0}]
+    rows += [{"t_s": t, "leg": "berth", "phase": "hold", "holding": True, "truth_n_m": -2.0 - d,
+              "truth_e_m": 0.0, "target_n_m": -2.0, "target_e_m": 0.0} for t, d in dist.items()]
+    s = summarise(rows, {}, [], "simstate", {"berth": 1.0})
+    assert s["berth_entry_m"]["n"] == 2 and s["berth_entry_m"]["max"] == pytest.approx(0.10)
+    assert s["berth_error_m"]["n"] == 4 and s["berth_error_m"]["max"] == pytest.approx(0.03)
+    whole = summarise(rows, {}, [], "simstate")  # no settle: every holding frame
+    assert whole["berth_error_m"]["n"] == 6 and whole["berth_entry_m"]["n"] == 0
+    # only a hold leg settles, and within its hold
+    for leg in ({**SHORT["legs"][0], "settle_s": 1.0}, {**SHORT["legs"][1], "settle_s": 2.5}):
+        with pytest.raises(MissionError, match="settle_s"):
+            mission_from_dict({**SHORT, "legs": [leg, *SHORT["legs"][1:]]})
+    assert load_mission("dock_15m").berth().settle_s == load_mission("dock_25m").berth().settle_s == 2.0
+
+
 def test_the_fix_error_tool_scores_a_fix_against_the_harness_truth(tmp_path):
     import importlib.util
     from pathlib import Path

@@ -378,7 +378,8 @@ class ClosedLoop:
             for r in self.rows:
                 wr.writerow(flat_row(r))
         texts = [x.text for x in self.link.texts]
-        summary = summarise(self.rows, self.progress.leg_from, texts, self.mission.link.truth)
+        summary = summarise(self.rows, self.progress.leg_from, texts, self.mission.link.truth,
+                            {leg.name: leg.settle_s for leg in self.mission.legs})
         summary.update({
             "mission": self.mission.source, "waves": self.mission.waves,
             "use_autopilot_attitude": self.mission.use_autopilot_attitude,

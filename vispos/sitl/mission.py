@@ -49,7 +49,10 @@ class Leg(_Model):
     """One GUIDED position target. The leg is reached when the autopilot's own position
     (LOCAL_POSITION_NED: what a user's mission logic can see, not the truth) is within
     ``arrive_radius_m`` of the target; then it is held ``hold_s`` seconds. ``timeout_s``
-    after its start the harness moves on regardless (the result says so)."""
+    after its start the harness moves on regardless (the result says so). A hold leg's
+    berth error is scored from ``settle_s`` after the hold opens: until then the boat is
+    still closing on the target from ``arrive_radius_m`` (the hold's first frame is that
+    far off by construction), reported apart as the berth entry."""
 
     name: str = Field(min_length=1, max_length=40)
     # approach: cross-track error is scored along the line from where the leg started;
@@ -62,7 +65,15 @@ class Leg(_Model):
     reverse: bool = False  # MAV_CMD_DO_SET_REVERSE: back out, cameras still on the quay
     arrive_radius_m: float = Field(0.15, gt=0.0, le=10.0)
     hold_s: float = Field(0.0, ge=0.0, le=3600.0)
+    settle_s: float = Field(0.0, ge=0.0, le=600.0)
     timeout_s: float = Field(120.0, gt=0.0, le=3600.0)
+
+    @model_validator(mode="after")
+    def _settles_within_the_hold(self) -> Leg:
+        if self.settle_s > 0.0 and (self.phase != "hold" or self.settle_s >= self.hold_s):
+            raise ValueError(f"settle_s {self.settle_s:g}: only on a hold leg, and shorter than "
+                             f"its hold_s ({self.hold_s:g})")
+        return self
 
 
 class RenderSettings(_Model):

@@ -11,9 +11,11 @@ and yaw test ratios, and the loop's costs: render and pipeline wall milliseconds
 
 The summary (``summary.json``, :func:`summarise`):
 
-* berth error: while holding on a ``hold`` leg, the true horizontal distance of the body
-  origin from the target (median, 95th percentile, max, m); also our estimate's and the
-  autopilot's error against the truth;
+* berth error: while holding on a ``hold`` leg, from the leg's ``settle_s`` after the hold
+  opened, the true horizontal distance of the body origin from the target (median, 95th
+  percentile, max, m); the frames before that apart (``berth_entry_m``: the boat still
+  closing on the target from the leg's arrive radius); also our estimate's and the
+  autopilot's error against the truth while holding;
 * cross-track error: on ``approach`` legs, the true distance from the straight line from
   where the leg began to its target (median, max, m);
 * gaps: the longest time between estimates sent while our status stays ``ok`` (a stretch
@@ -87,11 +89,14 @@ def ok_gaps_s(rows: list[dict]) -> tuple[list[float], float]:
 
 
 def summarise(rows: list[dict], leg_from: dict[str, tuple[float, float]],
-              texts: list[str], truth_source: str) -> dict:
+              texts: list[str], truth_source: str,
+              settle_s: dict[str, float] | None = None) -> dict:
     """The run's summary (see the module docstring); ``leg_from``: where each leg began
-    (north, east m), ``texts``: the autopilot's STATUSTEXTs."""
-    berth, est_hold, ap_hold, xtrack, nees = [], [], [], [], []
+    (north, east m), ``texts``: the autopilot's STATUSTEXTs, ``settle_s``: each hold leg's
+    settle time (s; Leg.settle_s, none: 0)."""
+    berth, entry, est_hold, ap_hold, xtrack, nees = [], [], [], [], [], []
     by_leg: dict[str, dict] = {}
+    opened: dict[str, float] = {}  # hold leg -> its first holding frame's time
     for r in rows:
         leg = r.get("leg")
         if leg is None or r.get("truth_n_m") is None:
@@ -99,7 +104,9 @@ def summarise(rows: list[dict], leg_from: dict[str, tuple[float, float]],
         truth = np.array([r["truth_n_m"], r["truth_e_m"]])
         target = np.array([r["target_n_m"], r["target_e_m"]])
         if r["phase"] == "hold" and r.get("holding"):
-            berth.append(float(np.linalg.norm(truth - target)))
+            t_open = opened.setdefault(leg, r["t_s"])
+            settled = r["t_s"] - t_open >= (settle_s or {}).get(leg, 0.0)
+            (berth if settled else entry).append(float(np.linalg.norm(truth - target)))
             if r.get("est_status") == "ok":
                 est_hold.append(float(np.hypot(r["est_n_m"] - truth[0], r["est_e_m"] - truth[1])))
             if r.get("ap_n_m") is not None:
@@ -127,6 +134,7 @@ def summarise(rows: list[dict], leg_from: dict[str, tuple[float, float]],
         "frames": len(rows),
         "frame_interval_s": _stats(frame_dt),
         "berth_error_m": _stats(berth),
+        "berth_entry_m": _stats(entry),
         "estimate_error_holding_m": _stats(est_hold),
         "autopilot_error_holding_m": _stats(ap_hold),
         "cross_track_m": _stats(xtrack),

@@ -30,6 +30,9 @@ legs:                            # GUIDED targets, one after another
     speed_mps: 0.2
     arrive_radius_m: 0.10
     hold_s: 30.0                 # hold 30 s at the berth
+    settle_s: 2.0                # default 0; the berth error is scored from this long after the hold
+                                 # opens (before: berth_entry_m): the hold opens at arrive_radius_m, the
+                                 # boat still closing; from 0.2 m/s at WP_ACCEL 0.15 m/s^2 it stops in 1.3 s
     timeout_s: 60.0
   - name: leave
     phase: leave

@@ -13,6 +13,6 @@ legs:
   - {name: approach, phase: approach, north_m: -2.0, east_m: 0.0, speed_mps: 0.5,
      arrive_radius_m: 0.15, timeout_s: 120.0}
   - {name: berth, phase: hold, north_m: -2.0, east_m: 0.0, speed_mps: 0.2,
-     arrive_radius_m: 0.10, hold_s: 30.0, timeout_s: 60.0}
+     arrive_radius_m: 0.10, hold_s: 30.0, settle_s: 2.0, timeout_s: 60.0}
   - {name: leave, phase: leave, north_m: -8.0, east_m: 0.0, speed_mps: 0.5, reverse: true,
      arrive_radius_m: 0.5, timeout_s: 40.0}
