@@ -25,7 +25,6 @@ import numpy as np
 from vispos.filters.measurement import batch_update
 from vispos.filters.state import YAW, E, N
 from vispos.filters.track import CONFIRM_MAX_YAW_SIGMA_RAD, flat_start_state
-from vispos.geometry import wrap_angle
 
 if TYPE_CHECKING:
     from vispos.filters.ekf import NavFilter
@@ -79,12 +78,7 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
         tr.heading_frame(float(x_f[YAW]), max(float(P[YAW, YAW]), v_f * hs.scale))
     else:
         tr.heading_frame(float(x_f[YAW]), v_f * hs.scale / hs.information_factor)
-    target = tr.heading_var_supported(HEADING_CONFIRM_PROBABILITY)
-    if tr.heading_max[0] > 0.0:  # after the start's own frame (the start rules set that one)
-        # the track's heading off the frames' own by d: its squared error under what the
-        # frames support is budget + d^2 (the joint update can walk where no frame put it)
-        d = float(wrap_angle(nf._ekf.x[YAW] - tr.heading_frames_mean()))
-        target = max(target, tr.heading_var_budget + d * d)
+    target = tr.heading_var_supported(HEADING_CONFIRM_PROBABILITY, float(nf._ekf.x[YAW]))
     pyy = float(P[YAW, YAW])
     if pyy < target:
         g = np.zeros(len(P))

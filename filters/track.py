@@ -153,7 +153,7 @@ class Track(Rewindable):
             return None
         return _pooled(self.heading_rest, self.heading_max)[1]
 
-    def heading_var_supported(self, probability: float) -> float:
+    def heading_var_supported(self, probability: float, track_yaw: float | None = None) -> float:
         """The heading variance (rad^2) the fused frames support without trusting any one
         frame alone. The most informative frame since the start is tested by the rest:
         where they know the heading as well as it does (or as well as
@@ -163,7 +163,14 @@ class Track(Rewindable):
         spread (their means apart, weighted by their information); at most
         :data:`HEADING_SUPPORT_MAX_VAR`. At 12-16 m one frame heading in 30-100 was more
         than 4 of its own sigma off (two markers 0.8 m apart), and a young track rested on
-        it: the first outputs 1-2 m off, heading 5-9 deg off at a claimed 1-2 deg."""
+        it: the first outputs 1-2 m off, heading 5-9 deg off at a claimed 1-2 deg.
+
+        With the track's heading ``track_yaw`` (rad), also never less than its squared
+        error under what the frames support, budget + d^2, d the track's heading less the
+        frames' own (:meth:`heading_frames_mean`): the joint update can walk where no frame
+        put it (a start at 13.4 m 4.9 deg off while its frames said 1.3 +- 1.9 claimed 1.9
+        deg, 1.15 m off). Both tests wait for a second frame (the start's own is ruled by
+        the start)."""
         budget = self.heading_var_budget
         (i_max, psi_max), (i_rest, psi_rest) = self.heading_max, self.heading_rest
         if budget is None or i_max <= 0.0:
@@ -171,11 +178,16 @@ class Track(Rewindable):
         d = float(wrap_angle(psi_max - psi_rest))
         tested = i_rest * max(1.0 / i_max, HEADING_TEST_STEPS * self.heading_q_step) >= 1.0
         if tested and d * d <= chi2_threshold(1, probability) * (1.0 / i_max + 1.0 / i_rest):
-            return budget
-        total = i_max + i_rest
-        spread = budget + i_max * i_rest / (total * total) * d * d
-        alone = 1.0 / i_rest if i_rest > 0.0 else np.inf
-        return max(budget, min(max(alone, spread), HEADING_SUPPORT_MAX_VAR))
+            var = budget
+        else:
+            total = i_max + i_rest
+            spread = budget + i_max * i_rest / (total * total) * d * d
+            alone = 1.0 / i_rest if i_rest > 0.0 else np.inf
+            var = max(budget, min(max(alone, spread), HEADING_SUPPORT_MAX_VAR))
+        if track_yaw is not None:
+            off = float(wrap_angle(track_yaw - self.heading_frames_mean()))
+            var = max(var, budget + off * off)
+        return var
 
     def restarted(self, t_s: float, gap: float) -> str:
         """The fixes after a stale coast restart the track where it is (confirmation

@@ -1553,7 +1553,7 @@ def test_the_heading_budget_widens_a_heading_the_frames_do_not_support():
 
 
 def test_the_heading_budget_believes_no_frame_alone():
-    """Track.heading_var_supported (steps.heading_budget): a young track whose heading
+    """Track.heading_var_supported (heading.heading_budget): a young track whose heading
     rests on one sharp frame (2 deg) after wide ones (15 deg) is given what the others
     support, not the sharp frame's 2 deg; once further frames as sharp agree with it, the
     budget stands; sharp groups that disagree by 6 of their sigma give at least their
@@ -1583,7 +1583,12 @@ def test_the_heading_budget_believes_no_frame_alone():
     assert supported > 4.0 * t.heading_var_budget and supported <= HEADING_SUPPORT_MAX_VAR
 
     # the frames' own heading: both groups pooled by their information
-    assert t.heading_frames_mean() == pytest.approx(np.deg2rad((0.0 + 0.2 + 6.0 * 2.0) / 4.0), abs=1e-9)
+    mean = np.deg2rad((0.0 + 0.2 + 6.0 * 2.0) / 4.0)
+    assert t.heading_frames_mean() == pytest.approx(mean, abs=1e-9)
+    # a track heading 10 deg off the frames' own: at least budget + (10 deg)^2; on them, as without
+    off = t.heading_var_budget + (10.0 * np.pi / 180.0) ** 2
+    assert t.heading_var_supported(0.99, mean + np.deg2rad(10.0)) == pytest.approx(max(off, supported))
+    assert t.heading_var_supported(0.99, mean) == pytest.approx(supported, rel=1e-12)
 
     t = Track(FilterConfig())
     assert t.heading_frames_mean() is None
@@ -1596,7 +1601,7 @@ def test_the_heading_budget_believes_no_frame_alone():
 
 
 def test_a_track_heading_off_its_frames_own_is_widened_by_the_offset():
-    """steps.heading_budget: a track whose heading the joint update put 5 deg off what its
+    """heading.heading_budget: a track whose heading the joint update put 5 deg off what its
     frames' own headings say (15 m out, frames of about 4 deg each; set here into its state
     by turning it about the markers, the covariance kept) is given at
     least the offset's square on its heading variance (its squared error under the frames),
