@@ -197,6 +197,13 @@ tracking:                          # ROI tracking (vispos/vision/tracking.py, be
   predict_entries: true            # default true; also search where untracked mapped markers should appear
                                    # (pose of a tracked marker + the marker map), so entering markers are found
   max_track_age_s: 1.0             # default 1.0; a track not updated for this long is dropped
+  background_search: auto          # default auto; where the background-rate full-frame search runs:
+                                   #   thread: in a thread of its own, the frame going on with its ROIs
+                                   #     (a full search is ~12 ms of one frame's latency otherwise);
+                                   #     what it finds is searched for in the next images' ROIs
+                                   #   inline: in the frame, as a lost marker's search always is (the
+                                   #     same result on every run); auto: thread in `vispos daemon`,
+                                   #     inline in the offline commands
 
 learned_detector:                  # learned proposals + ArUco decoding (vispos/vision/learned.py, bench/learned.py):
                                    # a small CNN says where markers may be; each place is upscaled and

@@ -157,6 +157,86 @@ def test_a_new_marker_is_found_at_the_background_rate():
     assert trk.stats.full_searches == 2  # the first image and the 4th-image background search
 
 
+def _held(trk):
+    """The tracker's background search, held until the returned event is set (then the
+    real search): a frame that returns while it is held did not wait for it."""
+    import threading
+
+    go, raw = threading.Event(), trk._bg_raw
+
+    def held(image):
+        assert go.wait(10.0)
+        return raw(image)
+    trk._bg_raw = held
+    return go
+
+
+def test_the_background_search_runs_beside_the_frames_and_its_finds_are_tracked():
+    """tracking.background_search thread: the 4th image's background-rate search runs in its
+    thread (held there: the frames go on without it, on their ROIs); once it is done, what it
+    found that was not tracked is searched for in the next image's ROIs and tracked from
+    there, without a full-frame search in line."""
+    trk = RoiTracker(_detector(), RIG, predict_entries=False, full_search_every_frames=4,
+                     background_thread=True)
+    go = _held(trk)
+    one = _scene([(1, 150, 200, 50)])
+    two = _scene([(1, 150, 200, 50), (2, 450, 260, 50)])
+    try:
+        seen = [sorted(_ids_corners(trk.detect(im, 0.1 * k, "left")))
+                for k, im in enumerate([one, one, two, two, two])]
+        assert seen == [[1]] * 5  # the 4th image's search held: marker 2 not yet known
+        assert trk.stats.background_searches == 1 and trk.stats.full_searches == 1
+        go.set()
+        trk._bg["left"][1].result(10.0)
+        assert sorted(_ids_corners(trk.detect(two, 0.5, "left"))) == [1, 2]
+        assert trk.stats.background_found == 1 and trk.stats.full_searches == 1
+        assert sorted(_ids_corners(trk.detect(two, 0.6, "left"))) == [1, 2]  # now tracked
+        assert not trk.last_full_search
+    finally:
+        go.set()
+        trk.close()
+
+
+def test_a_second_copy_found_in_the_background_is_returned_with_the_tracked_one():
+    """A copy of a tracked id elsewhere in the image (a decoy, a phantom) found by the
+    background search: the next ROIs find both, flagged duplicate, for the fix maker to keep
+    the one that fits the map; a lost marker still searches the full frame at once."""
+    trk = RoiTracker(_detector(), RIG, predict_entries=False, full_search_every_frames=2,
+                     background_thread=True)
+    one = _scene([(1, 150, 200, 50)])
+    both = _scene([(1, 150, 200, 50), (1, 450, 260, 50)])
+    try:
+        trk.detect(one, 0.0, "left")
+        trk.detect(both, 0.1, "left")  # the ROI of the tracked one: one copy
+        trk.detect(both, 0.2, "left")  # due: the background search starts
+        trk._bg["left"][1].result(10.0)
+        obs = trk.detect(both, 0.3, "left")
+        assert [o.marker_id for o in obs] == [1, 1] and all(o.duplicate for o in obs)
+        assert trk.stats.full_searches == 1
+        gone = _scene([(1, 520, 80, 50)])  # both gone from where they were: lost
+        assert sorted(_ids_corners(trk.detect(gone, 0.4, "left"))) == [1]
+        assert trk.last_full_search and trk.stats.full_lost == 1
+    finally:
+        trk.close()
+
+
+def test_background_search_auto_is_a_thread_in_real_time_only(tmp_path):
+    from vispos.pipeline import Pipeline
+
+    cfg = THESIS
+    assert cfg.tracking.background_search == "auto"
+    offline, live = Pipeline(cfg), Pipeline(cfg, realtime=True)
+    assert offline.finder._pool is None and live.finder._pool is not None
+    live.close()
+    assert live.finder._pool is None
+    forced = cfg.model_copy(update={"tracking": cfg.tracking.model_copy(
+        update={"background_search": "inline"})})
+    assert Pipeline(forced, realtime=True).finder._pool is None
+    with pytest.raises(ConfigError, match=r"tracking\.background_search"):
+        config_from_dict({**THESIS.model_dump(mode="json", warnings=False),
+                          "tracking": {"background_search": "sometimes"}}, "x")
+
+
 def test_an_unmapped_or_phantom_id_is_never_returned():
     trk = RoiTracker(_detector(), RIG, predict_entries=False)
     img = _scene([(1, 150, 200, 50), (9, 450, 260, 50)])  # 9 is not in the map

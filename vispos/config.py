@@ -176,6 +176,7 @@ class TrackingConfig(_Model):
     full_search_every_frames: int = Field(15, ge=1, le=10000)
     predict_entries: bool = True
     max_track_age_s: float = Field(1.0, gt=0.0, le=60.0)
+    background_search: Literal["auto", "inline", "thread"] = "auto"
 
 
 class LearnedDetectorConfig(_Model):

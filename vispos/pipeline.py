@@ -78,7 +78,7 @@ class Pipeline:
     def __init__(self, cfg: Config, out_dir: Path | None = None, mavlink=None,
                  outputs: Iterable = (),
                  attitude_source: Callable[[float], Iterable[AttitudeSample]] | None = None,
-                 fuse: bool = True, recorders: Iterable = ()):
+                 fuse: bool = True, recorders: Iterable = (), realtime: bool = False):
         # the filter's import is slow (scipy.linalg): keep it off the CLI's start-up path
         from vispos.filters.ekf import NavFilter
 
@@ -87,8 +87,9 @@ class Pipeline:
         self.detector = MarkerDetector(cfg.aruco.dictionary, self.rig.markers.keys(),
                                        cfg.aruco.corner_refinement, cfg.aruco.min_marker_px,
                                        intrinsics={c.name: (c.K, c.D) for c in self.rig.cameras})
-        # the detector itself, or ROI tracking around it (config `tracking`)
-        self.finder = marker_finder(self.detector, self.rig, cfg)
+        # the detector itself, or ROI tracking around it (config `tracking`; ``realtime``, the
+        # daemon: its background search in a thread by default, tracking.background_search)
+        self.finder = marker_finder(self.detector, self.rig, cfg, realtime)
         self.fixmaker = FixMaker(self.rig, FixSettings.from_config(cfg),
                                  CheckSettings.from_config(cfg))
         self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()},
@@ -286,6 +287,9 @@ class Pipeline:
         return None
 
     def close(self) -> None:
+        close = getattr(self.finder, "close", None)
+        if close is not None:
+            close()  # the ROI tracker's background search thread, if any
         for log in (self._fix_log, self._nav_log):
             if log is not None:
                 log.close()

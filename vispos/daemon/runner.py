@@ -127,7 +127,8 @@ class Daemon(DaemonOutputs):
         self.viewers = Viewers(cfg, d, self.log_dir, on_event=self.event)
         # the filter's pipeline, and one per vision thread (detectors are not shared)
         self.pipeline = Pipeline(cfg, None, recorders=self.viewers.recorders)
-        self.vision_pipelines = [Pipeline(cfg, None) for _ in range(d.vision_threads)]
+        # (real time: the ROI tracker's background search off the frames' path, tracking.background_search)
+        self.vision_pipelines = [Pipeline(cfg, None, realtime=True) for _ in range(d.vision_threads)]
         self.outputs = outputs  # (bridge, name, url)
 
         clock = self.clock = PlaybackClock()
@@ -514,6 +515,8 @@ class Daemon(DaemonOutputs):
         for c in self.cameras.values():
             if not c.is_alive():
                 c.source.close()
+        for p in self.vision_pipelines:
+            p.close()  # the ROI trackers' background search threads
         for bridge, _, _ in self.outputs:
             try:
                 bridge.transport.close()

@@ -23,6 +23,7 @@ facts; ``bench/corners.py``):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -112,6 +113,20 @@ class MarkerDetector:
         if ids is None:
             return [], []
         return [c.reshape(4, 2).astype(np.float64) for c in corners], [int(i) for i in ids.ravel()]
+
+    def raw_detector(self) -> Callable[[np.ndarray], tuple[list[np.ndarray], list[int]]]:
+        """A :meth:`detect_raw` on an OpenCV detector of its own (same dictionary and
+        parameters), for another thread: one ``cv2.aruco.ArucoDetector`` is not shared
+        between threads."""
+        det = cv2.aruco.ArucoDetector(self.dictionary, self._detector.getDetectorParameters())
+
+        def detect_raw(image: np.ndarray) -> tuple[list[np.ndarray], list[int]]:
+            corners, ids, _ = det.detectMarkers(gray8(image))
+            if ids is None:
+                return [], []
+            return ([c.reshape(4, 2).astype(np.float64) for c in corners],
+                    [int(i) for i in ids.ravel()])
+        return detect_raw
 
     def detect(self, image: np.ndarray, t_s: float, camera: str) -> list[MarkerObservation]:
         """Mapped markers in ``image`` with refined corners (distorted px)."""

@@ -437,6 +437,12 @@ class LearnedAssist:
         if forget is not None:
             forget(camera, marker_id)
 
+    def close(self) -> None:
+        """Pass on to the base finder (see :meth:`RoiTracker.close`)."""
+        close = getattr(self.base, "close", None)
+        if close is not None:
+            close()
+
 
 def load_learned(detector: MarkerDetector, cfg) -> LearnedDetector | None:
     """The configured LearnedDetector, or None (with a warning) when its model cannot be

@@ -17,6 +17,16 @@ per image:
    ROI (lost), when nothing is tracked, and every ``full_search_every_frames``
    images (the background rate that catches anything the prediction missed).
 
+With ``background_thread`` (``tracking.background_search``: the daemon's default), the
+background-rate search of step 3 runs in a thread of its own on that image while the
+frame goes on with its ROIs (OpenCV releases the GIL; a full-frame search is ~12 ms
+that would otherwise land on one frame's latency every ``full_search_every_frames``
+images); what it finds that is not tracked (a marker entering unpredicted, a second
+copy of a tracked id) is searched for in the next images' ROIs, where found it is
+tracked. A lost marker, nothing tracked and :meth:`RoiTracker.forget` still search the
+full frame at once. Without it (offline commands) every search is in line and a run's
+result is the same on every run.
+
 ROIs that overlap are merged and searched once. Raw corners found in a crop are
 shifted back to full-image pixels and go through the same rules and the same
 corner refinement on the full image as full-frame detection
@@ -30,6 +40,7 @@ times are capture-clock seconds.
 from __future__ import annotations
 
 import math
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
@@ -37,7 +48,7 @@ import numpy as np
 
 from vispos.geometry import Rig, marker_corners_local
 from vispos.records import MarkerObservation
-from vispos.vision.detection import MarkerDetector, gray8
+from vispos.vision.detection import MarkerDetector, gray8, min_side_px
 
 Box = tuple[int, int, int, int]  # x0, y0, x1, y1: pixel columns x0..x1-1, rows y0..y1-1
 
@@ -93,6 +104,9 @@ class TrackingStats:
     full_searches: int = 0
     full_lost: int = 0  # full searches because a tracked marker was not in its ROI
     full_scheduled: int = 0  # background-rate and nothing-tracked full searches
+    background_searches: int = 0  # background-rate full searches run in the background thread
+    background_found: int = 0  # markers a background search found and the next ROIs then tracked
+    background_errors: int = 0  # background searches that raised (the frames went on)
     roi_searches: int = 0  # crops searched
     roi_px: int = 0  # pixels searched in crops
     entered: int = 0  # markers found through a map prediction (not tracked before)
@@ -156,13 +170,15 @@ class RoiTracker:
     crop thresholds like the full image); ``motion_margin``: extra margin as a
     fraction of the predicted motion since the last detection;
     ``full_search_every_frames``: background full-frame search rate per camera;
-    ``predict_entries``: search where untracked mapped markers should appear.
+    ``predict_entries``: search where untracked mapped markers should appear;
+    ``background_thread``: run the background-rate full search in a thread of its own
+    (see the module docstring; :meth:`close` ends it).
     """
 
     def __init__(self, detector: MarkerDetector, rig: Rig, roi_scale: float = 2.0,
                  roi_margin_px: float = 16.0, motion_margin: float = 0.5,
                  full_search_every_frames: int = 15, predict_entries: bool = True,
-                 max_track_age_s: float = 1.0):
+                 max_track_age_s: float = 1.0, background_thread: bool = False):
         self.detector = detector
         self.rig = rig
         self.roi_scale = float(roi_scale)
@@ -176,6 +192,15 @@ class RoiTracker:
         self._since_full: dict[str, int] = {c: 10**9 for c in self._cams}
         self.stats = TrackingStats()
         self.last_full_search = False  # whether the last detect() searched the full frame
+        # the background search: its thread, its own OpenCV detector, per camera the search
+        # in flight (capture time, future of raw corners and ids), and the markers found
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="vispos-roi-search") \
+            if background_thread else None
+        self._bg_raw = detector.raw_detector() if background_thread else None
+        self._bg: dict[str, tuple[float, Future]] = {}
+        self._bg_found: dict[str, list[tuple[np.ndarray, int, float]]] = {}  # corners, id, t_s
+        self._force_full: set[str] = set()  # cameras whose next image is searched whole at once
+        self.last_background_error: str | None = None
         p = cv2.aruco.DetectorParameters()
         p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         self._crop_params = p
@@ -194,10 +219,21 @@ class RoiTracker:
             del tracks[mid]
         h, w = image.shape[:2]
         self._since_full[camera] = self._since_full.get(camera, 10**9) + 1
-        full = not tracks or self._since_full[camera] >= self.full_every
-        if full:
+        due = self._since_full[camera] >= self.full_every
+        if not tracks or camera in self._force_full or (due and self._pool is None):
             st.full_scheduled += 1
             return self._full(image, t_s, camera)
+        self._collect_background(camera, tracks)
+        if due and camera not in self._bg:
+            pool = self._pool
+            try:
+                fut = pool.submit(self._bg_raw, image)
+            except (RuntimeError, AttributeError):  # closed under a frame: search in line
+                st.full_scheduled += 1
+                return self._full(image, t_s, camera)
+            self._since_full[camera] = 0
+            st.background_searches += 1
+            self._bg[camera] = (t_s, fut)
         boxes: list[Box] = []
         expected: set[int] = set()
         for mid, tr in list(tracks.items()):
@@ -215,6 +251,7 @@ class RoiTracker:
                 expected.add(mid)
         if self.predict_entries and tracks:
             boxes.extend(self._entry_boxes(camera, (w, h), t_s))
+        boxes.extend(self._background_boxes(camera, tracks, t_s, (w, h)))
         corners, ids = self._detect_boxes(image, boxes)
         if not expected.issubset(ids):
             st.full_lost += 1
@@ -224,7 +261,13 @@ class RoiTracker:
         if not expected.issubset(found):  # e.g. now a duplicate or too small: let full frame judge
             st.full_lost += 1
             return self._full(image, t_s, camera)
-        st.entered += len(found - set(tracks))
+        new = found - set(tracks)
+        st.entered += len(new)
+        if self._bg_found.get(camera):
+            from_bg = {mid for _, mid, _ in self._bg_found[camera]}
+            st.background_found += len(new & from_bg) + len(
+                {o.marker_id for o in obs if o.duplicate} & from_bg)
+            self._bg_found[camera] = []  # searched for once: what was not found is gone
         self._update_tracks(camera, corners, ids, found, t_s)
         self.last_full_search = False
         return obs
@@ -240,11 +283,21 @@ class RoiTracker:
         if tracks is not None and tracks.pop(marker_id, None) is not None:
             self.stats.forgotten += 1
             self._since_full[camera] = self.full_every
+            self._force_full.add(camera)
+
+    def close(self) -> None:
+        """End the background search thread (if any), waiting for a search in flight."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        self._bg.clear()
 
     # ------------------------------------------------------------ internals
     def _full(self, image, t_s, camera) -> list[MarkerObservation]:
         self.stats.full_searches += 1
         self._since_full[camera] = 0
+        self._force_full.discard(camera)
+        self._bg_found.pop(camera, None)  # this search finds all of it anew
         corners, ids = self.detector.detect_raw(image)
         obs = self.detector.observations(image, corners, ids, t_s, camera)
         found = {o.marker_id for o in obs}
@@ -254,6 +307,50 @@ class RoiTracker:
         self._update_tracks(camera, corners, ids, found, t_s)
         self.last_full_search = True
         return obs
+
+    def _collect_background(self, camera: str, tracks: dict[int, _Track]) -> None:
+        """Take the camera's finished background search, if any: the mapped markers it found
+        that are not tracked, and second copies of tracked ids (farther from their track's
+        prediction than the track's own size), are searched for in this image's ROIs."""
+        entry = self._bg.get(camera)
+        if entry is None or not entry[1].done():
+            return
+        del self._bg[camera]
+        t_bg, fut = entry
+        try:
+            corners, ids = fut.result()
+        except Exception as exc:  # noqa: BLE001 - a failed search must not stop the frame
+            self.stats.background_errors += 1
+            self.last_background_error = f"{type(exc).__name__}: {exc}"
+            return
+        found = []
+        for c, mid in zip(corners, ids, strict=True):
+            if mid not in self.detector.mapped_ids or min_side_px(c) < self.detector.min_marker_px:
+                continue
+            tr = tracks.get(mid)
+            if tr is not None and np.linalg.norm(_centre_px(c) - _centre_px(tr.predict(t_bg))) \
+                    <= max(tr.size_px, 1.0):
+                continue  # the tracked marker itself
+            found.append((c, mid, t_bg))
+        self._bg_found[camera] = found
+
+    def _background_boxes(self, camera: str, tracks: dict[int, _Track], t_s: float,
+                          size: tuple[int, int]) -> list[Box]:
+        """ROIs about what the camera's last background search found, moved on to ``t_s``
+        with the tracked markers' common image motion (the vessel's), widened by it."""
+        found = self._bg_found.get(camera)
+        if not found:
+            return []
+        v = _median_velocity([tr.velocity_pxps for tr in tracks.values()])
+        boxes = []
+        for c, _, t_bg in found:
+            dt = t_s - t_bg
+            motion = math.sqrt(v.dot(v)) * abs(dt)
+            box = roi_about_centre(c + v * dt, self.roi_scale,
+                                   self.roi_margin_px + max(self.motion_margin, 1.0) * motion, size)
+            if box is not None:
+                boxes.append(box)
+        return boxes
 
     def _update_tracks(self, camera, corners, ids, found, t_s) -> None:
         tracks = self._tracks[camera]
@@ -344,18 +441,22 @@ def _median_velocity(v: list[np.ndarray]) -> np.ndarray:
     return np.median(v, axis=0)
 
 
-def marker_finder(detector: MarkerDetector, rig: Rig, cfg):
+def marker_finder(detector: MarkerDetector, rig: Rig, cfg, realtime: bool = False):
     """What the pipeline calls ``detect(image, t_s, camera)`` on: ``detector`` itself, a
-    :class:`RoiTracker` around it when ``cfg.tracking.enabled``, and that wrapped in a
+    :class:`RoiTracker` around it when ``cfg.tracking.enabled`` (its background search in a
+    thread where ``cfg.tracking.background_search`` says so: ``auto`` where ``realtime``,
+    the daemon), and that wrapped in a
     :class:`~vispos.vision.learned.LearnedAssist` when ``cfg.learned_detector.enabled`` (and its
     model loads; otherwise a warning and no learned detection)."""
     t = cfg.tracking
     finder = detector
+    background_thread = t.background_search == "thread" or (t.background_search == "auto" and realtime)
     if t.enabled:
         finder = RoiTracker(detector, rig, roi_scale=t.roi_scale, roi_margin_px=t.roi_margin_px,
                             motion_margin=t.motion_margin,
                             full_search_every_frames=t.full_search_every_frames,
-                            predict_entries=t.predict_entries, max_track_age_s=t.max_track_age_s)
+                            predict_entries=t.predict_entries, max_track_age_s=t.max_track_age_s,
+                            background_thread=background_thread)
     if cfg.learned_detector.enabled:
         from vispos.vision.learned import LearnedAssist, load_learned
 
