@@ -103,7 +103,7 @@ class DaemonRun:
     """``vispos daemon`` on ``rec`` (both sides, looping), MAVLink to a local sink."""
 
     def __init__(self, rec: Path, work: Path, vision_threads: int = 1, daemon_extra: dict | None = None,
-                 nmea: bool = False, nmea_url: str | None = None):
+                 nmea: bool = False, nmea_url: str | None = None, config_extra: dict | None = None):
         from vispos.rig_json import config_from_rig_json
 
         self.work = work
@@ -127,7 +127,7 @@ class DaemonRun:
         elif nmea_url:  # NMEA to a URL the caller reads (a tcp-server: its clients)
             outputs["nmea"] = {"enabled": True, "url": nmea_url}
         cfg = config_from_rig_json(json.loads((rec / "rig.json").read_text()),
-                                   base={"daemon": d, "outputs": outputs})
+                                   base={**(config_extra or {}), "daemon": d, "outputs": outputs})
         self.cfg_path = work / "daemon.yaml"
         self.cfg_path.write_text(yaml.safe_dump(cfg.model_dump(mode="json", exclude_none=True)))
         self.out = (work / "daemon.out").open("w")

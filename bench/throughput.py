@@ -1,6 +1,7 @@
 """Highest sustained 1280x1024 stereo rate of `vispos daemon` on this machine.
 
     python bench/throughput.py [--rates 5,8,10,12,15,20] [--seconds 20] [--vision-threads 1]
+                               [--background-search auto|inline|thread]
 
 For each camera rate (ascending) the simulated recording is re-timed to it and played
 live, looping; a rate is *sustained* when at most 2 % of the stereo captures are lost
@@ -25,13 +26,16 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="measured seconds per rate")
     ap.add_argument("--warmup-s", type=float, default=5.0)
     ap.add_argument("--vision-threads", type=int, default=1)
+    ap.add_argument("--background-search", choices=("auto", "inline", "thread"), default="auto",
+                    help="tracking.background_search (auto: thread, the daemon's default)")
     ap.add_argument("--scenario", default="short")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, status)")
     args = ap.parse_args()
     work = workdir()
     rec = simulated_recording(work, args.scenario)
     print(f"throughput: 1280x1024 stereo, {os.cpu_count()} cores (load average "
-          f"{os.getloadavg()[0]:.1f}), vision threads {args.vision_threads}, "
+          f"{os.getloadavg()[0]:.1f}), vision threads {args.vision_threads}, background search "
+          f"{args.background_search}, "
           f"{args.seconds:g} s per rate")
     print(f"{'camera fps':>10}{'processed':>11}{'lost %':>8}{'stale':>7}"
           f"{'lat med ms':>11}{'lat p99 ms':>11}{'vision ms':>10}  sustained")
@@ -39,7 +43,8 @@ def main() -> int:
     for rate in (float(r) for r in args.rates.split(",")):
         wd = work / f"r{rate:g}"
         wd.mkdir()
-        run = DaemonRun(retimed(rec, rate, work), wd, args.vision_threads)
+        run = DaemonRun(retimed(rec, rate, work), wd, args.vision_threads,
+                        config_extra={"tracking": {"background_search": args.background_search}})
         run.wait_ready()
         run.sleep(args.warmup_s)
         s0 = run.status()

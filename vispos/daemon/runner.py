@@ -330,6 +330,16 @@ class Daemon(DaemonOutputs):
                 att_lines.append(attitude_to_dict(a))
             self.attitude_samples += len(att_lines)
             est = pipe.fuse(frame, fixes)
+            if est is not None:
+                # out first: the logs' serialisation and writes (~1-2 ms a frame at 30 fps)
+                # need not stand between the estimate and the autopilot
+                self.estimates += 1
+                self.last_estimate = est
+                with self.ocond:
+                    if len(self.oqueue) == self.oqueue.maxlen:
+                        self.output_dropped += 1
+                    self.oqueue.append(est)
+                    self.ocond.notify()
             # as vispos run writes it: attitude, the frame's fixes, then its frame line, so
             # `vispos replay` reproduces the daemon's filtered log
             fix_lines = att_lines + [fix_to_dict(f) for f in r.fixes] + [
@@ -362,14 +372,6 @@ class Daemon(DaemonOutputs):
             for ev in events:
                 self.event(f"filter: {ev}")
             self.stages["filter"].add(time.perf_counter() - t0)
-            if est is not None:
-                self.estimates += 1
-                self.last_estimate = est
-                with self.ocond:
-                    if len(self.oqueue) == self.oqueue.maxlen:
-                        self.output_dropped += 1
-                    self.oqueue.append(est)
-                    self.ocond.notify()
 
     # -- status ------------------------------------------------------------------------
 
