@@ -22,6 +22,11 @@ per variant and mode, pooled over the scenes:
              the ok outputs in the bin (left camera to the nearest marker, true pose)
     yawz     rms of (heading error / claimed heading sigma) over the ok outputs beyond 12 m
              (1 = honest; the issue: the claimed heading sigma is several times too small)
+    along / across
+             median |horizontal error| (cm) along and across the line of sight (left camera
+             to the nearest marker, horizontal) of the ok outputs at 12-20 m: range comes from
+             the markers' size and disparity, the across part from the heading (range x
+             heading error) and the bearing
 
 and then the same per scene, rig and seed for the first variant. ``--starts R,...`` runs, instead
 of the whole approaches, each scene's light, waves and rig from a start R m from the nearest
@@ -51,16 +56,23 @@ CHI2_2DOF_999 = 13.815510557964274
 
 
 def _scored(run, out, cfg) -> dict:
-    from vispos.geometry import Rig, wrap_angle
+    from vispos.geometry import Rig, ned_from_body_rpy, wrap_angle
     from vispos.offline.metrics import Truth, score_estimates
 
     rig, truth = Rig.from_config(cfg), Truth(run.truth_rows)
     ok = [e for e in out.estimates if e.status == "ok"]
+    centres = [m.center_ned_m for m in rig.markers.values()]
     rows = []
     for s, est in zip(score_estimates(rig, truth, ok), (e for e in ok if truth.at(e.t_s) is not None),
                       strict=True):
-        yz = float(wrap_angle(est.yaw_rad - truth.at(est.t_s)[1][2])) / math.sqrt(est.yaw_var_rad2)
-        rows.append((s.range_m, s.horizontal_m, s.nees_horizontal, yz, est.t_s))
+        p, rpy = truth.at(est.t_s)
+        yz = float(wrap_angle(est.yaw_rad - rpy[2])) / math.sqrt(est.yaw_var_rad2)
+        cam = p + ned_from_body_rpy(*rpy) @ rig.left.t_body_cam_m
+        los = min(centres, key=lambda c: float(np.linalg.norm(c - cam)))[:2] - cam[:2]
+        u = los / max(float(np.linalg.norm(los)), 1e-9)
+        e = np.asarray(est.p_ned_m, float)[:2] - p[:2]
+        along, across = float(e @ u), float(e[1] * u[0] - e[0] * u[1])
+        rows.append((s.range_m, s.horizontal_m, s.nees_horizontal, yz, est.t_s, along, across))
     seen = [f.t_s for f in out.fixes if not f.extra.get("check_failed")]
     # seconds from the first frame with a usable fix to the first ok output
     wait = rows[0][4] - min(seen) if rows and seen else None
@@ -85,10 +97,14 @@ def _cells(results: list[dict]) -> str:
                    if b else "     -      -")
     far = [r[3] for r in rows if r[0] >= 12.0]
     out.append(f"{math.sqrt(np.mean(np.square(far))):5.2f}" if far else "    -")
+    b = [r for r in rows if 12.0 <= r[0] < 20.0]
+    out.append(f"{100 * np.median(np.abs([r[5] for r in b])):5.1f} {100 * np.median(np.abs([r[6] for r in b])):6.1f}"
+               if b else "    -      -")
     return "  ".join(out)
 
 
-HEAD = "  ok avail   first  wait silent   >50cm   7-12 m NEES  12-20 m NEES   yawz"
+HEAD = ("  ok avail   first  wait silent   >50cm   7-12 m NEES  12-20 m NEES   yawz"
+        "  along across")
 
 
 def main(argv: list[str] | None = None) -> int:
