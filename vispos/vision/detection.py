@@ -109,24 +109,14 @@ class MarkerDetector:
 
     def detect_raw(self, image: np.ndarray) -> tuple[list[np.ndarray], list[int]]:
         """All decoded markers (any id), contour corners, as (list of 4x2, ids)."""
-        corners, ids, _ = self._detector.detectMarkers(gray8(image))
-        if ids is None:
-            return [], []
-        return [c.reshape(4, 2).astype(np.float64) for c in corners], [int(i) for i in ids.ravel()]
+        return _decoded(self._detector, image)
 
     def raw_detector(self) -> Callable[[np.ndarray], tuple[list[np.ndarray], list[int]]]:
         """A :meth:`detect_raw` on an OpenCV detector of its own (same dictionary and
         parameters), for another thread: one ``cv2.aruco.ArucoDetector`` is not shared
         between threads."""
         det = cv2.aruco.ArucoDetector(self.dictionary, self._detector.getDetectorParameters())
-
-        def detect_raw(image: np.ndarray) -> tuple[list[np.ndarray], list[int]]:
-            corners, ids, _ = det.detectMarkers(gray8(image))
-            if ids is None:
-                return [], []
-            return ([c.reshape(4, 2).astype(np.float64) for c in corners],
-                    [int(i) for i in ids.ravel()])
-        return detect_raw
+        return lambda image: _decoded(det, image)
 
     def detect(self, image: np.ndarray, t_s: float, camera: str) -> list[MarkerObservation]:
         """Mapped markers in ``image`` with refined corners (distorted px)."""
@@ -265,6 +255,14 @@ def _sample(image: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
              for k in range(0, len(px), _REMAP_MAX_ROWS)]
     return (parts[0] if len(parts) == 1 else np.vstack(parts)).astype(np.float64)
+
+
+def _decoded(det: cv2.aruco.ArucoDetector, image: np.ndarray) -> tuple[list[np.ndarray], list[int]]:
+    """What ``det`` decodes in ``image``: contour corners (list of 4x2 float) and ids."""
+    corners, ids, _ = det.detectMarkers(gray8(image))
+    if ids is None:
+        return [], []
+    return [c.reshape(4, 2).astype(np.float64) for c in corners], [int(i) for i in ids.ravel()]
 
 
 def min_side_px(c: np.ndarray) -> float:

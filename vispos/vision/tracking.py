@@ -200,7 +200,6 @@ class RoiTracker:
         self._bg: dict[str, tuple[float, Future]] = {}
         self._bg_found: dict[str, list[tuple[np.ndarray, int, float]]] = {}  # corners, id, t_s
         self._force_full: set[str] = set()  # cameras whose next image is searched whole at once
-        self.last_background_error: str | None = None
         p = cv2.aruco.DetectorParameters()
         p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         self._crop_params = p
@@ -282,7 +281,6 @@ class RoiTracker:
         tracks = self._tracks.get(camera)
         if tracks is not None and tracks.pop(marker_id, None) is not None:
             self.stats.forgotten += 1
-            self._since_full[camera] = self.full_every
             self._force_full.add(camera)
 
     def close(self) -> None:
@@ -319,9 +317,8 @@ class RoiTracker:
         t_bg, fut = entry
         try:
             corners, ids = fut.result()
-        except Exception as exc:  # noqa: BLE001 - a failed search must not stop the frame
+        except Exception:  # noqa: BLE001 - a failed search must not stop the frame
             self.stats.background_errors += 1
-            self.last_background_error = f"{type(exc).__name__}: {exc}"
             return
         found = []
         for c, mid in zip(corners, ids, strict=True):
