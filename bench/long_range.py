@@ -34,7 +34,8 @@ marker (vispos.offline.faults.starting_at: 8 s closing a fifth of the range), on
 range: ``wait`` is then the cost of the start (track confirmation included) at that range, and
 ``silent`` counts the runs that never gave an ``ok`` output (an honest refusal where the markers
 are too small to trust). ``--lone-marker SIZE_M`` replaces each rig's map by one marker of that
-size at the map's centre (issue 24's lone far marker). Nothing is asserted; the
+size at the map's centre (issue 24's lone far marker); ``--add-marker 0.6,3`` adds one 0.6 m
+marker 3 m along the wall from the map's centre (issue 24's dusk scene). Nothing is asserted; the
 issue's targets are 0 outputs > 50 cm outside their ellipse, NEES within [1, 4], vision-only
 12-20 m median <= 20 cm.
 """
@@ -117,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="start each scene this far (m) from the nearest marker instead (8 s runs)")
     ap.add_argument("--lone-marker", type=float, default=None, metavar="SIZE_M",
                     help="replace each rig's map by one marker this size (m) at its centre")
+    ap.add_argument("--add-marker", default=None, metavar="SIZE_M,ALONG_M",
+                    help="add one mapped marker this size (m) this far along the wall (m, + = right) "
+                         "from each rig's map centre")
     ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key in every variant (repeatable; value read as YAML)")
@@ -130,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         render_scene,
         run_pipeline,
         starting_at,
+        with_added_marker,
         with_lone_marker,
         with_rig,
     )
@@ -150,6 +155,14 @@ def main(argv: list[str] | None = None) -> int:
         starts = [float(r) for r in args.starts.split(",") if r.strip()]
     except ValueError:
         ap.error(f"--starts: comma-separated ranges in metres, got {args.starts!r}")
+    added = None
+    if args.add_marker is not None:
+        try:
+            added = tuple(float(v) for v in args.add_marker.split(","))
+            if len(added) != 2 or added[0] <= 0:
+                raise ValueError
+        except ValueError:
+            ap.error(f"--add-marker: SIZE_M,ALONG_M with SIZE_M > 0, got {args.add_marker!r}")
     t0 = time.perf_counter()
     tmp = tempfile.TemporaryDirectory(prefix="vispos-long-range-")
     runs = []  # (group, name, run)
@@ -160,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
                     sc = with_rig(load_scenario(scene).model_copy(update={"seed": seed}), rig)
                     if args.lone_marker is not None:
                         sc = with_lone_marker(sc, args.lone_marker, tmp.name)
+                    if added is not None:
+                        sc = with_added_marker(sc, *added, tmp.name)
                     group = "approach" if start is None else f"from {start:g} m"
                     if start is not None:
                         sc = starting_at(sc, start)

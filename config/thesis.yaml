@@ -409,6 +409,10 @@ filter:
                                    #   and its early test's bounds (1 % either way)
     confirm_offset_m: 0.5          # default 0.5 (m); confirmed early once the frames rule out a heading
                                    #   error that would put the position this far off across the line of sight
+    arc_coverage: 0.999            # default 0.999; with steps.arc_covariance, the reported ellipse at this
+                                   #   probability holds the arc a heading error swings the position along, for
+                                   #   a heading error up to that two-sided quantile of its sigma (radial variance
+                                   #   9.8 r^2 yaw_var^2 at 0.999; 3/4, the arc's own variance, at most 0.9)
     resume_probability: 0.99       # default 0.99; after a stale coast the fixes continue the track
     resume_max_jump_m: 1.0         # default 1.0;   (no restart) inside this region of the prediction
                                    #   and within this distance of it

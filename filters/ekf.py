@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import statistics
 
 import numpy as np
 
@@ -108,6 +109,25 @@ __all__ = ["FilterSnapshot", "NavFilter"]
 MAX_FIX_FROM_FRAME_S = 1.0
 
 
+def arc_factor(coverage: float) -> float:
+    """The radial variance of the heading arc, in units of r^2 s2^2, that makes the reported
+    2-D ellipse at probability ``coverage`` hold the position for every heading error up to
+    the two-sided ``coverage`` quantile k of its sigma.
+
+    A heading error of k sigma puts the position k tangent sigmas along the arc's tangent
+    and k^2 r s2 / 2 inside it (small angles; the exact arc lies inside both): its NEES is
+    k^2 + k^4 / (4 F) with a radial variance F r^2 s2^2 (the linear radial sigma taken as
+    nil, the worst case), which equals the ellipse's chi-square (2 dof) quantile
+    c = -2 ln(1 - coverage) for F = k^4 / (4 (c - k^2)): 9.8 at 0.999 (k = 3.29, c = 13.8).
+    Never below 3/4, the arc's own variance (r^2 s2^2 / 2) plus its mean squared, which
+    the moment-matched ellipse would report, which it is below a coverage of about 0.88.
+    With 3/4 the 99.9 % ellipse held the arc only to 2.26 sigma (2.4 % of headings);
+    outputs 1-2 m off at 11-17 m (their heading 2.3-2.4 sigma off) fell outside it."""
+    k = statistics.NormalDist().inv_cdf(0.5 + 0.5 * coverage)
+    c = -2.0 * math.log1p(-coverage)
+    return max(0.75, k ** 4 / (4.0 * (c - k * k)))
+
+
 @dataclasses.dataclass(frozen=True, slots=True)
 class FilterSnapshot:
     """The filter's state before one input: what a rewind restores.
@@ -133,7 +153,7 @@ class NavFilter:
     # attributes a rewind leaves as they are, with the reason
     _NOT_REWOUND = {
         "markers": "the map: configuration", "cfg": "configuration", "_priority": "configuration",
-        "attitude_delay_s": "configuration", "_ekf": "its x and P are in the snapshot",
+        "attitude_delay_s": "configuration", "_arc_factor": "configuration", "_ekf": "its x and P are in the snapshot",
         "model": "the map and configuration", "starts": "stateless (reads the parts)",
         "events": "reported as they happen; a replay raises only what differs (_apply)",
         "history": "the inputs a rewind replays",
@@ -156,6 +176,7 @@ class NavFilter:
         # horizontal centroid (NED, m) of the markers of the newest fused frame: the centre of
         # the arc a heading error swings the position along (see _arc_covariance)
         self._anchor: np.ndarray | None = None
+        self._arc_factor = arc_factor(settings.advanced.arc_coverage)
         # seconds the autopilot's attitude is late (filter.attitude_delay_s)
         self.attitude_delay_s = settings.attitude_delay_s
         # the parts (Rewindable: a rewind restores each)
@@ -487,12 +508,13 @@ class NavFilter:
         The markers fix the body's range and bearing to them, so a heading error d swings
         the position along a circle about them, radius r; the linear covariance is its
         tangent, and the true position lies r (1 - cos d) ~ r d^2 / 2 inside it, towards the
-        markers: for Gaussian d of variance s2, a mean r s2 / 2 and a variance r^2 s2^2 / 2,
-        reported as 3/4 r^2 s2^2 along the radius (mean squared, the estimate is not moved).
-        Negligible while the heading is held (0.1 mm at 5 m and 0.3 deg); with one marker
-        and no gyro the heading can wander by 10 degrees, and the tangent then put the
-        truth 7 cm outside a 1 cm wide ellipse (unaided decoy scene: NEES 31).
-        (``filter.steps.arc_covariance``.)"""
+        markers. Reported along the radius as ``arc_factor(filter.advanced.arc_coverage)``
+        r^2 s2^2 (s2 the heading variance; the estimate is not moved): with it, the reported
+        ellipse at that probability holds the position for a heading error up to that
+        quantile of its own sigma (see :func:`arc_factor`). Negligible while the heading is
+        held (0.3 mm at 5 m and 0.3 deg); with one marker and no gyro the heading can wander
+        by 10 degrees, and the tangent then put the truth 7 cm outside a 1 cm wide ellipse
+        (unaided decoy scene: NEES 31). (``filter.steps.arc_covariance``.)"""
         if self._anchor is None or not self.cfg.steps.arc_covariance:
             return np.zeros((2, 2))
         d = self._anchor - x[[N, E]]
@@ -500,7 +522,7 @@ class NavFilter:
         if r2 < 1e-12:
             return np.zeros((2, 2))
         u = d / np.sqrt(r2)
-        return 0.75 * r2 * float(P[YAW, YAW]) ** 2 * np.outer(u, u)
+        return self._arc_factor * r2 * float(P[YAW, YAW]) ** 2 * np.outer(u, u)
 
     def _estimate(self, t_s: float, status: str, fused: bool = True) -> NavEstimate:
         x, P = self._ekf.x, self._ekf.P

@@ -70,7 +70,11 @@ def test_converges_and_is_consistent(fuse):
         ev = est.v_ned_mps[:2] - np.array([0.5, 0.0])  # truth: 0.5 m/s north
         nees_v.append(ev @ np.linalg.solve(est.cov_v_ned_m2ps2[:2, :2], ev))
     assert len(errs) > 90
-    assert 1.0 < np.mean(nees) < 3.5
+    # 2 is consistent for a Gaussian error; the reported ellipse also holds the heading's arc
+    # at filter.advanced.arc_coverage (99.9 %), which is conservative in the mean where the
+    # heading is loose: per_marker (1.4 deg at 5-10 m) 0.98 with it, 1.11 with the
+    # moment-matched 3/4 term; multi 1.44 either way
+    assert 0.8 < np.mean(nees) < 3.5
     # the velocity covariance the bridges send (VISION_SPEED_ESTIMATE, ODOMETRY) is not
     # overconfident (the white-acceleration model is conservative on this steady track)
     assert 0.2 < np.mean(nees_v[20:]) < 4.0
@@ -668,7 +672,9 @@ def test_autopilot_tilt_noise_is_learned_from_the_vision_roll():
 def test_reported_covariance_covers_the_heading_arc():
     """With one marker and a wide heading, the position lies on an arc about the marker, not
     on the linear covariance's tangent: the reported horizontal covariance adds
-    3/4 r^2 yaw_var^2 along the line to the marker; with a held heading it is negligible."""
+    F r^2 yaw_var^2 along the line to the marker, F = 9.81 at the default arc_coverage
+    0.999 (k = 3.2905, chi-square 13.8155: k^4 / (4 (13.8155 - k^2)), worked by hand);
+    with a held heading it is negligible."""
     rng = np.random.default_rng(4)
     f = NavFilter(MARKERS, FilterConfig())
     run(f, np.arange(0, 2, 0.2), lambda t: [multi_fix(t, rng)])
@@ -678,15 +684,52 @@ def test_reported_covariance_covers_the_heading_arc():
     d = MARKERS[1][:2] / 2 + MARKERS[2][:2] / 2 - x[:2]
     u = d / np.linalg.norm(d)
     added = est.cov_ned_m2[:2, :2] - f._ekf.P[:2, :2]
-    want = 0.75 * (d @ d) * f._ekf.P[YAW, YAW] ** 2
-    assert u @ added @ u == pytest.approx(want, rel=1e-9)
-    assert want > 0.01  # 10 m, 15 deg: a 10 cm term
+    want = 9.809 * (d @ d) * f._ekf.P[YAW, YAW] ** 2
+    assert u @ added @ u == pytest.approx(want, rel=1e-3)
+    assert want > 0.1  # 10 m, 15 deg: a 40 cm term
     np.testing.assert_allclose(est.cov_pose[:2, :2], est.cov_ned_m2[:2, :2])
     P = f._ekf.P.copy()
     P[YAW, YAW] = np.deg2rad(0.3) ** 2
-    assert np.abs(f._arc_covariance(x, P)).max() < 1e-7  # 0.2 mm at 10 m
+    assert np.abs(f._arc_covariance(x, P)).max() < 1e-6  # 0.6 mm at 10 m
     f.cfg = f.cfg.model_copy(update={"steps": f.cfg.steps.model_copy(update={"arc_covariance": False})})
     assert np.all(f._arc_covariance(x, f._ekf.P) == 0.0)  # filter.steps.arc_covariance off
+
+
+@pytest.mark.parametrize("coverage", [0.99, 0.999])
+def test_the_reported_ellipse_holds_the_heading_arc_at_its_coverage(coverage):
+    """The arc itself, sampled: a vessel 15 m from the markers whose heading error is
+    Gaussian at its claimed 5 deg sigma sits on the exact circle about them (the tangent's
+    variance r^2 s2 is the linear covariance). With the reported radial term at
+    ``arc_coverage`` the ellipse at that probability holds at least that share of the
+    positions; the moment-matched 3/4 held 97.6 % (a heading 2.26 sigma off is outside)."""
+    from vispos.filters.ekf import arc_factor
+
+    r, s = 15.0, np.deg2rad(5.0)
+    d = np.random.default_rng(11).normal(0.0, s, 400_000)
+    # estimate at (0, 0), markers at (r, 0) ahead; the truth turned by d about them
+    err = np.column_stack([r - r * np.cos(d), r * np.sin(d)])  # (radial, tangent)
+    c = -2.0 * np.log(1.0 - coverage)  # chi-square 2 dof quantile
+
+    def outside(F):
+        var = np.array([F * r ** 2 * s ** 4, r ** 2 * s ** 2])
+        return float(np.mean((err ** 2 / var).sum(axis=1) > c))
+
+    assert outside(arc_factor(coverage)) <= 1.0 - coverage
+    assert outside(0.75) > 2.0 * (1.0 - coverage)  # the test can fail: 3/4 leaks
+
+    # with linear radial noise of the arc term's own size the term is still added in full:
+    # counting the linear variance towards it (reporting max(linear + 3/4, F) r^2 s2^2) leaks
+    F = arc_factor(coverage)
+    lin = F * r ** 2 * s ** 4
+    noisy = err + np.column_stack([np.random.default_rng(12).normal(0.0, np.sqrt(lin), len(d)),
+                                   np.zeros(len(d))])
+
+    def outside_noisy(radial_var):
+        var = np.array([radial_var, r ** 2 * s ** 2])
+        return float(np.mean((noisy ** 2 / var).sum(axis=1) > c))
+
+    assert outside_noisy(lin + F * r ** 2 * s ** 4) <= 1.0 - coverage
+    assert outside_noisy(max(lin + 0.75 * r ** 2 * s ** 4, F * r ** 2 * s ** 4)) > 1.5 * (1.0 - coverage)
 
 
 def _biased_autopilot_run(bias_sigma_rad: float, seed: int = 21, auto: bool = False):

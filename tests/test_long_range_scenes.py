@@ -197,3 +197,72 @@ def test_a_lone_far_marker_gives_no_output_it_should_not_believe(lone_starts, ai
         rows, _ = lone_starts[(name, seed, "thesis", aided)]
         assert rows, name  # it does start
         assert not [r for r in rows if r[1] > 0.5 and r[2] > CHI2_2DOF_999], name
+
+
+def test_an_added_marker_lies_on_the_wall_aside_the_map_with_a_new_id(tmp_path):
+    """faults.with_added_marker (issue 24's dusk scene: a large marker 3 m aside): the map
+    keeps its markers and gains one of that size, on the wall's plane (the same facing and
+    the same distance along its normal), at the centre's height, ``along_m`` from the map's
+    centre to the right of a viewer facing the wall (east for a wall facing south)."""
+    from vispos.offline.faults import with_added_marker
+
+    for rig_name in ("thesis", "rig2"):
+        sc = with_rig(load_scenario("long_range"), rig_name)
+        before = sc.load_rig_config().markers
+        after = with_added_marker(sc, 0.6, 3.0, tmp_path).load_rig_config().markers
+        assert [m.model_dump() for m in after[:-1]] == [m.model_dump() for m in before]
+        new = after[-1]
+        assert new.size_m == 0.6 and new.id not in {m.id for m in before}
+        assert new.facing_deg == before[0].facing_deg == 180.0  # both maps face south
+        centre = np.mean([m.center_ned_m for m in before], axis=0)
+        np.testing.assert_allclose(new.center_ned_m, centre + [0.0, 3.0, 0.0], atol=1e-12)
+
+
+# issue 24's dusk scene: the rig's map and a 0.6 m marker 3 m aside (faults.with_added_marker),
+# the whole long_range_dusk approach from 20.5 m; seeds other than bench/long_range.py's
+WIDE_SEEDS = (2421, 2422)
+
+
+@pytest.fixture(scope="module")
+def wide_dusk(tmp_path_factory):
+    """{(rig, seed, aided): ok outputs} of the dusk approach with the added marker."""
+    from vispos.config import config_with_overrides
+    from vispos.offline.faults import render_scene, run_pipeline, with_added_marker
+
+    tmp = tmp_path_factory.mktemp("wide")
+    out = {}
+    for rig_name in ("thesis", "rig2"):
+        for seed in WIDE_SEEDS:
+            sc = with_rig(load_scenario("long_range_dusk").model_copy(update={"seed": seed}), rig_name)
+            run = render_scene(with_added_marker(sc, 0.6, 3.0, tmp))
+            cfg = config_with_overrides(run.scenario.load_rig_config(), {"learned_detector.enabled": True},
+                                        "test")
+            for aided in (True, False):
+                out[(rig_name, seed, aided)] = _ok_outputs(run, run_pipeline(run, aided, cfg), cfg)[0]
+            run.frames = []
+    return out
+
+
+@pytest.mark.parametrize("aided", [True, False], ids=["aided", "unaided"])
+@pytest.mark.parametrize("rig_name", ["thesis", "rig2"])
+def test_a_dusk_approach_with_a_large_marker_aside_is_honest_and_accurate_beyond_12_m(
+        wide_dusk, rig_name, aided):
+    """The issue's targets on its dusk geometry, per rig and seed: the track starts beyond
+    15 m, no ok output is more than 50 cm off outside its own 99.9 % ellipse (the heading's
+    arc held by filter.advanced.arc_coverage: with the moment-matched 3/4 two of 24 runs had
+    one, 1.1-1.8 m off at 17 m) and the mean horizontal NEES of the run is within [0.5, 4]
+    (2 dof). On the seed rig, the issue's geometry (two 0.26 m markers 0.8 m apart and the
+    0.6 m one), the 12-20 m median is <= 20 cm (the issue's bound; 3-9 cm over seeds
+    2421-2424). Not asserted on rig2: fx 600 px and a 0.40 m baseline give it 1.9x the
+    seed rig's stereo depth noise at a range, its 0.20 m markers are under
+    aruco.min_marker_px beyond 15 m, and what is left (the 0.35 and 0.6 m markers, 2.1 m
+    apart) gives 13-24 cm aided and 23-33 cm vision-only there (docs/faults.md)."""
+    for seed in WIDE_SEEDS:
+        rows = wide_dusk[(rig_name, seed, aided)]
+        assert rows and rows[0][0] > 15.0, seed
+        assert not [r for r in rows if r[1] > 0.5 and r[2] > CHI2_2DOF_999], seed
+        far = [r[1] for r in rows if 12.0 <= r[0] < 20.0]
+        assert len(far) > 10, seed
+        if rig_name == "thesis":
+            assert np.median(far) <= 0.20, seed
+        assert 0.5 <= np.mean([r[2] for r in rows]) <= 4.0, seed

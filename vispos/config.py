@@ -218,6 +218,7 @@ class FilterAdvancedConfig(_Model):
     confirm_frames: int = Field(3, ge=1, le=100)
     confirm_probability: float = Field(0.99, gt=0.5, lt=1.0)
     confirm_offset_m: float = Field(0.5, gt=0.0, le=100.0)
+    arc_coverage: float = Field(0.999, gt=0.5, lt=1.0)
     resume_probability: float = Field(0.99, gt=0.5, lt=1.0)
     resume_max_jump_m: float = Field(1.0, gt=0.0)
     unsync_decide_d2: float = Field(9.0, gt=0.0)

@@ -44,6 +44,7 @@ Other figures:
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -130,6 +131,35 @@ def with_lone_marker(scenario: Scenario, size_m: float, directory: str | Path) -
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     sc = with_rig(scenario, str(path))
     sc._source = f"{scenario.source}, one {size_m:g} m marker"
+    return sc
+
+
+def with_added_marker(scenario: Scenario, size_m: float, along_m: float,
+                      directory: str | Path) -> Scenario:
+    """The same scene, rig and light with one more mapped marker ``size_m`` (m) on a side,
+    ``along_m`` (m) along the wall from the map's mean centre (positive: to the right of a
+    viewer facing the wall), at the centre's height and facing. Issue 24's dusk scene: the
+    rig's close pair of small markers and one large marker 3 m aside, which carries the
+    heading at range. Its id is the smallest the map does not use. The derived rig config
+    is written into ``directory``."""
+    import yaml
+
+    cfg = scenario.load_rig_config()
+    markers = list(cfg.markers)
+    centre = np.mean([m.center_ned_m for m in markers], axis=0)
+    facing = math.radians(markers[0].facing_deg)
+    right = np.array([math.sin(facing), -math.cos(facing), 0.0])  # along the wall, NED
+    used = {m.id for m in markers}
+    new_id = next(i for i in range(len(used) + 1) if i not in used)
+    data = cfg.model_dump(mode="json", warnings=False)
+    data["markers"].append({"id": new_id, "size_m": float(size_m),
+                            "center_ned_m": [float(v) for v in centre + along_m * right],
+                            "facing_deg": float(markers[0].facing_deg)})
+    path = (Path(directory)
+            / f"added_{size_m:g}m_{along_m:g}m_{Path(str(scenario.config_path())).stem}.yaml")
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    sc = with_rig(scenario, str(path))
+    sc._source = f"{scenario.source}, a {size_m:g} m marker {along_m:g} m aside"
     return sc
 
 
