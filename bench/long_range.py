@@ -17,6 +17,7 @@ per variant and mode, pooled over the scenes:
     wait     mean seconds from a run's first frame with a usable fix to its first ok output
     >50cm    ok outputs more than 50 cm off (horizontal), and (in brackets) those outside
              their own 99.9 % ellipse (chi-square 2 dof 13.82): the issue wants 0 of those
+    NEES     mean horizontal NEES of all ok outputs (2 dof: 2 = consistent; the issue: [1, 4])
     7-12 / 12-20 m
              median horizontal error (cm) and mean horizontal NEES (2 dof: 2 = consistent) of
              the ok outputs in the bin (left camera to the nearest marker, true pose)
@@ -91,7 +92,8 @@ def _cells(results: list[dict]) -> str:
            f"{np.mean(firsts):6.1f}" if firsts else "     -",
            f"{np.mean(waits):5.1f}" if waits else "    -",
            f"{silent:3d}/{len(results):<3d}",
-           f"{len(off):4d}({sum(r[2] > CHI2_2DOF_999 for r in off):3d})"]
+           f"{len(off):4d}({sum(r[2] > CHI2_2DOF_999 for r in off):3d})",
+           f"{np.mean([r[2] for r in rows]):5.2f}" if rows else "    -"]
     for lo, hi in ((7.0, 12.0), (12.0, 20.0)):
         b = [r for r in rows if lo <= r[0] < hi]
         out.append(f"{100 * np.median([r[1] for r in b]):6.1f} {np.mean([r[2] for r in b]):6.2f}"
@@ -104,7 +106,7 @@ def _cells(results: list[dict]) -> str:
     return "  ".join(out)
 
 
-HEAD = ("  ok avail   first  wait silent   >50cm   7-12 m NEES  12-20 m NEES   yawz"
+HEAD = ("  ok avail   first  wait silent   >50cm   NEES   7-12 m NEES  12-20 m NEES   yawz"
         "  along across")
 
 
