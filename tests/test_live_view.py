@@ -48,10 +48,23 @@ def _start(out, *extra: str) -> tuple[subprocess.Popen, str]:
     raise AssertionError(f"no live view URL printed: {proc.stderr.read()}")
 
 
+def _drain(proc: subprocess.Popen, timeout_s: float = 60.0) -> tuple[str, str]:
+    """The process's remaining stdout and its stderr once it ended, both pipes read as it
+    runs (a full stderr pipe would hold it). Not communicate(): stdout was read from, and
+    communicate() reads the pipe past what the text reader has buffered."""
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.append(proc.stderr.read()), daemon=True)
+    reader.start()
+    out = proc.stdout.read()
+    proc.wait(timeout=timeout_s)
+    reader.join(timeout_s)
+    return out, "".join(err)
+
+
 def _finish(proc: subprocess.Popen) -> str:
     """The run's remaining stdout, after it ended with status 0."""
-    out, err = proc.stdout.read(), proc.stderr.read()  # not communicate(): stdout was read from
-    assert proc.wait(timeout=60) == 0, err
+    out, err = _drain(proc)
+    assert proc.returncode == 0, err
     return out
 
 
@@ -329,7 +342,8 @@ def test_ctrl_c_while_waiting_for_a_viewer_still_completes_the_mcap(tmp_path):
     while "waiting up to" not in proc.stdout.readline():
         pass
     proc.send_signal(signal.SIGINT)
-    assert proc.wait(timeout=60) == 130
-    assert "vispos: interrupted" in proc.stderr.read()
+    _, err = _drain(proc)
+    assert proc.returncode == 130, err
+    assert "vispos: interrupted" in err
     m = read_mcap(tmp_path / "run.mcap")  # complete: it has its summary (asserted there)
     assert m.messages == []  # no frame was processed
