@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import statistics
 
 import numpy as np
 
@@ -65,7 +64,7 @@ from vispos.filters.adapters import (
     YawAccel,
     yaw_accel_density,
 )
-from vispos.filters.gating import gate
+from vispos.filters.gating import chi2_threshold, gate
 from vispos.filters.history import RANK, History
 from vispos.filters.kalman import Kalman
 from vispos.filters.measurement import PRIORITY, FixModel, Linearisation, batch_update
@@ -122,10 +121,10 @@ def arc_factor(coverage: float) -> float:
     Never below 3/4, the arc's own variance (r^2 s2^2 / 2) plus its mean squared, which
     the moment-matched ellipse would report, which it is below a coverage of about 0.88.
     With 3/4 the 99.9 % ellipse held the arc only to 2.26 sigma (2.4 % of headings);
-    outputs 1-2 m off at 11-17 m (their heading 2.3-2.4 sigma off) fell outside it."""
-    k = statistics.NormalDist().inv_cdf(0.5 + 0.5 * coverage)
-    c = -2.0 * math.log1p(-coverage)
-    return max(0.75, k ** 4 / (4.0 * (c - k * k)))
+    outputs 1-2 m off at 11-17 m (their heading 2.3-2.4 sigma off) fell outside it.
+    (k^2 is the 1-dof chi-square quantile at ``coverage``, c the 2-dof one.)"""
+    k2, c = chi2_threshold(1, coverage), chi2_threshold(2, coverage)
+    return max(0.75, k2 * k2 / (4.0 * (c - k2)))
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
