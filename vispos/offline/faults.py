@@ -113,25 +113,37 @@ def with_rig(scenario: Scenario, config: str) -> Scenario:
     return sc
 
 
+def _with_map(scenario: Scenario, markers: list[dict], name: str, source: str,
+              directory: str | Path) -> Scenario:
+    """The same scene, rig and light with the rig's map replaced by ``markers`` (MarkerConfig
+    dicts), its config written into ``directory`` as ``<name>_<rig>.yaml``; ``source`` says
+    what changed."""
+    import yaml
+
+    data = scenario.load_rig_config().model_dump(mode="json", warnings=False)
+    data["markers"] = markers
+    path = Path(directory) / f"{name}_{Path(str(scenario.config_path())).stem}.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    sc = with_rig(scenario, str(path))
+    sc._source = f"{scenario.source}, {source}"
+    return sc
+
+
+def _map_centre(markers) -> np.ndarray:
+    """The mean centre (NED, m) of a map's markers."""
+    return np.mean([m.center_ned_m for m in markers], axis=0)
+
+
 def with_lone_marker(scenario: Scenario, size_m: float, directory: str | Path) -> Scenario:
     """The same scene, rig and light with the rig's map replaced by one marker ``size_m`` (m)
     on a side, at the map's mean centre and facing (issue 24's lone far marker: at 15-20 m
     often only a large marker is seen). Its id is the map's first, so the detector's
     dictionary holds it. The derived rig config is written into ``directory``."""
-    import yaml
-
-    cfg = scenario.load_rig_config()
-    markers = list(cfg.markers)
-    centre = np.mean([m.center_ned_m for m in markers], axis=0)
-    data = cfg.model_dump(mode="json", warnings=False)
-    data["markers"] = [{"id": markers[0].id, "size_m": float(size_m),
-                        "center_ned_m": [float(v) for v in centre],
-                        "facing_deg": float(markers[0].facing_deg)}]
-    path = Path(directory) / f"lone_{size_m:g}m_{Path(str(scenario.config_path())).stem}.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    sc = with_rig(scenario, str(path))
-    sc._source = f"{scenario.source}, one {size_m:g} m marker"
-    return sc
+    markers = list(scenario.load_rig_config().markers)
+    lone = {"id": markers[0].id, "size_m": float(size_m),
+            "center_ned_m": [float(v) for v in _map_centre(markers)],
+            "facing_deg": float(markers[0].facing_deg)}
+    return _with_map(scenario, [lone], f"lone_{size_m:g}m", f"one {size_m:g} m marker", directory)
 
 
 def with_added_marker(scenario: Scenario, size_m: float, along_m: float,
@@ -142,25 +154,16 @@ def with_added_marker(scenario: Scenario, size_m: float, along_m: float,
     rig's close pair of small markers and one large marker 3 m aside, which carries the
     heading at range. Its id is the smallest the map does not use. The derived rig config
     is written into ``directory``."""
-    import yaml
-
-    cfg = scenario.load_rig_config()
-    markers = list(cfg.markers)
-    centre = np.mean([m.center_ned_m for m in markers], axis=0)
+    markers = list(scenario.load_rig_config().markers)
     facing = math.radians(markers[0].facing_deg)
     right = np.array([math.sin(facing), -math.cos(facing), 0.0])  # along the wall, NED
     used = {m.id for m in markers}
-    new_id = next(i for i in range(len(used) + 1) if i not in used)
-    data = cfg.model_dump(mode="json", warnings=False)
-    data["markers"].append({"id": new_id, "size_m": float(size_m),
-                            "center_ned_m": [float(v) for v in centre + along_m * right],
-                            "facing_deg": float(markers[0].facing_deg)})
-    path = (Path(directory)
-            / f"added_{size_m:g}m_{along_m:g}m_{Path(str(scenario.config_path())).stem}.yaml")
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    sc = with_rig(scenario, str(path))
-    sc._source = f"{scenario.source}, a {size_m:g} m marker {along_m:g} m aside"
-    return sc
+    added = {"id": next(i for i in range(len(used) + 1) if i not in used), "size_m": float(size_m),
+             "center_ned_m": [float(v) for v in _map_centre(markers) + along_m * right],
+             "facing_deg": float(markers[0].facing_deg)}
+    return _with_map(scenario, [m.model_dump(mode="json") for m in markers] + [added],
+                     f"added_{size_m:g}m_{along_m:g}m", f"a {size_m:g} m marker {along_m:g} m aside",
+                     directory)
 
 
 def nearest_marker_range_m(scenario: Scenario, rig: Rig, t_rel_s: float) -> float:
