@@ -54,7 +54,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-CHI2_2DOF_999 = 13.815510557964274
+from vispos.offline.metrics import CHI2_2DOF_999  # noqa: E402 - after the path
 
 
 def _scored(run, out, cfg) -> dict:
