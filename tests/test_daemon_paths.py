@@ -133,21 +133,24 @@ def test_a_looping_recording_is_a_new_stretch_of_time_on_the_wire(tmp_path, shor
             except TimeoutError:
                 continue
             got.append((time.time(), data))
-            if len(got) % 20 == 0:
-                vpe = [m for m in tm.decode_ok(node_decoder, data, tmp_path)
-                       if m["name"] == "VISION_POSITION_ESTIMATE"]
-                if vpe and vpe[-1]["fields"]["reset_counter"] >= 2:
+            if len(got) % 20 == 0:  # the last 20 datagrams, in one decoder call
+                batch = b"".join(d for _, d in got[-20:])
+                if any(m["name"] == "VISION_POSITION_ESTIMATE"
+                       and m["fields"]["reset_counter"] >= 2
+                       for m in tm.decode_ok(node_decoder, batch, tmp_path)):
                     break
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(20)
         rx.close()
     assert proc.returncode == 0, log.read_text()[-2000:]
-    vpes = []
-    for arrival_s, data in got:  # one packet per datagram
-        for m in tm.decode_ok(node_decoder, data, tmp_path):
-            if m["name"] == "VISION_POSITION_ESTIMATE":
-                vpes.append((m["fields"]["usec"], m["fields"]["reset_counter"], arrival_s))
+    # one packet per datagram: all of them decoded in one call, in arrival order (a decoder
+    # process per datagram took minutes)
+    messages = tm.decode_ok(node_decoder, b"".join(data for _, data in got), tmp_path)
+    assert len(messages) == len(got), (len(messages), len(got))
+    vpes = [(m["fields"]["usec"], m["fields"]["reset_counter"], arrival_s)
+            for (arrival_s, _), m in zip(got, messages, strict=True)
+            if m["name"] == "VISION_POSITION_ESTIMATE"]
     assert max(r for _, r, _ in vpes) >= 2, log.read_text()[-2000:]
     usecs = [u for u, _, _ in vpes]
     assert all(b > a for a, b in zip(usecs, usecs[1:], strict=False))
