@@ -122,9 +122,12 @@ def test_the_viewer_receives_images_with_their_overlays(watched):
             pixels = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_UNCHANGED)
             assert pixels is not None and max(pixels.shape[:2]) <= 640
             assert t_ns in frames or t_ns < min(frames)
-    # the run's count is what the viewer got: each image handed to the encoder arrived
+    # the run's count is what the viewer got: each image handed to the server arrived, but
+    # for the last one, which can still be in the server's queue when the run stops it
+    # (foxglove-sdk has no flush; on a loaded machine the viewer read 14 of 15)
     sent = re.search(r"1 viewer\(s\); images of (\d+) frames sent", watched["stdout"])
-    assert sent and int(sent.group(1)) == len(watched["got"].on("/camera/left/image")) > 1
+    got = len(watched["got"].on("/camera/left/image"))
+    assert sent and int(sent.group(1)) - 1 <= got <= int(sent.group(1)) and got > 1
 
 
 def test_a_viewer_that_never_reads_neither_stops_nor_changes_the_run(tmp_path, watched):
