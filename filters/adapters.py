@@ -243,27 +243,38 @@ class GyroYawNoise(Rewindable):
 
 class YawAccel(Rewindable):
     """Unaided: the yaw-acceleration noise the hull shows, from the multi fixes' yaw
-    (``adaptive_yaw_accel``). ``fixes``: the last two (t_s, yaw, var); ``q2``: the running
-    mean of (rad/s^2)^2, 0 until learned; ``steps``: its count."""
+    (``adaptive_yaw_accel``). ``fixes``: the last five (t_s, yaw, var) in a row; ``lag1``,
+    ``lag2`` (three consecutive yaws; every other of five): the running means of the second
+    difference's square, its claimed noise and its process coefficient, and their count
+    (tuples: a rewind's copy must not share them); ``q2``: the learned density squared
+    ((rad/s^2)^2 s), 0 until learned."""
 
     CONFIG = {"cfg": "configuration"}
 
     def __init__(self, cfg: FilterConfig):
         self.cfg = cfg
         self.fixes: list[tuple[float, float, float]] = []
+        self.lag1 = self.lag2 = (0.0, 0.0, 0.0, 0)
         self.q2 = 0.0
-        self.steps = 0
 
     def learn(self, f: Fix) -> None:
         """With one multi fix a capture time that passed the consistency checks, fused or
-        not (a heading the prediction lost, the case that matters, must still teach it):
-        the second difference of three consecutive yaws (at most
-        ``filter.advanced.yaw_learn_max_dt_s`` apart), less its measurement noise, is a
-        sample of (2/3) q^2 / dt for a white yaw acceleration of density q (covariance
-        matching, as the gyro does when aided); a running mean with gain
-        max(``yaw_learn_gain``, 1/n). In a rough sea (rig2 blur, 10 deg/s yaw swings) 0.05
-        rad/s^2 let the heading drift 6.7 deg over two frames without fixes and put an
-        output 70 cm off at NEES 40."""
+        not (a heading the prediction lost, the case that matters, must still teach it).
+
+        The second difference ``a`` of three yaws spaced ``d1``, ``d2`` (at most
+        ``filter.advanced.yaw_learn_max_dt_s`` apart) has ``E[a^2] = c q^2 + k N``: ``c =
+        2 / (3 dt)`` (dt = (d1 + d2) / 2) for a white yaw acceleration of density ``q``,
+        ``N`` the noise the fixes' claimed yaw variances give it, ``k`` how much their real
+        noise exceeds the claims. Taken over three consecutive yaws (lag 1) and over every
+        other of five (lag 2), the noise part falls ~16x and the process part 2x; the running
+        means of the two (gain max(``yaw_learn_gain``, 1/n)) give ``q^2`` with ``k``
+        eliminated: the sea is told from the fixes' own error by how each grows with the
+        time span, not by trusting their claims. Subtracting the claimed noise alone (k = 1)
+        read a 20 % under-claim at 12-20 m (multi yaw sigma ~1 deg at 5 fps: the noise term
+        is ~4x the largest signal it may teach) as a rough sea, raised the noise to its
+        cap and left the heading twice as uncertain as its error. In a rough sea (rig2 blur,
+        10 deg/s yaw swings) 0.05 rad/s^2 let the heading drift 6.7 deg over two frames
+        without fixes and put an output 70 cm off at NEES 40."""
         if not self.cfg.adaptive_yaw_accel:
             return
         adv = self.cfg.advanced
@@ -272,18 +283,36 @@ class YawAccel(Rewindable):
         if hist and not 0.0 < cur[0] - hist[-1][0] <= adv.yaw_learn_max_dt_s:
             hist.clear()
         hist.append(cur)
-        if len(hist) < 3:
-            return
-        (t1, y1, v1), (t2, y2, v2), (t3, y3, v3) = hist[-3:]
-        del hist[:-2]
-        d1, d2 = t2 - t1, t3 - t2
-        dt = 0.5 * (d1 + d2)
-        a = (wrap_angle(y3 - y2) / d2 - wrap_angle(y2 - y1) / d1) / dt
-        noise = (v3 / d2 ** 2 + v2 * (1.0 / d1 + 1.0 / d2) ** 2 + v1 / d1 ** 2) / dt ** 2
-        sample = 1.5 * (a * a - noise) * dt  # unclipped: clipping each sample would bias it up
-        self.steps += 1
-        gain = max(adv.yaw_learn_gain, 1.0 / self.steps)
-        self.q2 += gain * (sample - self.q2)
+        del hist[:-5]
+        for lag in (1, 2):
+            if len(hist) < 2 * lag + 1:
+                continue
+            sample = _second_difference(hist[-1 - 2 * lag], hist[-1 - lag], hist[-1])
+            *means, n = self.lag1 if lag == 1 else self.lag2
+            gain = max(adv.yaw_learn_gain, 1.0 / (n + 1))
+            # unclipped: clipping would bias them
+            new = (*(m + gain * (v - m) for m, v in zip(means, sample, strict=True)), n + 1)
+            if lag == 1:
+                self.lag1 = new
+            else:
+                self.lag2 = new
+        (a1, n1, c1, k1), (a2, n2, c2, k2) = self.lag1, self.lag2
+        den = c1 * n2 - c2 * n1
+        if k1 and k2 and den != 0.0:
+            self.q2 = (a1 * n2 - a2 * n1) / den  # negative: the fixes' noise explains it all
+
+
+def _second_difference(p1: tuple[float, float, float], p2: tuple[float, float, float],
+                       p3: tuple[float, float, float]) -> tuple[float, float, float]:
+    """(a^2, N, c) of three (t_s, yaw rad, var rad^2): the squared second difference
+    (rad/s^2)^2, the noise the claimed variances give it, and the coefficient of q^2 in its
+    expectation for a white yaw acceleration of density q (:meth:`YawAccel.learn`)."""
+    (t1, y1, v1), (t2, y2, v2), (t3, y3, v3) = p1, p2, p3
+    d1, d2 = t2 - t1, t3 - t2
+    dt = 0.5 * (d1 + d2)
+    a = (wrap_angle(y3 - y2) / d2 - wrap_angle(y2 - y1) / d1) / dt
+    noise = (v3 / d2 ** 2 + v2 * (1.0 / d1 + 1.0 / d2) ** 2 + v1 / d1 ** 2) / dt ** 2
+    return a * a, noise, 2.0 / (3.0 * dt)
 
 
 class HeadingScatter(Rewindable):

@@ -392,8 +392,10 @@ def test_fixes_that_continue_the_coasted_track_restart_nothing(kind):
     assert all(g.accepted for g in gates)
     assert est.status == "ok" and est.reset_counter == 0
     assert any("re-acquired after 1.8" in e and "continue" in e for e in f.events)
-    # turned by 30 degrees (5.5 coasted sigma), where it should be: a restart
-    g = NavFilter(MARKERS, FilterConfig())
+    # turned by 30 degrees (5.5 coasted sigma), where it should be: a restart (the
+    # configured yaw noise: the learned one, from 15 noisy yaws, is a draw that can widen the
+    # coast past 30 degrees, which is not the rule under test)
+    g = NavFilter(MARKERS, FilterConfig(adaptive_yaw_accel=False))
     run(g, np.arange(0, 3, 0.2), lambda t: [multi_fix(t, rng)])
     c = multi_fix(4.6, rng)
     c = dataclasses.replace(c, yaw_rad=c.yaw_rad + 0.5, rpy_rad=c.rpy_rad + [0.0, 0.0, 0.5])
@@ -1142,6 +1144,33 @@ def test_the_unaided_yaw_noise_follows_the_sea(amp_deg):
         worst = max(worst, err ** 2 / f._ekf.P[YAW, YAW])
         f._restore(snap)
     assert worst < chi2_threshold(1, 0.999), worst
+
+
+def test_the_unaided_yaw_noise_is_not_raised_by_fixes_that_under_claim_their_yaw():
+    """A steady heading seen by multi fixes 1 deg noisy at 5 fps (two markers at 12-20 m):
+    whether their claimed yaw sigma is right or half the truth, the learned yaw-acceleration
+    noise is the same (the lag-1 and lag-2 second differences tell the sea from the fixes'
+    own error by how each grows with the time span) and stays near the configured one.
+    Subtracting the claimed noise alone read the half claim as a rough sea: a median of
+    0.45 rad/s^2 over these seeds, 9x the configured 0.05 (the aided cap 0.3 then held)."""
+    from vispos.filters.adapters import YawAccel
+
+    sigma = np.deg2rad(1.0)
+    learned = {}
+    for claim in (1.0, 0.5):
+        for seed in range(40):
+            rng = np.random.default_rng(seed)
+            ya = YawAccel(FilterConfig())
+            for t in np.arange(0.0, 6.0, 0.2):
+                v = (claim * sigma) ** 2
+                C = np.diag([0.01 ** 2] * 3 + [v] * 3)
+                yaw = 0.05 + rng.normal(0.0, sigma)
+                ya.learn(Fix(t, (1, 2), "multi", None, None, np.zeros(3), C[:3, :3], yaw, v, 8.0,
+                             0.2, rpy_rad=np.array([0.0, 0.0, yaw]), cov_pose=C, extra={}))
+            learned[claim, seed] = np.sqrt(max(ya.q2, 0.0))
+    for seed in range(40):
+        assert learned[0.5, seed] == pytest.approx(learned[1.0, seed], rel=1e-6, abs=1e-9)
+    assert np.median([learned[1.0, s] for s in range(40)]) < 2 * FilterConfig().yaw_accel_noise_radps2
 
 
 def _turning_multi_fix(t, rng, alpha=0.0, t_turn=4.0, sigma_pos=0.01, sigma_ang=0.003):
