@@ -342,10 +342,10 @@ filter:
   adaptive_gyro_yaw_noise: true    # default true; aided: the yaw-acceleration noise follows the autopilot's
                                    # measured yaw-rate changes (false: always yaw_accel_noise_aided_radps2)
   adaptive_yaw_accel: true         # default true; unaided: raise yaw_accel_noise_radps2 (up to the aided
-                                   # value) to what the multi fixes' yaw second differences show, over
-                                   # three consecutive fixes and over every other of five: the sea's
-                                   # part grows with the time span, the fixes' own error shrinks, so a
-                                   # fix that under-claims its yaw is not read as a rough sea
+                                   # value) to what the multi fixes' yaw second differences show; those
+                                   # over every other of five fixes (the fixes' own noise 16x smaller,
+                                   # the sea's at most 2x) tell how far the fixes under-claim their yaw,
+                                   # so that excess is not read as a rough sea (docs/faults.md)
   adaptive_noise_max: 30.0         # default 30; largest scale of the process noise
   coast_after_s: 0.5               # default 0.5; no accepted fix for this long -> status "coasting";
                                    # after twice this long the track restarts (reset_counter + 1): from

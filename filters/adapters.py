@@ -265,16 +265,18 @@ class YawAccel(Rewindable):
         ``filter.advanced.yaw_learn_max_dt_s`` apart) has ``E[a^2] = c q^2 + k N``: ``c =
         2 / (3 dt)`` (dt = (d1 + d2) / 2) for a white yaw acceleration of density ``q``,
         ``N`` the noise the fixes' claimed yaw variances give it, ``k`` how much their real
-        noise exceeds the claims. Taken over three consecutive yaws (lag 1) and over every
-        other of five (lag 2), the noise part falls ~16x and the process part 2x; the running
-        means of the two (gain max(``yaw_learn_gain``, 1/n)) give ``q^2`` with ``k``
-        eliminated: the sea is told from the fixes' own error by how each grows with the
-        time span, not by trusting their claims. Subtracting the claimed noise alone (k = 1)
-        read a 20 % under-claim at 12-20 m (multi yaw sigma ~1 deg at 5 fps: the noise term
-        is ~4x the largest signal it may teach) as a rough sea, raised the noise to its
-        cap and left the heading twice as uncertain as its error. In a rough sea (rig2 blur,
-        10 deg/s yaw swings) 0.05 rad/s^2 let the heading drift 6.7 deg over two frames
-        without fixes and put an output 70 cm off at NEES 40."""
+        noise exceeds the claims. Running means (gain max(``yaw_learn_gain``, 1/n)) of it
+        over three consecutive yaws (lag 1) and over every other of five (lag 2), where the
+        noise part is ~16x smaller and a white acceleration's part 2x, give ``k`` (the
+        smallest a sea can leave: a smoother one, shared more by the two lags, would give a
+        larger ``k``); ``q^2`` is then the lag-1 covariance matching with the claimed noise
+        times max(1, k). Where the claims hold, that is the plain lag-1 matching; where the
+        fixes under-claim their yaw it does not read their excess as a rough sea. With k = 1
+        always, a 20 % under-claim at 12-20 m (multi yaw sigma ~1 deg at 5 fps: a noise term
+        ~4x the largest signal it may teach) raised the noise to its cap and left the heading
+        twice as uncertain as its error. In a rough sea (rig2 blur, 10 deg/s yaw swings)
+        0.05 rad/s^2 let the heading drift 6.7 deg over two frames without fixes and put an
+        output 70 cm off at NEES 40."""
         if not self.cfg.adaptive_yaw_accel:
             return
         adv = self.cfg.advanced
@@ -297,9 +299,15 @@ class YawAccel(Rewindable):
             else:
                 self.lag2 = new
         (a1, n1, c1, k1), (a2, n2, c2, k2) = self.lag1, self.lag2
-        den = c1 * n2 - c2 * n1
-        if k1 and k2 and den != 0.0:
-            self.q2 = (a1 * n2 - a2 * n1) / den  # negative: the fixes' noise explains it all
+        if not k1:
+            return
+        # how much the fixes' real noise exceeds their claims, at least: the two lags solved
+        # with the process part halving from lag 1 to lag 2 (a white yaw acceleration)
+        r = c2 / c1
+        k = (r * a1 - a2) / (r * n1 - n2) if k2 and r * n1 != n2 else 1.0
+        # covariance matching on lag 1, the claimed noise raised where it under-claims;
+        # negative: the fixes' noise explains it all
+        self.q2 = (a1 - max(1.0, k) * n1) / c1
 
 
 def _second_difference(p1: tuple[float, float, float], p2: tuple[float, float, float],

@@ -1147,17 +1147,17 @@ def test_the_unaided_yaw_noise_follows_the_sea(amp_deg):
 
 
 def test_the_unaided_yaw_noise_is_not_raised_by_fixes_that_under_claim_their_yaw():
-    """A steady heading seen by multi fixes 1 deg noisy at 5 fps (two markers at 12-20 m):
-    whether their claimed yaw sigma is right or half the truth, the learned yaw-acceleration
-    noise is the same (the lag-1 and lag-2 second differences tell the sea from the fixes'
-    own error by how each grows with the time span) and stays near the configured one.
-    Subtracting the claimed noise alone read the half claim as a rough sea: a median of
-    0.45 rad/s^2 over these seeds, 9x the configured 0.05 (the aided cap 0.3 then held)."""
+    """A steady heading seen by multi fixes 1 deg noisy at 5 fps (two markers at 12-20 m),
+    over 40 seeds: with their yaw sigma claimed right, the learned yaw-acceleration noise
+    stays under the configured one; claimed at half the truth, under twice it (the lag-2
+    second differences show the fixes' noise beyond their claims). Subtracting the claimed
+    noise alone read the half claim as a rough sea: a median of 0.45 rad/s^2, 9x the
+    configured 0.05."""
     from vispos.filters.adapters import YawAccel
 
-    sigma = np.deg2rad(1.0)
-    learned = {}
-    for claim in (1.0, 0.5):
+    sigma, q_cfg = np.deg2rad(1.0), FilterConfig().yaw_accel_noise_radps2
+    for claim, bound in ((1.0, q_cfg), (0.5, 2 * q_cfg)):
+        learned = []
         for seed in range(40):
             rng = np.random.default_rng(seed)
             ya = YawAccel(FilterConfig())
@@ -1167,10 +1167,8 @@ def test_the_unaided_yaw_noise_is_not_raised_by_fixes_that_under_claim_their_yaw
                 yaw = 0.05 + rng.normal(0.0, sigma)
                 ya.learn(Fix(t, (1, 2), "multi", None, None, np.zeros(3), C[:3, :3], yaw, v, 8.0,
                              0.2, rpy_rad=np.array([0.0, 0.0, yaw]), cov_pose=C, extra={}))
-            learned[claim, seed] = np.sqrt(max(ya.q2, 0.0))
-    for seed in range(40):
-        assert learned[0.5, seed] == pytest.approx(learned[1.0, seed], rel=1e-6, abs=1e-9)
-    assert np.median([learned[1.0, s] for s in range(40)]) < 2 * FilterConfig().yaw_accel_noise_radps2
+            learned.append(np.sqrt(max(ya.q2, 0.0)))
+        assert np.median(learned) < bound, (claim, np.median(learned))
 
 
 def _turning_multi_fix(t, rng, alpha=0.0, t_turn=4.0, sigma_pos=0.01, sigma_ang=0.003):
