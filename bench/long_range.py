@@ -59,18 +59,17 @@ from vispos.offline.metrics import CHI2_2DOF_999  # noqa: E402 - after the path
 
 def _scored(run, out, cfg) -> dict:
     from vispos.geometry import Rig, ned_from_body_rpy, wrap_angle
-    from vispos.offline.metrics import Truth, score_estimates
+    from vispos.offline.metrics import Truth, nearest_marker_ned_m, score_estimates
 
     rig, truth = Rig.from_config(cfg), Truth(run.truth_rows)
     ok = [e for e in out.estimates if e.status == "ok"]
-    centres = [m.center_ned_m for m in rig.markers.values()]
     rows = []
     for s, est in zip(score_estimates(rig, truth, ok), (e for e in ok if truth.at(e.t_s) is not None),
                       strict=True):
         p, rpy = truth.at(est.t_s)
         yz = float(wrap_angle(est.yaw_rad - rpy[2])) / math.sqrt(est.yaw_var_rad2)
-        cam = p + ned_from_body_rpy(*rpy) @ rig.left.t_body_cam_m
-        los = min(centres, key=lambda c: float(np.linalg.norm(c - cam)))[:2] - cam[:2]
+        cam, centre = nearest_marker_ned_m(rig, p, ned_from_body_rpy(*rpy))
+        los = centre[:2] - cam[:2]
         u = los / max(float(np.linalg.norm(los)), 1e-9)
         e = np.asarray(est.p_ned_m, float)[:2] - p[:2]
         along, across = float(e @ u), float(e[1] * u[0] - e[0] * u[1])

@@ -601,3 +601,22 @@ def test_check_shape_names_what_a_fix_lacks():
         "shape: a multi fix names (3,), not two or more marker ids"
     assert check_shape(replace(multi, cov_pose=np.eye(3))) == \
         "shape: cov_pose has shape (3, 3), want (6, 6)"
+
+
+def test_the_tables_range_is_from_the_left_camera_to_the_nearest_marker():
+    """Thesis rig (markers at east -0.4 and +0.4 m, down -1.0 m; left camera 0.2 m ahead,
+    0.31 m to port, 0.6 m up of the body origin): body 10 m south of the wall at east 0, bow
+    north, then turned to face east. The numbers are worked by hand."""
+    from vispos.offline.metrics import camera_range_m, nearest_marker_ned_m
+
+    rig = Rig.from_config(config_from_dict(yaml.safe_load(builtin_config_path("thesis").read_text())))
+    p = np.array([-10.0, 0.0, 0.0])
+    cam, centre = nearest_marker_ned_m(rig, p, ned_from_body_rpy(0.0, 0.0, 0.0))
+    assert cam == pytest.approx([-9.8, -0.31, -0.6])
+    assert centre == pytest.approx([0.0, -0.4, -1.0])  # the port marker is nearer
+    assert camera_range_m(rig, p, ned_from_body_rpy(0.0, 0.0, 0.0)) == pytest.approx(
+        np.sqrt(9.8 ** 2 + 0.09 ** 2 + 0.4 ** 2))
+    # facing east the camera is 0.2 m east and 0.31 m north of the body: the east marker
+    cam, centre = nearest_marker_ned_m(rig, p, ned_from_body_rpy(0.0, 0.0, np.pi / 2))
+    assert cam == pytest.approx([-9.69, 0.2, -0.6])
+    assert centre == pytest.approx([0.0, 0.4, -1.0])

@@ -92,11 +92,21 @@ def range_bin(r: float) -> str | None:
     return None
 
 
+def nearest_marker_ned_m(rig: Rig, p_ned_m: np.ndarray,
+                         R_ned_from_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(left camera centre, nearest mapped marker's centre), both dock NED (m), with the body
+    at ``p_ned_m`` turned by ``R_ned_from_body``: the line of sight the tables measure along."""
+    cam_ned = p_ned_m + R_ned_from_body @ rig.left.t_body_cam_m
+    centre = min((m.center_ned_m for m in rig.markers.values()),
+                 key=lambda c: float(np.linalg.norm(c - cam_ned)))
+    return cam_ned, centre
+
+
 def camera_range_m(rig: Rig, p_ned_m: np.ndarray, R_ned_from_body: np.ndarray) -> float:
     """Distance (m) from the left camera to the nearest mapped marker's centre with the body
     at ``p_ned_m`` (dock NED) turned by ``R_ned_from_body``: the range the tables bin by."""
-    cam_ned = p_ned_m + R_ned_from_body @ rig.left.t_body_cam_m
-    return float(min(np.linalg.norm(m.center_ned_m - cam_ned) for m in rig.markers.values()))
+    cam_ned, centre = nearest_marker_ned_m(rig, p_ned_m, R_ned_from_body)
+    return float(np.linalg.norm(centre - cam_ned))
 
 
 def _horizontal_nees(e: np.ndarray, C: np.ndarray) -> float:
