@@ -267,10 +267,10 @@ class YawAccel(Rewindable):
         ``N`` the noise the fixes' claimed yaw variances give it, ``k`` how much their real
         noise exceeds the claims. Running means (gain max(``yaw_learn_gain``, 1/n)) of it
         over three consecutive yaws (lag 1) and over every other of five (lag 2), where the
-        noise part is ~16x smaller and a white acceleration's part 2x, give ``k`` (the
-        smallest a sea can leave: a smoother one, shared more by the two lags, would give a
-        larger ``k``); ``q^2`` is then the lag-1 covariance matching with the claimed noise
-        times max(1, k). Where the claims hold, that is the plain lag-1 matching; where the
+        noise part is ~16x smaller and a white acceleration's part 2x, give ``k`` at least
+        (solved for a white acceleration; a smoother sea's part falls less from lag 1 to
+        lag 2, and the true ``k`` is then larger still); ``q^2`` is then the lag-1
+        covariance matching with the claimed noise times max(1, k). Where the claims hold, that is the plain lag-1 matching; where the
         fixes under-claim their yaw it does not read their excess as a rough sea. With k = 1
         always, a 20 % under-claim at 12-20 m (multi yaw sigma ~1 deg at 5 fps: a noise term
         ~4x the largest signal it may teach) raised the noise to its cap and left the heading
