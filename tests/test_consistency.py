@@ -607,9 +607,10 @@ def test_the_tables_range_is_from_the_left_camera_to_the_nearest_marker():
     """Thesis rig (markers at east -0.4 and +0.4 m, down -1.0 m; left camera 0.2 m ahead,
     0.31 m to port, 0.6 m up of the body origin): body 10 m south of the wall at east 0, bow
     north, then turned to face east. The numbers are worked by hand."""
+    from vispos.config import load_config
     from vispos.offline.metrics import camera_range_m, nearest_marker_ned_m
 
-    rig = Rig.from_config(config_from_dict(yaml.safe_load(builtin_config_path("thesis").read_text())))
+    rig = Rig.from_config(load_config(builtin_config_path("thesis")))
     p = np.array([-10.0, 0.0, 0.0])
     cam, centre = nearest_marker_ned_m(rig, p, ned_from_body_rpy(0.0, 0.0, 0.0))
     assert cam == pytest.approx([-9.8, -0.31, -0.6])
