@@ -243,10 +243,10 @@ class GyroYawNoise(Rewindable):
 
 class YawAccel(Rewindable):
     """Unaided: the yaw-acceleration noise the hull shows, from the multi fixes' yaw
-    (``adaptive_yaw_accel``). ``fixes``: the last five (t_s, yaw, var) in a row; ``lag1``,
-    ``lag2`` (three consecutive yaws; every other of five): the running means of the second
-    difference's square, its claimed noise and its process coefficient, and their count
-    (tuples: a rewind's copy must not share them); ``q2``: the learned density squared
+    (``adaptive_yaw_accel``). ``fixes``: the last five (t_s, yaw, var) in a row; ``lags``:
+    per lag (1: three consecutive yaws; 2: every other of five), the running means of the
+    second difference's square, its claimed noise and its process coefficient, and their
+    count (tuples: a rewind's copy must not share them); ``q2``: the learned density squared
     ((rad/s^2)^2 s), 0 until learned."""
 
     CONFIG = {"cfg": "configuration"}
@@ -254,7 +254,7 @@ class YawAccel(Rewindable):
     def __init__(self, cfg: FilterConfig):
         self.cfg = cfg
         self.fixes: list[tuple[float, float, float]] = []
-        self.lag1 = self.lag2 = (0.0, 0.0, 0.0, 0)
+        self.lags = ((0.0, 0.0, 0.0, 0), (0.0, 0.0, 0.0, 0))
         self.q2 = 0.0
 
     def learn(self, f: Fix) -> None:
@@ -270,8 +270,9 @@ class YawAccel(Rewindable):
         noise part is ~16x smaller and a white acceleration's part 2x, give ``k`` at least
         (solved for a white acceleration; a smoother sea's part falls less from lag 1 to
         lag 2, and the true ``k`` is then larger still); ``q^2`` is then the lag-1
-        covariance matching with the claimed noise times max(1, k). Where the claims hold, that is the plain lag-1 matching; where the
-        fixes under-claim their yaw it does not read their excess as a rough sea. With k = 1
+        covariance matching with the claimed noise times max(1, k). Where the claims hold,
+        that is the plain lag-1 matching; where the fixes under-claim their yaw it does not
+        read their excess as a rough sea. With k = 1
         always, a 20 % under-claim at 12-20 m (multi yaw sigma ~1 deg at 5 fps: a noise term
         ~4x the largest signal it may teach) raised the noise to its cap and left the heading
         twice as uncertain as its error. In a rough sea (rig2 blur, 10 deg/s yaw swings)
@@ -286,19 +287,16 @@ class YawAccel(Rewindable):
             hist.clear()
         hist.append(cur)
         del hist[:-5]
-        for lag in (1, 2):
-            if len(hist) < 2 * lag + 1:
-                continue
-            sample = _second_difference(hist[-1 - 2 * lag], hist[-1 - lag], hist[-1])
-            *means, n = self.lag1 if lag == 1 else self.lag2
-            gain = max(adv.yaw_learn_gain, 1.0 / (n + 1))
-            # unclipped: clipping would bias them
-            new = (*(m + gain * (v - m) for m, v in zip(means, sample, strict=True)), n + 1)
-            if lag == 1:
-                self.lag1 = new
-            else:
-                self.lag2 = new
-        (a1, n1, c1, k1), (a2, n2, c2, k2) = self.lag1, self.lag2
+        lags = []
+        for lag, (*means, n) in zip((1, 2), self.lags, strict=True):
+            if len(hist) >= 2 * lag + 1:
+                sample = _second_difference(hist[-1 - 2 * lag], hist[-1 - lag], hist[-1])
+                gain = max(adv.yaw_learn_gain, 1.0 / (n + 1))
+                # unclipped: clipping would bias them
+                means, n = [m + gain * (v - m) for m, v in zip(means, sample, strict=True)], n + 1
+            lags.append((*means, n))
+        self.lags = tuple(lags)
+        (a1, n1, c1, k1), (a2, n2, c2, k2) = self.lags
         if not k1:
             return
         # how much the fixes' real noise exceeds their claims, at least: the two lags solved
