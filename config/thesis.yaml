@@ -199,6 +199,7 @@ tracking:                          # ROI tracking (vispos/vision/tracking.py, be
   max_track_age_s: 1.0             # default 1.0; a track not updated for this long is dropped
   background_search: auto          # default auto; where the background-rate full-frame search runs:
                                    #   thread: in a thread of its own, the frame going on with its ROIs
+                                   #     and the search started once the frame's estimate is out
                                    #     (a full search is ~12 ms of one frame's latency otherwise);
                                    #     what it finds is searched for in the next images' ROIs
                                    #   inline: in the frame, as a lost marker's search always is (the

@@ -433,3 +433,52 @@ def test_a_full_disk_loses_whole_batches_only_and_the_log_replays(tmp_path):
     assert all(ln.endswith("\n") for ln in lines)
     assert [json.loads(ln)["t_s"] for ln in lines] == [1.0, 3.0]
     assert w.lines == 2
+
+
+def test_a_frames_background_search_starts_once_its_estimate_is_out(monkeypatch):
+    """The vision thread starts the ROI tracker's background search due in frame k after the
+    outputs have sent frame k's estimate (Daemon._fused), not beside the frame's own vision,
+    fusion and send; at once where a next frame waits for vision; if neither comes, after
+    BACKGROUND_WAIT_S; with nothing due it does not wait at all. (The waits that must end
+    by an event run with an hour's limit in a thread: a wait for the limit would show as a
+    thread still alive, not as a timing.)"""
+    import types
+
+    from vispos.daemon import runner
+
+    class Finder:
+        background_due = True
+
+        def __init__(self, d):
+            self.d, self.started = d, []
+
+        def start_background(self):
+            self.started.append(self.d.fused_seq)
+
+    d = types.SimpleNamespace(fcond=threading.Condition(), fused_seq=-1, stop_event=threading.Event(),
+                              vqueue=[])
+    d._fused = types.MethodType(runner.Daemon._fused, d)
+    pipe = types.SimpleNamespace(finder=Finder(d))
+
+    def start(seq):
+        t = threading.Thread(target=runner.Daemon._start_background, args=(d, pipe, seq), daemon=True)
+        t.start()
+        return t
+
+    monkeypatch.setattr(runner, "BACKGROUND_WAIT_S", 3600.0)
+    t = start(3)
+    assert not pipe.finder.started  # waiting for frame 3's estimate
+    d._fused(3)  # sent
+    t.join(10.0)
+    assert not t.is_alive() and pipe.finder.started == [3]
+    d.vqueue.append("the next frame")  # a frame waits for vision: frame 8's estimate not awaited
+    t = start(8)
+    t.join(10.0)
+    assert not t.is_alive() and pipe.finder.started == [3, 3]
+    d.vqueue.clear()
+    monkeypatch.setattr(runner, "BACKGROUND_WAIT_S", 0.01)
+    runner.Daemon._start_background(d, pipe, 9)  # frame 9's estimate never comes: started anyway
+    assert pipe.finder.started == [3, 3, 3]
+    pipe.finder.background_due = False
+    runner.Daemon._start_background(d, pipe, 10)
+    assert pipe.finder.started == [3, 3, 3]

@@ -182,8 +182,10 @@ def test_the_background_search_runs_beside_the_frames_and_its_finds_are_tracked(
     one = _scene([(1, 150, 200, 50)])
     two = _scene([(1, 150, 200, 50), (2, 450, 260, 50)])
     try:
-        seen = [sorted(_ids_corners(trk.detect(im, 0.1 * k, "left")))
-                for k, im in enumerate([one, one, two, two, two])]
+        seen = []
+        for k, im in enumerate([one, one, two, two, two]):
+            seen.append(sorted(_ids_corners(trk.detect(im, 0.1 * k, "left"))))
+            trk.start_background()  # the frame's work done (Pipeline.vision calls it)
         assert seen == [[1]] * 5  # the 4th image's search held: marker 2 not yet known
         assert trk.stats.background_searches == 1 and trk.stats.full_searches == 1
         go.set()
@@ -208,7 +210,8 @@ def test_a_second_copy_found_in_the_background_is_returned_with_the_tracked_one(
     try:
         trk.detect(one, 0.0, "left")
         trk.detect(both, 0.1, "left")  # the ROI of the tracked one: one copy
-        trk.detect(both, 0.2, "left")  # due: the background search starts
+        trk.detect(both, 0.2, "left")  # due: the background search starts with the frame done
+        trk.start_background()
         trk._bg["left"][1].result(10.0)
         obs = trk.detect(both, 0.3, "left")
         assert [o.marker_id for o in obs] == [1, 1] and all(o.duplicate for o in obs)
@@ -218,6 +221,39 @@ def test_a_second_copy_found_in_the_background_is_returned_with_the_tracked_one(
         assert trk.last_full_search and trk.stats.full_lost == 1
     finally:
         trk.close()
+
+
+def test_a_due_background_search_waits_for_the_frame_to_be_done():
+    """The background-rate search due in an image starts only when start_background says
+    the frame's own work is done (two searches side by side take 1.6x as long each on a
+    2-core machine): detect() leaves it due, start_background() starts it, once; where the
+    thread is gone meanwhile nothing starts and that camera's next image is searched whole."""
+    trk = RoiTracker(_detector(), RIG, predict_entries=False, full_search_every_frames=2,
+                     background_thread=True)
+    one = _scene([(1, 150, 200, 50)])
+    try:
+        trk.detect(one, 0.0, "left")  # nothing tracked: a full search in line
+        trk.detect(one, 0.1, "left")
+        assert not trk.background_due
+        trk.detect(one, 0.2, "left")  # due
+        assert trk.background_due and "left" not in trk._bg
+        assert trk.stats.background_searches == 1
+        trk.start_background()
+        assert not trk.background_due and "left" in trk._bg
+        trk._bg["left"][1].result(10.0)
+        trk.start_background()  # nothing due: nothing more started
+        assert trk.stats.background_searches == 1
+        trk.detect(one, 0.3, "left")
+        trk.detect(one, 0.4, "left")  # due again
+        assert trk.background_due
+        trk._pool.shutdown(wait=True)  # the thread gone under the frame (closed elsewhere)
+        trk.start_background()  # cannot start: the camera's next image is searched whole
+        assert not trk.background_due
+        trk.detect(one, 0.5, "left")
+        assert trk.last_full_search
+    finally:
+        trk.close()
+    assert not trk.background_due
 
 
 def test_background_search_auto_is_a_thread_in_real_time_only(tmp_path):

@@ -90,6 +90,10 @@ class Pipeline:
         # the detector itself, or ROI tracking around it (config `tracking`; ``realtime``, the
         # daemon: its background search in a thread by default, tracking.background_search)
         self.finder = marker_finder(self.detector, self.rig, cfg, realtime)
+        # vision() starts the ROI tracker's background searches due in a frame's images once
+        # its fixes are made; the daemon sets False and starts them once the frame's estimate
+        # is out (vispos.daemon.runner Daemon._start_background)
+        self.start_background_after_vision = True
         self.fixmaker = FixMaker(self.rig, FixSettings.from_config(cfg),
                                  CheckSettings.from_config(cfg))
         self.filter = NavFilter({i: m.center_ned_m for i, m in self.rig.markers.items()},
@@ -187,7 +191,9 @@ class Pipeline:
     def vision(self, frame: StereoFrame) -> list[Fix]:
         """Detection and fixes of one admitted frame (no filter state: a daemon runs it in
         threads of its own). A frame with only a right image (left camera down) gives
-        mono_right fixes."""
+        mono_right fixes. Then the ROI tracker's background searches due in these images
+        start (vispos.vision.tracking ``RoiTracker.start_background``), unless
+        ``start_background_after_vision`` leaves that to the caller."""
         r = self.result
         obs_l = [] if frame.left is None else self.finder.detect(frame.left, frame.t_left_s, "left")
         obs_r = []
@@ -197,6 +203,8 @@ class Pipeline:
             obs_r = self.finder.detect(frame.right, t_right, "right")
         fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
         self._forget_wrong_copies(fixes)
+        if self.start_background_after_vision and hasattr(self.finder, "start_background"):
+            self.finder.start_background()  # the ROI tracker's searches due in these images
         unpaired = next((f.extra["unpaired"] for f in fixes if "unpaired" in f.extra), None)
         if unpaired is not None and not self._skewed:
             r.events.append(f"frame {frame.index}: {unpaired} (mono fixes only)")

@@ -36,6 +36,7 @@ class DaemonOutputs:
                     self.ocond.wait(0.05)
                 ests = list(self.oqueue)
                 self.oqueue.clear()
+                seq = self.queued_seq  # the frame of the newest of them
             now = time.time()
             if now >= next_tick or ests:
                 for bridge, _, _ in self.outputs:
@@ -46,6 +47,8 @@ class DaemonOutputs:
                 next_tick = now + 0.1
             for est in ests:
                 self._send(est)
+            if ests:
+                self._fused(seq)  # sent: that frame's background search may start
 
     def _receive_loop(self, w: _Worker, bridge, name: str) -> None:
         """Read the autopilot as its bytes arrive: a TIMESYNC request is answered now, not

@@ -74,6 +74,9 @@ from vispos.io.playback import recording_attitude
 
 STOP_BUDGET_S = 1.5
 SWITCH_INTERVAL_S = 0.0005  # Python's thread switch interval while the daemon runs (s)  # joins at shutdown share this (SIGTERM -> exit well within 2 s)
+# the longest a vision thread waits for its frame's estimate before it starts the frame's
+# background search anyway (_start_background; s): a frame's vision and fusion take ~10 ms
+BACKGROUND_WAIT_S = 0.05
 
 
 class _Worker(threading.Thread):
@@ -129,6 +132,8 @@ class Daemon(DaemonOutputs):
         self.pipeline = Pipeline(cfg, None, recorders=self.viewers.recorders)
         # (real time: the ROI tracker's background search off the frames' path, tracking.background_search)
         self.vision_pipelines = [Pipeline(cfg, None, realtime=True) for _ in range(d.vision_threads)]
+        for p in self.vision_pipelines:  # started once the frame's estimate is out: _start_background
+            p.start_background_after_vision = False
         self.outputs = outputs  # (bridge, name, url)
 
         clock = self.clock = PlaybackClock()
@@ -173,6 +178,11 @@ class Daemon(DaemonOutputs):
         self.fcond = threading.Condition()
         self.results: dict[int, tuple] = {}
         self.filter_seq = 0
+        # the newest seq whose estimate the outputs have sent (or that had none): a vision
+        # thread starts its frame's background search after it (_start_background); the
+        # newest seq whose estimate is queued for the outputs
+        self.fused_seq = -1
+        self.queued_seq = -1
         # filter -> output
         self.ocond = threading.Condition()
         self.oqueue: collections.deque = collections.deque(maxlen=64)
@@ -252,6 +262,8 @@ class Daemon(DaemonOutputs):
                 self.dropped_overload += 1
             self.vqueue.append(p)
             self.vcond.notify()
+        with self.fcond:  # a vision thread waiting to start a background search: a frame is in
+            self.fcond.notify_all()
 
     def _vision_loop(self, w: _Worker, k: int) -> None:
         pipe = self.vision_pipelines[k]
@@ -293,6 +305,28 @@ class Daemon(DaemonOutputs):
             with self.fcond:
                 self.results[seq] = (frame, fixes)
                 self.fcond.notify_all()
+            self._start_background(pipe, seq)
+
+    def _start_background(self, pipe, seq: int) -> None:
+        """Start the ROI tracker's background search due in frame ``seq``'s images once the
+        outputs have sent that frame's estimate (or the filter found it had none), or a next
+        frame waits for vision, or :data:`BACKGROUND_WAIT_S` has passed: a full-frame search
+        beside the frame's own vision, fusion or send slowed them (two searches side by side
+        take 1.6x as long each on a 2-core machine), and the time until the next frame is
+        idle."""
+        finder = pipe.finder
+        if not getattr(finder, "background_due", False):
+            return
+        with self.fcond:
+            self.fcond.wait_for(lambda: self.fused_seq >= seq or bool(self.vqueue)
+                                or self.stop_event.is_set(), BACKGROUND_WAIT_S)
+        finder.start_background()
+
+    def _fused(self, seq: int) -> None:
+        """Frame ``seq``'s estimate is sent, or it had none (_start_background)."""
+        with self.fcond:
+            self.fused_seq = max(self.fused_seq, seq)
+            self.fcond.notify_all()
 
     def _filter_loop(self, w: _Worker) -> None:
         pipe = self.pipeline
@@ -304,12 +338,14 @@ class Daemon(DaemonOutputs):
                 if item is None:
                     self.fcond.wait(0.2)
                     continue
+                seq = self.filter_seq
                 self.filter_seq += 1
             self._slots.release()
             frame, fixes = item
             t0 = time.perf_counter()
             if fixes is None:
                 self.frame_counts["bad"] += 1
+                self._fused(seq)
                 continue
             kind = ("stereo" if frame.left is not None and frame.right is not None
                     else "mono_left" if frame.left is not None else "mono_right")
@@ -339,7 +375,10 @@ class Daemon(DaemonOutputs):
                     if len(self.oqueue) == self.oqueue.maxlen:
                         self.output_dropped += 1
                     self.oqueue.append(est)
+                    self.queued_seq = seq
                     self.ocond.notify()
+            else:
+                self._fused(seq)
             # as vispos run writes it: attitude, the frame's fixes, then its frame line, so
             # `vispos replay` reproduces the daemon's filtered log
             fix_lines = att_lines + [fix_to_dict(f) for f in r.fixes] + [

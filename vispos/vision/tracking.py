@@ -18,12 +18,15 @@ per image:
    images (the background rate that catches anything the prediction missed).
 
 With ``background_thread`` (``tracking.background_search``: the daemon's default), the
-background-rate search of step 3 runs in a thread of its own on that image while the
-frame goes on with its ROIs (OpenCV releases the GIL; a full-frame search is ~12 ms
-that would otherwise land on one frame's latency every ``full_search_every_frames``
-images); what it finds that is not tracked (a marker entering unpredicted, a second
-copy of a tracked id) is searched for in the next images' ROIs, where found it is
-tracked. A lost marker, nothing tracked and :meth:`RoiTracker.forget` still search the
+background-rate search of step 3 runs in a thread of its own on that image, started once
+the frame's own work is done (:meth:`RoiTracker.start_background`, which
+vispos.pipeline.Pipeline.vision calls after the frame's fixes), so it fills the time
+until the next frame instead of slowing this one (OpenCV releases the GIL, but two
+searches side by side on this project's 2-core machine take 1.6x as long each; a
+full-frame search is ~8-12 ms that would otherwise land on one frame's latency every
+``full_search_every_frames`` images); what it finds that is not tracked (a marker
+entering unpredicted, a second copy of a tracked id) is searched for in the next images'
+ROIs, where found it is tracked. A lost marker, nothing tracked and :meth:`RoiTracker.forget` still search the
 full frame at once. Without it (offline commands) every search is in line and a run's
 result is the same on every run.
 
@@ -198,6 +201,8 @@ class RoiTracker:
             if background_thread else None
         self._bg_raw = detector.raw_detector() if background_thread else None
         self._bg: dict[str, tuple[float, Future]] = {}
+        # per camera the search due but not started yet (capture time, image): start_background
+        self._bg_due: dict[str, tuple[float, np.ndarray]] = {}
         self._bg_found: dict[str, list[tuple[np.ndarray, int, float]]] = {}  # corners, id, t_s
         self._force_full: set[str] = set()  # cameras whose next image is searched whole at once
         p = cv2.aruco.DetectorParameters()
@@ -224,15 +229,12 @@ class RoiTracker:
             return self._full(image, t_s, camera)
         self._collect_background(camera, tracks)
         if due and camera not in self._bg:
-            pool = self._pool
-            try:
-                fut = pool.submit(self._bg_raw, image)
-            except (RuntimeError, AttributeError):  # closed under a frame: search in line
+            if self._pool is None:  # closed under a frame: search in line
                 st.full_scheduled += 1
                 return self._full(image, t_s, camera)
             self._since_full[camera] = 0
             st.background_searches += 1
-            self._bg[camera] = (t_s, fut)
+            self._bg_due[camera] = (t_s, image)  # started by start_background
         boxes: list[Box] = []
         expected: set[int] = set()
         for mid, tr in list(tracks.items()):
@@ -283,12 +285,32 @@ class RoiTracker:
             self.stats.forgotten += 1
             self._force_full.add(camera)
 
+    @property
+    def background_due(self) -> bool:
+        """Whether a background search is due and not started (:meth:`start_background`)."""
+        return bool(self._bg_due)
+
+    def start_background(self) -> None:
+        """Start the background searches :meth:`detect` found due in this frame's images, in
+        the search thread: called once the frame's own work (its fixes) is done, so that a
+        search does not share the cores with the frame it was due in. Without the thread
+        (searches in line) there is nothing to start."""
+        due, self._bg_due = self._bg_due, {}
+        for camera, (t_s, image) in due.items():
+            try:
+                self._bg[camera] = (t_s, self._pool.submit(self._bg_raw, image))
+            except (RuntimeError, AttributeError):  # closed meanwhile: the next due search runs
+                self._since_full[camera] = 10**9
+                if camera in self._tracks:
+                    self._force_full.add(camera)
+
     def close(self) -> None:
         """End the background search thread (if any), waiting for a search in flight."""
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
         self._bg.clear()
+        self._bg_due.clear()
 
     # ------------------------------------------------------------ internals
     def _full(self, image, t_s, camera) -> list[MarkerObservation]:
