@@ -9,6 +9,12 @@ live, looping; a rate is *sustained* when at most 2 % of the stereo captures are
 and at most 2 % of the estimates are withheld as stale
 (older than daemon.max_output_latency_s). Stops at the first rate that is not. Prints per rate:
 processed fps, losses, latency median/p99, and the highest sustained rate.
+
+The default ``--scenario short`` is 15 frames: looped, it jumps back to its start twice a
+second at 30 fps, and each jump is searched whole (the ROI tracker's markers are not where
+they were), so 7 % of its frames carry a full-frame search and its p99 is theirs.
+``--scenario thesis`` (the 175-frame docking) jumps once in 6 s at 30 fps: the fairer
+latency figure.
 """
 
 from __future__ import annotations
