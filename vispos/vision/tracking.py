@@ -19,15 +19,15 @@ per image:
 
 With ``background_thread`` (``tracking.background_search``: the daemon's default), the
 background-rate search of step 3 runs in a thread of its own on that image, started once
-the frame's own work is done (:meth:`RoiTracker.start_background`, which
-vispos.pipeline.Pipeline.vision calls after the frame's fixes), so it fills the time
-until the next frame instead of slowing this one (OpenCV releases the GIL, but two
+the frame's own work is done (:meth:`RoiTracker.start_background`: vispos.pipeline.Pipeline.vision
+calls it after the frame's fixes, the daemon once the frame's estimate is sent), so it fills
+the time until the next frame instead of slowing this one (OpenCV releases the GIL, but two
 searches side by side on this project's 2-core machine take 1.6x as long each; a
 full-frame search is ~8-12 ms that would otherwise land on one frame's latency every
 ``full_search_every_frames`` images); what it finds that is not tracked (a marker
 entering unpredicted, a second copy of a tracked id) is searched for in the next images'
-ROIs, where found it is tracked. A lost marker, nothing tracked and :meth:`RoiTracker.forget` still search the
-full frame at once. Without it (offline commands) every search is in line and a run's
+ROIs, where found it is tracked. A lost marker, nothing tracked and
+:meth:`RoiTracker.forget` still search the full frame at once. Without it (offline commands) every search is in line and a run's
 result is the same on every run.
 
 ROIs that overlap are merged and searched once. Raw corners found in a crop are
@@ -292,17 +292,15 @@ class RoiTracker:
 
     def start_background(self) -> None:
         """Start the background searches :meth:`detect` found due in this frame's images, in
-        the search thread: called once the frame's own work (its fixes) is done, so that a
-        search does not share the cores with the frame it was due in. Without the thread
-        (searches in line) there is nothing to start."""
+        the search thread: called once the frame's own work is done (its fixes; in the daemon
+        its estimate sent), so that a search does not share the cores with the frame it was
+        due in. Without the thread (searches in line) there is nothing to start."""
         due, self._bg_due = self._bg_due, {}
         for camera, (t_s, image) in due.items():
             try:
                 self._bg[camera] = (t_s, self._pool.submit(self._bg_raw, image))
-            except (RuntimeError, AttributeError):  # closed meanwhile: the next due search runs
-                self._since_full[camera] = 10**9
-                if camera in self._tracks:
-                    self._force_full.add(camera)
+            except (RuntimeError, AttributeError):  # closed meanwhile: the next image searches whole
+                self._force_full.add(camera)
 
     def close(self) -> None:
         """End the background search thread (if any), waiting for a search in flight."""
