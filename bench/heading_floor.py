@@ -120,12 +120,10 @@ def heading_filter(t: np.ndarray, z: np.ndarray, r: np.ndarray, q: float
 
 
 def main(argv: list[str] | None = None) -> int:
+    from long_range import add_scene_arguments  # bench/, beside this script
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="2401,2402,2403")
-    ap.add_argument("--rigs", default="thesis,rig2")
-    ap.add_argument("--scenes", default="long_range,long_range_dusk")
-    ap.add_argument("--no-learned", action="store_true", help="without the learned detector")
-    ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
+    add_scene_arguments(ap)
     ap.add_argument("--lo", type=float, default=12.0, help="range bin's lower end (m)")
     ap.add_argument("--hi", type=float, default=20.0, help="range bin's upper end (m)")
     args = ap.parse_args(argv)
@@ -161,26 +159,28 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 t, z, r, y, rng = (np.array(c) for c in zip(*rows, strict=True))
                 inbin = (rng >= args.lo) & (rng < args.hi)
-                rate = np.degrees(np.std(np.diff(np.unwrap(y)) / np.diff(t)))
-                best = {}
-                for q in Q_GRID:
-                    for kind, est in zip(("filter", "smoother"), heading_filter(t, z, r, q), strict=True):
-                        err = np.abs(rng[inbin] * (est[inbin] - y[inbin]))
-                        if err.size and (kind not in best or np.median(err) < best[kind][0]):
-                            best[kind] = (float(np.median(err)), q)
                 if not inbin.any():
                     print(f"{name:34}  no frame at {args.lo:g}-{args.hi:g} m")
                     continue
+                rate = np.degrees(np.std(np.diff(np.unwrap(y)) / np.diff(t)))
                 q_cfg = cfg.filter.yaw_accel_noise_radps2
-                own = float(np.median(np.abs(rng[inbin] * (heading_filter(t, z, r, q_cfg)[0][inbin] - y[inbin]))))
+                # per noise density: (filter, smoother) median |range x heading error| in the bin
+                med = {q: tuple(float(np.median(np.abs(rng[inbin] * (est[inbin] - y[inbin]))))
+                                for est in heading_filter(t, z, r, q))
+                       for q in sorted({*Q_GRID, q_cfg})}
+                # the smallest median over the grid, the smallest density among equals
+                best = {kind: min((med[q][i], q) for q in Q_GRID)
+                        for i, kind in enumerate(("filter", "smoother"))}
+                own = med[q_cfg][0]
                 pooled["at config q"].append(own)
                 zr = math.sqrt(float(np.mean((z[inbin] - y[inbin]) ** 2 / r[inbin])))
                 sd = math.degrees(float(np.median(np.sqrt(r[inbin]))))
-                vis = (f"{100 * np.median([s.horizontal_m for s in scored]):6.1f} "
-                       f"{np.mean([s.nees_horizontal for s in scored]):5.2f}") if scored else "     -     -"
-                vis += f"   {100 * own:8.1f}"
+                vis = "     -     -"
                 if scored:
-                    pooled["vispos"].append(float(np.median([s.horizontal_m for s in scored])))
+                    vis_med = float(np.median([s.horizontal_m for s in scored]))
+                    pooled["vispos"].append(vis_med)
+                    vis = f"{100 * vis_med:6.1f} {np.mean([s.nees_horizontal for s in scored]):5.2f}"
+                vis += f"   {100 * own:8.1f}"
                 pooled["filter"].append(best["filter"][0])
                 pooled["smoother"].append(best["smoother"][0])
                 print(f"{name:34}{int(inbin.sum()):7d}{sd:6.2f}{zr:6.2f}{rate:6.2f}   {vis}"

@@ -109,12 +109,19 @@ HEAD = ("  ok avail   first  wait silent   >50cm   NEES   7-12 m NEES  12-20 m N
         "  along across")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_scene_arguments(ap: argparse.ArgumentParser) -> None:
+    """The scenes' options, shared with bench/heading_floor.py: seeds, rigs, scenes, the
+    learned detector and the render processes."""
     ap.add_argument("--seeds", default="2401,2402,2403")
     ap.add_argument("--rigs", default="thesis,rig2")
     ap.add_argument("--scenes", default="long_range,long_range_dusk")
     ap.add_argument("--no-learned", action="store_true", help="without the learned detector")
+    ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_scene_arguments(ap)
     ap.add_argument("--starts", default="", metavar="R,...",
                     help="start each scene this far (m) from the nearest marker instead (8 s runs)")
     ap.add_argument("--lone-marker", type=float, default=None, metavar="SIZE_M",
@@ -122,7 +129,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--add-marker", default=None, metavar="SIZE_M,ALONG_M",
                     help="add one mapped marker this size (m) this far along the wall (m, + = right) "
                          "from each rig's map centre")
-    ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key in every variant (repeatable; value read as YAML)")
     ap.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VALUE,...",
