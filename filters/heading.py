@@ -57,10 +57,17 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     smaller variance, the heading knowledge came from cross-terms that are not a measurement of heading (the
     markers' heights through roll and pitch; two thin east-heading valleys intersected at a
     slightly wrong slope): at 11-14 m they carried tracks 5-10 deg off at a claimed 1-2 deg.
-    The covariance is then widened along the pose's regression on heading, ``P += (budget -
-    P_yy) g g^T``, ``g = P[i, yaw] / P_yy`` for north, east and heading: the position grows
-    across the line of sight as range x heading; the estimate stays.
-    (``filter.steps.heading_budget``.)"""
+    The covariance is then widened along the frame's own valley, ``P += (budget - P_yy) g
+    g^T``, ``g = P_f[i, yaw] / v_f`` for north, east and heading: the regression of the
+    frame's position on its heading (its fixes alone, from the flat prior), how far these
+    fixes put the vessel off when the heading is off; the position grows across the line of
+    sight as range x heading; the estimate stays. Not along the track's own regression
+    (``P[i, yaw] / P_yy``): that carries the joint update's slope, and a later frame's
+    precise range read its difference from the true valley as heading (a start at 15 m, seed
+    rig: the track's north slope -0.30 m/rad against -0.04 for the turn about the markers;
+    the next update moved the heading 3.4 deg, 0.2 -> 3.7 deg off at a claimed 1.2, on a
+    frame that said 1.1 +- 2.3). docs/faults.md "The widening's direction" has the pooled
+    figures. (``filter.steps.heading_budget``.)"""
     tr = nf.track
     x = ct.x0  # the prediction: linearised after its own update, a frame's heading followed it
     x_f, P_f = flat_start_state(None, x, nf.cfg, nf.last_attitude, nf._tilt_bias())
@@ -82,5 +89,5 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     pyy = float(P[YAW, YAW])
     if pyy < target:
         g = np.zeros(len(P))
-        g[HEADING_BUDGET_IDX] = P[HEADING_BUDGET_IDX, YAW] / pyy
+        g[HEADING_BUDGET_IDX] = P_f[HEADING_BUDGET_IDX, YAW] / v_f  # g[YAW] = 1
         nf._ekf.P = P + (target - pyy) * np.outer(g, g)

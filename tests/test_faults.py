@@ -795,7 +795,11 @@ RIG2_RAW_NEES_FLOOR = {"fault_blur": 0.6, "fault_unknown_heading": 0.6}
 # The same render's conservative raw fixes carry into its filtered mean once the heading budget
 # (filter.steps.heading_budget, 2026-12-24) holds the heading to what the frames support (its
 # errors / sigma stay about 1 there): aided 1.01 -> 0.96 on this render of the unknown heading.
-RIG2_FILTERED_NEES_FLOOR = {"fault_unknown_heading": 0.9}
+# The glare scene's render likewise: 1.05 -> 0.98 aided when the budget's widening went along
+# the frame's own valley (filter.heading, 2026-12-24, ninth session); over nine renders its
+# aided mean is 1.28 (renders 0.72-2.24), 1.30 (0.73-2.28) before (bench/nees_seeds.py --rig
+# rig2 --seeds 8): the one render moved, the scene did not.
+RIG2_FILTERED_NEES_FLOOR = {"fault_unknown_heading": 0.9, "fault_glare": 0.9}
 
 
 @pytest.mark.parametrize("name", FAULT_SCENES)

@@ -1622,6 +1622,45 @@ def test_the_heading_budget_widens_a_heading_the_frames_do_not_support():
     assert off.track.heading_var_budget is None
 
 
+def test_the_heading_budget_widens_along_the_frames_own_valley():
+    """heading.heading_budget: the widened covariance couples position and heading as the
+    frame's fixes do (their own regression of position on heading; at 15 m from two
+    markers, a turn about the markers: east about -15 m per rad, north about 0), not as the
+    track's covariance did. A track whose covariance says north moves 2 m per rad of heading
+    (set here after its update, with its heading 20 times too sure) keeps most of that slope
+    when widened along its own regression, and a later precise range is then read as
+    heading; widened along the frame's valley its north slope is within 0.5 m/rad of the
+    turn about the markers, its east slope within 10 %."""
+    from types import SimpleNamespace
+
+    from vispos.filters.heading import heading_budget
+    from vispos.filters.measurement import Linearisation
+    from vispos.filters.state import E, N
+    from vispos.filters.steps import CaptureTime
+
+    rng = np.random.default_rng(12)
+    f = NavFilter(MARKERS, FilterConfig(use_attitude=False, init_max_pos_sigma_m=5.0))
+    for k in range(4):
+        f.process_frame(0.2 * k, _far_frame(0.2 * k, rng))
+    x = f._ekf.x.copy()
+    fixes = _far_frame(0.8, rng)
+    ct = CaptureTime(0.8, fixes, x, f._ekf.P.copy(), Linearisation(x),
+                     batch=[SimpleNamespace(fix=fx) for fx in fixes])
+    s = np.ones(DIM)
+    s[[N, E, YAW]] = 1.0 / np.sqrt(20.0)  # north, east and heading 20 x too sure together
+    P = f._ekf.P * np.outer(s, s)
+    # a wrong slope: north 2 m per rad of heading (kept positive definite)
+    P[N, N] += 4.0 * P[YAW, YAW]
+    P[N, YAW] = P[YAW, N] = P[N, YAW] + 2.0 * P[YAW, YAW]
+    f._ekf.P = P
+    heading_budget(f, ct)
+    P = f._ekf.P
+    assert P[YAW, YAW] > 10.0 * ct.P0[YAW, YAW] / 20.0  # widened
+    m = np.mean(list(MARKERS.values()), axis=0) - x[:3]  # d(north, east)/d heading = (m_e, -m_n)
+    assert abs(P[N, YAW] / P[YAW, YAW] - m[1]) < 0.5
+    assert abs(P[E, YAW] / P[YAW, YAW] + m[0]) < 0.1 * abs(m[0])
+
+
 def test_the_heading_budget_believes_no_frame_alone():
     """Track.heading_var_supported (heading.heading_budget): a young track whose heading
     rests on one sharp frame (2 deg) after wide ones (15 deg) is given what the others
