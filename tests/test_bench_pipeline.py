@@ -3,23 +3,11 @@ images (the cost-against-markers table means nothing otherwise). No timing asser
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
 
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("bench_pipeline", ROOT / "bench" / "pipeline.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_wall_markers_are_distinct_grid_points_nearest_first():
-    b = _bench()
+def test_wall_markers_are_distinct_grid_points_nearest_first(repo_script):
+    b = repo_script("bench/pipeline.py")
     ms = b.wall_markers(30, 0.2628)
     assert [m["id"] for m in ms] == list(range(1, 31))
     assert len({tuple(m["center_ned_m"]) for m in ms}) == 30
@@ -28,7 +16,7 @@ def test_wall_markers_are_distinct_grid_points_nearest_first():
         b.wall_markers(31, 0.2628)
 
 
-def test_thirty_marker_scene_shows_all_thirty_in_both_images(tmp_path):
+def test_thirty_marker_scene_shows_all_thirty_in_both_images(tmp_path, repo_script):
     # also the detector on a frame whose edge points overflowed cv2.remap's map (one row of
     # > SHRT_MAX points)
     from vispos.geometry import Rig
@@ -36,7 +24,7 @@ def test_thirty_marker_scene_shows_all_thirty_in_both_images(tmp_path):
     from vispos.simulator.source import render_frame
     from vispos.vision.detection import MarkerDetector
 
-    sc, cfg = _bench().wall_scene(30, tmp_path)
+    sc, cfg = repo_script("bench/pipeline.py").wall_scene(30, tmp_path)
     assert len(cfg.markers) == 30
     rig = Rig.from_config(cfg)
     det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(), cfg.aruco.corner_refinement,

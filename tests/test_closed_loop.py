@@ -329,14 +329,8 @@ def test_the_berth_error_is_scored_once_the_hold_has_settled():
     assert load_mission("dock_15m").berth().settle_s == load_mission("dock_25m").berth().settle_s == 2.0
 
 
-def test_the_fix_error_tool_scores_a_fix_against_the_harness_truth(tmp_path):
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "tools" / "sitl_fix_errors.py"
-    spec = importlib.util.spec_from_file_location("sitl_fix_errors", path)
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+def test_the_fix_error_tool_scores_a_fix_against_the_harness_truth(tmp_path, repo_script):
+    tool = repo_script("tools/sitl_fix_errors.py")
     # boat 10 m off the wall, 0.5 m east, heading 10 deg; marker 1 at the wall
     yaw = np.radians(10.0)
     true_b = tool.marker_in_body_m([0.0, -0.4, -1.0], [-10.0, 0.5, 0.0], yaw)

@@ -605,16 +605,10 @@ def test_learned_corner_sigma_stands_for_sharp_corners_only(rig):
     assert fs.sigma_px(obs(0.02, 2.0, 0.2)) == pytest.approx(np.hypot(0.2, 0.02))
 
 
-def test_corner_modes_bench_splits_shift_scale_and_rotation():
+def test_corner_modes_bench_splits_shift_scale_and_rotation(repo_script):
     """bench/corner_modes.py's modes: a pure shift, scale or rotation of the corners lands on
     its own coefficient only (the basis is orthonormal on a square)."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "bench" / "corner_modes.py"
-    spec = importlib.util.spec_from_file_location("corner_modes", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = repo_script("bench/corner_modes.py")
     sq = np.array([[0.0, 0.0], [40.0, 0.0], [40.0, 40.0], [0.0, 40.0]])
     c = sq - sq.mean(axis=0)
     shift = mod.mode_coefficients(np.tile([0.3, 0.0], (4, 1)), sq)
