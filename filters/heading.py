@@ -62,12 +62,13 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     frame's position on its heading (its fixes alone, from the flat prior), how far these
     fixes put the vessel off when the heading is off; the position grows across the line of
     sight as range x heading; the estimate stays. Not along the track's own regression
-    (``P[i, yaw] / P_yy``): that carries the joint update's slope, and a later frame's
-    precise range read its difference from the true valley as heading (a start at 15 m, seed
-    rig: the track's north slope -0.30 m/rad against -0.04 for the turn about the markers;
-    the next update moved the heading 3.4 deg, 0.2 -> 3.7 deg off at a claimed 1.2, on a
-    frame that said 1.1 +- 2.3). docs/faults.md "The widening's direction" has the pooled
-    figures. (``filter.steps.heading_budget``.)"""
+    (``P[i, yaw] / P_yy``): that keeps the position's certainty given the heading that the
+    joint update built with its overconfident heading, and a later frame's depths turned that
+    position prior into heading (a start at 15 m, seed rig: north 8 cm off at a claimed 4.4
+    after the widening; the next update moved the heading 0.2 -> 3.7 deg off at a claimed
+    1.2, on a frame that said 1.1 +- 2.3; along the frame's valley north was left at 6.1 cm
+    and the start stayed inside its ellipse). docs/faults.md "The widening's direction".
+    (``filter.steps.heading_budget``.)"""
     tr = nf.track
     x = ct.x0  # the prediction: linearised after its own update, a frame's heading followed it
     x_f, P_f = flat_start_state(None, x, nf.cfg, nf.last_attitude, nf._tilt_bias())
