@@ -35,10 +35,17 @@ RUN = ["run", "--scenario", "short", "--no-mavlink", "--quiet", "--workers", "1"
        "--set", "outputs.live_view.max_image_rate_hz=1000"]
 
 
+# `vispos run` with Ctrl-C as a terminal delivers it: a test suite started as a background job
+# (`./dev.sh test &`, nohup) passes SIGINT down ignored, and Python then leaves it ignored
+# (the Ctrl-C test waited out the whole wait for a viewer and ran the scene to the end)
+_WITH_CTRL_C = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                "sys.argv[0] = 'vispos'; runpy.run_module('vispos.cli', run_name='__main__')")
+
+
 def _start(out, *extra: str) -> tuple[subprocess.Popen, str]:
     """`vispos run` in a process of its own; returns it and the live view's URL (printed
     before the first frame; the run then waits for a viewer)."""
-    proc = subprocess.Popen([sys.executable, "-m", "vispos.cli", *RUN, "--out", str(out), *extra],
+    proc = subprocess.Popen([sys.executable, "-c", _WITH_CTRL_C, *RUN, "--out", str(out), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     for line in iter(proc.stdout.readline, ""):
         m = re.match(r"live view: (ws://\S+) ", line)
