@@ -1591,7 +1591,7 @@ def test_the_heading_budget_widens_a_heading_the_frames_do_not_support():
     """steps.heading_budget: at 15 m two stereo centres give a heading of about 4 deg a
     frame. A track that claims 20 times less heading variance than that (the cross-terms'
     overconfidence, set here into its covariance with its correlations kept) has it widened
-    back, along the pose's regression on heading, to what the frames' own headings support
+    back, along the frame's own valley (heading.heading_budget), to what the frames' own headings support
     (their information sum, grown by the heading's process noise): the position's variance
     across the line of sight grows with it. With the step off it stays under half of that."""
     from vispos.config import FilterStepsConfig
@@ -1714,7 +1714,7 @@ def test_a_track_heading_off_its_frames_own_is_widened_by_the_offset():
     frames' own headings say (15 m out, frames of about 4 deg each; set here into its state
     by turning it about the markers, the covariance kept) is given at
     least the offset's square on its heading variance (its squared error under the frames),
-    along the pose's regression on heading; a track on its frames' heading is not."""
+    along the frame's own valley; a track on its frames' heading is not."""
     from vispos.filters.track import Track  # noqa: F401  (the budget's record)
 
     def run_it(offset_deg):
