@@ -120,7 +120,7 @@ def heading_filter(t: np.ndarray, z: np.ndarray, r: np.ndarray, q: float
 
 
 def main(argv: list[str] | None = None) -> int:
-    from long_range import add_scene_arguments  # bench/, beside this script
+    from long_range import _scored, add_scene_arguments, scene_grid  # bench/, beside this script
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_scene_arguments(ap)
@@ -129,10 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from vispos.config import config_with_overrides
-    from vispos.geometry import Rig
-    from vispos.offline.faults import render_scene, run_pipeline, with_rig
-    from vispos.offline.metrics import Truth, score_estimates
-    from vispos.simulator import load_scenario
+    from vispos.offline.faults import render_scene, run_pipeline
 
     t0 = time.perf_counter()
     head = (f"{'run':34}{'frames':>7}{'sd':>6}{'z':>6}{'rate':>6}   {'vispos':>6} {'NEES':>5}"
@@ -140,52 +137,49 @@ def main(argv: list[str] | None = None) -> int:
     print(f"unaided, learned detector {'off' if args.no_learned else 'on'}, at {args.lo:g}-{args.hi:g} m")
     print(head)
     pooled = {"vispos": [], "at config q": [], "filter": [], "smoother": []}
-    for scene in args.scenes.split(","):
-        for rig_name in args.rigs.split(","):
-            for seed in (int(s) for s in args.seeds.split(",")):
-                sc = with_rig(load_scenario(scene).model_copy(update={"seed": seed}), rig_name)
-                run = render_scene(sc, workers=args.workers)
-                cfg = config_with_overrides(run.scenario.load_rig_config(),
-                                            {"learned_detector.enabled": not args.no_learned},
-                                            "bench/heading_floor.py")
-                out = run_pipeline(run, False, cfg)
-                name = f"{scene}@{rig_name} seed {seed}"
-                ok = [e for e in out.estimates if e.status == "ok"]
-                scored = [s for s in score_estimates(Rig.from_config(cfg), Truth(run.truth_rows), ok)
-                          if args.lo <= s.range_m < args.hi]
-                rows = frame_headings(run, out, cfg)
-                if len(rows) < 3:
-                    print(f"{name:34}  fewer than 3 frame headings")
-                    continue
-                t, z, r, y, rng = (np.array(c) for c in zip(*rows, strict=True))
-                inbin = (rng >= args.lo) & (rng < args.hi)
-                if not inbin.any():
-                    print(f"{name:34}  no frame at {args.lo:g}-{args.hi:g} m")
-                    continue
-                rate = np.degrees(np.std(np.diff(np.unwrap(y)) / np.diff(t)))
-                q_cfg = cfg.filter.yaw_accel_noise_radps2
-                # per noise density: (filter, smoother) median |range x heading error| in the bin
-                med = {q: tuple(float(np.median(np.abs(rng[inbin] * (est[inbin] - y[inbin]))))
-                                for est in heading_filter(t, z, r, q))
-                       for q in sorted({*Q_GRID, q_cfg})}
-                # the smallest median over the grid, the smallest density among equals
-                best = {kind: min((med[q][i], q) for q in Q_GRID)
-                        for i, kind in enumerate(("filter", "smoother"))}
-                own = med[q_cfg][0]
-                pooled["at config q"].append(own)
-                zr = math.sqrt(float(np.mean((z[inbin] - y[inbin]) ** 2 / r[inbin])))
-                sd = math.degrees(float(np.median(np.sqrt(r[inbin]))))
-                vis = "     -     -"
-                if scored:
-                    vis_med = float(np.median([s.horizontal_m for s in scored]))
-                    pooled["vispos"].append(vis_med)
-                    vis = f"{100 * vis_med:6.1f} {np.mean([s.nees_horizontal for s in scored]):5.2f}"
-                vis += f"   {100 * own:8.1f}"
-                pooled["filter"].append(best["filter"][0])
-                pooled["smoother"].append(best["smoother"][0])
-                print(f"{name:34}{int(inbin.sum()):7d}{sd:6.2f}{zr:6.2f}{rate:6.2f}   {vis}"
-                      f"   {100 * best['filter'][0]:6.1f} {best['filter'][1]:5.3f}"
-                      f"   {100 * best['smoother'][0]:8.1f} {best['smoother'][1]:5.3f}", flush=True)
+    for scene, rig_name, seed, sc in scene_grid(args):
+        run = render_scene(sc, workers=args.workers)
+        cfg = config_with_overrides(run.scenario.load_rig_config(),
+                                    {"learned_detector.enabled": not args.no_learned},
+                                    "bench/heading_floor.py")
+        out = run_pipeline(run, False, cfg)
+        name = f"{scene}@{rig_name} seed {seed}"
+        # vispos' ok outputs in the bin as bench/long_range.py scores them: (range m,
+        # horizontal error m, horizontal NEES, ...)
+        scored = [row for row in _scored(run, out, cfg)["rows"] if args.lo <= row[0] < args.hi]
+        rows = frame_headings(run, out, cfg)
+        if len(rows) < 3:
+            print(f"{name:34}  fewer than 3 frame headings")
+            continue
+        t, z, r, y, rng = (np.array(c) for c in zip(*rows, strict=True))
+        inbin = (rng >= args.lo) & (rng < args.hi)
+        if not inbin.any():
+            print(f"{name:34}  no frame at {args.lo:g}-{args.hi:g} m")
+            continue
+        rate = np.degrees(np.std(np.diff(np.unwrap(y)) / np.diff(t)))
+        q_cfg = cfg.filter.yaw_accel_noise_radps2
+        # per noise density: (filter, smoother) median |range x heading error| in the bin
+        med = {q: tuple(float(np.median(np.abs(rng[inbin] * (est[inbin] - y[inbin]))))
+                        for est in heading_filter(t, z, r, q))
+               for q in sorted({*Q_GRID, q_cfg})}
+        # the smallest median over the grid, the smallest density among equals
+        best = {kind: min((med[q][i], q) for q in Q_GRID)
+                for i, kind in enumerate(("filter", "smoother"))}
+        own = med[q_cfg][0]
+        pooled["at config q"].append(own)
+        zr = math.sqrt(float(np.mean((z[inbin] - y[inbin]) ** 2 / r[inbin])))
+        sd = math.degrees(float(np.median(np.sqrt(r[inbin]))))
+        vis = "     -     -"
+        if scored:
+            vis_med = float(np.median([row[1] for row in scored]))
+            pooled["vispos"].append(vis_med)
+            vis = f"{100 * vis_med:6.1f} {np.mean([row[2] for row in scored]):5.2f}"
+        vis += f"   {100 * own:8.1f}"
+        pooled["filter"].append(best["filter"][0])
+        pooled["smoother"].append(best["smoother"][0])
+        print(f"{name:34}{int(inbin.sum()):7d}{sd:6.2f}{zr:6.2f}{rate:6.2f}   {vis}"
+              f"   {100 * best['filter'][0]:6.1f} {best['filter'][1]:5.3f}"
+              f"   {100 * best['smoother'][0]:8.1f} {best['smoother'][1]:5.3f}", flush=True)
     print("median of the runs' medians (cm): " + ", ".join(
         f"{k} {100 * np.median(v):.1f}" for k, v in pooled.items() if v))
     print(f"({time.perf_counter() - t0:.0f} s in all)")

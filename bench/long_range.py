@@ -119,6 +119,18 @@ def add_scene_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
 
 
+def scene_grid(args):
+    """(scene name, rig name, seed, scenario) per scene x rig x seed of
+    :func:`add_scene_arguments`' options, each scenario on its rig with its seed."""
+    from vispos.offline.faults import with_rig
+    from vispos.simulator import load_scenario
+
+    for scene in args.scenes.split(","):
+        for rig in args.rigs.split(","):
+            for seed in (int(s) for s in args.seeds.split(",")):
+                yield scene, rig, seed, with_rig(load_scenario(scene).model_copy(update={"seed": seed}), rig)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_scene_arguments(ap)
@@ -143,9 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         starting_at,
         with_added_marker,
         with_lone_marker,
-        with_rig,
     )
-    from vispos.simulator import load_scenario
 
     try:
         base = parse_overrides(args.set)
@@ -174,19 +184,16 @@ def main(argv: list[str] | None = None) -> int:
     tmp = tempfile.TemporaryDirectory(prefix="vispos-long-range-")
     runs = []  # (group, name, run)
     for start in starts or [None]:
-        for scene in args.scenes.split(","):
-            for rig in args.rigs.split(","):
-                for seed in (int(s) for s in args.seeds.split(",")):
-                    sc = with_rig(load_scenario(scene).model_copy(update={"seed": seed}), rig)
-                    if args.lone_marker is not None:
-                        sc = with_lone_marker(sc, args.lone_marker, tmp.name)
-                    if added is not None:
-                        sc = with_added_marker(sc, *added, tmp.name)
-                    group = "approach" if start is None else f"from {start:g} m"
-                    if start is not None:
-                        sc = starting_at(sc, start)
-                    runs.append((group, f"{scene}@{rig} seed {seed} {group}",
-                                 render_scene(sc, workers=args.workers)))
+        for scene, rig, seed, sc in scene_grid(args):
+            if args.lone_marker is not None:
+                sc = with_lone_marker(sc, args.lone_marker, tmp.name)
+            if added is not None:
+                sc = with_added_marker(sc, *added, tmp.name)
+            group = "approach" if start is None else f"from {start:g} m"
+            if start is not None:
+                sc = starting_at(sc, start)
+            runs.append((group, f"{scene}@{rig} seed {seed} {group}",
+                         render_scene(sc, workers=args.workers)))
     print(f"{len(runs)} long-range runs rendered in {time.perf_counter() - t0:.0f} s; learned detector "
           f"{'off' if args.no_learned else 'on'}")
     print(f"{'variant':24}{'mode':9}{'runs':11}{HEAD}")
