@@ -203,7 +203,7 @@ class Pipeline:
             obs_r = self.finder.detect(frame.right, t_right, "right")
         fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
         self._forget_wrong_copies(fixes)
-        if self.start_background_after_vision and hasattr(self.finder, "start_background"):
+        if self.start_background_after_vision and getattr(self.finder, "background_due", False):
             self.finder.start_background()  # the ROI tracker's searches due in these images
         unpaired = next((f.extra["unpaired"] for f in fixes if "unpaired" in f.extra), None)
         if unpaired is not None and not self._skewed:
