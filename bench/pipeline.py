@@ -8,6 +8,9 @@ Runs on the same frames, one core, images already in memory:
   pipeline  detection + corner refinement + fixes + EKF + log records (no disk, no MAVLink),
             once with the config's `tracking` (default: off) and once with
             `tracking.enabled: true` (ROI tracking, full-frame search as fallback)
+Each frame goes through the pipeline and then, on the same frame, through bare detection, so
+both see the same load on a shared machine (bare runs second, on images already in cache: the
+ratio errs against the pipeline); the ratio is the median of the per-frame ratios,
 and per run the share of the mean time per stage: detection (full-frame or tracked,
 edge_fit refinement included), fixes (FixMaker: per-marker, multi-marker, checks),
 filter (NavFilter.process_frame), other (admission, records). Also the simulator's
@@ -55,53 +58,58 @@ def _timed(fn, acc: dict, key: str):
     return wrapper
 
 
-def run_pipeline(cfg, frames) -> tuple[list[float], dict[str, float]]:
-    """Seconds per frame of Pipeline.step, and the total seconds spent per stage."""
+def run_pipeline(cfg, frames, bare_detect) -> tuple[list[float], list[float], dict[str, float]]:
+    """Seconds per frame of Pipeline.step and of ``bare_detect`` (called on the same frame
+    right after the step: one load for both), and the total seconds spent per stage."""
     p = Pipeline(cfg, None)
     acc = dict.fromkeys(STAGES, 0.0)
     # time the stages through the pipeline's own objects (instance attributes shadow methods)
     p.finder.detect = _timed(p.finder.detect, acc, "detect")
     p.fixmaker.frame_fixes = _timed(p.fixmaker.frame_fixes, acc, "fixes")
     p.filter.process_frame = _timed(p.filter.process_frame, acc, "filter")
-    per_frame = []
+    per_frame, bare = [], []
     for f in frames:
         t0 = time.perf_counter()
         p.step(f)
-        per_frame.append(time.perf_counter() - t0)
-    return per_frame, acc
+        t1 = time.perf_counter()
+        bare_detect(f)
+        bare.append(time.perf_counter() - t1)
+        per_frame.append(t1 - t0)
+    return per_frame, bare, acc
 
 
 def bench(cfg, frames, label: str, variants: tuple[str, ...] = ("config", "other")
-          ) -> tuple[float, float]:
-    """Print a row per variant (the config's tracking, and the other); returns the median
-    seconds per frame of bare detection and of the first variant's pipeline."""
+          ) -> tuple[float, float, float]:
+    """Print a row per variant (the config's tracking, and the other); returns, for the first
+    variant, the median seconds per frame of bare detection and of the pipeline, and the
+    median of the per-frame ratios."""
     frames = [f for f in frames if f.error is None]
     result = None
     det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(
         getattr(cv2.aruco, cfg.aruco.dictionary)), cv2.aruco.DetectorParameters())
-    bare = []
-    for f in frames:
-        t0 = time.perf_counter()
+
+    def bare_detect(f):
         det.detectMarkers(f.left)
         if f.right is not None:
             det.detectMarkers(f.right)
-        bare.append(time.perf_counter() - t0)
-    b = statistics.median(bare)
+
     runs = [("config" + (" (on)" if cfg.tracking.enabled else " (off)"), cfg)]
     other = not cfg.tracking.enabled
     runs.append(("on" if other else "off", cfg.model_copy(update={
         "tracking": cfg.tracking.model_copy(update={"enabled": other})})))
     for name, c in [r for r, v in zip(runs, ("config", "other"), strict=True) if v in variants]:
-        per_frame, acc = run_pipeline(c, frames)
+        per_frame, bare, acc = run_pipeline(c, frames, bare_detect)
+        b = statistics.median(bare)
         w = statistics.median(per_frame)
+        ratio = statistics.median(t / u for t, u in zip(per_frame, bare, strict=True))
         total = sum(per_frame)
         shares = [100.0 * acc[k] / total for k in STAGES]
         mean_ms = [1000.0 * acc[k] / len(frames) for k in STAGES]
         stages = "".join(f"{m:>7.1f} {s:>3.0f}%" for m, s in zip(mean_ms, shares, strict=True))
         other = 100.0 - sum(shares)
-        print(f"{label:28}{name:>12}{len(frames):>7}{1000 * b:>10.1f}{1000 * w:>13.1f}{w / b:>7.2f}"
+        print(f"{label:28}{name:>12}{len(frames):>7}{1000 * b:>10.1f}{1000 * w:>13.1f}{ratio:>7.2f}"
               f"{1 / w:>8.1f}{1000 * total / len(frames):>10.1f}{stages}{other:>7.0f}%")
-        result = result or (b, w)
+        result = result or (b, w, ratio)
     return result
 
 
@@ -161,8 +169,8 @@ def bench_markers(counts: list[int], n_frames: int | None) -> None:
             seen = _markers_seen(cfg, frames)
             rows.append((n, seen, bench(cfg, frames, f"{n} markers ({seen:.1f} seen)", ("config",))))
     print(f"{'markers':>8}{'seen':>7}{'pipeline ms':>13}{'ms / marker':>13}{'ratio':>7}")
-    for n, seen, (b, w) in rows:
-        print(f"{n:>8}{seen:>7.1f}{1000 * w:>13.2f}{1000 * w / max(seen, 1e-9):>13.2f}{w / b:>7.2f}")
+    for n, seen, (_, w, ratio) in rows:
+        print(f"{n:>8}{seen:>7.1f}{1000 * w:>13.2f}{1000 * w / max(seen, 1e-9):>13.2f}{ratio:>7.2f}")
 
 
 def _markers_seen(cfg, frames) -> float:
@@ -190,7 +198,8 @@ def main() -> None:
     args = ap.parse_args()
     cv2.setNumThreads(1)
     print(f"one core (cv2 threads 1), {os.cpu_count()} cores on this machine; per stereo frame: "
-          "median ms (bare, pipeline, ratio, fps) and mean ms with each stage's share of it")
+          "median ms (bare, pipeline), median of the per-frame ratios, fps, and mean ms with "
+          "each stage's share of it")
     print(f"{'frames':28}{'tracking':>12}{'count':>7}{'bare ms':>10}{'pipeline ms':>13}"
           f"{'ratio':>7}{'fps':>8}{'mean ms':>10}{'detect':>12}{'fixes':>12}{'filter':>12}"
           f"{'other':>8}")
