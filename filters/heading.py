@@ -25,6 +25,7 @@ import numpy as np
 from vispos.filters.measurement import batch_update
 from vispos.filters.state import YAW, E, N
 from vispos.filters.track import CONFIRM_MAX_YAW_SIGMA_RAD, flat_start_state
+from vispos.geometry import wrap_angle
 
 if TYPE_CHECKING:
     from vispos.filters.ekf import NavFilter
@@ -46,9 +47,8 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     variance ``v_f``, scaled by how honest such variances have been
     (adapters.HeadingScatter); the budget (track.heading_var_budget) is their information
     sum, grown by the heading's process noise between frames (NavFilter._predict): a scalar
-    filter of the frames' headings. The frame is linearised at the prediction before its
-    own update (at the update, its one-step heading followed the track: a wrong frame
-    confirmed itself). No one frame is believed alone (Track.heading_var_supported): the
+    filter of the frames' headings. The frame is linearised at its own pose
+    (:func:`frame_linearisation`), one step. No one frame is believed alone (Track.heading_var_supported): the
     most informative one must be confirmed by the rest, else the budget is what the rest
     support. And the track's heading variance is at least its mean squared error under the
     frames' own heading (Track.heading_frames_mean): budget + d^2, d the track's heading
@@ -70,7 +70,7 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     and the start stayed inside its ellipse). docs/faults.md "The widening's direction".
     (``filter.steps.heading_budget``.)"""
     tr = nf.track
-    x = ct.x0  # the prediction: linearised after its own update, a frame's heading followed it
+    x = frame_linearisation(ct)
     x_f, P_f = flat_start_state(None, x, nf.cfg, nf.last_attitude, nf._tilt_bias())
     scale, nf.model.scatter_scale = nf.model.scatter_scale, 1.0  # the scatter of the claims as made
     x_f, P_f = batch_update(x_f, P_f, [m.fix for m in ct.batch], nf.model, max_iter=1)
@@ -92,3 +92,31 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
         g = np.zeros(len(P))
         g[HEADING_BUDGET_IDX] = P_f[HEADING_BUDGET_IDX, YAW] / v_f  # g[YAW] = 1
         nf._ekf.P = P + (target - pyy) * np.outer(g, g)
+
+
+def frame_linearisation(ct: CaptureTime) -> np.ndarray:
+    """Where :func:`heading_budget` linearises a capture time's own heading: the prediction
+    ``ct.x0`` with north, east and heading from the capture time's multi fix where it has one
+    that passed its checks and is unambiguous (``ct.yaw_multi``: the maximum-likelihood pose
+    of every corner of the frame, in both cameras), else the prediction itself.
+
+    Why the frame's own pose: at range a frame's heading variance depends on the pose it is
+    linearised at (the depth difference of two markers across the line of sight), and one
+    step from a pose many degrees off claims a variance that holds there, not at the truth.
+    A start from 12.5 m (second rig, aided, seed 2406): the prediction 10.8 deg off, the
+    frame linearised there said 9.4 deg off at a claimed 1.5 (6 sigma: the budget let the
+    track keep its error, 1.46 m off at NEES 15 a frame later); linearised at the frame's multi
+    pose (3.6 deg off), the same fixes say 11.0 deg off at 5.2, and the budget widens. Not
+    after the update either (there the frame followed the track: a wrong frame confirmed
+    itself), and not iterated to the fixes' own optimum: where a gross stereo error drags the
+    frame, its variance is taken there too. Frames beyond 12 m of 68 long-range runs
+    (unaided): 6.4 % beyond 3 sigma iterated, 4.0 % linearised at the prediction, 2.6 % at
+    the multi pose; the frames' errors themselves are alike (rms 6.4-6.8 deg). docs/faults.md "The
+    frame's own linearisation"."""
+    m = ct.yaw_multi
+    if m is None:
+        return ct.x0
+    x = ct.x0.copy()
+    x[N], x[E] = m.p_ned_m[0], m.p_ned_m[1]
+    x[YAW] = x[YAW] + wrap_angle(m.yaw_rad - x[YAW])
+    return x

@@ -1661,6 +1661,46 @@ def test_the_heading_budget_widens_along_the_frames_own_valley():
     assert abs(P[E, YAW] / P[YAW, YAW] + m[0]) < 0.1 * abs(m[0])
 
 
+def test_the_heading_budget_takes_a_frames_heading_at_the_frames_own_pose():
+    """heading.frame_linearisation: a far frame's own heading and variance (what the budget
+    and the heading scatter take) come from its fixes linearised at its multi fix's pose, not
+    at the prediction. With the prediction 10 deg off, linearised there the two stereo fixes
+    at 15 m claim 0.8 deg and keep half the prediction's error (5 of that sigma off); at the
+    frame's own pose their sigma is the plain Fisher information's at the truth (within
+    10 %) and their heading within 2 of its sigma. Without a multi fix, the prediction."""
+    from types import SimpleNamespace
+
+    from vispos.filters.heading import frame_linearisation, heading_budget
+    from vispos.filters.steps import CaptureTime
+
+    def frame_heading(offset_deg, multi):
+        rng = np.random.default_rng(12)
+        cfg = FilterConfig(use_attitude=False, init_max_pos_sigma_m=5.0)
+        f = NavFilter(MARKERS, cfg)
+        for k in range(4):
+            f.process_frame(0.2 * k, _far_frame(0.2 * k, rng))
+        x = f._ekf.x.copy()
+        x[YAW] += np.deg2rad(offset_deg)
+        fixes = _far_frame(0.8, rng)
+        ct = CaptureTime(0.8, fixes, x, f._ekf.P.copy(), Linearisation(x),
+                         batch=[SimpleNamespace(fix=fx) for fx in fixes], yaw_multi=multi)
+        if multi is None:
+            assert frame_linearisation(ct) is ct.x0
+        heading_budget(f, ct)
+        psi, v = f.heading_scatter.history[-1][:2]
+        return wrap_angle(psi - 0.05), v, _flat_reference_yaw_var(fixes, cfg)
+
+    at_truth = Fix(t_s=0.8, marker_id=(1, 2), method="multi", p_marker_body_m=None, cov_body_m2=None,
+                   p_ned_m=np.array([-15.0, 0.2, 0.0]), cov_ned_m2=0.01 * np.eye(3), yaw_rad=0.05,
+                   yaw_var_rad2=1e-3, range_m=15.0, reproj_px=0.2, rpy_rad=np.array([0.0, 0.0, 0.05]),
+                   cov_pose=1e-3 * np.eye(6))
+    err, v, ref = frame_heading(10.0, at_truth)
+    assert np.sqrt(v) == pytest.approx(np.sqrt(ref), rel=0.1)
+    assert abs(err) < 2.0 * np.sqrt(v)
+    err, v, ref = frame_heading(10.0, None)  # at the prediction
+    assert v < 0.2 * ref and abs(err) > 4.0 * np.sqrt(v)
+
+
 def test_the_heading_budget_believes_no_frame_alone():
     """Track.heading_var_supported (heading.heading_budget): a young track whose heading
     rests on one sharp frame (2 deg) after wide ones (15 deg) is given what the others
