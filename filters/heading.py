@@ -6,7 +6,8 @@ concept with its own reasons (docs/faults.md "No frame believed alone"): at 10-2
 markers close together barely constrain heading, and the joint update claimed a heading
 several times surer than the frames support.
 
-In: the NavFilter and the capture time just fused (its prediction ``ct.x0`` and its fixes).
+In: the NavFilter and the capture time just fused (its prediction ``ct.x0``, its fixes and
+its unambiguous multi fix ``ct.yaw_multi``).
 Out: nothing returned; the EKF's covariance widened along heading where needed, and the
 track's budget (vispos/filters/track.py ``Track.heading_frame``) and the frames' heading
 scatter (vispos/filters/adapters.py ``HeadingScatter``) updated.
@@ -48,9 +49,9 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     (adapters.HeadingScatter); the budget (track.heading_var_budget) is their information
     sum, grown by the heading's process noise between frames (NavFilter._predict): a scalar
     filter of the frames' headings. The frame is linearised at its own pose
-    (:func:`frame_linearisation`), one step. No one frame is believed alone (Track.heading_var_supported): the
-    most informative one must be confirmed by the rest, else the budget is what the rest
-    support. And the track's heading variance is at least its mean squared error under the
+    (:func:`frame_linearisation`), one step. No one frame is believed alone
+    (Track.heading_var_supported): the most informative one must be confirmed by the rest,
+    else the budget is what the rest support. And the track's heading variance is at least its mean squared error under the
     frames' own heading (Track.heading_frames_mean): budget + d^2, d the track's heading
     less theirs; a start at 13.4 m whose joint update put the heading 4.9 deg off while its
     frames said 1.3 +- 1.9 claimed 1.9 deg (1.15 m off). Where the joint update claims a
