@@ -173,7 +173,9 @@ checks:
   # Precision: a per-marker (stereo or mono) fix whose own 1-sigma along its line of sight is
   # above this is kept out of the filter ("check precision: ..."): a marker seen a few pixels
   # large at range, honest but so imprecise that its 2-sigma tail is > 0.5 m off. Its corners
-  # still serve the other checks and the multi-marker solve. 0 turns the check off.
+  # still serve the other checks and the multi-marker solve. Beside a precise fix of another
+  # marker in the same frame it is fused instead, flagged "imprecise": that fix holds the range,
+  # this one adds its bearing. 0 turns the check off.
   # bench/learned.py --sweep prints false fixes and range recall against it (0.25: 0 false
   # fixes there and the range goals kept; 0.26 and above let a 0.5 m-off dusk fix through).
   max_range_sigma_m: 0.25          # default 0.25 (m, >= 0)

@@ -7,6 +7,7 @@ dusk with glare."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import cv2
 import numpy as np
@@ -52,46 +53,92 @@ def thesis_rig():
     return Rig.from_config(load_config(builtin_config_path("thesis")))
 
 
-def _frame_fixes(rig, fm, range_m: float, seed: int = 1) -> list[Fix]:
+def _frame_fixes(rig, fm, range_m: float, seed: int = 1, seen=None) -> list[Fix]:
     """One stereo frame of the thesis rig's two markers from ``range_m`` in front of them,
-    exact corners plus 0.05 px noise (the FixMaker assumes 0.3 px: fixed corner noise)."""
+    exact corners plus 0.05 px noise (the FixMaker assumes 0.3 px: fixed corner noise);
+    ``seen``: {camera: marker ids it sees} (default: both markers in both cameras)."""
     g = np.random.default_rng(seed)
     p = np.array([-range_m, 0.1, 0.0])
     R = ned_from_body_rpy(0.0, 0.0, 0.02)
     obs = {cam.name: [MarkerObservation(0.0, cam.name, mid, cam.project_body(
-        (m.corners_ned_m - p) @ R) + g.normal(0, 0.05, (4, 2))) for mid, m in rig.markers.items()]
+        (m.corners_ned_m - p) @ R) + g.normal(0, 0.05, (4, 2))) for mid, m in rig.markers.items()
+        if seen is None or mid in seen.get(cam.name, ())]
            for cam in rig.cameras}
     return fm.frame_fixes(obs["left"], obs["right"], 0.0, 0.0)
 
 
 def test_fixmaker_keeps_imprecise_far_monos_out_and_the_filter_records_the_check(thesis_rig):
+    """A far frame whose fixes are all imprecise monos (the right camera sees nothing): each
+    fails the precision check, and the filter refuses them naming it. With both cameras the
+    far monos have precise stereo fixes of the other marker beside them: they are flagged
+    ``imprecise``, not failed (FixMaker._precision_companion), and the filter takes none
+    of them (their corners are in the stereo fixes: redundant)."""
     fm = FixMaker(thesis_rig, FixSettings.defaults(corner_noise="fixed", corner_sigma_px=0.3),
                   CheckSettings.defaults(max_range_sigma_m=0.25))
     near = _frame_fixes(thesis_rig, fm, 6.0)
-    far = _frame_fixes(thesis_rig, fm, 16.0)
+    ids = set(thesis_rig.markers)
+    alone = _frame_fixes(thesis_rig, fm, 16.0, seen={"left": ids})
     # near: every fix precise (mono range sigma ~0.05 m), none failed
-    assert all("check_failed" not in f.extra for f in near)
-    # far: the monos (range sigma ~0.39 m, 0.2628 m markers at 16 m with 0.3 px corners) fail,
-    # the stereo fixes (0.62 m baseline, ~0.12 m) pass, and the multi solve still has the
-    # monos' corners (it exists and passes)
-    for f in far:
+    assert all("check_failed" not in f.extra and "imprecise" not in f.extra for f in near)
+    # far, left camera only: the monos (range sigma ~0.39 m, 0.2628 m markers at 16 m with
+    # 0.3 px corners) fail, and the multi solve still has their corners (it exists and passes)
+    assert {f.method for f in alone} == {"multi", "mono_left"}
+    for f in alone:
         if f.method.startswith("mono"):
             assert range_sigma_m(f) > 0.3
             assert f.extra["check_failed"].startswith("precision: range 1-sigma 0.3"), f.extra
         else:
             assert "check_failed" not in f.extra, (f.method, f.extra.get("check_failed"))
-    assert {f.method for f in far} == {"multi", "stereo", "mono_left", "mono_right"}
     # with the check off the same far monos pass
     off = FixMaker(thesis_rig, FixSettings.defaults(corner_noise="fixed", corner_sigma_px=0.3),
                    CheckSettings.defaults(max_range_sigma_m=0.0))
-    assert all("check_failed" not in f.extra for f in _frame_fixes(thesis_rig, off, 16.0))
+    assert all("check_failed" not in f.extra
+               for f in _frame_fixes(thesis_rig, off, 16.0, seen={"left": ids}))
     # the filter keeps them out with a gate record naming the check
     filt = NavFilter({i: m.center_ned_m for i, m in thesis_rig.markers.items()}, FilterConfig())
-    gates, _ = filt.process_frame(0.0, far)
+    gates, _ = filt.process_frame(0.0, alone)
     monos = [g for g in gates if g.method.startswith("mono")]
-    assert len(monos) == 4
+    assert len(monos) == 2
     assert all(not g.accepted and g.reason.startswith("check precision: range 1-sigma")
                for g in monos), [g.reason for g in monos]
+    # both cameras: the stereo fixes (0.62 m baseline, ~0.12 m) pass, the monos beside them
+    # are imprecise, not failed, and redundant in the filter
+    far = _frame_fixes(thesis_rig, fm, 16.0)
+    assert {f.method for f in far} == {"multi", "stereo", "mono_left", "mono_right"}
+    for f in far:
+        assert "check_failed" not in f.extra, (f.method, f.extra.get("check_failed"))
+        assert f.extra.get("imprecise", "").startswith("precision: range 1-sigma 0.3") \
+            == f.method.startswith("mono"), (f.method, f.extra)
+    gates, _ = NavFilter({i: m.center_ned_m for i, m in thesis_rig.markers.items()},
+                         FilterConfig()).process_frame(0.0, far)
+    assert all(not g.reason.startswith("check") for g in gates), [g.reason for g in gates]
+
+
+def test_an_imprecise_fix_beside_another_markers_precise_one_is_fused_for_its_bearing(thesis_rig):
+    """FixMaker._precision_companion: at 16 m the right camera sees marker 1 only. Marker 1's
+    stereo fix passes the precision check; marker 2, seen by the left camera alone, has only
+    an imprecise mono fix (range sigma > 0.3 m): flagged ``imprecise`` and fused by the
+    filter (its gate accepts it), where alone (the test above) it fails the check. Marker 1's
+    own monos are flagged too and redundant beside its stereo fix."""
+    fm = FixMaker(thesis_rig, FixSettings.defaults(corner_noise="fixed", corner_sigma_px=0.3),
+                  CheckSettings.defaults(max_range_sigma_m=0.25))
+    first, second = sorted(thesis_rig.markers)
+    frames = [_frame_fixes(thesis_rig, fm, 16.0 - 0.1 * k, seed=k,
+                           seen={"left": {first, second}, "right": {first}}) for k in range(4)]
+    f0 = frames[0]
+    lone = [f for f in f0 if f.method == "mono_left" and f.marker_id == second]
+    assert len(lone) == 1 and range_sigma_m(lone[0]) > 0.3
+    assert "check_failed" not in lone[0].extra
+    assert lone[0].extra["imprecise"].startswith("precision: range 1-sigma")
+    assert any(f.method == "stereo" and f.marker_id == first and "check_failed" not in f.extra
+               and "imprecise" not in f.extra for f in f0)
+    filt = NavFilter({i: m.center_ned_m for i, m in thesis_rig.markers.items()},
+                     FilterConfig(init_max_pos_sigma_m=5.0))
+    accepted = []
+    for k, fixes in enumerate(frames):
+        gates, _ = filt.process_frame(0.2 * k, [dataclasses.replace(f, t_s=0.2 * k) for f in fixes])
+        accepted += [g.accepted for g in gates if g.method == "mono_left" and g.marker_id == second]
+    assert len(accepted) == 4 and all(accepted[1:]), accepted
 
 
 @pytest.fixture(scope="module")

@@ -43,6 +43,10 @@ The checks, in the order they run (names as they appear in the records):
             after the others on the fixes they passed, and only keeps the fix out of
             the filter: its corners still take part in the other checks and in the
             multi-marker solve (they are not wrong, only noisy, and weighed so there).
+            Beside a fix of another marker of the same capture time that passed every
+            check, this one included, the fix is not failed but flagged ``imprecise``
+            (the reason) and fused: the range is the precise fix's, the imprecise one
+            adds its bearing (vispos.fixes.maker ``FixMaker._precision_companion``).
 """
 
 from __future__ import annotations

@@ -262,18 +262,24 @@ class FixMaker(FrameChecks, CornerNoiseLearning, MonoFixes, StereoFixes):
                                     multi_refs=multi_refs)
                  for f in per_marker[n_st:]]
         per_marker = per_marker[:n_st] + monos
+        # last, on the fixes every other check passed: the precision check
+        imprecise = {i: check_precision(f, c.max_range_sigma_m) for i, f in enumerate(per_marker)
+                     if c.enabled and i not in failed}
+        precise = {(f.t_s, f.marker_id) for i, f in enumerate(per_marker)
+                   if i in imprecise and imprecise[i] is None and (f.t_s, f.marker_id) not in conflict}
         for i, f in enumerate(per_marker):
             flags = {}
             if (f.t_s, f.marker_id) in conflict:
                 flags["map_conflict"] = True
             if i in failed:
                 flags["check_failed"] = failed[i]
-            elif c.enabled:
-                # last, on the fixes every other check passed: an imprecise fix is kept out
-                # of the filter, its corners still served the checks and the multi solve
-                why = check_precision(f, c.max_range_sigma_m)
-                if why is not None:
-                    flags["check_failed"] = why
+            elif imprecise.get(i) is not None:
+                # alone in its capture time an imprecise fix is kept out of the filter (its
+                # corners still served the checks and the multi solve); beside another
+                # marker's precise fix, which holds the range, it is fused for its bearing
+                # (FixMaker._precision_companion)
+                key = "imprecise" if self._precision_companion(f, precise) else "check_failed"
+                flags[key] = imprecise[i]
             if flags:
                 per_marker[i] = flagged(f, **flags)
         for k, why in multi_failed.items():
@@ -409,6 +415,27 @@ class FixMaker(FrameChecks, CornerNoiseLearning, MonoFixes, StereoFixes):
         return out
 
     # -- helpers ----------------------------------------------------------------
+    @staticmethod
+    def _precision_companion(f: Fix, precise: set[tuple[float, int]]) -> bool:
+        """Whether an imprecise per-marker fix (``checks.max_range_sigma_m``) has a precise
+        fix of another marker at its capture time (``precise``: (t_s, marker id) of the
+        per-marker fixes that passed every check), and is then fused, flagged
+        ``extra["imprecise"]``, instead of failing the check.
+
+        The limit is for a fix that would stand alone: its range sigma is then the track's
+        (a marker a few pixels large at range, honest, its 0.5 m errors 2-sigma events).
+        Beside a precise fix of another marker the range is that one's, and what the
+        imprecise fix adds is its bearing, which is good to a millimetre or so across the
+        line of sight: at 12-20 m that is the heading's second marker. On the second rig's
+        approaches the frames had often one stereo fix (its heading the square's own, 10-16
+        deg) while the other markers' mono fixes failed the limit, yet their corners put
+        the multi solve within 2-4 deg. Over 176 long-range runs (cached fixes, the filter
+        replayed) fusing them took the 12-20 m medians from 14.6 to 13.4 cm aided and 22.2 to
+        19.8 cm unaided, outputs outside their 99.9 % ellipse and more than 50 cm off 2 -> 1
+        and 3 -> 3, mean NEES 1.24 -> 1.27 and 1.00 -> 1.03 (docs/faults.md "An imprecise
+        fix beside a precise one")."""
+        return any(t == f.t_s and mid != f.marker_id for t, mid in precise)
+
     def _with_ned(self, f: Fix, R_nb: np.ndarray, yaw_var: float) -> Fix:
         """Fill p_ned_m / cov_ned_m2 of a per-marker fix through attitude R_nb."""
         c = self.rig.markers[f.marker_id].center_ned_m
