@@ -51,10 +51,10 @@ def heading_budget(nf: NavFilter, ct: CaptureTime) -> None:
     filter of the frames' headings. The frame is linearised at its own pose
     (:func:`frame_linearisation`), one step. No one frame is believed alone
     (Track.heading_var_supported): the most informative one must be confirmed by the rest,
-    else the budget is what the rest support. And the track's heading variance is at least its mean squared error under the
-    frames' own heading (Track.heading_frames_mean): budget + d^2, d the track's heading
-    less theirs; a start at 13.4 m whose joint update put the heading 4.9 deg off while its
-    frames said 1.3 +- 1.9 claimed 1.9 deg (1.15 m off). Where the joint update claims a
+    else the budget is what the rest support. And the track's heading variance is at least
+    its mean squared error under the frames' own heading (Track.heading_frames_mean):
+    budget + d^2, d the track's heading less theirs; a start at 13.4 m whose joint update put
+    the heading 4.9 deg off while its frames said 1.3 +- 1.9 claimed 1.9 deg (1.15 m off). Where the joint update claims a
     smaller variance, the heading knowledge came from cross-terms that are not a measurement of heading (the
     markers' heights through roll and pitch; two thin east-heading valleys intersected at a
     slightly wrong slope): at 11-14 m they carried tracks 5-10 deg off at a claimed 1-2 deg.
