@@ -262,24 +262,25 @@ class FixMaker(FrameChecks, CornerNoiseLearning, MonoFixes, StereoFixes):
                                     multi_refs=multi_refs)
                  for f in per_marker[n_st:]]
         per_marker = per_marker[:n_st] + monos
-        # last, on the fixes every other check passed: the precision check
-        imprecise = {i: check_precision(f, c.max_range_sigma_m) for i, f in enumerate(per_marker)
+        # last, on the fixes every other check passed: the precision check (its reason, or
+        # None for a precise fix)
+        precision = {i: check_precision(f, c.max_range_sigma_m) for i, f in enumerate(per_marker)
                      if c.enabled and i not in failed}
         precise = {(f.t_s, f.marker_id) for i, f in enumerate(per_marker)
-                   if i in imprecise and imprecise[i] is None and (f.t_s, f.marker_id) not in conflict}
+                   if i in precision and precision[i] is None and (f.t_s, f.marker_id) not in conflict}
         for i, f in enumerate(per_marker):
             flags = {}
             if (f.t_s, f.marker_id) in conflict:
                 flags["map_conflict"] = True
             if i in failed:
                 flags["check_failed"] = failed[i]
-            elif imprecise.get(i) is not None:
+            elif precision.get(i) is not None:
                 # alone in its capture time an imprecise fix is kept out of the filter (its
                 # corners still served the checks and the multi solve); beside another
                 # marker's precise fix, which holds the range, it is fused for its bearing
                 # (FixMaker._precision_companion)
                 key = "imprecise" if self._precision_companion(f, precise) else "check_failed"
-                flags[key] = imprecise[i]
+                flags[key] = precision[i]
             if flags:
                 per_marker[i] = flagged(f, **flags)
         for k, why in multi_failed.items():
