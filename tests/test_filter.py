@@ -1455,6 +1455,26 @@ def _far_frame(t, rng):
     return [_far_stereo(t, 1, rng), _far_stereo(t, 2, rng)]
 
 
+def _far_capture_time(yaw_offset_rad=0.0, yaw_multi=None):
+    """(filter, capture time) for heading.heading_budget: an unaided filter after four far
+    frames (seed 12), and the fifth far frame's capture time against its state with the
+    heading ``yaw_offset_rad`` off, every fix in the batch, ``yaw_multi`` its multi fix."""
+    from types import SimpleNamespace
+
+    from vispos.filters.steps import CaptureTime
+
+    rng = np.random.default_rng(12)
+    f = NavFilter(MARKERS, FilterConfig(use_attitude=False, init_max_pos_sigma_m=5.0))
+    for k in range(4):
+        f.process_frame(0.2 * k, _far_frame(0.2 * k, rng))
+    x = f._ekf.x.copy()
+    x[YAW] += yaw_offset_rad
+    fixes = _far_frame(0.8, rng)
+    ct = CaptureTime(0.8, fixes, x, f._ekf.P.copy(), Linearisation(x),
+                     batch=[SimpleNamespace(fix=fx) for fx in fixes], yaw_multi=yaw_multi)
+    return f, ct
+
+
 def test_a_far_start_believing_a_wrong_heading_is_refuted_by_the_next_frames_and_restarts():
     """steps.confirm_start: a track started at 15 m that believes a heading 10 deg off at its
     claimed sigma (the start frame's heavy tail, set here into the state after it) is "init"
@@ -1631,21 +1651,11 @@ def test_the_heading_budget_widens_along_the_frames_own_valley():
     when widened along its own regression, and a later precise range is then read as
     heading; widened along the frame's valley its north slope is within 0.5 m/rad of the
     turn about the markers, its east slope within 10 %."""
-    from types import SimpleNamespace
-
     from vispos.filters.heading import heading_budget
-    from vispos.filters.measurement import Linearisation
     from vispos.filters.state import E, N
-    from vispos.filters.steps import CaptureTime
 
-    rng = np.random.default_rng(12)
-    f = NavFilter(MARKERS, FilterConfig(use_attitude=False, init_max_pos_sigma_m=5.0))
-    for k in range(4):
-        f.process_frame(0.2 * k, _far_frame(0.2 * k, rng))
-    x = f._ekf.x.copy()
-    fixes = _far_frame(0.8, rng)
-    ct = CaptureTime(0.8, fixes, x, f._ekf.P.copy(), Linearisation(x),
-                     batch=[SimpleNamespace(fix=fx) for fx in fixes])
+    f, ct = _far_capture_time()
+    x = ct.x0
     s = np.ones(DIM)
     s[[N, E, YAW]] = 1.0 / np.sqrt(20.0)  # north, east and heading 20 x too sure together
     P = f._ekf.P * np.outer(s, s)
@@ -1668,27 +1678,15 @@ def test_the_heading_budget_takes_a_frames_heading_at_the_frames_own_pose():
     at 15 m claim 0.8 deg and keep half the prediction's error (5 of that sigma off); at the
     frame's own pose their sigma is the plain Fisher information's at the truth (within
     10 %) and their heading within 2 of its sigma. Without a multi fix, the prediction."""
-    from types import SimpleNamespace
-
     from vispos.filters.heading import frame_linearisation, heading_budget
-    from vispos.filters.steps import CaptureTime
 
     def frame_heading(offset_deg, multi):
-        rng = np.random.default_rng(12)
-        cfg = FilterConfig(use_attitude=False, init_max_pos_sigma_m=5.0)
-        f = NavFilter(MARKERS, cfg)
-        for k in range(4):
-            f.process_frame(0.2 * k, _far_frame(0.2 * k, rng))
-        x = f._ekf.x.copy()
-        x[YAW] += np.deg2rad(offset_deg)
-        fixes = _far_frame(0.8, rng)
-        ct = CaptureTime(0.8, fixes, x, f._ekf.P.copy(), Linearisation(x),
-                         batch=[SimpleNamespace(fix=fx) for fx in fixes], yaw_multi=multi)
+        f, ct = _far_capture_time(np.deg2rad(offset_deg), multi)
         if multi is None:
             assert frame_linearisation(ct) is ct.x0
         heading_budget(f, ct)
         psi, v = f.heading_scatter.history[-1][:2]
-        return wrap_angle(psi - 0.05), v, _flat_reference_yaw_var(fixes, cfg)
+        return wrap_angle(psi - 0.05), v, _flat_reference_yaw_var(ct.fixes, f.cfg)
 
     at_truth = Fix(t_s=0.8, marker_id=(1, 2), method="multi", p_marker_body_m=None, cov_body_m2=None,
                    p_ned_m=np.array([-15.0, 0.2, 0.0]), cov_ned_m2=0.01 * np.eye(3), yaw_rad=0.05,
