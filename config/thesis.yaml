@@ -49,6 +49,28 @@ aruco:
   #   subpix:       cv2.cornerSubPix with a window scaled to the marker cell; 0.8 px.
   #   none:         raw contour corners, ~0.6 px inward (ranges come out long); 0.7 px.
   corner_refinement: edge_fit
+  # Small markers (mean side up to photometric_max_side_px, with edge_fit): the edge fit's
+  # window, the optics' blur and the next bits' edges overlap and its corners lean (0.07-0.23
+  # px rms against exact corners at 8-24 px on the long-range scenes, -0.1 px inward at dusk).
+  # Their corners are then refined by the photometric fit of the whole marker: the id's known
+  # pattern, blurred by a fitted Gaussian and averaged over each pixel, warped by a homography
+  # onto the pixels within a quarter cell of the border, with the black level, the contrast and
+  # the quiet zone's level fitted too (vispos/vision/photometric.py). 0.02-0.09 px rms on the
+  # same markers and on the independent sample; ~1-5 ms a marker (it grows with the area).
+  # Its corners carry their own sigma (the fit's covariance with the residual's variance and its
+  # correlation between neighbouring pixels, at least corner_sigma_min_px and 2 x its camera's
+  # rms mono residual on such corners once residual_min_fixes are in) and correlation, which
+  # replace the adaptive model below for them once the camera's fits have confirmed them
+  # (until residual_min_fixes mono fits of its photometric corners are in, the edge-fit
+  # model's sigma is their least),
+  # and only where they agree with the edge fit's within both sigmas (chi-square, 8 dof,
+  # 99.9 %: glare or an occluder that the pattern does not model moves them far). Where the
+  # fit fails or disagrees the edge fit's corners stand.
+  # 20 px is where the edge fit's own structure is gone (small_marker_px below); up to 40 px
+  # the fit is still better than the edge fit's corners, but there the filter's covariance,
+  # tuned on edge-fit corners, turns conservative (short fault scenes at 4-7 m: aided NEES
+  # 0.70-0.97 against 0.80-1.76).
+  photometric_max_side_px: 20.0    # default 20 (px of mean side; 0 = off)
   # Corner noise (1 sigma per pixel coordinate) propagated into every fix covariance:
   #   adaptive (default): from the edge-fit's own noise estimate w (the scatter of the edge
   #             points about the fitted sides) and the border contrast C (grey levels):

@@ -330,7 +330,10 @@ def test_attitude_delay_setting_takes_a_late_autopilot_out(tmp_path, capsys):
     nees, p95 = {}, {}
     for d in (0.0, 0.04):
         assert main(["run", "--recording", str(rec), "--config", str(cfg), "--no-mavlink", "--quiet",
-                     "--out", str(tmp_path / f"o{d}"), "--set", f"filter.attitude_delay_s={d}"]) == 0
+                     "--out", str(tmp_path / f"o{d}"), "--set", f"filter.attitude_delay_s={d}",
+                     # the edge fit's corners: with the photometric fit's the vision alone is so
+                     # sure that the late attitude costs little (p95 1.0 -> 0.6 cm with the delay)
+                     "--set", "aruco.photometric_max_side_px=0"]) == 0
         o = capsys.readouterr().out
         nees[d] = float(o.split("mean horizontal NEES ")[1].split(",")[0])
         p95[d] = float(_line(o, "filtered", "4-7").split()[5])

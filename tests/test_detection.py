@@ -44,7 +44,10 @@ def test_opencv_tutorial_photos_ids_and_corners(data_dir, case, refinement):
     img = cv2.imread(str(base / exp["image"]), cv2.IMREAD_GRAYSCALE)
     det = MarkerDetector("DICT_6X6_250", exp["ids"].keys(), refinement, min_marker_px=4)
     obs = det.detect(img, 0.0, "left")
-    got = {o.marker_id: o.corners_px for o in obs}
+    # the edge fit's own corners (the photometric fit's replace them on these 20-44 px markers;
+    # tests/test_photometric.py)
+    got = {o.marker_id: o.corners_px if o.edge_corners_px is None else o.edge_corners_px
+           for o in obs}
     assert sorted(got) == sorted(exp["ids"])
     # OpenCV asserts its contour corners (no refinement) within 1 px. Those are biased
     # ~0.5 px inward; edge_fit removes the bias, so on these small, JPEG-compressed

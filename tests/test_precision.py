@@ -173,10 +173,13 @@ def test_max_range_sigma_key_validates_and_reaches_the_fixmaker(thesis_dict):
 _WALL = [(-1.8, -1.0), (-0.6, -1.3), (0.6, -1.0), (1.8, -1.3), (-1.2, -0.5), (1.2, -0.5)]
 
 
-def _learned_range_z(condition: str, frames: int = 16, seed: int = 5) -> np.ndarray:
+def _learned_range_z(condition: str, frames: int = 16, seed: int = 5,
+                     photometric: bool = False) -> np.ndarray:
     """(error along the line of sight) / (own predicted range 1-sigma) of the mono fixes of
     every marker the learned detector decodes (every proposal) in ``frames`` renders at
-    12-14 m, with the thesis config's noise model and learned_detector defaults."""
+    12-14 m, with the thesis config's noise model and learned_detector defaults; the edge
+    fit's corners, or with ``photometric`` the photometric fit's (aruco defaults), their
+    sigma confirmed by the camera's mono residuals (every render's fits learned first)."""
     from vispos.simulator import scenario_from_dict
     from vispos.simulator.effects import veiling_glare
     from vispos.simulator.render import SceneRenderer
@@ -191,7 +194,8 @@ def _learned_range_z(condition: str, frames: int = 16, seed: int = 5) -> np.ndar
     cfg = config_from_dict(data)
     rig = Rig.from_config(cfg)
     det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(),
-                         intrinsics={c.name: (c.K, c.D) for c in rig.cameras})
+                         intrinsics={c.name: (c.K, c.D) for c in rig.cameras},
+                         photometric_max_side_px=None if photometric else 0.0)
     learned = load_learned(det, cfg)
     assert learned is not None
     fm = FixMaker(rig, FixSettings.from_config(cfg))
@@ -203,19 +207,25 @@ def _learned_range_z(condition: str, frames: int = 16, seed: int = 5) -> np.ndar
         r.ph = PhotometricConfig(white_dn=55.0, noise_sigma_dn=3.0, shot_noise_dn=0.5,
                                  blur_sigma_px=0.9)
     g = np.random.default_rng([seed, int(dusk)])
-    z = []
+    z, seen = [], []
     for k in range(frames):
         p = np.array([-13.0 + g.uniform(-1, 1), g.uniform(-0.3, 0.3), g.uniform(-0.1, 0.1)])
         R = ned_from_body_rpy(g.normal(0, 0.02), g.normal(0, 0.02), g.normal(0, 0.03))
         img = r.render(0, p, R, 1000.0 + k, k)
         if dusk:
             img = veiling_glare(img, g, float(g.uniform(50, 90)))
-        for o in learned.detect(img, 0.0, "left"):
-            f = fm.mono_fix(rig.left, o, None)
-            assert f is not None
-            d = f.p_marker_body_m - (rig.markers[o.marker_id].center_ned_m - p) @ R
-            u = f.p_marker_body_m / np.linalg.norm(f.p_marker_body_m)
-            z.append(float(u @ d) / range_sigma_m(f))
+        seen += [(o, p, R) for o in learned.detect(img, 0.0, "left")]
+    if photometric:
+        assert sum(o.corner_fit_sigma_px is not None for o, _, _ in seen) >= 0.8 * len(seen)
+        for o, _, _ in seen:
+            fm.learn_residual_sigma(o, fm.mono_fix(rig.left, o, None).reproj_px)
+        seen = [(fm.with_residual_sigma([o])[0], p, R) for o, p, R in seen]
+    for o, p, R in seen:
+        f = fm.mono_fix(rig.left, o, None)
+        assert f is not None
+        d = f.p_marker_body_m - (rig.markers[o.marker_id].center_ned_m - p) @ R
+        u = f.p_marker_body_m / np.linalg.norm(f.p_marker_body_m)
+        z.append(float(u @ d) / range_sigma_m(f))
     return np.array(z)
 
 
@@ -227,5 +237,17 @@ def test_learned_range_sigma_is_honest_at_13_m(condition):
     fixes it should keep out; a sigma overstated 2x (0.55) would keep out good ones."""
     z = _learned_range_z(condition)
     assert len(z) >= 60, "the render must give the learned detector enough markers"
+    rms = float(np.sqrt(np.mean(z ** 2)))
+    assert 0.75 <= rms <= 1.35, rms
+
+
+@pytest.mark.parametrize("condition", ["day", "dusk+glare"])
+def test_photometric_range_sigma_is_honest_at_13_m(condition):
+    """The same renders with the photometric fit on the learned detector's markers (12-16 px
+    at 13 m) and its sigma confirmed by the camera's mono residuals: rms(real range error /
+    own range sigma) within [0.75, 1.35] as for the edge fit (measured 1.10 by day, 1.11 at
+    dusk; 1.57 by day without corner_sigma_min_px, where the fit claimed 0.02 px)."""
+    z = _learned_range_z(condition, photometric=True)
+    assert len(z) >= 60
     rms = float(np.sqrt(np.mean(z ** 2)))
     assert 0.75 <= rms <= 1.35, rms

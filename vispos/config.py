@@ -139,6 +139,12 @@ class ArucoConfig(_Model):
     pixel_locking: float = Field(0.0, ge=0.0, le=0.95)
     residual_track_max: float = Field(9.0, ge=1.0, le=100.0)
     max_reproj_px: float = Field(2.0, gt=0.0)
+    # Markers whose mean side is at most this (px) have their edge-fit corners refined by the
+    # photometric fit of their whole pattern (vispos/vision/photometric.py), which carries
+    # its own corner sigma; 0 = off. 20 px: where the edge fit's structure is gone
+    # (small_marker_px). Against exact corners at 8-24 px: 0.02-0.09 px rms against the edge
+    # fit's 0.07-0.23; its cost grows with the marker's area.
+    photometric_max_side_px: float = Field(20.0, ge=0.0, le=400.0)
     # Shortest marker side (px) a decoded marker may have to be used. 8 px is about the
     # decoding floor of the 4x4 and 5x5 dictionaries (1.1-1.3 px per cell); on 1024-1280 px
     # wide images OpenCV's own perimeter limit (3 % of the longer side) already sits at

@@ -73,6 +73,16 @@ class MarkerObservation:
     edge_blur_px: float | None = None
     edge_window_px: float | None = None
     corner_sigma_floor_px: float = 0.0
+    # the photometric fit's own corner sigma (px, 1-sigma per coordinate) and the 8x8
+    # correlation of its corners (u, v per corner, TL TR BR BL) where the corners are that
+    # fit's (vispos/vision/photometric.py; small markers), else None: the noise model then
+    # takes these instead of the edge fit's w
+    corner_fit_sigma_px: float | None = None
+    corner_fit_correlation: np.ndarray | None = None
+    # the edge fit's corners (4x2 px) where the photometric fit's replaced them (None
+    # otherwise): the FixMaker keeps the fit's only where the two agree
+    # (FixSettings.photometric_agrees)
+    edge_corners_px: np.ndarray | None = None
     # the camera's systematic corner error (px, 1-sigma per coordinate) learned from its mono
     # fits' residuals (FixMaker.learn_residual_sigma), None until learned or where off; set
     # by the FixMaker, never by a detector

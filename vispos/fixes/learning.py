@@ -26,6 +26,10 @@ EDGE_NOISE_FLOOR = 0.5
 # a camera's learned corner sigma (FixMaker.learn_residual_sigma) weights its last this many
 # mono fits
 RESIDUAL_WINDOW = 200
+# a photometric fit's corner sigma from its mono fits' rms residual (per coordinate): a
+# square's 8 corner coordinates under a 6-dof pose leave 2 dof, so independent corner errors
+# of sigma leave an rms residual of sigma sqrt(2 / 8)
+PHOTOMETRIC_RESIDUAL_SCALE = 2.0
 # the per-marker fit scale starts from this many fits of 1 (FixMaker.fit_scale)
 FIT_SCALE_PRIOR = 5.0
 # and scales only beyond this many standard errors of its mean (one-sided 2.3 %)
@@ -42,6 +46,11 @@ class CornerNoiseLearning:
         # camera -> (sharp mono fits seen, running mean of their squared residual, px^2,
         # running mean of their squared white part (edge_white_scale x w)^2, px^2)
         self._residual: dict[str, tuple[int, float, float]] = {}
+        # camera -> (photometric fits' mono fits seen, running mean of their squared
+        # residual, px^2): residual_fit_sigma_px
+        self._residual_photo: dict[str, tuple[int, float]] = {}
+        # photometric fits put back to their edge fit's corners (photometric_checked)
+        self.photometric_rejected = 0
         # (camera, marker id) -> (t_s of its newest fit, fits in the mean, running mean of
         # their residual chi-square per dof): learn_fit_scale
         self._fit: dict[tuple[str, int], tuple[float, int, float]] = {}
@@ -114,6 +123,19 @@ class CornerNoiseLearning:
             out.append(o)
         return out
 
+    def photometric_checked(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
+        """The observations with a photometric fit that disagrees with the edge fit it
+        refined (:meth:`FixSettings.photometric_agrees`) put back to the edge fit's corners
+        and noise model (counted in ``photometric_rejected``)."""
+        out = []
+        for o in obs:
+            if not self.s.photometric_agrees(o):
+                self.photometric_rejected += 1
+                o = replace(o, corners_px=o.edge_corners_px, corner_fit_sigma_px=None,
+                            corner_fit_correlation=None, edge_corners_px=None)
+            out.append(o)
+        return out
+
     def _gradient_factor(self, o: MarkerObservation) -> float:
         """How much wider than ``edge_ramp_ref_px`` the observation's edge ramp is (>= 1; 1
         where either is unknown or the ramp is sharper, so that the optics' own ramp and its
@@ -153,13 +175,32 @@ class CornerNoiseLearning:
         """How many mono fits of the camera its learned sigma has taken in."""
         return self._residual.get(camera, (0, 0.0, 0.0))[0]
 
+    def residual_fit_sigma_px(self, camera: str) -> float | None:
+        """The corner sigma (px) the camera's photometric corners show in their mono fits:
+        ``PHOTOMETRIC_RESIDUAL_SCALE`` x the running rms residual, None until
+        ``residual_min_fixes`` fits are in, where off (``residual_sigma_scale`` 0) or with
+        ``corner_noise: fixed``. A lower bound of such a corner's sigma (FixSettings.sigma_px):
+        what the fit's pixels cannot show (JPEG's 8 px blocks, a calibration error) shows in
+        the fits. On the independent JPEG sample the fits' own sigma was 0.3-0.5 of their
+        error at 20-60 px, on our renderer 0.8-1.0."""
+        got = self._residual_photo.get(camera)
+        if (self.s.residual_sigma_scale <= 0.0 or self.s.corner_noise != "adaptive" or got is None
+                or got[0] < self.s.residual_min_fixes):
+            return None
+        return PHOTOMETRIC_RESIDUAL_SCALE * math.sqrt(got[1])
+
     def with_residual_sigma(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
-        """The observations with their camera's learned sigma (``corner_sigma_sys_px``)."""
+        """The observations with their camera's learned sigma (``corner_sigma_sys_px``): the
+        edge fit's non-white part, or for a photometric fit's corners their own
+        (:meth:`residual_fit_sigma_px`)."""
         if self.s.residual_sigma_scale <= 0.0:
             return obs
         out = []
         for o in obs:
-            s = self.residual_nonwhite_px(o.camera) if o.edge_noise_px is not None else None
+            if o.corner_fit_sigma_px is not None:
+                s = self.residual_fit_sigma_px(o.camera)
+            else:
+                s = self.residual_nonwhite_px(o.camera) if o.edge_noise_px is not None else None
             out.append(o if s is None or o.corner_sigma_sys_px is not None
                        else replace(o, corner_sigma_sys_px=s))
         return out
@@ -180,10 +221,19 @@ class CornerNoiseLearning:
         last ``RESIDUAL_WINDOW`` fits (a change of light or focus shows within ~200 fits:
         20-40 s with three markers at 5 frames/s). Beside it, the mean of the same fits'
         squared white term (``edge_white_scale`` x w)^2, which the learned value already
-        holds (:meth:`residual_nonwhite_px`)."""
-        if self.s.residual_sigma_scale <= 0.0 or o.duplicate or not self.s.residual_speaks_for(o):
+        holds (:meth:`residual_nonwhite_px`). A photometric fit's corners go into their own
+        mean (:meth:`residual_fit_sigma_px`)."""
+        if self.s.residual_sigma_scale <= 0.0 or o.duplicate:
             return
         if not math.isfinite(reproj_px) or reproj_px > self.s.max_reproj_px:
+            return
+        if o.corner_fit_sigma_px is not None:
+            n, mean = self._residual_photo.get(o.camera, (0, 0.0))
+            x = reproj_px * reproj_px if n < self.s.residual_min_fixes else min(reproj_px ** 2, 9.0 * mean)
+            n += 1
+            self._residual_photo[o.camera] = (n, mean + (x - mean) / min(n, RESIDUAL_WINDOW))
+            return
+        if not self.s.residual_speaks_for(o):
             return
         n, mean, white = self._residual.get(o.camera, (0, 0.0, 0.0))
         x = reproj_px * reproj_px

@@ -156,8 +156,8 @@ class FixMaker(FrameChecks, CornerNoiseLearning, MonoFixes, StereoFixes):
         with the reason in ``extra["check_failed"]``: they are logged, never fused.
         """
         c = self.checks
-        obs_left = self.with_fit_scale(self.with_residual_sigma(self.smooth_edge_noise(obs_left)))
-        obs_right = self.with_fit_scale(self.with_residual_sigma(self.smooth_edge_noise(obs_right)))
+        obs_left, obs_right = ([self.with_fit_scale(self.with_residual_sigma(
+            self.photometric_checked(self.smooth_edge_noise(obs)))) for obs in (obs_left, obs_right)])
         dropped: list[Fix] = []  # phantom / decoy copies, logged with their reason
         if self.rig.left is not None:
             obs_left = self._resolve_duplicates(self.rig.left, obs_left, frame_index, dropped)

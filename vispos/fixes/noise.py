@@ -16,7 +16,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from vispos.config import ArucoConfig, StereoConfig
+from vispos.filters.gating import chi2_threshold
 from vispos.records import MarkerObservation
+
+# FixSettings.photometric_agrees: the chi-square quantile (8 dof) a photometric fit's corners
+# must stay within of the edge fit's
+PHOTOMETRIC_AGREE_PROBABILITY = 0.999
+_PHOTOMETRIC_AGREE_CHI2 = chi2_threshold(8, PHOTOMETRIC_AGREE_PROBABILITY)
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,7 +70,6 @@ class FixSettings:
     # the share of the corner error that repeats with the pixel grid: one corner's errors in
     # the two images correlate by pixel_locking x cos(2 pi (x_left - x_right)) (phase_correlation)
     pixel_locking: float
-
     @classmethod
     def from_config(cls, cfg) -> FixSettings:
         """The settings of a validated VisposConfig (its ``aruco`` and ``stereo`` sections)."""
@@ -119,33 +124,77 @@ class FixSettings:
         is a lower bound of it on the others. Last, the variance is scaled by what the
         marker's own recent fits' residuals call for (``corner_sigma_fit_scale``,
         :meth:`FixMaker.learn_fit_scale`).
+
+        Corners from the photometric fit (small markers, vispos/vision/photometric.py) carry
+        their own sigma, ``corner_fit_sigma_px`` (its Gauss-Newton covariance with the
+        residual's variance and correlation), at least ``corner_sigma_min_px`` and what the camera's photometric corners show in
+        their mono fits (``corner_sigma_sys_px``, FixMaker.residual_fit_sigma_px); until
+        ``residual_min_fixes`` of those are in, at least the edge-fit model above (whose
+        corners they refine: they are no worse, against exact corners on three renderers).
+        Then the fits' scale.
         """
-        if self.corner_noise == "adaptive" and o.edge_noise_px is not None:
-            w = o.edge_noise_px
-            sys = self.edge_noise_scale * w
-            if o.edge_contrast is not None and self.edge_contrast_ref > 0:
-                sys *= min(1.0, max(o.edge_contrast, 0.0) / self.edge_contrast_ref) \
-                    ** self.edge_contrast_power
-            b = o.edge_blur_px
-            if self.edge_ramp_ref_px > 0 and b is not None and math.isfinite(b) and b > self.edge_ramp_ref_px:
-                sys *= (self.edge_ramp_ref_px / b) ** self.edge_ramp_power
+        if self.corner_noise != "adaptive" or o.edge_noise_px is None:
+            return self.corner_sigma_px
+        if o.corner_fit_sigma_px is None:
+            sigma = self._edge_sigma(o)
+        else:
+            # the same minimum as the edge fit's: by day the learned detector's 12-16 px
+            # markers' fit claimed 0.02 px, and their mono ranges were 1.57x their sigma
+            # off (1.10 with the minimum; tests/test_precision.py)
+            sigma = max(self.corner_sigma_min_px, o.corner_fit_sigma_px)
             if o.corner_sigma_sys_px is not None:
-                # learned from the camera's residuals on sharp, well-contrasted edges
-                # (FixMaker.learn_residual_sigma): it stands for those; a blurred or a
-                # low-contrast edge keeps the larger of the two
-                sys = o.corner_sigma_sys_px if self.residual_speaks_for(o) \
-                    else max(o.corner_sigma_sys_px, sys)
-            # hypot(x, 0) == |x|: without a floor or blur the value is the two-term one, bit for bit
-            sigma = float(np.hypot(np.hypot(sys, self.edge_white_scale * w), o.corner_sigma_floor_px))
-            blur = self.blur_sigma_px(o)
-            if blur > 0.0:
-                sigma = float(np.hypot(sigma, blur))
-            sigma = max(self.corner_sigma_min_px, sigma) * self.small_marker_factor(o)
-            if o.corner_sigma_fit_scale != 1.0:
-                # what this marker's own fits' residuals show (FixMaker.learn_fit_scale)
-                sigma *= math.sqrt(o.corner_sigma_fit_scale)
-            return sigma
-        return self.corner_sigma_px
+                # what the camera's photometric corners show in their mono fits
+                # (FixMaker.residual_fit_sigma_px): a lower bound
+                sigma = max(sigma, o.corner_sigma_sys_px)
+            else:
+                # until those fits have confirmed the fit's model on this camera, the edge
+                # fit's (the independent JPEG sample: the fit's own sigma 0.3-0.5 of its error,
+                # its stereo pairs read as unsynchronised)
+                sigma = max(sigma, self._edge_sigma(o))
+        if o.corner_sigma_fit_scale != 1.0:
+            # what this marker's own fits' residuals show (FixMaker.learn_fit_scale)
+            sigma *= math.sqrt(o.corner_sigma_fit_scale)
+        return sigma
+
+    def photometric_agrees(self, o: MarkerObservation) -> bool:
+        """Whether a photometric fit's corners agree with the edge fit's they replaced
+        (``edge_corners_px``) within both their sigmas (the edge-fit model's and the fit's
+        own, independent corners): ``sum d^2 / (s_edge^2 + s_fit^2)`` within the
+        ``PHOTOMETRIC_AGREE_PROBABILITY`` quantile of chi-square on 8 dof (a 0.1 % false alarm
+        where both are honest). Where the marker is not what the fit models (veiling glare
+        across it, an occluding object, a tone curve or an ink spread the pattern does not
+        have) the fit can move its corners far and still claim a few hundredths of a pixel;
+        the edge fit's model, measured on those scenes, is the referee. True for an
+        observation without a photometric fit."""
+        if o.corner_fit_sigma_px is None or o.edge_corners_px is None or o.edge_noise_px is None:
+            return True
+        d = np.asarray(o.corners_px, float) - np.asarray(o.edge_corners_px, float)
+        s2 = self._edge_sigma(o) ** 2 + o.corner_fit_sigma_px ** 2
+        return float(np.sum(d * d)) / s2 <= _PHOTOMETRIC_AGREE_CHI2
+
+    def _edge_sigma(self, o: MarkerObservation) -> float:
+        """:meth:`sigma_px`'s edge-fit model (px) of an observation with ``edge_noise_px``,
+        before the marker's own fits' scale."""
+        w = o.edge_noise_px
+        sys = self.edge_noise_scale * w
+        if o.edge_contrast is not None and self.edge_contrast_ref > 0:
+            sys *= min(1.0, max(o.edge_contrast, 0.0) / self.edge_contrast_ref) \
+                ** self.edge_contrast_power
+        b = o.edge_blur_px
+        if self.edge_ramp_ref_px > 0 and b is not None and math.isfinite(b) and b > self.edge_ramp_ref_px:
+            sys *= (self.edge_ramp_ref_px / b) ** self.edge_ramp_power
+        if o.corner_sigma_sys_px is not None and o.corner_fit_sigma_px is None:
+            # learned from the camera's residuals on sharp, well-contrasted edges
+            # (FixMaker.learn_residual_sigma): it stands for those; a blurred or a
+            # low-contrast edge keeps the larger of the two
+            sys = o.corner_sigma_sys_px if self.residual_speaks_for(o) \
+                else max(o.corner_sigma_sys_px, sys)
+        # hypot(x, 0) == |x|: without a floor or blur the value is the two-term one, bit for bit
+        sigma = float(np.hypot(np.hypot(sys, self.edge_white_scale * w), o.corner_sigma_floor_px))
+        blur = self.blur_sigma_px(o)
+        if blur > 0.0:
+            sigma = float(np.hypot(sigma, blur))
+        return max(self.corner_sigma_min_px, sigma) * self.small_marker_factor(o)
 
     def small_marker_factor(self, o: MarkerObservation) -> float:
         """How much more uncertain a small marker's corners are than the edge fit's model
@@ -174,8 +223,8 @@ class FixSettings:
         plain edge-fit corner (no learned detector floor) on a sharp edge (ramp <=
         ``edge_ramp_ref_px``) at good contrast (>= ``edge_contrast_ref``); what
         :meth:`FixMaker.learn_residual_sigma` learns from and where its value stands for
-        the ``w``-scaled part."""
-        if o.edge_noise_px is None or o.corner_sigma_floor_px > 0.0:
+        the ``w``-scaled part. Not a photometric fit's corners (their sigma is their own)."""
+        if o.edge_noise_px is None or o.corner_sigma_floor_px > 0.0 or o.corner_fit_sigma_px is not None:
             return False
         b, c = o.edge_blur_px, o.edge_contrast
         if b is not None and math.isfinite(b) and self.edge_ramp_ref_px > 0 and b > self.edge_ramp_ref_px:
@@ -220,6 +269,12 @@ class FixSettings:
         ramp = np.clip((side - STRUCTURE_NONE_PX) / (STRUCTURE_FULL_PX - STRUCTURE_NONE_PX), 0.0, 1.0)
         S = corner_structure(C, self.corner_end_correlation * ramp)
         for k, o in enumerate(obs):
+            if o.corner_fit_correlation is not None and self.corner_noise == "adaptive":
+                # the photometric fit's own correlation, the floor's part independent
+                sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
+                beta = min(1.0, max(sigma ** 2 - o.corner_fit_sigma_px ** 2, 0.0) / sigma ** 2)
+                S[k] = (1.0 - beta) * o.corner_fit_correlation + beta * np.eye(8)
+                continue
             extra = o.corner_sigma_floor_px ** 2 + self.blur_sigma_px(o) ** 2
             if extra > 0.0:
                 sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]

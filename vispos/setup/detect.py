@@ -230,7 +230,8 @@ class ImageInspector:
         # every id of the dictionary is refined and measured; the map decides what is used
         self.detector = MarkerDetector(aruco.dictionary, range(dictionary_size(aruco.dictionary)),
                                        aruco.corner_refinement, aruco.min_marker_px,
-                                       intrinsics=intr)
+                                       intrinsics=intr,
+                                       photometric_max_side_px=aruco.photometric_max_side_px)
         self.settings = FixSettings.from_aruco(aruco)
 
     def size_m(self, marker_id: int) -> float | None:

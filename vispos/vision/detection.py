@@ -10,7 +10,11 @@ facts; ``bench/corners.py``):
   undistorted, a straight line is fitted to each side and the corners are the
   intersections, distorted back. Unbiased, and on the independent sample
   recording about twice as precise as ``apriltag_roi`` (median corner error
-  0.17 px vs 0.37 px, ``bench/corners.py``); ~0.1 ms per marker.
+  0.17 px vs 0.37 px, ``bench/corners.py``); ~0.1 ms per marker. On small markers
+  (mean side up to ``aruco.photometric_max_side_px``) the window, the blur and the next
+  bits' edges overlap and the centroid leans (0.07-0.23 px rms there); their corners are
+  then refined by the photometric fit of the whole pattern (vispos/vision/photometric.py,
+  0.016-0.059 px), from the edge fit's.
 * ``apriltag_roi``: full-frame detection without refinement (fast),
   then OpenCV's AprilTag refinement re-run on a crop around each mapped marker.
   AprilTag's corners come back shifted by +0.5 px in x and y (its pixel-centre
@@ -32,6 +36,7 @@ import numpy as np
 from vispos.config import ArucoConfig
 from vispos.records import MarkerObservation
 from vispos.vision.dictionaries import make_dictionary
+from vispos.vision.photometric import PhotometricFit, marker_cells, refine_photometric
 
 APRILTAG_OFFSET_PX = 0.5
 REFINEMENTS = ("edge_fit", "apriltag_roi", "subpix", "none")
@@ -67,6 +72,8 @@ class DetectionStats:
     unmapped: int = 0
     too_small: int = 0
     refine_fallbacks: int = 0
+    photometric: int = 0  # corners from the photometric fit (small markers)
+    photometric_fallbacks: int = 0  # small markers whose photometric fit failed: edge fit kept
     duplicates: int = 0  # extra copies of an id in one image
     unmapped_ids: dict[int, int] = field(default_factory=dict)
 
@@ -84,11 +91,17 @@ class MarkerDetector:
     sides as straight lines in undistorted coordinates. Without it they are fitted in
     pixels; with it, a camera name it does not hold is an error (ValueError), not a
     silent fit in pixels.
+    ``photometric_max_side_px``: with ``edge_fit``, markers whose mean side is at most this
+    (px; None: the config's ``aruco.photometric_max_side_px`` default; 0: none) have their
+    corners refined by the photometric fit of their pattern (vispos/vision/photometric.py),
+    which leaves its own corner sigma and correlation on the observation; where it fails
+    the edge fit's corners stand (``stats.photometric_fallbacks``).
     """
 
     def __init__(self, dictionary: str, mapped_ids, refinement: str = "edge_fit",
                  min_marker_px: float | None = None, params: cv2.aruco.DetectorParameters | None = None,
-                 intrinsics: dict[str, tuple[np.ndarray, np.ndarray]] | None = None):
+                 intrinsics: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+                 photometric_max_side_px: float | None = None):
         if refinement not in REFINEMENTS:
             raise ValueError(f"corner refinement must be one of {', '.join(REFINEMENTS)}, "
                              f"got {refinement!r}")
@@ -99,6 +112,10 @@ class MarkerDetector:
         self.refinement = refinement
         self.min_marker_px = float(ArucoConfig.model_fields["min_marker_px"].default
                                    if min_marker_px is None else min_marker_px)
+        self.photometric_max_side_px = float(
+            ArucoConfig.model_fields["photometric_max_side_px"].default
+            if photometric_max_side_px is None else photometric_max_side_px)
+        self._cells: dict[int, np.ndarray] = {}
         p = params or cv2.aruco.DetectorParameters()
         p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, p)
@@ -170,14 +187,36 @@ class MarkerDetector:
         for k, ((_, mid, _), (corners, edge_noise)) in enumerate(zip(todo, refined, strict=True)):
             self.stats.mapped += 1
             window = None if edge_noise is None else edge_window_px(cells[k])
-            out.append(MarkerObservation(t_s, camera, mid, corners, edge_noise,
-                                         edge_contrast=contrasts.get(k),
-                                         edge_blur_px=blurs.get(k),
-                                         edge_window_px=window))
+            fit = None if edge_noise is None else self.photometric(image, corners, mid)
+            out.append(MarkerObservation(
+                t_s, camera, mid, corners if fit is None else fit.corners_px, edge_noise,
+                edge_contrast=contrasts.get(k), edge_blur_px=blurs.get(k), edge_window_px=window,
+                corner_fit_sigma_px=None if fit is None else fit.sigma_px,
+                corner_fit_correlation=None if fit is None else fit.correlation,
+                edge_corners_px=None if fit is None else corners))
         # Two copies of one id in one image (a phantom copy, a decoy): both are kept and
         # flagged; the FixMaker keeps the one that fits the map, or neither.
         counts = {mid: sum(o.marker_id == mid for o in out) for mid in seen}
         return [replace(o, duplicate=True) if counts[o.marker_id] > 1 else o for o in out]
+
+    def photometric(self, image: np.ndarray, corners_px: np.ndarray, mid: int
+                    ) -> PhotometricFit | None:
+        """The photometric fit of marker ``mid`` from its edge-fit ``corners_px`` where its
+        mean side is within ``photometric_max_side_px``, else None (counted in ``stats``
+        when it was tried and failed)."""
+        if not 0.0 < mean_side_px(corners_px) <= self.photometric_max_side_px:
+            return None
+        cells = self._cells.get(mid)
+        if cells is None:
+            bits = self.dictionary.getBitsFromByteList(self.dictionary.bytesList[mid:mid + 1],
+                                                       self.bits)
+            cells = self._cells[mid] = marker_cells(bits)
+        fit = refine_photometric(image, corners_px, cells)
+        if fit is None:
+            self.stats.photometric_fallbacks += 1
+        else:
+            self.stats.photometric += 1
+        return fit
 
     def _refine(self, image: np.ndarray, c: np.ndarray, mid: int, side_px: float,
                 fit: tuple[np.ndarray, float] | None) -> tuple[np.ndarray, float | None]:
@@ -263,6 +302,12 @@ def _decoded(det: cv2.aruco.ArucoDetector, image: np.ndarray) -> tuple[list[np.n
     if ids is None:
         return [], []
     return [c.reshape(4, 2).astype(np.float64) for c in corners], [int(i) for i in ids.ravel()]
+
+
+def mean_side_px(c: np.ndarray) -> float:
+    """The mean side (px) of a marker's 4x2 corners."""
+    d = c[_NEXT] - c
+    return float(np.add.reduce(np.sqrt(np.add.reduce(d * d, axis=1))) / 4.0)
 
 
 def min_side_px(c: np.ndarray) -> float:
