@@ -58,8 +58,9 @@ aruco:
   # the quiet zone's level fitted too (vispos/vision/photometric.py). 0.02-0.09 px rms on the
   # same markers and on the independent sample; ~1-5 ms a marker (it grows with the area).
   # Its corners carry their own sigma (the fit's covariance with the residual's variance and its
-  # correlation between neighbouring pixels, at least corner_sigma_min_px and 2 x its camera's
-  # rms mono residual on such corners once residual_min_fixes are in) and correlation, which
+  # correlation between neighbouring pixels, at least 2 x its camera's rms mono residual on
+  # such corners once residual_min_fixes are in, and for a mono fix, whose range rests on the
+  # square's scale, corner_sigma_min_px) and correlation, which
   # replace the adaptive model below for them once the camera's fits have confirmed them
   # (until residual_min_fixes mono fits of its photometric corners are in, the edge-fit
   # model's sigma is their least),

@@ -148,8 +148,8 @@ def test_the_detector_fits_small_markers_only_and_counts_them():
 
 def test_the_noise_model_takes_a_fits_own_sigma_once_the_camera_confirms_it():
     """A photometric observation's corner sigma is its fit's once the camera's photometric
-    mono residuals are learned (``corner_sigma_sys_px``: then the larger of the two, at least
-    ``corner_sigma_min_px``); before, at least the edge fit's model. Its correlation is the
+    mono residuals are learned (``corner_sigma_sys_px``: then the larger of the two, and for a
+    mono fix at least ``corner_sigma_min_px``); before, at least the edge fit's model. Its correlation is the
     fit's where the fit's sigma stands; an edge-fit observation keeps the edge model."""
     fs = FixSettings.defaults()
     c = np.array([[10.0, 10.0], [26.0, 10.0], [26.0, 26.0], [10.0, 26.0]])
@@ -171,7 +171,10 @@ def test_the_noise_model_takes_a_fits_own_sigma_once_the_camera_confirms_it():
     assert fs.sigma_px(fresh) == pytest.approx(fs.sigma_px(edge))
     assert fs.sigma_px(learned) == pytest.approx(0.041)
     assert fs.sigma_px(worse) == pytest.approx(0.06)
-    assert fs.sigma_px(tiny) == pytest.approx(fs.corner_sigma_min_px)
+    assert fs.sigma_px(tiny) == pytest.approx(0.001)  # stereo and multi: the fit's shifts
+    assert fs.sigma_px(tiny, mono=True) == pytest.approx(fs.corner_sigma_min_px)  # a square's scale
+    assert fs.sigma_px(learned, mono=True) == pytest.approx(0.041)
+    assert fs.sigma_px(edge, mono=True) == fs.sigma_px(edge)
     S = fs.corner_correlation([learned, edge, fresh])
     assert np.allclose(S[0], corr)
     assert not np.allclose(S[1], corr)

@@ -72,6 +72,12 @@ class CornerNoiseLearning:
             return sigma
         return hit[1]
 
+    def _sigma_mono(self, o: MarkerObservation) -> float:
+        """``FixSettings.sigma_px(o, mono=True)``: the corner sigma a mono fix of ``o`` takes
+        (px; :meth:`_sigma` but for a photometric fit's corners, whose square's scale needs
+        the edge fit's minimum)."""
+        return self._sigma(o) if o.corner_fit_sigma_px is None else self.s.sigma_px(o, mono=True)
+
     def smooth_edge_noise(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
         """The observations with ``edge_noise_px`` kept from falling far below the running
         mean (in variance) over the frames of the same camera and marker: w^2 becomes

@@ -164,7 +164,7 @@ class MonoFixes:
         if not live:
             return out
         J6 = np.stack(J6)
-        sig = np.array([self._sigma(items[k][0]) for k, _ in live])
+        sig = np.array([self._sigma_mono(items[k][0]) for k, _ in live])
         cov6, ok = gn_covariance_many(J6, sig)
         if self.s.corner_end_correlation != 0.0 and ok.any():
             S = self._correlation([items[k][0] for (k, _), good in zip(live, ok, strict=True) if good])

@@ -103,7 +103,7 @@ class FixSettings:
                    small_marker_px=a.small_marker_px, small_marker_power=a.small_marker_power,
                    pixel_locking=a.pixel_locking)
 
-    def sigma_px(self, o: MarkerObservation) -> float:
+    def sigma_px(self, o: MarkerObservation, mono: bool = False) -> float:
         """1-sigma corner noise (px) of one observation.
 
         Adaptive: the edge-fit noise ``w`` (px) is the white-noise part of the corner
@@ -127,21 +127,27 @@ class FixSettings:
 
         Corners from the photometric fit (small markers, vispos/vision/photometric.py) carry
         their own sigma, ``corner_fit_sigma_px`` (its Gauss-Newton covariance with the
-        residual's variance and correlation), at least ``corner_sigma_min_px`` and what the camera's photometric corners show in
-        their mono fits (``corner_sigma_sys_px``, FixMaker.residual_fit_sigma_px); until
-        ``residual_min_fixes`` of those are in, at least the edge-fit model above (whose
-        corners they refine: they are no worse, against exact corners on three renderers).
-        Then the fits' scale.
+        residual's variance and correlation), at least what the camera's photometric corners
+        show in their mono fits (``corner_sigma_sys_px``, FixMaker.residual_fit_sigma_px) and,
+        for a ``mono`` fix, ``corner_sigma_min_px``; until ``residual_min_fixes`` of those fits
+        are in, at least the edge-fit model above (whose corners they refine: they are no
+        worse, against exact corners on three renderers). Then the fits' scale.
         """
         if self.corner_noise != "adaptive" or o.edge_noise_px is None:
             return self.corner_sigma_px
         if o.corner_fit_sigma_px is None:
             sigma = self._edge_sigma(o)
         else:
-            # the same minimum as the edge fit's: by day the learned detector's 12-16 px
-            # markers' fit claimed 0.02 px, and their mono ranges were 1.57x their sigma
-            # off (1.10 with the minimum; tests/test_precision.py)
-            sigma = max(self.corner_sigma_min_px, o.corner_fit_sigma_px)
+            sigma = o.corner_fit_sigma_px
+            if mono:
+                # a mono fix's range rests on the square's scale, where the fit's model errs
+                # beyond its sigma: by day the learned detector's 12-16 px markers' fit
+                # claimed 0.02 px and their mono ranges were 1.57x their sigma off, 1.10 with
+                # the edge fit's minimum (tests/test_precision.py). Stereo rests on the
+                # shifts, which the fit's sigma holds: on the docking, with the minimum
+                # everywhere, its photometric stereo fixes' NEES was 0.82 / 0.21 at 7-12 /
+                # 12-20 m (2 = consistent)
+                sigma = max(sigma, self.corner_sigma_min_px)
             if o.corner_sigma_sys_px is not None:
                 # what the camera's photometric corners show in their mono fits
                 # (FixMaker.residual_fit_sigma_px): a lower bound

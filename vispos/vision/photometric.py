@@ -40,8 +40,8 @@ projections (rms, px):
 
 On the JPEG sample the sigma is a third of the error (JPEG's 8 px blocks lie beyond the lags
 it sees), and at 12-16 px by day it claims 0.02 px; so the noise model (vispos/fixes/noise.py
-``FixSettings.sigma_px``) takes it only as far as the camera's mono fits confirm it, never
-below ``corner_sigma_min_px``, and the FixMaker keeps the fit's corners only where they agree
+``FixSettings.sigma_px``) takes it only as far as the camera's mono fits confirm it (a mono
+fix never below ``corner_sigma_min_px``), and the FixMaker keeps the fit's corners only where they agree
 with the edge fit's (``FixSettings.photometric_agrees``). The model holds where the marker
 is nearly a homography of its pattern: lens distortion across a marker of at most
 ``aruco.photometric_max_side_px`` is neglected, and so is motion blur's direction (a smeared
