@@ -332,12 +332,14 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
 
 def _correlated_information(J: np.ndarray, r: np.ndarray, idx: np.ndarray,
                             shape: tuple[int, int], var: float) -> np.ndarray:
-    """``sum_l w(l) rho(l) sum_p J_p J_(p+l)^T`` over pixel lags ``l`` = (dx, dy) within
-    ``CORRELATION_LAG_PX``: the middle of the sandwich ``A^-1 J^T R J A^-1`` that gives the
-    fit's covariance (in units of the residual variance ``var``) when the residuals ``r`` of
-    neighbouring pixels correlate by ``rho(l)`` (estimated from the residuals themselves, over
-    the pairs of fitted pixels, Bartlett-tapered by ``w(l)`` so that noisy far lags weigh
-    less). White residuals give ``J^T J`` back. ``J`` (P x p) and ``r`` (P) are the fitted
+    """``J^T J + sum_l rho(l) (X_l + X_l^T)``, ``X_l = sum_p J_p J_(p+l)^T``, over the pixel
+    lags ``l`` = (dx, dy) within ``CORRELATION_LAG_PX`` (each unordered lag once): the middle
+    of the sandwich ``A^-1 J^T R J A^-1`` that gives the fit's covariance (in units of the
+    residual variance ``var``) when the residuals ``r`` of pixels ``l`` apart correlate by
+    ``rho(l)`` (estimated from the residuals themselves over the pairs of fitted pixels; lags
+    with ``rho <= 0`` or fewer than 10 pairs left out). Untapered: a Bartlett taper (weights
+    2/3, 1/3) left noise blurred by 1 px claimed 1.2-1.6x too precise, none 1.0-1.3.
+    White residuals give ``J^T J`` back. ``J`` (P x p) and ``r`` (P) are the fitted
     pixels ``idx`` of a grid of ``shape``. Not below ``J^T J``: the correlation may widen the
     covariance, never shrink it (a residual that happens to alternate in sign)."""
     h, w = shape
