@@ -160,12 +160,28 @@ class CornerNoiseLearning:
         """The camera's learned non-white corner sigma (px; :meth:`learn_residual_sigma`),
         None until ``residual_min_fixes`` sharp mono fits are in, where it is off, or with
         ``corner_noise: fixed`` (the configured sigma then stands)."""
-        k = self.s.residual_sigma_scale
-        got = self._residual.get(camera)
-        if (k <= 0.0 or self.s.corner_noise != "adaptive" or got is None
+        rms = self._learned_rms(self._residual.get(camera))
+        return None if rms is None else self.s.residual_sigma_scale * rms
+
+    def _learned_rms(self, got: tuple | None) -> float | None:
+        """The rms residual (px) of a camera's running mean ``got`` (fits seen, mean squared
+        residual, ...), None until ``residual_min_fixes`` fits are in, where the learning is
+        off (``residual_sigma_scale`` 0) or with ``corner_noise: fixed``."""
+        if (self.s.residual_sigma_scale <= 0.0 or self.s.corner_noise != "adaptive" or got is None
                 or got[0] < self.s.residual_min_fixes):
             return None
-        return k * math.sqrt(got[1])
+        return math.sqrt(got[1])
+
+    def _residual_step(self, n: int, mean: float, reproj_px: float) -> tuple[int, float, int]:
+        """One mono fit's residual ``reproj_px`` into a running mean of ``n`` fits' squared
+        residuals ``mean``: (n + 1, its squared residual, capped at 9 x the mean once
+        ``residual_min_fixes`` are in, and the number of fits the mean weights: at most the
+        last ``RESIDUAL_WINDOW``)."""
+        x = reproj_px * reproj_px
+        if n >= self.s.residual_min_fixes:
+            x = min(x, 9.0 * mean)
+        n += 1
+        return n, x, min(n, RESIDUAL_WINDOW)
 
     def residual_nonwhite_px(self, camera: str) -> float | None:
         """The part of the learned sigma (:meth:`residual_sigma_px`, the whole corner error)
@@ -189,11 +205,8 @@ class CornerNoiseLearning:
         what the fit's pixels cannot show (JPEG's 8 px blocks, a calibration error) shows in
         the fits. On the independent JPEG sample the fits' own sigma was 0.3-0.5 of their
         error at 20-60 px, on our renderer 0.8-1.0."""
-        got = self._residual_photo.get(camera)
-        if (self.s.residual_sigma_scale <= 0.0 or self.s.corner_noise != "adaptive" or got is None
-                or got[0] < self.s.residual_min_fixes):
-            return None
-        return PHOTOMETRIC_RESIDUAL_SCALE * math.sqrt(got[1])
+        rms = self._learned_rms(self._residual_photo.get(camera))
+        return None if rms is None else PHOTOMETRIC_RESIDUAL_SCALE * rms
 
     def with_residual_sigma(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
         """The observations with their camera's learned sigma (``corner_sigma_sys_px``): the
@@ -235,19 +248,15 @@ class CornerNoiseLearning:
             return
         if o.corner_fit_sigma_px is not None:
             n, mean = self._residual_photo.get(o.camera, (0, 0.0))
-            x = reproj_px * reproj_px if n < self.s.residual_min_fixes else min(reproj_px ** 2, 9.0 * mean)
-            n += 1
-            self._residual_photo[o.camera] = (n, mean + (x - mean) / min(n, RESIDUAL_WINDOW))
+            n, x, m = self._residual_step(n, mean, reproj_px)
+            self._residual_photo[o.camera] = (n, mean + (x - mean) / m)
             return
         if not self.s.residual_speaks_for(o):
             return
         n, mean, white = self._residual.get(o.camera, (0, 0.0, 0.0))
-        x = reproj_px * reproj_px
-        if n >= self.s.residual_min_fixes:
-            x = min(x, 9.0 * mean)
+        n, x, m = self._residual_step(n, mean, reproj_px)
+        g = 1.0 / m
         w2 = (self.s.edge_white_scale * o.edge_noise_px) ** 2
-        n += 1
-        g = 1.0 / min(n, RESIDUAL_WINDOW)
         self._residual[o.camera] = (n, mean + (x - mean) * g, white + (w2 - white) * g)
 
     def fit_scale(self, camera: str, marker_id: int, t_s: float) -> float:

@@ -275,15 +275,18 @@ class FixSettings:
         ramp = np.clip((side - STRUCTURE_NONE_PX) / (STRUCTURE_FULL_PX - STRUCTURE_NONE_PX), 0.0, 1.0)
         S = corner_structure(C, self.corner_end_correlation * ramp)
         for k, o in enumerate(obs):
+            sigma = None
             if o.corner_fit_correlation is not None and self.corner_noise == "adaptive":
-                # the photometric fit's own correlation, the floor's part independent
+                # a photometric fit's corners: its own correlation for its own sigma, the
+                # part of the sigma beyond it (the learned or the edge model's) independent
+                S[k] = o.corner_fit_correlation
                 sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
-                beta = min(1.0, max(sigma ** 2 - o.corner_fit_sigma_px ** 2, 0.0) / sigma ** 2)
-                S[k] = (1.0 - beta) * o.corner_fit_correlation + beta * np.eye(8)
-                continue
-            extra = o.corner_sigma_floor_px ** 2 + self.blur_sigma_px(o) ** 2
+                extra = sigma ** 2 - o.corner_fit_sigma_px ** 2
+            else:
+                extra = o.corner_sigma_floor_px ** 2 + self.blur_sigma_px(o) ** 2
             if extra > 0.0:
-                sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
+                if sigma is None:
+                    sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
                 beta = min(1.0, extra / sigma ** 2)
                 S[k] = (1.0 - beta) * S[k] + beta * np.eye(8)
         return S
