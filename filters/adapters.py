@@ -28,6 +28,7 @@ import math
 import numpy as np
 
 from vispos.config import FilterConfig
+from vispos.filters.gating import chi2_threshold
 from vispos.filters.state import PITCH_BIAS, ROLL_BIAS, D, Rewindable
 from vispos.geometry import wrap_angle
 from vispos.records import AttitudeSample, Fix
@@ -331,7 +332,7 @@ class HeadingScatter(Rewindable):
     plus the two frames' errors: ``d = psi_f(k) - psi_f(k - lag) - sum of the predicted
     steps``, variance ``v_k + v_(k-lag) + q`` (``q`` the predictions' growth of the heading
     variance) if the claims are honest and independent. The means of ``d^2 / variance`` over
-    the last :data:`HEADING_SCATTER_WINDOW` pairs at lag 1 (``m1``) and at lag
+    the last :data:`HEADING_SCATTER_WINDOW` capture times' pairs at lag 1 (``m1``) and at lag
     :data:`HEADING_SCATTER_LAG` (``mL``), each shrunk towards 1 with weight
     :data:`HEADING_SCATTER_N0`, are a variogram of the frames' errors: white errors give
     ``m1 = mL`` = how much their variance exceeds the claims; errors that last (the same
@@ -342,7 +343,16 @@ class HeadingScatter(Rewindable):
     variance of the mean of an AR(1) series; ``rho`` 0 until both windows hold
     :data:`HEADING_SCATTER_MIN_PAIRS`). A pair across which the predicted heading moved more
     than the two frames' own sigma is left out: in a turn it would measure the motion model
-    (a hard turn's gyro-integrated heading), not the frames. On the long-range scenes at 11-16 m the frame
+    (a hard turn's gyro-integrated heading), not the frames. Both windows span the same
+    last :data:`HEADING_SCATTER_WINDOW` capture times (a pair left out holds its place, as
+    None), and each pair counts at most its 99.9 % quantile
+    (:data:`HEADING_SCATTER_CLIP_PROBABILITY`): one frame 8.6 deg off at a claimed 1.0 (seed
+    rig, 15 m) gave a lag-5 pair of 40 that outlived its lag-1 pairs in a window that skipped
+    fewer pairs, and the ratio read as a correlation of 0.95: scale 10 and information
+    factor 0.03 for 20 frames, every fix's noise x10 (that scene's NEES 0.42; aligned and
+    bounded 0.51, the frames' own heading error / sigma 1.16). A single gross frame is the
+    heading budget's confirmation test's to catch (Track.heading_var_supported), not the
+    variogram's. On the long-range scenes at 11-16 m the frame
     headings' error / sigma had an rms of 1.4, 5 % beyond 3 sigma; a lone 0.6 m marker's
     frame headings at 10 m ran 2.4-7.8 deg off at a claimed 3, one sign for five frames.
 
@@ -354,8 +364,8 @@ class HeadingScatter(Rewindable):
 
     def __init__(self):
         self.history: list[tuple[float, float, float, float]] = []
-        self.z1: list[float] = []
-        self.zL: list[float] = []
+        self.z1: list[float | None] = []
+        self.zL: list[float | None] = []
         self.pred_psi = 0.0
         self.pred_q = 0.0
 
@@ -373,26 +383,33 @@ class HeadingScatter(Rewindable):
         self.history.append((psi_f, v, self.pred_psi, self.pred_q))
         del self.history[:-(HEADING_SCATTER_LAG + 1)]
         for lag, window in ((1, self.z1), (HEADING_SCATTER_LAG, self.zL)):
+            z = None
             if len(self.history) > lag:
                 (p0, v0, s0, q0), (p1, v1, s1, q1) = self.history[-1 - lag], self.history[-1]
-                if abs(s1 - s0) > math.sqrt(v0 + v1):
-                    continue  # the heading moved more than the frames' noise: the pair would test the motion model
-                d = float(wrap_angle(p1 - p0 - (s1 - s0)))
-                window.append(d * d / (v0 + v1 + (q1 - q0)))
-                del window[:-HEADING_SCATTER_WINDOW]
+                # the heading moved more than the frames' noise: the pair would test the motion model
+                if abs(s1 - s0) <= math.sqrt(v0 + v1):
+                    d = float(wrap_angle(p1 - p0 - (s1 - s0)))
+                    z = min(d * d / (v0 + v1 + (q1 - q0)), _scatter_clip())
+            window.append(z)  # None: no pair at this lag this time; the windows span the same frames
+            del window[:-HEADING_SCATTER_WINDOW]
 
     def forget_last(self) -> None:
         """A capture time without a usable frame heading: the pairs start again."""
         self.history.clear()
 
     @staticmethod
-    def _mean(window: list[float]) -> float:
+    def _mean(window: list[float | None]) -> float:
         n0 = HEADING_SCATTER_N0
-        return (n0 + sum(window)) / (n0 + len(window))
+        pairs = [z for z in window if z is not None]
+        return (n0 + sum(pairs)) / (n0 + len(pairs))
+
+    @staticmethod
+    def _pairs(window: list[float | None]) -> int:
+        return sum(z is not None for z in window)
 
     def rho(self) -> float:
         """The frames' heading errors' correlation from one frame to the next (0 .. 0.95)."""
-        if min(len(self.z1), len(self.zL)) < HEADING_SCATTER_MIN_PAIRS:
+        if min(self._pairs(self.z1), self._pairs(self.zL)) < HEADING_SCATTER_MIN_PAIRS:
             return 0.0  # a ratio of two means of a few pairs each is noise
         m1, mL = self._mean(self.z1), self._mean(self.zL)
         ratio = m1 / mL
@@ -431,6 +448,13 @@ HEADING_SCATTER_LAG = 5
 HEADING_SCATTER_N0 = 2.0
 HEADING_SCATTER_MAX_RHO = 0.95
 HEADING_SCATTER_MIN_PAIRS = 5
+# each pair's squared distance counts at most its chi-square (1 dof) quantile at this
+# probability: one gross frame (two pairs a lag) moves a window's mean by at most ~1, honest pairs by ~0.1 %
+HEADING_SCATTER_CLIP_PROBABILITY = 0.999
+
+
+def _scatter_clip() -> float:
+    return chi2_threshold(1, HEADING_SCATTER_CLIP_PROBABILITY)
 
 
 class ViewRepeats(Rewindable):

@@ -377,6 +377,8 @@ class NavFilter:
             done = step(self, fr)
             if done is not None:
                 return done
+        if not self.track.initialised:  # its start refuted with nothing to restart from (confirm_start)
+            return fr.gates, None
         # A skewed right image is fused at its own, later capture time: the estimate is the
         # state at the newest time fused, stamped with that time (never a later state
         # labelled with the earlier frame time).

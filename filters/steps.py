@@ -228,6 +228,10 @@ def capture_times(nf: NavFilter, fr: Frame) -> None:
     for f in sorted(fr.ordered(nf._priority), key=lambda f: f.t_s):
         groups.setdefault(f.t_s, []).append(f)
     for t_g, fixes in groups.items():
+        if not nf.track.initialised:  # a start refuted by an earlier capture time (confirm_start)
+            for f in fixes:
+                fr.refuse(f, "start refuted: waiting for initialisation")
+            continue
         if t_g < nf.t_s - TIME_EPS_S:
             for f in fixes:
                 fr.refuse(f, f"out_of_order: t {t_g:.3f} < filter time {nf.t_s:.3f}")
@@ -433,12 +437,18 @@ def confirm_start(nf: NavFilter, fr: Frame, ct: CaptureTime, used: set) -> None:
         tr.confirm_n += 1
         limit = chi2_threshold(tr.confirm_n, adv.confirm_probability)
         if tr.confirm_d2 > limit:
-            nf.events.append(
-                f"t={ct.t_g:.2f} s: start not confirmed: the heading of the {tr.confirm_n} frames "
-                f"after it disagrees (sum d^2 {tr.confirm_d2:.1f} > {limit:.1f}; this frame's "
-                f"{np.rad2deg(x_f[YAW]):.1f} deg against the track's {np.rad2deg(ct.x0[YAW]):.1f}): "
-                f"restarted from this frame")
-            nf._initialise(ct.t_g, fixes[0], frame=fixes)
+            why = (f"t={ct.t_g:.2f} s: start not confirmed: the heading of the {tr.confirm_n} frames "
+                   f"after it disagrees (sum d^2 {tr.confirm_d2:.1f} > {limit:.1f}; this frame's "
+                   f"{np.rad2deg(x_f[YAW]):.1f} deg against the track's {np.rad2deg(ct.x0[YAW]):.1f})")
+            start_fix = nf.starts.choose(ct.t_g, tr.t_first_fix, fixes)
+            if start_fix is None:
+                nf.events.append(f"{why}: no fix of this frame fit to start from "
+                                 f"(filter.init_max_pos_sigma_m): the track ended")
+                ct.drop(fr, dict.fromkeys(range(len(ct.batch)), "start refuted: waiting for initialisation"))
+                tr.ended()
+                return
+            nf.events.append(f"{why}: restarted from this frame")
+            nf._initialise(ct.t_g, start_fix, frame=fixes)
             ct.x0, ct.P0 = nf._ekf.x.copy(), nf._ekf.P.copy()
             ct.lin0 = Linearisation(ct.x0)
             return

@@ -1507,6 +1507,39 @@ def test_a_far_start_believing_a_wrong_heading_is_refuted_by_the_next_frames_and
     assert not any("start not confirmed" in e for e in f_off.events)
 
 
+def test_a_refuted_start_with_no_fix_fit_to_start_from_ends_the_track():
+    """steps.confirm_start: where the frame that refutes a start has no fix that the start
+    rule (Starts.choose: ``init_max_pos_sigma_m``) would start from, the track ends instead of
+    restarting from it: that frame's fixes are refused ("start refuted"), no estimate is
+    reported for it, an event says why, and the next frame fit to start from starts a new
+    track. The refuting frames here are far stereo fixes whose position across the line of
+    sight rests on their own 12-deg marker yaw (3 m at 15 m, as a lone small marker's is):
+    before, the track restarted from such a frame, 55 deg off on the second rig at dusk."""
+    rng = np.random.default_rng(31)
+    f = NavFilter(MARKERS, FilterConfig(use_attitude=False, init_max_pos_sigma_m=1.0))
+    across = np.diag([0.0, (15.0 * np.deg2rad(12.0)) ** 2, 0.0])
+
+    def unfit(t):
+        return [dataclasses.replace(fx, cov_ned_m2=fx.cov_ned_m2 + across) for fx in _far_frame(t, rng)]
+
+    assert f.process_frame(0.0, _far_frame(0.0, rng))[1].status == "init"
+    f._ekf.x[YAW] += np.deg2rad(10.0)  # the start's heading, wrong at its own sigma
+    ended = None
+    for k in range(1, 8):
+        gates, est = f.process_frame(0.2 * k, unfit(0.2 * k))
+        if not f.initialised:
+            ended = k
+            break
+        assert est.status == "init"
+    assert ended is not None and est is None
+    assert gates and all(not g.accepted and "start refuted" in g.reason for g in gates)
+    assert any("the track ended" in e for e in f.events) and f.n_inits == 1
+    _, est = f.process_frame(0.2 * ended + 0.2, unfit(0.2 * ended + 0.2))
+    assert est is None and not f.initialised  # nothing fit to start from: still waiting
+    _, est = f.process_frame(0.2 * ended + 0.4, _far_frame(0.2 * ended + 0.4, rng))
+    assert f.initialised and f.n_inits == 2 and est.status == "init"
+
+
 def test_a_far_start_that_the_next_frames_agree_with_is_confirmed_after_them():
     """At 15 m a right start is "init" until the confirm_frames-th frame after it (its
     1.5-deg heading leaves a 0.5 m offset possible at 4 sigma), then "ok", with no
@@ -1596,15 +1629,47 @@ def test_the_heading_scatter_learns_how_far_the_frames_headings_scatter_beyond_t
     lasting = [scatter(1.0, seed=k, rho=0.8) for k in range(20)]
     assert np.mean([s.information_factor for s in lasting]) < 0.5
     s = HeadingScatter()
+    pairs = lambda w: [z for z in w if z is not None]  # noqa: E731
     s.observe(0.1, 1e-4, continues=False)
     s.observe(-0.1, 1e-4, continues=False)
-    assert s.z1 == [] and s.scale == 1.0
+    assert pairs(s.z1) == [] and s.scale == 1.0
     s.forget_last()
     s.observe(0.2, 1e-4, continues=True)
-    assert s.z1 == []
+    assert pairs(s.z1) == []
     s.predicted(0.05, 0.0)  # a turn of 3 deg between frames of 0.6 deg: the pair tests the model
     s.observe(0.25, 1e-4, continues=True)
-    assert s.z1 == []
+    assert pairs(s.z1) == []
+
+
+def test_one_gross_frame_does_not_read_as_lasting_errors_in_the_heading_scatter():
+    """adapters.HeadingScatter: honest frames, one of them 8.6 of its sigma off, then a slow
+    steady turn (each step half the frames' noise: lag-1 pairs go on, lag-5 pairs are left
+    out). The gross frame's pairs leave both windows together and count at most their 99.9 %
+    quantile, so the scale stays near 1 and the frames count as independent. Before, its
+    lag-5 pair (d^2 / v ~ 70) outlived its lag-1 pairs in the window that skipped pairs, the
+    ratio of the two read as a correlation of 0.95, and every fix's noise was scaled ~10x
+    (here: scale up to ~23). What is left is the window's own chance scatter (a few pairs of
+    20 at the 8 % level: up to ~3 over these seeds)."""
+    from vispos.filters.adapters import HEADING_SCATTER_WINDOW, HeadingScatter
+
+    v = np.deg2rad(1.0) ** 2
+    worst_scale, worst_info = [], []
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        s = HeadingScatter()
+        psi, scales, infos = 0.0, [], []
+        for k in range(12 + 2 * HEADING_SCATTER_WINDOW):
+            step = 0.5 * np.sqrt(2.0 * v) if k > 12 else 0.0
+            s.predicted(step, 0.0)
+            psi += step
+            e = 8.6 * np.sqrt(v) if k == 10 else float(rng.normal(0.0, np.sqrt(v)))
+            s.observe(psi + e, v, continues=k > 0)
+            if k >= 12 + HEADING_SCATTER_WINDOW:  # the gross frame's pairs are out of both windows
+                scales.append(s.scale)
+                infos.append(s.information_factor)
+        worst_scale.append(max(scales))
+        worst_info.append(min(infos))
+    assert np.median(worst_scale) < 2.0 and max(worst_scale) < 4.0 and np.median(worst_info) > 0.4
 
 
 def test_the_heading_budget_widens_a_heading_the_frames_do_not_support():
