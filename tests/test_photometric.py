@@ -1,6 +1,8 @@
 """The photometric corner fit (vispos/vision/photometric.py) on markers drawn at 16x and
 area-averaged down: exact corners known in OpenCV's pixel-centre convention."""
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -150,7 +152,8 @@ def test_the_noise_model_takes_a_fits_own_sigma_once_the_camera_confirms_it():
     """A photometric observation's corner sigma is its fit's once the camera's photometric
     mono residuals are learned (``corner_sigma_sys_px``: then the larger of the two, and for a
     mono fix at least ``corner_sigma_min_px``); before, at least the edge fit's model. Its correlation is the
-    fit's where the fit's sigma stands; an edge-fit observation keeps the edge model."""
+    fit's where the fit's sigma stands or the camera's or the marker's fits scale it (its
+    covariance scaled as a whole); an edge-fit observation keeps the edge model."""
     fs = FixSettings.defaults()
     c = np.array([[10.0, 10.0], [26.0, 10.0], [26.0, 26.0], [10.0, 26.0]])
     rng = np.random.default_rng(2)
@@ -175,10 +178,14 @@ def test_the_noise_model_takes_a_fits_own_sigma_once_the_camera_confirms_it():
     assert fs.sigma_px(tiny, mono=True) == pytest.approx(fs.corner_sigma_min_px)  # a square's scale
     assert fs.sigma_px(learned, mono=True) == pytest.approx(0.041)
     assert fs.sigma_px(edge, mono=True) == fs.sigma_px(edge)
-    S = fs.corner_correlation([learned, edge, fresh])
+    scaled = dataclasses.replace(worse, corner_sigma_fit_scale=1.5)
+    S = fs.corner_correlation([learned, edge, fresh, worse, scaled])
     assert np.allclose(S[0], corr)
     assert not np.allclose(S[1], corr)
     assert np.allclose(S[2], np.eye(8), atol=0.1)  # the edge model's sigma, mostly independent
+    # the camera's fits (0.06 px against the fit's 0.041) and the marker's own (x1.5 in
+    # variance) scale the fit's covariance as a whole: its correlation stands
+    assert np.allclose(S[3], corr) and np.allclose(S[4], corr)
     assert not fs.residual_speaks_for(learned) and fs.residual_speaks_for(edge)
 
 

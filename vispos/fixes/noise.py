@@ -269,6 +269,15 @@ class FixSettings:
         value at ``STRUCTURE_FULL_PX`` mean side length to none at ``STRUCTURE_NONE_PX``.
         Measured (bench/learned.py, plain ArUco mono range, 16-32 px markers at 6-12 m):
         rms(error / own sigma) 1.25-1.34 with -0.5 everywhere, 1.04-1.14 independent.
+
+        A photometric fit's corners keep the fit's own correlation for its sigma as the
+        camera's and the marker's fits scale it (:meth:`_fit_sigma_scaled`): against exact
+        corners on the long-range scenes the fit's covariance put the square's shift (the
+        stereo centre and depth) at z 0.9-1.3 and its scale at 1.1-1.9, while the scaled part
+        made independent put the shift at 0.5-0.7 (four times its variance too wide: the
+        stereo fixes' centre NEES 0.44-0.49 per dof on the seed rig by day) and the scale at
+        0.9-1.6; scaled as a whole, 0.6-0.9 and 0.8-1.4 (docs/faults.md "The fit's covariance
+        scaled as a whole").
         ``sigmas_px``: the observations' :meth:`sigma_px` where the caller has them (px)."""
         C = np.stack([o.corners_px for o in obs])
         side = np.linalg.norm(C[:, _NEXT_CORNER] - C, axis=2).mean(axis=1)
@@ -277,11 +286,15 @@ class FixSettings:
         for k, o in enumerate(obs):
             sigma = None
             if o.corner_fit_correlation is not None and self.corner_noise == "adaptive":
-                # a photometric fit's corners: its own correlation for its own sigma, the
-                # part of the sigma beyond it (the learned or the edge model's) independent
+                # a photometric fit's corners: its own correlation for its own sigma scaled by
+                # what the camera's fits and the marker's own show (the same modes err more),
+                # the part beyond that (the edge model's before those fits are in, a mono
+                # fix's minimum) independent
                 S[k] = o.corner_fit_correlation
                 sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
-                extra = sigma ** 2 - o.corner_fit_sigma_px ** 2
+                extra = sigma ** 2 - self._fit_sigma_scaled(o) ** 2
+                if extra <= 1e-9 * sigma ** 2:
+                    extra = 0.0  # rounding
             else:
                 extra = o.corner_sigma_floor_px ** 2 + self.blur_sigma_px(o) ** 2
             if extra > 0.0:
@@ -290,6 +303,17 @@ class FixSettings:
                 beta = min(1.0, extra / sigma ** 2)
                 S[k] = (1.0 - beta) * S[k] + beta * np.eye(8)
         return S
+
+    @staticmethod
+    def _fit_sigma_scaled(o: MarkerObservation) -> float:
+        """A photometric fit's own sigma (px) raised to what its camera's fits show
+        (``corner_sigma_sys_px``, once learned) and scaled by its marker's own fits
+        (``corner_sigma_fit_scale``): the part of :meth:`sigma_px` that keeps the fit's
+        correlation (:meth:`corner_correlation`)."""
+        sigma = o.corner_fit_sigma_px
+        if o.corner_sigma_sys_px is not None:
+            sigma = max(sigma, o.corner_sigma_sys_px)
+        return sigma * math.sqrt(o.corner_sigma_fit_scale)
 
     def blur_sigma_px(self, o: MarkerObservation) -> float:
         """The motion-blur part of the corner sigma (px): ``blur_scale`` times how far the
