@@ -58,9 +58,10 @@ aruco:
   # the quiet zone's level fitted too (vispos/vision/photometric.py). 0.02-0.09 px rms on the
   # same markers and on the independent sample; ~1-5 ms a marker (it grows with the area).
   # Its corners carry their own sigma (the fit's covariance with the residual's variance and its
-  # correlation between neighbouring pixels, at least 2 x its camera's rms mono residual on
-  # such corners once residual_min_fixes are in, and for a mono fix, whose range rests on the
-  # square's scale, corner_sigma_min_px) and correlation, which
+  # correlation between neighbouring pixels, raised once residual_min_fixes are in by what its
+  # camera's mono fits of such corners show beyond their own sigma: the rms of 2 x residual /
+  # the fit's sigma, a ratio; for a mono fix, whose range rests on the square's scale, at
+  # least corner_sigma_min_px) and correlation (kept when raised), which
   # replace the adaptive model below for them once the camera's fits have confirmed them
   # (until residual_min_fixes mono fits of its photometric corners are in, the edge-fit
   # model's sigma is their least),
@@ -401,7 +402,9 @@ filter:
                                    # (the arc a heading error swings the position along)
     start_confirmation: true       # default true; a new track is "init" (not sent) until the frames after its
                                    #   start confirm its heading, each from its own fixes alone: refuted (a
-                                   #   chi-square at confirm_probability) it restarts; confirmed once they rule
+                                   #   chi-square at confirm_probability) it restarts from that frame where one
+                                   #   of its fixes may start a track (init_max_pos_sigma_m), else it ends;
+                                   #   confirmed once they rule
                                    #   out a heading confirm_offset_m off at their range, or after confirm_frames
     heading_budget: true           # default true; the heading variance never below what the fused frames' own
                                    #   headings (each from its fixes alone) support, their variances scaled by

@@ -190,9 +190,10 @@ def test_the_noise_model_takes_a_fits_own_sigma_once_the_camera_confirms_it():
 
 
 def test_a_cameras_photometric_residuals_are_learned_apart():
-    """Mono residuals of photometric corners go into their camera's own running mean (2 x its
-    rms once residual_min_fixes are in), not into the edge fit's learned sigma, and come
-    back on that camera's photometric observations only."""
+    """Mono residuals of photometric corners go into their camera's own running mean, as a
+    ratio to the fit's own sigma (2 x residual / sigma; its rms once residual_min_fixes are
+    in), not into the edge fit's learned sigma, and come back on that camera's photometric
+    observations only, each as that ratio times its own sigma."""
     from vispos.config import builtin_config_path, load_config
     from vispos.fixes.maker import FixMaker
     from vispos.geometry import Rig
@@ -208,14 +209,19 @@ def test_a_cameras_photometric_residuals_are_learned_apart():
     n = fm.s.residual_min_fixes
     for _ in range(n - 1):
         fm.learn_residual_sigma(photo, 0.03)
-    assert fm.residual_fit_sigma_px("left") is None
+    assert fm.residual_fit_scale("left") is None
     fm.learn_residual_sigma(photo, 0.03)
-    assert fm.residual_fit_sigma_px("left") == pytest.approx(0.06)
+    # 2 x 0.03 px of residual over the fit's own 0.04: its corners err 1.5 x their claim
+    assert fm.residual_fit_scale("left") == pytest.approx(1.5)
     assert fm.residual_sigma_px("left") is None  # the edge fit's: nothing learned
-    assert fm.residual_fit_sigma_px("right") is None
-    p, e = fm.with_residual_sigma([photo, edge])
+    assert fm.residual_fit_scale("right") is None
+    # a ratio, not a level: a fit claiming 0.02 px (a nearer, brighter marker) is raised to
+    # 1.5 x its own claim, not to the 0.06 px of the fits it was learned from
+    near = dataclasses.replace(photo, corner_fit_sigma_px=0.02)
+    p, e, q = fm.with_residual_sigma([photo, edge, near])
     assert p.corner_sigma_sys_px == pytest.approx(0.06) and e.corner_sigma_sys_px is None
-    assert fm.s.sigma_px(p) == pytest.approx(0.06)
+    assert q.corner_sigma_sys_px == pytest.approx(0.03)
+    assert fm.s.sigma_px(p) == pytest.approx(0.06) and fm.s.sigma_px(q) == pytest.approx(0.03)
 
 
 def test_a_fit_that_leaves_the_edge_fit_is_put_back():

@@ -26,9 +26,10 @@ EDGE_NOISE_FLOOR = 0.5
 # a camera's learned corner sigma (FixMaker.learn_residual_sigma) weights its last this many
 # mono fits
 RESIDUAL_WINDOW = 200
-# a photometric fit's corner sigma from its mono fits' rms residual (per coordinate): a
-# square's 8 corner coordinates under a 6-dof pose leave 2 dof, so independent corner errors
-# of sigma leave an rms residual of sigma sqrt(2 / 8)
+# a photometric fit's sigma against its mono fit's rms residual (per coordinate): a square's
+# 8 corner coordinates under a 6-dof pose leave 2 dof, so corner errors of sigma leave an rms
+# residual of sigma sqrt(2 / 8) (independent errors, or the fit's own covariance: its two
+# residual modes hold 1.02-1.03 of their independent share on the long-range scenes)
 PHOTOMETRIC_RESIDUAL_SCALE = 2.0
 # the per-marker fit scale starts from this many fits of 1 (FixMaker.fit_scale)
 FIT_SCALE_PRIOR = 5.0
@@ -47,7 +48,7 @@ class CornerNoiseLearning:
         # running mean of their squared white part (edge_white_scale x w)^2, px^2)
         self._residual: dict[str, tuple[int, float, float]] = {}
         # camera -> (photometric fits' mono fits seen, running mean of their squared
-        # residual, px^2): residual_fit_sigma_px
+        # residual over what their own sigma predicts): residual_fit_scale
         self._residual_photo: dict[str, tuple[int, float]] = {}
         # photometric fits put back to their edge fit's corners (photometric_checked)
         self.photometric_rejected = 0
@@ -197,27 +198,31 @@ class CornerNoiseLearning:
         """How many mono fits of the camera its learned sigma has taken in."""
         return self._residual.get(camera, (0, 0.0, 0.0))[0]
 
-    def residual_fit_sigma_px(self, camera: str) -> float | None:
-        """The corner sigma (px) the camera's photometric corners show in their mono fits:
-        ``PHOTOMETRIC_RESIDUAL_SCALE`` x the running rms residual, None until
-        ``residual_min_fixes`` fits are in, where off (``residual_sigma_scale`` 0) or with
-        ``corner_noise: fixed``. A lower bound of such a corner's sigma (FixSettings.sigma_px):
-        what the fit's pixels cannot show (JPEG's 8 px blocks, a calibration error) shows in
-        the fits. On the independent JPEG sample the fits' own sigma was 0.3-0.5 of their
-        error at 20-60 px, on our renderer 0.8-1.0."""
-        rms = self._learned_rms(self._residual_photo.get(camera))
-        return None if rms is None else PHOTOMETRIC_RESIDUAL_SCALE * rms
+    def residual_fit_scale(self, camera: str) -> float | None:
+        """How much the camera's photometric corners err beyond their fits' own sigma, from
+        their mono fits: the root of the running mean of ``(PHOTOMETRIC_RESIDUAL_SCALE x rms
+        residual / the fit's sigma)^2``, None until ``residual_min_fixes`` fits are in, where
+        off (``residual_sigma_scale`` 0) or with ``corner_noise: fixed``. Each photometric
+        corner's sigma is at least this times its own (FixSettings.sigma_px): what the
+        fit's pixels cannot show (JPEG's 8 px blocks, a calibration error) shows in the
+        fits. A ratio, not a level: a camera's fits differ in their own sigma by 2-6x over
+        a run (near and far, day and dusk), and one level, 2 x the rms residual of all of
+        them, raised the precise ones by the far ones' (seed rig by day: 1.27-1.38 x their
+        own sigma where their residuals asked 1.02). On the independent JPEG sample the
+        fits' own sigma was 0.3-0.5 of their error at 20-60 px, on our renderer 0.8-1.0."""
+        return self._learned_rms(self._residual_photo.get(camera))
 
     def with_residual_sigma(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:
         """The observations with their camera's learned sigma (``corner_sigma_sys_px``): the
         edge fit's non-white part, or for a photometric fit's corners their own
-        (:meth:`residual_fit_sigma_px`)."""
+        (:meth:`residual_fit_scale`)."""
         if self.s.residual_sigma_scale <= 0.0:
             return obs
         out = []
         for o in obs:
             if o.corner_fit_sigma_px is not None:
-                s = self.residual_fit_sigma_px(o.camera)
+                k = self.residual_fit_scale(o.camera)
+                s = None if k is None else k * o.corner_fit_sigma_px
             else:
                 s = self.residual_nonwhite_px(o.camera) if o.edge_noise_px is not None else None
             out.append(o if s is None or o.corner_sigma_sys_px is not None
@@ -241,14 +246,16 @@ class CornerNoiseLearning:
         20-40 s with three markers at 5 frames/s). Beside it, the mean of the same fits'
         squared white term (``edge_white_scale`` x w)^2, which the learned value already
         holds (:meth:`residual_nonwhite_px`). A photometric fit's corners go into their own
-        mean (:meth:`residual_fit_sigma_px`)."""
+        mean, as a ratio to the fit's own sigma (:meth:`residual_fit_scale`)."""
         if self.s.residual_sigma_scale <= 0.0 or o.duplicate:
             return
         if not math.isfinite(reproj_px) or reproj_px > self.s.max_reproj_px:
             return
         if o.corner_fit_sigma_px is not None:
+            if not o.corner_fit_sigma_px > 0.0:
+                return
             n, mean = self._residual_photo.get(o.camera, (0, 0.0))
-            n, x, m = self._residual_step(n, mean, reproj_px)
+            n, x, m = self._residual_step(n, mean, PHOTOMETRIC_RESIDUAL_SCALE * reproj_px / o.corner_fit_sigma_px)
             self._residual_photo[o.camera] = (n, mean + (x - mean) / m)
             return
         if not self.s.residual_speaks_for(o):

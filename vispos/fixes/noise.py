@@ -128,7 +128,8 @@ class FixSettings:
         Corners from the photometric fit (small markers, vispos/vision/photometric.py) carry
         their own sigma, ``corner_fit_sigma_px`` (its Gauss-Newton covariance with the
         residual's variance and correlation), at least what the camera's photometric corners
-        show in their mono fits (``corner_sigma_sys_px``, FixMaker.residual_fit_sigma_px) and,
+        show in their mono fits (``corner_sigma_sys_px``: FixMaker.residual_fit_scale times
+        the fit's own sigma) and,
         for a ``mono`` fix, ``corner_sigma_min_px``; until ``residual_min_fixes`` of those fits
         are in, at least the edge-fit model above (whose corners they refine: they are no
         worse, against exact corners on three renderers). Then the fits' scale.
@@ -149,8 +150,8 @@ class FixSettings:
                 # 12-20 m (2 = consistent)
                 sigma = max(sigma, self.corner_sigma_min_px)
             if o.corner_sigma_sys_px is not None:
-                # what the camera's photometric corners show in their mono fits
-                # (FixMaker.residual_fit_sigma_px): a lower bound
+                # what the camera's photometric corners show in their mono fits, as a
+                # ratio to their own sigma (FixMaker.residual_fit_scale): a lower bound
                 sigma = max(sigma, o.corner_sigma_sys_px)
             else:
                 # until those fits have confirmed the fit's model on this camera, the edge
