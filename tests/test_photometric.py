@@ -249,3 +249,28 @@ def test_a_fit_that_leaves_the_edge_fit_is_put_back():
     assert fm.s.sigma_px(b) == pytest.approx(fm.s.sigma_px(
         MarkerObservation(0.0, "left", MID, edge, 0.02, edge_contrast=120.0, edge_blur_px=1.0,
                           edge_window_px=2.0)))
+
+
+def test_the_corners_jacobian_is_the_homographys_own():
+    """photometric._corner_jacobian (the fit's covariance maps the homography's to the
+    corners' through it): against central differences of the corners computed here from the
+    inverse homography, on perspective homographies near a 6-cell marker of 14 px."""
+    from vispos.vision.photometric import _corner_jacobian
+
+    rng = np.random.default_rng(4)
+    tc = np.array([[0.0, 0.0], [6.0, 0.0], [6.0, 6.0], [0.0, 6.0]])
+    for _ in range(10):
+        g = np.array([3.0, 0.0, 3.0, 0.0, 3.0, 3.0, 0.0, 0.0]) + rng.normal(0.0, 0.05, 8)
+        g[6:] = rng.normal(0.0, 0.02, 2)
+
+        def corners(gg):
+            H = np.linalg.inv(np.append(gg, 1.0).reshape(3, 3))
+            p = np.column_stack([tc, np.ones(4)]) @ H.T
+            return (p[:, :2] / p[:, 2:] * 7.0).ravel()
+
+        num = np.empty((8, 8))
+        for k in range(8):
+            d = np.zeros(8)
+            d[k] = 1e-5
+            num[:, k] = (corners(g + d) - corners(g - d)) / 2e-5
+        np.testing.assert_allclose(_corner_jacobian(g, tc, 7.0), num, rtol=1e-6, atol=1e-6 * np.abs(num).max())

@@ -213,9 +213,10 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
     ring[0, :] = ring[-1, :] = ring[:, 0] = ring[:, -1] = 1.0
     inner = cells * (1.0 - ring)
 
-    def evaluate(g: np.ndarray, log_s: float, b: float, e: float):
+    def evaluate(g: np.ndarray, log_s: float, b: float, e: float, with_jacobian: bool = True):
         """(T_in, T_ring, J): the inner pattern's and the ring's blurred, pixel-averaged
-        images and the Jacobian of ``b T_in + e T_ring`` by (g, log s) (P x 9)."""
+        images and the Jacobian of ``b T_in + e T_ring`` by (g, log s) (P x 9; None without
+        ``with_jacobian``)."""
         den = g[6] * xn + g[7] * yn + 1.0
         iw = 1.0 / den
         u = (g[0] * xn + g[1] * yn + g[2]) * iw
@@ -226,11 +227,13 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
         dv = math.hypot(g[3] - g[5] * g[6], g[4] - g[5] * g[7]) / scale
         s = math.exp(log_s)
         su, sv = s * du, s * dv
-        Bu, dBu, dBsu = _cell_weights(u, su, 0.5 * du, nb, True)
-        Bv, dBv, dBsv = _cell_weights(v, sv, 0.5 * dv, nb, True)
+        Bu, dBu, dBsu = _cell_weights(u, su, 0.5 * du, nb, with_jacobian)
+        Bv, dBv, dBsv = _cell_weights(v, sv, 0.5 * dv, nb, with_jacobian)
         BvI, BvR = Bv @ inner, Bv @ ring
         t_in = np.einsum("pi,pi->p", BvI, Bu)
         t_ring = np.einsum("pi,pi->p", BvR, Bu)
+        if not with_jacobian:
+            return t_in, t_ring, None
         C = b * inner + e * ring
         BvC = b * BvI + e * BvR
         dBvC = dBv @ C
@@ -257,7 +260,7 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
 
     g = G.ravel()[:8].copy()
     log_s = math.log(BLUR_START_PX)
-    t_in, t_ring, J = evaluate(g, log_s, 1.0, 1.0)
+    t_in, t_ring, _ = evaluate(g, log_s, 1.0, 1.0, with_jacobian=False)
     # the black level, contrast and ring level that fit the starting pattern best
     a, b, e = np.linalg.lstsq(np.column_stack([np.ones(n_px), t_in, t_ring]), img, rcond=None)[0]
     t_in, t_ring, J = evaluate(g, log_s, b, e)
@@ -314,13 +317,7 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
         cov = var * (Ai @ _correlated_information(Jf, r, idx, shape, var) @ Ai)[:8, :8]
     except np.linalg.LinAlgError:
         return None
-    Jc = np.empty((8, 8))
-    for k in range(8):
-        d = 1e-6 * max(abs(g[k]), 1e-3)
-        gp, gm = g.copy(), g.copy()
-        gp[k] += d
-        gm[k] -= d
-        Jc[:, k] = (corners(gp) - corners(gm)).ravel() / (2.0 * d)
+    Jc = _corner_jacobian(g, tc, scale)
     C = Jc @ cov @ Jc.T
     C = 0.5 * (C + C.T)
     if not np.isfinite(C).all() or not np.diag(C).min() > 0.0:
@@ -328,6 +325,23 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
     sd = np.sqrt(np.diag(C))
     return PhotometricFit(pts, float(math.sqrt(np.mean(np.diag(C)))), C / np.outer(sd, sd),
                           float(math.exp(log_s)), float(b), n_px)
+
+
+def _corner_jacobian(g: np.ndarray, tc: np.ndarray, scale: float) -> np.ndarray:
+    """d (the 4 corners, px, 8) / d g (8): the corners are ``H t`` (``t`` the corners ``tc`` in
+    cells, homogeneous) dehomogenised and times ``scale``, ``H`` the inverse of the homography
+    ``g`` (h33 = 1). With ``p = H t``, ``d H = -H dM H`` gives ``dp / dM_ij = -H[:, i] p_j``;
+    analytic (the central differences it replaces, relative step 1e-6, carried the rounding of
+    the corners' offset, ~1e-6 of the correlation)."""
+    H = np.linalg.inv(np.append(g, 1.0).reshape(3, 3))
+    P = np.column_stack([tc, np.ones(len(tc))]) @ H.T  # 4 x 3: p per corner
+    w = P[:, 2]
+    ij = [(k // 3, k % 3) for k in range(8)]  # g_k is M[i, j]
+    out = np.empty((len(tc), 2, 8))
+    for k, (i, j) in enumerate(ij):
+        dp = -np.outer(P[:, j], H[:, i])  # 4 x 3
+        out[:, :, k] = (dp[:, :2] * w[:, None] - P[:, :2] * dp[:, 2:]) / (w * w)[:, None] * scale
+    return out.reshape(-1, 8)
 
 
 def _correlated_information(J: np.ndarray, r: np.ndarray, idx: np.ndarray,
