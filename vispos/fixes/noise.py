@@ -70,6 +70,7 @@ class FixSettings:
     # the share of the corner error that repeats with the pixel grid: one corner's errors in
     # the two images correlate by pixel_locking x cos(2 pi (x_left - x_right)) (phase_correlation)
     pixel_locking: float
+
     @classmethod
     def from_config(cls, cfg) -> FixSettings:
         """The settings of a validated VisposConfig (its ``aruco`` and ``stereo`` sections)."""
@@ -138,29 +139,28 @@ class FixSettings:
             return self.corner_sigma_px
         if o.corner_fit_sigma_px is None:
             sigma = self._edge_sigma(o)
-        else:
-            sigma = o.corner_fit_sigma_px
-            if mono:
-                # a mono fix's range rests on the square's scale, where the fit's model errs
-                # beyond its sigma: by day the learned detector's 12-16 px markers' fit
-                # claimed 0.02 px and their mono ranges were 1.57x their sigma off, 1.10 with
-                # the edge fit's minimum (tests/test_precision.py). Stereo rests on the
-                # shifts, which the fit's sigma holds: on the docking, with the minimum
-                # everywhere, its photometric stereo fixes' NEES was 0.82 / 0.21 at 7-12 /
-                # 12-20 m (2 = consistent)
-                sigma = max(sigma, self.corner_sigma_min_px)
-            if o.corner_sigma_sys_px is not None:
-                # what the camera's photometric corners show in their mono fits, as a
-                # ratio to their own sigma (FixMaker.residual_fit_scale): a lower bound
-                sigma = max(sigma, o.corner_sigma_sys_px)
-            else:
-                # until those fits have confirmed the fit's model on this camera, the edge
-                # fit's (the independent JPEG sample: the fit's own sigma 0.3-0.5 of its error,
-                # its stereo pairs read as unsynchronised)
-                sigma = max(sigma, self._edge_sigma(o))
-        if o.corner_sigma_fit_scale != 1.0:
-            # what this marker's own fits' residuals show (FixMaker.learn_fit_scale)
-            sigma *= math.sqrt(o.corner_sigma_fit_scale)
+            if o.corner_sigma_fit_scale != 1.0:
+                # what this marker's own fits' residuals show (FixMaker.learn_fit_scale)
+                sigma *= math.sqrt(o.corner_sigma_fit_scale)
+            return sigma
+        # the fit's own sigma, at least what the camera's photometric corners show in their
+        # mono fits as a ratio to their own sigma (FixMaker.residual_fit_scale), scaled by the
+        # marker's own fits: the part that keeps the fit's correlation (corner_correlation)
+        sigma = self._fit_sigma_scaled(o)
+        k = math.sqrt(o.corner_sigma_fit_scale)  # max(a, b) k == max(a k, b k): rounding keeps the order
+        if mono:
+            # a mono fix's range rests on the square's scale, where the fit's model errs
+            # beyond its sigma: by day the learned detector's 12-16 px markers' fit claimed
+            # 0.02 px and their mono ranges were 1.57x their sigma off, 1.10 with the edge
+            # fit's minimum (tests/test_precision.py). Stereo rests on the shifts, which the
+            # fit's sigma holds: on the docking, with the minimum everywhere, its photometric
+            # stereo fixes' NEES was 0.82 / 0.21 at 7-12 / 12-20 m (2 = consistent)
+            sigma = max(sigma, self.corner_sigma_min_px * k)
+        if o.corner_sigma_sys_px is None:
+            # until the camera's fits have confirmed the fit's model, the edge fit's (the
+            # independent JPEG sample: the fit's own sigma 0.3-0.5 of its error, its stereo
+            # pairs read as unsynchronised)
+            sigma = max(sigma, self._edge_sigma(o) * k)
         return sigma
 
     def photometric_agrees(self, o: MarkerObservation) -> bool:

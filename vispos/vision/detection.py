@@ -187,17 +187,26 @@ class MarkerDetector:
         for k, ((_, mid, _), (corners, edge_noise)) in enumerate(zip(todo, refined, strict=True)):
             self.stats.mapped += 1
             window = None if edge_noise is None else edge_window_px(cells[k])
-            fit = None if edge_noise is None else self.photometric(image, corners, mid)
-            out.append(MarkerObservation(
-                t_s, camera, mid, corners if fit is None else fit.corners_px, edge_noise,
-                edge_contrast=contrasts.get(k), edge_blur_px=blurs.get(k), edge_window_px=window,
-                corner_fit_sigma_px=None if fit is None else fit.sigma_px,
-                corner_fit_correlation=None if fit is None else fit.correlation,
-                edge_corners_px=None if fit is None else corners))
+            out.append(self.with_photometric(image, MarkerObservation(
+                t_s, camera, mid, corners, edge_noise, edge_contrast=contrasts.get(k),
+                edge_blur_px=blurs.get(k), edge_window_px=window)))
         # Two copies of one id in one image (a phantom copy, a decoy): both are kept and
         # flagged; the FixMaker keeps the one that fits the map, or neither.
         counts = {mid: sum(o.marker_id == mid for o in out) for mid in seen}
         return [replace(o, duplicate=True) if counts[o.marker_id] > 1 else o for o in out]
+
+    def with_photometric(self, image: np.ndarray, o: MarkerObservation) -> MarkerObservation:
+        """``o`` (an edge-fit observation in ``image``) with its corners refined by the
+        photometric fit where :meth:`photometric` takes it in: the fit's corners, sigma and
+        correlation, the edge fit's corners kept beside them (``edge_corners_px``); else
+        ``o`` as it is. The learned detector's markers come here too."""
+        if o.edge_noise_px is None:
+            return o
+        fit = self.photometric(image, o.corners_px, o.marker_id)
+        if fit is None:
+            return o
+        return replace(o, corners_px=fit.corners_px, corner_fit_sigma_px=fit.sigma_px,
+                       corner_fit_correlation=fit.correlation, edge_corners_px=o.corners_px)
 
     def photometric(self, image: np.ndarray, corners_px: np.ndarray, mid: int
                     ) -> PhotometricFit | None:

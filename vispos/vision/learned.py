@@ -42,7 +42,7 @@ detection. Costs: ``python bench/learned.py``.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
@@ -266,21 +266,11 @@ class LearnedDetector:
             if prev is not None and np.abs(prev.corners_px - o.corners_px).max() > 3.0:
                 dup.add(o.marker_id)  # two places for one id: trust neither
             found.setdefault(o.marker_id, o)
-        return [self._photometric(image, o) for mid, o in found.items() if mid not in dup]
-
-    def _photometric(self, image: np.ndarray, o: MarkerObservation) -> MarkerObservation:
-        """The observation with its corners refined by the photometric fit on the full-
-        resolution image where the detector's ``photometric_max_side_px`` takes it in (its
-        own sigma and correlation then; the upscale's interpolation floor stays with the
-        edge-fit model, which bounds that sigma until the camera's fits confirm it:
-        FixSettings.sigma_px), else as it is."""
-        if o.edge_noise_px is None:
-            return o
-        fit = self.detector.photometric(image, o.corners_px, o.marker_id)
-        if fit is None:
-            return o
-        return replace(o, corners_px=fit.corners_px, corner_fit_sigma_px=fit.sigma_px,
-                       corner_fit_correlation=fit.correlation, edge_corners_px=o.corners_px)
+        # the photometric fit on the full-resolution image where the detector takes it in
+        # (its own sigma and correlation then; the upscale's interpolation floor stays with
+        # the edge-fit model, which bounds that sigma until the camera's fits confirm it:
+        # FixSettings.sigma_px)
+        return [self.detector.with_photometric(image, o) for mid, o in found.items() if mid not in dup]
 
 
 @lru_cache(maxsize=16)
