@@ -60,8 +60,9 @@ aruco:
   # Its corners carry their own sigma (the fit's covariance with the residual's variance and its
   # correlation between neighbouring pixels, raised once residual_min_fixes are in by what its
   # camera's mono fits of such corners show beyond their own sigma: the rms of 2 x residual /
-  # the fit's sigma, a ratio; for a mono fix, whose range rests on the square's scale, at
-  # least corner_sigma_min_px) and correlation (kept when raised), which
+  # the fit's sigma, a ratio; the square's scale widened by photometric_scale_factor below, or
+  # where that is 1, for a mono fix, whose range rests on that scale, at least
+  # corner_sigma_min_px) and correlation (kept when raised), which
   # replace the adaptive model below for them once the camera's fits have confirmed them
   # (until residual_min_fixes mono fits of its photometric corners are in, the edge-fit
   # model's sigma is their least),
@@ -73,6 +74,15 @@ aruco:
   # tuned on edge-fit corners, turns conservative (short fault scenes at 4-7 m: aided NEES
   # 0.70-0.97 against 0.80-1.76).
   photometric_max_side_px: 20.0    # default 20 (px of mean side; 0 = off)
+  # The fit's covariance holds its corners' shifts (a stereo fix's centre and depth: error /
+  # sigma 0.8-1.2 against exact corners on the long-range scenes) but not the square's scale
+  # (all four corners out from the centre together: the mono range, the multi fix's depths):
+  # 1.7-1.9 by day at 7-20 m on this rig, 1.1-1.4 on the second, 0.8-1.1 at dusk. The camera's
+  # mono residuals cannot confirm that mode (a square's mono pose takes it up), nor can
+  # anything else in a frame, so once the camera has confirmed the fit that mode's variance is
+  # this factor times the fit's, never beyond the edge fit's model's. 4 covers the largest
+  # measured (1.9^2); the multi fixes' centre NEES per dof at 12-20 m by day 2.6 -> ~0.8.
+  photometric_scale_factor: 4.0    # default 4 (1 .. 100; 1 = the fit's own)
   # Corner noise (1 sigma per pixel coordinate) propagated into every fix covariance:
   #   adaptive (default): from the edge-fit's own noise estimate w (the scatter of the edge
   #             points about the fitted sides) and the border contrast C (grey levels):

@@ -153,8 +153,9 @@ def test_the_noise_model_takes_a_fits_own_sigma_once_the_camera_confirms_it():
     mono residuals are learned (``corner_sigma_sys_px``: then the larger of the two, and for a
     mono fix at least ``corner_sigma_min_px``); before, at least the edge fit's model. Its correlation is the
     fit's where the fit's sigma stands or the camera's or the marker's fits scale it (its
-    covariance scaled as a whole); an edge-fit observation keeps the edge model."""
-    fs = FixSettings.defaults()
+    covariance scaled as a whole; with ``photometric_scale_factor`` 1 its scale mode too:
+    tests/test_scale_mode.py); an edge-fit observation keeps the edge model."""
+    fs = FixSettings.defaults(photometric_scale_factor=1.0)
     c = np.array([[10.0, 10.0], [26.0, 10.0], [26.0, 26.0], [10.0, 26.0]])
     rng = np.random.default_rng(2)
     A = rng.normal(size=(8, 8))

@@ -245,8 +245,10 @@ def test_learned_range_sigma_is_honest_at_13_m(condition):
 def test_photometric_range_sigma_is_honest_at_13_m(condition):
     """The same renders with the photometric fit on the learned detector's markers (12-16 px
     at 13 m) and its sigma confirmed by the camera's mono residuals: rms(real range error /
-    own range sigma) within [0.75, 1.35] as for the edge fit (measured 1.10 by day, 1.11 at
-    dusk; 1.57 by day without corner_sigma_min_px, where the fit claimed 0.02 px)."""
+    own range sigma) within [0.75, 1.35] as for the edge fit (measured 0.94 by day, 0.98 at
+    dusk with the square's scale mode widened by aruco.photometric_scale_factor; 1.10 / 1.11
+    with corner_sigma_min_px in its place, 0.61 by day with both, 1.57 by day with neither,
+    where the fit claimed 0.02 px)."""
     z = _learned_range_z(condition, photometric=True)
     assert len(z) >= 60
     rms = float(np.sqrt(np.mean(z ** 2)))

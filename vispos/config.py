@@ -145,6 +145,13 @@ class ArucoConfig(_Model):
     # (small_marker_px). Against exact corners at 8-24 px: 0.02-0.09 px rms against the edge
     # fit's 0.07-0.23; its cost grows with the marker's area.
     photometric_max_side_px: float = Field(20.0, ge=0.0, le=400.0)
+    # The photometric fit's covariance holds its corners' shifts (the stereo centre and depth)
+    # but not the square's scale (all four corners out together: the mono range), which its
+    # blur and pixel models get wrong beyond its sigma and which nothing in a frame confirms:
+    # that mode's variance times this, never beyond the edge fit's model's (1: the fit's own;
+    # FixSettings.corner_correlation). 4: the largest measured against exact corners was
+    # 1.9^2 (the seed rig by day at 12-20 m).
+    photometric_scale_factor: float = Field(4.0, ge=1.0, le=100.0)
     # Shortest marker side (px) a decoded marker may have to be used. 8 px is about the
     # decoding floor of the 4x4 and 5x5 dictionaries (1.1-1.3 px per cell); on 1024-1280 px
     # wide images OpenCV's own perimeter limit (3 % of the longer side) already sits at

@@ -76,7 +76,7 @@ class CornerNoiseLearning:
     def _sigma_mono(self, o: MarkerObservation) -> float:
         """``FixSettings.sigma_px(o, mono=True)``: the corner sigma a mono fix of ``o`` takes
         (px; :meth:`_sigma` but for a photometric fit's corners, whose square's scale needs
-        the edge fit's minimum)."""
+        the edge fit's minimum where its scale mode is not widened: FixSettings.sigma_px)."""
         return self._sigma(o) if o.corner_fit_sigma_px is None else self.s.sigma_px(o, mono=True)
 
     def smooth_edge_noise(self, obs: list[MarkerObservation]) -> list[MarkerObservation]:

@@ -70,6 +70,9 @@ class FixSettings:
     # the share of the corner error that repeats with the pixel grid: one corner's errors in
     # the two images correlate by pixel_locking x cos(2 pi (x_left - x_right)) (phase_correlation)
     pixel_locking: float
+    # the factor on a confirmed photometric fit's scale-mode variance, at most to the edge
+    # fit's model's (1: the fit's own): corner_correlation
+    photometric_scale_factor: float
 
     @classmethod
     def from_config(cls, cfg) -> FixSettings:
@@ -102,7 +105,8 @@ class FixSettings:
                    residual_track_fits=a.residual_track_fits,
                    residual_track_max=a.residual_track_max,
                    small_marker_px=a.small_marker_px, small_marker_power=a.small_marker_power,
-                   pixel_locking=a.pixel_locking)
+                   pixel_locking=a.pixel_locking,
+                   photometric_scale_factor=a.photometric_scale_factor)
 
     def sigma_px(self, o: MarkerObservation, mono: bool = False) -> float:
         """1-sigma corner noise (px) of one observation.
@@ -131,7 +135,8 @@ class FixSettings:
         residual's variance and correlation), at least what the camera's photometric corners
         show in their mono fits (``corner_sigma_sys_px``: FixMaker.residual_fit_scale times
         the fit's own sigma) and,
-        for a ``mono`` fix, ``corner_sigma_min_px``; until ``residual_min_fixes`` of those fits
+        for a ``mono`` fix, ``corner_sigma_min_px`` where ``photometric_scale_factor`` is 1 (else
+        the widened scale mode stands for it); until ``residual_min_fixes`` of those fits
         are in, at least the edge-fit model above (whose corners they refine: they are no
         worse, against exact corners on three renderers). Then the fits' scale.
         """
@@ -148,13 +153,15 @@ class FixSettings:
         # marker's own fits: the part that keeps the fit's correlation (corner_correlation)
         sigma = self._fit_sigma_scaled(o)
         k = math.sqrt(o.corner_sigma_fit_scale)  # max(a, b) k == max(a k, b k): rounding keeps the order
-        if mono:
+        if mono and not (self.photometric_scale_factor > 1.0 and o.corner_sigma_sys_px is not None):
             # a mono fix's range rests on the square's scale, where the fit's model errs
             # beyond its sigma: by day the learned detector's 12-16 px markers' fit claimed
             # 0.02 px and their mono ranges were 1.57x their sigma off, 1.10 with the edge
             # fit's minimum (tests/test_precision.py). Stereo rests on the shifts, which the
             # fit's sigma holds: on the docking, with the minimum everywhere, its photometric
-            # stereo fixes' NEES was 0.82 / 0.21 at 7-12 / 12-20 m (2 = consistent)
+            # stereo fixes' NEES was 0.82 / 0.21 at 7-12 / 12-20 m (2 = consistent). Where the
+            # scale mode itself is widened (photometric_scale_factor, corner_correlation) that
+            # stands for the minimum: both together put those ranges at 0.61
             sigma = max(sigma, self.corner_sigma_min_px * k)
         if o.corner_sigma_sys_px is None:
             # until the camera's fits have confirmed the fit's model, the edge fit's (the
@@ -278,7 +285,18 @@ class FixSettings:
         made independent put the shift at 0.5-0.7 (four times its variance too wide: the
         stereo fixes' centre NEES 0.44-0.49 per dof on the seed rig by day) and the scale at
         0.9-1.6; scaled as a whole, 0.6-0.9 and 0.8-1.4 (docs/faults.md "The fit's covariance
-        scaled as a whole").
+        scaled as a whole"). Once the camera has confirmed the fit, the scale mode's variance
+        ``v`` (all four corners out from the centre together: the mono range, the multi fix's
+        depths) is then ``photometric_scale_factor`` times the fit's, never beyond the edge fit's
+        model's ``v_edge`` (nor below the fit's): ``S + (v' - v) / sigma^2 u u^T``, ``u`` the
+        unit scale mode (:func:`scale_mode`), which leaves every mode orthogonal to it as it
+        was. The camera's mono residuals confirm the fit's sigma (:meth:`sigma_px`), but a
+        square's mono pose takes up its scale, so they cannot confirm that mode, and nothing
+        else in a frame does (the stereo side against the map rests on the corners' depths at
+        range; the two images' scales against each other read as the marker's tilt). Against
+        exact corners on the long-range scenes the fit's scale mode was 1.7-1.9 of its sigma
+        by day on the seed rig, 1.1-1.4 on the second rig and 0.8-1.1 at dusk, where its shifts
+        were 0.8-1.2 (docs/faults.md "The photometric fit's scale").
         ``sigmas_px``: the observations' :meth:`sigma_px` where the caller has them (px)."""
         C = np.stack([o.corners_px for o in obs])
         side = np.linalg.norm(C[:, _NEXT_CORNER] - C, axis=2).mean(axis=1)
@@ -303,6 +321,18 @@ class FixSettings:
                     sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
                 beta = min(1.0, extra / sigma ** 2)
                 S[k] = (1.0 - beta) * S[k] + beta * np.eye(8)
+            if (self.photometric_scale_factor > 1.0 and o.corner_fit_correlation is not None
+                    and o.corner_sigma_sys_px is not None and self.corner_noise == "adaptive"):
+                # the square's scale mode: its variance times the factor, never beyond the
+                # edge fit's model's; the modes orthogonal to it as they were
+                if sigma is None:
+                    sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
+                u = scale_mode(o.corners_px)
+                var = sigma * sigma * float(u @ S[k] @ u)
+                edge = self._edge_sigma(o) ** 2 * o.corner_sigma_fit_scale
+                target = min(self.photometric_scale_factor * var, max(var, edge))
+                if target > var > 0.0:
+                    S[k] = S[k] + ((target - var) / (sigma * sigma)) * np.outer(u, u)
         return S
 
     @staticmethod
@@ -331,6 +361,16 @@ class FixSettings:
             return 0.0
         onset = max(self.blur_onset * o.edge_window_px, self.blur_onset_min_px)
         return self.blur_scale * max(0.0, o.edge_blur_px - onset)
+
+
+def scale_mode(corners_px: np.ndarray) -> np.ndarray:
+    """The unit 8-vector (u, v per corner, the marker's order) of a marker's scale mode: each
+    of its 4x2 ``corners_px`` moving out from their mean along its own direction from it, by
+    the same amount. A square's size in the image, which its mono range rests on."""
+    c = np.asarray(corners_px, dtype=np.float64)
+    d = c - c.mean(axis=0)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return d.reshape(-1) / 2.0
 
 
 def corner_structure(corners_px: np.ndarray, c: float) -> np.ndarray:
