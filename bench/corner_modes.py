@@ -33,10 +33,12 @@ MODES = ("shift x", "shift y", "scale", "rotation", "others")
 def mode_coefficients(err_px: np.ndarray, corners_px: np.ndarray) -> np.ndarray:
     """Coefficients (px) of one observation's 4x2 corner errors on the orthonormal modes:
     shift x, shift y, scale (radial), rotation (tangential), and the rms of the other four."""
-    c = corners_px - corners_px.mean(axis=0)
-    r = c / np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-9)
+    from vispos.fixes.noise import scale_mode
+
+    u = scale_mode(corners_px)  # the radial unit directions, halved: the scale mode
+    r = u.reshape(4, 2)
     basis = [np.tile([1.0, 0.0], 4) / 2.0, np.tile([0.0, 1.0], 4) / 2.0,
-             r.ravel() / 2.0, np.stack([-r[:, 1], r[:, 0]], axis=1).ravel() / 2.0]
+             u, np.stack([-r[:, 1], r[:, 0]], axis=1).ravel()]
     Q, _ = np.linalg.qr(np.stack(basis, axis=1))  # orthonormal (the radial set is near it)
     e = err_px.ravel()
     coef = Q.T @ e

@@ -38,48 +38,41 @@ BINS = ((0.0, 7.0, "< 7 m"), (7.0, 12.0, "7-12 m"), (12.0, 20.0, "12-20 m"), (20
 
 def fix_rows(cfg, run) -> list[tuple[str, str, float, float]]:
     """(method, range bin, centre NEES per dof, yaw z or nan) of each checked fix of one
-    rendered run through a fresh pipeline of ``cfg``."""
+    rendered run through a fresh pipeline of ``cfg`` (unaided: vispos.offline.faults.run_pipeline)."""
     from vispos.filters.measurement import FixModel, Linearisation
     from vispos.filters.state import DIM, PITCH, ROLL, YAW, D, E, N
     from vispos.geometry import Rig, wrap_angle
+    from vispos.offline.faults import run_pipeline
     from vispos.offline.metrics import Truth
-    from vispos.pipeline import Pipeline
 
     rig = Rig.from_config(cfg)
     truth = Truth(run.truth_rows)
     model = FixModel({i: m.center_ned_m for i, m in rig.markers.items()}, cfg.filter)
-    p = Pipeline(cfg)
     rows = []
-    for fr in run.frames:
-        a = p.admit(fr)
-        if a is None:
+    for f in run_pipeline(run, aided=False, cfg=cfg).fixes:
+        if (f.extra or {}).get("check_failed"):
             continue
-        fixes = p.vision(a)
-        p.fuse(a, fixes)
-        for f in getattr(fixes, "fixes", fixes):
-            if (f.extra or {}).get("check_failed"):
-                continue
-            g = truth.at(f.t_s)
-            if g is None:
-                continue
-            pos, rpy = g
-            rng = min(float(np.linalg.norm(m.center_ned_m[:2] - pos[:2])) for m in rig.markers.values())
-            band = next(b for lo, hi, b in BINS if lo <= rng < hi)
-            x = np.zeros(DIM)
-            x[[N, E, D]] = pos
-            x[ROLL], x[PITCH], x[YAW] = rpy
-            lin = Linearisation(x)
-            if f.method == "multi":
-                z, _, h, R = model.model(f, lin)
-                y = z - h
-                y[3:] = wrap_angle(y[3:])
-                yaw_z = float(y[5]) / math.sqrt(R[5, 5])
-            else:
-                z, _, h, R = model.model(f, lin, with_yaw=True)
-                y = z - h
-                yaw_z = float(wrap_angle(y[3])) / math.sqrt(R[3, 3]) if len(z) == 4 else math.nan
-            c = y[:3]
-            rows.append((f.method, band, float(c @ np.linalg.solve(R[:3, :3], c)) / 3.0, yaw_z))
+        g = truth.at(f.t_s)
+        if g is None:
+            continue
+        pos, rpy = g
+        rng = min(float(np.linalg.norm(m.center_ned_m[:2] - pos[:2])) for m in rig.markers.values())
+        band = next(b for lo, hi, b in BINS if lo <= rng < hi)
+        x = np.zeros(DIM)
+        x[[N, E, D]] = pos
+        x[ROLL], x[PITCH], x[YAW] = rpy
+        lin = Linearisation(x)
+        if f.method == "multi":
+            z, _, h, R = model.model(f, lin)
+            y = z - h
+            y[3:] = wrap_angle(y[3:])
+            yaw_z = float(y[5]) / math.sqrt(R[5, 5])
+        else:
+            z, _, h, R = model.model(f, lin, with_yaw=True)
+            y = z - h
+            yaw_z = float(wrap_angle(y[3])) / math.sqrt(R[3, 3]) if len(z) == 4 else math.nan
+        c = y[:3]
+        rows.append((f.method, band, float(c @ np.linalg.solve(R[:3, :3], c)) / 3.0, yaw_z))
     return rows
 
 

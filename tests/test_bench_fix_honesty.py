@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 from vispos.geometry import Rig, ned_from_body_rpy
-from vispos.offline.faults import render_scene
+from vispos.offline.faults import render_scene, run_pipeline
 from vispos.offline.metrics import Truth
-from vispos.pipeline import Pipeline
 
 
 def test_fix_honesty_scores_a_stereo_fix_by_its_own_covariance(repo_script):
@@ -23,20 +22,13 @@ def test_fix_honesty_scores_a_stereo_fix_by_its_own_covariance(repo_script):
     # the same fixes again, scored directly: the marker centre in the body frame, R^T (c - p)
     rig = Rig.from_config(cfg)
     truth = Truth(run.truth_rows)
-    p = Pipeline(cfg)
     direct = []
-    for fr in run.frames:
-        a = p.admit(fr)
-        if a is None:
+    for f in run_pipeline(run, aided=False, cfg=cfg).fixes:
+        if f.method != "stereo" or (f.extra or {}).get("check_failed") or truth.at(f.t_s) is None:
             continue
-        fixes = p.vision(a)
-        p.fuse(a, fixes)
-        for f in getattr(fixes, "fixes", fixes):
-            if f.method != "stereo" or (f.extra or {}).get("check_failed") or truth.at(f.t_s) is None:
-                continue
-            pos, rpy = truth.at(f.t_s)
-            d = f.p_marker_body_m - (rig.markers[f.marker_id].center_ned_m - pos) @ ned_from_body_rpy(*rpy)
-            direct.append(float(d @ np.linalg.solve(f.cov_body_m2, d)) / 3.0)
+        pos, rpy = truth.at(f.t_s)
+        d = f.p_marker_body_m - (rig.markers[f.marker_id].center_ned_m - pos) @ ned_from_body_rpy(*rpy)
+        direct.append(float(d @ np.linalg.solve(f.cov_body_m2, d)) / 3.0)
     bench = [nees for m, _, nees, _ in rows if m == "stereo"]
     assert len(bench) == len(direct) > 10
     assert np.mean(bench) == pytest.approx(np.mean(direct), rel=1e-6)

@@ -303,30 +303,25 @@ class FixSettings:
         ramp = np.clip((side - STRUCTURE_NONE_PX) / (STRUCTURE_FULL_PX - STRUCTURE_NONE_PX), 0.0, 1.0)
         S = corner_structure(C, self.corner_end_correlation * ramp)
         for k, o in enumerate(obs):
-            sigma = None
-            if o.corner_fit_correlation is not None and self.corner_noise == "adaptive":
+            sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
+            photometric = o.corner_fit_correlation is not None and self.corner_noise == "adaptive"
+            if photometric:
                 # a photometric fit's corners: its own correlation for its own sigma scaled by
                 # what the camera's fits and the marker's own show (the same modes err more),
                 # the part beyond that (the edge model's before those fits are in, a mono
                 # fix's minimum) independent
                 S[k] = o.corner_fit_correlation
-                sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
                 extra = sigma ** 2 - self._fit_sigma_scaled(o) ** 2
                 if extra <= 1e-9 * sigma ** 2:
                     extra = 0.0  # rounding
             else:
                 extra = o.corner_sigma_floor_px ** 2 + self.blur_sigma_px(o) ** 2
             if extra > 0.0:
-                if sigma is None:
-                    sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
                 beta = min(1.0, extra / sigma ** 2)
                 S[k] = (1.0 - beta) * S[k] + beta * np.eye(8)
-            if (self.photometric_scale_factor > 1.0 and o.corner_fit_correlation is not None
-                    and o.corner_sigma_sys_px is not None and self.corner_noise == "adaptive"):
+            if photometric and self.photometric_scale_factor > 1.0 and o.corner_sigma_sys_px is not None:
                 # the square's scale mode: its variance times the factor, never beyond the
                 # edge fit's model's; the modes orthogonal to it as they were
-                if sigma is None:
-                    sigma = self.sigma_px(o) if sigmas_px is None else sigmas_px[k]
                 u = scale_mode(o.corners_px)
                 var = sigma * sigma * float(u @ S[k] @ u)
                 edge = self._edge_sigma(o) ** 2 * o.corner_sigma_fit_scale
