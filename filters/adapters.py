@@ -430,7 +430,10 @@ class HeadingScatter(Rewindable):
     @property
     def scale(self) -> float:
         """The factor (>= 1) on the frames' heading variances and every fix's noise: the
-        variogram's sill over the claims."""
+        variogram's sill over the claims, where a window's pairs show that the claims are
+        exceeded (:func:`_shows_excess`), else 1."""
+        if not (_shows_excess(self.z1) or _shows_excess(self.zL)):
+            return 1.0
         rho = self.rho()
         return max(1.0, self._mean(self.zL) / (1.0 - rho ** HEADING_SCATTER_LAG), self._mean(self.z1))
 
@@ -448,6 +451,30 @@ HEADING_SCATTER_LAG = 5
 HEADING_SCATTER_N0 = 2.0
 HEADING_SCATTER_MAX_RHO = 0.95
 HEADING_SCATTER_MIN_PAIRS = 5
+# HeadingScatter.scale: a window's pairs must exceed what honest claims give them at this
+# probability (a one-sided test, 1 % false alarms per window) before the sill is believed
+HEADING_SCATTER_TEST_PROBABILITY = 0.99
+
+
+def _shows_excess(window: list[float | None]) -> bool:
+    """Whether a window's pairs ``z = d^2 / variance`` exceed honest claims beyond chance:
+    their sum beyond its :data:`HEADING_SCATTER_TEST_PROBABILITY` quantile under honest,
+    white frame errors. Each ``z`` is then chi-square with 1 dof, but pairs that share a
+    frame (neighbours at lag 1, pairs ``lag`` apart at the long lag) correlate by -1/2, so
+    the sum of ``n`` has variance ~3 n, not 2 n: taken as ``g`` chi-square(``h``) with the
+    same mean and variance (Satterthwaite), g = 3/2, h = 2 n / 3.
+
+    Why a test: the windows' means (shrunk towards 1 by :data:`HEADING_SCATTER_N0`) scatter
+    about 1 by chance (20 honest pairs: sigma ~0.4), and the sill takes only their excess
+    (>= 1), so every fix's noise was raised by 1.3-2x where the frames were honest: the
+    simulated docking's frame headings had error / sigma rms 0.77, yet the scale read up to 2.
+    Tested, it stays 1 there; frames that under-claim their heading variance 3-fold pass the
+    test within a window. docs/faults.md "The heading scatter's test"."""
+    pairs = [z for z in window if z is not None]
+    if not pairs:
+        return False
+    g, h = 1.5, 2.0 * len(pairs) / 3.0
+    return sum(pairs) > g * chi2_threshold(h, HEADING_SCATTER_TEST_PROBABILITY)
 # each pair's squared distance counts at most its chi-square (1 dof) quantile at this
 # probability: one gross frame (two pairs a lag) moves a window's mean by at most ~1, honest pairs by ~0.1 %
 HEADING_SCATTER_CLIP_PROBABILITY = 0.999

@@ -14,10 +14,11 @@ import numpy as np
 
 
 @lru_cache(maxsize=64)
-def chi2_threshold(dof: int, probability: float) -> float:
-    """Chi-square quantile: P(NIS < threshold) = probability for ``dof`` degrees of freedom."""
-    if dof < 1:
-        raise ValueError(f"dof must be >= 1, got {dof}")
+def chi2_threshold(dof: float, probability: float) -> float:
+    """Chi-square quantile: P(NIS < threshold) = probability for ``dof`` degrees of freedom
+    (a whole number for a NIS; a fractional one for a Satterthwaite approximation)."""
+    if not dof > 0.0:
+        raise ValueError(f"dof must be > 0, got {dof}")
     if not 0.0 < probability < 1.0:
         raise ValueError(f"0 < probability < 1, got {probability}")
     # scipy.stats.chi2.ppf is 2 gammaincinv(dof / 2, p) (its _ppf, times scale 1 plus loc

@@ -1641,6 +1641,48 @@ def test_the_heading_scatter_learns_how_far_the_frames_headings_scatter_beyond_t
     assert pairs(s.z1) == []
 
 
+def test_the_heading_scatter_raises_the_noise_only_where_its_pairs_show_an_excess():
+    """adapters.HeadingScatter.scale: honest frame headings (400 seeds, a full window each)
+    leave the scale at exactly 1 in all but about the test's false-alarm rate (1 % per
+    window, two windows: <= 4 % here), where the untested sill read above 1 in over half of
+    them (a window's mean scatters ~0.4 about 1 and only its excess counted); frames whose
+    errors are 2 times their claimed sigma (4 x the variance) pass the test in >= 90 % of
+    windows and the scale then reads their excess (mean 2.5-4.5: the window's mean shrunk
+    towards 1). Satterthwaite's quantile (filters.adapters._shows_excess) is checked against
+    the sum's own sampled quantile: honest pairs that share frames (neighbouring
+    differences) exceed it in 0.5-2 % of 20-pair windows."""
+    from vispos.filters.adapters import (
+        HEADING_SCATTER_TEST_PROBABILITY,
+        HEADING_SCATTER_WINDOW,
+        HeadingScatter,
+        _shows_excess,
+    )
+
+    v = np.deg2rad(3.0) ** 2
+
+    def final_scale(factor, seed):
+        rng = np.random.default_rng(seed)
+        s = HeadingScatter()
+        for k in range(HEADING_SCATTER_WINDOW + 6):
+            s.predicted(0.0, 0.0)
+            s.observe(float(rng.normal(0.0, factor * np.sqrt(v))), v, continues=k > 0)
+        return s, s.scale
+
+    honest = [final_scale(1.0, k) for k in range(400)]
+    assert np.mean([sc > 1.0 for _, sc in honest]) <= 0.04
+    untested = [max(s._mean(s.zL), s._mean(s.z1)) for s, _ in honest]  # the sill as it was
+    assert np.mean([u > 1.0 for u in untested]) > 0.5
+    wide = np.array([final_scale(2.0, k)[1] for k in range(400)])
+    assert np.mean(wide > 1.0) >= 0.9 and 2.5 < wide.mean() < 4.5
+
+    rng = np.random.default_rng(5)
+    e = rng.normal(0.0, 1.0, (20_000, HEADING_SCATTER_WINDOW + 1))
+    z = (np.diff(e, axis=1) ** 2 / 2.0).tolist()  # lag-1 pairs of honest unit-variance frames
+    exceeded = np.mean([_shows_excess(w) for w in z])
+    assert 0.005 <= exceeded <= 0.02 and HEADING_SCATTER_TEST_PROBABILITY == 0.99
+    assert not _shows_excess([]) and not _shows_excess([None, None])
+
+
 def test_one_gross_frame_does_not_read_as_lasting_errors_in_the_heading_scatter():
     """adapters.HeadingScatter: honest frames, one of them 8.6 of its sigma off, then a slow
     steady turn (each step half the frames' noise: lag-1 pairs go on, lag-5 pairs are left
