@@ -454,6 +454,13 @@ HEADING_SCATTER_MIN_PAIRS = 5
 # HeadingScatter.scale: a window's pairs must exceed what honest claims give them at this
 # probability (a one-sided test, 1 % false alarms per window) before the sill is believed
 HEADING_SCATTER_TEST_PROBABILITY = 0.99
+# each pair's squared distance counts at most its chi-square (1 dof) quantile at this
+# probability: one gross frame (two pairs a lag) moves a window's mean by at most ~1, honest pairs by ~0.1 %
+HEADING_SCATTER_CLIP_PROBABILITY = 0.999
+
+
+def _scatter_clip() -> float:
+    return chi2_threshold(1, HEADING_SCATTER_CLIP_PROBABILITY)
 
 
 def _shows_excess(window: list[float | None]) -> bool:
@@ -468,20 +475,13 @@ def _shows_excess(window: list[float | None]) -> bool:
     about 1 by chance (20 honest pairs: sigma ~0.4), and the sill takes only their excess
     (>= 1), so every fix's noise was raised by 1.3-2x where the frames were honest: the
     simulated docking's frame headings had error / sigma rms 0.77, yet the scale read up to 2.
-    Tested, it stays 1 there; frames that under-claim their heading variance 3-fold pass the
-    test within a window. docs/faults.md "The heading scatter's test"."""
+    Tested, it stays 1 there; frames that under-claim their heading variance 2 / 3 / 4-fold
+    pass it in 45 / 83 / 97 % of full windows. docs/faults.md "The heading scatter's test"."""
     pairs = [z for z in window if z is not None]
     if not pairs:
         return False
     g, h = 1.5, 2.0 * len(pairs) / 3.0
     return sum(pairs) > g * chi2_threshold(h, HEADING_SCATTER_TEST_PROBABILITY)
-# each pair's squared distance counts at most its chi-square (1 dof) quantile at this
-# probability: one gross frame (two pairs a lag) moves a window's mean by at most ~1, honest pairs by ~0.1 %
-HEADING_SCATTER_CLIP_PROBABILITY = 0.999
-
-
-def _scatter_clip() -> float:
-    return chi2_threshold(1, HEADING_SCATTER_CLIP_PROBABILITY)
 
 
 class ViewRepeats(Rewindable):
