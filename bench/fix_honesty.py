@@ -83,16 +83,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="config override for every run (repeatable)")
     args = ap.parse_args(argv)
     import cv2
-    import yaml
 
-    from vispos.config import config_with_overrides
+    from vispos.config import config_with_overrides, parse_overrides
     from vispos.offline.faults import render_scene
 
     cv2.setNumThreads(1)
-    over = {"learned_detector.enabled": not args.no_learned}
-    for kv in args.set:
-        key, _, value = kv.partition("=")
-        over[key] = yaml.safe_load(value)
+    over = {"learned_detector.enabled": not args.no_learned, **parse_overrides(args.set)}
     groups: dict[tuple[str, str, str, str], list[tuple[float, float]]] = {}
     for scene, rig, _seed, sc in scene_grid(args):
         run = render_scene(sc, workers=args.workers)

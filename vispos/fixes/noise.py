@@ -153,7 +153,7 @@ class FixSettings:
         # marker's own fits: the part that keeps the fit's correlation (corner_correlation)
         sigma = self._fit_sigma_scaled(o)
         k = math.sqrt(o.corner_sigma_fit_scale)  # max(a, b) k == max(a k, b k): rounding keeps the order
-        if mono and not (self.photometric_scale_factor > 1.0 and o.corner_sigma_sys_px is not None):
+        if mono and not self.widens_scale_mode(o):
             # a mono fix's range rests on the square's scale, where the fit's model errs
             # beyond its sigma: by day the learned detector's 12-16 px markers' fit claimed
             # 0.02 px and their mono ranges were 1.57x their sigma off, 1.10 with the edge
@@ -169,6 +169,13 @@ class FixSettings:
             # pairs read as unsynchronised)
             sigma = max(sigma, self._edge_sigma(o) * k)
         return sigma
+
+    def widens_scale_mode(self, o: MarkerObservation) -> bool:
+        """Whether a photometric fit's square scale mode is widened by
+        ``photometric_scale_factor`` (:meth:`corner_correlation`): a factor above 1 and a fit
+        its camera has confirmed (``corner_sigma_sys_px``). Where it is, that widening stands
+        for a mono fix's ``corner_sigma_min_px`` (:meth:`sigma_px`)."""
+        return self.photometric_scale_factor > 1.0 and o.corner_sigma_sys_px is not None
 
     def photometric_agrees(self, o: MarkerObservation) -> bool:
         """Whether a photometric fit's corners agree with the edge fit's they replaced
@@ -319,7 +326,7 @@ class FixSettings:
             if extra > 0.0:
                 beta = min(1.0, extra / sigma ** 2)
                 S[k] = (1.0 - beta) * S[k] + beta * np.eye(8)
-            if photometric and self.photometric_scale_factor > 1.0 and o.corner_sigma_sys_px is not None:
+            if photometric and self.widens_scale_mode(o):
                 # the square's scale mode: its variance times the factor, never beyond the
                 # edge fit's model's; the modes orthogonal to it as they were
                 u = scale_mode(o.corners_px)
