@@ -63,6 +63,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy.special import ndtr
 
@@ -117,15 +118,17 @@ def marker_cells(bits: np.ndarray) -> np.ndarray:
 
 
 def _cell_weights(u: np.ndarray, s: float, h: float, nb: int, jacobian: bool):
-    """For cell coordinates ``u`` (P), the weight of each of the nb + 1 cells along one axis
-    (the boundaries at 0 .. nb - 1; the first and last cells reach to infinity) in a pixel
-    there: the cell's indicator blurred by a Gaussian of ``s`` cells and averaged over the
-    pixel's extent, a box of half-width ``h`` cells (the pixel's area; exact for a pixel
-    whose side runs along the axis, of the same variance otherwise); with ``jacobian`` the
-    derivatives by u and by s. Per boundary the box average of the normal CDF is
-    ``s / (2 h) (Gi(z+) - Gi(z-))`` with ``Gi(z) = z Phi(z) + phi(z)``, ``z+- = (u +- h - b) / s``;
-    its derivatives are ``(Phi(z+) - Phi(z-)) / (2 h)`` by u and ``(phi(z+) - phi(z-)) / (2 h)``
-    by s."""
+    """For cell coordinates ``u`` (P), the blurred, pixel-averaged step at each of the ``nb``
+    cell boundaries along one axis (at 0 .. nb - 1), as ``A`` (P x (nb + 1)): a column of ones,
+    then per boundary ``F_j``, the box average of ``Phi((u - j) / s)`` over a pixel of
+    half-width ``h`` cells (the pixel's area; exact for a pixel whose side runs along the axis,
+    of the same variance otherwise) for a Gaussian blur of ``s`` cells. The weight of each of
+    the nb + 1 cells in the pixel (the first and last reach to infinity) is ``A @ _STEPS[nb]``
+    (the cell between boundaries j - 1 and j has ``F_(j-1) - F_j``), which the caller folds
+    into its cell pattern (:func:`_folded`); with ``jacobian`` also ``A``'s derivatives by u
+    and by s, stacked (2 x P x (nb + 1), their first column 0), else None. Per boundary ``F = s / (2 h) (Gi(z+) - Gi(z-))`` with
+    ``Gi(z) = z Phi(z) + phi(z)``, ``z+- = (u +- h - b) / s``; its derivatives are
+    ``(Phi(z+) - Phi(z-)) / (2 h)`` by u and ``(phi(z+) - phi(z-)) / (2 h)`` by s."""
     zp = (u[:, None] + h - _BOUNDS[nb]) / s
     zm = zp - 2.0 * h / s
     # where both ends of the box are beyond NEAR_Z sigma of the boundary the average is 0 or 1
@@ -136,26 +139,43 @@ def _cell_weights(u: np.ndarray, s: float, h: float, nb: int, jacobian: bool):
     qp = np.exp(-0.5 * zpn * zpn) * _INV_SQRT_2PI
     qm = np.exp(-0.5 * zmn * zmn) * _INV_SQRT_2PI
     k = 0.5 / h
-    F = (zm >= NEAR_Z).astype(np.float64)
+    A = np.empty((len(u), nb + 1))
+    A[:, 0] = 1.0
+    F = A[:, 1:]
+    F[...] = zm >= NEAR_Z
     F[near] = (s * k) * (zpn * Pp + qp - zmn * Pm - qm)  # box average of Phi((u - b) / s)
-    B = np.empty((len(u), nb + 1))
-    B[:, 0] = 1.0 - F[:, 0]
-    np.subtract(F[:, :-1], F[:, 1:], out=B[:, 1:-1])
-    B[:, -1] = F[:, -1]
     if not jacobian:
-        return B, None, None
-    dB = np.empty_like(B)
-    dBs = np.empty_like(B)
-    for out, gn in ((dB, k * (Pp - Pm)), (dBs, k * (qp - qm))):
-        g = np.zeros_like(F)
-        g[near] = gn
-        out[:, 0] = -g[:, 0]
-        np.subtract(g[:, :-1], g[:, 1:], out=out[:, 1:-1])
-        out[:, -1] = g[:, -1]
-    return B, dB, dBs
+        return A, None
+    D = np.zeros((2,) + A.shape)
+    D[0, :, 1:][near] = k * (Pp - Pm)
+    D[1, :, 1:][near] = k * (qp - qm)
+    return A, D
 
 
 _BOUNDS = {nb: np.arange(nb, dtype=np.float64)[None, :] for nb in range(4, 16)}
+
+
+def _steps(nb: int) -> np.ndarray:
+    """(nb + 1) x (nb + 1): the cells' weights from :func:`_cell_weights`' ``A`` (a row per
+    column of A: the ones go to the first cell, each boundary's step moves weight from the
+    cell before it to the cell after)."""
+    T = np.zeros((nb + 1, nb + 1))
+    T[0, 0] = 1.0
+    for j in range(nb):
+        T[j + 1, j] = -1.0
+        T[j + 1, j + 1] = 1.0
+    return T
+
+
+_STEPS = {nb: _steps(nb) for nb in range(4, 16)}
+
+
+def _folded(cells: np.ndarray) -> np.ndarray:
+    """``T cells T^T`` (T = ``_STEPS``): a pattern of cells (rows v, columns u) as it
+    weighs the steps' ``A`` of both axes, so that a pixel's value is
+    ``sum_rc A_v[r] folded[r, c] A_u[c]``."""
+    T = _STEPS[cells.shape[0] - 1]
+    return T @ cells @ T.T
 
 
 def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -211,14 +231,17 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
     # as a grey one within the margin (the independent sample's markers)
     ring = np.zeros_like(cells)
     ring[0, :] = ring[-1, :] = ring[:, 0] = ring[:, -1] = 1.0
-    inner = cells * (1.0 - ring)
+    inner = _folded(cells * (1.0 - ring))
+    ring = _folded(ring)
 
-    def evaluate(g: np.ndarray, log_s: float, b: float, e: float, with_jacobian: bool = True):
-        """(T_in, T_ring, J): the inner pattern's and the ring's blurred, pixel-averaged
-        images and the Jacobian of ``b T_in + e T_ring`` by (g, log s) (P x 9; None without
-        ``with_jacobian``)."""
-        den = g[6] * xn + g[7] * yn + 1.0
-        iw = 1.0 / den
+    both = np.hstack([inner, ring])
+    X3 = np.column_stack([xn, yn, np.ones(n_px)])
+
+    def weights(g: np.ndarray, log_s: float) -> tuple:
+        """The inner pattern's and the ring's blurred, pixel-averaged images ``t_in``,
+        ``t_ring`` (P) for homography ``g`` and blur ``log s``, and the parts of the model's
+        Jacobian that do not depend on the levels (:func:`jacobian` adds them)."""
+        iw = 1.0 / (g[6] * xn + g[7] * yn + 1.0)
         u = (g[0] * xn + g[1] * yn + g[2]) * iw
         v = (g[3] * xn + g[4] * yn + g[5]) * iw
         # the blur and the pixel's extent in cells along u and v: through G's local scale
@@ -227,31 +250,29 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
         dv = math.hypot(g[3] - g[5] * g[6], g[4] - g[5] * g[7]) / scale
         s = math.exp(log_s)
         su, sv = s * du, s * dv
-        Bu, dBu, dBsu = _cell_weights(u, su, 0.5 * du, nb, with_jacobian)
-        Bv, dBv, dBsv = _cell_weights(v, sv, 0.5 * dv, nb, with_jacobian)
-        BvI, BvR = Bv @ inner, Bv @ ring
-        t_in = np.einsum("pi,pi->p", BvI, Bu)
-        t_ring = np.einsum("pi,pi->p", BvR, Bu)
-        if not with_jacobian:
-            return t_in, t_ring, None
+        Au, Du = _cell_weights(u, su, 0.5 * du, nb, True)
+        Av, Dv = _cell_weights(v, sv, 0.5 * dv, nb, True)
+        t_in, t_ring = np.einsum("pki,pi->kp", (Av @ both).reshape(n_px, 2, nb + 1), Au)
+        return t_in, t_ring, (u, v, iw, su, sv, Au, Du, Av, Dv)
+
+    def jacobian(parts: tuple, t_in: np.ndarray, t_ring: np.ndarray, b: float, e: float
+                 ) -> np.ndarray:
+        """d model / d (g, a, b, e, log s), P x 12, from :func:`weights`' parts and images."""
+        u, v, iw, su, sv, Au, Du, Av, Dv = parts
         C = b * inner + e * ring
-        BvC = b * BvI + e * BvR
-        dBvC = dBv @ C
-        Tu = np.einsum("pi,pi->p", BvC, dBu)
-        Tv = np.einsum("pi,pi->p", dBvC, Bu)
-        Ts = np.einsum("pi,pi->p", BvC, dBsu) * su + np.einsum("pi,pi->p", dBsv @ C, Bu) * sv
+        Tu, Tsu = np.einsum("pi,kpi->kp", Av @ C, Du)  # by u, and by s through the u axis
+        Tv, Tsv = np.einsum("kpi,pi->kp", Dv @ C, Au)
         tu, tv = Tu * iw, Tv * iw
         tw = -(Tu * u + Tv * v) * iw
-        J = np.empty((n_px, 9))
-        J[:, 0], J[:, 1], J[:, 2] = tu * xn, tu * yn, tu
-        J[:, 3], J[:, 4], J[:, 5] = tv * xn, tv * yn, tv
-        J[:, 6], J[:, 7] = tw * xn, tw * yn
-        J[:, 8] = Ts
-        return t_in, t_ring, J
-
-    def jacobian(t_in, t_ring, J):
-        """d model / d (g, a, b, e, log s), P x 12."""
-        return np.column_stack([J[:, :8], np.ones(n_px), t_in, t_ring, J[:, 8]])
+        J = np.empty((n_px, 12))
+        J[:, 0:3] = tu[:, None] * X3
+        J[:, 3:6] = tv[:, None] * X3
+        J[:, 6:8] = tw[:, None] * X3[:, :2]
+        J[:, 8] = 1.0
+        J[:, 9] = t_in
+        J[:, 10] = t_ring
+        J[:, 11] = Tsu * su + Tsv * sv
+        return J
 
     def corners(g: np.ndarray) -> np.ndarray:
         H = np.linalg.inv(np.append(g, 1.0).reshape(3, 3))
@@ -260,17 +281,16 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
 
     g = G.ravel()[:8].copy()
     log_s = math.log(BLUR_START_PX)
-    t_in, t_ring, _ = evaluate(g, log_s, 1.0, 1.0, with_jacobian=False)
+    t_in, t_ring, parts = weights(g, log_s)
     # the black level, contrast and ring level that fit the starting pattern best
     a, b, e = np.linalg.lstsq(np.column_stack([np.ones(n_px), t_in, t_ring]), img, rcond=None)[0]
-    t_in, t_ring, J = evaluate(g, log_s, b, e)
+    Jf = jacobian(parts, t_in, t_ring, b, e)
     r = img - a - b * t_in - e * t_ring
     cost = float(r @ r)
     lam = 0.0
     converged = False
     pts = corners(g)
     for _ in range(MAX_ITERATIONS):
-        Jf = jacobian(t_in, t_ring, J)
         A = Jf.T @ Jf
         grad = Jf.T @ r
         while True:
@@ -281,7 +301,7 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
             g2 = g + step[:8]
             a2, b2, e2 = a + step[8], b + step[9], e + step[10]
             ls2 = min(max(log_s + step[11], math.log(BLUR_MIN_PX)), math.log(BLUR_MAX_PX))
-            ti2, tr2, J2 = evaluate(g2, ls2, b2, e2)
+            ti2, tr2, parts = weights(g2, ls2)
             r2 = img - a2 - b2 * ti2 - e2 * tr2
             c2 = float(r2 @ r2)
             if c2 <= cost:
@@ -292,7 +312,8 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
         if not c2 <= cost:
             converged = True  # no smaller cost along any damping: at the minimum
             break
-        g, a, b, e, log_s, t_in, t_ring, J, r, cost = g2, a2, b2, e2, ls2, ti2, tr2, J2, r2, c2
+        g, a, b, e, log_s, t_in, t_ring, r, cost = g2, a2, b2, e2, ls2, ti2, tr2, r2, c2
+        Jf = jacobian(parts, t_in, t_ring, b, e)
         lam *= 0.1 if lam > 1e-4 else 0.0
         new = corners(g)
         moved = float(np.abs(new - pts).max())
@@ -305,7 +326,6 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
     if np.abs(pts - c0).max() > max(1.0, 0.1 * side):
         return None
     # covariance: Gauss-Newton with the residual's own variance and correlation
-    Jf = jacobian(t_in, t_ring, J)
     try:
         Ai = np.linalg.inv(Jf.T @ Jf)
     except np.linalg.LinAlgError:
@@ -358,33 +378,33 @@ def _correlated_information(J: np.ndarray, r: np.ndarray, idx: np.ndarray,
     covariance, never shrink it (a residual that happens to alternate in sign)."""
     h, w = shape
     L = CORRELATION_LAG_PX
-    Jg = np.zeros((h + L, w + 2 * L, J.shape[1]))  # zero-padded: a lag never wraps
-    rg = np.zeros((h + L, w + 2 * L))
-    mg = np.zeros((h + L, w + 2 * L), dtype=bool)
-    yy, xx = np.divmod(idx, w)
-    Jg[yy, xx + L] = J
-    rg[yy, xx + L] = r
-    mg[yy, xx + L] = True
-    info = J.T @ J
-    M = info.copy()
-    # each unordered lag once (dy > 0, or dy = 0 and dx > 0), added with its transpose
     p = J.shape[1]
-    a = (slice(0, h), slice(L, L + w))
-    ra, ma, Ja = rg[a], mg[a], Jg[a].reshape(-1, p)
-    for dy in range(0, L + 1):
-        for dx in range(-L, L + 1):
-            if dy == 0 and dx <= 0:
-                continue
-            b = (slice(dy, dy + h), slice(L + dx, L + dx + w))
-            both = ma & mg[b]
-            n = int(np.count_nonzero(both))
-            if n < 10:
-                continue
-            rho = float(np.dot(ra[both], rg[b][both])) / (n * var)
-            if rho <= 0.0:
-                continue
-            X = Ja.T @ Jg[b].reshape(-1, p)
-            M += rho * (X + X.T)
+    yy, xx = np.divmod(idx, w)
+    Jg = np.zeros((h, w, p))
+    Jg[yy, xx] = J
+    # the residuals and the fitted pixels' mask, zero-padded (L below, L either side) so
+    # that a lag never wraps; zero off the fitted pixels, so that a plain correlation over
+    # the grid is the sum over the pairs of fitted pixels
+    rg = np.zeros((h + L, w + 2 * L), dtype=np.float32)
+    mg = np.zeros((h + L, w + 2 * L), dtype=np.float32)
+    rg[yy, xx + L] = r
+    mg[yy, xx + L] = 1.0
+    # per lag (dy, dx) at [dy, L + dx]: the pairs of fitted pixels, and their residuals' sum
+    # of products
+    pairs = cv2.matchTemplate(mg, mg[:h, L:L + w], cv2.TM_CCORR)
+    prods = cv2.matchTemplate(rg, rg[:h, L:L + w], cv2.TM_CCORR)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = np.where(pairs >= 10.0, prods / (np.maximum(pairs, 1.0) * var), 0.0)
+    # each unordered lag once (dy > 0, or dy = 0 and dx > 0), added with its transpose;
+    # the negative ones left out
+    rho[0, :L + 1] = 0.0
+    rho = np.maximum(rho, 0.0).astype(np.float64)
+    info = J.T @ J
+    # sum_l rho(l) X_l = J^T sum_l rho(l) J_(.+l): the lags' shifted Jacobians weighted first
+    # (one correlation of the Jacobian's grid with rho), one product after
+    K = cv2.filter2D(Jg, -1, rho, anchor=(L, 0), borderType=cv2.BORDER_CONSTANT)
+    X = Jg.reshape(-1, p).T @ K.reshape(-1, p)
+    M = info + X + X.T
     # info + the part of (M - info) that widens: its negative directions (in info's metric)
     # clipped to zero
     Lc = np.linalg.cholesky(info)
