@@ -3,7 +3,7 @@
     python bench/long_range.py [--seeds 2401,2402,2403] [--rigs thesis,rig2]
                                [--scenes long_range,long_range_dusk] [--no-learned]
                                [--workers N] [--set KEY=VALUE ...] [--variant NAME:KEY=VALUE,...]
-                               [--starts 5,10,15,20,25]
+                               [--starts 5,10,15,20,25] [--render KEY=VALUE ...]
 
 Each scene (built-in ``long_range``: 18.5 -> 9.3 m in daylight; ``long_range_dusk``: 20.5 ->
 10.3 m at dusk with veiling glare) is rendered once per rig and seed and run through the
@@ -36,7 +36,10 @@ range: ``wait`` is then the cost of the start (track confirmation included) at t
 ``silent`` counts the runs that never gave an ``ok`` output (an honest refusal where the markers
 are too small to trust). ``--lone-marker SIZE_M`` replaces each rig's map by one marker of that
 size at the map's centre (issue 24's lone far marker); ``--add-marker 0.6,3`` adds one 0.6 m
-marker 3 m along the wall from the map's centre (issue 24's dusk scene). Nothing is asserted; the
+marker 3 m along the wall from the map's centre (issue 24's dusk scene). ``--render KEY=VALUE``
+changes how every scene is rendered (the scenario's keys, e.g. ``photometric.blur_sigma_px=1.0``,
+``photometric.exposure_s=0.01``): our renderer made unlike itself, as another renderer's scenes
+are. Nothing is asserted; the
 issue's targets are 0 outputs > 50 cm outside their ellipse, NEES within [1, 4], vision-only
 12-20 m median <= 20 cm.
 """
@@ -117,18 +120,27 @@ def add_scene_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--scenes", default="long_range,long_range_dusk")
     ap.add_argument("--no-learned", action="store_true", help="without the learned detector")
     ap.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
+    ap.add_argument("--render", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a scenario key in every scene (repeatable; value read as YAML), "
+                         "e.g. photometric.blur_sigma_px=1.0: the scenes rendered unlike ours")
 
 
 def scene_grid(args):
     """(scene name, rig name, seed, scenario) per scene x rig x seed of
     :func:`add_scene_arguments`' options, each scenario on its rig with its seed."""
+    from vispos.config import parse_overrides
     from vispos.offline.faults import with_rig
     from vispos.simulator import load_scenario
+    from vispos.simulator.scenario import scenario_with_overrides
 
+    render = parse_overrides(args.render)
     for scene in args.scenes.split(","):
         for rig in args.rigs.split(","):
             for seed in (int(s) for s in args.seeds.split(",")):
-                yield scene, rig, seed, with_rig(load_scenario(scene).model_copy(update={"seed": seed}), rig)
+                sc = load_scenario(scene).model_copy(update={"seed": seed})
+                if render:
+                    sc = scenario_with_overrides(sc, render, "--render")
+                yield scene, rig, seed, with_rig(sc, rig)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -148,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from vispos.config import config_with_overrides, parse_overrides
-    from vispos.errors import ConfigError
+    from vispos.errors import ConfigError, ScenarioError
     from vispos.offline.faults import (
         render_scene,
         run_pipeline,
@@ -158,12 +170,13 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     try:
+        grid = list(scene_grid(args))  # scenarios only (cheap): a bad --render fails here
         base = parse_overrides(args.set)
         variants = {"config": base}
         for v in args.variant:
             name, _, spec = v.partition(":")
             variants[name] = {**base, **parse_overrides([s for s in spec.split(",") if s])}
-    except ConfigError as exc:
+    except (ConfigError, ScenarioError) as exc:
         ap.error(str(exc))
     for v in variants.values():
         v.setdefault("learned_detector.enabled", not args.no_learned)
@@ -184,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     tmp = tempfile.TemporaryDirectory(prefix="vispos-long-range-")
     runs = []  # (group, name, run)
     for start in starts or [None]:
-        for scene, rig, seed, sc in scene_grid(args):
+        for scene, rig, seed, sc in grid:
             if args.lone_marker is not None:
                 sc = with_lone_marker(sc, args.lone_marker, tmp.name)
             if added is not None:

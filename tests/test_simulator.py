@@ -25,6 +25,7 @@ from vispos.simulator import (
 )
 from vispos.simulator.frames import FrameMaker
 from vispos.simulator.render import SceneRenderer, nrooks_offsets, undistorted_grid
+from vispos.simulator.scenario import scenario_with_overrides
 from vispos.simulator.trajectory import Trajectory
 
 
@@ -232,6 +233,21 @@ def test_bad_scenario_key_names_the_key(tmp_path):
     with pytest.raises(ScenarioError, match="no built-in scenario"):
         load_scenario("no_such_scenario")
 
+
+
+def test_scenario_overrides_replace_dotted_keys_and_name_a_bad_one():
+    """bench/long_range.py --render: a scene rendered unlike ours, by dotted keys, validated
+    like a scenario file; the rest of the scene (its rig config, seed) stays."""
+    sc = load_scenario("long_range")
+    out = scenario_with_overrides(sc, {"photometric.blur_sigma_px": 1.0, "seed": 7})
+    assert out.photometric.blur_sigma_px == 1.0 and out.seed == 7
+    assert sc.photometric.blur_sigma_px == 0.5  # the original untouched
+    assert out.photometric.noise_sigma_dn == sc.photometric.noise_sigma_dn
+    assert out.config_path() == sc.config_path()
+    with pytest.raises(ScenarioError, match=r"photometric\.blurr: unknown key \(have: .*blur_sigma_px"):
+        scenario_with_overrides(sc, {"photometric.blurr": 1.0})
+    with pytest.raises(ScenarioError, match=r"photometric\.blur_sigma_px: .*less than or equal to 3"):
+        scenario_with_overrides(sc, {"photometric.blur_sigma_px": 9.0})
 
 # ---------------------------------------------------------------- (e) mirror images
 def test_markers_are_mirrored_in_the_water():

@@ -514,20 +514,27 @@ def config_with_overrides(cfg: Config, overrides: dict[str, object], source: str
     """A copy of ``cfg`` with dotted keys replaced (``{"filter.heave_sigma_m": 0.02}``),
     validated like a config file: an unknown key or a bad value raises ConfigError naming
     the key and what is allowed."""
-    data = cfg.model_dump()
+    return config_from_dict(with_dotted_keys(cfg.model_dump(), overrides, source, ConfigError), source)
+
+
+def with_dotted_keys(data: dict, overrides: dict[str, object], source: str,
+                     error: type[Exception]) -> dict:
+    """``data`` (a model's dump, changed in place and returned) with the dotted keys of
+    ``overrides`` replaced; ``error`` naming the key and the keys there are for one that
+    does not exist. The caller validates the result."""
     for key, value in overrides.items():
         node = data
         parts = key.split(".")
         for i, p in enumerate(parts):
             if not isinstance(node, dict) or p not in node:
                 have = ", ".join(sorted(node)) if isinstance(node, dict) else "(not a section)"
-                raise ConfigError(f"invalid {source}: {'.'.join(parts[:i + 1])}: unknown key "
-                                  f"(have: {have})")
+                raise error(f"invalid {source}: {'.'.join(parts[:i + 1])}: unknown key "
+                            f"(have: {have})")
             if i == len(parts) - 1:
                 node[p] = value
             else:
                 node = node[p]
-    return config_from_dict(data, source)
+    return data
 
 
 def load_config(path: str | Path) -> Config:

@@ -22,7 +22,13 @@ from typing import Annotated, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
-from vispos.config import Config, builtin_config_path, load_config, validate_mapping
+from vispos.config import (
+    Config,
+    builtin_config_path,
+    load_config,
+    validate_mapping,
+    with_dotted_keys,
+)
 from vispos.errors import ConfigError, ScenarioError
 
 
@@ -329,6 +335,15 @@ def scenario_from_dict(data: object, source: str = "<dict>", base_dir: Path | No
     sc._base_dir = base_dir
     sc._source = source
     return sc
+
+
+def scenario_with_overrides(sc: Scenario, overrides: dict[str, object],
+                            source: str = "overrides") -> Scenario:
+    """A copy of ``sc`` with dotted keys replaced (``{"photometric.blur_sigma_px": 1.0}``),
+    validated like a scenario file: an unknown key or a bad value raises ScenarioError
+    naming the key and what is allowed."""
+    data = with_dotted_keys(sc.model_dump(), overrides, source, ScenarioError)
+    return scenario_from_dict(data, source=f"{sc._source} with {source}", base_dir=sc._base_dir)
 
 
 def builtin_scenario_path(name: str) -> Path:
