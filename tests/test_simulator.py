@@ -249,6 +249,22 @@ def test_scenario_overrides_replace_dotted_keys_and_name_a_bad_one():
     with pytest.raises(ScenarioError, match=r"photometric\.blur_sigma_px: .*less than or equal to 3"):
         scenario_with_overrides(sc, {"photometric.blur_sigma_px": 9.0})
 
+
+def test_gamma_encodes_the_linear_image_after_its_noise():
+    """photometric.gamma: the same linear image (same seeded noise), encoded as
+    255 (DN / 255)^(1 / gamma) before the 8-bit rounding; 1 leaves the render as it was."""
+    base = scenario_from_dict(_tiny())
+    enc = scenario_with_overrides(base, {"photometric.gamma": 2.2})
+    lin = render_frame(base, 0).left.astype(np.float64)
+    out = render_frame(enc, 0).left.astype(np.float64)
+    # the linear DN lies within half a level of its rounded value; so the encoding's
+    expected_lo = 255.0 * (np.clip(lin - 0.5, 0, 255) / 255.0) ** (1 / 2.2)
+    expected_hi = 255.0 * (np.clip(lin + 0.5, 0, 255) / 255.0) ** (1 / 2.2)
+    assert np.all(out >= np.floor(expected_lo + 0.5) - 1) and np.all(out <= np.floor(expected_hi + 0.5) + 1)
+    assert out.mean() > lin.mean() + 20  # dark and mid greys lifted
+    same = scenario_with_overrides(base, {"photometric.gamma": 1.0})
+    assert np.array_equal(render_frame(same, 0).left, lin.astype(np.uint8))
+
 # ---------------------------------------------------------------- (e) mirror images
 def test_markers_are_mirrored_in_the_water():
     sc_on = scenario_from_dict(_tiny())

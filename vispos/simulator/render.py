@@ -570,6 +570,10 @@ class SceneRenderer:
             var = np.float32(self.ph.shot_noise_dn) * np.maximum(img, 0.0)
             var += np.float32(self.ph.noise_sigma_dn ** 2)
             img += np.sqrt(var) * rng.standard_normal(img.shape, dtype=np.float32)
+        if self.ph.gamma != 1.0:
+            # a non-linear encoding (sRGB-like) of the linear signal, as another renderer writes
+            np.clip(img, 0.0, 255.0, out=img)
+            img = np.float32(255.0) * (img * np.float32(1.0 / 255.0)) ** np.float32(1.0 / self.ph.gamma)
         img += np.float32(0.5)
         np.clip(img, 0.0, 255.0, out=img)
         return img.astype(np.uint8)

@@ -121,7 +121,8 @@ class SceneConfig(_Model):
 
 
 class PhotometricConfig(_Model):
-    """Linear sensor: DN = gain(t) * vignetting * albedo * white_dn + noise."""
+    """Linear sensor: DN = gain(t) * vignetting * albedo * white_dn + noise (then ``gamma``'s
+    encoding, linear by default)."""
 
     white_dn: float = Field(215.0, gt=0.0, le=255.0)  # DN of an albedo-1 surface at gain 1
     gain_variation: list[Sinusoid] = []  # relative gain changes over time (amplitude 0.1 = +-10 %)
@@ -140,6 +141,9 @@ class PhotometricConfig(_Model):
     # sampled at exposure_samples instants (0 = an instantaneous shutter)
     exposure_s: float = Field(0.0, ge=0.0, le=0.2)
     exposure_samples: int = Field(5, ge=2, le=16)
+    # the encoding of the 8-bit image after the noise: DN = 255 (linear DN / 255)^(1 / gamma);
+    # 1 = linear (our default), 2.2 ~ sRGB, as most renderers and many cameras write it
+    gamma: float = Field(1.0, ge=0.2, le=5.0)
 
 
 class Window(_Model):

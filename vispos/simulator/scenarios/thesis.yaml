@@ -74,6 +74,8 @@ photometric:
   exposure_s: 0.0                # default 0; motion blur: each image averages the scene over this
                                  # exposure centred on its capture time (0 = instantaneous)
   exposure_samples: 5            # default 5; instants sampled across the exposure
+  gamma: 1.0                     # default 1 (linear); the 8-bit encoding after the noise,
+                                 # DN = 255 (linear / 255)^(1 / gamma): 2.2 ~ sRGB, as other renderers write
 
 reflections:
   enabled: true                  # default true; mirror images of wall, sky and markers in the water
