@@ -83,6 +83,15 @@ aruco:
   # this factor times the fit's, never beyond the edge fit's model's. 4 covers the largest
   # measured (1.9^2); the multi fixes' centre NEES per dof at 12-20 m by day 2.6 -> ~0.8.
   photometric_scale_factor: 4.0    # default 4 (1 .. 100; 1 = the fit's own)
+  # The cameras' 8-bit encoding: pixel = 255 (linear / 255)^(1 / image_gamma). The edge fit
+  # and the photometric fit take an edge where a linear mix of black and white puts it; on an
+  # encoded image (sRGB-like, 2.2: many USB and consumer cameras, most renderers' default
+  # output) both lean towards the black, every square shrinks and the mono headings lean (our
+  # long-range scenes rendered with gamma 2.2 and read as linear: aided NEES 2.1, 12-20 m 11 cm
+  # against 3 and one output outside its ellipse). Corners are refined on the image taken back
+  # to linear with this; detection is not changed. Machine-vision cameras with their gamma off
+  # are linear (1), as are our renders and the independent sample.
+  image_gamma: 1.0                 # default 1 (0.2 .. 5; 2.2 for an sRGB-encoding camera)
   # Corner noise (1 sigma per pixel coordinate) propagated into every fix covariance:
   #   adaptive (default): from the edge-fit's own noise estimate w (the scatter of the edge
   #             points about the fitted sides) and the border contrast C (grey levels):

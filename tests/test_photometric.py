@@ -275,3 +275,32 @@ def test_the_corners_jacobian_is_the_homographys_own():
             d[k] = 1e-5
             num[:, k] = (corners(g + d) - corners(g - d)) / 2e-5
         np.testing.assert_allclose(_corner_jacobian(g, tc, 7.0), num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
+
+
+@pytest.mark.parametrize("photometric", [0, 40])
+def test_an_encoded_image_is_refined_as_linear_with_its_gamma(photometric):
+    """aruco.image_gamma: a marker written sRGB-like (gamma 2.2) and read as linear changes
+    size under either corner fit (the edge fit's square shrinks: the blurred step's gradient
+    leans towards the black; the photometric fit's grows: its linear model of the step fits
+    the encoded one wider); taken back to linear with its gamma, the corners are where the
+    linear image puts them. Mean signed offset of the corners from the marker's centre,
+    against the exact (px)."""
+    rng = np.random.default_rng(11)
+    shrink = {}
+    for gamma_detector in (1.0, 2.2, "linear"):
+        offs = []
+        for k in range(6):
+            img, exact = _render(24, (0.13 * k, 0.29 * k), 1.0, noise=0.5, rng=rng)
+            if gamma_detector != "linear":  # encoded: 255 (linear / 255)^(1 / 2.2)
+                img = np.clip(255.0 * (img / 255.0) ** (1 / 2.2) + 0.5, 0, 255).astype(np.uint8)
+            det = MarkerDetector("DICT_4X4_50", [MID], "edge_fit", min_marker_px=4,
+                                 photometric_max_side_px=photometric,
+                                 image_gamma=1.0 if gamma_detector == "linear" else gamma_detector)
+            (o,) = det.detect(img, 0.0, "left")
+            assert (o.corner_fit_sigma_px is not None) == (photometric > 0)
+            c = exact.mean(axis=0)
+            offs.append(np.mean(np.linalg.norm(o.corners_px - c, axis=1) - np.linalg.norm(exact - c, axis=1)))
+        shrink[gamma_detector] = float(np.mean(offs))
+    assert abs(shrink[1.0]) > 0.1  # read as linear: more than 0.1 px per corner off in size
+    assert abs(shrink[2.2] - shrink["linear"]) < 0.04
+    assert abs(shrink[2.2]) < 0.05

@@ -145,6 +145,9 @@ class ArucoConfig(_Model):
     # (small_marker_px). Against exact corners at 8-24 px: 0.02-0.09 px rms against the edge
     # fit's 0.07-0.23; its cost grows with the marker's area.
     photometric_max_side_px: float = Field(20.0, ge=0.0, le=400.0)
+    # the cameras' 8-bit encoding: pixel = 255 (linear / 255)^(1 / image_gamma); corners are
+    # refined on the image taken back to linear (1: linear output, as machine-vision cameras)
+    image_gamma: float = Field(1.0, ge=0.2, le=5.0)
     # The photometric fit's covariance holds its corners' shifts (the stereo centre and depth)
     # but not the square's scale (all four corners out together: the mono range), which its
     # blur and pixel models get wrong beyond its sigma and which nothing in a frame confirms:

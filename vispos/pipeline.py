@@ -87,7 +87,8 @@ class Pipeline:
         self.detector = MarkerDetector(cfg.aruco.dictionary, self.rig.markers.keys(),
                                        cfg.aruco.corner_refinement, cfg.aruco.min_marker_px,
                                        intrinsics={c.name: (c.K, c.D) for c in self.rig.cameras},
-                                       photometric_max_side_px=cfg.aruco.photometric_max_side_px)
+                                       photometric_max_side_px=cfg.aruco.photometric_max_side_px,
+                                       image_gamma=cfg.aruco.image_gamma)
         # the detector itself, or ROI tracking around it (config `tracking`; ``realtime``, the
         # daemon: its background search in a thread by default, tracking.background_search)
         self.finder = marker_finder(self.detector, self.rig, cfg, realtime)

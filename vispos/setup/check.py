@@ -79,7 +79,8 @@ def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = 
     rig = Rig.from_config(cfg)
     det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(), cfg.aruco.corner_refinement,
                          cfg.aruco.min_marker_px, intrinsics={c.name: (c.K, c.D) for c in rig.cameras},
-                         photometric_max_side_px=cfg.aruco.photometric_max_side_px)
+                         photometric_max_side_px=cfg.aruco.photometric_max_side_px,
+                         image_gamma=cfg.aruco.image_gamma)
     fm = FixMaker(rig, FixSettings.from_config(cfg), CheckSettings.from_config(cfg))
     st = FrameStats()
     for frame in frames:

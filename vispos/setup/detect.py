@@ -231,7 +231,8 @@ class ImageInspector:
         self.detector = MarkerDetector(aruco.dictionary, range(dictionary_size(aruco.dictionary)),
                                        aruco.corner_refinement, aruco.min_marker_px,
                                        intrinsics=intr,
-                                       photometric_max_side_px=aruco.photometric_max_side_px)
+                                       photometric_max_side_px=aruco.photometric_max_side_px,
+                                       image_gamma=aruco.image_gamma)
         self.settings = FixSettings.from_aruco(aruco)
 
     def size_m(self, marker_id: int) -> float | None:

@@ -131,7 +131,8 @@ def collect(cfg: Config, sizes_m: dict[int, float], frames: Iterable[StereoFrame
     rig = Rig.from_config(cfg)
     det = MarkerDetector(cfg.aruco.dictionary, sizes_m.keys(), cfg.aruco.corner_refinement,
                          cfg.aruco.min_marker_px, intrinsics={c.name: (c.K, c.D) for c in rig.cameras},
-                         photometric_max_side_px=cfg.aruco.photometric_max_side_px)
+                         photometric_max_side_px=cfg.aruco.photometric_max_side_px,
+                         image_gamma=cfg.aruco.image_gamma)
     out: list[list[_Obs]] = []
     for frame in frames:
         if progress is not None:

@@ -101,7 +101,7 @@ class MarkerDetector:
     def __init__(self, dictionary: str, mapped_ids, refinement: str = "edge_fit",
                  min_marker_px: float | None = None, params: cv2.aruco.DetectorParameters | None = None,
                  intrinsics: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
-                 photometric_max_side_px: float | None = None):
+                 photometric_max_side_px: float | None = None, image_gamma: float = 1.0):
         if refinement not in REFINEMENTS:
             raise ValueError(f"corner refinement must be one of {', '.join(REFINEMENTS)}, "
                              f"got {refinement!r}")
@@ -116,6 +116,9 @@ class MarkerDetector:
             ArucoConfig.model_fields["photometric_max_side_px"].default
             if photometric_max_side_px is None else photometric_max_side_px)
         self._cells: dict[int, np.ndarray] = {}
+        # aruco.image_gamma: the lookup table that takes an encoded image back to linear
+        self._linear_lut = None if image_gamma == 1.0 else np.clip(
+            255.0 * (np.arange(256) / 255.0) ** float(image_gamma) + 0.5, 0, 255).astype(np.uint8)
         p = params or cv2.aruco.DetectorParameters()
         p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, p)
@@ -135,6 +138,15 @@ class MarkerDetector:
         det = cv2.aruco.ArucoDetector(self.dictionary, self._detector.getDetectorParameters())
         return lambda image: _decoded(det, image)
 
+    def linear(self, image: np.ndarray) -> np.ndarray:
+        """The 8-bit gray ``image`` taken back to linear intensity (``aruco.image_gamma``): the
+        edge fit finds an edge where the blurred step's gradient is, and the photometric fit
+        models a linear mix of black and white; on an encoded image (sRGB-like, gamma 2.2) both
+        lean towards the black and a square shrinks (on our long-range scenes rendered with
+        gamma 2.2 and read as linear: aided NEES 2.1, one output outside its ellipse). The
+        image itself where the encoding is linear."""
+        return image if self._linear_lut is None else cv2.LUT(image, self._linear_lut)
+
     def detect(self, image: np.ndarray, t_s: float, camera: str) -> list[MarkerObservation]:
         """Mapped markers in ``image`` with refined corners (distorted px)."""
         self.stats.images += 1
@@ -147,8 +159,9 @@ class MarkerDetector:
         """Mapped, large enough markers among raw detections (full-image px; copies of one id
         flagged ``duplicate``),
         with corners refined on ``image``. Shared by full-frame and ROI detection
-        (vispos/vision/tracking.py), so both apply exactly the same rules."""
-        image = gray8(image)
+        (vispos/vision/tracking.py), so both apply exactly the same rules. The corners are
+        refined on the image taken back to linear (:meth:`linear`)."""
+        image = self.linear(gray8(image))
         if self.refinement == "edge_fit" and self.intrinsics and camera not in self.intrinsics:
             raise ValueError(f"no intrinsics for camera {camera!r} (have: "
                              f"{', '.join(sorted(self.intrinsics))}): its edge fit would "
@@ -187,7 +200,7 @@ class MarkerDetector:
         for k, ((_, mid, _), (corners, edge_noise)) in enumerate(zip(todo, refined, strict=True)):
             self.stats.mapped += 1
             window = None if edge_noise is None else edge_window_px(cells[k])
-            out.append(self.with_photometric(image, MarkerObservation(
+            out.append(self._with_photometric(image, MarkerObservation(
                 t_s, camera, mid, corners, edge_noise, edge_contrast=contrasts.get(k),
                 edge_blur_px=blurs.get(k), edge_window_px=window)))
         # Two copies of one id in one image (a phantom copy, a decoy): both are kept and
@@ -199,7 +212,12 @@ class MarkerDetector:
         """``o`` (an edge-fit observation in ``image``) with its corners refined by the
         photometric fit where :meth:`photometric` takes it in: the fit's corners, sigma and
         correlation, the edge fit's corners kept beside them (``edge_corners_px``); else
-        ``o`` as it is. The learned detector's markers come here too."""
+        ``o`` as it is. The learned detector's markers come here too. ``image`` as the camera
+        gave it (taken back to linear here, :meth:`linear`)."""
+        return self._with_photometric(self.linear(gray8(image)), o)
+
+    def _with_photometric(self, image: np.ndarray, o: MarkerObservation) -> MarkerObservation:
+        """:meth:`with_photometric` on an image already linear."""
         if o.edge_noise_px is None:
             return o
         fit = self.photometric(image, o.corners_px, o.marker_id)

@@ -184,7 +184,9 @@ class LearnedDetector:
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
         s = int(np.clip(round(UPSCALE_SIDE_PX / max(prop.side_px, 1.0)), 2, 4))
-        big = cv2.resize(image[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
+        # decoded and refined on the crop taken back to linear (aruco.image_gamma)
+        big = cv2.resize(self.detector.linear(image[y0:y1, x0:x1]), None, fx=s, fy=s,
+                         interpolation=cv2.INTER_CUBIC)
         self._params.minMarkerPerimeterRate = max(0.1, min(
             0.9, 4.0 * self.min_marker_px * s / max(big.shape) * MIN_PERIMETER_FACTOR))
         self._aruco.setDetectorParameters(self._params)
