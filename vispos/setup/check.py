@@ -66,15 +66,20 @@ class FrameStats:
     dropped_reproj: int = 0
     # per camera: (corner sigma learned from its mono residuals or None, sharp mono fits seen)
     corner_sigma: dict[str, tuple[float | None, int]] = field(default_factory=dict)
+    # the markers' misfits per candidate encoding (vispos/setup/encoding.py), None: not asked
+    encoding: object = None
 
 
 def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = None,
-           progress: Callable[[int], None] | None = None) -> FrameStats:
-    """Run detection and the fix maker (no filter) over the frames, collecting statistics."""
+           progress: Callable[[int], None] | None = None, encoding: bool = True) -> FrameStats:
+    """Run detection and the fix maker (no filter) over the frames, collecting statistics;
+    with ``encoding`` also how the markers say the camera encodes its pixels
+    (vispos/setup/encoding.py: ~10 photometric fits a marker, on at most its MAX_MARKERS)."""
     from vispos.fixes.checks import CheckSettings
     from vispos.fixes.maker import FixMaker, FixSettings
     from vispos.geometry import Rig
-    from vispos.vision.detection import MarkerDetector
+    from vispos.setup.encoding import EncodingSurvey
+    from vispos.vision.detection import MarkerDetector, gray8
 
     rig = Rig.from_config(cfg)
     det = MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(), cfg.aruco.corner_refinement,
@@ -82,7 +87,7 @@ def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = 
                          photometric_max_side_px=cfg.aruco.photometric_max_side_px,
                          image_gamma=cfg.aruco.image_gamma)
     fm = FixMaker(rig, FixSettings.from_config(cfg), CheckSettings.from_config(cfg))
-    st = FrameStats()
+    st = FrameStats(encoding=EncodingSurvey() if encoding else None)
     for frame in frames:
         if max_frames is not None and st.frames >= max_frames:
             break
@@ -106,9 +111,11 @@ def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = 
                 obs_r = det.detect(frame.right, t_right, "right")
         elif rig.right is not None:
             st.right_missing += 1
-        for side, obs in (("left", obs_l), ("right", obs_r)):
+        for side, obs, img in (("left", obs_l, frame.left), ("right", obs_r, frame.right)):
             for o in obs:
                 st.seen[side][o.marker_id] = st.seen[side].get(o.marker_id, 0) + 1
+                if st.encoding is not None and not st.encoding.full and not o.duplicate:
+                    st.encoding.add(gray8(img), o, det.cells_of(o.marker_id))
         if obs_l or obs_r:
             st.frames_with_marker += 1
         st.fixes.extend(fm.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index))
@@ -274,6 +281,11 @@ def frame_checks(cfg: Config, st: FrameStats, limits: Limits, has_attitude: bool
                                                      f"({st.dropped_reproj} dropped)"))
     # -- each camera's corner noise, as its mono fits' residuals show it
     out.extend(_corner_sigma_lines(cfg, st, limits))
+    # -- how the cameras encode their pixels, as the markers' images show it
+    if st.encoding is not None:
+        from vispos.setup.encoding import encoding_lines
+
+        out.extend(encoding_lines(st.encoding, cfg.aruco.image_gamma))
     # -- stereo vs mono
     if cfg.stereo is not None and st.frames_with_marker:
         stereo = {(f.frame_index, f.marker_id): f for f in st.fixes if f.method == "stereo"}

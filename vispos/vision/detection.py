@@ -233,17 +233,22 @@ class MarkerDetector:
         when it was tried and failed)."""
         if not 0.0 < mean_side_px(corners_px) <= self.photometric_max_side_px:
             return None
-        cells = self._cells.get(mid)
-        if cells is None:
-            bits = self.dictionary.getBitsFromByteList(self.dictionary.bytesList[mid:mid + 1],
-                                                       self.bits)
-            cells = self._cells[mid] = marker_cells(bits)
-        fit = refine_photometric(image, corners_px, cells)
+        fit = refine_photometric(image, corners_px, self.cells_of(mid))
         if fit is None:
             self.stats.photometric_fallbacks += 1
         else:
             self.stats.photometric += 1
         return fit
+
+    def cells_of(self, mid: int) -> np.ndarray:
+        """Marker ``mid``'s cell pattern as the photometric fit models it
+        (vispos.vision.photometric ``marker_cells``), made once per id."""
+        cells = self._cells.get(mid)
+        if cells is None:
+            bits = self.dictionary.getBitsFromByteList(self.dictionary.bytesList[mid:mid + 1],
+                                                       self.bits)
+            cells = self._cells[mid] = marker_cells(bits)
+        return cells
 
     def _refine(self, image: np.ndarray, c: np.ndarray, mid: int, side_px: float,
                 fit: tuple[np.ndarray, float] | None) -> tuple[np.ndarray, float | None]:

@@ -95,7 +95,9 @@ class PhotometricFit:
     ``sigma_px`` (1-sigma per corner coordinate, px: the root of the mean of the corner
     covariance's diagonal), ``correlation`` (8x8: u, v per corner, TL TR BR BL, of unit
     diagonal), ``blur_px`` (the fitted Gaussian blur, px), ``contrast`` (white less black,
-    grey levels) and ``pixels`` (how many took part)."""
+    grey levels) and ``pixels`` (how many took part); ``values`` and ``residuals`` (P, grey
+    levels): the fitted pixels' own values and what the model leaves of them (for
+    vispos/setup/encoding.py, which asks how the camera encodes its pixels)."""
 
     corners_px: np.ndarray
     sigma_px: float
@@ -103,6 +105,8 @@ class PhotometricFit:
     blur_px: float
     contrast: float
     pixels: int
+    values: np.ndarray
+    residuals: np.ndarray
 
 
 def marker_cells(bits: np.ndarray) -> np.ndarray:
@@ -344,7 +348,7 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
         return None
     sd = np.sqrt(np.diag(C))
     return PhotometricFit(pts, float(math.sqrt(np.mean(np.diag(C)))), C / np.outer(sd, sd),
-                          float(math.exp(log_s)), float(b), n_px)
+                          float(math.exp(log_s)), float(b), n_px, img, r)
 
 
 def _corner_jacobian(g: np.ndarray, tc: np.ndarray, scale: float) -> np.ndarray:
