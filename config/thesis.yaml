@@ -86,13 +86,13 @@ aruco:
   # The cameras' 8-bit encoding: pixel = 255 (linear / 255)^(1 / image_gamma). The edge fit
   # and the photometric fit take an edge where a linear mix of black and white puts it; on an
   # encoded image (sRGB-like, 2.2: many USB and consumer cameras, most renderers' default
-  # output) both lean towards the black, every square shrinks and the mono headings lean (our
-  # long-range scenes rendered with gamma 2.2 and read as linear: aided NEES 2.1, 12-20 m 11 cm
-  # against 3 and one output outside its ellipse). Corners are refined on the image taken back
-  # to linear with this (one lookup table, ~0.4 ms a 1280x1024 image); detection is not
-  # changed. `vispos check` says which value the markers support (its encoding line).
-  # Machine-vision cameras with their gamma off
-  # are linear (1), as are our renders and the independent sample.
+  # output) read as linear the edge fit's squares shrink and the photometric fit's grow, and
+  # the mono headings lean (our long-range scenes rendered with gamma 2.2 and read as linear:
+  # aided NEES 2.1, 12-20 m 11 cm against 3, one output outside its ellipse). Corners are
+  # refined on the image taken back to linear with this (one lookup table, ~0.4 ms a 1280x1024
+  # image); detection is not changed. `vispos check` says which value the markers support (its
+  # encoding line). Machine-vision cameras with their gamma off are linear (1), as are our
+  # renders and the independent sample.
   image_gamma: 1.0                 # default 1 (0.2 .. 5; 2.2 for an sRGB-encoding camera)
   # Corner noise (1 sigma per pixel coordinate) propagated into every fix covariance:
   #   adaptive (default): from the edge-fit's own noise estimate w (the scatter of the edge
