@@ -260,3 +260,27 @@ def test_a_file_that_is_no_calibration_is_one_error_line(data_dir, tmp_path):
     assert r.returncode == 2
     assert r.stderr.splitlines() == [
         f"vispos: error: --calibration {junk}: no camera_matrix (3x3) in it"]
+
+
+def test_the_camera_encoding_is_read_off_the_shots(sample_quay, tmp_path, capsys):
+    """vispos detect's encoding line: the independent sample's shots are linear (OK, 1.0);
+    the same shots written sRGB-like (gamma 2.2) draw a WARN naming aruco.image_gamma, and
+    --json carries the estimate."""
+    shots = sorted((sample_quay / "left").glob("*.jpg"))[:3]
+    cfg = str(builtin_config_path("sample_quay"))
+    assert main(["detect", *map(str, shots), "--config", cfg, "--no-overlay"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"^OK: encoding: .* gamma 1\.0 best", out, re.M)
+    enc = []
+    for p in shots:
+        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        q = tmp_path / f"{p.stem}.png"
+        cv2.imwrite(str(q), np.clip(255.0 * (img / 255.0) ** (1 / 2.2) + 0.5, 0, 255).astype(np.uint8))
+        enc.append(str(q))
+    assert main(["detect", *enc, "--config", cfg, "--no-overlay"]) == 0
+    assert re.search(r"^WARN: encoding: .*set aruco\.image_gamma: (1\.[6-9]|2\.\d)", capsys.readouterr().out, re.M)
+    rc, doc = _detect_json(capsys, *enc, "--config", cfg, "--no-overlay")
+    assert rc == 0 and doc["encoding"]["markers"] == 9 and 1.6 <= doc["encoding"]["best_gamma"] <= 2.6
+    assert doc["encoding"]["misfit_ratio"] > 1.2
+    rc, doc = _detect_json(capsys, enc[0], "--config", cfg, "--no-overlay")
+    assert doc["encoding"] is None  # 3 markers: too few for a verdict

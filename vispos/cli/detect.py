@@ -143,6 +143,7 @@ def run(args) -> int:
     import cv2
 
     from vispos.setup.detect import draw_overlay, read_image
+    from vispos.setup.encoding import MIN_MARKERS, encoding_lines
 
     insp = _inspector(args)
     out_dir = Path(args.out)
@@ -171,6 +172,10 @@ def run(args) -> int:
         else:
             for line in format_report(rep, insp.aruco, insp.detector.min_marker_px):
                 print(line)
+    enc = insp.encoding
+    if not args.json:
+        for line in encoding_lines(enc, insp.aruco.image_gamma):
+            print(f"{line.status}: {line.item}: {line.message}")
     if args.json:
         doc = {"dictionary": insp.aruco.dictionary,
                "corner_refinement": insp.aruco.corner_refinement,
@@ -179,6 +184,11 @@ def run(args) -> int:
                "intrinsics": None if insp.intrinsics is None else {
                    "K": insp.intrinsics.K.tolist(), "D": insp.intrinsics.D.tolist(),
                    "size_px": insp.intrinsics.size_px, "source": insp.intrinsics.source},
-               "images": reports}
+               "images": reports,
+               # how the markers' images say the camera encodes its pixels (None: too few)
+               "encoding": None if enc.markers < MIN_MARKERS else {
+                   "markers": enc.markers, "best_gamma": round(enc.best_gamma(), 2),
+                   "image_gamma": insp.aruco.image_gamma,
+                   "misfit_ratio": round(enc.misfit_ratio(insp.aruco.image_gamma), 3)}}
         print(json.dumps(doc, indent=1))
     return 2 if failed else 0

@@ -234,6 +234,11 @@ class ImageInspector:
                                        photometric_max_side_px=aruco.photometric_max_side_px,
                                        image_gamma=aruco.image_gamma)
         self.settings = FixSettings.from_aruco(aruco)
+        # how the markers say the camera encodes its pixels, over every image inspected
+        # (vispos/setup/encoding.py: the used markers, up to its MAX_MARKERS)
+        from vispos.setup.encoding import EncodingSurvey
+
+        self.encoding = EncodingSurvey()
 
     def size_m(self, marker_id: int) -> float | None:
         if self.map_sizes_m is not None and marker_id in self.map_sizes_m:
@@ -270,6 +275,8 @@ class ImageInspector:
         if fm is not None:
             obs = fm.with_residual_sigma(fm.smooth_edge_noise(obs))
         for r, o in zip(measured, obs, strict=True):
+            if r.status == USED and not r.duplicate:
+                self.encoding.add(gray, o, self.detector.cells_of(r.marker_id))
             r.refined_corners_px = o.corners_px
             r.corner_sigma_px = self.settings.sigma_px(o)
             r.edge_noise_px, r.edge_blur_px = o.edge_noise_px, o.edge_blur_px
