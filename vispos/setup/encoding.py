@@ -18,7 +18,12 @@ docking's 2.7x at 1.4); the same images written with gamma 2.2 (after their own 
 rounding, and for the sample its JPEG) fit 1.8-1.9 best, 1.6-1.9x the misfit at 1 (why they
 fall short of 2.2 is not known: the synthetic markers of tests/test_encoding.py, also rounded
 before they are encoded, come within 0.02 of 1.8 and 2.2). Enough for the check's advice:
-the misfit at 2.2 is within 6 % of the best there.
+the misfit at 2.2 is within 6 % of the best there. Our long-range scenes rendered with gamma
+2.2 (encoded before the rounding, as a camera does): by day 1.86 (1.62x the misfit at 1, a
+WARN); at dusk 1.18 (1.03x, no WARN: a missed encoding). At dusk the markers span a narrow
+range of grey levels (white ~65 DN), over which the curve is nearly a straight line: check
+the encoding in daylight. No false WARN on ten linear scenes (the docking; long-range day and
+dusk on both rigs, with twice the blur or a 12 ms exposure): 1.0 each.
 
 In: 8-bit gray images as the camera gave them, with observed markers (vispos/vision/detection.py).
 Out: :class:`EncodingSurvey` (``add`` per marker, ``best_gamma``, ``misfit_ratio``) and the
