@@ -360,12 +360,15 @@ def _corner_jacobian(g: np.ndarray, tc: np.ndarray, scale: float) -> np.ndarray:
     H = np.linalg.inv(np.append(g, 1.0).reshape(3, 3))
     P = np.column_stack([tc, np.ones(len(tc))]) @ H.T  # 4 x 3: p per corner
     w = P[:, 2]
-    ij = [(k // 3, k % 3) for k in range(8)]  # g_k is M[i, j]
-    out = np.empty((len(tc), 2, 8))
-    for k, (i, j) in enumerate(ij):
-        dp = -np.outer(P[:, j], H[:, i])  # 4 x 3
-        out[:, :, k] = (dp[:, :2] * w[:, None] - P[:, :2] * dp[:, 2:]) / (w * w)[:, None] * scale
-    return out.reshape(-1, 8)
+    # g_k is M[i, j] (k = 3 i + j): dp / dg_k = -H[:, i] p_j, all 8 at once (4 x 3 x 8)
+    dp = -H[None, :, _G_ROW] * P[:, None, _G_COL]
+    out = (dp[:, :2, :] * w[:, None, None] - P[:, :2, None] * dp[:, 2:, :]) / (w * w)[:, None, None]
+    return (out * scale).reshape(-1, 8)
+
+
+# the homography entry (row, column) of each of the fit's 8 parameters g
+_G_ROW = np.arange(8) // 3
+_G_COL = np.arange(8) % 3
 
 
 def _correlated_information(J: np.ndarray, r: np.ndarray, idx: np.ndarray,
