@@ -16,11 +16,15 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vispos.config import Config
 from vispos.records import Fix, StereoFrame
+
+if TYPE_CHECKING:  # vispos.setup.encoding imports this module's CheckLine
+    from vispos.setup.encoding import EncodingSurvey
 
 OK, WARN, PROBLEM = "OK", "WARN", "PROBLEM"
 
@@ -67,7 +71,7 @@ class FrameStats:
     # per camera: (corner sigma learned from its mono residuals or None, sharp mono fits seen)
     corner_sigma: dict[str, tuple[float | None, int]] = field(default_factory=dict)
     # the markers' misfits per candidate encoding (vispos/setup/encoding.py), None: not asked
-    encoding: object = None
+    encoding: EncodingSurvey | None = None
 
 
 def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = None,
