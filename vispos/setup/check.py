@@ -116,10 +116,11 @@ def gather(cfg: Config, frames: Iterable[StereoFrame], max_frames: int | None = 
         elif rig.right is not None:
             st.right_missing += 1
         for side, obs, img in (("left", obs_l, frame.left), ("right", obs_r, frame.right)):
+            gray = gray8(img) if st.encoding is not None and obs else None
             for o in obs:
                 st.seen[side][o.marker_id] = st.seen[side].get(o.marker_id, 0) + 1
-                if st.encoding is not None and not st.encoding.full and not o.duplicate:
-                    st.encoding.add(gray8(img), o, det.cells_of(o.marker_id))
+                if gray is not None and not o.duplicate:
+                    st.encoding.add(gray, o, det.cells_of(o.marker_id))
         if obs_l or obs_r:
             st.frames_with_marker += 1
         st.fixes.extend(fm.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index))

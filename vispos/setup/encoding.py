@@ -41,6 +41,7 @@ import numpy as np
 
 from vispos.records import MarkerObservation
 from vispos.setup.check import OK, WARN, CheckLine
+from vispos.vision.detection import linear_table, mean_side_px
 from vispos.vision.photometric import refine_photometric
 
 # the encodings tried (gamma; 1 = linear, 2.2 ~ sRGB)
@@ -58,12 +59,7 @@ MIN_MARKERS = 5
 ENCODING_WARN_RATIO = 1.2
 
 
-def _to_linear(gamma: float) -> np.ndarray:
-    """The lookup table taking an image encoded with ``gamma`` back to linear."""
-    return np.clip(255.0 * (np.arange(256) / 255.0) ** gamma + 0.5, 0, 255).astype(np.uint8)
-
-
-_TABLES = {g: _to_linear(g) for g in CANDIDATE_GAMMAS}
+_TABLES = {g: linear_table(g) for g in CANDIDATE_GAMMAS}
 
 
 def marker_misfits(image: np.ndarray, corners_px: np.ndarray, cells: np.ndarray
@@ -98,17 +94,12 @@ class EncodingSurvey:
         if self.markers >= MAX_MARKERS:
             return
         c = o.corners_px if o.edge_corners_px is None else o.edge_corners_px
-        side = float(np.mean(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)))
-        if not side <= MAX_SIDE_PX:
+        if not mean_side_px(c) <= MAX_SIDE_PX:
             return
         m = marker_misfits(image, c, cells)
         if m is not None:
             self.misfit += m
             self.markers += 1
-
-    @property
-    def full(self) -> bool:
-        return self.markers >= MAX_MARKERS
 
     def best_gamma(self) -> float:
         """The candidate of the smallest misfit, refined by the parabola through it and its

@@ -117,8 +117,7 @@ class MarkerDetector:
             if photometric_max_side_px is None else photometric_max_side_px)
         self._cells: dict[int, np.ndarray] = {}
         # aruco.image_gamma: the lookup table that takes an encoded image back to linear
-        self._linear_lut = None if image_gamma == 1.0 else np.clip(
-            255.0 * (np.arange(256) / 255.0) ** float(image_gamma) + 0.5, 0, 255).astype(np.uint8)
+        self._linear_lut = None if image_gamma == 1.0 else linear_table(image_gamma)
         p = params or cv2.aruco.DetectorParameters()
         p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, p)
@@ -334,6 +333,12 @@ def _decoded(det: cv2.aruco.ArucoDetector, image: np.ndarray) -> tuple[list[np.n
     if ids is None:
         return [], []
     return [c.reshape(4, 2).astype(np.float64) for c in corners], [int(i) for i in ids.ravel()]
+
+
+def linear_table(gamma: float) -> np.ndarray:
+    """The 256-entry lookup table (``cv2.LUT``) taking an 8-bit image encoded
+    ``pixel = 255 (linear / 255)^(1 / gamma)`` back to linear grey levels."""
+    return np.clip(255.0 * (np.arange(256) / 255.0) ** float(gamma) + 0.5, 0, 255).astype(np.uint8)
 
 
 def mean_side_px(c: np.ndarray) -> float:

@@ -121,7 +121,7 @@ def marker_cells(bits: np.ndarray) -> np.ndarray:
     return c
 
 
-def _cell_weights(u: np.ndarray, s: float, h: float, nb: int, jacobian: bool):
+def _cell_weights(u: np.ndarray, s: float, h: float, nb: int):
     """For cell coordinates ``u`` (P), the blurred, pixel-averaged step at each of the ``nb``
     cell boundaries along one axis (at 0 .. nb - 1), as ``A`` (P x (nb + 1)): a column of ones,
     then per boundary ``F_j``, the box average of ``Phi((u - j) / s)`` over a pixel of
@@ -129,8 +129,8 @@ def _cell_weights(u: np.ndarray, s: float, h: float, nb: int, jacobian: bool):
     of the same variance otherwise) for a Gaussian blur of ``s`` cells. The weight of each of
     the nb + 1 cells in the pixel (the first and last reach to infinity) is ``A @ _STEPS[nb]``
     (the cell between boundaries j - 1 and j has ``F_(j-1) - F_j``), which the caller folds
-    into its cell pattern (:func:`_folded`); with ``jacobian`` also ``A``'s derivatives by u
-    and by s, stacked (2 x P x (nb + 1), their first column 0), else None. Per boundary ``F = s / (2 h) (Gi(z+) - Gi(z-))`` with
+    into its cell pattern (:func:`_folded`); and ``A``'s derivatives by u and by s, stacked
+    (2 x P x (nb + 1), their first column 0). Per boundary ``F = s / (2 h) (Gi(z+) - Gi(z-))`` with
     ``Gi(z) = z Phi(z) + phi(z)``, ``z+- = (u +- h - b) / s``; its derivatives are
     ``(Phi(z+) - Phi(z-)) / (2 h)`` by u and ``(phi(z+) - phi(z-)) / (2 h)`` by s."""
     zp = (u[:, None] + h - _BOUNDS[nb]) / s
@@ -148,8 +148,6 @@ def _cell_weights(u: np.ndarray, s: float, h: float, nb: int, jacobian: bool):
     F = A[:, 1:]
     F[...] = zm >= NEAR_Z
     F[near] = (s * k) * (zpn * Pp + qp - zmn * Pm - qm)  # box average of Phi((u - b) / s)
-    if not jacobian:
-        return A, None
     D = np.zeros((2,) + A.shape)
     D[0, :, 1:][near] = k * (Pp - Pm)
     D[1, :, 1:][near] = k * (qp - qm)
@@ -254,8 +252,8 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
         dv = math.hypot(g[3] - g[5] * g[6], g[4] - g[5] * g[7]) / scale
         s = math.exp(log_s)
         su, sv = s * du, s * dv
-        Au, Du = _cell_weights(u, su, 0.5 * du, nb, True)
-        Av, Dv = _cell_weights(v, sv, 0.5 * dv, nb, True)
+        Au, Du = _cell_weights(u, su, 0.5 * du, nb)
+        Av, Dv = _cell_weights(v, sv, 0.5 * dv, nb)
         t_in, t_ring = np.einsum("pki,pi->kp", (Av @ both).reshape(n_px, 2, nb + 1), Au)
         return t_in, t_ring, (u, v, iw, su, sv, Au, Du, Av, Dv)
 
@@ -400,8 +398,7 @@ def _correlated_information(J: np.ndarray, r: np.ndarray, idx: np.ndarray,
     # of products
     pairs = cv2.matchTemplate(mg, mg[:h, L:L + w], cv2.TM_CCORR)
     prods = cv2.matchTemplate(rg, rg[:h, L:L + w], cv2.TM_CCORR)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rho = np.where(pairs >= 10.0, prods / (np.maximum(pairs, 1.0) * var), 0.0)
+    rho = np.where(pairs >= 10.0, prods / (np.maximum(pairs, 1.0) * var), 0.0)
     # each unordered lag once (dy > 0, or dy = 0 and dx > 0), added with its transpose;
     # the negative ones left out
     rho[0, :L + 1] = 0.0
