@@ -129,10 +129,11 @@ def _cell_weights(u: np.ndarray, s: float, h: float, nb: int):
     of the same variance otherwise) for a Gaussian blur of ``s`` cells. The weight of each of
     the nb + 1 cells in the pixel (the first and last reach to infinity) is ``A @ _STEPS[nb]``
     (the cell between boundaries j - 1 and j has ``F_(j-1) - F_j``), which the caller folds
-    into its cell pattern (:func:`_folded`); and ``A``'s derivatives by u and by s, stacked
-    (2 x P x (nb + 1), their first column 0). Per boundary ``F = s / (2 h) (Gi(z+) - Gi(z-))`` with
-    ``Gi(z) = z Phi(z) + phi(z)``, ``z+- = (u +- h - b) / s``; its derivatives are
-    ``(Phi(z+) - Phi(z-)) / (2 h)`` by u and ``(phi(z+) - phi(z-)) / (2 h)`` by s."""
+    into its cell pattern (:func:`_folded`); and the derivatives of ``A``'s steps (its columns
+    after the first) by u and by s, stacked (2 x P x nb). Per boundary
+    ``F = s / (2 h) (Gi(z+) - Gi(z-))`` with ``Gi(z) = z Phi(z) + phi(z)``,
+    ``z+- = (u +- h - b) / s``; its derivatives are ``(Phi(z+) - Phi(z-)) / (2 h)`` by u
+    and ``(phi(z+) - phi(z-)) / (2 h)`` by s."""
     zp = (u[:, None] + h - _BOUNDS[nb]) / s
     zm = zp - 2.0 * h / s
     # where both ends of the box are beyond NEAR_Z sigma of the boundary the average is 0 or 1
@@ -143,14 +144,17 @@ def _cell_weights(u: np.ndarray, s: float, h: float, nb: int):
     qp = np.exp(-0.5 * zpn * zpn) * _INV_SQRT_2PI
     qm = np.exp(-0.5 * zmn * zmn) * _INV_SQRT_2PI
     k = 0.5 / h
+    F = np.zeros(zp.shape)
+    F[near] = zpn * Pp + qp - zmn * Pm - qm
+    F *= s * k  # box average of Phi((u - b) / s)
+    F[zm >= NEAR_Z] = 1.0
     A = np.empty((len(u), nb + 1))
     A[:, 0] = 1.0
-    F = A[:, 1:]
-    F[...] = zm >= NEAR_Z
-    F[near] = (s * k) * (zpn * Pp + qp - zmn * Pm - qm)  # box average of Phi((u - b) / s)
-    D = np.zeros((2,) + A.shape)
-    D[0, :, 1:][near] = k * (Pp - Pm)
-    D[1, :, 1:][near] = k * (qp - qm)
+    A[:, 1:] = F
+    D = np.zeros((2,) + zp.shape)
+    D[0][near] = Pp - Pm
+    D[1][near] = qp - qm
+    D *= k
     return A, D
 
 
@@ -262,8 +266,9 @@ def refine_photometric(image: np.ndarray, corners_px: np.ndarray, cells: np.ndar
         """d model / d (g, a, b, e, log s), P x 12, from :func:`weights`' parts and images."""
         u, v, iw, su, sv, Au, Du, Av, Dv = parts
         C = b * inner + e * ring
-        Tu, Tsu = np.einsum("pi,kpi->kp", Av @ C, Du)  # by u, and by s through the u axis
-        Tv, Tsv = np.einsum("kpi,pi->kp", Dv @ C, Au)
+        # by u, and by s through the u axis (the steps' derivatives: A's first column is 1)
+        Tu, Tsu = np.einsum("pi,kpi->kp", (Av @ C)[:, 1:], Du)
+        Tv, Tsv = np.einsum("kpi,pi->kp", Dv @ C[1:], Au)
         tu, tv = Tu * iw, Tv * iw
         tw = -(Tu * u + Tv * v) * iw
         J = np.empty((n_px, 12))
