@@ -1,14 +1,17 @@
 """Highest sustained 1280x1024 stereo rate of `vispos daemon` on this machine.
 
     python bench/throughput.py [--rates 5,8,10,12,15,20] [--seconds 20] [--vision-threads 1]
-                               [--background-search auto|inline|thread]
+                               [--background-search auto|inline|thread] [--all-rates]
 
 For each camera rate (ascending) the simulated recording is re-timed to it and played
 live, looping; a rate is *sustained* when at most 2 % of the stereo captures are lost
 (not processed as stereo pairs: skipped late, queue or vision overload, unpaired)
 and at most 2 % of the estimates are withheld as stale
-(older than daemon.max_output_latency_s). Stops at the first rate that is not. Prints per rate:
-processed fps, losses, latency median/p99, and the highest sustained rate.
+(older than daemon.max_output_latency_s). Stops at the first rate that is not (``--all-rates``:
+goes on). Prints per rate: processed fps, losses, latency median/p99, vision's median and p99,
+the p99 of the waits of a frame for a busy vision thread and then for the filter (the status
+file's ``stages_s.vision_wait`` / ``filter_wait``: where the latency's tail is queueing, the
+cameras are faster than vision on this machine), and the highest sustained rate.
 
 The default ``--scenario short`` is 15 frames: looped, it jumps back to its start twice a
 second at 30 fps, and each jump is searched whole (the ROI tracker's markers are not where
@@ -36,6 +39,8 @@ def main() -> int:
                     help="tracking.background_search (auto: thread, the daemon's default)")
     ap.add_argument("--scenario", default="short")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, status)")
+    ap.add_argument("--all-rates", action="store_true",
+                    help="measure every rate, not only up to the first that is not sustained")
     args = ap.parse_args()
     work = workdir()
     rec = simulated_recording(work, args.scenario)
@@ -44,8 +49,10 @@ def main() -> int:
           f"{args.background_search}, "
           f"{args.seconds:g} s per rate")
     print(f"{'camera fps':>10}{'processed':>11}{'lost %':>8}{'stale':>7}"
-          f"{'lat med ms':>11}{'lat p99 ms':>11}{'vision ms':>10}  sustained")
+          f"{'lat med ms':>11}{'lat p99 ms':>11}{'vision ms':>10}{'p99':>6}"
+          f"{'waits p99 ms':>13}  sustained")
     best = None
+    failed = False
     for rate in (float(r) for r in args.rates.split(",")):
         wd = work / f"r{rate:g}"
         wd.mkdir()
@@ -65,13 +72,17 @@ def main() -> int:
         lat = s1["latency_s"]["capture_to_message"]
         stale_pct = 100.0 * d["stale"] / max(1, d["estimates"])
         ok = lost_pct <= 2.0 and stale_pct <= 2.0
+        st = s1["stages_s"]
+        waits = "/".join(f"{1000 * (st[k]['p99'] or 0):.0f}" for k in ("vision_wait", "filter_wait"))
         print(f"{rate:>10g}{d['stereo'] / span:>11.2f}{lost_pct:>8.2f}{d['stale']:>7}"
               f"{1000 * (lat['median'] or 0):>11.0f}{1000 * (lat['p99'] or 0):>11.0f}"
-              f"{1000 * (s1['stages_s']['vision']['median'] or 0):>10.0f}  {'yes' if ok else 'no'}",
-              flush=True)
-        if not ok:
+              f"{1000 * (st['vision']['median'] or 0):>10.0f}{1000 * (st['vision']['p99'] or 0):>6.0f}"
+              f"{waits:>13}  {'yes' if ok else 'no'}", flush=True)
+        if not ok and not args.all_rates:
             break
-        best = rate
+        failed = failed or not ok
+        if not failed:
+            best = rate
     print(f"highest sustained stereo rate: {best if best is not None else 'none'} fps "
           f"(seed camera acquires 8-9 fps)")
     if not args.keep:

@@ -205,6 +205,14 @@ def test_frames_faster_than_the_pipeline_drop_the_oldest_counted_and_bounded(tmp
     assert depth["results"] <= 2 * vision_threads
     assert depth["camera_queue"] <= daemon.d.sources.left.queue_frames
     assert fr["in_vision"] == 0 and fr["in_filter"] == 0
+    # the stages in the data's order, the two queue waits among them, one sample per frame
+    # vision took (every processed frame waited for vision, and then for the filter)
+    st = status["stages_s"]
+    assert list(st) == ["capture", "pair_wait", "vision_wait", "vision", "filter_wait", "filter",
+                        "output"]
+    assert st["vision_wait"]["n"] == st["vision"]["n"] == processed
+    assert st["filter_wait"]["n"] == processed
+    assert st["vision_wait"]["max"] >= st["vision_wait"]["median"] >= 0.0
 
 
 # -- a NMEA TCP reader that never reads ----------------------------------------------------

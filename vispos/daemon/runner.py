@@ -196,8 +196,11 @@ class Daemon(DaemonOutputs):
         self._logs_failing = False
         self.last_estimate = None
         self.last_accepted_fix_s: float | None = None
-        self.stages = {k: Rolling(1000) for k in ("capture", "pair_wait", "vision", "filter",
-                                                  "output")}
+        # in the data's order; the two waits are queueing (a frame ready, its stage busy with
+        # an earlier one): where the latency's tail comes from once vision is slower than
+        # the cameras
+        self.stages = {k: Rolling(1000) for k in ("capture", "pair_wait", "vision_wait", "vision",
+                                                  "filter_wait", "filter", "output")}
         self.latency = Rolling(2000)
         self.stalled = False
         self.recorder: FrameRecorder | None = None
@@ -260,7 +263,7 @@ class Daemon(DaemonOutputs):
             if len(self.vqueue) >= self.d.vision_threads:
                 self.vqueue.popleft()
                 self.dropped_overload += 1
-            self.vqueue.append(p)
+            self.vqueue.append((p, time.perf_counter()))
             self.vcond.notify()
         with self.fcond:  # a vision thread waiting to start a background search: a frame is in
             self.fcond.notify_all()
@@ -276,12 +279,13 @@ class Daemon(DaemonOutputs):
                     self.vcond.wait(0.2)
                     self._slots.release()
                     continue
-                p = self.vqueue.popleft()
+                p, t_queued = self.vqueue.popleft()
                 seq = self.next_seq
                 self.next_seq += 1
             # the camera's frame counter, not seq: frames dropped before vision leave gaps
             frame = p.frame((p.left or p.right).seq)
             t0 = time.perf_counter()
+            self.stages["vision_wait"].add(t0 - t_queued)
             try:
                 admitted = pipe.admit(frame)
                 fixes = None if admitted is None else pipe.vision(admitted)
@@ -303,7 +307,7 @@ class Daemon(DaemonOutputs):
             if self.recorder is not None:
                 self.recorder.put(frame)
             with self.fcond:
-                self.results[seq] = (frame, fixes)
+                self.results[seq] = (frame, fixes, time.perf_counter())
                 self.fcond.notify_all()
             self._start_background(pipe, seq)
 
@@ -341,8 +345,9 @@ class Daemon(DaemonOutputs):
                 seq = self.filter_seq
                 self.filter_seq += 1
             self._slots.release()
-            frame, fixes = item
+            frame, fixes, t_done = item
             t0 = time.perf_counter()
+            self.stages["filter_wait"].add(t0 - t_done)
             if fixes is None:
                 self.frame_counts["bad"] += 1
                 self._fused(seq)
