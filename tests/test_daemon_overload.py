@@ -213,6 +213,12 @@ def test_frames_faster_than_the_pipeline_drop_the_oldest_counted_and_bounded(tmp
     assert st["vision_wait"]["n"] == st["vision"]["n"] == processed
     assert st["filter_wait"]["n"] == processed
     assert st["vision_wait"]["max"] >= st["vision_wait"]["median"] >= 0.0
+    # a third of the frames dropped: vision overloaded, said in the status and the event log
+    assert fr["overloaded"] is True
+    assert any(p.startswith("vision overloaded: ") and "lower the camera rate" in p
+               for p in status["problems"]) and status["health"] != "ok"
+    events = (tmp_path / "logs" / "events.log").read_text()
+    assert events.count("vision overloaded: ") == 1
 
 
 # -- a NMEA TCP reader that never reads ----------------------------------------------------
@@ -374,3 +380,6 @@ def test_a_stalled_nmea_tcp_reader_is_dropped_and_counted_while_mavlink_and_the_
     # MAVLink went on while the server held bytes for the stalled client, and after the drop
     assert sum(1 for b in during_stall if b > 0) >= 10
     assert mav.sent == n and after_drop["frames"] > 20
+    # frames paced by the outputs are never dropped: no overload
+    assert status["frames"]["dropped_overload"] == 0 and status["frames"]["overloaded"] is False
+    assert "overloaded" not in events

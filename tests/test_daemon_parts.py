@@ -18,7 +18,13 @@ import yaml
 
 from vispos.config import builtin_config_path, config_from_dict
 from vispos.daemon.config import check_daemon_config
-from vispos.daemon.health import Rolling, format_status
+from vispos.daemon.health import (
+    OVERLOAD_FRACTION,
+    OVERLOAD_MIN_FRAMES,
+    DropWindow,
+    Rolling,
+    format_status,
+)
 from vispos.daemon.logs import FrameRecorder, RotatingJsonl, event_logger
 from vispos.daemon.sdnotify import Notifier, watchdog_period_s
 from vispos.errors import ConfigError
@@ -123,6 +129,31 @@ def test_a_recording_source_counts_frames_like_a_camera_that_kept_running(tmp_pa
     assert [i.seq for i in (first, late, again)] == [2 * 5 + 3, 2 * 5 + 5, 3 * 5 + 3]
     assert [i.t_capture_s for i in (first, late, again)] == pytest.approx([102.4, 102.8, 103.4])
     assert src.skipped_late == 1
+
+
+def test_overload_is_more_than_two_percent_of_a_windows_frames_dropped_and_ends_without_drops():
+    """DropWindow (the daemon's overload warning): 10 s of frames at 10 fps, times given."""
+    assert OVERLOAD_FRACTION == 0.02 and OVERLOAD_MIN_FRAMES == 20
+    w = DropWindow(10.0)
+    t = 1000.0
+    for k in range(100):  # 2 of 100 dropped: 2 %, not more
+        w.add(t + 0.1 * k, k in (10, 60))
+    now = t + 9.95
+    assert w.counts(now) == (100, 2)
+    assert not w.overloaded(now, False)
+    w.add(t + 10.0, True)  # 50 ms later the window holds frames 1..100: 3 of 100 dropped
+    assert w.counts(t + 10.05) == (100, 3)
+    assert w.overloaded(t + 10.05, False)
+    # once overloaded it stays so while any drop is in the window, even below 2 % ...
+    assert w.overloaded(t + 16.05, True) and w.counts(t + 16.05) == (40, 1)
+    # ... and is over when the last drop has left it (and the window is empty with no frames)
+    assert not w.overloaded(t + 20.05, True)
+    assert w.counts(t + 21.0) == (0, 0) and not w.overloaded(t + 21.0, True)
+    # too few frames to speak of: 5 of 10 dropped is not an overload yet
+    few = DropWindow(10.0)
+    for k in range(10):
+        few.add(t + k, k % 2 == 0)
+    assert few.counts(t + 9.0) == (10, 5) and not few.overloaded(t + 9.0, False)
 
 
 def test_backoff_doubles_to_its_limit_and_resets():

@@ -47,6 +47,51 @@ class Rolling:
                 "max": float(a.max()) * scale, "n": int(a.size)}
 
 
+# vision is *overloaded* where more than OVERLOAD_FRACTION of the frames paired in the last
+# OVERLOAD_WINDOW_S seconds (at least OVERLOAD_MIN_FRAMES of them) were dropped because vision,
+# or the filter behind it, was still busy (frames.dropped_overload): 2 % is the rate at which
+# bench/throughput.py calls a camera rate not sustained. It is over once a window passes with
+# no frame dropped.
+OVERLOAD_WINDOW_S = 10.0
+OVERLOAD_FRACTION = 0.02
+OVERLOAD_MIN_FRAMES = 20
+
+
+class DropWindow:
+    """The frames paired, and of them dropped for overload, in the last ``window_s`` seconds
+    (UNIX time; :meth:`add` from the pairing thread, :meth:`counts` from any)."""
+
+    def __init__(self, window_s: float = OVERLOAD_WINDOW_S):
+        self.window_s = window_s
+        self._v: collections.deque[tuple[float, bool]] = collections.deque()
+        self._dropped = 0
+        self._lock = threading.Lock()
+
+    def add(self, t_s: float, dropped: bool) -> None:
+        with self._lock:
+            self._v.append((t_s, dropped))
+            self._dropped += dropped
+            self._trim(t_s)
+
+    def counts(self, now_s: float) -> tuple[int, int]:
+        """(frames paired, frames dropped) within the window before ``now_s``."""
+        with self._lock:
+            self._trim(now_s)
+            return len(self._v), self._dropped
+
+    def overloaded(self, now_s: float, was: bool) -> bool:
+        """Whether vision is overloaded now (see OVERLOAD_FRACTION), given whether it ``was``:
+        it becomes so past the fraction and stops when the window holds no drop."""
+        n, d = self.counts(now_s)
+        if was:
+            return d > 0
+        return n >= OVERLOAD_MIN_FRAMES and d > OVERLOAD_FRACTION * n
+
+    def _trim(self, now_s: float) -> None:
+        while self._v and self._v[0][0] < now_s - self.window_s:
+            self._dropped -= self._v.popleft()[1]
+
+
 def write_status(path: str | Path, status: dict) -> None:
     """Replace ``path`` with ``status`` as JSON in one rename (readers never see half)."""
     p = Path(path)
@@ -174,7 +219,7 @@ def daemon_status(daemon, state: str = "running") -> dict:
             "markers_in_view": (daemon.markers_in_view.get(name, [])
                                 if c.state == "streaming" else []),
         }
-    pt = [t for t in daemon._pair_times if t > now - 5.0]
+    pt = [t for t in list(daemon._pair_times) if t > now - 5.0]
     fps = (len(pt) - 1) / (pt[-1] - pt[0]) if len(pt) >= 2 and pt[-1] > pt[0] else 0.0
     est = daemon.last_estimate
     outs = {}
@@ -213,6 +258,12 @@ def daemon_status(daemon, state: str = "running") -> dict:
                         f"(daemon.stall_timeout_s): no output")
     if est is not None and est.status != "ok":
         problems.append(f"filter {est.status}: positions withheld")
+    if daemon.overloaded:
+        n, d = daemon.drops.counts(now)
+        problems.append(f"vision overloaded: {d} of the {n} frames paired in the last "
+                        f"{daemon.drops.window_s:g} s dropped (vision or the filter slower than "
+                        "the cameras on this machine; the latency grows by the wait, "
+                        "stages_s.vision_wait): lower the camera rate")
     health = "stalled" if daemon.stalled else (
         "ok" if not problems and est is not None else "degraded")
     last_fix_age = None if daemon.last_accepted_fix_s is None else now - daemon.last_accepted_fix_s
@@ -224,6 +275,7 @@ def daemon_status(daemon, state: str = "running") -> dict:
         "cameras": cams,
         "frames": {**daemon.frame_counts, "paired": daemon.paired,
                    "dropped_overload": daemon.dropped_overload,
+                   "overloaded": daemon.overloaded,
                    "restamped": sum(p.result.restamped for p in daemon.vision_pipelines),
                    "fps": round(fps, 2), "in_vision": len(daemon.vqueue),
                    "in_filter": len(daemon.results),

@@ -49,7 +49,7 @@ from pathlib import Path
 
 from vispos import __version__
 from vispos.daemon.config import DaemonConfig
-from vispos.daemon.health import Rolling, daemon_status, write_status
+from vispos.daemon.health import DropWindow, Rolling, daemon_status, write_status
 from vispos.daemon.logs import FrameRecorder, RotatingJsonl, event_logger
 from vispos.daemon.outputs import DaemonOutputs
 from vispos.daemon.sdnotify import Notifier
@@ -164,6 +164,8 @@ class Daemon(DaemonOutputs):
         self.vqueue: collections.deque = collections.deque()
         self.next_seq = 0
         self.dropped_overload = 0
+        self.drops = DropWindow()  # paired and dropped frames of the last seconds
+        self.overloaded = False
         # frames a vision thread may hold or have waiting for the filter (taken before a
         # frame, given back when the filter takes its result): bounds self.results
         self.filter_slots = 2 * d.vision_threads
@@ -260,9 +262,11 @@ class Daemon(DaemonOutputs):
             if img is not None:
                 self.stages["capture"].add(img.read_s)
         with self.vcond:
-            if len(self.vqueue) >= self.d.vision_threads:
+            dropped = len(self.vqueue) >= self.d.vision_threads
+            if dropped:
                 self.vqueue.popleft()
                 self.dropped_overload += 1
+            self.drops.add(now, dropped)
             self.vqueue.append((p, time.perf_counter()))
             self.vcond.notify()
         with self.fcond:  # a vision thread waiting to start a background search: a frame is in
@@ -488,6 +492,7 @@ class Daemon(DaemonOutputs):
                 self._reopen = False
                 self._reopen_logs()
             self._check_stall(now)
+            self._check_overload(now)
             if self._all_ended():
                 self.event("all sources ended: stopping")
                 break
@@ -522,6 +527,24 @@ class Daemon(DaemonOutputs):
         elif self.stalled and now - last <= self.d.stall_timeout_s:
             self.stalled = False
             self.event("frames again: stall over")
+
+    def _check_overload(self, now: float) -> None:
+        """A warning in the event log when vision becomes overloaded
+        (:class:`~vispos.daemon.health.DropWindow`), a line when it keeps up again."""
+        over = self.drops.overloaded(now, self.overloaded)
+        if over == self.overloaded:
+            return
+        self.overloaded = over
+        n, d = self.drops.counts(now)
+        w = self.drops.window_s
+        if over:
+            vis = self.stages["vision"].summary()["median"]
+            self.event(f"vision overloaded: {d} of the {n} frames paired in the last {w:g} s "
+                       f"dropped (vision median {1000 * (vis or 0):.0f} ms a frame): the cameras "
+                       "are faster than this machine's vision, and frames wait for it "
+                       "(stages_s.vision_wait); lower the camera rate", "warning")
+        else:
+            self.event(f"vision keeps up again: no frame dropped in {w:g} s")
 
     def _install_signals(self) -> None:
         def stop(signum, frame):
