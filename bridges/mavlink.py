@@ -478,6 +478,15 @@ class MavlinkBridge(LinkInput, LinkTime):
         for item in self.texts.offer(kind, severity, text, now_s):
             self._send_text(item.severity, item.text)
 
+    @_locked
+    def tell(self, kind: str, warning: bool, text: str, now_s: float) -> None:
+        """STATUSTEXT ``text`` (at most 50 characters) as the new state of ``kind``: a state
+        of the caller's (the daemon's vision overload, ``kind`` "vision"), rate-limited per
+        kind like the bridge's own (:class:`~vispos.bridges.statustext.TextLimiter`);
+        severity WARNING if ``warning``, else NOTICE. ``now_s``: capture-clock time (s)."""
+        self._offer_text(kind, mavlink2.MAV_SEVERITY_WARNING if warning
+                         else mavlink2.MAV_SEVERITY_NOTICE, text, now_s)
+
     def _announce(self, est: NavEstimate) -> None:
         """STATUSTEXT when the status or the reset counter changes (rate-limited per kind)."""
         reset = (self._last_reset_counter is not None

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from pymavlink.dialects.v20 import common as mavlink2
 from sockreader import SocketReader
 
 from vispos.bridges.mavlink import MavlinkBridge
@@ -92,7 +93,7 @@ class BurstCamera(Source):
         return CapturedImage("left", self.k, t, t, self.image)
 
 
-def _daemon(tmp_path: Path, vision_threads: int) -> Daemon:
+def _daemon(tmp_path: Path, vision_threads: int, outputs: list | None = None) -> Daemon:
     doc = yaml.safe_load(builtin_config_path("thesis").read_text())
     doc["outputs"] = {"mavlink": {"enabled": False}}
     doc["daemon"] = {"sources": {"left": {"kind": "recording", "location": str(tmp_path / "none")}},
@@ -100,7 +101,7 @@ def _daemon(tmp_path: Path, vision_threads: int) -> Daemon:
                      "logs": {"dir": str(tmp_path / "logs")},
                      "status_file": str(tmp_path / "status.json")}
     cfg = config_from_dict(doc)
-    return Daemon(cfg, check_daemon_config(cfg), [], stderr_log=False)
+    return Daemon(cfg, check_daemon_config(cfg), outputs or [], stderr_log=False)
 
 
 def _run(daemon: Daemon) -> None:
@@ -178,7 +179,9 @@ def _instrument(daemon: Daemon, cam: BurstCamera, slow: str):
 def test_frames_faster_than_the_pipeline_drop_the_oldest_counted_and_bounded(tmp_path, slow,
                                                                              vision_threads):
     n = 120
-    daemon = _daemon(tmp_path, vision_threads)
+    link = MemoryTransport()  # the MAVLink bridge: tells the ground station of the overload
+    daemon = _daemon(tmp_path, vision_threads,
+                     [(MavlinkBridge(link, 52.0, 4.0, 0.0), "mavlink", "memory")])
     cam = BurstCamera(daemon.d.sources.left, n, tuple(daemon.cfg.cameras.left.size_px), seed=25)
     daemon.cameras["left"].source = cam
     seen, depth = _instrument(daemon, cam, slow)
@@ -219,6 +222,10 @@ def test_frames_faster_than_the_pipeline_drop_the_oldest_counted_and_bounded(tmp
                for p in status["problems"]) and status["health"] != "ok"
     events = (tmp_path / "logs" / "events.log").read_text()
     assert events.count("vision overloaded: ") == 1
+    parser = mavlink2.MAVLink(None)
+    texts = [(m.severity, m.text) for m in parser.parse_buffer(bytes(link.data)) or []
+             if m.get_type() == "STATUSTEXT"]
+    assert texts.count((mavlink2.MAV_SEVERITY_WARNING, "vispos: vision overloaded, lower fps")) == 1
 
 
 # -- a NMEA TCP reader that never reads ----------------------------------------------------

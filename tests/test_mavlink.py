@@ -628,6 +628,30 @@ def test_status_texts_are_rate_limited_per_kind_and_the_last_state_told(node_dec
     assert len(_texts(node_decoder, transport.data, tmp_path)) == 4
 
 
+def test_a_state_told_by_the_daemon_is_a_statustext_of_its_own_kind(node_decoder, tmp_path):
+    """MavlinkBridge.tell (the daemon's vision overload): WARNING when it starts, NOTICE when
+    it ends, rate-limited in its own kind (5 s: the end told 1 s after the start waits for
+    the tick at 105 s) and not held back by the status kind's text of the same moment;
+    decoded by the independent decoder."""
+    transport = MemoryTransport()
+    bridge = MavlinkBridge(transport, **DATUM)
+    bridge.send_estimate(estimate(t_s=100.0, status="init"))
+    bridge.tell("vision", True, "vispos: vision overloaded, lower fps", 100.0)
+    bridge.tell("vision", False, "vispos: vision keeps up again", 101.0)  # inside 5 s: held
+    assert _texts(node_decoder, transport.data, tmp_path) == [
+        (MAV_SEVERITY_NOTICE, "vispos: initialising, output withheld"),
+        (MAV_SEVERITY_WARNING, "vispos: vision overloaded, lower fps"),
+    ]
+    bridge.tick(104.9)
+    assert len(_texts(node_decoder, transport.data, tmp_path)) == 2
+    bridge.tick(105.0)
+    assert _texts(node_decoder, transport.data, tmp_path)[2:] == [
+        (MAV_SEVERITY_NOTICE, "vispos: vision keeps up again")]
+    bridge.tell("vision", False, "vispos: vision keeps up again", 111.0)  # the same state
+    bridge.tick(112.0)
+    assert len(_texts(node_decoder, transport.data, tmp_path)) == 3
+
+
 def _autopilot():
     """pymavlink as the autopilot (system 1, component 1)."""
     from pymavlink.dialects.v20 import common as mav2

@@ -545,6 +545,13 @@ class Daemon(DaemonOutputs):
                        "(stages_s.vision_wait); lower the camera rate", "warning")
         else:
             self.event(f"vision keeps up again: no frame dropped in {w:g} s")
+        for bridge, name, _ in self.outputs:  # the operator's ground station too
+            if hasattr(bridge, "tell"):
+                try:
+                    bridge.tell("vision", over, "vispos: vision overloaded, lower fps" if over
+                                else "vispos: vision keeps up again", now)
+                except OSError as exc:
+                    self.event(f"output {name}: STATUSTEXT failed: {exc}", "warning")
 
     def _install_signals(self) -> None:
         def stop(signum, frame):
