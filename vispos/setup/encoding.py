@@ -68,9 +68,16 @@ def marker_misfits(image: np.ndarray, corners_px: np.ndarray, cells: np.ndarray
     marker (``corners_px``, 4x2 px; its pattern ``cells``, vispos.vision.photometric
     ``marker_cells``) when ``image`` is taken to encode the linear image with that gamma; None
     where the fit fails under any candidate."""
+    # the marker's surroundings only, taken back to linear per candidate (not the whole
+    # image ten times): a margin of its own extent, beyond the fit's quarter cell and cell
+    c = np.asarray(corners_px, dtype=np.float64)
+    lo, hi = np.floor(c.min(axis=0)).astype(int), np.ceil(c.max(axis=0)).astype(int)
+    pad = int((hi - lo).max()) + 2
+    x0, y0 = np.maximum(lo - pad, 0)
+    crop, c = image[y0:hi[1] + pad + 1, x0:hi[0] + pad + 1], c - (x0, y0)
     out = np.empty(len(CANDIDATE_GAMMAS))
     for k, g in enumerate(CANDIDATE_GAMMAS):
-        fit = refine_photometric(cv2.LUT(image, _TABLES[g]), corners_px, cells)
+        fit = refine_photometric(cv2.LUT(crop, _TABLES[g]), c, cells)
         if fit is None:
             return None
         # d (encoded) / d (linear) at each pixel's linear value, never beyond its value at 1
