@@ -37,6 +37,9 @@ def main() -> int:
     ap.add_argument("--vision-threads", type=int, default=1)
     ap.add_argument("--background-search", choices=("auto", "inline", "thread"), default="auto",
                     help="tracking.background_search (auto: thread, the daemon's default)")
+    ap.add_argument("--camera-processes", default="auto",
+                    help="daemon.camera_processes, or several comma-separated (off,on): each "
+                         "rate is measured with each, one after the other")
     ap.add_argument("--scenario", default="short")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, status)")
     ap.add_argument("--all-rates", action="store_true",
@@ -48,15 +51,21 @@ def main() -> int:
           f"{os.getloadavg()[0]:.1f}), vision threads {args.vision_threads}, background search "
           f"{args.background_search}, "
           f"{args.seconds:g} s per rate")
-    print(f"{'camera fps':>10}{'processed':>11}{'lost %':>8}{'stale':>7}"
+    modes = args.camera_processes.split(",")
+    bad = [m for m in modes if m not in ("auto", "on", "off")]
+    if bad:
+        ap.error(f"--camera-processes: {bad[0]!r} is not one of auto, on, off")
+    print(f"{'camera fps':>10}{'processes':>10}{'processed':>11}{'lost %':>8}{'stale':>7}"
           f"{'lat med ms':>11}{'lat p99 ms':>11}{'vision ms':>10}{'p99':>6}"
           f"{'waits p99 ms':>13}  sustained")
     best = None
     failed = False
-    for rate in (float(r) for r in args.rates.split(",")):
-        wd = work / f"r{rate:g}"
+    runs = [(float(r), m) for r in args.rates.split(",") for m in modes]
+    for k, (rate, mode) in enumerate(runs):
+        wd = work / f"r{rate:g}_{mode}_{k}"
         wd.mkdir()
         run = DaemonRun(retimed(rec, rate, work), wd, args.vision_threads,
+                        daemon_extra={"camera_processes": mode},
                         config_extra={"tracking": {"background_search": args.background_search}})
         run.wait_ready()
         run.sleep(args.warmup_s)
@@ -74,7 +83,7 @@ def main() -> int:
         ok = lost_pct <= 2.0 and stale_pct <= 2.0
         st = s1["stages_s"]
         waits = "/".join(f"{1000 * (st[k]['p99'] or 0):.0f}" for k in ("vision_wait", "filter_wait"))
-        print(f"{rate:>10g}{d['stereo'] / span:>11.2f}{lost_pct:>8.2f}{d['stale']:>7}"
+        print(f"{rate:>10g}{mode:>10}{d['stereo'] / span:>11.2f}{lost_pct:>8.2f}{d['stale']:>7}"
               f"{1000 * (lat['median'] or 0):>11.0f}{1000 * (lat['p99'] or 0):>11.0f}"
               f"{1000 * (st['vision']['median'] or 0):>10.0f}{1000 * (st['vision']['p99'] or 0):>6.0f}"
               f"{waits:>13}  {'yes' if ok else 'no'}", flush=True)

@@ -173,6 +173,7 @@ def test_daemon_video_files_mavlink_camera_loss_and_sigterm(tmp_path, short_rec,
         "logs": {"dir": "logs"}, "status_file": "run/status.json", "status_period_s": 0.25,
         "reconnect_first_s": 0.2, "reconnect_max_s": 0.5,
         "record": {"enabled": True, "dir": "rec", "every_n_frames": 6, "min_free_mb": 0},
+        "camera_processes": "on",
     }, mavlink_url=f"udp:127.0.0.1:{port}")
     status_file = tmp_path / "run" / "status.json"
     sock, notes = _notify_socket(tmp_path / "notify.sock")
@@ -196,6 +197,12 @@ def test_daemon_video_files_mavlink_camera_loss_and_sigterm(tmp_path, short_rec,
         st = _wait(lambda: (lambda s: s if s and s["attitude"]["samples"] >= 5 else None)(
             _status(status_file)), 20, "link ATTITUDE fused", proc, out)
         assert st["attitude"]["source"] == "mavlink ATTITUDE"
+        # the right camera's images detected in a process of its own (camera_process.py)
+        st = _wait(lambda: (lambda s: s if s and s["camera_processes"]["right"]["frames"] > 0
+                            else None)(_status(status_file)), 60, "camera process", proc, out)
+        child = st["camera_processes"]["right"]
+        assert child["state"] == "running" and child["failures"] == 0
+        assert child["pid"] not in (None, proc.pid)
         # positions where the simulated vessel was (truth.csv, independent of the daemon)
         truth = read_truth(short_rec / "truth.csv")
         for m in vpe():
@@ -250,6 +257,9 @@ def test_daemon_video_files_mavlink_camera_loss_and_sigterm(tmp_path, short_rec,
     logs = tmp_path / "logs"
     final = _status(status_file)
     assert final["state"] == "stopped"
+    assert final["camera_processes"]["right"]["state"] == "stopped"
+    with pytest.raises(ProcessLookupError):
+        os.kill(child["pid"], 0)  # the child went with the daemon
     lines = _jsonl(logs / "fixes.jsonl")
     fixes = [x for x in lines if "method" in x]  # not the attitude / frame lines
     # the link's ATTITUDE and one frame line per processed frame are logged (replayable)
@@ -318,6 +328,9 @@ def test_daemon_recording_corrupt_frame_stall_sighup_disk_guard(tmp_path, short_
     assert rc == 0, out.read_text()[-2000:]
     final = _status(status_file)
     assert final["state"] == "stopped"
+    assert final["camera_processes"]["right"]["state"] == "stopped"
+    with pytest.raises(ProcessLookupError):
+        os.kill(child["pid"], 0)  # the child went with the daemon
     left, right = final["cameras"]["left"], final["cameras"]["right"]
     assert 1 <= left["corrupt"] <= 3 and right["corrupt"] == 0
     assert left["corrupt"] + left["skipped_late"] >= 1

@@ -219,3 +219,22 @@ def test_decode_quad_orders_corners_like_aruco_and_rejects_texture():
         q = np.array([[cx - sd, cy - sd], [cx + sd, cy - sd], [cx + sd, cy + sd],
                       [cx - sd, cy + sd]]) + rng.normal(0, 1.5, (4, 2))
         assert decode_quad(tex, q, d, 4) is None
+
+
+def test_the_learned_assist_hands_the_trackers_background_search_on():
+    """The daemon starts the ROI tracker's background search through its finder; wrapped in
+    the learned assist, the search was never started (the assist hid it)."""
+    class _Tracker(_FakeBase):
+        background_due = True
+        started = 0
+
+        def start_background(self):
+            self.started += 1
+            self.background_due = False
+
+    base = _Tracker([[1]])
+    a = LearnedAssist(base, _FakeLearned(), every_frames=0)
+    assert a.background_due is True
+    a.start_background()
+    assert base.started == 1 and a.background_due is False
+    assert LearnedAssist(_FakeBase([]), _FakeLearned()).background_due is False

@@ -27,8 +27,7 @@ from vispos.io.logs import (
     gate_to_dict,
 )
 from vispos.records import AttitudeSample, Fix, GateRecord, NavEstimate, StereoFrame
-from vispos.vision.detection import MarkerDetector
-from vispos.vision.tracking import marker_finder
+from vispos.vision.tracking import marker_detector, marker_finder
 
 
 @dataclass
@@ -84,11 +83,7 @@ class Pipeline:
 
         self.cfg = cfg
         self.rig = Rig.from_config(cfg)
-        self.detector = MarkerDetector(cfg.aruco.dictionary, self.rig.markers.keys(),
-                                       cfg.aruco.corner_refinement, cfg.aruco.min_marker_px,
-                                       intrinsics={c.name: (c.K, c.D) for c in self.rig.cameras},
-                                       photometric_max_side_px=cfg.aruco.photometric_max_side_px,
-                                       image_gamma=cfg.aruco.image_gamma)
+        self.detector = marker_detector(cfg, self.rig)
         # the detector itself, or ROI tracking around it (config `tracking`; ``realtime``, the
         # daemon: its background search in a thread by default, tracking.background_search)
         self.finder = marker_finder(self.detector, self.rig, cfg, realtime)
@@ -197,12 +192,17 @@ class Pipeline:
         start (vispos.vision.tracking ``RoiTracker.start_background``), unless
         ``start_background_after_vision`` leaves that to the caller."""
         r = self.result
-        obs_l = [] if frame.left is None else self.finder.detect(frame.left, frame.t_left_s, "left")
-        obs_r = []
         t_right = None
+        right = None  # the right image's observations, when called
         if frame.right is not None and self.rig.right is not None and frame.t_right_s is not None:
             t_right = frame.t_right_s
-            obs_r = self.finder.detect(frame.right, t_right, "right")
+            # a finder with start_detect detects the right image beside the left one (the
+            # daemon's camera processes, vispos/daemon/camera_process.py)
+            start = getattr(self.finder, "start_detect", None)
+            right = (start(frame.right, t_right, "right") if start is not None
+                     else lambda: self.finder.detect(frame.right, t_right, "right"))
+        obs_l = [] if frame.left is None else self.finder.detect(frame.left, frame.t_left_s, "left")
+        obs_r = [] if right is None else right()
         fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
         self._forget_wrong_copies(fixes)
         if self.start_background_after_vision and getattr(self.finder, "background_due", False):

@@ -124,6 +124,10 @@ class RotatedViewConfig(_Model):
 class DaemonConfig(_Model):
     sources: SourcesConfig
     vision_threads: int = Field(1, ge=1, le=16)
+    # the right camera's detection in a process of its own beside the vision thread
+    # (vispos/daemon/camera_process.py): auto = where the rig is stereo and the daemon may use
+    # 2 or more cores
+    camera_processes: Literal["auto", "on", "off"] = "auto"
     pair_wait_s: float = Field(0.1, gt=0.0, le=5.0)
     stall_timeout_s: float = Field(1.0, gt=0.0, le=60.0)
     max_output_latency_s: float = Field(0.5, gt=0.0, le=10.0)
@@ -145,6 +149,20 @@ class DaemonConfig(_Model):
         if self.reconnect_max_s < self.reconnect_first_s:
             raise ValueError("reconnect_max_s must be >= reconnect_first_s")
         return self
+
+
+def camera_processes_on(d: DaemonConfig, stereo: bool) -> bool:
+    """Whether ``d.camera_processes`` puts the right camera's detection in a process of its
+    own: ``on``, or ``auto`` with 2 or more cores for this process; never on a mono rig."""
+    if not stereo or d.camera_processes == "off":
+        return False
+    if d.camera_processes == "on":
+        return True
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return cores >= 2
 
 
 def check_daemon_config(cfg, source: str = "config") -> DaemonConfig:

@@ -183,6 +183,10 @@ def format_status(s: dict, now_s: float) -> str:
     st = s.get("stages_s", {})
     lines.append("  stages       " + ", ".join(
         f"{k} {_ms(v.get('median'))} (p99 {_ms(v.get('p99'))})" for k, v in st.items()))
+    for cam, c in s.get("camera_processes", {}).items():
+        err = f", last error: {c['last_error']}" if c.get("last_error") else ""
+        lines.append(f"  process {cam:5} {c['state']} (pid {c['pid']}): {c['frames']} images "
+                     f"detected beside the vision thread, {c['failures']} failures{err}")
     rec = s.get("recording", {})
     if rec.get("enabled"):
         lines.append(f"  recording    {rec.get('state')}: {rec.get('frames', 0)} frames to "
@@ -290,6 +294,7 @@ def daemon_status(daemon, state: str = "running") -> dict:
         "attitude": {"source": daemon.attitude_source, "samples": daemon.attitude_samples},
         "latency_s": {"capture_to_message": daemon.latency.summary()},
         "stages_s": {k: v.summary() for k, v in daemon.stages.items()},
+        "camera_processes": _camera_processes(daemon),
         "recording": _recording_status(daemon),
         "viewers": daemon.viewers.status(),
         "logs": {"dir": str(daemon.log_dir), "fixes_lines": daemon.fix_log.lines,
@@ -301,6 +306,18 @@ def daemon_status(daemon, state: str = "running") -> dict:
         "problems": problems,
         "events": list(daemon.events)[-10:],
     }
+
+def _camera_processes(daemon) -> dict:
+    """Per camera detected in a child process (vispos/daemon/camera_process.py), its state;
+    with several vision threads, ``right``, ``right.1``, ... one per thread."""
+    out = {}
+    for k, p in enumerate(daemon.vision_pipelines):
+        describe = getattr(p.finder, "describe", None)
+        if describe is not None:
+            for cam, d in describe().items():
+                out[cam if k == 0 else f"{cam}.{k}"] = d
+    return out
+
 
 def _recording_status(daemon) -> dict:
     r = daemon.recorder

@@ -48,7 +48,7 @@ import time
 from pathlib import Path
 
 from vispos import __version__
-from vispos.daemon.config import DaemonConfig
+from vispos.daemon.config import DaemonConfig, camera_processes_on
 from vispos.daemon.health import DropWindow, Rolling, daemon_status, write_status
 from vispos.daemon.logs import FrameRecorder, RotatingJsonl, event_logger
 from vispos.daemon.outputs import DaemonOutputs
@@ -134,6 +134,12 @@ class Daemon(DaemonOutputs):
         self.vision_pipelines = [Pipeline(cfg, None, realtime=True) for _ in range(d.vision_threads)]
         for p in self.vision_pipelines:  # started once the frame's estimate is out: _start_background
             p.start_background_after_vision = False
+        if camera_processes_on(d, cfg.cameras.right is not None):
+            from vispos.daemon.camera_process import ProcessFinder
+
+            # the right image detected in a child process beside the left (camera_process.py)
+            for p in self.vision_pipelines:
+                p.finder = ProcessFinder(p.finder, cfg, ("right",), on_event=self.event)
         self.outputs = outputs  # (bridge, name, url)
 
         clock = self.clock = PlaybackClock()

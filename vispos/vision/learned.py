@@ -445,6 +445,18 @@ class LearnedAssist:
         if forget is not None:
             forget(camera, marker_id)
 
+    @property
+    def background_due(self) -> bool:
+        """The base finder's (see :meth:`RoiTracker.background_due`): without it the daemon
+        never started the ROI tracker's background search under the learned detector."""
+        return bool(getattr(self.base, "background_due", False))
+
+    def start_background(self) -> None:
+        """Pass on to the base finder (see :meth:`RoiTracker.start_background`)."""
+        start = getattr(self.base, "start_background", None)
+        if start is not None:
+            start()
+
     def close(self) -> None:
         """Pass on to the base finder (see :meth:`RoiTracker.close`)."""
         close = getattr(self.base, "close", None)

@@ -458,6 +458,22 @@ def _median_velocity(v: list[np.ndarray]) -> np.ndarray:
     return np.median(v, axis=0)
 
 
+def marker_detector(cfg, rig: Rig) -> MarkerDetector:
+    """The config's ArUco detector for ``rig``'s mapped markers and cameras."""
+    return MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(), cfg.aruco.corner_refinement,
+                          cfg.aruco.min_marker_px,
+                          intrinsics={c.name: (c.K, c.D) for c in rig.cameras},
+                          photometric_max_side_px=cfg.aruco.photometric_max_side_px,
+                          image_gamma=cfg.aruco.image_gamma)
+
+
+def make_finder(cfg, realtime: bool = False):
+    """:func:`marker_finder` around :func:`marker_detector`, from the config alone (a
+    camera's child process, vispos/daemon/camera_process.py)."""
+    rig = Rig.from_config(cfg)
+    return marker_finder(marker_detector(cfg, rig), rig, cfg, realtime)
+
+
 def marker_finder(detector: MarkerDetector, rig: Rig, cfg, realtime: bool = False):
     """What the pipeline calls ``detect(image, t_s, camera)`` on: ``detector`` itself, a
     :class:`RoiTracker` around it when ``cfg.tracking.enabled`` (its background search in a
