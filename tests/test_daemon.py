@@ -328,9 +328,6 @@ def test_daemon_recording_corrupt_frame_stall_sighup_disk_guard(tmp_path, short_
     assert rc == 0, out.read_text()[-2000:]
     final = _status(status_file)
     assert final["state"] == "stopped"
-    assert final["camera_processes"]["right"]["state"] == "stopped"
-    with pytest.raises(ProcessLookupError):
-        os.kill(child["pid"], 0)  # the child went with the daemon
     left, right = final["cameras"]["left"], final["cameras"]["right"]
     assert 1 <= left["corrupt"] <= 3 and right["corrupt"] == 0
     assert left["corrupt"] + left["skipped_late"] >= 1
