@@ -192,16 +192,23 @@ class Pipeline:
         start (vispos.vision.tracking ``RoiTracker.start_background``), unless
         ``start_background_after_vision`` leaves that to the caller."""
         r = self.result
+        # a finder with start_detect detects the images side by side (the daemon's camera
+        # processes, vispos/daemon/camera_process.py); otherwise left, then right, in line
+        start = getattr(self.finder, "start_detect", None)
+
+        def begin(image, t_s: float, camera: str):
+            if start is not None:
+                return start(image, t_s, camera)
+            return lambda: self.finder.detect(image, t_s, camera)
+
         t_right = None
-        right = None  # the right image's observations, when called
+        right = left = None  # each image's observations, when called
         if frame.right is not None and self.rig.right is not None and frame.t_right_s is not None:
             t_right = frame.t_right_s
-            # a finder with start_detect detects the right image beside the left one (the
-            # daemon's camera processes, vispos/daemon/camera_process.py)
-            start = getattr(self.finder, "start_detect", None)
-            right = (start(frame.right, t_right, "right") if start is not None
-                     else lambda: self.finder.detect(frame.right, t_right, "right"))
-        obs_l = [] if frame.left is None else self.finder.detect(frame.left, frame.t_left_s, "left")
+            right = begin(frame.right, t_right, "right")
+        if frame.left is not None:
+            left = begin(frame.left, frame.t_left_s, "left")
+        obs_l = [] if left is None else left()
         obs_r = [] if right is None else right()
         fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
         self._forget_wrong_copies(fixes)

@@ -137,7 +137,9 @@ class Daemon(DaemonOutputs):
         if camera_processes_on(d, cfg.cameras.right is not None):
             from vispos.daemon.camera_process import ProcessFinder
 
-            # the right image detected in a child process beside the left (camera_process.py)
+            # the right image detected in a child process beside the left (camera_process.py;
+            # both cameras in children was slower: three processes on 2 cores, vision p99
+            # 62-83 ms against 38-51 ms at 30 fps, docs/benchmarks.md)
             for p in self.vision_pipelines:
                 p.finder = ProcessFinder(p.finder, cfg, ("right",), on_event=self.event)
         self.outputs = outputs  # (bridge, name, url)
