@@ -125,6 +125,30 @@ def test_a_failed_child_hands_its_frame_back_and_is_restarted(frames, monkeypatc
         pf.close()
 
 
+def test_the_child_outlives_a_stop_signal_and_leaves_when_told(frames):
+    # systemd's stop (KillMode=control-group) sends SIGTERM to every process of the service:
+    # the child goes on until the daemon, finishing its own shutdown, stops it
+    cfg = _config(tracking=False)
+    events = []
+    pf = ProcessFinder(make_finder(cfg), cfg, ("right",), lambda m, lvl: events.append((lvl, m)))
+    proc = pf.processes["right"]
+    try:
+        _until_running(pf)
+        pid = proc.pid
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+            os.kill(pid, sig)
+        time.sleep(0.2)
+        f = frames[2]
+        assert pf.start_detect(f.right, f.t_right_s, "right")()
+        assert proc.state == "running" and proc.pid == pid
+        assert proc.frames == 1 and proc.failures == 0
+        assert not [m for lvl, m in events if lvl == "warning"]
+    finally:
+        pf.close()
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
+
+
 def test_camera_processes_setting():
     d = DaemonConfig.model_validate({"sources": {"left": {"kind": "device", "location": 0}}})
     assert d.camera_processes == "auto"

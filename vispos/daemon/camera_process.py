@@ -18,8 +18,9 @@ cameras in parallel").
   the vision thread's own finder, as without processes: no frame is lost, and the daemon tells
   it once as an event (:attr:`ProcessFinder.on_event`). A failed child is restarted after
   :data:`RESTART_FIRST_S`, doubling to :data:`RESTART_MAX_S`.
-- The child ignores SIGINT and SIGHUP (the daemon's), and exits when its pipe closes: the
-  daemon stopping or dying takes it along.
+- The child ignores SIGINT, SIGHUP and SIGTERM (a terminal's ^C and systemd's stop reach the
+  whole process group), and exits when told to stop or when its pipe closes: the daemon
+  stopping, in its own time, or dying takes it along.
 
 Who may touch this: vispos.daemon.runner wraps each vision pipeline's finder in a
 :class:`ProcessFinder`; vispos.pipeline ``Pipeline.vision`` calls ``start_detect`` where a
@@ -56,6 +57,7 @@ def _serve(conn, cfg, camera: str) -> None:
     ``("background",)`` and ``("stop",)`` as their names say."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the daemon stops it (module docstring)
     from vispos.vision.tracking import make_finder
 
     finder = make_finder(cfg, realtime=True)
