@@ -13,6 +13,12 @@ the p99 of the waits of a frame for a busy vision thread and then for the filter
 file's ``stages_s.vision_wait`` / ``filter_wait``: where the latency's tail is queueing, the
 cameras are faster than vision on this machine), and the highest sustained rate.
 
+Beside each row, ``bare ms``: bare ``detectMarkers(left) + detectMarkers(right)`` on up to 100
+of the recording's frames (median ms a stereo frame, one core, in this process), just before
+that row's daemon starts and just after it stops: the machine's speed then. The latency's p99 is a threshold, not a slope (the slowest
+frames' vision under the time between frames or not), so rows from different hours compare only
+with their bare figure beside them.
+
 The default ``--scenario short`` is 15 frames: looped, it jumps back to its start twice a
 second at 30 fps, and each jump is searched whole (the ROI tracker's markers are not where
 they were), so 7 % of its frames carry a full-frame search and its p99 is theirs.
@@ -25,8 +31,43 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import statistics
+import time
+from collections.abc import Callable
 
+import cv2
 from daemon_run import DaemonRun, counts, retimed, simulated_recording, workdir
+
+BARE_FRAMES = 100
+
+
+def bare_detection(rec) -> Callable[[], float]:
+    """A call giving bare ArUco detection's median ms per stereo frame on ``BARE_FRAMES`` of
+    ``rec``'s frames (images decoded once, here), one core."""
+    from vispos.config import load_config
+    from vispos.io.sources import RecordingSource
+
+    frames = [f for f in RecordingSource(rec) if f.error is None]
+    frames = frames[::max(1, len(frames) // BARE_FRAMES)][:BARE_FRAMES]
+    cfg = load_config(rec / "rig.json")
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(
+        getattr(cv2.aruco, cfg.aruco.dictionary)), cv2.aruco.DetectorParameters())
+
+    def measure() -> float:
+        prev = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            times = []
+            for f in frames:
+                t0 = time.perf_counter()
+                det.detectMarkers(f.left)
+                if f.right is not None:
+                    det.detectMarkers(f.right)
+                times.append(time.perf_counter() - t0)
+        finally:
+            cv2.setNumThreads(prev)
+        return 1000.0 * statistics.median(times)
+    return measure
 
 
 def main() -> int:
@@ -47,6 +88,7 @@ def main() -> int:
     args = ap.parse_args()
     work = workdir()
     rec = simulated_recording(work, args.scenario)
+    bare_ms = bare_detection(rec)
     print(f"throughput: 1280x1024 stereo, {os.cpu_count()} cores (load average "
           f"{os.getloadavg()[0]:.1f}), vision threads {args.vision_threads}, background search "
           f"{args.background_search}, "
@@ -57,13 +99,14 @@ def main() -> int:
         ap.error(f"--camera-processes: {bad[0]!r} is not one of auto, on, off")
     print(f"{'camera fps':>10}{'processes':>10}{'processed':>11}{'lost %':>8}{'stale':>7}"
           f"{'lat med ms':>11}{'lat p99 ms':>11}{'vision ms':>10}{'p99':>6}"
-          f"{'waits p99 ms':>13}  sustained")
+          f"{'waits p99 ms':>13}{'bare ms':>9}  sustained")
     best = None
     failed = False
     runs = [(float(r), m) for r in args.rates.split(",") for m in modes]
     for k, (rate, mode) in enumerate(runs):
         wd = work / f"r{rate:g}_{mode}_{k}"
         wd.mkdir()
+        bare_before = bare_ms()
         run = DaemonRun(retimed(rec, rate, work), wd, args.vision_threads,
                         daemon_extra={"camera_processes": mode},
                         config_extra={"tracking": {"background_search": args.background_search}})
@@ -73,6 +116,7 @@ def main() -> int:
         run.sleep(args.seconds)
         s1 = run.status()
         run.stop()
+        bare = f"{bare_before:.0f}/{bare_ms():.0f}"
         c0, c1 = counts(s0), counts(s1)
         d = {k: c1[k] - c0[k] for k in c0}
         span = s1["updated_unix_s"] - s0["updated_unix_s"]
@@ -86,7 +130,7 @@ def main() -> int:
         print(f"{rate:>10g}{mode:>10}{d['stereo'] / span:>11.2f}{lost_pct:>8.2f}{d['stale']:>7}"
               f"{1000 * (lat['median'] or 0):>11.0f}{1000 * (lat['p99'] or 0):>11.0f}"
               f"{1000 * (st['vision']['median'] or 0):>10.0f}{1000 * (st['vision']['p99'] or 0):>6.0f}"
-              f"{waits:>13}  {'yes' if ok else 'no'}", flush=True)
+              f"{waits:>13}{bare:>9}  {'yes' if ok else 'no'}", flush=True)
         if not ok and not args.all_rates:
             break
         failed = failed or not ok
