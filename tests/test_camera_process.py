@@ -149,6 +149,59 @@ def test_the_child_outlives_a_stop_signal_and_leaves_when_told(frames):
         os.kill(pid, 0)
 
 
+def test_an_answer_never_collected_is_not_taken_for_a_later_frame(frames):
+    # a caller that failed before collecting (its left image raised) leaves the child's
+    # answer in the pipe: the next frame waits for it, drops it and gets its own
+    cfg = _config(tracking=False)
+    pf = ProcessFinder(make_finder(cfg), cfg, ("right",), lambda m, lvl: None)
+    reference = make_finder(cfg)
+    proc = pf.processes["right"]
+    try:
+        _until_running(pf)
+        pf.start_detect(frames[3].right, frames[3].t_right_s, "right")  # never collected
+        for f in (frames[8], frames[9]):
+            got = pf.start_detect(f.right, f.t_right_s, "right")()
+            _same(got, reference.detect(f.right, f.t_right_s, "right"))
+            assert {o.t_s for o in got} == {f.t_right_s}
+        assert proc.state == "running" and proc.failures == 0
+        assert proc.frames == 3  # all three in the child: none handed back in line
+    finally:
+        pf.close()
+
+
+class _LeftFails:
+    """A finder whose left image raises once (a bad frame), the rest as ``inner``."""
+
+    def __init__(self, inner):
+        self.inner, self.failed = inner, False
+
+    def detect(self, image, t_s, camera):
+        if camera == "left" and not self.failed:
+            self.failed = True
+            raise ValueError("a bad left image")
+        return self.inner.detect(image, t_s, camera)
+
+
+def test_a_failed_left_image_leaves_the_right_cameras_process_in_use(frames):
+    from vispos.pipeline import Pipeline
+
+    cfg = _config(tracking=False)
+    pipe = Pipeline(cfg, None)
+    pf = ProcessFinder(_LeftFails(pipe.finder), cfg, ("right",), lambda m, lvl: None)
+    pipe.finder = pf
+    proc = pf.processes["right"]
+    try:
+        _until_running(pf)
+        with pytest.raises(ValueError, match="bad left image"):
+            pipe.vision(pipe.admit(frames[3]))
+        assert not proc._waiting  # its answer was taken
+        fixes = pipe.vision(pipe.admit(frames[4]))
+        assert {f.method for f in fixes} >= {"mono_left", "mono_right"}
+        assert proc.frames == 2 and proc.failures == 0 and proc.state == "running"
+    finally:
+        pf.close()
+
+
 def test_camera_processes_setting():
     d = DaemonConfig.model_validate({"sources": {"left": {"kind": "device", "location": 0}}})
     assert d.camera_processes == "auto"

@@ -208,8 +208,12 @@ class Pipeline:
             right = begin(frame.right, t_right, "right")
         if frame.left is not None:
             left = begin(frame.left, frame.t_left_s, "left")
-        obs_l = [] if left is None else left()
-        obs_r = [] if right is None else right()
+        try:
+            obs_l = [] if left is None else left()
+        finally:
+            # the right image's answer is taken even where the left one failed: a camera
+            # process's next frame must not wait behind it (vispos/daemon/camera_process.py)
+            obs_r = [] if right is None else right()
         fixes = self.fixmaker.frame_fixes(obs_l, obs_r, frame.t_left_s, t_right, frame.index)
         self._forget_wrong_copies(fixes)
         if self.start_background_after_vision and getattr(self.finder, "background_due", False):

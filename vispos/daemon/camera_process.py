@@ -18,6 +18,9 @@ cameras in parallel").
   the vision thread's own finder, as without processes: no frame is lost, and the daemon tells
   it once as an event (:attr:`ProcessFinder.on_event`). A failed child is restarted after
   :data:`RESTART_FIRST_S`, doubling to :data:`RESTART_MAX_S`.
+- Frames are numbered: an answer its caller never collected (the frame's left image raised
+  first) is read and dropped before the next frame goes to the child, so the shared memory is
+  never rewritten while the child reads it and no frame gets another frame's observations.
 - The child ignores SIGINT, SIGHUP and SIGTERM (a terminal's ^C and systemd's stop reach the
   whole process group), and exits when told to stop or when its pipe closes: the daemon
   stopping, in its own time, or dying takes it along.
@@ -52,9 +55,10 @@ RESTART_MAX_S = 60.0
 
 
 def _serve(conn, cfg, camera: str) -> None:
-    """The child: build the finder, answer ``("detect", shm name, shape, t_s)`` with
-    ``("obs", observations, background due)`` or ``("error", text)``; ``("forget", id)``,
-    ``("background",)`` and ``("stop",)`` as their names say."""
+    """The child: build the finder, answer ``("detect", shm name, shape, t_s, n)`` with
+    ``("obs", n, observations, background due)`` or ``("error", n, text)`` (``n``: the
+    frame's number, so an answer never read is never taken for a later frame's);
+    ``("forget", id)``, ``("background",)`` and ``("stop",)`` as their names say."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the daemon stops it (module docstring)
@@ -80,7 +84,7 @@ def _serve(conn, cfg, camera: str) -> None:
                 if getattr(finder, "background_due", False):
                     finder.start_background()
             elif kind == "detect":
-                _, name, shape, t_s = msg
+                _, name, shape, t_s, n = msg
                 try:
                     if shm is None or shm.name != name:
                         if shm is not None:
@@ -90,9 +94,9 @@ def _serve(conn, cfg, camera: str) -> None:
                     # the daemon writes the next frame into the same memory
                     image = np.ndarray(shape, np.uint8, buffer=shm.buf).copy()
                     obs = finder.detect(image, t_s, camera)
-                    answer = ("obs", obs, bool(getattr(finder, "background_due", False)))
+                    answer = ("obs", n, obs, bool(getattr(finder, "background_due", False)))
                 except Exception as exc:  # noqa: BLE001 - told to the daemon, which detects in line
-                    answer = ("error", f"{type(exc).__name__}: {exc}")
+                    answer = ("error", n, f"{type(exc).__name__}: {exc}")
                 conn.send(answer)
     finally:
         close = getattr(finder, "close", None)
@@ -123,6 +127,7 @@ class CameraProcess:
         self._retry_s = 0.0
         self._backoff_s = RESTART_FIRST_S
         self._waiting = False
+        self._n = 0  # the number of the frame last submitted
         self.background_due = False
 
     def _start(self, now_s: float) -> None:
@@ -174,8 +179,12 @@ class CameraProcess:
     def submit(self, image: np.ndarray, t_s: float) -> bool:
         """Send ``image`` (capture time ``t_s``) to the child; False where it is not running
         (the caller detects in line)."""
+        if self._waiting:
+            # the last frame's answer was never collected (its caller failed before): take
+            # it first, so that the child has read its image out of the shared memory
+            self.collect()
         now = time.monotonic()
-        if self._waiting or not self.ready(now):
+        if not self.ready(now):
             return False
         image = np.ascontiguousarray(gray8(image))
         try:
@@ -183,7 +192,8 @@ class CameraProcess:
                 self._close_shm()
                 self._shm = shared_memory.SharedMemory(create=True, size=image.nbytes)
             np.copyto(np.ndarray(image.shape, np.uint8, buffer=self._shm.buf), image)
-            self._conn.send(("detect", self._shm.name, image.shape, float(t_s)))
+            self._n += 1
+            self._conn.send(("detect", self._shm.name, image.shape, float(t_s), self._n))
         except (OSError, ValueError) as exc:
             self._fail(f"could not take a frame: {type(exc).__name__}: {exc}", now)
             return False
@@ -193,25 +203,31 @@ class CameraProcess:
     def collect(self) -> list[MarkerObservation] | None:
         """The observations of the submitted image, or None (the child failed or hung on it:
         stopped, to be restarted; the caller detects the image in line)."""
+        if not self._waiting:
+            return None
         self._waiting = False
         now = time.monotonic()
+        end_s = now + ANSWER_TIMEOUT_S
         try:
-            if not self._conn.poll(ANSWER_TIMEOUT_S):
-                self._fail(f"no answer in {ANSWER_TIMEOUT_S:g} s", now)
-                return None
-            answer = self._conn.recv()
+            while True:
+                if not self._conn.poll(max(0.0, end_s - time.monotonic())):
+                    self._fail(f"no answer in {ANSWER_TIMEOUT_S:g} s", now)
+                    return None
+                answer = self._conn.recv()
+                if answer[1] == self._n:
+                    break  # (an older frame's answer, not read in its time, is dropped)
         except (EOFError, OSError) as exc:
             code = self._proc.exitcode if self._proc is not None else None
             self._fail(f"exited ({type(exc).__name__}, code {code})", now)
             return None
         if answer[0] == "error":
             # the same frame in line shows the vision thread's own error for it
-            self.last_error = answer[1]
+            self.last_error = answer[2]
             return None
         self.frames += 1
         self._backoff_s = RESTART_FIRST_S
-        self.background_due = answer[2]
-        return answer[1]
+        self.background_due = answer[3]
+        return answer[2]
 
     def send(self, *msg) -> None:
         """A ``forget`` or ``background`` message for a running child (dropped otherwise)."""
