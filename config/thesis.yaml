@@ -629,7 +629,8 @@ daemon:                            # `vispos daemon` only (the vessel service; `
                                    # process of its own while the vision thread detects the left one
                                    # (a frame waits for the slower camera, not both). auto: on for a
                                    # stereo rig where the daemon may use 2+ cores. A child that fails
-                                   # hands its images back to the vision thread (no frame lost)
+                                   # hands its images back to the vision thread (no frame lost).
+                                   # Each child: ~100 MB of memory (RSS)
   pair_wait_s: 0.1                 # default 0.1; how long an image waits for its stereo partner before it
                                    # goes on alone (mono); pairs match within stereo.max_skew_s
   stall_timeout_s: 1.0             # default 1.0; no frame from any camera for this long -> "stalled" (no
