@@ -38,6 +38,7 @@ from pathlib import Path
 
 import cv2
 import yaml
+from bench_inputs import bare_stereo_detect
 
 from vispos.config import builtin_config_path, load_config
 from vispos.io.sources import RecordingSource
@@ -85,13 +86,7 @@ def bench(cfg, frames, label: str, variants: tuple[str, ...] = ("config", "other
     median of the per-frame ratios."""
     frames = [f for f in frames if f.error is None]
     result = None
-    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(
-        getattr(cv2.aruco, cfg.aruco.dictionary)), cv2.aruco.DetectorParameters())
-
-    def bare_detect(f):
-        det.detectMarkers(f.left)
-        if f.right is not None:
-            det.detectMarkers(f.right)
+    bare_detect = bare_stereo_detect(cfg)
 
     runs = [("config" + (" (on)" if cfg.tracking.enabled else " (off)"), cfg)]
     other = not cfg.tracking.enabled

@@ -15,9 +15,9 @@ cameras are faster than vision on this machine), and the highest sustained rate.
 
 Beside each row, ``bare ms``: bare ``detectMarkers(left) + detectMarkers(right)`` on up to 100
 of the recording's frames (median ms a stereo frame, one core, in this process), just before
-that row's daemon starts and just after it stops: the machine's speed then. The latency's p99 is a threshold, not a slope (the slowest
-frames' vision under the time between frames or not), so rows from different hours compare only
-with their bare figure beside them.
+that row's daemon starts and just after it stops: the machine's speed then. The latency's p99
+is a threshold, not a slope (the slowest frames' vision under the time between frames or
+not), so rows from different hours compare only with their bare figure beside them.
 
 The default ``--scenario short`` is 15 frames: looped, it jumps back to its start twice a
 second at 30 fps, and each jump is searched whole (the ROI tracker's markers are not where
@@ -34,9 +34,13 @@ import shutil
 import statistics
 import time
 from collections.abc import Callable
+from typing import get_args
 
 import cv2
+from bench_inputs import bare_stereo_detect
 from daemon_run import DaemonRun, counts, retimed, simulated_recording, workdir
+
+from vispos.daemon.config import DaemonConfig
 
 BARE_FRAMES = 100
 
@@ -49,9 +53,7 @@ def bare_detection(rec) -> Callable[[], float]:
 
     frames = [f for f in RecordingSource(rec) if f.error is None]
     frames = frames[::max(1, len(frames) // BARE_FRAMES)][:BARE_FRAMES]
-    cfg = load_config(rec / "rig.json")
-    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(
-        getattr(cv2.aruco, cfg.aruco.dictionary)), cv2.aruco.DetectorParameters())
+    detect = bare_stereo_detect(load_config(rec / "rig.json"))
 
     def measure() -> float:
         prev = cv2.getNumThreads()
@@ -60,9 +62,7 @@ def bare_detection(rec) -> Callable[[], float]:
             times = []
             for f in frames:
                 t0 = time.perf_counter()
-                det.detectMarkers(f.left)
-                if f.right is not None:
-                    det.detectMarkers(f.right)
+                detect(f)
                 times.append(time.perf_counter() - t0)
         finally:
             cv2.setNumThreads(prev)
@@ -94,9 +94,10 @@ def main() -> int:
           f"{args.background_search}, "
           f"{args.seconds:g} s per rate")
     modes = args.camera_processes.split(",")
-    bad = [m for m in modes if m not in ("auto", "on", "off")]
+    choices = get_args(DaemonConfig.model_fields["camera_processes"].annotation)
+    bad = [m for m in modes if m not in choices]
     if bad:
-        ap.error(f"--camera-processes: {bad[0]!r} is not one of auto, on, off")
+        ap.error(f"--camera-processes: {bad[0]!r} is not one of {', '.join(choices)}")
     print(f"{'camera fps':>10}{'processes':>10}{'processed':>11}{'lost %':>8}{'stale':>7}"
           f"{'lat med ms':>11}{'lat p99 ms':>11}{'vision ms':>10}{'p99':>6}"
           f"{'waits p99 ms':>13}{'bare ms':>9}  sustained")

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from bench_inputs import bare_aruco
 
 from vispos.config import builtin_config_path, load_config
 from vispos.geometry import Rig
@@ -55,8 +56,7 @@ def compare(cfg, frames, full_every: int) -> dict:
         return MarkerDetector(cfg.aruco.dictionary, rig.markers.keys(), cfg.aruco.corner_refinement,
                               cfg.aruco.min_marker_px, intrinsics=intr)
 
-    bare_det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(
-        getattr(cv2.aruco, cfg.aruco.dictionary)), cv2.aruco.DetectorParameters())
+    bare_det = bare_aruco(cfg)
     full, trk = detector(), RoiTracker(detector(), rig, full_search_every_frames=full_every)
     t = {"bare": [], "full": [], "tracked": [], "pipeline": []}
     res_full, res_trk, full_frames = [], [], 0

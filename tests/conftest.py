@@ -5,6 +5,7 @@ of the repository's scripts (bench/, tools/: not a package) for the tests of the
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
@@ -26,15 +27,21 @@ def sample_quay(data_dir) -> Path:
 @pytest.fixture(scope="session")
 def repo_script():
     """``repo_script("bench/pipeline.py")``: that script loaded as a module (path from the
-    repository root; loaded once per session)."""
+    repository root; loaded once per session), its own directory on the import path while it
+    loads, as ``python bench/pipeline.py`` has it (its helper modules beside it)."""
     loaded: dict[str, object] = {}
 
     def load(relpath: str):
         if relpath not in loaded:
             name = relpath.replace("/", "_").removesuffix(".py")
-            spec = importlib.util.spec_from_file_location(name, ROOT / relpath)
+            path = ROOT / relpath
+            spec = importlib.util.spec_from_file_location(name, path)
             mod = importlib.util.module_from_spec(spec)
-            spec.loader.exec_module(mod)
+            sys.path.insert(0, str(path.parent))
+            try:
+                spec.loader.exec_module(mod)
+            finally:
+                sys.path.remove(str(path.parent))
             loaded[relpath] = mod
         return loaded[relpath]
 
